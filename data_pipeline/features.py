@@ -1,0 +1,109 @@
+"""Scene features of section 2.1: Eq. 1 channels (edge map, grasp prior), Eq. 2, Eq. 4."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from jgrasp import geometry
+
+
+def visibility(visible_mask: np.ndarray, amodal_mask: np.ndarray, neighbourhood: int = 5,
+               eps: float = 1e-6) -> float:
+    """Eq. 2: ``v_i = 1/(|Ω_i| + ε) Σ_{p∈Ω_i} (1 − ρ_p)``.
+
+    ``Ω_i`` is the object's amodal (unoccluded) region ``[H, W] bool``; ``ρ_p``
+    is the occluded fraction of the ``neighbourhood``×``neighbourhood`` window of
+    amodal pixels around p (amodal but not visible). An unoccluded object gets
+    1, a fully hidden one 0.
+    """
+    amodal = amodal_mask.astype(np.float32)
+    occluded = (amodal_mask & ~visible_mask).astype(np.float32)
+    k = (neighbourhood, neighbourhood)
+    occ_sum = cv2.boxFilter(occluded, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    amo_sum = cv2.boxFilter(amodal, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    rho = occ_sum / np.maximum(amo_sum, 1.0)
+    region = amodal_mask.astype(bool)
+    return float(((1.0 - rho) * region).sum() / (region.sum() + eps))
+
+
+def adjacency_matrix(centres: np.ndarray, angles: np.ndarray, sigma_p: float = 64.0,
+                     sigma_theta: float = 0.5) -> np.ndarray:
+    """Eq. 4: ``A_ij = exp(−‖p_i − p_j‖² / σ_p²) · exp(−|θ_i − θ_j| / σ_θ)``.
+
+    ``centres [M, 2]`` pixels, ``angles [M]`` radians; ``|θ_i − θ_j|`` is the
+    π-periodic difference (grasp angles). ``σ_p`` in pixels, ``σ_θ`` in radians.
+    Returns ``[M, M] float32`` with ones on the diagonal.
+    """
+    c = np.asarray(centres, np.float64).reshape(-1, 2)
+    a = np.asarray(angles, np.float64).reshape(-1)
+    d2 = ((c[:, None] - c[None]) ** 2).sum(-1)
+    dth = geometry.angle_difference(a[:, None], a[None])
+    return (np.exp(-d2 / sigma_p**2) * np.exp(-dth / sigma_theta)).astype(np.float32)
+
+
+def edge_map(rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Eq. 1's ``M_e``: Sobel gradient magnitude of grey and of depth, ``[H, W] float32`` in [0, 1].
+
+    Grey edges are normalised by their 99th percentile, depth edges by a fixed
+    scale (metres per pixel) so flat tables stay dark; the two are combined by max.
+    Depth holes (0) are filled from neighbours first so they make no edges.
+    """
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    g = np.sqrt(gx * gx + gy * gy)
+    g = g / max(float(np.percentile(g, 99)), 1e-6)
+    d = depth.astype(np.float32)
+    holes = d <= 0
+    if holes.any() and not holes.all():
+        d = cv2.inpaint(_to_u16(d), holes.astype(np.uint8), 3, cv2.INPAINT_NS).astype(np.float32) / 10000.0
+    dx = cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3)
+    dy = cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3)
+    de = np.sqrt(dx * dx + dy * dy) / 0.02  # 2 cm step per pixel -> 1
+    return np.clip(np.maximum(g, de), 0.0, 1.0).astype(np.float32)
+
+
+def _to_u16(depth_m: np.ndarray) -> np.ndarray:
+    return np.clip(depth_m * 10000.0, 0, 65535).astype(np.uint16)  # 0.1 mm units, inpaint needs 8/16 bit
+
+
+def grasp_prior_from_grasps(grasp_sets, image_size: int = 64, sigma: float = 1.5) -> np.ndarray:
+    """Statistics of successful grasps -> the grasp-prior lookup table of Eq. 1's ``M_g``.
+
+    ``grasp_sets`` yields ``(grasps [N, 5] pixels, quality [N], (H, W))`` per
+    training image. The prior is the (smoothed, normalised) density of
+    successful grasp centres in normalised image coordinates, ``[S, S] float32``
+    in [0, 1] with ``S = image_size``. Saved with the dataset and resized to each
+    image by :func:`grasp_prior_map`.
+    """
+    acc = np.zeros((image_size, image_size), np.float64)
+    for grasps, quality, (h, w) in grasp_sets:
+        good = np.asarray(quality) >= 0.5
+        if not good.any():
+            continue
+        g = np.asarray(grasps)[good]
+        xs = np.clip((g[:, 0] / w * image_size).astype(int), 0, image_size - 1)
+        ys = np.clip((g[:, 1] / h * image_size).astype(int), 0, image_size - 1)
+        np.add.at(acc, (ys, xs), 1.0)
+    acc = cv2.GaussianBlur(acc, (0, 0), sigma)
+    return (acc / max(acc.max(), 1e-12)).astype(np.float32)
+
+
+def grasp_prior_map(prior: np.ndarray, depth: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Eq. 1's ``M_g`` for one image ``[H, W] float32`` in [0, 1].
+
+    The dataset-level prior density (where successful grasps were) times a
+    local-geometry term: pixels standing above the local support surface
+    (depth below the image's 90th depth percentile by >5 mm) are graspable
+    material; the table and holes are not.
+    """
+    spatial = cv2.resize(prior, (width, height), interpolation=cv2.INTER_LINEAR)
+    valid = depth > 0
+    if valid.any():
+        support = float(np.percentile(depth[valid], 90))
+        raised = (valid & (depth < support - 0.005)).astype(np.float32)
+        raised = cv2.GaussianBlur(raised, (0, 0), 2.0)
+    else:
+        raised = np.ones((height, width), np.float32)
+    return np.clip(0.5 * spatial + 0.5 * raised, 0.0, 1.0).astype(np.float32)

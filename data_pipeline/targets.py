@@ -1,0 +1,114 @@
+"""Ground truth -> head targets on the anchor-free grid of :mod:`jgrasp.grid`.
+
+Assignment rule (documented once, mirrored by the loss):
+
+1. **Level.** A grasp of size ``m = max(w, h)`` (pixels, after letterbox)
+   goes to the first level whose ``size_ratio · stride ≥ m`` (default ratio 8:
+   ≤ 64 px on stride 8, ≤ 128 px on stride 16, the rest on stride 32).
+2. **Cells.** On that level it claims the cell containing its centre and the
+   two neighbouring cells nearest to the centre (one in x, one in y), as in
+   YOLOv5; the centre offset of each claimed cell is in (−0.5, 1.5) cells,
+   which the head's ``2·sigmoid(t) − 0.5`` parametrisation covers.
+3. **Conflicts.** A cell claimed by several grasps keeps the one with the
+   highest quality, then the smallest area, then the lowest index.
+4. **Weights.** A positive's regression/objectness weight is the visibility
+   ``v_i`` (Eq. 2) of its object, floored at ``min_weight`` so heavily occluded
+   parts still learn.
+
+Targets, all flattened over the ``P`` locations:
+
+=============  =============  ===============================================
+key            shape, dtype   meaning
+=============  =============  ===============================================
+``obj``        [P] float32    1 where a grasp is assigned, else 0
+``cls``        [P] int32      class id of the assigned grasp, 0 where none
+``box``        [P, 4] f32     offset_x, offset_y (cells), log(w/s), log(h/s)
+``angle``      [P, 2] f32     (sin 2θ, cos 2θ) of the assigned grasp
+``weight``     [P] float32    positive weight (visibility), 0 where none
+``att``        [P] float32    attention target: the visibility-weighted visible
+                              object mask, area-averaged to each cell
+=============  =============  ===============================================
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from jgrasp import grid
+
+
+def encode_targets(
+    grasps: np.ndarray,
+    grasp_class: np.ndarray,
+    grasp_quality: np.ndarray,
+    grasp_weight: np.ndarray,
+    attention_map: np.ndarray,
+    size: int,
+    strides=grid.STRIDES,
+    size_ratio: float = 8.0,
+    min_weight: float = 0.25,
+) -> dict[str, np.ndarray]:
+    """Encodes one image's grasps.
+
+    Args:
+      grasps: ``[N, 5]`` (cx, cy, w, h, θ) in pixels of the ``size × size`` input, radians.
+      grasp_class: ``[N]`` int class ids.
+      grasp_quality: ``[N]`` in [0, 1], used to break conflicts.
+      grasp_weight: ``[N]`` visibility of each grasp's object (Eq. 2).
+      attention_map: ``[size, size]`` float32 in [0, 1] (visible objects × visibility).
+      size: input side in pixels.
+
+    Returns the dict documented in the module docstring.
+    """
+    table = grid.location_table(size, strides)
+    p = len(table["gx"])
+    obj = np.zeros(p, np.float32)
+    cls = np.zeros(p, np.int32)
+    box = np.zeros((p, 4), np.float32)
+    angle = np.zeros((p, 2), np.float32)
+    angle[:, 1] = 1.0
+    weight = np.zeros(p, np.float32)
+    shapes = grid.level_shapes(size, strides)
+    offsets = np.cumsum([0] + [h * w for h, w in shapes])
+
+    g = np.asarray(grasps, np.float64).reshape(-1, 5)
+    inside = (g[:, 0] >= 0) & (g[:, 0] < size) & (g[:, 1] >= 0) & (g[:, 1] < size)
+    # Claim priority: best quality first, then small area; later writers lose.
+    key = np.lexsort((np.arange(len(g)), g[:, 2] * g[:, 3], -np.asarray(grasp_quality, np.float64)))
+    taken = np.zeros(p, bool)
+    for i in key:
+        if not inside[i]:
+            continue
+        cx, cy, w, h, th = g[i]
+        level = next((li for li, s in enumerate(strides) if size_ratio * s >= max(w, h)), len(strides) - 1)
+        s = strides[level]
+        gh, gw = shapes[level]
+        fx, fy = cx / s, cy / s
+        ix, iy = int(fx), int(fy)
+        cells = [(ix, iy), (ix - 1 if fx - ix < 0.5 else ix + 1, iy), (ix, iy - 1 if fy - iy < 0.5 else iy + 1)]
+        for x, y in cells:
+            if not (0 <= x < gw and 0 <= y < gh):
+                continue
+            k = offsets[level] + y * gw + x
+            if taken[k]:
+                continue
+            taken[k] = True
+            obj[k] = 1.0
+            cls[k] = int(grasp_class[i])
+            box[k] = (fx - x, fy - y, np.log(w / s), np.log(h / s))
+            angle[k] = (np.sin(2 * th), np.cos(2 * th))
+            weight[k] = max(float(grasp_weight[i]), min_weight)
+
+    att = np.concatenate([
+        cv2.resize(attention_map.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA).ravel()
+        for gh, gw in shapes
+    ])
+    return {"obj": obj, "cls": cls, "box": box, "angle": angle, "weight": weight, "att": att.astype(np.float32)}
+
+
+def attention_target(instance_mask: np.ndarray, object_visibility: np.ndarray) -> np.ndarray:
+    """``[H, W] float32``: each visible object pixel carries its object's visibility v_i, background 0."""
+    lut = np.concatenate([[0.0], np.asarray(object_visibility, np.float32)])
+    idx = np.clip(instance_mask, 0, len(lut) - 1)
+    return lut[idx].astype(np.float32)
