@@ -11,7 +11,7 @@ ARGS ?=
 CKPT ?=
 SWEEP ?=
 
-.PHONY: venv test lint data train eval sweep bench bench-data model-info montage export clean
+.PHONY: venv test lint data montage export-yolo train eval sweep bench bench-data model-info clean
 
 venv: $(STAMP)
 
@@ -28,28 +28,31 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check jgrasp data_pipeline experiments tests
 
 data: $(STAMP)
-	$(PY) -m jgrasp.cli data --exp $(EXP) $(ARGS)
+	$(PY) -m jgrasp.cli data --config=experiments/$(EXP).py $(ARGS)
 
 montage: $(STAMP)
-	$(PY) -m jgrasp.cli montage --exp $(EXP) $(ARGS)
+	$(PY) -m jgrasp.cli montage --config=experiments/$(EXP).py $(ARGS)
+
+export-yolo: $(STAMP)
+	$(PY) -m jgrasp.cli export-yolo --config=experiments/$(EXP).py $(ARGS)
 
 train: $(STAMP)
-	$(PY) -m jgrasp.cli train --exp $(EXP) $(ARGS)
+	$(PY) -m jgrasp.cli train --config=experiments/$(EXP).py $(ARGS)
 
 eval: $(STAMP)
-	$(PY) -m jgrasp.cli eval --exp $(EXP) $(if $(CKPT),--ckpt $(CKPT)) $(ARGS)
+	$(PY) -m jgrasp.cli eval --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) $(ARGS)
 
 sweep: $(STAMP)
 	$(PY) -m jgrasp.cli sweep --sweep $(SWEEP) $(ARGS)
 
 model-info: $(STAMP)
-	$(PY) -m jgrasp.cli model-info --exp $(EXP) $(ARGS)
-
-export: $(STAMP)
-	$(PY) -m jgrasp.cli export --exp $(EXP) $(if $(CKPT),--ckpt $(CKPT)) $(ARGS)
+	$(PY) -m jgrasp.cli model-info --config=experiments/$(EXP).py $(ARGS)
 
 bench-data: $(STAMP)
 	$(PY) -m jgrasp.bench.data $(ARGS)
+
+bench-train: $(STAMP)
+	$(PY) -m jgrasp.bench.train $(ARGS)
 
 bench: $(STAMP)
 	$(PY) -m jgrasp.bench.run_all $(ARGS)

@@ -90,18 +90,47 @@ def grasp_prior_from_grasps(grasp_sets, image_size: int = 64, sigma: float = 1.5
     return (acc / max(acc.max(), 1e-12)).astype(np.float32)
 
 
+def support_surface(depth: np.ndarray, tolerance: float = 0.005, iterations: int = 4,
+                    max_points: int = 8192) -> np.ndarray | None:
+    """Depth of the support surface (table, bin floor) at every pixel, ``[H, W] float32`` metres.
+
+    A plane ``d = a·x + b·y + c`` fitted by least squares to the valid depth and
+    refitted on the points that do not stand more than ``tolerance`` in front of
+    it, so objects drop out and the fit settles on the farthest large surface.
+    A plane rather than one depth value because a tilted camera sees a flat
+    table as a depth ramp. ``None`` if fewer than 3 valid pixels.
+    """
+    ys, xs = np.nonzero(depth > 0)
+    if len(xs) < 3:
+        return None
+    step = max(1, len(xs) // max_points)  # an even, deterministic subsample keeps this cheap
+    xs, ys = xs[::step].astype(np.float64), ys[::step].astype(np.float64)
+    d = depth[ys.astype(int), xs.astype(int)].astype(np.float64)
+    design = np.stack([xs, ys, np.ones_like(xs)], axis=1)
+    keep = np.ones(len(d), bool)
+    for _ in range(iterations):
+        coef = np.linalg.lstsq(design[keep], d[keep], rcond=None)[0]
+        new_keep = d - design @ coef > -tolerance
+        if new_keep.sum() < 3 or (new_keep == keep).all():
+            break
+        keep = new_keep
+    h, w = depth.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    return (coef[0] * xx + coef[1] * yy + coef[2]).astype(np.float32)
+
+
 def grasp_prior_map(prior: np.ndarray, depth: np.ndarray, height: int, width: int) -> np.ndarray:
     """Eq. 1's ``M_g`` for one image ``[H, W] float32`` in [0, 1].
 
     The dataset-level prior density (where successful grasps were) times a
-    local-geometry term: pixels standing above the local support surface
-    (depth below the image's 90th depth percentile by >5 mm) are graspable
-    material; the table and holes are not.
+    local-geometry term: pixels standing above the support surface
+    (:func:`support_surface`) by more than 5 mm are graspable material; the
+    table and holes are not.
     """
     spatial = cv2.resize(prior, (width, height), interpolation=cv2.INTER_LINEAR)
     valid = depth > 0
-    if valid.any():
-        support = float(np.percentile(depth[valid], 90))
+    support = support_surface(depth)
+    if support is not None:
         raised = (valid & (depth < support - 0.005)).astype(np.float32)
         raised = cv2.GaussianBlur(raised, (0, 0), 2.0)
     else:

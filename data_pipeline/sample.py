@@ -37,9 +37,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from jgrasp import geometry
 from data_pipeline import features
 from data_pipeline.vocabulary import UNKNOWN_SCENARIO
+from jgrasp import geometry
 
 Sample = dict[str, Any]
 

@@ -6,7 +6,7 @@ Usage (``make`` wraps these)::
 
 Commands: ``data`` (make the experiment's synthetic dataset), ``montage``
 (one scene per scenario with grasps drawn), ``export-yolo`` (dataset ->
-YOLO-OBB folder), ``train``, ``eval``, ``sweep``, ``model-info``, ``export``.
+YOLO-OBB folder), ``train``, ``eval``, ``sweep``, ``model-info``.
 Overrides use ml_collections' ``--config.<field>=<value>`` syntax, e.g.
 ``--config.optim.lr=3e-4``.
 """
@@ -18,11 +18,11 @@ import sys
 from absl import app, flags
 from ml_collections import config_flags
 
-COMMANDS = ("data", "montage", "export-yolo", "train", "eval", "sweep", "model-info", "export")
+COMMANDS = ("data", "montage", "export-yolo", "train", "eval", "sweep", "model-info")
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file (experiments/NAME.py[:VARIANT]).")
-_CKPT = flags.DEFINE_string("ckpt", None, "eval/export: checkpoint directory or step folder (default: latest of the experiment).")
-_OUT = flags.DEFINE_string("out", None, "Output directory (export-yolo, eval, export, montage).")
+_CKPT = flags.DEFINE_string("ckpt", None, "eval: checkpoint directory or step folder (default: latest of the experiment).")
+_OUT = flags.DEFINE_string("out", None, "Output directory (export-yolo, eval, montage).")
 _SWEEP = flags.DEFINE_string("sweep", None, "sweep: sweep file experiments/sweeps/NAME.py or NAME.")
 _EXTRA = flags.DEFINE_multi_string("compare", [], "eval: more checkpoint directories to report side by side.")
 
@@ -53,9 +53,6 @@ def _run(command: str) -> None:
     elif command == "model-info":
         from jgrasp.model import info
         info.print_model_info(config)
-    elif command == "export":
-        from jgrasp.export import onnx_export
-        onnx_export.export_for_config(config, ckpt=_CKPT.value, out=_OUT.value)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -104,7 +104,8 @@ def corners_to_grasps(corners, jaw_edge_first: bool = False) -> np.ndarray:
 
     By default edge 0→1 is taken as the closing direction (``w``) and edge 1→2
     as the jaw (``h``), the inverse of :func:`grasps_to_corners`. With
-    ``jaw_edge_first`` edge 0→1 is a jaw (the Cornell ``cpos`` convention).
+    ``jaw_edge_first`` edge 0→1 is a jaw (Cornell ``cpos`` files are *not* this: their
+    edge 0→1 is the opening, see data_pipeline.formats.cornell).
     The corners need not form an exact rectangle: ``w`` and ``h`` are the mean
     lengths of opposite edges and the centre is the mean of the corners.
     """

@@ -1,0 +1,81 @@
+"""Defaults of ``config.data``: where the dataset lives and how a sample becomes a batch.
+
+Read by :mod:`data_pipeline.pipeline` (and, for the shared fields ``root``,
+``image_size``, ``channels`` and ``num_classes``, by the model, train and eval
+stages). Every field is documented where it is set.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+CHANNEL_SETS: dict[str, tuple[str, ...]] = {
+    "rgb": ("r", "g", "b"),
+    "rgbd": ("r", "g", "b", "depth"),
+    "full": ("r", "g", "b", "depth", "edge", "prior"),
+}
+"""Input channels per ``config.data.channels``, in tensor order (Eq. 1: RGB, D, M_e, M_g)."""
+
+
+def num_input_channels(channels: str) -> int:
+    """3, 4 or 6 for ``"rgb"``, ``"rgbd"``, ``"full"``."""
+    if channels not in CHANNEL_SETS:
+        raise ValueError(f"config.data.channels must be one of {sorted(CHANNEL_SETS)}, got {channels!r}")
+    return len(CHANNEL_SETS[channels])
+
+
+def default() -> ml_collections.ConfigDict:
+    """The ``config.data`` section."""
+    c = ml_collections.ConfigDict()
+
+    # --- Dataset -----------------------------------------------------------------------------
+    c.root = "data/quickstart"  # dataset folder (native: manifest.json + shards + grasp_prior.npy)
+    c.format = "native"  # "native" | "cornell" | "jacquard" | "yolo_obb" (formats.sources.make_source)
+    c.num_classes = 5  # part classes (data_pipeline.vocabulary.PART_CLASSES)
+    c.nan_depth = "zero"  # NaN/inf depth pixels: "zero" -> hole (0 m), "error" -> SampleError naming the file
+    c.degenerate_grasps = "error"  # public formats: zero-size/non-finite rectangle -> "error" | "skip" it
+    c.cornell_depth = "auto"  # Cornell depth source: "auto" | "tiff" | "pcd" | "none" (formats.cornell)
+    c.jacquard_depth = "perfect"  # Jacquard depth: "perfect" | "stereo" | "none" (formats.jacquard)
+    c.bad_sample = "error"  # unreadable/invalid sample: "error" raises (naming the file), "skip" logs and
+    #                         counts it; train then uses the next good sample, eval marks it valid=False
+
+    # --- Network input -----------------------------------------------------------------------
+    c.image_size = 320  # square input side S in pixels, a multiple of 32 (the coarsest stride)
+    c.channels = "full"  # "rgb" (3) | "rgbd" (4) | "full" (6): RGB, D, M_e, M_g of Eq. 1
+    # Depth channel D = clip((depth_m − median of valid depth) / depth_scale, ±depth_clip); holes -> 0.
+    c.depth_scale = 0.1  # metres per unit of the normalised depth channel
+    c.depth_clip = 5.0  # |D| bound after scaling (so far-away outliers cannot dominate)
+    c.pad_value = 0.0  # value of letterbox padding and of pixels rotated in from outside, all channels
+
+    # --- Batching ----------------------------------------------------------------------------
+    c.batch_size = 8  # per host; eval keeps the last partial batch, padded, with batch["valid"]
+    c.max_grasps = 128  # Nmax: gt_* arrays padded/truncated to this many grasps (best quality kept, logged)
+    c.num_workers = 0  # grain worker processes; 0 = transform in the calling process
+    # Host memory held ≈ num_workers × worker_buffer_size × one batch (B·S²·C·4 bytes + targets).
+    c.worker_buffer_size = 2  # finished batches each worker keeps ready (grain MultiprocessingOptions)
+    c.prefetch_buffer_size = 2  # num_workers == 0 only: batches read ahead in-process (grain ReadOptions)
+    c.num_threads = 1  # num_workers == 0 only: in-process reader threads (grain ReadOptions)
+
+    # --- Augmentation (train only; each op drawn independently per sample) --------------------
+    a = c.augment = ml_collections.ConfigDict()
+    a.enabled = True  # master switch; eval never augments
+    a.rotation_prob = 1.0  # probability of a rotation about the image centre
+    a.rotation_range_deg = 180.0  # angle ~ U(−range, +range) degrees; 180 = any angle
+    a.hflip_prob = 0.5  # mirror left-right
+    a.vflip_prob = 0.0  # mirror top-bottom (rotation by any angle already covers most of it)
+    a.scale_prob = 1.0  # probability of a random zoom + shift (the crop)
+    a.scale_range = (0.75, 1.25)  # zoom factor ~ U(lo, hi) about the image centre
+    a.translate_frac = 0.1  # shift ~ U(−f, f) · image side, per axis, after the zoom
+    a.photometric_prob = 0.8  # probability of colour jitter (applied to RGB before M_e is computed)
+    a.brightness = 0.15  # additive brightness delta ~ U(−b, b), RGB in [0, 1]
+    a.contrast = 0.25  # contrast factor ~ U(1 − c, 1 + c) about the image mean
+    a.saturation = 0.3  # saturation factor ~ U(1 − s, 1 + s) about the grey image
+    a.depth_noise_prob = 0.5  # probability of depth noise
+    a.depth_noise_std = 0.002  # Gaussian noise std on valid depth, metres
+    a.depth_dropout = 0.01  # fraction of valid depth pixels turned into holes (sensor dropouts)
+
+    # --- Target encoding (data_pipeline.targets.encode_targets) ------------------------------
+    t = c.targets = ml_collections.ConfigDict()
+    t.size_ratio = 8.0  # a grasp of size max(w, h) goes to the first level with ratio · stride >= size
+    t.min_weight = 0.25  # floor of the visibility weight of a positive
+    return c

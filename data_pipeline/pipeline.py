@@ -1,0 +1,448 @@
+"""The grain input pipeline: sample dicts on disk -> batches of network inputs and head targets.
+
+Flow of one element (all host-side numpy, in grain worker processes when
+``config.data.num_workers > 0``)::
+
+    source index ──► source[i] (sample dict, data_pipeline.sample)
+                 ──► one affine = letterbox ∘ (rotation, flips, zoom/shift; train only):
+                     RGB, depth and the instance mask resampled once into the S × S input;
+                     grasps through the same matrix, those whose centre leaves the input dropped
+                 ──► photometric jitter, depth noise                  (train only)
+                 ──► S = concat(RGB, D, M_e, M_g)  (Eq. 1, channel set = config.data.channels),
+                     computed in the input frame (see observation_to_input)
+                 ──► head targets (targets.encode_targets, attention = targets.attention_target)
+                 ──► gt_* padded to config.data.max_grasps
+    then batch (config.data.batch_size) ──► worker processes ──► iterator
+
+Input normalisation (the channels of ``batch["image"]``, in this order):
+
+* RGB: ``uint8 / 255`` in [0, 1];
+* D: ``(depth_m − median of the image's valid depth) / depth_scale`` clipped to
+  ``±depth_clip`` (default 0.1 m per unit, ±5); holes (0 m) -> 0. Relative
+  depth makes the channel independent of the camera height;
+* M_e: :func:`data_pipeline.features.edge_map`, in [0, 1];
+* M_g: :func:`data_pipeline.features.grasp_prior_map` with ``<root>/grasp_prior.npy``,
+  in [0, 1]. Data without a prior file (public formats) gets a uniform prior,
+  so M_g reduces to the local "raised above the support" term; this is logged.
+
+Letterbox padding and pixels rotated in from outside the image are
+``config.data.pad_value`` (0) in every channel.
+
+Randomness: shuffling uses a seed derived from ``config.seed``; augmentation
+uses grain's ``random_map``, whose per-element generator is seeded from
+(derived seed, element position in the repeated, shuffled stream), i.e. from
+(seed, epoch, index). Batching happens on the random-access dataset before
+the worker processes, so a batch is the same set of elements in the same
+order for any ``num_workers``.
+
+Train: shuffled, reshuffled every epoch, ``num_epochs`` (None = forever), last
+partial batch dropped. Eval: fixed order, one pass, the last batch padded with
+``valid = False`` rows so every image is seen exactly once.
+
+Batch (leading dim ``B = config.data.batch_size``; ``P`` = grid locations, ``N = max_grasps``):
+
+==================  ===================  ==================================================
+key                 shape, dtype         meaning
+==================  ===================  ==================================================
+``image``           [B, S, S, C] f32     normalised input, channels as above
+``targets``         dict of [B, P, ...]  obj, cls, box, angle, weight, att (data_pipeline.targets)
+``gt_grasps``       [B, N, 5] f32        (cx, cy, w, h, θ) in input pixels after letterbox
+``gt_class``        [B, N] int32         class id, 0 where padded
+``gt_valid``        [B, N] bool          real grasp (not padding)
+``gt_visibility``   [B, N] f32           v_i of the grasp's object (Eq. 2)
+``scenario``        [B] int32            vocabulary.SCENARIOS id, -1 unknown
+``letterbox``       [B, 3] f32           (scale, pad_x, pad_y): original px = (input px − pad)/scale;
+                                         in train mode "original" is the augmented image
+``index``           [B] int32            sample index in the split, -1 for padding rows
+``valid``           [B] bool             False for eval padding rows and skipped bad samples
+==================  ===================  ==================================================
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import cv2
+import grain
+import ml_collections
+import numpy as np
+from absl import logging
+
+from data_pipeline import augment, features
+from data_pipeline import config as data_config
+from data_pipeline import targets as targets_lib
+from data_pipeline.sample import SampleError
+from jgrasp import geometry, grid
+
+_SHUFFLE_STREAM, _AUGMENT_STREAM = 0, 1
+_MAX_SKIP_TRIES = 32
+_PRIOR_FILE = "grasp_prior.npy"
+
+
+def derived_seed(seed: int, stream: int) -> int:
+    """An independent 32-bit seed per use of the one root ``config.seed``."""
+    return int(np.random.SeedSequence([int(seed), stream]).generate_state(1)[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Input channels (Eq. 1)
+# ---------------------------------------------------------------------------------------------
+
+
+def normalised_depth(depth: np.ndarray, scale: float, clip: float,
+                     region: np.ndarray | None = None) -> np.ndarray:
+    """``[H, W]`` metres -> relative depth channel (see module docstring); holes (≤ 0) -> 0.
+
+    ``region`` ``[H, W] bool`` (default: everywhere) limits the pixels the median is taken over.
+    """
+    valid = depth > 0 if region is None else (depth > 0) & region
+    if not valid.any():
+        return np.zeros_like(depth, np.float32)
+    median = float(np.median(depth[valid]))
+    d = np.clip((depth - median) / scale, -clip, clip)
+    return np.where(depth > 0, d, 0.0).astype(np.float32)
+
+
+def input_channels(rgb: np.ndarray, depth: np.ndarray, data_cfg: ml_collections.ConfigDict,
+                   prior: np.ndarray | None, region: np.ndarray | None = None) -> np.ndarray:
+    """Eq. 1's ``S`` of one image at its own resolution: ``[H, W, C] float32``, C by ``data_cfg.channels``.
+
+    Args:
+      rgb: ``[H, W, 3] uint8``.
+      depth: ``[H, W] float32`` metres, 0 = hole.
+      prior: grasp-prior table over normalised image coordinates (any shape, resized to
+        ``H × W``), needed for ``"full"``.
+      region: ``[H, W] bool`` pixels that show the scene (the depth median is taken there).
+    """
+    names = data_config.CHANNEL_SETS[data_cfg.channels]
+    h, w = depth.shape
+    out = np.empty((h, w, len(names)), np.float32)
+    np.multiply(rgb, np.float32(1.0 / 255.0), out=out[..., :3])
+    if "depth" in names:
+        out[..., names.index("depth")] = normalised_depth(depth, data_cfg.depth_scale, data_cfg.depth_clip, region)
+    if "edge" in names:
+        out[..., names.index("edge")] = features.edge_map(rgb, depth)
+    if "prior" in names:
+        out[..., names.index("prior")] = features.grasp_prior_map(prior, depth, h, w)
+    return out
+
+
+def observation_to_input(rgb: np.ndarray, depth: np.ndarray, affine: augment.Affine,
+                         data_cfg: ml_collections.ConfigDict, prior: np.ndarray | None, *,
+                         aug: augment.Augmentation | None = None,
+                         rng: np.random.Generator | None = None) -> np.ndarray:
+    """Resamples an observation through ``affine`` and computes Eq. 1 there: ``[S, S, C] float32``.
+
+    The derived channels are computed in the network's input frame, after the
+    warp, so their cost per batch does not depend on the camera resolution
+    and inference (:func:`preprocess`) does exactly the same. To keep the
+    letterbox/rotation border from making edges, RGB and depth are resampled
+    with replicated borders and the pixels outside the source are set to
+    ``pad_value`` only at the end. Depth is resampled nearest-neighbour (no
+    blending of holes with readings). Colour jitter and depth noise (``aug``,
+    ``rng``) act on the resampled observation, before M_e and M_g see it.
+    """
+    size = int(data_cfg.image_size)
+    h, w = depth.shape
+    aug = augment.Augmentation() if aug is None else aug
+    rgb_in = augment.jitter_colour(augment.warp_image(rgb, affine, size, border="replicate"), aug)
+    depth_in = augment.warp_image(depth, affine, size, border="replicate", nearest=True)
+    if rng is not None:
+        depth_in = augment.noisy_depth(depth_in, aug, rng)
+    prior_in = None
+    if prior is not None and "prior" in data_config.CHANNEL_SETS[data_cfg.channels]:
+        gh, gw = prior.shape  # the table spans the image: table px -> image px is a pure scale
+        table_to_input = augment.compose(affine, [[w / gw, 0.0, 0.0], [0.0, h / gh, 0.0]])
+        prior_in = augment.warp_image(prior.astype(np.float32), table_to_input, size, border="replicate")
+    inside = augment.inside_mask(h, w, affine, size)
+    image = input_channels(rgb_in, depth_in, data_cfg, prior_in, region=inside)
+    image[~inside] = data_cfg.pad_value
+    return image
+
+
+def preprocess(rgb: np.ndarray, depth: np.ndarray, data_cfg: ml_collections.ConfigDict,
+               prior: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """One raw observation -> ``(image [S, S, C] float32, letterbox [3])``, exactly as in eval batches.
+
+    For inference outside the pipeline (ONNX predictor, online layer).
+    """
+    h, w = depth.shape
+    affine, letterbox = augment.letterbox_affine(h, w, data_cfg.image_size)
+    return observation_to_input(rgb, depth, affine, data_cfg, prior), letterbox
+
+
+def load_grasp_prior(root: str) -> np.ndarray:
+    """``<root>/grasp_prior.npy`` ``[G, G] float32``, or a uniform prior if the dataset has none."""
+    path = os.path.join(root, _PRIOR_FILE)
+    if not os.path.exists(path):
+        logging.warning("%s not found: using a uniform grasp prior (M_g = local geometry term only).", path)
+        return np.ones((64, 64), np.float32)
+    try:
+        prior = np.load(path)
+    except (OSError, ValueError) as e:
+        raise SampleError(f"{path}: cannot read the grasp prior: {e}") from e
+    if prior.ndim != 2 or not np.isfinite(prior).all():
+        raise SampleError(f"{path}: grasp prior must be a finite [G, G] array, got shape {prior.shape}")
+    return prior.astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# One element
+# ---------------------------------------------------------------------------------------------
+
+
+class ExampleBuilder:
+    """Source index (+ generator) -> one un-batched training/eval example (dict of numpy arrays).
+
+    Picklable (holds the source, which stores paths only, and the config as a
+    plain dict), so grain can ship it to worker processes. Used through
+    :meth:`random_map` (train) and :meth:`map` (eval).
+    """
+
+    def __init__(self, source, data_cfg: ml_collections.ConfigDict, prior: np.ndarray | None, *,
+                 train: bool):
+        self._source = source
+        self._cfg = ml_collections.ConfigDict(data_cfg.to_dict())
+        self._prior = prior
+        self._train = train
+        self._size = int(data_cfg.image_size)
+        self._num_skipped = 0  # per process
+        if data_cfg.bad_sample not in ("error", "skip"):
+            raise ValueError(f"config.data.bad_sample must be 'error' or 'skip', got {data_cfg.bad_sample!r}")
+        if data_cfg.nan_depth not in ("error", "zero"):
+            raise ValueError(f"config.data.nan_depth must be 'error' or 'zero', got {data_cfg.nan_depth!r}")
+        data_config.num_input_channels(data_cfg.channels)
+        grid.level_shapes(self._size)  # raises if not a multiple of 32
+
+    # grain entry points -----------------------------------------------------------------------
+
+    def random_map(self, index: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """Train: builds element ``index``; a bad sample is an error or (skip) replaced by the next good one."""
+        n = len(self._source)
+        for attempt in range(_MAX_SKIP_TRIES):
+            i = (int(index) + attempt) % n
+            try:
+                return self.example(self._read(i), i, rng)
+            except Exception as e:  # noqa: BLE001 - re-raised with the file named, or counted
+                self._handle_bad(i, e)
+        raise SampleError(f"{self._describe_source()}: {_MAX_SKIP_TRIES} consecutive bad samples "
+                          f"from index {index}; is the dataset corrupt?")
+
+    def map(self, index: int) -> dict[str, np.ndarray]:
+        """Eval: builds element ``index`` unaugmented; ``-1`` (padding) or a skipped sample -> ``valid=False``."""
+        if index < 0:
+            return self.padding_example(-1)
+        try:
+            return self.example(self._read(index), index, None)
+        except Exception as e:  # noqa: BLE001
+            self._handle_bad(index, e)
+            return self.padding_example(index)
+
+    # the transform ----------------------------------------------------------------------------
+
+    def example(self, sample: dict[str, Any], index: int, rng: np.random.Generator | None) -> dict[str, np.ndarray]:
+        """The whole per-sample transform (see module docstring); ``rng=None`` = no augmentation."""
+        cfg, size = self._cfg, self._size
+        src = sample.get("source", "<unknown source>")
+        try:
+            rgb, depth = sample["rgb"], self._checked_depth(sample["depth"], src)
+            sample_grasps = geometry.validate_grasps(sample["grasps"], src)
+            h, w = depth.shape
+            aug = (augment.draw_augmentation(rng, cfg.augment, h, w)
+                   if rng is not None and cfg.augment.enabled else augment.Augmentation())
+            lb_affine, letterbox = augment.letterbox_affine(h, w, size)
+            affine = augment.compose(lb_affine, aug.affine(h, w))
+            image = observation_to_input(rgb, depth, affine, cfg, self._prior, aug=aug, rng=rng)
+            mask = augment.warp_mask(sample["instance_mask"], affine, size)
+            grasps, keep = augment.transform_labels(sample_grasps, affine, size)
+
+            visibility = np.asarray(sample["object_visibility"], np.float32)
+            grasp_vis = visibility[sample["grasp_object"]] if len(grasps) else np.zeros(0, np.float32)
+            grasps, cls = grasps[keep], sample["grasp_class"][keep]
+            quality, grasp_vis = sample["grasp_quality"][keep], grasp_vis[keep]
+            head_targets = targets_lib.encode_targets(
+                grasps, cls, quality, grasp_vis, targets_lib.attention_target(mask, visibility), size,
+                size_ratio=cfg.targets.size_ratio, min_weight=cfg.targets.min_weight)
+            gt = self._padded_ground_truth(grasps, cls, quality, grasp_vis, src)
+        except SampleError:
+            raise
+        except geometry.DegenerateGraspError as e:  # already names the file
+            raise SampleError(f"{e} (sample {index})") from e
+        except Exception as e:  # noqa: BLE001 - the message must name the file
+            raise SampleError(f"{src}: sample {index}: {type(e).__name__}: {e}") from e
+        return {
+            "image": image,
+            "targets": head_targets,
+            **gt,
+            "scenario": np.int32(sample["scenario"]),
+            "letterbox": letterbox,
+            "index": np.int32(index),
+            "valid": np.bool_(True),
+        }
+
+    def padding_example(self, index: int) -> dict[str, np.ndarray]:
+        """An all-zero element with ``valid=False`` (eval padding, skipped eval samples)."""
+        size, n = self._size, int(self._cfg.max_grasps)
+        c = data_config.num_input_channels(self._cfg.channels)
+        empty = targets_lib.encode_targets(np.zeros((0, 5)), np.zeros(0, np.int32), np.zeros(0), np.zeros(0),
+                                           np.zeros((size, size), np.float32), size)
+        return {
+            "image": np.zeros((size, size, c), np.float32),
+            "targets": empty,
+            "gt_grasps": np.zeros((n, 5), np.float32),
+            "gt_class": np.zeros(n, np.int32),
+            "gt_valid": np.zeros(n, bool),
+            "gt_visibility": np.zeros(n, np.float32),
+            "scenario": np.int32(-1),
+            "letterbox": np.array([1.0, 0.0, 0.0], np.float32),
+            "index": np.int32(index),
+            "valid": np.bool_(False),
+        }
+
+    # helpers ----------------------------------------------------------------------------------
+
+    def _read(self, index: int) -> dict[str, Any]:
+        try:
+            return self._source[index]
+        except SampleError:
+            raise
+        except Exception as e:  # noqa: BLE001 - a reader bug or corrupt record without a file name
+            raise SampleError(f"{self._describe_source()}[{index}]: {type(e).__name__}: {e}") from e
+
+    def _handle_bad(self, index: int, error: Exception) -> None:
+        if self._cfg.bad_sample != "skip":
+            raise error
+        self._num_skipped += 1
+        logging.warning("Skipping bad sample %d (%d skipped so far in process %d): %s",
+                        index, self._num_skipped, os.getpid(), error)
+
+    def _checked_depth(self, depth: np.ndarray, src: str) -> np.ndarray:
+        depth = np.asarray(depth, np.float32)
+        bad = ~np.isfinite(depth)
+        if bad.any():
+            if self._cfg.nan_depth == "error":
+                raise SampleError(f"{src}: depth has {int(bad.sum())} NaN/inf pixels (config.data.nan_depth='error')")
+            depth = np.where(bad, 0.0, depth).astype(np.float32)
+        return depth
+
+    def _padded_ground_truth(self, grasps, cls, quality, vis, src) -> dict[str, np.ndarray]:
+        n = int(self._cfg.max_grasps)
+        if len(grasps) > n:
+            logging.log_first_n(logging.WARNING, "%s: %d grasps > config.data.max_grasps=%d; keeping the "
+                                "best by quality (reported for the first 5 such images only)", 5,
+                                src, len(grasps), n)
+            order = np.argsort(-np.asarray(quality), kind="stable")[:n]
+            grasps, cls, vis = grasps[order], cls[order], vis[order]
+        k = len(grasps)
+        out = {
+            "gt_grasps": np.zeros((n, 5), np.float32),
+            "gt_class": np.zeros(n, np.int32),
+            "gt_valid": np.zeros(n, bool),
+            "gt_visibility": np.zeros(n, np.float32),
+        }
+        out["gt_grasps"][:k] = grasps
+        out["gt_class"][:k] = cls
+        out["gt_valid"][:k] = True
+        out["gt_visibility"][:k] = vis
+        return out
+
+    def _describe_source(self) -> str:
+        return getattr(self._source, "root", None) or type(self._source).__name__
+
+
+class _Indices:
+    """A random-access list of source indices (grain source); ``-1`` entries are eval padding."""
+
+    def __init__(self, indices: Sequence[int]):
+        self._indices = np.asarray(indices, np.int64)
+
+    def __len__(self) -> int:
+        return len(self._indices)
+
+    def __getitem__(self, i: int) -> int:
+        return int(self._indices[i])
+
+
+def _init_worker(worker_index: int, worker_count: int) -> None:
+    del worker_index, worker_count
+    cv2.setNumThreads(1)  # parallelism comes from the worker processes; 2+ OpenCV threads each oversubscribe
+
+
+# ---------------------------------------------------------------------------------------------
+# Public API
+# ---------------------------------------------------------------------------------------------
+
+
+def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, num_epochs: int | None = None,
+                 process_index: int = 0, process_count: int = 1, source=None) -> grain.IterDataset:
+    """The batched grain dataset of ``split`` (see the module docstring for the batch layout).
+
+    Args:
+      config: the experiment config; reads ``config.seed`` and ``config.data``.
+      split: "train", "val" or "test".
+      train: shuffle + augment + drop the last partial batch (True), or one fixed-order pass with the
+        last batch padded (False).
+      num_epochs: train passes over the data, None = forever. Eval always makes one pass.
+      process_index, process_count: this host's shard of the split (pass ``jax.process_index()``,
+        ``jax.process_count()``): host k reads indices k, k + count, ...; all hosts yield the same
+        number of batches.
+      source: a random-access source of sample dicts (``__len__``, ``__getitem__``); default
+        ``data_pipeline.formats.sources.make_source(config.data, split)``.
+    """
+    data_cfg = config.data
+    if source is None:
+        from data_pipeline.formats import sources  # written by the formats stage; imported lazily
+
+        source = sources.make_source(data_cfg, split)
+    if len(source) == 0:
+        raise SampleError(f"{data_cfg.root}: split {split!r} is empty")
+    prior = load_grasp_prior(data_cfg.root) if data_cfg.channels == "full" else None
+    builder = ExampleBuilder(source, data_cfg, prior, train=train)
+    batch_size = int(data_cfg.batch_size)
+    n = len(source)
+    # Hosts step in lockstep, so every host must yield the same number of batches: train drops
+    # the < process_count samples that do not divide evenly, eval pads every host to the same length.
+    usable = n if not train else n // process_count * process_count
+    shard = np.arange(usable)[process_index::process_count]
+
+    if train:
+        if num_epochs is not None and len(shard) * num_epochs < batch_size:
+            raise ValueError(f"{data_cfg.root}: split {split!r} has {len(shard)} samples on this host; "
+                             f"{num_epochs} epoch(s) do not fill one batch of {batch_size}")
+        ds = (grain.MapDataset.source(_Indices(shard))
+              .shuffle(seed=derived_seed(config.seed, _SHUFFLE_STREAM))
+              .repeat(num_epochs)
+              .random_map(builder.random_map, seed=derived_seed(config.seed, _AUGMENT_STREAM))
+              .batch(batch_size, drop_remainder=True))
+    else:
+        per_host = -(-n // process_count)
+        padded = np.full(-(-per_host // batch_size) * batch_size, -1)
+        padded[:len(shard)] = shard
+        ds = grain.MapDataset.source(_Indices(padded)).map(builder.map).batch(batch_size)
+
+    workers = int(data_cfg.num_workers)
+    # With workers, each one buffers worker_buffer_size finished batches; a read-ahead inside the
+    # workers as well would only multiply the memory held (workers x buffers x batch bytes).
+    ds = ds.to_iter_dataset(grain.ReadOptions(
+        num_threads=max(1, int(data_cfg.num_threads)) if workers == 0 else 1,
+        prefetch_buffer_size=int(data_cfg.prefetch_buffer_size) if workers == 0 else 0))
+    if workers > 0:
+        ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers,
+                                                         per_worker_buffer_size=int(data_cfg.worker_buffer_size)),
+                            worker_init_fn=_init_worker)
+    return ds
+
+
+def make_iterator(config: ml_collections.ConfigDict, split: str, *, train: bool, num_epochs: int | None = None,
+                  process_index: int = 0, process_count: int = 1, source=None) -> grain.DatasetIterator:
+    """``iter(make_dataset(...))``: a grain iterator with ``get_state()`` / ``set_state(state)``.
+
+    Checkpoint it with orbax through ``grain.checkpoint.CheckpointSave(iterator)`` /
+    ``grain.checkpoint.CheckpointRestore(iterator)`` (handler ``grain.checkpoint.CheckpointHandler``);
+    restoring into a fresh iterator yields exactly the batch that would have come next. With
+    ``num_workers > 0`` call ``iterator.close()`` (or drop it) when done to stop the workers.
+    """
+    return iter(make_dataset(config, split, train=train, num_epochs=num_epochs, process_index=process_index,
+                             process_count=process_count, source=source))

@@ -1,0 +1,125 @@
+"""Defaults of ``config.scenes``: the synthetic scene generator (:mod:`data_pipeline.synth`).
+
+``default()`` is the section every experiment starts from (the ``quickstart``
+preset); :func:`preset` returns the named size presets. Every field is
+documented where it is set. Scene ``i`` of a dataset depends only on
+``(config.seed + scenes.seed_offset, i)`` and these fields, so the dataset is
+a pure function of the config and a generator run can be resumed exactly.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from data_pipeline.vocabulary import SCENARIOS
+
+PRESETS = ("tiny", "quickstart", "paper")
+
+
+def default() -> ml_collections.ConfigDict:
+    """The ``config.scenes`` section (equal to ``preset("quickstart")``)."""
+    c = ml_collections.ConfigDict()
+    c.preset = "quickstart"  # name of the size preset these numbers came from (recorded in the manifest)
+
+    # --- Size of the dataset ------------------------------------------------------------------
+    c.num_scenes = 300  # scenes in all splits together; split 7:1.5:1.5 by scene index (generate.split_of)
+    c.image_size = 320  # rendered side in pixels (square); the pipeline letterboxes to config.data.image_size
+    c.shard_size = 16  # scenes per shard = unit of work and of resume
+    c.num_workers = 2  # generator processes (multiprocessing "spawn"); 0 = in the calling process
+    c.seed_offset = 0  # scene i is drawn from numpy SeedSequence((config.seed + seed_offset, i))
+
+    # --- Scene content ------------------------------------------------------------------------
+    # Relative frequency of each scenario (keyed by name). Scenes follow it by a golden-ratio
+    # sequence (scenes.scenario_of), so even a few consecutive scenes cover the mix evenly.
+    c.scenario_mix = ml_collections.ConfigDict({name: 1.0 for name in SCENARIOS})
+    # Inclusive [min, max] parts per scenario; mixed_stacking is the dense, occluded pile.
+    c.objects_per_scene = ml_collections.ConfigDict({
+        "part_sorting": (3, 7),
+        "in_box": (4, 9),
+        "assembly": (3, 6),
+        "mixed_stacking": (7, 12),
+    })
+    # Relative frequency of each part class (vocabulary.PART_CLASSES names).
+    c.class_mix = ml_collections.ConfigDict(
+        {"shaft": 1.0, "plate": 1.0, "bracket": 1.0, "block": 1.0, "irregular": 1.0})
+    c.metal_prob = 0.6  # probability that a shaft/plate/bracket/block is metal (specular, depth holes)
+    c.settle_s = 0.4  # simulated seconds the parts fall and settle before the camera fires (0.5 for piles)
+
+    # --- Camera and sensor --------------------------------------------------------------------
+    c.camera_height_m = (0.55, 0.75)  # camera height above the table, uniform range, metres
+    c.camera_tilt_deg = 12.0  # max tilt of the optical axis from vertical, degrees
+    c.fov_deg = (46.0, 52.0)  # vertical (= horizontal) field of view range, degrees
+    c.depth_noise_m = 0.0008  # depth noise σ at 1 m, metres; grows with z² (structured-light like)
+    c.depth_hole_rate = 0.02  # fraction of pixels lost as random small holes; metal highlights lose more
+    c.rgb_noise = 3.0  # σ of Gaussian RGB sensor noise, in 8-bit levels
+
+    # --- Grasp labels -------------------------------------------------------------------------
+    c.candidates_per_object = 6  # geometric candidate grasps drawn per object (before filtering)
+    c.min_quality = 0.3  # geometric candidates scoring below this are not labelled
+    # Simulated gripper trials per object (the best-scoring candidates are tried). 0 = geometric labels
+    # only (label mode "geometric": grasp_quality is the geometric score). > 0 = label mode "simulated":
+    # only candidates that lifted their part are kept, with grasp_quality 1.0.
+    c.sim_trials_per_object = 0
+    c.min_visible_px = 40  # objects with fewer visible pixels (at 320 px; scaled by area) get no labels
+    return c
+
+
+def preset(name: str) -> ml_collections.ConfigDict:
+    """The ``config.scenes`` section of a size preset.
+
+    * ``tiny``: 8 scenes at 128 px, one shard of 4 per split where possible; seconds. For tests.
+    * ``quickstart``: 300 scenes at 320 px, geometric labels; minutes on 2 cores.
+    * ``paper``: 18,240 scenes at 640×640 (the paper's section 3 count), simulated labels.
+    """
+    c = default()
+    if name == "tiny":
+        c.preset = "tiny"
+        c.num_scenes = 8
+        c.image_size = 128
+        c.shard_size = 2
+        c.num_workers = 0
+        c.min_visible_px = 40
+    elif name == "quickstart":
+        pass
+    elif name == "paper":
+        c.preset = "paper"
+        c.num_scenes = 18240
+        c.image_size = 640
+        c.shard_size = 64
+        c.num_workers = 16
+        c.sim_trials_per_object = 3
+    else:
+        raise ValueError(f"unknown scenes preset {name!r}; choose one of {PRESETS}")
+    return c
+
+
+def validate(c: ml_collections.ConfigDict) -> None:
+    """Raises ``ValueError`` naming the ``config.scenes`` field that is out of range."""
+    from data_pipeline.vocabulary import PART_CLASSES
+
+    def fail(field, why):
+        value = c.get(field)
+        shown = "" if isinstance(value, ml_collections.ConfigDict) else f" = {value!r}"
+        raise ValueError(f"config.scenes.{field}{shown}: {why}")
+
+    for field in ("num_scenes", "image_size", "shard_size"):
+        if int(c[field]) < 1:
+            fail(field, "must be >= 1")
+    if int(c.num_workers) < 0:
+        fail("num_workers", "must be >= 0 (0 = generate in this process)")
+    for field, names in (("scenario_mix", SCENARIOS), ("class_mix", PART_CLASSES)):
+        unknown = set(c[field].keys()) - set(names)
+        if unknown:
+            fail(field, f"unknown names {sorted(unknown)}; valid: {names}")
+        weights = [float(c[field].get(n, 0.0)) for n in names]
+        if min(weights) < 0 or sum(weights) <= 0:
+            fail(field, "weights must be >= 0 with a positive sum")
+    for name in SCENARIOS:
+        if float(c.scenario_mix.get(name, 0.0)) > 0:
+            lo, hi = (int(v) for v in c.objects_per_scene[name])
+            if not 1 <= lo <= hi:
+                fail("objects_per_scene", f"{name} needs 1 <= min <= max, got ({lo}, {hi})")
+    if int(c.sim_trials_per_object) < 0 or int(c.candidates_per_object) < 1:
+        fail("sim_trials_per_object", "trials must be >= 0 and candidates_per_object >= 1")
+    if not 0.0 <= float(c.min_quality) <= 1.0:
+        fail("min_quality", "must be in [0, 1]")

@@ -1,0 +1,197 @@
+"""Grasp labels: geometric parallel-jaw candidates per object, scored, optionally checked in simulation.
+
+Candidates are top-down grasps built in 3-D from each part's grasp boxes
+(:mod:`data_pipeline.synth.parts`): the jaws close across the box's shorter
+horizontal extent (across a shaft, across a plate's width, across a bracket
+leg), at positions spread along the longer one, with the opening = part width
++ 2 × :data:`CLEARANCE_M`; a second family closes across the longer extent
+when it fits the gripper. Each 3-D grasp goes to pixels through
+:func:`camera.grasp_pose_to_pixels` (the one mapping), then is scored on the
+rendered masks:
+
+``quality = seat · position · visible · clear``, with
+
+* ``seat``: how level the grasped face is (``0.5 + 0.5 |axis_up · z|``);
+* ``position``: 1 at the middle of the part, down to 0.6 at the ends; 0.7 × for the long-axis family;
+* ``visible``: fraction of the part's amodal pixels inside the rectangle that are visible;
+* ``clear``: 1 − 3 × the fraction of finger-footprint pixels taken by *other* things standing
+  higher than the finger tips (clipped at 0).
+
+Only candidates whose centre pixel shows the part itself, whose 3-D pose is
+recovered from the *sensor* depth (:func:`camera.pixels_to_grasp_pose`, the
+path the evaluator's :func:`gripper.execute_grasp` takes) to within
+:data:`MAX_XY_ERROR_M` horizontally and :data:`MAX_Z_ERROR_M` vertically (a
+mesh's surface lies below its bounding box's top), and whose quality reaches
+``config.scenes.min_quality`` are kept. The pose check drops grasps on
+features too thin or too holed for the depth map to locate, e.g. the top edge
+of a bracket's web seen from above.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from data_pipeline.synth import camera as cam_lib
+from data_pipeline.synth import gripper as gripper_lib
+from data_pipeline.synth import parts as parts_lib
+from jgrasp import geometry
+
+CLEARANCE_M = 0.01  # free space each side between the part and an open finger
+# Largest distance between a candidate's centre and its centre read back from the sensor depth.
+MAX_XY_ERROR_M = 0.005
+MAX_Z_ERROR_M = 0.015
+
+
+def candidate_poses(part: dict, pos, quat, rng: np.random.Generator, n: int) -> list[dict]:
+    """Up to about ``n`` 3-D top-down grasps on a part at pose (pos, quat).
+
+    Each is ``{"centre": [3] top-surface point, "closing": [3] horizontal unit,
+    "opening": m, "prior": score in (0, 1]}`` in base coordinates.
+    """
+    boxes = parts_lib.grasp_boxes_world(part, pos, quat)
+    per_box = max(1, int(np.ceil(n / len(boxes))))
+    out = []
+    z = np.array([0.0, 0.0, 1.0])
+    for centre, rot, half in boxes:
+        ups = np.abs(rot.T @ z)
+        k_up = int(np.argmax(ups))
+        top = centre[2] + float((ups * half).sum())
+        horiz = [k for k in range(3) if k != k_up]
+        dirs = []
+        for k in horiz:
+            d = rot[:, k].copy()
+            d[2] = 0.0
+            dirs.append(d / max(np.linalg.norm(d), 1e-9))
+        extent = [float(np.abs(rot.T @ d) @ half) for d in dirs]  # footprint half extent along each dir
+        long_i = int(np.argmax(extent))
+        d_long = dirs[long_i]
+        d_close = np.cross(z, d_long)
+        e_long, e_close = extent[long_i], float(np.abs(rot.T @ d_close) @ half)
+        seat = 0.5 + 0.5 * float(ups[k_up])
+        if 2 * e_close + 2 * CLEARANCE_M <= gripper_lib.MAX_OPENING_M:
+            reach = max(e_long - gripper_lib.JAW_M / 2, 0.0)
+            for t in rng.uniform(-0.7, 0.7, per_box) * reach:
+                c = centre + d_long * t
+                out.append({"centre": [c[0], c[1], top], "closing": d_close.tolist(),
+                            "opening": 2 * e_close + 2 * CLEARANCE_M,
+                            "prior": seat * (1.0 - 0.4 * abs(t) / max(e_long, 1e-9))})
+        if 2 * e_long + 2 * CLEARANCE_M <= gripper_lib.MAX_OPENING_M and e_long > 1.2 * e_close:
+            out.append({"centre": [centre[0], centre[1], top], "closing": d_long.tolist(),
+                        "opening": 2 * e_long + 2 * CLEARANCE_M, "prior": 0.7 * seat})
+    return out
+
+
+def _rect_mask(grasp: np.ndarray, shape) -> np.ndarray:
+    mask = np.zeros(shape, np.uint8)
+    corners = geometry.grasps_to_corners(grasp)
+    cv2.fillPoly(mask, [np.round(corners - 0.5).astype(np.int32)], 1)
+    return mask.astype(bool)
+
+
+def score_candidate(grasp_px: np.ndarray, obj: int, visible: np.ndarray, amodal: np.ndarray,
+                    depth_clean: np.ndarray, K, T_base_cam, tip_z: float, finger_px: float) -> float:
+    """Mask-based part of the geometric quality (``visible · clear``) of one pixel grasp of object ``obj``.
+
+    ``visible [H, W]`` instance map (index + 1), ``amodal [H, W]`` bool of the
+    object, ``depth_clean`` metres (noise-free), ``tip_z`` base height of the
+    finger tips, ``finger_px`` finger thickness in pixels. A finger-footprint
+    pixel is blocked when it shows anything but the object (another part, a
+    fixture, a tray wall) standing more than 3 mm above the finger tips.
+    """
+    H, W = visible.shape
+    cx, cy = grasp_px[:2]
+    col, row = int(np.floor(cx)), int(np.floor(cy))
+    if not (0 <= col < W and 0 <= row < H) or visible[row, col] != obj + 1:
+        return 0.0
+    rect = _rect_mask(grasp_px, (H, W))
+    part = rect & amodal
+    vis_frac = float((part & (visible == obj + 1)).sum()) / max(int(part.sum()), 1)
+    u = np.array([np.cos(grasp_px[4]), np.sin(grasp_px[4])])
+    blocked = total = 0
+    for side in (-1.0, 1.0):
+        c = grasp_px[:2] + side * u * (grasp_px[2] / 2 + finger_px / 2)
+        foot = _rect_mask(np.array([c[0], c[1], max(finger_px, 1.0), grasp_px[3], grasp_px[4]]), (H, W))
+        total += int(foot.sum())
+        rows, cols = np.nonzero(foot & (visible != obj + 1))
+        if len(rows):
+            pts = cam_lib.backproject(np.stack([cols + 0.5, rows + 0.5], 1), depth_clean[rows, cols], K, T_base_cam)
+            blocked += int((pts[:, 2] > tip_z + 0.003).sum())
+    clear = max(0.0, 1.0 - 3.0 * blocked / max(total, 1))
+    return vis_frac * clear
+
+
+def _recoverable(grasp_px: np.ndarray, centre, rendered: dict) -> bool:
+    """True if the grasp's 3-D centre is read back from the sensor depth close to where it was planned."""
+    try:
+        c, _, _, _ = cam_lib.pixels_to_grasp_pose(grasp_px, rendered["depth"], rendered["K"],
+                                                  rendered["T_base_cam"])
+    except ValueError:  # only holes around the centre
+        return False
+    d = c - np.asarray(centre, np.float64)
+    return float(np.hypot(d[0], d[1])) <= MAX_XY_ERROR_M and abs(float(d[2])) <= MAX_Z_ERROR_M
+
+
+def geometric_grasps(spec: dict, rendered: dict, keep: np.ndarray, rng: np.random.Generator,
+                     n_per_object: int, min_quality: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scored pixel grasps for the objects with ``keep[i]``: (grasps [N, 5], object index [N], quality [N]).
+
+    Per object the candidates are sorted by quality (best first).
+    """
+    K, T = rendered["K"], rendered["T_base_cam"]
+    visible, amodal, depth_clean = rendered["visible"], rendered["amodal"], rendered["depth_clean"]
+    grasps, owners, quality = [], [], []
+    for i, obj in enumerate(spec["objects"]):
+        if not keep[i]:
+            continue
+        found = []
+        for cand in candidate_poses(obj["part"], obj["pos"], obj["quat"], rng, n_per_object):
+            g = cam_lib.grasp_pose_to_pixels(cand["centre"], cand["closing"], cand["opening"],
+                                             gripper_lib.JAW_M, K, T)
+            tip_z = max(cand["centre"][2] - gripper_lib.DESCEND_BELOW_TOP_M,
+                        spec["support_z"] + gripper_lib.SUPPORT_CLEARANCE_M)
+            finger_px = g[2] * gripper_lib.FINGER_THICKNESS_M / cand["opening"]
+            q = cand["prior"] * score_candidate(g, i, visible, amodal[i], depth_clean, K, T, tip_z, finger_px)
+            if q >= min_quality and g[2] > 1.0 and g[3] > 1.0 and _recoverable(g, cand["centre"], rendered):
+                found.append((q, g))
+        found.sort(key=lambda item: -item[0])
+        for q, g in found:
+            grasps.append(g)
+            owners.append(i)
+            quality.append(q)
+    return (np.asarray(grasps, np.float32).reshape(-1, 5), np.asarray(owners, np.int32),
+            np.asarray(quality, np.float32))
+
+
+def simulated_grasps(spec: dict, rendered: dict, grasps: np.ndarray, owners: np.ndarray,
+                     trials_per_object: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+    """Tries the best ``trials_per_object`` candidates of each object with the simulated gripper.
+
+    ``grasps``/``owners`` as from :func:`geometric_grasps` (best first per object).
+    Returns (successful grasps [N', 5], their objects [N'], quality = 1 [N'],
+    a trial record per attempted grasp ``{"object": index into spec["objects"], "grasp", "reason",
+    "success"}``).
+    A trial counts as a success only if the intended object is the one lifted;
+    lifting a different part is recorded with reason ``"other_object"``.
+    The records travel in the sample's ``scene_spec`` (``labels.trials``): the
+    shard itself is the cache of trial results, and a resumed run never redoes
+    the trials of a finished shard.
+    """
+    records, keep = [], []
+    if len(grasps) == 0:
+        return grasps, owners, np.zeros(0, np.float32), records
+    with gripper_lib.TrialScene(spec) as scene:
+        tried = {}
+        for n, (g, obj) in enumerate(zip(grasps, owners, strict=True)):
+            if tried.get(int(obj), 0) >= trials_per_object:
+                continue
+            tried[int(obj)] = tried.get(int(obj), 0) + 1
+            r = scene.execute(g, rendered["depth"], rendered["K"], rendered["T_base_cam"])
+            ok = r["success"] and r["object"] == int(obj)
+            records.append({"object": int(obj), "grasp": [round(float(v), 4) for v in g],
+                            "reason": r["reason"] if ok or not r["success"] else "other_object",
+                            "success": bool(ok)})
+            if ok:
+                keep.append(n)
+    keep = np.asarray(keep, np.int64)
+    return grasps[keep], owners[keep], np.ones(len(keep), np.float32), records

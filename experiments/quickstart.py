@@ -1,0 +1,40 @@
+"""Quickstart: a first real model in minutes on a laptop CPU.
+
+Run it (makes the 300-scene dataset first if ``data/quickstart`` is missing)::
+
+    make train EXP=quickstart
+    make train EXP=quickstart ARGS="--config.optim.lr=3e-4 --config.train.steps=800"
+
+320 px RGB-D + edge + grasp-prior input (Eq. 1), the ``quickstart`` scenes
+preset (300 scenes, split 7:1.5:1.5), model variant ``n`` with every paper
+module on, batch 8, AdamW 1e-3 with warm-up and cosine decay. The number of
+steps is sized for about 8-10 minutes of training on 2 CPU cores (measured
+with ``python -m jgrasp.bench.train``); then the test split is evaluated.
+"""
+
+from __future__ import annotations
+
+from data_pipeline.synth import config as scenes_config
+from experiments.base import base_config
+
+
+def get_config():
+    c = base_config("quickstart")
+    c.scenes = scenes_config.preset("quickstart")
+    c.data.root = "data/quickstart"
+    c.data.image_size = 320
+    c.data.batch_size = 8
+    c.data.num_workers = 1
+    c.model.variant = "n"
+    c.optim.lr = 1e-3
+    c.optim.warmup_steps = 20
+    c.optim.ema_decay = 0.99
+    # ~7 images/s for the n train step at 320 px on 2 cores (bench.train, synthetic batches):
+    # 400 steps x 8 images ≈ 8 min of steps, plus compile (~40 s) and validation.
+    c.train.steps = 400
+    c.train.log_every = 10
+    c.train.eval_every = 100
+    c.train.val_batches = 0
+    c.train.checkpoint_every = 50
+    c.train.keep_last = 2
+    return c

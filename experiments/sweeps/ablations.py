@@ -1,0 +1,42 @@
+"""The ablation table: every paper module switched off in turn, plus all off and all on.
+
+Run it::
+
+    make sweep SWEEP=ablations            # on the quickstart set-up (CPU-sized)
+    make sweep SWEEP=ablations_paper      # the same table at the paper's set-up
+
+Rows: ``full`` (all modules on), one row per module off (Eq. 5 scale coding,
+Eq. 6 channel attention, Eq. 7 spatial attention + its L_att term, Eq. 8
+weighted fusion, Eq. 10 gradient enhancement, Eq. 11 context compensation,
+Eq. 12 rotation aggregation) and ``baseline`` (all off: the plain CSP
+detector). Each row changes the network, so rows run one after another; the
+seeds of one row (``SEEDS``) train together in one vmapped program.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+BASE = "quickstart"
+SEEDS = (0,)
+
+# config.model switch of each paper module (jgrasp.model.config).
+MODULES = ("scale_coding", "channel_attention", "spatial_attention", "weighted_fusion",
+           "gradient_enhance", "context_compensation", "rotation_aggregation")
+
+
+def switches(off: tuple[str, ...]) -> dict:
+    """Overrides turning the modules in ``off`` off (and the rest on)."""
+    out = {f"model.{m}": m not in off for m in MODULES}
+    # L_att needs the spatial-attention map: off with the module.
+    out["loss.attention_loss"] = "spatial_attention" not in off
+    return out
+
+
+def rows() -> list[tuple[str, tuple[str, ...]]]:
+    return [("full", ()), *[(f"no_{m}", (m,)) for m in MODULES], ("baseline", MODULES)]
+
+
+def get_sweep(base: str = BASE, seeds=SEEDS):
+    runs = [{**switches(off), "seed": seed} for (_, off), seed in itertools.product(rows(), seeds)]
+    return base, runs

@@ -1,0 +1,167 @@
+"""Train-step benchmarks: ``python -m jgrasp.bench.train`` (``make bench-train``).
+
+Measures, on synthetic batches of the right shapes (no dataset needed):
+
+1. compile time of the ``s`` train step at 320 px (trace + lower, XLA compile);
+2. train throughput (images/s) of ``n`` and ``s`` at 320 px after compilation;
+3. wall time of 8 seeds trained together by the vmapped step vs the same 8
+   runs one after another (same config, same steps, init + compile included).
+
+Prints a table and writes ``runs/bench/train.json``. The numbers depend on the
+machine and on whatever else runs on it: report the load with them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+from jgrasp import grid
+
+
+def synthetic_batch(config, rng: np.random.Generator) -> dict:
+    """A batch with the pipeline's shapes and plausible values (targets on ~2 % of locations)."""
+    from jgrasp.train.loop import image_shape
+
+    b = int(config.data.batch_size)
+    s, _, c = image_shape(config)
+    p = grid.num_locations(s)
+    theta = rng.uniform(-np.pi / 2, np.pi / 2, (b, p))
+    return {
+        "image": rng.random((b, s, s, c), dtype=np.float32),
+        "targets": {
+            "obj": (rng.random((b, p)) < 0.02).astype(np.float32),
+            "cls": rng.integers(0, config.data.num_classes, (b, p)).astype(np.int32),
+            "box": np.concatenate([rng.uniform(-0.5, 1.5, (b, p, 2)), rng.normal(1.0, 0.5, (b, p, 2))],
+                                  -1).astype(np.float32),
+            "angle": np.stack([np.sin(2 * theta), np.cos(2 * theta)], -1).astype(np.float32),
+            "weight": rng.uniform(0.25, 1.0, (b, p)).astype(np.float32),
+            "att": rng.random((b, p), dtype=np.float32),
+        },
+    }
+
+
+def _config(variant: str, size: int, batch: int, steps: int):
+    from experiments import quickstart
+
+    c = quickstart.get_config()
+    c.model.variant = variant
+    c.data.image_size = size
+    c.data.batch_size = batch
+    c.train.steps = steps
+    return c
+
+
+def compile_time(config) -> dict[str, float]:
+    """Seconds to trace + lower and to compile one train step of ``config``."""
+    from jgrasp.train.loop import Setup
+
+    setup = Setup.create(config)
+    init_key, train_key = setup.keys(config.seed)
+    state = setup.parallel.put_state(setup.init_state(init_key, None))
+    batch = setup.parallel.put_batch(synthetic_batch(config, np.random.default_rng(0)))
+    step = setup.train_step()
+    t0 = time.perf_counter()
+    lowered = step.lower(state, batch, train_key)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    return {"lower_s": t1 - t0, "compile_s": t2 - t1, "compiled": compiled, "state": state, "batch": batch,
+            "key": train_key}
+
+
+def throughput(config, steps: int) -> dict[str, float]:
+    """Images/s of the compiled step over ``steps`` steps (after one warm-up step)."""
+    out = compile_time(config)
+    fn, state, batch, key = out["compiled"], out["state"], out["batch"], out["key"]
+    state, metrics = fn(state, batch, key)
+    jax.block_until_ready(metrics)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        state, metrics = fn(state, batch, key)
+    jax.block_until_ready(metrics)
+    dt = time.perf_counter() - t0
+    return {"lower_s": out["lower_s"], "compile_s": out["compile_s"],
+            "images_per_s": steps * int(config.data.batch_size) / dt, "step_s": dt / steps}
+
+
+def seeds_vmapped_vs_sequential(config, num_seeds: int, steps: int, measured_runs: int | None = None
+                                ) -> dict[str, float]:
+    """Wall time (init + compile + ``steps`` steps) of ``num_seeds`` runs, vmapped vs one by one.
+
+    Each sequential run builds, initialises and compiles its own program, as separate
+    ``make train`` runs would. ``measured_runs`` < ``num_seeds`` times only that many
+    and scales their mean to ``num_seeds`` (reported as ``sequential_extrapolated``).
+    """
+    from jgrasp.train.loop import Setup
+
+    batches = [synthetic_batch(config, np.random.default_rng(i)) for i in range(steps)]
+
+    def run(replicas: int, seeds) -> float:
+        t0 = time.perf_counter()
+        setup = Setup.create(config, replicas)
+        init_key, train_key = setup.keys(np.asarray(seeds) if replicas else seeds[0])
+        state = setup.parallel.put_state(setup.init_state(init_key, None))
+        step = setup.train_step()
+        for b in batches:
+            state, metrics = step(state, setup.parallel.put_batch(b), train_key)
+        jax.block_until_ready(metrics)
+        return time.perf_counter() - t0
+
+    seeds = list(range(num_seeds))
+    vmapped = run(num_seeds, seeds)
+    measured = min(measured_runs or num_seeds, num_seeds)
+    times = [run(0, [s]) for s in seeds[:measured]]
+    sequential = float(np.mean(times)) * num_seeds
+    return {"vmapped_s": vmapped, "sequential_s": sequential, "single_runs_s": times,
+            "sequential_extrapolated": measured < num_seeds, "speedup": sequential / vmapped}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--size", type=int, default=320)
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=5, help="timed steps for images/s")
+    parser.add_argument("--seeds", type=int, default=8)
+    parser.add_argument("--seed-steps", type=int, default=10, help="steps of each run in the seeds benchmark")
+    parser.add_argument("--seed-exp", default="tiny", help="experiment of the seeds benchmark")
+    parser.add_argument("--sequential-runs", type=int, default=None,
+                        help="time only this many of the one-after-another runs and scale (default: all)")
+    parser.add_argument("--only", choices=("compile", "throughput", "seeds"), action="append")
+    parser.add_argument("--out", default="runs/bench/train.json")
+    args = parser.parse_args(argv)
+    only = set(args.only or ("compile", "throughput", "seeds"))
+    results: dict = {"devices": [str(d) for d in jax.devices()], "load_avg": os.getloadavg(),
+                     "cpu_count": os.cpu_count()}
+    if "compile" in only or "throughput" in only:
+        for variant in ("n", "s") if "throughput" in only else ("s",):
+            r = throughput(_config(variant, args.size, args.batch, 1000), args.steps)
+            results[f"{variant}@{args.size}"] = r
+            print(f"{variant} @ {args.size}px, batch {args.batch}: lower {r['lower_s']:.1f} s, "
+                  f"compile {r['compile_s']:.1f} s, {r['images_per_s']:.2f} images/s")
+    if "seeds" in only:
+        import importlib
+
+        config = importlib.import_module(f"experiments.{args.seed_exp}").get_config()
+        config.train.steps = args.seed_steps
+        r = seeds_vmapped_vs_sequential(config, args.seeds, args.seed_steps, args.sequential_runs)
+        results[f"{args.seeds}_seeds_{args.seed_exp}"] = r
+        how = f" (mean of {len(r['single_runs_s'])} run(s) x {args.seeds})" if r["sequential_extrapolated"] else ""
+        print(f"{args.seeds} seeds of {args.seed_exp}, {args.seed_steps} steps: vmapped {r['vmapped_s']:.1f} s, "
+              f"one after another {r['sequential_s']:.1f} s{how}, speed-up {r['speedup']:.2f}x")
+    results["load_avg_end"] = os.getloadavg()
+    print(f"load average (1, 5, 15 min) at start {results['load_avg']}, at end {results['load_avg_end']} "
+          f"on {results['cpu_count']} cores")
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(results, f, indent=2)
+    return results
+
+
+if __name__ == "__main__":
+    main()

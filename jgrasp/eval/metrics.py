@@ -1,0 +1,375 @@
+"""Detection and grasp metrics on the host (numpy, shapely IoU, scipy assignment).
+
+Everything here works on a list of per-image **results**, plain dicts::
+
+    pred_grasps   [D, 5] float   (cx, cy, w, h, θ) original pixels, radians, after NMS
+    pred_class    [D] int
+    pred_score    [D] float      in [0, 1]
+    gt_grasps     [G, 5] float   same units
+    gt_class      [G] int
+    gt_visibility [G] float      v_i (Eq. 2) of each grasp's object
+    scenario      int            vocabulary.SCENARIOS id, -1 unknown
+    image_area    float          original image area, px² (for the size bins)
+
+Definitions (all counts pooled over images):
+
+* **Matching** (mAP, PR curves, Table 2). Detections of one image are taken by
+  descending score; each takes the *unmatched* ground truth of the same class
+  with the highest rotated IoU, if that IoU ≥ the threshold (COCO's greedy
+  rule: a grasp label set often has several overlapping rectangles per object,
+  and the VOC rule, which looks only at the single best GT, would wrongly turn
+  a good second detection into a false positive). Matched = TP, else FP.
+* **AP**: area under the precision-recall curve with VOC all-point
+  interpolation (VOC2010+, not the 11-point variant): precision is replaced by
+  its running maximum from the right and summed over every recall step. A
+  class without ground truth is left out of the mean (NaN in the per-class
+  list); mAP@0.5:0.95 is the mean of mAP over IoU 0.50, 0.55, ..., 0.95.
+* **Rectangle metric** (Cornell/Jacquard): a predicted grasp is correct if some
+  ground-truth grasp of the image has ``|Δθ| ≤ 30°`` (modulo π) *and* rotated
+  IoU ``> 0.25``; classes are ignored. Top-1: the best-scored prediction is
+  correct; top-k: any of the k best is. Over images with ground truth; an
+  image without predictions counts as wrong.
+* **Table 2** (detection level, at an operating score threshold τ chosen on the
+  validation split to maximise F1): detections with score ≥ τ are the
+  positives. ``Accuracy = TP / (TP + FP)`` (detection precision: there are no
+  true negatives in detection; the paper's own numbers satisfy
+  ``F1 = 2·A·R / (A + R)``, which identifies its "Accuracy" as precision),
+  ``Recall = TP / (TP + FN)`` with FN = unmatched ground truth,
+  ``F1 = 2·A·R / (A + R)``. **AUC**: area under the ROC curve of the detection
+  score over *all* detections kept after NMS (no τ; only the candidate
+  filter ``config.eval.score_threshold`` applies), a detection being
+  positive if it matches a ground truth at IoU 0.5 (rule above), negative
+  otherwise; TPR/FPR are evaluated at every distinct score (ties form one
+  step) and integrated with the trapezoid rule. It equals the probability that
+  a random matched detection outscores a random unmatched one (ties ½).
+  Ground truth never detected is not in the ROC (it is in the recall).
+* **Localisation errors** (Tables 3 and 4): detections with score ≥ τ are
+  assigned one-to-one to ground truth maximising the total rotated IoU
+  (``scipy.optimize.linear_sum_assignment``, class-agnostic: this measures
+  geometry, classes are measured by mAP); pairs with IoU ≥ ``error_match_iou``
+  count. Per pair: IoU, centre error (px, Euclidean), angle error (degrees,
+  modulo π, in [0, 90]), |Δw|, |Δh| (px) and the detection's score, whose mean
+  is the "grasp success prior score". Grouped by scenario and by the size bin
+  of the ground truth (rectangle area / image area, edges in
+  ``config.eval.size_bins``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from jgrasp import geometry
+from jgrasp.eval.nms import rotated_iou_sparse
+
+SIZE_NAMES = ("small", "medium", "large")
+
+
+# --------------------------------------------------------------------------- matching
+
+
+def pairwise_ious(results: list[dict]) -> list[np.ndarray]:
+    """Rotated IoU ``[D, G]`` of every image's predictions against its ground truth."""
+    return [rotated_iou_sparse(r["pred_grasps"], r["gt_grasps"]) for r in results]
+
+
+def match_image(iou: np.ndarray, pred_score: np.ndarray, pred_class: np.ndarray,
+                gt_class: np.ndarray, iou_threshold: float) -> np.ndarray:
+    """Greedy same-class matching of one image (module docstring) -> matched GT index per detection ``[D]``, −1 = FP."""
+    d, g = iou.shape
+    matched = np.full(d, -1, np.int64)
+    if d == 0 or g == 0:
+        return matched
+    eligible = (np.asarray(pred_class)[:, None] == np.asarray(gt_class)[None, :]) & (iou >= iou_threshold)
+    free = np.ones(g, bool)
+    order = np.argsort(-np.asarray(pred_score), kind="stable")
+    # Detections with no eligible GT at all are false positives whatever the order: skip them.
+    for i in order[eligible[order].any(axis=1)]:
+        cand = np.where(eligible[i] & free, iou[i], -1.0)
+        j = int(np.argmax(cand))
+        if cand[j] >= 0:
+            matched[i] = j
+            free[j] = False
+    return matched
+
+
+def match_results(results: list[dict], iou_threshold: float, ious: list[np.ndarray] | None = None) -> list[np.ndarray]:
+    """:func:`match_image` over all images."""
+    ious = pairwise_ious(results) if ious is None else ious
+    return [match_image(iou, r["pred_score"], r["pred_class"], r["gt_class"], iou_threshold)
+            for r, iou in zip(results, ious, strict=True)]
+
+
+# --------------------------------------------------------------------------- AP
+
+
+def average_precision(tp: np.ndarray, scores: np.ndarray, num_gt: int) -> tuple[float, np.ndarray, np.ndarray]:
+    """VOC all-point AP of detections ``tp [N] bool`` with ``scores [N]`` against ``num_gt`` ground truths.
+
+    Returns ``(ap, precision [N], recall [N])``, the curve by descending score;
+    ``ap`` is NaN when ``num_gt == 0``.
+    """
+    order = np.argsort(-np.asarray(scores, np.float64), kind="stable")
+    tp = np.asarray(tp, bool)[order]
+    ctp = np.cumsum(tp)
+    cfp = np.cumsum(~tp)
+    recall = ctp / max(num_gt, 1)
+    precision = ctp / np.maximum(ctp + cfp, 1)
+    if num_gt == 0:
+        return float("nan"), precision, recall
+    mrec = np.concatenate([[0.0], recall, [1.0]])
+    mpre = np.concatenate([[0.0], precision, [0.0]])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
+    step = np.flatnonzero(mrec[1:] != mrec[:-1])
+    return float(np.sum((mrec[step + 1] - mrec[step]) * mpre[step + 1])), precision, recall
+
+
+def per_class_detections(results: list[dict], matches: list[np.ndarray], num_classes: int):
+    """Pools detections per class -> list over classes of ``(tp [N] bool, scores [N], num_gt)``."""
+    pred_cls = np.concatenate([np.asarray(r["pred_class"], np.int64).reshape(-1) for r in results] + [np.zeros(0, np.int64)])
+    scores = np.concatenate([np.asarray(r["pred_score"], np.float64).reshape(-1) for r in results] + [np.zeros(0)])
+    tp = np.concatenate([m >= 0 for m in matches] + [np.zeros(0, bool)])
+    gt_cls = np.concatenate([np.asarray(r["gt_class"], np.int64).reshape(-1) for r in results] + [np.zeros(0, np.int64)])
+    return [(tp[pred_cls == c], scores[pred_cls == c], int((gt_cls == c).sum())) for c in range(num_classes)]
+
+
+def map_from_matches(results: list[dict], matches: list[np.ndarray], num_classes: int) -> dict:
+    """``{"ap": [C] (NaN for classes without GT), "map": mean over classes with GT (NaN if none)}``."""
+    ap = [average_precision(tp, s, n)[0] for tp, s, n in per_class_detections(results, matches, num_classes)]
+    valid = [a for a in ap if not np.isnan(a)]
+    return {"ap": ap, "map": float(np.mean(valid)) if valid else float("nan")}
+
+
+def mean_average_precision(results: list[dict], num_classes: int, iou_threshold: float = 0.5,
+                           ious: list[np.ndarray] | None = None) -> dict:
+    """mAP at one IoU threshold: :func:`map_from_matches` of :func:`match_results`."""
+    return map_from_matches(results, match_results(results, iou_threshold, ious), num_classes)
+
+
+def iou_thresholds(iou_range) -> np.ndarray:
+    """``(start, stop, step)`` -> thresholds, stop inclusive (0.5, 0.95, 0.05 -> 10 values)."""
+    start, stop, step = iou_range
+    return np.round(np.arange(start, stop + step / 2, step), 6)
+
+
+def map_over_range(results: list[dict], num_classes: int, iou_range=(0.5, 0.95, 0.05),
+                   ious: list[np.ndarray] | None = None) -> float:
+    """mAP@0.5:0.95: mean of :func:`mean_average_precision`'s ``map`` over the thresholds."""
+    ious = pairwise_ious(results) if ious is None else ious
+    maps = [mean_average_precision(results, num_classes, t, ious)["map"] for t in iou_thresholds(iou_range)]
+    return float(np.mean(maps))
+
+
+def pr_curves(results: list[dict], num_classes: int, iou_threshold: float = 0.5,
+              ious: list[np.ndarray] | None = None) -> list[dict]:
+    """Per class ``{"precision": [N], "recall": [N], "ap": float, "num_gt": int}``."""
+    matches = match_results(results, iou_threshold, ious)
+    out = []
+    for tp, s, n in per_class_detections(results, matches, num_classes):
+        ap, precision, recall = average_precision(tp, s, n)
+        out.append({"precision": precision, "recall": recall, "ap": ap, "num_gt": n})
+    return out
+
+
+# --------------------------------------------------------------------------- rectangle metric
+
+
+def rectangle_correct(pred: np.ndarray, gt: np.ndarray, angle_deg: float = 30.0, min_iou: float = 0.25,
+                      iou: np.ndarray | None = None) -> np.ndarray:
+    """``[D] bool``: prediction i matches some GT with ``|Δθ| ≤ angle_deg`` (mod π) and IoU ``> min_iou``."""
+    pred = np.asarray(pred, np.float64).reshape(-1, 5)
+    gt = np.asarray(gt, np.float64).reshape(-1, 5)
+    if len(pred) == 0 or len(gt) == 0:
+        return np.zeros(len(pred), bool)
+    iou = rotated_iou_sparse(pred, gt) if iou is None else iou
+    dtheta = geometry.angle_difference(pred[:, None, 4], gt[None, :, 4])
+    # A hair of tolerance so exactly 30° (after float round trips) counts, as the rule says ≤.
+    close = dtheta <= np.deg2rad(angle_deg) + 1e-9
+    return (close & (iou > min_iou)).any(axis=1)
+
+
+def rectangle_metric(results: list[dict], angle_deg: float = 30.0, min_iou: float = 0.25, top_k: int = 5,
+                     ious: list[np.ndarray] | None = None) -> dict:
+    """Top-1 and top-k rectangle-metric accuracy over images with ground truth (module docstring)."""
+    ious = pairwise_ious(results) if ious is None else ious
+    top1, topk = [], []
+    for r, iou in zip(results, ious, strict=True):
+        if len(r["gt_grasps"]) == 0:
+            continue
+        order = np.argsort(-np.asarray(r["pred_score"]), kind="stable")
+        ok = rectangle_correct(np.asarray(r["pred_grasps"]).reshape(-1, 5)[order], r["gt_grasps"],
+                               angle_deg, min_iou, iou[order])
+        top1.append(bool(ok[:1].any()))
+        topk.append(bool(ok[:top_k].any()))
+    n = len(top1)
+    return {"top1": float(np.mean(top1)) if n else float("nan"),
+            "topk": float(np.mean(topk)) if n else float("nan"), "k": int(top_k), "num_images": n}
+
+
+# --------------------------------------------------------------------------- Table 2
+
+
+def score_labels(results: list[dict], matches: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, int]:
+    """All detections pooled: ``(scores [N], matched [N] bool, num_gt)``."""
+    scores = np.concatenate([np.asarray(r["pred_score"], np.float64).reshape(-1) for r in results] + [np.zeros(0)])
+    labels = np.concatenate([m >= 0 for m in matches] + [np.zeros(0, bool)])
+    return scores, labels, int(sum(len(r["gt_grasps"]) for r in results))
+
+
+def f1_optimal_threshold(results: list[dict], iou_threshold: float = 0.5,
+                         ious: list[np.ndarray] | None = None) -> float:
+    """Score threshold τ maximising F1 (Table 2's operating point); 0.5 when there are no detections.
+
+    Matching takes detections by score, so the matches of the detections above
+    any τ are the same as in one matching of all detections: one pass suffices.
+    """
+    scores, labels, num_gt = score_labels(results, match_results(results, iou_threshold, ious))
+    if len(scores) == 0 or num_gt == 0:
+        return 0.5
+    order = np.argsort(-scores, kind="stable")
+    s, lab = scores[order], labels[order]
+    ctp = np.cumsum(lab)
+    f1 = 2 * ctp / (np.arange(1, len(s) + 1) + num_gt)  # 2TP / (TP + FP + TP + FN)
+    # Only the last detection of a run of equal scores is a reachable threshold.
+    last = np.r_[s[1:] != s[:-1], True]
+    f1 = np.where(last, f1, -1.0)
+    return float(s[int(np.argmax(f1))])
+
+
+def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Trapezoid area under the ROC of ``scores`` for binary ``labels`` (ties = one step); NaN if one class is absent."""
+    scores = np.asarray(scores, np.float64)
+    labels = np.asarray(labels, bool)
+    pos, neg = int(labels.sum()), int((~labels).sum())
+    if pos == 0 or neg == 0:
+        return float("nan")
+    order = np.argsort(-scores, kind="stable")
+    s, lab = scores[order], labels[order]
+    last = np.r_[s[1:] != s[:-1], True]
+    tpr = np.r_[0.0, np.cumsum(lab)[last] / pos]
+    fpr = np.r_[0.0, np.cumsum(~lab)[last] / neg]
+    return float(np.trapezoid(tpr, fpr))
+
+
+def detection_scores(results: list[dict], score_threshold: float, iou_threshold: float = 0.5,
+                     ious: list[np.ndarray] | None = None) -> dict:
+    """Table 2 row: ``accuracy`` (precision), ``recall``, ``f1`` at ``score_threshold``, ``auc``, and the counts."""
+    scores, labels, num_gt = score_labels(results, match_results(results, iou_threshold, ious))
+    kept = scores >= score_threshold
+    tp = int((labels & kept).sum())
+    fp = int((~labels & kept).sum())
+    fn = num_gt - tp
+    precision = tp / (tp + fp) if tp + fp else 0.0
+    recall = tp / num_gt if num_gt else float("nan")
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return {"accuracy": precision, "recall": recall, "f1": f1, "auc": roc_auc(scores, labels),
+            "tp": tp, "fp": fp, "fn": fn, "score_threshold": float(score_threshold)}
+
+
+# --------------------------------------------------------------------------- localisation errors
+
+
+def size_bin(area_fraction, edges=(0.0025, 0.0225)) -> np.ndarray:
+    """Area fraction(s) -> size-bin index 0 small, 1 medium, 2 large (``edges`` are the bin boundaries)."""
+    return np.digitize(np.asarray(area_fraction, np.float64), np.asarray(edges, np.float64))
+
+
+def assign_pairs(iou: np.ndarray, min_iou: float) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one assignment maximising total IoU; returns ``(pred_idx, gt_idx)`` of pairs with IoU ≥ ``min_iou``."""
+    if iou.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pi, gi = linear_sum_assignment(iou, maximize=True)
+    ok = iou[pi, gi] >= min_iou
+    return pi[ok].astype(np.int64), gi[ok].astype(np.int64)
+
+
+def localization_pairs(results: list[dict], score_threshold: float, min_iou: float = 0.25,
+                       size_edges=(0.0025, 0.0225), ious: list[np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """Assigned (detection, GT) pairs of every image as columns ``[K]`` (module docstring).
+
+    Keys: ``iou``, ``centre_error_px``, ``angle_error_deg``, ``width_error_px``,
+    ``height_error_px``, ``score``, ``scenario``, ``size_bin``, ``visibility``.
+    """
+    ious = pairwise_ious(results) if ious is None else ious
+    cols: dict[str, list] = {k: [] for k in ("iou", "centre_error_px", "angle_error_deg", "width_error_px",
+                                            "height_error_px", "score", "scenario", "size_bin", "visibility")}
+    for r, iou in zip(results, ious, strict=True):
+        keep = np.asarray(r["pred_score"]).reshape(-1) >= score_threshold
+        pred_idx = np.flatnonzero(keep)
+        pi, gi = assign_pairs(iou[pred_idx], min_iou)
+        pi = pred_idx[pi]
+        p = np.asarray(r["pred_grasps"], np.float64).reshape(-1, 5)[pi]
+        g = np.asarray(r["gt_grasps"], np.float64).reshape(-1, 5)[gi]
+        cols["iou"].append(iou[pi, gi])
+        cols["centre_error_px"].append(np.linalg.norm(p[:, :2] - g[:, :2], axis=1))
+        cols["angle_error_deg"].append(geometry.rad2deg(geometry.angle_difference(p[:, 4], g[:, 4])))
+        cols["width_error_px"].append(np.abs(p[:, 2] - g[:, 2]))
+        cols["height_error_px"].append(np.abs(p[:, 3] - g[:, 3]))
+        cols["score"].append(np.asarray(r["pred_score"], np.float64).reshape(-1)[pi])
+        cols["scenario"].append(np.full(len(pi), int(r["scenario"]), np.int64))
+        cols["size_bin"].append(size_bin(g[:, 2] * g[:, 3] / float(r["image_area"]), size_edges))
+        cols["visibility"].append(np.asarray(r["gt_visibility"], np.float64).reshape(-1)[gi])
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+
+
+def summarize_pairs(pairs: dict[str, np.ndarray], select: np.ndarray | None = None) -> dict:
+    """Means of the error columns over the selected pairs (``count`` = 0 gives NaNs)."""
+    select = np.ones(len(pairs["iou"]), bool) if select is None else select
+    def mean(key):
+        v = pairs[key][select]
+        return float(v.mean()) if len(v) else float("nan")
+    return {"count": int(select.sum()), "iou": mean("iou"), "centre_error_px": mean("centre_error_px"),
+            "angle_error_deg": mean("angle_error_deg"), "width_error_px": mean("width_error_px"),
+            "height_error_px": mean("height_error_px"), "prior_score": mean("score")}
+
+
+# --------------------------------------------------------------------------- everything for one split
+
+
+def evaluate_results(results: list[dict], *, num_classes: int, scenarios: tuple[str, ...], eval_cfg,
+                     score_threshold: float) -> dict:
+    """All metrics of one split at operating threshold ``score_threshold``; JSON-ready except the PR arrays.
+
+    Returns keys ``num_images``, ``table2`` (:func:`detection_scores`),
+    ``map50``/``map50_95``/``ap50`` (all images), ``per_scenario`` (name ->
+    ``{map50, map50_95, num_images, **errors}``), ``per_size`` (name -> errors),
+    ``overall_errors``, ``rectangle`` and ``pr_curves``.
+    """
+    ious = pairwise_ious(results)
+    # One matching per IoU threshold, shared by the overall and the per-scenario numbers.
+    thresholds = [float(t) for t in iou_thresholds(tuple(eval_cfg.map_iou_range))]
+    matches = {t: match_results(results, t, ious) for t in dict.fromkeys([eval_cfg.map_iou, *thresholds])}
+
+    def maps(idx):
+        sub = [results[i] for i in idx]
+        at50 = map_from_matches(sub, [matches[eval_cfg.map_iou][i] for i in idx], num_classes)
+        coco = np.mean([map_from_matches(sub, [matches[t][i] for i in idx], num_classes)["map"] for t in thresholds])
+        return at50, float(coco)
+
+    overall, overall_coco = maps(range(len(results)))
+    pairs = localization_pairs(results, score_threshold, eval_cfg.error_match_iou, tuple(eval_cfg.size_bins), ious)
+    out = {
+        "num_images": len(results),
+        "num_gt": int(sum(len(r["gt_grasps"]) for r in results)),
+        "table2": detection_scores(results, score_threshold, eval_cfg.map_iou, ious),
+        "map50": overall["map"],
+        "ap50": overall["ap"],
+        "map50_95": overall_coco,
+        "rectangle": rectangle_metric(results, eval_cfg.rect_angle_deg, eval_cfg.rect_iou, eval_cfg.rect_top_k, ious),
+        "overall_errors": summarize_pairs(pairs),
+        "per_scenario": {},
+        "per_size": {name: summarize_pairs(pairs, pairs["size_bin"] == i) for i, name in enumerate(SIZE_NAMES)},
+        "pr_curves": pr_curves(results, num_classes, eval_cfg.pr_iou, ious),
+    }
+    for sid in sorted({int(r["scenario"]) for r in results}):
+        name = scenarios[sid] if 0 <= sid < len(scenarios) else "unknown"
+        idx = [i for i, r in enumerate(results) if int(r["scenario"]) == sid]
+        at50, coco = maps(idx)
+        out["per_scenario"][name] = {
+            "num_images": len(idx),
+            "map50": at50["map"],
+            "ap50": at50["ap"],
+            "map50_95": coco,
+            **summarize_pairs(pairs, pairs["scenario"] == sid),
+        }
+    return out

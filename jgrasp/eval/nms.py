@@ -1,0 +1,82 @@
+"""Greedy rotated non-maximum suppression on the host, and a sparse rotated IoU (shapely).
+
+Exact polygon intersection costs ~0.1 ms a pair, so neither function computes
+all N² of them: an STR-tree over the rectangles' bounding boxes yields the
+pairs that can overlap at all (everything else has IoU 0), and NMS computes
+IoUs lazily, only between a kept candidate and its not yet suppressed
+neighbours, skipping pairs whose area ratio already bounds the IoU below the
+threshold (``IoU ≤ min(A, B) / max(A, B)``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from jgrasp import geometry
+
+
+def rotated_iou_sparse(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise rotated IoU of ``a [N, 5]`` and ``b [M, 5]`` -> ``[N, M]`` float64.
+
+    Equal to :func:`jgrasp.geometry.rotated_iou_matrix`; only pairs whose
+    bounding boxes overlap are intersected.
+    """
+    a = np.asarray(a, np.float64).reshape(-1, 5)
+    b = np.asarray(b, np.float64).reshape(-1, 5)
+    iou = np.zeros((len(a), len(b)))
+    if len(a) == 0 or len(b) == 0:
+        return iou
+    pa, pb = geometry.grasp_polygons(a), geometry.grasp_polygons(b)
+    i, j = shapely.STRtree(pb).query(pa)  # bounding-box overlaps: (index into a, index into b)
+    inter = shapely.area(shapely.intersection(pa[i], pb[j]))
+    union = a[i, 2] * a[i, 3] + b[j, 2] * b[j, 3] - inter
+    iou[i, j] = inter / np.maximum(union, 1e-12)
+    return iou
+
+
+def rotated_nms(grasps: np.ndarray, scores: np.ndarray, iou_threshold: float,
+                classes: np.ndarray | None = None, max_detections: int | None = None) -> np.ndarray:
+    """Greedy NMS: keep the best candidate, drop those overlapping it by IoU > ``iou_threshold``, repeat.
+
+    Args:
+      grasps: ``[N, 5]`` (cx, cy, w, h, θ) pixels, radians.
+      scores: ``[N]``.
+      iou_threshold: rotated IoU above which the lower-scored candidate is suppressed.
+      classes: ``[N]`` int; when given, only candidates of the same class suppress
+        each other (per-class NMS); ``None`` = class-agnostic.
+      max_detections: keep at most this many.
+
+    Returns the kept indices ``[K] int64``, by descending score.
+    """
+    g = np.asarray(grasps, np.float64).reshape(-1, 5)
+    scores = np.asarray(scores, np.float64).reshape(-1)
+    n = len(scores)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    classes = np.zeros(n, np.int64) if classes is None else np.asarray(classes).reshape(-1)
+    polys = geometry.grasp_polygons(g)
+    area = g[:, 2] * g[:, 3]
+    qi, qj = shapely.STRtree(polys).query(polys)  # candidate neighbour pairs (bounding boxes overlap)
+    by_i = np.argsort(qi, kind="stable")
+    qi, qj = qi[by_i], qj[by_i]
+    starts = np.searchsorted(qi, np.arange(n + 1))
+
+    suppressed = np.zeros(n, bool)
+    keep = []
+    for i in np.argsort(-scores, kind="stable"):
+        if suppressed[i]:
+            continue
+        keep.append(i)
+        suppressed[i] = True  # kept ones leave the pool too
+        if max_detections is not None and len(keep) >= max_detections:
+            break
+        j = qj[starts[i]:starts[i + 1]]
+        j = j[~suppressed[j] & (classes[j] == classes[i])
+              & (np.minimum(area[j], area[i]) > iou_threshold * np.maximum(area[j], area[i]))]
+        if len(j) == 0:
+            continue
+        inter = shapely.area(shapely.intersection(polys[i], polys[j]))
+        iou = inter / np.maximum(area[i] + area[j] - inter, 1e-12)
+        suppressed[j[iou > iou_threshold]] = True
+    return np.asarray(keep, np.int64)

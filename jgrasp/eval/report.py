@@ -1,0 +1,339 @@
+"""The evaluation report: Markdown tables laid out like the paper's, a JSON of every number, PNG figures.
+
+Input is a list of **runs**, one per checkpoint (several = side by side, one
+column each)::
+
+    run = {
+      "name": str,                      # column title (checkpoint folder name)
+      "ckpt": str,                      # checkpoint path
+      "eval_split": "test",
+      "score_threshold": float,         # τ, chosen on run["threshold_split"] to maximise F1
+      "threshold_split": str,
+      "splits": {split: metrics.evaluate_results(...)},   # Table 2 rows; eval_split has the rest
+      "sim": sim_success.simulate(...) or None,
+      "overlays": [{"image": [S, S, 3] uint8, "gt": [G, 5], "pred": [D, 5], "score": [D],
+                    "title": str}],     # input pixels, the same samples in every run
+    }
+
+Outputs (into ``out``): ``report.md``, ``metrics.json``, ``map_heatmap.png``
+(Fig. 6: mAP@0.5, checkpoints × scenarios), ``pr_curves.png`` (one panel per
+class, one line per checkpoint), ``overlays.png`` (Figs. 7/8: hard samples,
+ground truth then each checkpoint's predictions with centre and closing axis).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import cv2
+import matplotlib
+
+matplotlib.use("Agg")  # files only; default fonts, nothing downloaded
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jgrasp import geometry  # noqa: E402
+from jgrasp.eval.metrics import SIZE_NAMES  # noqa: E402
+
+GT_COLOUR = (40, 200, 40)       # RGB
+PRED_COLOUR = (230, 60, 30)
+AXIS_COLOUR = (30, 120, 255)
+OVERLAY_SIDE = 256              # px of one montage tile
+OVERLAY_MAX_PRED = 3            # predictions drawn per tile (best first, score ≥ τ)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _fmt(v, digits=3, percent=False) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    return f"{100 * v:.2f}" if percent else f"{v:.{digits}f}"
+
+
+def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _grouped_table(runs: list[dict], groups: list[str], metrics: list[tuple[str, callable]], group_title: str) -> str:
+    """One run: the paper's layout (a row per group, a column per metric).
+
+    Several runs: a row per (group, metric), a column per run, so checkpoints sit side by side.
+    ``metrics`` are ``(title, fn(run, group) -> str)``.
+    """
+    if len(runs) == 1:
+        header = [group_title] + [m for m, _ in metrics]
+        rows = [[g] + [fn(runs[0], g) for _, fn in metrics] for g in groups]
+    else:
+        header = [group_title, "metric"] + [r["name"] for r in runs]
+        rows = [[g, m] + [fn(r, g) for r in runs] for g in groups for m, fn in metrics]
+    return _markdown_table(header, rows)
+
+
+def _eval(run: dict) -> dict:
+    return run["splits"][run["eval_split"]]
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return None if not np.isfinite(x) else float(x)
+    return x
+
+
+def interpolated_pr(curve: dict, points: int = 101) -> list[float]:
+    """Precision envelope (max precision at recall ≥ r) on ``points`` recalls 0, 0.01, ..., 1 (COCO's grid)."""
+    recall, precision = np.asarray(curve["recall"]), np.asarray(curve["precision"])
+    grid = np.linspace(0.0, 1.0, points)
+    if len(recall) == 0:
+        return [0.0] * points
+    envelope = np.maximum.accumulate(precision[::-1])[::-1]
+    idx = np.searchsorted(recall, grid, side="left")
+    return [float(envelope[i]) if i < len(envelope) else 0.0 for i in idx]
+
+
+def summary_json(runs: list[dict]) -> dict:
+    """Every number of the report (overlay images left out; PR curves on a 101-point recall grid), NaN -> null."""
+    out = []
+    for r in runs:
+        splits = {}
+        for s, m in r["splits"].items():
+            splits[s] = {k: v for k, v in m.items() if k != "pr_curves"}
+            splits[s]["pr_curves"] = [{"ap": c["ap"], "num_gt": c["num_gt"], "precision_at_recall": interpolated_pr(c)}
+                                      for c in m["pr_curves"]]
+        out.append({"name": r["name"], "ckpt": r.get("ckpt"), "eval_split": r["eval_split"],
+                    "score_threshold": r["score_threshold"], "threshold_split": r["threshold_split"],
+                    "splits": splits, "sim": r.get("sim")})
+    return _jsonable({"runs": out})
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dict[str, str]) -> str:
+    """The Markdown text of the report (see the module docstring)."""
+    ev = [_eval(r) for r in runs]
+    names = ", ".join(f"`{r['name']}` ({r.get('ckpt')})" for r in runs)
+    parts = [
+        "# Evaluation report",
+        f"Checkpoints: {names}. Tables on the **{runs[0]['eval_split']}** split "
+        f"({ev[0]['num_images']} images, {ev[0]['num_gt']} ground-truth grasps). Operating score threshold τ "
+        "maximising F1 on the " + runs[0]["threshold_split"] + " split: "
+        + ", ".join(f"{r['name']} τ = {r['score_threshold']:.3f}" for r in runs)
+        + ". Definitions: `jgrasp/eval/metrics.py` docstring. Accuracy is detection precision at τ; "
+        "AUC is the ROC area of the detection score, matched-to-GT detections as positives.",
+    ]
+
+    splits = [s for s in runs[0]["splits"]]
+    parts += ["## Table 2: recognition performance per data subset",
+              _grouped_table(runs, splits, [
+                  ("Accuracy / %", lambda r, s: _fmt(r["splits"].get(s, {}).get("table2", {}).get("accuracy"), percent=True)),
+                  ("Recall / %", lambda r, s: _fmt(r["splits"].get(s, {}).get("table2", {}).get("recall"), percent=True)),
+                  ("F1", lambda r, s: _fmt(r["splits"].get(s, {}).get("table2", {}).get("f1"), 4)),
+                  ("AUC", lambda r, s: _fmt(r["splits"].get(s, {}).get("table2", {}).get("auc"), 4)),
+                  ("images", lambda r, s: str(r["splits"].get(s, {}).get("num_images", "–"))),
+              ], "Data subset")]
+
+    scen = list(ev[0]["per_scenario"])
+    has_sim = any(r.get("sim") for r in runs)
+    def sc(key, digits=3, percent=False):
+        return lambda r, g: _fmt(_eval(r)["per_scenario"].get(g, {}).get(key), digits, percent)
+    def sim(key):
+        return lambda r, g: _fmt(((r.get("sim") or {}).get("per_scenario", {}).get(g) or {}).get(key), percent=True)
+    t3 = [("IoU", sc("iou")), ("Centre error / px", sc("centre_error_px", 2)), ("Angle error / °", sc("angle_error_deg", 2)),
+          ("Width error / px", sc("width_error_px", 2)), ("Height error / px", sc("height_error_px", 2)),
+          ("Grasp success prior score", sc("prior_score")), ("matched", lambda r, g: str(_eval(r)["per_scenario"][g]["count"]))]
+    if has_sim:
+        t3 += [("Sim success top-1 / %", sim("top1")), (f"Sim success top-{runs[0]['sim']['top_k']} / %", sim("topk"))]
+    parts += ["## Table 3: localisation per scenario",
+              "IoU and errors are means over detections (score ≥ τ) assigned one-to-one to ground truth "
+              "(Hungarian, IoU ≥ `error_match_iou`); the prior score is their mean predicted score; "
+              "sim success is the simulated gripper's success rate (`jgrasp/eval/sim_success.py`).",
+              _grouped_table(runs, scen, t3, "Scenario")]
+
+    def sz(name, key, digits=3):
+        return lambda r: _fmt(_eval(r)["per_size"][name][key], digits)
+    t4 = [("Small IoU", sz("small", "iou")), ("Medium IoU", sz("medium", "iou")), ("Large IoU", sz("large", "iou")),
+          ("Small centre error / px", sz("small", "centre_error_px", 2)),
+          ("Mean angle error / °", lambda r: _fmt(_eval(r)["overall_errors"]["angle_error_deg"], 2)),
+          ("small / medium / large matched", lambda r: " / ".join(str(_eval(r)["per_size"][n]["count"]) for n in SIZE_NAMES))]
+    parts += ["## Table 4: localisation per object size",
+              "Size = ground-truth rectangle area / image area; bins in `config.eval.size_bins` "
+              "(default COCO's 32² and 96² px on a 640² image: 0.25 % and 2.25 %).",
+              _markdown_table(["Checkpoint"] + [t for t, _ in t4], [[r["name"]] + [fn(r) for _, fn in t4] for r in runs])]
+
+    parts += ["## mAP per scenario (Fig. 6)",
+              _grouped_table(runs, scen + ["all"], [
+                  ("mAP@0.5 / %", lambda r, g: _fmt((_eval(r) if g == "all" else _eval(r)["per_scenario"][g])["map50"], percent=True)),
+                  ("mAP@0.5:0.95 / %", lambda r, g: _fmt((_eval(r) if g == "all" else _eval(r)["per_scenario"][g])["map50_95"], percent=True)),
+              ], "Scenario"),
+              "AP per class (IoU 0.5, VOC all-point interpolation):",
+              _grouped_table(runs, list(class_names), [
+                  ("AP@0.5 / %", lambda r, g: _fmt(_eval(r)["ap50"][class_names.index(g)], percent=True)),
+              ], "Class")]
+
+    rect = _eval(runs[0])["rectangle"]
+    parts += ["## Rectangle metric (Cornell/Jacquard: |Δθ| ≤ 30° and IoU > 0.25)",
+              _markdown_table(["Checkpoint", "top-1 / %", f"top-{rect['k']} / %", "images"],
+                              [[r["name"], _fmt(_eval(r)["rectangle"]["top1"], percent=True),
+                                _fmt(_eval(r)["rectangle"]["topk"], percent=True), str(_eval(r)["rectangle"]["num_images"])]
+                               for r in runs])]
+
+    if has_sim:
+        rows = []
+        for r in runs:
+            s = r.get("sim")
+            if not s:
+                continue
+            reasons = ", ".join(f"{k}: {v}" for k, v in sorted(s["reasons"].items()))
+            rows.append([r["name"], str(s["num_scenes"]), _fmt(s["top1"], percent=True), _fmt(s["topk"], percent=True),
+                         str(s["num_trials"]), reasons])
+        parts += ["## Simulated grasp success",
+                  f"Each scene rebuilt from its `scene_spec`; its best grasps executed in turn until one succeeds "
+                  f"(at most top-{runs[0]['sim']['top_k']}). Failure reasons counted over all trials.",
+                  _markdown_table(["Checkpoint", "scenes", "top-1 / %", "top-k / %", "trials", "outcomes"], rows)]
+
+    parts += ["## Figures"] + [f"![{k}]({os.path.basename(v)})" for k, v in figures.items()]
+    return "\n\n".join(parts) + "\n"
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def plot_map_heatmap(runs: list[dict], path: str) -> str:
+    """Fig. 6 equivalent: mAP@0.5 (%) as a checkpoints × scenarios heatmap (last column: all scenarios)."""
+    scen = list(_eval(runs[0])["per_scenario"])
+    values = np.array([[_eval(r)["per_scenario"].get(s, {}).get("map50", np.nan) for s in scen] + [_eval(r)["map50"]]
+                       for r in runs], dtype=np.float64) * 100
+    scen = scen + ["all"]
+    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * max(len(scen), 1), 1.2 + 0.6 * len(runs)))
+    im = ax.imshow(np.nan_to_num(values, nan=0.0), cmap="viridis", vmin=0, vmax=100, aspect="auto")
+    ax.set_xticks(range(len(scen)), scen, rotation=20, ha="right")
+    ax.set_yticks(range(len(runs)), [r["name"] for r in runs])
+    for i in range(values.shape[0]):
+        for j in range(values.shape[1]):
+            txt = "–" if np.isnan(values[i, j]) else f"{values[i, j]:.1f}"
+            ax.text(j, i, txt, ha="center", va="center", color="white" if values[i, j] < 60 else "black")
+    fig.colorbar(im, ax=ax, label="mAP@0.5 / %")
+    ax.set_title("mAP@0.5 per scenario")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_pr_curves(runs: list[dict], class_names: tuple[str, ...], path: str) -> str:
+    """Precision-recall curve (IoU ``pr_iou``) per class, one line per checkpoint, AP in the legend."""
+    n = len(class_names)
+    cols = min(n, 3)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.2 * rows), squeeze=False)
+    for c, name in enumerate(class_names):
+        ax = axes[c // cols][c % cols]
+        for r in runs:
+            curve = _eval(r)["pr_curves"][c]
+            if len(curve["recall"]):
+                ax.step(np.r_[0, curve["recall"]], np.r_[1, curve["precision"]], where="post",
+                        label=f"{r['name']} AP {_fmt(curve['ap'], percent=True)}")
+        ax.set_title(f"{name} (n GT = {_eval(runs[0])['pr_curves'][c]['num_gt']})")
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("recall")
+        ax.set_ylabel("precision")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="lower left")
+    for k in range(n, rows * cols):
+        axes[k // cols][k % cols].axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def draw_grasps(image: np.ndarray, grasps: np.ndarray, colour, thickness: int = 2, axis: bool = True) -> np.ndarray:
+    """Draws rectangles (and centre + closing axis) of ``[N, 5]`` pixel grasps on a copy of ``image`` (RGB uint8)."""
+    out = np.ascontiguousarray(image.copy())
+    g = np.asarray(grasps, np.float64).reshape(-1, 5)
+    for corners, grasp in zip(geometry.grasps_to_corners(g), g, strict=True):
+        # Our pixel centres are at +0.5, OpenCV's at integers.
+        pts = np.round(corners - 0.5).astype(np.int32)
+        cv2.polylines(out, [pts], True, colour, thickness, cv2.LINE_AA)
+        # The jaws (edges 1→2 and 3→0) drawn thicker so the closing direction reads at a glance.
+        cv2.line(out, tuple(pts[1]), tuple(pts[2]), colour, thickness + 1, cv2.LINE_AA)
+        cv2.line(out, tuple(pts[3]), tuple(pts[0]), colour, thickness + 1, cv2.LINE_AA)
+        if axis:
+            u, _ = geometry.grasp_axes(grasp[4])
+            a = np.round(grasp[:2] - u * grasp[2] / 2 - 0.5).astype(int)
+            b = np.round(grasp[:2] + u * grasp[2] / 2 - 0.5).astype(int)
+            cv2.line(out, tuple(a), tuple(b), AXIS_COLOUR, 1, cv2.LINE_AA)
+            cv2.circle(out, tuple(np.round(grasp[:2] - 0.5).astype(int)), max(2, thickness + 1), AXIS_COLOUR, -1)
+    return out
+
+
+def _tile(image: np.ndarray, grasps: np.ndarray, colour, label: str) -> np.ndarray:
+    h, w = image.shape[:2]
+    s = OVERLAY_SIDE / max(h, w)
+    big = cv2.resize(np.ascontiguousarray(image), (round(w * s), round(h * s)), interpolation=cv2.INTER_LINEAR)
+    g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
+    g[:, :4] *= s
+    out = draw_grasps(big, g, colour)
+    cv2.rectangle(out, (0, 0), (OVERLAY_SIDE, 16), (0, 0, 0), -1)
+    cv2.putText(out, label[:42], (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def overlay_montage(runs: list[dict], path: str) -> str | None:
+    """Figs. 7/8: one row per hard sample; ground truth, then each checkpoint's best predictions (score ≥ τ)."""
+    samples = runs[0].get("overlays") or []
+    if not samples:
+        return None
+    rows = []
+    for k, sample in enumerate(samples):
+        row = [_tile(sample["image"], sample["gt"], GT_COLOUR, f"GT {sample['title']}")]
+        for r in runs:
+            if k >= len(r["overlays"]):  # a run over other data: leave its tile empty
+                row.append(np.zeros_like(row[0]))
+                continue
+            o = r["overlays"][k]
+            keep = np.flatnonzero(np.asarray(o["score"]) >= r["score_threshold"])[:OVERLAY_MAX_PRED]
+            best = f"{o['score'][keep[0]]:.2f}" if len(keep) else "none"
+            row.append(_tile(o["image"], np.asarray(o["pred"]).reshape(-1, 5)[keep], PRED_COLOUR,
+                             f"{r['name']} top score {best}"))
+        rows.append(np.concatenate(row, axis=1))
+    montage = np.concatenate(rows, axis=0)
+    cv2.imwrite(path, cv2.cvtColor(montage, cv2.COLOR_RGB2BGR))
+    return path
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def write_report(runs: list[dict], out: str, class_names: tuple[str, ...]) -> dict[str, str]:
+    """Writes report.md, metrics.json and the PNGs into ``out``; returns ``{name: path}``."""
+    if not runs:
+        raise ValueError("write_report needs at least one run")
+    os.makedirs(out, exist_ok=True)
+    figures = {"mAP@0.5 per scenario": plot_map_heatmap(runs, os.path.join(out, "map_heatmap.png")),
+               "PR curves": plot_pr_curves(runs, class_names, os.path.join(out, "pr_curves.png"))}
+    montage = overlay_montage(runs, os.path.join(out, "overlays.png"))
+    if montage:
+        figures["hard samples: ground truth (green) and predictions (red), centre and closing axis (blue)"] = montage
+    paths = {"report": os.path.join(out, "report.md"), "metrics": os.path.join(out, "metrics.json")}
+    with open(paths["metrics"], "w") as f:
+        json.dump(summary_json(runs), f, indent=1, allow_nan=False)
+    with open(paths["report"], "w") as f:
+        f.write(markdown_report(runs, class_names, figures))
+    paths.update({os.path.splitext(os.path.basename(p))[0]: p for p in figures.values()})
+    return paths

@@ -1,0 +1,273 @@
+"""``jgrasp eval``: checkpoint(s) -> predictions on a split -> metrics -> report.
+
+Per checkpoint::
+
+    load_params ──► jit(model.apply + decode)  ──► host: score filter, rotated NMS,   ──► metrics.evaluate_results
+    (train stage)    per eval batch (grain)          undo letterbox (original px)          per split, τ from val
+
+Splits: ``config.eval.split`` (default "test") carries Tables 3/4, mAP, PR
+curves, overlays and simulated trials; ``config.eval.threshold_split`` ("val")
+fixes the operating score threshold τ (max F1), and every split of
+``config.eval.table2_splits`` that exists gives a row of Table 2. The data
+come from ``config.data`` (``format``/``root``: the synthetic native dataset or
+any public-format folder a loader reads); the network (and its input channel
+set) from the checkpoint's own config.
+"""
+
+from __future__ import annotations
+
+import copy
+import heapq
+import os
+from collections.abc import Callable
+
+import jax
+import ml_collections
+import numpy as np
+from absl import logging
+from tqdm import tqdm
+
+from data_pipeline import vocabulary
+from data_pipeline.sample import SampleError
+from jgrasp.eval import decode as decode_lib
+from jgrasp.eval import metrics, nms, report, sim_success
+
+SourceFn = Callable[[str], object]
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def default_checkpoint(config: ml_collections.ConfigDict) -> str:
+    """``<workdir>/ckpt/<latest step>``, or a clear error when the experiment has not been trained."""
+    ckpt_dir = os.path.join(config.workdir, "ckpt")
+    missing = FileNotFoundError(f"no checkpoint under {ckpt_dir}: run make train EXP={config.name} first")
+    if not os.path.isdir(ckpt_dir) or not os.listdir(ckpt_dir):
+        raise missing
+    from jgrasp.train import checkpoint  # the train stage
+
+    latest = checkpoint.checkpoint_steps(config.workdir)["latest"]
+    if latest is None:
+        raise missing
+    return os.path.join(ckpt_dir, str(latest))
+
+
+def _run_name(path: str) -> str:
+    parts = [p for p in os.path.normpath(path).split(os.sep) if p not in ("", ".")]
+    # runs/<name>[/ckpt[/<step>]] -> "<name>" or "<name>@<step>"
+    if "ckpt" in parts:
+        i = parts.index("ckpt")
+        name = parts[i - 1] if i else "ckpt"
+        return f"{name}@{parts[i + 1]}" if i + 1 < len(parts) else name
+    return parts[-1] if parts else path
+
+
+def eval_data_config(config: ml_collections.ConfigDict, trained: ml_collections.ConfigDict | None,
+                     ckpt: str) -> ml_collections.ConfigDict:
+    """``config`` with the input channel set of the checkpoint (a network reads only what it was trained on)."""
+    config = copy.deepcopy(config)
+    if trained is not None and "data" in trained:
+        if trained.data.channels != config.data.channels:
+            logging.warning("%s was trained on channels=%r; evaluating with those instead of %r",
+                            ckpt, trained.data.channels, config.data.channels)
+            config.data.channels = trained.data.channels
+        if trained.data.num_classes != config.data.num_classes:
+            raise ValueError(f"{ckpt}: trained for {trained.data.num_classes} classes, the eval config has "
+                             f"{config.data.num_classes}")
+    return config
+
+
+# --------------------------------------------------------------------------- predictions
+
+
+def make_predict_fn(model, eval_cfg, image_size: int, num_classes: int):
+    """``(params, images [B, S, S, C]) -> decoded top-k candidates`` (input pixels), jitted."""
+    def predict(params, images):
+        raw, _ = model.apply({"params": params}, images)
+        return decode_lib.decode(raw, image_size=image_size, num_classes=num_classes, top_k=int(eval_cfg.top_k),
+                                 per_class=bool(eval_cfg.per_class_scores))
+    return jax.jit(predict)
+
+
+def postprocess(grasps: np.ndarray, cls: np.ndarray, score: np.ndarray, eval_cfg) -> dict[str, np.ndarray]:
+    """One image's ``[K]`` candidates (input px) -> score filter -> rotated NMS -> at most ``max_detections``."""
+    keep = np.flatnonzero(score >= eval_cfg.score_threshold)
+    grasps, cls, score = grasps[keep].astype(np.float64), cls[keep], score[keep].astype(np.float64)
+    kept = nms.rotated_nms(grasps, score, eval_cfg.nms_iou, classes=None if eval_cfg.nms_class_agnostic else cls,
+                           max_detections=int(eval_cfg.max_detections))
+    return {"grasps": grasps[kept], "cls": cls[kept].astype(np.int64), "score": score[kept]}
+
+
+def original_image_area(letterbox: np.ndarray, image_size: int) -> float:
+    """Area (px²) of the image before letterboxing: the padded input minus the (centred) pads, rescaled."""
+    scale, pad_x, pad_y = (float(v) for v in letterbox)
+    return (image_size - 2 * pad_x) * (image_size - 2 * pad_y) / scale**2
+
+
+def collect_results(config: ml_collections.ConfigDict, split: str, predict, params, source, *,
+                    max_images: int = 0, num_overlays: int = 0) -> tuple[list[dict], list[dict]]:
+    """Runs the network over ``split`` -> (per-image results in original px, hard-sample overlays in input px).
+
+    Results follow :mod:`jgrasp.eval.metrics`' layout plus ``index``. Overlays are the
+    ``num_overlays`` images with the lowest mean ground-truth visibility (ties: lower index).
+    """
+    from data_pipeline import pipeline  # the pipeline stage
+
+    eval_cfg, size = config.eval, int(config.data.image_size)
+    total = len(source) if max_images <= 0 else min(max_images, len(source))
+    iterator = pipeline.make_iterator(config, split, train=False, source=source)
+    # hardest: a min-heap of ((−mean visibility, −index), arrival, overlay) holding the num_overlays hardest.
+    results, hardest = [], []
+    truncated = 0
+    with tqdm(total=total, desc=f"eval {split}", unit="img") as bar:
+        for batch in iterator:
+            out = jax.device_get(predict(params, batch["image"]))
+            for b in np.flatnonzero(batch["valid"]):
+                if len(results) >= total:
+                    break
+                det = postprocess(out["grasps"][b], out["cls"][b], out["score"][b], eval_cfg)
+                valid = batch["gt_valid"][b]
+                truncated += int(valid.sum() == valid.shape[0])
+                lb = batch["letterbox"][b]
+                gt_input = batch["gt_grasps"][b][valid].astype(np.float64)
+                visibility = batch["gt_visibility"][b][valid].astype(np.float64)
+                results.append({
+                    "index": int(batch["index"][b]),
+                    "pred_grasps": decode_lib.undo_letterbox(det["grasps"], lb),
+                    "pred_class": det["cls"],
+                    "pred_score": det["score"],
+                    "gt_grasps": decode_lib.undo_letterbox(gt_input, lb),
+                    "gt_class": batch["gt_class"][b][valid].astype(np.int64),
+                    "gt_visibility": visibility,
+                    "scenario": int(batch["scenario"][b]),
+                    "image_area": original_image_area(lb, size),
+                })
+                if num_overlays and len(gt_input):
+                    key = (-float(visibility.mean()), -int(batch["index"][b]))
+                    scen = int(batch["scenario"][b])
+                    item = {"image": np.clip(batch["image"][b, ..., :3] * 255, 0, 255).astype(np.uint8),
+                            "gt": gt_input, "pred": det["grasps"], "score": det["score"],
+                            "title": f"#{int(batch['index'][b])} "
+                                     f"{vocabulary.SCENARIOS[scen] if 0 <= scen < len(vocabulary.SCENARIOS) else ''}"
+                                     f" vis {visibility.mean():.2f}"}
+                    if len(hardest) < num_overlays:
+                        heapq.heappush(hardest, (key, len(results), item))
+                    elif key > hardest[0][0]:
+                        heapq.heapreplace(hardest, (key, len(results), item))
+                bar.update(1)
+            if len(results) >= total:
+                break
+    if hasattr(iterator, "close"):
+        iterator.close()
+    if truncated:
+        logging.warning("%s: %d %s images have config.data.max_grasps=%d ground-truth grasps, probably truncated "
+                        "by the pipeline (raise max_grasps for exact recall)", config.data.root, truncated, split,
+                        config.data.max_grasps)
+    overlays = [item for _, _, item in sorted(hardest, key=lambda t: t[0], reverse=True)]
+    return results, overlays
+
+
+# --------------------------------------------------------------------------- one checkpoint
+
+
+def _default_source_fn(config: ml_collections.ConfigDict) -> SourceFn:
+    def make(split: str):
+        from data_pipeline.formats import sources  # the formats stage
+
+        return sources.make_source(config.data, split)
+    return make
+
+
+def evaluate_params(config: ml_collections.ConfigDict, predict, params, *, name: str, ckpt: str,
+                    source_fn: SourceFn | None = None, execute=None) -> dict:
+    """Evaluates one parameter set on the configured splits -> a run dict for :func:`report.write_report`.
+
+    Args:
+      config: the experiment config (``data`` and ``eval`` are read).
+      predict: ``(params, images) -> decoded candidates`` (:func:`make_predict_fn`).
+      params: the network parameters.
+      name, ckpt: the run's column title and checkpoint path (for the report).
+      source_fn: ``split -> Source``; default ``formats.sources.make_source(config.data, split)``.
+      execute: the simulated gripper trial (default ``data_pipeline.synth.gripper.execute_grasp``).
+    """
+    eval_cfg = config.eval
+    num_classes = int(config.data.num_classes)
+    source_fn = source_fn or _default_source_fn(config)
+
+    wanted = [s for s in dict.fromkeys([*eval_cfg.table2_splits, eval_cfg.threshold_split, eval_cfg.split])]
+    results, overlays, sources = {}, [], {}
+    for split in wanted:
+        try:
+            source = source_fn(split)
+            if len(source) == 0:
+                raise SampleError(f"{config.data.root}: split {split!r} is empty")
+        except (FileNotFoundError, SampleError) as e:
+            if split == eval_cfg.split:
+                raise
+            logging.warning("skipping split %r: %s", split, e)
+            continue
+        cap = eval_cfg.train_max_images if split == "train" and eval_cfg.train_max_images else eval_cfg.max_images
+        is_eval = split == eval_cfg.split
+        results[split], ov = collect_results(config, split, predict, params, source, max_images=int(cap),
+                                             num_overlays=int(eval_cfg.num_overlays) if is_eval else 0)
+        sources[split] = source
+        if is_eval:
+            overlays = ov
+
+    threshold_split = eval_cfg.threshold_split if eval_cfg.threshold_split in results else eval_cfg.split
+    if threshold_split != eval_cfg.threshold_split:
+        logging.warning("no %r split: choosing the score threshold on %r itself", eval_cfg.threshold_split,
+                        eval_cfg.split)
+    tau = metrics.f1_optimal_threshold(results[threshold_split], eval_cfg.map_iou)
+    splits = {}
+    for split in [s for s in wanted if s in results]:
+        splits[split] = metrics.evaluate_results(results[split], num_classes=num_classes,
+                                                 scenarios=vocabulary.SCENARIOS, eval_cfg=eval_cfg, score_threshold=tau)
+
+    sim = None
+    if eval_cfg.sim_num_scenes > 0:
+        try:
+            sim = sim_success.simulate(results[eval_cfg.split], sources[eval_cfg.split],
+                                       num_scenes=int(eval_cfg.sim_num_scenes), top_k=int(eval_cfg.sim_top_k),
+                                       scenarios=vocabulary.SCENARIOS, execute=execute)
+        except ImportError as e:
+            logging.warning("simulated grasp trials skipped (%s)", e)
+    # Table 2 rows in the configured order, the eval split last if it is not a Table 2 row.
+    ordered = {s: splits[s] for s in [*eval_cfg.table2_splits, eval_cfg.split] if s in splits}
+    return {"name": name, "ckpt": ckpt, "eval_split": eval_cfg.split, "score_threshold": tau,
+            "threshold_split": threshold_split, "splits": ordered, "sim": sim, "overlays": overlays}
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = None, compare=(), out: str | None = None,
+                        ) -> dict[str, str]:
+    """Evaluates ``ckpt`` (default: the latest under ``config.workdir``) and every ``compare`` checkpoint.
+
+    Writes ``report.md``, ``metrics.json`` and PNGs into ``out`` (default
+    ``<workdir>/eval``), prints and returns their paths.
+    """
+    from jgrasp.model import detector  # the model stage
+    from jgrasp.train import checkpoint  # the train stage
+
+    paths = [ckpt or default_checkpoint(config), *(compare or [])]
+    runs = []
+    for path in paths:
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"checkpoint {path} does not exist")
+        params, trained = checkpoint.load_params(path)
+        run_config = eval_data_config(config, trained, path)
+        model_cfg = trained.model if trained is not None and "model" in trained else config.model
+        num_classes = int(run_config.data.num_classes)
+        model = detector.build_model(model_cfg, num_classes)
+        predict = make_predict_fn(model, run_config.eval, int(run_config.data.image_size), num_classes)
+        runs.append(evaluate_params(run_config, predict, params, name=_run_name(path), ckpt=path))
+    out = out or os.path.join(config.workdir, "eval")
+    class_names = vocabulary.PART_CLASSES[:int(config.data.num_classes)]
+    if len(class_names) < int(config.data.num_classes):
+        class_names = tuple(f"class{i}" for i in range(int(config.data.num_classes)))
+    written = report.write_report(runs, out, class_names)
+    for kind, path in written.items():
+        print(f"{kind:>12}: {path}")
+    return written

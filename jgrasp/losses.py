@@ -1,0 +1,173 @@
+"""Eq. 9 joint loss with the Eq. 13 regression terms, for one shard (pure jnp).
+
+``L = λ1 L_cls + λ2 L_obj + λ3 L_box + λ4 L_ang + λ5 L_att`` with, over the
+shard's locations (batch × P, targets from :mod:`data_pipeline.targets`)::
+
+    w_p     = targets["weight"] at positives (visibility v_i, floored), 0 elsewhere
+    N       = max(Σ_p obj_p, 1)                                  (positives in the shard)
+    L_box   = Σ_p w_p (η1 ‖ĉ_p − c_p‖² + η2 ‖ŝ_p − s_p‖₁) / N
+              ĉ = 2σ(t) − 0.5 decoded offsets (cells), ŝ = (log w/s, log h/s)
+    L_ang   = Σ_p w_p η3 |1 − cos(2θ̂_p − 2θ_p)| / N
+              cos(2θ̂ − 2θ) = <v̂/‖v̂‖, (sin 2θ, cos 2θ)>, v̂ the predicted vector:
+              the doubled angle makes θ and θ + π the same grasp (see jgrasp.model.head)
+    L_cls   = Σ_p w_p mean_c BCE(logit_pc, onehot_pc) / N         (or focal)
+    L_obj   = mean over images of Σ_l b_l · mean_{p in level l} u_p BCE(obj_logit_p, obj_p)
+              u_p = w_p at positives and 1 at negatives, b_l = obj_level_balance (YOLOv5)
+    L_att   = mean_p BCE(S_p, a_p)   (or mean_p (S_p − a_p)²)
+              S the spatial-attention maps (aux["attention"]), a = targets["att"],
+              the visibility-weighted visible-object mask area-averaged to each cell,
+              so the visibility weighting lives in the soft target; skipped (0) when
+              the switch is off or the model has no spatial attention.
+
+All terms are finite for images without positives (N floors at 1 and the
+angle vector is normalised with an epsilon).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jgrasp import grid
+
+_EPS = 1e-7
+
+
+def image_size_for_locations(num_locations: int, strides=grid.STRIDES) -> int:
+    """The square input side whose grid has ``num_locations`` locations (raises if none does)."""
+    density = sum(1.0 / s**2 for s in strides)
+    size = int(round(math.sqrt(num_locations / density)))
+    size = int(round(size / strides[-1])) * strides[-1]
+    if size <= 0 or grid.num_locations(size, strides) != num_locations:
+        raise ValueError(f"{num_locations} locations match no square input with strides {strides}")
+    return size
+
+
+def sigmoid_bce(logits, targets):
+    """Elementwise binary cross-entropy with logits (stable)."""
+    return jnp.maximum(logits, 0) - logits * targets + jnp.log1p(jnp.exp(-jnp.abs(logits)))
+
+
+def sigmoid_focal(logits, targets, gamma: float, alpha: float):
+    """Elementwise focal loss (Lin et al. 2017) on sigmoid logits; ``alpha < 0`` disables α-balancing."""
+    p = jax.nn.sigmoid(logits)
+    p_t = targets * p + (1 - targets) * (1 - p)
+    loss = sigmoid_bce(logits, targets) * (1 - p_t) ** gamma
+    if alpha >= 0:
+        loss = loss * (targets * alpha + (1 - targets) * (1 - alpha))
+    return loss
+
+
+def _binary_loss(kind: str, logits, targets, loss_cfg):
+    if kind == "bce":
+        return sigmoid_bce(logits, targets)
+    if kind == "focal":
+        return sigmoid_focal(logits, targets, loss_cfg.focal_gamma, loss_cfg.focal_alpha)
+    raise ValueError(f"unknown binary loss {kind!r} (expected 'bce' or 'focal')")
+
+
+def decode_offsets(t):
+    """Raw offset logits -> centre offsets in cells, ``2σ(t) − 0.5`` in (−0.5, 1.5)."""
+    return 2.0 * jax.nn.sigmoid(t) - 0.5
+
+
+def total_loss(raw, aux, targets, loss_cfg):
+    """Eq. 9 for one shard.
+
+    Args:
+      raw: ``[B, P, C + 7]`` head output (grid.py layout).
+      aux: the model's aux dict; ``aux["attention"]`` ``[B, P]`` in [0, 1] or
+        ``None``; ``aux["attention_logits"]`` used for a stable BCE when present.
+      targets: ``{obj [B,P], cls [B,P] int, box [B,P,4], angle [B,P,2], weight [B,P], att [B,P]}``.
+      loss_cfg: ``config.loss`` (see jgrasp.model.config.loss_default).
+
+    Returns:
+      ``(loss, terms)``: scalar float32 and a dict of scalars ``cls, obj, box,
+      center, size, angle, att`` (unweighted by λ; center and size already
+      carry η1, η2 and angle η3), ``num_pos`` and ``loss``.
+    """
+    raw = raw.astype(jnp.float32)
+    b, p, channels = raw.shape
+    num_classes = channels - 7
+    obj_t = targets["obj"].astype(jnp.float32)
+    pos_w = targets["weight"].astype(jnp.float32) * obj_t  # [B, P]
+    num_pos = jnp.sum(obj_t)
+    norm = jnp.maximum(num_pos, 1.0)
+
+    cls_logits = raw[..., :num_classes]
+    obj_logits = raw[..., num_classes]
+    offsets = decode_offsets(raw[..., num_classes + 1 : num_classes + 3])
+    log_size = raw[..., num_classes + 3 : num_classes + 5]
+    vec = raw[..., num_classes + 5 : num_classes + 7]
+
+    # Eq. 13 regression terms on positives.
+    box_t = targets["box"].astype(jnp.float32)
+    center = loss_cfg.center_weight * jnp.sum(jnp.square(offsets - box_t[..., :2]), axis=-1)
+    size = loss_cfg.size_weight * jnp.sum(jnp.abs(log_size - box_t[..., 2:]), axis=-1)
+    unit = vec * jax.lax.rsqrt(jnp.sum(jnp.square(vec), axis=-1, keepdims=True) + _EPS)
+    cos_diff = jnp.sum(unit * targets["angle"].astype(jnp.float32), axis=-1)
+    angle = loss_cfg.angle_term_weight * jnp.abs(1.0 - cos_diff)
+    center_l = jnp.sum(pos_w * center) / norm
+    size_l = jnp.sum(pos_w * size) / norm
+    angle_l = jnp.sum(pos_w * angle) / norm
+
+    # Classes: sigmoid per class, one-hot (optionally smoothed) targets, on positives.
+    eps = loss_cfg.label_smoothing
+    onehot = jax.nn.one_hot(targets["cls"], num_classes, dtype=jnp.float32)
+    onehot = onehot * (1.0 - eps) + 0.5 * eps
+    cls_el = _binary_loss(loss_cfg.cls_loss, cls_logits, onehot, loss_cfg).mean(axis=-1)
+    cls_l = jnp.sum(pos_w * cls_el) / norm
+
+    # Objectness over every location, per-level balance, positives weighted by visibility.
+    size_px = image_size_for_locations(p)
+    levels = grid.location_table(size_px)["level"]
+    level_counts = np.bincount(levels, minlength=len(grid.STRIDES)).astype(np.float32)
+    balance = np.asarray(loss_cfg.obj_level_balance, np.float32)
+    if balance.shape != (len(grid.STRIDES),):
+        raise ValueError(
+            f"loss.obj_level_balance needs {len(grid.STRIDES)} values, got {balance.tolist()}"
+        )
+    per_location = jnp.asarray(balance[levels] / level_counts[levels])  # [P]
+    obj_w = jnp.where(obj_t > 0, pos_w, 1.0)
+    obj_el = _binary_loss(loss_cfg.obj_loss, obj_logits, obj_t, loss_cfg)
+    obj_l = jnp.sum(obj_w * obj_el * per_location) / b
+
+    # Attention consistency.
+    att_l = jnp.zeros((), jnp.float32)
+    attention = aux.get("attention") if aux else None
+    if loss_cfg.attention_loss and attention is not None:
+        att_t = targets["att"].astype(jnp.float32)
+        if loss_cfg.att_loss == "bce":
+            logits = aux.get("attention_logits")
+            if logits is None:
+                s = jnp.clip(attention.astype(jnp.float32), _EPS, 1.0 - _EPS)
+                logits = jnp.log(s) - jnp.log1p(-s)
+            att_l = jnp.mean(sigmoid_bce(logits.astype(jnp.float32), att_t))
+        elif loss_cfg.att_loss == "l2":
+            att_l = jnp.mean(jnp.square(attention.astype(jnp.float32) - att_t))
+        else:
+            raise ValueError(f"loss.att_loss must be 'bce' or 'l2', got {loss_cfg.att_loss!r}")
+
+    box_l = center_l + size_l
+    loss = (
+        loss_cfg.cls_weight * cls_l
+        + loss_cfg.obj_weight * obj_l
+        + loss_cfg.box_weight * box_l
+        + loss_cfg.angle_weight * angle_l
+        + loss_cfg.att_weight * att_l
+    )
+    terms = {
+        "loss": loss,
+        "cls": cls_l,
+        "obj": obj_l,
+        "box": box_l,
+        "center": center_l,
+        "size": size_l,
+        "angle": angle_l,
+        "att": att_l,
+        "num_pos": num_pos,
+    }
+    return loss, terms

@@ -1,0 +1,124 @@
+"""CSP backbone (YOLOv5 v6 layout, GroupNorm instead of BatchNorm) with outputs at strides 8/16/32.
+
+Layer list for base widths ``(64, 128, 256, 512, 1024)`` and depths
+``(3, 6, 9, 3)``, both scaled by the variant's multipliers::
+
+    stem   Conv 6x6 s2            -> stride 2
+    Conv 3x3 s2, C3 x 3           -> stride 4
+    Conv 3x3 s2, C3 x 6           -> stride 8   (output X_1)
+    Conv 3x3 s2, C3 x 9           -> stride 16  (output X_2)
+    Conv 3x3 s2, C3 x 3, SPPF     -> stride 32  (output X_3)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from jgrasp.model.layers import ConvNormAct, norm_groups
+
+Dtype = Any
+
+
+class Bottleneck(nn.Module):
+    """1x1 then 3x3 ConvNormAct, with a residual when ``shortcut`` (widths equal)."""
+
+    features: int
+    shortcut: bool = True
+    groups: int = 16
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        y = ConvNormAct(self.features, 1, groups=self.groups, dtype=self.dtype, name="cv1")(x)
+        y = ConvNormAct(self.features, 3, groups=self.groups, dtype=self.dtype, name="cv2")(y)
+        return x + y if self.shortcut and x.shape[-1] == self.features else y
+
+
+class C3(nn.Module):
+    """CSP bottleneck with three convolutions: ``[B, H, W, Cin] -> [B, H, W, features]``."""
+
+    features: int
+    depth: int = 1
+    shortcut: bool = True
+    groups: int = 16
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        hidden = self.features // 2
+        a = ConvNormAct(hidden, 1, groups=self.groups, dtype=self.dtype, name="cv1")(x)
+        for i in range(self.depth):
+            a = Bottleneck(hidden, self.shortcut, self.groups, self.dtype, name=f"m{i}")(a)
+        b = ConvNormAct(hidden, 1, groups=self.groups, dtype=self.dtype, name="cv2")(x)
+        return ConvNormAct(self.features, 1, groups=self.groups, dtype=self.dtype, name="cv3")(
+            jnp.concatenate([a, b], axis=-1)
+        )
+
+
+class SPPF(nn.Module):
+    """Spatial pyramid pooling, fast: three chained 5x5 max-pools, concatenated."""
+
+    features: int
+    groups: int = 16
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        hidden = x.shape[-1] // 2
+        x = ConvNormAct(hidden, 1, groups=self.groups, dtype=self.dtype, name="cv1")(x)
+        pools = [x]
+        for _ in range(3):
+            # Keyword window_shape: jax2onnx's max_pool plugin accepts only that form.
+            pools.append(
+                nn.max_pool(pools[-1], window_shape=(5, 5), strides=(1, 1), padding="SAME")
+            )
+        return ConvNormAct(self.features, 1, groups=self.groups, dtype=self.dtype, name="cv2")(
+            jnp.concatenate(pools, axis=-1)
+        )
+
+
+class CSPBackbone(nn.Module):
+    """``[B, S, S, C_in] -> (X_1 [B, S/8, S/8, w2], X_2 [B, S/16, S/16, w3], X_3 [B, S/32, S/32, w4])``.
+
+    ``widths``: five already-scaled widths (stem, strides 4, 8, 16, 32);
+    ``depths``: four already-scaled C3 repeats (strides 4, 8, 16, 32).
+    """
+
+    widths: Sequence[int]
+    depths: Sequence[int]
+    groups: int = 16
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        kw = dict(groups=self.groups, dtype=self.dtype)
+        # 6x6 stride-2 stem, padding 2: S -> S/2 exactly.
+        x = nn.Conv(
+            self.widths[0],
+            (6, 6),
+            strides=(2, 2),
+            padding=((2, 2), (2, 2)),
+            use_bias=False,
+            dtype=self.dtype,
+            name="stem_conv",
+        )(x)
+        x = nn.silu(
+            nn.GroupNorm(
+                num_groups=norm_groups(self.widths[0], self.groups),
+                dtype=self.dtype,
+                name="stem_norm",
+            )(x)
+        )
+        outputs = []
+        for stage, (width, depth) in enumerate(zip(self.widths[1:], self.depths, strict=True)):
+            x = ConvNormAct(width, 3, stride=2, name=f"down{stage}", **kw)(x)
+            x = C3(width, depth, shortcut=True, name=f"c3_{stage}", **kw)(x)
+            if stage == len(self.depths) - 1:
+                x = SPPF(width, name="sppf", **kw)(x)
+            if stage >= 1:
+                outputs.append(x)
+        return tuple(outputs)

@@ -1,0 +1,87 @@
+"""``python -m jgrasp.cli model-info``: parameter count and forward FLOPs of the configured model."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jgrasp import grid
+from jgrasp.model import detector
+
+# config.data.channels -> input channels (RGB | RGB + D | RGB + D + M_e + M_g, Eq. 1).
+INPUT_CHANNELS = {"rgb": 3, "rgbd": 4, "full": 6}
+
+
+def input_channels(channels: str) -> int:
+    """Number of input channels for ``config.data.channels``."""
+    if channels not in INPUT_CHANNELS:
+        raise ValueError(f"data.channels must be one of {sorted(INPUT_CHANNELS)}, got {channels!r}")
+    return INPUT_CHANNELS[channels]
+
+
+def forward_flops(model, params, image_shape) -> float:
+    """Forward FLOPs of one batch of shape ``image_shape`` from XLA's cost analysis (compiled for this host)."""
+    images = jax.ShapeDtypeStruct(image_shape, jnp.float32)
+    compiled = jax.jit(lambda p, x: model.apply({"params": p}, x)).lower(params, images).compile()
+    return compiled_flops(compiled)
+
+
+def compiled_flops(compiled) -> float:
+    """FLOPs XLA's cost analysis counts for a compiled computation (2 per multiply-add)."""
+    cost = compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):  # older jax returns one dict per device
+        cost = cost[0]
+    return float(cost.get("flops", float("nan")))
+
+
+def model_summary(
+    model_cfg, num_classes: int, image_size: int, in_channels: int, flops: bool = True
+) -> dict:
+    """``{"params", "gflops_per_image", "num_locations", "raw_shape", "param_groups"}`` for one image.
+
+    Parameters are counted from abstract shapes (nothing is initialised).
+    """
+    model = detector.build_model(model_cfg, num_classes)
+    shape = (1, image_size, image_size, in_channels)
+    params = jax.eval_shape(
+        model.init, jax.random.key(0), jax.ShapeDtypeStruct(shape, jnp.float32)
+    )["params"]
+    groups = {name: detector.parameter_count(sub) for name, sub in params.items()}
+    summary = {
+        "params": detector.parameter_count(params),
+        "num_locations": grid.num_locations(image_size),
+        "raw_shape": (1, grid.num_locations(image_size), grid.num_channels(num_classes)),
+        "param_groups": groups,
+    }
+    if flops:
+        summary["gflops_per_image"] = forward_flops(model, params, shape) / 1e9
+    return summary
+
+
+def print_model_info(config) -> None:
+    """Prints the model of ``config`` (``config.model``, ``config.data``): size, FLOPs, switches."""
+    c_in = input_channels(config.data.channels)
+    size = int(config.data.image_size)
+    s = model_summary(config.model, int(config.data.num_classes), size, c_in)
+    m = config.model
+    print(
+        f"model: variant {m.variant}, input {size}x{size}x{c_in} ({config.data.channels}), "
+        f"{config.data.num_classes} classes, compute {m.compute_dtype}"
+    )
+    switches = (
+        "scale_coding",
+        "channel_attention",
+        "spatial_attention",
+        "weighted_fusion",
+        "gradient_enhance",
+        "context_compensation",
+        "rotation_aggregation",
+    )
+    print("modules: " + ", ".join(f"{k}={'on' if m[k] else 'off'}" for k in switches))
+    print(
+        f"raw output: {s['raw_shape']} (P = {s['num_locations']} locations, strides {grid.STRIDES})"
+    )
+    print(f"parameters: {s['params']:,} ({s['params'] / 1e6:.2f} M)")
+    for name, count in s["param_groups"].items():
+        print(f"  {name:<24s} {count:>12,}")
+    print(f"forward: {s['gflops_per_image']:.2f} GFLOPs per image (XLA cost analysis)")

@@ -1,0 +1,445 @@
+"""The training loop: ``train_and_evaluate(config)`` is ``make train EXP=<name>``.
+
+One run, in order: join a multi-host job when the launcher says so, make the
+dataset if it is missing, build model/optimizer/state, resume from the last
+checkpoint of ``config.workdir`` if there is one, train (tqdm bar, metrics to
+``metrics.jsonl`` and TensorBoard, periodic validation loss, orbax checkpoints),
+then evaluate the result on the test split with :mod:`jgrasp.eval` when present.
+
+The same loop trains R replicas of a sweep together (:func:`train`,
+``hparams=[...]``): one compile, one pass over the data, the step vmapped over a
+leading replica axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import tqdm
+
+from jgrasp.train import checkpoint
+from jgrasp.train import state as state_lib
+from jgrasp.train import step as step_lib
+
+log = logging.getLogger(__name__)
+
+_MULTIHOST_ENV = ("JAX_COORDINATOR_ADDRESS", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE")
+
+
+def maybe_initialize_distributed() -> None:
+    """``jax.distributed.initialize()`` when a multi-process launcher is detected.
+
+    Detected: ``JAX_COORDINATOR_ADDRESS`` (with ``JAX_NUM_PROCESSES`` /
+    ``JAX_PROCESS_ID``, or a cluster JAX auto-detects), SLURM with more than one
+    task, Open MPI with more than one rank. JAX's own runtime does the rest.
+    """
+    if jax.distributed.is_initialized():
+        return
+    env = os.environ
+    many = (env.get("JAX_COORDINATOR_ADDRESS")
+            or int(env.get("SLURM_NTASKS", "1")) > 1
+            or int(env.get("OMPI_COMM_WORLD_SIZE", "1")) > 1)
+    if not many:
+        return
+    kwargs = {}
+    if "JAX_NUM_PROCESSES" in env:
+        kwargs["num_processes"] = int(env["JAX_NUM_PROCESSES"])
+    if "JAX_PROCESS_ID" in env:
+        kwargs["process_id"] = int(env["JAX_PROCESS_ID"])
+    jax.distributed.initialize(**kwargs)
+    log.info("joined a %d-process job as process %d", jax.process_count(), jax.process_index())
+
+
+def ensure_dataset(config) -> None:
+    """Generates the synthetic dataset of a native-format experiment if ``data.root`` lacks it."""
+    if config.data.format != "native":
+        return
+    if os.path.exists(os.path.join(config.data.root, "manifest.json")):
+        return
+    if jax.process_index() == 0:
+        print(f"dataset {config.data.root} not found: generating it ({config.scenes.num_scenes} scenes, "
+              f"preset {config.scenes.preset!r})")
+        from data_pipeline.synth import generate
+
+        generate.generate_for_config(config)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("dataset ready")
+
+
+def num_train_steps(config) -> int:
+    """``train.steps``, or ``train.epochs`` × (train samples on this host // batch size)."""
+    if config.train.steps > 0:
+        return int(config.train.steps)
+    if config.train.epochs <= 0:
+        raise ValueError("set config.train.steps or config.train.epochs to a positive number")
+    from data_pipeline.formats import sources
+
+    n = len(sources.make_source(config.data, "train")) // jax.process_count()
+    per_epoch = n // int(config.data.batch_size)
+    if per_epoch == 0:
+        raise ValueError(f"{config.data.root}: {n} train samples per host, fewer than one batch "
+                         f"of {config.data.batch_size}")
+    return int(config.train.epochs) * per_epoch
+
+
+def image_shape(config) -> tuple[int, int, int]:
+    from data_pipeline.config import num_input_channels
+
+    s = int(config.data.image_size)
+    return (s, s, num_input_channels(config.data.channels))
+
+
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Setup:
+    """What one (possibly vmapped) training program is made of."""
+
+    config: ml_collections.ConfigDict
+    model: Any
+    optimizer: Any
+    total_steps: int
+    parallel: step_lib.Parallel
+    forward: Any
+    replicas: int  # 0 = a plain run (no replica axis)
+
+    @classmethod
+    def create(cls, config, replicas: int = 0) -> Setup:
+        from jgrasp import losses
+        from jgrasp.model import detector
+
+        model = detector.build_model(config.model, config.data.num_classes)
+        total = num_train_steps(config)
+        optimizer = state_lib.make_optimizer(config.optim, total)
+        mode = config.train.devices
+        devices = jax.local_devices() if mode == "pmap" else jax.devices()
+        if config.train.num_devices:
+            devices = devices[: int(config.train.num_devices)]
+        parallel = step_lib.Parallel(mode, tuple(devices), replicas=max(replicas, 1))
+        forward = step_lib.make_loss_fn(model, losses.total_loss, config.loss)
+        return cls(config, model, optimizer, total, parallel, forward, replicas)
+
+    def keys(self, seeds: np.ndarray):
+        """``(init_key, train_key)`` from each root seed (stacked when there are replicas)."""
+        def split(seed):
+            init_key, train_key = jax.random.split(jax.random.key(seed))
+            return init_key, train_key
+        if self.replicas:
+            return jax.vmap(split)(jnp.asarray(seeds, jnp.uint32))
+        return split(int(seeds))
+
+    def init_state(self, init_key, hparams: dict[str, np.ndarray] | None):
+        """Host numpy state (stacked over replicas when there are some)."""
+        def init(key, hp):
+            return state_lib.create_train_state(
+                self.model, self.optimizer, key, image_shape(self.config), self.config.loss,
+                ema=self.config.optim.ema_decay is not None, hparams=hp)
+        fn = jax.vmap(init) if self.replicas else init
+        return jax.device_get(jax.jit(fn)(init_key, hparams or {}))
+
+    def train_step(self):
+        lr_shape = _lr_shape(self.config.optim, self.total_steps)
+        fn = step_lib.make_train_step(self.forward, self.optimizer, ema_decay=self.config.optim.ema_decay,
+                                      lr_shape=lr_shape, reduce=self.parallel.reduce)
+        return self.parallel.wrap(fn)
+
+    def eval_step(self):
+        fn = step_lib.make_eval_step(self.forward)
+        if self.replicas:
+            fn = jax.vmap(fn, in_axes=(0, 0, None))
+        return jax.jit(fn)
+
+
+def _lr_shape(optim_cfg, total_steps):
+    import optax
+
+    warmup = int(optim_cfg.warmup_steps)
+    return optax.warmup_cosine_decay_schedule(0.0, 1.0, warmup, max(total_steps, warmup + 1),
+                                              float(optim_cfg.end_lr_ratio))
+
+
+def validation_loss(setup: Setup, eval_fn, host_state, max_batches: int = 0) -> dict[str, np.ndarray]:
+    """Mean validation loss terms over the val split (per replica when vmapped).
+
+    Padding rows of the last batch (``batch["valid"] == False``) are dropped first;
+    the per-batch means are weighted by the number of real images.
+    """
+    from data_pipeline import pipeline
+
+    config = setup.config
+    params = host_state.ema_params if host_state.ema_params is not None else host_state.params
+    params = jax.device_put(params)
+    weights = jax.device_put(host_state.loss_weights)
+    iterator = pipeline.make_iterator(config, "val", train=False, process_index=jax.process_index(),
+                                      process_count=jax.process_count())
+    sums, count = None, 0
+    for i, batch in enumerate(iterator):
+        if max_batches and i >= max_batches:
+            break
+        valid = np.asarray(batch.get("valid", np.ones(len(batch["image"]), bool)))
+        if not valid.any():
+            continue
+        batch = {k: jax.tree.map(lambda x, valid=valid: x[valid], batch[k]) for k in step_lib.TRAIN_KEYS}
+        out = jax.device_get(eval_fn(params, weights, batch))
+        n = int(valid.sum())
+        sums = {k: n * np.asarray(v) for k, v in out.items()} if sums is None else {
+            k: sums[k] + n * np.asarray(v) for k, v in out.items()}
+        count += n
+    if hasattr(iterator, "close"):
+        iterator.close()
+    if sums is None:
+        raise ValueError(f"{config.data.root}: the val split gave no images")
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        gathered = multihost_utils.process_allgather({"sums": sums, "count": np.asarray(count)})
+        sums = {k: v.sum(axis=0) for k, v in gathered["sums"].items()}
+        count = int(gathered["count"].sum())
+    return {f"val/{k}": v / count for k, v in sums.items()}
+
+
+class _Logger:
+    """metrics.jsonl + TensorBoard events, host 0 only; replicas logged as ``replica_k/...``."""
+
+    def __init__(self, workdir: str, enabled: bool):
+        self.enabled = enabled
+        self.path = os.path.join(workdir, "metrics.jsonl")
+        self.writer = None
+        if enabled:
+            from tensorboardX import SummaryWriter
+
+            self.writer = SummaryWriter(os.path.join(workdir, "tb"))
+
+    def write(self, step: int, metrics: dict[str, np.ndarray]) -> None:
+        if not self.enabled:
+            return
+        record = {"step": step, **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        for k, v in metrics.items():
+            v = np.asarray(v)
+            if v.ndim == 0:
+                self.writer.add_scalar(k, float(v), step)
+            else:
+                for r, x in enumerate(v.reshape(-1)):
+                    self.writer.add_scalar(f"replica_{r}/{k}", float(x), step)
+        self.writer.flush()
+
+    def close(self):
+        if self.writer is not None:
+            self.writer.close()
+
+
+def _due(step: int, every: int, last: int) -> bool:
+    return step == last or (every > 0 and step % every == 0)
+
+
+def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str, Any]:
+    """Trains ``config`` (one run, or R replicas differing in ``hparams``) in ``config.workdir``.
+
+    Args:
+      config: the experiment config.
+      hparams: ``None`` for a plain run; else one dict per replica with keys
+        ``seed``, ``lr``, ``weight_decay`` or ``*_weight`` fields of ``config.loss``
+        (missing keys take the config's value). All replicas see the same batches
+        (the data stream of ``config.seed``).
+
+    Returns ``{"state": host TrainState (stacked over replicas), "metrics": last
+    train metrics, "val": last validation metrics, "steps": total steps}``.
+    """
+    from data_pipeline import pipeline
+
+    replicas = len(hparams) if hparams is not None else 0
+    setup = Setup.create(config, replicas)
+    workdir = config.workdir
+    host0 = jax.process_index() == 0
+    tc = config.train
+
+    if replicas:
+        seeds = np.asarray([h.get("seed", config.seed) for h in hparams])
+        stacked = {k: np.asarray([h.get(k, _default_hparam(config, k)) for h in hparams], np.float32)
+                   for k in sorted({k for h in hparams for k in h} - {"seed"})}
+        init_key, train_key = setup.keys(seeds)
+    else:
+        stacked = None
+        init_key, train_key = setup.keys(config.seed)
+    host_state = setup.init_state(init_key, stacked)
+
+    train_iter = pipeline.make_iterator(config, "train", train=True, process_index=jax.process_index(),
+                                        process_count=jax.process_count())
+    manager = checkpoint.make_manager(workdir, tc)
+    restored = checkpoint.restore_latest(manager, host_state, train_iter)
+    if restored is not None:
+        host_state, start = restored
+        _check_same_run(workdir, config)
+        print(f"resuming {workdir} from step {start}")
+    else:
+        start = 0
+        checkpoint.write_run_files(workdir, config)
+
+    train_step = setup.train_step()
+    eval_step = setup.eval_step()
+    parallel = setup.parallel
+    device_state = parallel.put_state(host_state)
+    logger = _Logger(workdir, host0)
+    total = setup.total_steps
+    global_batch = int(config.data.batch_size) * jax.process_count()
+    bar = tqdm.tqdm(total=total, initial=start, desc=config.name, unit="step", dynamic_ncols=True,
+                    disable=not (tc.progress_bar and host0))
+    acc, train_metrics, val_metrics = None, {}, {}
+    t_window, steps_window = time.perf_counter(), 0
+    try:
+        for step in range(start + 1, total + 1):
+            batch = next(train_iter)
+            device_state, metrics = train_step(device_state, parallel.put_batch(batch), train_key)
+            metrics = parallel.first(metrics)
+            acc = step_lib.accumulate(acc or step_lib.init_accumulator(metrics), metrics, step)
+            steps_window += 1
+            log_now = _due(step, tc.log_every, total)
+            eval_now = _due(step, tc.eval_every, total)
+            ckpt_now = eval_now or _due(step, tc.checkpoint_every, total)
+            if log_now or ckpt_now:
+                # Copies (sum, count) to the host; raises on NaN/inf before anything is saved.
+                train_metrics = {f"train/{k}": v for k, v in step_lib.summarize(acc).items()}
+                acc = None
+                elapsed = time.perf_counter() - t_window
+                train_metrics["train/images_per_s"] = np.asarray(steps_window * global_batch / elapsed)
+                t_window, steps_window = time.perf_counter(), 0
+                logger.write(step, train_metrics)
+                bar.set_postfix(loss=_fmt(train_metrics["train/loss"]),
+                                img_s=f"{float(train_metrics['train/images_per_s']):.1f}")
+            if ckpt_now:
+                host_state = parallel.get_state(device_state)
+                if eval_now:
+                    val_metrics = validation_loss(setup, eval_step, host_state, tc.val_batches)
+                    logger.write(step, val_metrics)
+                    bar.write(f"step {step}: val loss {_fmt(val_metrics['val/loss'])}")
+                best = {k: float(np.min(v) if tc.best_mode == "min" else np.max(v))
+                        for k, v in val_metrics.items()} if eval_now else None
+                checkpoint.save(manager, step, host_state, train_iter, best)
+            bar.update(1)
+    finally:
+        bar.close()
+        logger.close()
+        manager.wait_until_finished()
+        manager.close()
+        if hasattr(train_iter, "close"):
+            train_iter.close()
+    if start >= total:
+        host_state = parallel.get_state(device_state)
+    return {"state": host_state, "metrics": train_metrics, "val": val_metrics, "steps": total}
+
+
+def _default_hparam(config, name: str) -> float:
+    if name == "lr":
+        return float(config.optim.lr)
+    if name == "weight_decay":
+        return float(config.optim.weight_decay)
+    return float(config.loss[name])
+
+
+def _fmt(value) -> str:
+    v = np.asarray(value)
+    return f"{float(v):.4f}" if v.ndim == 0 else "[" + ", ".join(f"{x:.3f}" for x in v.ravel()) + "]"
+
+
+def _check_same_run(workdir: str, config) -> None:
+    """Warns when a resumed run's config differs from the one it was started with."""
+    try:
+        saved = checkpoint.read_config(workdir).to_dict()
+    except FileNotFoundError:
+        return
+    now = json.loads(config.to_json_best_effort())
+    diffs = [k for k in sorted(set(_flat(saved)) | set(_flat(now))) if _flat(saved).get(k) != _flat(now).get(k)]
+    if diffs:
+        log.warning("resuming %s with a config that differs from the saved one in: %s", workdir,
+                    ", ".join(diffs))
+
+
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = json.dumps(v, sort_keys=True, default=str)
+    return out
+
+
+def plot_curves(workdir: str) -> str | None:
+    """``<workdir>/curves.png``: train and val loss against step, from metrics.jsonl."""
+    path = os.path.join(workdir, "metrics.jsonl")
+    if not os.path.exists(path):
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series: dict[str, list[tuple[int, float]]] = {}
+    with open(path) as f:
+        for line in f:
+            record = json.loads(line)
+            for key in ("train/loss", "val/loss"):
+                if key in record:
+                    series.setdefault(key, []).append((record["step"], np.mean(record[key])))
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key, points in series.items():
+        steps, values = zip(*points, strict=True)
+        ax.plot(steps, values, label=key, marker="o" if key.startswith("val") else None)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss (Eq. 9)")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    out = os.path.join(workdir, "curves.png")
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def train_and_evaluate(config) -> dict[str, Any]:
+    """``make train EXP=<name>``: data if missing, train (resuming), evaluate on the test split.
+
+    Returns the :func:`train` result plus ``"eval"`` (what ``jgrasp.eval`` returned, if it ran).
+    """
+    maybe_initialize_distributed()
+    ensure_dataset(config)
+    result = train(config)
+    if jax.process_index() != 0:
+        return result
+    curves = plot_curves(config.workdir)
+    workdir = os.path.abspath(config.workdir)
+    print(f"checkpoints: {os.path.join(workdir, checkpoint.CKPT_DIR)}")
+    print(f"logs:        {os.path.join(workdir, 'metrics.jsonl')}, TensorBoard: tensorboard --logdir {workdir}/tb")
+    if curves:
+        print(f"loss curves: {curves}")
+    if result["val"]:
+        print(f"final val loss: {_fmt(result['val']['val/loss'])}")
+    if config.train.evaluate_at_end:
+        try:
+            from jgrasp.eval import run as eval_run
+        except ImportError as e:
+            print(f"(jgrasp.eval not available: {e}; skipping the test-split evaluation)")
+        else:
+            result["eval"] = eval_run.evaluate_for_config(config, ckpt=None, compare=[], out=None)
+    return result
+
+
+def flat_metrics(metrics: dict[str, Any]) -> dict[str, float]:
+    """Scalar metrics -> floats (for CSV rows)."""
+    return {k: float(np.asarray(v)) for k, v in metrics.items() if np.ndim(v) == 0 and math.isfinite(float(np.asarray(v)))}

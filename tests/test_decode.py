@@ -1,0 +1,119 @@
+"""decode ∘ encode round trip, letterbox undo and rotated NMS."""
+
+import numpy as np
+import pytest
+
+from data_pipeline import targets
+from jgrasp import geometry, grid
+from jgrasp.eval import decode, nms
+
+SIZE = 64
+C = 5
+
+
+def raw_from_targets(t, num_classes=C, confident=12.0):
+    """Logits that a perfect head would output for encoded targets ``t`` ([P] / [P, k] arrays)."""
+    p = len(t["obj"])
+    raw = np.zeros((p, grid.num_channels(num_classes)), np.float32)
+    raw[:, :num_classes] = -confident
+    raw[np.arange(p), t["cls"]] = np.where(t["obj"] > 0, confident, -confident)
+    raw[:, num_classes] = np.where(t["obj"] > 0, confident, -confident)
+    u = (t["box"][:, :2] + 0.5) / 2  # offset = 2σ(t) − 0.5  ->  t = logit((offset + 0.5) / 2)
+    raw[:, num_classes + 1:num_classes + 3] = np.log(u) - np.log1p(-u)
+    raw[:, num_classes + 3:num_classes + 5] = t["box"][:, 2:]
+    raw[:, num_classes + 5:num_classes + 7] = 3.0 * t["angle"]  # any positive scale: only the direction counts
+    return raw
+
+
+@pytest.mark.parametrize("grasp, cls", [
+    ((21.3, 40.7, 18.0, 7.0, 0.6), 3),      # stride 8
+    ((30.0, 28.0, 90.0, 20.0, -1.2), 1),    # stride 16 (max side 90 > 64)
+    ((9.5, 50.2, 12.0, 30.0, -np.pi / 2), 0),  # θ at the wrap point
+])
+def test_decode_inverts_encode(grasp, cls):
+    g = np.array([grasp], np.float32)
+    t = targets.encode_targets(g, np.array([cls]), np.ones(1), np.ones(1), np.zeros((SIZE, SIZE), np.float32), SIZE)
+    positives = int(t["obj"].sum())
+    assert positives >= 1
+    raw = raw_from_targets(t)[None]
+    out = decode.decode(raw, image_size=SIZE, num_classes=C, top_k=positives)
+    got = np.asarray(out["grasps"][0])
+    # Every claimed cell decodes to the same grasp, with the right class and a near-1 score.
+    for row in got:
+        np.testing.assert_allclose(row[:4], g[0, :4], rtol=1e-4, atol=1e-3)
+        assert geometry.angle_difference(row[4], g[0, 4]) < 1e-4
+    assert (np.asarray(out["cls"][0]) == cls).all()
+    assert (np.asarray(out["score"][0]) > 0.99).all()
+
+
+def test_decode_per_class_and_sorting():
+    p = grid.num_locations(SIZE)
+    rng = np.random.default_rng(0)
+    raw = rng.normal(size=(2, p, grid.num_channels(C))).astype(np.float32)
+    out = decode.decode(raw, image_size=SIZE, num_classes=C, top_k=10, per_class=True)
+    s = np.asarray(out["score"])
+    assert s.shape == (2, 10) and (np.diff(s, axis=1) <= 0).all()
+    sig = lambda x: 1 / (1 + np.exp(-x))
+    best = (sig(raw[..., C:C + 1]) * sig(raw[..., :C])).reshape(2, -1).max(axis=1)
+    np.testing.assert_allclose(s[:, 0], best, rtol=1e-5)
+    with pytest.raises(ValueError, match="expected"):
+        decode.decode(raw[:, :-1], image_size=SIZE, num_classes=C, top_k=10)
+
+
+def test_undo_letterbox():
+    # An original 200x100 image letterboxed to 64: scale 0.32, pad_y = (64 - 32) / 2 = 16.
+    original = np.array([[100.0, 50.0, 40.0, 10.0, 0.3]])
+    lb = np.array([0.32, 0.0, 16.0])
+    letterboxed = original.copy()
+    letterboxed[:, :4] *= 0.32
+    letterboxed[:, 1] += 16.0
+    np.testing.assert_allclose(decode.undo_letterbox(letterboxed, lb), original, atol=1e-9)
+
+
+def random_grasps(rng, n, extent=60):
+    return np.column_stack([rng.uniform(0, extent, (n, 2)), rng.uniform(3, 20, (n, 2)), rng.uniform(-1.5, 1.5, n)])
+
+
+def test_sparse_iou_equals_dense():
+    rng = np.random.default_rng(1)
+    a, b = random_grasps(rng, 30), random_grasps(rng, 20)
+    dense = geometry.rotated_iou_matrix(a, b)
+    assert (dense > 0).sum() > 20 and (dense == 0).sum() > 20  # both kinds of pairs present
+    np.testing.assert_allclose(nms.rotated_iou_sparse(a, b), dense, atol=1e-12)
+    assert nms.rotated_iou_sparse(a, np.zeros((0, 5))).shape == (30, 0)
+
+
+def reference_nms(g, scores, thr, classes):
+    """Textbook greedy NMS over the dense IoU matrix."""
+    iou = geometry.rotated_iou_matrix(g, g) * (classes[:, None] == classes[None, :])
+    keep, alive = [], np.ones(len(g), bool)
+    for i in np.argsort(-scores, kind="stable"):
+        if alive[i]:
+            keep.append(i)
+            alive &= ~(iou[i] > thr)
+    return np.array(keep)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_lazy_nms_equals_dense_reference(seed):
+    rng = np.random.default_rng(seed)
+    g = random_grasps(rng, 80, extent=50)
+    scores, classes = rng.uniform(size=80), rng.integers(0, 2, 80)
+    for thr in (0.1, 0.45):
+        np.testing.assert_array_equal(nms.rotated_nms(g, scores, thr, classes=classes),
+                                      reference_nms(g, scores, thr, classes))
+
+
+def test_nms_removes_duplicate_keeps_distinct():
+    a = [30, 30, 20, 8, 0.2]
+    dup = [31, 30, 20, 8, 0.25]       # IoU with a ≈ 0.8
+    crossing = [30, 30, 20, 8, 1.4]   # same centre, nearly perpendicular: a distinct grasp (IoU ≈ 0.25)
+    far = [70, 70, 20, 8, 0.2]
+    g = np.array([dup, a, crossing, far])
+    keep = nms.rotated_nms(g, np.array([0.8, 0.9, 0.7, 0.6]), iou_threshold=0.45)
+    np.testing.assert_array_equal(keep, [1, 2, 3])
+    # Per class: a duplicate of another class survives; max_detections caps.
+    keep = nms.rotated_nms(g, np.array([0.8, 0.9, 0.7, 0.6]), 0.45, classes=np.array([1, 0, 0, 0]))
+    np.testing.assert_array_equal(keep, [1, 0, 2, 3])
+    assert len(nms.rotated_nms(g, np.ones(4), 0.45, max_detections=2)) == 2
+    assert len(nms.rotated_nms(np.zeros((0, 5)), np.zeros(0), 0.45)) == 0

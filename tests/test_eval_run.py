@@ -1,0 +1,145 @@
+"""The evaluation driver end to end on the real grain pipeline over in-memory samples.
+
+* an *oracle* predictor (raw logits built from the batch's own encoded targets)
+  must score mAP@0.5 = 1 through decode, NMS, letterbox undo and matching;
+* a randomly initialised stand-in network (the detector's output contract) runs through the
+  jitted forward + decode, host NMS and the report, two checkpoints side by side.
+"""
+
+import copy
+import json
+import os
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+
+from data_pipeline import config as data_config
+from data_pipeline import pipeline
+from jgrasp import grid
+from jgrasp.bench.data import synthetic_samples
+from jgrasp.eval import config as eval_config
+from jgrasp.eval import decode, report, run
+from tests.test_decode import raw_from_targets
+
+SIZE, C = 64, 5
+
+
+def make_config(tmp_path):
+    c = ml_collections.ConfigDict({"name": "tiny", "seed": 0, "workdir": str(tmp_path / "runs" / "tiny")})
+    c.data = data_config.default()
+    c.data.root = "/nonexistent-dataset"
+    c.data.image_size = SIZE
+    c.data.batch_size = 4
+    c.data.max_grasps = 8
+    c.data.channels = "rgb"
+    c.eval = eval_config.default()
+    c.eval.top_k = 64
+    c.eval.num_overlays = 2
+    c.eval.sim_num_scenes = 3
+    c.eval.table2_splits = ("val", "test")
+    return c
+
+
+@pytest.fixture(scope="module")
+def splits():
+    test = synthetic_samples(6, 48, 64, seed=3)
+    for k, s in enumerate(test):
+        if k % 2 == 0:
+            s["scene_spec"] = json.dumps({"scene": k})
+    return {"val": synthetic_samples(5, 48, 64, seed=2), "test": test}
+
+
+def fake_execute(spec, grasp, depth, K, T):
+    ok = json.loads(spec)["scene"] == 0
+    return {"success": ok, "reason": "ok" if ok else "slip"}
+
+
+def test_oracle_predictions_score_perfect_map(tmp_path, splits):
+    cfg = make_config(tmp_path)
+    cfg.eval.table2_splits = ("test",)
+    cfg.eval.threshold_split = "test"
+    # The oracle reads the targets of the very batch whose images it is given (same fixed eval order).
+    truth = pipeline.make_iterator(cfg, "test", train=False, source=splits["test"])
+
+    def oracle(params, images):
+        batch = next(truth)
+        np.testing.assert_array_equal(batch["image"], images)
+        t = batch["targets"]
+        raw = np.stack([raw_from_targets({k: t[k][b] for k in ("obj", "cls", "box", "angle")})
+                        for b in range(len(images))])
+        return decode.decode(raw, image_size=SIZE, num_classes=C, top_k=cfg.eval.top_k)
+
+    out = run.evaluate_params(cfg, oracle, None, name="oracle", ckpt="-", source_fn=splits.__getitem__,
+                              execute=fake_execute)
+    test = out["splits"]["test"]
+    assert test["num_images"] == 6
+    assert test["num_gt"] == sum(len(s["grasps"]) for s in splits["test"])
+    assert test["map50"] == pytest.approx(1.0)
+    assert test["rectangle"]["top1"] == 1.0
+    assert test["table2"]["recall"] == pytest.approx(1.0) and test["table2"]["accuracy"] == pytest.approx(1.0)
+    # Errors are measured in original pixels: letterbox undone, so a perfect fit has ~0 error.
+    assert test["overall_errors"]["centre_error_px"] < 1e-3 and test["overall_errors"]["iou"] > 0.999
+    assert out["sim"]["num_scenes"] == 3 and out["sim"]["top1"] == pytest.approx(1 / 3)
+
+
+class StandInDetector(nn.Module):
+    """A one-conv-per-level network with the detector's output contract (the real one takes ~20 s to compile)."""
+
+    @nn.compact
+    def __call__(self, images):
+        outs = []
+        for s in grid.STRIDES:
+            y = nn.avg_pool(images, (s, s), (s, s))
+            y = nn.Conv(grid.num_channels(C), (1, 1), bias_init=nn.initializers.constant(0.5))(y)
+            outs.append(y.reshape(y.shape[0], -1, y.shape[-1]))
+        return jnp.concatenate(outs, axis=1), {"attention": None}
+
+
+def test_jitted_forward_end_to_end_report(tmp_path, splits):
+    cfg = make_config(tmp_path)
+    model = StandInDetector()
+    params = model.init(jax.random.key(0), np.zeros((1, SIZE, SIZE, 3), np.float32))["params"]
+    predict = run.make_predict_fn(model, cfg.eval, SIZE, C)
+    out = run.evaluate_params(cfg, predict, params, name="random", ckpt="-", source_fn=splits.__getitem__,
+                              execute=fake_execute)
+    assert list(out["splits"]) == ["val", "test"]
+    assert sum(len(r) for r in [o["pred"] for o in out["overlays"]]) > 0  # NMS had candidates to work on
+    assert len(out["overlays"]) == 2 and out["overlays"][0]["image"].shape == (SIZE, SIZE, 3)
+    # Overlays are the lowest-visibility scenes, hardest first.
+    vis = [float(t["title"].split("vis ")[1]) for t in out["overlays"]]
+    assert vis == sorted(vis)
+    paths = report.write_report([out, copy.deepcopy(out)], str(tmp_path / "eval"), ("a", "b", "c", "d", "e"))
+    assert all(os.path.getsize(p) > 0 for p in paths.values())
+
+
+def test_evaluate_for_config_writes_report_for_checkpoints(tmp_path, splits, monkeypatch, capsys):
+    from jgrasp.model import detector
+    from jgrasp.train import checkpoint
+
+    cfg = make_config(tmp_path)
+    cfg.data.channels = "full"  # the checkpoints were trained on "rgb": eval must follow them
+    cfg.eval.sim_num_scenes = 0
+    model = StandInDetector()
+    params = model.init(jax.random.key(0), np.zeros((1, SIZE, SIZE, 3), np.float32))["params"]
+    trained = copy.deepcopy(cfg)
+    trained.data.channels = "rgb"
+    trained.model = ml_collections.ConfigDict({"stand_in": True})
+    seen = []
+    monkeypatch.setattr(checkpoint, "load_params", lambda path: (seen.append(path) or params, trained))
+    monkeypatch.setattr(detector, "build_model", lambda model_cfg, num_classes: model)
+    monkeypatch.setattr(run, "_default_source_fn", lambda config: (seen.append(config.data.channels)
+                                                                   or splits.__getitem__))
+    a, b = (tmp_path / "runs" / n / "ckpt" / "100" for n in ("a", "b"))
+    a.mkdir(parents=True)
+    b.mkdir(parents=True)
+    paths = run.evaluate_for_config(cfg, ckpt=str(a), compare=[str(b)], out=str(tmp_path / "out"))
+    assert seen == [str(a), "rgb", str(b), "rgb"]
+    blob = json.load(open(paths["metrics"]))
+    assert [r["name"] for r in blob["runs"]] == ["a@100", "b@100"]
+    assert str(tmp_path / "out" / "report.md") in capsys.readouterr().out
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        run.evaluate_for_config(cfg, ckpt=str(tmp_path / "nope"))

@@ -1,0 +1,266 @@
+"""Eq. 9 / Eq. 13 loss: minimal at the targets, positive away from them, π-symmetric, finite gradients."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+
+from data_pipeline import targets as targets_lib
+from jgrasp import grid, losses
+from jgrasp.model import config as model_config
+
+SIZE = 64
+NUM_CLASSES = 5
+_jitted_loss = jax.jit(losses.total_loss, static_argnums=3)
+
+
+def total_loss(raw, aux, targets, cfg):
+    """``losses.total_loss`` jitted (one compile per input structure is cheaper than op-by-op)."""
+    return _jitted_loss(raw, aux, targets, ml_collections.FrozenConfigDict(cfg))
+
+
+def _targets(grasps, classes, visibility, att_value=0.3):
+    att = np.zeros((SIZE, SIZE), np.float32)
+    att[10:40, 12:50] = att_value
+    return targets_lib.encode_targets(
+        np.asarray(grasps, np.float32).reshape(-1, 5),
+        np.asarray(classes),
+        np.ones(len(classes)),
+        np.asarray(visibility, np.float32),
+        att,
+        SIZE,
+    )
+
+
+def _batch(*per_image):
+    return jax.tree_util.tree_map(lambda *a: jnp.asarray(np.stack(a)), *per_image)
+
+
+def _logit(p):
+    return np.log(p) - np.log1p(-p)
+
+
+def raw_from_targets(t, confident=30.0):
+    """Inverts the head parametrisation: the raw output that decodes exactly to ``t``."""
+    obj = np.asarray(t["obj"])
+    b, p = obj.shape
+    raw = np.zeros((b, p, grid.num_channels(NUM_CLASSES)), np.float32)
+    onehot = np.eye(NUM_CLASSES)[np.asarray(t["cls"])]
+    raw[..., :NUM_CLASSES] = np.where(onehot > 0, confident, -confident)
+    raw[..., NUM_CLASSES] = np.where(obj > 0, confident, -confident)
+    box = np.asarray(t["box"])
+    raw[..., NUM_CLASSES + 1 : NUM_CLASSES + 3] = _logit((box[..., :2] + 0.5) / 2.0)
+    raw[..., NUM_CLASSES + 3 : NUM_CLASSES + 5] = box[..., 2:]
+    raw[..., NUM_CLASSES + 5 :] = 2.5 * np.asarray(t["angle"])  # the loss normalises the vector
+    att = np.clip(np.asarray(t["att"]), 1e-6, 1 - 1e-6)
+    aux = {"attention": jnp.asarray(att), "attention_logits": jnp.asarray(_logit(att))}
+    return jnp.asarray(raw), aux
+
+
+# Centres off the half-cell lines: an offset of exactly −0.5 is the open end of 2σ(t) − 0.5.
+GRASPS = [
+    [21.3, 22.9, 14.0, 6.0, 0.4],
+    [41.1, 37.7, 30.0, 10.0, -1.1],
+    [9.6, 50.2, 90.0, 20.0, 1.2],
+]
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return _batch(
+        _targets(GRASPS, [1, 3, 4], [0.9, 0.5, 0.1]),
+        _targets(np.zeros((0, 5)), [], [], att_value=0.0),
+    )
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return model_config.loss_default()
+
+
+def test_image_size_for_locations():
+    assert losses.image_size_for_locations(grid.num_locations(64)) == 64
+    assert losses.image_size_for_locations(grid.num_locations(640)) == 640
+    with pytest.raises(ValueError, match="locations"):
+        losses.image_size_for_locations(100)
+
+
+def test_minimal_at_targets(batch, cfg):
+    raw, aux = raw_from_targets(batch)
+    loss, terms = total_loss(raw, aux, batch, cfg)
+    assert float(terms["num_pos"]) == float(np.sum(batch["obj"])) > 0
+    for name in ("center", "size", "angle", "cls", "obj"):
+        assert float(terms[name]) < 1e-6, name
+    # Soft attention targets: BCE at the target equals the entropy of the target, its minimum.
+    a = np.asarray(batch["att"], np.float64)
+    s = np.clip(a, 1e-6, 1 - 1e-6)  # what raw_from_targets predicts
+    entropy = np.mean(-(a * np.log(s) + (1 - a) * np.log(1 - s)))
+    assert float(terms["att"]) == pytest.approx(entropy, rel=1e-4)
+    # The centre and angle gradients vanish at the targets (the L1 size term has a kink there).
+    grads = jax.grad(lambda r: total_loss(r, aux, batch, cfg)[0])(raw)
+    assert float(jnp.max(jnp.abs(grads[..., NUM_CLASSES + 1 : NUM_CLASSES + 3]))) < 1e-5
+    assert float(jnp.max(jnp.abs(grads[..., NUM_CLASSES + 5 :]))) < 1e-5
+    # Moving any group of channels at positives increases the loss.
+    pos = np.asarray(batch["obj"]) > 0
+    raw_np = np.asarray(raw)
+    for lo, hi in (
+        (0, NUM_CLASSES),
+        (NUM_CLASSES, NUM_CLASSES + 1),
+        (NUM_CLASSES + 1, NUM_CLASSES + 3),
+        (NUM_CLASSES + 3, NUM_CLASSES + 5),
+        (NUM_CLASSES + 5, NUM_CLASSES + 7),
+    ):
+        moved_raw = raw_np.copy()
+        if hi <= NUM_CLASSES + 1:  # confident logits -> undecided
+            moved_raw[..., lo:hi][pos] = 0.0
+        elif lo == NUM_CLASSES + 5:  # rotate the vector by 90° in 2θ (45° in θ)
+            sin, cos = raw_np[..., lo][pos], raw_np[..., lo + 1][pos]
+            moved_raw[..., lo][pos], moved_raw[..., lo + 1][pos] = cos, -sin
+        else:
+            moved_raw[..., lo:hi][pos] += 0.3
+        moved, _ = total_loss(jnp.asarray(moved_raw), aux, batch, cfg)
+        assert float(moved) > float(loss) + 1e-3, (lo, hi)
+    shifted = dict(aux, attention_logits=aux["attention_logits"] + 1.0)
+    assert float(total_loss(raw, shifted, batch, cfg)[0]) > float(loss)
+
+
+def test_positive_away_from_targets(batch, cfg):
+    raw = jnp.zeros((2, grid.num_locations(SIZE), grid.num_channels(NUM_CLASSES)))
+    aux = {
+        "attention": jnp.full((2, raw.shape[1]), 0.5),
+        "attention_logits": jnp.zeros((2, raw.shape[1])),
+    }
+    loss, terms = total_loss(raw, aux, batch, cfg)
+    assert float(loss) > 0
+    for name in ("center", "size", "angle", "cls", "obj", "att"):
+        assert float(terms[name]) > 0, name
+
+
+def _angle_term(theta_pred, theta_true, cfg):
+    t = _batch(_targets([[30.0, 30.0, 12.0, 6.0, theta_true]], [2], [1.0]))
+    raw, aux = raw_from_targets(t)
+    raw = (
+        raw.at[..., NUM_CLASSES + 5]
+        .set(np.sin(2 * theta_pred))
+        .at[..., NUM_CLASSES + 6]
+        .set(np.cos(2 * theta_pred))
+    )
+    return float(total_loss(raw, aux, t, cfg)[1]["angle"])
+
+
+def test_angle_loss_is_pi_periodic(cfg):
+    theta = 0.3
+    # Targets for θ and θ + π are identical.
+    a = _targets([[30.0, 30.0, 12.0, 6.0, theta]], [2], [1.0])
+    b = _targets([[30.0, 30.0, 12.0, 6.0, theta + np.pi]], [2], [1.0])
+    np.testing.assert_allclose(a["angle"], b["angle"], atol=1e-6)
+    assert _angle_term(theta, theta, cfg) < 1e-6
+    assert _angle_term(theta + np.pi, theta, cfg) < 1e-6
+    assert _angle_term(theta - np.pi, theta + np.pi, cfg) < 1e-6
+    for d in (0.2, 0.6, 1.0):
+        assert _angle_term(theta + d, theta, cfg) == pytest.approx(
+            _angle_term(theta + d + np.pi, theta, cfg), abs=1e-5
+        )
+    # Perpendicular grasp: cos(2·π/2) = −1, the maximum |1 − (−1)| = 2 (per positive, η3 = 1).
+    assert _angle_term(theta + np.pi / 2, theta, cfg) == pytest.approx(2.0, rel=1e-4)
+
+
+def test_visibility_weights_positives(cfg):
+    heavy = _batch(_targets([[30.0, 30.0, 12.0, 6.0, 0.0]], [2], [1.0]))
+    light = _batch(_targets([[30.0, 30.0, 12.0, 6.0, 0.0]], [2], [0.5]))
+    raw = jnp.zeros((1, grid.num_locations(SIZE), grid.num_channels(NUM_CLASSES)))
+    aux = {"attention": None}
+    t_heavy = total_loss(raw, aux, heavy, cfg)[1]
+    t_light = total_loss(raw, aux, light, cfg)[1]
+    for name in ("center", "size", "angle", "cls"):
+        assert float(t_light[name]) == pytest.approx(0.5 * float(t_heavy[name]), rel=1e-5), name
+
+
+@pytest.mark.parametrize("variant", ["bce", "focal", "no_attention", "l2"])
+def test_gradients_finite_including_empty_images(cfg, variant):
+    cfg = cfg.copy_and_resolve_references()
+    if variant == "focal":
+        cfg.obj_loss = cfg.cls_loss = "focal"
+    elif variant == "no_attention":
+        cfg.attention_loss = False
+    elif variant == "l2":
+        cfg.att_loss = "l2"
+    empty = _batch(
+        _targets(np.zeros((0, 5)), [], [], att_value=0.0), _targets(np.zeros((0, 5)), [], [], 0.0)
+    )
+    p = grid.num_locations(SIZE)
+    rng = np.random.default_rng(1)
+    cases = [
+        jnp.zeros(
+            (2, p, grid.num_channels(NUM_CLASSES))
+        ),  # zero angle vector: normalisation must not blow
+        jnp.asarray(
+            rng.normal(scale=50.0, size=(2, p, grid.num_channels(NUM_CLASSES))), jnp.float32
+        ),
+    ]
+    full = _batch(_targets(GRASPS, [1, 3, 4], [0.9, 0.5, 0.1]), _targets(GRASPS[:1], [0], [0.3]))
+    for targets in (empty, full):
+        for raw in cases:
+            att_logits = jnp.asarray(rng.normal(scale=30.0, size=(2, p)), jnp.float32)
+
+            def f(r, a, targets=targets):
+                aux = {"attention": jax.nn.sigmoid(a), "attention_logits": a}
+                return total_loss(r, aux, targets, cfg)[0]
+
+            value, (g_raw, g_att) = jax.value_and_grad(f, argnums=(0, 1))(raw, att_logits)
+            assert np.isfinite(float(value))
+            assert bool(jnp.all(jnp.isfinite(g_raw))) and bool(jnp.all(jnp.isfinite(g_att)))
+            if variant == "no_attention":
+                assert float(jnp.max(jnp.abs(g_att))) == 0.0
+
+
+def test_attention_term_skipped_without_map(batch, cfg):
+    raw, _ = raw_from_targets(batch)
+    loss, terms = total_loss(raw, {"attention": None}, batch, cfg)
+    assert float(terms["att"]) == 0.0 and np.isfinite(float(loss))
+    # Probabilities alone (no logits) give the same BCE as logits.
+    _, aux = raw_from_targets(batch)
+    with_logits = total_loss(raw, aux, batch, cfg)[1]["att"]
+    probs_only = total_loss(raw, {"attention": aux["attention"]}, batch, cfg)[1]["att"]
+    assert float(probs_only) == pytest.approx(float(with_logits), rel=1e-3)
+
+
+def test_total_is_the_weighted_sum(batch, cfg):
+    raw = jnp.asarray(
+        np.random.default_rng(2).normal(size=(2, grid.num_locations(SIZE), 12)), jnp.float32
+    )
+    aux = {
+        "attention": jnp.full((2, raw.shape[1]), 0.3),
+        "attention_logits": jnp.full((2, raw.shape[1]), _logit(0.3)),
+    }
+    loss, t = total_loss(raw, aux, batch, cfg)
+    expected = (
+        cfg.cls_weight * t["cls"]
+        + cfg.obj_weight * t["obj"]
+        + cfg.box_weight * t["box"]
+        + cfg.angle_weight * t["angle"]
+        + cfg.att_weight * t["att"]
+    )
+    assert float(loss) == pytest.approx(float(expected), rel=1e-6)
+    assert float(t["box"]) == pytest.approx(float(t["center"] + t["size"]), rel=1e-6)
+
+
+def test_weights_may_be_traced_and_vmapped(batch, cfg):
+    """The train step hands the ``*_weight`` fields in as arrays (one per replica of a vmapped sweep)."""
+    raw, aux = raw_from_targets(batch)
+    raw = raw + 0.1
+
+    def loss_with(cls_weight, center_weight):
+        c = ml_collections.ConfigDict(
+            dict(cfg.to_dict(), cls_weight=cls_weight, center_weight=center_weight)
+        )
+        return losses.total_loss(raw, aux, batch, c)[0]
+
+    weights = jnp.array([0.0, 1.0, 2.0])
+    values = jax.jit(jax.vmap(loss_with))(weights, weights)
+    single = [float(loss_with(float(w), float(w))) for w in weights]
+    np.testing.assert_allclose(np.asarray(values), single, rtol=1e-5)
+    assert values[0] < values[1] < values[2]

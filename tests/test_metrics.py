@@ -1,0 +1,182 @@
+"""Metrics on hand-built cases whose answers are worked out by hand in the comments."""
+
+import numpy as np
+import pytest
+import shapely
+
+from jgrasp import geometry
+from jgrasp.eval import config as eval_config
+from jgrasp.eval import metrics
+
+
+def result(pred, gt, scores=None, pred_class=None, gt_class=None, scenario=0, image_area=100.0 * 100.0):
+    pred = np.asarray(pred, np.float64).reshape(-1, 5)
+    gt = np.asarray(gt, np.float64).reshape(-1, 5)
+    return {
+        "pred_grasps": pred,
+        "pred_score": np.asarray(scores if scores is not None else np.linspace(0.9, 0.5, len(pred)), np.float64),
+        "pred_class": np.asarray(pred_class if pred_class is not None else np.zeros(len(pred)), np.int64),
+        "gt_grasps": gt,
+        "gt_class": np.asarray(gt_class if gt_class is not None else np.zeros(len(gt)), np.int64),
+        "gt_visibility": np.ones(len(gt)),
+        "scenario": scenario,
+        "image_area": image_area,
+    }
+
+
+SQUARE = [50.0, 50.0, 10.0, 10.0, 0.0]
+
+
+# ------------------------------------------------------------------ rotated IoU against shapely
+
+
+def test_rotated_iou_half_offset_unit_squares_is_one_third():
+    # Overlap 0.5, union 1.5.
+    iou = geometry.rotated_iou_matrix([[0.5, 0.5, 1, 1, 0]], [[1.0, 0.5, 1, 1, 0]])
+    assert iou[0, 0] == pytest.approx(1 / 3, abs=1e-12)
+
+
+def test_rotated_iou_matches_shapely_on_random_rectangles():
+    rng = np.random.default_rng(0)
+    n = 40
+    g = np.column_stack([rng.uniform(0, 50, (n, 2)), rng.uniform(2, 30, (n, 2)), rng.uniform(-np.pi, np.pi, n)])
+    got = geometry.rotated_iou_matrix(g[:20], g[20:])
+    # Reference: shapely's own rotated rectangle built from a box + affinity rotation, not our corners.
+    from shapely import affinity
+    def poly(x):
+        b = shapely.box(x[0] - x[2] / 2, x[1] - x[3] / 2, x[0] + x[2] / 2, x[1] + x[3] / 2)
+        return affinity.rotate(b, x[4], origin=(x[0], x[1]), use_radians=True)
+    want = np.array([[poly(a).intersection(poly(b)).area / poly(a).union(poly(b)).area for b in g[20:]] for a in g[:20]])
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    assert (want > 0).sum() > 10  # the case exercises real overlaps
+
+
+# ------------------------------------------------------------------ AP
+
+
+def test_perfect_prediction_scores_ap_one():
+    gt = [SQUARE, [20, 20, 8, 4, 0.3]]
+    r = result(gt, gt, scores=[0.9, 0.8])
+    out = metrics.mean_average_precision([r], num_classes=1)
+    assert out["map"] == pytest.approx(1.0)
+    assert metrics.map_over_range([r], num_classes=1) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("shift, expected_ap", [(3.0, 1.0), (4.0, 0.0)])
+def test_shifted_square_crosses_iou_half(shift, expected_ap):
+    # Two 10x10 squares shifted by d along x: IoU = (10 - d) / (10 + d); 7/13 = 0.538 for d=3, 6/14 = 0.429 for d=4.
+    pred = [SQUARE[0] + shift, *SQUARE[1:]]
+    iou = geometry.rotated_iou_matrix([pred], [SQUARE])[0, 0]
+    assert iou == pytest.approx((10 - shift) / (10 + shift))
+    assert metrics.mean_average_precision([result([pred], [SQUARE])], 1)["map"] == pytest.approx(expected_ap)
+
+
+def test_one_tp_one_fp_hand_computed_ap():
+    gt = [SQUARE, [20, 20, 10, 10, 0]]
+    far = [80, 80, 10, 10, 0]
+    # FP outscores the TP: precision at recall 0.5 is 1/2 -> AP = 0.5 * 0.5 = 0.25.
+    r = result([far, SQUARE], gt, scores=[0.9, 0.8])
+    assert metrics.mean_average_precision([r], 1)["map"] == pytest.approx(0.25)
+    # TP first: precision 1 up to recall 0.5 -> AP = 0.5.
+    r = result([far, SQUARE], gt, scores=[0.8, 0.9])
+    assert metrics.mean_average_precision([r], 1)["map"] == pytest.approx(0.5)
+
+
+def test_wrong_class_is_a_false_positive_and_classes_without_gt_are_left_out():
+    r = result([SQUARE], [SQUARE], pred_class=[1], gt_class=[0])
+    out = metrics.mean_average_precision([r], num_classes=3)
+    assert out["ap"][0] == 0.0 and np.isnan(out["ap"][1]) and np.isnan(out["ap"][2])
+    assert out["map"] == 0.0
+
+
+def test_pi_rotated_grasp_counts_as_correct():
+    rotated = [*SQUARE[:4], np.pi]  # same rectangle, half a turn: wraps to θ = 0 in geometry
+    gt = [50, 50, 20, 6, 0.2]
+    pred = [50, 50, 20, 6, 0.2 + np.pi]
+    assert metrics.mean_average_precision([result([pred], [gt])], 1)["map"] == pytest.approx(1.0)
+    assert metrics.rectangle_correct(np.array([rotated]), np.array([SQUARE]))[0]
+    assert metrics.rectangle_metric([result([pred], [gt])])["top1"] == 1.0
+
+
+def test_empty_prediction_scores_zero():
+    r = result(np.zeros((0, 5)), [SQUARE])
+    assert metrics.mean_average_precision([r], 1)["map"] == 0.0
+    assert metrics.rectangle_metric([r])["top1"] == 0.0
+    t2 = metrics.detection_scores([r], 0.5)
+    assert (t2["tp"], t2["fp"], t2["fn"], t2["recall"]) == (0, 0, 1, 0.0)
+
+
+# ------------------------------------------------------------------ rectangle metric
+
+
+@pytest.mark.parametrize("angle_deg, correct", [(29.5, True), (30.0, True), (30.5, False), (-29.5, True), (150.5, True)])
+def test_rectangle_metric_30_degree_boundary(angle_deg, correct):
+    # A long thin grasp so the IoU stays > 0.25 near 30° and only the angle decides
+    # (IoU of a 40x40 square with itself rotated is always > 0.25).
+    gt = [50, 50, 40, 40, 0.0]
+    pred = [50, 50, 40, 40, np.deg2rad(angle_deg)]
+    assert metrics.rectangle_correct(np.array([pred]), np.array([gt]))[0] == correct
+
+
+def test_rectangle_metric_iou_boundary():
+    # Shifted 10x10 squares: IoU (10-d)/(10+d) = 0.25 at d = 6. d=5.9 -> 0.2516 correct, d=6.1 -> 0.2484 not.
+    for d, correct in ((5.9, True), (6.1, False)):
+        pred = [SQUARE[0] + d, *SQUARE[1:]]
+        assert metrics.rectangle_correct(np.array([pred]), np.array([SQUARE]))[0] == correct
+
+
+def test_rectangle_top1_and_topk():
+    far = [80, 80, 10, 10, 0]
+    r = result([far, far, SQUARE], [SQUARE], scores=[0.9, 0.8, 0.7])
+    out = metrics.rectangle_metric([r], top_k=3)
+    assert out["top1"] == 0.0 and out["topk"] == 1.0
+    assert metrics.rectangle_metric([r], top_k=2)["topk"] == 0.0
+
+
+# ------------------------------------------------------------------ Table 2 and errors
+
+
+def test_roc_auc_hand_computed_with_ties():
+    # pos scores {0.9, 0.5}, neg {0.5, 0.1}: pairs (0.9>0.5) (0.9>0.1) (0.5=0.5 -> 1/2) (0.5>0.1) -> 3.5/4.
+    auc = metrics.roc_auc(np.array([0.9, 0.5, 0.5, 0.1]), np.array([True, True, False, False]))
+    assert auc == pytest.approx(0.875)
+    assert metrics.roc_auc(np.array([0.1, 0.9]), np.array([True, False])) == pytest.approx(0.0)
+
+
+def test_detection_scores_and_f1_threshold():
+    far = [80, 80, 10, 10, 0]
+    gt = [SQUARE, [20, 20, 10, 10, 0]]
+    # TP 0.9, FP 0.6, TP 0.4: F1 at τ=0.9: 2·1/(1+2)=0.667; τ=0.6: 2/(2+2)=0.5; τ=0.4: 4/(3+2)=0.8 -> τ=0.4.
+    r = result([SQUARE, far, [20, 20, 10, 10, 0]], gt, scores=[0.9, 0.6, 0.4])
+    assert metrics.f1_optimal_threshold([r]) == pytest.approx(0.4)
+    t2 = metrics.detection_scores([r], 0.5)
+    assert (t2["tp"], t2["fp"], t2["fn"]) == (1, 1, 1)
+    assert t2["accuracy"] == pytest.approx(0.5) and t2["recall"] == pytest.approx(0.5) and t2["f1"] == pytest.approx(0.5)
+    assert t2["auc"] == pytest.approx(0.5)  # pos {0.9, 0.4} vs neg {0.6}: one of two pairs ranked right
+
+
+def test_localization_errors_by_hand():
+    # GT small (10x10 = 1 % of 100x100 -> medium with the default edges) and large (40x40 = 16 %).
+    gt = [SQUARE, [20, 20, 40, 40, 0.0]]
+    pred = [[53, 54, 12, 10, np.deg2rad(10)], [20, 20, 40, 40, np.deg2rad(-5)]]
+    r = result(pred, gt, scores=[0.8, 0.6])
+    pairs = metrics.localization_pairs([r], score_threshold=0.0)
+    order = np.argsort(pairs["size_bin"])
+    np.testing.assert_allclose(pairs["centre_error_px"][order], [5.0, 0.0])
+    np.testing.assert_allclose(pairs["angle_error_deg"][order], [10.0, 5.0])
+    np.testing.assert_allclose(pairs["width_error_px"][order], [2.0, 0.0])
+    np.testing.assert_array_equal(pairs["size_bin"][order], [1, 2])
+    s = metrics.summarize_pairs(pairs)
+    assert s["prior_score"] == pytest.approx(0.7) and s["count"] == 2
+    # Above the threshold only the first detection is assessed.
+    assert metrics.summarize_pairs(metrics.localization_pairs([r], score_threshold=0.7))["count"] == 1
+
+
+def test_evaluate_results_groups_by_scenario():
+    cfg = eval_config.default()
+    a = result([SQUARE], [SQUARE], scenario=0)
+    b = result(np.zeros((0, 5)), [SQUARE], scenario=2)
+    out = metrics.evaluate_results([a, b], num_classes=1, scenarios=("s0", "s1", "s2"), eval_cfg=cfg, score_threshold=0.5)
+    assert out["per_scenario"]["s0"]["map50"] == 1.0 and out["per_scenario"]["s2"]["map50"] == 0.0
+    assert out["map50"] == pytest.approx(0.5)  # one of two GT found at precision 1
+    assert out["per_scenario"]["s0"]["iou"] == pytest.approx(1.0)

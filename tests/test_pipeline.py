@@ -1,0 +1,316 @@
+"""The grain pipeline (data_pipeline.pipeline) on an in-memory source of painted rectangles."""
+
+import copy
+import pickle
+
+import grain
+import ml_collections
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from data_pipeline import augment, pipeline
+from data_pipeline import config as data_config
+from data_pipeline.sample import SampleError
+from jgrasp import geometry, grid
+from jgrasp.bench.data import synthetic_samples
+
+SIZE, BATCH, NUM = 64, 4, 10
+
+
+@pytest.fixture(scope="module")
+def samples():
+    return synthetic_samples(NUM, 48, 64, seed=1)
+
+
+def _config(**data_overrides):
+    c = ml_collections.ConfigDict({"seed": 7})
+    c.data = data_config.default()
+    c.data.root = "/nonexistent-dataset"  # no grasp_prior.npy: uniform prior
+    c.data.image_size = SIZE
+    c.data.batch_size = BATCH
+    c.data.max_grasps = 8
+    for k, v in data_overrides.items():
+        c.data[k] = v
+    return c
+
+
+def _take(it, n):
+    return [next(it) for _ in range(n)]
+
+
+def _assert_same_batches(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        for k in ("image", "gt_grasps", "index", "letterbox"):
+            np.testing.assert_array_equal(x[k], y[k])
+        for k in x["targets"]:
+            np.testing.assert_array_equal(x["targets"][k], y["targets"][k])
+
+
+@pytest.mark.parametrize("channels,c", [("full", 6), ("rgbd", 4), ("rgb", 3)])
+def test_batch_layout_matches_the_contract(samples, channels, c):
+    batch = next(pipeline.make_iterator(_config(channels=channels), "train", train=True, source=samples))
+    p, n = grid.num_locations(SIZE), 8
+    expected = {
+        "image": ((BATCH, SIZE, SIZE, c), np.float32),
+        "gt_grasps": ((BATCH, n, 5), np.float32),
+        "gt_class": ((BATCH, n), np.int32),
+        "gt_valid": ((BATCH, n), np.bool_),
+        "gt_visibility": ((BATCH, n), np.float32),
+        "scenario": ((BATCH,), np.int32),
+        "letterbox": ((BATCH, 3), np.float32),
+        "index": ((BATCH,), np.int32),
+        "valid": ((BATCH,), np.bool_),
+    }
+    assert set(batch) == set(expected) | {"targets"}
+    for k, (shape, dtype) in expected.items():
+        assert batch[k].shape == shape and batch[k].dtype == dtype, k
+    t = batch["targets"]
+    assert {k: (v.shape, v.dtype) for k, v in t.items()} == {
+        "obj": ((BATCH, p), np.float32), "cls": ((BATCH, p), np.int32), "box": ((BATCH, p, 4), np.float32),
+        "angle": ((BATCH, p, 2), np.float32), "weight": ((BATCH, p), np.float32), "att": ((BATCH, p), np.float32)}
+    assert batch["valid"].all() and np.isfinite(batch["image"]).all()
+    assert (t["obj"].sum(1) > 0).all()  # every synthetic image has a grasp left after augmentation
+    assert (batch["gt_grasps"][batch["gt_valid"]][:, :2] < SIZE).all()
+
+
+def test_eval_sees_every_image_once_unaugmented_and_maps_back(samples):
+    cfg = _config()
+    batches = list(pipeline.make_iterator(cfg, "test", train=False, source=samples))
+    assert len(batches) == 3  # 10 images, batch 4: the last batch has 2 real rows
+    index = np.concatenate([b["index"] for b in batches])
+    valid = np.concatenate([b["valid"] for b in batches])
+    np.testing.assert_array_equal(index[valid], np.arange(NUM))
+    np.testing.assert_array_equal(index[~valid], [-1, -1])
+    assert not np.concatenate([b["gt_valid"] for b in batches])[~valid].any()
+    again = list(pipeline.make_iterator(cfg, "test", train=False, source=samples))
+    _assert_same_batches(batches, again)  # no augmentation, fixed order
+    for b in batches:
+        for row in np.flatnonzero(b["valid"]):
+            s = samples[b["index"][row]]
+            gt = b["gt_grasps"][row][b["gt_valid"][row]]
+            back = augment.unletterbox_grasps(gt, b["letterbox"][row])
+            np.testing.assert_allclose(back[:, :4], s["grasps"][:, :4], atol=1e-3)
+            np.testing.assert_allclose(geometry.angle_difference(back[:, 4], s["grasps"][:, 4]), 0, atol=1e-5)
+            np.testing.assert_allclose(b["gt_visibility"][row][: len(s["grasps"])], s["object_visibility"])
+            assert b["scenario"][row] == s["scenario"]
+
+
+def test_train_is_seeded_and_reshuffles_every_epoch(samples):
+    a = _take(pipeline.make_iterator(_config(), "train", train=True, source=samples), 4)
+    b = _take(pipeline.make_iterator(_config(), "train", train=True, source=samples), 4)
+    _assert_same_batches(a, b)
+    other = _config()
+    other.seed = 8
+    c = next(pipeline.make_iterator(other, "train", train=True, source=samples))
+    assert not np.array_equal(a[0]["image"], c["image"])
+    # Two epochs of 10 = 20 elements = 5 batches; each epoch is a permutation, drawn anew.
+    two = list(pipeline.make_iterator(_config(), "train", train=True, num_epochs=2, source=samples))
+    order = np.concatenate([x["index"] for x in two])
+    assert len(two) == 5
+    np.testing.assert_array_equal(np.sort(order[:NUM]), np.arange(NUM))
+    np.testing.assert_array_equal(np.sort(order[NUM:]), np.arange(NUM))
+    assert not np.array_equal(order[:NUM], order[NUM:])
+
+
+def test_same_batches_with_0_and_2_workers_and_checkpoint_restores_next_batch(samples):
+    k = 3
+    serial = pipeline.make_iterator(_config(num_workers=0), "train", train=True, source=samples)
+    expected = _take(serial, k + 2)
+    parallel = pipeline.make_iterator(_config(num_workers=2), "train", train=True, source=samples)
+    try:
+        got = _take(parallel, k)
+        state = copy.deepcopy(parallel.get_state())
+        after = next(parallel)
+    finally:
+        parallel.close()
+    _assert_same_batches(expected[:k], got)
+    _assert_same_batches([expected[k]], [after])
+    resumed = pipeline.make_iterator(_config(num_workers=2), "train", train=True, source=samples)
+    try:
+        resumed.set_state(state)
+        _assert_same_batches(expected[k:k + 2], _take(resumed, 2))
+    finally:
+        resumed.close()
+
+
+def test_orbax_checkpoint_of_the_iterator_resumes_exactly(samples, tmp_path):
+    it = pipeline.make_iterator(_config(), "train", train=True, source=samples)
+    _take(it, 2)
+    with ocp.CheckpointManager(tmp_path) as mngr:
+        mngr.save(2, args=ocp.args.Composite(data=grain.checkpoint.CheckpointSave(it)))
+        mngr.wait_until_finished()
+        expected = _take(it, 2)
+        fresh = pipeline.make_iterator(_config(), "train", train=True, source=samples)
+        mngr.restore(2, args=ocp.args.Composite(data=grain.checkpoint.CheckpointRestore(fresh)))
+    _assert_same_batches(expected, _take(fresh, 2))
+
+
+def test_hosts_read_disjoint_shards_of_equal_length(samples):
+    # 10 samples on 3 hosts: eval pads every host to ceil(10/3) = 4 rows = 1 batch and sees
+    # every sample once; train uses 9 (3 per host) so that hosts stay in lockstep.
+    seen, batches = [], []
+    for host in range(3):
+        host_batches = list(pipeline.make_iterator(_config(), "test", train=False, source=samples,
+                                                   process_index=host, process_count=3))
+        batches.append(len(host_batches))
+        seen.extend(np.concatenate([b["index"][b["valid"]] for b in host_batches]))
+    assert batches == [1, 1, 1]
+    np.testing.assert_array_equal(np.sort(seen), np.arange(NUM))
+    train = [np.concatenate([b["index"] for b in pipeline.make_iterator(
+        _config(batch_size=1), "train", train=True, num_epochs=1, source=samples, process_index=host,
+        process_count=3)]) for host in range(3)]
+    assert [len(t) for t in train] == [3, 3, 3]
+    np.testing.assert_array_equal(np.sort(np.concatenate(train)), np.arange(9))
+
+
+# --- bad input -------------------------------------------------------------------------------
+
+
+class _CorruptAt:
+    """A source whose record ``bad`` fails the way a reader reports it (SampleError naming the file)."""
+
+    def __init__(self, samples, bad, error=None):
+        self.samples, self.bad, self.error = samples, bad, error
+
+    def __len__(self):
+        return len(self.samples)
+
+    def __getitem__(self, i):
+        if i == self.bad:
+            raise self.error or SampleError(f"/data/x/train-00000.array_record: record {i} is corrupt")
+        return self.samples[i]
+
+
+def test_reader_error_names_the_file(samples):
+    it = pipeline.make_iterator(_config(), "test", train=False, source=_CorruptAt(samples, 5))
+    with pytest.raises(SampleError, match="train-00000.array_record: record 5 is corrupt"):
+        list(it)
+
+
+def test_reader_error_without_a_file_names_the_source_and_index(samples):
+    src = _CorruptAt(samples, 2, KeyError("label"))
+    src.root = "/data/cornell"
+    with pytest.raises(SampleError, match=r"/data/cornell\[2\]: KeyError"):
+        list(pipeline.make_iterator(_config(), "test", train=False, source=src))
+
+
+def test_nan_depth_policy(samples):
+    broken = [dict(s) for s in samples]
+    broken[3]["depth"] = broken[3]["depth"].copy()
+    broken[3]["depth"][5, 5] = np.nan
+    with pytest.raises(SampleError, match=r"<synthetic 3>: depth has 1 NaN"):
+        list(pipeline.make_iterator(_config(nan_depth="error"), "test", train=False, source=broken))
+    batches = list(pipeline.make_iterator(_config(nan_depth="zero"), "test", train=False, source=broken))
+    assert all(np.isfinite(b["image"]).all() for b in batches)
+
+
+def test_degenerate_rectangle_and_internal_errors_name_the_file(samples):
+    broken = [dict(s) for s in samples]
+    broken[1]["grasps"] = broken[1]["grasps"].copy()
+    broken[1]["grasps"][0, 2] = 0.0
+    with pytest.raises(SampleError, match=r"<synthetic 1>: grasp 0 is degenerate"):
+        list(pipeline.make_iterator(_config(), "test", train=False, source=broken))
+    broken = [dict(s) for s in samples]
+    broken[4]["grasp_object"] = broken[4]["grasp_object"] + 50  # indexes past the objects
+    with pytest.raises(SampleError, match=r"<synthetic 4>: sample 4: IndexError"):
+        list(pipeline.make_iterator(_config(), "test", train=False, source=broken))
+
+
+def test_skip_policy_counts_and_continues(samples, caplog):
+    src = _CorruptAt(samples, 5)
+    batches = list(pipeline.make_iterator(_config(bad_sample="skip"), "test", train=False, source=src))
+    index = np.concatenate([b["index"] for b in batches])
+    valid = np.concatenate([b["valid"] for b in batches])
+    assert 5 in index[~valid] and 5 not in index[valid] and valid.sum() == NUM - 1
+    assert "Skipping bad sample 5 (1 skipped so far" in caplog.text
+    assert "train-00000.array_record: record 5 is corrupt" in caplog.text
+    train = _take(pipeline.make_iterator(_config(bad_sample="skip"), "train", train=True, num_epochs=1,
+                                         source=src), 2)
+    drawn = np.concatenate([b["index"] for b in train])
+    assert 5 not in drawn and all(b["valid"].all() for b in train)
+
+
+def test_native_dataset_on_disk(samples, tmp_path):
+    native = pytest.importorskip("data_pipeline.formats.native")
+    sources = pytest.importorskip("data_pipeline.formats.sources")
+    native.write_shard(native.shard_path(str(tmp_path), "train", 0), samples[:6])
+    native.write_shard(native.shard_path(str(tmp_path), "train", 1), samples[6:])
+    native.write_manifest(str(tmp_path), {"splits": {"train": NUM}})
+    native.write_grasp_prior(str(tmp_path), np.ones((16, 16), np.float32))
+    cfg = _config()
+    cfg.data.root = str(tmp_path)
+    source = pickle.loads(pickle.dumps(sources.make_source(cfg.data, "train")))  # as grain workers get it
+    assert len(source) == NUM
+    from_disk = _take(pipeline.make_iterator(cfg, "train", train=True), 2)
+    in_memory = _take(pipeline.make_iterator(cfg, "train", train=True, source=samples), 2)
+    # PNG depth is quantised to 0.1 mm: images agree closely, labels exactly.
+    for a, b in zip(from_disk, in_memory, strict=True):
+        np.testing.assert_array_equal(a["index"], b["index"])
+        np.testing.assert_allclose(a["gt_grasps"], b["gt_grasps"], atol=1e-4)
+        np.testing.assert_allclose(a["image"][..., :3], b["image"][..., :3], atol=1e-6)
+        np.testing.assert_allclose(a["image"], b["image"], atol=0.05)
+
+
+def test_augmented_batches_keep_labels_on_the_painted_objects():
+    # One bright rectangle per image on a dark table; after rotation/flip/zoom in the full
+    # pipeline the bright input pixels must lie under the transformed grasp label.
+    from data_pipeline.sample import make_sample, rasterize_grasps
+
+    rng = np.random.default_rng(0)
+    one = []
+    for k in range(8):
+        g = np.array([[rng.uniform(25, 40), rng.uniform(20, 28), 22.0, 9.0, rng.uniform(-1.5, 1.5)]], np.float32)
+        rgb = np.full((48, 64, 3), 20, np.uint8)
+        rgb[rasterize_grasps(g, 48, 64) > 0] = 250
+        one.append(make_sample(image_id=str(k), source=f"<painted {k}>", rgb=rgb, depth=None, grasps=g))
+    cfg = _config(channels="rgb")
+    cfg.data.augment.photometric_prob = 0.0
+    cfg.data.augment.scale_range = (0.9, 1.1)
+    cfg.data.augment.translate_frac = 0.05
+    batch = next(pipeline.make_iterator(cfg, "train", train=True, source=one))
+    for row in range(BATCH):
+        assert batch["gt_valid"][row, 0]
+        label = rasterize_grasps(batch["gt_grasps"][row, :1], SIZE, SIZE) > 0
+        bright = batch["image"][row, ..., 0] > 0.6
+        assert bright.sum() > 50
+        assert (bright & label).sum() / bright.sum() > 0.9
+        assert (bright & label).sum() / (bright | label).sum() > 0.75
+
+
+def test_too_many_grasps_keeps_the_best_and_preprocess_matches_eval(samples):
+    from data_pipeline.sample import make_sample
+
+    s = samples[0]
+    g = np.array([[20, 20, 10, 5, 0], [30, 20, 10, 5, 0], [40, 20, 10, 5, 0], [20, 30, 10, 5, 0]], np.float32)
+    crowded = make_sample(image_id="c", source="<crowded>", rgb=s["rgb"], depth=s["depth"], grasps=g,
+                          grasp_quality=np.array([0.2, 0.9, 0.5, 0.95], np.float32))
+    cfg = _config(max_grasps=2)
+    b = next(pipeline.make_iterator(cfg, "test", train=False, source=[crowded] * BATCH))
+    assert b["gt_valid"][0].tolist() == [True, True]
+    np.testing.assert_allclose(augment.unletterbox_grasps(b["gt_grasps"][0], b["letterbox"][0])[:, :2],
+                               g[[3, 1], :2], atol=1e-4)  # qualities 0.95 and 0.9
+    image, letterbox = pipeline.preprocess(s["rgb"], s["depth"], cfg.data, pipeline.load_grasp_prior(cfg.data.root))
+    first = next(pipeline.make_iterator(cfg, "test", train=False, source=samples))
+    np.testing.assert_array_equal(image, first["image"][0])
+    np.testing.assert_array_equal(letterbox, first["letterbox"][0])
+
+
+def test_draw_batch_writes_a_png(samples, tmp_path):
+    from jgrasp.bench.data import draw_batch
+
+    batch = next(pipeline.make_iterator(_config(), "train", train=True, source=samples))
+    draw_batch(batch, str(tmp_path / "batch.png"), rows=2)
+    assert (tmp_path / "batch.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("field,value,message", [
+    ("image_size", 100, "multiple of stride"),
+    ("channels", "rgbx", "channels"),
+    ("bad_sample", "ignore", "bad_sample"),
+    ("nan_depth", "nan", "nan_depth"),
+])
+def test_bad_config_values_are_rejected_up_front(samples, field, value, message):
+    with pytest.raises(ValueError, match=message):
+        pipeline.make_dataset(_config(**{field: value}), "train", train=True, source=samples)

@@ -1,0 +1,149 @@
+"""Dataset generation: splits, manifest counts, grasp prior, exact resume after a lost shard."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from data_pipeline.formats import native
+from data_pipeline.synth import config as synth_config
+from data_pipeline.synth import generate
+from experiments.base import base_config
+
+NUM_SCENES = 6
+
+
+def _config(root):
+    c = base_config("test_synth")
+    c.scenes = synth_config.preset("tiny")
+    c.scenes.num_scenes = NUM_SCENES
+    c.scenes.image_size = 96
+    c.scenes.shard_size = 2
+    c.scenes.num_workers = 0
+    c.data.root = os.fspath(root)
+    return c
+
+
+def test_split_pattern_is_7_15_15():
+    splits = [generate.split_of(i) for i in range(200)]
+    assert (splits.count("train"), splits.count("val"), splits.count("test")) == (140, 30, 30)
+    assert {generate.split_of(i) for i in range(3)} == {"train", "val", "test"}
+
+
+def test_plan_covers_every_scene_once():
+    units = generate.plan_shards(45, 4)
+    flat = sorted(i for _, _, idx in units for i in idx)
+    assert flat == list(range(45))
+    assert all(generate.split_of(i) == split for split, _, idx in units for i in idx)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    config = _config(root)
+    manifest = generate.generate_for_config(config)
+    return config, manifest
+
+
+def test_manifest_counts(dataset):
+    config, m = dataset
+    seed = generate.root_seed(config)
+    expect = {s: {n: 0 for n in m["counts"]["train"]} for s in native.SPLITS}
+    for i in range(NUM_SCENES):
+        expect[generate.split_of(i)][generate.scene_scenario(config.scenes, seed, i)] += 1
+    assert m["counts"] == expect
+    assert m["num_scenes"] == {s: sum(v.values()) for s, v in expect.items()}
+    assert m["label_mode"] == "geometric" and m["seed"] == seed
+    assert m["config"]["scenes"]["num_scenes"] == NUM_SCENES
+    for split in native.SPLITS:
+        src = native.NativeSource(config.data.root, split)
+        assert len(src) == m["num_scenes"][split]
+    prior = native.read_grasp_prior(config.data.root)
+    assert prior.max() == pytest.approx(1.0) and prior.min() >= 0
+
+
+def test_complete_dataset_returns_immediately(dataset):
+    config, m = dataset
+    before = {f: os.path.getmtime(os.path.join(config.data.root, f)) for f in os.listdir(config.data.root)
+              if f.endswith(".array_record")}
+    assert generate.generate_for_config(config) == m
+    after = {f: os.path.getmtime(os.path.join(config.data.root, f)) for f in before}
+    assert before == after
+
+
+def test_resume_regenerates_a_lost_shard_exactly(dataset):
+    config, m = dataset
+    root = config.data.root
+    lost = native.shard_path(root, "train", 1)
+    with open(lost, "rb") as f:
+        original_bytes = f.read()
+    original = native.NativeSource(root, "train")[2]
+    os.remove(lost)
+    with open(native.shard_path(root, "val", 0) + ".tmp", "wb") as f:  # a crashed writer's leftover
+        f.write(b"half a shard")
+    m2 = generate.generate_for_config(config)
+    assert m2["timings"]["shards_generated_last_run"] == 1
+    assert m2["counts"] == m["counts"]
+    with open(lost, "rb") as f:
+        assert f.read() == original_bytes
+    again = native.NativeSource(root, "train")[2]
+    for k, v in original.items():
+        if isinstance(v, np.ndarray):
+            np.testing.assert_array_equal(v, again[k], err_msg=k)
+        else:
+            assert v == again[k], k
+
+
+def test_different_config_in_same_root_is_refused(dataset):
+    config, _ = dataset
+    other = _config(config.data.root)
+    other.scenes.image_size = 64
+    with pytest.raises(ValueError, match="different generator config"):
+        generate.generate_for_config(other)
+
+
+def test_montage_draws_one_row_per_scenario(tmp_path):
+    import cv2
+
+    from data_pipeline.synth import montage
+
+    config = _config(tmp_path / "data")
+    config.scenes.image_size = 64
+    path = montage.montage_for_config(config, out=os.fspath(tmp_path / "m.png"))
+    image = cv2.imread(path)
+    # Legend bar, then per scenario: RGB + grasps at 2x (128 px) beside 2x2 thumbnails of 64 px.
+    assert image.shape == (26 + 4 * 128, 256, 3)
+    assert image[26:].std() > 10  # something was drawn
+
+
+def test_bad_scene_config_names_the_field(tmp_path):
+    config = _config(tmp_path)
+    config.scenes.objects_per_scene.in_box = (5, 2)
+    with pytest.raises(ValueError, match=r"config.scenes.objects_per_scene.*in_box"):
+        generate.generate_for_config(config)
+    config = _config(tmp_path)
+    config.scenes.scenario_mix.warehouse = 1.0
+    with pytest.raises(ValueError, match=r"scenario_mix.*warehouse"):
+        generate.generate_for_config(config)
+    assert not os.listdir(tmp_path)  # nothing written before the config was checked
+
+
+@pytest.mark.parametrize("name", synth_config.PRESETS)
+def test_presets_are_valid(name):
+    c = synth_config.preset(name)
+    synth_config.validate(c)
+    assert c.preset == name
+    assert {"tiny": 8, "quickstart": 300, "paper": 18240}[name] == c.num_scenes
+
+
+def test_scenarios_follow_the_mix_even_in_few_scenes():
+    cfg = synth_config.preset("tiny")
+    for seed in range(5):
+        for start in (0, 13, 101):  # any 8 consecutive scenes of a uniform mix cover all four
+            names = [generate.scene_scenario(cfg, seed, i) for i in range(start, start + 8)]
+            assert len(set(names)) == 4 and max(names.count(n) for n in names) <= 3
+    cfg.scenario_mix.in_box = 3.0  # 3/6 of the scenes, the others 1/6 each
+    names = [generate.scene_scenario(cfg, 0, i) for i in range(600)]
+    assert abs(names.count("in_box") - 300) <= 3 and abs(names.count("assembly") - 100) <= 3

@@ -1,0 +1,168 @@
+"""Synthetic scenes: determinism, valid samples per scenario, camera conventions, masks and grasps."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pybullet
+import pytest
+
+from data_pipeline import features
+from data_pipeline.sample import validate_sample
+from data_pipeline.synth import camera as cam_lib
+from data_pipeline.synth import config as synth_config
+from data_pipeline.synth import generate, labels, render, scenes
+from data_pipeline.vocabulary import SCENARIOS
+
+SIDE = 128
+
+
+def _cfg(**overrides):
+    c = synth_config.preset("tiny")
+    c.image_size = SIDE
+    for k, v in overrides.items():
+        setattr(c, k, v)
+    return c
+
+
+def _first_index(cfg, scenario: str, seed: int = 0) -> int:
+    return next(i for i in range(200) if generate.scene_scenario(cfg, seed, i) == scenario)
+
+
+@pytest.fixture(scope="module")
+def samples_per_scenario():
+    cfg = _cfg()
+    return {name: generate.scene_sample(cfg, 0, _first_index(cfg, name)) for name in SCENARIOS}
+
+
+def test_same_seed_gives_identical_arrays():
+    cfg = _cfg()
+    a, b = generate.scene_sample(cfg, 3, 5), generate.scene_sample(cfg, 3, 5)
+    assert a.keys() == b.keys()
+    for k in a:
+        if isinstance(a[k], np.ndarray):
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        else:
+            assert a[k] == b[k], k
+    c = generate.scene_sample(cfg, 4, 5)
+    assert not np.array_equal(a["rgb"], c["rgb"])
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_each_scenario_renders_a_valid_sample(samples_per_scenario, scenario):
+    s = samples_per_scenario[scenario]
+    validate_sample(s)
+    assert SCENARIOS[int(s["scenario"])] == scenario
+    m = len(s["object_class"])
+    assert m >= 1 and s["instance_mask"].max() == m
+    valid = s["depth"][s["depth"] > 0]
+    assert valid.size > 0.8 * s["depth"].size  # holes are a minority
+    assert 0.3 < np.percentile(valid, 1) and np.percentile(valid, 99) < 1.0  # camera 0.55-0.75 m up
+    assert s["amodal_masks"].shape == (m, SIDE, SIDE) and s["amodal_masks"].dtype == bool
+    # Visible pixels of an object are part of its amodal mask.
+    for j in range(m):
+        assert not ((s["instance_mask"] == j + 1) & ~s["amodal_masks"][j]).any()
+    assert ((0 <= s["object_visibility"]) & (s["object_visibility"] <= 1)).all()
+    np.testing.assert_allclose(np.diag(s["adjacency"]), 1.0)
+    spec = json.loads(s["scene_spec"])
+    assert spec["scenario"] == scenario and len(spec["labels"]["object_index"]) == m
+
+
+def test_grasp_centres_lie_on_their_objects(samples_per_scenario):
+    total = 0
+    for s in samples_per_scenario.values():
+        g, obj = s["grasps"], s["grasp_object"]
+        total += len(g)
+        cols, rows = np.floor(g[:, 0]).astype(int), np.floor(g[:, 1]).astype(int)
+        assert s["amodal_masks"][obj, rows, cols].all()
+        assert (s["instance_mask"][rows, cols] == obj + 1).all()
+        assert ((s["grasp_quality"] >= 0.3) & (s["grasp_quality"] <= 1)).all()
+        np.testing.assert_array_equal(s["grasp_class"], s["object_class"][obj])
+    assert total > 0
+
+
+def test_mixed_stacking_has_occlusion(samples_per_scenario):
+    s = samples_per_scenario["mixed_stacking"]
+    assert s["object_visibility"].min() < 0.95
+
+
+# --------------------------------------------------------------------------- a hand-built scene
+
+
+def _box_part(half, rgba=(0.8, 0.2, 0.2, 1.0)):
+    return {"class": "block", "shapes": [{"kind": "box", "half_extents": list(half), "pos": [0, 0, 0],
+                                          "quat": [0, 0, 0, 1]}],
+            "grasp_boxes": [{"half_extents": list(half), "pos": [0, 0, 0], "quat": [0, 0, 0, 1]}],
+            "mass": 0.1, "friction": 0.8, "rgba": list(rgba), "metal": False}
+
+
+def hand_scene():
+    """Table; block A (4x3x4 cm) at the origin, half covered by a floating static plate; block B apart.
+
+    Camera straight down from 0.6 m, up vector +y. Returns (spec, rendered).
+    """
+    spec = {"version": scenes.SPEC_VERSION, "scenario": "part_sorting", "support_z": 0.0,
+            "statics": [{"kind": "box", "half_extents": [0.6, 0.6, 0.02], "pos": [0, 0, -0.02],
+                         "quat": [0, 0, 0, 1], "rgba": [0.5, 0.5, 0.5, 1]},
+                        {"kind": "box", "half_extents": [0.03, 0.05, 0.002], "pos": [0.03, 0.0, 0.15],
+                         "quat": [0, 0, 0, 1], "rgba": [0.2, 0.2, 0.8, 1]}],
+            "objects": [{"part": _box_part((0.02, 0.015, 0.02)), "pos": [0.0, 0.0, 0.02], "quat": [0, 0, 0, 1]},
+                        {"part": _box_part((0.015, 0.015, 0.015)), "pos": [-0.12, 0.1, 0.015],
+                         "quat": [0, 0, 0, 1]}],
+            "camera": {"eye": [0.0, 0.0, 0.6], "target": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0],
+                       "fov_deg": 50.0, "near": 0.05, "far": 2.0, "width": SIDE, "height": SIDE},
+            "appearance": render.sample_appearance(np.random.default_rng(0))}
+    client = scenes.connect()
+    try:
+        static_ids, bodies = scenes.build_from_spec(client, spec)
+        rendered = render.render_scene(client, spec, bodies, static_ids, np.random.default_rng(0), _cfg())
+    finally:
+        pybullet.disconnect(client)
+    return spec, rendered
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return hand_scene()
+
+
+def test_projection_matches_pybullet_fov_matrix():
+    camera = {"fov_deg": 50.0, "near": 0.05, "far": 2.0, "width": SIDE, "height": SIDE}
+    np.testing.assert_allclose(cam_lib.projection_matrix(camera),
+                               pybullet.computeProjectionMatrixFOV(50.0, 1.0, 0.05, 2.0), atol=1e-6)
+
+
+def test_camera_conventions_on_the_hand_scene(hand):
+    spec, r = hand
+    K, T = r["K"], r["T_base_cam"]
+    # Looking straight down from 0.6 m: the camera sits at the eye, its optical axis is −z of the base.
+    np.testing.assert_allclose(T[:3, 3], [0, 0, 0.6], atol=1e-6)
+    np.testing.assert_allclose(T[:3, 2], [0, 0, -1], atol=1e-6)
+    # Block B's top centre projects into B's visible mask, and the depth there is 0.6 − 0.03 m.
+    (uv,), (z,) = cam_lib.project(np.array([[-0.12, 0.1, 0.03]]), K, T)
+    col, row = int(uv[0]), int(uv[1])
+    assert r["visible"][row, col] == 2
+    assert abs(r["depth_clean"][row, col] - 0.57) < 2e-3 and abs(z - 0.57) < 1e-6
+    # Back-projection inverts projection.
+    np.testing.assert_allclose(cam_lib.backproject(uv[None], [z], K, T)[0], [-0.12, 0.1, 0.03], atol=1e-6)
+
+
+def test_visibility_of_occluded_and_free_objects(hand):
+    _, r = hand
+    v_a = features.visibility(r["visible"] == 1, r["amodal"][0])
+    v_b = features.visibility(r["visible"] == 2, r["amodal"][1])
+    assert 0.2 < v_a < 0.8  # half hidden under the plate
+    assert v_b == pytest.approx(1.0, abs=1e-6)
+    # The windowed amodal render of a free object equals its visible pixels exactly.
+    np.testing.assert_array_equal(r["amodal"][1], r["visible"] == 2)
+
+
+def test_geometric_grasps_close_across_the_short_side(hand):
+    spec, r = hand
+    g, owner, q = labels.geometric_grasps(spec, r, np.array([False, True]), np.random.default_rng(0), 6, 0.3)
+    assert len(g) >= 1 and (owner == 1).all()
+    # B is a 3x3 cm cube: opening = 3 cm + 2 × 1 cm clearance = 5 cm at 0.57 m; jaw 2 cm.
+    f = float(r["K"][0, 0])
+    np.testing.assert_allclose(g[:, 2], 0.05 * f / 0.57, rtol=0.02)
+    np.testing.assert_allclose(g[:, 3], 0.02 * f / 0.57, rtol=0.02)

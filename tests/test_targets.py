@@ -1,0 +1,105 @@
+"""Target encoding (data_pipeline.targets): hand-worked cells, offsets, sizes, angles, conflicts."""
+
+import numpy as np
+
+from data_pipeline import targets
+from jgrasp import grid
+
+SIZE = 64  # levels: 8x8 (stride 8, locations 0..63), 4x4 (stride 16, 64..79), 2x2 (stride 32, 80..83)
+
+
+def _encode(grasps, quality=None, weight=None, classes=None, att=None, **kw):
+    g = np.asarray(grasps, np.float32).reshape(-1, 5)
+    n = len(g)
+    return targets.encode_targets(
+        g,
+        np.arange(n) + 1 if classes is None else np.asarray(classes),
+        np.ones(n) if quality is None else np.asarray(quality, np.float64),
+        np.ones(n) if weight is None else np.asarray(weight, np.float64),
+        np.zeros((SIZE, SIZE), np.float32) if att is None else att,
+        SIZE, **kw)
+
+
+def test_shapes_match_the_grid():
+    t = _encode(np.zeros((0, 5)))
+    p = grid.num_locations(SIZE)
+    assert p == 84
+    assert {k: v.shape for k, v in t.items()} == {
+        "obj": (p,), "cls": (p,), "box": (p, 4), "angle": (p, 2), "weight": (p,), "att": (p,)}
+    assert t["obj"].sum() == 0 and (t["angle"] == [0, 1]).all()
+
+
+def test_grasp_claims_its_cell_and_the_two_nearest_neighbours():
+    # Centre (19, 29) on stride 8: fx = 2.375, fy = 3.625 -> cell (2, 3); x-fraction < 0.5 -> left
+    # neighbour (1, 3); y-fraction > 0.5 -> lower neighbour (2, 4). Flat index = y * 8 + x.
+    theta = 0.3
+    t = _encode([[19.0, 29.0, 16.0, 8.0, theta]], weight=[0.6], classes=[3])
+    cells = np.flatnonzero(t["obj"])
+    np.testing.assert_array_equal(cells, [25, 26, 34])
+    np.testing.assert_allclose(t["box"][26], [0.375, 0.625, np.log(2.0), 0.0], atol=1e-6)
+    np.testing.assert_allclose(t["box"][25], [1.375, 0.625, np.log(2.0), 0.0], atol=1e-6)
+    np.testing.assert_allclose(t["box"][34], [0.375, -0.375, np.log(2.0), 0.0], atol=1e-6)
+    np.testing.assert_allclose(t["angle"][cells], [[np.sin(0.6), np.cos(0.6)]] * 3, atol=1e-6)
+    np.testing.assert_array_equal(t["cls"][cells], [3, 3, 3])
+    np.testing.assert_allclose(t["weight"][cells], 0.6)
+    np.testing.assert_allclose(t["weight"].sum(), 1.8, rtol=1e-6)  # nothing else is positive
+
+
+def test_offsets_decode_back_to_the_centre():
+    g = np.array([[45.3, 12.8, 30.0, 11.0, -1.2]])
+    t = _encode(g)
+    table = grid.location_table(SIZE)
+    for k in np.flatnonzero(t["obj"]):
+        s = table["stride"][k]
+        centre = (np.array([table["gx"][k], table["gy"][k]]) + t["box"][k, :2]) * s
+        np.testing.assert_allclose(centre, g[0, :2], atol=1e-4)
+        np.testing.assert_allclose(s * np.exp(t["box"][k, 2:]), g[0, 2:4], rtol=1e-5)
+        assert -0.5 < t["box"][k, 0] < 1.5 and -0.5 < t["box"][k, 1] < 1.5
+        np.testing.assert_allclose(np.arctan2(*t["angle"][k]) / 2, g[0, 4], atol=1e-6)
+
+
+def test_level_follows_grasp_size():
+    # max(w, h) = 100 > 8*8 and <= 8*16 -> stride 16 (locations 64..79); 200 -> stride 32.
+    t = _encode([[40.0, 40.0, 100.0, 20.0, 0.0]])
+    cells = np.flatnonzero(t["obj"])
+    assert len(cells) == 3 and cells.min() >= 64 and cells.max() < 80
+    # Centre (40, 40) on stride 16 -> cell (2, 2) = 64 + 2*4 + 2 = 74; fractions 0.5 -> +1 neighbours.
+    np.testing.assert_array_equal(cells, [74, 75, 78])
+    t = _encode([[40.0, 40.0, 200.0, 20.0, 0.0]])
+    assert (np.flatnonzero(t["obj"]) >= 80).all()
+
+
+def test_conflict_keeps_higher_quality_then_smaller_area():
+    same_centre = [[19.0, 29.0, 16.0, 8.0, 0.0], [19.0, 29.0, 12.0, 6.0, 1.0]]
+    t = _encode(same_centre, quality=[1.0, 0.5], classes=[1, 2])
+    np.testing.assert_array_equal(t["cls"][[25, 26, 34]], [1, 1, 1])  # quality wins over area
+    t = _encode(same_centre, quality=[1.0, 1.0], classes=[1, 2])
+    np.testing.assert_array_equal(t["cls"][[25, 26, 34]], [2, 2, 2])  # equal quality: smaller area
+    np.testing.assert_allclose(t["box"][26, 2:], np.log([12 / 8, 6 / 8]), atol=1e-6)
+    t = _encode([same_centre[0], same_centre[0]], classes=[1, 2])
+    np.testing.assert_array_equal(t["cls"][[25, 26, 34]], [1, 1, 1])  # all equal: lower index
+
+
+def test_weight_floor_and_border_cells():
+    # Centre (3, 3): fractions 0.375 -> neighbours at x = -1 and y = -1 do not exist: one cell only.
+    t = _encode([[3.0, 3.0, 8.0, 8.0, 0.0]], weight=[0.1], min_weight=0.25)
+    np.testing.assert_array_equal(np.flatnonzero(t["obj"]), [0])
+    np.testing.assert_allclose(t["weight"][0], 0.25)
+
+
+def test_grasp_with_centre_outside_is_ignored():
+    t = _encode([[-1.0, 10.0, 8.0, 8.0, 0.0], [10.0, 64.0, 8.0, 8.0, 0.0]])
+    assert t["obj"].sum() == 0
+
+
+def test_attention_target_is_visibility_on_visible_pixels_area_averaged():
+    mask = np.zeros((SIZE, SIZE), np.int32)
+    mask[:32, :32] = 1  # top-left quarter, visibility 0.5
+    mask[32:, 32:] = 2  # bottom-right quarter, visibility 1.0
+    att_map = targets.attention_target(mask, np.array([0.5, 1.0], np.float32))
+    assert att_map[0, 0] == 0.5 and att_map[63, 63] == 1.0 and att_map[0, 63] == 0.0
+    att = _encode(np.zeros((0, 5)), att=att_map)["att"]
+    levels = [att[s] for s in grid.level_slices(SIZE)]
+    np.testing.assert_allclose(levels[2], [0.5, 0.0, 0.0, 1.0])  # 2x2 grid, one quarter per cell
+    np.testing.assert_allclose(levels[0].reshape(8, 8)[:4, :4], 0.5)
+    np.testing.assert_allclose(levels[1].reshape(4, 4)[2:, 2:], 1.0)

@@ -1,0 +1,102 @@
+"""Checkpoint retention (last N + best), loading for eval/export, run files."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import grain
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from jgrasp.train import checkpoint
+from jgrasp.train import config as train_config
+from jgrasp.train import state as st
+from tests import train_standin as ts
+
+
+def _host_state(seed: int, ema: bool = False):
+    model = ts.TinyDetector()
+    optimizer = st.make_optimizer(ts.optim_cfg(), 10)
+    s = st.create_train_state(model, optimizer, jax.random.key(seed), (ts.SIZE, ts.SIZE, 3), ts.loss_cfg(), ema=ema)
+    return jax.device_get(s)
+
+
+def _config(tmp_path, keep_last=2):
+    c = ml_collections.ConfigDict({"train": train_config.train_default(), "optim": train_config.optim_default(),
+                                   "data": {"root": str(tmp_path / "no-data")}, "name": "t"})
+    c.train.keep_last = keep_last
+    return c
+
+
+def test_keeps_last_n_and_best_and_load_params_picks_best(tmp_path):
+    config = _config(tmp_path)
+    workdir = str(tmp_path / "run")
+    checkpoint.write_run_files(workdir, config)
+    states = {step: _host_state(step) for step in (2, 4, 6, 8, 10)}
+    iterator = iter(grain.MapDataset.range(100).to_iter_dataset())
+    val = {2: 3.0, 4: 1.0, 8: 2.0}  # steps 6 and 10 had no validation
+    with checkpoint.make_manager(workdir, config.train) as manager:
+        for step, s in states.items():
+            next(iterator)
+            checkpoint.save(manager, step, s, iterator, {"val/loss": val[step]} if step in val else None)
+    kept = sorted(int(d) for d in os.listdir(os.path.join(workdir, "ckpt")) if d.isdigit())
+    assert kept == [4, 8, 10]  # last 2 (8, 10) + best (4)
+    assert checkpoint.checkpoint_steps(workdir) == {"latest": 10, "best": 4}
+    params, loaded_config = checkpoint.load_params(workdir)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(states[4].params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert loaded_config.train.keep_last == 2
+    params10, _ = checkpoint.load_params(os.path.join(workdir, "ckpt", "10"))
+    for a, b in zip(jax.tree.leaves(params10), jax.tree.leaves(states[10].params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # Restoring the latest gives back the state and the data position.
+    fresh = iter(grain.MapDataset.range(100).to_iter_dataset())
+    with checkpoint.make_manager(workdir, config.train) as manager:
+        restored, step = checkpoint.restore_latest(manager, _host_state(0), fresh)
+    assert step == 10 and next(fresh) == 5
+    assert isinstance(restored, st.TrainState)
+
+
+def test_load_params_prefers_ema(tmp_path):
+    config = _config(tmp_path)
+    workdir = str(tmp_path / "run")
+    checkpoint.write_run_files(workdir, config)
+    s = _host_state(0, ema=True)
+    s = s.replace(ema_params=jax.tree.map(lambda p: p + 1.0, s.params))
+    with checkpoint.make_manager(workdir, config.train) as manager:
+        checkpoint.save(manager, 1, s)
+    ema, _ = checkpoint.load_params(workdir)
+    raw, _ = checkpoint.load_params(workdir, prefer_ema=False)
+    leaf = jax.tree.leaves(s.params)[0]
+    np.testing.assert_array_equal(jax.tree.leaves(ema)[0], leaf + 1.0)
+    np.testing.assert_array_equal(jax.tree.leaves(raw)[0], leaf)
+
+
+def test_load_params_errors_name_the_path(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such run"):
+        checkpoint.load_params(str(tmp_path / "missing"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="not a run directory"):
+        checkpoint.load_params(str(tmp_path / "empty"))
+    config = _config(tmp_path)
+    workdir = str(tmp_path / "run")
+    checkpoint.write_run_files(workdir, config)
+    os.makedirs(os.path.join(workdir, "ckpt"))
+    with pytest.raises(FileNotFoundError, match="no complete checkpoint"):
+        checkpoint.load_params(workdir)
+
+
+def test_run_files_record_config_versions_and_manifest(tmp_path):
+    config = _config(tmp_path)
+    os.makedirs(config.data.root)
+    with open(os.path.join(config.data.root, "manifest.json"), "w") as f:
+        json.dump({"name": "x", "num_scenes": 3}, f)
+    workdir = str(tmp_path / "run")
+    checkpoint.write_run_files(workdir, config)
+    assert checkpoint.read_config(workdir).train.keep_last == config.train.keep_last
+    info = json.load(open(os.path.join(workdir, "run_info.json")))
+    assert info["packages"]["optax"] and "git_commit" in info
+    assert json.load(open(os.path.join(workdir, "dataset_manifest.json")))["num_scenes"] == 3

@@ -1,0 +1,137 @@
+"""The training loop end to end on the ``tiny`` experiment (real model, loss and pipeline).
+
+Compiled programs go to a persistent XLA cache shared with the subprocesses,
+so the run that is killed and the run that resumes it do not pay the compile again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import tiny
+from jgrasp.train import checkpoint, loop
+from tests import train_data
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STEPS = 8
+
+pytestmark = pytest.mark.xdist_group("train_loop")
+
+
+@pytest.fixture(scope="module")
+def scratch():
+    """A private temp dir: pytest's own basetemp is pruned by other concurrent pytest sessions."""
+    path = tempfile.mkdtemp(prefix="jgrasp-train-test-")
+    yield path
+    shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def cache_dir(scratch):
+    path = os.path.join(scratch, "xla_cache")
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
+@pytest.fixture(scope="module")
+def data_root(scratch):
+    return train_data.write_dataset(os.path.join(scratch, "data"), size=64)
+
+
+def tiny_config(data_root: str, workdir: str):
+    c = tiny.get_config()
+    c.data.root = data_root
+    c.workdir = workdir
+    c.train.steps = STEPS
+    c.train.keep_last = STEPS  # keep every checkpoint: the resume test compares them step by step
+    return c
+
+
+def params_hash(params) -> str:
+    h = hashlib.sha256()
+    for path, leaf in sorted(jax.tree_util.tree_leaves_with_path(params), key=lambda kv: str(kv[0])):
+        h.update(str(path).encode())
+        h.update(np.ascontiguousarray(leaf).tobytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def reference_run(cache_dir, data_root, scratch):
+    workdir = os.path.join(scratch, "reference")
+    result = loop.train_and_evaluate(tiny_config(data_root, workdir))
+    return workdir, result
+
+
+def test_tiny_end_to_end_writes_everything_and_loads_back(reference_run):
+    workdir, result = reference_run
+    for name in ("config.json", "run_info.json", "dataset_manifest.json", "metrics.jsonl", "curves.png"):
+        assert os.path.exists(os.path.join(workdir, name)), name
+    info = json.load(open(os.path.join(workdir, "run_info.json")))
+    assert info["packages"]["jax"] == jax.__version__
+    records = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
+    train_steps = [r["step"] for r in records if "train/loss" in r]
+    assert train_steps == [2, 4, 6, 8]
+    assert all(np.isfinite(r["val/loss"]) for r in records if "val/loss" in r)
+    steps = checkpoint.checkpoint_steps(workdir)
+    kept = sorted(int(d) for d in os.listdir(os.path.join(workdir, "ckpt")) if d.isdigit())
+    assert steps["latest"] == STEPS and kept == [2, 4, 6, 8]
+    best = min(kept, key=lambda s: [r["val/loss"] for r in records if r["step"] == s and "val/loss" in r][0])
+    assert steps["best"] == best
+    params, config = checkpoint.load_params(os.path.join(workdir, "ckpt", str(STEPS)))
+    assert config.train.steps == STEPS and config.model.variant == "n"
+    assert params_hash(params) == params_hash(result["state"].params)
+    with pytest.raises(FileNotFoundError, match="not a run directory"):
+        checkpoint.load_params(os.path.join(workdir, "tb"))
+
+
+def test_two_runs_are_bitwise_identical(reference_run, data_root, scratch):
+    _, reference = reference_run
+    again = loop.train(tiny_config(data_root, os.path.join(scratch, "again")))
+    assert params_hash(again["state"].params) == params_hash(reference["state"].params)
+    assert params_hash(again["state"].opt_state) == params_hash(reference["state"].opt_state)
+
+
+def test_sigkill_then_resume_ends_bitwise_equal(reference_run, data_root, cache_dir, scratch):
+    reference_dir, reference = reference_run
+    workdir = os.path.join(scratch, "killed")
+    script = (
+        f"import sys; sys.path.insert(0, {ROOT!r});"
+        "from tests.test_train_loop import tiny_config; from jgrasp.train import loop;"
+        f"loop.train(tiny_config({data_root!r}, {workdir!r}))"
+    )
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": cache_dir, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+           "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0", "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    first_ckpt = os.path.join(workdir, "ckpt", "2")
+    deadline = time.time() + 300
+    while not os.path.isdir(first_ckpt) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before it could be killed:\n" + proc.stderr.read().decode()[-2000:]
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    proc.stderr.close()
+    killed_at = checkpoint.checkpoint_steps(workdir)["latest"]
+    assert killed_at is not None and killed_at < STEPS
+
+    resumed = loop.train(tiny_config(data_root, workdir))
+    for step in range(killed_at, STEPS + 1, 2):  # the first step that differs, if any
+        a, _ = checkpoint.load_params(os.path.join(reference_dir, "ckpt", str(step)), prefer_ema=False)
+        b, _ = checkpoint.load_params(os.path.join(workdir, "ckpt", str(step)), prefer_ema=False)
+        assert params_hash(a) == params_hash(b), f"resumed from step {killed_at}, differs at step {step}"
+    assert params_hash(resumed["state"].params) == params_hash(reference["state"].params)
+    assert int(resumed["state"].step) == STEPS

@@ -1,0 +1,69 @@
+"""A tiny stand-in model + loss with the contract's shapes, for step-level tests only.
+
+It lets the step, vmap and device tests run in a second without the real
+detector; the end-to-end tests use the real model, loss and pipeline.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+NUM_CLASSES = 2
+SIZE = 32
+P = (SIZE // 8) ** 2  # one level only: enough for the step
+
+
+class TinyDetector(nn.Module):
+    @nn.compact
+    def __call__(self, images):
+        x = nn.Conv(4, (3, 3), strides=(2, 2))(images)
+        x = nn.gelu(x)
+        x = nn.Conv(NUM_CLASSES + 7, (3, 3), strides=(4, 4))(x)
+        raw = x.reshape(x.shape[0], -1, NUM_CLASSES + 7)
+        return raw, {"attention": jax.nn.sigmoid(raw[..., 0])}
+
+
+def tiny_loss(raw, aux, targets, loss_cfg):
+    obj = jnp.mean(optax_bce(raw[..., NUM_CLASSES], targets["obj"]))
+    box = jnp.mean(jnp.abs(raw[..., NUM_CLASSES + 1:NUM_CLASSES + 5] - targets["box"]))
+    att = jnp.mean((aux["attention"] - targets["att"]) ** 2)
+    terms = {"obj": obj, "box": box, "att": att}
+    total = loss_cfg.obj_weight * obj + loss_cfg.box_weight * box + loss_cfg.att_weight * att
+    return total, terms
+
+
+def optax_bce(logits, labels):
+    return jnp.maximum(logits, 0) - logits * labels + jnp.log1p(jnp.exp(-jnp.abs(logits)))
+
+
+def loss_cfg():
+    c = ml_collections.ConfigDict()
+    c.obj_weight = 1.0
+    c.box_weight = 0.5
+    c.att_weight = 0.1
+    return c
+
+
+def optim_cfg(**overrides):
+    from jgrasp.train.config import optim_default
+    c = optim_default()
+    c.warmup_steps = 2
+    c.lr = 1e-2
+    c.update(overrides)
+    return c
+
+
+def batch(seed: int, b: int = 4) -> dict:
+    rng = np.random.default_rng(seed)
+    return {
+        "image": rng.normal(size=(b, SIZE, SIZE, 3)).astype(np.float32),
+        "targets": {
+            "obj": (rng.random((b, P)) < 0.3).astype(np.float32),
+            "box": rng.normal(size=(b, P, 4)).astype(np.float32),
+            "att": rng.random((b, P)).astype(np.float32),
+        },
+    }
