@@ -11,7 +11,7 @@ ARGS ?=
 CKPT ?=
 SWEEP ?=
 
-.PHONY: venv test lint data montage export-yolo train eval sweep bench bench-data model-info clean
+.PHONY: venv test lint data montage export-yolo train eval sweep bench bench-data bench-train model-info clean
 
 venv: $(STAMP)
 

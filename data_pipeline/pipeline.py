@@ -48,6 +48,8 @@ key                 shape, dtype         meaning
 ``targets``         dict of [B, P, ...]  obj, cls, box, angle, weight, att (data_pipeline.targets)
 ``gt_grasps``       [B, N, 5] f32        (cx, cy, w, h, θ) in input pixels after letterbox
 ``gt_class``        [B, N] int32         class id, 0 where padded
+``gt_object``       [B, N] int32         index of the grasp's object in the sample (``grasp_object``):
+                                         the alternative grasps of one object share it; -1 where padded
 ``gt_valid``        [B, N] bool          real grasp (not padding)
 ``gt_visibility``   [B, N] f32           v_i of the grasp's object (Eq. 2)
 ``scenario``        [B] int32            vocabulary.SCENARIOS id, -1 unknown
@@ -259,13 +261,14 @@ class ExampleBuilder:
             grasps, keep = augment.transform_labels(sample_grasps, affine, size)
 
             visibility = np.asarray(sample["object_visibility"], np.float32)
-            grasp_vis = visibility[sample["grasp_object"]] if len(grasps) else np.zeros(0, np.float32)
-            grasps, cls = grasps[keep], sample["grasp_class"][keep]
+            grasp_object = np.asarray(sample["grasp_object"], np.int32)
+            grasp_vis = visibility[grasp_object] if len(grasps) else np.zeros(0, np.float32)
+            grasps, cls, grasp_object = grasps[keep], sample["grasp_class"][keep], grasp_object[keep]
             quality, grasp_vis = sample["grasp_quality"][keep], grasp_vis[keep]
             head_targets = targets_lib.encode_targets(
                 grasps, cls, quality, grasp_vis, targets_lib.attention_target(mask, visibility), size,
                 size_ratio=cfg.targets.size_ratio, min_weight=cfg.targets.min_weight)
-            gt = self._padded_ground_truth(grasps, cls, quality, grasp_vis, src)
+            gt = self._padded_ground_truth(grasps, cls, grasp_object, quality, grasp_vis, src)
         except SampleError:
             raise
         except geometry.DegenerateGraspError as e:  # already names the file
@@ -293,6 +296,7 @@ class ExampleBuilder:
             "targets": empty,
             "gt_grasps": np.zeros((n, 5), np.float32),
             "gt_class": np.zeros(n, np.int32),
+            "gt_object": np.full(n, -1, np.int32),
             "gt_valid": np.zeros(n, bool),
             "gt_visibility": np.zeros(n, np.float32),
             "scenario": np.int32(-1),
@@ -327,23 +331,25 @@ class ExampleBuilder:
             depth = np.where(bad, 0.0, depth).astype(np.float32)
         return depth
 
-    def _padded_ground_truth(self, grasps, cls, quality, vis, src) -> dict[str, np.ndarray]:
+    def _padded_ground_truth(self, grasps, cls, obj, quality, vis, src) -> dict[str, np.ndarray]:
         n = int(self._cfg.max_grasps)
         if len(grasps) > n:
             logging.log_first_n(logging.WARNING, "%s: %d grasps > config.data.max_grasps=%d; keeping the "
                                 "best by quality (reported for the first 5 such images only)", 5,
                                 src, len(grasps), n)
             order = np.argsort(-np.asarray(quality), kind="stable")[:n]
-            grasps, cls, vis = grasps[order], cls[order], vis[order]
+            grasps, cls, obj, vis = grasps[order], cls[order], obj[order], vis[order]
         k = len(grasps)
         out = {
             "gt_grasps": np.zeros((n, 5), np.float32),
             "gt_class": np.zeros(n, np.int32),
+            "gt_object": np.full(n, -1, np.int32),
             "gt_valid": np.zeros(n, bool),
             "gt_visibility": np.zeros(n, np.float32),
         }
         out["gt_grasps"][:k] = grasps
         out["gt_class"][:k] = cls
+        out["gt_object"][:k] = obj
         out["gt_valid"][:k] = True
         out["gt_visibility"][:k] = vis
         return out

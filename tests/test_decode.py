@@ -60,16 +60,6 @@ def test_decode_per_class_and_sorting():
         decode.decode(raw[:, :-1], image_size=SIZE, num_classes=C, top_k=10)
 
 
-def test_undo_letterbox():
-    # An original 200x100 image letterboxed to 64: scale 0.32, pad_y = (64 - 32) / 2 = 16.
-    original = np.array([[100.0, 50.0, 40.0, 10.0, 0.3]])
-    lb = np.array([0.32, 0.0, 16.0])
-    letterboxed = original.copy()
-    letterboxed[:, :4] *= 0.32
-    letterboxed[:, 1] += 16.0
-    np.testing.assert_allclose(decode.undo_letterbox(letterboxed, lb), original, atol=1e-9)
-
-
 def random_grasps(rng, n, extent=60):
     return np.column_stack([rng.uniform(0, extent, (n, 2)), rng.uniform(3, 20, (n, 2)), rng.uniform(-1.5, 1.5, n)])
 

@@ -22,7 +22,7 @@ from data_pipeline import pipeline
 from jgrasp import grid
 from jgrasp.bench.data import synthetic_samples
 from jgrasp.eval import config as eval_config
-from jgrasp.eval import decode, report, run
+from jgrasp.eval import decode, metrics, report, run
 from tests.test_decode import raw_from_targets
 
 SIZE, C = 64, 5
@@ -78,12 +78,37 @@ def test_oracle_predictions_score_perfect_map(tmp_path, splits):
     test = out["splits"]["test"]
     assert test["num_images"] == 6
     assert test["num_gt"] == sum(len(s["grasps"]) for s in splits["test"])
+    # Object-level matching (the default); these samples label one grasp per object.
+    assert test["match"] == "object"
+    assert test["num_targets"] == sum(len(np.unique(s["grasp_object"])) for s in splits["test"])
     assert test["map50"] == pytest.approx(1.0)
     assert test["rectangle"]["top1"] == 1.0
     assert test["table2"]["recall"] == pytest.approx(1.0) and test["table2"]["accuracy"] == pytest.approx(1.0)
     # Errors are measured in original pixels: letterbox undone, so a perfect fit has ~0 error.
     assert test["overall_errors"]["centre_error_px"] < 1e-3 and test["overall_errors"]["iou"] > 0.999
     assert out["sim"]["num_scenes"] == 3 and out["sim"]["top1"] == pytest.approx(1 / 3)
+
+
+def test_results_carry_each_grasps_object(tmp_path, splits):
+    # All grasps of an image relabelled as alternatives of its object 0: the results must say so,
+    # and the oracle (one detection per labelled grasp) then finds each image's one target once.
+    cfg = make_config(tmp_path)
+    samples = copy.deepcopy(splits["test"])
+    for s in samples:
+        s["grasp_object"] = np.zeros(len(s["grasps"]), np.int32)
+        s["grasp_class"] = np.full(len(s["grasps"]), s["object_class"][0], np.int32)  # an object has one class
+    truth = pipeline.make_iterator(cfg, "test", train=False, source=samples)
+
+    def oracle(params, images):
+        t = next(truth)["targets"]
+        raw = np.stack([raw_from_targets({k: t[k][b] for k in ("obj", "cls", "box", "angle")})
+                        for b in range(len(images))])
+        return decode.decode(raw, image_size=SIZE, num_classes=C, top_k=cfg.eval.top_k)
+
+    results, _ = run.collect_results(cfg, "test", oracle, None, samples)
+    assert [r["gt_object"].tolist() for r in results] == [[0] * len(s["grasps"]) for s in samples]
+    t2 = metrics.detection_scores(results, 0.0)
+    assert (t2["tp"], t2["fn"]) == (len(samples), 0)
 
 
 class StandInDetector(nn.Module):

@@ -9,10 +9,13 @@ from jgrasp.eval import config as eval_config
 from jgrasp.eval import metrics
 
 
-def result(pred, gt, scores=None, pred_class=None, gt_class=None, scenario=0, image_area=100.0 * 100.0):
+def result(pred, gt, scores=None, pred_class=None, gt_class=None, scenario=0, image_area=100.0 * 100.0,
+           gt_object=None):
+    """One image's result; without ``gt_object`` every rectangle is its own object (the pre-object cases)."""
     pred = np.asarray(pred, np.float64).reshape(-1, 5)
     gt = np.asarray(gt, np.float64).reshape(-1, 5)
     return {
+        "gt_object": np.asarray(gt_object if gt_object is not None else np.arange(len(gt)), np.int64),
         "pred_grasps": pred,
         "pred_score": np.asarray(scores if scores is not None else np.linspace(0.9, 0.5, len(pred)), np.float64),
         "pred_class": np.asarray(pred_class if pred_class is not None else np.zeros(len(pred)), np.int64),
@@ -180,3 +183,112 @@ def test_evaluate_results_groups_by_scenario():
     assert out["per_scenario"]["s0"]["map50"] == 1.0 and out["per_scenario"]["s2"]["map50"] == 0.0
     assert out["map50"] == pytest.approx(0.5)  # one of two GT found at precision 1
     assert out["per_scenario"]["s0"]["iou"] == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------ object-level matching (rectangle sets)
+
+# One object labelled with 3 alternative grasps: GRIP_A, the same jaw across it (GRIP_B, IoU 36/204 = 0.18
+# with A) and A shifted 10 px along the closing axis (GRIP_C, IoU 60/180 = 0.33 with A).
+GRIP_A = [50.0, 50.0, 20.0, 6.0, 0.0]
+GRIP_B = [50.0, 50.0, 20.0, 6.0, np.pi / 2 - 0.01]
+GRIP_C = [60.0, 50.0, 20.0, 6.0, 0.0]
+ONE_OBJECT = dict(gt=[GRIP_A, GRIP_B, GRIP_C], gt_object=[0, 0, 0])
+FAR = [85.0, 85.0, 10.0, 10.0, 0.0]
+
+
+def test_alternative_rectangles_are_one_target_in_object_mode_and_three_in_grasp_mode():
+    iou = geometry.rotated_iou_matrix([GRIP_A], [GRIP_A, GRIP_B, GRIP_C])[0]
+    assert iou[0] == pytest.approx(1.0) and iou[1] < 0.5 and iou[2] == pytest.approx(1 / 3)
+    r = result([GRIP_A], **ONE_OBJECT, scores=[0.9])
+    # Object mode: the one object is found at precision 1 -> AP 1, recall 1.
+    assert metrics.mean_average_precision([r], 1)["map"] == pytest.approx(1.0)
+    assert metrics.map_over_range([r], 1) == pytest.approx(1.0)
+    t2 = metrics.detection_scores([r], 0.5)
+    assert (t2["tp"], t2["fp"], t2["fn"], t2["recall"]) == (1, 0, 0, 1.0)
+    # Grasp mode: 3 ground truths, 1 found at precision 1 -> recall 1/3, AP = 1/3 · 1.
+    t2 = metrics.detection_scores([r], 0.5, match="grasp")
+    assert (t2["tp"], t2["fp"], t2["fn"]) == (1, 0, 2) and t2["recall"] == pytest.approx(1 / 3)
+    assert metrics.mean_average_precision([r], 1, match="grasp")["map"] == pytest.approx(1 / 3)
+
+
+def test_two_detections_on_two_alternatives_of_one_object_are_one_tp_one_fp():
+    r = result([GRIP_A, GRIP_B], **ONE_OBJECT, scores=[0.9, 0.8])
+    (matched,) = metrics.match_results([r], 0.5)
+    assert matched.tolist() == [0, -1]  # the object is taken by the first; the second has nothing left
+    t2 = metrics.detection_scores([r], 0.5)
+    assert (t2["tp"], t2["fp"], t2["fn"]) == (1, 1, 0)
+    assert t2["accuracy"] == pytest.approx(0.5) and t2["recall"] == pytest.approx(1.0)
+    # The FP comes after the TP reached recall 1: AP stays 1 (all-point interpolation).
+    assert metrics.mean_average_precision([r], 1)["map"] == pytest.approx(1.0)
+    # Scores swapped: B, an acceptable answer as well, is now the TP and A the FP; AP still 1.
+    r = result([GRIP_A, GRIP_B], **ONE_OBJECT, scores=[0.8, 0.9])
+    assert metrics.match_results([r], 0.5)[0].tolist() == [-1, 0]
+    assert metrics.mean_average_precision([r], 1)["map"] == pytest.approx(1.0)
+    # A FP ranked above the TP: precision 1/2 at recall 1 -> AP 0.5.
+    r = result([FAR, GRIP_A], **ONE_OBJECT, scores=[0.9, 0.8])
+    assert metrics.mean_average_precision([r], 1)["map"] == pytest.approx(0.5)
+    # Grasp mode: both are TPs (2 of 3 ground truths), nothing is a FP.
+    t2 = metrics.detection_scores([result([GRIP_A, GRIP_B], **ONE_OBJECT, scores=[0.9, 0.8])], 0.5, match="grasp")
+    assert (t2["tp"], t2["fp"], t2["fn"]) == (2, 0, 1)
+
+
+def test_detection_matching_no_rectangle_is_a_false_positive():
+    r = result([FAR], **ONE_OBJECT, scores=[0.9])
+    t2 = metrics.detection_scores([r], 0.5)
+    assert (t2["tp"], t2["fp"], t2["fn"]) == (0, 1, 1)
+    assert metrics.mean_average_precision([r], 1)["map"] == 0.0
+
+
+def test_detection_takes_the_best_free_object_of_its_class():
+    # Object 0 (class 0): GRIP_A, GRIP_C. Object 1 (class 0): a rectangle 4 px right of A (IoU 16/24 = 0.67
+    # with A). Object 2 (class 1): exactly A. The first detection sits on A: best object 0 (IoU 1; object
+    # 2 is of another class). The second, on the object-1 rectangle, has IoU 0.67 with object 0's A but
+    # object 0 is taken, so it matches object 1.
+    near = [54.0, 50.0, 20.0, 6.0, 0.0]
+    gt = [GRIP_A, GRIP_C, near, GRIP_A]
+    r = result([GRIP_A, near], gt, scores=[0.9, 0.8], gt_object=[0, 0, 1, 2], gt_class=[0, 0, 0, 1])
+    (matched,) = metrics.match_results([r], 0.5)
+    targets = metrics.ground_truth_targets(r)
+    assert targets[0].tolist() == [0, 0, 1, 2] and targets[1].tolist() == [0, 0, 1]
+    assert matched.tolist() == [0, 1]
+    out = metrics.mean_average_precision([r], num_classes=2)
+    assert out["ap"] == [pytest.approx(1.0), pytest.approx(0.0)]  # class 1's object is never detected
+
+
+def test_ground_truth_targets_group_by_object_and_class_and_reject_unknown_modes():
+    r = result([], [GRIP_A, GRIP_B, GRIP_C], gt_object=[3, 1, 3], gt_class=[2, 4, 2])
+    target, cls = metrics.ground_truth_targets(r)
+    assert target.tolist() == [1, 0, 1] and cls.tolist() == [4, 2]
+    target, cls = metrics.ground_truth_targets(r, "grasp")
+    assert target.tolist() == [0, 1, 2] and cls.tolist() == [2, 4, 2]
+    with pytest.raises(ValueError, match="config.eval.match"):
+        metrics.ground_truth_targets(r, "rectangle")
+
+
+def test_localization_errors_use_the_best_rectangle_of_the_matched_object():
+    # A detection 1 px right of GRIP_C: IoU 9/31 = 0.29 with A, 19/21 = 0.90 with C -> measured against C.
+    # A second one, 2 px right of A (IoU 18/22 = 0.82 with A), loses the one-to-one assignment of
+    # the single object to the first (0.90 > 0.82), so there is one pair only.
+    pred = [[61.0, 50.0, 20.0, 6.0, 0.0], [52.0, 50.0, 20.0, 6.0, 0.0]]
+    r = result(pred, **ONE_OBJECT, scores=[0.9, 0.8])
+    pairs = metrics.localization_pairs([r], score_threshold=0.0)
+    np.testing.assert_allclose(pairs["centre_error_px"], [1.0])
+    np.testing.assert_allclose(pairs["iou"], [19 / 21])
+    assert metrics.summarize_pairs(pairs)["prior_score"] == pytest.approx(0.9)
+    # Grasp mode: both detections are paired with a rectangle of their own (C and A).
+    assert metrics.summarize_pairs(metrics.localization_pairs([r], 0.0, match="grasp"))["count"] == 2
+
+
+def test_evaluate_results_follows_config_match():
+    cfg = eval_config.default()
+    assert cfg.match == "object"
+    r = result([GRIP_A], **ONE_OBJECT, scores=[0.9])
+    out = metrics.evaluate_results([r], num_classes=1, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5)
+    assert (out["num_gt"], out["num_targets"], out["match"]) == (3, 1, "object")
+    assert out["map50"] == pytest.approx(1.0) and out["table2"]["recall"] == pytest.approx(1.0)
+    assert out["per_scenario"]["s0"]["map50"] == pytest.approx(1.0) and out["pr_curves"][0]["num_gt"] == 1
+    cfg.match = "grasp"
+    out = metrics.evaluate_results([r], num_classes=1, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5)
+    assert (out["num_gt"], out["num_targets"]) == (3, 3)
+    assert out["map50"] == pytest.approx(1 / 3) and out["table2"]["recall"] == pytest.approx(1 / 3)
+    assert out["rectangle"]["top1"] == 1.0  # set-based in both modes

@@ -56,6 +56,7 @@ def test_batch_layout_matches_the_contract(samples, channels, c):
         "image": ((BATCH, SIZE, SIZE, c), np.float32),
         "gt_grasps": ((BATCH, n, 5), np.float32),
         "gt_class": ((BATCH, n), np.int32),
+        "gt_object": ((BATCH, n), np.int32),
         "gt_valid": ((BATCH, n), np.bool_),
         "gt_visibility": ((BATCH, n), np.float32),
         "scenario": ((BATCH,), np.int32),
@@ -73,6 +74,15 @@ def test_batch_layout_matches_the_contract(samples, channels, c):
     assert batch["valid"].all() and np.isfinite(batch["image"]).all()
     assert (t["obj"].sum(1) > 0).all()  # every synthetic image has a grasp left after augmentation
     assert (batch["gt_grasps"][batch["gt_valid"]][:, :2] < SIZE).all()
+    # gt_object follows its grasps through augmentation and dropping: the class and visibility
+    # carried beside it must be those of the object it names (classes i % 5, random visibilities).
+    assert (batch["gt_object"][~batch["gt_valid"]] == -1).all()
+    for row in range(BATCH):
+        s, ok = samples[batch["index"][row]], batch["gt_valid"][row]
+        obj = batch["gt_object"][row][ok]
+        assert len(obj) and (obj >= 0).all()
+        np.testing.assert_array_equal(batch["gt_class"][row][ok], s["object_class"][obj])
+        np.testing.assert_array_equal(batch["gt_visibility"][row][ok], s["object_visibility"][obj])
 
 
 def test_eval_sees_every_image_once_unaugmented_and_maps_back(samples):
@@ -94,6 +104,7 @@ def test_eval_sees_every_image_once_unaugmented_and_maps_back(samples):
             np.testing.assert_allclose(back[:, :4], s["grasps"][:, :4], atol=1e-3)
             np.testing.assert_allclose(geometry.angle_difference(back[:, 4], s["grasps"][:, 4]), 0, atol=1e-5)
             np.testing.assert_allclose(b["gt_visibility"][row][: len(s["grasps"])], s["object_visibility"])
+            np.testing.assert_array_equal(b["gt_object"][row][: len(s["grasps"])], s["grasp_object"])
             assert b["scenario"][row] == s["scenario"]
 
 
@@ -279,6 +290,17 @@ def test_augmented_batches_keep_labels_on_the_painted_objects():
         assert (bright & label).sum() / (bright | label).sum() > 0.75
 
 
+def test_unletterbox_grasps_by_hand():
+    # An original 200x100 image letterboxed to 64: scale 0.32, pad_y = (64 - 32) / 2 = 16.
+    # (The evaluator maps its predictions back with this same function.)
+    original = np.array([[100.0, 50.0, 40.0, 10.0, 0.3]])
+    lb = np.array([0.32, 0.0, 16.0])
+    letterboxed = original.copy()
+    letterboxed[:, :4] *= 0.32
+    letterboxed[:, 1] += 16.0
+    np.testing.assert_allclose(augment.unletterbox_grasps(letterboxed, lb), original, rtol=1e-6)
+
+
 def test_too_many_grasps_keeps_the_best_and_preprocess_matches_eval(samples):
     from data_pipeline.sample import make_sample
 
@@ -291,6 +313,7 @@ def test_too_many_grasps_keeps_the_best_and_preprocess_matches_eval(samples):
     assert b["gt_valid"][0].tolist() == [True, True]
     np.testing.assert_allclose(augment.unletterbox_grasps(b["gt_grasps"][0], b["letterbox"][0])[:, :2],
                                g[[3, 1], :2], atol=1e-4)  # qualities 0.95 and 0.9
+    assert b["gt_object"][0].tolist() == [3, 1]  # each kept grasp keeps its own object (default: one per grasp)
     image, letterbox = pipeline.preprocess(s["rgb"], s["depth"], cfg.data, pipeline.load_grasp_prior(cfg.data.root))
     first = next(pipeline.make_iterator(cfg, "test", train=False, source=samples))
     np.testing.assert_array_equal(image, first["image"][0])

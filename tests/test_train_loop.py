@@ -39,8 +39,10 @@ def scratch():
 
 
 @pytest.fixture(scope="module")
-def cache_dir(scratch):
-    path = os.path.join(scratch, "xla_cache")
+def cache_dir():
+    # Outside `scratch`: jax keeps writing to the cache dir after this module's teardown, so it must
+    # outlive the module (content-addressed, so sharing it between runs is safe).
+    path = os.path.join(tempfile.gettempdir(), "jgrasp-test-xla-cache")
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -3,7 +3,7 @@
 ``make eval EXP=<name> [CKPT=<run dir | ckpt dir | ckpt/<step>>] [ARGS="--compare=<other ckpt> --out=<dir>"]``
 runs :func:`jgrasp.eval.run.evaluate_for_config`; modules, in the order data flows:
 
-* :mod:`~jgrasp.eval.decode`: raw ``[B, P, C+7]`` -> top-k candidates (jitted), letterbox undo;
+* :mod:`~jgrasp.eval.decode`: raw ``[B, P, C+7]`` -> top-k candidates (jitted; letterbox undo: ``data_pipeline.augment.unletterbox_grasps``);
 * :mod:`~jgrasp.eval.nms`: greedy rotated NMS (shapely);
 * :mod:`~jgrasp.eval.metrics`: mAP (VOC all-point), rectangle metric, Table 2-4 quantities;
 * :mod:`~jgrasp.eval.sim_success`: predicted grasps executed by the simulated gripper;

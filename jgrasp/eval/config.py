@@ -13,6 +13,14 @@ def default() -> ml_collections.ConfigDict:
     undone). The thresholds are COCO's 32² px and 96² px rescaled to a
     640 × 640 image: ``small < (32/640)² = 0.25 %`` ≤ ``medium < (96/640)² =
     2.25 %`` ≤ ``large``.
+
+    Matching (``match``): ``"object"`` (default) scores each labelled object
+    once, its alternative grasp rectangles being a set of acceptable answers
+    (a detection is right if it fits any of them; a second detection on the
+    same object is a false positive); ``"grasp"`` scores every labelled
+    rectangle as a separate ground truth (the recall of a detector giving one
+    grasp per object is then at most 1 / rectangles per object). Used by mAP,
+    Table 2 and the localisation errors; see :mod:`jgrasp.eval.metrics`.
     """
     c = ml_collections.ConfigDict()
     c.split = "test"                      # split the tables are computed on
@@ -30,6 +38,7 @@ def default() -> ml_collections.ConfigDict:
     c.max_detections = 100                # per image, after NMS
 
     # Metrics (jgrasp.eval.metrics).
+    c.match = "object"                    # ground-truth targets: "object" (rectangle sets) | "grasp" (see above)
     c.map_iou = 0.5                       # mAP@0.5 (rotated IoU, same class)
     c.map_iou_range = (0.5, 0.95, 0.05)   # mAP@0.5:0.95 thresholds: start, stop (inclusive), step
     c.rect_angle_deg = 30.0               # rectangle metric: |Δθ| (mod π) ≤ this ...

@@ -1,4 +1,4 @@
-"""Raw head outputs -> scored grasp candidates (jitted), and the host-side letterbox undo.
+"""Raw head outputs -> scored grasp candidates (jitted).
 
 The raw layout is :mod:`jgrasp.grid`'s: per flattened location ``[C class
 logits | obj | tx ty | log w/s, log h/s | sin2θ cos2θ]``. A candidate is::
@@ -9,7 +9,8 @@ logits | obj | tx ty | log w/s, log h/s | sin2θ cos2θ]``. A candidate is::
 with ``c`` the best class (``per_class=False``) or every class in turn
 (``per_class=True``: a location may then give one candidate per class, as in
 multi-label YOLO decoding). The ``top_k`` best candidates are kept, so the
-output has a static shape and the whole decoder jits.
+output has a static shape and the whole decoder jits. Candidates are in input
+pixels; :func:`data_pipeline.augment.unletterbox_grasps` maps them to the original image.
 """
 
 from __future__ import annotations
@@ -18,9 +19,8 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from jgrasp import geometry, grid
+from jgrasp import grid
 
 
 @functools.partial(jax.jit, static_argnames=("image_size", "num_classes", "top_k", "per_class", "strides"))
@@ -68,19 +68,3 @@ def decode(raw: jax.Array, *, image_size: int, num_classes: int, top_k: int,
         cls = jnp.take_along_axis(class_scores.argmax(axis=-1), location, axis=1)
     grasps = jnp.take_along_axis(grasps, location[..., None], axis=1)
     return {"grasps": grasps, "cls": cls.astype(jnp.int32), "score": score}
-
-
-def undo_letterbox(grasps: np.ndarray, letterbox: np.ndarray) -> np.ndarray:
-    """Input pixels -> original pixels: ``(px − pad) / scale``, sizes ``/ scale``, θ unchanged.
-
-    Args:
-      grasps: ``[..., 5]`` grasps in input pixels.
-      letterbox: ``[3]`` (scale, pad_x, pad_y) of that image (the batch's ``letterbox`` row).
-    """
-    g = np.array(grasps, dtype=np.float64, copy=True)
-    scale, pad_x, pad_y = (float(v) for v in np.asarray(letterbox).reshape(3))
-    g[..., 0] = (g[..., 0] - pad_x) / scale
-    g[..., 1] = (g[..., 1] - pad_y) / scale
-    g[..., 2:4] /= scale
-    g[..., 4] = geometry.wrap_angle(g[..., 4])
-    return g

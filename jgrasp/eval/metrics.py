@@ -7,54 +7,77 @@ Everything here works on a list of per-image **results**, plain dicts::
     pred_score    [D] float      in [0, 1]
     gt_grasps     [G, 5] float   same units
     gt_class      [G] int
+    gt_object     [G] int        object of each labelled rectangle (optional, see below)
     gt_visibility [G] float      v_i (Eq. 2) of each grasp's object
     scenario      int            vocabulary.SCENARIOS id, -1 unknown
     image_area    float          original image area, px² (for the size bins)
 
 Definitions (all counts pooled over images):
 
+* **Targets** (``match``, ``config.eval.match``). A labelled object usually has
+  several alternative grasp rectangles (the synthetic data label ~5 per
+  object), any one of which is a correct answer: the grasp-detection
+  convention (Cornell, Jacquard) treats them as a *set*. With
+  ``match="object"`` (default) a ground-truth **target** is one object, i.e.
+  the set of rectangles sharing ``(gt_object, gt_class)``, and a detection's
+  IoU with a target is its best rotated IoU over the target's rectangles.
+  ``match="grasp"`` makes every rectangle its own target (the older rule,
+  which caps the recall of a one-grasp-per-object detector at ~1/5).
+  Results without ``gt_object`` fall back to one target per rectangle.
+  *Limitation*: of the public loaders only Jacquard sets ``grasp_object``
+  (all 0: one object per image); Cornell and YOLO-OBB give every rectangle its
+  own object, so their object mode equals grasp mode (Cornell really shows
+  one object per image: its detection recall is then pessimistic, use the
+  rectangle metric, which is set-based already).
 * **Matching** (mAP, PR curves, Table 2). Detections of one image are taken by
-  descending score; each takes the *unmatched* ground truth of the same class
-  with the highest rotated IoU, if that IoU ≥ the threshold (COCO's greedy
-  rule: a grasp label set often has several overlapping rectangles per object,
-  and the VOC rule, which looks only at the single best GT, would wrongly turn
-  a good second detection into a false positive). Matched = TP, else FP.
+  descending score; each takes the *unmatched* target of the same class with
+  the highest IoU (above), if that IoU ≥ the threshold (COCO's greedy rule;
+  the VOC rule, which looks only at the single best target, would turn a good
+  second detection into a false positive when the best is taken). Matched =
+  TP, else FP; a target is matched at most once, so a second detection on
+  another rectangle of an already-found object is a FP.
 * **AP**: area under the precision-recall curve with VOC all-point
   interpolation (VOC2010+, not the 11-point variant): precision is replaced by
-  its running maximum from the right and summed over every recall step. A
-  class without ground truth is left out of the mean (NaN in the per-class
-  list); mAP@0.5:0.95 is the mean of mAP over IoU 0.50, 0.55, ..., 0.95.
+  its running maximum from the right and summed over every recall step; the
+  recall denominator is the number of targets of the class (objects with at
+  least one labelled rectangle, in object mode). A class without targets is
+  left out of the mean (NaN in the per-class list); mAP@0.5:0.95 is the mean
+  of mAP over IoU 0.50, 0.55, ..., 0.95.
 * **Rectangle metric** (Cornell/Jacquard): a predicted grasp is correct if some
-  ground-truth grasp of the image has ``|Δθ| ≤ 30°`` (modulo π) *and* rotated
-  IoU ``> 0.25``; classes are ignored. Top-1: the best-scored prediction is
-  correct; top-k: any of the k best is. Over images with ground truth; an
-  image without predictions counts as wrong.
+  ground-truth rectangle of the image has ``|Δθ| ≤ 30°`` (modulo π) *and*
+  rotated IoU ``> 0.25``; classes and ``match`` are ignored (it is set-based by
+  definition). Top-1: the best-scored prediction is correct; top-k: any of the
+  k best is. Over images with ground truth; an image without predictions
+  counts as wrong.
 * **Table 2** (detection level, at an operating score threshold τ chosen on the
   validation split to maximise F1): detections with score ≥ τ are the
   positives. ``Accuracy = TP / (TP + FP)`` (detection precision: there are no
   true negatives in detection; the paper's own numbers satisfy
   ``F1 = 2·A·R / (A + R)``, which identifies its "Accuracy" as precision),
-  ``Recall = TP / (TP + FN)`` with FN = unmatched ground truth,
+  ``Recall = TP / (TP + FN)`` with FN = unmatched targets,
   ``F1 = 2·A·R / (A + R)``. **AUC**: area under the ROC curve of the detection
   score over *all* detections kept after NMS (no τ; only the candidate
   filter ``config.eval.score_threshold`` applies), a detection being
-  positive if it matches a ground truth at IoU 0.5 (rule above), negative
+  positive if it matches a target at IoU 0.5 (rule above), negative
   otherwise; TPR/FPR are evaluated at every distinct score (ties form one
   step) and integrated with the trapezoid rule. It equals the probability that
   a random matched detection outscores a random unmatched one (ties ½).
-  Ground truth never detected is not in the ROC (it is in the recall).
+  Targets never detected are not in the ROC (they are in the recall).
 * **Localisation errors** (Tables 3 and 4): detections with score ≥ τ are
-  assigned one-to-one to ground truth maximising the total rotated IoU
+  assigned one-to-one to targets maximising the total IoU
   (``scipy.optimize.linear_sum_assignment``, class-agnostic: this measures
   geometry, classes are measured by mAP); pairs with IoU ≥ ``error_match_iou``
-  count. Per pair: IoU, centre error (px, Euclidean), angle error (degrees,
-  modulo π, in [0, 90]), |Δw|, |Δh| (px) and the detection's score, whose mean
-  is the "grasp success prior score". Grouped by scenario and by the size bin
-  of the ground truth (rectangle area / image area, edges in
+  count. Each pair is measured against the target's rectangle of best IoU
+  with the detection: IoU, centre error (px, Euclidean), angle error
+  (degrees, modulo π, in [0, 90]), |Δw|, |Δh| (px) and the detection's score,
+  whose mean is the "grasp success prior score". Grouped by scenario and by
+  the size bin of that rectangle (rectangle area / image area, edges in
   ``config.eval.size_bins``).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -65,25 +88,71 @@ from jgrasp.eval.nms import rotated_iou_sparse
 SIZE_NAMES = ("small", "medium", "large")
 
 
-# --------------------------------------------------------------------------- matching
+# --------------------------------------------------------------------------- targets and matching
+
+MATCH_MODES = ("object", "grasp")
 
 
-def pairwise_ious(results: list[dict]) -> list[np.ndarray]:
-    """Rotated IoU ``[D, G]`` of every image's predictions against its ground truth."""
-    return [rotated_iou_sparse(r["pred_grasps"], r["gt_grasps"]) for r in results]
+class ImageTargets(NamedTuple):
+    """One image's ground-truth targets (module docstring) and their IoU with its ``D`` detections."""
+
+    rect_iou: np.ndarray   # [D, G] rotated IoU of every detection with every labelled rectangle
+    target: np.ndarray     # [G] int, the target each rectangle belongs to, in [0, T)
+    cls: np.ndarray        # [T] int, class of each target
+    iou: np.ndarray        # [D, T] best rectangle IoU of each detection with each target
+    best_rect: np.ndarray  # [D, T] int, the rectangle (index into G) attaining ``iou``
+
+
+def ground_truth_targets(result: dict, match: str = "object") -> tuple[np.ndarray, np.ndarray]:
+    """``(target [G] int, target_class [T] int)``: each labelled rectangle's target, and the targets' classes.
+
+    ``"object"``: one target per distinct ``(gt_object, gt_class)`` (per rectangle
+    when the result has no ``gt_object``); ``"grasp"``: one per rectangle.
+    """
+    if match not in MATCH_MODES:
+        raise ValueError(f"config.eval.match must be one of {MATCH_MODES}, got {match!r}")
+    gt_class = np.asarray(result["gt_class"], np.int64).reshape(-1)
+    if match == "grasp" or "gt_object" not in result:
+        return np.arange(len(gt_class)), gt_class
+    gt_object = np.asarray(result["gt_object"], np.int64).reshape(-1)
+    if gt_object.shape != gt_class.shape:
+        raise ValueError(f"gt_object has {len(gt_object)} entries for {len(gt_class)} ground-truth grasps")
+    keys, target = np.unique(np.stack([gt_object, gt_class], axis=1), axis=0, return_inverse=True)
+    return target.reshape(-1).astype(np.int64), keys[:, 1]
+
+
+def image_targets(results: list[dict], match: str = "object") -> list[ImageTargets]:
+    """:class:`ImageTargets` of every image (the rotated IoUs, computed once and shared by all metrics)."""
+    out = []
+    for r in results:
+        rect_iou = rotated_iou_sparse(r["pred_grasps"], r["gt_grasps"])
+        target, cls = ground_truth_targets(r, match)
+        d, t = rect_iou.shape[0], len(cls)
+        iou, best_rect = np.zeros((d, t)), np.zeros((d, t), np.int64)
+        for k in range(t):
+            members = np.flatnonzero(target == k)
+            best = np.argmax(rect_iou[:, members], axis=1)
+            best_rect[:, k] = members[best]
+            iou[:, k] = rect_iou[np.arange(d), members[best]]
+        out.append(ImageTargets(rect_iou, target, cls, iou, best_rect))
+    return out
 
 
 def match_image(iou: np.ndarray, pred_score: np.ndarray, pred_class: np.ndarray,
-                gt_class: np.ndarray, iou_threshold: float) -> np.ndarray:
-    """Greedy same-class matching of one image (module docstring) -> matched GT index per detection ``[D]``, −1 = FP."""
+                target_class: np.ndarray, iou_threshold: float) -> np.ndarray:
+    """Greedy same-class matching of one image (module docstring) -> matched target per detection ``[D]``, −1 = FP.
+
+    Args:
+      iou: ``[D, T]`` IoU of each detection with each target (:attr:`ImageTargets.iou`).
+    """
     d, g = iou.shape
     matched = np.full(d, -1, np.int64)
     if d == 0 or g == 0:
         return matched
-    eligible = (np.asarray(pred_class)[:, None] == np.asarray(gt_class)[None, :]) & (iou >= iou_threshold)
+    eligible = (np.asarray(pred_class)[:, None] == np.asarray(target_class)[None, :]) & (iou >= iou_threshold)
     free = np.ones(g, bool)
     order = np.argsort(-np.asarray(pred_score), kind="stable")
-    # Detections with no eligible GT at all are false positives whatever the order: skip them.
+    # Detections with no eligible target at all are false positives whatever the order: skip them.
     for i in order[eligible[order].any(axis=1)]:
         cand = np.where(eligible[i] & free, iou[i], -1.0)
         j = int(np.argmax(cand))
@@ -93,11 +162,17 @@ def match_image(iou: np.ndarray, pred_score: np.ndarray, pred_class: np.ndarray,
     return matched
 
 
-def match_results(results: list[dict], iou_threshold: float, ious: list[np.ndarray] | None = None) -> list[np.ndarray]:
-    """:func:`match_image` over all images."""
-    ious = pairwise_ious(results) if ious is None else ious
-    return [match_image(iou, r["pred_score"], r["pred_class"], r["gt_class"], iou_threshold)
-            for r, iou in zip(results, ious, strict=True)]
+def match_results(results: list[dict], iou_threshold: float, targets: list[ImageTargets] | None = None,
+                  match: str = "object") -> list[np.ndarray]:
+    """:func:`match_image` over all images (``targets`` default: :func:`image_targets` with ``match``)."""
+    targets = image_targets(results, match) if targets is None else targets
+    return [match_image(t.iou, r["pred_score"], r["pred_class"], t.cls, iou_threshold)
+            for r, t in zip(results, targets, strict=True)]
+
+
+def num_targets(targets: list[ImageTargets]) -> int:
+    """Ground-truth targets over all images (the recall denominator)."""
+    return int(sum(len(t.cls) for t in targets))
 
 
 # --------------------------------------------------------------------------- AP
@@ -124,26 +199,29 @@ def average_precision(tp: np.ndarray, scores: np.ndarray, num_gt: int) -> tuple[
     return float(np.sum((mrec[step + 1] - mrec[step]) * mpre[step + 1])), precision, recall
 
 
-def per_class_detections(results: list[dict], matches: list[np.ndarray], num_classes: int):
-    """Pools detections per class -> list over classes of ``(tp [N] bool, scores [N], num_gt)``."""
+def per_class_detections(results: list[dict], matches: list[np.ndarray], num_classes: int,
+                         targets: list[ImageTargets]):
+    """Pools detections per class -> list over classes of ``(tp [N] bool, scores [N], num_targets)``."""
     pred_cls = np.concatenate([np.asarray(r["pred_class"], np.int64).reshape(-1) for r in results] + [np.zeros(0, np.int64)])
     scores = np.concatenate([np.asarray(r["pred_score"], np.float64).reshape(-1) for r in results] + [np.zeros(0)])
     tp = np.concatenate([m >= 0 for m in matches] + [np.zeros(0, bool)])
-    gt_cls = np.concatenate([np.asarray(r["gt_class"], np.int64).reshape(-1) for r in results] + [np.zeros(0, np.int64)])
-    return [(tp[pred_cls == c], scores[pred_cls == c], int((gt_cls == c).sum())) for c in range(num_classes)]
+    target_cls = np.concatenate([t.cls for t in targets] + [np.zeros(0, np.int64)])
+    return [(tp[pred_cls == c], scores[pred_cls == c], int((target_cls == c).sum())) for c in range(num_classes)]
 
 
-def map_from_matches(results: list[dict], matches: list[np.ndarray], num_classes: int) -> dict:
-    """``{"ap": [C] (NaN for classes without GT), "map": mean over classes with GT (NaN if none)}``."""
-    ap = [average_precision(tp, s, n)[0] for tp, s, n in per_class_detections(results, matches, num_classes)]
+def map_from_matches(results: list[dict], matches: list[np.ndarray], num_classes: int,
+                     targets: list[ImageTargets]) -> dict:
+    """``{"ap": [C] (NaN for classes without targets), "map": mean over classes with targets (NaN if none)}``."""
+    ap = [average_precision(tp, s, n)[0] for tp, s, n in per_class_detections(results, matches, num_classes, targets)]
     valid = [a for a in ap if not np.isnan(a)]
     return {"ap": ap, "map": float(np.mean(valid)) if valid else float("nan")}
 
 
 def mean_average_precision(results: list[dict], num_classes: int, iou_threshold: float = 0.5,
-                           ious: list[np.ndarray] | None = None) -> dict:
+                           targets: list[ImageTargets] | None = None, match: str = "object") -> dict:
     """mAP at one IoU threshold: :func:`map_from_matches` of :func:`match_results`."""
-    return map_from_matches(results, match_results(results, iou_threshold, ious), num_classes)
+    targets = image_targets(results, match) if targets is None else targets
+    return map_from_matches(results, match_results(results, iou_threshold, targets), num_classes, targets)
 
 
 def iou_thresholds(iou_range) -> np.ndarray:
@@ -153,19 +231,20 @@ def iou_thresholds(iou_range) -> np.ndarray:
 
 
 def map_over_range(results: list[dict], num_classes: int, iou_range=(0.5, 0.95, 0.05),
-                   ious: list[np.ndarray] | None = None) -> float:
+                   targets: list[ImageTargets] | None = None, match: str = "object") -> float:
     """mAP@0.5:0.95: mean of :func:`mean_average_precision`'s ``map`` over the thresholds."""
-    ious = pairwise_ious(results) if ious is None else ious
-    maps = [mean_average_precision(results, num_classes, t, ious)["map"] for t in iou_thresholds(iou_range)]
+    targets = image_targets(results, match) if targets is None else targets
+    maps = [mean_average_precision(results, num_classes, t, targets)["map"] for t in iou_thresholds(iou_range)]
     return float(np.mean(maps))
 
 
 def pr_curves(results: list[dict], num_classes: int, iou_threshold: float = 0.5,
-              ious: list[np.ndarray] | None = None) -> list[dict]:
-    """Per class ``{"precision": [N], "recall": [N], "ap": float, "num_gt": int}``."""
-    matches = match_results(results, iou_threshold, ious)
+              targets: list[ImageTargets] | None = None, match: str = "object") -> list[dict]:
+    """Per class ``{"precision": [N], "recall": [N], "ap": float, "num_gt": int}`` (``num_gt`` counts targets)."""
+    targets = image_targets(results, match) if targets is None else targets
+    matches = match_results(results, iou_threshold, targets)
     out = []
-    for tp, s, n in per_class_detections(results, matches, num_classes):
+    for tp, s, n in per_class_detections(results, matches, num_classes, targets):
         ap, precision, recall = average_precision(tp, s, n)
         out.append({"precision": precision, "recall": recall, "ap": ap, "num_gt": n})
     return out
@@ -189,11 +268,12 @@ def rectangle_correct(pred: np.ndarray, gt: np.ndarray, angle_deg: float = 30.0,
 
 
 def rectangle_metric(results: list[dict], angle_deg: float = 30.0, min_iou: float = 0.25, top_k: int = 5,
-                     ious: list[np.ndarray] | None = None) -> dict:
+                     targets: list[ImageTargets] | None = None) -> dict:
     """Top-1 and top-k rectangle-metric accuracy over images with ground truth (module docstring)."""
-    ious = pairwise_ious(results) if ious is None else ious
+    rect_ious = ([rotated_iou_sparse(r["pred_grasps"], r["gt_grasps"]) for r in results] if targets is None
+                 else [t.rect_iou for t in targets])
     top1, topk = [], []
-    for r, iou in zip(results, ious, strict=True):
+    for r, iou in zip(results, rect_ious, strict=True):
         if len(r["gt_grasps"]) == 0:
             continue
         order = np.argsort(-np.asarray(r["pred_score"]), kind="stable")
@@ -209,21 +289,23 @@ def rectangle_metric(results: list[dict], angle_deg: float = 30.0, min_iou: floa
 # --------------------------------------------------------------------------- Table 2
 
 
-def score_labels(results: list[dict], matches: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, int]:
-    """All detections pooled: ``(scores [N], matched [N] bool, num_gt)``."""
+def score_labels(results: list[dict], matches: list[np.ndarray],
+                 targets: list[ImageTargets]) -> tuple[np.ndarray, np.ndarray, int]:
+    """All detections pooled: ``(scores [N], matched [N] bool, number of targets)``."""
     scores = np.concatenate([np.asarray(r["pred_score"], np.float64).reshape(-1) for r in results] + [np.zeros(0)])
     labels = np.concatenate([m >= 0 for m in matches] + [np.zeros(0, bool)])
-    return scores, labels, int(sum(len(r["gt_grasps"]) for r in results))
+    return scores, labels, num_targets(targets)
 
 
 def f1_optimal_threshold(results: list[dict], iou_threshold: float = 0.5,
-                         ious: list[np.ndarray] | None = None) -> float:
+                         targets: list[ImageTargets] | None = None, match: str = "object") -> float:
     """Score threshold τ maximising F1 (Table 2's operating point); 0.5 when there are no detections.
 
     Matching takes detections by score, so the matches of the detections above
     any τ are the same as in one matching of all detections: one pass suffices.
     """
-    scores, labels, num_gt = score_labels(results, match_results(results, iou_threshold, ious))
+    targets = image_targets(results, match) if targets is None else targets
+    scores, labels, num_gt = score_labels(results, match_results(results, iou_threshold, targets), targets)
     if len(scores) == 0 or num_gt == 0:
         return 0.5
     order = np.argsort(-scores, kind="stable")
@@ -252,9 +334,10 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
 
 
 def detection_scores(results: list[dict], score_threshold: float, iou_threshold: float = 0.5,
-                     ious: list[np.ndarray] | None = None) -> dict:
+                     targets: list[ImageTargets] | None = None, match: str = "object") -> dict:
     """Table 2 row: ``accuracy`` (precision), ``recall``, ``f1`` at ``score_threshold``, ``auc``, and the counts."""
-    scores, labels, num_gt = score_labels(results, match_results(results, iou_threshold, ious))
+    targets = image_targets(results, match) if targets is None else targets
+    scores, labels, num_gt = score_labels(results, match_results(results, iou_threshold, targets), targets)
     kept = scores >= score_threshold
     tp = int((labels & kept).sum())
     fp = int((~labels & kept).sum())
@@ -284,23 +367,26 @@ def assign_pairs(iou: np.ndarray, min_iou: float) -> tuple[np.ndarray, np.ndarra
 
 
 def localization_pairs(results: list[dict], score_threshold: float, min_iou: float = 0.25,
-                       size_edges=(0.0025, 0.0225), ious: list[np.ndarray] | None = None) -> dict[str, np.ndarray]:
-    """Assigned (detection, GT) pairs of every image as columns ``[K]`` (module docstring).
+                       size_edges=(0.0025, 0.0225), targets: list[ImageTargets] | None = None,
+                       match: str = "object") -> dict[str, np.ndarray]:
+    """Assigned (detection, target) pairs of every image as columns ``[K]`` (module docstring).
 
     Keys: ``iou``, ``centre_error_px``, ``angle_error_deg``, ``width_error_px``,
-    ``height_error_px``, ``score``, ``scenario``, ``size_bin``, ``visibility``.
+    ``height_error_px``, ``score``, ``scenario``, ``size_bin``, ``visibility``;
+    the ground-truth side of a pair is the target's best-IoU rectangle.
     """
-    ious = pairwise_ious(results) if ious is None else ious
+    targets = image_targets(results, match) if targets is None else targets
     cols: dict[str, list] = {k: [] for k in ("iou", "centre_error_px", "angle_error_deg", "width_error_px",
                                             "height_error_px", "score", "scenario", "size_bin", "visibility")}
-    for r, iou in zip(results, ious, strict=True):
+    for r, t in zip(results, targets, strict=True):
         keep = np.asarray(r["pred_score"]).reshape(-1) >= score_threshold
         pred_idx = np.flatnonzero(keep)
-        pi, gi = assign_pairs(iou[pred_idx], min_iou)
+        pi, ti = assign_pairs(t.iou[pred_idx], min_iou)
         pi = pred_idx[pi]
+        gi = t.best_rect[pi, ti]
         p = np.asarray(r["pred_grasps"], np.float64).reshape(-1, 5)[pi]
         g = np.asarray(r["gt_grasps"], np.float64).reshape(-1, 5)[gi]
-        cols["iou"].append(iou[pi, gi])
+        cols["iou"].append(t.rect_iou[pi, gi])
         cols["centre_error_px"].append(np.linalg.norm(p[:, :2] - g[:, :2], axis=1))
         cols["angle_error_deg"].append(geometry.rad2deg(geometry.angle_difference(p[:, 4], g[:, 4])))
         cols["width_error_px"].append(np.abs(p[:, 2] - g[:, 2]))
@@ -330,36 +416,43 @@ def evaluate_results(results: list[dict], *, num_classes: int, scenarios: tuple[
                      score_threshold: float) -> dict:
     """All metrics of one split at operating threshold ``score_threshold``; JSON-ready except the PR arrays.
 
-    Returns keys ``num_images``, ``table2`` (:func:`detection_scores`),
+    Targets follow ``eval_cfg.match`` (module docstring). Returns keys
+    ``num_images``, ``match``, ``num_gt`` (labelled rectangles), ``num_targets``
+    (the recall denominator), ``table2`` (:func:`detection_scores`),
     ``map50``/``map50_95``/``ap50`` (all images), ``per_scenario`` (name ->
     ``{map50, map50_95, num_images, **errors}``), ``per_size`` (name -> errors),
     ``overall_errors``, ``rectangle`` and ``pr_curves``.
     """
-    ious = pairwise_ious(results)
+    match = eval_cfg.match
+    targets = image_targets(results, match)
     # One matching per IoU threshold, shared by the overall and the per-scenario numbers.
     thresholds = [float(t) for t in iou_thresholds(tuple(eval_cfg.map_iou_range))]
-    matches = {t: match_results(results, t, ious) for t in dict.fromkeys([eval_cfg.map_iou, *thresholds])}
+    matches = {t: match_results(results, t, targets) for t in dict.fromkeys([eval_cfg.map_iou, *thresholds])}
 
     def maps(idx):
-        sub = [results[i] for i in idx]
-        at50 = map_from_matches(sub, [matches[eval_cfg.map_iou][i] for i in idx], num_classes)
-        coco = np.mean([map_from_matches(sub, [matches[t][i] for i in idx], num_classes)["map"] for t in thresholds])
+        sub, sub_targets = [results[i] for i in idx], [targets[i] for i in idx]
+        at50 = map_from_matches(sub, [matches[eval_cfg.map_iou][i] for i in idx], num_classes, sub_targets)
+        coco = np.mean([map_from_matches(sub, [matches[t][i] for i in idx], num_classes, sub_targets)["map"]
+                        for t in thresholds])
         return at50, float(coco)
 
     overall, overall_coco = maps(range(len(results)))
-    pairs = localization_pairs(results, score_threshold, eval_cfg.error_match_iou, tuple(eval_cfg.size_bins), ious)
+    pairs = localization_pairs(results, score_threshold, eval_cfg.error_match_iou, tuple(eval_cfg.size_bins), targets)
     out = {
         "num_images": len(results),
+        "match": match,
         "num_gt": int(sum(len(r["gt_grasps"]) for r in results)),
-        "table2": detection_scores(results, score_threshold, eval_cfg.map_iou, ious),
+        "num_targets": num_targets(targets),
+        "table2": detection_scores(results, score_threshold, eval_cfg.map_iou, targets),
         "map50": overall["map"],
         "ap50": overall["ap"],
         "map50_95": overall_coco,
-        "rectangle": rectangle_metric(results, eval_cfg.rect_angle_deg, eval_cfg.rect_iou, eval_cfg.rect_top_k, ious),
+        "rectangle": rectangle_metric(results, eval_cfg.rect_angle_deg, eval_cfg.rect_iou, eval_cfg.rect_top_k,
+                                      targets),
         "overall_errors": summarize_pairs(pairs),
         "per_scenario": {},
         "per_size": {name: summarize_pairs(pairs, pairs["size_bin"] == i) for i, name in enumerate(SIZE_NAMES)},
-        "pr_curves": pr_curves(results, num_classes, eval_cfg.pr_iou, ious),
+        "pr_curves": pr_curves(results, num_classes, eval_cfg.pr_iou, targets),
     }
     for sid in sorted({int(r["scenario"]) for r in results}):
         name = scenarios[sid] if 0 <= sid < len(scenarios) else "unknown"

@@ -128,7 +128,11 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
     parts = [
         "# Evaluation report",
         f"Checkpoints: {names}. Tables on the **{runs[0]['eval_split']}** split "
-        f"({ev[0]['num_images']} images, {ev[0]['num_gt']} ground-truth grasps). Operating score threshold τ "
+        f"({ev[0]['num_images']} images, {ev[0]['num_gt']} ground-truth grasps"
+        + (f" on {ev[0]['num_targets']} objects; matching per object: a detection is right if it fits any of "
+           "its object's grasps, each object counts once" if ev[0].get("match", "grasp") == "object"
+           else "; matching per grasp: every labelled grasp is a separate ground truth")
+        + "). Operating score threshold τ "
         "maximising F1 on the " + runs[0]["threshold_split"] + " split: "
         + ", ".join(f"{r['name']} τ = {r['score_threshold']:.3f}" for r in runs)
         + ". Definitions: `jgrasp/eval/metrics.py` docstring. Accuracy is detection precision at τ; "
@@ -158,7 +162,8 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
         t3 += [("Sim success top-1 / %", sim("top1")), (f"Sim success top-{runs[0]['sim']['top_k']} / %", sim("topk"))]
     parts += ["## Table 3: localisation per scenario",
               "IoU and errors are means over detections (score ≥ τ) assigned one-to-one to ground truth "
-              "(Hungarian, IoU ≥ `error_match_iou`); the prior score is their mean predicted score; "
+              "(Hungarian, IoU ≥ `error_match_iou`; per object, against its best-fitting grasp, in object "
+              "matching); the prior score is their mean predicted score; "
               "sim success is the simulated gripper's success rate (`jgrasp/eval/sim_success.py`).",
               _grouped_table(runs, scen, t3, "Scenario")]
 

@@ -27,7 +27,7 @@ import numpy as np
 from absl import logging
 from tqdm import tqdm
 
-from data_pipeline import vocabulary
+from data_pipeline import augment, vocabulary
 from data_pipeline.sample import SampleError
 from jgrasp.eval import decode as decode_lib
 from jgrasp.eval import metrics, nms, report, sim_success
@@ -133,11 +133,12 @@ def collect_results(config: ml_collections.ConfigDict, split: str, predict, para
                 visibility = batch["gt_visibility"][b][valid].astype(np.float64)
                 results.append({
                     "index": int(batch["index"][b]),
-                    "pred_grasps": decode_lib.undo_letterbox(det["grasps"], lb),
+                    "pred_grasps": augment.unletterbox_grasps(det["grasps"], lb).astype(np.float64),
                     "pred_class": det["cls"],
                     "pred_score": det["score"],
-                    "gt_grasps": decode_lib.undo_letterbox(gt_input, lb),
+                    "gt_grasps": augment.unletterbox_grasps(gt_input, lb).astype(np.float64),
                     "gt_class": batch["gt_class"][b][valid].astype(np.int64),
+                    "gt_object": batch["gt_object"][b][valid].astype(np.int64),
                     "gt_visibility": visibility,
                     "scenario": int(batch["scenario"][b]),
                     "image_area": original_image_area(lb, size),
@@ -218,7 +219,7 @@ def evaluate_params(config: ml_collections.ConfigDict, predict, params, *, name:
     if threshold_split != eval_cfg.threshold_split:
         logging.warning("no %r split: choosing the score threshold on %r itself", eval_cfg.threshold_split,
                         eval_cfg.split)
-    tau = metrics.f1_optimal_threshold(results[threshold_split], eval_cfg.map_iou)
+    tau = metrics.f1_optimal_threshold(results[threshold_split], eval_cfg.map_iou, match=eval_cfg.match)
     splits = {}
     for split in [s for s in wanted if s in results]:
         splits[split] = metrics.evaluate_results(results[split], num_classes=num_classes,
