@@ -55,13 +55,26 @@ def _run(command: str) -> None:
         info.print_model_info(config)
 
 
+def _run_reporting_input_errors(command: str) -> None:
+    """Runs ``command``; errors about the user's files or run end with one clear line, no traceback."""
+    from data_pipeline.sample import SampleError
+    from jgrasp.geometry import DegenerateGraspError
+    from jgrasp.train.step import NonFiniteLossError
+
+    try:
+        _run(command)
+    except (FileNotFoundError, SampleError, DegenerateGraspError, NonFiniteLossError) as err:
+        print(f"jgrasp {command}: error: {err}", file=sys.stderr)
+        raise SystemExit(1) from None
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv if argv is None else argv)
     if len(argv) < 2 or argv[1] not in COMMANDS:
         print(__doc__)
         raise SystemExit(2)
     command = argv.pop(1)
-    app.run(lambda _: _run(command), argv=argv)
+    app.run(lambda _: _run_reporting_input_errors(command), argv=argv)
 
 
 if __name__ == "__main__":

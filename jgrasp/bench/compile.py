@@ -1,0 +1,189 @@
+"""Where the train step's compile time goes: ``python -m jgrasp.bench.compile``.
+
+Times ``jax.jit(f).lower(...)`` (trace + lower) and ``.compile()`` (XLA) separately, for
+
+* ``fwd+bwd``: ``jax.grad`` of the total loss of the model, for the full model,
+  each paper module switched off in turn, and all of them off;
+* ``optimizer``: clip + AdamW update + EMA on a gradient tree of the model's shape;
+* ``step``: the trainer's whole step (``Setup.train_step``), as configured, without
+  EMA, and with plain SGD instead of AdamW;
+* ``init``: ``model.init`` under ``jit``.
+
+Parameters and inputs are abstract (``jax.ShapeDtypeStruct``), so nothing is
+initialised or run. Compile times on a shared CPU are noisy: report the load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+MODULES = ("scale_coding", "channel_attention", "spatial_attention", "weighted_fusion",
+           "gradient_enhance", "context_compensation", "rotation_aggregation")
+
+
+def _config(variant: str, size: int, batch: int):
+    from experiments import quickstart
+
+    c = quickstart.get_config()
+    c.model.variant = variant
+    c.data.image_size = size
+    c.data.batch_size = batch
+    return c
+
+
+def _timed(fn, *args) -> dict[str, float]:
+    t0 = time.perf_counter()
+    lowered = jax.jit(fn).lower(*args)
+    t1 = time.perf_counter()
+    lowered.compile()
+    t2 = time.perf_counter()
+    return {"lower_s": t1 - t0, "compile_s": t2 - t1}
+
+
+def _abstract_batch(config):
+    from jgrasp.bench.train import synthetic_batch
+
+    batch = synthetic_batch(config, np.random.default_rng(0))
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), batch)
+
+
+def fwd_bwd_time(config) -> dict[str, float]:
+    """Trace/lower and compile seconds of ``grad`` of the loss of ``config``'s model."""
+    from jgrasp import losses
+    from jgrasp.model import detector
+    from jgrasp.train import state as state_lib
+    from jgrasp.train.step import make_loss_fn
+
+    model = detector.build_model(config.model, config.data.num_classes)
+    batch = _abstract_batch(config)
+    params = jax.eval_shape(model.init, jax.random.key(0), batch["image"])["params"]
+    weights = {k: jnp.float32(v) for k, v in state_lib.loss_weight_fields(config.loss).items()}
+    forward = make_loss_fn(model, losses.total_loss, config.loss)
+
+    def grad(p, b):
+        return jax.grad(lambda q: forward(q, weights, b, jax.random.key(0))[0])(p)
+
+    return _timed(grad, params, batch)
+
+
+def optimizer_time(config) -> dict[str, float]:
+    """Trace/lower and compile seconds of the optimiser update + EMA on the model's parameter tree."""
+    import optax
+
+    from jgrasp.model import detector
+    from jgrasp.train import state as state_lib
+
+    model = detector.build_model(config.model, config.data.num_classes)
+    image = _abstract_batch(config)["image"]
+    params = jax.eval_shape(model.init, jax.random.key(0), image)["params"]
+    optimizer = state_lib.make_optimizer(config.optim, 1000)
+    opt_state = jax.eval_shape(optimizer.init, params)
+
+    def update(p, o, e, g, step):
+        updates, o = optimizer.update(g, o, p)
+        p = optax.apply_updates(p, updates)
+        decay = jnp.minimum(0.999, (1.0 + step) / (10.0 + step))
+        e = jax.tree.map(lambda a, b: decay * a + (1.0 - decay) * b, e, p)
+        return p, o, e
+
+    return _timed(update, params, opt_state, params, params, jax.ShapeDtypeStruct((), jnp.int32))
+
+
+def train_step_time(config, optimizer=None) -> dict[str, float]:
+    """Trace/lower and compile seconds of the trainer's step (``Setup.train_step``, abstract state).
+
+    ``optimizer`` replaces the configured one (e.g. plain SGD, to see what AdamW costs).
+    """
+    import dataclasses
+
+    from jgrasp.train import state as state_lib
+    from jgrasp.train.loop import Setup, image_shape
+
+    setup = Setup.create(config)
+    if optimizer is not None:
+        setup = dataclasses.replace(setup, optimizer=optimizer)
+    ema = config.optim.ema_decay is not None
+    state = jax.eval_shape(lambda k: state_lib.create_train_state(
+        setup.model, setup.optimizer, k, image_shape(config), config.loss, ema=ema), jax.random.key(0))
+    batch = _abstract_batch(config)
+    if setup.parallel.mode == "pmap":  # leading device axis (one device)
+        def lead(x):
+            return jax.ShapeDtypeStruct((1, *x.shape), x.dtype)
+        state, batch = jax.tree.map(lead, state), jax.tree.map(lead, batch)
+    step = setup.train_step()
+    t0 = time.perf_counter()
+    lowered = step.lower(state, batch, jax.random.key(1))
+    t1 = time.perf_counter()
+    lowered.compile()
+    return {"lower_s": t1 - t0, "compile_s": time.perf_counter() - t1}
+
+
+def init_time(config, impl: str = "threefry2x32") -> dict[str, float]:
+    """Trace/lower and compile seconds of ``model.init`` (one image) under ``jit``."""
+    from jgrasp.model import detector
+    from jgrasp.train.loop import image_shape
+
+    model = detector.build_model(config.model, config.data.num_classes)
+    key = jax.random.key(0, impl=impl)
+    return _timed(lambda k: model.init(k, jnp.zeros((1, *image_shape(config)), jnp.float32)), key)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variant", default="s")
+    parser.add_argument("--size", type=int, default=320)
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--only", choices=("full", "ablate", "all_off", "optimizer", "step", "init"), action="append")
+    parser.add_argument("--out", default="runs/bench/compile.json")
+    args = parser.parse_args(argv)
+    only = set(args.only or ("full", "ablate", "all_off", "optimizer", "step", "init"))
+    results: dict = {"load_avg": os.getloadavg(), "cpu_count": os.cpu_count()}
+
+    def report(name, r):
+        results[name] = r
+        print(f"{name:32s} lower {r['lower_s']:6.1f} s  compile {r['compile_s']:6.1f} s", flush=True)
+
+    base = _config(args.variant, args.size, args.batch)
+    if "full" in only:
+        report("fwd+bwd full", fwd_bwd_time(base))
+    if "ablate" in only:
+        for m in MODULES:
+            c = _config(args.variant, args.size, args.batch)
+            setattr(c.model, m, False)
+            report(f"fwd+bwd -{m}", fwd_bwd_time(c))
+    if "all_off" in only:
+        c = _config(args.variant, args.size, args.batch)
+        for m in MODULES:
+            setattr(c.model, m, False)
+        report("fwd+bwd all off", fwd_bwd_time(c))
+    if "optimizer" in only:
+        report("optimizer+EMA", optimizer_time(base))
+    if "step" in only:
+        import optax
+
+        report("train step (AdamW + EMA)", train_step_time(base))
+        c = _config(args.variant, args.size, args.batch)
+        c.optim.ema_decay = None
+        report("train step, no EMA", train_step_time(c))
+        sgd = optax.inject_hyperparams(optax.sgd)(learning_rate=1e-3)
+        report("train step, SGD, no EMA", train_step_time(c, sgd))
+    if "init" in only:
+        report("init threefry", init_time(base))
+        report("init rbg", init_time(base, "rbg"))
+    results["load_avg_end"] = os.getloadavg()
+    print(f"load average at start {results['load_avg']}, at end {results['load_avg_end']}")
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(results, f, indent=2)
+    return results
+
+
+if __name__ == "__main__":
+    main()
