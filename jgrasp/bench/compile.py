@@ -16,13 +16,13 @@ initialised or run. Compile times on a shared CPU are noisy: report the load.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from jgrasp.bench import results as bench_results
 
 MODULES = ("scale_coding", "channel_attention", "spatial_attention", "weighted_fusion",
            "gradient_enhance", "context_compensation", "rotation_aggregation")
@@ -144,7 +144,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", default="runs/bench/compile.json")
     args = parser.parse_args(argv)
     only = set(args.only or ("full", "ablate", "all_off", "optimizer", "step", "init"))
-    results: dict = {"load_avg": os.getloadavg(), "cpu_count": os.cpu_count()}
+    results = bench_results.start()
 
     def report(name, r):
         results[name] = r
@@ -177,12 +177,7 @@ def main(argv=None) -> dict:
     if "init" in only:
         report("init threefry", init_time(base))
         report("init rbg", init_time(base, "rbg"))
-    results["load_avg_end"] = os.getloadavg()
-    print(f"load average at start {results['load_avg']}, at end {results['load_avg_end']}")
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(results, f, indent=2)
-    return results
+    return bench_results.finish(results, args.out)
 
 
 if __name__ == "__main__":

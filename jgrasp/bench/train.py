@@ -14,14 +14,13 @@ machine and on whatever else runs on it: report the load with them.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 
 import jax
 import numpy as np
 
 from jgrasp import grid
+from jgrasp.bench import results as bench_results
 
 
 def synthetic_batch(config, rng: np.random.Generator) -> dict:
@@ -136,8 +135,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", default="runs/bench/train.json")
     args = parser.parse_args(argv)
     only = set(args.only or ("compile", "throughput", "seeds"))
-    results: dict = {"devices": [str(d) for d in jax.devices()], "load_avg": os.getloadavg(),
-                     "cpu_count": os.cpu_count()}
+    results = bench_results.start(devices=[str(d) for d in jax.devices()])
     if "compile" in only or "throughput" in only:
         for variant in ("n", "s") if "throughput" in only else ("s",):
             r = throughput(_config(variant, args.size, args.batch, 1000), args.steps)
@@ -154,13 +152,7 @@ def main(argv=None) -> dict:
         how = f" (mean of {len(r['single_runs_s'])} run(s) x {args.seeds})" if r["sequential_extrapolated"] else ""
         print(f"{args.seeds} seeds of {args.seed_exp}, {args.seed_steps} steps: vmapped {r['vmapped_s']:.1f} s, "
               f"one after another {r['sequential_s']:.1f} s{how}, speed-up {r['speedup']:.2f}x")
-    results["load_avg_end"] = os.getloadavg()
-    print(f"load average (1, 5, 15 min) at start {results['load_avg']}, at end {results['load_avg_end']} "
-          f"on {results['cpu_count']} cores")
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(results, f, indent=2)
-    return results
+    return bench_results.finish(results, args.out)
 
 
 if __name__ == "__main__":
