@@ -229,9 +229,6 @@ def test_bad_inputs_raise():
 def test_model_info_summary():
     from jgrasp.model import info
 
-    assert [info.input_channels(c) for c in ("rgb", "rgbd", "full")] == [3, 4, 6]
-    with pytest.raises(ValueError, match="data.channels"):
-        info.input_channels("rgbdx")
     cfg = tiny_config()
     summary = info.model_summary(cfg, NUM_CLASSES, SIZE, 4, flops=False)
     model = detector.build_model(cfg, NUM_CLASSES)

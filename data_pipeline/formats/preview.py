@@ -15,27 +15,22 @@ import ml_collections
 import numpy as np
 from absl import app, flags
 
-from jgrasp import geometry
+from data_pipeline import drawing
 
-JAW_BGR = (0, 0, 255)
-OPENING_BGR = (0, 200, 0)
+JAW_RGB = (255, 0, 0)
+OPENING_RGB = (0, 200, 0)
 
 
 def draw_grasps(rgb: np.ndarray, grasps: np.ndarray, quality: np.ndarray | None = None) -> np.ndarray:
     """``[H, W, 3]`` uint8 RGB with grasps ``[N, 5]`` drawn -> a new ``[H, W, 3]`` uint8 RGB image.
 
-    Failed grasps (quality < 0.5) are drawn thin and grey.
+    Jaws thick red, opening edges thin green; failed grasps (quality < 0.5) thin and grey.
     """
-    canvas = np.ascontiguousarray(rgb[..., ::-1]).copy()
-    corners = geometry.grasps_to_corners(np.asarray(grasps, np.float64).reshape(-1, 5))
-    q = np.ones(len(corners)) if quality is None else np.asarray(quality)
-    for c, qi in zip(corners, q, strict=True):
-        p = np.round(c - 0.5).astype(np.int32)  # pixel-corner frame -> pixel indices
-        good = qi >= 0.5
-        for a, b, jaw in ((0, 1, False), (1, 2, True), (2, 3, False), (3, 0, True)):
-            colour = (JAW_BGR if jaw else OPENING_BGR) if good else (128, 128, 128)
-            cv2.line(canvas, tuple(p[a]), tuple(p[b]), colour, 2 if jaw and good else 1, cv2.LINE_AA)
-    return canvas[..., ::-1].copy()
+    n = len(np.asarray(grasps).reshape(-1, 5))
+    good = np.ones(n, bool) if quality is None else np.asarray(quality) >= 0.5
+    grey = (128, 128, 128)
+    canvas = drawing.draw_grasps(rgb, np.asarray(grasps)[~good], grey, jaw_thickness=1)
+    return drawing.draw_grasps(canvas, np.asarray(grasps)[good], OPENING_RGB, jaw_colours=JAW_RGB)
 
 
 def contact_sheet(source, count: int = 8, columns: int = 4, tile: int = 320) -> np.ndarray:

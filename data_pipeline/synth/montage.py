@@ -13,9 +13,9 @@ import os
 import cv2
 import numpy as np
 
+from data_pipeline import drawing
 from data_pipeline.synth import generate
 from data_pipeline.vocabulary import PART_CLASSES, SCENARIOS
-from jgrasp import geometry
 
 # One BGR colour per part class.
 _CLASS_BGR = ((60, 200, 255), (255, 160, 40), (80, 220, 80), (60, 60, 240), (220, 80, 220))
@@ -24,16 +24,10 @@ _CLASS_BGR = ((60, 200, 255), (255, 160, 40), (80, 220, 80), (60, 60, 240), (220
 def draw_grasps(rgb: np.ndarray, grasps: np.ndarray, grasp_class: np.ndarray, scale: int = 2) -> np.ndarray:
     """BGR image ``[scale·H, scale·W, 3]`` with the grasps drawn (jaws thick, opening edges thin)."""
     img = cv2.resize(rgb[..., ::-1], None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-    corners = geometry.grasps_to_corners(grasps) * scale
-    for c, k in zip(corners, grasp_class, strict=True):
-        colour = _CLASS_BGR[int(k) % len(_CLASS_BGR)]
-        p = np.round(c).astype(np.int32)
-        # Edges 0->1 and 2->3 run along the closing direction (w); 1->2 and 3->0 are the jaws (h).
-        cv2.line(img, tuple(p[0]), tuple(p[1]), colour, 1, cv2.LINE_AA)
-        cv2.line(img, tuple(p[2]), tuple(p[3]), colour, 1, cv2.LINE_AA)
-        cv2.line(img, tuple(p[1]), tuple(p[2]), colour, 3, cv2.LINE_AA)
-        cv2.line(img, tuple(p[3]), tuple(p[0]), colour, 3, cv2.LINE_AA)
-    return img
+    g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
+    g[:, :4] *= scale
+    colours = [_CLASS_BGR[int(k) % len(_CLASS_BGR)] for k in grasp_class]
+    return drawing.draw_grasps(img, g, colours, jaw_thickness=3)
 
 
 def _depth_bgr(depth: np.ndarray) -> np.ndarray:

@@ -34,7 +34,7 @@ matplotlib.use("Agg")  # files only; default fonts, nothing downloaded
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jgrasp import geometry  # noqa: E402
+from data_pipeline import drawing
 from jgrasp.eval.metrics import SIZE_NAMES  # noqa: E402
 
 GT_COLOUR = (40, 200, 40)       # RGB
@@ -268,23 +268,9 @@ def plot_pr_curves(runs: list[dict], class_names: tuple[str, ...], path: str) ->
 
 
 def draw_grasps(image: np.ndarray, grasps: np.ndarray, colour, thickness: int = 2, axis: bool = True) -> np.ndarray:
-    """Draws rectangles (and centre + closing axis) of ``[N, 5]`` pixel grasps on a copy of ``image`` (RGB uint8)."""
-    out = np.ascontiguousarray(image.copy())
-    g = np.asarray(grasps, np.float64).reshape(-1, 5)
-    for corners, grasp in zip(geometry.grasps_to_corners(g), g, strict=True):
-        # Our pixel centres are at +0.5, OpenCV's at integers.
-        pts = np.round(corners - 0.5).astype(np.int32)
-        cv2.polylines(out, [pts], True, colour, thickness, cv2.LINE_AA)
-        # The jaws (edges 1→2 and 3→0) drawn thicker so the closing direction reads at a glance.
-        cv2.line(out, tuple(pts[1]), tuple(pts[2]), colour, thickness + 1, cv2.LINE_AA)
-        cv2.line(out, tuple(pts[3]), tuple(pts[0]), colour, thickness + 1, cv2.LINE_AA)
-        if axis:
-            u, _ = geometry.grasp_axes(grasp[4])
-            a = np.round(grasp[:2] - u * grasp[2] / 2 - 0.5).astype(int)
-            b = np.round(grasp[:2] + u * grasp[2] / 2 - 0.5).astype(int)
-            cv2.line(out, tuple(a), tuple(b), AXIS_COLOUR, 1, cv2.LINE_AA)
-            cv2.circle(out, tuple(np.round(grasp[:2] - 0.5).astype(int)), max(2, thickness + 1), AXIS_COLOUR, -1)
-    return out
+    """Rectangles (jaws thicker) and, with ``axis``, centre + closing axis of ``[N, 5]`` grasps on RGB ``image``."""
+    return drawing.draw_grasps(image, grasps, colour, opening_thickness=thickness, jaw_thickness=thickness + 1,
+                               axis_colour=AXIS_COLOUR if axis else None)
 
 
 def _tile(image: np.ndarray, grasps: np.ndarray, colour, label: str) -> np.ndarray:

@@ -5,18 +5,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from data_pipeline import config as data_config
 from jgrasp import grid
 from jgrasp.model import detector
-
-# config.data.channels -> input channels (RGB | RGB + D | RGB + D + M_e + M_g, Eq. 1).
-INPUT_CHANNELS = {"rgb": 3, "rgbd": 4, "full": 6}
-
-
-def input_channels(channels: str) -> int:
-    """Number of input channels for ``config.data.channels``."""
-    if channels not in INPUT_CHANNELS:
-        raise ValueError(f"data.channels must be one of {sorted(INPUT_CHANNELS)}, got {channels!r}")
-    return INPUT_CHANNELS[channels]
 
 
 def forward_flops(model, params, image_shape) -> float:
@@ -60,7 +51,7 @@ def model_summary(
 
 def print_model_info(config) -> None:
     """Prints the model of ``config`` (``config.model``, ``config.data``): size, FLOPs, switches."""
-    c_in = input_channels(config.data.channels)
+    c_in = data_config.num_input_channels(config.data.channels)
     size = int(config.data.image_size)
     s = model_summary(config.model, int(config.data.num_classes), size, c_in)
     m = config.model
