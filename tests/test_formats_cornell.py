@@ -63,6 +63,9 @@ def test_nan_rectangles_skipped_and_negatives_optional(tmp_path):
     _write_item(tmp_path / "01", "pcd0100", [AXIS_ALIGNED, nan_rect, TILTED], cneg=[TILTED])
     s = _one(tmp_path)
     assert len(s["grasps"]) == 2 and (s["grasp_quality"] == 1).all()
+    np.testing.assert_array_equal(s["grasp_object"], [0, 0])  # one object: its rectangles are one target
+    np.testing.assert_array_equal(s["object_class"], [0])
+    assert set(np.unique(s["instance_mask"])) == {0, 1}  # the rectangles' union stands in for the object
     s = _one(tmp_path, include_negatives=True)
     np.testing.assert_array_equal(s["grasp_quality"], [1, 1, 0])
     assert s["source"].endswith("pcd0100cpos.txt") and s["image_id"] == "pcd0100"

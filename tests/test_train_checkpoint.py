@@ -14,10 +14,14 @@ import pytest
 from jgrasp.train import checkpoint
 from jgrasp.train import config as train_config
 from jgrasp.train import state as st
+from jgrasp.train.layout import ParamLayout
 from tests import train_standin as ts
+
+LAYOUT = ParamLayout.of_model(ts.TinyDetector(), (ts.SIZE, ts.SIZE, 3))
 
 
 def _host_state(seed: int, ema: bool = False):
+    """A fresh flat host TrainState of the stand-in model."""
     model = ts.TinyDetector()
     optimizer = st.make_optimizer(ts.optim_cfg(), 10)
     s = st.create_train_state(model, optimizer, jax.random.key(seed), (ts.SIZE, ts.SIZE, 3), ts.loss_cfg(), ema=ema)
@@ -41,23 +45,31 @@ def test_keeps_last_n_and_best_and_load_params_picks_best(tmp_path):
     with checkpoint.make_manager(workdir, config.train) as manager:
         for step, s in states.items():
             next(iterator)
-            checkpoint.save(manager, step, s, iterator, {"val/loss": val[step]} if step in val else None)
+            checkpoint.save(manager, step, s, LAYOUT, iterator, {"val/loss": val[step]} if step in val else None)
     kept = sorted(int(d) for d in os.listdir(os.path.join(workdir, "ckpt")) if d.isdigit())
     assert kept == [4, 8, 10]  # last 2 (8, 10) + best (4)
     assert checkpoint.checkpoint_steps(workdir) == {"latest": 10, "best": 4}
+    from jgrasp.eval.run import default_checkpoint
+
+    config.workdir = workdir
+    assert default_checkpoint(config) == os.path.join(workdir, "ckpt", "4")  # best by val, not latest
     params, loaded_config = checkpoint.load_params(workdir)
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(states[4].params), strict=True):
+    # Checkpoints hold the model's named tree, not the flat training layout.
+    assert jax.tree.structure(params) == jax.tree.structure(LAYOUT.unravel(states[4].params))
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(LAYOUT.unravel(states[4].params)), strict=True):
         np.testing.assert_array_equal(a, b)
     assert loaded_config.train.keep_last == 2
     params10, _ = checkpoint.load_params(os.path.join(workdir, "ckpt", "10"))
-    for a, b in zip(jax.tree.leaves(params10), jax.tree.leaves(states[10].params), strict=True):
+    for a, b in zip(jax.tree.leaves(params10), jax.tree.leaves(LAYOUT.unravel(states[10].params)), strict=True):
         np.testing.assert_array_equal(a, b)
     # Restoring the latest gives back the state and the data position.
     fresh = iter(grain.MapDataset.range(100).to_iter_dataset())
     with checkpoint.make_manager(workdir, config.train) as manager:
-        restored, step = checkpoint.restore_latest(manager, _host_state(0), fresh)
+        restored, step = checkpoint.restore_latest(manager, _host_state(0), LAYOUT, fresh)
     assert step == 10 and next(fresh) == 5
     assert isinstance(restored, st.TrainState)
+    for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(states[10]), strict=True):
+        np.testing.assert_array_equal(a, b)  # back in the flat layout, bit for bit
 
 
 def test_load_params_prefers_ema(tmp_path):
@@ -67,10 +79,10 @@ def test_load_params_prefers_ema(tmp_path):
     s = _host_state(0, ema=True)
     s = s.replace(ema_params=jax.tree.map(lambda p: p + 1.0, s.params))
     with checkpoint.make_manager(workdir, config.train) as manager:
-        checkpoint.save(manager, 1, s)
+        checkpoint.save(manager, 1, s, LAYOUT)
     ema, _ = checkpoint.load_params(workdir)
     raw, _ = checkpoint.load_params(workdir, prefer_ema=False)
-    leaf = jax.tree.leaves(s.params)[0]
+    leaf = jax.tree.leaves(LAYOUT.unravel(s.params))[0]
     np.testing.assert_array_equal(jax.tree.leaves(ema)[0], leaf + 1.0)
     np.testing.assert_array_equal(jax.tree.leaves(raw)[0], leaf)
 

@@ -54,8 +54,9 @@ def data_root(scratch):
     return train_data.write_dataset(os.path.join(scratch, "data"), size=64)
 
 
-def tiny_config(data_root: str, workdir: str):
+def tiny_config(data_root: str, workdir: str, num_workers: int = 0):
     c = tiny.get_config()
+    c.data.num_workers = num_workers
     c.data.root = data_root
     c.workdir = workdir
     c.train.steps = STEPS
@@ -95,7 +96,8 @@ def test_tiny_end_to_end_writes_everything_and_loads_back(reference_run):
     assert steps["best"] == best
     params, config = checkpoint.load_params(os.path.join(workdir, "ckpt", str(STEPS)))
     assert config.train.steps == STEPS and config.model.variant == "n"
-    assert params_hash(params) == params_hash(result["state"].params)
+    assert params_hash(params) == params_hash(result["layout"].unravel(result["state"].params))
+    assert set(params) == set(result["layout"].unravel(result["state"].params))  # the model's named tree
     with pytest.raises(FileNotFoundError, match="not a run directory"):
         checkpoint.load_params(os.path.join(workdir, "tb"))
 
@@ -107,33 +109,67 @@ def test_two_runs_are_bitwise_identical(reference_run, data_root, scratch):
     assert params_hash(again["state"].opt_state) == params_hash(reference["state"].opt_state)
 
 
-def test_sigkill_then_resume_ends_bitwise_equal(reference_run, data_root, cache_dir, scratch):
+@pytest.mark.parametrize("num_workers", [0, 1], ids=["in-process-data", "grain-worker"])
+def test_sigkill_then_resume_ends_bitwise_equal(reference_run, data_root, cache_dir, scratch, num_workers):
+    """Killed and resumed (with the data read in-process or by a grain worker process) == uninterrupted."""
     reference_dir, reference = reference_run
-    workdir = os.path.join(scratch, "killed")
+    workdir = os.path.join(scratch, f"killed-{num_workers}")
     script = (
         f"import sys; sys.path.insert(0, {ROOT!r});"
         "from tests.test_train_loop import tiny_config; from jgrasp.train import loop;"
-        f"loop.train(tiny_config({data_root!r}, {workdir!r}))"
+        f"loop.train(tiny_config({data_root!r}, {workdir!r}, {num_workers}))"
     )
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": cache_dir, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0", "JAX_PLATFORMS": "cpu"}
-    proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env,
+    # Own process group: the kill takes the run's grain worker processes with it (orphaned
+    # workers of a SIGKILLed parent do not exit by themselves).
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     first_ckpt = os.path.join(workdir, "ckpt", "2")
     deadline = time.time() + 300
     while not os.path.isdir(first_ckpt) and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
     assert proc.poll() is None, "the run ended before it could be killed:\n" + proc.stderr.read().decode()[-2000:]
-    proc.send_signal(signal.SIGKILL)
+    os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     proc.stderr.close()
     killed_at = checkpoint.checkpoint_steps(workdir)["latest"]
     assert killed_at is not None and killed_at < STEPS
 
-    resumed = loop.train(tiny_config(data_root, workdir))
+    resumed = loop.train(tiny_config(data_root, workdir, num_workers))
     for step in range(killed_at, STEPS + 1, 2):  # the first step that differs, if any
         a, _ = checkpoint.load_params(os.path.join(reference_dir, "ckpt", str(step)), prefer_ema=False)
         b, _ = checkpoint.load_params(os.path.join(workdir, "ckpt", str(step)), prefer_ema=False)
         assert params_hash(a) == params_hash(b), f"resumed from step {killed_at}, differs at step {step}"
     assert params_hash(resumed["state"].params) == params_hash(reference["state"].params)
     assert int(resumed["state"].step) == STEPS
+    # The redone steps are logged once: metrics.jsonl has each step once, in order.
+    records = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
+    train_steps = [r["step"] for r in records if "train/loss" in r]
+    assert train_steps == sorted(set(train_steps)) and train_steps[-1] == STEPS
+
+
+def test_resumed_run_forgets_metrics_past_its_checkpoint(tmp_path):
+    logger = loop._Logger(str(tmp_path), enabled=True)
+    for step in (2, 4, 6):
+        logger.write(step, {"train/loss": np.float32(step)})
+    logger.drop_after(4)  # resumed from step 4: steps 5, 6 are redone and logged again
+    logger.write(6, {"train/loss": np.float32(60.0)})
+    logger.close()
+    records = [json.loads(line) for line in open(tmp_path / "metrics.jsonl")]
+    assert [(r["step"], r["train/loss"]) for r in records] == [(2, 2.0), (4, 4.0), (6, 60.0)]
+
+
+def test_bfloat16_compute_trains_with_float32_state(reference_run, data_root, scratch):
+    """Mixed precision (config.model.compute_dtype): bf16 compute, float32 params and optimiser state."""
+    _, reference = reference_run
+    config = tiny_config(data_root, os.path.join(scratch, "bf16"))
+    config.model.compute_dtype = "bfloat16"
+    config.train.evaluate_at_end = False
+    result = loop.train(config)
+    leaves = jax.tree.leaves((result["state"].params, result["state"].opt_state))
+    assert all(np.asarray(x).dtype in (np.float32, np.int32) for x in leaves)
+    assert all(np.isfinite(np.asarray(x)).all() for x in leaves)
+    # bf16 really ran (not identical to float32) and trains like it (same loss to a few %).
+    assert params_hash(result["state"].params) != params_hash(reference["state"].params)
+    np.testing.assert_allclose(result["metrics"]["train/loss"], reference["metrics"]["train/loss"], rtol=0.05)

@@ -14,6 +14,7 @@ import pytest
 
 from jgrasp.train import state as st
 from jgrasp.train import step as sp
+from jgrasp.train.layout import ParamLayout
 from tests import train_standin as ts
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -25,7 +26,7 @@ def _setup(optim=None, loss=None, mode="pmap", replicas=1, ema=None):
     optim = optim or ts.optim_cfg()
     loss = loss or ts.loss_cfg()
     optimizer = st.make_optimizer(optim, 10)
-    forward = sp.make_loss_fn(model, ts.tiny_loss, loss)
+    forward = sp.make_loss_fn(model, ts.tiny_loss, loss, ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3)))
     parallel = sp.Parallel(mode, tuple(jax.local_devices()[:1]), replicas=replicas)
     lr_shape = lambda count: optimizer_shape(optim)(count)  # noqa: E731
     fn = parallel.wrap(sp.make_train_step(forward, optimizer, ema_decay=ema, lr_shape=lr_shape,
@@ -117,12 +118,15 @@ def test_accumulator_means_and_finite_windows():
 def test_warmup_then_cosine_lr_and_decay_only_on_kernels():
     optim = ts.optim_cfg(lr=0.1, warmup_steps=2, weight_decay=0.5, grad_clip_norm=0.0, end_lr_ratio=0.0)
     optimizer = st.make_optimizer(optim, total_steps=4)
-    params = {"kernel": jnp.ones((2, 2)), "bias": jnp.ones((2,))}
+    tree = {"kernel": jnp.ones((2, 2)), "bias": jnp.ones((2,))}
+    layout = ParamLayout.from_tree(tree)
+    params = layout.ravel(tree)
     opt_state = optimizer.init(params)
     zero = jax.tree.map(jnp.zeros_like, params)
     lrs = []
     for _ in range(4):
-        updates, opt_state = optimizer.update(zero, opt_state, params)
+        flat_updates, opt_state = optimizer.update(zero, opt_state, params)
+        updates = layout.unravel(flat_updates)
         # With zero gradients the only update is decoupled weight decay: -lr_t * wd * p.
         lrs.append(float(-updates["kernel"][0, 0] / 0.5))
         assert float(jnp.max(jnp.abs(updates["bias"]))) == 0.0

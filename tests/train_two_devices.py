@@ -19,12 +19,13 @@ import train_standin as ts  # noqa: E402
 
 from jgrasp.train import state as st  # noqa: E402
 from jgrasp.train import step as sp  # noqa: E402
+from jgrasp.train.layout import ParamLayout  # noqa: E402
 
 
 def run(mode: str, devices, steps: int = 2):
     model = ts.TinyDetector()
     optimizer = st.make_optimizer(ts.optim_cfg(), 10)
-    forward = sp.make_loss_fn(model, ts.tiny_loss, ts.loss_cfg())
+    forward = sp.make_loss_fn(model, ts.tiny_loss, ts.loss_cfg(), ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3)))
     parallel = sp.Parallel(mode, tuple(devices))
     state = st.create_train_state(model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3), ts.loss_cfg(),
                                   ema=True)

@@ -50,7 +50,7 @@ import os
 import numpy as np
 
 from data_pipeline.formats import common, splits
-from data_pipeline.sample import Sample, SampleError, make_sample
+from data_pipeline.sample import Sample, SampleError, make_sample, rasterize_grasps
 from jgrasp import geometry
 
 DEPTH_CHOICES = ("auto", "tiff", "pcd", "none")
@@ -138,10 +138,18 @@ class CornellSource(common.FolderSource):
             quality = np.concatenate([quality, np.zeros(len(neg), np.float32)])
         grasps = rectangles_to_grasps(corners).reshape(-1, 5)
         keep = common.keep_valid_grasps(grasps, self.degenerate, cpos)
+        grasps, n = grasps[keep], int(keep.sum())
+        # Cornell shows one object per image: its rectangles are alternative grasps of that one
+        # object (one evaluation target). It has no object masks: the union of the positive
+        # rectangles stands in for the object (label 1) in the attention target.
+        positive = quality[keep] > 0
+        mask = (rasterize_grasps(grasps[positive], h, w) > 0).astype(np.int32)
         return make_sample(
             image_id=image_id, source=cpos, rgb=rgb, depth=self._depth(prefix, h, w),
-            grasps=grasps[keep], grasp_quality=quality[keep],
-            grasp_class=np.full(int(keep.sum()), self.class_id, np.int32),
+            grasps=grasps, grasp_quality=quality[keep],
+            grasp_class=np.full(n, self.class_id, np.int32),
+            grasp_object=np.zeros(n, np.int32), object_class=np.array([self.class_id], np.int32),
+            instance_mask=mask,
         )
 
     def _depth(self, prefix: str, h: int, w: int) -> np.ndarray | None:

@@ -4,7 +4,7 @@ Times ``jax.jit(f).lower(...)`` (trace + lower) and ``.compile()`` (XLA) separat
 
 * ``fwd+bwd``: ``jax.grad`` of the total loss of the model, for the full model,
   each paper module switched off in turn, and all of them off;
-* ``optimizer``: clip + AdamW update + EMA on a gradient tree of the model's shape;
+* ``optimizer``: clip + AdamW update + EMA on the flat parameters (:mod:`jgrasp.train.layout`);
 * ``step``: the trainer's whole step (``Setup.train_step``), as configured, without
   EMA, and with plain SGD instead of AdamW;
 * ``init``: ``model.init`` under ``jit``.
@@ -54,18 +54,25 @@ def _abstract_batch(config):
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), batch)
 
 
+def _abstract_flat(layout) -> dict[str, jax.ShapeDtypeStruct]:
+    return {g: jax.ShapeDtypeStruct((n,), layout.dtype) for g, n in layout.sizes.items()}
+
+
 def fwd_bwd_time(config) -> dict[str, float]:
-    """Trace/lower and compile seconds of ``grad`` of the loss of ``config``'s model."""
+    """Trace/lower and compile seconds of ``grad`` of the loss of ``config``'s model (flat parameters, as trained)."""
     from jgrasp import losses
     from jgrasp.model import detector
     from jgrasp.train import state as state_lib
+    from jgrasp.train.layout import ParamLayout
+    from jgrasp.train.loop import image_shape
     from jgrasp.train.step import make_loss_fn
 
     model = detector.build_model(config.model, config.data.num_classes)
     batch = _abstract_batch(config)
-    params = jax.eval_shape(model.init, jax.random.key(0), batch["image"])["params"]
+    layout = ParamLayout.of_model(model, image_shape(config))
+    params = _abstract_flat(layout)
     weights = {k: jnp.float32(v) for k, v in state_lib.loss_weight_fields(config.loss).items()}
-    forward = make_loss_fn(model, losses.total_loss, config.loss)
+    forward = make_loss_fn(model, losses.total_loss, config.loss, layout)
 
     def grad(p, b):
         return jax.grad(lambda q: forward(q, weights, b, jax.random.key(0))[0])(p)
@@ -74,15 +81,16 @@ def fwd_bwd_time(config) -> dict[str, float]:
 
 
 def optimizer_time(config) -> dict[str, float]:
-    """Trace/lower and compile seconds of the optimiser update + EMA on the model's parameter tree."""
+    """Trace/lower and compile seconds of the optimiser update + EMA on the model's (flat) parameters."""
     import optax
 
     from jgrasp.model import detector
     from jgrasp.train import state as state_lib
+    from jgrasp.train.layout import ParamLayout
+    from jgrasp.train.loop import image_shape
 
     model = detector.build_model(config.model, config.data.num_classes)
-    image = _abstract_batch(config)["image"]
-    params = jax.eval_shape(model.init, jax.random.key(0), image)["params"]
+    params = _abstract_flat(ParamLayout.of_model(model, image_shape(config)))
     optimizer = state_lib.make_optimizer(config.optim, 1000)
     opt_state = jax.eval_shape(optimizer.init, params)
 

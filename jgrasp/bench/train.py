@@ -2,7 +2,9 @@
 
 Measures, on synthetic batches of the right shapes (no dataset needed):
 
-1. compile time of the ``s`` train step at 320 px (trace + lower, XLA compile);
+1. compile time of the ``s`` train step at 320 px (trace + lower, XLA compile),
+   cold and read back from an empty persistent compilation cache
+   (:mod:`jgrasp.train.compile_cache`, what a repeated run pays);
 2. train throughput (images/s) of ``n`` and ``s`` at 320 px after compilation;
 3. wall time of 8 seeds trained together by the vmapped step vs the same 8
    runs one after another (same config, same steps, init + compile included).
@@ -74,6 +76,26 @@ def compile_time(config) -> dict[str, float]:
             "key": train_key}
 
 
+def cached_compile_time(config) -> dict[str, float]:
+    """Compile seconds of ``config``'s step with a fresh persistent cache: cold (a miss that fills
+    it), then warm (a new trace of the same program, read back from the cache)."""
+    import shutil
+    import tempfile
+
+    from jgrasp.train import compile_cache
+
+    before = jax.config.jax_compilation_cache_dir
+    folder = tempfile.mkdtemp(prefix="jgrasp-bench-cache-")
+    try:
+        compile_cache.enable(folder)
+        cold = compile_time(config)["compile_s"]
+        warm = compile_time(config)["compile_s"]
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+        shutil.rmtree(folder, ignore_errors=True)
+    return {"cold_compile_s": cold, "cached_compile_s": warm}
+
+
 def throughput(config, steps: int) -> dict[str, float]:
     """Images/s of the compiled step over ``steps`` steps (after one warm-up step)."""
     out = compile_time(config)
@@ -131,10 +153,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed-exp", default="tiny", help="experiment of the seeds benchmark")
     parser.add_argument("--sequential-runs", type=int, default=None,
                         help="time only this many of the one-after-another runs and scale (default: all)")
-    parser.add_argument("--only", choices=("compile", "throughput", "seeds"), action="append")
+    parser.add_argument("--only", choices=("compile", "throughput", "cache", "seeds"), action="append")
     parser.add_argument("--out", default="runs/bench/train.json")
     args = parser.parse_args(argv)
-    only = set(args.only or ("compile", "throughput", "seeds"))
+    only = set(args.only or ("compile", "throughput", "cache", "seeds"))
     results = bench_results.start(devices=[str(d) for d in jax.devices()])
     if "compile" in only or "throughput" in only:
         for variant in ("n", "s") if "throughput" in only else ("s",):
@@ -142,6 +164,11 @@ def main(argv=None) -> dict:
             results[f"{variant}@{args.size}"] = r
             print(f"{variant} @ {args.size}px, batch {args.batch}: lower {r['lower_s']:.1f} s, "
                   f"compile {r['compile_s']:.1f} s, {r['images_per_s']:.2f} images/s")
+    if "cache" in only:
+        r = cached_compile_time(_config("s", args.size, args.batch, 1000))
+        results[f"s@{args.size}_compile_cache"] = r
+        print(f"s @ {args.size}px compile with an empty persistent cache: cold {r['cold_compile_s']:.1f} s, "
+              f"read back {r['cached_compile_s']:.1f} s")
     if "seeds" in only:
         import importlib
 

@@ -24,11 +24,10 @@ Definitions (all counts pooled over images):
   ``match="grasp"`` makes every rectangle its own target (the older rule,
   which caps the recall of a one-grasp-per-object detector at ~1/5).
   Results without ``gt_object`` fall back to one target per rectangle.
-  *Limitation*: of the public loaders only Jacquard sets ``grasp_object``
-  (all 0: one object per image); Cornell and YOLO-OBB give every rectangle its
-  own object, so their object mode equals grasp mode (Cornell really shows
-  one object per image: its detection recall is then pessimistic, use the
-  rectangle metric, which is set-based already).
+  Of the public loaders, Cornell and Jacquard set ``grasp_object`` to 0 (one
+  object per image); YOLO-OBB files carry no object ids, so every rectangle is
+  its own object there and object mode equals grasp mode (*limitation*: its
+  detection recall is pessimistic; the rectangle metric is set-based already).
 * **Matching** (mAP, PR curves, Table 2). Detections of one image are taken by
   descending score; each takes the *unmatched* target of the same class with
   the highest IoU (above), if that IoU ≥ the threshold (COCO's greedy rule;

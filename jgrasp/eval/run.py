@@ -39,17 +39,19 @@ SourceFn = Callable[[str], object]
 
 
 def default_checkpoint(config: ml_collections.ConfigDict) -> str:
-    """``<workdir>/ckpt/<latest step>``, or a clear error when the experiment has not been trained."""
+    """``<workdir>/ckpt/<step>`` of the best checkpoint by ``train.best_metric`` (chosen on the
+    validation split), else the latest; a clear error when the experiment has not been trained."""
     ckpt_dir = os.path.join(config.workdir, "ckpt")
     missing = FileNotFoundError(f"no checkpoint under {ckpt_dir}: run make train EXP={config.name} first")
     if not os.path.isdir(ckpt_dir) or not os.listdir(ckpt_dir):
         raise missing
     from jgrasp.train import checkpoint  # the train stage
 
-    latest = checkpoint.checkpoint_steps(config.workdir)["latest"]
-    if latest is None:
+    steps = checkpoint.checkpoint_steps(config.workdir)
+    step = steps["best"] if steps["best"] is not None else steps["latest"]
+    if step is None:
         raise missing
-    return os.path.join(ckpt_dir, str(latest))
+    return os.path.join(ckpt_dir, str(step))
 
 
 def _run_name(path: str) -> str:
@@ -244,14 +246,16 @@ def evaluate_params(config: ml_collections.ConfigDict, predict, params, *, name:
 
 def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = None, compare=(), out: str | None = None,
                         ) -> dict[str, str]:
-    """Evaluates ``ckpt`` (default: the latest under ``config.workdir``) and every ``compare`` checkpoint.
+    """Evaluates ``ckpt`` (default: :func:`default_checkpoint`, the best by validation) and every ``compare`` checkpoint.
 
     Writes ``report.md``, ``metrics.json`` and PNGs into ``out`` (default
     ``<workdir>/eval``), prints and returns their paths.
     """
     from jgrasp.model import detector  # the model stage
-    from jgrasp.train import checkpoint  # the train stage
+    from jgrasp.train import checkpoint, compile_cache  # the train stage
 
+    if "train" in config:  # eval-only configs may have no train section: no cache then
+        compile_cache.enable(config.train.compilation_cache_dir)
     paths = [ckpt or default_checkpoint(config), *(compare or [])]
     runs = []
     for path in paths:

@@ -5,7 +5,8 @@ Layout of a run's ``workdir`` (``config.workdir``, default ``runs/<name>``)::
     config.json            the resolved config (what ``load_params`` returns)
     run_info.json          package versions, git commit, devices, command line
     dataset_manifest.json  copy of <data.root>/manifest.json (when there is one)
-    ckpt/<step>/state/     orbax StandardSave of the TrainState (params, opt state, step, EMA)
+    ckpt/<step>/state/     orbax StandardSave of the TrainState (params and EMA as trees, the
+                           optimiser state over the flat training layout, step)
     ckpt/<step>/data/      grain iterator state (grain.checkpoint.CheckpointSave), one JSON per host
     metrics.jsonl, tb/     logs (jgrasp.train.loop)
 
@@ -61,30 +62,35 @@ def make_manager(workdir: str, train_cfg, *, read_only: bool = False) -> ocp.Che
                                  item_names=("state", "data"))
 
 
-def save(manager: ocp.CheckpointManager, step: int, state, data_iterator=None,
+def save(manager: ocp.CheckpointManager, step: int, state, layout, data_iterator=None,
          metrics: dict[str, float] | None = None) -> None:
-    """Saves host ``state`` (and the iterator position) as checkpoint ``step``."""
-    items = {"state": ocp.args.StandardSave(state)}
+    """Saves host ``state`` (and the iterator position) as checkpoint ``step``.
+
+    ``layout``: the state's :class:`~jgrasp.train.layout.ParamLayout`; parameters
+    and EMA are written as trees, so they read back as ``model.init(...)["params"]``.
+    """
+    items = {"state": ocp.args.StandardSave(layout.tree_state(state))}
     if data_iterator is not None:
         items["data"] = grain.checkpoint.CheckpointSave(data_iterator)
     manager.save(step, args=ocp.args.Composite(**items),
                  metrics={k: float(v) for k, v in (metrics or {}).items()} or None, force=True)
 
 
-def restore_latest(manager: ocp.CheckpointManager, state_template, data_iterator=None):
+def restore_latest(manager: ocp.CheckpointManager, state_template, layout, data_iterator=None):
     """``(state, step)`` from the latest checkpoint, or ``None`` when there is none.
 
-    ``state_template``: a host state of the right structure (a fresh init); the
-    iterator is restored in place.
+    ``state_template``: a host state of the right structure (a fresh init, flat
+    as :func:`save` was given it); ``layout`` its ParamLayout. The iterator is
+    restored in place.
     """
     step = manager.latest_step()
     if step is None:
         return None
-    items = {"state": ocp.args.StandardRestore(state_template)}
+    items = {"state": ocp.args.StandardRestore(layout.tree_state(state_template))}
     if data_iterator is not None:
         items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
     restored = manager.restore(step, args=ocp.args.Composite(**items))
-    return restored["state"], step
+    return layout.flat_state(restored["state"]), step
 
 
 # --------------------------------------------------------------------------------------------

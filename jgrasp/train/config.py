@@ -10,6 +10,8 @@ from __future__ import annotations
 import ml_collections
 from ml_collections import config_dict
 
+from jgrasp.train import compile_cache
+
 
 def optim_default() -> ml_collections.ConfigDict:
     """AdamW with linear warm-up then cosine decay, global-norm clipping, optional EMA.
@@ -62,6 +64,8 @@ def train_default() -> ml_collections.ConfigDict:
       parameters and optimiser state.)
       progress_bar: show a tqdm bar (off in tests and sweeps' inner runs).
       evaluate_at_end: run ``jgrasp.eval`` on the test split after training (if present).
+      compilation_cache_dir: JAX's persistent compilation cache (:mod:`jgrasp.train.compile_cache`):
+        repeated runs of the same program skip XLA compilation; "" turns it off.
     """
     c = ml_collections.ConfigDict()
     c.steps = 1000
@@ -78,4 +82,5 @@ def train_default() -> ml_collections.ConfigDict:
     c.replicas = 1
     c.progress_bar = True
     c.evaluate_at_end = True
+    c.compilation_cache_dir = compile_cache.default_dir()
     return c

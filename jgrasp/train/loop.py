@@ -27,9 +27,10 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from jgrasp.train import checkpoint
+from jgrasp.train import checkpoint, compile_cache
 from jgrasp.train import state as state_lib
 from jgrasp.train import step as step_lib
+from jgrasp.train.layout import ParamLayout
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +115,7 @@ class Setup:
     total_steps: int
     parallel: step_lib.Parallel
     forward: Any
+    layout: ParamLayout  # where each parameter lives in the flat training state
     replicas: int  # 0 = a plain run (no replica axis)
 
     @classmethod
@@ -129,8 +131,9 @@ class Setup:
         if config.train.num_devices:
             devices = devices[: int(config.train.num_devices)]
         parallel = step_lib.Parallel(mode, tuple(devices), replicas=max(replicas, 1))
-        forward = step_lib.make_loss_fn(model, losses.total_loss, config.loss)
-        return cls(config, model, optimizer, total, parallel, forward, replicas)
+        layout = ParamLayout.of_model(model, image_shape(config))
+        forward = step_lib.make_loss_fn(model, losses.total_loss, config.loss, layout)
+        return cls(config, model, optimizer, total, parallel, forward, layout, replicas)
 
     def keys(self, seeds: np.ndarray):
         """``(init_key, train_key)`` from each root seed (stacked when there are replicas)."""
@@ -223,6 +226,18 @@ class _Logger:
 
             self.writer = SummaryWriter(os.path.join(workdir, "tb"))
 
+    def drop_after(self, step: int) -> None:
+        """Forgets records past ``step`` (a resumed run redoes those steps): rewrites metrics.jsonl
+        atomically. TensorBoard keeps both copies of such steps; it shows the later one."""
+        if not self.enabled or not os.path.exists(self.path):
+            return
+        with open(self.path) as f:
+            lines = [line for line in f if line.strip() and json.loads(line)["step"] <= step]
+        tmp = f"{self.path}.tmp"
+        with open(tmp, "w") as f:
+            f.writelines(lines)
+        os.replace(tmp, self.path)
+
     def write(self, step: int, metrics: dict[str, np.ndarray]) -> None:
         if not self.enabled:
             return
@@ -257,8 +272,9 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
         (missing keys take the config's value). All replicas see the same batches
         (the data stream of ``config.seed``).
 
-    Returns ``{"state": host TrainState (stacked over replicas), "metrics": last
-    train metrics, "val": last validation metrics, "steps": total steps}``.
+    Returns ``{"state": host TrainState (stacked over replicas, flat parameters),
+    "metrics": last train metrics, "val": last validation metrics, "steps": total
+    steps, "layout": the ParamLayout (``layout.unravel(state.params)`` is the tree)}``.
     """
     from data_pipeline import pipeline
 
@@ -281,7 +297,7 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
     train_iter = pipeline.make_iterator(config, "train", train=True, process_index=jax.process_index(),
                                         process_count=jax.process_count())
     manager = checkpoint.make_manager(workdir, tc)
-    restored = checkpoint.restore_latest(manager, host_state, train_iter)
+    restored = checkpoint.restore_latest(manager, host_state, setup.layout, train_iter)
     if restored is not None:
         host_state, start = restored
         _check_same_run(workdir, config)
@@ -295,6 +311,7 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
     parallel = setup.parallel
     device_state = parallel.put_state(host_state)
     logger = _Logger(workdir, host0)
+    logger.drop_after(start)
     total = setup.total_steps
     global_batch = int(config.data.batch_size) * jax.process_count()
     bar = tqdm.tqdm(total=total, initial=start, desc=config.name, unit="step", dynamic_ncols=True,
@@ -326,10 +343,11 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
                 if eval_now:
                     val_metrics = validation_loss(setup, eval_step, host_state, tc.val_batches)
                     logger.write(step, val_metrics)
-                    bar.write(f"step {step}: val loss {_fmt(val_metrics['val/loss'])}")
+                    if host0:
+                        bar.write(f"step {step}: val loss {_fmt(val_metrics['val/loss'])}")
                 best = {k: float(np.min(v) if tc.best_mode == "min" else np.max(v))
                         for k, v in val_metrics.items()} if eval_now else None
-                checkpoint.save(manager, step, host_state, train_iter, best)
+                checkpoint.save(manager, step, host_state, setup.layout, train_iter, best)
             bar.update(1)
     finally:
         bar.close()
@@ -340,7 +358,8 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
             train_iter.close()
     if start >= total:
         host_state = parallel.get_state(device_state)
-    return {"state": host_state, "metrics": train_metrics, "val": val_metrics, "steps": total}
+    return {"state": host_state, "metrics": train_metrics, "val": val_metrics, "steps": total,
+            "layout": setup.layout}
 
 
 def _default_hparam(config, name: str) -> float:
@@ -418,6 +437,7 @@ def train_and_evaluate(config) -> dict[str, Any]:
     Returns the :func:`train` result plus ``"eval"`` (what ``jgrasp.eval`` returned, if it ran).
     """
     maybe_initialize_distributed()
+    compile_cache.enable(config.train.compilation_cache_dir)
     ensure_dataset(config)
     result = train(config)
     if jax.process_index() != 0:

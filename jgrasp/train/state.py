@@ -2,7 +2,9 @@
 
 The state is a plain pytree (no BatchNorm statistics: parameters are the only
 model state), so it can be replicated over devices, stacked over sweep
-replicas with ``jax.vmap`` and saved by orbax as is.
+replicas with ``jax.vmap`` and saved by orbax. Parameters are held flat
+(:mod:`jgrasp.train.layout`: two vectors, not ~200 leaves) because XLA:CPU's
+compile time grows with the number of leaves the optimiser touches.
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from jgrasp.train.layout import DECAY, ParamLayout
+
 PyTree = Any
 
 
@@ -23,10 +27,12 @@ class TrainState:
 
     Attributes:
       step: int32 scalar, optimiser steps taken so far.
-      params: the model parameters (float32).
-      opt_state: optax state; ``opt_state.hyperparams["learning_rate"]`` is the
-        peak lr (``optax.inject_hyperparams``) so replicas can differ in it.
-      ema_params: exponential moving average of ``params`` or ``None``.
+      params: the model parameters, flat: ``{"decay": [N1], "no_decay": [N2]}``
+        float32 (:class:`~jgrasp.train.layout.ParamLayout`; ``layout.unravel``
+        gives the tree ``model.apply`` takes).
+      opt_state: optax state over that flat dict; ``opt_state.hyperparams["learning_rate"]``
+        is the peak lr (``optax.inject_hyperparams``) so replicas can differ in it.
+      ema_params: exponential moving average of ``params`` (same layout) or ``None``.
       loss_weights: ``{field: float32 scalar}``, the ``*_weight`` fields of ``config.loss``
         as arrays, handed to the loss in place of the config's values (so a
         vmapped sweep can give each replica its own weights).
@@ -47,13 +53,16 @@ def loss_weight_fields(loss_cfg) -> dict[str, float]:
             and not isinstance(v, bool)}
 
 
-def _decay_mask(params: PyTree) -> PyTree:
-    """Weight decay on kernels only: biases, norm scales and 1-D gains are left alone."""
-    return jax.tree.map(lambda p: p.ndim > 1, params)
+def _decay_mask(params: dict[str, jax.Array]) -> dict[str, bool]:
+    """Weight decay on kernels only (the ``"decay"`` group): biases and norm scales are left alone."""
+    return {group: group == DECAY for group in params}
 
 
 def make_optimizer(optim_cfg, total_steps: int) -> optax.GradientTransformation:
     """Clip by global norm, then AdamW with linear warm-up and cosine decay.
+
+    It updates the flat parameter dict of :class:`TrainState` (weight decay on
+    the ``"decay"`` group only).
 
     ``learning_rate`` (the peak) and ``weight_decay`` are injected hyper-parameters:
     they live in the optimiser state as arrays, so a vmapped sweep gives each
@@ -91,7 +100,9 @@ def current_lr(opt_state, optim_cfg, total_steps: int, step) -> jax.Array:
 
 def create_train_state(model, optimizer, key: jax.Array, image_shape: tuple[int, int, int],
                        loss_cfg, ema: bool, hparams: dict[str, Any] | None = None) -> TrainState:
-    """Initialises parameters and optimiser state; pure, so it can be vmapped over replicas.
+    """Initialises parameters (flat, :class:`~jgrasp.train.layout.ParamLayout`) and optimiser state.
+
+    Pure, so it can be vmapped over replicas.
 
     Args:
       model: the flax module from ``jgrasp.model.detector.build_model``.
@@ -104,7 +115,8 @@ def create_train_state(model, optimizer, key: jax.Array, image_shape: tuple[int,
         ``*_weight`` field of ``config.loss``; values may be traced scalars.
     """
     hparams = dict(hparams or {})
-    params = model.init(key, jnp.zeros((1, *image_shape), jnp.float32))["params"]
+    tree = model.init(key, jnp.zeros((1, *image_shape), jnp.float32))["params"]
+    params = ParamLayout.from_tree(tree).ravel(tree)
     opt_state = optimizer.init(params)
     injected = dict(opt_state.hyperparams)
     if "lr" in hparams:

@@ -32,6 +32,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from jgrasp.train.layout import ParamLayout
 from jgrasp.train.state import TrainState
 
 AXIS = "data"
@@ -45,8 +46,11 @@ def _loss_cfg_with(loss_cfg, weights: dict[str, jax.Array]):
     return ml_collections.ConfigDict(d)
 
 
-def make_loss_fn(model, loss_fn: Callable, loss_cfg):
+def make_loss_fn(model, loss_fn: Callable, loss_cfg, layout: ParamLayout):
     """``forward(params, loss_weights, batch, key) -> (loss, terms)`` for one shard.
+
+    ``params`` is the flat dict of :class:`~jgrasp.train.state.TrainState`;
+    ``layout`` (``ParamLayout.of_model``) turns it into the model's tree.
 
     Mixed precision is the model's (``config.model.compute_dtype``: bf16
     compute, float32 parameters); the head output and aux maps are cast back
@@ -54,7 +58,7 @@ def make_loss_fn(model, loss_fn: Callable, loss_cfg):
     """
 
     def forward(params, loss_weights, batch, key):
-        raw, aux = model.apply({"params": params}, batch["image"], rngs={"dropout": key})
+        raw, aux = model.apply({"params": layout.unravel(params)}, batch["image"], rngs={"dropout": key})
         raw = raw.astype(jnp.float32)
         aux = jax.tree.map(lambda a: a.astype(jnp.float32), aux)
         return loss_fn(raw, aux, batch["targets"], _loss_cfg_with(loss_cfg, loss_weights))

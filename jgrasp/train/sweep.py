@@ -164,7 +164,7 @@ def _train_group(group) -> list[dict[str, Any]]:
         cfg = run["config"]
         checkpoint.write_run_files(cfg.workdir, cfg)
         with checkpoint.make_manager(cfg.workdir, cfg.train) as manager:
-            checkpoint.save(manager, result["steps"], state_i)
+            checkpoint.save(manager, result["steps"], state_i, result["layout"])
         rows.append({**{k: float(np.asarray(v)[i]) for k, v in result["metrics"].items() if np.ndim(v) == 1},
                      **{k: float(np.asarray(v)[i]) for k, v in result["val"].items() if np.ndim(v) == 1}})
     return rows
@@ -233,10 +233,11 @@ def write_csv(path: str, rows: list[dict[str, Any]]) -> None:
 
 def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
     """Runs every group of a sweep (skipping finished runs) and writes ``results.csv``; returns its path."""
-    from jgrasp.train import loop
+    from jgrasp.train import compile_cache, loop
 
     loop.maybe_initialize_distributed()
     name, base, overrides = load_sweep(name_or_path)
+    compile_cache.enable(base.train.compilation_cache_dir)
     groups = plan(name, base, overrides, root)
     print(f"sweep {name}: {len(overrides)} runs in {len(groups)} programs "
           f"({', '.join(str(len(g['runs'])) for g in groups)} replicas)")
