@@ -8,7 +8,7 @@ Run it (makes the 300-scene dataset first if ``data/quickstart`` is missing)::
 320 px RGB-D + edge + grasp-prior input (Eq. 1), the ``quickstart`` scenes
 preset (300 scenes, split 7:1.5:1.5), model variant ``n`` with every paper
 module on, batch 8, AdamW 1e-3 with warm-up and cosine decay. The number of
-steps is sized for about 8-10 minutes of training on 2 CPU cores (measured
+steps is sized for about 7 minutes of training on 2 CPU cores (measured
 with ``python -m jgrasp.bench.train``); then the test split is evaluated.
 """
 
@@ -29,8 +29,9 @@ def get_config():
     c.optim.lr = 1e-3
     c.optim.warmup_steps = 20
     c.optim.ema_decay = 0.99
-    # ~7 images/s for the n train step at 320 px on 2 cores (bench.train, synthetic batches):
-    # 400 steps x 8 images ≈ 8 min of steps, plus compile (~40 s) and validation.
+    # 8-12 images/s for the n train step at 320 px on 2 cores (bench.train, synthetic batches):
+    # 400 steps x 8 images ≈ 5-7 min of steps, plus compile (~16 s cold, ~2 s from the
+    # compilation cache on a rerun) and validation.
     c.train.steps = 400
     c.train.log_every = 10
     c.train.eval_every = 100
