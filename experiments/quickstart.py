@@ -10,6 +10,8 @@ preset (300 scenes, split 7:1.5:1.5), model variant ``n`` with every paper
 module on, batch 8, AdamW 1e-3 with warm-up and cosine decay. The number of
 steps is sized for about 7 minutes of training on 2 CPU cores (measured
 with ``python -m jgrasp.bench.train``); then the test split is evaluated.
+Measured on a 2-core CPU: 400 steps give test mAP@0.5 ≈ 13 %; with
+``ARGS="--config.train.steps=850"`` (13 min of training) ≈ 24 %, still improving.
 """
 
 from __future__ import annotations
