@@ -91,7 +91,7 @@ def cached_compile_time(config) -> dict[str, float]:
         cold = compile_time(config)["compile_s"]
         warm = compile_time(config)["compile_s"]
     finally:
-        jax.config.update("jax_compilation_cache_dir", before)
+        compile_cache.use(before)
         shutil.rmtree(folder, ignore_errors=True)
     return {"cold_compile_s": cold, "cached_compile_s": warm}
 

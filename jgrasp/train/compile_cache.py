@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 
 import jax
+from jax.experimental.compilation_cache import compilation_cache
 
 MAX_BYTES = 4 << 30  # least-recently-used entries are evicted past this size
 
@@ -27,7 +28,9 @@ def enable(cache_dir: str | None) -> str | None:
     """Points JAX's persistent cache at ``cache_dir`` (created); returns the folder in use, or None if off.
 
     Programs that compile in under a second are not stored (they are cheaper to
-    compile than to read back).
+    compile than to read back). Takes effect even after earlier compilations in
+    this process (JAX fixes its cache folder at the first compile otherwise). JAX
+    trusts what the folder holds: keep it private to the user.
     """
     path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or cache_dir
     if not path:
@@ -35,7 +38,13 @@ def enable(cache_dir: str | None) -> str | None:
     path = os.path.abspath(os.path.expanduser(path))
     os.makedirs(path, exist_ok=True)
     if jax.config.jax_compilation_cache_dir != path:
-        jax.config.update("jax_compilation_cache_dir", path)
+        use(path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
         jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
     return path
+
+
+def use(path: str | None) -> None:
+    """Switches JAX's cache folder to ``path`` (``None``: no cache) from now on, in this process."""
+    compilation_cache.set_cache_dir(path)
+    compilation_cache.reset_cache()
