@@ -1,6 +1,6 @@
 """How the trainer holds the parameters: two flat float32 vectors, not a tree of ~200 arrays.
 
-Why: XLA:CPU emits (and LLVM-compiles, ~10-15 ms each) one kernel per fused
+Why: XLA:CPU emits (and LLVM-compiles, ~15-20 ms each) one kernel per fused
 elementwise op *per leaf*. With the gradient clip, both AdamW moments, the
 decoupled weight decay, the EMA and the logged gradient norm running leaf by
 leaf, the update of the ``s`` model (221 leaves) was ~1100 kernels, about half
