@@ -35,6 +35,34 @@ def _sigmoid(x):
 # --- layers -------------------------------------------------------------------------------------
 
 
+def _perturbed(params):
+    """Non-trivial GroupNorm scales and biases (the init is ones and zeros)."""
+    return jax.tree.map(lambda p: p + jnp.asarray(RNG.normal(size=p.shape), p.dtype), params)
+
+
+def test_c3_stem_conv_is_cv1_and_cv2_side_by_side():
+    """C3's one ``cv12`` conv to 2·hidden channels with doubled groups == YOLOv5's separate cv1, cv2."""
+    hidden, groups = 12, 4  # norm_groups(12, 4) = 4 groups of 3 channels per half
+    x = _rand(2, 5, 6, 7)
+    merged = layers.ConvNormAct(2 * hidden, 1, groups=2 * layers.norm_groups(hidden, groups))
+    single = layers.ConvNormAct(hidden, 1, groups=groups)
+    params = _perturbed(merged.init(KEY, x)["params"])
+    out = np.asarray(merged.apply({"params": params}, x))
+
+    def half(sl):
+        return {"conv": {"kernel": params["conv"]["kernel"][..., sl]},
+                "norm": {k: v[sl] for k, v in params["norm"].items()}}
+
+    for sl in (slice(0, hidden), slice(hidden, 2 * hidden)):
+        np.testing.assert_allclose(out[..., sl], np.asarray(single.apply({"params": half(sl)}, x)),
+                                   rtol=1e-5, atol=1e-5)
+    c3 = backbone.C3(2 * hidden, depth=1, groups=groups)
+    c3_params = c3.init(KEY, x)["params"]
+    assert c3_params["cv12"]["conv"]["kernel"].shape == (1, 1, 7, 2 * hidden)
+    assert "cv1" not in c3_params and "cv2" not in c3_params
+
+
+
 def test_upsample_and_pool_are_nearest_and_mean():
     x = _rand(1, 2, 3, 2)
     up = np.asarray(layers.upsample_nearest(x, 2))
@@ -252,10 +280,10 @@ def test_context_compensation_module():
         window=3, key_reduction=8, min_key_dim=2, beta_init=1.5, residual=True
     )
     params = m.init(KEY, x)["params"]
-    assert float(params["beta"]) == 1.5 and params["query"]["kernel"].shape == (1, 1, 16, 2)
+    assert float(params["beta"]) == 1.5 and params["query_key"]["kernel"].shape == (1, 1, 16, 4)
     out = m.apply({"params": params}, x)
-    q = np.asarray(x) @ np.asarray(params["query"]["kernel"])[0, 0]
-    k = np.asarray(x) @ np.asarray(params["key"]["kernel"])[0, 0]
+    qk = np.asarray(params["query_key"]["kernel"])[0, 0]
+    q, k = np.asarray(x) @ qk[:, :2], np.asarray(x) @ qk[:, 2:]
     expected = np.asarray(x) + _local_softmax_reference(q, k, np.asarray(x), 3, 1.5)
     np.testing.assert_allclose(np.asarray(out), expected, rtol=1e-4, atol=1e-4)
 

@@ -3,7 +3,9 @@
 Measures, on synthetic batches of the right shapes (no dataset needed):
 
 1. compile time of the ``s`` train step at 320 px (trace + lower, XLA compile),
-   cold and read back from an empty persistent compilation cache
+   cold (median, min and max of ``--compile-repeats`` fresh compiles: one
+   compile on this 2-core box varies by ±2 s from run to run) and read back
+   from an empty persistent compilation cache
    (:mod:`jgrasp.train.compile_cache`, what a repeated run pays);
 2. train throughput (images/s) of ``n`` and ``s`` at 320 px after compilation;
 3. wall time of 8 seeds trained together by the vmapped step vs the same 8
@@ -96,6 +98,17 @@ def cached_compile_time(config) -> dict[str, float]:
     return {"cold_compile_s": cold, "cached_compile_s": warm}
 
 
+def repeated_compile_time(config, repeats: int) -> dict:
+    """Compile seconds of ``repeats`` fresh traces and compiles of ``config``'s step (no persistent cache).
+
+    Each repeat builds its own step function, so nothing is reused from the
+    previous compile; the spread shows how noisy a single figure is.
+    """
+    times = [compile_time(config)["compile_s"] for _ in range(repeats)]
+    return {"compile_s": times, "median_s": float(np.median(times)), "min_s": float(np.min(times)),
+            "max_s": float(np.max(times))}
+
+
 def throughput(config, steps: int) -> dict[str, float]:
     """Images/s of the compiled step over ``steps`` steps (after one warm-up step)."""
     out = compile_time(config)
@@ -148,6 +161,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--size", type=int, default=320)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--steps", type=int, default=5, help="timed steps for images/s")
+    parser.add_argument("--compile-repeats", type=int, default=3,
+                        help="fresh compiles of the s step behind the reported median (compile only)")
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--seed-steps", type=int, default=10, help="steps of each run in the seeds benchmark")
     parser.add_argument("--seed-exp", default="tiny", help="experiment of the seeds benchmark")
@@ -158,8 +173,13 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     only = set(args.only or ("compile", "throughput", "cache", "seeds"))
     results = bench_results.start(devices=[str(d) for d in jax.devices()])
-    if "compile" in only or "throughput" in only:
-        for variant in ("n", "s") if "throughput" in only else ("s",):
+    if "compile" in only:
+        r = repeated_compile_time(_config("s", args.size, args.batch, 1000), args.compile_repeats)
+        results[f"s@{args.size}_compile"] = r
+        print(f"s @ {args.size}px, batch {args.batch}: compile median {r['median_s']:.1f} s "
+              f"(min {r['min_s']:.1f}, max {r['max_s']:.1f}, {len(r['compile_s'])} fresh compiles)")
+    if "throughput" in only:
+        for variant in ("n", "s"):
             r = throughput(_config(variant, args.size, args.batch, 1000), args.steps)
             results[f"{variant}@{args.size}"] = r
             print(f"{variant} @ {args.size}px, batch {args.batch}: lower {r['lower_s']:.1f} s, "

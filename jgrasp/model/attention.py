@@ -28,12 +28,11 @@ class ChannelAttention(nn.Module):
         w1 = nn.Dense(hidden, dtype=self.dtype, name="w1")
         w2 = nn.Dense(channels, dtype=self.dtype, name="w2")
 
-        def mlp(v):
-            return w2(nn.relu(w1(v)))
-
         gap = jnp.mean(x, axis=(1, 2))
         gmp = jnp.max(x, axis=(1, 2))
-        weights = nn.sigmoid(mlp(gap) + mlp(gmp))  # [B, C]
+        # Both pooled vectors through the shared MLP as one [2, B, C] batch: half the matmuls.
+        both = w2(nn.relu(w1(jnp.stack([gap, gmp]))))
+        weights = nn.sigmoid(both[0] + both[1])  # [B, C]
         return x * weights[:, None, None, :].astype(x.dtype)
 
 

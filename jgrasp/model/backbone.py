@@ -50,10 +50,15 @@ class C3(nn.Module):
     @nn.compact
     def __call__(self, x):
         hidden = self.features // 2
-        a = ConvNormAct(hidden, 1, groups=self.groups, dtype=self.dtype, name="cv1")(x)
+        # YOLOv5's cv1 and cv2 (two 1x1 ConvNormAct of x) as one conv to 2·hidden channels: the
+        # doubled group count keeps every group inside one half, so it is the same function with
+        # one conv and one norm less to compile and run.
+        ab = ConvNormAct(
+            2 * hidden, 1, groups=2 * norm_groups(hidden, self.groups), dtype=self.dtype, name="cv12"
+        )(x)
+        a, b = ab[..., :hidden], ab[..., hidden:]
         for i in range(self.depth):
             a = Bottleneck(hidden, self.shortcut, self.groups, self.dtype, name=f"m{i}")(a)
-        b = ConvNormAct(hidden, 1, groups=self.groups, dtype=self.dtype, name="cv2")(x)
         return ConvNormAct(self.features, 1, groups=self.groups, dtype=self.dtype, name="cv3")(
             jnp.concatenate([a, b], axis=-1)
         )

@@ -3,7 +3,8 @@
 ``H(p) = Σ_{q ∈ R(p)} softmax_q(β κ_pq) E(q)`` with ``R(p)`` the ``k x k``
 window centred on ``p`` (clipped at the image border: outside positions get no
 weight), ``κ_pq = <Q E(p), K E(q)> / sqrt(d)`` the scaled dot product of 1x1
-projections of width ``d``, and ``β`` a learned temperature.
+projections of width ``d`` (parameter ``query_key``: ``[1, 1, C, 2d]``, the
+first ``d`` output channels are ``Q``), and ``β`` a learned temperature.
 """
 
 from __future__ import annotations
@@ -85,8 +86,9 @@ class ContextCompensation(nn.Module):
     @nn.compact
     def __call__(self, x):
         d = max(x.shape[-1] // self.key_reduction, self.min_key_dim)
-        query = nn.Conv(d, (1, 1), use_bias=False, dtype=self.dtype, name="query")(x)
-        key = nn.Conv(d, (1, 1), use_bias=False, dtype=self.dtype, name="key")(x)
+        # Q and K as one 1x1 conv to 2d channels (query first): one conv less to compile and run.
+        qk = nn.Conv(2 * d, (1, 1), use_bias=False, dtype=self.dtype, name="query_key")(x)
+        query, key = qk[..., :d], qk[..., d:]
         beta = self.param("beta", nn.initializers.constant(self.beta_init), (), jnp.float32)
         h = local_softmax_aggregate(query, key, x, self.window, beta)
         return x + h if self.residual else h
