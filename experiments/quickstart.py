@@ -10,8 +10,10 @@ preset (300 scenes, split 7:1.5:1.5), model variant ``n`` with every paper
 module on, batch 8, AdamW 2e-3 with warm-up and cosine decay. The number of
 steps is sized for about 7 minutes of training on 2 CPU cores (measured
 with ``python -m jgrasp.bench.train``); then the test split is evaluated.
-Measured on a 2-core CPU: 400 steps give test mAP@0.5 ≈ 13 %; with
-``ARGS="--config.train.steps=850"`` (13 min of training) ≈ 24 %, still improving.
+Measured on a 2-core CPU from a fresh clone: 400 steps (9 min 47 s wall with data
+generation and evaluation) give test mAP@0.5 14.4 %, rectangle top-1 71 %, simulated
+grasp success top-1 85 %. With lr 1e-3 and ``ARGS="--config.train.steps=850"`` (13 min of
+training) it reached 24 %, still improving: the model is undertrained at this budget.
 """
 
 from __future__ import annotations
