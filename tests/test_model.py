@@ -235,3 +235,19 @@ def test_model_info_summary():
     assert summary["params"] == detector.parameter_count(abstract_params(model, 4))
     assert summary["params"] == sum(summary["param_groups"].values())
     assert summary["raw_shape"] == (1, P, grid.num_channels(NUM_CLASSES))
+
+
+def test_check_params_names_the_source_and_the_mismatch():
+    model = detector.build_model(tiny_config(), NUM_CLASSES)
+    params = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), abstract_params(model))
+    detector.check_params(model, params, (SIZE, SIZE, 6), "run/ckpt/7")  # fits: no error
+
+    renamed = dict(params, backbone=dict(params["backbone"]))
+    renamed["backbone"]["old_stem"] = renamed["backbone"].pop("stem_conv")
+    with pytest.raises(ValueError, match=r"run/ckpt/7: .*missing 1: backbone/stem_conv/kernel.*"
+                                         r"unexpected 1: backbone/old_stem/kernel"):
+        detector.check_params(model, renamed, (SIZE, SIZE, 6), "run/ckpt/7")
+    # The same tree for 4 input channels: the stem kernel's shape differs.
+    with pytest.raises(ValueError, match=r"other shape 1: backbone/stem_conv/kernel \(6, 6, 6, 8\) "
+                                         r"\(model wants \(6, 6, 4, 8\)\)"):
+        detector.check_params(model, params, (SIZE, SIZE, 4), "run/ckpt/7")

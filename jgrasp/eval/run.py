@@ -253,6 +253,7 @@ def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = No
     """
     from jgrasp.model import detector  # the model stage
     from jgrasp.train import checkpoint, compile_cache  # the train stage
+    from jgrasp.train.loop import image_shape
 
     if "train" in config:  # eval-only configs may have no train section: no cache then
         compile_cache.enable(config.train.compilation_cache_dir)
@@ -266,6 +267,7 @@ def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = No
         model_cfg = trained.model if trained is not None and "model" in trained else config.model
         num_classes = int(run_config.data.num_classes)
         model = detector.build_model(model_cfg, num_classes)
+        detector.check_params(model, params, image_shape(run_config), path)
         predict = make_predict_fn(model, run_config.eval, int(run_config.data.image_size), num_classes)
         runs.append(evaluate_params(run_config, predict, params, name=_run_name(path), ckpt=path))
     out = out or os.path.join(config.workdir, "eval")

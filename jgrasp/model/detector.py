@@ -31,6 +31,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from jgrasp.model import config as model_config
 from jgrasp.model.attention import ChannelAttention, SpatialAttention
@@ -185,3 +186,41 @@ def build_model(model_cfg, num_classes: int) -> GraspDetector:
 def parameter_count(params) -> int:
     """Total number of scalars in a parameter tree (arrays or ``ShapeDtypeStruct``)."""
     return int(sum(math.prod(p.shape) for p in jax.tree_util.tree_leaves(params)))
+
+
+def _shapes_by_path(tree) -> dict[str, tuple[int, ...]]:
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {jax.tree_util.keystr(path, simple=True, separator="/"): tuple(np.shape(x)) for path, x in leaves}
+
+
+def check_params(model: GraspDetector, params, image_shape: tuple[int, int, int], source: str) -> None:
+    """Raises ``ValueError`` naming ``source`` unless ``params`` has exactly ``model``'s parameter names and shapes.
+
+    ``image_shape``: ``(S, S, C_in)`` of the inputs (fixes the stem's input
+    channels). Catches a checkpoint written by another model version or config
+    before ``apply`` fails deep inside a module.
+    """
+    expected = jax.eval_shape(
+        lambda: model.init(jax.random.key(0), jnp.zeros((1, *image_shape), jnp.float32))
+    )["params"]
+    want, got = _shapes_by_path(expected), _shapes_by_path(params)
+    missing = sorted(set(want) - set(got))
+    unexpected = sorted(set(got) - set(want))
+    reshaped = sorted(k for k in set(want) & set(got) if want[k] != got[k])
+    if not (missing or unexpected or reshaped):
+        return
+
+    def first(names, describe=str):
+        shown = ", ".join(describe(n) for n in names[:3])
+        return shown + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+
+    problems = []
+    if missing:
+        problems.append(f"missing {len(missing)}: {first(missing)}")
+    if unexpected:
+        problems.append(f"unexpected {len(unexpected)}: {first(unexpected)}")
+    if reshaped:
+        problems.append(f"other shape {len(reshaped)}: "
+                        + first(reshaped, lambda k: f"{k} {got[k]} (model wants {want[k]})"))
+    raise ValueError(f"{source}: parameters do not fit the model ({'; '.join(problems)}); "
+                     "the checkpoint was written by another model config or code version")
