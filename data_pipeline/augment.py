@@ -159,6 +159,20 @@ def transform_labels(grasps: np.ndarray, affine: Affine, size: int) -> tuple[np.
     return g, keep
 
 
+def crop_window(points: np.ndarray, size: int, crop: int, shift: np.ndarray) -> tuple[float, float]:
+    """Top-left ``(x0, y0)`` (whole px) of a ``crop × crop`` window inside the ``size × size`` frame.
+
+    The window is centred on the bounding box of the ``points [N, 2]`` (px) that lie inside
+    the frame (on the frame's centre if none do), moved by ``shift [2]`` px and clamped so it
+    stays inside the frame.
+    """
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    pts = pts[((pts >= 0) & (pts < size)).all(axis=1)]
+    centre = (pts.min(axis=0) + pts.max(axis=0)) / 2 if len(pts) else np.full(2, size / 2)
+    x0, y0 = np.clip(np.round(centre + np.asarray(shift, np.float64) - crop / 2), 0, size - crop)
+    return float(x0), float(y0)
+
+
 # ---------------------------------------------------------------------------------------------
 # Random parameters
 # ---------------------------------------------------------------------------------------------

@@ -46,6 +46,17 @@ def default() -> ml_collections.ConfigDict:
     c.depth_scale = 0.1  # metres per unit of the normalised depth channel
     c.depth_clip = 5.0  # |D| bound after scaling (so far-away outliers cannot dominate)
     c.pad_value = 0.0  # value of letterbox padding and of pixels rotated in from outside, all channels
+    # Train on square crops of this side (px, a multiple of 32, <= image_size) of the augmented
+    # image_size frame; 0 = the whole frame. A crop step costs ~(crop / image_size)² of a whole-frame
+    # step. The window is centred on the labelled grasps' bounding box, moved by U(−j, j) · crop per
+    # axis (j = train_crop_jitter) and kept inside the frame (augment.crop_window).
+    c.train_crop = 0
+    c.train_crop_jitter = 0.125
+    # Fraction of the run's steps (the first ones) that train on crops; the rest see the whole frame.
+    # The network is evaluated on the whole frame, and its GroupNorm and attention statistics differ
+    # there: trained on crops only, the size regression stays off at eval (quickstart: val size loss
+    # 0.36 vs 0.22 on the crops), and a whole-frame tail of 20 % of the steps brings it back to 0.23.
+    c.train_crop_fraction = 0.8
 
     # --- Batching ----------------------------------------------------------------------------
     c.batch_size = 8  # per host; eval keeps the last partial batch, padded, with batch["valid"]

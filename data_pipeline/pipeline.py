@@ -4,7 +4,9 @@ Flow of one element (all host-side numpy, in grain worker processes when
 ``config.data.num_workers > 0``)::
 
     source index ──► source[i] (sample dict, data_pipeline.sample)
-                 ──► one affine = letterbox ∘ (rotation, flips, zoom/shift; train only):
+                 ──► one affine = letterbox ∘ (rotation, flips, zoom/shift; train only),
+                     then (train, config.data.train_crop > 0) a crop × crop window of that frame
+                     around the grasps (augment.crop_window):
                      RGB, depth and the instance mask resampled once into the S × S input;
                      grasps through the same matrix, those whose centre leaves the input dropped
                  ──► photometric jitter, depth noise                  (train only)
@@ -134,8 +136,10 @@ def input_channels(rgb: np.ndarray, depth: np.ndarray, data_cfg: ml_collections.
 def observation_to_input(rgb: np.ndarray, depth: np.ndarray, affine: augment.Affine,
                          data_cfg: ml_collections.ConfigDict, prior: np.ndarray | None, *,
                          aug: augment.Augmentation | None = None,
-                         rng: np.random.Generator | None = None) -> np.ndarray:
+                         rng: np.random.Generator | None = None, size: int | None = None) -> np.ndarray:
     """Resamples an observation through ``affine`` and computes Eq. 1 there: ``[S, S, C] float32``.
+
+    ``S`` is ``size`` (default ``data_cfg.image_size``; a training crop passes its side).
 
     The derived channels are computed in the network's input frame, after the
     warp, so their cost per batch does not depend on the camera resolution
@@ -146,7 +150,7 @@ def observation_to_input(rgb: np.ndarray, depth: np.ndarray, affine: augment.Aff
     blending of holes with readings). Colour jitter and depth noise (``aug``,
     ``rng``) act on the resampled observation, before M_e and M_g see it.
     """
-    size = int(data_cfg.image_size)
+    size = int(data_cfg.image_size if size is None else size)
     h, w = depth.shape
     aug = augment.Augmentation() if aug is None else aug
     rgb_in = augment.jitter_colour(augment.warp_image(rgb, affine, size, border="replicate"), aug)
@@ -204,7 +208,7 @@ class ExampleBuilder:
     """
 
     def __init__(self, source, data_cfg: ml_collections.ConfigDict, prior: np.ndarray | None, *,
-                 train: bool):
+                 train: bool, crop_batches: int | None = None):
         self._source = source
         self._cfg = ml_collections.ConfigDict(data_cfg.to_dict())
         self._prior = prior
@@ -217,16 +221,26 @@ class ExampleBuilder:
             raise ValueError(f"config.data.nan_depth must be 'error' or 'zero', got {data_cfg.nan_depth!r}")
         data_config.num_input_channels(data_cfg.channels)
         grid.level_shapes(self._size)  # raises if not a multiple of 32
+        self._crop = int(data_cfg.train_crop) if train else 0
+        if self._crop and (not 0 < self._crop <= self._size or self._crop % grid.STRIDES[-1]):
+            raise ValueError(f"config.data.train_crop = {self._crop}: must be 0 or a multiple of "
+                             f"{grid.STRIDES[-1]} <= config.data.image_size = {self._size}")
+        # Stream positions below this are cropped (None: all); whole batches, so shapes stay uniform.
+        self._crop_elements = None if crop_batches is None else int(crop_batches) * int(data_cfg.batch_size)
 
     # grain entry points -----------------------------------------------------------------------
 
-    def random_map(self, index: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        """Train: builds element ``index``; a bad sample is an error or (skip) replaced by the next good one."""
+    def random_map(self, item: tuple[int, int], rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """Train: ``(stream position, source index)`` -> element; a bad sample is an error or (skip)
+        replaced by the next good one. The position decides whether the element is cropped."""
+        position, index = item
+        cropped = self._crop_elements is None or int(position) < self._crop_elements
+        crop = self._crop if cropped else 0
         n = len(self._source)
         for attempt in range(_MAX_SKIP_TRIES):
             i = (int(index) + attempt) % n
             try:
-                return self.example(self._read(i), i, rng)
+                return self.example(self._read(i), i, rng, crop=crop)
             except Exception as e:  # noqa: BLE001 - re-raised with the file named, or counted
                 self._handle_bad(i, e)
         raise SampleError(f"{self._describe_source()}: {_MAX_SKIP_TRIES} consecutive bad samples "
@@ -244,8 +258,13 @@ class ExampleBuilder:
 
     # the transform ----------------------------------------------------------------------------
 
-    def example(self, sample: dict[str, Any], index: int, rng: np.random.Generator | None) -> dict[str, np.ndarray]:
-        """The whole per-sample transform (see module docstring); ``rng=None`` = no augmentation."""
+    def example(self, sample: dict[str, Any], index: int, rng: np.random.Generator | None,
+                crop: int = 0) -> dict[str, np.ndarray]:
+        """The whole per-sample transform (see module docstring); ``rng=None`` = no augmentation.
+
+        ``crop > 0``: the output is a ``crop × crop`` window of the ``image_size`` frame
+        (``config.data.train_crop``), with labels and letterbox moved with it.
+        """
         cfg, size = self._cfg, self._size
         src = sample.get("source", "<unknown source>")
         try:
@@ -256,7 +275,14 @@ class ExampleBuilder:
                    if rng is not None and cfg.augment.enabled else augment.Augmentation())
             lb_affine, letterbox = augment.letterbox_affine(h, w, size)
             affine = augment.compose(lb_affine, aug.affine(h, w))
-            image = observation_to_input(rgb, depth, affine, cfg, self._prior, aug=aug, rng=rng)
+            if crop:
+                jitter = rng.uniform(-1.0, 1.0, size=2) if rng is not None else np.zeros(2)
+                x0, y0 = augment.crop_window(augment.apply_to_points(affine, sample_grasps[:, :2]), size,
+                                             crop, jitter * float(cfg.train_crop_jitter) * crop)
+                affine = augment.compose([[1.0, 0.0, -x0], [0.0, 1.0, -y0]], affine)
+                letterbox = letterbox - np.array([0.0, x0, y0], np.float32)
+                size = crop
+            image = observation_to_input(rgb, depth, affine, cfg, self._prior, aug=aug, rng=rng, size=size)
             mask = augment.warp_mask(sample["instance_mask"], affine, size)
             grasps, keep = augment.transform_labels(sample_grasps, affine, size)
 
@@ -382,8 +408,13 @@ def _init_worker(worker_index: int, worker_count: int) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
+def _with_position(position: int, index: int) -> tuple[int, int]:
+    return position, index
+
+
 def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, num_epochs: int | None = None,
-                 process_index: int = 0, process_count: int = 1, source=None) -> grain.IterDataset:
+                 process_index: int = 0, process_count: int = 1, source=None,
+                 crop_batches: int | None = None) -> grain.IterDataset:
     """The batched grain dataset of ``split`` (see the module docstring for the batch layout).
 
     Args:
@@ -397,6 +428,9 @@ def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, 
         number of batches.
       source: a random-access source of sample dicts (``__len__``, ``__getitem__``); default
         ``data_pipeline.formats.sources.make_source(config.data, split)``.
+      crop_batches: train with ``config.data.train_crop > 0``: the first this many batches are crops,
+        the later ones whole frames (None: every batch is cropped). The trainer passes
+        ``train_crop_fraction`` of its steps (``jgrasp.train.loop.crop_batches``).
     """
     data_cfg = config.data
     if source is None:
@@ -406,7 +440,7 @@ def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, 
     if len(source) == 0:
         raise SampleError(f"{data_cfg.root}: split {split!r} is empty")
     prior = load_grasp_prior(data_cfg.root) if data_cfg.channels == "full" else None
-    builder = ExampleBuilder(source, data_cfg, prior, train=train)
+    builder = ExampleBuilder(source, data_cfg, prior, train=train, crop_batches=crop_batches)
     batch_size = int(data_cfg.batch_size)
     n = len(source)
     # Hosts step in lockstep, so every host must yield the same number of batches: train drops
@@ -421,6 +455,9 @@ def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, 
         ds = (grain.MapDataset.source(_Indices(shard))
               .shuffle(seed=derived_seed(config.seed, _SHUFFLE_STREAM))
               .repeat(num_epochs)
+              # The stream position rides along (train_crop's switch); random_map's per-element
+              # generators are seeded by position, so they are the same with or without it.
+              .map_with_index(_with_position)
               .random_map(builder.random_map, seed=derived_seed(config.seed, _AUGMENT_STREAM))
               .batch(batch_size, drop_remainder=True))
     else:
@@ -443,7 +480,8 @@ def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, 
 
 
 def make_iterator(config: ml_collections.ConfigDict, split: str, *, train: bool, num_epochs: int | None = None,
-                  process_index: int = 0, process_count: int = 1, source=None) -> grain.DatasetIterator:
+                  process_index: int = 0, process_count: int = 1, source=None,
+                  crop_batches: int | None = None) -> grain.DatasetIterator:
     """``iter(make_dataset(...))``: a grain iterator with ``get_state()`` / ``set_state(state)``.
 
     Checkpoint it with orbax through ``grain.checkpoint.CheckpointSave(iterator)`` /
@@ -452,4 +490,4 @@ def make_iterator(config: ml_collections.ConfigDict, split: str, *, train: bool,
     ``num_workers > 0`` call ``iterator.close()`` (or drop it) when done to stop the workers.
     """
     return iter(make_dataset(config, split, train=train, num_epochs=num_epochs, process_index=process_index,
-                             process_count=process_count, source=source))
+                             process_count=process_count, source=source, crop_batches=crop_batches))

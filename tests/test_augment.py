@@ -69,6 +69,15 @@ def test_grasps_whose_centre_leaves_the_input_are_dropped():
     np.testing.assert_array_equal(keep, [True, False])
 
 
+def test_crop_window_hand_worked():
+    # Points (10, 10) and (50, 30): box centre (30, 20); a 32 px window starts at (14, 4).
+    assert augment.crop_window([[10, 10], [50, 30], [150, 5]], 100, 32, [0, 0]) == (14.0, 4.0)  # (150, 5) is outside
+    assert augment.crop_window([[10, 10], [50, 30]], 100, 32, [3.4, -2.6]) == (17.0, 1.0)  # shifted, rounded
+    assert augment.crop_window([[95, 2]], 100, 32, [0, 0]) == (68.0, 0.0)  # clamped inside the frame
+    assert augment.crop_window(np.zeros((0, 2)), 100, 32, [0, 0]) == (34.0, 34.0)  # no points: frame centre
+    assert augment.crop_window([[50, 50]], 64, 64, [9, -9]) == (0.0, 0.0)  # crop = frame: no freedom
+
+
 def test_letterbox_hand_worked_and_round_trip():
     # 160x120 into 64: scale 0.4, content 64x48, pad_y = 8.
     affine, letterbox = augment.letterbox_affine(120, 160, 64)

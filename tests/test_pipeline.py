@@ -333,6 +333,8 @@ def test_draw_batch_writes_a_png(samples, tmp_path):
     ("channels", "rgbx", "channels"),
     ("bad_sample", "ignore", "bad_sample"),
     ("nan_depth", "nan", "nan_depth"),
+    ("train_crop", 48, "train_crop"),
+    ("train_crop", 96, "train_crop"),
 ])
 def test_bad_config_values_are_rejected_up_front(samples, field, value, message):
     with pytest.raises(ValueError, match=message):
@@ -352,3 +354,48 @@ def test_grasps_per_object_reaches_the_targets(samples):
         np.testing.assert_array_equal(a["targets"]["weight"], b["targets"]["weight"])
         assert (b["targets"]["obj"] <= a["targets"]["obj"]).all()
     assert sum(b["targets"]["obj"].sum() for b in best) < sum(a["targets"]["obj"].sum() for a in every)
+
+
+def test_train_crop_is_a_window_of_the_frame_with_labels_that_map_back(samples):
+    """``data.train_crop``: train batches are crop × crop windows; labels and letterbox stay consistent."""
+    crop = 32
+    plain = _config()
+    plain.data.augment.enabled = False
+    cropped = copy.deepcopy(plain)
+    cropped.data.train_crop = crop
+    cropped.data.train_crop_jitter = 0.0
+    full = next(pipeline.make_iterator(plain, "train", train=True, source=samples))
+    b = next(pipeline.make_iterator(cropped, "train", train=True, source=samples))
+    np.testing.assert_array_equal(b["index"], full["index"])
+    assert b["image"].shape == (BATCH, crop, crop, 6)
+    assert b["targets"]["obj"].shape == (BATCH, grid.num_locations(crop))
+    for row in range(BATCH):
+        # The window is a whole-pixel shift of the full frame: RGB is the same pixels ...
+        x0, y0 = (full["letterbox"][row, 1:] - b["letterbox"][row, 1:]).astype(int)
+        np.testing.assert_array_equal(b["image"][row, ..., :3], full["image"][row, y0:y0 + crop, x0:x0 + crop, :3])
+        # ... centred on the labelled grasps (no jitter) and inside the frame.
+        g = full["gt_grasps"][row][full["gt_valid"][row]]
+        expected = augment.crop_window(g[:, :2], SIZE, crop, [0.0, 0.0])
+        assert (x0, y0) == expected
+        # Every kept label has its centre in the window and maps back to an original grasp.
+        kept = b["gt_grasps"][row][b["gt_valid"][row]]
+        assert ((kept[:, :2] >= 0) & (kept[:, :2] < crop)).all()
+        inside = ((g[:, :2] - [x0, y0] >= 0) & (g[:, :2] - [x0, y0] < crop)).all(axis=1)
+        assert len(kept) == inside.sum()
+        back = augment.unletterbox_grasps(kept, b["letterbox"][row])
+        original = samples[b["index"][row]]["grasps"]
+        dist = np.abs(back[:, None, :4] - original[None, :, :4]).max(axis=2).min(axis=1)
+        np.testing.assert_allclose(dist, 0.0, atol=1e-3)
+    # Eval ignores the crop: whole frames.
+    assert next(pipeline.make_iterator(cropped, "test", train=False, source=samples))["image"].shape[1] == SIZE
+
+
+def test_crop_batches_switches_to_whole_frames_at_a_batch_boundary(samples):
+    """The first ``crop_batches`` batches are crops, later ones whole frames; the data stream is unchanged."""
+    cfg = _config(train_crop=32)
+    mixed = _take(pipeline.make_iterator(cfg, "train", train=True, source=samples, crop_batches=2), 4)
+    assert [b["image"].shape[1] for b in mixed] == [32, 32, SIZE, SIZE]
+    whole = _take(pipeline.make_iterator(_config(), "train", train=True, source=samples), 4)
+    _assert_same_batches(mixed[2:], whole[2:])  # same elements, same augmentation draws
+    for a, b in zip(mixed[:2], whole[:2], strict=True):
+        np.testing.assert_array_equal(a["index"], b["index"])

@@ -149,6 +149,29 @@ def test_sigkill_then_resume_ends_bitwise_equal(reference_run, data_root, cache_
     assert train_steps == sorted(set(train_steps)) and train_steps[-1] == STEPS
 
 
+def test_crop_then_whole_frame_run_resumes_bitwise_across_the_switch(reference_run, data_root, scratch):
+    """``data.train_crop``: crops for the first half (steps 1-4), whole frames after; resumable exactly."""
+    def config(workdir):
+        c = tiny_config(data_root, workdir)
+        c.data.train_crop = 32
+        c.data.train_crop_fraction = 0.5
+        return c
+
+    assert loop.crop_batches(config("x"), STEPS) == 4
+    full_dir = os.path.join(scratch, "crop")
+    full = loop.train(config(full_dir))
+    # The crops reached the model: not the whole-frame reference run.
+    assert params_hash(full["state"].params) != params_hash(reference_run[1]["state"].params)
+    # "Interrupted" after step 2, in the crop phase: resume from a copy cut back to its step-2 checkpoint.
+    cut_dir = os.path.join(scratch, "crop-cut")
+    shutil.copytree(full_dir, cut_dir)
+    for step in range(3, STEPS + 1):
+        shutil.rmtree(os.path.join(cut_dir, "ckpt", str(step)), ignore_errors=True)
+    resumed = loop.train(config(cut_dir))
+    assert params_hash(resumed["state"].params) == params_hash(full["state"].params)
+    assert params_hash(resumed["state"].opt_state) == params_hash(full["state"].opt_state)
+
+
 def test_resumed_run_forgets_metrics_past_its_checkpoint(tmp_path):
     logger = loop._Logger(str(tmp_path), enabled=True)
     for step in (2, 4, 6):

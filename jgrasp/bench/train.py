@@ -7,7 +7,9 @@ Measures, on synthetic batches of the right shapes (no dataset needed):
    compile on this 2-core box varies by ±2 s from run to run) and read back
    from an empty persistent compilation cache
    (:mod:`jgrasp.train.compile_cache`, what a repeated run pays);
-2. train throughput (images/s) of ``n`` and ``s`` at 320 px after compilation;
+2. train throughput (images/s) of ``n`` and ``s`` at 320 px after compilation,
+   and of ``n`` on ``--crop`` px crops (``config.data.train_crop``, the
+   quickstart's crop phase), with its ratio to ``n`` at 320 px from the same run;
 3. wall time of 8 seeds trained together by the vmapped step vs the same 8
    runs one after another (same config, same steps, init + compile included).
 
@@ -162,6 +164,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--size", type=int, default=320)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--steps", type=int, default=5, help="timed steps for images/s")
+    parser.add_argument("--crop", type=int, default=192, help="train_crop side of the n crop throughput (0: skip)")
     parser.add_argument("--compile-repeats", type=int, default=3,
                         help="fresh compiles of the s step behind the reported median (compile only)")
     parser.add_argument("--seeds", type=int, default=8)
@@ -185,6 +188,12 @@ def main(argv=None) -> dict:
             results[f"{variant}@{args.size}"] = r
             print(f"{variant} @ {args.size}px, batch {args.batch}: lower {r['lower_s']:.1f} s, "
                   f"compile {r['compile_s']:.1f} s, {r['images_per_s']:.2f} images/s")
+        if args.crop:
+            r = throughput(_config("n", args.crop, args.batch, 1000), args.steps)
+            r["speedup_vs_full_frame"] = r["images_per_s"] / results[f"n@{args.size}"]["images_per_s"]
+            results[f"n@{args.crop}_crop"] = r
+            print(f"n on {args.crop}px train crops, batch {args.batch}: compile {r['compile_s']:.1f} s, "
+                  f"{r['images_per_s']:.2f} images/s ({r['speedup_vs_full_frame']:.2f}x n @ {args.size}px)")
     if "cache" in only:
         r = cached_compile_time(_config("s", args.size, args.batch, 1000))
         results[f"s@{args.size}_compile_cache"] = r

@@ -113,6 +113,19 @@ def num_train_steps(config) -> int:
     return int(config.train.epochs) * per_epoch
 
 
+def crop_batches(config, total_steps: int) -> int | None:
+    """Steps that train on ``config.data.train_crop`` crops: the first ``train_crop_fraction`` of the run.
+
+    ``None`` when cropping is off (the pipeline's "every batch", moot without a crop).
+    """
+    if not int(config.data.train_crop):
+        return None
+    fraction = float(config.data.train_crop_fraction)
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"config.data.train_crop_fraction = {fraction}: must be in [0, 1]")
+    return int(round(fraction * total_steps))
+
+
 def image_shape(config) -> tuple[int, int, int]:
     from data_pipeline.config import num_input_channels
 
@@ -312,8 +325,10 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
         init_key, train_key = setup.keys(config.seed)
     host_state = setup.init_state(init_key, stacked)
 
+    # Crop steps and whole-frame steps are two shapes: two compiles (the second at the switch).
     train_iter = pipeline.make_iterator(config, "train", train=True, process_index=jax.process_index(),
-                                        process_count=jax.process_count())
+                                        process_count=jax.process_count(),
+                                        crop_batches=crop_batches(config, setup.total_steps))
     manager = checkpoint.make_manager(workdir, tc)
     restored = checkpoint.restore_latest(manager, host_state, setup.layout, train_iter)
     if restored is not None:
