@@ -166,3 +166,29 @@ def test_geometric_grasps_close_across_the_short_side(hand):
     f = float(r["K"][0, 0])
     np.testing.assert_allclose(g[:, 2], 0.05 * f / 0.57, rtol=0.02)
     np.testing.assert_allclose(g[:, 3], 0.02 * f / 0.57, rtol=0.02)
+
+
+@pytest.mark.parametrize("mesh", [False, True], ids=["primitive", "mesh"])
+def test_mesh_candidates_are_planned_on_the_surface_not_the_box_top(hand, mesh):
+    """A grasp box 2 cm taller than the part (a mesh is only bounded by its box).
+
+    Planned at the box top, the sensor read-back is 2 cm lower than the plan: a primitive part
+    (whose box is exact, so that mismatch means a feature the depth cannot locate) loses the
+    label. A mesh part's candidates move onto the surface first and keep it, sized at the
+    surface's depth (0.57 m), not the box top's (0.55 m).
+    """
+    import copy
+
+    spec, r = hand
+    spec = copy.deepcopy(spec)
+    part = spec["objects"][1]["part"]  # block B: a 3 cm cube, top at z = 0.03
+    part["grasp_boxes"] = [{"half_extents": [0.015, 0.015, 0.025], "pos": [0, 0, 0.01], "quat": [0, 0, 0, 1]}]
+    if mesh:
+        part["shapes"] = [{"kind": "urdf", "path": "random_urdfs/000/000.urdf", "scale": 1.0}]
+    g, owner, _ = labels.geometric_grasps(spec, r, np.array([False, True]), np.random.default_rng(0), 6, 0.3)
+    if not mesh:
+        assert len(g) == 0
+        return
+    assert len(g) >= 1 and (owner == 1).all()
+    f = float(r["K"][0, 0])
+    np.testing.assert_allclose(g[:, 2], 0.05 * f / 0.57, rtol=0.01)

@@ -39,7 +39,8 @@ from data_pipeline.synth import render as render_lib
 from data_pipeline.synth import scenes as scenes_lib
 from data_pipeline.vocabulary import SCENARIOS, class_id, scenario_id
 
-GENERATOR_VERSION = "jgrasp-synth-1"  # part of the fingerprint: bump it whenever a code change alters scenes
+GENERATOR_VERSION = "jgrasp-synth-2"  # part of the fingerprint: bump it whenever a code change alters scenes
+# (2: mesh-part grasp candidates moved onto the part surface, data_pipeline.synth.labels)
 # 7 : 1.5 : 1.5 in every 20 consecutive scenes; val and test come early so that even a handful of
 # scenes (the tiny preset) has all three splits.
 SPLIT_PATTERN = tuple("val" if k in (1, 7, 14) else "test" if k in (2, 10, 17) else "train" for k in range(20))

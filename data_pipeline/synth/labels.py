@@ -20,11 +20,22 @@ rendered masks:
 Only candidates whose centre pixel shows the part itself, whose 3-D pose is
 recovered from the *sensor* depth (:func:`camera.pixels_to_grasp_pose`, the
 path the evaluator's :func:`gripper.execute_grasp` takes) to within
-:data:`MAX_XY_ERROR_M` horizontally and :data:`MAX_Z_ERROR_M` vertically (a
-mesh's surface lies below its bounding box's top), and whose quality reaches
-``config.scenes.min_quality`` are kept. The pose check drops grasps on
-features too thin or too holed for the depth map to locate, e.g. the top edge
-of a bracket's web seen from above.
+:data:`MAX_XY_ERROR_M` horizontally and :data:`MAX_Z_ERROR_M` vertically, and
+whose quality reaches ``config.scenes.min_quality`` are kept. The pose check
+drops grasps on features too thin or too holed for the depth map to locate,
+e.g. the top edge of a bracket's web seen from above.
+
+A mesh part (``irregular``) is only bounded by its grasp box: the surface under
+a candidate's centre can lie 3 cm below the box's top. Its candidates are
+therefore moved down their viewing ray onto the surface, read from the
+noise-free depth with the evaluator's own procedure (:func:`_onto_surface`),
+before they are scored and checked. Planned at the box top, 72 of 177
+irregular candidates in 30 quickstart scenes failed the pose check although
+63 of those 72 lifted their part in the simulated gripper (88 %, against 96 %
+for the accepted ones), and 11 of the 30 fully visible irregular parts got no
+label at all. On the surface: 3 of 30 unlabelled, 156 irregular labels instead
+of 105, and 151 of them (97 %) lift their part in simulation; the other
+classes' labels are unchanged.
 """
 
 from __future__ import annotations
@@ -132,6 +143,28 @@ def _recoverable(grasp_px: np.ndarray, centre, rendered: dict) -> bool:
     return float(np.hypot(d[0], d[1])) <= MAX_XY_ERROR_M and abs(float(d[2])) <= MAX_Z_ERROR_M
 
 
+def _is_mesh(part: dict) -> bool:
+    return any(shape["kind"] == "urdf" for shape in part["shapes"])
+
+
+def _onto_surface(grasp_px: np.ndarray, cand: dict, obj: int, rendered: dict) -> dict:
+    """``cand`` with its centre where the noise-free depth puts it (on the part's surface), if visible there.
+
+    Uses :func:`camera.pixels_to_grasp_pose`, the evaluator's read-back, on ``depth_clean``: the
+    centre stays on the same viewing ray (same pixel), only its depth along the ray changes.
+    """
+    visible = rendered["visible"]
+    col, row = int(np.floor(grasp_px[0])), int(np.floor(grasp_px[1]))
+    if not (0 <= row < visible.shape[0] and 0 <= col < visible.shape[1]) or visible[row, col] != obj + 1:
+        return cand  # the centre check rejects it anyway
+    try:
+        centre, _, _, _ = cam_lib.pixels_to_grasp_pose(grasp_px, rendered["depth_clean"], rendered["K"],
+                                                       rendered["T_base_cam"])
+    except ValueError:
+        return cand
+    return {**cand, "centre": centre.tolist()}
+
+
 def geometric_grasps(spec: dict, rendered: dict, keep: np.ndarray, rng: np.random.Generator,
                      n_per_object: int, min_quality: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scored pixel grasps for the objects with ``keep[i]``: (grasps [N, 5], object index [N], quality [N]).
@@ -145,9 +178,14 @@ def geometric_grasps(spec: dict, rendered: dict, keep: np.ndarray, rng: np.rando
         if not keep[i]:
             continue
         found = []
+        mesh = _is_mesh(obj["part"])
         for cand in candidate_poses(obj["part"], obj["pos"], obj["quat"], rng, n_per_object):
             g = cam_lib.grasp_pose_to_pixels(cand["centre"], cand["closing"], cand["opening"],
                                              gripper_lib.JAW_M, K, T)
+            if mesh:
+                cand = _onto_surface(g, cand, i, rendered)
+                g = cam_lib.grasp_pose_to_pixels(cand["centre"], cand["closing"], cand["opening"],
+                                                 gripper_lib.JAW_M, K, T)
             tip_z = max(cand["centre"][2] - gripper_lib.DESCEND_BELOW_TOP_M,
                         spec["support_z"] + gripper_lib.SUPPORT_CLEARANCE_M)
             finger_px = g[2] * gripper_lib.FINGER_THICKNESS_M / cand["opening"]
