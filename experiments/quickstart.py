@@ -12,14 +12,17 @@ of the 1000 steps train on 192 px crops around the objects
 (``config.data.train_crop``: ~2.8x the images/s of whole 320 px frames), the
 last 200 on whole frames, which evaluation sees; then the test split is evaluated.
 
-Measured on this project's 2-core CPU (one seed): 1000 steps train in 8 min 40 s
-(9 min 16 s with evaluation) and reach test mAP@0.5 30.8 % (35.9 % pooled over all
-300 images), rectangle top-1 82 %, simulated grasp success top-1 80 %, top-3 100 %.
-400 whole-frame steps, the former default (5 min 51 s), gave 24.4 % (23.5 % pooled).
-With ``ARGS="--config.train.steps=1950 --config.data.train_crop_fraction=0.88
---config.train.eval_every=250"`` (15 min 20 s of training) it reached 36.7 % (42.8 %
-pooled), and 900 whole-frame steps (13.5 min) 37.1 % (37.8 % pooled): the model is
-undertrained at these budgets, far from the 0.8 the project aims for.
+Measured on this project's 2-core CPU from a fresh clone (one seed): 1000 steps train
+in 8 min 40 s (10 min 28 s for the whole command, creating .venv and the data included)
+and reach test mAP@0.5 29.0 % (35.6 % pooled over all 300 images), rectangle top-1 80 %,
+simulated grasp success top-1 90 %. With ``ARGS="--config.train.steps=1950
+--config.data.train_crop_fraction=0.88 --config.train.eval_every=250"`` (15 min 54 s of
+training) 39.5 % (45.4 % pooled), rectangle top-1 91 %. Side by side on the dataset
+before the irregular-label fix (generator jgrasp-synth-1): this schedule 30.8 % (35.9 %
+pooled); 400 whole-frame steps, the former default (5 min 51 s), 24.4 % (23.5 % pooled);
+1000 crop steps without the whole-frame tail 24.4 % (27.1 % pooled); 900 whole-frame steps
+(13.5 min) 37.1 % (37.8 % pooled). The model is undertrained at these budgets, far from
+the 0.8 the project aims for.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ def get_config():
     c.data.image_size = 320
     c.data.batch_size = 8
     c.data.num_workers = 1
-    # 1000 steps: 800 on 192 px crops (~0.33 s each), 200 on whole frames (~0.85 s each). Side by side
+    # 1000 steps: 800 on 192 px crops (~0.4 s each), 200 on whole frames (~0.85 s each). Side by side
     # with 400 whole-frame steps: pooled test+val+train mAP@0.5 35.9 % vs 23.5 % for 1.5x the time.
     c.data.train_crop = 192
     c.data.train_crop_fraction = 0.8
