@@ -27,38 +27,12 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from jgrasp.train import checkpoint, compile_cache, compiler_options
+from jgrasp.train import checkpoint, compile_cache, compiler_options, distributed
 from jgrasp.train import state as state_lib
 from jgrasp.train import step as step_lib
 from jgrasp.train.layout import ParamLayout
 
 log = logging.getLogger(__name__)
-
-_MULTIHOST_ENV = ("JAX_COORDINATOR_ADDRESS", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE")
-
-
-def maybe_initialize_distributed() -> None:
-    """``jax.distributed.initialize()`` when a multi-process launcher is detected.
-
-    Detected: ``JAX_COORDINATOR_ADDRESS`` (with ``JAX_NUM_PROCESSES`` /
-    ``JAX_PROCESS_ID``, or a cluster JAX auto-detects), SLURM with more than one
-    task, Open MPI with more than one rank. JAX's own runtime does the rest.
-    """
-    if jax.distributed.is_initialized():
-        return
-    env = os.environ
-    many = (env.get("JAX_COORDINATOR_ADDRESS")
-            or int(env.get("SLURM_NTASKS", "1")) > 1
-            or int(env.get("OMPI_COMM_WORLD_SIZE", "1")) > 1)
-    if not many:
-        return
-    kwargs = {}
-    if "JAX_NUM_PROCESSES" in env:
-        kwargs["num_processes"] = int(env["JAX_NUM_PROCESSES"])
-    if "JAX_PROCESS_ID" in env:
-        kwargs["process_id"] = int(env["JAX_PROCESS_ID"])
-    jax.distributed.initialize(**kwargs)
-    log.info("joined a %d-process job as process %d", jax.process_count(), jax.process_index())
 
 
 def ensure_dataset(config) -> None:
@@ -470,7 +444,7 @@ def train_and_evaluate(config) -> dict[str, Any]:
 
     Returns the :func:`train` result plus ``"eval"`` (what ``jgrasp.eval`` returned, if it ran).
     """
-    maybe_initialize_distributed()
+    distributed.maybe_initialize_distributed()
     compile_cache.enable(config.train.compilation_cache_dir)
     ensure_dataset(config)
     result = train(config)

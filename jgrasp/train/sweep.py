@@ -233,9 +233,9 @@ def write_csv(path: str, rows: list[dict[str, Any]]) -> None:
 
 def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
     """Runs every group of a sweep (skipping finished runs) and writes ``results.csv``; returns its path."""
-    from jgrasp.train import compile_cache, loop
+    from jgrasp.train import compile_cache, distributed, loop
 
-    loop.maybe_initialize_distributed()
+    distributed.maybe_initialize_distributed()
     name, base, overrides = load_sweep(name_or_path)
     compile_cache.enable(base.train.compilation_cache_dir)
     groups = plan(name, base, overrides, root)
