@@ -90,16 +90,58 @@ def project(points_base: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray) -> t
     return uv, pc[:, 2]
 
 
-def backproject(uv: np.ndarray, z: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray) -> np.ndarray:
-    """Pixels ``[N, 2]`` with depths ``[N]`` (metres along the axis) -> ``[N, 3]`` base points."""
+def _camera_rays(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels ``[N, 2]`` -> viewing rays ``K⁻¹ ũ`` ``[N, 3]`` in the camera frame, scaled to ``z = 1``.
+
+    ``K`` has no skew (as :func:`intrinsics` builds it).
+    """
     uv = np.asarray(uv, np.float64).reshape(-1, 2)
-    z = np.asarray(z, np.float64).reshape(-1)
     K = np.asarray(K, np.float64)
-    x = (uv[:, 0] - K[0, 2]) / K[0, 0] * z
-    y = (uv[:, 1] - K[1, 2]) / K[1, 1] * z
-    pc = np.stack([x, y, z], axis=1)
+    x = (uv[:, 0] - K[0, 2]) / K[0, 0]
+    y = (uv[:, 1] - K[1, 2]) / K[1, 1]
+    return np.stack([x, y, np.ones_like(x)], axis=1)
+
+
+def backproject(uv: np.ndarray, z: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray) -> np.ndarray:
+    """Pixels ``[N, 2]`` with depths ``[N]`` (metres along the axis) -> ``[N, 3]`` base points.
+
+    ``R (z K⁻¹ ũ) + t`` with ``T_base_cam = [R | t]``: the paper's Eq. 16 position.
+    """
+    z = np.asarray(z, np.float64).reshape(-1)
+    pc = _camera_rays(uv, K) * z[:, None]
     T = np.asarray(T_base_cam, np.float64)
     return pc @ T[:3, :3].T + T[:3, 3]
+
+
+def backproject_to_height(uv: np.ndarray, height: float, K: np.ndarray,
+                          T_base_cam: np.ndarray) -> np.ndarray:
+    """Pixels ``[N, 2]`` -> ``[N, 3]`` base points where their rays meet the plane ``z_base = height`` (m).
+
+    NaN rows where a ray runs (nearly) parallel to the plane or meets it behind the camera.
+    """
+    T = np.asarray(T_base_cam, np.float64)
+    rays = _camera_rays(uv, K) @ T[:3, :3].T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (height - T[2, 3]) / rays[:, 2]
+    s = np.where((np.abs(rays[:, 2]) > 1e-9) & (s > 0), s, np.nan)
+    return T[:3, 3] + s[:, None] * rays
+
+
+def centre_depth(depth: np.ndarray, cx: float, cy: float, patch: int = 2) -> float:
+    """Depth (m along the optical axis) read for a grasp centre ``(cx, cy)`` px; NaN if there is none.
+
+    The 25th percentile of the valid (finite, > 0) readings within ``patch``
+    pixels of the centre pixel: sensor holes are skipped and the estimate is
+    biased to the nearest surface, because a thin part (a bracket web, a shaft)
+    may cover only a pixel or two of the patch and the fingers must straddle
+    *it*, not the table beside it (a median would back-project the centre onto
+    the table, shifted sideways along the viewing ray by centimetres).
+    """
+    H, W = depth.shape
+    col, row = int(np.clip(np.floor(cx), 0, W - 1)), int(np.clip(np.floor(cy), 0, H - 1))
+    win = np.asarray(depth[max(row - patch, 0):row + patch + 1, max(col - patch, 0):col + patch + 1])
+    valid = win[np.isfinite(win) & (win > 0)]
+    return float(np.percentile(valid, 25)) if valid.size else float("nan")
 
 
 def grasp_pose_to_pixels(centre, closing_dir, opening_m: float, jaw_m: float, K, T_base_cam) -> np.ndarray:
@@ -123,33 +165,39 @@ def grasp_pose_to_pixels(centre, closing_dir, opening_m: float, jaw_m: float, K,
 
 
 def pixels_to_grasp_pose(grasp_px, depth: np.ndarray, K, T_base_cam, patch: int = 2):
-    """Pixel grasp ``(cx, cy, w, h, θ)`` + depth map -> ``(centre [3], closing [3], opening m, jaw m)`` in base.
+    """Pixel grasp ``(cx, cy, w, h, θ)`` + depth -> ``(centre [3], closing [3], opening m, jaw m)`` in base.
 
-    The centre's depth is the 25th percentile of the valid (> 0) depth readings
-    within ``patch`` pixels of the centre (sensor holes are skipped): biased to
-    the nearest surface, because a thin part (a bracket web, a shaft) may cover
-    only a pixel or two of the patch and the fingers must straddle *it*, not
-    the table beside it (a median would back-project the centre onto the table,
-    shifted sideways along the viewing ray by centimetres). Opening and jaw
-    are the back-projected lengths at that depth; the closing direction is
-    made horizontal (the gripper approaches along −z of the base).
+    The inverse of :func:`grasp_pose_to_pixels`. The centre is the centre pixel
+    back-projected at :func:`centre_depth`. The grasp is top-down (the gripper
+    approaches along −z of the base), so its closing and jaw segments lie in
+    the horizontal plane through the centre: the rays through their image
+    end points are intersected with that plane. This gives a tilted camera's
+    closing direction exactly and its opening up to perspective's second order
+    (the projected centre is not the projected segment's midpoint). The jaw is
+    only approximate on a tilted camera: the rectangle's jaw axis is drawn at
+    right angles to the closing direction in the *image*, which is not the
+    table's right angle under a tilt. End points placed at the centre's
+    *depth* would lie in the fronto-parallel plane, tilted out of the table
+    plane, and bias yaw and opening by degrees and millimetres on a tilted
+    camera. Where the plane cannot be used (a ray parallel to it), the end
+    points fall back to the centre's depth.
+
     Raises ``ValueError`` if there is no valid depth near the centre.
     """
     cx, cy, w, h, theta = (float(v) for v in np.asarray(grasp_px, np.float64).reshape(5))
-    H, W = depth.shape
-    col, row = int(np.clip(np.floor(cx), 0, W - 1)), int(np.clip(np.floor(cy), 0, H - 1))
-    win = depth[max(row - patch, 0):row + patch + 1, max(col - patch, 0):col + patch + 1]
-    valid = win[win > 0]
-    if valid.size == 0:
+    z = centre_depth(depth, cx, cy, patch)
+    if not np.isfinite(z):
         raise ValueError(f"no valid depth within {patch} px of grasp centre ({cx:.1f}, {cy:.1f})")
-    z = float(np.percentile(valid, 25))
     du = np.array([np.cos(theta), np.sin(theta)])
     dv = np.array([-np.sin(theta), np.cos(theta)])
     c2 = np.array([cx, cy])
     uv = np.stack([c2, c2 - du * w / 2, c2 + du * w / 2, c2 - dv * h / 2, c2 + dv * h / 2])
-    pts = backproject(uv, np.full(5, z), K, T_base_cam)
-    closing = pts[2] - pts[1]
+    centre = backproject(uv[:1], [z], K, T_base_cam)[0]
+    ends = backproject_to_height(uv[1:], centre[2], K, T_base_cam)
+    if not np.isfinite(ends).all():
+        ends = backproject(uv[1:], np.full(4, z), K, T_base_cam)
+    closing = ends[1] - ends[0]
     closing[2] = 0.0
-    opening = float(np.linalg.norm(pts[2, :2] - pts[1, :2]))
-    jaw = float(np.linalg.norm(pts[4] - pts[3]))
-    return pts[0], closing / max(np.linalg.norm(closing), 1e-12), opening, jaw
+    opening = float(np.linalg.norm(ends[1, :2] - ends[0, :2]))
+    jaw = float(np.linalg.norm(ends[3] - ends[2]))
+    return centre, closing / max(np.linalg.norm(closing), 1e-12), opening, jaw
