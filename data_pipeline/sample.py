@@ -40,6 +40,7 @@ import numpy as np
 from data_pipeline import features
 from data_pipeline.vocabulary import UNKNOWN_SCENARIO
 from jgrasp import geometry
+from jgrasp.errors import UserError
 
 Sample = dict[str, Any]
 
@@ -50,7 +51,7 @@ REQUIRED_KEYS = (
 )
 
 
-class SampleError(ValueError):
+class SampleError(UserError):
     """Bad input; the message always names the file and the problem."""
 
 

@@ -33,10 +33,12 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
+from jgrasp.errors import UserError
+
 GRASP_FIELDS = ("cx", "cy", "w", "h", "theta")
 
 
-class DegenerateGraspError(ValueError):
+class DegenerateGraspError(UserError):
     """A grasp rectangle with non-finite values or non-positive size."""
 
 

@@ -115,7 +115,11 @@ def test_degenerate_rectangle_error_or_skip(tmp_path, caplog):
     (lambda p: (p / "pcd0100r.png").unlink(), "image file is missing"),
     (lambda p: cv2.imwrite(str(p / "pcd0100r.png"), np.zeros((H, W), np.uint8)), "3-channel"),
     (lambda p: (p / "pcd0100cpos.txt").write_text("1 2\n3 4\n5 6\n"), "not a multiple of 4"),
-    (lambda p: (p / "pcd0100cpos.txt").write_text("1 2\n3 x\n5 6\n7 8\n"), "two numbers"),
+    (lambda p: (p / "pcd0100cpos.txt").write_text("1 2\n3 x\n5 6\n7 8\n"), r"cpos\.txt:2: expected two numbers"),
+    # Whole rectangles' worth of numbers (24 and 8), but in lines of 3 or 1, not corners 'x y'.
+    (lambda p: (p / "pcd0100cpos.txt").write_text("10 20 30\n" * 8),
+     r"cpos\.txt:1: expected two numbers 'x y' \(3 fields\)"),
+    (lambda p: (p / "pcd0100cpos.txt").write_text("10\n" * 8), r"cpos\.txt:1: expected two numbers .*1 fields"),
 ])
 def test_bad_files_name_the_file(tmp_path, corrupt, msg):
     _write_item(tmp_path, "pcd0100", [AXIS_ALIGNED])

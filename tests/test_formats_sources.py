@@ -63,3 +63,18 @@ def test_preview_draws_jaws_across_the_closing_direction():
     sheet = preview.contact_sheet([{"rgb": rgb, "grasps": np.zeros((0, 5)), "grasp_quality": np.zeros(0),
                                     "image_id": "x"}] * 3, count=3, columns=2, tile=32)
     assert sheet.shape == (64, 64, 3)
+
+
+def test_class_count_must_agree_with_the_data(tmp_path):
+    """8 names in data.yaml and a config for 5 would train ids 5-7 as all-zero one-hot targets."""
+    from jgrasp.errors import ConfigError
+
+    (tmp_path / "data.yaml").write_text("names: [a, b, c, d, e, f, g, h]\n")
+    with pytest.raises(ConfigError, match=r"config.data.num_classes = 5 but .*data.yaml names 8 classes: "
+                                          r"set --config.data.num_classes=8"):
+        sources.check_num_classes(_cfg("yolo_obb", tmp_path, num_classes=5))
+    sources.check_num_classes(_cfg("yolo_obb", tmp_path, num_classes=8))
+    with pytest.raises(ConfigError, match="the synthetic part vocabulary"):
+        sources.check_num_classes(_cfg("native", tmp_path, num_classes=3))
+    sources.check_num_classes(_cfg("native", tmp_path, num_classes=5))
+    sources.check_num_classes(_cfg("cornell", tmp_path, num_classes=5))  # no class names: any count

@@ -101,7 +101,10 @@ def test_export_clips_outside_corners():
     (["1 0.1 0.2 0.5"], r"img0\.txt:1: expected 'class x1 y1"),
     ([AXIS_ALIGNED, "7 0.1 0.2 0.5 0.2 0.5 0.4 0.1 0.4"], r"img0\.txt:2: class 7 not in data.yaml's 2 names"),
     (["0 0.1 0.2 0.1 0.2 0.1 0.2 0.1 0.2"], r"img0\.txt: grasp rectangle 0 is degenerate"),
-    (None, r"img0\.txt: label file for .*img0\.png is missing"),
+    (None, r"img0\.txt: label file for .*img0\.png is missing \(set config\.data\.missing_labels='empty'"),
+    # Pixel coordinates, or corners far outside the image, are not normalised labels.
+    (["1 10 20 50 20 50 40 10 40"], r"img0\.txt:1: coordinate 10 is outside \[0, 1\]: .* not pixels"),
+    ([AXIS_ALIGNED, "1 0.1 0.2 1.5 0.2 1.5 0.4 0.1 0.4"], r"img0\.txt:2: coordinate 1\.5 is outside"),
 ])
 def test_bad_labels(tmp_path, labels, msg):
     _folder(tmp_path, labels)
@@ -110,8 +113,17 @@ def test_bad_labels(tmp_path, labels, msg):
 
 
 def test_missing_label_empty_policy_and_degenerate_skip(tmp_path, caplog):
+    from data_pipeline import config as data_config
+    from data_pipeline.formats import sources
+
     _folder(tmp_path, None)
     assert len(yolo_obb.YoloObbSource(tmp_path, "train", missing_labels="empty")[0]["grasps"]) == 0
+    data_cfg = data_config.default()  # the config field the error message names
+    data_cfg.update(format="yolo_obb", root=str(tmp_path), missing_labels="empty")
+    assert len(sources.make_source(data_cfg, "train")[0]["grasps"]) == 0
+    # Corners just past the image edge (within the tolerance) still read.
+    _folder(tmp_path, ["1 -0.005 0.2 0.5 0.2 0.5 0.4 -0.005 0.4"])
+    assert yolo_obb.YoloObbSource(tmp_path, "train")[0]["grasps"].shape == (1, 5)
     _folder(tmp_path, [AXIS_ALIGNED, "0 0.1 0.2 0.1 0.2 0.1 0.2 0.1 0.2"])
     with caplog.at_level(logging.WARNING):
         assert len(yolo_obb.YoloObbSource(tmp_path, "train", degenerate="skip")[0]["grasps"]) == 1

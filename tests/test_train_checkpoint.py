@@ -142,3 +142,109 @@ def test_resume_into_another_model_names_the_checkpoint(tmp_path):
     message = str(info.value)
     assert "only in the checkpoint: params.Conv_1" in message and "only in this run: params.renamed" in message
     assert "new config.workdir" in message
+
+
+# --------------------------------------------------------------------------------------------
+# Integrity: digests, finiteness, a resume that falls back past a damaged checkpoint
+
+
+def _saved_run(tmp_path, steps=(2, 4), state_fn=None):
+    config = _config(tmp_path, keep_last=5)
+    workdir = str(tmp_path / "run")
+    checkpoint.write_run_files(workdir, config)
+    iterator = iter(grain.MapDataset.range(100).to_iter_dataset())
+    states = {}
+    with checkpoint.make_manager(workdir, config.train) as manager:
+        for step in steps:
+            next(iterator)
+            states[step] = (state_fn or _host_state)(step)
+            checkpoint.save(manager, step, states[step], LAYOUT, iterator)
+    return config, workdir, states
+
+
+def _damage_arrays(step_dir):
+    """Flips 8 bytes in the middle of every data file of the checkpoint's state item."""
+    files = [os.path.join(root, f) for root, _, names in os.walk(os.path.join(step_dir, "state"))
+             for f in names if os.path.basename(root) == "d"]
+    assert files
+    for path in files:
+        data = bytearray(open(path, "rb").read())
+        for i in range(len(data) // 2, len(data) // 2 + 8):
+            data[i] ^= 0xFF
+        open(path, "wb").write(bytes(data))
+
+
+def test_checkpoint_carries_a_digest_of_every_array(tmp_path):
+    _, workdir, states = _saved_run(tmp_path, steps=(2,))
+    digest = json.load(open(os.path.join(workdir, "ckpt", "2", "digest", "metadata")))
+    tree = LAYOUT.tree_state(states[2])
+    assert digest == checkpoint.state_digest(tree)
+    assert {"params.Conv_1.kernel", "step"} <= set(digest) and len(digest) == len(jax.tree.leaves(tree))
+
+
+def test_a_wrong_digest_names_the_checkpoint_and_the_array(tmp_path):
+    from jgrasp.errors import CorruptCheckpointError
+
+    _, workdir, _ = _saved_run(tmp_path, steps=(2,))
+    path = os.path.join(workdir, "ckpt", "2", "digest", "metadata")
+    digest = json.load(open(path))
+    digest["params.Conv_1.kernel"] = "0" * 64
+    json.dump(digest, open(path, "w"))
+    with pytest.raises(CorruptCheckpointError, match=r"ckpt/2: checkpoint is corrupt: array params\.Conv_1\.kernel "
+                                                     r"does not match the digest"):
+        checkpoint.load_params(workdir)
+
+
+def test_flipped_bytes_or_a_truncated_file_fail_to_load(tmp_path):
+    from jgrasp.errors import CorruptCheckpointError
+
+    _, workdir, _ = _saved_run(tmp_path, steps=(2,))
+    step_dir = os.path.join(workdir, "ckpt", "2")
+    _damage_arrays(step_dir)
+    with pytest.raises(CorruptCheckpointError, match=r"ckpt/2: checkpoint (is corrupt|cannot be read)"):
+        checkpoint.load_params(workdir)
+    _, workdir, _ = _saved_run(tmp_path / "b", steps=(2,))
+    for root, _, names in os.walk(os.path.join(workdir, "ckpt", "2", "state")):
+        for f in names:
+            if os.path.basename(root) == "d":
+                p = os.path.join(root, f)
+                open(p, "r+b").truncate(os.path.getsize(p) // 2)
+    with pytest.raises(CorruptCheckpointError, match=r"ckpt/2: checkpoint cannot be read, truncated or corrupt"):
+        checkpoint.load_params(workdir)
+
+
+def test_non_finite_parameters_are_refused(tmp_path):
+    from jgrasp.errors import CorruptCheckpointError
+
+    def with_nan(step):
+        s = _host_state(step)
+        tree = jax.tree.map(np.array, LAYOUT.unravel(s.params))
+        tree["Conv_1"]["kernel"].flat[3] = np.nan  # as a diverged or bit-flipped run would have it
+        return s.replace(params=LAYOUT.ravel(tree))
+
+    _, workdir, _ = _saved_run(tmp_path, steps=(2,), state_fn=with_nan)
+    with pytest.raises(CorruptCheckpointError, match=r"ckpt/2: checkpoint is corrupt: array params\.Conv_1\.kernel "
+                                                     r"has 1 non-finite values"):
+        checkpoint.load_params(workdir)
+
+
+def test_resume_falls_back_to_the_previous_intact_checkpoint(tmp_path, capsys):
+    config, workdir, states = _saved_run(tmp_path, steps=(2, 4))
+    _damage_arrays(os.path.join(workdir, "ckpt", "4"))
+    fresh = iter(grain.MapDataset.range(100).to_iter_dataset())
+    with checkpoint.make_manager(workdir, config.train) as manager:
+        restored, step = checkpoint.restore_latest(manager, _host_state(0), LAYOUT, fresh)
+        assert manager.all_steps() == [2]
+    assert step == 2 and next(fresh) == 1  # step 2's data position, not step 4's
+    for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(states[2]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    err = capsys.readouterr().err
+    assert "warning: " in err and "ckpt/4: checkpoint" in err and "resuming from the checkpoint before it" in err
+    assert os.path.isdir(os.path.join(workdir, "ckpt_corrupt", "4"))
+    # Nothing intact left: one clear error, not a silent fresh start.
+    _damage_arrays(os.path.join(workdir, "ckpt", "2"))
+    from jgrasp.errors import CheckpointError
+
+    with checkpoint.make_manager(workdir, config.train) as manager:
+        with pytest.raises(CheckpointError, match="no intact checkpoint left"):
+            checkpoint.restore_latest(manager, _host_state(0), LAYOUT, fresh)

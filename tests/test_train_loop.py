@@ -14,7 +14,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import time
 
 import jax
 import numpy as np
@@ -114,9 +113,16 @@ def test_sigkill_then_resume_ends_bitwise_equal(reference_run, data_root, cache_
     """Killed and resumed (with the data read in-process or by a grain worker process) == uninterrupted."""
     reference_dir, reference = reference_run
     workdir = os.path.join(scratch, f"killed-{num_workers}")
+    # The run kills itself (and its grain workers) as it starts to save step 4: a fixed point
+    # whatever the machine's speed, after the step-4 metrics are logged and step 2 is on disk.
     script = (
-        f"import sys; sys.path.insert(0, {ROOT!r});"
-        "from tests.test_train_loop import tiny_config; from jgrasp.train import loop;"
+        f"import os, signal, sys; sys.path.insert(0, {ROOT!r});"
+        "from tests.test_train_loop import tiny_config; from jgrasp.train import checkpoint, loop;"
+        "save = checkpoint.save\n"
+        "def killing_save(manager, step, *args, **kwargs):\n"
+        "    if step == 4: os.killpg(os.getpgrp(), signal.SIGKILL)\n"
+        "    save(manager, step, *args, **kwargs)\n"
+        "checkpoint.save = killing_save\n"
         f"loop.train(tiny_config({data_root!r}, {workdir!r}, {num_workers}))"
     )
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": cache_dir, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
@@ -125,16 +131,17 @@ def test_sigkill_then_resume_ends_bitwise_equal(reference_run, data_root, cache_
     # workers of a SIGKILLed parent do not exit by themselves).
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    first_ckpt = os.path.join(workdir, "ckpt", "2")
-    deadline = time.time() + 300
-    while not os.path.isdir(first_ckpt) and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    assert proc.poll() is None, "the run ended before it could be killed:\n" + proc.stderr.read().decode()[-2000:]
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    proc.stderr.close()
+    try:
+        _, stderr = proc.communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        _, stderr = proc.communicate()
+    stderr = stderr.decode()[-2000:]
+    assert proc.returncode == -signal.SIGKILL, f"the run was not killed (exit {proc.returncode}):\n{stderr}"
     killed_at = checkpoint.checkpoint_steps(workdir)["latest"]
-    assert killed_at is not None and killed_at < STEPS
+    assert killed_at == 2
+    logged = [json.loads(line)["step"] for line in open(os.path.join(workdir, "metrics.jsonl"))]
+    assert max(logged) == 4  # steps 3-4 were logged before the kill: the resume redoes them
 
     resumed = loop.train(tiny_config(data_root, workdir, num_workers))
     for step in range(killed_at, STEPS + 1, 2):  # the first step that differs, if any
@@ -212,3 +219,65 @@ def test_dataset_from_other_scene_settings_is_used_with_a_warning(tmp_path, caps
     out = capsys.readouterr().out
     assert "warning" in out and str(manifest) in out and generate.fingerprint(config) in out
     assert sorted(os.listdir(tmp_path)) == ["manifest.json"]  # nothing generated, nothing deleted
+
+
+# --------------------------------------------------------------------------------------------
+# Start-up checks: wrong runs stop with one line instead of training garbage or doing nothing
+
+
+def _copy_of_reference(reference_run, scratch, name):
+    path = os.path.join(scratch, name)
+    shutil.rmtree(path, ignore_errors=True)
+    shutil.copytree(reference_run[0], path)
+    return path
+
+
+def test_steps_below_the_last_checkpoint_is_an_error_and_equal_says_so(reference_run, data_root, scratch, capsys):
+    from jgrasp.errors import ConfigError
+
+    workdir = _copy_of_reference(reference_run, scratch, "already")
+    config = tiny_config(data_root, workdir)
+    config.train.steps = 6
+    with pytest.raises(ConfigError, match=r"already trained to step 8, past this config's 6 steps"):
+        loop.train(config)
+    result = loop.train(tiny_config(data_root, workdir))
+    assert f"{workdir}: already trained to step 8 (config.train.steps); nothing to train" in capsys.readouterr().out
+    assert params_hash(result["state"].params) == params_hash(reference_run[1]["state"].params)
+
+
+def test_changed_config_on_resume_is_one_visible_line(reference_run, data_root, scratch, capsys):
+    workdir = _copy_of_reference(reference_run, scratch, "changed")
+    config = tiny_config(data_root, workdir)
+    config.optim.weight_decay = 1e-3
+    config.data.num_workers = 0
+    loop.train(config)
+    lines = [line for line in capsys.readouterr().err.splitlines() if "differs" in line]
+    assert lines == [f"warning: resuming {workdir} with a config that differs from its config.json in: "
+                     "optim.weight_decay 0.0005 -> 0.001"]
+
+
+def test_another_experiments_workdir_and_an_unwritable_one(reference_run, data_root, scratch, tmp_path, monkeypatch):
+    from jgrasp.errors import CheckpointError
+
+    config = tiny_config(data_root, reference_run[0])
+    config.name = "quickstart"
+    with pytest.raises(CheckpointError, match=r"holds a run of experiment 'tiny', not 'quickstart': set "
+                                              r"--config.workdir to another folder"):
+        loop.train(config)
+    (tmp_path / "file").write_text("")
+    with pytest.raises(CheckpointError, match=r"file/run: cannot create the run folder"):
+        checkpoint.check_workdir(str(tmp_path / "file" / "run"), config)
+    monkeypatch.setattr(checkpoint.os, "access", lambda path, mode: False)  # root ignores chmod: pretend
+    with pytest.raises(CheckpointError, match=r"the run folder is not writable: set --config.workdir"):
+        checkpoint.check_workdir(str(tmp_path), config)
+
+
+def test_labels_that_never_land_in_the_image_stop_the_run(cache_dir, scratch):
+    """Labels read at the wrong scale give no positive targets and a low loss that looks like success."""
+    from jgrasp.errors import UserError
+
+    root = train_data.write_dataset(os.path.join(scratch, "data-missed"), size=64, shift=3.0)
+    config = tiny_config(root, os.path.join(scratch, "missed"))
+    with pytest.raises(UserError, match=r"the first 2 batches from .*data-missed have no positive targets"):
+        loop.train(config)
+    assert checkpoint.checkpoint_steps(config.workdir)["latest"] is None  # stopped before the first save

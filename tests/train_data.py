@@ -18,14 +18,15 @@ from data_pipeline.sample import make_sample
 SPLITS = {"train": 6, "val": 2, "test": 2}
 
 
-def write_dataset(root: str, size: int = 64, seed: int = 0) -> str:
+def write_dataset(root: str, size: int = 64, seed: int = 0, shift: float = 0.0) -> str:
+    """``shift``: moves every grasp centre by ``shift * size`` px (> 1: labels that miss the image)."""
     rng = np.random.default_rng(seed)
     train_sets = []
     for split, n in SPLITS.items():
         samples = []
         for i in range(n):
             k = int(rng.integers(1, 4))
-            centres = rng.uniform(0.25 * size, 0.75 * size, (k, 2))
+            centres = rng.uniform(0.25 * size, 0.75 * size, (k, 2)) + shift * size
             wh = rng.uniform(0.1 * size, 0.3 * size, (k, 2))
             theta = rng.uniform(-np.pi / 2, np.pi / 2, (k, 1))
             grasps = np.concatenate([centres, wh, theta], axis=1).astype(np.float32)

@@ -60,13 +60,17 @@ def read_rectangles(path: str) -> np.ndarray:
     """A ``cpos``/``cneg`` file -> corners ``[N, 4, 2]`` (x, y) pixel indices; NaN rectangles dropped."""
     common.require_file(path, "grasp rectangle")
     with open(path, encoding="utf-8") as f:
-        lines = [ln.split() for ln in f if ln.strip()]
+        lines = [(lineno, ln.split()) for lineno, ln in enumerate(f, 1) if ln.strip()]
+    for lineno, fields in lines:
+        try:
+            if len(fields) != 2:
+                raise ValueError(f"{len(fields)} fields")
+            [float(v) for v in fields]
+        except ValueError as e:
+            raise SampleError(f"{path}:{lineno}: expected two numbers 'x y' ({e})") from e
     if len(lines) % 4:
         raise SampleError(f"{path}: {len(lines)} coordinate lines, not a multiple of 4 (four corners per rectangle)")
-    try:
-        points = np.array([[float(v) for v in ln] for ln in lines], np.float64).reshape(-1, 4, 2)
-    except ValueError as e:
-        raise SampleError(f"{path}: every line must be two numbers 'x y' ({e})") from e
+    points = np.array([[float(v) for v in ln] for _, ln in lines], np.float64).reshape(-1, 4, 2)
     return points[np.isfinite(points).all(axis=(1, 2))]
 
 

@@ -7,7 +7,9 @@ Fields read from ``data_cfg`` (``config.data``):
 * ``nan_depth``: ``"zero"`` | ``"error"`` (public formats; native data has no NaN);
 * ``degenerate_grasps`` (optional, default ``"error"``): ``"error"`` | ``"skip"``;
 * ``jacquard_depth`` (optional, default ``"perfect"``): ``"perfect"`` | ``"stereo"`` | ``"none"``;
-* ``cornell_depth`` (optional, default ``"auto"``): ``"auto"`` | ``"tiff"`` | ``"pcd"`` | ``"none"``.
+* ``cornell_depth`` (optional, default ``"auto"``): ``"auto"`` | ``"tiff"`` | ``"pcd"`` | ``"none"``;
+* ``missing_labels`` (optional, default ``"error"``): YOLO-OBB images without a label file,
+  ``"error"`` | ``"empty"`` (an image without grasps).
 
 Every Source has ``__len__`` and ``__getitem__(i) -> sample dict`` and pickles
 as paths and options (grain's ``RandomAccessDataSource`` protocol).
@@ -15,7 +17,9 @@ as paths and options (grain's ``RandomAccessDataSource`` protocol).
 
 from __future__ import annotations
 
+from data_pipeline import vocabulary
 from data_pipeline.formats import cornell, jacquard, native, yolo_obb
+from jgrasp.errors import ConfigError
 
 FORMATS = ("native", "cornell", "jacquard", "yolo_obb")
 
@@ -34,5 +38,33 @@ def make_source(data_cfg, split: str):
         return jacquard.JacquardSource(root, split, depth=data_cfg.get("jacquard_depth", "perfect"),
                                        nan_depth=nan_depth, degenerate=degenerate)
     elif fmt == "yolo_obb":
-        return yolo_obb.YoloObbSource(root, split, nan_depth=nan_depth, degenerate=degenerate)
+        return yolo_obb.YoloObbSource(root, split, nan_depth=nan_depth, degenerate=degenerate,
+                                      missing_labels=data_cfg.get("missing_labels", "error"))
     raise ValueError(f"config.data.format must be one of {FORMATS}, got {fmt!r}")
+
+
+def dataset_num_classes(data_cfg) -> tuple[int | None, str]:
+    """``(class count, where it comes from)`` of the dataset, ``None`` where the format has no names.
+
+    YOLO-OBB: the names of ``data.yaml``; native (synthetic): the part vocabulary; Cornell and
+    Jacquard carry no classes (every grasp is class 0).
+    """
+    if data_cfg.format == "yolo_obb":
+        import os
+
+        return len(yolo_obb.read_class_names(data_cfg.root)), os.path.join(data_cfg.root, yolo_obb.DATA_YAML)
+    if data_cfg.format == "native":
+        return len(vocabulary.PART_CLASSES), "the synthetic part vocabulary (data_pipeline.vocabulary)"
+    return None, ""
+
+
+def check_num_classes(data_cfg) -> None:
+    """Raises ConfigError when ``config.data.num_classes`` differs from the dataset's class count.
+
+    A dataset with more classes would train its extra ids as all-zero one-hot targets; one with
+    fewer would train heads that never see a positive. Checked once at start-up.
+    """
+    n, where = dataset_num_classes(data_cfg)
+    if n is not None and n != int(data_cfg.num_classes):
+        raise ConfigError(f"config.data.num_classes = {data_cfg.num_classes} but {where} names {n} classes: "
+                          f"set --config.data.num_classes={n}")

@@ -52,6 +52,9 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 DEPTH_EXTENSIONS = (".png", ".tiff", ".tif")
 MISSING_LABEL_POLICIES = ("error", "empty")
 DATA_YAML = "data.yaml"
+# Normalised corners may lie this far outside [0, 1] (a grasp reaching past the image edge, as some
+# exporters write them); pixel coordinates or another unit fail it for any label of a real image.
+COORD_TOLERANCE = 0.01
 
 
 # --------------------------------------------------------------------------- reading
@@ -109,6 +112,11 @@ def read_label_file(path: str, width: int, height: int, num_classes: int,
                 raise SampleError(f"{path}:{lineno}: expected 'class x1 y1 x2 y2 x3 y3 x4 y4' ({e})") from e
             if not 0 <= cls < num_classes:
                 raise SampleError(f"{path}:{lineno}: class {cls} not in data.yaml's {num_classes} names")
+            outside = (xy < -COORD_TOLERANCE) | (xy > 1 + COORD_TOLERANCE) | ~np.isfinite(xy)
+            if outside.any():
+                raise SampleError(
+                    f"{path}:{lineno}: coordinate {xy[outside][0]:g} is outside [0, 1]: YOLO-OBB corners are "
+                    f"normalised by the image size (x / width, y / height), not pixels")
             classes.append(cls)
             polys.append(xy * (width, height))
     corners = np.array(polys, np.float64).reshape(-1, 4, 2)
@@ -158,8 +166,8 @@ class YoloObbSource(common.FolderSource):
         elif self.missing_labels == "empty":  # Ultralytics' reading: a background image
             grasps, classes = np.zeros((0, 5)), np.zeros(0, np.int32)
         else:
-            raise SampleError(f"{label_path}: label file for {image_path} is missing "
-                              "(missing_labels='empty' would read it as an image without grasps)")
+            raise SampleError(f"{label_path}: label file for {image_path} is missing (set "
+                              "config.data.missing_labels='empty' to read such images as images without grasps)")
         keep = common.keep_valid_grasps(grasps, self.degenerate, label_path)
         return make_sample(
             image_id=os.path.splitext(os.path.basename(image_path))[0], source=label_path, rgb=rgb,

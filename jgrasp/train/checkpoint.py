@@ -8,19 +8,30 @@ Layout of a run's ``workdir`` (``config.workdir``, default ``runs/<name>``)::
     ckpt/<step>/state/     orbax StandardSave of the TrainState (params and EMA as trees, the
                            optimiser state over the flat training layout, step)
     ckpt/<step>/data/      grain iterator state (grain.checkpoint.CheckpointSave), one JSON per host
+    ckpt/<step>/digest/    SHA-256 of every array of state/ (orbax JsonSave, written in the same
+                           atomic step), checked on every restore
     metrics.jsonl, tb/     logs (jgrasp.train.loop)
 
 ``CheckpointManager`` writes each step to a temporary folder and renames it
 when complete, so a run killed at any moment leaves only whole checkpoints;
 the preservation policy keeps the latest ``train.keep_last`` plus the best one
 by ``train.best_metric``.
+
+Integrity: a restore recomputes each array's digest and checks that parameters
+are finite. A resume that meets a corrupt or unreadable checkpoint moves it to
+``<workdir>/ckpt_corrupt/<step>`` with a warning and resumes from the previous
+intact one; evaluation and export get a :class:`~jgrasp.errors.CorruptCheckpointError`
+naming the checkpoint and the array.
 """
 
 from __future__ import annotations
 
+import copy
+import hashlib
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 from importlib import metadata
@@ -33,8 +44,13 @@ import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers
 
+from jgrasp.errors import CheckpointError, ConfigError, CorruptCheckpointError
+
 CONFIG_FILE = "config.json"
 CKPT_DIR = "ckpt"
+CORRUPT_DIR = "ckpt_corrupt"  # where a resume moves checkpoints that fail their digest
+DIGEST_ITEM = "digest"
+GRASP_PRIOR_FILE = "grasp_prior.npy"  # the M_g table the network trained with (channels="full")
 _PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "grain", "numpy", "ml-collections",
              "opencv-python-headless", "pybullet")
 
@@ -60,7 +76,7 @@ def make_manager(workdir: str, train_cfg, *, read_only: bool = False) -> ocp.Che
         # kill/resume guarantee needs; the state of the models here is megabytes.
         enable_async_checkpointing=False)
     return ocp.CheckpointManager(os.path.abspath(os.path.join(workdir, CKPT_DIR)), options=options,
-                                 item_names=("state", "data"))
+                                 item_names=("state", "data", DIGEST_ITEM))
 
 
 def save(manager: ocp.CheckpointManager, step: int, state, layout, data_iterator=None,
@@ -70,7 +86,8 @@ def save(manager: ocp.CheckpointManager, step: int, state, layout, data_iterator
     ``layout``: the state's :class:`~jgrasp.train.layout.ParamLayout`; parameters
     and EMA are written as trees, so they read back as ``model.init(...)["params"]``.
     """
-    items = {"state": ocp.args.StandardSave(layout.tree_state(state))}
+    tree = layout.tree_state(state)
+    items = {"state": ocp.args.StandardSave(tree), DIGEST_ITEM: ocp.args.JsonSave(state_digest(tree))}
     if data_iterator is not None:
         items["data"] = grain.checkpoint.CheckpointSave(data_iterator)
     manager.save(step, args=ocp.args.Composite(**items),
@@ -78,27 +95,163 @@ def save(manager: ocp.CheckpointManager, step: int, state, layout, data_iterator
 
 
 def restore_latest(manager: ocp.CheckpointManager, state_template, layout, data_iterator=None):
-    """``(state, step)`` from the latest checkpoint, or ``None`` when there is none.
+    """``(state, step)`` from the latest intact checkpoint, or ``None`` when there is none.
 
     ``state_template``: a host state of the right structure (a fresh init, flat
     as :func:`save` was given it); ``layout`` its ParamLayout. The iterator is
-    restored in place.
+    restored in place. A checkpoint that fails its digest, holds non-finite
+    parameters or cannot be read is moved to ``<workdir>/ckpt_corrupt/`` with a
+    warning and the previous one is tried; one written for another model raises
+    :class:`~jgrasp.errors.CheckpointError` (that is not corruption).
     """
-    step = manager.latest_step()
-    if step is None:
-        return None
-    items = {"state": ocp.args.StandardRestore(layout.tree_state(state_template))}
+    template = layout.tree_state(state_template)
+    for step in sorted(manager.all_steps(), reverse=True):
+        try:
+            restored = _restore_step(manager, step, template, data_iterator)
+        except CorruptCheckpointError as e:
+            moved = _quarantine(manager, step)
+            message = f"warning: {e}; moved it to {moved} and resuming from the checkpoint before it"
+            if jax.process_index() == 0:
+                print(message, file=sys.stderr)
+            continue
+        return layout.flat_state(restored), step
+    if manager.all_steps() or os.path.isdir(_corrupt_dir(manager)):
+        raise CheckpointError(f"{_corrupt_dir(manager)}: no intact checkpoint left to resume from; delete "
+                              f"{os.path.dirname(os.fspath(manager.directory))} (or set another config.workdir) "
+                              "to train from scratch")
+    return None
+
+
+def _restore_step(manager, step: int, template, data_iterator):
+    """The verified state tree of checkpoint ``step`` (see :func:`restore_latest`)."""
+    path = _step_dir(manager, step)
+    digest = _read_digest(manager, step)
+    if digest is not None:
+        wanted = {k for k, v in _flat_arrays(template).items() if v is not None}
+        if set(digest) != wanted:
+            raise CheckpointError(f"{path}: cannot resume from this checkpoint ({_tree_difference(digest, wanted)}). "
+                                  + _OTHER_MODEL_HINT)
+    items = {"state": ocp.args.StandardRestore(template)}
     if data_iterator is not None:
         items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
     try:
         restored = manager.restore(step, args=ocp.args.Composite(**items))
     except Exception as e:  # noqa: BLE001 - re-raised naming the checkpoint
-        path = os.path.join(os.fspath(manager.directory), str(step))
-        raise ValueError(
-            f"{path}: cannot resume from this checkpoint ({_restore_problem(e)}). If the model, "
-            "optimizer or code version changed since it was written, train into a new config.workdir "
-            "(or go back to the code and config that wrote it)") from e
-    return layout.flat_state(restored["state"]), step
+        if digest is not None:  # the structure matched: the files themselves are damaged
+            raise CorruptCheckpointError(f"{path}: checkpoint cannot be read, truncated or corrupt "
+                                         f"({_read_problem(e)})", path=path, step=step) from e
+        raise CheckpointError(f"{path}: cannot resume from this checkpoint ({_restore_problem(e)}). "
+                              + _OTHER_MODEL_HINT) from e
+    verify_state(restored["state"], digest, path, step)
+    return restored["state"]
+
+
+_OTHER_MODEL_HINT = ("If the model, optimizer or code version changed since it was written, train into a new "
+                     "config.workdir (or go back to the code and config that wrote it)")
+
+
+def _tree_difference(digest: dict, wanted: set, shown: int = 3) -> str:
+    def listed(names):
+        names = sorted(names)
+        return ", ".join(names[:shown]) + (f" and {len(names) - shown} more" if len(names) > shown else "")
+
+    only_checkpoint, only_run = set(digest) - wanted, wanted - set(digest)
+    parts = [f"only in the checkpoint: {listed(only_checkpoint)}" if only_checkpoint else "",
+             f"only in this run: {listed(only_run)}" if only_run else ""]
+    return "; ".join(p for p in parts if p)
+
+
+# --------------------------------------------------------------------------------------------
+# Integrity: a digest of every saved array
+
+
+def _flat_arrays(tree) -> dict[str, np.ndarray | None]:
+    """``{"params.Conv_0.kernel": array}`` of a state tree, keyed as orbax names it on disk
+    (so a template-free restore gives the same keys)."""
+    flat = ocp.tree.to_flat_dict(ocp.tree.serialize_tree(tree, keep_empty_nodes=True))
+    return {".".join(map(str, k)): (None if v is None or isinstance(v, dict | list | tuple) else np.asarray(v))
+            for k, v in flat.items()}
+
+
+def _array_digest(a: np.ndarray) -> str:
+    a = np.ascontiguousarray(a)
+    h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode())
+    h.update(memoryview(a).cast("B") if a.size else b"")
+    return h.hexdigest()
+
+
+def state_digest(tree) -> dict[str, str]:
+    """``{array name: SHA-256 hex of dtype, shape and bytes}`` of every array of a host state tree.
+
+    Hashed on the host at save time, and again on restore (cost: README, "Bad input").
+    """
+    return {k: _array_digest(v) for k, v in _flat_arrays(tree).items() if v is not None}
+
+
+def verify_state(tree, digest: dict[str, str] | None, path: str, step: int | None = None) -> None:
+    """Raises CorruptCheckpointError naming ``path`` and the array when ``tree`` does not match
+    ``digest`` (``None``: a checkpoint written before digests, only finiteness is checked) or
+    its parameters are not finite."""
+    arrays = {k: v for k, v in _flat_arrays(tree).items() if v is not None}
+    if digest is not None:
+        for name in sorted(set(digest) | set(arrays)):
+            if name not in arrays or name not in digest or _array_digest(arrays[name]) != digest[name]:
+                raise CorruptCheckpointError(f"{path}: checkpoint is corrupt: array {name} does not match the "
+                                             "digest written with it", path=path, step=step)
+    for name, a in arrays.items():
+        if name.split(".")[0] in ("params", "ema_params") and a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise CorruptCheckpointError(f"{path}: checkpoint is corrupt: array {name} has "
+                                         f"{int((~np.isfinite(a)).sum())} non-finite values", path=path, step=step)
+
+
+def _step_dir(manager, step: int) -> str:
+    return os.path.join(os.fspath(manager.directory), str(step))
+
+
+def _corrupt_dir(manager) -> str:
+    return os.path.join(os.path.dirname(os.fspath(manager.directory)), CORRUPT_DIR)
+
+
+def _read_digest(manager, step: int) -> dict[str, str] | None:
+    """The digest item of checkpoint ``step``; ``None`` for checkpoints written before digests."""
+    path = _step_dir(manager, step)
+    if not os.path.isdir(os.path.join(path, DIGEST_ITEM)):
+        return None
+    try:
+        digest = manager.restore(step, args=ocp.args.Composite(**{DIGEST_ITEM: ocp.args.JsonRestore()}))[DIGEST_ITEM]
+    except Exception as e:  # noqa: BLE001 - a damaged digest is a damaged checkpoint
+        raise CorruptCheckpointError(f"{path}: checkpoint is corrupt: its digest cannot be read "
+                                     f"({type(e).__name__})", path=path, step=step) from e
+    if not isinstance(digest, dict):
+        raise CorruptCheckpointError(f"{path}: checkpoint is corrupt: its digest is not a mapping", path=path,
+                                     step=step)
+    return digest
+
+
+def _quarantine(manager, step: int) -> str:
+    """Moves checkpoint ``step`` out of the manager's folder (host 0) and re-reads the step list."""
+    target = os.path.join(_corrupt_dir(manager), str(step))
+    if jax.process_index() == 0:
+        os.makedirs(os.path.dirname(target), exist_ok=True)
+        if os.path.exists(target):
+            shutil.rmtree(target)
+        shutil.move(_step_dir(manager, step), target)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(f"quarantined checkpoint {step}")
+    manager.reload()
+    return target
+
+
+def _read_problem(error: Exception) -> str:
+    """``array params.x.kernel: DATA_LOSS`` from a tensorstore read error, else its first line."""
+    text = str(error)
+    array = re.search(r'Error reading "([^"]+?)/\.z', text)
+    code = re.match(r"\s*([A-Z_]{4,}):", text)
+    if array or code:
+        return ": ".join(p for p in (f"array {array.group(1)}" if array else "", code.group(1) if code else "") if p)
+    return f"{type(error).__name__}: {text.splitlines()[0][:200] if text else ''}"
 
 
 def _restore_problem(error: Exception, shown: int = 3) -> str:
@@ -160,6 +313,55 @@ def read_config(workdir: str) -> ml_collections.ConfigDict:
         return ml_collections.ConfigDict(json.load(f))
 
 
+# ``config.data`` fields that define what the network reads: a trained network is only run on them.
+TRAINED_INPUT_FIELDS = ("image_size", "channels", "depth_scale", "depth_clip", "pad_value")
+
+
+def trained_input_config(config: ml_collections.ConfigDict, trained: ml_collections.ConfigDict | None,
+                         ckpt: str) -> ml_collections.ConfigDict:
+    """``config`` (a copy) with the network's input contract taken from the run's own config ``trained``.
+
+    For evaluation, prediction and export: the input size, channel set and depth/padding
+    normalisation (:data:`TRAINED_INPUT_FIELDS`) come from the checkpoint, and one line
+    says so when ``config`` had others; the class count must agree (the data's class ids
+    are those of ``config``), else :class:`~jgrasp.errors.ConfigError` naming both.
+    """
+    config = copy.deepcopy(config)
+    if trained is None or "data" not in trained:
+        return config
+    if "num_classes" in trained.data and int(trained.data.num_classes) != int(config.data.num_classes):
+        raise ConfigError(f"{ckpt}: trained for {trained.data.num_classes} classes, but config.data.num_classes = "
+                          f"{config.data.num_classes}: set --config.data.num_classes={trained.data.num_classes} "
+                          "(and data with those classes)")
+    changed = []
+    for field in TRAINED_INPUT_FIELDS:
+        if field in trained.data and trained.data[field] != config.data.get(field):
+            changed.append(f"data.{field}={trained.data[field]!r} (config: {config.data.get(field)!r})")
+            with config.data.ignore_type():
+                config.data[field] = trained.data[field]
+    if changed:
+        print(f"note: {ckpt} was trained with {', '.join(changed)}; using the checkpoint's values")
+    return config
+
+
+def check_workdir(workdir: str, config: ml_collections.ConfigDict) -> None:
+    """Raises CheckpointError (naming the folder and what to do) when training cannot use ``workdir``:
+    it cannot be created or written, or it holds the run of another experiment (``config.name``)."""
+    try:
+        os.makedirs(workdir, exist_ok=True)
+    except OSError as e:
+        raise CheckpointError(f"{workdir}: cannot create the run folder ({e.strerror}): set --config.workdir "
+                              "to a folder you can write to") from e
+    if not os.access(workdir, os.W_OK | os.X_OK):
+        raise CheckpointError(f"{workdir}: the run folder is not writable: set --config.workdir to a folder you "
+                              "can write to")
+    if os.path.exists(os.path.join(workdir, CONFIG_FILE)):
+        saved = read_config(workdir).get("name")
+        if saved is not None and saved != config.get("name"):
+            raise CheckpointError(f"{workdir}: holds a run of experiment {saved!r}, not {config.get('name')!r}: "
+                                  f"set --config.workdir to another folder (or delete {workdir})")
+
+
 def checkpoint_steps(workdir: str) -> dict[str, int | None]:
     """``{"latest": step, "best": step}`` of a run (``None`` where there is none)."""
     train_cfg = read_config(workdir).train
@@ -177,7 +379,9 @@ def load_params(path: str, *, prefer_ema: bool = True) -> tuple[Any, ml_collecti
       prefer_ema: return the EMA of the parameters when the run kept one.
 
     Returns numpy parameter trees, as ``model.init(...)["params"]``, and the
-    run's resolved config.
+    run's resolved config. Raises :class:`~jgrasp.errors.CorruptCheckpointError`
+    (naming the checkpoint, and the array where one is at fault) when the state
+    does not match its digest, has non-finite parameters or cannot be read.
     """
     workdir, ckpt_dir, step = _find_checkpoint(path)
     config = read_config(workdir)
@@ -190,8 +394,16 @@ def load_params(path: str, *, prefer_ema: bool = True) -> tuple[Any, ml_collecti
             raise FileNotFoundError(f"{ckpt_dir}: no complete checkpoint"
                                     + ("" if step is None else f" for step {step}")
                                     + f" (steps found: {list(manager.all_steps())})")
-        restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+        path = _step_dir(manager, step)
+        digest = _read_digest(manager, step)
+        try:
+            restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+        except Exception as e:  # noqa: BLE001 - re-raised naming the checkpoint
+            raise CorruptCheckpointError(
+                f"{path}: checkpoint cannot be read, truncated or corrupt ({_read_problem(e)}); use another "
+                f"step (--ckpt={ckpt_dir}/<step>, steps: {list(manager.all_steps())})", path=path, step=step) from e
     state = restored["state"]
+    verify_state(state, digest, path, step)
     params = state.get("ema_params") if prefer_ema else None
     if params is None:
         params = state["params"]
@@ -233,7 +445,8 @@ def run_info() -> dict[str, Any]:
 
 
 def write_run_files(workdir: str, config: ml_collections.ConfigDict) -> None:
-    """Writes config.json, run_info.json and dataset_manifest.json (host 0 only, atomically)."""
+    """Writes config.json, run_info.json, dataset_manifest.json and (channels "full") the grasp prior
+    ``grasp_prior.npy`` the pipeline reads, ``[G, G] float32`` (host 0 only, atomically)."""
     if jax.process_index() != 0:
         return
     os.makedirs(workdir, exist_ok=True)
@@ -243,6 +456,14 @@ def write_run_files(workdir: str, config: ml_collections.ConfigDict) -> None:
     if os.path.exists(manifest):
         with open(manifest) as f:
             _write_json(os.path.join(workdir, "dataset_manifest.json"), json.load(f))
+    if config.data.get("channels") == "full":
+        # The prior is part of the input contract: keep the table this run trains with beside its
+        # checkpoints, so export and predict do not depend on the data folder still being there.
+        from data_pipeline import pipeline  # the data stage
+
+        tmp = os.path.join(workdir, f"{GRASP_PRIOR_FILE}.tmp.npy")
+        np.save(tmp, pipeline.load_grasp_prior(config.data.root))
+        os.replace(tmp, os.path.join(workdir, GRASP_PRIOR_FILE))
 
 
 def _write_json(path: str, obj) -> None:

@@ -18,6 +18,7 @@ import json
 import logging
 import math
 import os
+import sys
 import time
 from typing import Any
 
@@ -27,7 +28,9 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from jgrasp.train import checkpoint, compile_cache, compiler_options, distributed
+from jgrasp import run_log
+from jgrasp.errors import ConfigError, UserError
+from jgrasp.train import checkpoint, compile_cache, compiler_options, config_check, distributed
 from jgrasp.train import state as state_lib
 from jgrasp.train import step as step_lib
 from jgrasp.train.layout import ParamLayout
@@ -82,7 +85,7 @@ def num_train_steps(config) -> int:
     n = len(sources.make_source(config.data, "train")) // jax.process_count()
     per_epoch = n // int(config.data.batch_size)
     if per_epoch == 0:
-        raise ValueError(f"{config.data.root}: {n} train samples per host, fewer than one batch "
+        raise ConfigError(f"{config.data.root}: {n} train samples per host, fewer than one batch "
                          f"of {config.data.batch_size}")
     return int(config.train.epochs) * per_epoch
 
@@ -210,7 +213,7 @@ def validation_loss(setup: Setup, eval_fn, host_state, max_batches: int = 0) -> 
     if hasattr(iterator, "close"):
         iterator.close()
     if sums is None:
-        raise ValueError(f"{config.data.root}: the val split gave no images")
+        raise UserError(f"{config.data.root}: the val split gave no images (config.train.eval_every needs one)")
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
@@ -283,7 +286,12 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
     steps, "layout": the ParamLayout (``layout.unravel(state.params)`` is the tree)}``.
     """
     from data_pipeline import pipeline
+    from data_pipeline.formats import sources
 
+    # Everything that can be checked without building anything, before the work starts.
+    config_check.check_config(config)
+    sources.check_num_classes(config.data)
+    checkpoint.check_workdir(config.workdir, config)
     replicas = len(hparams) if hparams is not None else 0
     setup = Setup.create(config, replicas)
     workdir = config.workdir
@@ -305,11 +313,22 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
                                         process_count=jax.process_count(),
                                         crop_batches=crop_batches(config, setup.total_steps))
     manager = checkpoint.make_manager(workdir, tc)
+    latest = manager.latest_step()
+    if latest is not None and latest > setup.total_steps:
+        manager.close()
+        if hasattr(train_iter, "close"):
+            train_iter.close()
+        raise ConfigError(f"{workdir}: already trained to step {latest}, past this config's {setup.total_steps} "
+                          "steps (config.train.steps): raise config.train.steps to go on, or set another "
+                          "config.workdir")
     restored = checkpoint.restore_latest(manager, host_state, setup.layout, train_iter)
     if restored is not None:
         host_state, start = restored
         _check_same_run(workdir, config)
-        print(f"resuming {workdir} from step {start}")
+        if start == setup.total_steps:
+            print(f"{workdir}: already trained to step {start} (config.train.steps); nothing to train")
+        else:
+            print(f"resuming {workdir} from step {start}")
     else:
         start = 0
         checkpoint.write_run_files(workdir, config)
@@ -327,8 +346,18 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
     acc, train_metrics, val_metrics = None, {}, {}
     t_window, steps_window = time.perf_counter(), 0
     try:
+        positives = 0
         for step in range(start + 1, total + 1):
             batch = next(train_iter)
+            if step - start <= _POSITIVES_WITHIN:
+                positives += int(np.count_nonzero(np.asarray(batch["targets"]["weight"])))
+                saving = _due(step, tc.eval_every, total) or _due(step, tc.checkpoint_every, total)
+                if not positives and (step - start == min(_POSITIVES_WITHIN, total - start) or saving):
+                    raise UserError(
+                        f"training stopped: the first {step - start} batches from {config.data.root} have no "
+                        "positive targets (no labelled grasp lands in the image), so nothing would be learnt. "
+                        "Check the labels, e.g. with python -m data_pipeline.formats.preview (YOLO-OBB corners "
+                        "in pixels instead of normalised to [0, 1]? grasps outside the image?)")
             device_state, metrics = train_step(device_state, parallel.put_batch(batch), train_key)
             metrics = parallel.first(metrics)
             acc = step_lib.accumulate(acc or step_lib.init_accumulator(metrics), metrics, step)
@@ -370,6 +399,12 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
             "layout": setup.layout}
 
 
+# A run stops if none of its first batches has a positive target (checked before any checkpoint is
+# saved): labels that never land in the image (pixel coordinates read as normalised ones) otherwise
+# train to a low, meaningless loss.
+_POSITIVES_WITHIN = 4
+
+
 def _default_hparam(config, name: str) -> float:
     if name == "lr":
         return float(config.optim.lr)
@@ -383,6 +418,12 @@ def _fmt(value) -> str:
     return f"{float(v):.4f}" if v.ndim == 0 else "[" + ", ".join(f"{x:.3f}" for x in v.ravel()) + "]"
 
 
+# Fields that do not change what is trained (where the run lives, how fast data arrive, the bar).
+_NO_EFFECT = frozenset({"workdir", "train.progress_bar", "train.evaluate_at_end", "train.compilation_cache_dir",
+                        "data.num_workers", "data.worker_buffer_size", "data.prefetch_buffer_size",
+                        "data.num_threads"})
+
+
 def _check_same_run(workdir: str, config) -> None:
     """Warns when a resumed run's config differs from the one it was started with."""
     try:
@@ -390,10 +431,12 @@ def _check_same_run(workdir: str, config) -> None:
     except FileNotFoundError:
         return
     now = json.loads(config.to_json_best_effort())
-    diffs = [k for k in sorted(set(_flat(saved)) | set(_flat(now))) if _flat(saved).get(k) != _flat(now).get(k)]
-    if diffs:
-        log.warning("resuming %s with a config that differs from the saved one in: %s", workdir,
-                    ", ".join(diffs))
+    before, after = _flat(saved), _flat(now)
+    diffs = [f"{k} {before.get(k, '(none)')} -> {after.get(k, '(none)')}"
+             for k in sorted(set(before) | set(after)) if before.get(k) != after.get(k) and k not in _NO_EFFECT]
+    if diffs and jax.process_index() == 0:
+        print(f"warning: resuming {workdir} with a config that differs from its config.json in: "
+              f"{'; '.join(diffs)}", file=sys.stderr)
 
 
 def _flat(d, prefix=""):
@@ -444,6 +487,7 @@ def train_and_evaluate(config) -> dict[str, Any]:
 
     Returns the :func:`train` result plus ``"eval"`` (what ``jgrasp.eval`` returned, if it ran).
     """
+    config_check.check_config(config)  # before the dataset is generated or anything is built
     distributed.maybe_initialize_distributed()
     compile_cache.enable(config.train.compilation_cache_dir)
     ensure_dataset(config)
@@ -454,6 +498,8 @@ def train_and_evaluate(config) -> dict[str, Any]:
     workdir = os.path.abspath(config.workdir)
     print(f"checkpoints: {os.path.join(workdir, checkpoint.CKPT_DIR)}")
     print(f"logs:        {os.path.join(workdir, 'metrics.jsonl')}, TensorBoard: tensorboard --logdir {workdir}/tb")
+    if os.path.exists(os.path.join(workdir, run_log.LOG_FILE)):
+        print(f"library log: {os.path.join(workdir, run_log.LOG_FILE)}")
     if curves:
         print(f"loss curves: {curves}")
     if result["val"]:

@@ -33,6 +33,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from jgrasp.errors import UserError
 from jgrasp.train import compiler_options
 from jgrasp.train.layout import ParamLayout
 from jgrasp.train.state import TrainState
@@ -262,7 +263,7 @@ def accumulate(acc: dict, metrics, step) -> dict:
     }
 
 
-class NonFiniteLossError(FloatingPointError):
+class NonFiniteLossError(UserError, FloatingPointError):
     """Training produced a NaN or inf; the message names the step and the loss term."""
 
 

@@ -1,0 +1,115 @@
+"""Range checks of an experiment config, run once at start-up before anything is built.
+
+``check_config(config)`` raises :class:`~jgrasp.errors.ConfigError` naming the
+first field that breaks its rule (``config.optim.lr = -0.001: must be > 0``), so
+a typo fails in one line instead of training garbage or failing deep inside
+JAX. Only fields the config has are checked (eval-only and test configs carry
+some sections only). What needs the data (the class count against the
+dataset's names) is :func:`data_pipeline.formats.sources.check_num_classes`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from jgrasp.errors import ConfigError
+
+_STRIDE = 32  # the coarsest feature stride (jgrasp.grid): input and crop sides are multiples of it
+
+
+def _int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _num(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
+    """``(field path, predicate, rule)``; predicates may read other fields of ``config``."""
+    from data_pipeline.config import CHANNEL_SETS
+    from data_pipeline.formats.sources import FORMATS
+    from jgrasp.model.config import VARIANTS
+
+    image_size = config.get("data", {}).get("image_size", 0)
+
+    def choice(*options):
+        return (lambda v: v in options), f"must be one of {', '.join(map(repr, options))}"
+
+    def at_least(lo):
+        return (lambda v: _int(v) and v >= lo), f"must be an integer >= {lo}"
+
+    def positive():
+        return (lambda v: _num(v) and v > 0), "must be > 0"
+
+    def non_negative():
+        return (lambda v: _num(v) and v >= 0), "must be >= 0"
+
+    def unit(closed_high=True):
+        if closed_high:
+            return (lambda v: _num(v) and 0 <= v <= 1), "must be in [0, 1]"
+        return (lambda v: _num(v) and 0 <= v < 1), "must be in [0, 1)"
+
+    rules = {
+        "data.format": choice(*FORMATS),
+        "data.channels": choice(*CHANNEL_SETS),
+        "data.num_classes": at_least(1),
+        "data.image_size": ((lambda v: _int(v) and v >= _STRIDE and v % _STRIDE == 0),
+                            f"must be a positive multiple of {_STRIDE} (the coarsest feature stride)"),
+        "data.train_crop": ((lambda v: _int(v) and (v == 0 or (v % _STRIDE == 0 and _STRIDE <= v <= image_size))),
+                            f"must be 0 (off) or a multiple of {_STRIDE} no larger than "
+                            f"config.data.image_size = {image_size}"),
+        "data.train_crop_fraction": unit(),
+        "data.batch_size": at_least(1),
+        "data.max_grasps": at_least(1),
+        "data.num_workers": at_least(0),
+        "data.depth_scale": positive(),
+        "data.depth_clip": positive(),
+        "data.nan_depth": choice("zero", "error"),
+        "data.degenerate_grasps": choice("error", "skip"),
+        "data.bad_sample": choice("error", "skip"),
+        "data.missing_labels": choice("error", "empty"),
+        "model.variant": choice(*VARIANTS),
+        "model.compute_dtype": choice("float32", "bfloat16"),
+        "optim.lr": positive(),
+        "optim.end_lr_ratio": non_negative(),
+        "optim.weight_decay": non_negative(),
+        "optim.b1": unit(closed_high=False),
+        "optim.b2": unit(closed_high=False),
+        "optim.eps": positive(),
+        "optim.warmup_steps": at_least(0),
+        "optim.grad_clip_norm": non_negative(),
+        "optim.ema_decay": ((lambda v: v is None or (_num(v) and 0 <= v < 1)), "must be None (no EMA) or in [0, 1)"),
+        "train.steps": at_least(0),
+        "train.epochs": at_least(0),
+        "train.log_every": at_least(0),
+        "train.eval_every": at_least(0),
+        "train.checkpoint_every": at_least(0),
+        "train.keep_last": at_least(1),
+        "train.val_batches": at_least(0),
+        "train.num_devices": at_least(0),
+        "train.best_mode": choice("min", "max"),
+        "train.devices": choice("pmap", "shard_map"),
+    }
+    return [(path, *rule) for path, rule in rules.items()]
+
+
+def _lookup(config, path: str):
+    node = config
+    for part in path.split("."):
+        if part not in node:
+            return False, None
+        node = node[part]
+    return True, node
+
+
+def check_config(config) -> None:
+    """Raises ConfigError for the first field of ``config`` outside its range (see the module doc)."""
+    for path, ok, rule in _rules(config):
+        present, value = _lookup(config, path)
+        if present and not ok(value):
+            raise ConfigError(f"config.{path} = {value!r}: {rule}")
+    present_steps, steps = _lookup(config, "train.steps")
+    present_epochs, epochs = _lookup(config, "train.epochs")
+    if present_steps and present_epochs and steps == 0 and epochs == 0:
+        raise ConfigError("config.train.steps = 0 and config.train.epochs = 0: set one of them to a positive number")

@@ -1,0 +1,44 @@
+"""Range checks of a config at start-up: the field, its value and the rule, in one line."""
+
+import pytest
+
+from experiments import paper, quickstart, tiny
+from jgrasp.errors import ConfigError
+from jgrasp.train.config_check import check_config
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("optim.lr", -1e-3, "config.optim.lr = -0.001: must be > 0"),
+    ("train.steps", -5, "config.train.steps = -5: must be an integer >= 0"),
+    ("data.batch_size", 0, "config.data.batch_size = 0: must be an integer >= 1"),
+    ("data.image_size", 100, "config.data.image_size = 100: must be a positive multiple of 32"),
+    ("data.train_crop", 100, "config.data.train_crop = 100: must be 0 \\(off\\) or a multiple of 32 no larger than "
+                             "config.data.image_size = 64"),
+    ("data.train_crop", 96, "config.data.train_crop = 96: must be 0 \\(off\\) or a multiple of 32 no larger"),
+    ("data.channels", "rgbdx", "config.data.channels = 'rgbdx': must be one of 'rgb', 'rgbd', 'full'"),
+    ("train.keep_last", 0, "config.train.keep_last = 0: must be an integer >= 1"),
+    ("optim.b2", 1.0, r"config.optim.b2 = 1.0: must be in \[0, 1\)"),
+    ("optim.ema_decay", 1.5, r"config.optim.ema_decay = 1.5: must be None \(no EMA\) or in \[0, 1\)"),
+    ("data.train_crop_fraction", 1.5, r"config.data.train_crop_fraction = 1.5: must be in \[0, 1\]"),
+])
+def test_out_of_range_fields_name_the_field_and_the_rule(field, value, message):
+    config = tiny.get_config()
+    section, name = field.split(".")
+    with config[section].ignore_type():
+        config[section][name] = value
+    with pytest.raises(ConfigError, match=message):
+        check_config(config)
+
+
+def test_no_steps_and_no_epochs():
+    config = tiny.get_config()
+    config.train.steps = 0
+    with pytest.raises(ConfigError, match="config.train.steps = 0 and config.train.epochs = 0"):
+        check_config(config)
+    config.train.epochs = 2
+    check_config(config)
+
+
+@pytest.mark.parametrize("experiment", [tiny, quickstart, paper])
+def test_shipped_experiments_pass(experiment):
+    check_config(experiment.get_config())
