@@ -36,6 +36,7 @@ def default() -> ml_collections.ConfigDict:
     c.degenerate_grasps = "error"  # public formats: zero-size/non-finite rectangle -> "error" | "skip" it
     c.cornell_depth = "auto"  # Cornell depth source: "auto" | "tiff" | "pcd" | "none" (formats.cornell)
     c.jacquard_depth = "perfect"  # Jacquard depth: "perfect" | "stereo" | "none" (formats.jacquard)
+    c.missing_labels = "error"  # YOLO-OBB image without a label file: "error" | "empty" (no grasps)
     c.bad_sample = "error"  # unreadable/invalid sample: "error" raises (naming the file), "skip" logs and
     #                         counts it; train then uses the next good sample, eval marks it valid=False
 
@@ -90,4 +91,6 @@ def default() -> ml_collections.ConfigDict:
     t.size_ratio = 8.0  # a grasp of size max(w, h) goes to the first level with ratio · stride >= size
     t.min_weight = 0.25  # floor of the visibility weight of a positive
     t.grasps_per_object = 0  # objectness positives per object: its k best grasps (0 = every grasp); see targets.py
+    # padded gt slots carried in the targets (gt_box/gt_cls/gt_weight) for loss.assigner="tal"; 0 = none
+    t.max_gt = 0
     return c

@@ -294,7 +294,8 @@ class ExampleBuilder:
             head_targets = targets_lib.encode_targets(
                 grasps, cls, quality, grasp_vis, targets_lib.attention_target(mask, visibility), size,
                 size_ratio=cfg.targets.size_ratio, min_weight=cfg.targets.min_weight,
-                grasp_object=grasp_object, grasps_per_object=int(cfg.targets.grasps_per_object))
+                grasp_object=grasp_object, grasps_per_object=int(cfg.targets.grasps_per_object),
+                max_gt=int(cfg.targets.get("max_gt", 0)))
             gt = self._padded_ground_truth(grasps, cls, grasp_object, quality, grasp_vis, src)
         except SampleError:
             raise
@@ -317,7 +318,8 @@ class ExampleBuilder:
         size, n = self._size, int(self._cfg.max_grasps)
         c = data_config.num_input_channels(self._cfg.channels)
         empty = targets_lib.encode_targets(np.zeros((0, 5)), np.zeros(0, np.int32), np.zeros(0), np.zeros(0),
-                                           np.zeros((size, size), np.float32), size)
+                                           np.zeros((size, size), np.float32), size,
+                                           max_gt=int(self._cfg.targets.get("max_gt", 0)))
         return {
             "image": np.zeros((size, size, c), np.float32),
             "targets": empty,

@@ -46,6 +46,17 @@ key            shape, dtype   meaning
 ``att``        [P] float32    attention target: the visibility-weighted visible
                               object mask, area-averaged to each cell
 =============  =============  ===============================================
+
+With ``max_gt = G > 0`` the dict also carries the image's ground truth for assigners that
+work inside the loss (``config.loss.assigner = "tal"``, :mod:`jgrasp.assign`), padded to a
+static ``G`` (grasps whose centre is inside the image, in claim-priority order, the first
+``G`` kept):
+
+=============  =============  ===============================================
+``gt_box``     [G, 5] f32     (cx, cy, w, h, θ) in input pixels, radians
+``gt_cls``     [G] int32      class id
+``gt_weight``  [G] float32    visibility floored at ``min_weight`` (rule 5); 0 = padding
+=============  =============  ===============================================
 """
 
 from __future__ import annotations
@@ -68,6 +79,7 @@ def encode_targets(
     min_weight: float = 0.25,
     grasp_object: np.ndarray | None = None,
     grasps_per_object: int = 0,
+    max_gt: int = 0,
 ) -> dict[str, np.ndarray]:
     """Encodes one image's grasps.
 
@@ -80,6 +92,7 @@ def encode_targets(
       size: input side in pixels.
       grasp_object: ``[N]`` int object of each grasp; needed when ``grasps_per_object > 0``.
       grasps_per_object: objectness positives per object (rule 3); 0 = every grasp.
+      max_gt: padded ground-truth slots ``G`` added as ``gt_*`` keys; 0 = none (the default).
 
     Returns the dict documented in the module docstring.
     """
@@ -136,7 +149,16 @@ def encode_targets(
         cv2.resize(attention_map.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA).ravel()
         for gh, gw in shapes
     ])
-    return {"obj": obj, "cls": cls, "box": box, "angle": angle, "weight": weight, "att": att.astype(np.float32)}
+    out = {"obj": obj, "cls": cls, "box": box, "angle": angle, "weight": weight, "att": att.astype(np.float32)}
+    if max_gt > 0:
+        keep = key[:max_gt]
+        out["gt_box"] = np.zeros((max_gt, 5), np.float32)
+        out["gt_cls"] = np.zeros(max_gt, np.int32)
+        out["gt_weight"] = np.zeros(max_gt, np.float32)
+        out["gt_box"][: len(keep)] = g[keep]
+        out["gt_cls"][: len(keep)] = np.asarray(grasp_class, np.int64)[keep]
+        out["gt_weight"][: len(keep)] = np.maximum(np.asarray(grasp_weight, np.float32)[keep], min_weight)
+    return out
 
 
 def attention_target(instance_mask: np.ndarray, object_visibility: np.ndarray) -> np.ndarray:

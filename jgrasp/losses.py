@@ -21,6 +21,21 @@ shard's locations (batch × P, targets from :mod:`data_pipeline.targets`)::
               so the visibility weighting lives in the soft target; skipped (0) when
               the switch is off or the model has no spatial attention.
 
+Options (``config.loss``; the defaults are the paper's Eq. 9 / Eq. 13 as above):
+
+* ``box_iou = "probiou" | "kld"`` adds an IoU-aware rotated term to L_box,
+  ``η4 Σ_p w_p ℓ_p / N`` with ``ℓ = 1 − ProbIoU`` or MMRotate's KLD loss between the
+  decoded predicted rectangle ``(ĉ, s·exp ŝ, v̂)`` and its target, both in the cells of
+  the location's level (:mod:`jgrasp.box_gaussian`); η4 = ``iou_term_weight``. Setting
+  η1 = η2 = 0 leaves it alone in L_box. L_ang stays: a square's Gaussian has no angle.
+* ``obj_target = "probiou"``: obj_p at positives is the detached ProbIoU of the
+  predicted rectangle with its target instead of 1 (YOLOv5's IoU-valued objectness).
+* ``assigner = "tal"``: positives are re-chosen inside the loss by task-aligned
+  assignment (:mod:`jgrasp.assign`, top ``tal_topk`` per gt by
+  ``score^tal_alpha · ProbIoU^tal_beta``) from the padded ground truth the targets carry
+  with ``data.targets.max_gt > 0``; w_p is the assigned grasp's floored visibility and
+  every TAL positive is an objectness positive (``grasps_per_object`` does not apply).
+
 All terms are finite for images without positives (N floors at 1 and the
 angle vector is normalised with an epsilon).
 """
@@ -33,9 +48,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jgrasp import grid
+from jgrasp import assign, box_gaussian, grid
+from jgrasp.errors import ConfigError
 
 _EPS = 1e-7
+# Log sizes are clipped before exp in the Gaussian terms: a raw log size of ±8 is a rectangle
+# 3000x larger or smaller than its cell, far outside any label, and exp must not overflow.
+_LOG_SIZE_CLIP = 8.0
 
 
 def image_size_for_locations(num_locations: int, strides=grid.STRIDES) -> int:
@@ -76,6 +95,52 @@ def decode_offsets(t):
     return 2.0 * jax.nn.sigmoid(t) - 0.5
 
 
+def _tal_targets(raw, targets, loss_cfg, size_px: int):
+    """Targets with ``obj, cls, box, angle, weight`` replaced by task-aligned assignment."""
+    if "gt_box" not in targets:
+        raise ConfigError('loss.assigner="tal" needs the padded ground truth in the targets: '
+                         "set data.targets.max_gt > 0 (e.g. 128)")
+    num_classes = raw.shape[-1] - 7
+    table = grid.location_table(size_px)
+    cell_xy = jnp.asarray(np.stack([table["gx"], table["gy"]], -1))  # [P, 2]
+    stride = jnp.asarray(table["stride"])  # [P]
+    raw = jax.lax.stop_gradient(raw)
+    scores = jax.nn.sigmoid(raw[..., num_classes : num_classes + 1]) * jax.nn.sigmoid(
+        raw[..., :num_classes])
+    offsets = decode_offsets(raw[..., num_classes + 1 : num_classes + 3])
+    log_size = jnp.clip(raw[..., num_classes + 3 : num_classes + 5], -_LOG_SIZE_CLIP, _LOG_SIZE_CLIP)
+    vec = raw[..., num_classes + 5 : num_classes + 7]
+    pred_box = jnp.concatenate([
+        (cell_xy + offsets) * stride[:, None],
+        jnp.exp(log_size) * stride[:, None],
+        0.5 * jnp.arctan2(vec[..., :1], vec[..., 1:]),
+    ], -1)  # [B, P, 5] px
+
+    gt_box = targets["gt_box"].astype(jnp.float32)
+    gt_cls = targets["gt_cls"].astype(jnp.int32)
+    gt_weight = targets["gt_weight"].astype(jnp.float32)
+
+    def one(scores, pred_box, gt_box, gt_cls, gt_weight):
+        positive, index, _ = assign.task_aligned(
+            scores, pred_box, cell_xy, stride, gt_box, gt_cls, gt_weight > 0,
+            topk=int(loss_cfg.tal_topk), alpha=float(loss_cfg.tal_alpha), beta=float(loss_cfg.tal_beta))
+        g = gt_box[index]  # [P, 5]
+        pos = positive.astype(jnp.float32)
+        box = jnp.concatenate([g[:, :2] / stride[:, None] - cell_xy,
+                               jnp.log(jnp.maximum(g[:, 2:4], 1e-6) / stride[:, None])], -1)
+        angle = jnp.stack([jnp.sin(2 * g[:, 4]), jnp.cos(2 * g[:, 4])], -1)
+        return {
+            "obj": pos,
+            "cls": jnp.where(positive, gt_cls[index], 0),
+            "box": jnp.where(positive[:, None], box, 0.0),
+            "angle": jnp.where(positive[:, None], angle, jnp.array([0.0, 1.0])),
+            "weight": pos * gt_weight[index],
+        }
+
+    assigned = jax.vmap(one)(scores, pred_box, gt_box, gt_cls, gt_weight)
+    return {**targets, **assigned}
+
+
 def total_loss(raw, aux, targets, loss_cfg):
     """Eq. 9 for one shard.
 
@@ -83,17 +148,25 @@ def total_loss(raw, aux, targets, loss_cfg):
       raw: ``[B, P, C + 7]`` head output (grid.py layout).
       aux: the model's aux dict; ``aux["attention"]`` ``[B, P]`` in [0, 1] or
         ``None``; ``aux["attention_logits"]`` used for a stable BCE when present.
-      targets: ``{obj [B,P], cls [B,P] int, box [B,P,4], angle [B,P,2], weight [B,P], att [B,P]}``.
+      targets: ``{obj [B,P], cls [B,P] int, box [B,P,4], angle [B,P,2], weight [B,P], att [B,P]}``,
+        plus ``gt_box [B,G,5], gt_cls [B,G], gt_weight [B,G]`` for ``assigner="tal"``.
       loss_cfg: ``config.loss`` (see jgrasp.model.config.loss_default).
 
     Returns:
       ``(loss, terms)``: scalar float32 and a dict of scalars ``cls, obj, box,
       center, size, angle, att`` (unweighted by λ; center and size already
-      carry η1, η2 and angle η3), ``num_pos`` and ``loss``.
+      carry η1, η2 and angle η3), ``iou`` (η4 · the ``box_iou`` term, 0 when off; part of
+      ``box``), ``num_pos`` and ``loss``.
     """
     raw = raw.astype(jnp.float32)
     b, p, channels = raw.shape
     num_classes = channels - 7
+    size_px = image_size_for_locations(p)
+    assigner = loss_cfg.get("assigner", "rule")
+    if assigner == "tal":
+        targets = _tal_targets(raw, targets, loss_cfg, size_px)
+    elif assigner != "rule":
+        raise ConfigError(f"loss.assigner must be 'rule' or 'tal', got {assigner!r}")
     obj_t = targets["obj"].astype(jnp.float32)
     # The regression/class mask is weight > 0: with data.targets.grasps_per_object a cell may carry
     # a grasp's geometry while its objectness target is 0 (data_pipeline.targets, rule 3).
@@ -118,6 +191,25 @@ def total_loss(raw, aux, targets, loss_cfg):
     size_l = jnp.sum(pos_w * size) / norm
     angle_l = jnp.sum(pos_w * angle) / norm
 
+    # IoU-aware rotated terms on the decoded rectangles, in cells of the location's level.
+    box_iou = loss_cfg.get("box_iou", "none")
+    obj_target = loss_cfg.get("obj_target", "binary")
+    if box_iou not in ("none", "probiou", "kld"):
+        raise ConfigError(f"loss.box_iou must be 'none', 'probiou' or 'kld', got {box_iou!r}")
+    if obj_target not in ("binary", "probiou"):
+        raise ConfigError(f"loss.obj_target must be 'binary' or 'probiou', got {obj_target!r}")
+    pred_size = jnp.exp(jnp.clip(log_size, -_LOG_SIZE_CLIP, _LOG_SIZE_CLIP))
+    true_size = jnp.exp(jnp.clip(box_t[..., 2:], -_LOG_SIZE_CLIP, _LOG_SIZE_CLIP))
+    true_angle = targets["angle"].astype(jnp.float32)
+    rects = (offsets, pred_size, unit, box_t[..., :2], true_size, true_angle)
+    iou_l = jnp.zeros((), jnp.float32)
+    if box_iou == "probiou":
+        iou_el = 1.0 - box_gaussian.probiou(*rects)
+        iou_l = loss_cfg.get("iou_term_weight", 1.0) * jnp.sum(pos_w * iou_el) / norm
+    elif box_iou == "kld":
+        iou_el = box_gaussian.kld_loss(*rects)
+        iou_l = loss_cfg.get("iou_term_weight", 1.0) * jnp.sum(pos_w * iou_el) / norm
+
     # Classes: sigmoid per class, one-hot (optionally smoothed) targets, on positives.
     eps = loss_cfg.label_smoothing
     onehot = jax.nn.one_hot(targets["cls"], num_classes, dtype=jnp.float32)
@@ -126,7 +218,6 @@ def total_loss(raw, aux, targets, loss_cfg):
     cls_l = jnp.sum(pos_w * cls_el) / norm
 
     # Objectness over every location, per-level balance, positives weighted by visibility.
-    size_px = image_size_for_locations(p)
     levels = grid.location_table(size_px)["level"]
     level_counts = np.bincount(levels, minlength=len(grid.STRIDES)).astype(np.float32)
     balance = np.asarray(loss_cfg.obj_level_balance, np.float32)
@@ -136,6 +227,9 @@ def total_loss(raw, aux, targets, loss_cfg):
         )
     per_location = jnp.asarray(balance[levels] / level_counts[levels])  # [P]
     obj_w = jnp.where(obj_t > 0, pos_w, 1.0)
+    if obj_target == "probiou":
+        quality = jax.lax.stop_gradient(box_gaussian.probiou(*rects))
+        obj_t = jnp.where(obj_t > 0, jnp.clip(quality, 0.0, 1.0), 0.0)
     obj_el = _binary_loss(loss_cfg.obj_loss, obj_logits, obj_t, loss_cfg)
     obj_l = jnp.sum(obj_w * obj_el * per_location) / b
 
@@ -155,7 +249,7 @@ def total_loss(raw, aux, targets, loss_cfg):
         else:
             raise ValueError(f"loss.att_loss must be 'bce' or 'l2', got {loss_cfg.att_loss!r}")
 
-    box_l = center_l + size_l
+    box_l = center_l + size_l + iou_l
     loss = (
         loss_cfg.cls_weight * cls_l
         + loss_cfg.obj_weight * obj_l
@@ -170,6 +264,7 @@ def total_loss(raw, aux, targets, loss_cfg):
         "box": box_l,
         "center": center_l,
         "size": size_l,
+        "iou": iou_l,
         "angle": angle_l,
         "att": att_l,
         "num_pos": num_pos,

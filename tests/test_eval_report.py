@@ -118,3 +118,31 @@ def test_interpolated_pr_hand_computed():
     pr = report.interpolated_pr(curve, points=5)  # recalls 0, .25, .5, .75, 1
     np.testing.assert_allclose(pr, [1.0, 1.0, 1.0, 2 / 3, 2 / 3])
     assert report.interpolated_pr({"recall": np.zeros(0), "precision": np.zeros(0)}, 3) == [0.0, 0.0, 0.0]
+
+
+def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
+    cfg = eval_config.default()
+    res = fake_results(3)
+    for i, r in enumerate(res):
+        r["slices"] = {"strong_reflection": i < 2, "pose_deflection": i >= 4}
+        r["gt_object_area"] = np.full(len(r["gt_grasps"]), 2000.0)  # 20 % of the image: every object is large
+    tau = metrics.f1_optimal_threshold(res)
+    ev = metrics.evaluate_results(res, num_classes=2, scenarios=SCENARIOS, eval_cfg=cfg, score_threshold=tau)
+    run_ = {"name": "a", "ckpt": "runs/a", "eval_split": "test", "score_threshold": tau, "threshold_split": "val",
+            "splits": {"test": ev}, "sim": None, "overlays": []}
+    paths = report.write_report([run_], str(tmp_path), CLASSES)
+    assert os.path.getsize(paths["confusion"]) > 0
+    text = open(paths["report"]).read()
+    assert "## Confusion matrix" in text and "| background |" in text
+    m = np.asarray(ev["confusion"])
+    assert m.shape == (3, 3) and m.sum() > 0
+    # Each row of the Markdown matrix carries the counts of the JSON one.
+    for i, name in enumerate([*CLASSES, "background"]):
+        assert f"| {name} | " + " | ".join(str(v) for v in m[i]) + " |" in text
+    assert "| strong_reflection |" in text and "| pose_deflection |" in text
+    assert ev["per_slice"]["strong_reflection"]["num_images"] == 2
+    assert ev["per_slice"]["pose_deflection"]["num_images"] == 2
+    assert "amodal mask" in text and ev["per_size"]["large"]["count"] == ev["overall_errors"]["count"] > 0
+    blob = json.load(open(paths["metrics"]))
+    assert blob["runs"][0]["splits"]["test"]["confusion"] == m.tolist()
+    assert set(blob["runs"][0]["splits"]["test"]["per_slice"]) == {"strong_reflection", "pose_deflection"}

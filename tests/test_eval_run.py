@@ -19,8 +19,10 @@ import pytest
 
 from data_pipeline import config as data_config
 from data_pipeline import pipeline
+from data_pipeline.sample import SampleError
 from jgrasp import grid
 from jgrasp.bench.data import synthetic_samples
+from jgrasp.errors import ConfigError
 from jgrasp.eval import config as eval_config
 from jgrasp.eval import decode, metrics, report, run
 from tests.test_decode import raw_from_targets
@@ -105,7 +107,8 @@ def test_results_carry_each_grasps_object(tmp_path, splits):
                         for b in range(len(images))])
         return decode.decode(raw, image_size=SIZE, num_classes=C, top_k=cfg.eval.top_k)
 
-    results, _ = run.collect_results(cfg, "test", oracle, None, samples)
+    results, _, skipped = run.collect_results(cfg, "test", oracle, None, samples)
+    assert skipped == []
     assert [r["gt_object"].tolist() for r in results] == [[0] * len(s["grasps"]) for s in samples]
     t2 = metrics.detection_scores(results, 0.0)
     assert (t2["tp"], t2["fn"]) == (len(samples), 0)
@@ -152,19 +155,70 @@ def test_evaluate_for_config_writes_report_for_checkpoints(tmp_path, splits, mon
     params = model.init(jax.random.key(0), np.zeros((1, SIZE, SIZE, 3), np.float32))["params"]
     trained = copy.deepcopy(cfg)
     trained.data.channels = "rgb"
+    cfg.data.image_size = 2 * SIZE  # ... and their input size, not the config's
     trained.model = ml_collections.ConfigDict({"stand_in": True})
     seen = []
     monkeypatch.setattr(checkpoint, "load_params", lambda path: (seen.append(path) or params, trained))
     monkeypatch.setattr(detector, "build_model", lambda model_cfg, num_classes: model)
-    monkeypatch.setattr(run, "_default_source_fn", lambda config: (seen.append(config.data.channels)
-                                                                   or splits.__getitem__))
+    monkeypatch.setattr(run, "_default_source_fn", lambda config: (
+        seen.append(f"{config.data.channels}@{config.data.image_size}") or splits.__getitem__))
     a, b = (tmp_path / "runs" / n / "ckpt" / "100" for n in ("a", "b"))
     a.mkdir(parents=True)
     b.mkdir(parents=True)
     paths = run.evaluate_for_config(cfg, ckpt=str(a), compare=[str(b)], out=str(tmp_path / "out"))
-    assert seen == [str(a), "rgb", str(b), "rgb"]
+    # The eval split is checked first, then both checkpoints load before either is evaluated.
+    assert seen == ["full@128", str(a), str(b), "rgb@64", "rgb@64"]
     blob = json.load(open(paths["metrics"]))
     assert [r["name"] for r in blob["runs"]] == ["a@100", "b@100"]
-    assert str(tmp_path / "out" / "report.md") in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert str(tmp_path / "out" / "report.md") in out
+    assert (f"note: {a} was trained with data.image_size=64 (config: 128), data.channels='rgb' (config: 'full'); "
+            "using the checkpoint's values") in out
     with pytest.raises(FileNotFoundError, match="does not exist"):
         run.evaluate_for_config(cfg, ckpt=str(tmp_path / "nope"))
+    # Found before any checkpoint is loaded or evaluated: a missing --compare, an empty eval split.
+    seen.clear()
+    with pytest.raises(FileNotFoundError, match=r"checkpoint .*nope does not exist"):
+        run.evaluate_for_config(cfg, ckpt=str(a), compare=[str(tmp_path / "nope")])
+    assert seen == []
+    monkeypatch.setattr(run, "_default_source_fn", lambda config: {"test": [], "val": splits["val"]}.__getitem__)
+    with pytest.raises(SampleError, match=r"split 'test' \(config.eval.split\) is empty"):
+        run.evaluate_for_config(cfg, ckpt=str(a))
+    assert seen == []
+    # The class count is the checkpoint's: a config for other classes is an error, not a silent 0 %.
+    cfg.data.num_classes = 3
+    with pytest.raises(ConfigError, match=r"trained for 5 classes, but config.data.num_classes = 3"):
+        run.eval_data_config(cfg, trained, str(a))
+
+
+class _OneBadSample:
+    """A split whose sample 2 cannot be read."""
+
+    def __init__(self, samples):
+        self.samples = samples
+
+    def __len__(self):
+        return len(self.samples)
+
+    def __getitem__(self, i):
+        if i == 2:
+            raise SampleError("/data/img2.png: cannot decode the image (corrupt, truncated or not an image file)")
+        return self.samples[i]
+
+
+def test_skipped_samples_are_counted_in_the_report(tmp_path, splits):
+    cfg = make_config(tmp_path)
+    cfg.data.bad_sample = "skip"
+    cfg.eval.sim_num_scenes = 0
+    model = StandInDetector()
+    params = model.init(jax.random.key(0), np.zeros((1, SIZE, SIZE, 3), np.float32))["params"]
+    predict = run.make_predict_fn(model, cfg.eval, SIZE, C)
+    out = run.evaluate_params(cfg, predict, params, name="random", ckpt="-",
+                              source_fn=lambda split: _OneBadSample(splits[split]))
+    assert out["splits"]["test"]["num_images"] == len(splits["test"]) - 1
+    assert out["skipped"]["test"] == [{"index": 2, "reason": "/data/img2.png: cannot decode the image (corrupt, "
+                                                             "truncated or not an image file)"}]
+    text = report.markdown_report([out], ("a", "b", "c", "d", "e"), {})
+    assert ("**Skipped samples** (`random`, test split): 1 images could not be used "
+            "(`config.data.bad_sample='skip'`) and are not scored: #2: /data/img2.png: cannot decode") in text
+    assert report.summary_json([out])["runs"][0]["skipped"]["test"][0]["index"] == 2

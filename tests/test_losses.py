@@ -22,7 +22,7 @@ def total_loss(raw, aux, targets, cfg):
     return _jitted_loss(raw, aux, targets, ml_collections.FrozenConfigDict(cfg))
 
 
-def _targets(grasps, classes, visibility, att_value=0.3):
+def _targets(grasps, classes, visibility, att_value=0.3, max_gt=0):
     att = np.zeros((SIZE, SIZE), np.float32)
     att[10:40, 12:50] = att_value
     return targets_lib.encode_targets(
@@ -32,6 +32,7 @@ def _targets(grasps, classes, visibility, att_value=0.3):
         np.asarray(visibility, np.float32),
         att,
         SIZE,
+        max_gt=max_gt,
     )
 
 
@@ -197,17 +198,25 @@ def test_grasp_without_objectness_still_trains_geometry_and_is_an_objectness_neg
     assert float(t_pos["obj"]) > 1.5 * float(empty["obj"])
 
 
-@pytest.mark.parametrize("variant", ["bce", "focal", "no_attention", "l2"])
+@pytest.mark.parametrize("variant", ["bce", "focal", "no_attention", "l2", "probiou", "kld", "tal"])
 def test_gradients_finite_including_empty_images(cfg, variant):
     cfg = cfg.copy_and_resolve_references()
-    if variant == "focal":
+    max_gt = 0
+    if variant in ("probiou", "kld"):
+        cfg.box_iou = variant
+        cfg.obj_target = "probiou"
+    elif variant == "tal":
+        cfg.assigner, cfg.box_iou, cfg.obj_target = "tal", "probiou", "probiou"
+        max_gt = 4
+    elif variant == "focal":
         cfg.obj_loss = cfg.cls_loss = "focal"
     elif variant == "no_attention":
         cfg.attention_loss = False
     elif variant == "l2":
         cfg.att_loss = "l2"
     empty = _batch(
-        _targets(np.zeros((0, 5)), [], [], att_value=0.0), _targets(np.zeros((0, 5)), [], [], 0.0)
+        _targets(np.zeros((0, 5)), [], [], att_value=0.0, max_gt=max_gt),
+        _targets(np.zeros((0, 5)), [], [], 0.0, max_gt=max_gt),
     )
     p = grid.num_locations(SIZE)
     rng = np.random.default_rng(1)
@@ -219,7 +228,8 @@ def test_gradients_finite_including_empty_images(cfg, variant):
             rng.normal(scale=50.0, size=(2, p, grid.num_channels(NUM_CLASSES))), jnp.float32
         ),
     ]
-    full = _batch(_targets(GRASPS, [1, 3, 4], [0.9, 0.5, 0.1]), _targets(GRASPS[:1], [0], [0.3]))
+    full = _batch(_targets(GRASPS, [1, 3, 4], [0.9, 0.5, 0.1], max_gt=max_gt),
+                  _targets(GRASPS[:1], [0], [0.3], max_gt=max_gt))
     for targets in (empty, full):
         for raw in cases:
             att_logits = jnp.asarray(rng.normal(scale=30.0, size=(2, p)), jnp.float32)
@@ -282,3 +292,93 @@ def test_weights_may_be_traced_and_vmapped(batch, cfg):
     single = [float(loss_with(float(w), float(w))) for w in weights]
     np.testing.assert_allclose(np.asarray(values), single, rtol=1e-5)
     assert values[0] < values[1] < values[2]
+
+
+@pytest.mark.parametrize("kind", ["probiou", "kld"])
+def test_iou_term_zero_at_targets_positive_away_and_part_of_box(batch, cfg, kind):
+    cfg = cfg.copy_and_resolve_references()
+    cfg.box_iou = kind
+    cfg.iou_term_weight = 2.0
+    raw, aux = raw_from_targets(batch)
+    at = total_loss(raw, aux, batch, cfg)[1]
+    assert float(at["iou"]) < 1e-3
+    pos = np.asarray(batch["weight"]) > 0
+    values = []
+    for shift in (0.2, 0.6):
+        moved = np.asarray(raw).copy()
+        moved[..., NUM_CLASSES + 1][pos] += shift  # centre offset logits
+        values.append(float(total_loss(jnp.asarray(moved), aux, batch, cfg)[1]["iou"]))
+    assert 1e-3 < values[0] < values[1]
+    rotated = np.asarray(raw).copy()
+    sin, cos = rotated[..., NUM_CLASSES + 5][pos], rotated[..., NUM_CLASSES + 6][pos]
+    rotated[..., NUM_CLASSES + 5][pos], rotated[..., NUM_CLASSES + 6][pos] = cos, -sin
+    t = total_loss(jnp.asarray(rotated), aux, batch, cfg)[1]
+    assert float(t["iou"]) > 1e-2
+    assert float(t["box"]) == pytest.approx(float(t["center"] + t["size"] + t["iou"]), rel=1e-6)
+    # η4 scales the term (a traced *_weight field like the others).
+    cfg.iou_term_weight = 1.0
+    assert float(total_loss(jnp.asarray(rotated), aux, batch, cfg)[1]["iou"]) == pytest.approx(
+        0.5 * float(t["iou"]), rel=1e-5)
+
+
+def test_probiou_objectness_target_is_the_detached_probiou(cfg):
+    from tests.test_box_gaussian import probiou_ref
+
+    cfg = cfg.copy_and_resolve_references()
+    cfg.obj_target = "probiou"
+    grasp = [21.3, 22.9, 14.0, 6.0, 0.4]
+    t = _batch(_targets([grasp], [2], [1.0]))
+    raw, aux = raw_from_targets(t)
+    raw = np.asarray(raw).copy()
+    pos = np.flatnonzero(np.asarray(t["obj"])[0] > 0)
+    assert len(pos) == 3
+    # Move each positive's predicted rectangle by hand: offset +0.3 cells in x, w 1.4x, θ + 0.2.
+    table = grid.location_table(SIZE)
+    expected = []
+    for k in pos:
+        box = np.asarray(t["box"])[0, k]
+        s = table["stride"][k]
+        x = (box[0] + 0.3 + 0.5) / 2.0
+        raw[0, k, NUM_CLASSES + 1] = np.log(x) - np.log1p(-x)
+        raw[0, k, NUM_CLASSES + 3] = box[2] + np.log(1.4)
+        raw[0, k, NUM_CLASSES + 5 :] = [np.sin(2 * (grasp[4] + 0.2)), np.cos(2 * (grasp[4] + 0.2))]
+        true = [(table["gx"][k] + box[0]) * s, (table["gy"][k] + box[1]) * s, grasp[2], grasp[3], grasp[4]]
+        pred = [true[0] + 0.3 * s, true[1], 1.4 * grasp[2], grasp[3], grasp[4] + 0.2]
+        expected.append(probiou_ref(pred, true))
+    expected = np.asarray(expected)
+    assert np.all((expected > 0.3) & (expected < 0.95))
+    # With the objectness logit at logit(q) the BCE's gradient σ(x) − q vanishes iff q is the target.
+    raw[0, pos, NUM_CLASSES] = _logit(expected)
+    raw = jnp.asarray(raw)
+    only_obj = cfg.copy_and_resolve_references()
+    for name in ("cls_weight", "box_weight", "angle_weight", "att_weight"):
+        only_obj[name] = 0.0
+    grads = jax.grad(lambda r: total_loss(r, aux, t, only_obj)[0])(raw)
+    g_obj = np.asarray(grads[0, :, NUM_CLASSES])
+    # The binary target asks for more: there a positive's gradient pushes the logit up.
+    binary = only_obj.copy_and_resolve_references()
+    binary.obj_target = "binary"
+    g_bin = np.asarray(jax.grad(lambda r: total_loss(r, aux, t, binary)[0])(raw)[0, :, NUM_CLASSES])
+    assert np.all(g_bin[pos] < -1e-4)
+    # ~0 relative to it (ProbIoU's sqrt(ε) guard leaves q ≈ 2e-4 off the textbook value; a target
+    # 0.05 off would give ~0.1 here).
+    assert np.max(np.abs(g_obj[pos])) < 5e-3 * np.min(np.abs(g_bin[pos]))
+    assert np.min(np.abs(g_obj[np.setdiff1d(np.arange(len(g_obj)), pos)])) > 0  # negatives still pull
+    # The target is detached: the objectness term sends no gradient into the box channels.
+    assert float(jnp.max(jnp.abs(grads[..., NUM_CLASSES + 1 :]))) == 0.0
+
+
+def test_tal_assigner_replaces_the_positives_and_needs_the_padded_ground_truth(cfg):
+    cfg = cfg.copy_and_resolve_references()
+    cfg.assigner, cfg.tal_topk = "tal", 1
+    t = _batch(_targets(GRASPS, [1, 3, 4], [0.9, 0.5, 0.1], max_gt=5))
+    assert np.asarray(t["gt_weight"]).tolist()[0][3:] == [0.0, 0.0]  # padding
+    raw, aux = raw_from_targets(t)
+    rule = total_loss(raw, aux, t, model_config.loss_default())[1]
+    tal = total_loss(raw, aux, t, cfg)[1]
+    assert float(rule["num_pos"]) > 3.0
+    assert float(tal["num_pos"]) == 3.0  # top-1 per grasp, three grasps
+    cfg.tal_topk = 2
+    assert float(total_loss(raw, aux, t, cfg)[1]["num_pos"]) == 6.0
+    with pytest.raises(ValueError, match="max_gt"):
+        total_loss(raw, aux, _batch(_targets(GRASPS, [1, 3, 4], [0.9, 0.5, 0.1])), cfg)

@@ -292,3 +292,49 @@ def test_evaluate_results_follows_config_match():
     assert (out["num_gt"], out["num_targets"]) == (3, 3)
     assert out["map50"] == pytest.approx(1 / 3) and out["table2"]["recall"] == pytest.approx(1 / 3)
     assert out["rectangle"]["top1"] == 1.0  # set-based in both modes
+
+
+# ------------------------------------------------------------------ confusion matrix, slices, object-area size bins
+
+
+def test_confusion_matrix_by_hand():
+    # Image 1: a class-0 square found as class 1 (confusion), a class-1 square found as class 1, a
+    # class-2 square missed, and a far detection of class 0 (background row). Image 2: a detection
+    # below τ is ignored, its class-2 target is missed.
+    gt = [SQUARE, [20.0, 20.0, 10.0, 10.0, 0.0], [80.0, 20.0, 10.0, 10.0, 0.0]]
+    pred = [[51.0, 50.0, 10.0, 10.0, 0.0], [20.0, 20.0, 10.0, 10.0, 0.1], [20.0, 80.0, 10.0, 10.0, 0.0]]
+    a = result(pred, gt, scores=[0.9, 0.8, 0.7], pred_class=[1, 1, 0], gt_class=[0, 1, 2])
+    b = result([SQUARE], [SQUARE], scores=[0.3], pred_class=[2], gt_class=[2])
+    m = metrics.confusion_matrix([a, b], num_classes=3, score_threshold=0.5, iou_threshold=0.5)
+    expected = np.zeros((4, 4), np.int64)
+    expected[0, 1] = 1  # true 0 predicted 1
+    expected[1, 1] = 1
+    expected[2, 3] = 2  # class-2 targets missed, one per image
+    expected[3, 0] = 1  # the far class-0 detection is a false positive
+    np.testing.assert_array_equal(m, expected)
+    # A shifted square below the IoU threshold is a miss plus a background detection, not a match.
+    c = result([[56.0, 50.0, 10.0, 10.0, 0.0]], [SQUARE], scores=[0.9])  # IoU 4/16 = 0.25
+    np.testing.assert_array_equal(metrics.confusion_matrix([c], 1, 0.5), [[0, 1], [1, 0]])
+
+
+def test_slices_and_object_area_size_bins():
+    cfg = eval_config.default()
+    a = result([SQUARE], [SQUARE], scenario=0)
+    a["slices"] = {"strong_reflection": True, "pose_deflection": False}
+    b = result(np.zeros((0, 5)), [SQUARE], scenario=0)
+    b["slices"] = {"strong_reflection": True, "pose_deflection": True}
+    out = metrics.evaluate_results([a, b], num_classes=1, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5)
+    refl, tilt = out["per_slice"]["strong_reflection"], out["per_slice"]["pose_deflection"]
+    assert refl["num_images"] == 2 and refl["map50"] == pytest.approx(0.5) and refl["count"] == 1
+    assert tilt["num_images"] == 1 and tilt["map50"] == 0.0 and tilt["count"] == 0
+    assert out["confusion"] == [[1, 1], [0, 0]]
+    assert out["size_basis"] == "rectangle" and out["per_size"]["medium"]["count"] == 1  # 1 % of the image
+    # With the object's amodal area (30 % of the image) the same pair is "large".
+    a["gt_object_area"], b["gt_object_area"] = np.array([3000.0]), np.array([3000.0])
+    out = metrics.evaluate_results([a, b], num_classes=1, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5)
+    assert out["size_basis"] == "object"
+    assert out["per_size"]["large"]["count"] == 1 and out["per_size"]["medium"]["count"] == 0
+    # Without slices the key is empty.
+    plain = metrics.evaluate_results([result([SQUARE], [SQUARE])], num_classes=1, scenarios=("s0",), eval_cfg=cfg,
+                                     score_threshold=0.5)
+    assert plain["per_slice"] == {}

@@ -399,3 +399,22 @@ def test_crop_batches_switches_to_whole_frames_at_a_batch_boundary(samples):
     _assert_same_batches(mixed[2:], whole[2:])  # same elements, same augmentation draws
     for a, b in zip(mixed[:2], whole[:2], strict=True):
         np.testing.assert_array_equal(a["index"], b["index"])
+
+
+def test_max_gt_carries_the_padded_ground_truth_in_the_targets(samples):
+    cfg = _config()
+    cfg.data.targets.max_gt = 6
+    batch = next(pipeline.make_iterator(cfg, "train", train=True, source=samples))
+    t = batch["targets"]
+    assert t["gt_box"].shape == (BATCH, 6, 5) and t["gt_cls"].shape == t["gt_weight"].shape == (BATCH, 6)
+    assert (t["gt_weight"].max(1) > 0).all()  # every image keeps a grasp
+    # The same grasps as the gt_* arrays of the batch (in the claim order of targets.py).
+    for row in range(BATCH):
+        kept = t["gt_box"][row][t["gt_weight"][row] > 0]
+        gt = batch["gt_grasps"][row][batch["gt_valid"][row]]
+        for box in kept:
+            assert np.abs(gt - box).max(1).min() < 1e-4
+    # Eval batches, padding included, have the same structure.
+    for b in pipeline.make_iterator(cfg, "test", train=False, source=samples):
+        assert b["targets"]["gt_box"].shape[1:] == (6, 5)
+        assert (b["targets"]["gt_weight"][~b["valid"]] == 0).all()

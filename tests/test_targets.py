@@ -127,3 +127,23 @@ def test_attention_target_is_visibility_on_visible_pixels_area_averaged():
     np.testing.assert_allclose(levels[2], [0.5, 0.0, 0.0, 1.0])  # 2x2 grid, one quarter per cell
     np.testing.assert_allclose(levels[0].reshape(8, 8)[:4, :4], 0.5)
     np.testing.assert_allclose(levels[1].reshape(4, 4)[2:, 2:], 1.0)
+
+
+def test_max_gt_pads_the_ground_truth_in_claim_order_and_leaves_the_grid_targets_alone():
+    grasps = [[19.0, 29.0, 16.0, 8.0, 0.1], [40.0, 10.0, 12.0, 6.0, -0.4], [70.0, 10.0, 9.0, 9.0, 0.0],
+              [30.0, 30.0, 20.0, 4.0, 1.0]]  # the third is outside the image
+    kw = dict(quality=[0.5, 1.0, 1.0, 0.5], weight=[0.9, 0.1, 0.8, 0.6], classes=[1, 2, 3, 4])
+    plain = _encode(grasps, **kw)
+    t = _encode(grasps, max_gt=5, **kw)
+    assert set(t) == set(plain) | {"gt_box", "gt_cls", "gt_weight"}
+    for k in plain:
+        np.testing.assert_array_equal(t[k], plain[k])
+    # Claim order: quality 1.0 first (grasp 1), then quality 0.5 by area (grasp 3: 80 px², grasp 0: 128).
+    np.testing.assert_array_equal(t["gt_cls"], [2, 4, 1, 0, 0])
+    np.testing.assert_allclose(t["gt_box"][:3], np.asarray(grasps, np.float32)[[1, 3, 0]])
+    np.testing.assert_allclose(t["gt_weight"], [0.25, 0.6, 0.9, 0.0, 0.0])  # floored at min_weight
+    assert t["gt_box"].shape == (5, 5) and t["gt_box"].dtype == np.float32
+    short = _encode(grasps, max_gt=2, **kw)
+    np.testing.assert_array_equal(short["gt_cls"], [2, 4])
+    empty = _encode(np.zeros((0, 5)), max_gt=3)
+    assert empty["gt_weight"].tolist() == [0.0, 0.0, 0.0]

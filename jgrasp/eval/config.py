@@ -50,6 +50,9 @@ def default() -> ml_collections.ConfigDict:
     c.rect_top_k = 5                      # rectangle metric top-k
     c.error_match_iou = 0.25              # localisation errors: assigned pairs with IoU ≥ this count
     c.size_bins = (0.0025, 0.0225)        # area-fraction edges small | medium | large (see docstring)
+    # Table 3 slices of synthetic scenes (jgrasp.eval.slices), from each sample's scene_spec:
+    c.reflection_metal_fraction = 0.5     # strong_reflection: metal share of the objects' visible pixels ≥ this
+    c.deflection_tilt_deg = 8.0           # pose_deflection: camera tilt from vertical ≥ this, degrees
 
     # Report (jgrasp.eval.report).
     c.num_overlays = 8                    # hard samples (lowest mean GT visibility) drawn in the montage

@@ -11,6 +11,9 @@ Everything here works on a list of per-image **results**, plain dicts::
     gt_visibility [G] float      v_i (Eq. 2) of each grasp's object
     scenario      int            vocabulary.SCENARIOS id, -1 unknown
     image_area    float          original image area, px² (for the size bins)
+    gt_object_area [G] float     optional: amodal-mask area (px²) of each grasp's object
+    slices        dict           optional: slice name -> bool, this image belongs to it
+                                 (jgrasp.eval.slices: strong_reflection, pose_deflection)
 
 Definitions (all counts pooled over images):
 
@@ -69,9 +72,18 @@ Definitions (all counts pooled over images):
   count. Each pair is measured against the target's rectangle of best IoU
   with the detection: IoU, centre error (px, Euclidean), angle error
   (degrees, modulo π, in [0, 90]), |Δw|, |Δh| (px) and the detection's score,
-  whose mean is the "grasp success prior score". Grouped by scenario and by
-  the size bin of that rectangle (rectangle area / image area, edges in
-  ``config.eval.size_bins``).
+  whose mean is the "grasp success prior score". Grouped by scenario, by the
+  slices the results carry (``slices``: Table 3's extra rows) and by size bin
+  (``config.eval.size_bins`` on an area fraction): the object's amodal-mask area /
+  image area where the results carry ``gt_object_area`` (the paper's object size),
+  else the rectangle's area / image area; ``size_basis`` says which.
+* **Confusion matrix** (detections with score ≥ τ): per image, detections and
+  targets are assigned one-to-one, class-agnostic, maximising the total IoU
+  (as the localisation errors) and a pair counts when its IoU ≥ ``map_iou``.
+  ``matrix[i][j]`` counts targets of true class ``i`` matched by a detection of
+  predicted class ``j``; row ``C`` (background) counts unmatched detections by
+  predicted class (false positives), column ``C`` unmatched targets by true class
+  (misses); ``matrix[C][C]`` is 0.
 """
 
 from __future__ import annotations
@@ -371,13 +383,15 @@ def localization_pairs(results: list[dict], score_threshold: float, min_iou: flo
     """Assigned (detection, target) pairs of every image as columns ``[K]`` (module docstring).
 
     Keys: ``iou``, ``centre_error_px``, ``angle_error_deg``, ``width_error_px``,
-    ``height_error_px``, ``score``, ``scenario``, ``size_bin``, ``visibility``;
+    ``height_error_px``, ``score``, ``scenario``, ``size_bin``, ``visibility``, ``image``
+    (index into ``results``);
     the ground-truth side of a pair is the target's best-IoU rectangle.
     """
     targets = image_targets(results, match) if targets is None else targets
     cols: dict[str, list] = {k: [] for k in ("iou", "centre_error_px", "angle_error_deg", "width_error_px",
-                                            "height_error_px", "score", "scenario", "size_bin", "visibility")}
-    for r, t in zip(results, targets, strict=True):
+                                            "height_error_px", "score", "scenario", "size_bin", "visibility",
+                                            "image")}
+    for image, (r, t) in enumerate(zip(results, targets, strict=True)):
         keep = np.asarray(r["pred_score"]).reshape(-1) >= score_threshold
         pred_idx = np.flatnonzero(keep)
         pi, ti = assign_pairs(t.iou[pred_idx], min_iou)
@@ -392,9 +406,30 @@ def localization_pairs(results: list[dict], score_threshold: float, min_iou: flo
         cols["height_error_px"].append(np.abs(p[:, 3] - g[:, 3]))
         cols["score"].append(np.asarray(r["pred_score"], np.float64).reshape(-1)[pi])
         cols["scenario"].append(np.full(len(pi), int(r["scenario"]), np.int64))
-        cols["size_bin"].append(size_bin(g[:, 2] * g[:, 3] / float(r["image_area"]), size_edges))
+        area = (np.asarray(r["gt_object_area"], np.float64).reshape(-1)[gi] if "gt_object_area" in r
+                else g[:, 2] * g[:, 3])
+        cols["size_bin"].append(size_bin(area / float(r["image_area"]), size_edges))
         cols["visibility"].append(np.asarray(r["gt_visibility"], np.float64).reshape(-1)[gi])
+        cols["image"].append(np.full(len(pi), image, np.int64))
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+
+
+def confusion_matrix(results: list[dict], num_classes: int, score_threshold: float, iou_threshold: float = 0.5,
+                     targets: list[ImageTargets] | None = None, match: str = "object") -> np.ndarray:
+    """``[C + 1, C + 1] int`` confusion matrix (module docstring): rows true class, columns predicted, last = background."""
+    targets = image_targets(results, match) if targets is None else targets
+    c = int(num_classes)
+    out = np.zeros((c + 1, c + 1), np.int64)
+    for r, t in zip(results, targets, strict=True):
+        pred_idx = np.flatnonzero(np.asarray(r["pred_score"]).reshape(-1) >= score_threshold)
+        pred_cls = np.asarray(r["pred_class"], np.int64).reshape(-1)
+        pi, ti = assign_pairs(t.iou[pred_idx], iou_threshold)
+        np.add.at(out, (t.cls[ti], pred_cls[pred_idx[pi]]), 1)
+        unmatched_pred = np.setdiff1d(np.arange(len(pred_idx)), pi)
+        np.add.at(out, (np.full(len(unmatched_pred), c), pred_cls[pred_idx[unmatched_pred]]), 1)
+        missed = np.setdiff1d(np.arange(len(t.cls)), ti)
+        np.add.at(out, (t.cls[missed], np.full(len(missed), c)), 1)
+    return out
 
 
 def summarize_pairs(pairs: dict[str, np.ndarray], select: np.ndarray | None = None) -> dict:
@@ -419,8 +454,10 @@ def evaluate_results(results: list[dict], *, num_classes: int, scenarios: tuple[
     ``num_images``, ``match``, ``num_gt`` (labelled rectangles), ``num_targets``
     (the recall denominator), ``table2`` (:func:`detection_scores`),
     ``map50``/``map50_95``/``ap50`` (all images), ``per_scenario`` (name ->
-    ``{map50, map50_95, num_images, **errors}``), ``per_size`` (name -> errors),
-    ``overall_errors``, ``rectangle`` and ``pr_curves``.
+    ``{map50, map50_95, num_images, **errors}``), ``per_slice`` (the same for each
+    slice the results carry; ``{}`` without), ``per_size`` (name -> errors),
+    ``size_basis`` (``"object"`` or ``"rectangle"``), ``overall_errors``,
+    ``confusion`` (:func:`confusion_matrix` as nested lists), ``rectangle`` and ``pr_curves``.
     """
     match = eval_cfg.match
     targets = image_targets(results, match)
@@ -451,6 +488,9 @@ def evaluate_results(results: list[dict], *, num_classes: int, scenarios: tuple[
         "overall_errors": summarize_pairs(pairs),
         "per_scenario": {},
         "per_size": {name: summarize_pairs(pairs, pairs["size_bin"] == i) for i, name in enumerate(SIZE_NAMES)},
+        "size_basis": "object" if results and all("gt_object_area" in r for r in results) else "rectangle",
+        "confusion": confusion_matrix(results, num_classes, score_threshold, eval_cfg.map_iou, targets).tolist(),
+        "per_slice": {},
         "pr_curves": pr_curves(results, num_classes, eval_cfg.pr_iou, targets),
     }
     for sid in sorted({int(r["scenario"]) for r in results}):
@@ -463,5 +503,17 @@ def evaluate_results(results: list[dict], *, num_classes: int, scenarios: tuple[
             "ap50": at50["ap"],
             "map50_95": coco,
             **summarize_pairs(pairs, pairs["scenario"] == sid),
+        }
+    pair_image = pairs["image"].astype(np.int64)
+    for name in sorted({k for r in results for k in r.get("slices", {})}):
+        member = np.array([bool(r.get("slices", {}).get(name, False)) for r in results])
+        idx = np.flatnonzero(member)
+        at50, coco = maps(idx) if len(idx) else ({"map": float("nan"), "ap": []}, float("nan"))
+        out["per_slice"][name] = {
+            "num_images": len(idx),
+            "map50": at50["map"],
+            "ap50": at50["ap"],
+            "map50_95": coco,
+            **summarize_pairs(pairs, member[pair_image]),
         }
     return out

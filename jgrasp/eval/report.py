@@ -114,7 +114,7 @@ def summary_json(runs: list[dict]) -> dict:
                                       for c in m["pr_curves"]]
         out.append({"name": r["name"], "ckpt": r.get("ckpt"), "eval_split": r["eval_split"],
                     "score_threshold": r["score_threshold"], "threshold_split": r["threshold_split"],
-                    "splits": splits, "sim": r.get("sim")})
+                    "splits": splits, "sim": r.get("sim"), "skipped": r.get("skipped", {})})
     return _jsonable({"runs": out})
 
 
@@ -138,6 +138,12 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
         + ". Definitions: `jgrasp/eval/metrics.py` docstring. Accuracy is detection precision at τ; "
         "AUC is the ROC area of the detection score, matched-to-GT detections as positives.",
     ]
+    for r in runs:
+        for split, items in (r.get("skipped") or {}).items():
+            listed = "; ".join(f"#{it['index']}: {it['reason']}" for it in items[:10])
+            more = f"; and {len(items) - 10} more" if len(items) > 10 else ""
+            parts.append(f"**Skipped samples** (`{r['name']}`, {split} split): {len(items)} images could not be used "
+                         f"(`config.data.bad_sample='skip'`) and are not scored: {listed}{more}.")
 
     splits = [s for s in runs[0]["splits"]]
     parts += ["## Table 2: recognition performance per data subset",
@@ -150,22 +156,29 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
               ], "Data subset")]
 
     scen = list(ev[0]["per_scenario"])
+    slice_rows = list(ev[0].get("per_slice", {}))
     has_sim = any(r.get("sim") for r in runs)
+    def row(r, g):  # a scenario or one of the slices (jgrasp.eval.slices)
+        e = _eval(r)
+        return e["per_scenario"].get(g) or e.get("per_slice", {}).get(g) or {}
     def sc(key, digits=3, percent=False):
-        return lambda r, g: _fmt(_eval(r)["per_scenario"].get(g, {}).get(key), digits, percent)
+        return lambda r, g: _fmt(row(r, g).get(key), digits, percent)
     def sim(key):
         return lambda r, g: _fmt(((r.get("sim") or {}).get("per_scenario", {}).get(g) or {}).get(key), percent=True)
     t3 = [("IoU", sc("iou")), ("Centre error / px", sc("centre_error_px", 2)), ("Angle error / °", sc("angle_error_deg", 2)),
           ("Width error / px", sc("width_error_px", 2)), ("Height error / px", sc("height_error_px", 2)),
-          ("Grasp success prior score", sc("prior_score")), ("matched", lambda r, g: str(_eval(r)["per_scenario"][g]["count"]))]
+          ("Grasp success prior score", sc("prior_score")), ("matched", lambda r, g: str(row(r, g).get("count", "–")))]
     if has_sim:
         t3 += [("Sim success top-1 / %", sim("top1")), (f"Sim success top-{runs[0]['sim']['top_k']} / %", sim("topk"))]
     parts += ["## Table 3: localisation per scenario",
               "IoU and errors are means over detections (score ≥ τ) assigned one-to-one to ground truth "
               "(Hungarian, IoU ≥ `error_match_iou`; per object, against its best-fitting grasp, in object "
               "matching); the prior score is their mean predicted score; "
-              "sim success is the simulated gripper's success rate (`jgrasp/eval/sim_success.py`).",
-              _grouped_table(runs, scen, t3, "Scenario")]
+              "sim success is the simulated gripper's success rate (`jgrasp/eval/sim_success.py`)."
+              + (" Rows " + ", ".join(f"`{g}`" for g in slice_rows) + " are slices of the split across scenarios, "
+                 "from each scene's stored settings (`jgrasp/eval/slices.py`: metal share of the visible object "
+                 "pixels, camera tilt)." if slice_rows else ""),
+              _grouped_table(runs, scen + slice_rows, t3, "Scenario")]
 
     def sz(name, key, digits=3):
         return lambda r: _fmt(_eval(r)["per_size"][name][key], digits)
@@ -174,7 +187,10 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
           ("Mean angle error / °", lambda r: _fmt(_eval(r)["overall_errors"]["angle_error_deg"], 2)),
           ("small / medium / large matched", lambda r: " / ".join(str(_eval(r)["per_size"][n]["count"]) for n in SIZE_NAMES))]
     parts += ["## Table 4: localisation per object size",
-              "Size = ground-truth rectangle area / image area; bins in `config.eval.size_bins` "
+              ("Size = the object's area (its amodal mask) / image area"
+               if ev[0].get("size_basis") == "object" else
+               "Size = ground-truth rectangle area / image area (the samples carry no amodal masks)")
+              + "; bins in `config.eval.size_bins` "
               "(default COCO's 32² and 96² px on a 640² image: 0.25 % and 2.25 %).",
               _markdown_table(["Checkpoint"] + [t for t, _ in t4], [[r["name"]] + [fn(r) for _, fn in t4] for r in runs])]
 
@@ -187,6 +203,19 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
               _grouped_table(runs, list(class_names), [
                   ("AP@0.5 / %", lambda r, g: _fmt(_eval(r)["ap50"][class_names.index(g)], percent=True)),
               ], "Class")]
+
+    if "confusion" in ev[0]:
+        labels = list(class_names) + ["background"]
+        parts += ["## Confusion matrix",
+                  "Detections with score ≥ τ assigned one-to-one to objects (class-agnostic, maximal total IoU, "
+                  "IoU ≥ `map_iou`); rows: true class, columns: predicted class. The background row counts "
+                  "unmatched detections (false positives), the background column missed objects."]
+        for r in runs:
+            m = _eval(r)["confusion"]
+            if len(runs) > 1:
+                parts.append(f"`{r['name']}`:")
+            parts.append(_markdown_table(["true ↓ predicted →"] + labels,
+                                         [[labels[i]] + [str(v) for v in m[i]] for i in range(len(m))]))
 
     rect = _eval(runs[0])["rectangle"]
     parts += ["## Rectangle metric (Cornell/Jacquard: |Δθ| ≤ 30° and IoU > 0.25)",
@@ -267,6 +296,30 @@ def plot_pr_curves(runs: list[dict], class_names: tuple[str, ...], path: str) ->
     return path
 
 
+def plot_confusion(runs: list[dict], class_names: tuple[str, ...], path: str) -> str:
+    """The confusion matrix of each run (one panel each): counts, colour = share of the true-class row."""
+    labels = list(class_names) + ["background"]
+    fig, axes = plt.subplots(1, len(runs), figsize=(1.2 + 0.9 * len(labels) * len(runs), 0.9 * len(labels) + 1.2),
+                             squeeze=False)
+    for ax, r in zip(axes[0], runs, strict=True):
+        m = np.asarray(_eval(r)["confusion"], np.float64)
+        share = m / np.maximum(m.sum(axis=1, keepdims=True), 1.0)
+        ax.imshow(share, cmap="Blues", vmin=0, vmax=1)
+        ax.set_xticks(range(len(labels)), labels, rotation=30, ha="right")
+        ax.set_yticks(range(len(labels)), labels)
+        ax.set_xlabel("predicted")
+        ax.set_ylabel("true")
+        for i in range(m.shape[0]):
+            for j in range(m.shape[1]):
+                ax.text(j, i, str(int(m[i, j])), ha="center", va="center",
+                        color="white" if share[i, j] > 0.6 else "black")
+        ax.set_title(r["name"])
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def draw_grasps(image: np.ndarray, grasps: np.ndarray, colour, thickness: int = 2, axis: bool = True) -> np.ndarray:
     """Rectangles (jaws thicker) and, with ``axis``, centre + closing axis of ``[N, 5]`` grasps on RGB ``image``."""
     return drawing.draw_grasps(image, grasps, colour, opening_thickness=thickness, jaw_thickness=thickness + 1,
@@ -318,6 +371,8 @@ def write_report(runs: list[dict], out: str, class_names: tuple[str, ...]) -> di
     os.makedirs(out, exist_ok=True)
     figures = {"mAP@0.5 per scenario": plot_map_heatmap(runs, os.path.join(out, "map_heatmap.png")),
                "PR curves": plot_pr_curves(runs, class_names, os.path.join(out, "pr_curves.png"))}
+    if "confusion" in _eval(runs[0]):
+        figures["confusion matrix"] = plot_confusion(runs, class_names, os.path.join(out, "confusion.png"))
     montage = overlay_montage(runs, os.path.join(out, "overlays.png"))
     if montage:
         figures["hard samples: ground truth (green) and predictions (red), centre and closing axis (blue)"] = montage

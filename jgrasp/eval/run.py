@@ -16,7 +16,6 @@ set) from the checkpoint's own config.
 
 from __future__ import annotations
 
-import copy
 import heapq
 import os
 from collections.abc import Callable
@@ -30,7 +29,7 @@ from tqdm import tqdm
 from data_pipeline import augment, vocabulary
 from data_pipeline.sample import SampleError
 from jgrasp.eval import decode as decode_lib
-from jgrasp.eval import metrics, nms, report, sim_success
+from jgrasp.eval import metrics, nms, report, sim_success, slices
 
 SourceFn = Callable[[str], object]
 
@@ -66,17 +65,11 @@ def _run_name(path: str) -> str:
 
 def eval_data_config(config: ml_collections.ConfigDict, trained: ml_collections.ConfigDict | None,
                      ckpt: str) -> ml_collections.ConfigDict:
-    """``config`` with the input channel set of the checkpoint (a network reads only what it was trained on)."""
-    config = copy.deepcopy(config)
-    if trained is not None and "data" in trained:
-        if trained.data.channels != config.data.channels:
-            logging.warning("%s was trained on channels=%r; evaluating with those instead of %r",
-                            ckpt, trained.data.channels, config.data.channels)
-            config.data.channels = trained.data.channels
-        if trained.data.num_classes != config.data.num_classes:
-            raise ValueError(f"{ckpt}: trained for {trained.data.num_classes} classes, the eval config has "
-                             f"{config.data.num_classes}")
-    return config
+    """``config`` with the checkpoint's input contract (size, channels, normalisation; a network reads only
+    what it was trained on) and a class count that agrees: :func:`jgrasp.train.checkpoint.trained_input_config`."""
+    from jgrasp.train import checkpoint  # the train stage
+
+    return checkpoint.trained_input_config(config, trained, ckpt)
 
 
 # --------------------------------------------------------------------------- predictions
@@ -107,11 +100,13 @@ def original_image_area(letterbox: np.ndarray, image_size: int) -> float:
 
 
 def collect_results(config: ml_collections.ConfigDict, split: str, predict, params, source, *,
-                    max_images: int = 0, num_overlays: int = 0) -> tuple[list[dict], list[dict]]:
-    """Runs the network over ``split`` -> (per-image results in original px, hard-sample overlays in input px).
+                    max_images: int = 0, num_overlays: int = 0) -> tuple[list[dict], list[dict], list[dict]]:
+    """Runs the network over ``split`` -> (per-image results in original px, hard-sample overlays in input px,
+    skipped samples).
 
     Results follow :mod:`jgrasp.eval.metrics`' layout plus ``index``. Overlays are the
     ``num_overlays`` images with the lowest mean ground-truth visibility (ties: lower index).
+    Skipped: ``{"index", "reason"}`` of each sample ``config.data.bad_sample="skip"`` left out.
     """
     from data_pipeline import pipeline  # the pipeline stage
 
@@ -119,11 +114,13 @@ def collect_results(config: ml_collections.ConfigDict, split: str, predict, para
     total = len(source) if max_images <= 0 else min(max_images, len(source))
     iterator = pipeline.make_iterator(config, split, train=False, source=source)
     # hardest: a min-heap of ((−mean visibility, −index), arrival, overlay) holding the num_overlays hardest.
-    results, hardest = [], []
+    results, hardest, skipped = [], [], []
     truncated = 0
     with tqdm(total=total, desc=f"eval {split}", unit="img") as bar:
         for batch in iterator:
             out = jax.device_get(predict(params, batch["image"]))
+            for b in np.flatnonzero(~np.asarray(batch["valid"]) & (np.asarray(batch["index"]) >= 0)):
+                skipped.append({"index": int(batch["index"][b]), "reason": _skip_reason(source, int(batch["index"][b]))})
             for b in np.flatnonzero(batch["valid"]):
                 if len(results) >= total:
                     break
@@ -167,7 +164,16 @@ def collect_results(config: ml_collections.ConfigDict, split: str, predict, para
                         "by the pipeline (raise max_grasps for exact recall)", config.data.root, truncated, split,
                         config.data.max_grasps)
     overlays = [item for _, _, item in sorted(hardest, key=lambda t: t[0], reverse=True)]
-    return results, overlays
+    return results, overlays, skipped
+
+
+def _skip_reason(source, index: int) -> str:
+    """Why sample ``index`` was skipped: the reader's error, read again (the pipeline only logged it)."""
+    try:
+        source[index]
+    except Exception as e:  # noqa: BLE001 - the message is the point
+        return str(e).splitlines()[0][:300] if str(e) else type(e).__name__
+    return "rejected by the input pipeline (see the log)"
 
 
 # --------------------------------------------------------------------------- one checkpoint
@@ -198,7 +204,7 @@ def evaluate_params(config: ml_collections.ConfigDict, predict, params, *, name:
     source_fn = source_fn or _default_source_fn(config)
 
     wanted = [s for s in dict.fromkeys([*eval_cfg.table2_splits, eval_cfg.threshold_split, eval_cfg.split])]
-    results, overlays, sources = {}, [], {}
+    results, overlays, sources, skipped = {}, [], {}, {}
     for split in wanted:
         try:
             source = source_fn(split)
@@ -211,11 +217,13 @@ def evaluate_params(config: ml_collections.ConfigDict, predict, params, *, name:
             continue
         cap = eval_cfg.train_max_images if split == "train" and eval_cfg.train_max_images else eval_cfg.max_images
         is_eval = split == eval_cfg.split
-        results[split], ov = collect_results(config, split, predict, params, source, max_images=int(cap),
-                                             num_overlays=int(eval_cfg.num_overlays) if is_eval else 0)
+        results[split], ov, skipped[split] = collect_results(
+            config, split, predict, params, source, max_images=int(cap),
+            num_overlays=int(eval_cfg.num_overlays) if is_eval else 0)
         sources[split] = source
         if is_eval:
             overlays = ov
+            slices.annotate(results[split], source, eval_cfg)  # Table 3 slices, Table 4 object areas
 
     threshold_split = eval_cfg.threshold_split if eval_cfg.threshold_split in results else eval_cfg.split
     if threshold_split != eval_cfg.threshold_split:
@@ -238,7 +246,8 @@ def evaluate_params(config: ml_collections.ConfigDict, predict, params, *, name:
     # Table 2 rows in the configured order, the eval split last if it is not a Table 2 row.
     ordered = {s: splits[s] for s in [*eval_cfg.table2_splits, eval_cfg.split] if s in splits}
     return {"name": name, "ckpt": ckpt, "eval_split": eval_cfg.split, "score_threshold": tau,
-            "threshold_split": threshold_split, "splits": ordered, "sim": sim, "overlays": overlays}
+            "threshold_split": threshold_split, "splits": ordered, "sim": sim, "overlays": overlays,
+            "skipped": {s: v for s, v in skipped.items() if v}}
 
 
 # --------------------------------------------------------------------------- entry point
@@ -251,23 +260,34 @@ def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = No
     Writes ``report.md``, ``metrics.json`` and PNGs into ``out`` (default
     ``<workdir>/eval``), prints and returns their paths.
     """
+    from data_pipeline.formats import sources as sources_lib  # the formats stage
     from jgrasp.model import detector  # the model stage
-    from jgrasp.train import checkpoint, compile_cache  # the train stage
+    from jgrasp.train import checkpoint, compile_cache, config_check  # the train stage
     from jgrasp.train.loop import image_shape
 
-    if "train" in config:  # eval-only configs may have no train section: no cache then
-        compile_cache.enable(config.train.compilation_cache_dir)
+    # Everything that can fail is checked before the first checkpoint is evaluated.
+    config_check.check_config(config)
+    sources_lib.check_num_classes(config.data)
     paths = [ckpt or default_checkpoint(config), *(compare or [])]
-    runs = []
     for path in paths:
         if not os.path.exists(path):
             raise FileNotFoundError(f"checkpoint {path} does not exist")
+    if len(_default_source_fn(config)(config.eval.split)) == 0:
+        raise SampleError(f"{config.data.root}: split {config.eval.split!r} (config.eval.split) is empty")
+    if "train" in config:  # eval-only configs may have no train section: no cache then
+        compile_cache.enable(config.train.compilation_cache_dir)
+    loaded = []
+    for path in paths:
         params, trained = checkpoint.load_params(path)
         run_config = eval_data_config(config, trained, path)
         model_cfg = trained.model if trained is not None and "model" in trained else config.model
         num_classes = int(run_config.data.num_classes)
         model = detector.build_model(model_cfg, num_classes)
         detector.check_params(model, params, image_shape(run_config), path)
+        loaded.append((path, run_config, model, params))
+    runs = []
+    for path, run_config, model, params in loaded:
+        num_classes = int(run_config.data.num_classes)
         predict = make_predict_fn(model, run_config.eval, int(run_config.data.image_size), num_classes)
         runs.append(evaluate_params(run_config, predict, params, name=_run_name(path), ckpt=path))
     out = out or os.path.join(config.workdir, "eval")
@@ -277,4 +297,8 @@ def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = No
     written = report.write_report(runs, out, class_names)
     for kind, path in written.items():
         print(f"{kind:>12}: {path}")
+    for r in runs:
+        for split, items in r["skipped"].items():
+            print(f"warning: {r['name']}: {len(items)} {split} images skipped (config.data.bad_sample='skip') and "
+                  f"not scored, e.g. #{items[0]['index']}: {items[0]['reason']} (listed in the report)")
     return written
