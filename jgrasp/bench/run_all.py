@@ -4,7 +4,7 @@ Separate processes keep one benchmark's compiled programs, threads and memory
 from skewing the next. Figures are printed by each benchmark; compare ratios
 measured in the same run, not numbers from different machines or loads.
 
-    python -m jgrasp.bench.run_all            # synth, data, model, train
+    python -m jgrasp.bench.run_all            # synth, data, model, train, infer
     python -m jgrasp.bench.run_all model data # a subset, in this order
 """
 
@@ -14,7 +14,7 @@ import subprocess
 import sys
 import time
 
-BENCHMARKS = ("synth", "data", "model", "train")
+BENCHMARKS = ("synth", "data", "model", "train", "infer")
 
 
 def main(argv: list[str]) -> int:
