@@ -13,11 +13,14 @@ def base_config(name: str) -> ml_collections.ConfigDict:
     * ``model``, ``loss``: network and Eq. 9/13 weights (jgrasp.model.config)
     * ``optim``, ``train``: optimiser and loop (jgrasp.train.config)
     * ``eval``: decoding and metrics (jgrasp.eval.config)
+    * ``system``: the online layer of section 2.4, ``make stream`` / ``make system-report``
+      (jgrasp.system.config)
     """
     from data_pipeline import config as data_config
     from data_pipeline.synth import config as scenes_config
     from jgrasp.eval import config as eval_config
     from jgrasp.model import config as model_config
+    from jgrasp.system import config as system_config
     from jgrasp.train import config as train_config
 
     c = ml_collections.ConfigDict()
@@ -31,4 +34,5 @@ def base_config(name: str) -> ml_collections.ConfigDict:
     c.optim = train_config.optim_default()
     c.train = train_config.train_default()
     c.eval = eval_config.default()
+    c.system = system_config.get_config()
     return c

@@ -40,4 +40,9 @@ def get_config():
     c.train.fast_compile = True  # tests are compile-bound: ~25-30 % less XLA time per step program
     c.train.progress_bar = False
     c.train.evaluate_at_end = False
+    # make system-report EXP=tiny: a quick check of the online layer, not the paper's run sizes.
+    c.system.report.latency_frames = 20
+    c.system.report.cycles = 20
+    c.system.report.ablation_frames = 20
+    c.system.report.overload_frames = 1000
     return c

@@ -73,6 +73,9 @@ def get_config() -> ml_collections.ConfigDict:
     r.drain_s = 2.0  # after the last frame, how long to wait for feedback on packets in flight
     r.zmq_pub = ""  # e.g. "tcp://127.0.0.1:5556": publish packets there (JSON frames); "" = no transport
     r.zmq_feedback = ""  # e.g. "tcp://127.0.0.1:5557": PULL socket for executor feedback
+    # Best-first cap on one frame's packets; 0 = none, except with the synthetic cell, where 0 means
+    # cell.executions_per_frame (it takes no more per frame).
+    r.max_packets_per_frame = 0
     r.use_buffer = True  # False: Eq. 15 memoryless (Table 7's ablation; jgrasp.system.runner)
     r.use_check = True  # False: release every matched track with a depth reading at its centre
     r.use_feedback = True  # False: executor results are logged but move no threshold
@@ -80,7 +83,7 @@ def get_config() -> ml_collections.ConfigDict:
     # The closed-loop synthetic cell (jgrasp.system.sources.SyntheticCell).
     e = c.cell = ml_collections.ConfigDict()
     e.scenario = ""  # one of vocabulary.SCENARIOS, or "" = the generator's scenario of each scene index
-    e.first_scene = 0  # scene index of the generator's seed the cell starts from
+    e.first_scene = -1  # generator scene index the cell starts from; -1 = the first after the dataset
     e.max_scenes = 0  # scenes before the source ends (0 = no limit)
     e.max_attempts_per_scene = 12  # executions before the cell moves on to the next scene
     e.max_idle_frames = 20  # frames without an execution before the cell moves on to the next scene
@@ -91,7 +94,7 @@ def get_config() -> ml_collections.ConfigDict:
 
     # make system-report (jgrasp.system.report): sizes of its runs.
     p = c.report = ml_collections.ConfigDict()
-    p.first_scene = 0  # cell scene index every run starts from
+    p.first_scene = -1  # cell scene index every run starts from (-1: as cell.first_scene)
     p.latency_frames = 40  # Table 5: frames per backend
     p.cycles = 40  # Table 6: frames per scenario
     p.ablation_frames = 60  # Table 7: frames per variant
