@@ -10,8 +10,12 @@ EXP ?= quickstart
 ARGS ?=
 CKPT ?=
 SWEEP ?=
+ONNX ?=
+INPUT ?=
+SOURCE ?= synthetic
 
-.PHONY: venv test lint data montage export-yolo train eval sweep bench bench-data bench-train model-info clean
+.PHONY: venv test lint data montage export-yolo train eval sweep bench bench-data bench-train model-info clean \
+	export predict bench-infer stream system-report
 
 venv: $(STAMP)
 
@@ -22,7 +26,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest tests -n 2 --dist loadgroup
+	$(PY) -m pytest tests -n 2 --dist loadgroup --durations=15
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check jgrasp data_pipeline experiments tests
@@ -42,6 +46,21 @@ train: $(STAMP)
 eval: $(STAMP)
 	$(PY) -m jgrasp.cli eval --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) $(ARGS)
 
+export: $(STAMP)
+	$(PY) -m jgrasp.cli export --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) $(ARGS)
+
+predict: $(STAMP)
+	$(PY) -m jgrasp.cli predict --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) \
+		$(if $(ONNX),--onnx $(ONNX)) $(if $(INPUT),--input $(INPUT)) $(ARGS)
+
+stream: $(STAMP)
+	$(PY) -m jgrasp.cli stream --config=experiments/$(EXP).py --source $(SOURCE) $(if $(CKPT),--ckpt $(CKPT)) \
+		$(if $(ONNX),--onnx $(ONNX)) $(ARGS)
+
+system-report: $(STAMP)
+	$(PY) -m jgrasp.cli system-report --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) \
+		$(if $(ONNX),--onnx $(ONNX)) $(ARGS)
+
 sweep: $(STAMP)
 	$(PY) -m jgrasp.cli sweep --sweep $(SWEEP) $(ARGS)
 
@@ -53,6 +72,9 @@ bench-data: $(STAMP)
 
 bench-train: $(STAMP)
 	$(PY) -m jgrasp.bench.train $(ARGS)
+
+bench-infer: $(STAMP)
+	$(PY) -m jgrasp.bench.infer $(ARGS)
 
 bench: $(STAMP)
 	$(PY) -m jgrasp.bench.run_all $(ARGS)

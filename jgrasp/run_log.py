@@ -17,6 +17,18 @@ from absl import logging as absl_logging
 
 LOG_FILE = "log.txt"
 
+# Library warnings that say nothing to a user, kept off the console (they still reach the file),
+# by how they start. orbax warns at every checkpoint saved between two evaluations (the
+# best-checkpoint policy, train.best_metric, scores only the evaluated ones, by design), and
+# twice whenever eval or export open a run's checkpoints read-only (as they mean to).
+_CONSOLE_NOISE = ("Requested `tracked_metric`; did not provide metrics.",
+                  "CheckpointManagerOptions.read_only=True, setting save_interval_steps=0.",
+                  "Given directory is read only=")
+
+
+def _not_noise(record: logging.LogRecord) -> bool:
+    return not record.getMessage().startswith(_CONSOLE_NOISE)
+
 
 class _RunFileHandler(logging.FileHandler):
     """A file handler that makes its folder at the first record, not before: a command that fails
@@ -38,7 +50,10 @@ def route(log_dir: str | None, *, verbose: bool) -> str | None:
     ``log_dir`` ``None`` keeps no file. Returns the log file's path, or ``None``.
     """
     if not verbose:
-        absl_logging.get_absl_handler().setLevel(logging.WARNING)
+        console = absl_logging.get_absl_handler()
+        console.setLevel(logging.WARNING)
+        if _not_noise not in console.filters:
+            console.addFilter(_not_noise)
     if log_dir is None:
         return None
     path = os.path.join(log_dir, LOG_FILE)

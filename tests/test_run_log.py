@@ -14,7 +14,7 @@ from jgrasp import run_log
 def restore_logging():
     console = absl_logging.get_absl_handler()
     root = logging.getLogger()
-    level, handlers, root_level = console.level, list(root.handlers), root.level
+    level, handlers, root_level, filters = console.level, list(root.handlers), root.level, list(console.filters)
     root.setLevel(logging.INFO)
     yield console
     for h in root.handlers:
@@ -22,6 +22,7 @@ def restore_logging():
             root.removeHandler(h)
             h.close()
     console.setLevel(level)
+    console.filters = filters
     root.setLevel(root_level)
 
 
@@ -35,7 +36,15 @@ def test_info_goes_to_the_file_and_warnings_to_both(tmp_path, restore_logging):
         h.flush()
     text = open(path).read()
     assert "CheckpointManager init: many options" in text and "something the user should see" in text
-    assert restore_logging.level == logging.WARNING  # the console handler drops INFO
+    console = restore_logging
+    assert console.level == logging.WARNING  # the console handler drops INFO
+
+    def record(message):
+        return logging.LogRecord("orbax", logging.WARNING, __file__, 1, message, None, None)
+
+    assert console.filter(record("something the user should see"))
+    assert not console.filter(record("Requested `tracked_metric`; did not provide metrics."))
+    assert not console.filter(record("Given directory is read only=/runs/x/ckpt"))
 
 
 def test_verbose_keeps_the_console_as_it_was_and_no_folder_no_file(tmp_path, restore_logging):

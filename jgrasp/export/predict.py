@@ -1,8 +1,9 @@
 """``jgrasp predict``: a checkpoint or an exported ONNX file run on images -> PNGs + one JSON.
 
 Per input image (:mod:`jgrasp.export.inputs`) it writes ``<out>/<image_id>.png``
-(the grasps drawn on the original image: jaws thick, opening edges thin,
-``class score`` at the centre) and, for all of them, ``<out>/detections.json``::
+(the grasps scoring at least 0.25 drawn on the original image: jaws thick, opening
+edges thin, ``class score`` at the centre) and, for all images and detections,
+``<out>/detections.json``::
 
     {image_id: [{cx, cy, w, h, theta, cls, class_name, score}, ...]}
 
@@ -11,6 +12,7 @@ in original-image pixels, θ in radians (the closing direction, :mod:`jgrasp.geo
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -29,8 +31,14 @@ _COLOURS = ((230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 3
             (240, 50, 230), (210, 245, 60))
 
 
-def draw(rgb: np.ndarray, det: Detections) -> np.ndarray:
-    """``rgb [H, W, 3] uint8`` with ``det`` drawn (RGB, same size)."""
+def draw(rgb: np.ndarray, det: Detections, min_score: float = 0.25) -> np.ndarray:
+    """``rgb [H, W, 3] uint8`` with the detections scoring ``>= min_score`` drawn (RGB, same size).
+
+    The picture leaves out the low-scoring tail that ``detections.json`` keeps (every detection
+    above the contract's score threshold): drawn, dozens of overlapping rectangles hide the good ones.
+    """
+    keep = np.asarray(det.score) >= min_score
+    det = dataclasses.replace(det, grasps=det.grasps[keep], cls=det.cls[keep], score=det.score[keep])
     colours = [_COLOURS[int(c) % len(_COLOURS)] for c in det.cls]
     jaws = [tuple(int(v * 0.6) for v in c) for c in colours]
     thick = max(2, round(max(rgb.shape[:2]) / 250))
