@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 
 import numpy as np
 import onnx
@@ -25,10 +24,8 @@ pytestmark = pytest.mark.xdist_group("export")
 
 
 @pytest.fixture(scope="module")
-def scratch():
-    path = tempfile.mkdtemp(prefix="jgrasp-export-test-")
-    yield path
-    shutil.rmtree(path, ignore_errors=True)
+def scratch(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("export"))
 
 
 @pytest.fixture(scope="module")

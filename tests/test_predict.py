@@ -11,7 +11,6 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 
 import cv2
 import numpy as np
@@ -29,10 +28,8 @@ pytestmark = pytest.mark.xdist_group("predict")
 
 
 @pytest.fixture(scope="module")
-def scratch():
-    path = tempfile.mkdtemp(prefix="jgrasp-predict-test-")
-    yield path
-    shutil.rmtree(path, ignore_errors=True)
+def scratch(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("predict"))
 
 
 @pytest.fixture(scope="module")
