@@ -33,6 +33,7 @@ def test_environment_wins_and_empty_turns_it_off(tmp_path, monkeypatch, restore_
     assert compile_cache.enable(str(tmp_path / "cfg")) == str(tmp_path / "env")
     assert not (tmp_path / "cfg").exists()
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
-    before = jax.config.jax_compilation_cache_dir
+    assert jax.config.jax_compilation_cache_dir == str(tmp_path / "env")  # on, from the call above
     assert compile_cache.enable("") is None
-    assert jax.config.jax_compilation_cache_dir == before
+    assert not jax.config.jax_compilation_cache_dir
+    assert compile_cache.enable(None) is None and not jax.config.jax_compilation_cache_dir

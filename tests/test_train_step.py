@@ -28,15 +28,10 @@ def _setup(optim=None, loss=None, mode="pmap", replicas=1, ema=None):
     optimizer = st.make_optimizer(optim, 10)
     forward = sp.make_loss_fn(model, ts.tiny_loss, loss, ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3)))
     parallel = sp.Parallel(mode, tuple(jax.local_devices()[:1]), replicas=replicas)
-    lr_shape = lambda count: optimizer_shape(optim)(count)  # noqa: E731
+    lr_shape = st.lr_shape(optim, 10)
     fn = parallel.wrap(sp.make_train_step(forward, optimizer, ema_decay=ema, lr_shape=lr_shape,
                                           reduce=parallel.reduce))
     return model, optimizer, parallel, fn, loss
-
-
-def optimizer_shape(optim):
-    import optax
-    return optax.warmup_cosine_decay_schedule(0.0, 1.0, optim.warmup_steps, 10, optim.end_lr_ratio)
 
 
 def _train(fn, parallel, state, batches, key):

@@ -27,6 +27,9 @@ def default_dir() -> str:
 def enable(cache_dir: str | None) -> str | None:
     """Points JAX's persistent cache at ``cache_dir`` (created); returns the folder in use, or None if off.
 
+    ``JAX_COMPILATION_CACHE_DIR`` wins over ``cache_dir``; with neither (``""``/``None``)
+    the cache is off for what compiles from now on.
+
     Programs that compile in under a second are not stored (they are cheaper to
     compile than to read back). Takes effect even after earlier compilations in
     this process (JAX fixes its cache folder at the first compile otherwise). JAX
@@ -34,6 +37,8 @@ def enable(cache_dir: str | None) -> str | None:
     """
     path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or cache_dir
     if not path:
+        if jax.config.jax_compilation_cache_dir:  # on from an earlier run in this process: off now
+            use(None)
         return None
     path = os.path.abspath(os.path.expanduser(path))
     os.makedirs(path, exist_ok=True)

@@ -163,7 +163,7 @@ class Setup:
         return jax.device_get(jax.jit(fn)(init_key, hparams or {}))
 
     def train_step(self):
-        lr_shape = _lr_shape(self.config.optim, self.total_steps)
+        lr_shape = state_lib.lr_shape(self.config.optim, self.total_steps)
         fn = step_lib.make_train_step(self.forward, self.optimizer, ema_decay=self.config.optim.ema_decay,
                                       lr_shape=lr_shape, reduce=self.parallel.reduce)
         return self.parallel.wrap(fn)
@@ -173,14 +173,6 @@ class Setup:
         if self.replicas:
             fn = jax.vmap(fn, in_axes=(0, 0, None))
         return jax.jit(fn, compiler_options=self.parallel.compiler_options)
-
-
-def _lr_shape(optim_cfg, total_steps):
-    import optax
-
-    warmup = int(optim_cfg.warmup_steps)
-    return optax.warmup_cosine_decay_schedule(0.0, 1.0, warmup, max(total_steps, warmup + 1),
-                                              float(optim_cfg.end_lr_ratio))
 
 
 def validation_loss(setup: Setup, eval_fn, host_state, max_batches: int = 0) -> dict[str, np.ndarray]:

@@ -58,6 +58,16 @@ def _decay_mask(params: dict[str, jax.Array]) -> dict[str, bool]:
     return {group: group == DECAY for group in params}
 
 
+def lr_shape(optim_cfg, total_steps: int):
+    """The unit-peak learning-rate schedule ``step -> factor``: linear warm-up over
+    ``optim.warmup_steps`` from 0 to 1, then cosine decay to ``optim.end_lr_ratio`` at
+    ``total_steps``; the lr of a step is the (per-replica) peak lr times this factor."""
+    warmup = int(optim_cfg.warmup_steps)
+    return optax.warmup_cosine_decay_schedule(
+        init_value=0.0, peak_value=1.0, warmup_steps=warmup, decay_steps=max(int(total_steps), warmup + 1),
+        end_value=float(optim_cfg.end_lr_ratio))
+
+
 def make_optimizer(optim_cfg, total_steps: int) -> optax.GradientTransformation:
     """Clip by global norm, then AdamW with linear warm-up and cosine decay.
 
@@ -71,11 +81,7 @@ def make_optimizer(optim_cfg, total_steps: int) -> optax.GradientTransformation:
     because optax's schedule branches in Python on its peak value and so
     cannot take a traced one.
     """
-    warmup = int(optim_cfg.warmup_steps)
-    decay_steps = max(int(total_steps), warmup + 1)
-    shape = optax.warmup_cosine_decay_schedule(
-        init_value=0.0, peak_value=1.0, warmup_steps=warmup, decay_steps=decay_steps,
-        end_value=float(optim_cfg.end_lr_ratio))
+    shape = lr_shape(optim_cfg, total_steps)
 
     def make(learning_rate, weight_decay):
         adamw = optax.adamw(
@@ -88,14 +94,6 @@ def make_optimizer(optim_cfg, total_steps: int) -> optax.GradientTransformation:
 
     return optax.inject_hyperparams(make)(
         learning_rate=float(optim_cfg.lr), weight_decay=float(optim_cfg.weight_decay))
-
-
-def current_lr(opt_state, optim_cfg, total_steps: int, step) -> jax.Array:
-    """The lr applied at ``step`` (for logging)."""
-    warmup = int(optim_cfg.warmup_steps)
-    shape = optax.warmup_cosine_decay_schedule(
-        0.0, 1.0, warmup, max(int(total_steps), warmup + 1), float(optim_cfg.end_lr_ratio))
-    return opt_state.hyperparams["learning_rate"] * shape(step)
 
 
 def create_train_state(model, optimizer, key: jax.Array, image_shape: tuple[int, int, int],
