@@ -77,14 +77,12 @@ from absl import logging
 from data_pipeline import augment, features
 from data_pipeline import config as data_config
 from data_pipeline import targets as targets_lib
+from data_pipeline.formats import native
 from data_pipeline.sample import SampleError
 from jgrasp import geometry, grid
 
 _SHUFFLE_STREAM, _AUGMENT_STREAM = 0, 1
 _MAX_SKIP_TRIES = 32
-_PRIOR_FILE = "grasp_prior.npy"
-
-
 def derived_seed(seed: int, stream: int) -> int:
     """An independent 32-bit seed per use of the one root ``config.seed``."""
     return int(np.random.SeedSequence([int(seed), stream]).generate_state(1)[0])
@@ -181,7 +179,7 @@ def preprocess(rgb: np.ndarray, depth: np.ndarray, data_cfg: ml_collections.Conf
 
 def load_grasp_prior(root: str) -> np.ndarray:
     """``<root>/grasp_prior.npy`` ``[G, G] float32``, or a uniform prior if the dataset has none."""
-    path = os.path.join(root, _PRIOR_FILE)
+    path = os.path.join(root, native.GRASP_PRIOR_FILE)
     if not os.path.exists(path):
         logging.warning("%s not found: using a uniform grasp prior (M_g = local geometry term only).", path)
         return np.ones((64, 64), np.float32)

@@ -14,10 +14,10 @@ import numpy as np
 import onnx
 import pytest
 
+from data_pipeline.formats import native
 from jgrasp.export import contract as contract_lib
 from jgrasp.export import onnx_export, parity, trained
 from jgrasp.export.predictor import Predictor
-from jgrasp.train import checkpoint
 from tests import export_standin, train_data
 
 pytestmark = pytest.mark.xdist_group("export")
@@ -80,7 +80,7 @@ def test_metadata_carries_the_contract_and_the_prior_travels(exported):
     assert json.loads(props["jgrasp.decode"])["nms_iou"] == config.eval.nms_iou
     # The prior the network trained with: written into the run at train time, copied beside the model.
     data_prior = np.load(os.path.join(config.data.root, "grasp_prior.npy"))
-    run_prior = np.load(os.path.join(config.workdir, checkpoint.GRASP_PRIOR_FILE))
+    run_prior = np.load(os.path.join(config.workdir, native.GRASP_PRIOR_FILE))
     side = np.load(os.path.join(os.path.dirname(path), props["jgrasp.prior_file"]))
     np.testing.assert_array_equal(run_prior, data_prior)
     np.testing.assert_array_equal(side, data_prior)

@@ -27,6 +27,7 @@ import numpy as np
 
 from data_pipeline import config as data_config
 from data_pipeline import vocabulary
+from data_pipeline.formats import native
 from jgrasp import grid
 from jgrasp.errors import UserError
 
@@ -35,7 +36,7 @@ ANGLE_ENCODING = "sin2theta_cos2theta"
 """Head channels ``C+5:C+7`` are ``(sin 2θ, cos 2θ)`` unnormalised; θ = atan2 / 2 (:mod:`jgrasp.grid`)."""
 INPUT_NAME, OUTPUT_NAME = "images", "raw"
 PREFIX = "jgrasp."
-PRIOR_FILE = "grasp_prior.npy"
+PRIOR_FILE = native.GRASP_PRIOR_FILE
 
 
 class ContractError(UserError):

@@ -11,6 +11,7 @@ import ml_collections
 import numpy as np
 from absl import logging
 
+from data_pipeline.formats import native
 from jgrasp.export import contract as contract_lib
 from jgrasp.model import detector
 from jgrasp.train import checkpoint
@@ -61,7 +62,7 @@ def training_prior(workdir: str, config: ml_collections.ConfigDict) -> np.ndarra
     runs older than that file the data folder's, which is only right if the data did not change."""
     if config.data.channels != "full":
         return None
-    path = os.path.join(workdir, checkpoint.GRASP_PRIOR_FILE)
+    path = os.path.join(workdir, native.GRASP_PRIOR_FILE)
     if os.path.isfile(path):
         try:
             return contract_lib.check_prior(np.load(path), path)

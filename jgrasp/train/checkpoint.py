@@ -50,7 +50,6 @@ CONFIG_FILE = "config.json"
 CKPT_DIR = "ckpt"
 CORRUPT_DIR = "ckpt_corrupt"  # where a resume moves checkpoints that fail their digest
 DIGEST_ITEM = "digest"
-GRASP_PRIOR_FILE = "grasp_prior.npy"  # the M_g table the network trained with (channels="full")
 _PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "grain", "numpy", "ml-collections",
              "opencv-python-headless", "pybullet")
 
@@ -460,10 +459,11 @@ def write_run_files(workdir: str, config: ml_collections.ConfigDict) -> None:
         # The prior is part of the input contract: keep the table this run trains with beside its
         # checkpoints, so export and predict do not depend on the data folder still being there.
         from data_pipeline import pipeline  # the data stage
+        from data_pipeline.formats import native
 
-        tmp = os.path.join(workdir, f"{GRASP_PRIOR_FILE}.tmp.npy")
+        tmp = os.path.join(workdir, f"{native.GRASP_PRIOR_FILE}.tmp.npy")
         np.save(tmp, pipeline.load_grasp_prior(config.data.root))
-        os.replace(tmp, os.path.join(workdir, GRASP_PRIOR_FILE))
+        os.replace(tmp, os.path.join(workdir, native.GRASP_PRIOR_FILE))
 
 
 def _write_json(path: str, obj) -> None:
