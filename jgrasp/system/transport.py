@@ -41,27 +41,26 @@ class ZmqTransport:
         self.pub = self.context.socket(zmq.XPUB)
         self.pub.setsockopt(zmq.LINGER, linger_ms)
         self.pub.setsockopt(zmq.SNDHWM, 10000)
-        try:
-            self.pub.bind(pub_endpoint)
-        except zmq.ZMQError as e:
-            self.close()
-            raise UserError(f"cannot bind the packet socket on {pub_endpoint}: {e}") from e
-        self.pub_endpoint = self.pub.getsockopt_string(zmq.LAST_ENDPOINT)
         self.pull = None
+        self.pub_endpoint = self._bind(self.pub, pub_endpoint, "packet")
         self.feedback_endpoint = ""
         if feedback_endpoint:
             self.pull = self.context.socket(zmq.PULL)
             self.pull.setsockopt(zmq.LINGER, 0)
-            try:
-                self.pull.bind(feedback_endpoint)
-            except zmq.ZMQError as e:
-                self.close()
-                raise UserError(f"cannot bind the feedback socket on {feedback_endpoint}: {e}") from e
-            self.feedback_endpoint = self.pull.getsockopt_string(zmq.LAST_ENDPOINT)
+            self.feedback_endpoint = self._bind(self.pull, feedback_endpoint, "feedback")
         self.subscribers = 0
         self.published = 0
         self.received = 0
         self.errors: list[str] = []
+
+    def _bind(self, socket, endpoint: str, what: str) -> str:
+        """Binds ``socket`` on ``endpoint``; the endpoint it got (a ``*`` port resolved), or a UserError naming it."""
+        try:
+            socket.bind(endpoint)
+        except zmq.ZMQError as e:
+            self.close()
+            raise UserError(f"cannot bind the {what} socket on {endpoint}: {e}") from e
+        return socket.getsockopt_string(zmq.LAST_ENDPOINT)
 
     def __enter__(self):
         return self
