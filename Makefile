@@ -32,40 +32,40 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check jgrasp data_pipeline experiments tests
 
 data: $(STAMP)
-	$(PY) -m jgrasp.cli data --config=experiments/$(EXP).py $(ARGS)
+	$(PY) -m jgrasp.app.cli data --config=experiments/$(EXP).py $(ARGS)
 
 montage: $(STAMP)
-	$(PY) -m jgrasp.cli montage --config=experiments/$(EXP).py $(ARGS)
+	$(PY) -m jgrasp.app.cli montage --config=experiments/$(EXP).py $(ARGS)
 
 export-yolo: $(STAMP)
-	$(PY) -m jgrasp.cli export-yolo --config=experiments/$(EXP).py $(ARGS)
+	$(PY) -m jgrasp.app.cli export-yolo --config=experiments/$(EXP).py $(ARGS)
 
 train: $(STAMP)
-	$(PY) -m jgrasp.cli train --config=experiments/$(EXP).py $(ARGS)
+	$(PY) -m jgrasp.app.cli train --config=experiments/$(EXP).py $(ARGS)
 
 eval: $(STAMP)
-	$(PY) -m jgrasp.cli eval --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) $(ARGS)
+	$(PY) -m jgrasp.app.cli eval --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) $(ARGS)
 
 export: $(STAMP)
-	$(PY) -m jgrasp.cli export --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) $(ARGS)
+	$(PY) -m jgrasp.app.cli export --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) $(ARGS)
 
 predict: $(STAMP)
-	$(PY) -m jgrasp.cli predict --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) \
+	$(PY) -m jgrasp.app.cli predict --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) \
 		$(if $(ONNX),--onnx $(ONNX)) $(if $(INPUT),--input $(INPUT)) $(ARGS)
 
 stream: $(STAMP)
-	$(PY) -m jgrasp.cli stream --config=experiments/$(EXP).py --source $(SOURCE) $(if $(CKPT),--ckpt $(CKPT)) \
+	$(PY) -m jgrasp.app.cli stream --config=experiments/$(EXP).py --source $(SOURCE) $(if $(CKPT),--ckpt $(CKPT)) \
 		$(if $(ONNX),--onnx $(ONNX)) $(ARGS)
 
 system-report: $(STAMP)
-	$(PY) -m jgrasp.cli system-report --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) \
+	$(PY) -m jgrasp.app.cli system-report --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) \
 		$(if $(ONNX),--onnx $(ONNX)) $(ARGS)
 
 sweep: $(STAMP)
-	$(PY) -m jgrasp.cli sweep --sweep $(SWEEP) $(ARGS)
+	$(PY) -m jgrasp.app.cli sweep --sweep $(SWEEP) $(ARGS)
 
 model-info: $(STAMP)
-	$(PY) -m jgrasp.cli model-info --config=experiments/$(EXP).py $(ARGS)
+	$(PY) -m jgrasp.app.cli model-info --config=experiments/$(EXP).py $(ARGS)
 
 bench-data: $(STAMP)
 	$(PY) -m jgrasp.bench.data $(ARGS)

@@ -1,11 +1,11 @@
 """Label-consistent augmentation and letterboxing: pure functions of (arrays, parameters).
 
 Geometry is one 2x3 affine in the continuous pixel frame of
-:mod:`jgrasp.geometry` (origin at the top-left pixel *corner*, pixel ``(col,
+:mod:`jgrasp.core.geometry` (origin at the top-left pixel *corner*, pixel ``(col,
 row)`` centred at ``(col + 0.5, row + 0.5)``). The augmentation affine
 (rotation by any angle, flips, zoom + shift) is composed with the letterbox
 affine so that RGB, depth and the instance mask are resampled **once**, and
-the same matrix maps the grasps with :func:`jgrasp.geometry.transform_grasps`.
+the same matrix maps the grasps with :func:`jgrasp.core.geometry.transform_grasps`.
 Because images and labels go through the same matrix, a rectangle drawn on
 the image stays under its transformed label (tested).
 
@@ -21,7 +21,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 Affine = np.ndarray  # [2, 3] float64: q = A[:, :2] @ p + A[:, 2], continuous pixel coordinates
 

@@ -24,6 +24,12 @@ def num_input_channels(channels: str) -> int:
     return len(CHANNEL_SETS[channels])
 
 
+def image_shape(data_cfg) -> tuple[int, int, int]:
+    """``(S, S, C_in)`` of one network input: ``data.image_size`` square, Eq. 1's channels."""
+    size = int(data_cfg.image_size)
+    return (size, size, num_input_channels(data_cfg.channels))
+
+
 def default() -> ml_collections.ConfigDict:
     """The ``config.data`` section."""
     c = ml_collections.ConfigDict()

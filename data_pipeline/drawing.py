@@ -1,6 +1,6 @@
 """Drawing grasp rectangles: the one drawer behind the montage, the format preview and the eval overlays.
 
-Every picture shows the convention of :mod:`jgrasp.geometry` the same way: the
+Every picture shows the convention of :mod:`jgrasp.core.geometry` the same way: the
 jaws (edges 1→2 and 3→0, length ``h``) thick, the opening edges (0→1 and 2→3,
 along the closing direction, length ``w``) thin, optionally the closing axis
 and the centre.
@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 Colour = tuple[int, int, int]
 

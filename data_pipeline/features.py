@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 
 def visibility(visible_mask: np.ndarray, amodal_mask: np.ndarray, neighbourhood: int = 5,

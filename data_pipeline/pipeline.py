@@ -79,7 +79,7 @@ from data_pipeline import config as data_config
 from data_pipeline import targets as targets_lib
 from data_pipeline.formats import native
 from data_pipeline.sample import SampleError
-from jgrasp import geometry, grid
+from jgrasp.core import geometry, grid
 
 _SHUFFLE_STREAM, _AUGMENT_STREAM = 0, 1
 _MAX_SKIP_TRIES = 32

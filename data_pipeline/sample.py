@@ -12,7 +12,7 @@ key                    shape, dtype         meaning, units
                                             ``0.0`` = no reading (sensor hole). Never NaN:
                                             readers turn NaN into 0 or raise (config).
 ``instance_mask``      [H, W] int32         visible instance map: 0 background, ``i + 1`` = object i
-``grasps``             [N, 5] float32       (cx, cy, w, h, θ): pixels, radians (see jgrasp.geometry)
+``grasps``             [N, 5] float32       (cx, cy, w, h, θ): pixels, radians (see jgrasp.core.geometry)
 ``grasp_class``        [N] int32            class id of the grasped part (data_pipeline.vocabulary)
 ``grasp_object``       [N] int32            index of the object each grasp belongs to
 ``grasp_quality``      [N] float32          1.0 = succeeded in simulation / human label;
@@ -39,8 +39,8 @@ import numpy as np
 
 from data_pipeline import features
 from data_pipeline.vocabulary import UNKNOWN_SCENARIO
-from jgrasp import geometry
-from jgrasp.errors import UserError
+from jgrasp.core import geometry
+from jgrasp.core.errors import UserError
 
 Sample = dict[str, Any]
 

@@ -1,4 +1,4 @@
-"""Ground truth -> head targets on the anchor-free grid of :mod:`jgrasp.grid`.
+"""Ground truth -> head targets on the anchor-free grid of :mod:`jgrasp.core.grid`.
 
 Assignment rule (documented once, mirrored by the loss):
 
@@ -48,7 +48,7 @@ key            shape, dtype   meaning
 =============  =============  ===============================================
 
 With ``max_gt = G > 0`` the dict also carries the image's ground truth for assigners that
-work inside the loss (``config.loss.assigner = "tal"``, :mod:`jgrasp.assign`), padded to a
+work inside the loss (``config.loss.assigner = "tal"``, :mod:`jgrasp.train.assign`), padded to a
 static ``G`` (grasps whose centre is inside the image, in claim-priority order, the first
 ``G`` kept):
 
@@ -64,7 +64,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from jgrasp import grid
+from jgrasp.core import grid
 
 
 def encode_targets(

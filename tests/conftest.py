@@ -2,7 +2,7 @@
 
 Training code turns on ``config.train.compilation_cache_dir`` (the user's
 ``~/.cache/jgrasp/xla``); the environment variable wins over it
-(:mod:`jgrasp.train.compile_cache`), so tests never write there. Set before
+(:mod:`jgrasp.runtime.compile_cache`), so tests never write there. Set before
 JAX is imported, so subprocesses inherit it too.
 """
 

@@ -16,10 +16,9 @@ import numpy as np
 
 from experiments import tiny
 from jgrasp.model import detector
-from jgrasp.train import checkpoint
+from jgrasp.runtime import checkpoint
 from jgrasp.train import state as state_lib
 from jgrasp.train.layout import ParamLayout
-from jgrasp.train.loop import image_shape
 
 
 def tiny_config(data_root: str, workdir: str, *, modules: bool = True):
@@ -57,7 +56,7 @@ def write_checkpoint(config, step: int = 2, seed: int = 0) -> str:
     """Saves :func:`random_params` of ``config``'s model as checkpoint ``step`` (with the run files the
     trainer writes: config, grasp prior); returns the step folder."""
     model = detector.build_model(config.model, int(config.data.num_classes))
-    shape = image_shape(config)
+    shape = data_config.image_shape(config.data)
     layout = ParamLayout.of_model(model, shape)
     params = layout.ravel(random_params(model, shape, seed))
     optimizer = state_lib.make_optimizer(config.optim, int(config.train.steps))

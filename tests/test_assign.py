@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jgrasp import assign, grid
+from jgrasp.core import grid
+from jgrasp.train import assign
 
 SIZE = 64  # levels: 8x8 (stride 8), 4x4 (16), 2x2 (32); P = 84
 TABLE = grid.location_table(SIZE)

@@ -7,7 +7,7 @@ import pytest
 from data_pipeline import augment
 from data_pipeline import config as data_config
 from data_pipeline.sample import rasterize_grasps
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 
 def _close_grasps(a, b, atol=1e-4):

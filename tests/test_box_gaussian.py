@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jgrasp import box_gaussian as bg
+from jgrasp.train import box_gaussian as bg
 
 
 def _doubled(theta):

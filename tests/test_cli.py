@@ -10,7 +10,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "jgrasp.cli", *args], cwd=ROOT, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "jgrasp.app.cli", *args], cwd=ROOT, capture_output=True,
                           text=True, timeout=120)
 
 
@@ -55,8 +55,8 @@ def test_out_of_range_config_is_one_line_before_anything_is_built(tmp_path):
 
 
 def test_user_errors_exit_2_and_bugs_keep_their_traceback(monkeypatch, capsys):
-    from jgrasp import cli
-    from jgrasp.errors import ConfigError
+    from jgrasp.app import cli
+    from jgrasp.core.errors import ConfigError
 
     def config_error(command):
         raise ConfigError("config.x = 1: must be 2")

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from jgrasp.train import compile_cache
+from jgrasp.runtime import compile_cache
 
 
 @pytest.fixture

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from data_pipeline import targets
-from jgrasp import geometry, grid
+from jgrasp.core import geometry, grid
 from jgrasp.eval import decode, nms
 
 SIZE = 64

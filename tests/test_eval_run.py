@@ -20,9 +20,9 @@ import pytest
 from data_pipeline import config as data_config
 from data_pipeline import pipeline
 from data_pipeline.sample import SampleError
-from jgrasp import grid
 from jgrasp.bench.data import synthetic_samples
-from jgrasp.errors import ConfigError
+from jgrasp.core import grid
+from jgrasp.core.errors import ConfigError
 from jgrasp.eval import config as eval_config
 from jgrasp.eval import decode, metrics, report, run
 from tests.test_decode import raw_from_targets
@@ -146,7 +146,7 @@ def test_jitted_forward_end_to_end_report(tmp_path, splits):
 
 def test_evaluate_for_config_writes_report_for_checkpoints(tmp_path, splits, monkeypatch, capsys):
     from jgrasp.model import detector
-    from jgrasp.train import checkpoint
+    from jgrasp.runtime import checkpoint
 
     cfg = make_config(tmp_path)
     cfg.data.channels = "full"  # the checkpoints were trained on "rgb": eval must follow them

@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from jgrasp.train import sweep
+from jgrasp.app import sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXPERIMENTS = sorted(f[:-3] for f in os.listdir(os.path.join(ROOT, "experiments"))

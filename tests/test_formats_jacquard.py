@@ -10,7 +10,7 @@ import tifffile
 
 from data_pipeline.formats import jacquard
 from data_pipeline.sample import SampleError
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 S = 40
 

@@ -67,7 +67,7 @@ def test_preview_draws_jaws_across_the_closing_direction():
 
 def test_class_count_must_agree_with_the_data(tmp_path):
     """8 names in data.yaml and a config for 5 would train ids 5-7 as all-zero one-hot targets."""
-    from jgrasp.errors import ConfigError
+    from jgrasp.core.errors import ConfigError
 
     (tmp_path / "data.yaml").write_text("names: [a, b, c, d, e, f, g, h]\n")
     with pytest.raises(ConfigError, match=r"config.data.num_classes = 5 but .*data.yaml names 8 classes: "

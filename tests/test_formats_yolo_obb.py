@@ -12,7 +12,7 @@ import yaml
 from data_pipeline import vocabulary
 from data_pipeline.formats import native, splits, yolo_obb
 from data_pipeline.sample import SampleError, make_sample
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 H, W = 50, 100
 

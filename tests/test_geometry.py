@@ -5,7 +5,7 @@ import pytest
 import shapely
 from shapely.geometry import Polygon
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 
 def test_corners_hand_worked_axis_aligned():

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from data_pipeline import targets as targets_lib
-from jgrasp import grid, losses
+from jgrasp.core import grid
 from jgrasp.model import config as model_config
+from jgrasp.train import losses
 
 SIZE = 64
 NUM_CLASSES = 5

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import shapely
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 from jgrasp.eval import config as eval_config
 from jgrasp.eval import metrics
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jgrasp import grid
+from jgrasp.core import grid
 from jgrasp.model import config as model_config
 from jgrasp.model import detector
 

@@ -12,8 +12,8 @@ import pytest
 from data_pipeline import augment, pipeline
 from data_pipeline import config as data_config
 from data_pipeline.sample import SampleError
-from jgrasp import geometry, grid
 from jgrasp.bench.data import synthetic_samples
+from jgrasp.core import geometry, grid
 
 SIZE, BATCH, NUM = 64, 4, 10
 

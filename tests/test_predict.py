@@ -220,7 +220,7 @@ def test_missing_checkpoint_or_model(run, tmp_path):
 def test_cli_export_and_predict_report_a_missing_checkpoint_in_one_line(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     for command in ("export", "predict"):
-        out = subprocess.run([sys.executable, "-m", "jgrasp.cli", command, "--config=experiments/tiny.py",
+        out = subprocess.run([sys.executable, "-m", "jgrasp.app.cli", command, "--config=experiments/tiny.py",
                               f"--config.workdir={tmp_path / 'run'}", f"--input={tmp_path / 'x.png'}"],
                              cwd=root, capture_output=True, text=True, timeout=300)
         assert out.returncode != 0, command

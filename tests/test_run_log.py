@@ -1,4 +1,4 @@
-"""jgrasp.run_log: library INFO records go to the run's log file, the console keeps warnings."""
+"""jgrasp.runtime.run_log: library INFO records go to the run's log file, the console keeps warnings."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import logging
 import pytest
 from absl import logging as absl_logging
 
-from jgrasp import run_log
+from jgrasp.runtime import run_log
 
 
 @pytest.fixture

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from experiments import tiny
-from jgrasp.train import checkpoint, sweep
+from jgrasp.app import sweep
+from jgrasp.runtime import checkpoint
 from tests import train_data
 
 
@@ -48,9 +49,9 @@ def test_overrides_are_type_checked_and_paths_must_exist():
     base = tiny.get_config()
     assert sweep.apply_overrides(base, {"optim.lr": 3e-4}).optim.lr == 3e-4
     assert base.optim.lr == 1e-3  # the base is not modified
-    with pytest.raises(KeyError, match="no field 'lr_typo'"):
+    with pytest.raises(KeyError, match="optim.lr_typo.*no such config field"):
         sweep.apply_overrides(base, {"optim.lr_typo": 1.0})
-    with pytest.raises(KeyError, match="no section 'optimizer'"):
+    with pytest.raises(KeyError, match="optimizer.lr.*no such config field"):
         sweep.apply_overrides(base, {"optimizer.lr": 1.0})
     with pytest.raises(TypeError):
         sweep.apply_overrides(base, {"model.variant": 3})

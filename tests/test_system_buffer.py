@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 from jgrasp.system import buffer, detections
 from jgrasp.system.config import get_config
 

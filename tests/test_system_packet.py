@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from data_pipeline.synth import camera as cam_lib
-from jgrasp import geometry
+from jgrasp.core import geometry
 from jgrasp.system import packet
 
 

@@ -18,7 +18,7 @@ pytestmark = pytest.mark.xdist_group("predict")
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "jgrasp.cli", *args], cwd=ROOT, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "jgrasp.app.cli", *args], cwd=ROOT, capture_output=True,
                           text=True, timeout=300)
 
 

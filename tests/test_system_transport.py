@@ -9,7 +9,7 @@ import time
 import pytest
 import zmq
 
-from jgrasp.errors import UserError
+from jgrasp.core.errors import UserError
 from jgrasp.system import config as system_config
 from jgrasp.system import packet as packet_lib
 from jgrasp.system import runner

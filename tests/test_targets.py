@@ -3,7 +3,7 @@
 import numpy as np
 
 from data_pipeline import targets
-from jgrasp import grid
+from jgrasp.core import grid
 
 SIZE = 64  # levels: 8x8 (stride 8, locations 0..63), 4x4 (stride 16, 64..79), 2x2 (stride 32, 80..83)
 

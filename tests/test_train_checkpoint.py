@@ -12,7 +12,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from jgrasp.train import checkpoint
+from jgrasp.runtime import checkpoint
 from jgrasp.train import config as train_config
 from jgrasp.train import state as st
 from jgrasp.train.layout import ParamLayout
@@ -183,7 +183,7 @@ def test_checkpoint_carries_a_digest_of_every_array(tmp_path):
 
 
 def test_a_wrong_digest_names_the_checkpoint_and_the_array(tmp_path):
-    from jgrasp.errors import CorruptCheckpointError
+    from jgrasp.core.errors import CorruptCheckpointError
 
     _, workdir, _ = _saved_run(tmp_path, steps=(2,))
     path = os.path.join(workdir, "ckpt", "2", "digest", "metadata")
@@ -196,7 +196,7 @@ def test_a_wrong_digest_names_the_checkpoint_and_the_array(tmp_path):
 
 
 def test_flipped_bytes_or_a_truncated_file_fail_to_load(tmp_path):
-    from jgrasp.errors import CorruptCheckpointError
+    from jgrasp.core.errors import CorruptCheckpointError
 
     _, workdir, _ = _saved_run(tmp_path, steps=(2,))
     step_dir = os.path.join(workdir, "ckpt", "2")
@@ -214,7 +214,7 @@ def test_flipped_bytes_or_a_truncated_file_fail_to_load(tmp_path):
 
 
 def test_non_finite_parameters_are_refused(tmp_path):
-    from jgrasp.errors import CorruptCheckpointError
+    from jgrasp.core.errors import CorruptCheckpointError
 
     def with_nan(step):
         s = _host_state(step)
@@ -243,7 +243,7 @@ def test_resume_falls_back_to_the_previous_intact_checkpoint(tmp_path, capsys):
     assert os.path.isdir(os.path.join(workdir, "ckpt_corrupt", "4"))
     # Nothing intact left: one clear error, not a silent fresh start.
     _damage_arrays(os.path.join(workdir, "ckpt", "2"))
-    from jgrasp.errors import CheckpointError
+    from jgrasp.core.errors import CheckpointError
 
     with checkpoint.make_manager(workdir, config.train) as manager:
         with pytest.raises(CheckpointError, match="no intact checkpoint left"):

@@ -3,8 +3,8 @@
 import pytest
 
 from experiments import paper, quickstart, tiny
-from jgrasp.errors import ConfigError
-from jgrasp.train.config_check import check_config
+from jgrasp.core.errors import ConfigError
+from jgrasp.runtime.config_check import check_config
 
 
 @pytest.mark.parametrize("field, value, message", [

@@ -20,7 +20,9 @@ import numpy as np
 import pytest
 
 from experiments import tiny
-from jgrasp.train import checkpoint, loop
+from jgrasp.app import experiment
+from jgrasp.runtime import checkpoint
+from jgrasp.train import loop
 from tests import train_data
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -74,7 +76,7 @@ def params_hash(params) -> str:
 @pytest.fixture(scope="module")
 def reference_run(cache_dir, data_root, scratch):
     workdir = os.path.join(scratch, "reference")
-    result = loop.train_and_evaluate(tiny_config(data_root, workdir))
+    result = experiment.train_and_evaluate(tiny_config(data_root, workdir))
     return workdir, result
 
 
@@ -212,10 +214,10 @@ def test_dataset_from_other_scene_settings_is_used_with_a_warning(tmp_path, caps
     config.data.root = str(tmp_path)
     manifest = tmp_path / "manifest.json"
     manifest.write_text(json.dumps({"fingerprint": generate.fingerprint(config)}))
-    loop.ensure_dataset(config)
+    experiment.ensure_dataset(config)
     assert "warning" not in capsys.readouterr().out
     config.scenes.camera_height_m = (0.3, 0.4)
-    loop.ensure_dataset(config)
+    experiment.ensure_dataset(config)
     out = capsys.readouterr().out
     assert "warning" in out and str(manifest) in out and generate.fingerprint(config) in out
     assert sorted(os.listdir(tmp_path)) == ["manifest.json"]  # nothing generated, nothing deleted
@@ -233,7 +235,7 @@ def _copy_of_reference(reference_run, scratch, name):
 
 
 def test_steps_below_the_last_checkpoint_is_an_error_and_equal_says_so(reference_run, data_root, scratch, capsys):
-    from jgrasp.errors import ConfigError
+    from jgrasp.core.errors import ConfigError
 
     workdir = _copy_of_reference(reference_run, scratch, "already")
     config = tiny_config(data_root, workdir)
@@ -257,7 +259,7 @@ def test_changed_config_on_resume_is_one_visible_line(reference_run, data_root, 
 
 
 def test_another_experiments_workdir_and_an_unwritable_one(reference_run, data_root, scratch, tmp_path, monkeypatch):
-    from jgrasp.errors import CheckpointError
+    from jgrasp.core.errors import CheckpointError
 
     config = tiny_config(data_root, reference_run[0])
     config.name = "quickstart"
@@ -274,7 +276,7 @@ def test_another_experiments_workdir_and_an_unwritable_one(reference_run, data_r
 
 def test_labels_that_never_land_in_the_image_stop_the_run(cache_dir, scratch):
     """Labels read at the wrong scale give no positive targets and a low loss that looks like success."""
-    from jgrasp.errors import UserError
+    from jgrasp.core.errors import UserError
 
     root = train_data.write_dataset(os.path.join(scratch, "data-missed"), size=64, shift=3.0)
     config = tiny_config(root, os.path.join(scratch, "missed"))

@@ -28,7 +28,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments import tiny  # noqa: E402
-from jgrasp.train import distributed, loop  # noqa: E402
+from jgrasp.runtime import distributed  # noqa: E402
+from jgrasp.train import loop  # noqa: E402
 
 distributed.maybe_initialize_distributed()
 time.sleep(late_s)

@@ -30,7 +30,7 @@ DEGENERATE_POLICIES = ("error", "skip")
 MM = 1e-3  # metres per millimetre: the unit of integer depth images (16-bit PNG / TIFF)
 INDEX_TO_CORNER = 0.5
 """Cornell and Jacquard give pixel *indices* (pixel i spans [i - 0.5, i + 0.5]);
-jgrasp.geometry puts pixel i's centre at i + 0.5. Label x/y get this offset."""
+jgrasp.core.geometry puts pixel i's centre at i + 0.5. Label x/y get this offset."""
 
 
 def check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
@@ -109,7 +109,7 @@ def keep_valid_grasps(grasps: np.ndarray, degenerate: str, source: str) -> np.nd
     """Boolean ``[N]`` of usable grasps under the ``degenerate`` policy.
 
     A grasp is degenerate when a value is non-finite or w or h is not positive
-    (jgrasp.geometry.validate_grasps' rule).
+    (jgrasp.core.geometry.validate_grasps' rule).
     """
     g = np.asarray(grasps, np.float64).reshape(-1, 5)
     ok = np.isfinite(g).all(axis=1) & (np.nan_to_num(g[:, 2]) > 0) & (np.nan_to_num(g[:, 3]) > 0)

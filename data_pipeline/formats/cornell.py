@@ -51,7 +51,7 @@ import numpy as np
 
 from data_pipeline.formats import common, splits
 from data_pipeline.sample import Sample, SampleError, make_sample, rasterize_grasps
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 DEPTH_CHOICES = ("auto", "tiff", "pcd", "none")
 

@@ -35,7 +35,7 @@ import numpy as np
 
 from data_pipeline.formats import common, splits
 from data_pipeline.sample import Sample, SampleError, make_sample
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 DEPTH_CHOICES = ("perfect", "stereo", "none")
 _SUFFIX = "_grasps.txt"

@@ -64,7 +64,7 @@ def main(_):
 
 
 if __name__ == "__main__":
-    # Flags are defined here, not at import, so importing this module next to jgrasp.cli
+    # Flags are defined here, not at import, so importing this module next to jgrasp.app.cli
     # (which defines --out too) cannot raise DuplicateFlagError.
     _FORMAT = flags.DEFINE_enum("format", "native", ["native", "cornell", "jacquard", "yolo_obb"], "Dataset format.")
     _ROOT = flags.DEFINE_string("root", None, "Dataset folder.", required=True)

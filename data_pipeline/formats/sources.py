@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from data_pipeline import vocabulary
 from data_pipeline.formats import cornell, jacquard, native, yolo_obb
-from jgrasp.errors import ConfigError
+from jgrasp.core.errors import ConfigError
 
 FORMATS = ("native", "cornell", "jacquard", "yolo_obb")
 

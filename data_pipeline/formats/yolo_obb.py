@@ -46,7 +46,7 @@ from tqdm import tqdm
 from data_pipeline import vocabulary
 from data_pipeline.formats import common, native, splits
 from data_pipeline.sample import Sample, SampleError, make_sample
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 DEPTH_EXTENSIONS = (".png", ".tiff", ".tif")

@@ -6,7 +6,7 @@ Frames:
   ``z = 0``, ``z`` up, metres.
 * ``cam``: OpenCV camera frame: ``x`` right, ``y`` down, ``z`` along the optical
   axis (forward), metres. ``T_base_cam`` (4x4) maps cam coordinates to base.
-* pixels: jgrasp.geometry's convention, ``u = fx·x/z + cx`` with pixel ``(col,
+* pixels: jgrasp.core.geometry's convention, ``u = fx·x/z + cx`` with pixel ``(col,
   row)`` centred at ``(col + 0.5, row + 0.5)``; ``K = [[f, 0, W/2], [0, f, H/2],
   [0, 0, 1]]``, which is exactly where OpenGL (PyBullet) puts pixel centres.
 
@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 import pybullet
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 # OpenGL camera (x right, y up, z backward) -> OpenCV camera (x right, y down, z forward).
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -1,6 +1,6 @@
 """Generating a synthetic dataset: one scene -> one sample; shards of scenes in parallel, resumable.
 
-Entry point: :func:`generate_for_config` (``python -m jgrasp.cli data``).
+Entry point: :func:`generate_for_config` (``python -m jgrasp.app.cli data``).
 
 Determinism: scene ``i`` is a pure function of ``(config.seed +
 config.scenes.seed_offset, i)`` and ``config.scenes``: its random streams come

@@ -210,7 +210,7 @@ def _grasp_pose(grasp_px, depth, K, T_base_cam):
 def execute_grasp(scene_spec: str, grasp_px, depth, K, T_base_cam) -> dict:
     """Executes a pixel grasp in the scene of ``scene_spec`` (a sample's JSON ``scene_spec``).
 
-    ``grasp_px``: ``(cx, cy, w, h, θ)`` pixels/radians (jgrasp.geometry); the
+    ``grasp_px``: ``(cx, cy, w, h, θ)`` pixels/radians (jgrasp.core.geometry); the
     centre's 3-D point comes from ``depth [H, W]`` (metres, 0 = hole; nearby
     valid readings are used) and ``K [3, 3]``, then ``T_base_cam [4, 4]``;
     ``w`` back-projected at that depth is the initial finger opening.

@@ -46,7 +46,7 @@ import numpy as np
 from data_pipeline.synth import camera as cam_lib
 from data_pipeline.synth import gripper as gripper_lib
 from data_pipeline.synth import parts as parts_lib
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 CLEARANCE_M = 0.01  # free space each side between the part and an open finger
 # Largest distance between a candidate's centre and its centre read back from the sensor depth.

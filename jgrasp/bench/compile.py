@@ -60,16 +60,15 @@ def _abstract_flat(layout) -> dict[str, jax.ShapeDtypeStruct]:
 
 def fwd_bwd_time(config) -> dict[str, float]:
     """Trace/lower and compile seconds of ``grad`` of the loss of ``config``'s model (flat parameters, as trained)."""
-    from jgrasp import losses
     from jgrasp.model import detector
+    from jgrasp.train import losses
     from jgrasp.train import state as state_lib
     from jgrasp.train.layout import ParamLayout
-    from jgrasp.train.loop import image_shape
     from jgrasp.train.step import make_loss_fn
 
     model = detector.build_model(config.model, config.data.num_classes)
     batch = _abstract_batch(config)
-    layout = ParamLayout.of_model(model, image_shape(config))
+    layout = ParamLayout.of_model(model, data_config.image_shape(config.data))
     params = _abstract_flat(layout)
     weights = {k: jnp.float32(v) for k, v in state_lib.loss_weight_fields(config.loss).items()}
     forward = make_loss_fn(model, losses.total_loss, config.loss, layout)
@@ -87,10 +86,9 @@ def optimizer_time(config) -> dict[str, float]:
     from jgrasp.model import detector
     from jgrasp.train import state as state_lib
     from jgrasp.train.layout import ParamLayout
-    from jgrasp.train.loop import image_shape
 
     model = detector.build_model(config.model, config.data.num_classes)
-    params = _abstract_flat(ParamLayout.of_model(model, image_shape(config)))
+    params = _abstract_flat(ParamLayout.of_model(model, data_config.image_shape(config.data)))
     optimizer = state_lib.make_optimizer(config.optim, 1000)
     opt_state = jax.eval_shape(optimizer.init, params)
 
@@ -112,14 +110,14 @@ def train_step_time(config, optimizer=None) -> dict[str, float]:
     import dataclasses
 
     from jgrasp.train import state as state_lib
-    from jgrasp.train.loop import Setup, image_shape
+    from jgrasp.train.loop import Setup
 
     setup = Setup.create(config)
     if optimizer is not None:
         setup = dataclasses.replace(setup, optimizer=optimizer)
     ema = config.optim.ema_decay is not None
     state = jax.eval_shape(lambda k: state_lib.create_train_state(
-        setup.model, setup.optimizer, k, image_shape(config), config.loss, ema=ema), jax.random.key(0))
+        setup.model, setup.optimizer, k, data_config.image_shape(config.data), config.loss, ema=ema), jax.random.key(0))
     batch = _abstract_batch(config)
     if setup.parallel.mode == "pmap":  # leading device axis (one device)
         def lead(x):
@@ -136,11 +134,10 @@ def train_step_time(config, optimizer=None) -> dict[str, float]:
 def init_time(config, impl: str = "threefry2x32") -> dict[str, float]:
     """Trace/lower and compile seconds of ``model.init`` (one image) under ``jit``."""
     from jgrasp.model import detector
-    from jgrasp.train.loop import image_shape
 
     model = detector.build_model(config.model, config.data.num_classes)
     key = jax.random.key(0, impl=impl)
-    return _timed(lambda k: model.init(k, jnp.zeros((1, *image_shape(config)), jnp.float32)), key)
+    return _timed(lambda k: model.init(k, jnp.zeros((1, *data_config.image_shape(config.data)), jnp.float32)), key)
 
 
 def main(argv=None) -> dict:

@@ -103,7 +103,7 @@ def draw_batch(batch: dict, path: str, rows: int = 4) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from jgrasp import geometry, grid
+    from jgrasp.core import geometry, grid
 
     image = batch["image"]
     b, size, _, c = image.shape

@@ -19,10 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from jgrasp import grid, losses
+from jgrasp.core import grid
 from jgrasp.model import config as model_config
 from jgrasp.model import detector
 from jgrasp.model.info import compiled_flops
+from jgrasp.train import losses
 
 
 def _empty_targets(batch: int, size: int) -> dict:

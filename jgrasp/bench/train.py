@@ -7,7 +7,7 @@ Measures, on synthetic batches of the right shapes (no dataset needed):
    compile on this 2-core box varies by ±2 s from run to run), with XLA's
    defaults and with ``config.train.fast_compile`` interleaved, and read back
    from an empty persistent compilation cache
-   (:mod:`jgrasp.train.compile_cache`, what a repeated run pays);
+   (:mod:`jgrasp.runtime.compile_cache`, what a repeated run pays);
 2. train throughput (images/s) of ``n`` and ``s`` at 320 px after compilation,
    and of ``n`` on ``--crop`` px crops (``config.data.train_crop``, the
    quickstart's crop phase), each with and without ``fast_compile``, with the
@@ -28,16 +28,15 @@ from typing import Any
 import jax
 import numpy as np
 
-from jgrasp import grid
 from jgrasp.bench import results as bench_results
+from jgrasp.core import grid
 
 
 def synthetic_batch(config, rng: np.random.Generator) -> dict:
     """A batch with the pipeline's shapes and plausible values (targets on ~2 % of locations)."""
-    from jgrasp.train.loop import image_shape
 
     b = int(config.data.batch_size)
-    s, _, c = image_shape(config)
+    s, _, c = data_config.image_shape(config.data)
     p = grid.num_locations(s)
     theta = rng.uniform(-np.pi / 2, np.pi / 2, (b, p))
     obj = (rng.random((b, p)) < 0.02).astype(np.float32)
@@ -91,7 +90,7 @@ def cached_compile_time(config) -> dict[str, float]:
     import shutil
     import tempfile
 
-    from jgrasp.train import compile_cache
+    from jgrasp.runtime import compile_cache
 
     before = jax.config.jax_compilation_cache_dir
     folder = tempfile.mkdtemp(prefix="jgrasp-bench-cache-")

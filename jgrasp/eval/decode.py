@@ -1,6 +1,6 @@
 """Raw head outputs -> scored grasp candidates (jitted).
 
-The raw layout is :mod:`jgrasp.grid`'s: per flattened location ``[C class
+The raw layout is :mod:`jgrasp.core.grid`'s: per flattened location ``[C class
 logits | obj | tx ty | log w/s, log h/s | sin2θ cos2θ]``. A candidate is::
 
     cx = (gx + 2σ(tx) − 0.5)·s      w = s·exp(log w/s)      θ = atan2(sin2θ, cos2θ) / 2
@@ -20,7 +20,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from jgrasp import grid
+from jgrasp.core import grid
 
 
 @functools.partial(jax.jit, static_argnames=("image_size", "num_classes", "top_k", "per_class", "strides"))
@@ -29,7 +29,7 @@ def decode(raw: jax.Array, *, image_size: int, num_classes: int, top_k: int,
     """Decodes a batch of raw head outputs into its ``top_k`` best candidates.
 
     Args:
-      raw: ``[B, P, C + 7]`` float32 logits in the :mod:`jgrasp.grid` layout.
+      raw: ``[B, P, C + 7]`` float32 logits in the :mod:`jgrasp.core.grid` layout.
       image_size: input side ``S`` in pixels (fixes ``P`` and the grid).
       num_classes: ``C``.
       top_k: candidates kept per image (static); clipped to the number available.

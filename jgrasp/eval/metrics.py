@@ -93,7 +93,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 from jgrasp.eval.nms import rotated_iou_sparse
 
 SIZE_NAMES = ("small", "medium", "large")

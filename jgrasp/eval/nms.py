@@ -13,13 +13,13 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 
 def rotated_iou_sparse(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pairwise rotated IoU of ``a [N, 5]`` and ``b [M, 5]`` -> ``[N, M]`` float64.
 
-    Equal to :func:`jgrasp.geometry.rotated_iou_matrix`; only pairs whose
+    Equal to :func:`jgrasp.core.geometry.rotated_iou_matrix`; only pairs whose
     bounding boxes overlap are intersected.
     """
     a = np.asarray(a, np.float64).reshape(-1, 5)

@@ -44,7 +44,7 @@ def default_checkpoint(config: ml_collections.ConfigDict) -> str:
     missing = FileNotFoundError(f"no checkpoint under {ckpt_dir}: run make train EXP={config.name} first")
     if not os.path.isdir(ckpt_dir) or not os.listdir(ckpt_dir):
         raise missing
-    from jgrasp.train import checkpoint  # the train stage
+    from jgrasp.runtime import checkpoint  # the train stage
 
     steps = checkpoint.checkpoint_steps(config.workdir)
     step = steps["best"] if steps["best"] is not None else steps["latest"]
@@ -66,8 +66,8 @@ def _run_name(path: str) -> str:
 def eval_data_config(config: ml_collections.ConfigDict, trained: ml_collections.ConfigDict | None,
                      ckpt: str) -> ml_collections.ConfigDict:
     """``config`` with the checkpoint's input contract (size, channels, normalisation; a network reads only
-    what it was trained on) and a class count that agrees: :func:`jgrasp.train.checkpoint.trained_input_config`."""
-    from jgrasp.train import checkpoint  # the train stage
+    what it was trained on) and a class count that agrees: :func:`jgrasp.runtime.checkpoint.trained_input_config`."""
+    from jgrasp.runtime import checkpoint  # the train stage
 
     return checkpoint.trained_input_config(config, trained, ckpt)
 
@@ -262,8 +262,7 @@ def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = No
     """
     from data_pipeline.formats import sources as sources_lib  # the formats stage
     from jgrasp.model import detector  # the model stage
-    from jgrasp.train import checkpoint, compile_cache, config_check  # the train stage
-    from jgrasp.train.loop import image_shape
+    from jgrasp.runtime import checkpoint, compile_cache, config_check  # the train stage
 
     # Everything that can fail is checked before the first checkpoint is evaluated.
     config_check.check_config(config)
@@ -283,7 +282,7 @@ def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = No
         model_cfg = trained.model if trained is not None and "model" in trained else config.model
         num_classes = int(run_config.data.num_classes)
         model = detector.build_model(model_cfg, num_classes)
-        detector.check_params(model, params, image_shape(run_config), path)
+        detector.check_params(model, params, data_config.image_shape(run_config.data), path)
         loaded.append((path, run_config, model, params))
     runs = []
     for path, run_config, model, params in loaded:

@@ -28,12 +28,12 @@ import numpy as np
 from data_pipeline import config as data_config
 from data_pipeline import vocabulary
 from data_pipeline.formats import native
-from jgrasp import grid
-from jgrasp.errors import UserError
+from jgrasp.core import grid
+from jgrasp.core.errors import UserError
 
 CONTRACT_VERSION = 1
 ANGLE_ENCODING = "sin2theta_cos2theta"
-"""Head channels ``C+5:C+7`` are ``(sin 2θ, cos 2θ)`` unnormalised; θ = atan2 / 2 (:mod:`jgrasp.grid`)."""
+"""Head channels ``C+5:C+7`` are ``(sin 2θ, cos 2θ)`` unnormalised; θ = atan2 / 2 (:mod:`jgrasp.core.grid`)."""
 INPUT_NAME, OUTPUT_NAME = "images", "raw"
 PREFIX = "jgrasp."
 PRIOR_FILE = native.GRASP_PRIOR_FILE
@@ -148,7 +148,7 @@ def to_metadata(contract: Contract) -> dict[str, str]:
         "contract_version": str(CONTRACT_VERSION),
         "input_name": INPUT_NAME, "output_name": OUTPUT_NAME,
         "input_layout": "NHWC [B, S, S, C] float32",
-        "output_layout": "[B, P, C + 7] float32 raw head (jgrasp.grid): class logits | obj | tx ty | "
+        "output_layout": "[B, P, C + 7] float32 raw head (jgrasp.core.grid): class logits | obj | tx ty | "
                          "log w/s, log h/s | sin2θ cos2θ; P = Σ (S / stride)²",
         "image_size": str(c.image_size),
         "channels": c.channels,

@@ -9,7 +9,7 @@
 
 The graph takes ``images [B, S, S, C] float32`` (NHWC, ``B`` dynamic, channels
 as the contract orders them) and returns ``raw [B, P, C + 7] float32``, the head
-in the :mod:`jgrasp.grid` layout; decoding and the rotated NMS stay on the host
+in the :mod:`jgrasp.core.grid` layout; decoding and the rotated NMS stay on the host
 (:class:`~jgrasp.export.predictor.Predictor`). Parameters are baked in as initializers.
 """
 
@@ -25,7 +25,7 @@ from absl import logging
 from jgrasp.export import contract as contract_lib
 from jgrasp.export import parity, trained
 from jgrasp.export.predictor import Predictor
-from jgrasp.train import checkpoint
+from jgrasp.runtime import checkpoint
 
 MODEL_FILE = "model.onnx"
 

@@ -22,7 +22,7 @@ import dataclasses
 
 import numpy as np
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 RAW_TOLERANCE = 1e-4
 # What a raw difference within RAW_TOLERANCE can do to a decoded grasp: sizes are s·exp(raw), so they

@@ -7,7 +7,7 @@ edges thin, ``class score`` at the centre) and, for all images and detections,
 
     {image_id: [{cx, cy, w, h, theta, cls, class_name, score}, ...]}
 
-in original-image pixels, θ in radians (the closing direction, :mod:`jgrasp.geometry`).
+in original-image pixels, θ in radians (the closing direction, :mod:`jgrasp.core.geometry`).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from data_pipeline import drawing
-from jgrasp.errors import UserError
+from jgrasp.core.errors import UserError
 from jgrasp.export import inputs as inputs_lib
 from jgrasp.export.predictor import Detections, Predictor
 

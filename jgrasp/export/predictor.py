@@ -37,7 +37,7 @@ class Detections:
     """One image's grasps after NMS, best first.
 
     ``grasps [N, 5]`` float64 (cx, cy, w, h, θ) in original-image pixels / radians (θ = closing
-    direction, :mod:`jgrasp.geometry`); ``cls [N]`` int64; ``score [N]`` float64 in [0, 1].
+    direction, :mod:`jgrasp.core.geometry`); ``cls [N]`` int64; ``score [N]`` float64 in [0, 1].
     """
 
     grasps: np.ndarray

@@ -14,7 +14,7 @@ from absl import logging
 from data_pipeline.formats import native
 from jgrasp.export import contract as contract_lib
 from jgrasp.model import detector
-from jgrasp.train import checkpoint
+from jgrasp.runtime import checkpoint
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,12 +85,11 @@ def _train_git_commit(workdir: str) -> str:
 
 def load_trained(path: str) -> TrainedRun:
     """Loads the checkpoint at ``path`` (see :func:`resolve_checkpoint`) with its model and contract."""
-    from jgrasp.train.loop import image_shape  # the train stage's one definition of the input shape
 
     workdir, step_dir, step = resolve_checkpoint(path)
     params, config = checkpoint.load_params(step_dir)
     model = detector.build_model(config.model, int(config.data.num_classes))
-    detector.check_params(model, params, image_shape(config), step_dir)
+    detector.check_params(model, params, data_config.image_shape(config.data), step_dir)
     prior = training_prior(workdir, config)
     contract = contract_lib.from_run_config(
         config, checkpoint=step_dir, step=step, git_commit=checkpoint.run_info()["git_commit"] or "",

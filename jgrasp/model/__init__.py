@@ -12,10 +12,10 @@ fusion.py          Eq. 8 bidirectional softmax-weighted fusion
 enhance.py         Eq. 10 gradient-enhanced features
 context.py         Eq. 11 local softmax context compensation
 rotation.py        Eq. 12 rotation-kernel aggregation (folded and K-conv forms)
-head.py            anchor-free head in the :mod:`jgrasp.grid` channel layout
+head.py            anchor-free head in the :mod:`jgrasp.core.grid` channel layout
 detector.py        ``build_model(model_cfg, num_classes)``: the whole network
 info.py            ``print_model_info(config)``: parameters and FLOPs
 =================  ==========================================================
 
-The loss (Eq. 9, Eq. 13) is :mod:`jgrasp.losses`.
+The loss (Eq. 9, Eq. 13) is :mod:`jgrasp.train.losses`.
 """

@@ -94,13 +94,13 @@ def loss_default() -> ml_collections.ConfigDict:
     c.center_weight = 1.0  # η1: ‖ĉ − c‖² on decoded offsets, cells
     c.size_weight = 1.0  # η2: ‖ŝ − s‖₁ on log sizes
     c.angle_term_weight = 1.0  # η3: |1 − cos(2θ̂ − 2θ)|
-    # IoU-aware rotated box term (jgrasp.box_gaussian), added to L_box as η4 · ℓ:
+    # IoU-aware rotated box term (jgrasp.train.box_gaussian), added to L_box as η4 · ℓ:
     c.box_iou = "none"  # "none" (Eq. 13 only, the paper) | "probiou" (1 − ProbIoU) | "kld" (MMRotate KLD)
     c.iou_term_weight = 1.0  # η4 (only read when box_iou != "none"); η1 = η2 = 0 leaves ℓ alone
     # objectness target at positives: "binary" (1) | "probiou" (detached ProbIoU of the prediction)
     c.obj_target = "binary"
     # positives: "rule" (data_pipeline.targets, fixed before training) | "tal" (task-aligned, in
-    # the loss, jgrasp.assign; needs data.targets.max_gt > 0)
+    # the loss, jgrasp.train.assign; needs data.targets.max_gt > 0)
     c.assigner = "rule"
     c.tal_topk = 10  # TAL: candidates kept per ground-truth grasp
     c.tal_alpha = 0.5  # TAL metric score^α · ProbIoU^β (YOLOv8's α, β)

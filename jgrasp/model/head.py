@@ -1,4 +1,4 @@
-"""Anchor-free grasp head: one 1x1 conv per level, raw channels in the :mod:`jgrasp.grid` layout.
+"""Anchor-free grasp head: one 1x1 conv per level, raw channels in the :mod:`jgrasp.core.grid` layout.
 
 Per location ``C + 7`` raw values::
 
@@ -27,7 +27,7 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
-from jgrasp import grid
+from jgrasp.core import grid
 
 Dtype = Any
 

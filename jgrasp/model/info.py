@@ -1,4 +1,4 @@
-"""``python -m jgrasp.cli model-info``: parameter count and forward FLOPs of the configured model."""
+"""``python -m jgrasp.app.cli model-info``: parameter count and forward FLOPs of the configured model."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 
 from data_pipeline import config as data_config
-from jgrasp import grid
+from jgrasp.core import grid
 from jgrasp.model import detector
 
 

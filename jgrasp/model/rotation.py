@@ -4,7 +4,7 @@
 rotated by ``φ_k = 2πk/K`` (``k = 0 … K−1``), resampled on the kernel grid by
 bilinear interpolation (exact at multiples of 90°; taps rotated outside the
 grid are dropped). The rotation turns from ``+x`` towards ``+y`` (clockwise
-on screen, y down), the grasp-angle convention of :mod:`jgrasp.geometry`.
+on screen, y down), the grasp-angle convention of :mod:`jgrasp.core.geometry`.
 
 Two forms:
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jgrasp.errors import UserError
+from jgrasp.core.errors import UserError
 from jgrasp.system.frames import SensorFrame
 from jgrasp.system.sources import read_camera_file
 

@@ -56,7 +56,7 @@ import ml_collections
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 from jgrasp.system.detections import Detections
 
 _NOT_ALLOWED = 1e6  # cost of a gated-out pair: never chosen over an allowed one

@@ -37,7 +37,7 @@ from collections.abc import Iterable, Mapping
 import ml_collections
 import numpy as np
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 from jgrasp.system import packet as packet_lib
 from jgrasp.system.buffer import Track
 

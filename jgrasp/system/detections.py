@@ -13,7 +13,7 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 
 @dataclasses.dataclass(frozen=True)

@@ -38,7 +38,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from data_pipeline.synth import camera as cam_lib
-from jgrasp import geometry
+from jgrasp.core import geometry
 
 SCHEMA_VERSION = 1
 

@@ -53,7 +53,7 @@ from data_pipeline.synth import labels as labels_lib
 from data_pipeline.synth import render as render_lib
 from data_pipeline.synth import scenes as scenes_lib
 from data_pipeline.vocabulary import class_id
-from jgrasp.errors import UserError
+from jgrasp.core.errors import UserError
 from jgrasp.export import inputs
 from jgrasp.system.frames import SensorFrame
 

@@ -18,7 +18,7 @@ import os
 import ml_collections
 
 from data_pipeline.synth import generate
-from jgrasp.errors import UserError
+from jgrasp.core.errors import UserError
 from jgrasp.export import predict as predict_lib
 from jgrasp.system import config as system_config
 from jgrasp.system import runner, sources

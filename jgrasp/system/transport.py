@@ -25,7 +25,7 @@ import json
 
 import zmq
 
-from jgrasp.errors import UserError
+from jgrasp.core.errors import UserError
 from jgrasp.system import packet as packet_lib
 from jgrasp.system import runner
 

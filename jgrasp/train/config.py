@@ -10,7 +10,7 @@ from __future__ import annotations
 import ml_collections
 from ml_collections import config_dict
 
-from jgrasp.train import compile_cache
+from jgrasp.runtime import compile_cache
 
 
 def optim_default() -> ml_collections.ConfigDict:
@@ -64,7 +64,7 @@ def train_default() -> ml_collections.ConfigDict:
       parameters and optimiser state.)
       progress_bar: show a tqdm bar (off in tests and sweeps' inner runs).
       evaluate_at_end: run ``jgrasp.eval`` on the test split after training (if present).
-      compilation_cache_dir: JAX's persistent compilation cache (:mod:`jgrasp.train.compile_cache`):
+      compilation_cache_dir: JAX's persistent compilation cache (:mod:`jgrasp.runtime.compile_cache`):
         repeated runs of the same program skip XLA compilation; "" turns it off.
       fast_compile: compile the train and eval steps with XLA:CPU's legacy loop emitters
         (:mod:`jgrasp.train.compiler_options`): about a quarter less compile time,

@@ -1,10 +1,10 @@
-"""The training loop: ``train_and_evaluate(config)`` is ``make train EXP=<name>``.
+"""The training loop: :func:`train` trains one experiment config in ``config.workdir``.
 
-One run, in order: join a multi-host job when the launcher says so, make the
-dataset if it is missing, build model/optimizer/state, resume from the last
-checkpoint of ``config.workdir`` if there is one, train (tqdm bar, metrics to
-``metrics.jsonl`` and TensorBoard, periodic validation loss, orbax checkpoints),
-then evaluate the result on the test split with :mod:`jgrasp.eval` when present.
+One run, in order: build model/optimizer/state, resume from the last checkpoint
+of ``config.workdir`` if there is one, train (tqdm bar, metrics to
+``metrics.jsonl`` and TensorBoard, periodic validation loss, orbax checkpoints).
+Making the dataset first and evaluating afterwards is the orchestration layer's
+job (:mod:`jgrasp.app.experiment`, ``make train EXP=<name>``).
 
 The same loop trains R replicas of a sweep together (:func:`train`,
 ``hparams=[...]``): one compile, one pass over the data, the step vmapped over a
@@ -24,54 +24,28 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import matplotlib
 import ml_collections
 import numpy as np
 import tqdm
+from jax.experimental import multihost_utils
+from tensorboardX import SummaryWriter
 
-from jgrasp import run_log
-from jgrasp.errors import ConfigError, UserError
-from jgrasp.train import checkpoint, compile_cache, compiler_options, config_check, distributed
+from data_pipeline import config as data_config
+from data_pipeline import pipeline
+from data_pipeline.formats import sources
+from jgrasp.core.errors import ConfigError, UserError
+from jgrasp.model import detector
+from jgrasp.runtime import checkpoint, config_check
+from jgrasp.train import compiler_options, losses
 from jgrasp.train import state as state_lib
 from jgrasp.train import step as step_lib
 from jgrasp.train.layout import ParamLayout
 
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after the headless backend is chosen)
+
 log = logging.getLogger(__name__)
-
-
-def ensure_dataset(config) -> None:
-    """Generates the synthetic dataset of a native-format experiment if ``data.root`` lacks it.
-
-    A dataset that is there but was made from other ``config.scenes`` (an older
-    generator, or other overrides) is used as it is, with a warning naming both
-    fingerprints: it may be the user's own data, so it is never deleted here.
-    """
-    if config.data.format != "native":
-        return
-    manifest_path = os.path.join(config.data.root, "manifest.json")
-    if os.path.exists(manifest_path):
-        from data_pipeline.formats import native
-        from data_pipeline.synth import generate
-
-        made_with = native.read_manifest(config.data.root).get("fingerprint")
-        wanted = generate.fingerprint(config)
-        if made_with is not None and made_with != wanted and jax.process_index() == 0:
-            message = (f"{manifest_path}: this dataset was generated from other scene settings "
-                       f"(fingerprint {made_with}) than config.scenes ({wanted}); training on it as it is. "
-                       f"Delete {config.data.root} (or set config.data.root elsewhere) to generate the "
-                       f"dataset of this config.")
-            log.warning(message)
-            print(f"warning: {message}")
-        return
-    if jax.process_index() == 0:
-        print(f"dataset {config.data.root} not found: generating it ({config.scenes.num_scenes} scenes, "
-              f"preset {config.scenes.preset!r})")
-        from data_pipeline.synth import generate
-
-        generate.generate_for_config(config)
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices("dataset ready")
 
 
 def num_train_steps(config) -> int:
@@ -80,8 +54,6 @@ def num_train_steps(config) -> int:
         return int(config.train.steps)
     if config.train.epochs <= 0:
         raise ValueError("set config.train.steps or config.train.epochs to a positive number")
-    from data_pipeline.formats import sources
-
     n = len(sources.make_source(config.data, "train")) // jax.process_count()
     per_epoch = n // int(config.data.batch_size)
     if per_epoch == 0:
@@ -103,13 +75,6 @@ def crop_batches(config, total_steps: int) -> int | None:
     return int(round(fraction * total_steps))
 
 
-def image_shape(config) -> tuple[int, int, int]:
-    from data_pipeline.config import num_input_channels
-
-    s = int(config.data.image_size)
-    return (s, s, num_input_channels(config.data.channels))
-
-
 # --------------------------------------------------------------------------------------------
 
 
@@ -128,9 +93,6 @@ class Setup:
 
     @classmethod
     def create(cls, config, replicas: int = 0) -> Setup:
-        from jgrasp import losses
-        from jgrasp.model import detector
-
         model = detector.build_model(config.model, config.data.num_classes)
         total = num_train_steps(config)
         optimizer = state_lib.make_optimizer(config.optim, total)
@@ -140,7 +102,7 @@ class Setup:
             devices = devices[: int(config.train.num_devices)]
         parallel = step_lib.Parallel(mode, tuple(devices), replicas=max(replicas, 1),
                                      compiler_options=compiler_options.of_config(config.train))
-        layout = ParamLayout.of_model(model, image_shape(config))
+        layout = ParamLayout.of_model(model, data_config.image_shape(config.data))
         forward = step_lib.make_loss_fn(model, losses.total_loss, config.loss, layout)
         return cls(config, model, optimizer, total, parallel, forward, layout, replicas)
 
@@ -157,7 +119,7 @@ class Setup:
         """Host numpy state (stacked over replicas when there are some)."""
         def init(key, hp):
             return state_lib.create_train_state(
-                self.model, self.optimizer, key, image_shape(self.config), self.config.loss,
+                self.model, self.optimizer, key, data_config.image_shape(self.config.data), self.config.loss,
                 ema=self.config.optim.ema_decay is not None, hparams=hp)
         fn = jax.vmap(init) if self.replicas else init
         return jax.device_get(jax.jit(fn)(init_key, hparams or {}))
@@ -181,8 +143,6 @@ def validation_loss(setup: Setup, eval_fn, host_state, max_batches: int = 0) -> 
     Padding rows of the last batch (``batch["valid"] == False``) are dropped first;
     the per-batch means are weighted by the number of real images.
     """
-    from data_pipeline import pipeline
-
     config = setup.config
     params = host_state.ema_params if host_state.ema_params is not None else host_state.params
     params = jax.device_put(params)
@@ -207,8 +167,6 @@ def validation_loss(setup: Setup, eval_fn, host_state, max_batches: int = 0) -> 
     if sums is None:
         raise UserError(f"{config.data.root}: the val split gave no images (config.train.eval_every needs one)")
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         gathered = multihost_utils.process_allgather({"sums": sums, "count": np.asarray(count)})
         sums = {k: v.sum(axis=0) for k, v in gathered["sums"].items()}
         count = int(gathered["count"].sum())
@@ -223,8 +181,6 @@ class _Logger:
         self.path = os.path.join(workdir, "metrics.jsonl")
         self.writer = None
         if enabled:
-            from tensorboardX import SummaryWriter
-
             self.writer = SummaryWriter(os.path.join(workdir, "tb"))
 
     def drop_after(self, step: int) -> None:
@@ -277,9 +233,6 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
     "metrics": last train metrics, "val": last validation metrics, "steps": total
     steps, "layout": the ParamLayout (``layout.unravel(state.params)`` is the tree)}``.
     """
-    from data_pipeline import pipeline
-    from data_pipeline.formats import sources
-
     # Everything that can be checked without building anything, before the work starts.
     config_check.check_config(config)
     sources.check_num_classes(config.data)
@@ -365,7 +318,7 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
                 train_metrics["train/images_per_s"] = np.asarray(steps_window * global_batch / elapsed)
                 t_window, steps_window = time.perf_counter(), 0
                 logger.write(step, train_metrics)
-                bar.set_postfix(loss=_fmt(train_metrics["train/loss"]),
+                bar.set_postfix(loss=format_loss(train_metrics["train/loss"]),
                                 img_s=f"{float(train_metrics['train/images_per_s']):.1f}")
             if ckpt_now:
                 host_state = parallel.get_state(device_state)
@@ -373,7 +326,7 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
                     val_metrics = validation_loss(setup, eval_step, host_state, tc.val_batches)
                     logger.write(step, val_metrics)
                     if host0:
-                        bar.write(f"step {step}: val loss {_fmt(val_metrics['val/loss'])}")
+                        bar.write(f"step {step}: val loss {format_loss(val_metrics['val/loss'])}")
                 best = {k: float(np.min(v) if tc.best_mode == "min" else np.max(v))
                         for k, v in val_metrics.items()} if eval_now else None
                 checkpoint.save(manager, step, host_state, setup.layout, train_iter, best)
@@ -405,7 +358,7 @@ def _default_hparam(config, name: str) -> float:
     return float(config.loss[name])
 
 
-def _fmt(value) -> str:
+def format_loss(value) -> str:
     v = np.asarray(value)
     return f"{float(v):.4f}" if v.ndim == 0 else "[" + ", ".join(f"{x:.3f}" for x in v.ravel()) + "]"
 
@@ -446,11 +399,6 @@ def plot_curves(workdir: str) -> str | None:
     path = os.path.join(workdir, "metrics.jsonl")
     if not os.path.exists(path):
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     series: dict[str, list[tuple[int, float]]] = {}
     with open(path) as f:
         for line in f:
@@ -472,38 +420,6 @@ def plot_curves(workdir: str) -> str | None:
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
-
-
-def train_and_evaluate(config) -> dict[str, Any]:
-    """``make train EXP=<name>``: data if missing, train (resuming), evaluate on the test split.
-
-    Returns the :func:`train` result plus ``"eval"`` (what ``jgrasp.eval`` returned, if it ran).
-    """
-    config_check.check_config(config)  # before the dataset is generated or anything is built
-    distributed.maybe_initialize_distributed()
-    compile_cache.enable(config.train.compilation_cache_dir)
-    ensure_dataset(config)
-    result = train(config)
-    if jax.process_index() != 0:
-        return result
-    curves = plot_curves(config.workdir)
-    workdir = os.path.abspath(config.workdir)
-    print(f"checkpoints: {os.path.join(workdir, checkpoint.CKPT_DIR)}")
-    print(f"logs:        {os.path.join(workdir, 'metrics.jsonl')}, TensorBoard: tensorboard --logdir {workdir}/tb")
-    if os.path.exists(os.path.join(workdir, run_log.LOG_FILE)):
-        print(f"library log: {os.path.join(workdir, run_log.LOG_FILE)}")
-    if curves:
-        print(f"loss curves: {curves}")
-    if result["val"]:
-        print(f"final val loss: {_fmt(result['val']['val/loss'])}")
-    if config.train.evaluate_at_end:
-        try:
-            from jgrasp.eval import run as eval_run
-        except ImportError as e:
-            print(f"(jgrasp.eval not available: {e}; skipping the test-split evaluation)")
-        else:
-            result["eval"] = eval_run.evaluate_for_config(config, ckpt=None, compare=[], out=None)
-    return result
 
 
 def flat_metrics(metrics: dict[str, Any]) -> dict[str, float]:

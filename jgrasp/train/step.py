@@ -33,7 +33,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from jgrasp.errors import UserError
+from jgrasp.core.errors import UserError
 from jgrasp.train import compiler_options
 from jgrasp.train.layout import ParamLayout
 from jgrasp.train.state import TrainState

@@ -20,7 +20,7 @@ by ``train.best_metric``.
 Integrity: a restore recomputes each array's digest and checks that parameters
 are finite. A resume that meets a corrupt or unreadable checkpoint moves it to
 ``<workdir>/ckpt_corrupt/<step>`` with a warning and resumes from the previous
-intact one; evaluation and export get a :class:`~jgrasp.errors.CorruptCheckpointError`
+intact one; evaluation and export get a :class:`~jgrasp.core.errors.CorruptCheckpointError`
 naming the checkpoint and the array.
 """
 
@@ -44,7 +44,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers
 
-from jgrasp.errors import CheckpointError, ConfigError, CorruptCheckpointError
+from jgrasp.core.errors import CheckpointError, ConfigError, CorruptCheckpointError
 
 CONFIG_FILE = "config.json"
 CKPT_DIR = "ckpt"
@@ -101,7 +101,7 @@ def restore_latest(manager: ocp.CheckpointManager, state_template, layout, data_
     restored in place. A checkpoint that fails its digest, holds non-finite
     parameters or cannot be read is moved to ``<workdir>/ckpt_corrupt/`` with a
     warning and the previous one is tried; one written for another model raises
-    :class:`~jgrasp.errors.CheckpointError` (that is not corruption).
+    :class:`~jgrasp.core.errors.CheckpointError` (that is not corruption).
     """
     template = layout.tree_state(state_template)
     for step in sorted(manager.all_steps(), reverse=True):
@@ -323,7 +323,7 @@ def trained_input_config(config: ml_collections.ConfigDict, trained: ml_collecti
     For evaluation, prediction and export: the input size, channel set and depth/padding
     normalisation (:data:`TRAINED_INPUT_FIELDS`) come from the checkpoint, and one line
     says so when ``config`` had others; the class count must agree (the data's class ids
-    are those of ``config``), else :class:`~jgrasp.errors.ConfigError` naming both.
+    are those of ``config``), else :class:`~jgrasp.core.errors.ConfigError` naming both.
     """
     config = copy.deepcopy(config)
     if trained is None or "data" not in trained:
@@ -378,7 +378,7 @@ def load_params(path: str, *, prefer_ema: bool = True) -> tuple[Any, ml_collecti
       prefer_ema: return the EMA of the parameters when the run kept one.
 
     Returns numpy parameter trees, as ``model.init(...)["params"]``, and the
-    run's resolved config. Raises :class:`~jgrasp.errors.CorruptCheckpointError`
+    run's resolved config. Raises :class:`~jgrasp.core.errors.CorruptCheckpointError`
     (naming the checkpoint, and the array where one is at fault) when the state
     does not match its digest, has non-finite parameters or cannot be read.
     """

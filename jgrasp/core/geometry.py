@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from jgrasp.errors import UserError
+from jgrasp.core.errors import UserError
 
 GRASP_FIELDS = ("cx", "cy", "w", "h", "theta")
 

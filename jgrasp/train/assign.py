@@ -11,7 +11,7 @@ For one image with ``P`` locations and ``G`` padded ground-truth rectangles:
    rectangle that covers no cell centre still gets one.
 2. **Metric.** ``t = s^α · u^β`` with ``s`` the predicted score of the gt's class
    (objectness × class probability, as the decoder ranks) and ``u`` the ProbIoU of
-   the predicted rectangle at ``p`` with the gt (:mod:`jgrasp.box_gaussian`).
+   the predicted rectangle at ``p`` with the gt (:mod:`jgrasp.train.box_gaussian`).
 3. **Top-k.** Each valid gt takes its ``k`` candidates of largest ``t`` (fewer when it
    has fewer candidates).
 4. **Conflicts.** A location taken by several gts keeps the one of largest ``t``
@@ -25,7 +25,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jgrasp import box_gaussian
+from jgrasp.train import box_gaussian
 
 
 def candidates(cell_xy, stride, gt_box):
@@ -59,7 +59,7 @@ def task_aligned(scores, pred_box, cell_xy, stride, gt_box, gt_cls, gt_valid, *,
       scores: ``[P, C]`` predicted class scores in [0, 1].
       pred_box: ``[P, 5]`` predicted (cx, cy, w, h, θ) in pixels; only ``(sin 2θ, cos 2θ)``
         of the angle matters, passed as ``pred_box[:, 4]`` = θ.
-      cell_xy, stride: the grid (``jgrasp.grid.location_table``), ``[P, 2]`` and ``[P]``.
+      cell_xy, stride: the grid (``jgrasp.core.grid.location_table``), ``[P, 2]`` and ``[P]``.
       gt_box: ``[G, 5]`` in pixels; ``gt_cls`` ``[G]`` int; ``gt_valid`` ``[G]`` bool (padding False).
       topk, alpha, beta: rule 3's ``k`` and rule 2's exponents.
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import copy
 import csv
-import importlib
 import importlib.util
 import json
 import os
@@ -37,6 +36,11 @@ from typing import Any
 import jax
 import ml_collections
 import numpy as np
+
+from jgrasp.app import experiment
+from jgrasp.eval import run as eval_run
+from jgrasp.runtime import checkpoint, compile_cache, distributed
+from jgrasp.train import loop
 
 REPLICA_FIELDS_FIXED = ("seed", "optim.lr", "optim.weight_decay")
 
@@ -53,28 +57,39 @@ def _hparam_name(key: str) -> str:
         key, key.split(".", 1)[-1])
 
 
+EXPERIMENT_DIR = "experiments"
+SWEEP_DIR = os.path.join(EXPERIMENT_DIR, "sweeps")
+
+
+def _load_module(path: str, kind: str):
+    """The Python file at ``path`` as a module (experiments are loaded by path, not by package name)."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no such {kind} file")
+    name = os.path.splitext(os.path.basename(path))[0]
+    spec = importlib.util.spec_from_file_location(f"jgrasp_{kind}_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def load_sweep(name_or_path: str):
-    """``(sweep name, base config, [override dict, ...])`` of a sweep file or name."""
+    """``(sweep name, base config, [override dict, ...])`` of a sweep file or name.
+
+    A sweep name is ``experiments/sweeps/<name>.py`` and a base experiment named by a
+    string is ``experiments/<base>.py`` (or a path ending in ``.py``), both from the
+    working directory, as ``--config=experiments/NAME.py`` is.
+    """
     if not name_or_path:
         raise ValueError("--sweep is required: a name in experiments/sweeps/ or a path to a sweep file")
-    if name_or_path.endswith(".py"):
-        if not os.path.exists(name_or_path):
-            raise FileNotFoundError(f"{name_or_path}: no such sweep file")
-        name = os.path.splitext(os.path.basename(name_or_path))[0]
-        spec = importlib.util.spec_from_file_location(f"sweep_{name}", name_or_path)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    else:
-        name = name_or_path
-        try:
-            module = importlib.import_module(f"experiments.sweeps.{name}")
-        except ModuleNotFoundError as e:
-            raise FileNotFoundError(f"experiments/sweeps/{name}.py: no such sweep") from e
+    path = name_or_path if name_or_path.endswith(".py") else os.path.join(SWEEP_DIR, f"{name_or_path}.py")
+    name = os.path.splitext(os.path.basename(path))[0]
+    module = _load_module(path, "sweep")
     if not hasattr(module, "get_sweep"):
         raise AttributeError(f"sweep {name_or_path}: defines no get_sweep()")
     base, overrides = module.get_sweep()
     if isinstance(base, str):
-        base = importlib.import_module(f"experiments.{base}").get_config()
+        base_path = base if base.endswith(".py") else os.path.join(EXPERIMENT_DIR, f"{base}.py")
+        base = _load_module(base_path, "experiment").get_config()
     overrides = [dict(o) for o in overrides]
     if not overrides:
         raise ValueError(f"sweep {name_or_path}: get_sweep() returned no runs")
@@ -93,19 +108,22 @@ def run_id(overrides: dict[str, Any]) -> str:
 
 
 def apply_overrides(base: ml_collections.ConfigDict, overrides: dict[str, Any]) -> ml_collections.ConfigDict:
-    """A copy of ``base`` with dotted-path overrides (type-checked by ConfigDict)."""
+    """A copy of ``base`` with dotted-path overrides (``{"optim.lr": 3e-4}``), type-checked by ConfigDict."""
+    # update_from_flattened_dict would add a misspelt leaf as a new field: refuse unknown keys first.
+    unknown = sorted(set(overrides) - set(_field_paths(base)))
+    if unknown:
+        raise KeyError(f"sweep overrides {unknown}: no such config field")
     config = copy.deepcopy(base)
-    for key, value in overrides.items():
-        *path, leaf = key.split(".")
-        node = config
-        for part in path:
-            if part not in node:
-                raise KeyError(f"sweep override {key!r}: config has no section {part!r}")
-            node = node[part]
-        if leaf not in node:
-            raise KeyError(f"sweep override {key!r}: config has no field {leaf!r}")
-        node[leaf] = value
+    config.update_from_flattened_dict(dict(overrides))
     return config
+
+
+def _field_paths(config: ml_collections.ConfigDict, prefix: str = ""):
+    for key, value in config.items():
+        if isinstance(value, ml_collections.ConfigDict):
+            yield from _field_paths(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}"
 
 
 def plan(name: str, base: ml_collections.ConfigDict, overrides: Sequence[dict[str, Any]],
@@ -148,8 +166,6 @@ def _result_path(run) -> str:
 
 def _train_group(group) -> list[dict[str, Any]]:
     """Trains one group (vmapped if it has several runs); per run: ``{"train/...", "val/..."}``."""
-    from jgrasp.train import checkpoint, loop
-
     config = group["config"]
     runs = group["runs"]
     if len(runs) == 1:
@@ -171,12 +187,8 @@ def _train_group(group) -> list[dict[str, Any]]:
 
 
 def _evaluate(run) -> dict[str, float]:
-    """Test-split metrics of a finished run from ``jgrasp.eval`` (scalars of its metrics.json), if available."""
+    """Test-split metrics of a finished run (the scalars of its eval ``metrics.json``)."""
     if not run["config"].train.evaluate_at_end:
-        return {}
-    try:
-        from jgrasp.eval import run as eval_run
-    except ImportError:
         return {}
     written = eval_run.evaluate_for_config(run["config"], ckpt=run["config"].workdir, compare=[], out=None)
     path = written.get("metrics") if isinstance(written, dict) else None
@@ -233,22 +245,20 @@ def write_csv(path: str, rows: list[dict[str, Any]]) -> None:
 
 def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
     """Runs every group of a sweep (skipping finished runs) and writes ``results.csv``; returns its path."""
-    from jgrasp.train import compile_cache, distributed, loop
-
     distributed.maybe_initialize_distributed()
     name, base, overrides = load_sweep(name_or_path)
     compile_cache.enable(base.train.compilation_cache_dir)
     groups = plan(name, base, overrides, root)
     print(f"sweep {name}: {len(overrides)} runs in {len(groups)} programs "
           f"({', '.join(str(len(g['runs'])) for g in groups)} replicas)")
-    loop.ensure_dataset(base)
+    experiment.ensure_dataset(base)
     rows = []
     for k, group in enumerate(groups):
         runs = group["runs"]
         done = all(os.path.exists(_result_path(r)) for r in runs)
         if not done:
             for run in runs:
-                loop.ensure_dataset(run["config"])
+                experiment.ensure_dataset(run["config"])
             print(f"[{k + 1}/{len(groups)}] {group['workdir']}: {len(runs)} run(s)")
             results = _train_group(group)
             for run, metrics in zip(runs, results, strict=True):

@@ -13,7 +13,7 @@ task packets + logs), ``system-report`` (Tables 5-7 measured on the cell).
 Overrides use ml_collections' ``--config.<field>=<value>`` syntax, e.g.
 ``--config.optim.lr=3e-4``.
 
-A user error (bad input, config or run folder: :class:`jgrasp.errors.UserError`,
+A user error (bad input, config or run folder: :class:`jgrasp.core.errors.UserError`,
 a missing file) ends in one line ``jgrasp COMMAND: error: ...`` and exit code 2;
 ``-v`` (or ``--verbosity=N``) shows its traceback. Other exceptions are bugs
 and keep their traceback.
@@ -52,7 +52,7 @@ _FRAMES = flags.DEFINE_integer("frames", None, "stream: frames to read (0 = unti
 def _run(command: str) -> None:
     config = _CONFIG.value
     if command == "sweep":
-        from jgrasp.train import sweep
+        from jgrasp.app import sweep
         sweep.run_sweep(_SWEEP.value)
         return
     if config is None:
@@ -67,8 +67,8 @@ def _run(command: str) -> None:
         from data_pipeline.formats import yolo_obb
         yolo_obb.export_dataset_for_config(config, out=_OUT.value)
     elif command == "train":
-        from jgrasp.train import loop
-        loop.train_and_evaluate(config)
+        from jgrasp.app import experiment
+        experiment.train_and_evaluate(config)
     elif command == "eval":
         from jgrasp.eval import run
         run.evaluate_for_config(config, ckpt=_CKPT.value, compare=_EXTRA.value, out=_OUT.value)
@@ -99,8 +99,8 @@ def _fail(command: str, message: str) -> None:
 
 def _run_reporting_input_errors(command: str) -> None:
     """Runs ``command``; errors about the user's files, config or run end with one clear line, no traceback."""
-    from jgrasp import run_log
-    from jgrasp.errors import UserError
+    from jgrasp.core.errors import UserError
+    from jgrasp.runtime import run_log
 
     config = _CONFIG.value
     run_log.route(config.get("workdir") if config is not None else None,

@@ -26,12 +26,12 @@ Options (``config.loss``; the defaults are the paper's Eq. 9 / Eq. 13 as above):
 * ``box_iou = "probiou" | "kld"`` adds an IoU-aware rotated term to L_box,
   ``η4 Σ_p w_p ℓ_p / N`` with ``ℓ = 1 − ProbIoU`` or MMRotate's KLD loss between the
   decoded predicted rectangle ``(ĉ, s·exp ŝ, v̂)`` and its target, both in the cells of
-  the location's level (:mod:`jgrasp.box_gaussian`); η4 = ``iou_term_weight``. Setting
+  the location's level (:mod:`jgrasp.train.box_gaussian`); η4 = ``iou_term_weight``. Setting
   η1 = η2 = 0 leaves it alone in L_box. L_ang stays: a square's Gaussian has no angle.
 * ``obj_target = "probiou"``: obj_p at positives is the detached ProbIoU of the
   predicted rectangle with its target instead of 1 (YOLOv5's IoU-valued objectness).
 * ``assigner = "tal"``: positives are re-chosen inside the loss by task-aligned
-  assignment (:mod:`jgrasp.assign`, top ``tal_topk`` per gt by
+  assignment (:mod:`jgrasp.train.assign`, top ``tal_topk`` per gt by
   ``score^tal_alpha · ProbIoU^tal_beta``) from the padded ground truth the targets carry
   with ``data.targets.max_gt > 0``; w_p is the assigned grasp's floored visibility and
   every TAL positive is an objectness positive (``grasps_per_object`` does not apply).
@@ -48,8 +48,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jgrasp import assign, box_gaussian, grid
-from jgrasp.errors import ConfigError
+from jgrasp.core import grid
+from jgrasp.core.errors import ConfigError
+from jgrasp.train import assign, box_gaussian
 
 _EPS = 1e-7
 # Log sizes are clipped before exp in the Gaussian terms: a raw log size of ±8 is a rectangle

@@ -1,6 +1,6 @@
 """Range checks of an experiment config, run once at start-up before anything is built.
 
-``check_config(config)`` raises :class:`~jgrasp.errors.ConfigError` naming the
+``check_config(config)`` raises :class:`~jgrasp.core.errors.ConfigError` naming the
 first field that breaks its rule (``config.optim.lr = -0.001: must be > 0``), so
 a typo fails in one line instead of training garbage or failing deep inside
 JAX. Only fields the config has are checked (eval-only and test configs carry
@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from jgrasp.errors import ConfigError
+from jgrasp.core.errors import ConfigError
 
-_STRIDE = 32  # the coarsest feature stride (jgrasp.grid): input and crop sides are multiples of it
+_STRIDE = 32  # the coarsest feature stride (jgrasp.core.grid): input and crop sides are multiples of it
 
 
 def _int(v) -> bool:

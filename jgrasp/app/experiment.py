@@ -1,0 +1,84 @@
+"""One experiment from end to end: ``make train EXP=<name>``.
+
+The orchestration above the stages: make the synthetic dataset if the
+experiment's ``data.root`` lacks it (the synth stage), train (the train stage),
+then evaluate the result on the test split (the eval stage). The stages do not
+import each other; this module is where they meet.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from typing import Any
+
+import jax
+from jax.experimental import multihost_utils
+
+from data_pipeline.formats import native
+from jgrasp.eval import run as eval_run
+from jgrasp.runtime import checkpoint, compile_cache, config_check, distributed, run_log
+from jgrasp.train import loop
+
+log = logging.getLogger(__name__)
+
+
+def ensure_dataset(config) -> None:
+    """Generates the synthetic dataset of a native-format experiment if ``data.root`` lacks it.
+
+    A dataset that is there but was made from other ``config.scenes`` (an older
+    generator, or other overrides) is used as it is, with a warning naming both
+    fingerprints: it may be the user's own data, so it is never deleted here.
+    """
+    if config.data.format != "native":
+        return
+    # The generator imports pybullet, which prints a build line on import: load it only here.
+    from data_pipeline.synth import generate
+
+    manifest_path = os.path.join(config.data.root, "manifest.json")
+    if os.path.exists(manifest_path):
+        made_with = native.read_manifest(config.data.root).get("fingerprint")
+        wanted = generate.fingerprint(config)
+        if made_with is not None and made_with != wanted and jax.process_index() == 0:
+            message = (f"{manifest_path}: this dataset was generated from other scene settings "
+                       f"(fingerprint {made_with}) than config.scenes ({wanted}); training on it as it is. "
+                       f"Delete {config.data.root} (or set config.data.root elsewhere) to generate the "
+                       f"dataset of this config.")
+            log.warning(message)
+            print(f"warning: {message}")
+        return
+    if jax.process_index() == 0:
+        print(f"dataset {config.data.root} not found: generating it ({config.scenes.num_scenes} scenes, "
+              f"preset {config.scenes.preset!r})")
+        generate.generate_for_config(config)
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices("dataset ready")
+
+
+def train_and_evaluate(config) -> dict[str, Any]:
+    """``make train EXP=<name>``: data if missing, train (resuming), evaluate on the test split.
+
+    Returns the :func:`jgrasp.train.loop.train` result plus ``"eval"`` (what
+    :func:`jgrasp.eval.run.evaluate_for_config` returned) when
+    ``config.train.evaluate_at_end``.
+    """
+    config_check.check_config(config)  # before the dataset is generated or anything is built
+    distributed.maybe_initialize_distributed()
+    compile_cache.enable(config.train.compilation_cache_dir)
+    ensure_dataset(config)
+    result = loop.train(config)
+    if jax.process_index() != 0:
+        return result
+    curves = loop.plot_curves(config.workdir)
+    workdir = os.path.abspath(config.workdir)
+    print(f"checkpoints: {os.path.join(workdir, checkpoint.CKPT_DIR)}")
+    print(f"logs:        {os.path.join(workdir, 'metrics.jsonl')}, TensorBoard: tensorboard --logdir {workdir}/tb")
+    if os.path.exists(os.path.join(workdir, run_log.LOG_FILE)):
+        print(f"library log: {os.path.join(workdir, run_log.LOG_FILE)}")
+    if curves:
+        print(f"loss curves: {curves}")
+    if result["val"]:
+        print(f"final val loss: {loop.format_loss(result['val']['val/loss'])}")
+    if config.train.evaluate_at_end:
+        result["eval"] = eval_run.evaluate_for_config(config, ckpt=None, compare=[], out=None)
+    return result
