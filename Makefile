@@ -15,7 +15,7 @@ INPUT ?=
 SOURCE ?= synthetic
 
 .PHONY: venv test lint data montage export-yolo train eval sweep bench bench-data bench-train model-info clean \
-	export predict bench-infer stream system-report
+	export predict bench-infer stream system-report config
 
 venv: $(STAMP)
 
@@ -30,6 +30,7 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check jgrasp data_pipeline experiments tests
+	$(VENV)/bin/lint-imports
 
 data: $(STAMP)
 	$(PY) -m jgrasp.app.cli data --config=experiments/$(EXP).py $(ARGS)
@@ -66,6 +67,9 @@ sweep: $(STAMP)
 
 model-info: $(STAMP)
 	$(PY) -m jgrasp.app.cli model-info --config=experiments/$(EXP).py $(ARGS)
+
+config: $(STAMP)
+	$(PY) -m jgrasp.app.cli config --config=experiments/$(EXP).py $(ARGS)
 
 bench-data: $(STAMP)
 	$(PY) -m jgrasp.bench.data $(ARGS)

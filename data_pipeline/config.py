@@ -61,8 +61,8 @@ def default() -> ml_collections.ConfigDict:
     c.train_crop_jitter = 0.125
     # Fraction of the run's steps (the first ones) that train on crops; the rest see the whole frame.
     # The network is evaluated on the whole frame, and its GroupNorm and attention statistics differ
-    # there: trained on crops only, the size regression stays off at eval (quickstart: val size loss
-    # 0.36 vs 0.22 on the crops), and a whole-frame tail of 20 % of the steps brings it back to 0.23.
+    # there: trained on crops only, the size regression stays off at eval, and a whole-frame tail of
+    # 20 % of the steps brings it back (README § Results).
     c.train_crop_fraction = 0.8
 
     # --- Batching ----------------------------------------------------------------------------

@@ -1,11 +1,37 @@
-"""Scene features of section 2.1: Eq. 1 channels (edge map, grasp prior), Eq. 2, Eq. 4."""
+"""Scene features of section 2.1: the Eq. 1 input channels, Eq. 2 visibility, Eq. 4 adjacency.
+
+Eq. 1's input ``S = concat(RGB, D, M_e, M_g)`` (:func:`observation_to_input`), the channel set
+``config.data.channels`` (``data_pipeline.config.CHANNEL_SETS``), in this order:
+
+* RGB: ``uint8 / 255`` in [0, 1];
+* D: ``(depth_m − median of the image's valid depth) / depth_scale`` clipped to
+  ``±depth_clip`` (default 0.1 m per unit, ±5); holes (0 m) -> 0. Relative
+  depth makes the channel independent of the camera height;
+* M_e: :func:`edge_map`, in [0, 1];
+* M_g: :func:`grasp_prior_map` with the dataset's grasp-prior table
+  (:func:`load_grasp_prior`), in [0, 1]. Data without a prior file (public formats) gets a
+  uniform prior, so M_g reduces to the local "raised above the support" term; this is logged.
+
+Letterbox padding and pixels rotated in from outside the image are
+``config.data.pad_value`` (0) in every channel.
+"""
 
 from __future__ import annotations
 
-import cv2
-import numpy as np
+import os
 
+import cv2
+import ml_collections
+import numpy as np
+from absl import logging
+
+from data_pipeline import augment
+from data_pipeline import config as data_config
 from jgrasp.core import geometry
+from jgrasp.core.errors import UserError
+
+UNIFORM_PRIOR_SIDE = 64
+"""Side of the all-ones table that stands in for a missing grasp-prior file."""
 
 
 def visibility(visible_mask: np.ndarray, amodal_mask: np.ndarray, neighbourhood: int = 5,
@@ -136,3 +162,110 @@ def grasp_prior_map(prior: np.ndarray, depth: np.ndarray, height: int, width: in
     else:
         raised = np.ones((height, width), np.float32)
     return np.clip(0.5 * spatial + 0.5 * raised, 0.0, 1.0).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# The network input (Eq. 1)
+# ---------------------------------------------------------------------------------------------
+
+
+def load_grasp_prior(path: str) -> np.ndarray:
+    """The grasp-prior table stored at ``path`` (:func:`grasp_prior_from_grasps`): ``[G, G] float32``.
+
+    The one reader of the prior file (``data_pipeline.formats.native.GRASP_PRIOR_FILE``), wherever
+    it lies: a dataset folder, a run folder, beside an exported model. A missing file gives a
+    uniform ``[64, 64]`` prior, logged: data without one (the public formats) then get the local
+    geometry term of M_g only. A file that cannot be read, or is not a finite 2-D table, raises
+    :class:`~jgrasp.core.errors.UserError` naming it.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        logging.warning("%s not found: using a uniform grasp prior (M_g = local geometry term only).",
+                        path)
+        return np.ones((UNIFORM_PRIOR_SIDE, UNIFORM_PRIOR_SIDE), np.float32)
+    try:
+        prior = np.load(path)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{path}: cannot read the grasp prior: {e}") from e
+    if prior.ndim != 2 or not np.isfinite(prior).all():
+        raise UserError(f"{path}: grasp prior must be a finite [G, G] array, "
+                        f"got shape {prior.shape}")
+    return prior.astype(np.float32)
+
+
+def normalised_depth(depth: np.ndarray, scale: float, clip: float,
+                     region: np.ndarray | None = None) -> np.ndarray:
+    """``[H, W]`` metres -> relative depth channel (see module docstring); holes (≤ 0) -> 0.
+
+    ``region`` ``[H, W] bool`` (default: everywhere) limits the pixels the median is taken over.
+    """
+    valid = depth > 0 if region is None else (depth > 0) & region
+    if not valid.any():
+        return np.zeros_like(depth, np.float32)
+    median = float(np.median(depth[valid]))
+    d = np.clip((depth - median) / scale, -clip, clip)
+    return np.where(depth > 0, d, 0.0).astype(np.float32)
+
+
+def input_channels(rgb: np.ndarray, depth: np.ndarray, data_cfg: ml_collections.ConfigDict,
+                   prior: np.ndarray | None, region: np.ndarray | None = None) -> np.ndarray:
+    """Eq. 1's ``S`` of one image at its own resolution: ``[H, W, C] float32``.
+
+    ``C`` and the channel order are ``data_cfg.channels``' set (see the module docstring).
+
+    Args:
+      rgb: ``[H, W, 3] uint8``.
+      depth: ``[H, W] float32`` metres, 0 = hole.
+      prior: grasp-prior table over normalised image coordinates (any shape, resized to
+        ``H × W``), needed for ``"full"``.
+      region: ``[H, W] bool`` pixels that show the scene (the depth median is taken there).
+    """
+    names = data_config.CHANNEL_SETS[data_cfg.channels]
+    h, w = depth.shape
+    out = np.empty((h, w, len(names)), np.float32)
+    np.multiply(rgb, np.float32(1.0 / 255.0), out=out[..., :3])
+    if "depth" in names:
+        out[..., names.index("depth")] = normalised_depth(depth, data_cfg.depth_scale,
+                                                          data_cfg.depth_clip, region)
+    if "edge" in names:
+        out[..., names.index("edge")] = edge_map(rgb, depth)
+    if "prior" in names:
+        out[..., names.index("prior")] = grasp_prior_map(prior, depth, h, w)
+    return out
+
+
+def observation_to_input(rgb: np.ndarray, depth: np.ndarray, affine: augment.Affine,
+                         data_cfg: ml_collections.ConfigDict, prior: np.ndarray | None, *,
+                         aug: augment.Augmentation | None = None,
+                         rng: np.random.Generator | None = None,
+                         size: int | None = None) -> np.ndarray:
+    """Resamples an observation through ``affine`` and computes Eq. 1 there: ``[S, S, C] float32``.
+
+    ``S`` is ``size`` (default ``data_cfg.image_size``; a training crop passes its side).
+
+    The derived channels are computed in the network's input frame, after the
+    warp, so their cost per batch does not depend on the camera resolution
+    and inference (:func:`data_pipeline.pipeline.preprocess`) does exactly the same. To keep
+    the letterbox/rotation border from making edges, RGB and depth are resampled
+    with replicated borders and the pixels outside the source are set to
+    ``pad_value`` only at the end. Depth is resampled nearest-neighbour (no
+    blending of holes with readings). Colour jitter and depth noise (``aug``,
+    ``rng``) act on the resampled observation, before M_e and M_g see it.
+    """
+    size = int(data_cfg.image_size if size is None else size)
+    h, w = depth.shape
+    aug = augment.Augmentation() if aug is None else aug
+    rgb_in = augment.jitter_colour(augment.warp_image(rgb, affine, size, border="replicate"), aug)
+    depth_in = augment.warp_image(depth, affine, size, border="replicate", nearest=True)
+    if rng is not None:
+        depth_in = augment.noisy_depth(depth_in, aug, rng)
+    prior_in = None
+    if prior is not None and "prior" in data_config.CHANNEL_SETS[data_cfg.channels]:
+        gh, gw = prior.shape  # the table spans the image: table px -> image px is a pure scale
+        table_to_input = augment.compose(affine, [[w / gw, 0.0, 0.0], [0.0, h / gh, 0.0]])
+        prior_in = augment.warp_image(prior.astype(np.float32), table_to_input, size,
+                                      border="replicate")
+    inside = augment.inside_mask(h, w, affine, size)
+    image = input_channels(rgb_in, depth_in, data_cfg, prior_in, region=inside)
+    image[~inside] = data_cfg.pad_value
+    return image

@@ -11,24 +11,13 @@ Flow of one element (all host-side numpy, in grain worker processes when
                      grasps through the same matrix, those whose centre leaves the input dropped
                  ──► photometric jitter, depth noise                  (train only)
                  ──► S = concat(RGB, D, M_e, M_g)  (Eq. 1, channel set = config.data.channels),
-                     computed in the input frame (see observation_to_input)
+                     computed in the input frame (features.observation_to_input)
                  ──► head targets (targets.encode_targets, attention = targets.attention_target)
                  ──► gt_* padded to config.data.max_grasps
     then batch (config.data.batch_size) ──► worker processes ──► iterator
 
-Input normalisation (the channels of ``batch["image"]``, in this order):
-
-* RGB: ``uint8 / 255`` in [0, 1];
-* D: ``(depth_m − median of the image's valid depth) / depth_scale`` clipped to
-  ``±depth_clip`` (default 0.1 m per unit, ±5); holes (0 m) -> 0. Relative
-  depth makes the channel independent of the camera height;
-* M_e: :func:`data_pipeline.features.edge_map`, in [0, 1];
-* M_g: :func:`data_pipeline.features.grasp_prior_map` with ``<root>/grasp_prior.npy``,
-  in [0, 1]. Data without a prior file (public formats) gets a uniform prior,
-  so M_g reduces to the local "raised above the support" term; this is logged.
-
-Letterbox padding and pixels rotated in from outside the image are
-``config.data.pad_value`` (0) in every channel.
+The channels of ``batch["image"]`` and their normalisation are :mod:`data_pipeline.features`'s;
+the grasp prior is ``<root>/grasp_prior.npy`` (uniform where the data has none).
 
 Randomness: shuffling uses a seed derived from ``config.seed``; augmentation
 uses grain's ``random_map``, whose per-element generator is seeded from
@@ -36,6 +25,11 @@ uses grain's ``random_map``, whose per-element generator is seeded from
 (seed, epoch, index). Batching happens on the random-access dataset before
 the worker processes, so a batch is the same set of elements in the same
 order for any ``num_workers``.
+
+Replicas (``replica_seeds``, a vmapped sweep group's seeds): one train stream per seed, each
+exactly the stream a run with ``config.seed = seed`` reads alone, their batches stacked on a
+leading replica axis (every leaf ``[R, B, ...]``) inside the same grain dataset, so one
+iterator, one set of worker processes and one checkpointed position serve all replicas.
 
 Train: shuffled, reshuffled every epoch, ``num_epochs`` (None = forever), last
 partial batch dropped. Eval: fixed order, one pass, the last batch padded with
@@ -46,7 +40,7 @@ Batch (leading dim ``B = config.data.batch_size``; ``P`` = grid locations, ``N =
 ==================  ===================  ==================================================
 key                 shape, dtype         meaning
 ==================  ===================  ==================================================
-``image``           [B, S, S, C] f32     normalised input, channels as above
+``image``           [B, S, S, C] f32     normalised input, channels as in data_pipeline.features
 ``targets``         dict of [B, P, ...]  obj, cls, box, angle, weight, att (data_pipeline.targets)
 ``gt_grasps``       [B, N, 5] f32        (cx, cy, w, h, θ) in input pixels after letterbox
 ``gt_class``        [B, N] int32         class id, 0 where padded
@@ -77,93 +71,17 @@ from absl import logging
 from data_pipeline import augment, features
 from data_pipeline import config as data_config
 from data_pipeline import targets as targets_lib
-from data_pipeline.formats import native
+from data_pipeline.formats import native, sources
 from data_pipeline.sample import SampleError
 from jgrasp.core import geometry, grid
 
 _SHUFFLE_STREAM, _AUGMENT_STREAM = 0, 1
 _MAX_SKIP_TRIES = 32
+
+
 def derived_seed(seed: int, stream: int) -> int:
     """An independent 32-bit seed per use of the one root ``config.seed``."""
     return int(np.random.SeedSequence([int(seed), stream]).generate_state(1)[0])
-
-
-# ---------------------------------------------------------------------------------------------
-# Input channels (Eq. 1)
-# ---------------------------------------------------------------------------------------------
-
-
-def normalised_depth(depth: np.ndarray, scale: float, clip: float,
-                     region: np.ndarray | None = None) -> np.ndarray:
-    """``[H, W]`` metres -> relative depth channel (see module docstring); holes (≤ 0) -> 0.
-
-    ``region`` ``[H, W] bool`` (default: everywhere) limits the pixels the median is taken over.
-    """
-    valid = depth > 0 if region is None else (depth > 0) & region
-    if not valid.any():
-        return np.zeros_like(depth, np.float32)
-    median = float(np.median(depth[valid]))
-    d = np.clip((depth - median) / scale, -clip, clip)
-    return np.where(depth > 0, d, 0.0).astype(np.float32)
-
-
-def input_channels(rgb: np.ndarray, depth: np.ndarray, data_cfg: ml_collections.ConfigDict,
-                   prior: np.ndarray | None, region: np.ndarray | None = None) -> np.ndarray:
-    """Eq. 1's ``S`` of one image at its own resolution: ``[H, W, C] float32``, C by ``data_cfg.channels``.
-
-    Args:
-      rgb: ``[H, W, 3] uint8``.
-      depth: ``[H, W] float32`` metres, 0 = hole.
-      prior: grasp-prior table over normalised image coordinates (any shape, resized to
-        ``H × W``), needed for ``"full"``.
-      region: ``[H, W] bool`` pixels that show the scene (the depth median is taken there).
-    """
-    names = data_config.CHANNEL_SETS[data_cfg.channels]
-    h, w = depth.shape
-    out = np.empty((h, w, len(names)), np.float32)
-    np.multiply(rgb, np.float32(1.0 / 255.0), out=out[..., :3])
-    if "depth" in names:
-        out[..., names.index("depth")] = normalised_depth(depth, data_cfg.depth_scale, data_cfg.depth_clip, region)
-    if "edge" in names:
-        out[..., names.index("edge")] = features.edge_map(rgb, depth)
-    if "prior" in names:
-        out[..., names.index("prior")] = features.grasp_prior_map(prior, depth, h, w)
-    return out
-
-
-def observation_to_input(rgb: np.ndarray, depth: np.ndarray, affine: augment.Affine,
-                         data_cfg: ml_collections.ConfigDict, prior: np.ndarray | None, *,
-                         aug: augment.Augmentation | None = None,
-                         rng: np.random.Generator | None = None, size: int | None = None) -> np.ndarray:
-    """Resamples an observation through ``affine`` and computes Eq. 1 there: ``[S, S, C] float32``.
-
-    ``S`` is ``size`` (default ``data_cfg.image_size``; a training crop passes its side).
-
-    The derived channels are computed in the network's input frame, after the
-    warp, so their cost per batch does not depend on the camera resolution
-    and inference (:func:`preprocess`) does exactly the same. To keep the
-    letterbox/rotation border from making edges, RGB and depth are resampled
-    with replicated borders and the pixels outside the source are set to
-    ``pad_value`` only at the end. Depth is resampled nearest-neighbour (no
-    blending of holes with readings). Colour jitter and depth noise (``aug``,
-    ``rng``) act on the resampled observation, before M_e and M_g see it.
-    """
-    size = int(data_cfg.image_size if size is None else size)
-    h, w = depth.shape
-    aug = augment.Augmentation() if aug is None else aug
-    rgb_in = augment.jitter_colour(augment.warp_image(rgb, affine, size, border="replicate"), aug)
-    depth_in = augment.warp_image(depth, affine, size, border="replicate", nearest=True)
-    if rng is not None:
-        depth_in = augment.noisy_depth(depth_in, aug, rng)
-    prior_in = None
-    if prior is not None and "prior" in data_config.CHANNEL_SETS[data_cfg.channels]:
-        gh, gw = prior.shape  # the table spans the image: table px -> image px is a pure scale
-        table_to_input = augment.compose(affine, [[w / gw, 0.0, 0.0], [0.0, h / gh, 0.0]])
-        prior_in = augment.warp_image(prior.astype(np.float32), table_to_input, size, border="replicate")
-    inside = augment.inside_mask(h, w, affine, size)
-    image = input_channels(rgb_in, depth_in, data_cfg, prior_in, region=inside)
-    image[~inside] = data_cfg.pad_value
-    return image
 
 
 def preprocess(rgb: np.ndarray, depth: np.ndarray, data_cfg: ml_collections.ConfigDict,
@@ -174,22 +92,7 @@ def preprocess(rgb: np.ndarray, depth: np.ndarray, data_cfg: ml_collections.Conf
     """
     h, w = depth.shape
     affine, letterbox = augment.letterbox_affine(h, w, data_cfg.image_size)
-    return observation_to_input(rgb, depth, affine, data_cfg, prior), letterbox
-
-
-def load_grasp_prior(root: str) -> np.ndarray:
-    """``<root>/grasp_prior.npy`` ``[G, G] float32``, or a uniform prior if the dataset has none."""
-    path = os.path.join(root, native.GRASP_PRIOR_FILE)
-    if not os.path.exists(path):
-        logging.warning("%s not found: using a uniform grasp prior (M_g = local geometry term only).", path)
-        return np.ones((64, 64), np.float32)
-    try:
-        prior = np.load(path)
-    except (OSError, ValueError) as e:
-        raise SampleError(f"{path}: cannot read the grasp prior: {e}") from e
-    if prior.ndim != 2 or not np.isfinite(prior).all():
-        raise SampleError(f"{path}: grasp prior must be a finite [G, G] array, got shape {prior.shape}")
-    return prior.astype(np.float32)
+    return features.observation_to_input(rgb, depth, affine, data_cfg, prior), letterbox
 
 
 # ---------------------------------------------------------------------------------------------
@@ -280,7 +183,8 @@ class ExampleBuilder:
                 affine = augment.compose([[1.0, 0.0, -x0], [0.0, 1.0, -y0]], affine)
                 letterbox = letterbox - np.array([0.0, x0, y0], np.float32)
                 size = crop
-            image = observation_to_input(rgb, depth, affine, cfg, self._prior, aug=aug, rng=rng, size=size)
+            image = features.observation_to_input(rgb, depth, affine, cfg, self._prior,
+                                                  aug=aug, rng=rng, size=size)
             mask = augment.warp_mask(sample["instance_mask"], affine, size)
             grasps, keep = augment.transform_labels(sample_grasps, affine, size)
 
@@ -398,6 +302,29 @@ class _Indices:
         return int(self._indices[i])
 
 
+class _StackedReplicas:
+    """Random access to R batched streams at once: element i = their i-th batches stacked,
+    every leaf ``[R, B, ...]`` (a grain source, so the stack runs inside the worker processes)."""
+
+    def __init__(self, streams: Sequence[grain.MapDataset]):
+        if not streams:
+            raise ValueError("replica_seeds is empty: give one seed per replica")
+        self._streams = list(streams)
+
+    def __len__(self) -> int:
+        return min(len(s) for s in self._streams)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return _stack([s[i] for s in self._streams])
+
+
+def _stack(trees: list[Any]) -> Any:
+    """Nested dicts of arrays (same structure) -> one such dict, leaves stacked on a new axis 0."""
+    if isinstance(trees[0], dict):
+        return {k: _stack([t[k] for t in trees]) for k in trees[0]}
+    return np.stack(trees)
+
+
 def _init_worker(worker_index: int, worker_count: int) -> None:
     del worker_index, worker_count
     cv2.setNumThreads(1)  # parallelism comes from the worker processes; 2+ OpenCV threads each oversubscribe
@@ -414,7 +341,8 @@ def _with_position(position: int, index: int) -> tuple[int, int]:
 
 def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, num_epochs: int | None = None,
                  process_index: int = 0, process_count: int = 1, source=None,
-                 crop_batches: int | None = None) -> grain.IterDataset:
+                 crop_batches: int | None = None,
+                 replica_seeds: Sequence[int] | None = None) -> grain.IterDataset:
     """The batched grain dataset of ``split`` (see the module docstring for the batch layout).
 
     Args:
@@ -431,15 +359,17 @@ def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, 
       crop_batches: train with ``config.data.train_crop > 0``: the first this many batches are crops,
         the later ones whole frames (None: every batch is cropped). The trainer passes
         ``train_crop_fraction`` of its steps (``jgrasp.train.loop.crop_batches``).
+      replica_seeds: train only: one stream per seed in place of ``config.seed``'s, stacked
+        (every leaf ``[R, B, ...]``, replica r = the stream of ``replica_seeds[r]``); see the
+        module docstring. None: the one stream of ``config.seed`` (leaves ``[B, ...]``).
     """
     data_cfg = config.data
     if source is None:
-        from data_pipeline.formats import sources  # written by the formats stage; imported lazily
-
         source = sources.make_source(data_cfg, split)
     if len(source) == 0:
         raise SampleError(f"{data_cfg.root}: split {split!r} is empty")
-    prior = load_grasp_prior(data_cfg.root) if data_cfg.channels == "full" else None
+    prior = (features.load_grasp_prior(os.path.join(data_cfg.root, native.GRASP_PRIOR_FILE))
+             if data_cfg.channels == "full" else None)
     builder = ExampleBuilder(source, data_cfg, prior, train=train, crop_batches=crop_batches)
     batch_size = int(data_cfg.batch_size)
     n = len(source)
@@ -452,15 +382,23 @@ def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, 
         if num_epochs is not None and len(shard) * num_epochs < batch_size:
             raise ValueError(f"{data_cfg.root}: split {split!r} has {len(shard)} samples on this host; "
                              f"{num_epochs} epoch(s) do not fill one batch of {batch_size}")
-        ds = (grain.MapDataset.source(_Indices(shard))
-              .shuffle(seed=derived_seed(config.seed, _SHUFFLE_STREAM))
-              .repeat(num_epochs)
-              # The stream position rides along (train_crop's switch); random_map's per-element
-              # generators are seeded by position, so they are the same with or without it.
-              .map_with_index(_with_position)
-              .random_map(builder.random_map, seed=derived_seed(config.seed, _AUGMENT_STREAM))
-              .batch(batch_size, drop_remainder=True))
+        def stream(seed: int) -> grain.MapDataset:
+            return (grain.MapDataset.source(_Indices(shard))
+                    .shuffle(seed=derived_seed(seed, _SHUFFLE_STREAM))
+                    .repeat(num_epochs)
+                    # The stream position rides along (train_crop's switch); random_map's
+                    # per-element generators are seeded by position, so they are the same with
+                    # or without it.
+                    .map_with_index(_with_position)
+                    .random_map(builder.random_map, seed=derived_seed(seed, _AUGMENT_STREAM))
+                    .batch(batch_size, drop_remainder=True))
+        if replica_seeds is None:
+            ds = stream(config.seed)
+        else:
+            ds = grain.MapDataset.source(_StackedReplicas([stream(s) for s in replica_seeds]))
     else:
+        if replica_seeds is not None:
+            raise ValueError("replica_seeds: per-replica streams are for training only")
         per_host = -(-n // process_count)
         padded = np.full(-(-per_host // batch_size) * batch_size, -1)
         padded[:len(shard)] = shard
@@ -481,7 +419,8 @@ def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, 
 
 def make_iterator(config: ml_collections.ConfigDict, split: str, *, train: bool, num_epochs: int | None = None,
                   process_index: int = 0, process_count: int = 1, source=None,
-                  crop_batches: int | None = None) -> grain.DatasetIterator:
+                  crop_batches: int | None = None,
+                  replica_seeds: Sequence[int] | None = None) -> grain.DatasetIterator:
     """``iter(make_dataset(...))``: a grain iterator with ``get_state()`` / ``set_state(state)``.
 
     Checkpoint it with orbax through ``grain.checkpoint.CheckpointSave(iterator)`` /
@@ -490,4 +429,5 @@ def make_iterator(config: ml_collections.ConfigDict, split: str, *, train: bool,
     ``num_workers > 0`` call ``iterator.close()`` (or drop it) when done to stop the workers.
     """
     return iter(make_dataset(config, split, train=train, num_epochs=num_epochs, process_index=process_index,
-                             process_count=process_count, source=source, crop_batches=crop_batches))
+                             process_count=process_count, source=source, crop_batches=crop_batches,
+                             replica_seeds=replica_seeds))

@@ -20,11 +20,8 @@ Assignment rule (documented once, mirrored by the loss):
    detections on false positives; ``k = 1`` teaches one confident detection
    per object, at its best (middle, level, clear) grasp, while the geometry
    still learns from every labelled grasp. ``k = 0`` (default) makes every
-   grasp an objectness positive. Measured on the quickstart (400 steps, one
-   seed, mAP@0.5 pooled over its three splits): ``k = 0`` 21.3 %, ``k = 1``
-   19.0 %. (With the older class weight λ1 = 0.5: every grasp 12.0 %, only the
-   best grasp per object kept at all, geometry included, 14.0 %.) No clear gain
-   at this budget, so the default stays 0.
+   grasp an objectness positive; ``k = 1`` showed no clear gain on the
+   quickstart (README § Results), so the default stays 0.
 4. **Conflicts.** A cell claimed by several grasps keeps the one with the
    highest quality, then the smallest area, then the lowest index.
 5. **Weights.** A positive's regression/objectness weight is the visibility
@@ -40,7 +37,8 @@ key            shape, dtype   meaning
                               object's k best, rule 3), else 0
 ``cls``        [P] int32      class id of the assigned grasp, 0 where none
 ``box``        [P, 4] f32     offset_x, offset_y (cells), log(w/s), log(h/s)
-``angle``      [P, 2] f32     (sin 2θ, cos 2θ) of the assigned grasp
+                              (:func:`jgrasp.core.grid.encode_centres`, ``encode_sizes``)
+``angle``      [P, 2] f32     (sin 2θ, cos 2θ) of the assigned grasp (``grid.encode_angles``)
 ``weight``     [P] float32    positive weight (visibility) where a grasp is assigned, else 0:
                               the mask of the box, angle and class terms
 ``att``        [P] float32    attention target: the visibility-weighted visible
@@ -141,8 +139,9 @@ def encode_targets(
             taken[k] = True
             obj[k] = objectness[i]
             cls[k] = int(grasp_class[i])
-            box[k] = (fx - x, fy - y, np.log(w / s), np.log(h / s))
-            angle[k] = (np.sin(2 * th), np.cos(2 * th))
+            box[k] = (grid.encode_centres(cx, x, s), grid.encode_centres(cy, y, s),
+                      grid.encode_sizes(w, s), grid.encode_sizes(h, s))
+            angle[k] = grid.encode_angles(th)
             weight[k] = max(float(grasp_weight[i]), min_weight)
 
     att = np.concatenate([

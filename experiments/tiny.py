@@ -37,7 +37,7 @@ def get_config():
     c.train.eval_every = 2
     c.train.checkpoint_every = 2
     c.train.keep_last = 2
-    c.train.fast_compile = True  # tests are compile-bound: ~25-30 % less XLA time per step program
+    c.train.fast_compile = True  # tests are compile-bound: less XLA time per step (README § Results)
     c.train.progress_bar = False
     c.train.evaluate_at_end = False
     # make system-report EXP=tiny: a quick check of the online layer, not the paper's run sizes.

@@ -20,12 +20,12 @@ import pytest
 from data_pipeline import config as data_config
 from data_pipeline import pipeline
 from data_pipeline.sample import SampleError
-from jgrasp.bench.data import synthetic_samples
+from data_pipeline.synth.rectangles import synthetic_samples
 from jgrasp.core import grid
 from jgrasp.core.errors import ConfigError
 from jgrasp.eval import config as eval_config
 from jgrasp.eval import decode, metrics, report, run
-from tests.test_decode import raw_from_targets
+from tests.test_eval_decode import raw_from_targets
 
 SIZE, C = 64, 5
 

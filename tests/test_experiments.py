@@ -1,13 +1,26 @@
-"""Every experiment and sweep file loads, documents its command, and has the documented values."""
+"""The shipped experiments and sweeps: each builds a valid run, and each trains what its docstring says."""
 
 from __future__ import annotations
 
+import collections
 import importlib
 import os
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
+from data_pipeline import config as data_config
+from data_pipeline.formats import sources
+from data_pipeline.synth import config as scenes_config
+from data_pipeline.synth import generate
+from experiments import paper, quickstart
 from jgrasp.app import sweep
+from jgrasp.model import info
+from jgrasp.runtime import config_check
+from jgrasp.train import loop
+from jgrasp.train import state as state_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXPERIMENTS = sorted(f[:-3] for f in os.listdir(os.path.join(ROOT, "experiments"))
@@ -16,39 +29,61 @@ SWEEPS = sorted(f[:-3] for f in os.listdir(os.path.join(ROOT, "experiments", "sw
                 if f.endswith(".py") and f != "__init__.py")
 
 
-def test_the_required_experiments_exist():
-    assert {"tiny", "quickstart", "paper"} <= set(EXPERIMENTS)
-    assert {"seeds20", "ablations"} <= set(SWEEPS)
+def _step_sizes(optim_cfg, total_steps: int, n: int) -> np.ndarray:
+    """|update| of the trainer's optimiser over its first ``n`` steps, for one parameter
+    with a constant gradient: Adam normalises that gradient to 1, so each is the step's lr."""
+    optimizer = state_lib.make_optimizer(optim_cfg, total_steps)
+    params, grads = {"no_decay": jnp.zeros(1)}, {"no_decay": jnp.ones(1)}
+
+    def step(opt_state, _):
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return opt_state, jnp.abs(updates["no_decay"][0])
+
+    _, sizes = jax.lax.scan(step, optimizer.init(params), None, length=n)
+    return np.asarray(sizes)
 
 
 @pytest.mark.parametrize("name", EXPERIMENTS)
-def test_experiment_loads_and_documents_its_command(name):
-    module = importlib.import_module(f"experiments.{name}")
-    assert f"make train EXP={name}" in module.__doc__
-    c = module.get_config()
-    assert c.name == name and c.workdir == f"runs/{name}"
-    assert c.data.image_size % 32 == 0
-    assert c.train.devices in ("pmap", "shard_map")
-    assert c.train.steps > 0 or c.train.epochs > 0
+def test_experiment_is_valid_and_trains_into_its_own_folder(name):
+    """``make train EXP=<name>`` passes the start-up checks and writes to ``runs/<name>``."""
+    c = importlib.import_module(f"experiments.{name}").get_config()
+    config_check.check_config(c)
+    scenes_config.validate(c.scenes)
+    assert c.name == name and c.workdir == os.path.join("runs", name)
 
 
 @pytest.mark.parametrize("name", SWEEPS)
-def test_sweep_documents_its_command(name):
-    module = importlib.import_module(f"experiments.sweeps.{name}")
-    assert f"make sweep SWEEP={name}" in module.__doc__
-    _, _, runs = sweep.load_sweep(name)
-    assert runs
+def test_sweep_plans_only_valid_runs(name, tmp_path):
+    """Every run of ``make sweep SWEEP=<name>``, and every vmapped group, passes the start-up checks."""
+    name, base, runs = sweep.load_sweep(name)
+    groups = sweep.plan(name, base, runs, root=str(tmp_path))
+    assert groups
+    for group in groups:
+        config_check.check_config(group["config"])
+        for run in group["runs"]:
+            config_check.check_config(run["config"])
 
 
-def test_paper_is_section_3_1():
-    c = importlib.import_module("experiments.paper").get_config()
-    assert (c.data.image_size, c.data.batch_size, c.optim.lr, c.train.epochs) == (640, 32, 1e-3, 240)
-    assert c.model.variant == "s" and c.scenes.preset == "paper" and c.scenes.num_scenes == 18240
+def test_paper_trains_section_3_1s_schedule(monkeypatch):
+    """Section 3.1: 18,240 scenes split 7:1.5:1.5; batch 32 for 240 epochs of the train split
+    at a peak lr of 0.001; a YOLOv5s-sized model on 640×640 inputs."""
+    c = paper.get_config()
+    splits = collections.Counter(generate.split_of(i) for i in range(c.scenes.num_scenes))
+    assert splits == {"train": 12768, "val": 2736, "test": 2736}
+    # The loop sizes an epoch from the train split's length (no dataset on disk here).
+    monkeypatch.setattr(sources, "make_source", lambda data_cfg, split: range(splits[split]))
+    total = loop.num_train_steps(c)
+    assert total == 240 * (12768 // 32)
+    sizes = _step_sizes(c.optim, total, c.optim.warmup_steps + 2)
+    assert sizes[0] == 0.0 and int(np.argmax(sizes)) == c.optim.warmup_steps  # warm-up, then the peak
+    assert sizes.max() == pytest.approx(1e-3, rel=1e-5)
+    size, _, in_channels = data_config.image_shape(c.data)
+    summary = info.model_summary(c.model, c.data.num_classes, size, in_channels, flops=False)
+    assert 7.0e6 < summary["params"] < 7.5e6  # YOLOv5s: 7.2M
+    assert summary["raw_shape"][1] == 80 * 80 + 40 * 40 + 20 * 20  # strides 8, 16, 32 of 640 px
 
 
-def test_quickstart_and_tiny_sizes():
-    q = importlib.import_module("experiments.quickstart").get_config()
-    assert (q.data.image_size, q.model.variant, q.scenes.preset) == (320, "n", "quickstart")
-    t = importlib.import_module("experiments.tiny").get_config()
-    assert t.scenes.preset == "tiny" and t.scenes.num_scenes <= 8 and t.data.image_size <= 128
-    assert t.train.steps <= 10
+def test_quickstart_trains_800_crop_steps_then_200_whole_frames():
+    q = quickstart.get_config()
+    total = loop.num_train_steps(q)
+    assert (total, loop.crop_batches(q, total)) == (1000, 800)

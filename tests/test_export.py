@@ -18,7 +18,7 @@ from data_pipeline.formats import native
 from jgrasp.export import contract as contract_lib
 from jgrasp.export import onnx_export, parity, trained
 from jgrasp.export.predictor import Predictor
-from tests import export_standin, train_data
+from tests.helpers import export_standin, train_data
 
 pytestmark = pytest.mark.xdist_group("export")
 

@@ -1,10 +1,11 @@
-"""Eq. 1 input channels (pipeline.input_channels, features.edge_map / grasp_prior_map) and their ranges."""
+"""Eq. 1 input channels (features.input_channels, edge_map, grasp_prior_map) and their ranges."""
 
 import numpy as np
 import pytest
 
 from data_pipeline import config as data_config
-from data_pipeline import features, pipeline
+from data_pipeline import features
+from data_pipeline.formats import native
 
 
 def _scene(h=48, w=64):
@@ -21,7 +22,7 @@ def test_channel_sets_shape_and_range(channels, count):
     cfg = data_config.default()
     cfg.channels = channels
     rgb, depth = _scene()
-    s = pipeline.input_channels(rgb, depth, cfg, np.ones((64, 64), np.float32))
+    s = features.input_channels(rgb, depth, cfg, np.ones((64, 64), np.float32))
     assert s.shape == (48, 64, count) and s.dtype == np.float32
     assert data_config.num_input_channels(channels) == count
     np.testing.assert_allclose(s[15, 25, :3], 220 / 255, atol=1e-6)  # RGB / 255
@@ -46,9 +47,9 @@ def test_unknown_channel_set_is_rejected():
 
 def test_normalised_depth_is_relative_and_clipped():
     depth = np.array([[0.0, 1.0, 1.2], [1.0, 1.0, 9.0]], np.float32)
-    d = pipeline.normalised_depth(depth, scale=0.1, clip=5.0)
+    d = features.normalised_depth(depth, scale=0.1, clip=5.0)
     np.testing.assert_allclose(d, [[0.0, 0.0, 2.0], [0.0, 0.0, 5.0]], atol=1e-5)
-    assert (pipeline.normalised_depth(np.zeros((3, 3), np.float32), 0.1, 5.0) == 0).all()
+    assert (features.normalised_depth(np.zeros((3, 3), np.float32), 0.1, 5.0) == 0).all()
 
 
 def test_edge_map_ignores_depth_holes():
@@ -67,16 +68,17 @@ def test_grasp_prior_map_uses_the_dataset_prior():
 
 
 def test_uniform_prior_when_the_dataset_has_none(tmp_path):
-    prior = pipeline.load_grasp_prior(str(tmp_path))
+    path = str(tmp_path / native.GRASP_PRIOR_FILE)
+    prior = features.load_grasp_prior(path)
     assert prior.shape == (64, 64) and (prior == 1).all()
-    np.save(tmp_path / "grasp_prior.npy", np.full((4, 4), 0.5, np.float32))
-    np.testing.assert_array_equal(pipeline.load_grasp_prior(str(tmp_path)), np.full((4, 4), 0.5))
+    np.save(path, np.full((4, 4), 0.5, np.float32))
+    np.testing.assert_array_equal(features.load_grasp_prior(path), np.full((4, 4), 0.5))
 
 
 def test_corrupt_prior_file_is_named(tmp_path):
     (tmp_path / "grasp_prior.npy").write_bytes(b"not a numpy file")
     with pytest.raises(ValueError, match="grasp_prior.npy"):
-        pipeline.load_grasp_prior(str(tmp_path))
+        features.load_grasp_prior(str(tmp_path / native.GRASP_PRIOR_FILE))
 
 
 def test_grasp_prior_sees_parts_not_a_tilted_table():

@@ -8,6 +8,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from data_pipeline import features
 from data_pipeline.formats import native
 from data_pipeline.sample import SampleError, make_sample
 
@@ -201,4 +202,6 @@ def test_list_shards_and_manifest(tmp_path):
 def test_grasp_prior_round_trip(tmp_path):
     prior = np.random.default_rng(0).random((16, 16)).astype(np.float32)
     native.write_grasp_prior(tmp_path, prior)
-    np.testing.assert_array_equal(native.read_grasp_prior(tmp_path), prior)
+    loaded = features.load_grasp_prior(tmp_path / native.GRASP_PRIOR_FILE)
+    assert loaded.dtype == np.float32
+    np.testing.assert_array_equal(loaded, prior)

@@ -237,6 +237,23 @@ def test_model_info_summary():
     assert summary["raw_shape"] == (1, P, grid.num_channels(NUM_CLASSES))
 
 
+def test_model_info_reads_the_input_shape_it_is_given(capsys):
+    """The network's input comes from the caller, not from config.data (the data side's)."""
+    import ml_collections
+
+    from jgrasp.model import info
+
+    config = ml_collections.ConfigDict({"model": tiny_config(), "data": {"num_classes": NUM_CLASSES,
+                                                                          "channels": "rgbd"}})
+    info.print_model_info(config, (SIZE, SIZE, 4))
+    printed = capsys.readouterr().out
+    params = detector.parameter_count(abstract_params(detector.build_model(config.model, NUM_CLASSES), 4))
+    assert f"input {SIZE}x{SIZE}x4 (rgbd)" in printed
+    assert f"parameters: {params:,}" in printed
+    with pytest.raises(ValueError, match="square"):
+        info.print_model_info(config, (SIZE, 2 * SIZE, 4))
+
+
 def test_check_params_names_the_source_and_the_mismatch():
     model = detector.build_model(tiny_config(), NUM_CLASSES)
     params = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), abstract_params(model))

@@ -1,6 +1,7 @@
 """The grain pipeline (data_pipeline.pipeline) on an in-memory source of painted rectangles."""
 
 import copy
+import os
 import pickle
 
 import grain
@@ -9,10 +10,11 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from data_pipeline import augment, pipeline
+from data_pipeline import augment, features, pipeline
 from data_pipeline import config as data_config
+from data_pipeline.formats import native
 from data_pipeline.sample import SampleError
-from jgrasp.bench.data import synthetic_samples
+from data_pipeline.synth.rectangles import synthetic_samples
 from jgrasp.core import geometry, grid
 
 SIZE, BATCH, NUM = 64, 4, 10
@@ -244,7 +246,6 @@ def test_skip_policy_counts_and_continues(samples, caplog):
 
 
 def test_native_dataset_on_disk(samples, tmp_path):
-    native = pytest.importorskip("data_pipeline.formats.native")
     sources = pytest.importorskip("data_pipeline.formats.sources")
     native.write_shard(native.shard_path(str(tmp_path), "train", 0), samples[:6])
     native.write_shard(native.shard_path(str(tmp_path), "train", 1), samples[6:])
@@ -314,18 +315,11 @@ def test_too_many_grasps_keeps_the_best_and_preprocess_matches_eval(samples):
     np.testing.assert_allclose(augment.unletterbox_grasps(b["gt_grasps"][0], b["letterbox"][0])[:, :2],
                                g[[3, 1], :2], atol=1e-4)  # qualities 0.95 and 0.9
     assert b["gt_object"][0].tolist() == [3, 1]  # each kept grasp keeps its own object (default: one per grasp)
-    image, letterbox = pipeline.preprocess(s["rgb"], s["depth"], cfg.data, pipeline.load_grasp_prior(cfg.data.root))
+    prior = features.load_grasp_prior(os.path.join(cfg.data.root, native.GRASP_PRIOR_FILE))
+    image, letterbox = pipeline.preprocess(s["rgb"], s["depth"], cfg.data, prior)
     first = next(pipeline.make_iterator(cfg, "test", train=False, source=samples))
     np.testing.assert_array_equal(image, first["image"][0])
     np.testing.assert_array_equal(letterbox, first["letterbox"][0])
-
-
-def test_draw_batch_writes_a_png(samples, tmp_path):
-    from jgrasp.bench.data import draw_batch
-
-    batch = next(pipeline.make_iterator(_config(), "train", train=True, source=samples))
-    draw_batch(batch, str(tmp_path / "batch.png"), rows=2)
-    assert (tmp_path / "batch.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.parametrize("field,value,message", [

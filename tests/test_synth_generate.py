@@ -7,9 +7,10 @@ import os
 import numpy as np
 import pytest
 
+from data_pipeline import features
 from data_pipeline.formats import native
 from data_pipeline.synth import config as synth_config
-from data_pipeline.synth import generate
+from data_pipeline.synth import fingerprint, generate
 from experiments.base import base_config
 
 NUM_SCENES = 6
@@ -49,7 +50,7 @@ def dataset(tmp_path_factory):
 
 def test_manifest_counts(dataset):
     config, m = dataset
-    seed = generate.root_seed(config)
+    seed = fingerprint.root_seed(config)
     expect = {s: {n: 0 for n in m["counts"]["train"]} for s in native.SPLITS}
     for i in range(NUM_SCENES):
         expect[generate.split_of(i)][generate.scene_scenario(config.scenes, seed, i)] += 1
@@ -60,7 +61,9 @@ def test_manifest_counts(dataset):
     for split in native.SPLITS:
         src = native.NativeSource(config.data.root, split)
         assert len(src) == m["num_scenes"][split]
-    prior = native.read_grasp_prior(config.data.root)
+    prior_file = os.path.join(config.data.root, native.GRASP_PRIOR_FILE)
+    assert os.path.isfile(prior_file)  # load_grasp_prior would stand in a uniform one
+    prior = features.load_grasp_prior(prior_file)
     assert prior.max() == pytest.approx(1.0) and prior.min() >= 0
 
 

@@ -12,7 +12,7 @@ from rosbags.typesys import Stores, get_typestore
 from jgrasp.system import bag as bag_lib
 from jgrasp.system import config as system_config
 from jgrasp.system import runner
-from tests import system_standin as st
+from tests.helpers import system_standin as st
 
 GRASP = (40.0, 24.0, 8.0, 4.0, 0.3)
 TS = get_typestore(Stores.ROS2_HUMBLE)

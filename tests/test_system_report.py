@@ -10,7 +10,7 @@ import pytest
 from data_pipeline.vocabulary import SCENARIOS
 from jgrasp.system import config as system_config
 from jgrasp.system import report
-from tests import export_standin, train_data
+from tests.helpers import export_standin, train_data
 
 pytestmark = pytest.mark.xdist_group("predict")
 

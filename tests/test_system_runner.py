@@ -11,7 +11,7 @@ import pytest
 from jgrasp.system import config as system_config
 from jgrasp.system import packet as packet_lib
 from jgrasp.system import runner
-from tests import system_standin as st
+from tests.helpers import system_standin as st
 
 GRASP = (40.0, 24.0, 8.0, 4.0, 0.3)  # px; opening 8 px = 0.06 m at 0.6 m with f = 80 px
 FALSE_POSITIVE = (16.0, 48.0, 8.0, 4.0, -0.5)
@@ -153,7 +153,7 @@ def test_overload_bounded_queue_stale_dropped_no_packet_from_invalid_depth(tmp_p
 def test_real_predictor_runs_through_the_stream(tmp_path):
     """The tiny stand-in checkpoint's Predictor (JAX): every stage timed, detections as predict gives."""
     from jgrasp.export.predictor import Predictor
-    from tests import export_standin, train_data
+    from tests.helpers import export_standin, train_data
 
     data = train_data.write_dataset(str(tmp_path / "data"), size=64)
     config = export_standin.tiny_config(data, str(tmp_path / "run"), modules=False)

@@ -11,7 +11,7 @@ import pytest
 from data_pipeline.synth import config as synth_config
 from jgrasp.system import config as system_config
 from jgrasp.system import runner, sources
-from tests import system_standin as st
+from tests.helpers import system_standin as st
 
 
 def _write_folder(folder, n=3, camera=True):

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from tests import export_standin, train_data
+from tests.helpers import export_standin, train_data
 from tests.test_system_sources import _write_folder
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

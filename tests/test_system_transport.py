@@ -14,7 +14,7 @@ from jgrasp.system import config as system_config
 from jgrasp.system import packet as packet_lib
 from jgrasp.system import runner
 from jgrasp.system.transport import TOPIC, ZmqTransport
-from tests import system_standin as st
+from tests.helpers import system_standin as st
 
 GRASP = (40.0, 24.0, 8.0, 4.0, 0.3)
 LOOPBACK = "tcp://127.0.0.1:*"

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from jgrasp.train.layout import DECAY, NO_DECAY, ParamLayout
-from tests import train_standin as ts
+from tests.helpers import train_standin as ts
 
 
 def _tree(rng, lead=()):

@@ -23,7 +23,7 @@ from experiments import tiny
 from jgrasp.app import experiment
 from jgrasp.runtime import checkpoint
 from jgrasp.train import loop
-from tests import train_data
+from tests.helpers import train_data
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 8
@@ -119,7 +119,7 @@ def test_sigkill_then_resume_ends_bitwise_equal(reference_run, data_root, cache_
     # whatever the machine's speed, after the step-4 metrics are logged and step 2 is on disk.
     script = (
         f"import os, signal, sys; sys.path.insert(0, {ROOT!r});"
-        "from tests.test_train_loop import tiny_config; from jgrasp.train import checkpoint, loop;"
+        "from tests.test_train_loop import tiny_config; from jgrasp.runtime import checkpoint; from jgrasp.train import loop;"
         "save = checkpoint.save\n"
         "def killing_save(manager, step, *args, **kwargs):\n"
         "    if step == 4: os.killpg(os.getpgrp(), signal.SIGKILL)\n"
@@ -208,18 +208,18 @@ def test_bfloat16_compute_trains_with_float32_state(reference_run, data_root, sc
 
 
 def test_dataset_from_other_scene_settings_is_used_with_a_warning(tmp_path, capsys):
-    from data_pipeline.synth import generate
+    from data_pipeline.synth import fingerprint
 
     config = tiny.get_config()
     config.data.root = str(tmp_path)
     manifest = tmp_path / "manifest.json"
-    manifest.write_text(json.dumps({"fingerprint": generate.fingerprint(config)}))
+    manifest.write_text(json.dumps({"fingerprint": fingerprint.fingerprint(config)}))
     experiment.ensure_dataset(config)
     assert "warning" not in capsys.readouterr().out
     config.scenes.camera_height_m = (0.3, 0.4)
     experiment.ensure_dataset(config)
     out = capsys.readouterr().out
-    assert "warning" in out and str(manifest) in out and generate.fingerprint(config) in out
+    assert "warning" in out and str(manifest) in out and fingerprint.fingerprint(config) in out
     assert sorted(os.listdir(tmp_path)) == ["manifest.json"]  # nothing generated, nothing deleted
 
 

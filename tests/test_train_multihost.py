@@ -16,7 +16,7 @@ import sys
 
 import pytest
 
-from tests import train_data
+from tests.helpers import train_data
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -37,7 +37,7 @@ def _run_two_hosts(data_root: str, workdir: str, outs: list[str]) -> list[tuple[
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     for _ in range(PORT_TRIES):
         port = str(_free_port())
-        procs = [subprocess.Popen([sys.executable, os.path.join(HERE, "train_multihost.py"), str(i), port,
+        procs = [subprocess.Popen([sys.executable, os.path.join(HERE, "helpers", "train_multihost.py"), str(i), port,
                                    data_root, workdir, outs[i], str(LATE_S if i == 1 else 0)],
                                   cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                   text=True)

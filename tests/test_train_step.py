@@ -15,19 +15,20 @@ import pytest
 from jgrasp.train import state as st
 from jgrasp.train import step as sp
 from jgrasp.train.layout import ParamLayout
-from tests import train_standin as ts
+from tests.helpers import train_standin as ts
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 
 
-def _setup(optim=None, loss=None, mode="pmap", replicas=1, ema=None):
+def _setup(optim=None, loss=None, mode="pmap", replicas=1, ema=None, replica_batch=False):
     model = ts.TinyDetector()
     optim = optim or ts.optim_cfg()
     loss = loss or ts.loss_cfg()
     optimizer = st.make_optimizer(optim, 10)
     forward = sp.make_loss_fn(model, ts.tiny_loss, loss, ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3)))
-    parallel = sp.Parallel(mode, tuple(jax.local_devices()[:1]), replicas=replicas)
+    parallel = sp.Parallel(mode, tuple(jax.local_devices()[:1]), replicas=replicas,
+                           replica_batch=replica_batch)
     lr_shape = st.lr_shape(optim, 10)
     fn = parallel.wrap(sp.make_train_step(forward, optimizer, ema_decay=ema, lr_shape=lr_shape,
                                           reduce=parallel.reduce))
@@ -39,13 +40,13 @@ def _train(fn, parallel, state, batches, key):
     metrics = []
     for b in batches:
         state, m = fn(state, parallel.put_batch(b), key)
-        metrics.append(jax.device_get(parallel.first(m)))
+        metrics.append(jax.device_get(parallel.unreplicate(m)))
     return parallel.get_state(state), metrics
 
 
 def test_two_device_pmap_and_shard_map_give_the_same_update_as_one_device():
     env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
-    out = subprocess.run([sys.executable, os.path.join(HERE, "train_two_devices.py")], env=env, cwd=ROOT,
+    out = subprocess.run([sys.executable, os.path.join(HERE, "helpers", "train_two_devices.py")], env=env, cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-3000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
@@ -85,6 +86,27 @@ def test_vmapped_replicas_equal_the_same_configs_trained_alone():
     assert np.max(np.abs(k0[0] - k0[1])) > 1e-4
 
 
+@pytest.mark.parametrize("mode", ["pmap", "shard_map"])
+def test_replica_batches_train_each_replica_on_its_own_data(mode):
+    """``replica_batch``: batches ``[R, B, ...]``, replica r steps on its own slice, as if alone."""
+    streams = [[ts.batch(i) for i in (0, 1)], [ts.batch(i) for i in (5, 6)]]
+    stacked = [jax.tree.map(lambda *x: np.stack(x), a, b) for a, b in zip(*streams, strict=True)]
+    model, optimizer, parallel, fn, loss = _setup(mode=mode, replicas=2, replica_batch=True)
+    init = jax.device_get(st.create_train_state(model, optimizer, jax.random.key(0),
+                                                (ts.SIZE, ts.SIZE, 3), loss, ema=False))
+    together = jax.tree.map(lambda x: np.stack([x, x]), init)  # same start: only the data differ
+    keys = jax.random.wrap_key_data(jnp.stack([jax.random.key_data(jax.random.key(7))] * 2))
+    together, _ = _train(fn, parallel, together, stacked, keys)
+    _, _, parallel1, fn1, _ = _setup(mode=mode)
+    for r, batches in enumerate(streams):
+        alone, _ = _train(fn1, parallel1, init, batches, jax.random.key(7))
+        pairs = zip(jax.tree.leaves(alone.params), jax.tree.leaves(together.params), strict=True)
+        for a, b in pairs:
+            np.testing.assert_allclose(b[r], a, rtol=1e-5, atol=1e-6)
+    k0 = jax.tree.leaves(together.params)[0]
+    assert np.max(np.abs(k0[0] - k0[1])) > 1e-4
+
+
 def test_nan_stops_with_a_message_naming_the_step_and_the_term():
     model, optimizer, parallel, fn, loss = _setup()
     state = st.create_train_state(model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3), loss, ema=False)
@@ -94,7 +116,7 @@ def test_nan_stops_with_a_message_naming_the_step_and_the_term():
     acc = None
     for step, b in enumerate(batches, start=1):
         device_state, m = fn(device_state, parallel.put_batch(b), jax.random.key(0))
-        m = parallel.first(m)
+        m = parallel.unreplicate(m)
         acc = sp.accumulate(acc or sp.init_accumulator(m), m, step)
     with pytest.raises(sp.NonFiniteLossError, match=r"'loss/box' is not finite at step 4"):
         sp.summarize(acc)

@@ -1,5 +1,9 @@
 """What the public-format readers share: image/depth decoding, bad-input policies, a base Source.
 
+:class:`FolderSource` is the base of the three folder readers (Cornell, Jacquard, YOLO-OBB): it
+checks the split, the policies and the folder, lists files, selects the split's images and reads
+depth under the source's policy, so each reader only says where its files are and how to parse them.
+
 Every function raises :class:`~data_pipeline.sample.SampleError` naming the
 file and the problem; nothing here returns a silently wrong array.
 
@@ -14,6 +18,7 @@ Policies (constructor arguments of every Source, set from ``config.data``):
 
 from __future__ import annotations
 
+import glob
 import os
 from typing import Any
 
@@ -125,19 +130,48 @@ def keep_valid_grasps(grasps: np.ndarray, degenerate: str, source: str) -> np.nd
 class FolderSource:
     """Base of the public-format Sources: random access over one split of a user folder.
 
-    Subclasses fill ``self._items`` (a tuple of picklable per-image records,
-    e.g. tuples of paths) and implement ``_load(item) -> Sample``. Only paths
-    and options are stored, so instances pickle small for grain workers.
+    ``__init__`` checks ``split`` and the ``nan_depth`` / ``degenerate`` policies (ValueError
+    naming the argument) and that ``root`` is a folder (FileNotFoundError naming it). A subclass
+    calls it first, then fills ``self._items`` (a tuple of picklable per-image records, e.g. path
+    prefixes; :meth:`_find_prefixes` and :meth:`_select` do the usual listing and split) and
+    implements ``_load(item) -> Sample``. Only paths and options are stored, so instances pickle
+    small for grain workers.
     """
+
+    FORMAT = "dataset"
+    """The format's name in error messages."""
 
     root: str
     split: str
+    nan_depth: str
+    degenerate: str
     _items: tuple[Any, ...]
 
-    def _select(self, items: list[Any], image_ids: list[str], split: str) -> tuple[Any, ...]:
+    def __init__(self, root: str, split: str, *, nan_depth: str, degenerate: str):
+        self.root = os.fspath(root)
+        self.split = splits.check_split(split)
+        self.nan_depth = check_choice("nan_depth", nan_depth, NAN_DEPTH_POLICIES)
+        self.degenerate = check_choice("degenerate", degenerate, DEGENERATE_POLICIES)
+        if not os.path.isdir(self.root):
+            raise FileNotFoundError(f"{self.root}: {self.FORMAT} folder does not exist")
+
+    def _find_prefixes(self, pattern: str, suffix: str) -> list[str]:
+        """Files matching ``<root>/**/<pattern>`` (any nesting), ``suffix`` cut off, sorted."""
+        paths = glob.glob(os.path.join(glob.escape(self.root), "**", pattern), recursive=True)
+        return sorted(p[: -len(suffix)] for p in paths)
+
+    def _select(self, items: list[Any], image_ids: list[str]) -> tuple[Any, ...]:
+        """The ``items`` whose image id falls in this source's split (:func:`splits.select`)."""
         if not items:
             raise FileNotFoundError(f"{self.root}: no {type(self).__name__} images found")
-        return tuple(items[i] for i in splits.select(image_ids, split))
+        return tuple(items[i] for i in splits.select(image_ids, self.split))
+
+    def _read_depth(self, path: str, height: int, width: int) -> np.ndarray:
+        """:func:`read_depth` under this source's ``nan_depth``; SampleError unless it is H × W."""
+        depth = read_depth(path, self.nan_depth)
+        if depth.shape != (height, width):
+            raise SampleError(f"{path}: depth is {depth.shape}, the colour image {(height, width)}")
+        return depth
 
     def __len__(self) -> int:
         return len(self._items)

@@ -44,12 +44,11 @@ No intrinsics ship with the dataset: ``K`` is make_sample's default.
 
 from __future__ import annotations
 
-import glob
 import os
 
 import numpy as np
 
-from data_pipeline.formats import common, splits
+from data_pipeline.formats import common
 from data_pipeline.sample import Sample, SampleError, make_sample, rasterize_grasps
 from jgrasp.core import geometry
 
@@ -114,20 +113,16 @@ def read_pcd_depth(path: str, height: int, width: int) -> np.ndarray:
 class CornellSource(common.FolderSource):
     """One split of a Cornell folder as sample dicts (split by ``splits.split_of(image_id)``)."""
 
+    FORMAT = "Cornell"
+
     def __init__(self, root: str, split: str = "train", *, depth: str = "auto", include_negatives: bool = False,
                  nan_depth: str = "zero", degenerate: str = "error", class_id: int = 0):
-        self.root = os.fspath(root)
-        self.split = splits.check_split(split)
+        super().__init__(root, split, nan_depth=nan_depth, degenerate=degenerate)
         self.depth = common.check_choice("depth", depth, DEPTH_CHOICES)
         self.include_negatives = include_negatives
-        self.nan_depth = common.check_choice("nan_depth", nan_depth, common.NAN_DEPTH_POLICIES)
-        self.degenerate = common.check_choice("degenerate", degenerate, common.DEGENERATE_POLICIES)
         self.class_id = int(class_id)
-        if not os.path.isdir(self.root):
-            raise FileNotFoundError(f"{self.root}: Cornell folder does not exist")
-        prefixes = sorted(p[: -len("cpos.txt")] for p in glob.glob(
-            os.path.join(glob.escape(self.root), "**", "pcd*cpos.txt"), recursive=True))
-        self._items = self._select(prefixes, [os.path.basename(p) for p in prefixes], split)
+        prefixes = self._find_prefixes("pcd*cpos.txt", "cpos.txt")
+        self._items = self._select(prefixes, [os.path.basename(p) for p in prefixes])
 
     def _load(self, prefix: str) -> Sample:
         image_id = os.path.basename(prefix)
@@ -164,9 +159,5 @@ class CornellSource(common.FolderSource):
         if mode == "none":
             return None
         if mode == "tiff":
-            depth, src = common.read_depth(tiff, self.nan_depth), tiff
-        else:
-            depth, src = common.clean_depth(read_pcd_depth(pcd, h, w), self.nan_depth, pcd), pcd
-        if depth.shape != (h, w):
-            raise SampleError(f"{src}: depth is {depth.shape}, the RGB image {(h, w)}")
-        return depth
+            return self._read_depth(tiff, h, w)
+        return common.clean_depth(read_pcd_depth(pcd, h, w), self.nan_depth, pcd)  # made h × w

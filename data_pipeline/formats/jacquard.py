@@ -27,13 +27,12 @@ instance mask is ``mask > 0`` (label 1). Jacquard objects carry no part class:
 
 from __future__ import annotations
 
-import glob
 import os
 
 import cv2
 import numpy as np
 
-from data_pipeline.formats import common, splits
+from data_pipeline.formats import common
 from data_pipeline.sample import Sample, SampleError, make_sample
 from jgrasp.core import geometry
 
@@ -65,19 +64,15 @@ def read_grasp_file(path: str) -> np.ndarray:
 class JacquardSource(common.FolderSource):
     """One split of a Jacquard folder as sample dicts (split by ``splits.split_of(image_id)``)."""
 
+    FORMAT = "Jacquard"
+
     def __init__(self, root: str, split: str = "train", *, depth: str = "perfect", nan_depth: str = "zero",
                  degenerate: str = "error", class_id: int = 0):
-        self.root = os.fspath(root)
-        self.split = splits.check_split(split)
+        super().__init__(root, split, nan_depth=nan_depth, degenerate=degenerate)
         self.depth = common.check_choice("depth", depth, DEPTH_CHOICES)
-        self.nan_depth = common.check_choice("nan_depth", nan_depth, common.NAN_DEPTH_POLICIES)
-        self.degenerate = common.check_choice("degenerate", degenerate, common.DEGENERATE_POLICIES)
         self.class_id = int(class_id)
-        if not os.path.isdir(self.root):
-            raise FileNotFoundError(f"{self.root}: Jacquard folder does not exist")
-        prefixes = sorted(p[: -len(_SUFFIX)] for p in glob.glob(
-            os.path.join(glob.escape(self.root), "**", "*" + _SUFFIX), recursive=True))
-        self._items = self._select(prefixes, [os.path.basename(p) for p in prefixes], split)
+        prefixes = self._find_prefixes("*" + _SUFFIX, _SUFFIX)
+        self._items = self._select(prefixes, [os.path.basename(p) for p in prefixes])
 
     def _load(self, prefix: str) -> Sample:
         grasp_file = prefix + _SUFFIX
@@ -85,10 +80,7 @@ class JacquardSource(common.FolderSource):
         h, w = rgb.shape[:2]
         depth = None
         if self.depth != "none":
-            depth_file = f"{prefix}_{self.depth}_depth.tiff"
-            depth = common.read_depth(depth_file, self.nan_depth)
-            if depth.shape != (h, w):
-                raise SampleError(f"{depth_file}: depth is {depth.shape}, the RGB image {(h, w)}")
+            depth = self._read_depth(f"{prefix}_{self.depth}_depth.tiff", h, w)
         grasps = read_grasp_file(grasp_file)
         grasps = grasps[common.keep_valid_grasps(grasps, self.degenerate, grasp_file)]
         n = len(grasps)

@@ -3,15 +3,16 @@
 Layout of a dataset folder ``<root>/``::
 
     manifest.json                  what the generator wrote (JSON, sorted keys)
-    grasp_prior.npy                [S, S] float32 grasp-prior table (features.grasp_prior_from_grasps)
+    grasp_prior.npy                [S, S] float32 grasp-prior table (written by
+                                   features.grasp_prior_from_grasps, read by features.load_grasp_prior)
     train-00000.array_record       shards: one ArrayRecord file per unit of work,
     train-00001.array_record       one record per sample, written with group_size:1
     val-00000.array_record         (grain's requirement for fast random access)
     test-00000.array_record
     *.tmp                          a shard being written; never read
 
-Shards are written atomically (``write_shard`` writes ``path + ".tmp"`` and
-``os.replace``-s it), so a folder only ever shows complete shards and a killed
+Shards are written atomically (``write_shard`` writes a ``.tmp`` file beside the
+shard and ``os.replace``-s it), so a folder only ever shows complete shards and a killed
 generator resumes by redoing the shards that are missing.
 
 Record layout
@@ -65,6 +66,7 @@ import numpy as np
 from array_record.python import array_record_module
 
 from data_pipeline.sample import Sample, SampleError, validate_sample
+from jgrasp.core import files
 
 FORMAT_NAME = "jgrasp-native"
 FORMAT_VERSION = 1
@@ -213,25 +215,17 @@ def write_shard(path: str, samples: list[Sample]) -> None:
     """Writes ``samples`` as one ArrayRecord shard, atomically.
 
     Everything is encoded first (an invalid sample raises before any file
-    exists), written to ``path + ".tmp"``, then renamed over ``path``: readers
+    exists), written to a temporary file beside ``path``, then renamed over it: readers
     see either no shard or the whole shard.
     """
-    path = os.fspath(path)
     records = [encode_sample(s) for s in samples]
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    try:
+    with files.atomic_path(path) as tmp:
         writer = array_record_module.ArrayRecordWriter(tmp, _WRITER_OPTIONS)
         try:
             for record in records:
                 writer.write(record)
         finally:
             writer.close()
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def list_shards(root: str, split: str) -> list[str]:
@@ -275,31 +269,14 @@ def write_manifest(root: str, manifest: dict) -> None:
     root = os.fspath(root)
     os.makedirs(root, exist_ok=True)
     path = os.path.join(root, MANIFEST_FILE)
-    _atomic_write_bytes(path, (json.dumps(manifest, sort_keys=True, indent=2) + "\n").encode("utf-8"))
+    files.write_bytes(path, (json.dumps(manifest, sort_keys=True, indent=2) + "\n").encode("utf-8"))
 
 
 def write_grasp_prior(root: str, prior: np.ndarray) -> None:
     """Writes ``<root>/grasp_prior.npy`` ([S, S] float32) atomically."""
     path = os.path.join(os.fspath(root), GRASP_PRIOR_FILE)
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
+    with files.atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.save(f, np.asarray(prior, np.float32))
-    os.replace(tmp, path)
-
-
-def read_grasp_prior(root: str) -> np.ndarray:
-    """``<root>/grasp_prior.npy`` as ``[S, S] float32``."""
-    path = os.path.join(os.fspath(root), GRASP_PRIOR_FILE)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no grasp prior here; {_MISSING_DATA_HINT}")
-    return np.load(path).astype(np.float32)
-
-
-def _atomic_write_bytes(path: str, data: bytes) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
 
 
 # --------------------------------------------------------------------------- source

@@ -16,6 +16,7 @@ import numpy as np
 from absl import app, flags
 
 from data_pipeline import drawing
+from data_pipeline.formats import sources
 
 JAW_RGB = (255, 0, 0)
 OPENING_RGB = (0, 200, 0)
@@ -53,7 +54,6 @@ def contact_sheet(source, count: int = 8, columns: int = 4, tile: int = 320) -> 
 
 
 def main(_):
-    from data_pipeline.formats import sources
 
     data_cfg = ml_collections.ConfigDict({"format": _FORMAT.value, "root": _ROOT.value, "nan_depth": "zero"})
     source = sources.make_source(data_cfg, _SPLIT.value)

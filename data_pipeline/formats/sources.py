@@ -17,6 +17,8 @@ as paths and options (grain's ``RandomAccessDataSource`` protocol).
 
 from __future__ import annotations
 
+import os
+
 from data_pipeline import vocabulary
 from data_pipeline.formats import cornell, jacquard, native, yolo_obb
 from jgrasp.core.errors import ConfigError
@@ -50,8 +52,6 @@ def dataset_num_classes(data_cfg) -> tuple[int | None, str]:
     Jacquard carry no classes (every grasp is class 0).
     """
     if data_cfg.format == "yolo_obb":
-        import os
-
         return len(yolo_obb.read_class_names(data_cfg.root)), os.path.join(data_cfg.root, yolo_obb.DATA_YAML)
     if data_cfg.format == "native":
         return len(vocabulary.PART_CLASSES), "the synthetic part vocabulary (data_pipeline.vocabulary)"

@@ -127,12 +127,11 @@ def read_label_file(path: str, width: int, height: int, num_classes: int,
 class YoloObbSource(common.FolderSource):
     """One split of a YOLO-OBB folder as sample dicts."""
 
+    FORMAT = "YOLO-OBB"
+
     def __init__(self, root: str, split: str = "train", *, nan_depth: str = "zero", degenerate: str = "error",
                  missing_labels: str = "error", jaw_edge_first: bool = False):
-        self.root = os.fspath(root)
-        self.split = splits.check_split(split)
-        self.nan_depth = common.check_choice("nan_depth", nan_depth, common.NAN_DEPTH_POLICIES)
-        self.degenerate = common.check_choice("degenerate", degenerate, common.DEGENERATE_POLICIES)
+        super().__init__(root, split, nan_depth=nan_depth, degenerate=degenerate)
         self.missing_labels = common.check_choice("missing_labels", missing_labels, MISSING_LABEL_POLICIES)
         self.jaw_edge_first = bool(jaw_edge_first)
         self.class_names = tuple(read_class_names(self.root))
@@ -155,7 +154,7 @@ class YoloObbSource(common.FolderSource):
         if not paths:
             raise FileNotFoundError(f"{images_dir}: no images ({', '.join(IMAGE_EXTENSIONS)}) found")
         stems = [os.path.splitext(os.path.relpath(p, images_dir))[0] for p in paths]
-        return self._select(paths, stems, self.split)
+        return self._select(paths, stems)
 
     def _load(self, image_path: str) -> Sample:
         rgb = common.read_rgb(image_path)
@@ -178,10 +177,7 @@ class YoloObbSource(common.FolderSource):
         for ext in DEPTH_EXTENSIONS:
             path = sibling_path(image_path, "depth", ext)
             if os.path.isfile(path):
-                depth = common.read_depth(path, self.nan_depth)
-                if depth.shape != (h, w):
-                    raise SampleError(f"{path}: depth is {depth.shape}, the image {(h, w)}")
-                return depth
+                return self._read_depth(path, h, w)
         return None
 
 

@@ -14,7 +14,9 @@ Stages, one module each (imports run downward):
 * :mod:`~data_pipeline.synth.gripper`: the simulated parallel-jaw gripper and ``execute_grasp``;
 * :mod:`~data_pipeline.synth.labels`: geometric grasp candidates, their score, simulated checking;
 * :mod:`~data_pipeline.synth.generate`: scene -> sample dict, shards in parallel, resumable, manifest;
-* :mod:`~data_pipeline.synth.montage`: a PNG to look at.
+* :mod:`~data_pipeline.synth.montage`: a PNG to look at;
+* :mod:`~data_pipeline.synth.rectangles`: painted rectangles with exact grasps, in memory and
+  without PyBullet (benchmark input, test fixture).
 
 Speed: ``python -m jgrasp.bench.synth``.
 """

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import ml_collections
 
-from data_pipeline.vocabulary import SCENARIOS
+from data_pipeline.vocabulary import PART_CLASSES, SCENARIOS
 
 PRESETS = ("tiny", "quickstart", "paper")
 
@@ -95,8 +95,6 @@ def preset(name: str) -> ml_collections.ConfigDict:
 
 def validate(c: ml_collections.ConfigDict) -> None:
     """Raises ``ValueError`` naming the ``config.scenes`` field that is out of range."""
-    from data_pipeline.vocabulary import PART_CLASSES
-
     def fail(field, why):
         value = c.get(field)
         shown = "" if isinstance(value, ml_collections.ConfigDict) else f" = {value!r}"

@@ -19,7 +19,6 @@ Layout written into ``config.data.root``: the native shards, ``manifest.json``,
 
 from __future__ import annotations
 
-import hashlib
 import json
 import multiprocessing
 import os
@@ -37,25 +36,19 @@ from data_pipeline.synth import config as synth_config
 from data_pipeline.synth import labels as labels_lib
 from data_pipeline.synth import render as render_lib
 from data_pipeline.synth import scenes as scenes_lib
+from data_pipeline.synth.fingerprint import GENERATOR_VERSION, fingerprint, root_seed
 from data_pipeline.vocabulary import SCENARIOS, class_id, scenario_id
+from jgrasp.core import files
 
-GENERATOR_VERSION = "jgrasp-synth-2"  # part of the fingerprint: bump it whenever a code change alters scenes
-# (2: mesh-part grasp candidates moved onto the part surface, data_pipeline.synth.labels)
 # 7 : 1.5 : 1.5 in every 20 consecutive scenes; val and test come early so that even a handful of
 # scenes (the tiny preset) has all three splits.
 SPLIT_PATTERN = tuple("val" if k in (1, 7, 14) else "test" if k in (2, 10, 17) else "train" for k in range(20))
-# Fields that do not change the data (only how fast it is made): left out of the fingerprint.
-_NON_CONTENT_FIELDS = ("num_workers", "num_scenes", "preset")
 _MAX_LAYOUT_ATTEMPTS = 5
 
 
 def split_of(index: int) -> str:
     """Split of scene ``index``: position ``index % 20`` in :data:`SPLIT_PATTERN` (14 train, 3 val, 3 test)."""
     return SPLIT_PATTERN[index % len(SPLIT_PATTERN)]
-
-
-def root_seed(config) -> int:
-    return int(config.seed) + int(config.scenes.seed_offset)
 
 
 def label_mode(scenes_cfg) -> str:
@@ -177,14 +170,6 @@ def plan_shards(num_scenes: int, shard_size: int) -> list[tuple[str, int, list[i
     return units
 
 
-def fingerprint(config) -> str:
-    """Hash of what defines the content of every scene (seed, generator version, content fields)."""
-    scenes = {k: v for k, v in config.scenes.to_dict().items() if k not in _NON_CONTENT_FIELDS}
-    blob = json.dumps({"version": GENERATOR_VERSION, "seed": root_seed(config), "scenes": scenes},
-                      sort_keys=True, default=list)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
 def _stats_path(root: str, split: str, shard: int) -> str:
     return os.path.join(root, "stats", f"{split}-{shard:05d}.json")
 
@@ -196,14 +181,6 @@ def _shard_done(root: str, split: str, shard: int, indices: list[int], fp: str) 
     with open(path, encoding="utf-8") as f:
         stats = json.load(f)
     return stats if stats.get("fingerprint") == fp and stats.get("indices") == indices else None
-
-
-def _write_json_atomic(path: str, obj) -> None:
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, sort_keys=True)
-    os.replace(tmp, path)
 
 
 def generate_shard(job: tuple) -> dict:
@@ -228,7 +205,7 @@ def generate_shard(job: tuple) -> dict:
             stats["trial_reasons"][t["reason"]] = stats["trial_reasons"].get(t["reason"], 0) + 1
         samples.append(s)
     native.write_shard(native.shard_path(root, split, shard), samples)
-    _write_json_atomic(_stats_path(root, split, shard), stats)  # after the shard: marks it complete
+    files.write_json(_stats_path(root, split, shard), stats, sort_keys=True)  # after the shard: marks it complete
     return stats
 
 
@@ -241,7 +218,7 @@ def _check_generator_file(root: str, fp: str) -> None:
             raise ValueError(
                 f"{path}: {root} holds a dataset made with a different generator config "
                 f"(fingerprint {old}, now {fp}); choose another config.data.root or delete that folder")
-    _write_json_atomic(path, {"fingerprint": fp, "version": GENERATOR_VERSION})
+    files.write_json(path, {"fingerprint": fp, "version": GENERATOR_VERSION}, sort_keys=True)
 
 
 def generate_for_config(config) -> dict:

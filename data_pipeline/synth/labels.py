@@ -29,13 +29,11 @@ A mesh part (``irregular``) is only bounded by its grasp box: the surface under
 a candidate's centre can lie 3 cm below the box's top. Its candidates are
 therefore moved down their viewing ray onto the surface, read from the
 noise-free depth with the evaluator's own procedure (:func:`_onto_surface`),
-before they are scored and checked. Planned at the box top, 72 of 177
-irregular candidates in 30 quickstart scenes failed the pose check although
-63 of those 72 lifted their part in the simulated gripper (88 %, against 96 %
-for the accepted ones), and 11 of the 30 fully visible irregular parts got no
-label at all. On the surface: 3 of 30 unlabelled, 156 irregular labels instead
-of 105, and 151 of them (97 %) lift their part in simulation; the other
-classes' labels are unchanged.
+before they are scored and checked. Planned at the box top, many irregular
+candidates that do lift their part in the simulated gripper failed the pose
+check, and fully visible irregular parts were left without a label; on the
+surface they are labelled, and the other classes' labels are unchanged
+(counts in README § Results).
 """
 
 from __future__ import annotations

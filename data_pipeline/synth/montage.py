@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from data_pipeline import drawing
-from data_pipeline.synth import generate
+from data_pipeline.synth import fingerprint, generate
 from data_pipeline.vocabulary import PART_CLASSES, SCENARIOS
 
 # One BGR colour per part class.
@@ -87,7 +87,7 @@ def montage_for_config(config, out: str | None = None) -> str:
     dataset scenes); the PNG goes to ``out`` or ``<config.workdir>/montage.png``.
     Returns (and prints) the path.
     """
-    seed = generate.root_seed(config)
+    seed = fingerprint.root_seed(config)
     found: dict[int, dict] = {}
     for index in range(500):
         sid = SCENARIOS.index(generate.scene_scenario(config.scenes, seed, index))

@@ -5,10 +5,12 @@ Run it::
     make sweep SWEEP=seeds20
 
 All 20 runs differ only in ``seed``, so they train together: one program, the
-step vmapped over 20 replicas, one compile, one pass over the data (the data
-order is seed 0's; each replica's seed drives its initialisation and in-step
-randomness). ``runs/sweeps/seeds20/results.csv`` has a row per seed and the
-mean ± std over the 20.
+step vmapped over 20 replicas, one compile; each replica's seed drives its
+initialisation, its in-step randomness and its own data order and augmentation
+(``config.train.replica_data``, per replica by default: the input pipeline then
+makes 20 batches per step; ``train.replica_data = "shared"`` in the base config
+feeds seed 0's stream to all). ``runs/sweeps/seeds20/results.csv`` has a row per seed and the
+mean ± std over the 20, ``results.md`` the mean ± std row.
 """
 
 from __future__ import annotations

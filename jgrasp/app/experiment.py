@@ -16,6 +16,7 @@ import jax
 from jax.experimental import multihost_utils
 
 from data_pipeline.formats import native
+from data_pipeline.synth import fingerprint
 from jgrasp.eval import run as eval_run
 from jgrasp.runtime import checkpoint, compile_cache, config_check, distributed, run_log
 from jgrasp.train import loop
@@ -32,13 +33,10 @@ def ensure_dataset(config) -> None:
     """
     if config.data.format != "native":
         return
-    # The generator imports pybullet, which prints a build line on import: load it only here.
-    from data_pipeline.synth import generate
-
     manifest_path = os.path.join(config.data.root, "manifest.json")
     if os.path.exists(manifest_path):
         made_with = native.read_manifest(config.data.root).get("fingerprint")
-        wanted = generate.fingerprint(config)
+        wanted = fingerprint.fingerprint(config)
         if made_with is not None and made_with != wanted and jax.process_index() == 0:
             message = (f"{manifest_path}: this dataset was generated from other scene settings "
                        f"(fingerprint {made_with}) than config.scenes ({wanted}); training on it as it is. "
@@ -48,6 +46,9 @@ def ensure_dataset(config) -> None:
             print(f"warning: {message}")
         return
     if jax.process_index() == 0:
+        # The generator imports pybullet, which prints a build line on import: only load it to generate.
+        from data_pipeline.synth import generate
+
         print(f"dataset {config.data.root} not found: generating it ({config.scenes.num_scenes} scenes, "
               f"preset {config.scenes.preset!r})")
         generate.generate_for_config(config)

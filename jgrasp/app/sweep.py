@@ -10,17 +10,28 @@ A sweep file is plain Python::
 Override keys are dotted config paths. Runs whose configs differ only in
 *replica fields* (``seed``, ``optim.lr``, ``optim.weight_decay`` and the
 ``*_weight`` fields of ``config.loss``) are trained TOGETHER: one program, the
-step vmapped over a leading replica axis, one compile, one pass over the data
-feeding all replicas (the data stream is the one of the group's first seed;
-each replica's seed drives its initialisation and its in-step randomness).
+step vmapped over a leading replica axis, one compile. Each replica's seed drives
+its initialisation, its in-step randomness and (``config.train.replica_data``,
+default: when the group's seeds differ) its own data order and augmentation, the
+stream its run would read alone (:func:`jgrasp.train.loop.replica_data_seeds`).
 Runs that change shapes or code paths (variant, image size, module switches)
 form their own groups, trained one after another.
 
+Every run is then evaluated on ``config.eval.split`` (:mod:`jgrasp.eval.run`;
+the runs of a group share one jitted predict function, so one compile), whatever
+``config.train.evaluate_at_end`` says: the sweep's tables are about evaluation.
+
 Output under ``runs/sweeps/<sweep>/``: one folder per run (``config.json``,
-final checkpoint, ``result.json``; ``load_params`` and ``make eval`` work on
-it), ``group-<k>/`` with the shared logs and resumable checkpoints of each
-vmapped group, and ``results.csv``: a row per run, then for every set of runs
-that differ only in ``seed`` a ``mean`` and a ``std`` row.
+final checkpoint, ``eval/`` report, ``result.json``; ``load_params`` and ``make
+eval`` work on it), ``group-<k>/`` with the shared logs and resumable
+checkpoints of each vmapped group, and
+
+* ``results.csv``: a row per run (train and val losses, ``train/images_per_s``,
+  the evaluation columns of :data:`EVAL_COLUMNS`), then for every set of runs that
+  differ only in ``seed`` a ``mean`` and a ``std`` row;
+* ``results.md``: the ablation table, one row per *switch* (a set of overrides
+  other than ``seed``; the base config first), mean ± std over its seeds of the
+  evaluation columns.
 """
 
 from __future__ import annotations
@@ -36,8 +47,10 @@ from typing import Any
 import jax
 import ml_collections
 import numpy as np
+from jax.experimental import multihost_utils
 
 from jgrasp.app import experiment
+from jgrasp.core import files
 from jgrasp.eval import run as eval_run
 from jgrasp.runtime import checkpoint, compile_cache, distributed
 from jgrasp.train import loop
@@ -150,7 +163,8 @@ def plan(name: str, base: ml_collections.ConfigDict, overrides: Sequence[dict[st
         if len(set(ids)) != len(ids):
             raise ValueError(f"sweep {name}: duplicate runs {sorted(i for i in ids if ids.count(i) > 1)}")
         config = apply_overrides(base, group["shape_overrides"])
-        # The group's data stream, and every field not varied by a replica, is the first run's.
+        # The group's config takes the first run's replica fields (its seed: the data stream when
+        # config.train.replica_data shares one); each replica's own values come from hparams.
         first = group["runs"][0]["overrides"]
         config = apply_overrides(config, {k: v for k, v in first.items() if is_replica_field(k)})
         config.name = f"{name}/group-{k}"
@@ -181,34 +195,58 @@ def _train_group(group) -> list[dict[str, Any]]:
         checkpoint.write_run_files(cfg.workdir, cfg)
         with checkpoint.make_manager(cfg.workdir, cfg.train) as manager:
             checkpoint.save(manager, result["steps"], state_i, result["layout"])
-        rows.append({**{k: float(np.asarray(v)[i]) for k, v in result["metrics"].items() if np.ndim(v) == 1},
-                     **{k: float(np.asarray(v)[i]) for k, v in result["val"].items() if np.ndim(v) == 1}})
+        # Scalars are the group's (train/images_per_s: images per second through each replica,
+        # the group's step rate times the batch size; the program handles R times as many).
+        per_replica = {k: float(np.asarray(v)[i]) for part in (result["metrics"], result["val"])
+                       for k, v in part.items() if np.ndim(v) == 1}
+        rows.append({**loop.flat_metrics(result["metrics"]), **per_replica})
     return rows
 
 
-def _evaluate(run) -> dict[str, float]:
-    """Test-split metrics of a finished run (the scalars of its eval ``metrics.json``)."""
-    if not run["config"].train.evaluate_at_end:
-        return {}
-    written = eval_run.evaluate_for_config(run["config"], ckpt=run["config"].workdir, compare=[], out=None)
-    path = written.get("metrics") if isinstance(written, dict) else None
-    if not path or not os.path.exists(path):
-        return {}
-    with open(path) as f:
-        return {f"test/{k}": v for k, v in _scalars(json.load(f)).items()}
+# The evaluation columns: (column suffix, title in results.md, digits, path in the eval split's
+# entry of metrics.json (jgrasp.eval.report.summary_json), or ("sim", ...) for the simulated
+# trials). Column names are "<config.eval.split>/<suffix>", e.g. "test/map50".
+EVAL_COLUMNS = (
+    ("map50", "mAP@0.5", 3, ("map50",)),
+    ("map50_95", "mAP@0.5:0.95", 3, ("map50_95",)),
+    ("rect_top1", "rectangle top-1", 3, ("rectangle", "top1")),
+    ("matched_iou", "IoU of matched", 3, ("overall_errors", "iou")),
+    ("angle_error_deg", "angle error (°)", 1, ("overall_errors", "angle_error_deg")),
+    ("sim_success_top1", "sim. success top-1", 3, ("sim", "top1")),
+)
 
 
-def _scalars(tree, prefix: str = "") -> dict[str, float]:
-    """Numeric leaves of a nested dict/list as ``{"a/b/0": value}``."""
+def eval_columns(metrics_json: dict) -> dict[str, float]:
+    """:data:`EVAL_COLUMNS` of an eval ``metrics.json`` (its first run).
+
+    A value the evaluation could not give is NaN (no matched detection: IoU and angle
+    error; stored as null); the simulated success is left out when no trial ran (the data
+    have no ``scene_spec``, or pybullet is missing).
+    """
+    run = metrics_json["runs"][0]
+    split = run["eval_split"]
+    sources = {"sim": run.get("sim")}
     out = {}
-    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, list) else ()
-    for k, v in items:
-        name = f"{prefix}{k}"
-        if isinstance(v, (dict, list)):
-            out.update(_scalars(v, f"{name}/"))
-        elif isinstance(v, (int, float)) and not isinstance(v, bool):
-            out[name] = float(v)
+    for suffix, _, _, path in EVAL_COLUMNS:
+        node = sources[path[0]] if path[0] in sources else run["splits"][split][path[0]]
+        for key in path[1:]:
+            node = None if node is None else node.get(key)
+        if node is None and path[0] in sources:
+            continue
+        out[f"{split}/{suffix}"] = float("nan") if node is None else float(node)
     return out
+
+
+def _evaluate(run, predict_fns: dict) -> dict[str, float]:
+    """The :data:`EVAL_COLUMNS` of a finished run; its report goes to ``<run workdir>/eval``.
+
+    ``predict_fns``: kept across the runs of a group (same network), so they share one
+    jitted predict function: one compile for the group instead of one per run.
+    """
+    written = eval_run.evaluate_for_config(run["config"], ckpt=run["config"].workdir, compare=[],
+                                           out=None, predict_fns=predict_fns)
+    with open(written["metrics"]) as f:
+        return eval_columns(json.load(f))
 
 
 def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -232,19 +270,100 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def write_csv(path: str, rows: list[dict[str, Any]]) -> None:
     metrics = sorted({k for r in rows for k in r["metrics"]})
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp"
-    with open(tmp, "w", newline="") as f:
+    with files.atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["row", "id", "group", "overrides", *metrics])
         for r in rows:
             writer.writerow([r["row"], r["id"], r["group"], json.dumps(r["overrides"], sort_keys=True),
                              *[r["metrics"].get(m, "") for m in metrics]])
-    os.replace(tmp, path)
+
+
+def _config_value(config: ml_collections.ConfigDict, key: str) -> Any:
+    node = config
+    for part in key.split("."):
+        node = node[part]
+    return node
+
+
+def switch_of(base: ml_collections.ConfigDict, overrides: dict[str, Any]) -> dict[str, Any]:
+    """The overrides of a run other than ``seed`` that change ``base`` (``{}``: the base itself)."""
+    def same(a, b):
+        if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+            return list(a) == list(b)
+        return a == b
+    return {k: v for k, v in overrides.items()
+            if k != "seed" and not same(_config_value(base, k), v)}
+
+
+def _switch_label(switch: dict[str, Any]) -> str:
+    if not switch:
+        return "base"
+    return ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                     for k, v in sorted(switch.items()))
+
+
+def _mean_std_cell(values: list[float], digits: int) -> str:
+    """``mean ± std`` (population std, as the std rows of results.csv) of the finite values;
+    ``(k/n)`` when only k of the n seeds gave one; ``–`` when none did."""
+    finite = [v for v in values if v is not None and np.isfinite(v)]
+    if not finite:
+        return "–"
+    cell = f"{np.mean(finite):.{digits}f}"
+    if len(finite) > 1:
+        cell += f" ± {np.std(finite):.{digits}f}"
+    return cell + (f" ({len(finite)}/{len(values)})" if len(finite) < len(values) else "")
+
+
+def ablation_table(name: str, base: ml_collections.ConfigDict, rows: list[dict[str, Any]]) -> str:
+    """``results.md``: one row per switch (:func:`switch_of`; the base first, then in sweep
+    order), mean ± std over its seeds of :data:`EVAL_COLUMNS` and the val loss."""
+    switches: dict[str, tuple[dict[str, Any], list[dict[str, Any]]]] = {}
+    for row in rows:
+        switch = switch_of(base, row["overrides"])
+        key = json.dumps(switch, sort_keys=True, default=str)
+        switches.setdefault(key, (switch, []))[1].append(row)
+    ordered = sorted(switches.values(), key=lambda item: bool(item[0]))  # stable: base first
+    split = base.eval.split
+    present = {m for r in rows for m in r["metrics"]}
+    columns = [(f"{split}/{suffix}", title, digits) for suffix, title, digits, _ in EVAL_COLUMNS
+               if f"{split}/{suffix}" in present]
+    columns.append(("val/loss", "val loss", 4))
+    header = ["switch", "seeds", *[title for _, title, _ in columns]]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    for switch, members in ordered:
+        seeds = ", ".join(str(r["overrides"].get("seed", base.seed)) for r in members)
+        cells = [_mean_std_cell([r["metrics"].get(m) for r in members], digits)
+                 for m, _, digits in columns]
+        lines.append("| " + " | ".join([_switch_label(switch), seeds, *cells]) + " |")
+    sim = f"{split}/sim_success_top1" in present
+    notes = [
+        f"# Sweep `{name}`: ablation table",
+        "",
+        f"Base experiment `{base.name}`; each row changes the base by the overrides it names "
+        "and is the mean ± std over its seeds (population std, as in `results.csv`) of the "
+        f"`{split}` split's evaluation (`jgrasp.eval`; each run's full report is in "
+        "`<run>/eval/report.md`).",
+        "",
+        *lines,
+        "",
+        f"mAP@0.5, mAP@0.5:0.95: rotated-IoU mAP, `config.eval.match` = `{base.eval.match}` "
+        "matching. "
+        f"Rectangle top-1: share of images whose best-scored detection is within "
+        f"{base.eval.rect_angle_deg:g}° and IoU > {base.eval.rect_iou:g} of a labelled grasp. "
+        "IoU of matched, angle error: means over detections "
+        f"assigned to a ground truth with IoU ≥ {base.eval.error_match_iou:g}"
+        + (f". Sim. success top-1: share of {split} scenes whose best-scored grasp succeeds "
+           "with the simulated gripper." if sim else
+           "; no simulated trials (the data have no scene_spec or pybullet is missing).")
+        + " `(k/n)`: only k of the n seeds gave a value (no matched detection); `–`: none did.",
+        "",
+    ]
+    return "\n".join(notes)
 
 
 def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
-    """Runs every group of a sweep (skipping finished runs) and writes ``results.csv``; returns its path."""
+    """Runs every group of a sweep (skipping finished runs), evaluates every run and writes
+    ``results.csv`` and ``results.md``; returns the CSV's path."""
     distributed.maybe_initialize_distributed()
     name, base, overrides = load_sweep(name_or_path)
     compile_cache.enable(base.train.compilation_cache_dir)
@@ -261,11 +380,14 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
                 experiment.ensure_dataset(run["config"])
             print(f"[{k + 1}/{len(groups)}] {group['workdir']}: {len(runs)} run(s)")
             results = _train_group(group)
-            for run, metrics in zip(runs, results, strict=True):
-                metrics = {**metrics, **_evaluate(run)}
-                if jax.process_index() == 0:
-                    with open(_result_path(run), "w") as f:
-                        json.dump(metrics, f, indent=2, sort_keys=True)
+            predict_fns: dict = {}  # one jitted predict per network: one compile per group
+            # Host 0 evaluates and writes (as make train does); the others wait for its files.
+            if jax.process_index() == 0:
+                for run, metrics in zip(runs, results, strict=True):
+                    files.write_json(_result_path(run), {**metrics, **_evaluate(run, predict_fns)},
+                                     indent=2, sort_keys=True)
+            if jax.process_count() > 1:
+                multihost_utils.sync_global_devices(f"sweep {name}: group-{k} evaluated")
         for run in runs:
             with open(_result_path(run)) as f:
                 metrics = json.load(f)
@@ -274,5 +396,7 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
     path = os.path.join(root, name, "results.csv")
     if jax.process_index() == 0:
         write_csv(path, summarize(rows))
-        print(f"results: {path}")
+        table = os.path.join(root, name, "results.md")
+        files.write_text(table, ablation_table(name, base, rows))
+        print(f"results: {path}\nablation table: {table}")
     return path

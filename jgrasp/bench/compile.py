@@ -5,37 +5,41 @@ Times ``jax.jit(f).lower(...)`` (trace + lower) and ``.compile()`` (XLA) separat
 * ``fwd+bwd``: ``jax.grad`` of the total loss of the model, for the full model,
   each paper module switched off in turn, and all of them off;
 * ``optimizer``: clip + AdamW update + EMA on the flat parameters (:mod:`jgrasp.train.layout`);
-* ``step``: the trainer's whole step (``Setup.train_step``), as configured, without
+* ``step``: the trainer's whole step (``TrainProgram.train_step``), as configured, without
   EMA, and with plain SGD instead of AdamW;
 * ``init``: ``model.init`` under ``jit``.
 
 Parameters and inputs are abstract (``jax.ShapeDtypeStruct``), so nothing is
-initialised or run. Compile times on a shared CPU are noisy: report the load.
+initialised or run. The configs are :func:`jgrasp.bench.train.bench_config`'s. Compile times on a shared CPU are noisy: report the load.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
+from data_pipeline import config as data_config
 from jgrasp.bench import results as bench_results
+from jgrasp.bench.train import bench_config, synthetic_batch
+from jgrasp.model import detector
+from jgrasp.train import losses
+from jgrasp.train import state as state_lib
+from jgrasp.train.layout import ParamLayout
+from jgrasp.train.loop import TrainProgram
+from jgrasp.train.step import make_loss_fn
 
 MODULES = ("scale_coding", "channel_attention", "spatial_attention", "weighted_fusion",
            "gradient_enhance", "context_compensation", "rotation_aggregation")
 
 
 def _config(variant: str, size: int, batch: int):
-    from experiments import quickstart
-
-    c = quickstart.get_config()
-    c.model.variant = variant
-    c.data.image_size = size
-    c.data.batch_size = batch
-    return c
+    return bench_config(variant, size, batch, steps=1000)
 
 
 def _timed(fn, *args) -> dict[str, float]:
@@ -48,8 +52,6 @@ def _timed(fn, *args) -> dict[str, float]:
 
 
 def _abstract_batch(config):
-    from jgrasp.bench.train import synthetic_batch
-
     batch = synthetic_batch(config, np.random.default_rng(0))
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), batch)
 
@@ -60,12 +62,6 @@ def _abstract_flat(layout) -> dict[str, jax.ShapeDtypeStruct]:
 
 def fwd_bwd_time(config) -> dict[str, float]:
     """Trace/lower and compile seconds of ``grad`` of the loss of ``config``'s model (flat parameters, as trained)."""
-    from jgrasp.model import detector
-    from jgrasp.train import losses
-    from jgrasp.train import state as state_lib
-    from jgrasp.train.layout import ParamLayout
-    from jgrasp.train.step import make_loss_fn
-
     model = detector.build_model(config.model, config.data.num_classes)
     batch = _abstract_batch(config)
     layout = ParamLayout.of_model(model, data_config.image_shape(config.data))
@@ -81,12 +77,6 @@ def fwd_bwd_time(config) -> dict[str, float]:
 
 def optimizer_time(config) -> dict[str, float]:
     """Trace/lower and compile seconds of the optimiser update + EMA on the model's (flat) parameters."""
-    import optax
-
-    from jgrasp.model import detector
-    from jgrasp.train import state as state_lib
-    from jgrasp.train.layout import ParamLayout
-
     model = detector.build_model(config.model, config.data.num_classes)
     params = _abstract_flat(ParamLayout.of_model(model, data_config.image_shape(config.data)))
     optimizer = state_lib.make_optimizer(config.optim, 1000)
@@ -103,27 +93,23 @@ def optimizer_time(config) -> dict[str, float]:
 
 
 def train_step_time(config, optimizer=None) -> dict[str, float]:
-    """Trace/lower and compile seconds of the trainer's step (``Setup.train_step``, abstract state).
+    """Trace/lower and compile seconds of the trainer's step (``TrainProgram.train_step``),
+    on abstract state.
 
     ``optimizer`` replaces the configured one (e.g. plain SGD, to see what AdamW costs).
     """
-    import dataclasses
-
-    from jgrasp.train import state as state_lib
-    from jgrasp.train.loop import Setup
-
-    setup = Setup.create(config)
+    program = TrainProgram.create(config)
     if optimizer is not None:
-        setup = dataclasses.replace(setup, optimizer=optimizer)
+        program = dataclasses.replace(program, optimizer=optimizer)
     ema = config.optim.ema_decay is not None
     state = jax.eval_shape(lambda k: state_lib.create_train_state(
-        setup.model, setup.optimizer, k, data_config.image_shape(config.data), config.loss, ema=ema), jax.random.key(0))
+        program.model, program.optimizer, k, data_config.image_shape(config.data), config.loss, ema=ema), jax.random.key(0))
     batch = _abstract_batch(config)
-    if setup.parallel.mode == "pmap":  # leading device axis (one device)
+    if program.parallel.mode == "pmap":  # leading device axis (one device)
         def lead(x):
             return jax.ShapeDtypeStruct((1, *x.shape), x.dtype)
         state, batch = jax.tree.map(lead, state), jax.tree.map(lead, batch)
-    step = setup.train_step()
+    step = program.train_step()
     t0 = time.perf_counter()
     lowered = step.lower(state, batch, jax.random.key(1))
     t1 = time.perf_counter()
@@ -133,8 +119,6 @@ def train_step_time(config, optimizer=None) -> dict[str, float]:
 
 def init_time(config, impl: str = "threefry2x32") -> dict[str, float]:
     """Trace/lower and compile seconds of ``model.init`` (one image) under ``jit``."""
-    from jgrasp.model import detector
-
     model = detector.build_model(config.model, config.data.num_classes)
     key = jax.random.key(0, impl=impl)
     return _timed(lambda k: model.init(k, jnp.zeros((1, *data_config.image_shape(config.data)), jnp.float32)), key)
@@ -171,8 +155,6 @@ def main(argv=None) -> dict:
     if "optimizer" in only:
         report("optimizer+EMA", optimizer_time(base))
     if "step" in only:
-        import optax
-
         report("train step (AdamW + EMA)", train_step_time(base))
         c = _config(args.variant, args.size, args.batch)
         c.optim.ema_decay = None

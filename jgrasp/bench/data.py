@@ -6,10 +6,8 @@ truth rectangles, D, M_e, M_g, and the stride-8 objectness/attention targets).
 Prints samples/s of the train pipeline (augmentation, full 6-channel input,
 target encoding) for 0 and 2 grain workers at 320 and 640 px. Reads the first
 native dataset found (``--root``, default ``data/quickstart`` then ``data/tiny``),
-otherwise an in-memory source of :func:`synthetic_samples` (640×480), and says which.
-
-:func:`synthetic_samples` is also the test fixture of the pipeline tests: a
-few filled rectangles per image whose grasps are known exactly.
+otherwise an in-memory source of painted rectangles
+(:func:`data_pipeline.synth.rectangles.synthetic_samples`, 640×480), and says which.
 """
 
 from __future__ import annotations
@@ -18,50 +16,21 @@ import argparse
 import os
 import time
 
+import cv2
+import matplotlib
+import ml_collections
 import numpy as np
 
-from data_pipeline import sample as sample_lib
+from data_pipeline import config as data_config
+from data_pipeline import pipeline
+from data_pipeline.synth.rectangles import synthetic_samples
+from jgrasp.core import geometry, grid
 
-
-def synthetic_samples(num: int, height: int = 120, width: int = 160, *, seed: int = 0,
-                      max_objects: int = 4) -> list[dict]:
-    """``num`` sample dicts of random rectangles painted on a textured table.
-
-    Each object is a filled rectangle (own colour, raised 2-6 cm above a table
-    at 0.8 m) with one grasp equal to the rectangle, class ``i % 5``; visible
-    masks are the painted pixels (later objects occlude earlier ones).
-    """
-    rng = np.random.default_rng(seed)
-    out = []
-    for k in range(num):
-        rgb = (rng.uniform(60, 110, size=(height, width, 3))).astype(np.uint8)
-        depth = np.full((height, width), 0.8, np.float32)
-        mask = np.zeros((height, width), np.int32)
-        m = int(rng.integers(1, max_objects + 1))
-        grasps = np.zeros((m, 5), np.float32)
-        for i in range(m):
-            w, h = rng.uniform(0.1, 0.3) * width, rng.uniform(0.05, 0.15) * height
-            cx, cy = rng.uniform(0.25, 0.75) * width, rng.uniform(0.25, 0.75) * height
-            grasps[i] = (cx, cy, w, h, rng.uniform(-np.pi / 2, np.pi / 2))
-            one = sample_lib.rasterize_grasps(grasps[i:i + 1], height, width) > 0
-            rgb[one] = rng.integers(120, 255, size=3)
-            depth[one] = 0.8 - rng.uniform(0.02, 0.06)
-            mask[one] = i + 1
-        depth[rng.uniform(size=depth.shape) < 0.01] = 0.0  # sensor holes
-        vis = np.array([(mask == i + 1).sum() / max((sample_lib.rasterize_grasps(grasps[i:i + 1], height, width)
-                                                      > 0).sum(), 1) for i in range(m)], np.float32)
-        out.append(sample_lib.make_sample(
-            image_id=f"synthetic-{k:05d}", source=f"<synthetic {k}>", rgb=rgb, depth=depth, grasps=grasps,
-            grasp_class=np.arange(m) % 5, grasp_object=np.arange(m), instance_mask=mask,
-            object_class=np.arange(m) % 5, object_visibility=np.clip(vis, 0, 1), scenario=int(k % 4)))
-    return out
+matplotlib.use("Agg")  # files only
+import matplotlib.pyplot as plt  # noqa: E402  (after the headless backend is chosen)
 
 
 def _config(root: str, size: int, workers: int, batch_size: int):
-    import ml_collections
-
-    from data_pipeline import config as data_config
-
     c = ml_collections.ConfigDict({"seed": 0})
     c.data = data_config.default()
     c.data.root = root
@@ -81,8 +50,6 @@ def _source(roots: list[str]):
 
 def measure(root: str, size: int, workers: int, batches: int, batch_size: int, source) -> float:
     """Samples/s of the train iterator after one warm-up batch (worker start-up excluded)."""
-    from data_pipeline import pipeline
-
     it = pipeline.make_iterator(_config(root, size, workers, batch_size), "train", train=True, source=source)
     try:
         next(it)
@@ -97,14 +64,6 @@ def measure(root: str, size: int, workers: int, batches: int, batch_size: int, s
 
 def draw_batch(batch: dict, path: str, rows: int = 4) -> None:
     """Draws up to ``rows`` examples of a batch as a PNG: one row per example, one column per map."""
-    import cv2
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from jgrasp.core import geometry, grid
-
     image = batch["image"]
     b, size, _, c = image.shape
     rows = min(rows, b)
@@ -145,8 +104,6 @@ def main() -> None:
     print(f"data: {what}; train mode, channels=full, batch_size={args.batch_size}, "
           f"{args.batches} timed batches after 1 warm-up")
     if args.draw:
-        from data_pipeline import pipeline
-
         batch = next(pipeline.make_iterator(_config(root, 320, 0, args.batch_size), "train", train=True,
                                             source=source))
         draw_batch(batch, args.draw)

@@ -34,11 +34,12 @@ import cv2
 import jax
 import ml_collections
 import numpy as np
+import onnxruntime
 from tqdm import tqdm
 
 from data_pipeline import config as data_config
+from data_pipeline.synth.rectangles import synthetic_samples
 from jgrasp.bench import results as results_lib
-from jgrasp.bench.data import synthetic_samples
 from jgrasp.eval import config as eval_config
 from jgrasp.export import contract as contract_lib
 from jgrasp.export import onnx_export, trained
@@ -132,7 +133,7 @@ def bench_one(variant: str, size: int, frame: dict, *, frames: int, warmup: int,
     predictors = {"jax": Predictor(run.contract, JaxBackend(run.model, run.params), run.prior, "jax"),
                   "onnxruntime": Predictor(run.contract, OnnxBackend(path, threads, spin=spin), run.prior, path)}
     # Same answer from both before timing them.
-    image, lb = predictors["jax"].preprocess(frame["rgb"], frame["depth"])
+    image, letterbox = predictors["jax"].preprocess(frame["rgb"], frame["depth"])
     raw = {k: p.infer(image[None]) for k, p in predictors.items()}
     times = {k: [] for k in predictors}
     for i in tqdm(range(warmup + frames), desc=f"{variant}@{size}", unit="frame", leave=False):
@@ -140,7 +141,7 @@ def bench_one(variant: str, size: int, frame: dict, *, frames: int, warmup: int,
             t_frame = time_frame(predictor, frame["rgb"], frame["depth"])
             if i >= warmup:
                 times[name].append(t_frame)
-    dets = len(predictors["onnxruntime"].postprocess(raw["onnxruntime"], lb[None])[0])
+    dets = len(predictors["onnxruntime"].postprocess(raw["onnxruntime"], letterbox[None])[0])
     return {"variant": variant, "size": size, "export_s": export_s,
             "max_abs_diff": float(np.abs(raw["jax"] - raw["onnxruntime"]).max()), "detections": dets,
             "parameters": detector.parameter_count(run.params),
@@ -198,8 +199,6 @@ def main() -> None:
                "opencv": cv2.getNumThreads()}
     print(f"CPU: {cpu['model']}, {cpu['cores']} cores, flags: {' '.join(cpu['flags'])}")
     print(f"threads: ONNX Runtime intra-op {args.threads} (spinning {'on' if args.ort_spin else 'off'}), JAX {threads['jax']}, OpenCV {threads['opencv']}")
-    import onnxruntime
-
     res = results_lib.start(cpu=cpu, threads=threads, frames=args.frames, warmup=args.warmup, batch=1,
                             versions={"jax": jax.__version__, "onnxruntime": onnxruntime.__version__},
                             date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))

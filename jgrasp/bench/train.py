@@ -4,7 +4,7 @@ Measures, on synthetic batches of the right shapes (no dataset needed):
 
 1. compile time of the ``s`` train step at 320 px (trace + lower, XLA compile),
    cold (median, min and max of ``--compile-repeats`` fresh compiles: one
-   compile on this 2-core box varies by ±2 s from run to run), with XLA's
+   compile on a shared 2-core box varies by seconds from run to run), with XLA's
    defaults and with ``config.train.fast_compile`` interleaved, and read back
    from an empty persistent compilation cache
    (:mod:`jgrasp.runtime.compile_cache`, what a repeated run pays);
@@ -13,7 +13,11 @@ Measures, on synthetic batches of the right shapes (no dataset needed):
    quickstart's crop phase), each with and without ``fast_compile``, with the
    ratios from the same run;
 3. wall time of 8 seeds trained together by the vmapped step vs the same 8
-   runs one after another (same config, same steps, init + compile included).
+   runs one after another (same config, same steps, init + compile included),
+   on a seconds-scale network (:func:`seeds_config`).
+
+The configs are built here from each section's defaults (:func:`bench_config`),
+not read from ``experiments/``: the library does not depend on it.
 
 Prints a table and writes ``runs/bench/train.json``. The numbers depend on the
 machine and on whatever else runs on it: report the load with them.
@@ -22,14 +26,22 @@ machine and on whatever else runs on it: report the load with them.
 from __future__ import annotations
 
 import argparse
+import shutil
+import tempfile
 import time
 from typing import Any
 
 import jax
+import ml_collections
 import numpy as np
 
+from data_pipeline import config as data_config
 from jgrasp.bench import results as bench_results
 from jgrasp.core import grid
+from jgrasp.model import config as model_config
+from jgrasp.runtime import compile_cache
+from jgrasp.train import config as train_config
+from jgrasp.train.loop import TrainProgram
 
 
 def synthetic_batch(config, rng: np.random.Generator) -> dict:
@@ -54,27 +66,49 @@ def synthetic_batch(config, rng: np.random.Generator) -> dict:
     }
 
 
-def _config(variant: str, size: int, batch: int, steps: int, fast_compile: bool = False):
-    from experiments import quickstart
-
-    c = quickstart.get_config()
-    c.model.variant = variant
+def bench_config(variant: str, size: int, batch: int, steps: int, fast_compile: bool = False
+                 ) -> ml_collections.ConfigDict:
+    """A train config of the sections ``TrainProgram`` reads, at their defaults but for the network
+    ``variant``, the ``size`` px input, the ``batch``, ``steps`` (the lr schedule's length),
+    ``fast_compile`` and an EMA of the parameters (as the quickstart trains: its update is part
+    of the step that is timed)."""
+    c = ml_collections.ConfigDict({"name": f"bench-{variant}{size}", "seed": 0})
+    c.data = data_config.default()
     c.data.image_size = size
     c.data.batch_size = batch
+    c.model = model_config.model_default()
+    c.model.variant = variant
+    c.loss = model_config.loss_default()
+    c.optim = train_config.optim_default()
+    c.optim.ema_decay = 0.99
+    c.train = train_config.train_default()
     c.train.steps = steps
     c.train.fast_compile = fast_compile
     return c
 
 
+def seeds_config(steps: int) -> ml_collections.ConfigDict:
+    """The seeds benchmark's config: a network that trains in seconds (variant ``n`` at a
+    sixteenth of its widths, one block per stage, 4 rotation kernels) on 64 px batches of 2,
+    where the per-run overhead (init, compile) that vmapping the seeds saves is most of a run."""
+    c = bench_config("n", 64, 2, steps, fast_compile=True)
+    c.model.width_multiple = 0.0625
+    c.model.depth_multiple = 1.0
+    c.model.backbone_depths = (1, 1, 1, 1)
+    c.model.neck_depth = 1
+    c.model.rotation_orientations = 4
+    c.optim.ema_decay = None
+    c.optim.warmup_steps = 2
+    return c
+
+
 def compile_time(config) -> dict[str, float]:
     """Seconds to trace + lower and to compile one train step of ``config``."""
-    from jgrasp.train.loop import Setup
-
-    setup = Setup.create(config)
-    init_key, train_key = setup.keys(config.seed)
-    state = setup.parallel.put_state(setup.init_state(init_key, None))
-    batch = setup.parallel.put_batch(synthetic_batch(config, np.random.default_rng(0)))
-    step = setup.train_step()
+    program = TrainProgram.create(config)
+    init_key, train_key = program.keys(config.seed)
+    state = program.parallel.put_state(program.init_state(init_key, None))
+    batch = program.parallel.put_batch(synthetic_batch(config, np.random.default_rng(0)))
+    step = program.train_step()
     t0 = time.perf_counter()
     lowered = step.lower(state, batch, train_key)
     t1 = time.perf_counter()
@@ -87,11 +121,6 @@ def compile_time(config) -> dict[str, float]:
 def cached_compile_time(config) -> dict[str, float]:
     """Compile seconds of ``config``'s step with a fresh persistent cache: cold (a miss that fills
     it), then warm (a new trace of the same program, read back from the cache)."""
-    import shutil
-    import tempfile
-
-    from jgrasp.runtime import compile_cache
-
     before = jax.config.jax_compilation_cache_dir
     folder = tempfile.mkdtemp(prefix="jgrasp-bench-cache-")
     try:
@@ -143,18 +172,16 @@ def seeds_vmapped_vs_sequential(config, num_seeds: int, steps: int, measured_run
     ``make train`` runs would. ``measured_runs`` < ``num_seeds`` times only that many
     and scales their mean to ``num_seeds`` (reported as ``sequential_extrapolated``).
     """
-    from jgrasp.train.loop import Setup
-
     batches = [synthetic_batch(config, np.random.default_rng(i)) for i in range(steps)]
 
     def run(replicas: int, seeds) -> float:
         t0 = time.perf_counter()
-        setup = Setup.create(config, replicas)
-        init_key, train_key = setup.keys(np.asarray(seeds) if replicas else seeds[0])
-        state = setup.parallel.put_state(setup.init_state(init_key, None))
-        step = setup.train_step()
+        program = TrainProgram.create(config, replicas)
+        init_key, train_key = program.keys(np.asarray(seeds) if replicas else seeds[0])
+        state = program.parallel.put_state(program.init_state(init_key, None))
+        step = program.train_step()
         for b in batches:
-            state, metrics = step(state, setup.parallel.put_batch(b), train_key)
+            state, metrics = step(state, program.parallel.put_batch(b), train_key)
         jax.block_until_ready(metrics)
         return time.perf_counter() - t0
 
@@ -177,7 +204,6 @@ def main(argv=None) -> dict:
                         help="fresh compiles of the s step behind the reported median (compile only)")
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--seed-steps", type=int, default=10, help="steps of each run in the seeds benchmark")
-    parser.add_argument("--seed-exp", default="tiny", help="experiment of the seeds benchmark")
     parser.add_argument("--sequential-runs", type=int, default=None,
                         help="time only this many of the one-after-another runs and scale (default: all)")
     parser.add_argument("--only", choices=("compile", "throughput", "cache", "seeds"), action="append")
@@ -186,8 +212,8 @@ def main(argv=None) -> dict:
     only = set(args.only or ("compile", "throughput", "cache", "seeds"))
     results = bench_results.start(devices=[str(d) for d in jax.devices()])
     if "compile" in only:
-        configs = {"": _config("s", args.size, args.batch, 1000),
-                   "_fast": _config("s", args.size, args.batch, 1000, fast_compile=True)}
+        configs = {"": bench_config("s", args.size, args.batch, 1000),
+                   "_fast": bench_config("s", args.size, args.batch, 1000, fast_compile=True)}
         for suffix, r in repeated_compile_time(configs, args.compile_repeats).items():
             results[f"s@{args.size}_compile{suffix}"] = r
             print(f"s @ {args.size}px, batch {args.batch}{', fast_compile' if suffix else ''}: compile median "
@@ -200,7 +226,7 @@ def main(argv=None) -> dict:
         shapes = [("n", args.size, ""), ("s", args.size, "")] + ([("n", args.crop, "_crop")] if args.crop else [])
         for variant, size, suffix in shapes:
             for fast in (False, True):
-                r = throughput(_config(variant, size, args.batch, 1000, fast_compile=fast), args.steps)
+                r = throughput(bench_config(variant, size, args.batch, 1000, fast_compile=fast), args.steps)
                 name = f"{variant}@{size}{suffix}{'_fast' if fast else ''}"
                 results[name] = r
                 what = f"{variant} on {size}px train crops" if suffix else f"{variant} @ {size}px"
@@ -214,19 +240,16 @@ def main(argv=None) -> dict:
             r["speedup_vs_full_frame"] = r["images_per_s"] / results[f"n@{args.size}"]["images_per_s"]
             print(f"n on {args.crop}px crops: {r['speedup_vs_full_frame']:.2f}x the images/s of n @ {args.size}px")
     if "cache" in only:
-        r = cached_compile_time(_config("s", args.size, args.batch, 1000))
+        r = cached_compile_time(bench_config("s", args.size, args.batch, 1000))
         results[f"s@{args.size}_compile_cache"] = r
         print(f"s @ {args.size}px compile with an empty persistent cache: cold {r['cold_compile_s']:.1f} s, "
               f"read back {r['cached_compile_s']:.1f} s")
     if "seeds" in only:
-        import importlib
-
-        config = importlib.import_module(f"experiments.{args.seed_exp}").get_config()
-        config.train.steps = args.seed_steps
-        r = seeds_vmapped_vs_sequential(config, args.seeds, args.seed_steps, args.sequential_runs)
-        results[f"{args.seeds}_seeds_{args.seed_exp}"] = r
+        r = seeds_vmapped_vs_sequential(seeds_config(args.seed_steps), args.seeds, args.seed_steps,
+                                        args.sequential_runs)
+        results[f"{args.seeds}_seeds"] = r
         how = f" (mean of {len(r['single_runs_s'])} run(s) x {args.seeds})" if r["sequential_extrapolated"] else ""
-        print(f"{args.seeds} seeds of {args.seed_exp}, {args.seed_steps} steps: vmapped {r['vmapped_s']:.1f} s, "
+        print(f"{args.seeds} seeds of the seconds-scale network, {args.seed_steps} steps: vmapped {r['vmapped_s']:.1f} s, "
               f"one after another {r['sequential_s']:.1f} s{how}, speed-up {r['speedup']:.2f}x")
     return bench_results.finish(results, args.out)
 

@@ -17,18 +17,24 @@ Raw head channels per location (``num_channels(C)`` of them)::
     [C+5:C+7]  doubled-angle vector (sin 2θ, cos 2θ), unnormalised
 
 A grasp is then ``cx = (gx + offset_x)·s``, ``w = s·exp(log_w)``,
-``θ = atan2(sin 2θ, cos 2θ) / 2``.
+``θ = atan2(sin 2θ, cos 2θ) / 2``. The loss, the decoder and the target encoder read and write
+these channels only through :func:`split_head` and the ``decode_*`` / ``encode_*`` pairs below.
 """
 
 from __future__ import annotations
+
+import sys
 
 import numpy as np
 
 STRIDES: tuple[int, ...] = (8, 16, 32)
 
 
+_HEAD_CHANNELS = 7  # objectness, 2 offsets, 2 log sizes, 2 angle components: after the C classes
+
+
 def num_channels(num_classes: int) -> int:
-    return num_classes + 7
+    return num_classes + _HEAD_CHANNELS
 
 
 def level_shapes(size: int, strides=STRIDES) -> list[tuple[int, int]]:
@@ -67,3 +73,117 @@ def level_slices(size: int, strides=STRIDES) -> list[slice]:
         out.append(slice(start, start + h * w))
         start += h * w
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Raw head channels <-> grasp geometry: the one reading of the layout in the module docstring.
+# ---------------------------------------------------------------------------------------------
+#
+# Every function is elementwise and broadcasts: a per-location stride is passed shaped like the
+# value it scales (``stride[:, None]`` against ``[..., P, 2]``), a scalar stride works as is.
+# numpy inputs get numpy's ops, jax inputs (tracers included) jax's (jax.nn.sigmoid, jnp.exp, ...),
+# so the loss and the decoder jit as usual and the numpy target encoder never loads jax.
+
+
+def _jax_of(x):
+    """The jax module if ``x`` is a jax array or tracer, else ``None``.
+
+    jax is looked up, not imported: the data side uses this module with numpy alone, and a jax
+    array can only exist once jax is loaded.
+    """
+    jax = sys.modules.get("jax")
+    return jax if jax is not None and isinstance(x, jax.Array) else None
+
+
+def _xp(x):
+    jax = _jax_of(x)
+    return np if jax is None else jax.numpy
+
+
+def _sigmoid(x):
+    jax = _jax_of(x)
+    return 1.0 / (1.0 + np.exp(-x)) if jax is None else jax.nn.sigmoid(x)
+
+
+def head_slices(num_classes: int) -> dict[str, slice]:
+    """Channel slices of one location's raw head output (see the module docstring)."""
+    c = num_classes
+    return {"cls": slice(0, c), "obj": slice(c, c + 1), "offset": slice(c + 1, c + 3),
+            "log_size": slice(c + 3, c + 5), "angle": slice(c + 5, c + 7)}
+
+
+def split_head(raw) -> dict:
+    """``raw [..., C + 7]`` -> its named channels, ``C`` read from the last axis.
+
+    Returns views (numpy) or slices (jax): ``cls [..., C]`` class logits, ``obj [...]``
+    objectness logit, ``offset [..., 2]`` centre-offset logits (:func:`decode_offsets`),
+    ``log_size [..., 2]`` ``log(w/s), log(h/s)``, ``angle [..., 2]`` ``(sin 2θ, cos 2θ)``
+    unnormalised.
+    """
+    num_classes = raw.shape[-1] - _HEAD_CHANNELS
+    if num_classes < 1:
+        raise ValueError(f"raw head output has {raw.shape[-1]} channels, expected C + "
+                         f"{_HEAD_CHANNELS} with C >= 1 classes")
+    parts = {name: raw[..., s] for name, s in head_slices(num_classes).items()}
+    parts["obj"] = parts["obj"][..., 0]
+    return parts
+
+
+def class_scores(cls_logits, obj_logit):
+    """Per-class scores ``σ(obj)·σ(cls_c)`` ``[..., C]`` in [0, 1].
+
+    ``cls_logits [..., C]``, ``obj_logit [...]`` (as :func:`split_head` gives them).
+    """
+    return _sigmoid(obj_logit[..., None]) * _sigmoid(cls_logits)
+
+
+def decode_offsets(t):
+    """Offset logits -> centre offsets in cells from the cell's top-left corner, ``2σ(t) − 0.5``."""
+    return 2.0 * _sigmoid(t) - 0.5
+
+
+def encode_offsets(offset):
+    """Inverse of :func:`decode_offsets`: ``logit((offset + 0.5) / 2)``, offsets in (−0.5, 1.5)."""
+    u = (offset + 0.5) / 2
+    xp = _xp(u)
+    return xp.log(u) - xp.log1p(-u)
+
+
+def decode_centres(offset, cell, stride):
+    """Offsets (cells) from the cells ``cell`` (gx, gy) -> centres (px): ``(cell + offset)·s``."""
+    return (cell + offset) * stride
+
+
+def encode_centres(centre, cell, stride):
+    """Inverse of :func:`decode_centres`: centre (px) -> offset in cells from ``cell``'s corner."""
+    return centre / stride - cell
+
+
+def decode_sizes(log_size, stride=None, *, clip: float | None = None):
+    """``log(w/s)`` -> ``w``: ``s·exp(log_size)`` pixels, or cells (``exp``) without ``stride``.
+
+    ``clip`` bounds ``|log_size|`` before ``exp`` so an untrained head cannot overflow it.
+    """
+    xp = _xp(log_size)
+    if clip is not None:
+        log_size = xp.clip(log_size, -clip, clip)
+    size = xp.exp(log_size)
+    return size if stride is None else stride * size
+
+
+def encode_sizes(size, stride):
+    """Inverse of :func:`decode_sizes`: pixels -> ``log(size / s)``."""
+    ratio = size / stride
+    return _xp(ratio).log(ratio)
+
+
+def decode_angles(vec):
+    """``(sin 2θ, cos 2θ) [..., 2]``, any positive scale -> ``θ [...]`` in [−π/2, π/2] radians."""
+    xp = _xp(vec)
+    return 0.5 * xp.arctan2(vec[..., 0], vec[..., 1])
+
+
+def encode_angles(theta):
+    """Inverse of :func:`decode_angles`: ``θ [...]`` radians -> ``(sin 2θ, cos 2θ) [..., 2]``."""
+    xp = _xp(theta)
+    return xp.stack([xp.sin(2 * theta), xp.cos(2 * theta)], axis=-1)

@@ -35,8 +35,7 @@ def default() -> ml_collections.ConfigDict:
     c.per_class_scores = False            # True: one candidate per (location, class); False: max class
     # Rotated IoU above which a lower-scored candidate is suppressed. Lower than the usual 0.45 because
     # an object's alternative grasps overlap a little, and in object matching the second one is a false
-    # positive: quickstart mAP@0.5 pooled over its splits, two checkpoints: 0.45 -> 21.3 / 22.6 %,
-    # 0.3 -> 22.9 / 24.1 %, 0.2 -> 23.5 / 25.0 %, 0.1 -> 23.9 / 25.2 %.
+    # positive (chosen by the side-by-side evaluations in README § Results).
     c.nms_iou = 0.2
     c.nms_class_agnostic = False          # True: suppress across classes
     c.max_detections = 100                # per image, after NMS

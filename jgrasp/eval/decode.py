@@ -1,7 +1,7 @@
 """Raw head outputs -> scored grasp candidates (jitted).
 
-The raw layout is :mod:`jgrasp.core.grid`'s: per flattened location ``[C class
-logits | obj | tx ty | log w/s, log h/s | sin2θ cos2θ]``. A candidate is::
+The raw layout and its decoding are :mod:`jgrasp.core.grid`'s (``split_head``,
+``decode_*``). A candidate is::
 
     cx = (gx + 2σ(tx) − 0.5)·s      w = s·exp(log w/s)      θ = atan2(sin2θ, cos2θ) / 2
     score = σ(obj)·σ(cls_c)
@@ -19,8 +19,13 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jgrasp.core import grid
+
+# Log sizes are clipped before exp so an untrained head cannot overflow it (e^10 cells is far
+# beyond any image).
+_LOG_SIZE_CLIP = 10.0
 
 
 @functools.partial(jax.jit, static_argnames=("image_size", "num_classes", "top_k", "per_class", "strides"))
@@ -45,18 +50,17 @@ def decode(raw: jax.Array, *, image_size: int, num_classes: int, top_k: int,
     if raw.shape[1:] != (p, grid.num_channels(num_classes)):
         raise ValueError(f"raw outputs have shape {raw.shape}, expected [B, {p}, {grid.num_channels(num_classes)}] "
                          f"for image size {image_size} and {num_classes} classes")
-    raw = raw.astype(jnp.float32)
+    head = grid.split_head(raw.astype(jnp.float32))
     c = num_classes
-    stride = jnp.asarray(table["stride"])
-    offset = 2.0 * jax.nn.sigmoid(raw[..., c + 1:c + 3]) - 0.5            # [B, P, 2] cells
-    cx = (jnp.asarray(table["gx"]) + offset[..., 0]) * stride
-    cy = (jnp.asarray(table["gy"]) + offset[..., 1]) * stride
-    # Clip the log-size so an untrained head cannot overflow exp.
-    size = stride[:, None] * jnp.exp(jnp.clip(raw[..., c + 3:c + 5], -10.0, 10.0))
-    theta = 0.5 * jnp.arctan2(raw[..., c + 5], raw[..., c + 6])
-    grasps = jnp.stack([cx, cy, size[..., 0], size[..., 1], theta], axis=-1)  # [B, P, 5]
+    stride = jnp.asarray(table["stride"])[:, None]  # [P, 1]
+    cell = jnp.asarray(np.stack([table["gx"], table["gy"]], -1))  # [P, 2]
+    grasps = jnp.concatenate([
+        grid.decode_centres(grid.decode_offsets(head["offset"]), cell, stride),
+        grid.decode_sizes(head["log_size"], stride, clip=_LOG_SIZE_CLIP),
+        grid.decode_angles(head["angle"])[..., None],
+    ], axis=-1)  # [B, P, 5]
 
-    class_scores = jax.nn.sigmoid(raw[..., c:c + 1]) * jax.nn.sigmoid(raw[..., :c])  # [B, P, C]
+    class_scores = grid.class_scores(head["cls"], head["obj"])  # [B, P, C]
     if per_class:
         flat = class_scores.reshape(raw.shape[0], p * c)
         k = min(top_k, p * c)

@@ -161,15 +161,20 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
     def row(r, g):  # a scenario or one of the slices (jgrasp.eval.slices)
         e = _eval(r)
         return e["per_scenario"].get(g) or e.get("per_slice", {}).get(g) or {}
-    def sc(key, digits=3, percent=False):
+    def scenario_cell(key, digits=3, percent=False):
         return lambda r, g: _fmt(row(r, g).get(key), digits, percent)
-    def sim(key):
+    def sim_cell(key):
         return lambda r, g: _fmt(((r.get("sim") or {}).get("per_scenario", {}).get(g) or {}).get(key), percent=True)
-    t3 = [("IoU", sc("iou")), ("Centre error / px", sc("centre_error_px", 2)), ("Angle error / °", sc("angle_error_deg", 2)),
-          ("Width error / px", sc("width_error_px", 2)), ("Height error / px", sc("height_error_px", 2)),
-          ("Grasp success prior score", sc("prior_score")), ("matched", lambda r, g: str(row(r, g).get("count", "–")))]
+    t3 = [("IoU", scenario_cell("iou")),
+          ("Centre error / px", scenario_cell("centre_error_px", 2)),
+          ("Angle error / °", scenario_cell("angle_error_deg", 2)),
+          ("Width error / px", scenario_cell("width_error_px", 2)),
+          ("Height error / px", scenario_cell("height_error_px", 2)),
+          ("Grasp success prior score", scenario_cell("prior_score")),
+          ("matched", lambda r, g: str(row(r, g).get("count", "–")))]
     if has_sim:
-        t3 += [("Sim success top-1 / %", sim("top1")), (f"Sim success top-{runs[0]['sim']['top_k']} / %", sim("topk"))]
+        t3 += [("Sim success top-1 / %", sim_cell("top1")),
+               (f"Sim success top-{runs[0]['sim']['top_k']} / %", sim_cell("topk"))]
     parts += ["## Table 3: localisation per scenario",
               "IoU and errors are means over detections (score ≥ τ) assigned one-to-one to ground truth "
               "(Hungarian, IoU ≥ `error_match_iou`; per object, against its best-fitting grasp, in object "
@@ -180,10 +185,11 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
                  "pixels, camera tilt)." if slice_rows else ""),
               _grouped_table(runs, scen + slice_rows, t3, "Scenario")]
 
-    def sz(name, key, digits=3):
+    def size_cell(name, key, digits=3):
         return lambda r: _fmt(_eval(r)["per_size"][name][key], digits)
-    t4 = [("Small IoU", sz("small", "iou")), ("Medium IoU", sz("medium", "iou")), ("Large IoU", sz("large", "iou")),
-          ("Small centre error / px", sz("small", "centre_error_px", 2)),
+    t4 = [("Small IoU", size_cell("small", "iou")), ("Medium IoU", size_cell("medium", "iou")),
+          ("Large IoU", size_cell("large", "iou")),
+          ("Small centre error / px", size_cell("small", "centre_error_px", 2)),
           ("Mean angle error / °", lambda r: _fmt(_eval(r)["overall_errors"]["angle_error_deg"], 2)),
           ("small / medium / large matched", lambda r: " / ".join(str(_eval(r)["per_size"][n]["count"]) for n in SIZE_NAMES))]
     parts += ["## Table 4: localisation per object size",

@@ -3,7 +3,7 @@
 Per checkpoint::
 
     load_params ──► jit(model.apply + decode)  ──► host: score filter, rotated NMS,   ──► metrics.evaluate_results
-    (train stage)    per eval batch (grain)          undo letterbox (original px)          per split, τ from val
+    (runtime)        per eval batch (grain)          undo letterbox (original px)          per split, τ from val
 
 Splits: ``config.eval.split`` (default "test") carries Tables 3/4, mAP, PR
 curves, overlays and simulated trials; ``config.eval.threshold_split`` ("val")
@@ -26,10 +26,14 @@ import numpy as np
 from absl import logging
 from tqdm import tqdm
 
-from data_pipeline import augment, vocabulary
+from data_pipeline import augment, pipeline, vocabulary
+from data_pipeline import config as data_config
+from data_pipeline.formats import sources as sources_lib
 from data_pipeline.sample import SampleError
 from jgrasp.eval import decode as decode_lib
 from jgrasp.eval import metrics, nms, report, sim_success, slices
+from jgrasp.model import detector
+from jgrasp.runtime import checkpoint, compile_cache, config_check
 
 SourceFn = Callable[[str], object]
 
@@ -44,8 +48,6 @@ def default_checkpoint(config: ml_collections.ConfigDict) -> str:
     missing = FileNotFoundError(f"no checkpoint under {ckpt_dir}: run make train EXP={config.name} first")
     if not os.path.isdir(ckpt_dir) or not os.listdir(ckpt_dir):
         raise missing
-    from jgrasp.runtime import checkpoint  # the train stage
-
     steps = checkpoint.checkpoint_steps(config.workdir)
     step = steps["best"] if steps["best"] is not None else steps["latest"]
     if step is None:
@@ -67,8 +69,6 @@ def eval_data_config(config: ml_collections.ConfigDict, trained: ml_collections.
                      ckpt: str) -> ml_collections.ConfigDict:
     """``config`` with the checkpoint's input contract (size, channels, normalisation; a network reads only
     what it was trained on) and a class count that agrees: :func:`jgrasp.runtime.checkpoint.trained_input_config`."""
-    from jgrasp.runtime import checkpoint  # the train stage
-
     return checkpoint.trained_input_config(config, trained, ckpt)
 
 
@@ -108,8 +108,6 @@ def collect_results(config: ml_collections.ConfigDict, split: str, predict, para
     ``num_overlays`` images with the lowest mean ground-truth visibility (ties: lower index).
     Skipped: ``{"index", "reason"}`` of each sample ``config.data.bad_sample="skip"`` left out.
     """
-    from data_pipeline import pipeline  # the pipeline stage
-
     eval_cfg, size = config.eval, int(config.data.image_size)
     total = len(source) if max_images <= 0 else min(max_images, len(source))
     iterator = pipeline.make_iterator(config, split, train=False, source=source)
@@ -127,20 +125,20 @@ def collect_results(config: ml_collections.ConfigDict, split: str, predict, para
                 det = postprocess(out["grasps"][b], out["cls"][b], out["score"][b], eval_cfg)
                 valid = batch["gt_valid"][b]
                 truncated += int(valid.sum() == valid.shape[0])
-                lb = batch["letterbox"][b]
+                letterbox = batch["letterbox"][b]
                 gt_input = batch["gt_grasps"][b][valid].astype(np.float64)
                 visibility = batch["gt_visibility"][b][valid].astype(np.float64)
                 results.append({
                     "index": int(batch["index"][b]),
-                    "pred_grasps": augment.unletterbox_grasps(det["grasps"], lb).astype(np.float64),
+                    "pred_grasps": augment.unletterbox_grasps(det["grasps"], letterbox).astype(np.float64),
                     "pred_class": det["cls"],
                     "pred_score": det["score"],
-                    "gt_grasps": augment.unletterbox_grasps(gt_input, lb).astype(np.float64),
+                    "gt_grasps": augment.unletterbox_grasps(gt_input, letterbox).astype(np.float64),
                     "gt_class": batch["gt_class"][b][valid].astype(np.int64),
                     "gt_object": batch["gt_object"][b][valid].astype(np.int64),
                     "gt_visibility": visibility,
                     "scenario": int(batch["scenario"][b]),
-                    "image_area": original_image_area(lb, size),
+                    "image_area": original_image_area(letterbox, size),
                 })
                 if num_overlays and len(gt_input):
                     key = (-float(visibility.mean()), -int(batch["index"][b]))
@@ -181,9 +179,7 @@ def _skip_reason(source, index: int) -> str:
 
 def _default_source_fn(config: ml_collections.ConfigDict) -> SourceFn:
     def make(split: str):
-        from data_pipeline.formats import sources  # the formats stage
-
-        return sources.make_source(config.data, split)
+        return sources_lib.make_source(config.data, split)
     return make
 
 
@@ -250,20 +246,35 @@ def evaluate_params(config: ml_collections.ConfigDict, predict, params, *, name:
             "skipped": {s: v for s, v in skipped.items() if v}}
 
 
+def _cached_predict_fn(cache: dict, model, run_config: ml_collections.ConfigDict):
+    """:func:`make_predict_fn` of ``model`` under ``run_config``, made once per network and decoder.
+
+    ``jax.jit`` caches compiled programs per function object (then per argument shapes), and
+    :func:`make_predict_fn` makes a new one per call: so the function itself is kept, keyed by
+    what it closes over (the model, the input size, the class count, the decoder settings).
+    """
+    size, num_classes = int(run_config.data.image_size), int(run_config.data.num_classes)
+    key = (repr(model), size, num_classes, int(run_config.eval.top_k),
+           bool(run_config.eval.per_class_scores))
+    if key not in cache:
+        cache[key] = make_predict_fn(model, run_config.eval, size, num_classes)
+    return cache[key]
+
+
 # --------------------------------------------------------------------------- entry point
 
 
 def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = None, compare=(), out: str | None = None,
-                        ) -> dict[str, str]:
+                        predict_fns: dict | None = None) -> dict[str, str]:
     """Evaluates ``ckpt`` (default: :func:`default_checkpoint`, the best by validation) and every ``compare`` checkpoint.
 
     Writes ``report.md``, ``metrics.json`` and PNGs into ``out`` (default
     ``<workdir>/eval``), prints and returns their paths.
-    """
-    from data_pipeline.formats import sources as sources_lib  # the formats stage
-    from jgrasp.model import detector  # the model stage
-    from jgrasp.runtime import checkpoint, compile_cache, config_check  # the train stage
 
+    ``predict_fns``: a dict the caller keeps across calls (e.g. one per sweep group) so that
+    checkpoints of the same network reuse one jitted predict function and so one compile
+    (:func:`_cached_predict_fn`); checkpoints within one call share them anyway.
+    """
     # Everything that can fail is checked before the first checkpoint is evaluated.
     config_check.check_config(config)
     sources_lib.check_num_classes(config.data)
@@ -285,9 +296,9 @@ def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = No
         detector.check_params(model, params, data_config.image_shape(run_config.data), path)
         loaded.append((path, run_config, model, params))
     runs = []
+    predict_fns = {} if predict_fns is None else predict_fns
     for path, run_config, model, params in loaded:
-        num_classes = int(run_config.data.num_classes)
-        predict = make_predict_fn(model, run_config.eval, int(run_config.data.image_size), num_classes)
+        predict = _cached_predict_fn(predict_fns, model, run_config)
         runs.append(evaluate_params(run_config, predict, params, name=_run_name(path), ckpt=path))
     out = out or os.path.join(config.workdir, "eval")
     class_names = vocabulary.PART_CLASSES[:int(config.data.num_classes)]

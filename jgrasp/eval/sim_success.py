@@ -26,7 +26,9 @@ ExecuteFn = Callable[..., dict]
 
 
 def _default_execute() -> ExecuteFn:
-    from data_pipeline.synth import gripper  # the synth stage; pybullet is only needed here
+    # Lazy: gripper imports pybullet (the physics simulator), needed only when trials run;
+    # evaluate_params skips the trials with a warning where it cannot be imported.
+    from data_pipeline.synth import gripper
 
     return gripper.execute_grasp
 

@@ -3,7 +3,7 @@
 One :class:`Contract` describes a trained network to whoever runs it, with no
 second copy of the experiment config: the input side ``S`` and channel set
 (Eq. 1, in tensor order), the normalisation constants of
-:func:`data_pipeline.pipeline.input_channels`, the class names, the head's
+:func:`data_pipeline.features.input_channels`, the class names, the head's
 strides and angle encoding, the decoding / NMS settings, and where it came from
 (jgrasp version, git commit, checkpoint step). It is built from a run's config
 (:func:`from_run_config`) and travels in the ONNX file's ``metadata_props``
@@ -26,7 +26,7 @@ import ml_collections
 import numpy as np
 
 from data_pipeline import config as data_config
-from data_pipeline import vocabulary
+from data_pipeline import features, vocabulary
 from data_pipeline.formats import native
 from jgrasp.core import grid
 from jgrasp.core.errors import UserError
@@ -223,13 +223,6 @@ def prior_digest(prior: np.ndarray) -> str:
     return hashlib.sha256(str(prior.shape).encode() + prior.tobytes()).hexdigest()
 
 
-def check_prior(prior: np.ndarray, path: str) -> np.ndarray:
-    prior = np.asarray(prior)
-    if prior.ndim != 2 or not np.isfinite(prior).all():
-        raise ContractError(f"{path}: grasp prior must be a finite [G, G] array, got shape {prior.shape}")
-    return prior.astype(np.float32)
-
-
 def read_prior(contract: Contract, model_path: str) -> np.ndarray | None:
     """The prior side file named by ``contract`` (beside ``model_path``), digest-checked; ``None`` if unused."""
     if contract.channels != "full":
@@ -238,9 +231,9 @@ def read_prior(contract: Contract, model_path: str) -> np.ndarray | None:
     if not os.path.isfile(path):
         raise ContractError(f"{path}: grasp-prior file of {model_path} is missing (it must travel with the model)")
     try:
-        prior = check_prior(np.load(path), path)
-    except (OSError, ValueError) as e:
-        raise ContractError(f"{path}: cannot read the grasp prior ({e})") from e
+        prior = features.load_grasp_prior(path)
+    except UserError as e:
+        raise ContractError(str(e)) from e
     if prior_digest(prior) != contract.prior_sha256:
         raise ContractError(f"{path}: grasp prior does not match the digest in {model_path} "
                             "(another model's prior?)")

@@ -23,7 +23,7 @@ from collections.abc import Iterator
 import ml_collections
 import numpy as np
 
-from data_pipeline.formats import common
+from data_pipeline.formats import common, sources
 from data_pipeline.sample import SampleError
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -134,8 +134,6 @@ def observations(path: str, *, want_depth: bool, data_cfg: ml_collections.Config
 
 
 def _dataset_source(root: str, data_cfg: ml_collections.ConfigDict | None, split: str):
-    from data_pipeline.formats import sources  # the formats stage
-
     if data_cfg is None:
         raise ValueError("reading a dataset split needs config.data (its format)")
     cfg = ml_collections.ConfigDict(data_cfg.to_dict())

@@ -20,8 +20,13 @@ import os
 
 import ml_collections
 import numpy as np
+import onnx
 from absl import logging
 
+from data_pipeline.formats import sources
+from data_pipeline.sample import SampleError
+from jgrasp.core import files
+from jgrasp.eval import run as eval_run
 from jgrasp.export import contract as contract_lib
 from jgrasp.export import parity, trained
 from jgrasp.export.predictor import Predictor
@@ -32,8 +37,9 @@ MODEL_FILE = "model.onnx"
 
 def to_onnx(run: trained.TrainedRun):
     """The run's network as an ``onnx.ModelProto`` with the contract in ``metadata_props``."""
+    # Lazy: jax2onnx (with onnx_ir) takes 0.5-1.7 s to import on this 2-core CPU, about a fifth of
+    # everything else this module imports, and only the export itself needs it.
     import jax2onnx
-    import onnx
 
     model, params, c = run.model, run.params, run.contract
 
@@ -51,7 +57,7 @@ def to_onnx(run: trained.TrainedRun):
                                  output_names=[contract_lib.OUTPUT_NAME],
                                  # ONNX GroupNormalization computes the variance as flax does
                                  # (E[x²] − E[x]²); jax2onnx's default two-pass graph differs from it by
-                                 # that formula's rounding, which was 1.5e-4 on real tiny inputs.
+                                 # that formula's rounding, enough to fail the parity gate.
                                  normalization_mode="prefer_native")
     finally:
         quiet.setLevel(level)
@@ -64,9 +70,6 @@ def sample_inputs(predictor: Predictor, data_cfg: ml_collections.ConfigDict, cou
     """Up to ``count`` real observations of the experiment's data (val, else test, else train),
     preprocessed by ``predictor``: ``(images [N, S, S, C], letterboxes [N, 3])``, or ``None`` if
     the dataset cannot be read."""
-    from data_pipeline.formats import sources  # the formats stage
-    from data_pipeline.sample import SampleError
-
     for split in ("val", "test", "train"):
         try:
             source = sources.make_source(data_cfg, split)
@@ -78,7 +81,8 @@ def sample_inputs(predictor: Predictor, data_cfg: ml_collections.ConfigDict, cou
         except (FileNotFoundError, SampleError, OSError) as e:
             logging.warning("parity on real samples: %s split %r unusable (%s)", data_cfg.root, split, e)
             continue
-        return np.stack([i for i, _ in inputs]), np.stack([lb for _, lb in inputs])
+        return (np.stack([image for image, _ in inputs]),
+                np.stack([letterbox for _, letterbox in inputs]))
     return None
 
 
@@ -103,9 +107,8 @@ def export_run(run: trained.TrainedRun, out_dir: str, data_cfg: ml_collections.C
     with open(tmp, "wb") as f:
         f.write(proto.SerializeToString())
     if run.prior is not None:
-        prior_tmp = os.path.join(out_dir, f".{contract_lib.PRIOR_FILE}.tmp.npy")
-        np.save(prior_tmp, run.prior)
-        os.replace(prior_tmp, os.path.join(out_dir, contract_lib.PRIOR_FILE))
+        with files.atomic_path(os.path.join(out_dir, contract_lib.PRIOR_FILE), suffix=".npy") as tmp_prior:
+            np.save(tmp_prior, run.prior)
 
     reference = Predictor.from_trained(run)
     candidate = Predictor.from_onnx(tmp)
@@ -141,8 +144,6 @@ def export_for_config(config: ml_collections.ConfigDict, ckpt: str | None = None
 
     Writes into ``out`` (default ``<workdir>/export``), prints the parity figures and the path.
     """
-    from jgrasp.eval import run as eval_run
-
     path = ckpt or eval_run.default_checkpoint(config)
     run = trained.load_trained(path)
     # The gate's real samples: the experiment's data, read as the network takes its input.

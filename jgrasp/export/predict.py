@@ -22,7 +22,9 @@ import numpy as np
 from tqdm import tqdm
 
 from data_pipeline import drawing
+from jgrasp.core import files
 from jgrasp.core.errors import UserError
+from jgrasp.eval import run as eval_run
 from jgrasp.export import inputs as inputs_lib
 from jgrasp.export.predictor import Detections, Predictor
 
@@ -61,8 +63,6 @@ def make_predictor(config: ml_collections.ConfigDict | None, ckpt: str | None, o
     if onnx_path:
         return Predictor.from_onnx(onnx_path, threads=threads, image_size=size)
     if not ckpt:
-        from jgrasp.eval import run as eval_run
-
         ckpt = eval_run.default_checkpoint(config)
     return Predictor.from_checkpoint(ckpt, image_size=size)
 
@@ -88,10 +88,7 @@ def predict_folder(predictor: Predictor, path: str, out: str, *, data_cfg=None, 
                 cv2.imwrite(png, draw(obs.rgb, det)[..., ::-1])
             bar.update(1)
     path_json = os.path.join(out, "detections.json")
-    tmp = f"{path_json}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(results, f, indent=1)
-    os.replace(tmp, path_json)
+    files.write_json(path_json, results, indent=1)
     return {"json": path_json, "images": out}
 
 

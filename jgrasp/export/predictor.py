@@ -23,6 +23,8 @@ from collections.abc import Sequence
 
 import jax
 import numpy as np
+import onnx
+import onnxruntime as ort
 
 from data_pipeline import augment, pipeline
 from data_pipeline.formats import common
@@ -30,6 +32,7 @@ from data_pipeline.sample import SampleError
 from jgrasp.eval import decode as decode_lib
 from jgrasp.eval import run as eval_run
 from jgrasp.export import contract as contract_lib
+from jgrasp.export import trained as trained_lib
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,8 +71,6 @@ class OnnxBackend:
     name = "onnxruntime"
 
     def __init__(self, path: str, threads: int = 0, spin: bool = False):
-        import onnxruntime as ort
-
         options = ort.SessionOptions()
         options.intra_op_num_threads = int(threads)  # 0 = ONNX Runtime's default (physical cores)
         options.log_severity_level = 3  # errors only: its warnings are not for the user's console
@@ -123,8 +124,6 @@ class Predictor:
 
         ``image_size``: when given, the file must have been exported for this input side.
         """
-        import onnx
-
         if not os.path.isfile(path):
             raise FileNotFoundError(f"{path}: no such ONNX file (make export EXP=<name> writes one)")
         try:
@@ -142,8 +141,6 @@ class Predictor:
     @classmethod
     def from_checkpoint(cls, path: str, *, image_size: int | None = None) -> Predictor:
         """A JAX predictor for a run directory (its best checkpoint), its ``ckpt/`` or a step folder."""
-        from jgrasp.export import trained as trained_lib
-
         run = trained_lib.load_trained(path)
         if image_size is not None and int(image_size) != run.contract.image_size:
             raise contract_lib.ContractError(f"{run.step_dir}: trained on {run.contract.image_size} px inputs, "
@@ -216,7 +213,7 @@ class Predictor:
             raise ValueError(f"{len(rgbs)} images, {len(depths)} depths, {len(names)} names: need as many of each, > 0")
         inputs = [self.preprocess(r, d, n) for r, d, n in zip(rgbs, depths, names, strict=True)]
         images = np.stack([i for i, _ in inputs])
-        letterboxes = np.stack([lb for _, lb in inputs])
+        letterboxes = np.stack([letterbox for _, letterbox in inputs])
         return self.postprocess(self.infer(images), letterboxes)
 
 

@@ -11,7 +11,10 @@ import ml_collections
 import numpy as np
 from absl import logging
 
+from data_pipeline import config as data_config
+from data_pipeline import features
 from data_pipeline.formats import native
+from jgrasp.core.errors import UserError
 from jgrasp.export import contract as contract_lib
 from jgrasp.model import detector
 from jgrasp.runtime import checkpoint
@@ -65,14 +68,12 @@ def training_prior(workdir: str, config: ml_collections.ConfigDict) -> np.ndarra
     path = os.path.join(workdir, native.GRASP_PRIOR_FILE)
     if os.path.isfile(path):
         try:
-            return contract_lib.check_prior(np.load(path), path)
-        except (OSError, ValueError) as e:
-            raise contract_lib.ContractError(f"{path}: cannot read the run's grasp prior ({e})") from e
-    from data_pipeline import pipeline  # the data stage
-
+            return features.load_grasp_prior(path)
+        except UserError as e:
+            raise contract_lib.ContractError(str(e)) from e
     logging.warning("%s: missing (run trained before the prior was kept with it); using the prior of "
                     "its data folder %s", path, config.data.root)
-    return pipeline.load_grasp_prior(config.data.root)
+    return features.load_grasp_prior(os.path.join(config.data.root, native.GRASP_PRIOR_FILE))
 
 
 def _train_git_commit(workdir: str) -> str:

@@ -81,10 +81,9 @@ def loss_default() -> ml_collections.ConfigDict:
     """``config.loss``: weights of Eq. 9 (λ) and Eq. 13 (η) and loss shapes."""
     c = ml_collections.ConfigDict()
     # Eq. 9: λ1 L_cls + λ2 L_obj + λ3 L_box + λ4 L_ang + λ5 L_att
-    # λ1. L_cls is a mean over the C classes, so its gradient per logit is λ1/C: 0.5 (YOLOv5's value)
-    # left the 5-class head barely past its prior after the quickstart's 400 steps (val L_cls 0.40,
-    # test mAP@0.5 14 %); 2.5 (a sum over classes at 0.5) gave 0.28 and 22 % (pooled over the three
-    # splits 12.0 % -> 21.3 %; 5.0: 22.6 %).
+    # λ1. L_cls is a mean over the C classes, so its gradient per logit is λ1/C: YOLOv5's 0.5 left
+    # the 5-class head barely past its prior on a short run; 2.5 is a sum over classes at 0.5
+    # (chosen by the side-by-side runs in README § Results).
     c.cls_weight = 2.5
     c.obj_weight = 1.0  # λ2
     c.box_weight = 1.0  # λ3 (L_box = η1 centre + η2 size)

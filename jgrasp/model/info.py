@@ -1,11 +1,14 @@
-"""``python -m jgrasp.app.cli model-info``: parameter count and forward FLOPs of the configured model."""
+"""``python -m jgrasp.app.cli model-info``: parameter count and forward FLOPs of the configured model.
+
+The network knows nothing of the data side: callers pass the input shape
+(``data_pipeline.config.image_shape(config.data)``).
+"""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 
-from data_pipeline import config as data_config
 from jgrasp.core import grid
 from jgrasp.model import detector
 
@@ -49,10 +52,14 @@ def model_summary(
     return summary
 
 
-def print_model_info(config) -> None:
-    """Prints the model of ``config`` (``config.model``, ``config.data``): size, FLOPs, switches."""
-    c_in = data_config.num_input_channels(config.data.channels)
-    size = int(config.data.image_size)
+def print_model_info(config, image_shape: tuple[int, int, int]) -> None:
+    """Prints ``config.model`` for inputs of ``image_shape`` ``(S, S, C_in)``: size, FLOPs, switches.
+
+    ``config.data`` gives only the class count and the channel set's name for the printout.
+    """
+    size, width, c_in = (int(v) for v in image_shape)
+    if size != width:
+        raise ValueError(f"image_shape {tuple(image_shape)}: the network takes square inputs (S, S, C)")
     s = model_summary(config.model, int(config.data.num_classes), size, c_in)
     m = config.model
     print(

@@ -42,8 +42,12 @@ import jax
 import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
 from orbax.checkpoint import checkpoint_managers
 
+from data_pipeline import features
+from data_pipeline.formats import native
+from jgrasp.core import files
 from jgrasp.core.errors import CheckpointError, ConfigError, CorruptCheckpointError
 
 CONFIG_FILE = "config.json"
@@ -236,8 +240,6 @@ def _quarantine(manager, step: int) -> str:
             shutil.rmtree(target)
         shutil.move(_step_dir(manager, step), target)
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         multihost_utils.sync_global_devices(f"quarantined checkpoint {step}")
     manager.reload()
     return target
@@ -458,16 +460,9 @@ def write_run_files(workdir: str, config: ml_collections.ConfigDict) -> None:
     if config.data.get("channels") == "full":
         # The prior is part of the input contract: keep the table this run trains with beside its
         # checkpoints, so export and predict do not depend on the data folder still being there.
-        from data_pipeline import pipeline  # the data stage
-        from data_pipeline.formats import native
-
-        tmp = os.path.join(workdir, f"{native.GRASP_PRIOR_FILE}.tmp.npy")
-        np.save(tmp, pipeline.load_grasp_prior(config.data.root))
-        os.replace(tmp, os.path.join(workdir, native.GRASP_PRIOR_FILE))
+        prior = features.load_grasp_prior(os.path.join(config.data.root, native.GRASP_PRIOR_FILE))
+        native.write_grasp_prior(workdir, prior)
 
 
 def _write_json(path: str, obj) -> None:
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True, default=str)
-    os.replace(tmp, path)
+    files.write_json(path, obj, indent=2, sort_keys=True, default=str)

@@ -12,7 +12,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from data_pipeline.config import CHANNEL_SETS
+from data_pipeline.formats.sources import FORMATS
 from jgrasp.core.errors import ConfigError
+from jgrasp.model.config import VARIANTS
 
 _STRIDE = 32  # the coarsest feature stride (jgrasp.core.grid): input and crop sides are multiples of it
 
@@ -27,10 +30,6 @@ def _num(v) -> bool:
 
 def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
     """``(field path, predicate, rule)``; predicates may read other fields of ``config``."""
-    from data_pipeline.config import CHANNEL_SETS
-    from data_pipeline.formats.sources import FORMATS
-    from jgrasp.model.config import VARIANTS
-
     image_size = config.get("data", {}).get("image_size", 0)
 
     def choice(*options):
@@ -90,6 +89,7 @@ def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
         "train.num_devices": at_least(0),
         "train.best_mode": choice("min", "max"),
         "train.devices": choice("pmap", "shard_map"),
+        "train.replica_data": choice("auto", "shared", "per_replica"),
     }
     return [(path, *rule) for path, rule in rules.items()]
 

@@ -21,6 +21,8 @@ import os
 from pathlib import Path
 
 import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
 
 from jgrasp.core.errors import UserError
 from jgrasp.system.frames import SensorFrame
@@ -79,9 +81,6 @@ class BagSource:
 
     def __init__(self, path: str, *, rgb_topic: str = RGB_TOPIC, depth_topic: str = DEPTH_TOPIC,
                  info_topic: str = INFO_TOPIC, max_skew_s: float = 0.02, source_id: str | None = None):
-        from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
-
         if not os.path.exists(path):
             raise FileNotFoundError(f"{path}: no such bag (a rosbag2 folder, an .mcap or a .bag file)")
         self.path, self.max_skew_s = path, float(max_skew_s)

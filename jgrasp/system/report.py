@@ -42,17 +42,21 @@ import json
 import os
 import platform
 
+import matplotlib
 import ml_collections
 import numpy as np
 import tqdm
 
-from data_pipeline.synth import generate
+from data_pipeline.synth import fingerprint
 from data_pipeline.vocabulary import SCENARIOS
 from jgrasp.export import predict as predict_lib
 from jgrasp.export.onnx_export import MODEL_FILE
 from jgrasp.system import oracle as oracle_lib
 from jgrasp.system import runner, sources
 from jgrasp.system.stream import system_config_of
+
+matplotlib.use("Agg")  # files only
+import matplotlib.pyplot as plt  # noqa: E402  (after the headless backend is chosen)
 
 STAGES = (("pre_s", "pre-processing"), ("infer_s", "inference"), ("post_s", "decode + NMS"),
           ("packaging_s", "packaging"), ("total_s", "total"))
@@ -87,7 +91,7 @@ def _cell_run(config, cfg, predictor, out_dir: str, frames: int, oracle: bool = 
     if oracle:
         cfg = ml_collections.ConfigDict(cfg.to_dict())
         cfg.cell.truth = True
-    cell = sources.SyntheticCell(config.scenes, generate.root_seed(config), cfg.cell)
+    cell = sources.SyntheticCell(config.scenes, fingerprint.root_seed(config), cfg.cell)
     source = oracle_lib.TruthTap(cell) if oracle else cell
     predictor = oracle_lib.OraclePredictor(source) if oracle else predictor
     return runner.run(source, predictor, cfg, out_dir, executors=[cell], max_frames=frames,
@@ -95,7 +99,7 @@ def _cell_run(config, cfg, predictor, out_dir: str, frames: int, oracle: bool = 
 
 
 def _warm_up(predictor, config, cfg) -> None:
-    cell = sources.SyntheticCell(config.scenes, generate.root_seed(config), cfg.cell)
+    cell = sources.SyntheticCell(config.scenes, fingerprint.root_seed(config), cfg.cell)
     try:
         f = cell.read(0.0)
         predictor.predict(f.rgb, f.depth, f.name)
@@ -136,11 +140,6 @@ def _loop_table(rows: dict[str, dict], first: str, cost: bool) -> list[str]:
 
 
 def _plots(out: str, latency_runs: dict[str, runner.RunResult], overload: runner.RunResult | None) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     written = []
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for name, res in latency_runs.items():
@@ -182,7 +181,7 @@ def system_report_for_config(config: ml_collections.ConfigDict, *, ckpt: str | N
         backends["ONNX-Runtime-CPU"] = predict_lib.make_predictor(config, None, onnx_path)
     primary_name = "ONNX-Runtime-CPU" if "ONNX-Runtime-CPU" in backends else "JAX-CPU"
     primary = backends[primary_name]
-    seed = generate.root_seed(config)
+    seed = fingerprint.root_seed(config)
     first = sources.first_scene(config.scenes, _cell_cfg(cfg, "").cell)
     n_runs = len(backends) + 2 * len(SCENARIOS) + len(ABLATIONS) + 1
     bar = tqdm.tqdm(total=n_runs, desc="system report", unit="run")
@@ -231,7 +230,7 @@ def system_report_for_config(config: ml_collections.ConfigDict, *, ckpt: str | N
 def _overload(config, cfg, predictor, latency_run: runner.RunResult, out: str) -> dict:
     rep = cfg.report
     c = _cell_cfg(cfg, "")
-    cell = sources.SyntheticCell(config.scenes, generate.root_seed(config), c.cell)
+    cell = sources.SyntheticCell(config.scenes, fingerprint.root_seed(config), c.cell)
     try:
         frames = [cell.read(0.0) for _ in range(int(rep.replay_frames))]
     finally:

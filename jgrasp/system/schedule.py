@@ -115,9 +115,9 @@ def select(state: QueueState, now: float, cfg: ml_collections.ConfigDict,
     state = drop_stale(state, now, cfg)
     if not state.frames:
         return state, None
-    sc = scores(state.frames, now, state.confidence, boost or {}, cfg)
-    ts = np.array([f.timestamp for f in state.frames])
-    best = int(np.lexsort((ts, sc))[-1])  # highest score, then newest
+    frame_scores = scores(state.frames, now, state.confidence, boost or {}, cfg)
+    timestamps = np.array([f.timestamp for f in state.frames])
+    best = int(np.lexsort((timestamps, frame_scores))[-1])  # highest score, then newest
     frame = state.frames[best]
     rest = state.frames[:best] + state.frames[best + 1:]
     last = {**state.last_scheduled, frame.source: frame.timestamp}

@@ -17,11 +17,12 @@ import os
 
 import ml_collections
 
-from data_pipeline.synth import generate
+from data_pipeline.synth import fingerprint
 from jgrasp.core.errors import UserError
 from jgrasp.export import predict as predict_lib
+from jgrasp.system import bag, runner, sources
 from jgrasp.system import config as system_config
-from jgrasp.system import runner, sources
+from jgrasp.system.transport import ZmqTransport
 
 
 def system_config_of(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
@@ -32,13 +33,11 @@ def system_config_of(config: ml_collections.ConfigDict) -> ml_collections.Config
 def make_source(config: ml_collections.ConfigDict, source: str, system_cfg: ml_collections.ConfigDict):
     """``(source, executors it brings)`` for ``--source``."""
     if source == "synthetic":
-        cell = sources.SyntheticCell(config.scenes, generate.root_seed(config), system_cfg.cell)
+        cell = sources.SyntheticCell(config.scenes, fingerprint.root_seed(config), system_cfg.cell)
         return cell, [cell]
     is_bag = (os.path.isfile(os.path.join(source, "metadata.yaml"))
               or (os.path.isfile(source) and source.endswith((".mcap", ".bag"))))
     if is_bag:
-        from jgrasp.system import bag
-
         return bag.BagSource(source), []
     if not os.path.isdir(source):
         raise UserError(f"--source {source}: neither 'synthetic', a ROS bag, nor a folder of RGB-D frames")
@@ -60,8 +59,6 @@ def stream_for_config(config: ml_collections.ConfigDict, *, source: str = "synth
         raise
     transport = None
     if cfg.stream.zmq_pub:
-        from jgrasp.system.transport import ZmqTransport
-
         transport = ZmqTransport(cfg.stream.zmq_pub, cfg.stream.zmq_feedback)
         executors = [*executors, transport]
         print(f"packets on {transport.pub_endpoint}"

@@ -4,15 +4,13 @@ On XLA:CPU most of a train step's compile time is LLVM code generation for its
 ~1,200 loop fusions (GroupNorm statistics, activations and their gradients);
 the convolutions themselves go to YNNPACK. XLA's MLIR "fusion emitters" make
 those loops faster to run but slower to compile than the legacy elemental
-emitters. Measured side by side on this project's 2-core box (``python -m
-jgrasp.bench.train``): the ``s`` step at 320 px compiles in about three quarters
-of the time with ``xla_cpu_use_fusion_emitters=False`` (median 10.9 s against
-14.3 s), and runs 4-12 % slower (``n`` on 192 px crops 1-3 %). So it pays for
-short runs (tests, smoke runs, sweeps of many short shape-changing runs), not
-for long ones: the default stays off.
+emitters. With ``xla_cpu_use_fusion_emitters=False`` a step compiles faster
+and runs somewhat slower (``python -m jgrasp.bench.train``; figures in README
+§ Results). So it pays for short runs (tests, smoke runs, sweeps of many short
+shape-changing runs), not for long ones: the default stays off.
 
-``model.init`` is not affected: its threefry loops compile about three times
-slower without the fusion emitters, so it always uses XLA's defaults.
+``model.init`` is not affected: its threefry loops compile much slower without
+the fusion emitters, so it always uses XLA's defaults.
 On other backends ``fast_compile`` changes nothing (the option is XLA:CPU's).
 """
 

@@ -60,6 +60,11 @@ def train_default() -> ml_collections.ConfigDict:
       num_devices: how many local devices to use (0 = all).
       replicas: number of replicas trained together by a vmapped step (set by sweeps;
         a plain run has 1).
+      replica_data: the data of vmapped replicas (:func:`jgrasp.train.loop.replica_data_seeds`):
+        "per_replica" (each replica the shuffle order and augmentation of its own seed),
+        "shared" (all on ``seed``'s stream: less input work, but seed replicas then differ
+        only in initialisation and in-step randomness), "auto" (per_replica when the
+        replicas' seeds differ, else shared).
       (Mixed precision is ``config.model.compute_dtype``: bfloat16 compute, float32
       parameters and optimiser state.)
       progress_bar: show a tqdm bar (off in tests and sweeps' inner runs).
@@ -67,8 +72,8 @@ def train_default() -> ml_collections.ConfigDict:
       compilation_cache_dir: JAX's persistent compilation cache (:mod:`jgrasp.runtime.compile_cache`):
         repeated runs of the same program skip XLA compilation; "" turns it off.
       fast_compile: compile the train and eval steps with XLA:CPU's legacy loop emitters
-        (:mod:`jgrasp.train.compiler_options`): about a quarter less compile time,
-        4-12 % slower steps at 320 px. For short runs (tests, smoke runs); ignored off CPU.
+        (:mod:`jgrasp.train.compiler_options`): faster compiles, slower steps. For short
+        runs (tests, smoke runs); ignored off CPU.
     """
     c = ml_collections.ConfigDict()
     c.steps = 1000
@@ -83,6 +88,7 @@ def train_default() -> ml_collections.ConfigDict:
     c.devices = "pmap"
     c.num_devices = 0
     c.replicas = 1
+    c.replica_data = "auto"
     c.progress_bar = True
     c.evaluate_at_end = True
     c.compilation_cache_dir = compile_cache.default_dir()

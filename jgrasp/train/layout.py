@@ -1,10 +1,10 @@
 """How the trainer holds the parameters: two flat float32 vectors, not a tree of ~200 arrays.
 
-Why: XLA:CPU emits (and LLVM-compiles, ~15-20 ms each) one kernel per fused
-elementwise op *per leaf*. With the gradient clip, both AdamW moments, the
-decoupled weight decay, the EMA and the logged gradient norm running leaf by
-leaf, the update of the ``s`` model (221 leaves) was ~1100 kernels, about half
-of its 26 s train-step compile at 320 px. On two vectors the update is a
+Why: XLA:CPU emits (and LLVM-compiles) one kernel per fused elementwise op
+*per leaf*. With the gradient clip, both AdamW moments, the decoupled weight
+decay, the EMA and the logged gradient norm running leaf by leaf, the update
+of the ``s`` model (221 leaves) is about a thousand kernels, a large share of
+its train-step compile (README § Results). On two vectors the update is a
 handful of kernels. The model still gets its tree: :meth:`ParamLayout.unravel`
 slices it out at the start of the forward pass, and the gradient comes back
 as one concatenation.

@@ -7,8 +7,9 @@ Making the dataset first and evaluating afterwards is the orchestration layer's
 job (:mod:`jgrasp.app.experiment`, ``make train EXP=<name>``).
 
 The same loop trains R replicas of a sweep together (:func:`train`,
-``hparams=[...]``): one compile, one pass over the data, the step vmapped over a
-leading replica axis.
+``hparams=[...]``): one compile, the step vmapped over a leading replica axis,
+each replica on the data stream of its own seed or all on one shared stream
+(:func:`replica_data_seeds`, ``config.train.replica_data``).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from tensorboardX import SummaryWriter
 from data_pipeline import config as data_config
 from data_pipeline import pipeline
 from data_pipeline.formats import sources
+from jgrasp.core import files
 from jgrasp.core.errors import ConfigError, UserError
 from jgrasp.model import detector
 from jgrasp.runtime import checkpoint, config_check
@@ -79,8 +81,12 @@ def crop_batches(config, total_steps: int) -> int | None:
 
 
 @dataclasses.dataclass
-class Setup:
-    """What one (possibly vmapped) training program is made of."""
+class TrainProgram:
+    """One training program, built from a config: the model, its optimizer and step count,
+    the device wrapper (:class:`~jgrasp.train.step.Parallel`), the loss forward, the flat
+    parameter layout, and the replica count of a vmapped sweep. Its methods make the keys,
+    the initial state and the compiled train/eval steps for that program.
+    """
 
     config: ml_collections.ConfigDict
     model: Any
@@ -92,7 +98,9 @@ class Setup:
     replicas: int  # 0 = a plain run (no replica axis)
 
     @classmethod
-    def create(cls, config, replicas: int = 0) -> Setup:
+    def create(cls, config, replicas: int = 0, replica_batch: bool = False) -> TrainProgram:
+        """``replica_batch``: each replica gets its own batch (a leading replica axis on the
+        batch, :func:`replica_data_seeds`); else one batch feeds every replica."""
         model = detector.build_model(config.model, config.data.num_classes)
         total = num_train_steps(config)
         optimizer = state_lib.make_optimizer(config.optim, total)
@@ -101,7 +109,8 @@ class Setup:
         if config.train.num_devices:
             devices = devices[: int(config.train.num_devices)]
         parallel = step_lib.Parallel(mode, tuple(devices), replicas=max(replicas, 1),
-                                     compiler_options=compiler_options.of_config(config.train))
+                                     compiler_options=compiler_options.of_config(config.train),
+                                     replica_batch=replica_batch)
         layout = ParamLayout.of_model(model, data_config.image_shape(config.data))
         forward = step_lib.make_loss_fn(model, losses.total_loss, config.loss, layout)
         return cls(config, model, optimizer, total, parallel, forward, layout, replicas)
@@ -137,13 +146,14 @@ class Setup:
         return jax.jit(fn, compiler_options=self.parallel.compiler_options)
 
 
-def validation_loss(setup: Setup, eval_fn, host_state, max_batches: int = 0) -> dict[str, np.ndarray]:
+def validation_loss(program: TrainProgram, eval_fn, host_state,
+                    max_batches: int = 0) -> dict[str, np.ndarray]:
     """Mean validation loss terms over the val split (per replica when vmapped).
 
     Padding rows of the last batch (``batch["valid"] == False``) are dropped first;
     the per-batch means are weighted by the number of real images.
     """
-    config = setup.config
+    config = program.config
     params = host_state.ema_params if host_state.ema_params is not None else host_state.params
     params = jax.device_put(params)
     weights = jax.device_put(host_state.loss_weights)
@@ -190,10 +200,7 @@ class _Logger:
             return
         with open(self.path) as f:
             lines = [line for line in f if line.strip() and json.loads(line)["step"] <= step]
-        tmp = f"{self.path}.tmp"
-        with open(tmp, "w") as f:
-            f.writelines(lines)
-        os.replace(tmp, self.path)
+        files.write_text(self.path, "".join(lines))
 
     def write(self, step: int, metrics: dict[str, np.ndarray]) -> None:
         if not self.enabled:
@@ -226,8 +233,8 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
       config: the experiment config.
       hparams: ``None`` for a plain run; else one dict per replica with keys
         ``seed``, ``lr``, ``weight_decay`` or ``*_weight`` fields of ``config.loss``
-        (missing keys take the config's value). All replicas see the same batches
-        (the data stream of ``config.seed``).
+        (missing keys take the config's value). Their data: :func:`replica_data_seeds`
+        (``config.train.replica_data``).
 
     Returns ``{"state": host TrainState (stacked over replicas, flat parameters),
     "metrics": last train metrics, "val": last validation metrics, "steps": total
@@ -238,39 +245,41 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
     sources.check_num_classes(config.data)
     checkpoint.check_workdir(config.workdir, config)
     replicas = len(hparams) if hparams is not None else 0
-    setup = Setup.create(config, replicas)
+    data_seeds = replica_data_seeds(config, hparams)
+    program = TrainProgram.create(config, replicas, replica_batch=data_seeds is not None)
     workdir = config.workdir
     host0 = jax.process_index() == 0
-    tc = config.train
+    train_cfg = config.train
 
     if replicas:
         seeds = np.asarray([h.get("seed", config.seed) for h in hparams])
         stacked = {k: np.asarray([h.get(k, _default_hparam(config, k)) for h in hparams], np.float32)
                    for k in sorted({k for h in hparams for k in h} - {"seed"})}
-        init_key, train_key = setup.keys(seeds)
+        init_key, train_key = program.keys(seeds)
     else:
         stacked = None
-        init_key, train_key = setup.keys(config.seed)
-    host_state = setup.init_state(init_key, stacked)
+        init_key, train_key = program.keys(config.seed)
+    host_state = program.init_state(init_key, stacked)
 
     # Crop steps and whole-frame steps are two shapes: two compiles (the second at the switch).
     train_iter = pipeline.make_iterator(config, "train", train=True, process_index=jax.process_index(),
                                         process_count=jax.process_count(),
-                                        crop_batches=crop_batches(config, setup.total_steps))
-    manager = checkpoint.make_manager(workdir, tc)
+                                        crop_batches=crop_batches(config, program.total_steps),
+                                        replica_seeds=data_seeds)
+    manager = checkpoint.make_manager(workdir, train_cfg)
     latest = manager.latest_step()
-    if latest is not None and latest > setup.total_steps:
+    if latest is not None and latest > program.total_steps:
         manager.close()
         if hasattr(train_iter, "close"):
             train_iter.close()
-        raise ConfigError(f"{workdir}: already trained to step {latest}, past this config's {setup.total_steps} "
-                          "steps (config.train.steps): raise config.train.steps to go on, or set another "
-                          "config.workdir")
-    restored = checkpoint.restore_latest(manager, host_state, setup.layout, train_iter)
+        raise ConfigError(f"{workdir}: already trained to step {latest}, past this config's "
+                          f"{program.total_steps} steps (config.train.steps): raise config.train.steps "
+                          "to go on, or set another config.workdir")
+    restored = checkpoint.restore_latest(manager, host_state, program.layout, train_iter)
     if restored is not None:
         host_state, start = restored
         _check_same_run(workdir, config)
-        if start == setup.total_steps:
+        if start == program.total_steps:
             print(f"{workdir}: already trained to step {start} (config.train.steps); nothing to train")
         else:
             print(f"resuming {workdir} from step {start}")
@@ -278,16 +287,16 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
         start = 0
         checkpoint.write_run_files(workdir, config)
 
-    train_step = setup.train_step()
-    eval_step = setup.eval_step()
-    parallel = setup.parallel
+    train_step = program.train_step()
+    eval_step = program.eval_step()
+    parallel = program.parallel
     device_state = parallel.put_state(host_state)
     logger = _Logger(workdir, host0)
     logger.drop_after(start)
-    total = setup.total_steps
+    total = program.total_steps
     global_batch = int(config.data.batch_size) * jax.process_count()
     bar = tqdm.tqdm(total=total, initial=start, desc=config.name, unit="step", dynamic_ncols=True,
-                    disable=not (tc.progress_bar and host0))
+                    disable=not (train_cfg.progress_bar and host0))
     acc, train_metrics, val_metrics = None, {}, {}
     t_window, steps_window = time.perf_counter(), 0
     try:
@@ -296,7 +305,8 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
             batch = next(train_iter)
             if step - start <= _POSITIVES_WITHIN:
                 positives += int(np.count_nonzero(np.asarray(batch["targets"]["weight"])))
-                saving = _due(step, tc.eval_every, total) or _due(step, tc.checkpoint_every, total)
+                saving = (_due(step, train_cfg.eval_every, total)
+                          or _due(step, train_cfg.checkpoint_every, total))
                 if not positives and (step - start == min(_POSITIVES_WITHIN, total - start) or saving):
                     raise UserError(
                         f"training stopped: the first {step - start} batches from {config.data.root} have no "
@@ -304,12 +314,12 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
                         "Check the labels, e.g. with python -m data_pipeline.formats.preview (YOLO-OBB corners "
                         "in pixels instead of normalised to [0, 1]? grasps outside the image?)")
             device_state, metrics = train_step(device_state, parallel.put_batch(batch), train_key)
-            metrics = parallel.first(metrics)
+            metrics = parallel.unreplicate(metrics)
             acc = step_lib.accumulate(acc or step_lib.init_accumulator(metrics), metrics, step)
             steps_window += 1
-            log_now = _due(step, tc.log_every, total)
-            eval_now = _due(step, tc.eval_every, total)
-            ckpt_now = eval_now or _due(step, tc.checkpoint_every, total)
+            log_now = _due(step, train_cfg.log_every, total)
+            eval_now = _due(step, train_cfg.eval_every, total)
+            ckpt_now = eval_now or _due(step, train_cfg.checkpoint_every, total)
             if log_now or ckpt_now:
                 # Copies (sum, count) to the host; raises on NaN/inf before anything is saved.
                 train_metrics = {f"train/{k}": v for k, v in step_lib.summarize(acc).items()}
@@ -323,13 +333,14 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
             if ckpt_now:
                 host_state = parallel.get_state(device_state)
                 if eval_now:
-                    val_metrics = validation_loss(setup, eval_step, host_state, tc.val_batches)
+                    val_metrics = validation_loss(program, eval_step, host_state,
+                                                  train_cfg.val_batches)
                     logger.write(step, val_metrics)
                     if host0:
                         bar.write(f"step {step}: val loss {format_loss(val_metrics['val/loss'])}")
-                best = {k: float(np.min(v) if tc.best_mode == "min" else np.max(v))
+                best = {k: float(np.min(v) if train_cfg.best_mode == "min" else np.max(v))
                         for k, v in val_metrics.items()} if eval_now else None
-                checkpoint.save(manager, step, host_state, setup.layout, train_iter, best)
+                checkpoint.save(manager, step, host_state, program.layout, train_iter, best)
             bar.update(1)
     finally:
         bar.close()
@@ -341,13 +352,39 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
     if start >= total:
         host_state = parallel.get_state(device_state)
     return {"state": host_state, "metrics": train_metrics, "val": val_metrics, "steps": total,
-            "layout": setup.layout}
+            "layout": program.layout}
 
 
 # A run stops if none of its first batches has a positive target (checked before any checkpoint is
 # saved): labels that never land in the image (pixel coordinates read as normalised ones) otherwise
 # train to a low, meaningless loss.
 _POSITIVES_WITHIN = 4
+
+
+REPLICA_DATA = ("auto", "shared", "per_replica")
+
+
+def replica_data_seeds(config, hparams: list[dict[str, float]] | None) -> list[int] | None:
+    """The seed of each replica's data stream, or ``None`` for one stream shared by all.
+
+    ``config.train.replica_data``: ``"per_replica"``: replica r reads the shuffle order and
+    augmentation of its own seed, the stream its run would read alone (the pipeline stacks the
+    R streams, batches ``[R, B, ...]``); ``"shared"``: every replica reads ``config.seed``'s
+    stream (R times less input work: differences between replicas then come from their
+    initialisation, in-step randomness and hyper-parameters only); ``"auto"`` (default):
+    per_replica when the replicas' seeds differ, else shared (equal seeds would read R equal
+    streams).
+    """
+    mode = config.train.get("replica_data", "auto")
+    if mode not in REPLICA_DATA:
+        raise ConfigError(f"config.train.replica_data = {mode!r}: must be one of "
+                          f"{', '.join(map(repr, REPLICA_DATA))}")
+    if hparams is None or len(hparams) < 2 or mode == "shared":
+        return None
+    seeds = [int(h.get("seed", config.seed)) for h in hparams]
+    if mode == "auto" and len(set(seeds)) == 1:
+        return None
+    return seeds
 
 
 def _default_hparam(config, name: str) -> float:

@@ -91,30 +91,20 @@ def _binary_loss(kind: str, logits, targets, loss_cfg):
     raise ValueError(f"unknown binary loss {kind!r} (expected 'bce' or 'focal')")
 
 
-def decode_offsets(t):
-    """Raw offset logits -> centre offsets in cells, ``2σ(t) − 0.5`` in (−0.5, 1.5)."""
-    return 2.0 * jax.nn.sigmoid(t) - 0.5
-
-
 def _tal_targets(raw, targets, loss_cfg, size_px: int):
     """Targets with ``obj, cls, box, angle, weight`` replaced by task-aligned assignment."""
     if "gt_box" not in targets:
         raise ConfigError('loss.assigner="tal" needs the padded ground truth in the targets: '
                          "set data.targets.max_gt > 0 (e.g. 128)")
-    num_classes = raw.shape[-1] - 7
     table = grid.location_table(size_px)
     cell_xy = jnp.asarray(np.stack([table["gx"], table["gy"]], -1))  # [P, 2]
     stride = jnp.asarray(table["stride"])  # [P]
-    raw = jax.lax.stop_gradient(raw)
-    scores = jax.nn.sigmoid(raw[..., num_classes : num_classes + 1]) * jax.nn.sigmoid(
-        raw[..., :num_classes])
-    offsets = decode_offsets(raw[..., num_classes + 1 : num_classes + 3])
-    log_size = jnp.clip(raw[..., num_classes + 3 : num_classes + 5], -_LOG_SIZE_CLIP, _LOG_SIZE_CLIP)
-    vec = raw[..., num_classes + 5 : num_classes + 7]
+    head = grid.split_head(jax.lax.stop_gradient(raw))
+    scores = grid.class_scores(head["cls"], head["obj"])
     pred_box = jnp.concatenate([
-        (cell_xy + offsets) * stride[:, None],
-        jnp.exp(log_size) * stride[:, None],
-        0.5 * jnp.arctan2(vec[..., :1], vec[..., 1:]),
+        grid.decode_centres(grid.decode_offsets(head["offset"]), cell_xy, stride[:, None]),
+        grid.decode_sizes(head["log_size"], stride[:, None], clip=_LOG_SIZE_CLIP),
+        grid.decode_angles(head["angle"])[..., None],
     ], -1)  # [B, P, 5] px
 
     gt_box = targets["gt_box"].astype(jnp.float32)
@@ -127,9 +117,11 @@ def _tal_targets(raw, targets, loss_cfg, size_px: int):
             topk=int(loss_cfg.tal_topk), alpha=float(loss_cfg.tal_alpha), beta=float(loss_cfg.tal_beta))
         g = gt_box[index]  # [P, 5]
         pos = positive.astype(jnp.float32)
-        box = jnp.concatenate([g[:, :2] / stride[:, None] - cell_xy,
-                               jnp.log(jnp.maximum(g[:, 2:4], 1e-6) / stride[:, None])], -1)
-        angle = jnp.stack([jnp.sin(2 * g[:, 4]), jnp.cos(2 * g[:, 4])], -1)
+        box = jnp.concatenate([
+            grid.encode_centres(g[:, :2], cell_xy, stride[:, None]),
+            grid.encode_sizes(jnp.maximum(g[:, 2:4], 1e-6), stride[:, None]),
+        ], -1)
+        angle = grid.encode_angles(g[:, 4])
         return {
             "obj": pos,
             "cls": jnp.where(positive, gt_cls[index], 0),
@@ -160,8 +152,7 @@ def total_loss(raw, aux, targets, loss_cfg):
       ``box``), ``num_pos`` and ``loss``.
     """
     raw = raw.astype(jnp.float32)
-    b, p, channels = raw.shape
-    num_classes = channels - 7
+    b, p, _ = raw.shape
     size_px = image_size_for_locations(p)
     assigner = loss_cfg.get("assigner", "rule")
     if assigner == "tal":
@@ -175,11 +166,11 @@ def total_loss(raw, aux, targets, loss_cfg):
     num_pos = jnp.sum((pos_w > 0).astype(jnp.float32))
     norm = jnp.maximum(num_pos, 1.0)
 
-    cls_logits = raw[..., :num_classes]
-    obj_logits = raw[..., num_classes]
-    offsets = decode_offsets(raw[..., num_classes + 1 : num_classes + 3])
-    log_size = raw[..., num_classes + 3 : num_classes + 5]
-    vec = raw[..., num_classes + 5 : num_classes + 7]
+    head = grid.split_head(raw)
+    num_classes = head["cls"].shape[-1]
+    cls_logits, obj_logits = head["cls"], head["obj"]
+    offsets = grid.decode_offsets(head["offset"])  # [B, P, 2] cells
+    log_size, vec = head["log_size"], head["angle"]
 
     # Eq. 13 regression terms on positives.
     box_t = targets["box"].astype(jnp.float32)
@@ -199,8 +190,8 @@ def total_loss(raw, aux, targets, loss_cfg):
         raise ConfigError(f"loss.box_iou must be 'none', 'probiou' or 'kld', got {box_iou!r}")
     if obj_target not in ("binary", "probiou"):
         raise ConfigError(f"loss.obj_target must be 'binary' or 'probiou', got {obj_target!r}")
-    pred_size = jnp.exp(jnp.clip(log_size, -_LOG_SIZE_CLIP, _LOG_SIZE_CLIP))
-    true_size = jnp.exp(jnp.clip(box_t[..., 2:], -_LOG_SIZE_CLIP, _LOG_SIZE_CLIP))
+    pred_size = grid.decode_sizes(log_size, clip=_LOG_SIZE_CLIP)  # cells
+    true_size = grid.decode_sizes(box_t[..., 2:], clip=_LOG_SIZE_CLIP)
     true_angle = targets["angle"].astype(jnp.float32)
     rects = (offsets, pred_size, unit, box_t[..., :2], true_size, true_angle)
     iou_l = jnp.zeros((), jnp.float32)

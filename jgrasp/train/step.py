@@ -138,20 +138,24 @@ def make_eval_step(forward: Callable):
 class Parallel:
     """Runs a per-shard step over devices (``"pmap"`` or ``"shard_map"``), optionally vmapped.
 
-    ``replicas > 1`` vmaps the step over a leading axis of state and key (the
-    batch is shared: one pass over the data feeds all replicas).
+    ``replicas > 1`` vmaps the step over a leading axis of state and key. The batch
+    is shared (one pass over the data feeds all replicas) or, with ``replica_batch``,
+    has its own leading replica axis too (each replica its own data stream:
+    ``data_pipeline.pipeline.make_dataset(replica_seeds=...)``).
     ``compiler_options`` (XLA debug options, :mod:`jgrasp.train.compiler_options`)
     are applied to the step's compile; ``None`` keeps XLA's defaults.
 
     Layouts:
-      pmap: state leaves ``[D, (R,) ...]``, batch ``[D, B/D, ...]``.
-      shard_map: state leaves ``[(R,) ...]`` replicated, batch ``[B, ...]`` split on B.
+      pmap: state leaves ``[D, (R,) ...]``, batch ``[D, (R,) B/D, ...]``.
+      shard_map: state leaves ``[(R,) ...]`` replicated, batch ``[(R,) B, ...]`` split on B.
+    (``(R,)``: with replicas; on the batch only with ``replica_batch``.)
     """
 
     mode: str
     devices: tuple
     replicas: int = 1
     compiler_options: dict | None = None
+    replica_batch: bool = False
 
     def __post_init__(self):
         if self.mode not in ("pmap", "shard_map"):
@@ -173,7 +177,7 @@ class Parallel:
         """The compiled ``(state, batch, key) -> (state, metrics)``; the state is donated."""
         fn = train_step
         if self.replicas > 1:
-            fn = jax.vmap(fn, in_axes=(0, None, 0))
+            fn = jax.vmap(fn, in_axes=(0, 0 if self.replica_batch else None, 0))
         if self.mode == "pmap":
             # devices=None (all) where possible: a multi-host pmap must span every host's devices.
             devices = None if len(self.devices) == jax.local_device_count() else self.devices
@@ -188,7 +192,7 @@ class Parallel:
                                 "config.train.devices='shard_map' applies them", self.compiler_options)
                 return pmapped
             return compiler_options.CompiledPerSignature(pmapped, self.compiler_options)
-        sharded = jax.shard_map(fn, mesh=self.mesh, in_specs=(P(), P(AXIS), P()),
+        sharded = jax.shard_map(fn, mesh=self.mesh, in_specs=(P(), self._batch_spec, P()),
                                 out_specs=(P(), P()))
         return jax.jit(sharded, donate_argnums=(0,), compiler_options=self.compiler_options)
 
@@ -214,25 +218,37 @@ class Parallel:
             return jax.tree.map(lambda x: np.array(np.asarray(x.addressable_shards[0].data)[0], copy=True), state)
         return jax.tree.map(lambda x: np.array(x, copy=True), state)
 
+    @property
+    def _batch_spec(self) -> P:
+        """The batch's split over "data": its B axis, after the replica axis if it has one."""
+        return P(None, AXIS) if self.replica_batch else P(AXIS)
+
     def put_batch(self, batch: dict[str, Any]):
-        """Host batch (leading dim B, numpy) -> device batch; only the keys the step reads."""
+        """Host batch (leading dims ``[(R,) B]``, numpy) -> device batch, only the keys the step
+        reads."""
         batch = {k: batch[k] for k in TRAIN_KEYS}
         d = self.num_devices
+        b_axis = 1 if self.replica_batch else 0
         if self.mode == "pmap":
             def split(x):
-                if x.shape[0] % d:
-                    raise ValueError(f"batch size {x.shape[0]} is not divisible by {d} devices")
-                return x.reshape(d, x.shape[0] // d, *x.shape[1:])
+                b = x.shape[b_axis]
+                if b % d:
+                    raise ValueError(f"batch size {b} is not divisible by {d} devices")
+                x = x.reshape(*x.shape[:b_axis], d, b // d, *x.shape[b_axis + 1:])
+                return np.moveaxis(x, b_axis, 0)  # [D, (R,) B/D, ...]
             batch = jax.tree.map(split, batch)
-        sharding = NamedSharding(self.mesh, P(AXIS))
+        sharding = NamedSharding(self.mesh, P(AXIS) if self.mode == "pmap" else self._batch_spec)
         if self.mode == "pmap" or jax.process_count() == 1:
             # pmap's mesh is this host's devices; copies, so no device buffer aliases the loader's memory.
             return jax.device_put(batch, sharding, may_alias=False)
         return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.array(x, copy=True)),
                             batch)
 
-    def first(self, metrics):
-        """Device metrics -> the one copy (pmap returns one per device)."""
+    def unreplicate(self, metrics):
+        """Step metrics -> one copy: they are ``pmean``-ed, so every device holds the same values;
+        ``pmap`` returns them stacked on a leading device axis (this takes device 0's),
+        ``shard_map`` already returns one replicated value (returned as is).
+        """
         if self.mode == "pmap":
             return jax.tree.map(lambda x: x[0], metrics)
         return metrics

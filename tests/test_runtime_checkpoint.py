@@ -16,7 +16,7 @@ from jgrasp.runtime import checkpoint
 from jgrasp.train import config as train_config
 from jgrasp.train import state as st
 from jgrasp.train.layout import ParamLayout
-from tests import train_standin as ts
+from tests.helpers import train_standin as ts
 
 LAYOUT = ParamLayout.of_model(ts.TinyDetector(), (ts.SIZE, ts.SIZE, 3))
 

@@ -7,11 +7,13 @@ import ml_collections
 import numpy as np
 import pytest
 
+from data_pipeline import pipeline
+from data_pipeline.synth.rectangles import synthetic_samples
 from jgrasp.train import compiler_options as co
 from jgrasp.train import state as st
 from jgrasp.train import step as sp
 from jgrasp.train.layout import ParamLayout
-from tests import train_standin as ts
+from tests.helpers import train_standin as ts
 
 BOGUS = {"xla_jgrasp_no_such_option": True}  # XLA refuses unknown options: proof that they reach it
 
@@ -33,7 +35,7 @@ def _train(parallel, fn, state, batches):
     losses = []
     for b in batches:
         state, m = fn(state, parallel.put_batch(b), jax.random.key(1))
-        losses.append(float(jax.device_get(parallel.first(m))["loss"]))
+        losses.append(float(jax.device_get(parallel.unreplicate(m))["loss"]))
     return parallel.get_state(state), losses
 
 
@@ -71,22 +73,22 @@ def test_pmap_step_with_options_trains_like_the_plain_step_and_compiles_once_per
 
 def test_setup_passes_fast_compile_to_the_train_and_eval_steps(monkeypatch):
     from experiments import tiny
-    from jgrasp.train.loop import Setup
+    from jgrasp.train.loop import TrainProgram
 
     monkeypatch.setattr(co, "FAST_COMPILE", BOGUS)
     config = tiny.get_config()
     config.train.fast_compile = True
-    setup = Setup.create(config)
-    assert setup.parallel.compiler_options == BOGUS
-    state = setup.init_state(setup.keys(config.seed)[0], None)  # init keeps XLA's defaults: no error here
+    program = TrainProgram.create(config)
+    assert program.parallel.compiler_options == BOGUS
+    state = program.init_state(program.keys(config.seed)[0], None)  # init keeps XLA's defaults: no error here
     batch = jax.tree.map(lambda x: x[:1], {k: _tiny_batch(config)[k] for k in sp.TRAIN_KEYS})
     with pytest.raises(Exception, match="xla_jgrasp_no_such_option"):
-        setup.eval_step()(state.params, state.loss_weights, batch)
+        program.eval_step()(state.params, state.loss_weights, batch)
     config.train.fast_compile = False
-    assert Setup.create(config).parallel.compiler_options is None
+    assert TrainProgram.create(config).parallel.compiler_options is None
 
 
 def _tiny_batch(config):
-    from jgrasp.bench.train import synthetic_batch
-
-    return synthetic_batch(config, np.random.default_rng(0))
+    """One train batch of the real pipeline at ``config``'s shapes, from painted rectangles in memory."""
+    source = synthetic_samples(int(config.data.batch_size), 48, 64)
+    return next(pipeline.make_iterator(config, "train", train=True, source=source))

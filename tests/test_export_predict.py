@@ -22,7 +22,7 @@ from data_pipeline.sample import SampleError
 from jgrasp.export import contract as contract_lib
 from jgrasp.export import inputs, onnx_export, predict, trained
 from jgrasp.export.predictor import Predictor
-from tests import export_standin, train_data
+from tests.helpers import export_standin, train_data
 
 pytestmark = pytest.mark.xdist_group("predict")
 

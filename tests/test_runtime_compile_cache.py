@@ -33,7 +33,12 @@ def test_environment_wins_and_empty_turns_it_off(tmp_path, monkeypatch, restore_
     assert compile_cache.enable(str(tmp_path / "cfg")) == str(tmp_path / "env")
     assert not (tmp_path / "cfg").exists()
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
-    assert jax.config.jax_compilation_cache_dir == str(tmp_path / "env")  # on, from the call above
+    env = tmp_path / "env"
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # store even tiny programs
+    jax.jit(lambda x: jnp.cos(x) * 5.0 - 2.0)(jnp.arange(5.0)).block_until_ready()
+    stored = sorted(p.name for p in env.iterdir())
+    assert any(name.endswith("-cache") for name in stored)  # on, from the call above
     assert compile_cache.enable("") is None
-    assert not jax.config.jax_compilation_cache_dir
-    assert compile_cache.enable(None) is None and not jax.config.jax_compilation_cache_dir
+    jax.jit(lambda x: jnp.tanh(x) * 7.0 + 4.0)(jnp.arange(5.0)).block_until_ready()
+    assert sorted(p.name for p in env.iterdir()) == stored  # off: the new program was not stored
+    assert compile_cache.enable(None) is None

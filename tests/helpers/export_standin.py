@@ -1,6 +1,6 @@
 """A trained-looking run for the export and predict tests, without training.
 
-A ``tiny`` config over :mod:`tests.train_data`'s dataset and random parameters
+A ``tiny`` config over :mod:`tests.helpers.train_data`'s dataset and random parameters
 (so the head gives varied detections above the score threshold) saved through the
 trainer's own ``checkpoint.save``, with the run files (config, grasp prior) the
 trainer writes.
@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from data_pipeline import config as data_config
 from experiments import tiny
 from jgrasp.model import detector
 from jgrasp.runtime import checkpoint

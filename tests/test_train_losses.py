@@ -323,7 +323,7 @@ def test_iou_term_zero_at_targets_positive_away_and_part_of_box(batch, cfg, kind
 
 
 def test_probiou_objectness_target_is_the_detached_probiou(cfg):
-    from tests.test_box_gaussian import probiou_ref
+    from tests.test_train_box_gaussian import probiou_ref
 
     cfg = cfg.copy_and_resolve_references()
     cfg.obj_target = "probiou"

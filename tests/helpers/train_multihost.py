@@ -1,6 +1,6 @@
 """One process of a 2-process (2 "hosts") tiny training run on this CPU; ``tests/test_train_multihost.py`` starts two.
 
-Usage: ``python tests/train_multihost.py PROCESS_ID PORT DATA_ROOT WORKDIR OUT_JSON [LATE_S]``.
+Usage: ``python tests/helpers/train_multihost.py PROCESS_ID PORT DATA_ROOT WORKDIR OUT_JSON [LATE_S]``.
 The process joins the job the way a launcher would have it (``JAX_COORDINATOR_ADDRESS``,
 ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID`` read by
 ``distributed.maybe_initialize_distributed``), waits ``LATE_S`` seconds after joining
@@ -22,7 +22,7 @@ process_id, port, data_root, workdir, out = sys.argv[1:6]
 late_s = float(sys.argv[6]) if len(sys.argv) > 6 else 0.0
 os.environ.update({"JAX_COORDINATOR_ADDRESS": f"localhost:{port}", "JAX_NUM_PROCESSES": "2",
                    "JAX_PROCESS_ID": process_id, "JAX_PLATFORMS": "cpu"})
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

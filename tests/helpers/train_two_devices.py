@@ -35,7 +35,7 @@ def run(mode: str, devices, steps: int = 2):
     norms = []
     for i in range(steps):
         state, metrics = fn(state, parallel.put_batch(ts.batch(i)), jax.random.key(1))
-        norms.append(float(parallel.first(metrics)["grad_norm"]))
+        norms.append(float(parallel.unreplicate(metrics)["grad_norm"]))
     return parallel.get_state(state), norms
 
 

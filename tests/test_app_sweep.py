@@ -1,0 +1,266 @@
+"""Sweeps: grouping into vmapped programs, per-replica data, results and ablation tables."""
+
+from __future__ import annotations
+
+import copy
+import csv
+import logging
+import math
+import os
+import pathlib
+import shutil
+import tempfile
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from data_pipeline import pipeline
+from experiments import tiny
+from jgrasp.app import sweep
+from jgrasp.core.errors import ConfigError
+from jgrasp.runtime import checkpoint
+from jgrasp.train import loop
+from tests.helpers import train_data
+
+
+def test_tiny_sweep_groups_replica_fields_together_and_shapes_apart(tmp_path):
+    name, base, overrides = sweep.load_sweep("tiny_sweep")
+    groups = sweep.plan(name, base, overrides, root=str(tmp_path))
+    assert [len(g["runs"]) for g in groups] == [4, 1]
+    together = groups[0]
+    assert together["config"].train.replicas == 4
+    assert [r["hparams"] for r in together["runs"]] == [
+        {"seed": 0, "att_weight": 0.1}, {"seed": 0, "att_weight": 0.5},
+        {"seed": 1, "att_weight": 0.1}, {"seed": 1, "att_weight": 0.5}]
+    # The group's own config is the base plus the first run's values; each run keeps its own.
+    assert together["config"].loss.att_weight == 0.1 and together["config"].seed == 0
+    assert together["runs"][3]["config"].loss.att_weight == 0.5 and together["runs"][3]["config"].seed == 1
+    assert together["runs"][3]["config"].workdir == os.path.join(str(tmp_path), "tiny_sweep",
+                                                                 "loss.att_weight=0.5,seed=1")
+    alone = groups[1]["runs"][0]["config"]
+    assert alone.model.rotation_aggregation is False and base.model.rotation_aggregation is True
+
+
+@pytest.mark.parametrize("key, together", [
+    ("seed", True), ("optim.lr", True), ("optim.weight_decay", True), ("loss.box_weight", True),
+    ("loss.focal_alpha", False), ("loss.attention_loss", False), ("model.variant", False),
+    ("data.image_size", False), ("optim.warmup_steps", False)])
+def test_replica_fields(key, together):
+    assert sweep.is_replica_field(key) is together
+
+
+def test_overrides_are_type_checked_and_paths_must_exist():
+    base = tiny.get_config()
+    assert sweep.apply_overrides(base, {"optim.lr": 3e-4}).optim.lr == 3e-4
+    assert base.optim.lr == 1e-3  # the base is not modified
+    with pytest.raises(KeyError, match="optim.lr_typo.*no such config field"):
+        sweep.apply_overrides(base, {"optim.lr_typo": 1.0})
+    with pytest.raises(KeyError, match="optimizer.lr.*no such config field"):
+        sweep.apply_overrides(base, {"optimizer.lr": 1.0})
+    with pytest.raises(TypeError):
+        sweep.apply_overrides(base, {"model.variant": 3})
+
+
+def test_duplicate_runs_are_an_error():
+    with pytest.raises(ValueError, match="duplicate runs"):
+        sweep.plan("dup", tiny.get_config(), [{"seed": 1}, {"seed": 1}])
+
+
+def test_results_csv_has_runs_then_mean_and_std_over_seeds(tmp_path):
+    rows = [{"id": f"lr={lr},seed={s}", "overrides": {"optim.lr": lr, "seed": s}, "group": "group-0",
+             "metrics": {"val/loss": v}}
+            for (lr, s), v in zip([(1e-3, 0), (1e-3, 1), (1e-3, 2), (3e-4, 0)], [1.0, 2.0, 6.0, 5.0], strict=True)]
+    table = sweep.summarize(rows)
+    assert [r["row"] for r in table] == ["run"] * 4 + ["mean", "std"]
+    assert table[4]["metrics"]["val/loss"] == pytest.approx(3.0)
+    assert table[5]["metrics"]["val/loss"] == pytest.approx(np.std([1.0, 2.0, 6.0]))
+    assert table[4]["overrides"] == {"optim.lr": 1e-3}
+    path = str(tmp_path / "results.csv")
+    sweep.write_csv(path, table)
+    with open(path) as f:
+        read = list(csv.DictReader(f))
+    assert [r["row"] for r in read] == ["run"] * 4 + ["mean", "std"]
+    assert float(read[4]["val/loss"]) == pytest.approx(3.0)
+
+
+def test_shipped_sweeps_expand_as_documented():
+    name, base, runs = sweep.load_sweep("seeds20")
+    assert base.name == "paper" and len(runs) == 20
+    assert [len(g["runs"]) for g in sweep.plan(name, base, runs)] == [20]
+
+    name, base, runs = sweep.load_sweep("ablations")
+    groups = sweep.plan(name, base, runs)
+    assert len(groups) == 9  # full, 7 modules off, baseline: each its own program
+    from experiments.sweeps import ablations
+    off_counts = sorted(sum(not r[f"model.{m}"] for m in ablations.MODULES) for r in runs)
+    assert off_counts == [0] + [1] * 7 + [7]
+    for r in runs:  # L_att goes with the spatial-attention module
+        assert r["loss.attention_loss"] == r["model.spatial_attention"]
+
+    name, base, runs = sweep.load_sweep("quickstart_lr_seeds")
+    assert [len(g["runs"]) for g in sweep.plan(name, base, runs)] == [12]
+
+
+def test_load_sweep_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such sweep"):
+        sweep.load_sweep("no_such_sweep")
+    bad = tmp_path / "bad.py"
+    bad.write_text("x = 1\n")
+    with pytest.raises(AttributeError, match="no get_sweep"):
+        sweep.load_sweep(str(bad))
+    ok = tmp_path / "mine.py"
+    ok.write_text("def get_sweep():\n    return 'tiny', [{'seed': 3}]\n")
+    name, base, runs = sweep.load_sweep(str(ok))
+    assert name == "mine" and isinstance(base, ml_collections.ConfigDict) and runs == [{"seed": 3}]
+
+
+def test_replica_data_follows_the_option_and_the_seeds():
+    config = tiny.get_config()
+    differ = [{"seed": 3}, {"seed": 7}]
+    assert loop.replica_data_seeds(config, differ) == [3, 7]  # auto: seeds differ
+    assert loop.replica_data_seeds(config, [{"lr": 1e-3}, {"lr": 3e-3}]) is None  # auto: same seed
+    assert loop.replica_data_seeds(config, None) is None
+    config.train.replica_data = "shared"
+    assert loop.replica_data_seeds(config, differ) is None
+    config.train.replica_data = "per_replica"
+    mixed = [{"lr": 1e-3}, {"lr": 3e-3, "seed": 2}]
+    assert loop.replica_data_seeds(config, mixed) == [config.seed, 2]
+    config.train.replica_data = "per_seed"
+    with pytest.raises(ConfigError, match="replica_data.*per_replica"):
+        loop.replica_data_seeds(config, differ)
+
+
+def test_replicas_with_different_seeds_see_different_batches(tmp_path):
+    """Per-replica streams: batches ``[R, B, ...]``; replica r reads its seed's solo stream."""
+    config = tiny.get_config()
+    config.data.root = train_data.write_dataset(str(tmp_path / "data"), size=64)
+    config.data.augment.enabled = False  # the order alone must tell the replicas apart
+    seeds = [0, 1]
+    stacked = pipeline.make_iterator(config, "train", train=True, replica_seeds=seeds)
+    solos = []
+    for seed in seeds:
+        solo = copy.deepcopy(config)
+        solo.seed = seed
+        solos.append(pipeline.make_iterator(solo, "train", train=True))
+    orders = [[], []]
+    for _ in range(3):  # one epoch of 6 samples, batch 2
+        batch = next(stacked)
+        assert batch["image"].shape[:2] == (2, config.data.batch_size)
+        assert batch["targets"]["weight"].shape[:2] == (2, config.data.batch_size)
+        for r, solo in enumerate(solos):
+            expected = next(solo)
+            np.testing.assert_array_equal(batch["index"][r], expected["index"])
+            np.testing.assert_array_equal(batch["image"][r], expected["image"])
+            orders[r].extend(batch["index"][r].tolist())
+    assert sorted(orders[0]) == sorted(orders[1]) == list(range(6))
+    assert orders[0] != orders[1]
+
+
+def _fake_metrics(map50, iou, sim):
+    test = {"map50": map50, "map50_95": map50 / 2, "rectangle": {"top1": 0.5},
+            "overall_errors": {"iou": iou, "angle_error_deg": None if iou is None else 7.0}}
+    return {"runs": [{"eval_split": "test", "splits": {"test": test}, "sim": sim}]}
+
+
+def test_eval_columns_pick_the_metrics_json_keys():
+    cols = sweep.eval_columns(_fake_metrics(0.4, 0.6, {"top1": 0.25, "topk": 0.5}))
+    assert cols == {"test/map50": 0.4, "test/map50_95": 0.2, "test/rect_top1": 0.5,
+                    "test/matched_iou": 0.6, "test/angle_error_deg": 7.0,
+                    "test/sim_success_top1": 0.25}
+    # No matched detection: null in metrics.json -> NaN; no simulated trial -> no column.
+    cols = sweep.eval_columns(_fake_metrics(0.0, None, None))
+    assert math.isnan(cols["test/matched_iou"]) and "test/sim_success_top1" not in cols
+
+
+def test_ablation_table_has_one_row_per_switch_base_first():
+    base = tiny.get_config()
+    def row(overrides, map50, iou=0.5):
+        return {"id": sweep.run_id(overrides), "overrides": overrides, "group": "group-0",
+                "metrics": {"test/map50": map50, "test/matched_iou": iou, "val/loss": 1.0}}
+    rows = [row({"model.scale_coding": False, "seed": 0}, 0.1),
+            row({"model.scale_coding": False, "seed": 1}, 0.3, iou=float("nan")),
+            row({"model.scale_coding": True, "seed": 0}, 0.5),  # the base's own value
+            row({"model.scale_coding": True, "seed": 1}, 0.7)]
+    text = sweep.ablation_table("abl", base, rows)
+    table = [line for line in text.splitlines() if line.startswith("| ")]
+    assert table[0].split(" | ")[:4] == ["| switch", "seeds", "mAP@0.5", "IoU of matched"]
+    assert "sim. success" not in table[0] and "mAP@0.5:0.95" not in table[0]  # absent columns
+    assert len(table) == 3  # header + 2 switches
+    assert table[1].startswith("| base | 0, 1 | 0.600 ± 0.100 | 0.500 ± 0.000 |")
+    assert table[2].startswith("| model.scale_coding=False | 0, 1 | 0.200 ± 0.100 | 0.500 (1/2) |")
+
+
+@pytest.mark.slow
+def test_run_sweep_trains_seeds_in_one_vmapped_program_and_evaluates_them():
+    """``run_sweep`` end to end on a 2-step tiny sweep: per-run folders, eval columns, results.csv
+    and results.md, one predict compile for the group, resumable."""
+    # A private temp dir: pytest's basetemp is pruned by other concurrent pytest sessions.
+    tmp_path = pathlib.Path(tempfile.mkdtemp(prefix="jgrasp-sweep-test-"))
+    try:
+        _run_mini_sweep(tmp_path)
+    finally:
+        shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+class _CompileLog(logging.Handler):
+    """Names of the functions jax lowers to compile (``jax.log_compiles``), cache hits or not."""
+
+    def __init__(self):
+        super().__init__()
+        self.names = []
+
+    def emit(self, record):
+        message = record.getMessage()
+        if message.startswith("Compiling "):
+            self.names.append(message.split()[1])
+
+
+def _run_mini_sweep(tmp_path):
+    data = train_data.write_dataset(str(tmp_path / "data"), size=64)
+    sweep_file = tmp_path / "mini.py"
+    sweep_file.write_text(
+        "from experiments import tiny\n"
+        "def get_sweep():\n"
+        "    c = tiny.get_config()\n"
+        f"    c.data.root = {data!r}\n"
+        "    c.train.steps = 2\n"
+        "    c.eval.table2_splits = ('val', 'test')\n"
+        "    return c, [{'seed': 0}, {'seed': 1}, {'seed': 0, 'optim.lr': 3e-3}]\n")
+    compiles = _CompileLog()
+    jax_log = logging.getLogger("jax")
+    jax_log.addHandler(compiles)
+    try:
+        with jax.log_compiles(True):
+            path = sweep.run_sweep(str(sweep_file), root=str(tmp_path / "runs"))
+    finally:
+        jax_log.removeHandler(compiles)
+    # Three runs of one network evaluated with one jitted predict: one compile, not three.
+    assert compiles.names.count("jit(predict)") == 1, compiles.names
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    assert [r["row"] for r in rows] == ["run", "run", "run", "mean", "std"]
+    for column in ("val/loss", "train/images_per_s", "test/map50", "test/map50_95",
+                   "test/rect_top1", "test/matched_iou", "test/angle_error_deg"):
+        assert all(r[column] != "" for r in rows), column
+    assert all(np.isfinite(float(r[c])) for r in rows[:3]
+               for c in ("val/loss", "test/map50", "test/map50_95", "test/rect_top1"))
+    assert float(rows[0]["train/images_per_s"]) > 0
+    assert rows[0]["val/loss"] != rows[1]["val/loss"]
+    assert rows[3]["overrides"] == "{}" and float(rows[3]["val/loss"]) == pytest.approx(
+        (float(rows[0]["val/loss"]) + float(rows[1]["val/loss"])) / 2)
+    with open(tmp_path / "runs" / "mini" / "results.md") as f:
+        table = [line for line in f if line.startswith("| ")]
+    assert len(table) == 3  # header, base (seeds 0 and 1), optim.lr=0.003 (seed 0)
+    assert table[1].startswith("| base | 0, 1 | ") and " ± " in table[1]
+    assert table[2].startswith("| optim.lr=0.003 | 0 | ") and " ± " not in table[2]
+    for run in ("seed=0", "seed=1", "optim.lr=0.003,seed=0"):
+        params, config = checkpoint.load_params(str(tmp_path / "runs" / "mini" / run))
+        assert jax.tree.leaves(params)
+        assert os.path.exists(tmp_path / "runs" / "mini" / run / "eval" / "metrics.json")
+    assert config.seed == 0 and config.optim.lr == 3e-3
+    # Finished runs are not trained again.
+    mtime = os.path.getmtime(tmp_path / "runs" / "mini" / "seed=0" / "result.json")
+    sweep.run_sweep(str(sweep_file), root=str(tmp_path / "runs"))
+    assert os.path.getmtime(tmp_path / "runs" / "mini" / "seed=0" / "result.json") == mtime
