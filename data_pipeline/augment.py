@@ -45,9 +45,16 @@ def apply_to_points(affine: Affine, points: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 
 
-def augmentation_affine(height: int, width: int, *, angle: float = 0.0, scale: float = 1.0,
-                        hflip: bool = False, vflip: bool = False,
-                        shift: tuple[float, float] = (0.0, 0.0)) -> Affine:
+def augmentation_affine(
+    height: int,
+    width: int,
+    *,
+    angle: float = 0.0,
+    scale: float = 1.0,
+    hflip: bool = False,
+    vflip: bool = False,
+    shift: tuple[float, float] = (0.0, 0.0),
+) -> Affine:
     """Affine of the original ``height × width`` image onto itself.
 
     Flip, then zoom by ``scale`` and rotate by ``angle`` (radians, from +x
@@ -87,16 +94,27 @@ def unletterbox_points(points: np.ndarray, letterbox: np.ndarray) -> np.ndarray:
 def unletterbox_grasps(grasps: np.ndarray, letterbox: np.ndarray) -> np.ndarray:
     """Input-pixel grasps ``[N, 5]`` -> original-image grasps (centre and size rescaled, θ kept)."""
     scale, pad_x, pad_y = (float(v) for v in letterbox)
-    return geometry.transform_grasps(grasps, [[1 / scale, 0, -pad_x / scale], [0, 1 / scale, -pad_y / scale]])
+    return geometry.transform_grasps(
+        grasps, [[1 / scale, 0, -pad_x / scale], [0, 1 / scale, -pad_y / scale]]
+    )
 
 
 def _cv2_affine(affine: Affine) -> np.ndarray:
     # OpenCV puts pixel centres at integer coordinates; ours are at +0.5.
-    return compose([[1, 0, -0.5], [0, 1, -0.5]], affine, [[1, 0, 0.5], [0, 1, 0.5]]).astype(np.float64)
+    return compose([[1, 0, -0.5], [0, 1, -0.5]], affine, [[1, 0, 0.5], [0, 1, 0.5]]).astype(
+        np.float64
+    )
 
 
-def warp_image(image: np.ndarray, affine: Affine, size: int, *, pad_value: float = 0.0,
-               border: str = "constant", nearest: bool = False) -> np.ndarray:
+def warp_image(
+    image: np.ndarray,
+    affine: Affine,
+    size: int,
+    *,
+    pad_value: float = 0.0,
+    border: str = "constant",
+    nearest: bool = False,
+) -> np.ndarray:
     """Resamples ``[H, W, C]`` (any C) or ``[H, W]`` through ``affine`` onto ``size × size``.
 
     The dtype (uint8 or float32) is kept. ``border="constant"`` gives pixels
@@ -124,9 +142,14 @@ def warp_image(image: np.ndarray, affine: Affine, size: int, *, pad_value: float
             image = blocks.mean(axis=(1, 3), dtype=np.float32).astype(dtype)
         a = compose(a, [[f, 0, 0], [0, f, 0]])
     border_mode = {"constant": cv2.BORDER_CONSTANT, "replicate": cv2.BORDER_REPLICATE}[border]
-    out = cv2.warpAffine(image, _cv2_affine(a), (size, size),
-                         flags=cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
-                         borderMode=border_mode, borderValue=(pad_value,) * 4)
+    out = cv2.warpAffine(
+        image,
+        _cv2_affine(a),
+        (size, size),
+        flags=cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+        borderMode=border_mode,
+        borderValue=(pad_value,) * 4,
+    )
     if image.ndim == 3 and out.ndim == 2:
         out = out[..., None]
     if border == "constant" and image.ndim == 3 and image.shape[2] > 4 and pad_value != 0.0:
@@ -138,17 +161,34 @@ def warp_image(image: np.ndarray, affine: Affine, size: int, *, pad_value: float
 def inside_mask(height: int, width: int, affine: Affine, size: int) -> np.ndarray:
     """``[size, size] bool``: which input pixels come from inside the ``height × width`` source."""
     ones = np.ones((height, width), np.uint8)
-    return cv2.warpAffine(ones, _cv2_affine(affine), (size, size), flags=cv2.INTER_NEAREST,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
+    return (
+        cv2.warpAffine(
+            ones,
+            _cv2_affine(affine),
+            (size, size),
+            flags=cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
+        > 0
+    )
 
 
 def warp_mask(mask: np.ndarray, affine: Affine, size: int) -> np.ndarray:
     """Resamples an ``[H, W]`` int label map (nearest neighbour, 0 outside)."""
-    return cv2.warpAffine(np.asarray(mask, np.int32), _cv2_affine(affine), (size, size),
-                          flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.warpAffine(
+        np.asarray(mask, np.int32),
+        _cv2_affine(affine),
+        (size, size),
+        flags=cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
 
 
-def transform_labels(grasps: np.ndarray, affine: Affine, size: int) -> tuple[np.ndarray, np.ndarray]:
+def transform_labels(
+    grasps: np.ndarray, affine: Affine, size: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Maps ``[N, 5]`` grasps through ``affine``; returns ``(grasps, keep [N] bool)``.
 
     ``keep`` is False for grasps whose centre left the ``size × size`` input:
@@ -194,8 +234,15 @@ class Augmentation:
     depth_dropout: float = 0.0  # fraction of valid pixels
 
     def affine(self, height: int, width: int) -> Affine:
-        return augmentation_affine(height, width, angle=self.angle, scale=self.scale, hflip=self.hflip,
-                                   vflip=self.vflip, shift=self.shift)
+        return augmentation_affine(
+            height,
+            width,
+            angle=self.angle,
+            scale=self.scale,
+            hflip=self.hflip,
+            vflip=self.vflip,
+            shift=self.shift,
+        )
 
 
 def draw_augmentation(rng: np.random.Generator, cfg, height: int, width: int) -> Augmentation:
@@ -260,7 +307,9 @@ def noisy_depth(depth: np.ndarray, aug: Augmentation, rng: np.random.Generator) 
     if aug.depth_noise_std == 0.0 and aug.depth_dropout == 0.0:
         return depth
     valid = depth > 0
-    noise = rng.standard_normal(size=depth.shape, dtype=np.float32) * np.float32(aug.depth_noise_std)
+    noise = rng.standard_normal(size=depth.shape, dtype=np.float32) * np.float32(
+        aug.depth_noise_std
+    )
     drop = rng.random(size=depth.shape, dtype=np.float32) < aug.depth_dropout
     out = np.where(valid, np.maximum(depth + noise, 1e-4), 0.0)
     return np.where(drop, 0.0, out).astype(np.float32)

@@ -20,7 +20,9 @@ CHANNEL_SETS: dict[str, tuple[str, ...]] = {
 def num_input_channels(channels: str) -> int:
     """3, 4 or 6 for ``"rgb"``, ``"rgbd"``, ``"full"``."""
     if channels not in CHANNEL_SETS:
-        raise ValueError(f"config.data.channels must be one of {sorted(CHANNEL_SETS)}, got {channels!r}")
+        raise ValueError(
+            f"config.data.channels must be one of {sorted(CHANNEL_SETS)}, got {channels!r}"
+        )
     return len(CHANNEL_SETS[channels])
 
 
@@ -36,14 +38,24 @@ def default() -> ml_collections.ConfigDict:
 
     # --- Dataset -----------------------------------------------------------------------------
     c.root = "data/quickstart"  # dataset folder (native: manifest.json + shards + grasp_prior.npy)
-    c.format = "native"  # "native" | "cornell" | "jacquard" | "yolo_obb" (formats.sources.make_source)
+    c.format = (
+        "native"  # "native" | "cornell" | "jacquard" | "yolo_obb" (formats.sources.make_source)
+    )
     c.num_classes = 5  # part classes (data_pipeline.vocabulary.PART_CLASSES)
-    c.nan_depth = "zero"  # NaN/inf depth pixels: "zero" -> hole (0 m), "error" -> SampleError naming the file
-    c.degenerate_grasps = "error"  # public formats: zero-size/non-finite rectangle -> "error" | "skip" it
-    c.cornell_depth = "auto"  # Cornell depth source: "auto" | "tiff" | "pcd" | "none" (formats.cornell)
+    c.nan_depth = (
+        "zero"  # NaN/inf depth pixels: "zero" -> hole (0 m), "error" -> SampleError naming the file
+    )
+    c.degenerate_grasps = (
+        "error"  # public formats: zero-size/non-finite rectangle -> "error" | "skip" it
+    )
+    c.cornell_depth = (
+        "auto"  # Cornell depth source: "auto" | "tiff" | "pcd" | "none" (formats.cornell)
+    )
     c.jacquard_depth = "perfect"  # Jacquard depth: "perfect" | "stereo" | "none" (formats.jacquard)
     c.missing_labels = "error"  # YOLO-OBB image without a label file: "error" | "empty" (no grasps)
-    c.bad_sample = "error"  # unreadable/invalid sample: "error" raises (naming the file), "skip" logs and
+    c.bad_sample = (
+        "error"  # unreadable/invalid sample: "error" raises (naming the file), "skip" logs and
+    )
     #                         counts it; train then uses the next good sample, eval marks it valid=False
 
     # --- Network input -----------------------------------------------------------------------
@@ -52,7 +64,9 @@ def default() -> ml_collections.ConfigDict:
     # Depth channel D = clip((depth_m − median of valid depth) / depth_scale, ±depth_clip); holes -> 0.
     c.depth_scale = 0.1  # metres per unit of the normalised depth channel
     c.depth_clip = 5.0  # |D| bound after scaling (so far-away outliers cannot dominate)
-    c.pad_value = 0.0  # value of letterbox padding and of pixels rotated in from outside, all channels
+    c.pad_value = (
+        0.0  # value of letterbox padding and of pixels rotated in from outside, all channels
+    )
     # Train on square crops of this side (px, a multiple of 32, <= image_size) of the augmented
     # image_size frame; 0 = the whole frame. A crop step costs ~(crop / image_size)² of a whole-frame
     # step. The window is centred on the labelled grasps' bounding box, moved by U(−j, j) · crop per
@@ -67,11 +81,17 @@ def default() -> ml_collections.ConfigDict:
 
     # --- Batching ----------------------------------------------------------------------------
     c.batch_size = 8  # per host; eval keeps the last partial batch, padded, with batch["valid"]
-    c.max_grasps = 128  # Nmax: gt_* arrays padded/truncated to this many grasps (best quality kept, logged)
+    c.max_grasps = (
+        128  # Nmax: gt_* arrays padded/truncated to this many grasps (best quality kept, logged)
+    )
     c.num_workers = 0  # grain worker processes; 0 = transform in the calling process
     # Host memory held ≈ num_workers × worker_buffer_size × one batch (B·S²·C·4 bytes + targets).
-    c.worker_buffer_size = 2  # finished batches each worker keeps ready (grain MultiprocessingOptions)
-    c.prefetch_buffer_size = 2  # num_workers == 0 only: batches read ahead in-process (grain ReadOptions)
+    c.worker_buffer_size = (
+        2  # finished batches each worker keeps ready (grain MultiprocessingOptions)
+    )
+    c.prefetch_buffer_size = (
+        2  # num_workers == 0 only: batches read ahead in-process (grain ReadOptions)
+    )
     c.num_threads = 1  # num_workers == 0 only: in-process reader threads (grain ReadOptions)
 
     # --- Augmentation (train only; each op drawn independently per sample) --------------------
@@ -94,9 +114,13 @@ def default() -> ml_collections.ConfigDict:
 
     # --- Target encoding (data_pipeline.targets.encode_targets) ------------------------------
     t = c.targets = ml_collections.ConfigDict()
-    t.size_ratio = 8.0  # a grasp of size max(w, h) goes to the first level with ratio · stride >= size
+    t.size_ratio = (
+        8.0  # a grasp of size max(w, h) goes to the first level with ratio · stride >= size
+    )
     t.min_weight = 0.25  # floor of the visibility weight of a positive
-    t.grasps_per_object = 0  # objectness positives per object: its k best grasps (0 = every grasp); see targets.py
+    t.grasps_per_object = (
+        0  # objectness positives per object: its k best grasps (0 = every grasp); see targets.py
+    )
     # padded gt slots carried in the targets (gt_box/gt_cls/gt_weight) for loss.assigner="tal"; 0 = none
     t.max_gt = 0
     return c

@@ -40,7 +40,9 @@ def draw_grasps(
     opening = _per_grasp(colours, len(g))
     jaws = opening if jaw_colours is None else _per_grasp(jaw_colours, len(g))
     for i, corners in enumerate(geometry.grasps_to_corners(g)):
-        p = np.round(corners - 0.5).astype(np.int32)  # our pixel centres sit at +0.5, OpenCV's at integers
+        p = np.round(corners - 0.5).astype(
+            np.int32
+        )  # our pixel centres sit at +0.5, OpenCV's at integers
         for a, b in ((0, 1), (2, 3)):
             cv2.line(out, tuple(p[a]), tuple(p[b]), opening[i], opening_thickness, cv2.LINE_AA)
         for a, b in ((1, 2), (3, 0)):
@@ -49,7 +51,9 @@ def draw_grasps(
             u, _ = geometry.grasp_axes(g[i, 4])
             ends = np.round(g[i, :2] + np.outer([-0.5, 0.5], u) * g[i, 2] - 0.5).astype(int)
             cv2.line(out, tuple(ends[0]), tuple(ends[1]), axis_colour, 1, cv2.LINE_AA)
-            cv2.circle(out, tuple(np.round(g[i, :2] - 0.5).astype(int)), jaw_thickness, axis_colour, -1)
+            cv2.circle(
+                out, tuple(np.round(g[i, :2] - 0.5).astype(int)), jaw_thickness, axis_colour, -1
+            )
     return out
 
 

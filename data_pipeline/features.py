@@ -34,8 +34,9 @@ UNIFORM_PRIOR_SIDE = 64
 """Side of the all-ones table that stands in for a missing grasp-prior file."""
 
 
-def visibility(visible_mask: np.ndarray, amodal_mask: np.ndarray, neighbourhood: int = 5,
-               eps: float = 1e-6) -> float:
+def visibility(
+    visible_mask: np.ndarray, amodal_mask: np.ndarray, neighbourhood: int = 5, eps: float = 1e-6
+) -> float:
     """Eq. 2: ``v_i = 1/(|Ω_i| + ε) Σ_{p∈Ω_i} (1 − ρ_p)``.
 
     ``Ω_i`` is the object's amodal (unoccluded) region ``[H, W] bool``; ``ρ_p``
@@ -53,8 +54,9 @@ def visibility(visible_mask: np.ndarray, amodal_mask: np.ndarray, neighbourhood:
     return float(((1.0 - rho) * region).sum() / (region.sum() + eps))
 
 
-def adjacency_matrix(centres: np.ndarray, angles: np.ndarray, sigma_p: float = 64.0,
-                     sigma_theta: float = 0.5) -> np.ndarray:
+def adjacency_matrix(
+    centres: np.ndarray, angles: np.ndarray, sigma_p: float = 64.0, sigma_theta: float = 0.5
+) -> np.ndarray:
     """Eq. 4: ``A_ij = exp(−‖p_i − p_j‖² / σ_p²) · exp(−|θ_i − θ_j| / σ_θ)``.
 
     ``centres [M, 2]`` pixels, ``angles [M]`` radians; ``|θ_i − θ_j|`` is the
@@ -83,7 +85,10 @@ def edge_map(rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
     d = depth.astype(np.float32)
     holes = d <= 0
     if holes.any() and not holes.all():
-        d = cv2.inpaint(_to_u16(d), holes.astype(np.uint8), 3, cv2.INPAINT_NS).astype(np.float32) / 10000.0
+        d = (
+            cv2.inpaint(_to_u16(d), holes.astype(np.uint8), 3, cv2.INPAINT_NS).astype(np.float32)
+            / 10000.0
+        )
     dx = cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3)
     dy = cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3)
     de = np.sqrt(dx * dx + dy * dy) / 0.02  # 2 cm step per pixel -> 1
@@ -91,7 +96,9 @@ def edge_map(rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
 
 
 def _to_u16(depth_m: np.ndarray) -> np.ndarray:
-    return np.clip(depth_m * 10000.0, 0, 65535).astype(np.uint16)  # 0.1 mm units, inpaint needs 8/16 bit
+    return np.clip(depth_m * 10000.0, 0, 65535).astype(
+        np.uint16
+    )  # 0.1 mm units, inpaint needs 8/16 bit
 
 
 def grasp_prior_from_grasps(grasp_sets, image_size: int = 64, sigma: float = 1.5) -> np.ndarray:
@@ -116,8 +123,9 @@ def grasp_prior_from_grasps(grasp_sets, image_size: int = 64, sigma: float = 1.5
     return (acc / max(acc.max(), 1e-12)).astype(np.float32)
 
 
-def support_surface(depth: np.ndarray, tolerance: float = 0.005, iterations: int = 4,
-                    max_points: int = 8192) -> np.ndarray | None:
+def support_surface(
+    depth: np.ndarray, tolerance: float = 0.005, iterations: int = 4, max_points: int = 8192
+) -> np.ndarray | None:
     """Depth of the support surface (table, bin floor) at every pixel, ``[H, W] float32`` metres.
 
     A plane ``d = a·x + b·y + c`` fitted by least squares to the valid depth and
@@ -180,21 +188,24 @@ def load_grasp_prior(path: str) -> np.ndarray:
     """
     path = os.fspath(path)
     if not os.path.exists(path):
-        logging.warning("%s not found: using a uniform grasp prior (M_g = local geometry term only).",
-                        path)
+        logging.warning(
+            "%s not found: using a uniform grasp prior (M_g = local geometry term only).", path
+        )
         return np.ones((UNIFORM_PRIOR_SIDE, UNIFORM_PRIOR_SIDE), np.float32)
     try:
         prior = np.load(path)
     except (OSError, ValueError) as e:
         raise UserError(f"{path}: cannot read the grasp prior: {e}") from e
     if prior.ndim != 2 or not np.isfinite(prior).all():
-        raise UserError(f"{path}: grasp prior must be a finite [G, G] array, "
-                        f"got shape {prior.shape}")
+        raise UserError(
+            f"{path}: grasp prior must be a finite [G, G] array, got shape {prior.shape}"
+        )
     return prior.astype(np.float32)
 
 
-def normalised_depth(depth: np.ndarray, scale: float, clip: float,
-                     region: np.ndarray | None = None) -> np.ndarray:
+def normalised_depth(
+    depth: np.ndarray, scale: float, clip: float, region: np.ndarray | None = None
+) -> np.ndarray:
     """``[H, W]`` metres -> relative depth channel (see module docstring); holes (≤ 0) -> 0.
 
     ``region`` ``[H, W] bool`` (default: everywhere) limits the pixels the median is taken over.
@@ -207,8 +218,13 @@ def normalised_depth(depth: np.ndarray, scale: float, clip: float,
     return np.where(depth > 0, d, 0.0).astype(np.float32)
 
 
-def input_channels(rgb: np.ndarray, depth: np.ndarray, data_cfg: ml_collections.ConfigDict,
-                   prior: np.ndarray | None, region: np.ndarray | None = None) -> np.ndarray:
+def input_channels(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    data_cfg: ml_collections.ConfigDict,
+    prior: np.ndarray | None,
+    region: np.ndarray | None = None,
+) -> np.ndarray:
     """Eq. 1's ``S`` of one image at its own resolution: ``[H, W, C] float32``.
 
     ``C`` and the channel order are ``data_cfg.channels``' set (see the module docstring).
@@ -225,8 +241,9 @@ def input_channels(rgb: np.ndarray, depth: np.ndarray, data_cfg: ml_collections.
     out = np.empty((h, w, len(names)), np.float32)
     np.multiply(rgb, np.float32(1.0 / 255.0), out=out[..., :3])
     if "depth" in names:
-        out[..., names.index("depth")] = normalised_depth(depth, data_cfg.depth_scale,
-                                                          data_cfg.depth_clip, region)
+        out[..., names.index("depth")] = normalised_depth(
+            depth, data_cfg.depth_scale, data_cfg.depth_clip, region
+        )
     if "edge" in names:
         out[..., names.index("edge")] = edge_map(rgb, depth)
     if "prior" in names:
@@ -234,11 +251,17 @@ def input_channels(rgb: np.ndarray, depth: np.ndarray, data_cfg: ml_collections.
     return out
 
 
-def observation_to_input(rgb: np.ndarray, depth: np.ndarray, affine: augment.Affine,
-                         data_cfg: ml_collections.ConfigDict, prior: np.ndarray | None, *,
-                         aug: augment.Augmentation | None = None,
-                         rng: np.random.Generator | None = None,
-                         size: int | None = None) -> np.ndarray:
+def observation_to_input(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    affine: augment.Affine,
+    data_cfg: ml_collections.ConfigDict,
+    prior: np.ndarray | None,
+    *,
+    aug: augment.Augmentation | None = None,
+    rng: np.random.Generator | None = None,
+    size: int | None = None,
+) -> np.ndarray:
     """Resamples an observation through ``affine`` and computes Eq. 1 there: ``[S, S, C] float32``.
 
     ``S`` is ``size`` (default ``data_cfg.image_size``; a training crop passes its side).
@@ -263,8 +286,9 @@ def observation_to_input(rgb: np.ndarray, depth: np.ndarray, affine: augment.Aff
     if prior is not None and "prior" in data_config.CHANNEL_SETS[data_cfg.channels]:
         gh, gw = prior.shape  # the table spans the image: table px -> image px is a pure scale
         table_to_input = augment.compose(affine, [[w / gw, 0.0, 0.0], [0.0, h / gh, 0.0]])
-        prior_in = augment.warp_image(prior.astype(np.float32), table_to_input, size,
-                                      border="replicate")
+        prior_in = augment.warp_image(
+            prior.astype(np.float32), table_to_input, size, border="replicate"
+        )
     inside = augment.inside_mask(h, w, affine, size)
     image = input_channels(rgb_in, depth_in, data_cfg, prior_in, region=inside)
     image[~inside] = data_cfg.pad_value

@@ -84,8 +84,12 @@ def derived_seed(seed: int, stream: int) -> int:
     return int(np.random.SeedSequence([int(seed), stream]).generate_state(1)[0])
 
 
-def preprocess(rgb: np.ndarray, depth: np.ndarray, data_cfg: ml_collections.ConfigDict,
-               prior: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def preprocess(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    data_cfg: ml_collections.ConfigDict,
+    prior: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
     """One raw observation -> ``(image [S, S, C] float32, letterbox [3])``, exactly as in eval batches.
 
     For inference outside the pipeline (ONNX predictor, online layer).
@@ -108,8 +112,15 @@ class ExampleBuilder:
     :meth:`random_map` (train) and :meth:`map` (eval).
     """
 
-    def __init__(self, source, data_cfg: ml_collections.ConfigDict, prior: np.ndarray | None, *,
-                 train: bool, crop_batches: int | None = None):
+    def __init__(
+        self,
+        source,
+        data_cfg: ml_collections.ConfigDict,
+        prior: np.ndarray | None,
+        *,
+        train: bool,
+        crop_batches: int | None = None,
+    ):
         self._source = source
         self._cfg = ml_collections.ConfigDict(data_cfg.to_dict())
         self._prior = prior
@@ -117,17 +128,25 @@ class ExampleBuilder:
         self._size = int(data_cfg.image_size)
         self._num_skipped = 0  # per process
         if data_cfg.bad_sample not in ("error", "skip"):
-            raise ValueError(f"config.data.bad_sample must be 'error' or 'skip', got {data_cfg.bad_sample!r}")
+            raise ValueError(
+                f"config.data.bad_sample must be 'error' or 'skip', got {data_cfg.bad_sample!r}"
+            )
         if data_cfg.nan_depth not in ("error", "zero"):
-            raise ValueError(f"config.data.nan_depth must be 'error' or 'zero', got {data_cfg.nan_depth!r}")
+            raise ValueError(
+                f"config.data.nan_depth must be 'error' or 'zero', got {data_cfg.nan_depth!r}"
+            )
         data_config.num_input_channels(data_cfg.channels)
         grid.level_shapes(self._size)  # raises if not a multiple of 32
         self._crop = int(data_cfg.train_crop) if train else 0
         if self._crop and (not 0 < self._crop <= self._size or self._crop % grid.STRIDES[-1]):
-            raise ValueError(f"config.data.train_crop = {self._crop}: must be 0 or a multiple of "
-                             f"{grid.STRIDES[-1]} <= config.data.image_size = {self._size}")
+            raise ValueError(
+                f"config.data.train_crop = {self._crop}: must be 0 or a multiple of "
+                f"{grid.STRIDES[-1]} <= config.data.image_size = {self._size}"
+            )
         # Stream positions below this are cropped (None: all); whole batches, so shapes stay uniform.
-        self._crop_elements = None if crop_batches is None else int(crop_batches) * int(data_cfg.batch_size)
+        self._crop_elements = (
+            None if crop_batches is None else int(crop_batches) * int(data_cfg.batch_size)
+        )
 
     # grain entry points -----------------------------------------------------------------------
 
@@ -144,8 +163,10 @@ class ExampleBuilder:
                 return self.example(self._read(i), i, rng, crop=crop)
             except Exception as e:  # noqa: BLE001 - re-raised with the file named, or counted
                 self._handle_bad(i, e)
-        raise SampleError(f"{self._describe_source()}: {_MAX_SKIP_TRIES} consecutive bad samples "
-                          f"from index {index}; is the dataset corrupt?")
+        raise SampleError(
+            f"{self._describe_source()}: {_MAX_SKIP_TRIES} consecutive bad samples "
+            f"from index {index}; is the dataset corrupt?"
+        )
 
     def map(self, index: int) -> dict[str, np.ndarray]:
         """Eval: builds element ``index`` unaugmented; ``-1`` (padding) or a skipped sample -> ``valid=False``."""
@@ -159,8 +180,9 @@ class ExampleBuilder:
 
     # the transform ----------------------------------------------------------------------------
 
-    def example(self, sample: dict[str, Any], index: int, rng: np.random.Generator | None,
-                crop: int = 0) -> dict[str, np.ndarray]:
+    def example(
+        self, sample: dict[str, Any], index: int, rng: np.random.Generator | None, crop: int = 0
+    ) -> dict[str, np.ndarray]:
         """The whole per-sample transform (see module docstring); ``rng=None`` = no augmentation.
 
         ``crop > 0``: the output is a ``crop × crop`` window of the ``image_size`` frame
@@ -172,32 +194,52 @@ class ExampleBuilder:
             rgb, depth = sample["rgb"], self._checked_depth(sample["depth"], src)
             sample_grasps = geometry.validate_grasps(sample["grasps"], src)
             h, w = depth.shape
-            aug = (augment.draw_augmentation(rng, cfg.augment, h, w)
-                   if rng is not None and cfg.augment.enabled else augment.Augmentation())
+            aug = (
+                augment.draw_augmentation(rng, cfg.augment, h, w)
+                if rng is not None and cfg.augment.enabled
+                else augment.Augmentation()
+            )
             lb_affine, letterbox = augment.letterbox_affine(h, w, size)
             affine = augment.compose(lb_affine, aug.affine(h, w))
             if crop:
                 jitter = rng.uniform(-1.0, 1.0, size=2) if rng is not None else np.zeros(2)
-                x0, y0 = augment.crop_window(augment.apply_to_points(affine, sample_grasps[:, :2]), size,
-                                             crop, jitter * float(cfg.train_crop_jitter) * crop)
+                x0, y0 = augment.crop_window(
+                    augment.apply_to_points(affine, sample_grasps[:, :2]),
+                    size,
+                    crop,
+                    jitter * float(cfg.train_crop_jitter) * crop,
+                )
                 affine = augment.compose([[1.0, 0.0, -x0], [0.0, 1.0, -y0]], affine)
                 letterbox = letterbox - np.array([0.0, x0, y0], np.float32)
                 size = crop
-            image = features.observation_to_input(rgb, depth, affine, cfg, self._prior,
-                                                  aug=aug, rng=rng, size=size)
+            image = features.observation_to_input(
+                rgb, depth, affine, cfg, self._prior, aug=aug, rng=rng, size=size
+            )
             mask = augment.warp_mask(sample["instance_mask"], affine, size)
             grasps, keep = augment.transform_labels(sample_grasps, affine, size)
 
             visibility = np.asarray(sample["object_visibility"], np.float32)
             grasp_object = np.asarray(sample["grasp_object"], np.int32)
             grasp_vis = visibility[grasp_object] if len(grasps) else np.zeros(0, np.float32)
-            grasps, cls, grasp_object = grasps[keep], sample["grasp_class"][keep], grasp_object[keep]
+            grasps, cls, grasp_object = (
+                grasps[keep],
+                sample["grasp_class"][keep],
+                grasp_object[keep],
+            )
             quality, grasp_vis = sample["grasp_quality"][keep], grasp_vis[keep]
             head_targets = targets_lib.encode_targets(
-                grasps, cls, quality, grasp_vis, targets_lib.attention_target(mask, visibility), size,
-                size_ratio=cfg.targets.size_ratio, min_weight=cfg.targets.min_weight,
-                grasp_object=grasp_object, grasps_per_object=int(cfg.targets.grasps_per_object),
-                max_gt=int(cfg.targets.get("max_gt", 0)))
+                grasps,
+                cls,
+                quality,
+                grasp_vis,
+                targets_lib.attention_target(mask, visibility),
+                size,
+                size_ratio=cfg.targets.size_ratio,
+                min_weight=cfg.targets.min_weight,
+                grasp_object=grasp_object,
+                grasps_per_object=int(cfg.targets.grasps_per_object),
+                max_gt=int(cfg.targets.get("max_gt", 0)),
+            )
             gt = self._padded_ground_truth(grasps, cls, grasp_object, quality, grasp_vis, src)
         except SampleError:
             raise
@@ -219,9 +261,15 @@ class ExampleBuilder:
         """An all-zero element with ``valid=False`` (eval padding, skipped eval samples)."""
         size, n = self._size, int(self._cfg.max_grasps)
         c = data_config.num_input_channels(self._cfg.channels)
-        empty = targets_lib.encode_targets(np.zeros((0, 5)), np.zeros(0, np.int32), np.zeros(0), np.zeros(0),
-                                           np.zeros((size, size), np.float32), size,
-                                           max_gt=int(self._cfg.targets.get("max_gt", 0)))
+        empty = targets_lib.encode_targets(
+            np.zeros((0, 5)),
+            np.zeros(0, np.int32),
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros((size, size), np.float32),
+            size,
+            max_gt=int(self._cfg.targets.get("max_gt", 0)),
+        )
         return {
             "image": np.zeros((size, size, c), np.float32),
             "targets": empty,
@@ -250,24 +298,37 @@ class ExampleBuilder:
         if self._cfg.bad_sample != "skip":
             raise error
         self._num_skipped += 1
-        logging.warning("Skipping bad sample %d (%d skipped so far in process %d): %s",
-                        index, self._num_skipped, os.getpid(), error)
+        logging.warning(
+            "Skipping bad sample %d (%d skipped so far in process %d): %s",
+            index,
+            self._num_skipped,
+            os.getpid(),
+            error,
+        )
 
     def _checked_depth(self, depth: np.ndarray, src: str) -> np.ndarray:
         depth = np.asarray(depth, np.float32)
         bad = ~np.isfinite(depth)
         if bad.any():
             if self._cfg.nan_depth == "error":
-                raise SampleError(f"{src}: depth has {int(bad.sum())} NaN/inf pixels (config.data.nan_depth='error')")
+                raise SampleError(
+                    f"{src}: depth has {int(bad.sum())} NaN/inf pixels (config.data.nan_depth='error')"
+                )
             depth = np.where(bad, 0.0, depth).astype(np.float32)
         return depth
 
     def _padded_ground_truth(self, grasps, cls, obj, quality, vis, src) -> dict[str, np.ndarray]:
         n = int(self._cfg.max_grasps)
         if len(grasps) > n:
-            logging.log_first_n(logging.WARNING, "%s: %d grasps > config.data.max_grasps=%d; keeping the "
-                                "best by quality (reported for the first 5 such images only)", 5,
-                                src, len(grasps), n)
+            logging.log_first_n(
+                logging.WARNING,
+                "%s: %d grasps > config.data.max_grasps=%d; keeping the "
+                "best by quality (reported for the first 5 such images only)",
+                5,
+                src,
+                len(grasps),
+                n,
+            )
             order = np.argsort(-np.asarray(quality), kind="stable")[:n]
             grasps, cls, obj, vis = grasps[order], cls[order], obj[order], vis[order]
         k = len(grasps)
@@ -327,7 +388,9 @@ def _stack(trees: list[Any]) -> Any:
 
 def _init_worker(worker_index: int, worker_count: int) -> None:
     del worker_index, worker_count
-    cv2.setNumThreads(1)  # parallelism comes from the worker processes; 2+ OpenCV threads each oversubscribe
+    cv2.setNumThreads(
+        1
+    )  # parallelism comes from the worker processes; 2+ OpenCV threads each oversubscribe
 
 
 # ---------------------------------------------------------------------------------------------
@@ -339,10 +402,18 @@ def _with_position(position: int, index: int) -> tuple[int, int]:
     return position, index
 
 
-def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, num_epochs: int | None = None,
-                 process_index: int = 0, process_count: int = 1, source=None,
-                 crop_batches: int | None = None,
-                 replica_seeds: Sequence[int] | None = None) -> grain.IterDataset:
+def make_dataset(
+    config: ml_collections.ConfigDict,
+    split: str,
+    *,
+    train: bool,
+    num_epochs: int | None = None,
+    process_index: int = 0,
+    process_count: int = 1,
+    source=None,
+    crop_batches: int | None = None,
+    replica_seeds: Sequence[int] | None = None,
+) -> grain.IterDataset:
     """The batched grain dataset of ``split`` (see the module docstring for the batch layout).
 
     Args:
@@ -368,8 +439,11 @@ def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, 
         source = sources.make_source(data_cfg, split)
     if len(source) == 0:
         raise SampleError(f"{data_cfg.root}: split {split!r} is empty")
-    prior = (features.load_grasp_prior(os.path.join(data_cfg.root, native.GRASP_PRIOR_FILE))
-             if data_cfg.channels == "full" else None)
+    prior = (
+        features.load_grasp_prior(os.path.join(data_cfg.root, native.GRASP_PRIOR_FILE))
+        if data_cfg.channels == "full"
+        else None
+    )
     builder = ExampleBuilder(source, data_cfg, prior, train=train, crop_batches=crop_batches)
     batch_size = int(data_cfg.batch_size)
     n = len(source)
@@ -380,18 +454,24 @@ def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, 
 
     if train:
         if num_epochs is not None and len(shard) * num_epochs < batch_size:
-            raise ValueError(f"{data_cfg.root}: split {split!r} has {len(shard)} samples on this host; "
-                             f"{num_epochs} epoch(s) do not fill one batch of {batch_size}")
+            raise ValueError(
+                f"{data_cfg.root}: split {split!r} has {len(shard)} samples on this host; "
+                f"{num_epochs} epoch(s) do not fill one batch of {batch_size}"
+            )
+
         def stream(seed: int) -> grain.MapDataset:
-            return (grain.MapDataset.source(_Indices(shard))
-                    .shuffle(seed=derived_seed(seed, _SHUFFLE_STREAM))
-                    .repeat(num_epochs)
-                    # The stream position rides along (train_crop's switch); random_map's
-                    # per-element generators are seeded by position, so they are the same with
-                    # or without it.
-                    .map_with_index(_with_position)
-                    .random_map(builder.random_map, seed=derived_seed(seed, _AUGMENT_STREAM))
-                    .batch(batch_size, drop_remainder=True))
+            return (
+                grain.MapDataset.source(_Indices(shard))
+                .shuffle(seed=derived_seed(seed, _SHUFFLE_STREAM))
+                .repeat(num_epochs)
+                # The stream position rides along (train_crop's switch); random_map's
+                # per-element generators are seeded by position, so they are the same with
+                # or without it.
+                .map_with_index(_with_position)
+                .random_map(builder.random_map, seed=derived_seed(seed, _AUGMENT_STREAM))
+                .batch(batch_size, drop_remainder=True)
+            )
+
         if replica_seeds is None:
             ds = stream(config.seed)
         else:
@@ -401,26 +481,40 @@ def make_dataset(config: ml_collections.ConfigDict, split: str, *, train: bool, 
             raise ValueError("replica_seeds: per-replica streams are for training only")
         per_host = -(-n // process_count)
         padded = np.full(-(-per_host // batch_size) * batch_size, -1)
-        padded[:len(shard)] = shard
+        padded[: len(shard)] = shard
         ds = grain.MapDataset.source(_Indices(padded)).map(builder.map).batch(batch_size)
 
     workers = int(data_cfg.num_workers)
     # With workers, each one buffers worker_buffer_size finished batches; a read-ahead inside the
     # workers as well would only multiply the memory held (workers x buffers x batch bytes).
-    ds = ds.to_iter_dataset(grain.ReadOptions(
-        num_threads=max(1, int(data_cfg.num_threads)) if workers == 0 else 1,
-        prefetch_buffer_size=int(data_cfg.prefetch_buffer_size) if workers == 0 else 0))
+    ds = ds.to_iter_dataset(
+        grain.ReadOptions(
+            num_threads=max(1, int(data_cfg.num_threads)) if workers == 0 else 1,
+            prefetch_buffer_size=int(data_cfg.prefetch_buffer_size) if workers == 0 else 0,
+        )
+    )
     if workers > 0:
-        ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=workers,
-                                                         per_worker_buffer_size=int(data_cfg.worker_buffer_size)),
-                            worker_init_fn=_init_worker)
+        ds = ds.mp_prefetch(
+            grain.MultiprocessingOptions(
+                num_workers=workers, per_worker_buffer_size=int(data_cfg.worker_buffer_size)
+            ),
+            worker_init_fn=_init_worker,
+        )
     return ds
 
 
-def make_iterator(config: ml_collections.ConfigDict, split: str, *, train: bool, num_epochs: int | None = None,
-                  process_index: int = 0, process_count: int = 1, source=None,
-                  crop_batches: int | None = None,
-                  replica_seeds: Sequence[int] | None = None) -> grain.DatasetIterator:
+def make_iterator(
+    config: ml_collections.ConfigDict,
+    split: str,
+    *,
+    train: bool,
+    num_epochs: int | None = None,
+    process_index: int = 0,
+    process_count: int = 1,
+    source=None,
+    crop_batches: int | None = None,
+    replica_seeds: Sequence[int] | None = None,
+) -> grain.DatasetIterator:
     """``iter(make_dataset(...))``: a grain iterator with ``get_state()`` / ``set_state(state)``.
 
     Checkpoint it with orbax through ``grain.checkpoint.CheckpointSave(iterator)`` /
@@ -428,6 +522,16 @@ def make_iterator(config: ml_collections.ConfigDict, split: str, *, train: bool,
     restoring into a fresh iterator yields exactly the batch that would have come next. With
     ``num_workers > 0`` call ``iterator.close()`` (or drop it) when done to stop the workers.
     """
-    return iter(make_dataset(config, split, train=train, num_epochs=num_epochs, process_index=process_index,
-                             process_count=process_count, source=source, crop_batches=crop_batches,
-                             replica_seeds=replica_seeds))
+    return iter(
+        make_dataset(
+            config,
+            split,
+            train=train,
+            num_epochs=num_epochs,
+            process_index=process_index,
+            process_count=process_count,
+            source=source,
+            crop_batches=crop_batches,
+            replica_seeds=replica_seeds,
+        )
+    )

@@ -45,9 +45,21 @@ from jgrasp.core.errors import UserError
 Sample = dict[str, Any]
 
 REQUIRED_KEYS = (
-    "image_id", "source", "rgb", "depth", "instance_mask", "grasps", "grasp_class",
-    "grasp_object", "grasp_quality", "object_class", "object_visibility", "adjacency",
-    "K", "T_base_cam", "scenario",
+    "image_id",
+    "source",
+    "rgb",
+    "depth",
+    "instance_mask",
+    "grasps",
+    "grasp_class",
+    "grasp_object",
+    "grasp_quality",
+    "object_class",
+    "object_visibility",
+    "adjacency",
+    "K",
+    "T_base_cam",
+    "scenario",
 )
 
 
@@ -102,8 +114,12 @@ def make_sample(
     h, w = rgb.shape[:2]
     grasps = geometry.validate_grasps(np.asarray(grasps, np.float32).reshape(-1, 5), source)
     n = len(grasps)
-    grasp_class = np.zeros(n, np.int32) if grasp_class is None else np.asarray(grasp_class, np.int32)
-    grasp_quality = np.ones(n, np.float32) if grasp_quality is None else np.asarray(grasp_quality, np.float32)
+    grasp_class = (
+        np.zeros(n, np.int32) if grasp_class is None else np.asarray(grasp_class, np.int32)
+    )
+    grasp_quality = (
+        np.ones(n, np.float32) if grasp_quality is None else np.asarray(grasp_quality, np.float32)
+    )
     if depth is None:
         depth = np.zeros((h, w), np.float32)
     depth = np.asarray(depth, np.float32)
@@ -137,7 +153,11 @@ def make_sample(
         "object_visibility": np.asarray(object_visibility, np.float32),
         "adjacency": np.asarray(adjacency, np.float32),
         "K": (default_intrinsics(h, w) if K is None else np.asarray(K, np.float32)),
-        "T_base_cam": (np.eye(4, dtype=np.float32) if T_base_cam is None else np.asarray(T_base_cam, np.float32)),
+        "T_base_cam": (
+            np.eye(4, dtype=np.float32)
+            if T_base_cam is None
+            else np.asarray(T_base_cam, np.float32)
+        ),
         "scenario": np.int32(scenario),
     }
     validate_sample(sample)
@@ -163,7 +183,9 @@ def validate_sample(sample: Sample) -> None:
         raise SampleError(f"{src}: sample is missing keys {missing}")
     h, w = sample["rgb"].shape[:2]
     if sample["rgb"].dtype != np.uint8 or sample["rgb"].shape != (h, w, 3):
-        raise SampleError(f"{src}: rgb must be [H, W, 3] uint8, got {sample['rgb'].shape} {sample['rgb'].dtype}")
+        raise SampleError(
+            f"{src}: rgb must be [H, W, 3] uint8, got {sample['rgb'].shape} {sample['rgb'].dtype}"
+        )
     d = sample["depth"]
     if d.shape != (h, w):
         raise SampleError(f"{src}: depth shape {d.shape} does not match RGB {(h, w)}")
@@ -172,7 +194,9 @@ def validate_sample(sample: Sample) -> None:
     if (d < 0).any():
         raise SampleError(f"{src}: depth has negative values (min {float(d.min()):.3g} m)")
     if sample["instance_mask"].shape != (h, w):
-        raise SampleError(f"{src}: instance mask shape {sample['instance_mask'].shape} does not match RGB {(h, w)}")
+        raise SampleError(
+            f"{src}: instance mask shape {sample['instance_mask'].shape} does not match RGB {(h, w)}"
+        )
     n = len(sample["grasps"])
     for k in ("grasp_class", "grasp_object", "grasp_quality"):
         if sample[k].shape != (n,):

@@ -124,12 +124,18 @@ def encode_targets(
     taken = np.zeros(p, bool)
     for i in key:
         cx, cy, w, h, th = g[i]
-        level = next((li for li, s in enumerate(strides) if size_ratio * s >= max(w, h)), len(strides) - 1)
+        level = next(
+            (li for li, s in enumerate(strides) if size_ratio * s >= max(w, h)), len(strides) - 1
+        )
         s = strides[level]
         gh, gw = shapes[level]
         fx, fy = cx / s, cy / s
         ix, iy = int(fx), int(fy)
-        cells = [(ix, iy), (ix - 1 if fx - ix < 0.5 else ix + 1, iy), (ix, iy - 1 if fy - iy < 0.5 else iy + 1)]
+        cells = [
+            (ix, iy),
+            (ix - 1 if fx - ix < 0.5 else ix + 1, iy),
+            (ix, iy - 1 if fy - iy < 0.5 else iy + 1),
+        ]
         for x, y in cells:
             if not (0 <= x < gw and 0 <= y < gh):
                 continue
@@ -139,16 +145,31 @@ def encode_targets(
             taken[k] = True
             obj[k] = objectness[i]
             cls[k] = int(grasp_class[i])
-            box[k] = (grid.encode_centres(cx, x, s), grid.encode_centres(cy, y, s),
-                      grid.encode_sizes(w, s), grid.encode_sizes(h, s))
+            box[k] = (
+                grid.encode_centres(cx, x, s),
+                grid.encode_centres(cy, y, s),
+                grid.encode_sizes(w, s),
+                grid.encode_sizes(h, s),
+            )
             angle[k] = grid.encode_angles(th)
             weight[k] = max(float(grasp_weight[i]), min_weight)
 
-    att = np.concatenate([
-        cv2.resize(attention_map.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA).ravel()
-        for gh, gw in shapes
-    ])
-    out = {"obj": obj, "cls": cls, "box": box, "angle": angle, "weight": weight, "att": att.astype(np.float32)}
+    att = np.concatenate(
+        [
+            cv2.resize(
+                attention_map.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA
+            ).ravel()
+            for gh, gw in shapes
+        ]
+    )
+    out = {
+        "obj": obj,
+        "cls": cls,
+        "box": box,
+        "angle": angle,
+        "weight": weight,
+        "att": att.astype(np.float32),
+    }
     if max_gt > 0:
         keep = key[:max_gt]
         out["gt_box"] = np.zeros((max_gt, 5), np.float32)
@@ -156,7 +177,9 @@ def encode_targets(
         out["gt_weight"] = np.zeros(max_gt, np.float32)
         out["gt_box"][: len(keep)] = g[keep]
         out["gt_cls"][: len(keep)] = np.asarray(grasp_class, np.int64)[keep]
-        out["gt_weight"][: len(keep)] = np.maximum(np.asarray(grasp_weight, np.float32)[keep], min_weight)
+        out["gt_weight"][: len(keep)] = np.maximum(
+            np.asarray(grasp_weight, np.float32)[keep], min_weight
+        )
     return out
 
 

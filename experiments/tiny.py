@@ -27,7 +27,12 @@ def get_config():
     c.model.variant = "n"
     c.model.width_multiple = 0.0625
     c.model.depth_multiple = 1.0
-    c.model.backbone_depths = (1, 1, 1, 1)  # one C3 bottleneck per stage: compile time is the cost here
+    c.model.backbone_depths = (
+        1,
+        1,
+        1,
+        1,
+    )  # one C3 bottleneck per stage: compile time is the cost here
     c.model.neck_depth = 1
     c.model.rotation_orientations = 4
     c.optim.lr = 1e-3
@@ -37,7 +42,9 @@ def get_config():
     c.train.eval_every = 2
     c.train.checkpoint_every = 2
     c.train.keep_last = 2
-    c.train.fast_compile = True  # tests are compile-bound: less XLA time per step (README § Results)
+    c.train.fast_compile = (
+        True  # tests are compile-bound: less XLA time per step (README § Results)
+    )
     c.train.progress_bar = False
     c.train.evaluate_at_end = False
     # make system-report EXP=tiny: a quick check of the online layer, not the paper's run sizes.

@@ -11,4 +11,6 @@ from __future__ import annotations
 import os
 import tempfile
 
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "jgrasp-test-xla-cache"))
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "jgrasp-test-xla-cache")
+)

@@ -14,8 +14,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "jgrasp.app.cli", *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "jgrasp.app.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def test_unknown_command_prints_usage():
@@ -33,14 +38,20 @@ def test_eval_without_checkpoint_is_one_clear_line(tmp_path):
     assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
     # -v shows where it came from.
     out = _cli("eval", "--config=experiments/tiny.py", f"--config.workdir={tmp_path / 'run'}", "-v")
-    assert out.returncode != 0 and "Traceback" in out.stderr and "FileNotFoundError: no checkpoint" in out.stderr
+    assert (
+        out.returncode != 0
+        and "Traceback" in out.stderr
+        and "FileNotFoundError: no checkpoint" in out.stderr
+    )
 
 
 def test_missing_config_file_and_unknown_field_are_one_line():
     out = _cli("train", "--config=experiments/doesnotexist.py")
     assert out.returncode == 2 and "Traceback" not in out.stderr
-    assert out.stderr.strip() == ("jgrasp train: error: experiments/doesnotexist.py: no such config file; "
-                                  "experiments in experiments/: paper, quickstart, tiny")
+    assert out.stderr.strip() == (
+        "jgrasp train: error: experiments/doesnotexist.py: no such config file; "
+        "experiments in experiments/: paper, quickstart, tiny"
+    )
     out = _cli("train", "--config=experiments/tiny.py", "--config.model.nonexistent=1")
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert "--config.model.nonexistent: config.model has no field 'nonexistent'" in out.stderr
@@ -50,12 +61,21 @@ def test_missing_config_file_and_unknown_field_are_one_line():
 
 def test_out_of_range_config_is_one_line_before_anything_is_built(tmp_path):
     workdir = tmp_path / "run"
-    out = _cli("train", "--config=experiments/tiny.py", "--config.data.image_size=100",
-               f"--config.workdir={workdir}", f"--config.data.root={tmp_path / 'data'}")
+    out = _cli(
+        "train",
+        "--config=experiments/tiny.py",
+        "--config.data.image_size=100",
+        f"--config.workdir={workdir}",
+        f"--config.data.root={tmp_path / 'data'}",
+    )
     assert out.returncode == 2 and "Traceback" not in out.stderr
-    assert out.stderr.strip() == ("jgrasp train: error: config.data.image_size = 100: must be a positive multiple "
-                                  "of 32 (the coarsest feature stride)")
-    assert not workdir.exists() and not (tmp_path / "data").exists()  # no data generated, no run started
+    assert out.stderr.strip() == (
+        "jgrasp train: error: config.data.image_size = 100: must be a positive multiple "
+        "of 32 (the coarsest feature stride)"
+    )
+    assert (
+        not workdir.exists() and not (tmp_path / "data").exists()
+    )  # no data generated, no run started
 
 
 def test_user_errors_exit_2_and_bugs_keep_their_traceback(monkeypatch, capsys):
@@ -85,7 +105,9 @@ def test_help_lists_every_command_in_plain_text():
     out = _cli("--help")
     assert out.returncode == 0 and out.stderr == ""
     for name, command in cli.COMMANDS.items():
-        assert re.search(rf"^  {re.escape(name)} +{re.escape(command.summary)}$", out.stdout, re.M), name
+        assert re.search(
+            rf"^  {re.escape(name)} +{re.escape(command.summary)}$", out.stdout, re.M
+        ), name
     assert "jgrasp COMMAND --help" in out.stdout
     assert "``" not in out.stdout and ":class:" not in out.stdout  # no reStructuredText
     assert _cli("help").stdout == out.stdout
@@ -103,11 +125,23 @@ def test_command_help_shows_what_it_does_and_only_its_flags():
     predict = _cli("help", "predict")
     assert predict.returncode == 0
     flags_listed = set(re.findall(r"^  (--\w+) ", predict.stdout, re.M))
-    assert flags_listed == {"--config", "--ckpt", "--onnx", "--input", "--split", "--threads", "--out"}
+    assert flags_listed == {
+        "--config",
+        "--ckpt",
+        "--onnx",
+        "--input",
+        "--split",
+        "--threads",
+        "--out",
+    }
     assert "(default <config.workdir>/predict)" in predict.stdout
     # Help comes before the config is checked: a wrong --config does not hide it.
     out = _cli("eval", "--config=experiments/doesnotexist.py", "-h")
-    assert out.returncode == 0 and "--compare" in out.stdout and "Give it once per value." in out.stdout
+    assert (
+        out.returncode == 0
+        and "--compare" in out.stdout
+        and "Give it once per value." in out.stdout
+    )
 
 
 def test_help_table_lists_the_flags_each_command_reads():
@@ -116,14 +150,24 @@ def test_help_table_lists_the_flags_each_command_reads():
 
     from jgrasp.app import cli
 
-    holders = {name: value.name for name, value in vars(cli).items() if isinstance(value, flags.FlagHolder)}
+    holders = {
+        name: value.name for name, value in vars(cli).items() if isinstance(value, flags.FlagHolder)
+    }
     read = {}
     for node in ast.walk(ast.parse(textwrap.dedent(inspect.getsource(cli._run)))):
-        if (isinstance(node, ast.If) and isinstance(node.test, ast.Compare)
-                and getattr(node.test.left, "id", None) == "command"):
+        if (
+            isinstance(node, ast.If)
+            and isinstance(node.test, ast.Compare)
+            and getattr(node.test.left, "id", None) == "command"
+        ):
             read[node.test.comparators[0].value] = {
-                holders[n.value.id] for statement in node.body for n in ast.walk(statement)
-                if isinstance(n, ast.Attribute) and n.attr == "value" and getattr(n.value, "id", None) in holders}
+                holders[n.value.id]
+                for statement in node.body
+                for n in ast.walk(statement)
+                if isinstance(n, ast.Attribute)
+                and n.attr == "value"
+                and getattr(n.value, "id", None) in holders
+            }
     assert set(read) == set(cli.COMMANDS)
     for name, command in cli.COMMANDS.items():
         assert set(command.flags) == read[name] | ({"config"} if name != "sweep" else set()), name
@@ -144,7 +188,9 @@ def test_config_prints_every_field_and_where_it_was_set():
 
     def leaves(config, prefix=""):
         for key, value in config.items():
-            yield from (leaves(value, f"{prefix}{key}.") if hasattr(value, "items") else [prefix + key])
+            yield from (
+                leaves(value, f"{prefix}{key}.") if hasattr(value, "items") else [prefix + key]
+            )
 
     out = _cli("config", "--config=experiments/quickstart.py")
     assert out.returncode == 0, out.stderr
@@ -154,25 +200,31 @@ def test_config_prints_every_field_and_where_it_was_set():
     assert rows["optim.b1"] == ("0.9", "default")
     assert rows["workdir"] == ("'runs/quickstart'", "default")  # base_config('quickstart') has it
     assert re.search(r"^optim\.lr +0\.002 +experiment$", out.stdout, re.M)
-    assert out.stdout.index("[optim]") < out.stdout.index("optim.lr ") < out.stdout.index("[scenes]")
+    assert (
+        out.stdout.index("[optim]") < out.stdout.index("optim.lr ") < out.stdout.index("[scenes]")
+    )
     field_lines = [line for line in out.stdout.splitlines() if line.split(" ", 1)[0] in rows]
     assert len({line.rindex(rows[line.split()[0]][1]) for line in field_lines}) == 1  # aligned
 
-    out = _cli("config", "--config=experiments/quickstart.py", "--config.optim.lr=3e-4",
-               "--config.seed=3")
+    out = _cli(
+        "config", "--config=experiments/quickstart.py", "--config.optim.lr=3e-4", "--config.seed=3"
+    )
     assert out.returncode == 0, out.stderr
     rows = _config_rows(out.stdout)
     assert rows["optim.lr"] == ("0.0003", "command line") and rows["seed"] == ("3", "command line")
     assert rows["optim.warmup_steps"] == ("20", "experiment")
     counts = {s: sum(source == s for _, source in rows.values()) for s in ("default", "experiment")}
-    assert out.stdout.splitlines()[0] == (f"experiments/quickstart.py: {len(rows)} fields ({counts['default']} "
-                                          f"default, {counts['experiment']} experiment, 2 command line)")
+    assert out.stdout.splitlines()[0] == (
+        f"experiments/quickstart.py: {len(rows)} fields ({counts['default']} "
+        f"default, {counts['experiment']} experiment, 2 command line)"
+    )
 
 
 def test_config_and_sweep_without_their_file_are_one_line():
     out = _cli("config")
     assert out.returncode == 2 and out.stderr.strip() == (
-        "jgrasp config: error: --config=experiments/NAME.py is required (jgrasp config --help)")
+        "jgrasp config: error: --config=experiments/NAME.py is required (jgrasp config --help)"
+    )
     out = _cli("sweep")
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert out.stderr.startswith("jgrasp sweep: error: --sweep=NAME is required")
@@ -181,7 +233,10 @@ def test_config_and_sweep_without_their_file_are_one_line():
 def test_unknown_command_exits_2_with_the_list_and_a_suggestion():
     out = _cli("modelinfo", "--config=experiments/tiny.py")
     assert out.returncode == 2
-    assert out.stderr.strip() == "jgrasp: error: unknown command 'modelinfo' (did you mean 'model-info'?)"
+    assert (
+        out.stderr.strip()
+        == "jgrasp: error: unknown command 'modelinfo' (did you mean 'model-info'?)"
+    )
     assert "  model-info " in out.stdout and "  system-report " in out.stdout
     out = _cli("help", "evl")
     assert out.returncode == 2 and "unknown command 'evl' (did you mean 'eval'?)" in out.stderr

@@ -32,21 +32,38 @@ def test_tiny_sweep_groups_replica_fields_together_and_shapes_apart(tmp_path):
     together = groups[0]
     assert together["config"].train.replicas == 4
     assert [r["hparams"] for r in together["runs"]] == [
-        {"seed": 0, "att_weight": 0.1}, {"seed": 0, "att_weight": 0.5},
-        {"seed": 1, "att_weight": 0.1}, {"seed": 1, "att_weight": 0.5}]
+        {"seed": 0, "att_weight": 0.1},
+        {"seed": 0, "att_weight": 0.5},
+        {"seed": 1, "att_weight": 0.1},
+        {"seed": 1, "att_weight": 0.5},
+    ]
     # The group's own config is the base plus the first run's values; each run keeps its own.
     assert together["config"].loss.att_weight == 0.1 and together["config"].seed == 0
-    assert together["runs"][3]["config"].loss.att_weight == 0.5 and together["runs"][3]["config"].seed == 1
-    assert together["runs"][3]["config"].workdir == os.path.join(str(tmp_path), "tiny_sweep",
-                                                                 "loss.att_weight=0.5,seed=1")
+    assert (
+        together["runs"][3]["config"].loss.att_weight == 0.5
+        and together["runs"][3]["config"].seed == 1
+    )
+    assert together["runs"][3]["config"].workdir == os.path.join(
+        str(tmp_path), "tiny_sweep", "loss.att_weight=0.5,seed=1"
+    )
     alone = groups[1]["runs"][0]["config"]
     assert alone.model.rotation_aggregation is False and base.model.rotation_aggregation is True
 
 
-@pytest.mark.parametrize("key, together", [
-    ("seed", True), ("optim.lr", True), ("optim.weight_decay", True), ("loss.box_weight", True),
-    ("loss.focal_alpha", False), ("loss.attention_loss", False), ("model.variant", False),
-    ("data.image_size", False), ("optim.warmup_steps", False)])
+@pytest.mark.parametrize(
+    "key, together",
+    [
+        ("seed", True),
+        ("optim.lr", True),
+        ("optim.weight_decay", True),
+        ("loss.box_weight", True),
+        ("loss.focal_alpha", False),
+        ("loss.attention_loss", False),
+        ("model.variant", False),
+        ("data.image_size", False),
+        ("optim.warmup_steps", False),
+    ],
+)
 def test_replica_fields(key, together):
     assert sweep.is_replica_field(key) is together
 
@@ -69,9 +86,17 @@ def test_duplicate_runs_are_an_error():
 
 
 def test_results_csv_has_runs_then_mean_and_std_over_seeds(tmp_path):
-    rows = [{"id": f"lr={lr},seed={s}", "overrides": {"optim.lr": lr, "seed": s}, "group": "group-0",
-             "metrics": {"val/loss": v}}
-            for (lr, s), v in zip([(1e-3, 0), (1e-3, 1), (1e-3, 2), (3e-4, 0)], [1.0, 2.0, 6.0, 5.0], strict=True)]
+    rows = [
+        {
+            "id": f"lr={lr},seed={s}",
+            "overrides": {"optim.lr": lr, "seed": s},
+            "group": "group-0",
+            "metrics": {"val/loss": v},
+        }
+        for (lr, s), v in zip(
+            [(1e-3, 0), (1e-3, 1), (1e-3, 2), (3e-4, 0)], [1.0, 2.0, 6.0, 5.0], strict=True
+        )
+    ]
     table = sweep.summarize(rows)
     assert [r["row"] for r in table] == ["run"] * 4 + ["mean", "std"]
     assert table[4]["metrics"]["val/loss"] == pytest.approx(3.0)
@@ -94,6 +119,7 @@ def test_shipped_sweeps_expand_as_documented():
     groups = sweep.plan(name, base, runs)
     assert len(groups) == 9  # full, 7 modules off, baseline: each its own program
     from experiments.sweeps import ablations
+
     off_counts = sorted(sum(not r[f"model.{m}"] for m in ablations.MODULES) for r in runs)
     assert off_counts == [0] + [1] * 7 + [7]
     for r in runs:  # L_att goes with the spatial-attention module
@@ -159,16 +185,25 @@ def test_replicas_with_different_seeds_see_different_batches(tmp_path):
 
 
 def _fake_metrics(map50, iou, sim):
-    test = {"map50": map50, "map50_95": map50 / 2, "rectangle": {"top1": 0.5},
-            "overall_errors": {"iou": iou, "angle_error_deg": None if iou is None else 7.0}}
+    test = {
+        "map50": map50,
+        "map50_95": map50 / 2,
+        "rectangle": {"top1": 0.5},
+        "overall_errors": {"iou": iou, "angle_error_deg": None if iou is None else 7.0},
+    }
     return {"runs": [{"eval_split": "test", "splits": {"test": test}, "sim": sim}]}
 
 
 def test_eval_columns_pick_the_metrics_json_keys():
     cols = sweep.eval_columns(_fake_metrics(0.4, 0.6, {"top1": 0.25, "topk": 0.5}))
-    assert cols == {"test/map50": 0.4, "test/map50_95": 0.2, "test/rect_top1": 0.5,
-                    "test/matched_iou": 0.6, "test/angle_error_deg": 7.0,
-                    "test/sim_success_top1": 0.25}
+    assert cols == {
+        "test/map50": 0.4,
+        "test/map50_95": 0.2,
+        "test/rect_top1": 0.5,
+        "test/matched_iou": 0.6,
+        "test/angle_error_deg": 7.0,
+        "test/sim_success_top1": 0.25,
+    }
     # No matched detection: null in metrics.json -> NaN; no simulated trial -> no column.
     cols = sweep.eval_columns(_fake_metrics(0.0, None, None))
     assert math.isnan(cols["test/matched_iou"]) and "test/sim_success_top1" not in cols
@@ -176,13 +211,21 @@ def test_eval_columns_pick_the_metrics_json_keys():
 
 def test_ablation_table_has_one_row_per_switch_base_first():
     base = tiny.get_config()
+
     def row(overrides, map50, iou=0.5):
-        return {"id": sweep.run_id(overrides), "overrides": overrides, "group": "group-0",
-                "metrics": {"test/map50": map50, "test/matched_iou": iou, "val/loss": 1.0}}
-    rows = [row({"model.scale_coding": False, "seed": 0}, 0.1),
-            row({"model.scale_coding": False, "seed": 1}, 0.3, iou=float("nan")),
-            row({"model.scale_coding": True, "seed": 0}, 0.5),  # the base's own value
-            row({"model.scale_coding": True, "seed": 1}, 0.7)]
+        return {
+            "id": sweep.run_id(overrides),
+            "overrides": overrides,
+            "group": "group-0",
+            "metrics": {"test/map50": map50, "test/matched_iou": iou, "val/loss": 1.0},
+        }
+
+    rows = [
+        row({"model.scale_coding": False, "seed": 0}, 0.1),
+        row({"model.scale_coding": False, "seed": 1}, 0.3, iou=float("nan")),
+        row({"model.scale_coding": True, "seed": 0}, 0.5),  # the base's own value
+        row({"model.scale_coding": True, "seed": 1}, 0.7),
+    ]
     text = sweep.ablation_table("abl", base, rows)
     table = [line for line in text.splitlines() if line.startswith("| ")]
     assert table[0].split(" | ")[:4] == ["| switch", "seeds", "mAP@0.5", "IoU of matched"]
@@ -227,7 +270,8 @@ def _run_mini_sweep(tmp_path):
         f"    c.data.root = {data!r}\n"
         "    c.train.steps = 2\n"
         "    c.eval.table2_splits = ('val', 'test')\n"
-        "    return c, [{'seed': 0}, {'seed': 1}, {'seed': 0, 'optim.lr': 3e-3}]\n")
+        "    return c, [{'seed': 0}, {'seed': 1}, {'seed': 0, 'optim.lr': 3e-3}]\n"
+    )
     compiles = _CompileLog()
     jax_log = logging.getLogger("jax")
     jax_log.addHandler(compiles)
@@ -241,15 +285,26 @@ def _run_mini_sweep(tmp_path):
     with open(path) as f:
         rows = list(csv.DictReader(f))
     assert [r["row"] for r in rows] == ["run", "run", "run", "mean", "std"]
-    for column in ("val/loss", "train/images_per_s", "test/map50", "test/map50_95",
-                   "test/rect_top1", "test/matched_iou", "test/angle_error_deg"):
+    for column in (
+        "val/loss",
+        "train/images_per_s",
+        "test/map50",
+        "test/map50_95",
+        "test/rect_top1",
+        "test/matched_iou",
+        "test/angle_error_deg",
+    ):
         assert all(r[column] != "" for r in rows), column
-    assert all(np.isfinite(float(r[c])) for r in rows[:3]
-               for c in ("val/loss", "test/map50", "test/map50_95", "test/rect_top1"))
+    assert all(
+        np.isfinite(float(r[c]))
+        for r in rows[:3]
+        for c in ("val/loss", "test/map50", "test/map50_95", "test/rect_top1")
+    )
     assert float(rows[0]["train/images_per_s"]) > 0
     assert rows[0]["val/loss"] != rows[1]["val/loss"]
     assert rows[3]["overrides"] == "{}" and float(rows[3]["val/loss"]) == pytest.approx(
-        (float(rows[0]["val/loss"]) + float(rows[1]["val/loss"])) / 2)
+        (float(rows[0]["val/loss"]) + float(rows[1]["val/loss"])) / 2
+    )
     with open(tmp_path / "runs" / "mini" / "results.md") as f:
         table = [line for line in f if line.startswith("| ")]
     assert len(table) == 3  # header, base (seeds 0 and 1), optim.lr=0.003 (seed 0)

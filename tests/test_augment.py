@@ -48,9 +48,12 @@ def test_painted_rectangle_stays_under_its_transformed_grasp(angle_deg, hflip):
     h, w, size = 96, 128, 96
     grasp = np.array([[50.0, 40.0, 36.0, 14.0, 0.4]], np.float32)
     painted = rasterize_grasps(grasp, h, w)
-    affine = augment.compose(augment.letterbox_affine(h, w, size)[0],
-                             augment.augmentation_affine(h, w, angle=np.deg2rad(angle_deg), scale=1.1,
-                                                         hflip=hflip, shift=(4.0, -3.0)))
+    affine = augment.compose(
+        augment.letterbox_affine(h, w, size)[0],
+        augment.augmentation_affine(
+            h, w, angle=np.deg2rad(angle_deg), scale=1.1, hflip=hflip, shift=(4.0, -3.0)
+        ),
+    )
     warped = augment.warp_mask(painted, affine, size) > 0
     moved, keep = augment.transform_labels(grasp, affine, size)
     assert keep.all()
@@ -71,18 +74,35 @@ def test_grasps_whose_centre_leaves_the_input_are_dropped():
 
 def test_crop_window_hand_worked():
     # Points (10, 10) and (50, 30): box centre (30, 20); a 32 px window starts at (14, 4).
-    assert augment.crop_window([[10, 10], [50, 30], [150, 5]], 100, 32, [0, 0]) == (14.0, 4.0)  # (150, 5) is outside
-    assert augment.crop_window([[10, 10], [50, 30]], 100, 32, [3.4, -2.6]) == (17.0, 1.0)  # shifted, rounded
-    assert augment.crop_window([[95, 2]], 100, 32, [0, 0]) == (68.0, 0.0)  # clamped inside the frame
-    assert augment.crop_window(np.zeros((0, 2)), 100, 32, [0, 0]) == (34.0, 34.0)  # no points: frame centre
-    assert augment.crop_window([[50, 50]], 64, 64, [9, -9]) == (0.0, 0.0)  # crop = frame: no freedom
+    assert augment.crop_window([[10, 10], [50, 30], [150, 5]], 100, 32, [0, 0]) == (
+        14.0,
+        4.0,
+    )  # (150, 5) is outside
+    assert augment.crop_window([[10, 10], [50, 30]], 100, 32, [3.4, -2.6]) == (
+        17.0,
+        1.0,
+    )  # shifted, rounded
+    assert augment.crop_window([[95, 2]], 100, 32, [0, 0]) == (
+        68.0,
+        0.0,
+    )  # clamped inside the frame
+    assert augment.crop_window(np.zeros((0, 2)), 100, 32, [0, 0]) == (
+        34.0,
+        34.0,
+    )  # no points: frame centre
+    assert augment.crop_window([[50, 50]], 64, 64, [9, -9]) == (
+        0.0,
+        0.0,
+    )  # crop = frame: no freedom
 
 
 def test_letterbox_hand_worked_and_round_trip():
     # 160x120 into 64: scale 0.4, content 64x48, pad_y = 8.
     affine, letterbox = augment.letterbox_affine(120, 160, 64)
     np.testing.assert_allclose(letterbox, [0.4, 0.0, 8.0])
-    np.testing.assert_allclose(augment.apply_to_points(affine, [[80.0, 60.0], [0.0, 0.0]]), [[32, 32], [0, 8]])
+    np.testing.assert_allclose(
+        augment.apply_to_points(affine, [[80.0, 60.0], [0.0, 0.0]]), [[32, 32], [0, 8]]
+    )
     pts = np.array([[3.0, 7.0], [159.0, 119.0], [80.5, 12.25]])
     back = augment.unletterbox_points(augment.apply_to_points(affine, pts), letterbox)
     np.testing.assert_allclose(back, pts, atol=1e-5)
@@ -117,7 +137,14 @@ def test_padding_value_reaches_every_channel():
 
 def test_draw_augmentation_with_zero_probabilities_is_identity():
     cfg = ml_collections.ConfigDict(data_config.default().augment.to_dict())
-    for k in ("rotation_prob", "hflip_prob", "vflip_prob", "scale_prob", "photometric_prob", "depth_noise_prob"):
+    for k in (
+        "rotation_prob",
+        "hflip_prob",
+        "vflip_prob",
+        "scale_prob",
+        "photometric_prob",
+        "depth_noise_prob",
+    ):
         cfg[k] = 0.0
     aug = augment.draw_augmentation(np.random.default_rng(3), cfg, 40, 50)
     assert aug == augment.Augmentation()
@@ -147,8 +174,11 @@ def test_colour_jitter_identity_and_effect():
 def test_depth_noise_keeps_holes_and_is_small():
     depth = np.full((50, 50), 0.8, np.float32)
     depth[:5] = 0.0
-    out = augment.noisy_depth(depth, augment.Augmentation(depth_noise_std=0.002, depth_dropout=0.1),
-                              np.random.default_rng(0))
+    out = augment.noisy_depth(
+        depth,
+        augment.Augmentation(depth_noise_std=0.002, depth_dropout=0.1),
+        np.random.default_rng(0),
+    )
     assert (out[:5] == 0).all()
     valid = out[5:] > 0
     assert 0.85 < valid.mean() < 0.95  # ~10 % dropped
@@ -163,7 +193,9 @@ def test_strong_downscale_area_averages(channels):
     out = augment.warp_image(img, [[0.25, 0.0, 0.0], [0.0, 0.25, 0.0]], 16)
     assert out.shape == (16, 16, channels)
     np.testing.assert_allclose(out, 0.5, atol=1e-5)
-    as_u8 = augment.warp_image((img * 255).astype(np.uint8), [[0.25, 0.0, 0.0], [0.0, 0.25, 0.0]], 16)
+    as_u8 = augment.warp_image(
+        (img * 255).astype(np.uint8), [[0.25, 0.0, 0.0], [0.0, 0.25, 0.0]], 16
+    )
     assert as_u8.dtype == np.uint8 and np.abs(as_u8.astype(int) - 128).max() <= 1
 
 

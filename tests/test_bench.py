@@ -15,9 +15,15 @@ from jgrasp.bench import train as bench_train
 from jgrasp.runtime import config_check
 
 
-@pytest.mark.parametrize("config", [bench_train.bench_config("s", 320, 8, 1000),
-                                    bench_train.bench_config("n", 192, 8, 1000, fast_compile=True),
-                                    bench_train.seeds_config(10)], ids=["s320", "n192-fast", "seeds"])
+@pytest.mark.parametrize(
+    "config",
+    [
+        bench_train.bench_config("s", 320, 8, 1000),
+        bench_train.bench_config("n", 192, 8, 1000, fast_compile=True),
+        bench_train.seeds_config(10),
+    ],
+    ids=["s320", "n192-fast", "seeds"],
+)
 def test_bench_configs_pass_the_config_check(config):
     config_check.check_config(config)
 
@@ -26,7 +32,9 @@ def test_synthetic_batch_has_the_pipeline_batch_layout():
     """The train benchmarks time the step on this batch: it must be what the pipeline feeds it."""
     config = bench_train.bench_config("n", 64, 2, 10)
     config.data.root = "/nonexistent-dataset"  # no grasp_prior.npy: uniform prior
-    real = next(pipeline.make_iterator(config, "train", train=True, source=synthetic_samples(2, 48, 64)))
+    real = next(
+        pipeline.make_iterator(config, "train", train=True, source=synthetic_samples(2, 48, 64))
+    )
     fake = bench_train.synthetic_batch(config, np.random.default_rng(0))
     real = {"image": real["image"], "targets": real["targets"]}
 
@@ -43,6 +51,8 @@ def test_draw_batch_writes_a_png(tmp_path):
     c.data.root = "/nonexistent-dataset"
     c.data.image_size = 64
     c.data.batch_size = 2
-    batch = next(pipeline.make_iterator(c, "train", train=True, source=synthetic_samples(4, 48, 64)))
+    batch = next(
+        pipeline.make_iterator(c, "train", train=True, source=synthetic_samples(4, 48, 64))
+    )
     bench_data.draw_batch(batch, str(tmp_path / "batch.png"), rows=2)
     assert (tmp_path / "batch.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

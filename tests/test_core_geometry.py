@@ -24,8 +24,15 @@ def test_corners_hand_worked_quarter_turn():
 
 def test_corners_round_trip_random():
     rng = np.random.default_rng(0)
-    g = np.column_stack([rng.uniform(0, 300, 50), rng.uniform(0, 300, 50), rng.uniform(1, 80, 50),
-                         rng.uniform(1, 40, 50), rng.uniform(-np.pi / 2, np.pi / 2, 50)])
+    g = np.column_stack(
+        [
+            rng.uniform(0, 300, 50),
+            rng.uniform(0, 300, 50),
+            rng.uniform(1, 80, 50),
+            rng.uniform(1, 40, 50),
+            rng.uniform(-np.pi / 2, np.pi / 2, 50),
+        ]
+    )
     back = geometry.corners_to_grasps(geometry.grasps_to_corners(g))
     np.testing.assert_allclose(back[:, :4], g[:, :4], atol=1e-9)
     assert np.all(geometry.angle_difference(back[:, 4], g[:, 4]) < 1e-9)
@@ -49,13 +56,22 @@ def test_wrap_angle_is_pi_periodic_and_in_range():
 
 def test_angle_difference_modulo_pi():
     assert geometry.angle_difference(0.1, 0.1 + np.pi) == pytest.approx(0.0, abs=1e-12)
-    assert geometry.angle_difference(np.deg2rad(85), np.deg2rad(-85)) == pytest.approx(np.deg2rad(10))
+    assert geometry.angle_difference(np.deg2rad(85), np.deg2rad(-85)) == pytest.approx(
+        np.deg2rad(10)
+    )
 
 
 def test_rotated_iou_against_shapely():
     rng = np.random.default_rng(1)
-    a = np.column_stack([rng.uniform(40, 60, 20), rng.uniform(40, 60, 20), rng.uniform(5, 30, 20),
-                         rng.uniform(5, 30, 20), rng.uniform(-1.5, 1.5, 20)])
+    a = np.column_stack(
+        [
+            rng.uniform(40, 60, 20),
+            rng.uniform(40, 60, 20),
+            rng.uniform(5, 30, 20),
+            rng.uniform(5, 30, 20),
+            rng.uniform(-1.5, 1.5, 20),
+        ]
+    )
     b = a[::-1] + rng.normal(0, 2, a.shape)
     iou = geometry.rotated_iou_matrix(a, b)
     for i in range(len(a)):
@@ -89,7 +105,9 @@ def test_transform_grasps_rotation_flip_scale():
     np.testing.assert_allclose(out[0, :4], [90, 5, 4, 2], atol=1e-5)
     assert geometry.angle_difference(out[0, 4], -0.3) < 1e-6
     scale = np.array([[2.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
-    np.testing.assert_allclose(geometry.transform_grasps(g2, scale)[0, :4], [20, 10, 8, 4], atol=1e-5)
+    np.testing.assert_allclose(
+        geometry.transform_grasps(g2, scale)[0, :4], [20, 10, 8, 4], atol=1e-5
+    )
     # The transformed polygon equals the transformed corners.
     corners = geometry.grasps_to_corners(g2[0]) @ flip[:, :2].T + flip[:, 2]
     ref = Polygon(corners)
@@ -97,12 +115,15 @@ def test_transform_grasps_rotation_flip_scale():
     assert shapely.equals_exact(shapely.normalize(got), shapely.normalize(ref), tolerance=1e-4)
 
 
-@pytest.mark.parametrize("bad, msg", [
-    ([[1, 2, 0, 3, 0]], "degenerate"),
-    ([[1, 2, 3, -1, 0]], "degenerate"),
-    ([[np.nan, 2, 3, 1, 0]], "non-finite"),
-    ([[1, 2, 3]], "must be"),
-])
+@pytest.mark.parametrize(
+    "bad, msg",
+    [
+        ([[1, 2, 0, 3, 0]], "degenerate"),
+        ([[1, 2, 3, -1, 0]], "degenerate"),
+        ([[np.nan, 2, 3, 1, 0]], "non-finite"),
+        ([[1, 2, 3]], "must be"),
+    ],
+)
 def test_validate_grasps_names_source(bad, msg):
     with pytest.raises(geometry.DegenerateGraspError, match=msg) as err:
         geometry.validate_grasps(np.array(bad, dtype=float), "labels/img7.txt")

@@ -39,11 +39,14 @@ def _decode(raw, cell, stride):
     return centre, size, theta, grid.class_scores(parts["cls"], parts["obj"])
 
 
-@pytest.mark.parametrize("grasp, cell, stride", [
-    ((21.3, 40.7, 18.0, 7.0, 0.6), (2, 5), 8),          # centre inside its cell
-    ((30.0, 28.0, 90.0, 20.0, -1.2), (2, 1), 16),       # a neighbour cell: offset > 1
-    ((9.5, 50.2, 12.0, 30.0, -math.pi / 2), (1, 6), 8),  # offset < 0, θ at the wrap point
-])
+@pytest.mark.parametrize(
+    "grasp, cell, stride",
+    [
+        ((21.3, 40.7, 18.0, 7.0, 0.6), (2, 5), 8),  # centre inside its cell
+        ((30.0, 28.0, 90.0, 20.0, -1.2), (2, 1), 16),  # a neighbour cell: offset > 1
+        ((9.5, 50.2, 12.0, 30.0, -math.pi / 2), (1, 6), 8),  # offset < 0, θ at the wrap point
+    ],
+)
 def test_encode_then_decode_gives_the_grasp_back(grasp, cell, stride):
     raw = _raw_for(grasp, cell, stride)
     assert not np.isnan(raw).any()  # head_slices cover every channel
@@ -60,8 +63,11 @@ def test_encode_then_decode_gives_the_grasp_back(grasp, cell, stride):
 def test_offsets_reach_the_neighbour_cells_and_no_further():
     t = np.array([-30.0, 0.0, 30.0])
     np.testing.assert_allclose(grid.decode_offsets(t), [-0.5, 0.5, 1.5], atol=1e-6)
-    np.testing.assert_allclose(grid.decode_offsets(grid.encode_offsets(np.array([-0.4, 0.2, 1.4]))),
-                               [-0.4, 0.2, 1.4], atol=1e-12)
+    np.testing.assert_allclose(
+        grid.decode_offsets(grid.encode_offsets(np.array([-0.4, 0.2, 1.4]))),
+        [-0.4, 0.2, 1.4],
+        atol=1e-12,
+    )
 
 
 def test_jitted_batched_decoding_matches_numpy():

@@ -9,8 +9,13 @@ from data_pipeline import drawing
 def test_jaws_are_the_edges_across_the_closing_direction():
     img = np.zeros((60, 60, 3), np.uint8)
     # θ = 0: closing along x (w = 30 spans x 15..45), jaws vertical at x = 15 and x = 45.
-    out = drawing.draw_grasps(img, np.array([[30, 30, 30, 10, 0.0]]), (0, 255, 0), jaw_colours=(255, 0, 0),
-                              jaw_thickness=1)
+    out = drawing.draw_grasps(
+        img,
+        np.array([[30, 30, 30, 10, 0.0]]),
+        (0, 255, 0),
+        jaw_colours=(255, 0, 0),
+        jaw_thickness=1,
+    )
     assert out[30, 14, 0] > 0 and out[30, 44, 0] > 0  # jaw pixels (pixel 14 holds x ∈ [14, 15))
     assert out[25, 30, 1] > 0 and out[34, 30, 1] > 0  # opening edges at y = 25 and y = 35
     assert out[30, 30].sum() == 0  # inside stays clear

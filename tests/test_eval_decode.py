@@ -19,20 +19,27 @@ def raw_from_targets(t, num_classes=C, confident=12.0):
     raw[np.arange(p), t["cls"]] = np.where(t["obj"] > 0, confident, -confident)
     raw[:, num_classes] = np.where(t["obj"] > 0, confident, -confident)
     u = (t["box"][:, :2] + 0.5) / 2  # offset = 2σ(t) − 0.5  ->  t = logit((offset + 0.5) / 2)
-    raw[:, num_classes + 1:num_classes + 3] = np.log(u) - np.log1p(-u)
-    raw[:, num_classes + 3:num_classes + 5] = t["box"][:, 2:]
-    raw[:, num_classes + 5:num_classes + 7] = 3.0 * t["angle"]  # any positive scale: only the direction counts
+    raw[:, num_classes + 1 : num_classes + 3] = np.log(u) - np.log1p(-u)
+    raw[:, num_classes + 3 : num_classes + 5] = t["box"][:, 2:]
+    raw[:, num_classes + 5 : num_classes + 7] = (
+        3.0 * t["angle"]
+    )  # any positive scale: only the direction counts
     return raw
 
 
-@pytest.mark.parametrize("grasp, cls", [
-    ((21.3, 40.7, 18.0, 7.0, 0.6), 3),      # stride 8
-    ((30.0, 28.0, 90.0, 20.0, -1.2), 1),    # stride 16 (max side 90 > 64)
-    ((9.5, 50.2, 12.0, 30.0, -np.pi / 2), 0),  # θ at the wrap point
-])
+@pytest.mark.parametrize(
+    "grasp, cls",
+    [
+        ((21.3, 40.7, 18.0, 7.0, 0.6), 3),  # stride 8
+        ((30.0, 28.0, 90.0, 20.0, -1.2), 1),  # stride 16 (max side 90 > 64)
+        ((9.5, 50.2, 12.0, 30.0, -np.pi / 2), 0),  # θ at the wrap point
+    ],
+)
 def test_decode_inverts_encode(grasp, cls):
     g = np.array([grasp], np.float32)
-    t = targets.encode_targets(g, np.array([cls]), np.ones(1), np.ones(1), np.zeros((SIZE, SIZE), np.float32), SIZE)
+    t = targets.encode_targets(
+        g, np.array([cls]), np.ones(1), np.ones(1), np.zeros((SIZE, SIZE), np.float32), SIZE
+    )
     positives = int(t["obj"].sum())
     assert positives >= 1
     raw = raw_from_targets(t)[None]
@@ -54,14 +61,16 @@ def test_decode_per_class_and_sorting():
     s = np.asarray(out["score"])
     assert s.shape == (2, 10) and (np.diff(s, axis=1) <= 0).all()
     sig = lambda x: 1 / (1 + np.exp(-x))
-    best = (sig(raw[..., C:C + 1]) * sig(raw[..., :C])).reshape(2, -1).max(axis=1)
+    best = (sig(raw[..., C : C + 1]) * sig(raw[..., :C])).reshape(2, -1).max(axis=1)
     np.testing.assert_allclose(s[:, 0], best, rtol=1e-5)
     with pytest.raises(ValueError, match="expected"):
         decode.decode(raw[:, :-1], image_size=SIZE, num_classes=C, top_k=10)
 
 
 def random_grasps(rng, n, extent=60):
-    return np.column_stack([rng.uniform(0, extent, (n, 2)), rng.uniform(3, 20, (n, 2)), rng.uniform(-1.5, 1.5, n)])
+    return np.column_stack(
+        [rng.uniform(0, extent, (n, 2)), rng.uniform(3, 20, (n, 2)), rng.uniform(-1.5, 1.5, n)]
+    )
 
 
 def test_sparse_iou_equals_dense():
@@ -90,14 +99,21 @@ def test_lazy_nms_equals_dense_reference(seed):
     g = random_grasps(rng, 80, extent=50)
     scores, classes = rng.uniform(size=80), rng.integers(0, 2, 80)
     for thr in (0.1, 0.45):
-        np.testing.assert_array_equal(nms.rotated_nms(g, scores, thr, classes=classes),
-                                      reference_nms(g, scores, thr, classes))
+        np.testing.assert_array_equal(
+            nms.rotated_nms(g, scores, thr, classes=classes), reference_nms(g, scores, thr, classes)
+        )
 
 
 def test_nms_removes_duplicate_keeps_distinct():
     a = [30, 30, 20, 8, 0.2]
-    dup = [31, 30, 20, 8, 0.25]       # IoU with a ≈ 0.8
-    crossing = [30, 30, 20, 8, 1.4]   # same centre, nearly perpendicular: a distinct grasp (IoU ≈ 0.25)
+    dup = [31, 30, 20, 8, 0.25]  # IoU with a ≈ 0.8
+    crossing = [
+        30,
+        30,
+        20,
+        8,
+        1.4,
+    ]  # same centre, nearly perpendicular: a distinct grasp (IoU ≈ 0.25)
     far = [70, 70, 20, 8, 0.2]
     g = np.array([dup, a, crossing, far])
     keep = nms.rotated_nms(g, np.array([0.8, 0.9, 0.7, 0.6]), iou_threshold=0.45)

@@ -9,16 +9,30 @@ from jgrasp.eval import config as eval_config
 from jgrasp.eval import metrics
 
 
-def result(pred, gt, scores=None, pred_class=None, gt_class=None, scenario=0, image_area=100.0 * 100.0,
-           gt_object=None):
+def result(
+    pred,
+    gt,
+    scores=None,
+    pred_class=None,
+    gt_class=None,
+    scenario=0,
+    image_area=100.0 * 100.0,
+    gt_object=None,
+):
     """One image's result; without ``gt_object`` every rectangle is its own object (the pre-object cases)."""
     pred = np.asarray(pred, np.float64).reshape(-1, 5)
     gt = np.asarray(gt, np.float64).reshape(-1, 5)
     return {
-        "gt_object": np.asarray(gt_object if gt_object is not None else np.arange(len(gt)), np.int64),
+        "gt_object": np.asarray(
+            gt_object if gt_object is not None else np.arange(len(gt)), np.int64
+        ),
         "pred_grasps": pred,
-        "pred_score": np.asarray(scores if scores is not None else np.linspace(0.9, 0.5, len(pred)), np.float64),
-        "pred_class": np.asarray(pred_class if pred_class is not None else np.zeros(len(pred)), np.int64),
+        "pred_score": np.asarray(
+            scores if scores is not None else np.linspace(0.9, 0.5, len(pred)), np.float64
+        ),
+        "pred_class": np.asarray(
+            pred_class if pred_class is not None else np.zeros(len(pred)), np.int64
+        ),
         "gt_grasps": gt,
         "gt_class": np.asarray(gt_class if gt_class is not None else np.zeros(len(gt)), np.int64),
         "gt_visibility": np.ones(len(gt)),
@@ -42,14 +56,23 @@ def test_rotated_iou_half_offset_unit_squares_is_one_third():
 def test_rotated_iou_matches_shapely_on_random_rectangles():
     rng = np.random.default_rng(0)
     n = 40
-    g = np.column_stack([rng.uniform(0, 50, (n, 2)), rng.uniform(2, 30, (n, 2)), rng.uniform(-np.pi, np.pi, n)])
+    g = np.column_stack(
+        [rng.uniform(0, 50, (n, 2)), rng.uniform(2, 30, (n, 2)), rng.uniform(-np.pi, np.pi, n)]
+    )
     got = geometry.rotated_iou_matrix(g[:20], g[20:])
     # Reference: shapely's own rotated rectangle built from a box + affinity rotation, not our corners.
     from shapely import affinity
+
     def poly(x):
         b = shapely.box(x[0] - x[2] / 2, x[1] - x[3] / 2, x[0] + x[2] / 2, x[1] + x[3] / 2)
         return affinity.rotate(b, x[4], origin=(x[0], x[1]), use_radians=True)
-    want = np.array([[poly(a).intersection(poly(b)).area / poly(a).union(poly(b)).area for b in g[20:]] for a in g[:20]])
+
+    want = np.array(
+        [
+            [poly(a).intersection(poly(b)).area / poly(a).union(poly(b)).area for b in g[20:]]
+            for a in g[:20]
+        ]
+    )
     np.testing.assert_allclose(got, want, atol=1e-9)
     assert (want > 0).sum() > 10  # the case exercises real overlaps
 
@@ -71,7 +94,9 @@ def test_shifted_square_crosses_iou_half(shift, expected_ap):
     pred = [SQUARE[0] + shift, *SQUARE[1:]]
     iou = geometry.rotated_iou_matrix([pred], [SQUARE])[0, 0]
     assert iou == pytest.approx((10 - shift) / (10 + shift))
-    assert metrics.mean_average_precision([result([pred], [SQUARE])], 1)["map"] == pytest.approx(expected_ap)
+    assert metrics.mean_average_precision([result([pred], [SQUARE])], 1)["map"] == pytest.approx(
+        expected_ap
+    )
 
 
 def test_one_tp_one_fp_hand_computed_ap():
@@ -112,7 +137,9 @@ def test_empty_prediction_scores_zero():
 # ------------------------------------------------------------------ rectangle metric
 
 
-@pytest.mark.parametrize("angle_deg, correct", [(29.5, True), (30.0, True), (30.5, False), (-29.5, True), (150.5, True)])
+@pytest.mark.parametrize(
+    "angle_deg, correct", [(29.5, True), (30.0, True), (30.5, False), (-29.5, True), (150.5, True)]
+)
 def test_rectangle_metric_30_degree_boundary(angle_deg, correct):
     # A long thin grasp so the IoU stays > 0.25 near 30° and only the angle decides
     # (IoU of a 40x40 square with itself rotated is always > 0.25).
@@ -154,8 +181,14 @@ def test_detection_scores_and_f1_threshold():
     assert metrics.f1_optimal_threshold([r]) == pytest.approx(0.4)
     t2 = metrics.detection_scores([r], 0.5)
     assert (t2["tp"], t2["fp"], t2["fn"]) == (1, 1, 1)
-    assert t2["accuracy"] == pytest.approx(0.5) and t2["recall"] == pytest.approx(0.5) and t2["f1"] == pytest.approx(0.5)
-    assert t2["auc"] == pytest.approx(0.5)  # pos {0.9, 0.4} vs neg {0.6}: one of two pairs ranked right
+    assert (
+        t2["accuracy"] == pytest.approx(0.5)
+        and t2["recall"] == pytest.approx(0.5)
+        and t2["f1"] == pytest.approx(0.5)
+    )
+    assert t2["auc"] == pytest.approx(
+        0.5
+    )  # pos {0.9, 0.4} vs neg {0.6}: one of two pairs ranked right
 
 
 def test_localization_errors_by_hand():
@@ -172,14 +205,18 @@ def test_localization_errors_by_hand():
     s = metrics.summarize_pairs(pairs)
     assert s["prior_score"] == pytest.approx(0.7) and s["count"] == 2
     # Above the threshold only the first detection is assessed.
-    assert metrics.summarize_pairs(metrics.localization_pairs([r], score_threshold=0.7))["count"] == 1
+    assert (
+        metrics.summarize_pairs(metrics.localization_pairs([r], score_threshold=0.7))["count"] == 1
+    )
 
 
 def test_evaluate_results_groups_by_scenario():
     cfg = eval_config.default()
     a = result([SQUARE], [SQUARE], scenario=0)
     b = result(np.zeros((0, 5)), [SQUARE], scenario=2)
-    out = metrics.evaluate_results([a, b], num_classes=1, scenarios=("s0", "s1", "s2"), eval_cfg=cfg, score_threshold=0.5)
+    out = metrics.evaluate_results(
+        [a, b], num_classes=1, scenarios=("s0", "s1", "s2"), eval_cfg=cfg, score_threshold=0.5
+    )
     assert out["per_scenario"]["s0"]["map50"] == 1.0 and out["per_scenario"]["s2"]["map50"] == 0.0
     assert out["map50"] == pytest.approx(0.5)  # one of two GT found at precision 1
     assert out["per_scenario"]["s0"]["iou"] == pytest.approx(1.0)
@@ -214,7 +251,10 @@ def test_alternative_rectangles_are_one_target_in_object_mode_and_three_in_grasp
 def test_two_detections_on_two_alternatives_of_one_object_are_one_tp_one_fp():
     r = result([GRIP_A, GRIP_B], **ONE_OBJECT, scores=[0.9, 0.8])
     (matched,) = metrics.match_results([r], 0.5)
-    assert matched.tolist() == [0, -1]  # the object is taken by the first; the second has nothing left
+    assert matched.tolist() == [
+        0,
+        -1,
+    ]  # the object is taken by the first; the second has nothing left
     t2 = metrics.detection_scores([r], 0.5)
     assert (t2["tp"], t2["fp"], t2["fn"]) == (1, 1, 0)
     assert t2["accuracy"] == pytest.approx(0.5) and t2["recall"] == pytest.approx(1.0)
@@ -228,7 +268,9 @@ def test_two_detections_on_two_alternatives_of_one_object_are_one_tp_one_fp():
     r = result([FAR, GRIP_A], **ONE_OBJECT, scores=[0.9, 0.8])
     assert metrics.mean_average_precision([r], 1)["map"] == pytest.approx(0.5)
     # Grasp mode: both are TPs (2 of 3 ground truths), nothing is a FP.
-    t2 = metrics.detection_scores([result([GRIP_A, GRIP_B], **ONE_OBJECT, scores=[0.9, 0.8])], 0.5, match="grasp")
+    t2 = metrics.detection_scores(
+        [result([GRIP_A, GRIP_B], **ONE_OBJECT, scores=[0.9, 0.8])], 0.5, match="grasp"
+    )
     assert (t2["tp"], t2["fp"], t2["fn"]) == (2, 0, 1)
 
 
@@ -252,7 +294,10 @@ def test_detection_takes_the_best_free_object_of_its_class():
     assert targets[0].tolist() == [0, 0, 1, 2] and targets[1].tolist() == [0, 0, 1]
     assert matched.tolist() == [0, 1]
     out = metrics.mean_average_precision([r], num_classes=2)
-    assert out["ap"] == [pytest.approx(1.0), pytest.approx(0.0)]  # class 1's object is never detected
+    assert out["ap"] == [
+        pytest.approx(1.0),
+        pytest.approx(0.0),
+    ]  # class 1's object is never detected
 
 
 def test_ground_truth_targets_group_by_object_and_class_and_reject_unknown_modes():
@@ -276,19 +321,28 @@ def test_localization_errors_use_the_best_rectangle_of_the_matched_object():
     np.testing.assert_allclose(pairs["iou"], [19 / 21])
     assert metrics.summarize_pairs(pairs)["prior_score"] == pytest.approx(0.9)
     # Grasp mode: both detections are paired with a rectangle of their own (C and A).
-    assert metrics.summarize_pairs(metrics.localization_pairs([r], 0.0, match="grasp"))["count"] == 2
+    assert (
+        metrics.summarize_pairs(metrics.localization_pairs([r], 0.0, match="grasp"))["count"] == 2
+    )
 
 
 def test_evaluate_results_follows_config_match():
     cfg = eval_config.default()
     assert cfg.match == "object"
     r = result([GRIP_A], **ONE_OBJECT, scores=[0.9])
-    out = metrics.evaluate_results([r], num_classes=1, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5)
+    out = metrics.evaluate_results(
+        [r], num_classes=1, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5
+    )
     assert (out["num_gt"], out["num_targets"], out["match"]) == (3, 1, "object")
     assert out["map50"] == pytest.approx(1.0) and out["table2"]["recall"] == pytest.approx(1.0)
-    assert out["per_scenario"]["s0"]["map50"] == pytest.approx(1.0) and out["pr_curves"][0]["num_gt"] == 1
+    assert (
+        out["per_scenario"]["s0"]["map50"] == pytest.approx(1.0)
+        and out["pr_curves"][0]["num_gt"] == 1
+    )
     cfg.match = "grasp"
-    out = metrics.evaluate_results([r], num_classes=1, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5)
+    out = metrics.evaluate_results(
+        [r], num_classes=1, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5
+    )
     assert (out["num_gt"], out["num_targets"]) == (3, 3)
     assert out["map50"] == pytest.approx(1 / 3) and out["table2"]["recall"] == pytest.approx(1 / 3)
     assert out["rectangle"]["top1"] == 1.0  # set-based in both modes
@@ -302,7 +356,11 @@ def test_confusion_matrix_by_hand():
     # class-2 square missed, and a far detection of class 0 (background row). Image 2: a detection
     # below τ is ignored, its class-2 target is missed.
     gt = [SQUARE, [20.0, 20.0, 10.0, 10.0, 0.0], [80.0, 20.0, 10.0, 10.0, 0.0]]
-    pred = [[51.0, 50.0, 10.0, 10.0, 0.0], [20.0, 20.0, 10.0, 10.0, 0.1], [20.0, 80.0, 10.0, 10.0, 0.0]]
+    pred = [
+        [51.0, 50.0, 10.0, 10.0, 0.0],
+        [20.0, 20.0, 10.0, 10.0, 0.1],
+        [20.0, 80.0, 10.0, 10.0, 0.0],
+    ]
     a = result(pred, gt, scores=[0.9, 0.8, 0.7], pred_class=[1, 1, 0], gt_class=[0, 1, 2])
     b = result([SQUARE], [SQUARE], scores=[0.3], pred_class=[2], gt_class=[2])
     m = metrics.confusion_matrix([a, b], num_classes=3, score_threshold=0.5, iou_threshold=0.5)
@@ -323,18 +381,29 @@ def test_slices_and_object_area_size_bins():
     a["slices"] = {"strong_reflection": True, "pose_deflection": False}
     b = result(np.zeros((0, 5)), [SQUARE], scenario=0)
     b["slices"] = {"strong_reflection": True, "pose_deflection": True}
-    out = metrics.evaluate_results([a, b], num_classes=1, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5)
+    out = metrics.evaluate_results(
+        [a, b], num_classes=1, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5
+    )
     refl, tilt = out["per_slice"]["strong_reflection"], out["per_slice"]["pose_deflection"]
     assert refl["num_images"] == 2 and refl["map50"] == pytest.approx(0.5) and refl["count"] == 1
     assert tilt["num_images"] == 1 and tilt["map50"] == 0.0 and tilt["count"] == 0
     assert out["confusion"] == [[1, 1], [0, 0]]
-    assert out["size_basis"] == "rectangle" and out["per_size"]["medium"]["count"] == 1  # 1 % of the image
+    assert (
+        out["size_basis"] == "rectangle" and out["per_size"]["medium"]["count"] == 1
+    )  # 1 % of the image
     # With the object's amodal area (30 % of the image) the same pair is "large".
     a["gt_object_area"], b["gt_object_area"] = np.array([3000.0]), np.array([3000.0])
-    out = metrics.evaluate_results([a, b], num_classes=1, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5)
+    out = metrics.evaluate_results(
+        [a, b], num_classes=1, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5
+    )
     assert out["size_basis"] == "object"
     assert out["per_size"]["large"]["count"] == 1 and out["per_size"]["medium"]["count"] == 0
     # Without slices the key is empty.
-    plain = metrics.evaluate_results([result([SQUARE], [SQUARE])], num_classes=1, scenarios=("s0",), eval_cfg=cfg,
-                                     score_threshold=0.5)
+    plain = metrics.evaluate_results(
+        [result([SQUARE], [SQUARE])],
+        num_classes=1,
+        scenarios=("s0",),
+        eval_cfg=cfg,
+        score_threshold=0.5,
+    )
     assert plain["per_slice"] == {}

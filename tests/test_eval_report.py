@@ -17,13 +17,24 @@ def fake_results(seed, n=6, jitter=1.0):
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n):
-        gt = np.column_stack([rng.uniform(20, 80, (3, 2)), rng.uniform(8, 20, (3, 2)), rng.uniform(-1.5, 1.5, 3)])
+        gt = np.column_stack(
+            [rng.uniform(20, 80, (3, 2)), rng.uniform(8, 20, (3, 2)), rng.uniform(-1.5, 1.5, 3)]
+        )
         pred = gt + rng.normal(0, jitter, gt.shape) * [1, 1, 1, 1, 0.05]
         pred = np.vstack([pred, [[5, 5, 6, 6, 0.0]]])  # plus one false positive
-        out.append({"index": i, "pred_grasps": pred, "pred_class": np.array([0, 1, 0, 1]),
-                    "pred_score": np.array([0.9, 0.8, 0.7, 0.6]), "gt_grasps": gt,
-                    "gt_class": np.array([0, 1, 0]), "gt_visibility": np.array([1.0, 0.5, 0.2]),
-                    "scenario": i % 2, "image_area": 100.0 * 100.0})
+        out.append(
+            {
+                "index": i,
+                "pred_grasps": pred,
+                "pred_class": np.array([0, 1, 0, 1]),
+                "pred_score": np.array([0.9, 0.8, 0.7, 0.6]),
+                "gt_grasps": gt,
+                "gt_class": np.array([0, 1, 0]),
+                "gt_visibility": np.array([1.0, 0.5, 0.2]),
+                "scenario": i % 2,
+                "image_area": 100.0 * 100.0,
+            }
+        )
     return out
 
 
@@ -31,16 +42,45 @@ def fake_run(name, seed):
     cfg = eval_config.default()
     res = fake_results(seed)
     tau = metrics.f1_optimal_threshold(res)
-    splits = {s: metrics.evaluate_results(res, num_classes=2, scenarios=SCENARIOS, eval_cfg=cfg, score_threshold=tau)
-              for s in ("val", "test")}
+    splits = {
+        s: metrics.evaluate_results(
+            res, num_classes=2, scenarios=SCENARIOS, eval_cfg=cfg, score_threshold=tau
+        )
+        for s in ("val", "test")
+    }
     image = np.full((64, 64, 3), 90, np.uint8)
-    overlays = [{"image": image, "gt": r["gt_grasps"] * [0.64, 0.64, 0.64, 0.64, 1], "pred": r["pred_grasps"] * 0.64,
-                 "score": r["pred_score"], "title": f"#{r['index']}"} for r in res[:2]]
-    sim = {"num_scenes": 2, "num_trials": 3, "top_k": 3, "top1": 0.5, "topk": 1.0, "reasons": {"ok": 2, "slip": 1},
-           "per_scenario": {"part_sorting": {"num_scenes": 1, "top1": 1.0, "topk": 1.0},
-                            "in_box": {"num_scenes": 1, "top1": 0.0, "topk": 1.0}}}
-    return {"name": name, "ckpt": f"runs/{name}", "eval_split": "test", "score_threshold": tau,
-            "threshold_split": "val", "splits": splits, "sim": sim, "overlays": overlays}
+    overlays = [
+        {
+            "image": image,
+            "gt": r["gt_grasps"] * [0.64, 0.64, 0.64, 0.64, 1],
+            "pred": r["pred_grasps"] * 0.64,
+            "score": r["pred_score"],
+            "title": f"#{r['index']}",
+        }
+        for r in res[:2]
+    ]
+    sim = {
+        "num_scenes": 2,
+        "num_trials": 3,
+        "top_k": 3,
+        "top1": 0.5,
+        "topk": 1.0,
+        "reasons": {"ok": 2, "slip": 1},
+        "per_scenario": {
+            "part_sorting": {"num_scenes": 1, "top1": 1.0, "topk": 1.0},
+            "in_box": {"num_scenes": 1, "top1": 0.0, "topk": 1.0},
+        },
+    }
+    return {
+        "name": name,
+        "ckpt": f"runs/{name}",
+        "eval_split": "test",
+        "score_threshold": tau,
+        "threshold_split": "val",
+        "splits": splits,
+        "sim": sim,
+        "overlays": overlays,
+    }
 
 
 @pytest.mark.parametrize("names", [["a"], ["a", "b"]])
@@ -50,7 +90,14 @@ def test_report_writes_files(tmp_path, names):
     for key in ("report", "metrics", "map_heatmap", "pr_curves", "overlays"):
         assert os.path.getsize(paths[key]) > 0, key
     text = open(paths["report"]).read()
-    for heading in ("Table 2", "Table 3", "Table 4", "mAP per scenario", "Rectangle metric", "Simulated"):
+    for heading in (
+        "Table 2",
+        "Table 3",
+        "Table 4",
+        "mAP per scenario",
+        "Rectangle metric",
+        "Simulated",
+    ):
         assert heading in text
     for n in names:
         assert f"| {n} |" in text or f" {n} |" in text
@@ -61,6 +108,7 @@ def test_report_writes_files(tmp_path, names):
     # The table shows the JSON's numbers (accuracy as a percentage).
     assert f"{100 * t2['accuracy']:.2f}" in text
     import cv2
+
     montage = cv2.imread(paths["overlays"])
     assert montage.shape == (2 * report.OVERLAY_SIDE, (1 + len(names)) * report.OVERLAY_SIDE, 3)
 
@@ -76,32 +124,53 @@ def test_draw_grasps_marks_the_rectangle():
 
 def test_simulate_counts_top1_topk_and_reasons():
     calls = []
+
     def execute(spec, grasp, depth, K, T):
         calls.append((spec, grasp))
         return {"success": grasp[0] > 50, "reason": "ok" if grasp[0] > 50 else "empty_close"}
-    source = [{"scene_spec": "{}", "depth": np.zeros((4, 4)), "K": np.eye(3), "T_base_cam": np.eye(4)},
-              {"depth": None},  # no scene_spec: skipped
-              {"scene_spec": "{}", "depth": np.zeros((4, 4)), "K": np.eye(3), "T_base_cam": np.eye(4)},
-              {"scene_spec": "{}", "depth": np.zeros((4, 4)), "K": np.eye(3), "T_base_cam": np.eye(4)}]
+
+    source = [
+        {"scene_spec": "{}", "depth": np.zeros((4, 4)), "K": np.eye(3), "T_base_cam": np.eye(4)},
+        {"depth": None},  # no scene_spec: skipped
+        {"scene_spec": "{}", "depth": np.zeros((4, 4)), "K": np.eye(3), "T_base_cam": np.eye(4)},
+        {"scene_spec": "{}", "depth": np.zeros((4, 4)), "K": np.eye(3), "T_base_cam": np.eye(4)},
+    ]
+
     def r(i, xs, scenario):
         xs = np.asarray(xs, float)
-        return {"index": i, "scenario": scenario, "pred_score": np.linspace(0.9, 0.1, len(xs)),
-                "pred_grasps": np.column_stack([xs, xs, np.ones((len(xs), 3))])}
+        return {
+            "index": i,
+            "scenario": scenario,
+            "pred_score": np.linspace(0.9, 0.1, len(xs)),
+            "pred_grasps": np.column_stack([xs, xs, np.ones((len(xs), 3))]),
+        }
+
     results = [r(0, [60, 10], 0), r(1, [60], 0), r(2, [10, 20, 70, 80], 1), r(3, [], 1)]
-    out = sim_success.simulate(results, source, num_scenes=10, top_k=3, scenarios=SCENARIOS, execute=execute)
+    out = sim_success.simulate(
+        results, source, num_scenes=10, top_k=3, scenarios=SCENARIOS, execute=execute
+    )
     # Scene 0: top-1 ok (1 trial). Scene 2: 10, 20, 70 -> ok at the 3rd (3 trials). Scene 3: no detection.
     assert out["num_scenes"] == 3 and out["num_trials"] == 4 and len(calls) == 4
     assert out["top1"] == pytest.approx(1 / 3) and out["topk"] == pytest.approx(2 / 3)
     assert out["reasons"] == {"ok": 2, "empty_close": 2, "no_detection": 1}
     assert out["per_scenario"]["part_sorting"]["top1"] == 1.0
     assert out["per_scenario"]["in_box"] == {"num_scenes": 2, "top1": 0.0, "topk": 0.5}
-    assert sim_success.simulate(results, source, num_scenes=0, top_k=3, scenarios=SCENARIOS, execute=execute) is None
+    assert (
+        sim_success.simulate(
+            results, source, num_scenes=0, top_k=3, scenarios=SCENARIOS, execute=execute
+        )
+        is None
+    )
 
 
 def test_missing_checkpoint_error_names_the_folder(tmp_path):
     from ml_collections import ConfigDict
+
     cfg = ConfigDict({"name": "tiny", "workdir": str(tmp_path / "runs" / "tiny")})
-    with pytest.raises(FileNotFoundError, match=r"no checkpoint under .*runs/tiny/ckpt: run make train EXP=tiny first"):
+    with pytest.raises(
+        FileNotFoundError,
+        match=r"no checkpoint under .*runs/tiny/ckpt: run make train EXP=tiny first",
+    ):
         run.default_checkpoint(cfg)
 
 
@@ -117,7 +186,11 @@ def test_interpolated_pr_hand_computed():
     curve = {"recall": np.array([0.5, 0.5, 1.0]), "precision": np.array([1.0, 0.5, 2 / 3])}
     pr = report.interpolated_pr(curve, points=5)  # recalls 0, .25, .5, .75, 1
     np.testing.assert_allclose(pr, [1.0, 1.0, 1.0, 2 / 3, 2 / 3])
-    assert report.interpolated_pr({"recall": np.zeros(0), "precision": np.zeros(0)}, 3) == [0.0, 0.0, 0.0]
+    assert report.interpolated_pr({"recall": np.zeros(0), "precision": np.zeros(0)}, 3) == [
+        0.0,
+        0.0,
+        0.0,
+    ]
 
 
 def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
@@ -125,11 +198,23 @@ def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
     res = fake_results(3)
     for i, r in enumerate(res):
         r["slices"] = {"strong_reflection": i < 2, "pose_deflection": i >= 4}
-        r["gt_object_area"] = np.full(len(r["gt_grasps"]), 2000.0)  # 20 % of the image: every object is large
+        r["gt_object_area"] = np.full(
+            len(r["gt_grasps"]), 2000.0
+        )  # 20 % of the image: every object is large
     tau = metrics.f1_optimal_threshold(res)
-    ev = metrics.evaluate_results(res, num_classes=2, scenarios=SCENARIOS, eval_cfg=cfg, score_threshold=tau)
-    run_ = {"name": "a", "ckpt": "runs/a", "eval_split": "test", "score_threshold": tau, "threshold_split": "val",
-            "splits": {"test": ev}, "sim": None, "overlays": []}
+    ev = metrics.evaluate_results(
+        res, num_classes=2, scenarios=SCENARIOS, eval_cfg=cfg, score_threshold=tau
+    )
+    run_ = {
+        "name": "a",
+        "ckpt": "runs/a",
+        "eval_split": "test",
+        "score_threshold": tau,
+        "threshold_split": "val",
+        "splits": {"test": ev},
+        "sim": None,
+        "overlays": [],
+    }
     paths = report.write_report([run_], str(tmp_path), CLASSES)
     assert os.path.getsize(paths["confusion"]) > 0
     text = open(paths["report"]).read()
@@ -142,7 +227,13 @@ def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
     assert "| strong_reflection |" in text and "| pose_deflection |" in text
     assert ev["per_slice"]["strong_reflection"]["num_images"] == 2
     assert ev["per_slice"]["pose_deflection"]["num_images"] == 2
-    assert "amodal mask" in text and ev["per_size"]["large"]["count"] == ev["overall_errors"]["count"] > 0
+    assert (
+        "amodal mask" in text
+        and ev["per_size"]["large"]["count"] == ev["overall_errors"]["count"] > 0
+    )
     blob = json.load(open(paths["metrics"]))
     assert blob["runs"][0]["splits"]["test"]["confusion"] == m.tolist()
-    assert set(blob["runs"][0]["splits"]["test"]["per_slice"]) == {"strong_reflection", "pose_deflection"}
+    assert set(blob["runs"][0]["splits"]["test"]["per_slice"]) == {
+        "strong_reflection",
+        "pose_deflection",
+    }

@@ -31,7 +31,9 @@ SIZE, C = 64, 5
 
 
 def make_config(tmp_path):
-    c = ml_collections.ConfigDict({"name": "tiny", "seed": 0, "workdir": str(tmp_path / "runs" / "tiny")})
+    c = ml_collections.ConfigDict(
+        {"name": "tiny", "seed": 0, "workdir": str(tmp_path / "runs" / "tiny")}
+    )
     c.data = data_config.default()
     c.data.root = "/nonexistent-dataset"
     c.data.image_size = SIZE
@@ -71,12 +73,23 @@ def test_oracle_predictions_score_perfect_map(tmp_path, splits):
         batch = next(truth)
         np.testing.assert_array_equal(batch["image"], images)
         t = batch["targets"]
-        raw = np.stack([raw_from_targets({k: t[k][b] for k in ("obj", "cls", "box", "angle")})
-                        for b in range(len(images))])
+        raw = np.stack(
+            [
+                raw_from_targets({k: t[k][b] for k in ("obj", "cls", "box", "angle")})
+                for b in range(len(images))
+            ]
+        )
         return decode.decode(raw, image_size=SIZE, num_classes=C, top_k=cfg.eval.top_k)
 
-    out = run.evaluate_params(cfg, oracle, None, name="oracle", ckpt="-", source_fn=splits.__getitem__,
-                              execute=fake_execute)
+    out = run.evaluate_params(
+        cfg,
+        oracle,
+        None,
+        name="oracle",
+        ckpt="-",
+        source_fn=splits.__getitem__,
+        execute=fake_execute,
+    )
     test = out["splits"]["test"]
     assert test["num_images"] == 6
     assert test["num_gt"] == sum(len(s["grasps"]) for s in splits["test"])
@@ -85,9 +98,13 @@ def test_oracle_predictions_score_perfect_map(tmp_path, splits):
     assert test["num_targets"] == sum(len(np.unique(s["grasp_object"])) for s in splits["test"])
     assert test["map50"] == pytest.approx(1.0)
     assert test["rectangle"]["top1"] == 1.0
-    assert test["table2"]["recall"] == pytest.approx(1.0) and test["table2"]["accuracy"] == pytest.approx(1.0)
+    assert test["table2"]["recall"] == pytest.approx(1.0) and test["table2"][
+        "accuracy"
+    ] == pytest.approx(1.0)
     # Errors are measured in original pixels: letterbox undone, so a perfect fit has ~0 error.
-    assert test["overall_errors"]["centre_error_px"] < 1e-3 and test["overall_errors"]["iou"] > 0.999
+    assert (
+        test["overall_errors"]["centre_error_px"] < 1e-3 and test["overall_errors"]["iou"] > 0.999
+    )
     assert out["sim"]["num_scenes"] == 3 and out["sim"]["top1"] == pytest.approx(1 / 3)
 
 
@@ -98,13 +115,19 @@ def test_results_carry_each_grasps_object(tmp_path, splits):
     samples = copy.deepcopy(splits["test"])
     for s in samples:
         s["grasp_object"] = np.zeros(len(s["grasps"]), np.int32)
-        s["grasp_class"] = np.full(len(s["grasps"]), s["object_class"][0], np.int32)  # an object has one class
+        s["grasp_class"] = np.full(
+            len(s["grasps"]), s["object_class"][0], np.int32
+        )  # an object has one class
     truth = pipeline.make_iterator(cfg, "test", train=False, source=samples)
 
     def oracle(params, images):
         t = next(truth)["targets"]
-        raw = np.stack([raw_from_targets({k: t[k][b] for k in ("obj", "cls", "box", "angle")})
-                        for b in range(len(images))])
+        raw = np.stack(
+            [
+                raw_from_targets({k: t[k][b] for k in ("obj", "cls", "box", "angle")})
+                for b in range(len(images))
+            ]
+        )
         return decode.decode(raw, image_size=SIZE, num_classes=C, top_k=cfg.eval.top_k)
 
     results, _, skipped = run.collect_results(cfg, "test", oracle, None, samples)
@@ -132,15 +155,26 @@ def test_jitted_forward_end_to_end_report(tmp_path, splits):
     model = StandInDetector()
     params = model.init(jax.random.key(0), np.zeros((1, SIZE, SIZE, 3), np.float32))["params"]
     predict = run.make_predict_fn(model, cfg.eval, SIZE, C)
-    out = run.evaluate_params(cfg, predict, params, name="random", ckpt="-", source_fn=splits.__getitem__,
-                              execute=fake_execute)
+    out = run.evaluate_params(
+        cfg,
+        predict,
+        params,
+        name="random",
+        ckpt="-",
+        source_fn=splits.__getitem__,
+        execute=fake_execute,
+    )
     assert list(out["splits"]) == ["val", "test"]
-    assert sum(len(r) for r in [o["pred"] for o in out["overlays"]]) > 0  # NMS had candidates to work on
+    assert (
+        sum(len(r) for r in [o["pred"] for o in out["overlays"]]) > 0
+    )  # NMS had candidates to work on
     assert len(out["overlays"]) == 2 and out["overlays"][0]["image"].shape == (SIZE, SIZE, 3)
     # Overlays are the lowest-visibility scenes, hardest first.
     vis = [float(t["title"].split("vis ")[1]) for t in out["overlays"]]
     assert vis == sorted(vis)
-    paths = report.write_report([out, copy.deepcopy(out)], str(tmp_path / "eval"), ("a", "b", "c", "d", "e"))
+    paths = report.write_report(
+        [out, copy.deepcopy(out)], str(tmp_path / "eval"), ("a", "b", "c", "d", "e")
+    )
     assert all(os.path.getsize(p) > 0 for p in paths.values())
 
 
@@ -158,10 +192,17 @@ def test_evaluate_for_config_writes_report_for_checkpoints(tmp_path, splits, mon
     cfg.data.image_size = 2 * SIZE  # ... and their input size, not the config's
     trained.model = ml_collections.ConfigDict({"stand_in": True})
     seen = []
-    monkeypatch.setattr(checkpoint, "load_params", lambda path: (seen.append(path) or params, trained))
+    monkeypatch.setattr(
+        checkpoint, "load_params", lambda path: (seen.append(path) or params, trained)
+    )
     monkeypatch.setattr(detector, "build_model", lambda model_cfg, num_classes: model)
-    monkeypatch.setattr(run, "_default_source_fn", lambda config: (
-        seen.append(f"{config.data.channels}@{config.data.image_size}") or splits.__getitem__))
+    monkeypatch.setattr(
+        run,
+        "_default_source_fn",
+        lambda config: (
+            seen.append(f"{config.data.channels}@{config.data.image_size}") or splits.__getitem__
+        ),
+    )
     a, b = (tmp_path / "runs" / n / "ckpt" / "100" for n in ("a", "b"))
     a.mkdir(parents=True)
     b.mkdir(parents=True)
@@ -172,8 +213,10 @@ def test_evaluate_for_config_writes_report_for_checkpoints(tmp_path, splits, mon
     assert [r["name"] for r in blob["runs"]] == ["a@100", "b@100"]
     out = capsys.readouterr().out
     assert str(tmp_path / "out" / "report.md") in out
-    assert (f"note: {a} was trained with data.image_size=64 (config: 128), data.channels='rgb' (config: 'full'); "
-            "using the checkpoint's values") in out
+    assert (
+        f"note: {a} was trained with data.image_size=64 (config: 128), data.channels='rgb' (config: 'full'); "
+        "using the checkpoint's values"
+    ) in out
     with pytest.raises(FileNotFoundError, match="does not exist"):
         run.evaluate_for_config(cfg, ckpt=str(tmp_path / "nope"))
     # Found before any checkpoint is loaded or evaluated: a missing --compare, an empty eval split.
@@ -181,13 +224,17 @@ def test_evaluate_for_config_writes_report_for_checkpoints(tmp_path, splits, mon
     with pytest.raises(FileNotFoundError, match=r"checkpoint .*nope does not exist"):
         run.evaluate_for_config(cfg, ckpt=str(a), compare=[str(tmp_path / "nope")])
     assert seen == []
-    monkeypatch.setattr(run, "_default_source_fn", lambda config: {"test": [], "val": splits["val"]}.__getitem__)
+    monkeypatch.setattr(
+        run, "_default_source_fn", lambda config: {"test": [], "val": splits["val"]}.__getitem__
+    )
     with pytest.raises(SampleError, match=r"split 'test' \(config.eval.split\) is empty"):
         run.evaluate_for_config(cfg, ckpt=str(a))
     assert seen == []
     # The class count is the checkpoint's: a config for other classes is an error, not a silent 0 %.
     cfg.data.num_classes = 3
-    with pytest.raises(ConfigError, match=r"trained for 5 classes, but config.data.num_classes = 3"):
+    with pytest.raises(
+        ConfigError, match=r"trained for 5 classes, but config.data.num_classes = 3"
+    ):
         run.eval_data_config(cfg, trained, str(a))
 
 
@@ -202,7 +249,9 @@ class _OneBadSample:
 
     def __getitem__(self, i):
         if i == 2:
-            raise SampleError("/data/img2.png: cannot decode the image (corrupt, truncated or not an image file)")
+            raise SampleError(
+                "/data/img2.png: cannot decode the image (corrupt, truncated or not an image file)"
+            )
         return self.samples[i]
 
 
@@ -213,12 +262,25 @@ def test_skipped_samples_are_counted_in_the_report(tmp_path, splits):
     model = StandInDetector()
     params = model.init(jax.random.key(0), np.zeros((1, SIZE, SIZE, 3), np.float32))["params"]
     predict = run.make_predict_fn(model, cfg.eval, SIZE, C)
-    out = run.evaluate_params(cfg, predict, params, name="random", ckpt="-",
-                              source_fn=lambda split: _OneBadSample(splits[split]))
+    out = run.evaluate_params(
+        cfg,
+        predict,
+        params,
+        name="random",
+        ckpt="-",
+        source_fn=lambda split: _OneBadSample(splits[split]),
+    )
     assert out["splits"]["test"]["num_images"] == len(splits["test"]) - 1
-    assert out["skipped"]["test"] == [{"index": 2, "reason": "/data/img2.png: cannot decode the image (corrupt, "
-                                                             "truncated or not an image file)"}]
+    assert out["skipped"]["test"] == [
+        {
+            "index": 2,
+            "reason": "/data/img2.png: cannot decode the image (corrupt, "
+            "truncated or not an image file)",
+        }
+    ]
     text = report.markdown_report([out], ("a", "b", "c", "d", "e"), {})
-    assert ("**Skipped samples** (`random`, test split): 1 images could not be used "
-            "(`config.data.bad_sample='skip'`) and are not scored: #2: /data/img2.png: cannot decode") in text
+    assert (
+        "**Skipped samples** (`random`, test split): 1 images could not be used "
+        "(`config.data.bad_sample='skip'`) and are not scored: #2: /data/img2.png: cannot decode"
+    ) in text
     assert report.summary_json([out])["runs"][0]["skipped"]["test"][0]["index"] == 2

@@ -17,7 +17,7 @@ def _sample(metal, tilt_deg, visible_px, with_masks=True):
     mask = np.zeros(h * w, np.int32)
     start = 0
     for j, n in enumerate(visible_px):
-        mask[start:start + n] = j + 1
+        mask[start : start + n] = j + 1
         start += n
     t = np.deg2rad(tilt_deg)
     spec = {
@@ -47,22 +47,37 @@ def test_camera_tilt_and_metal_fraction_by_hand():
 def test_scene_slices_follow_the_thresholds():
     cfg = eval_config.default()
     assert slices.scene_slices(_sample([True, False], 10.0, [30, 10]), cfg) == {
-        "strong_reflection": True, "pose_deflection": True}
+        "strong_reflection": True,
+        "pose_deflection": True,
+    }
     assert slices.scene_slices(_sample([True, False], 5.0, [10, 30]), cfg) == {
-        "strong_reflection": False, "pose_deflection": False}
+        "strong_reflection": False,
+        "pose_deflection": False,
+    }
     cfg.reflection_metal_fraction, cfg.deflection_tilt_deg = 0.2, 4.0
     assert slices.scene_slices(_sample([True, False], 5.0, [10, 30]), cfg) == {
-        "strong_reflection": True, "pose_deflection": True}
-    assert slices.scene_slices({"instance_mask": np.zeros((2, 2), np.int32)}, cfg) == {}  # public data
-    partial = {"scene_spec": json.dumps({"camera": {"eye": [0, 0, 1], "target": [0, 0, 0]}}),
-               "instance_mask": np.zeros((2, 2), np.int32)}
-    assert slices.scene_slices(partial, cfg) == {"pose_deflection": False}  # no metal settings stored
+        "strong_reflection": True,
+        "pose_deflection": True,
+    }
+    assert (
+        slices.scene_slices({"instance_mask": np.zeros((2, 2), np.int32)}, cfg) == {}
+    )  # public data
+    partial = {
+        "scene_spec": json.dumps({"camera": {"eye": [0, 0, 1], "target": [0, 0, 0]}}),
+        "instance_mask": np.zeros((2, 2), np.int32),
+    }
+    assert slices.scene_slices(partial, cfg) == {
+        "pose_deflection": False
+    }  # no metal settings stored
 
 
 def test_annotate_adds_slices_and_object_areas():
     cfg = eval_config.default()
     source = [_sample([True, False], 10.0, [30, 10]), _sample([False], 0.0, [5], with_masks=False)]
-    results = [{"index": 0, "gt_object": np.array([1, 0, 1])}, {"index": 1, "gt_object": np.array([0])}]
+    results = [
+        {"index": 0, "gt_object": np.array([1, 0, 1])},
+        {"index": 1, "gt_object": np.array([0])},
+    ]
     slices.annotate(results, source, cfg)
     np.testing.assert_array_equal(results[0]["gt_object_area"], [40.0, 20.0, 40.0])
     assert results[0]["slices"]["strong_reflection"] and results[0]["slices"]["pose_deflection"]

@@ -23,10 +23,16 @@ from jgrasp.train import loop
 from jgrasp.train import state as state_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-EXPERIMENTS = sorted(f[:-3] for f in os.listdir(os.path.join(ROOT, "experiments"))
-                     if f.endswith(".py") and f not in ("base.py", "__init__.py"))
-SWEEPS = sorted(f[:-3] for f in os.listdir(os.path.join(ROOT, "experiments", "sweeps"))
-                if f.endswith(".py") and f != "__init__.py")
+EXPERIMENTS = sorted(
+    f[:-3]
+    for f in os.listdir(os.path.join(ROOT, "experiments"))
+    if f.endswith(".py") and f not in ("base.py", "__init__.py")
+)
+SWEEPS = sorted(
+    f[:-3]
+    for f in os.listdir(os.path.join(ROOT, "experiments", "sweeps"))
+    if f.endswith(".py") and f != "__init__.py"
+)
 
 
 def _step_sizes(optim_cfg, total_steps: int, n: int) -> np.ndarray:
@@ -75,7 +81,9 @@ def test_paper_trains_section_3_1s_schedule(monkeypatch):
     total = loop.num_train_steps(c)
     assert total == 240 * (12768 // 32)
     sizes = _step_sizes(c.optim, total, c.optim.warmup_steps + 2)
-    assert sizes[0] == 0.0 and int(np.argmax(sizes)) == c.optim.warmup_steps  # warm-up, then the peak
+    assert (
+        sizes[0] == 0.0 and int(np.argmax(sizes)) == c.optim.warmup_steps
+    )  # warm-up, then the peak
     assert sizes.max() == pytest.approx(1e-3, rel=1e-5)
     size, _, in_channels = data_config.image_shape(c.data)
     summary = info.model_summary(c.model, c.data.num_classes, size, in_channels, flops=False)

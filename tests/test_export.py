@@ -56,7 +56,10 @@ def test_export_writes_a_parity_checked_model_with_dynamic_batch(exported):
     model = onnx.load(path)
     dims = model.graph.input[0].type.tensor_type.shape.dim
     assert dims[0].dim_param and [d.dim_value for d in dims[1:]] == [64, 64, 6]
-    ort_predictor, jax_predictor = Predictor.from_onnx(path), Predictor.from_checkpoint(config.workdir)
+    ort_predictor, jax_predictor = (
+        Predictor.from_onnx(path),
+        Predictor.from_checkpoint(config.workdir),
+    )
     images, letterboxes = parity.random_inputs(ort_predictor.contract, 3, seed=7)
     report = parity.compare(jax_predictor, ort_predictor, {"random": [(images, letterboxes)]})
     assert report.max_abs_diff["random"] <= 1e-4
@@ -71,7 +74,13 @@ def test_metadata_carries_the_contract_and_the_prior_travels(exported):
     assert props["jgrasp.channel_order"] == "r,g,b,depth,edge,prior"
     norm = json.loads(props["jgrasp.normalisation"])
     assert (norm["depth_scale_m"], norm["depth_clip"], norm["pad_value"]) == (0.1, 5.0, 0.0)
-    assert json.loads(props["jgrasp.class_names"]) == ["shaft", "plate", "bracket", "block", "irregular"]
+    assert json.loads(props["jgrasp.class_names"]) == [
+        "shaft",
+        "plate",
+        "bracket",
+        "block",
+        "irregular",
+    ]
     assert props["jgrasp.strides"] == "8,16,32"
     assert props["jgrasp.angle_encoding"] == "sin2theta_cos2theta"
     assert props["jgrasp.checkpoint_step"] == "2"
@@ -95,7 +104,9 @@ def test_predictor_uses_the_exported_prior_not_the_data_folder(exported, tmp_pat
     moved = tmp_path / "moved"
     shutil.copytree(os.path.dirname(path), moved)
     predictor = Predictor.from_onnx(str(moved / "model.onnx"))
-    np.testing.assert_array_equal(predictor.prior, np.load(os.path.join(config.data.root, "grasp_prior.npy")))
+    np.testing.assert_array_equal(
+        predictor.prior, np.load(os.path.join(config.data.root, "grasp_prior.npy"))
+    )
     np.save(moved / "grasp_prior.npy", np.ones((64, 64), np.float32))
     with pytest.raises(contract_lib.ContractError, match="does not match the digest"):
         Predictor.from_onnx(str(moved / "model.onnx"))
@@ -157,5 +168,7 @@ def test_failed_gate_writes_no_model(exported, tmp_path, monkeypatch):
     monkeypatch.setattr(onnx_export, "to_onnx", lambda run: proto)
     out = tmp_path / "export"
     with pytest.raises(parity.ParityError, match="failed the parity gate"):
-        onnx_export.export_run(trained.load_trained(config.workdir), str(out), None, random_images=2)
+        onnx_export.export_run(
+            trained.load_trained(config.workdir), str(out), None, random_images=2
+        )
     assert not (out / "model.onnx").exists() and (out / "model.rejected.onnx").exists()

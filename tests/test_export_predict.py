@@ -38,8 +38,9 @@ def run(scratch):
     data = train_data.write_dataset(os.path.join(scratch, "data"), size=64)
     config = export_standin.tiny_config(data, os.path.join(scratch, "runs", "tiny"), modules=False)
     export_standin.write_checkpoint(config)
-    path, _ = onnx_export.export_run(trained.load_trained(config.workdir), os.path.join(config.workdir, "export"),
-                                     config.data)
+    path, _ = onnx_export.export_run(
+        trained.load_trained(config.workdir), os.path.join(config.workdir, "export"), config.data
+    )
     return config, path
 
 
@@ -80,8 +81,12 @@ def _same(a: dict, b: dict):
 
 def test_folder_gives_the_same_detections_with_onnx_and_checkpoint(run, images, tmp_path):
     config, path = run
-    by_onnx = predict.predict_for_config(config, input_path=images, onnx_path=path, out=str(tmp_path / "onnx"))
-    by_ckpt = predict.predict_for_config(config, input_path=images, out=str(tmp_path / "ckpt"))  # best ckpt
+    by_onnx = predict.predict_for_config(
+        config, input_path=images, onnx_path=path, out=str(tmp_path / "onnx")
+    )
+    by_ckpt = predict.predict_for_config(
+        config, input_path=images, out=str(tmp_path / "ckpt")
+    )  # best ckpt
     a, b = json.load(open(by_onnx["json"])), json.load(open(by_ckpt["json"]))
     assert sorted(a) == ["a", "b", "c_rgb"]  # depth files are not images
     assert sum(len(v) for v in a.values()) > 0
@@ -106,8 +111,10 @@ def test_detections_are_in_original_pixels(run, images):
     obs = inputs.read_observation(os.path.join(images, "c_rgb.png"))
     assert obs.depth_source.endswith("c_depth.tiff")
     small = predictor.predict(obs.rgb, obs.depth)
-    big = predictor.predict(cv2.resize(obs.rgb, (128, 128), interpolation=cv2.INTER_NEAREST),
-                            cv2.resize(obs.depth, (128, 128), interpolation=cv2.INTER_NEAREST))
+    big = predictor.predict(
+        cv2.resize(obs.rgb, (128, 128), interpolation=cv2.INTER_NEAREST),
+        cv2.resize(obs.depth, (128, 128), interpolation=cv2.INTER_NEAREST),
+    )
     assert len(small) > 0
     top = small.grasps[0]
     # The input is resampled from another image, so only nearby detections are expected: check the best.
@@ -127,14 +134,16 @@ def test_batch_equals_one_by_one(run, images):
 
 def test_dataset_split(run, tmp_path):
     config, path = run
-    out = predict.predict_for_config(config, input_path=config.data.root, onnx_path=path, split="val",
-                                     out=str(tmp_path / "val"))
+    out = predict.predict_for_config(
+        config, input_path=config.data.root, onnx_path=path, split="val", out=str(tmp_path / "val")
+    )
     assert sorted(json.load(open(out["json"]))) == ["val0", "val1"]
 
 
 def test_rgb_model_needs_no_depth(scratch, images, tmp_path):
-    config = export_standin.tiny_config(os.path.join(scratch, "data"), os.path.join(scratch, "runs", "rgb"),
-                                        modules=False)
+    config = export_standin.tiny_config(
+        os.path.join(scratch, "data"), os.path.join(scratch, "runs", "rgb"), modules=False
+    )
     config.data.channels = "rgb"
     export_standin.write_checkpoint(config)
     predictor = Predictor.from_checkpoint(config.workdir)
@@ -150,7 +159,9 @@ def test_image_without_depth_for_a_depth_model(run, images, tmp_path):
     lonely = tmp_path / "lonely.png"
     shutil.copy(os.path.join(images, "a.png"), lonely)
     with pytest.raises(SampleError, match=r"lonely\.png: no depth.*channels='full'"):
-        predict.predict_for_config(config, input_path=str(lonely), onnx_path=path, out=str(tmp_path / "o"))
+        predict.predict_for_config(
+            config, input_path=str(lonely), onnx_path=path, out=str(tmp_path / "o")
+        )
 
 
 def test_wrong_channel_count_names_the_file(run, tmp_path):
@@ -160,8 +171,12 @@ def test_wrong_channel_count_names_the_file(run, tmp_path):
     np.save(tmp_path / "grey.npy", np.full((32, 32), 0.6, np.float32))
     with pytest.raises(SampleError, match=r"grey\.png: expected a 3-channel colour image, got 1"):
         predict.predict_folder(Predictor.from_onnx(path), str(grey), str(tmp_path / "o"))
-    with pytest.raises(SampleError, match=r"cam0: expected an RGB image \[H, W, 3\], got 4 channel"):
-        Predictor.from_onnx(path).predict(np.zeros((32, 32, 4), np.uint8), np.ones((32, 32)), name="cam0")
+    with pytest.raises(
+        SampleError, match=r"cam0: expected an RGB image \[H, W, 3\], got 4 channel"
+    ):
+        Predictor.from_onnx(path).predict(
+            np.zeros((32, 32, 4), np.uint8), np.ones((32, 32)), name="cam0"
+        )
 
 
 def test_depth_of_another_size_names_both_files(tmp_path):
@@ -177,7 +192,9 @@ def test_onnx_without_contract_metadata(run, tmp_path):
     del model.metadata_props[:]
     bare = tmp_path / "bare.onnx"
     onnx.save(model, str(bare))
-    with pytest.raises(contract_lib.ContractError, match=r"bare\.onnx: has no jgrasp contract metadata"):
+    with pytest.raises(
+        contract_lib.ContractError, match=r"bare\.onnx: has no jgrasp contract metadata"
+    ):
         Predictor.from_onnx(str(bare))
     with pytest.raises(contract_lib.ContractError, match=r"not a readable ONNX model"):
         (tmp_path / "junk.onnx").write_bytes(b"not onnx")
@@ -197,9 +214,14 @@ def test_onnx_of_another_input_size(run, tmp_path):
     for p in model.metadata_props:
         if p.key == "jgrasp.image_size":
             p.value = "96"
-    shutil.copy(os.path.join(os.path.dirname(path), "grasp_prior.npy"), tmp_path / "grasp_prior.npy")
+    shutil.copy(
+        os.path.join(os.path.dirname(path), "grasp_prior.npy"), tmp_path / "grasp_prior.npy"
+    )
     onnx.save(model, str(tmp_path / "lying.onnx"))
-    with pytest.raises(contract_lib.ContractError, match=r"graph input images is \['B', 64, 64, 6\].*\[B, 96, 96, 6\]"):
+    with pytest.raises(
+        contract_lib.ContractError,
+        match=r"graph input images is \['B', 64, 64, 6\].*\[B, 96, 96, 6\]",
+    ):
         Predictor.from_onnx(str(tmp_path / "lying.onnx"))
 
 
@@ -220,9 +242,23 @@ def test_missing_checkpoint_or_model(run, tmp_path):
 def test_cli_export_and_predict_report_a_missing_checkpoint_in_one_line(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     for command in ("export", "predict"):
-        out = subprocess.run([sys.executable, "-m", "jgrasp.app.cli", command, "--config=experiments/tiny.py",
-                              f"--config.workdir={tmp_path / 'run'}", f"--input={tmp_path / 'x.png'}"],
-                             cwd=root, capture_output=True, text=True, timeout=300)
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "jgrasp.app.cli",
+                command,
+                "--config=experiments/tiny.py",
+                f"--config.workdir={tmp_path / 'run'}",
+                f"--input={tmp_path / 'x.png'}",
+            ],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert out.returncode != 0, command
-        assert "no checkpoint under" in out.stderr and "make train EXP=tiny" in out.stderr, out.stderr
+        assert "no checkpoint under" in out.stderr and "make train EXP=tiny" in out.stderr, (
+            out.stderr
+        )
         assert "Traceback" not in out.stderr

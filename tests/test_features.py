@@ -35,7 +35,9 @@ def test_channel_sets_shape_and_range(channels, count):
     if count == 6:
         edge, prior = s[..., 4], s[..., 5]
         assert 0 <= edge.min() and edge.max() <= 1
-        assert edge[10, 30] > 0.5 and edge[20, 30] < 0.05 and edge[40, 5] < 0.05  # box border vs flat
+        assert (
+            edge[10, 30] > 0.5 and edge[20, 30] < 0.05 and edge[40, 5] < 0.05
+        )  # box border vs flat
         assert 0 <= prior.min() and prior.max() <= 1
         assert prior[20, 30] > prior[40, 5]  # raised material is more graspable than the table
 

@@ -24,9 +24,17 @@ def _write_item(folder, stem, rects, *, rgb=None, depth=None, cneg=None, pcd_lin
     if depth is not None:
         tifffile.imwrite(str(folder / f"{stem}d.tiff"), depth.astype(np.float32))
     if pcd_lines is not None:
-        header = ["# .PCD v.7 - Point Cloud Data file format", "FIELDS x y z rgb index", "SIZE 4 4 4 4 4",
-                  "TYPE F F F F U", "COUNT 1 1 1 1 1", f"WIDTH {len(pcd_lines)}", "HEIGHT 1",
-                  f"POINTS {len(pcd_lines)}", "DATA ascii"]
+        header = [
+            "# .PCD v.7 - Point Cloud Data file format",
+            "FIELDS x y z rgb index",
+            "SIZE 4 4 4 4 4",
+            "TYPE F F F F U",
+            "COUNT 1 1 1 1 1",
+            f"WIDTH {len(pcd_lines)}",
+            "HEIGHT 1",
+            f"POINTS {len(pcd_lines)}",
+            "DATA ascii",
+        ]
         (folder / f"{stem}.txt").write_text("\n".join(header + pcd_lines) + "\n")
     return folder / f"{stem}cpos.txt"
 
@@ -63,9 +71,14 @@ def test_nan_rectangles_skipped_and_negatives_optional(tmp_path):
     _write_item(tmp_path / "01", "pcd0100", [AXIS_ALIGNED, nan_rect, TILTED], cneg=[TILTED])
     s = _one(tmp_path)
     assert len(s["grasps"]) == 2 and (s["grasp_quality"] == 1).all()
-    np.testing.assert_array_equal(s["grasp_object"], [0, 0])  # one object: its rectangles are one target
+    np.testing.assert_array_equal(
+        s["grasp_object"], [0, 0]
+    )  # one object: its rectangles are one target
     np.testing.assert_array_equal(s["object_class"], [0])
-    assert set(np.unique(s["instance_mask"])) == {0, 1}  # the rectangles' union stands in for the object
+    assert set(np.unique(s["instance_mask"])) == {
+        0,
+        1,
+    }  # the rectangles' union stands in for the object
     s = _one(tmp_path, include_negatives=True)
     np.testing.assert_array_equal(s["grasp_quality"], [1, 1, 0])
     assert s["source"].endswith("pcd0100cpos.txt") and s["image_id"] == "pcd0100"
@@ -110,17 +123,31 @@ def test_degenerate_rectangle_error_or_skip(tmp_path, caplog):
     assert "skipped 1 degenerate" in caplog.text and "pcd0100cpos.txt" in caplog.text
 
 
-@pytest.mark.parametrize("corrupt, msg", [
-    (lambda p: (p / "pcd0100r.png").write_bytes((p / "pcd0100r.png").read_bytes()[:60]), "cannot decode"),
-    (lambda p: (p / "pcd0100r.png").unlink(), "image file is missing"),
-    (lambda p: cv2.imwrite(str(p / "pcd0100r.png"), np.zeros((H, W), np.uint8)), "3-channel"),
-    (lambda p: (p / "pcd0100cpos.txt").write_text("1 2\n3 4\n5 6\n"), "not a multiple of 4"),
-    (lambda p: (p / "pcd0100cpos.txt").write_text("1 2\n3 x\n5 6\n7 8\n"), r"cpos\.txt:2: expected two numbers"),
-    # Whole rectangles' worth of numbers (24 and 8), but in lines of 3 or 1, not corners 'x y'.
-    (lambda p: (p / "pcd0100cpos.txt").write_text("10 20 30\n" * 8),
-     r"cpos\.txt:1: expected two numbers 'x y' \(3 fields\)"),
-    (lambda p: (p / "pcd0100cpos.txt").write_text("10\n" * 8), r"cpos\.txt:1: expected two numbers .*1 fields"),
-])
+@pytest.mark.parametrize(
+    "corrupt, msg",
+    [
+        (
+            lambda p: (p / "pcd0100r.png").write_bytes((p / "pcd0100r.png").read_bytes()[:60]),
+            "cannot decode",
+        ),
+        (lambda p: (p / "pcd0100r.png").unlink(), "image file is missing"),
+        (lambda p: cv2.imwrite(str(p / "pcd0100r.png"), np.zeros((H, W), np.uint8)), "3-channel"),
+        (lambda p: (p / "pcd0100cpos.txt").write_text("1 2\n3 4\n5 6\n"), "not a multiple of 4"),
+        (
+            lambda p: (p / "pcd0100cpos.txt").write_text("1 2\n3 x\n5 6\n7 8\n"),
+            r"cpos\.txt:2: expected two numbers",
+        ),
+        # Whole rectangles' worth of numbers (24 and 8), but in lines of 3 or 1, not corners 'x y'.
+        (
+            lambda p: (p / "pcd0100cpos.txt").write_text("10 20 30\n" * 8),
+            r"cpos\.txt:1: expected two numbers 'x y' \(3 fields\)",
+        ),
+        (
+            lambda p: (p / "pcd0100cpos.txt").write_text("10\n" * 8),
+            r"cpos\.txt:1: expected two numbers .*1 fields",
+        ),
+    ],
+)
 def test_bad_files_name_the_file(tmp_path, corrupt, msg):
     _write_item(tmp_path, "pcd0100", [AXIS_ALIGNED])
     corrupt(tmp_path)

@@ -19,8 +19,10 @@ def _write_item(folder, stem, lines, *, depth=None, stereo=None, mask=True):
     folder.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(folder / f"{stem}_RGB.png"), np.full((S, S, 3), 120, np.uint8))
     (folder / f"{stem}_grasps.txt").write_text("".join(line + "\n" for line in lines))
-    tifffile.imwrite(str(folder / f"{stem}_perfect_depth.tiff"),
-                     np.full((S, S), 1.2, np.float32) if depth is None else depth)
+    tifffile.imwrite(
+        str(folder / f"{stem}_perfect_depth.tiff"),
+        np.full((S, S), 1.2, np.float32) if depth is None else depth,
+    )
     if stereo is not None:
         tifffile.imwrite(str(folder / f"{stem}_stereo_depth.tiff"), stereo)
     if mask:
@@ -39,8 +41,14 @@ def _ggcnn_corners(x, y, theta_deg, w, h):
     xo, yo = np.cos(a), np.sin(a)
     y1, x1 = cy + length / 2 * yo, cx - length / 2 * xo
     y2, x2 = cy - length / 2 * yo, cx + length / 2 * xo
-    rc = np.array([[y1 - width / 2 * xo, x1 - width / 2 * yo], [y2 - width / 2 * xo, x2 - width / 2 * yo],
-                   [y2 + width / 2 * xo, x2 + width / 2 * yo], [y1 + width / 2 * xo, x1 + width / 2 * yo]])
+    rc = np.array(
+        [
+            [y1 - width / 2 * xo, x1 - width / 2 * yo],
+            [y2 - width / 2 * xo, x2 - width / 2 * yo],
+            [y2 + width / 2 * xo, x2 + width / 2 * yo],
+            [y1 + width / 2 * xo, x1 + width / 2 * yo],
+        ]
+    )
     return rc[:, ::-1], np.array([x2 - x1, y2 - y1])  # corners (x, y), opening axis vector
 
 
@@ -80,11 +88,14 @@ def test_mask_is_one_object_and_depth_choice(tmp_path):
     assert not _one(tmp_path, depth="none")["depth"].any()
 
 
-@pytest.mark.parametrize("lines, msg", [
-    (["20;15;0;16"], r"0_o_grasps\.txt:1: expected 'x;y;theta;w;h'"),
-    (["20;15;0;16;6", "a;b;c;d;e"], r"0_o_grasps\.txt:2:"),
-    (["20;15;0;0;6"], r"0_o_grasps\.txt: grasp rectangle 0 is degenerate"),
-])
+@pytest.mark.parametrize(
+    "lines, msg",
+    [
+        (["20;15;0;16"], r"0_o_grasps\.txt:1: expected 'x;y;theta;w;h'"),
+        (["20;15;0;16;6", "a;b;c;d;e"], r"0_o_grasps\.txt:2:"),
+        (["20;15;0;0;6"], r"0_o_grasps\.txt: grasp rectangle 0 is degenerate"),
+    ],
+)
 def test_bad_grasp_lines(tmp_path, lines, msg):
     _write_item(tmp_path, "0_o", lines)
     with pytest.raises(SampleError, match=msg):
@@ -103,11 +114,15 @@ def test_bad_images(tmp_path):
     (tmp_path / "0_o_perfect_depth.tiff").write_bytes(b"II*\x00garbage")
     with pytest.raises(SampleError, match=r"0_o_perfect_depth\.tiff: cannot read"):
         _one(tmp_path)
-    tifffile.imwrite(str(tmp_path / "0_o_perfect_depth.tiff"), np.ones((S, S, 3), np.float32), photometric="rgb")
+    tifffile.imwrite(
+        str(tmp_path / "0_o_perfect_depth.tiff"), np.ones((S, S, 3), np.float32), photometric="rgb"
+    )
     with pytest.raises(SampleError, match="single-channel"):
         _one(tmp_path)
     cv2.imwrite(str(tmp_path / "0_o_RGB.png"), np.zeros((S, S, 4), np.uint8))
-    with pytest.raises(SampleError, match=r"0_o_RGB\.png: expected a 3-channel colour image, got 4"):
+    with pytest.raises(
+        SampleError, match=r"0_o_RGB\.png: expected a 3-channel colour image, got 4"
+    ):
         _one(tmp_path)
 
 

@@ -26,11 +26,20 @@ def _sample(seed=0, h=24, w=32, image_id="scene_0"):
     depth = rng.uniform(0.3, 1.5, (h, w)).astype(np.float32)
     depth[0, :5] = 0.0  # holes stay holes
     s = make_sample(
-        image_id=image_id, source=f"{image_id}.gen", rgb=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
-        depth=depth, grasps=grasps, grasp_class=np.array([1, 3, 3]), grasp_object=np.array([0, 1, 1]),
-        grasp_quality=np.array([1.0, 0.7, 0.2]), instance_mask=mask, object_class=np.array([1, 3]),
-        object_visibility=np.array([1.0, 0.625]), K=np.array([[50, 0, 16], [0, 50, 12], [0, 0, 1]]),
-        T_base_cam=np.diag([1.0, -1.0, -1.0, 1.0]), scenario=2,
+        image_id=image_id,
+        source=f"{image_id}.gen",
+        rgb=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+        depth=depth,
+        grasps=grasps,
+        grasp_class=np.array([1, 3, 3]),
+        grasp_object=np.array([0, 1, 1]),
+        grasp_quality=np.array([1.0, 0.7, 0.2]),
+        instance_mask=mask,
+        object_class=np.array([1, 3]),
+        object_visibility=np.array([1.0, 0.625]),
+        K=np.array([[50, 0, 16], [0, 50, 12], [0, 0, 1]]),
+        T_base_cam=np.diag([1.0, -1.0, -1.0, 1.0]),
+        scenario=2,
     )
     s["amodal_masks"] = amodal
     s["scene_spec"] = json.dumps({"parts": ["shaft", "block"], "seed": seed, "note": "ünïcode"})
@@ -80,12 +89,18 @@ def test_records_are_compressed():
     assert len(native.encode_sample(s)) < raw / 4
 
 
-@pytest.mark.parametrize("mangle, msg", [
-    (lambda b: b[: len(b) // 2], "corrupt record"),
-    (lambda b: b"\x00\x01garbage", "record"),
-    (lambda b: msgpack.packb({"format": "jgrasp-native", "version": 99, "fields": {}}), "version 99"),
-    (lambda b: msgpack.packb({"format": "other"}), "not a jgrasp-native record"),
-])
+@pytest.mark.parametrize(
+    "mangle, msg",
+    [
+        (lambda b: b[: len(b) // 2], "corrupt record"),
+        (lambda b: b"\x00\x01garbage", "record"),
+        (
+            lambda b: msgpack.packb({"format": "jgrasp-native", "version": 99, "fields": {}}),
+            "version 99",
+        ),
+        (lambda b: msgpack.packb({"format": "other"}), "not a jgrasp-native record"),
+    ],
+)
 def test_corrupt_record_raises_naming_source(mangle, msg):
     data = mangle(native.encode_sample(_sample()))
     with pytest.raises(SampleError, match=msg) as err:
@@ -130,7 +145,9 @@ def test_source_works_in_grain_map_dataset(tmp_path):
     import grain
 
     _write_dataset(tmp_path, counts=(2, 1))
-    ds = grain.MapDataset.source(native.NativeSource(tmp_path, "train")).map(lambda s: s["image_id"])
+    ds = grain.MapDataset.source(native.NativeSource(tmp_path, "train")).map(
+        lambda s: s["image_id"]
+    )
     assert list(ds) == ["s0_0", "s0_1", "s1_0"]
 
 
@@ -184,11 +201,19 @@ def test_write_shard_is_atomic(tmp_path, monkeypatch):
 
 
 def test_list_shards_and_manifest(tmp_path):
-    for name in ["train-00001.array_record", "train-00000.array_record", "val-00000.array_record",
-                 "train-00002.array_record.tmp", "train-x.array_record", "trainer-00000.array_record"]:
+    for name in [
+        "train-00001.array_record",
+        "train-00000.array_record",
+        "val-00000.array_record",
+        "train-00002.array_record.tmp",
+        "train-x.array_record",
+        "trainer-00000.array_record",
+    ]:
         (tmp_path / name).write_bytes(b"")
     assert [os.path.basename(p) for p in native.list_shards(tmp_path, "train")] == [
-        "train-00000.array_record", "train-00001.array_record"]
+        "train-00000.array_record",
+        "train-00001.array_record",
+    ]
     native.write_manifest(tmp_path, {"b": 1, "a": {"z": 2, "y": [1, 2]}})
     text = (tmp_path / "manifest.json").read_text()
     assert text.index('"a"') < text.index('"b"') and text.index('"y"') < text.index('"z"')

@@ -22,7 +22,9 @@ def _folder(tmp_path, labels, *, names=("a", "b"), split="train", stem="img0", d
     (tmp_path / "labels" / split).mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(tmp_path / "images" / split / f"{stem}.png"), np.full((H, W, 3), 77, np.uint8))
     if labels is not None:
-        (tmp_path / "labels" / split / f"{stem}.txt").write_text("".join(line + "\n" for line in labels))
+        (tmp_path / "labels" / split / f"{stem}.txt").write_text(
+            "".join(line + "\n" for line in labels)
+        )
     if depth is not None:
         (tmp_path / "depth" / split).mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(tmp_path / "depth" / split / f"{stem}.png"), depth)
@@ -55,11 +57,21 @@ def _native_samples():
     rng = np.random.default_rng(0)
     out = []
     for k in range(4):
-        grasps = np.array([[20 + 5 * k, 18, 14, 5, 0.4 - k], [60, 30, 20, 8, 1.4 + 0.05 * k]], np.float32)
+        grasps = np.array(
+            [[20 + 5 * k, 18, 14, 5, 0.4 - k], [60, 30, 20, 8, 1.4 + 0.05 * k]], np.float32
+        )
         depth = rng.uniform(0.4, 1.1, (H, W)).astype(np.float32)
-        out.append(make_sample(image_id=f"scene/{k:03d}", source=f"gen{k}", rgb=rng.integers(0, 256, (H, W, 3), np.uint8),
-                               depth=depth, grasps=grasps, grasp_class=np.array([k % 5, 4]),
-                               grasp_quality=np.array([1.0, 0.9 if k else 0.1])))
+        out.append(
+            make_sample(
+                image_id=f"scene/{k:03d}",
+                source=f"gen{k}",
+                rgb=rng.integers(0, 256, (H, W, 3), np.uint8),
+                depth=depth,
+                grasps=grasps,
+                grasp_class=np.array([k % 5, 4]),
+                grasp_quality=np.array([1.0, 0.9 if k else 0.1]),
+            )
+        )
     return out
 
 
@@ -86,26 +98,45 @@ def test_native_export_read_round_trip(tmp_path):
             np.testing.assert_array_equal(got["rgb"], ref["rgb"])
             keep = ref["grasp_quality"] >= 0.5  # the failed grasp of scene 0 is not exported
             want = ref["grasps"][keep]
-            np.testing.assert_allclose(got["grasps"][:, :4], want[:, :4], atol=2e-3)  # 6-decimal labels
+            np.testing.assert_allclose(
+                got["grasps"][:, :4], want[:, :4], atol=2e-3
+            )  # 6-decimal labels
             assert geometry.angle_difference(got["grasps"][:, 4], want[:, 4]).max() < 1e-4
             np.testing.assert_array_equal(got["grasp_class"], ref["grasp_class"][keep])
             assert np.abs(got["depth"] - ref["depth"]).max() <= 0.5e-3 + 1e-6  # mm PNG
 
 
 def test_export_clips_outside_corners():
-    lines, clipped = yolo_obb.label_lines(np.array([[2, 25, 20, 6, 0.0], [50, 25, 10, 4, 0.3]]), np.array([0, 1]), W, H)
+    lines, clipped = yolo_obb.label_lines(
+        np.array([[2, 25, 20, 6, 0.0], [50, 25, 10, 4, 0.3]]), np.array([0, 1]), W, H
+    )
     assert clipped == 1 and lines[0].split()[1] == "0.000000" and lines[1].startswith("1 ")
 
 
-@pytest.mark.parametrize("labels, msg", [
-    (["1 0.1 0.2 0.5"], r"img0\.txt:1: expected 'class x1 y1"),
-    ([AXIS_ALIGNED, "7 0.1 0.2 0.5 0.2 0.5 0.4 0.1 0.4"], r"img0\.txt:2: class 7 not in data.yaml's 2 names"),
-    (["0 0.1 0.2 0.1 0.2 0.1 0.2 0.1 0.2"], r"img0\.txt: grasp rectangle 0 is degenerate"),
-    (None, r"img0\.txt: label file for .*img0\.png is missing \(set config\.data\.missing_labels='empty'"),
-    # Pixel coordinates, or corners far outside the image, are not normalised labels.
-    (["1 10 20 50 20 50 40 10 40"], r"img0\.txt:1: coordinate 10 is outside \[0, 1\]: .* not pixels"),
-    ([AXIS_ALIGNED, "1 0.1 0.2 1.5 0.2 1.5 0.4 0.1 0.4"], r"img0\.txt:2: coordinate 1\.5 is outside"),
-])
+@pytest.mark.parametrize(
+    "labels, msg",
+    [
+        (["1 0.1 0.2 0.5"], r"img0\.txt:1: expected 'class x1 y1"),
+        (
+            [AXIS_ALIGNED, "7 0.1 0.2 0.5 0.2 0.5 0.4 0.1 0.4"],
+            r"img0\.txt:2: class 7 not in data.yaml's 2 names",
+        ),
+        (["0 0.1 0.2 0.1 0.2 0.1 0.2 0.1 0.2"], r"img0\.txt: grasp rectangle 0 is degenerate"),
+        (
+            None,
+            r"img0\.txt: label file for .*img0\.png is missing \(set config\.data\.missing_labels='empty'",
+        ),
+        # Pixel coordinates, or corners far outside the image, are not normalised labels.
+        (
+            ["1 10 20 50 20 50 40 10 40"],
+            r"img0\.txt:1: coordinate 10 is outside \[0, 1\]: .* not pixels",
+        ),
+        (
+            [AXIS_ALIGNED, "1 0.1 0.2 1.5 0.2 1.5 0.4 0.1 0.4"],
+            r"img0\.txt:2: coordinate 1\.5 is outside",
+        ),
+    ],
+)
 def test_bad_labels(tmp_path, labels, msg):
     _folder(tmp_path, labels)
     with pytest.raises(SampleError, match=msg):
@@ -146,8 +177,12 @@ def test_flat_folder_uses_hash_split_and_yaml_dirs(tmp_path):
         _folder(tmp_path, [AXIS_ALIGNED], split="", stem=f"im{k}", names=["x", "y"])
     parts = {s: yolo_obb.YoloObbSource(tmp_path, s) for s in splits.SPLITS}
     assert sum(map(len, parts.values())) == 12
-    assert all(splits.split_of(parts["val"][i]["image_id"]) == "val" for i in range(len(parts["val"])))
-    (tmp_path / "data.yaml").write_text(yaml.safe_dump({"path": ".", "train": "images", "names": ["x", "y"]}))
+    assert all(
+        splits.split_of(parts["val"][i]["image_id"]) == "val" for i in range(len(parts["val"]))
+    )
+    (tmp_path / "data.yaml").write_text(
+        yaml.safe_dump({"path": ".", "train": "images", "names": ["x", "y"]})
+    )
     assert len(yolo_obb.YoloObbSource(tmp_path, "train")) == 12
     src = pickle.loads(pickle.dumps(yolo_obb.YoloObbSource(tmp_path, "all")))
     assert len(src) == 12 and src[0]["grasps"].shape == (1, 5)

@@ -21,14 +21,22 @@ LINT_IMPORTS = shutil.which("lint-imports", path=os.path.dirname(sys.executable)
 
 def _lint_imports(cwd: pathlib.Path, config: pathlib.Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(cwd)}
-    return subprocess.run([LINT_IMPORTS, "--config", str(config), "--no-cache"], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [LINT_IMPORTS, "--config", str(config), "--no-cache"],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 @pytest.fixture(scope="module")
 def lint_imports():
     if LINT_IMPORTS is None:
-        pytest.fail("lint-imports is not installed: it is a dev dependency (pip install -e '.[dev]')")
+        pytest.fail(
+            "lint-imports is not installed: it is a dev dependency (pip install -e '.[dev]')"
+        )
     return _lint_imports
 
 
@@ -38,11 +46,20 @@ def test_the_repository_keeps_its_import_contracts(lint_imports):
     assert "0 broken" in result.stdout
 
 
-@pytest.mark.parametrize("module, imports", [
-    ("jgrasp/eval/decode.py", "from jgrasp.train import loop"),  # eval and train are siblings
-    ("data_pipeline/pipeline.py", "def f():\n    from jgrasp.model import detector"),  # upward, lazily
-    ("jgrasp/train/loop.py", "import experiments.tiny"),  # the library never imports experiments
-])
+@pytest.mark.parametrize(
+    "module, imports",
+    [
+        ("jgrasp/eval/decode.py", "from jgrasp.train import loop"),  # eval and train are siblings
+        (
+            "data_pipeline/pipeline.py",
+            "def f():\n    from jgrasp.model import detector",
+        ),  # upward, lazily
+        (
+            "jgrasp/train/loop.py",
+            "import experiments.tiny",
+        ),  # the library never imports experiments
+    ],
+)
 def test_an_import_against_the_direction_is_reported(lint_imports, tmp_path, module, imports):
     """A copy of the package skeleton with one offending import breaks a contract."""
     for package in ("jgrasp", "data_pipeline", "experiments"):

@@ -243,11 +243,14 @@ def test_model_info_reads_the_input_shape_it_is_given(capsys):
 
     from jgrasp.model import info
 
-    config = ml_collections.ConfigDict({"model": tiny_config(), "data": {"num_classes": NUM_CLASSES,
-                                                                          "channels": "rgbd"}})
+    config = ml_collections.ConfigDict(
+        {"model": tiny_config(), "data": {"num_classes": NUM_CLASSES, "channels": "rgbd"}}
+    )
     info.print_model_info(config, (SIZE, SIZE, 4))
     printed = capsys.readouterr().out
-    params = detector.parameter_count(abstract_params(detector.build_model(config.model, NUM_CLASSES), 4))
+    params = detector.parameter_count(
+        abstract_params(detector.build_model(config.model, NUM_CLASSES), 4)
+    )
     assert f"input {SIZE}x{SIZE}x4 (rgbd)" in printed
     assert f"parameters: {params:,}" in printed
     with pytest.raises(ValueError, match="square"):
@@ -261,10 +264,16 @@ def test_check_params_names_the_source_and_the_mismatch():
 
     renamed = dict(params, backbone=dict(params["backbone"]))
     renamed["backbone"]["old_stem"] = renamed["backbone"].pop("stem_conv")
-    with pytest.raises(ValueError, match=r"run/ckpt/7: .*missing 1: backbone/stem_conv/kernel.*"
-                                         r"unexpected 1: backbone/old_stem/kernel"):
+    with pytest.raises(
+        ValueError,
+        match=r"run/ckpt/7: .*missing 1: backbone/stem_conv/kernel.*"
+        r"unexpected 1: backbone/old_stem/kernel",
+    ):
         detector.check_params(model, renamed, (SIZE, SIZE, 6), "run/ckpt/7")
     # The same tree for 4 input channels: the stem kernel's shape differs.
-    with pytest.raises(ValueError, match=r"other shape 1: backbone/stem_conv/kernel \(6, 6, 6, 8\) "
-                                         r"\(model wants \(6, 6, 4, 8\)\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"other shape 1: backbone/stem_conv/kernel \(6, 6, 6, 8\) "
+        r"\(model wants \(6, 6, 4, 8\)\)",
+    ):
         detector.check_params(model, params, (SIZE, SIZE, 4), "run/ckpt/7")

@@ -50,17 +50,19 @@ def test_c3_stem_conv_is_cv1_and_cv2_side_by_side():
     out = np.asarray(merged.apply({"params": params}, x))
 
     def half(sl):
-        return {"conv": {"kernel": params["conv"]["kernel"][..., sl]},
-                "norm": {k: v[sl] for k, v in params["norm"].items()}}
+        return {
+            "conv": {"kernel": params["conv"]["kernel"][..., sl]},
+            "norm": {k: v[sl] for k, v in params["norm"].items()},
+        }
 
     for sl in (slice(0, hidden), slice(hidden, 2 * hidden)):
-        np.testing.assert_allclose(out[..., sl], np.asarray(single.apply({"params": half(sl)}, x)),
-                                   rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(
+            out[..., sl], np.asarray(single.apply({"params": half(sl)}, x)), rtol=1e-5, atol=1e-5
+        )
     c3 = backbone.C3(2 * hidden, depth=1, groups=groups)
     c3_params = c3.init(KEY, x)["params"]
     assert c3_params["cv12"]["conv"]["kernel"].shape == (1, 1, 7, 2 * hidden)
     assert "cv1" not in c3_params and "cv2" not in c3_params
-
 
 
 def test_upsample_and_pool_are_nearest_and_mean():

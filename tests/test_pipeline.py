@@ -52,7 +52,9 @@ def _assert_same_batches(a, b):
 
 @pytest.mark.parametrize("channels,c", [("full", 6), ("rgbd", 4), ("rgb", 3)])
 def test_batch_layout_matches_the_contract(samples, channels, c):
-    batch = next(pipeline.make_iterator(_config(channels=channels), "train", train=True, source=samples))
+    batch = next(
+        pipeline.make_iterator(_config(channels=channels), "train", train=True, source=samples)
+    )
     p, n = grid.num_locations(SIZE), 8
     expected = {
         "image": ((BATCH, SIZE, SIZE, c), np.float32),
@@ -71,8 +73,13 @@ def test_batch_layout_matches_the_contract(samples, channels, c):
         assert batch[k].shape == shape and batch[k].dtype == dtype, k
     t = batch["targets"]
     assert {k: (v.shape, v.dtype) for k, v in t.items()} == {
-        "obj": ((BATCH, p), np.float32), "cls": ((BATCH, p), np.int32), "box": ((BATCH, p, 4), np.float32),
-        "angle": ((BATCH, p, 2), np.float32), "weight": ((BATCH, p), np.float32), "att": ((BATCH, p), np.float32)}
+        "obj": ((BATCH, p), np.float32),
+        "cls": ((BATCH, p), np.int32),
+        "box": ((BATCH, p, 4), np.float32),
+        "angle": ((BATCH, p, 2), np.float32),
+        "weight": ((BATCH, p), np.float32),
+        "att": ((BATCH, p), np.float32),
+    }
     assert batch["valid"].all() and np.isfinite(batch["image"]).all()
     assert (t["obj"].sum(1) > 0).all()  # every synthetic image has a grasp left after augmentation
     assert (batch["gt_grasps"][batch["gt_valid"]][:, :2] < SIZE).all()
@@ -104,9 +111,15 @@ def test_eval_sees_every_image_once_unaugmented_and_maps_back(samples):
             gt = b["gt_grasps"][row][b["gt_valid"][row]]
             back = augment.unletterbox_grasps(gt, b["letterbox"][row])
             np.testing.assert_allclose(back[:, :4], s["grasps"][:, :4], atol=1e-3)
-            np.testing.assert_allclose(geometry.angle_difference(back[:, 4], s["grasps"][:, 4]), 0, atol=1e-5)
-            np.testing.assert_allclose(b["gt_visibility"][row][: len(s["grasps"])], s["object_visibility"])
-            np.testing.assert_array_equal(b["gt_object"][row][: len(s["grasps"])], s["grasp_object"])
+            np.testing.assert_allclose(
+                geometry.angle_difference(back[:, 4], s["grasps"][:, 4]), 0, atol=1e-5
+            )
+            np.testing.assert_allclose(
+                b["gt_visibility"][row][: len(s["grasps"])], s["object_visibility"]
+            )
+            np.testing.assert_array_equal(
+                b["gt_object"][row][: len(s["grasps"])], s["grasp_object"]
+            )
             assert b["scenario"][row] == s["scenario"]
 
 
@@ -143,7 +156,7 @@ def test_same_batches_with_0_and_2_workers_and_checkpoint_restores_next_batch(sa
     resumed = pipeline.make_iterator(_config(num_workers=2), "train", train=True, source=samples)
     try:
         resumed.set_state(state)
-        _assert_same_batches(expected[k:k + 2], _take(resumed, 2))
+        _assert_same_batches(expected[k : k + 2], _take(resumed, 2))
     finally:
         resumed.close()
 
@@ -165,15 +178,32 @@ def test_hosts_read_disjoint_shards_of_equal_length(samples):
     # every sample once; train uses 9 (3 per host) so that hosts stay in lockstep.
     seen, batches = [], []
     for host in range(3):
-        host_batches = list(pipeline.make_iterator(_config(), "test", train=False, source=samples,
-                                                   process_index=host, process_count=3))
+        host_batches = list(
+            pipeline.make_iterator(
+                _config(), "test", train=False, source=samples, process_index=host, process_count=3
+            )
+        )
         batches.append(len(host_batches))
         seen.extend(np.concatenate([b["index"][b["valid"]] for b in host_batches]))
     assert batches == [1, 1, 1]
     np.testing.assert_array_equal(np.sort(seen), np.arange(NUM))
-    train = [np.concatenate([b["index"] for b in pipeline.make_iterator(
-        _config(batch_size=1), "train", train=True, num_epochs=1, source=samples, process_index=host,
-        process_count=3)]) for host in range(3)]
+    train = [
+        np.concatenate(
+            [
+                b["index"]
+                for b in pipeline.make_iterator(
+                    _config(batch_size=1),
+                    "train",
+                    train=True,
+                    num_epochs=1,
+                    source=samples,
+                    process_index=host,
+                    process_count=3,
+                )
+            ]
+        )
+        for host in range(3)
+    ]
     assert [len(t) for t in train] == [3, 3, 3]
     np.testing.assert_array_equal(np.sort(np.concatenate(train)), np.arange(9))
 
@@ -192,7 +222,9 @@ class _CorruptAt:
 
     def __getitem__(self, i):
         if i == self.bad:
-            raise self.error or SampleError(f"/data/x/train-00000.array_record: record {i} is corrupt")
+            raise self.error or SampleError(
+                f"/data/x/train-00000.array_record: record {i} is corrupt"
+            )
         return self.samples[i]
 
 
@@ -215,7 +247,9 @@ def test_nan_depth_policy(samples):
     broken[3]["depth"][5, 5] = np.nan
     with pytest.raises(SampleError, match=r"<synthetic 3>: depth has 1 NaN"):
         list(pipeline.make_iterator(_config(nan_depth="error"), "test", train=False, source=broken))
-    batches = list(pipeline.make_iterator(_config(nan_depth="zero"), "test", train=False, source=broken))
+    batches = list(
+        pipeline.make_iterator(_config(nan_depth="zero"), "test", train=False, source=broken)
+    )
     assert all(np.isfinite(b["image"]).all() for b in batches)
 
 
@@ -233,14 +267,20 @@ def test_degenerate_rectangle_and_internal_errors_name_the_file(samples):
 
 def test_skip_policy_counts_and_continues(samples, caplog):
     src = _CorruptAt(samples, 5)
-    batches = list(pipeline.make_iterator(_config(bad_sample="skip"), "test", train=False, source=src))
+    batches = list(
+        pipeline.make_iterator(_config(bad_sample="skip"), "test", train=False, source=src)
+    )
     index = np.concatenate([b["index"] for b in batches])
     valid = np.concatenate([b["valid"] for b in batches])
     assert 5 in index[~valid] and 5 not in index[valid] and valid.sum() == NUM - 1
     assert "Skipping bad sample 5 (1 skipped so far" in caplog.text
     assert "train-00000.array_record: record 5 is corrupt" in caplog.text
-    train = _take(pipeline.make_iterator(_config(bad_sample="skip"), "train", train=True, num_epochs=1,
-                                         source=src), 2)
+    train = _take(
+        pipeline.make_iterator(
+            _config(bad_sample="skip"), "train", train=True, num_epochs=1, source=src
+        ),
+        2,
+    )
     drawn = np.concatenate([b["index"] for b in train])
     assert 5 not in drawn and all(b["valid"].all() for b in train)
 
@@ -253,7 +293,9 @@ def test_native_dataset_on_disk(samples, tmp_path):
     native.write_grasp_prior(str(tmp_path), np.ones((16, 16), np.float32))
     cfg = _config()
     cfg.data.root = str(tmp_path)
-    source = pickle.loads(pickle.dumps(sources.make_source(cfg.data, "train")))  # as grain workers get it
+    source = pickle.loads(
+        pickle.dumps(sources.make_source(cfg.data, "train"))
+    )  # as grain workers get it
     assert len(source) == NUM
     from_disk = _take(pipeline.make_iterator(cfg, "train", train=True), 2)
     in_memory = _take(pipeline.make_iterator(cfg, "train", train=True, source=samples), 2)
@@ -273,10 +315,15 @@ def test_augmented_batches_keep_labels_on_the_painted_objects():
     rng = np.random.default_rng(0)
     one = []
     for k in range(8):
-        g = np.array([[rng.uniform(25, 40), rng.uniform(20, 28), 22.0, 9.0, rng.uniform(-1.5, 1.5)]], np.float32)
+        g = np.array(
+            [[rng.uniform(25, 40), rng.uniform(20, 28), 22.0, 9.0, rng.uniform(-1.5, 1.5)]],
+            np.float32,
+        )
         rgb = np.full((48, 64, 3), 20, np.uint8)
         rgb[rasterize_grasps(g, 48, 64) > 0] = 250
-        one.append(make_sample(image_id=str(k), source=f"<painted {k}>", rgb=rgb, depth=None, grasps=g))
+        one.append(
+            make_sample(image_id=str(k), source=f"<painted {k}>", rgb=rgb, depth=None, grasps=g)
+        )
     cfg = _config(channels="rgb")
     cfg.data.augment.photometric_prob = 0.0
     cfg.data.augment.scale_range = (0.9, 1.1)
@@ -306,15 +353,29 @@ def test_too_many_grasps_keeps_the_best_and_preprocess_matches_eval(samples):
     from data_pipeline.sample import make_sample
 
     s = samples[0]
-    g = np.array([[20, 20, 10, 5, 0], [30, 20, 10, 5, 0], [40, 20, 10, 5, 0], [20, 30, 10, 5, 0]], np.float32)
-    crowded = make_sample(image_id="c", source="<crowded>", rgb=s["rgb"], depth=s["depth"], grasps=g,
-                          grasp_quality=np.array([0.2, 0.9, 0.5, 0.95], np.float32))
+    g = np.array(
+        [[20, 20, 10, 5, 0], [30, 20, 10, 5, 0], [40, 20, 10, 5, 0], [20, 30, 10, 5, 0]], np.float32
+    )
+    crowded = make_sample(
+        image_id="c",
+        source="<crowded>",
+        rgb=s["rgb"],
+        depth=s["depth"],
+        grasps=g,
+        grasp_quality=np.array([0.2, 0.9, 0.5, 0.95], np.float32),
+    )
     cfg = _config(max_grasps=2)
     b = next(pipeline.make_iterator(cfg, "test", train=False, source=[crowded] * BATCH))
     assert b["gt_valid"][0].tolist() == [True, True]
-    np.testing.assert_allclose(augment.unletterbox_grasps(b["gt_grasps"][0], b["letterbox"][0])[:, :2],
-                               g[[3, 1], :2], atol=1e-4)  # qualities 0.95 and 0.9
-    assert b["gt_object"][0].tolist() == [3, 1]  # each kept grasp keeps its own object (default: one per grasp)
+    np.testing.assert_allclose(
+        augment.unletterbox_grasps(b["gt_grasps"][0], b["letterbox"][0])[:, :2],
+        g[[3, 1], :2],
+        atol=1e-4,
+    )  # qualities 0.95 and 0.9
+    assert b["gt_object"][0].tolist() == [
+        3,
+        1,
+    ]  # each kept grasp keeps its own object (default: one per grasp)
     prior = features.load_grasp_prior(os.path.join(cfg.data.root, native.GRASP_PRIOR_FILE))
     image, letterbox = pipeline.preprocess(s["rgb"], s["depth"], cfg.data, prior)
     first = next(pipeline.make_iterator(cfg, "test", train=False, source=samples))
@@ -322,14 +383,17 @@ def test_too_many_grasps_keeps_the_best_and_preprocess_matches_eval(samples):
     np.testing.assert_array_equal(letterbox, first["letterbox"][0])
 
 
-@pytest.mark.parametrize("field,value,message", [
-    ("image_size", 100, "multiple of stride"),
-    ("channels", "rgbx", "channels"),
-    ("bad_sample", "ignore", "bad_sample"),
-    ("nan_depth", "nan", "nan_depth"),
-    ("train_crop", 48, "train_crop"),
-    ("train_crop", 96, "train_crop"),
-])
+@pytest.mark.parametrize(
+    "field,value,message",
+    [
+        ("image_size", 100, "multiple of stride"),
+        ("channels", "rgbx", "channels"),
+        ("bad_sample", "ignore", "bad_sample"),
+        ("nan_depth", "nan", "nan_depth"),
+        ("train_crop", 48, "train_crop"),
+        ("train_crop", 96, "train_crop"),
+    ],
+)
 def test_bad_config_values_are_rejected_up_front(samples, field, value, message):
     with pytest.raises(ValueError, match=message):
         pipeline.make_dataset(_config(**{field: value}), "train", train=True, source=samples)
@@ -347,7 +411,9 @@ def test_grasps_per_object_reaches_the_targets(samples):
     for a, b in zip(every, best, strict=True):
         np.testing.assert_array_equal(a["targets"]["weight"], b["targets"]["weight"])
         assert (b["targets"]["obj"] <= a["targets"]["obj"]).all()
-    assert sum(b["targets"]["obj"].sum() for b in best) < sum(a["targets"]["obj"].sum() for a in every)
+    assert sum(b["targets"]["obj"].sum() for b in best) < sum(
+        a["targets"]["obj"].sum() for a in every
+    )
 
 
 def test_train_crop_is_a_window_of_the_frame_with_labels_that_map_back(samples):
@@ -366,7 +432,9 @@ def test_train_crop_is_a_window_of_the_frame_with_labels_that_map_back(samples):
     for row in range(BATCH):
         # The window is a whole-pixel shift of the full frame: RGB is the same pixels ...
         x0, y0 = (full["letterbox"][row, 1:] - b["letterbox"][row, 1:]).astype(int)
-        np.testing.assert_array_equal(b["image"][row, ..., :3], full["image"][row, y0:y0 + crop, x0:x0 + crop, :3])
+        np.testing.assert_array_equal(
+            b["image"][row, ..., :3], full["image"][row, y0 : y0 + crop, x0 : x0 + crop, :3]
+        )
         # ... centred on the labelled grasps (no jitter) and inside the frame.
         g = full["gt_grasps"][row][full["gt_valid"][row]]
         expected = augment.crop_window(g[:, :2], SIZE, crop, [0.0, 0.0])
@@ -381,13 +449,18 @@ def test_train_crop_is_a_window_of_the_frame_with_labels_that_map_back(samples):
         dist = np.abs(back[:, None, :4] - original[None, :, :4]).max(axis=2).min(axis=1)
         np.testing.assert_allclose(dist, 0.0, atol=1e-3)
     # Eval ignores the crop: whole frames.
-    assert next(pipeline.make_iterator(cropped, "test", train=False, source=samples))["image"].shape[1] == SIZE
+    assert (
+        next(pipeline.make_iterator(cropped, "test", train=False, source=samples))["image"].shape[1]
+        == SIZE
+    )
 
 
 def test_crop_batches_switches_to_whole_frames_at_a_batch_boundary(samples):
     """The first ``crop_batches`` batches are crops, later ones whole frames; the data stream is unchanged."""
     cfg = _config(train_crop=32)
-    mixed = _take(pipeline.make_iterator(cfg, "train", train=True, source=samples, crop_batches=2), 4)
+    mixed = _take(
+        pipeline.make_iterator(cfg, "train", train=True, source=samples, crop_batches=2), 4
+    )
     assert [b["image"].shape[1] for b in mixed] == [32, 32, SIZE, SIZE]
     whole = _take(pipeline.make_iterator(_config(), "train", train=True, source=samples), 4)
     _assert_same_batches(mixed[2:], whole[2:])  # same elements, same augmentation draws
@@ -400,7 +473,10 @@ def test_max_gt_carries_the_padded_ground_truth_in_the_targets(samples):
     cfg.data.targets.max_gt = 6
     batch = next(pipeline.make_iterator(cfg, "train", train=True, source=samples))
     t = batch["targets"]
-    assert t["gt_box"].shape == (BATCH, 6, 5) and t["gt_cls"].shape == t["gt_weight"].shape == (BATCH, 6)
+    assert t["gt_box"].shape == (BATCH, 6, 5) and t["gt_cls"].shape == t["gt_weight"].shape == (
+        BATCH,
+        6,
+    )
     assert (t["gt_weight"].max(1) > 0).all()  # every image keeps a grasp
     # The same grasps as the gt_* arrays of the batch (in the claim order of targets.py).
     for row in range(BATCH):

@@ -25,13 +25,21 @@ def _host_state(seed: int, ema: bool = False):
     """A fresh flat host TrainState of the stand-in model."""
     model = ts.TinyDetector()
     optimizer = st.make_optimizer(ts.optim_cfg(), 10)
-    s = st.create_train_state(model, optimizer, jax.random.key(seed), (ts.SIZE, ts.SIZE, 3), ts.loss_cfg(), ema=ema)
+    s = st.create_train_state(
+        model, optimizer, jax.random.key(seed), (ts.SIZE, ts.SIZE, 3), ts.loss_cfg(), ema=ema
+    )
     return jax.device_get(s)
 
 
 def _config(tmp_path, keep_last=2):
-    c = ml_collections.ConfigDict({"train": train_config.train_default(), "optim": train_config.optim_default(),
-                                   "data": {"root": str(tmp_path / "no-data")}, "name": "t"})
+    c = ml_collections.ConfigDict(
+        {
+            "train": train_config.train_default(),
+            "optim": train_config.optim_default(),
+            "data": {"root": str(tmp_path / "no-data")},
+            "name": "t",
+        }
+    )
     c.train.keep_last = keep_last
     return c
 
@@ -46,22 +54,30 @@ def test_keeps_last_n_and_best_and_load_params_picks_best(tmp_path):
     with checkpoint.make_manager(workdir, config.train) as manager:
         for step, s in states.items():
             next(iterator)
-            checkpoint.save(manager, step, s, LAYOUT, iterator, {"val/loss": val[step]} if step in val else None)
+            checkpoint.save(
+                manager, step, s, LAYOUT, iterator, {"val/loss": val[step]} if step in val else None
+            )
     kept = sorted(int(d) for d in os.listdir(os.path.join(workdir, "ckpt")) if d.isdigit())
     assert kept == [4, 8, 10]  # last 2 (8, 10) + best (4)
     assert checkpoint.checkpoint_steps(workdir) == {"latest": 10, "best": 4}
     from jgrasp.eval.run import default_checkpoint
 
     config.workdir = workdir
-    assert default_checkpoint(config) == os.path.join(workdir, "ckpt", "4")  # best by val, not latest
+    assert default_checkpoint(config) == os.path.join(
+        workdir, "ckpt", "4"
+    )  # best by val, not latest
     params, loaded_config = checkpoint.load_params(workdir)
     # Checkpoints hold the model's named tree, not the flat training layout.
     assert jax.tree.structure(params) == jax.tree.structure(LAYOUT.unravel(states[4].params))
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(LAYOUT.unravel(states[4].params)), strict=True):
+    for a, b in zip(
+        jax.tree.leaves(params), jax.tree.leaves(LAYOUT.unravel(states[4].params)), strict=True
+    ):
         np.testing.assert_array_equal(a, b)
     assert loaded_config.train.keep_last == 2
     params10, _ = checkpoint.load_params(os.path.join(workdir, "ckpt", "10"))
-    for a, b in zip(jax.tree.leaves(params10), jax.tree.leaves(LAYOUT.unravel(states[10].params)), strict=True):
+    for a, b in zip(
+        jax.tree.leaves(params10), jax.tree.leaves(LAYOUT.unravel(states[10].params)), strict=True
+    ):
         np.testing.assert_array_equal(a, b)
     # Restoring the latest gives back the state and the data position.
     fresh = iter(grain.MapDataset.range(100).to_iter_dataset())
@@ -134,13 +150,19 @@ def test_resume_into_another_model_names_the_checkpoint(tmp_path):
     model = _RenamedDetector()
     layout = ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3))
     optimizer = st.make_optimizer(ts.optim_cfg(), 10)
-    template = jax.device_get(st.create_train_state(model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3),
-                                                    ts.loss_cfg(), ema=False))
+    template = jax.device_get(
+        st.create_train_state(
+            model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3), ts.loss_cfg(), ema=False
+        )
+    )
     with checkpoint.make_manager(workdir, config.train) as manager:
         with pytest.raises(ValueError, match=r"ckpt/3: cannot resume from this checkpoint") as info:
             checkpoint.restore_latest(manager, template, layout)
     message = str(info.value)
-    assert "only in the checkpoint: params.Conv_1" in message and "only in this run: params.renamed" in message
+    assert (
+        "only in the checkpoint: params.Conv_1" in message
+        and "only in this run: params.renamed" in message
+    )
     assert "new config.workdir" in message
 
 
@@ -164,8 +186,12 @@ def _saved_run(tmp_path, steps=(2, 4), state_fn=None):
 
 def _damage_arrays(step_dir):
     """Flips 8 bytes in the middle of every data file of the checkpoint's state item."""
-    files = [os.path.join(root, f) for root, _, names in os.walk(os.path.join(step_dir, "state"))
-             for f in names if os.path.basename(root) == "d"]
+    files = [
+        os.path.join(root, f)
+        for root, _, names in os.walk(os.path.join(step_dir, "state"))
+        for f in names
+        if os.path.basename(root) == "d"
+    ]
     assert files
     for path in files:
         data = bytearray(open(path, "rb").read())
@@ -179,7 +205,9 @@ def test_checkpoint_carries_a_digest_of_every_array(tmp_path):
     digest = json.load(open(os.path.join(workdir, "ckpt", "2", "digest", "metadata")))
     tree = LAYOUT.tree_state(states[2])
     assert digest == checkpoint.state_digest(tree)
-    assert {"params.Conv_1.kernel", "step"} <= set(digest) and len(digest) == len(jax.tree.leaves(tree))
+    assert {"params.Conv_1.kernel", "step"} <= set(digest) and len(digest) == len(
+        jax.tree.leaves(tree)
+    )
 
 
 def test_a_wrong_digest_names_the_checkpoint_and_the_array(tmp_path):
@@ -190,8 +218,11 @@ def test_a_wrong_digest_names_the_checkpoint_and_the_array(tmp_path):
     digest = json.load(open(path))
     digest["params.Conv_1.kernel"] = "0" * 64
     json.dump(digest, open(path, "w"))
-    with pytest.raises(CorruptCheckpointError, match=r"ckpt/2: checkpoint is corrupt: array params\.Conv_1\.kernel "
-                                                     r"does not match the digest"):
+    with pytest.raises(
+        CorruptCheckpointError,
+        match=r"ckpt/2: checkpoint is corrupt: array params\.Conv_1\.kernel "
+        r"does not match the digest",
+    ):
         checkpoint.load_params(workdir)
 
 
@@ -201,7 +232,9 @@ def test_flipped_bytes_or_a_truncated_file_fail_to_load(tmp_path):
     _, workdir, _ = _saved_run(tmp_path, steps=(2,))
     step_dir = os.path.join(workdir, "ckpt", "2")
     _damage_arrays(step_dir)
-    with pytest.raises(CorruptCheckpointError, match=r"ckpt/2: checkpoint (is corrupt|cannot be read)"):
+    with pytest.raises(
+        CorruptCheckpointError, match=r"ckpt/2: checkpoint (is corrupt|cannot be read)"
+    ):
         checkpoint.load_params(workdir)
     _, workdir, _ = _saved_run(tmp_path / "b", steps=(2,))
     for root, _, names in os.walk(os.path.join(workdir, "ckpt", "2", "state")):
@@ -209,7 +242,9 @@ def test_flipped_bytes_or_a_truncated_file_fail_to_load(tmp_path):
             if os.path.basename(root) == "d":
                 p = os.path.join(root, f)
                 open(p, "r+b").truncate(os.path.getsize(p) // 2)
-    with pytest.raises(CorruptCheckpointError, match=r"ckpt/2: checkpoint cannot be read, truncated or corrupt"):
+    with pytest.raises(
+        CorruptCheckpointError, match=r"ckpt/2: checkpoint cannot be read, truncated or corrupt"
+    ):
         checkpoint.load_params(workdir)
 
 
@@ -223,8 +258,11 @@ def test_non_finite_parameters_are_refused(tmp_path):
         return s.replace(params=LAYOUT.ravel(tree))
 
     _, workdir, _ = _saved_run(tmp_path, steps=(2,), state_fn=with_nan)
-    with pytest.raises(CorruptCheckpointError, match=r"ckpt/2: checkpoint is corrupt: array params\.Conv_1\.kernel "
-                                                     r"has 1 non-finite values"):
+    with pytest.raises(
+        CorruptCheckpointError,
+        match=r"ckpt/2: checkpoint is corrupt: array params\.Conv_1\.kernel "
+        r"has 1 non-finite values",
+    ):
         checkpoint.load_params(workdir)
 
 
@@ -239,7 +277,11 @@ def test_resume_falls_back_to_the_previous_intact_checkpoint(tmp_path, capsys):
     for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(states[2]), strict=True):
         np.testing.assert_array_equal(a, b)
     err = capsys.readouterr().err
-    assert "warning: " in err and "ckpt/4: checkpoint" in err and "resuming from the checkpoint before it" in err
+    assert (
+        "warning: " in err
+        and "ckpt/4: checkpoint" in err
+        and "resuming from the checkpoint before it" in err
+    )
     assert os.path.isdir(os.path.join(workdir, "ckpt_corrupt", "4"))
     # Nothing intact left: one clear error, not a silent fresh start.
     _damage_arrays(os.path.join(workdir, "ckpt", "2"))

@@ -11,19 +11,26 @@ from jgrasp.runtime import compile_cache
 
 @pytest.fixture
 def restore_cache_config():
-    before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    before = (
+        jax.config.jax_compilation_cache_dir,
+        jax.config.jax_persistent_cache_min_compile_time_secs,
+    )
     yield
     compile_cache.use(before[0])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
 
 
-def test_enable_uses_the_config_folder_and_stores_programs(tmp_path, monkeypatch, restore_cache_config):
+def test_enable_uses_the_config_folder_and_stores_programs(
+    tmp_path, monkeypatch, restore_cache_config
+):
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
     jax.jit(lambda x: x + 1)(1.0)  # something compiled before: the switch must still take effect
     folder = tmp_path / "xla"
     assert compile_cache.enable(str(folder)) == str(folder)
     assert jax.config.jax_compilation_cache_dir == str(folder)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # store even this tiny program
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs", 0.0
+    )  # store even this tiny program
     jax.jit(lambda x: jnp.sin(x) * 3.0 + 1.0)(jnp.arange(7.0)).block_until_ready()
     assert any(p.name.endswith("-cache") for p in folder.iterdir())
 

@@ -7,20 +7,43 @@ from jgrasp.core.errors import ConfigError
 from jgrasp.runtime.config_check import check_config
 
 
-@pytest.mark.parametrize("field, value, message", [
-    ("optim.lr", -1e-3, "config.optim.lr = -0.001: must be > 0"),
-    ("train.steps", -5, "config.train.steps = -5: must be an integer >= 0"),
-    ("data.batch_size", 0, "config.data.batch_size = 0: must be an integer >= 1"),
-    ("data.image_size", 100, "config.data.image_size = 100: must be a positive multiple of 32"),
-    ("data.train_crop", 100, "config.data.train_crop = 100: must be 0 \\(off\\) or a multiple of 32 no larger than "
-                             "config.data.image_size = 64"),
-    ("data.train_crop", 96, "config.data.train_crop = 96: must be 0 \\(off\\) or a multiple of 32 no larger"),
-    ("data.channels", "rgbdx", "config.data.channels = 'rgbdx': must be one of 'rgb', 'rgbd', 'full'"),
-    ("train.keep_last", 0, "config.train.keep_last = 0: must be an integer >= 1"),
-    ("optim.b2", 1.0, r"config.optim.b2 = 1.0: must be in \[0, 1\)"),
-    ("optim.ema_decay", 1.5, r"config.optim.ema_decay = 1.5: must be None \(no EMA\) or in \[0, 1\)"),
-    ("data.train_crop_fraction", 1.5, r"config.data.train_crop_fraction = 1.5: must be in \[0, 1\]"),
-])
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("optim.lr", -1e-3, "config.optim.lr = -0.001: must be > 0"),
+        ("train.steps", -5, "config.train.steps = -5: must be an integer >= 0"),
+        ("data.batch_size", 0, "config.data.batch_size = 0: must be an integer >= 1"),
+        ("data.image_size", 100, "config.data.image_size = 100: must be a positive multiple of 32"),
+        (
+            "data.train_crop",
+            100,
+            "config.data.train_crop = 100: must be 0 \\(off\\) or a multiple of 32 no larger than "
+            "config.data.image_size = 64",
+        ),
+        (
+            "data.train_crop",
+            96,
+            "config.data.train_crop = 96: must be 0 \\(off\\) or a multiple of 32 no larger",
+        ),
+        (
+            "data.channels",
+            "rgbdx",
+            "config.data.channels = 'rgbdx': must be one of 'rgb', 'rgbd', 'full'",
+        ),
+        ("train.keep_last", 0, "config.train.keep_last = 0: must be an integer >= 1"),
+        ("optim.b2", 1.0, r"config.optim.b2 = 1.0: must be in \[0, 1\)"),
+        (
+            "optim.ema_decay",
+            1.5,
+            r"config.optim.ema_decay = 1.5: must be None \(no EMA\) or in \[0, 1\)",
+        ),
+        (
+            "data.train_crop_fraction",
+            1.5,
+            r"config.data.train_crop_fraction = 1.5: must be in \[0, 1\]",
+        ),
+    ],
+)
 def test_out_of_range_fields_name_the_field_and_the_rule(field, value, message):
     config = tiny.get_config()
     section, name = field.split(".")

@@ -14,7 +14,12 @@ from jgrasp.runtime import run_log
 def restore_logging():
     console = absl_logging.get_absl_handler()
     root = logging.getLogger()
-    level, handlers, root_level, filters = console.level, list(root.handlers), root.level, list(console.filters)
+    level, handlers, root_level, filters = (
+        console.level,
+        list(root.handlers),
+        root.level,
+        list(console.filters),
+    )
     root.setLevel(logging.INFO)
     yield console
     for h in root.handlers:
@@ -35,7 +40,9 @@ def test_info_goes_to_the_file_and_warnings_to_both(tmp_path, restore_logging):
     for h in logging.getLogger().handlers:
         h.flush()
     text = open(path).read()
-    assert "CheckpointManager init: many options" in text and "something the user should see" in text
+    assert (
+        "CheckpointManager init: many options" in text and "something the user should see" in text
+    )
     console = restore_logging
     assert console.level == logging.WARNING  # the console handler drops INFO
 

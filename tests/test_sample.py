@@ -20,15 +20,23 @@ def test_make_sample_fills_objects_for_public_data():
     assert s["depth"].dtype == np.float32 and not s["depth"].any()
 
 
-@pytest.mark.parametrize("kwargs, msg", [
-    (dict(rgb=np.zeros((8, 8), np.uint8)), r"\[H, W, 3\]"),
-    (dict(depth=np.zeros((7, 8), np.float32)), "does not match"),
-    (dict(depth=np.full((8, 8), np.nan, np.float32)), "NaN"),
-    (dict(grasps=np.array([[1, 1, 0, 1, 0]], np.float32)), "degenerate"),
-])
+@pytest.mark.parametrize(
+    "kwargs, msg",
+    [
+        (dict(rgb=np.zeros((8, 8), np.uint8)), r"\[H, W, 3\]"),
+        (dict(depth=np.zeros((7, 8), np.float32)), "does not match"),
+        (dict(depth=np.full((8, 8), np.nan, np.float32)), "NaN"),
+        (dict(grasps=np.array([[1, 1, 0, 1, 0]], np.float32)), "degenerate"),
+    ],
+)
 def test_bad_input_names_the_file(kwargs, msg):
-    args = dict(image_id="x", source="scene_0042.png", rgb=np.zeros((8, 8, 3), np.uint8),
-                depth=np.ones((8, 8), np.float32), grasps=np.array([[4, 4, 2, 1, 0]], np.float32))
+    args = dict(
+        image_id="x",
+        source="scene_0042.png",
+        rgb=np.zeros((8, 8, 3), np.uint8),
+        depth=np.ones((8, 8), np.float32),
+        grasps=np.array([[4, 4, 2, 1, 0]], np.float32),
+    )
     args.update(kwargs)
     with pytest.raises(ValueError, match=msg) as err:
         sample.make_sample(**args)
@@ -47,8 +55,9 @@ def test_visibility_hand_worked():
 
 
 def test_adjacency_eq4_hand_worked():
-    a = features.adjacency_matrix(np.array([[0.0, 0.0], [3.0, 4.0]]), np.array([0.0, np.pi]),
-                                  sigma_p=5.0, sigma_theta=1.0)
+    a = features.adjacency_matrix(
+        np.array([[0.0, 0.0], [3.0, 4.0]]), np.array([0.0, np.pi]), sigma_p=5.0, sigma_theta=1.0
+    )
     # distance² 25 / σ_p² 25 -> e^-1; θ differ by π == same grasp direction -> factor 1.
     assert a[0, 1] == pytest.approx(np.exp(-1.0), rel=1e-6)
     a = features.adjacency_matrix(np.zeros((2, 2)), np.array([0.0, 0.5]), sigma_theta=0.5)

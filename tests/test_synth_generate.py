@@ -69,8 +69,11 @@ def test_manifest_counts(dataset):
 
 def test_complete_dataset_returns_immediately(dataset):
     config, m = dataset
-    before = {f: os.path.getmtime(os.path.join(config.data.root, f)) for f in os.listdir(config.data.root)
-              if f.endswith(".array_record")}
+    before = {
+        f: os.path.getmtime(os.path.join(config.data.root, f))
+        for f in os.listdir(config.data.root)
+        if f.endswith(".array_record")
+    }
     assert generate.generate_for_config(config) == m
     after = {f: os.path.getmtime(os.path.join(config.data.root, f)) for f in before}
     assert before == after

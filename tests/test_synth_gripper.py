@@ -19,8 +19,16 @@ def hand():
 
 
 def test_pixel_grasp_round_trips_through_the_3d_pose():
-    camera = {"eye": [0.05, -0.03, 0.7], "target": [0.0, 0.0, 0.0], "up": [0.6, 0.8, 0.0], "fov_deg": 48.0,
-              "near": 0.05, "far": 2.0, "width": 160, "height": 160}
+    camera = {
+        "eye": [0.05, -0.03, 0.7],
+        "target": [0.0, 0.0, 0.0],
+        "up": [0.6, 0.8, 0.0],
+        "fov_deg": 48.0,
+        "near": 0.05,
+        "far": 2.0,
+        "width": 160,
+        "height": 160,
+    }
     K, T = cam_lib.intrinsics(camera), cam_lib.extrinsics(camera)
     centre, closing = np.array([0.02, 0.01, 0.0]), np.array([np.cos(0.4), np.sin(0.4), 0.0])
     g = cam_lib.grasp_pose_to_pixels(centre, closing, 0.05, 0.02, K, T)
@@ -36,7 +44,9 @@ def test_pixel_grasp_round_trips_through_the_3d_pose():
 
 def test_easy_isolated_box_is_lifted(hand):
     spec_json, spec, r = hand
-    g, _, _ = labels.geometric_grasps(spec, r, np.array([False, True]), np.random.default_rng(0), 3, 0.3)
+    g, _, _ = labels.geometric_grasps(
+        spec, r, np.array([False, True]), np.random.default_rng(0), 3, 0.3
+    )
     result = gripper.execute_grasp(spec_json, g[0], r["depth"], r["K"], r["T_base_cam"])
     assert result == {"success": True, "reason": "ok", "object": 1}
 
@@ -45,8 +55,9 @@ def test_grasp_in_empty_space_closes_on_nothing(hand):
     spec_json, _, r = hand
     # 0.15 m from everything, on the bare table.
     (uv,), _ = cam_lib.project(np.array([[0.12, -0.12, 0.0]]), r["K"], r["T_base_cam"])
-    result = gripper.execute_grasp(spec_json, [uv[0], uv[1], 10.0, 4.0, 0.3], r["depth"], r["K"],
-                                   r["T_base_cam"])
+    result = gripper.execute_grasp(
+        spec_json, [uv[0], uv[1], 10.0, 4.0, 0.3], r["depth"], r["K"], r["T_base_cam"]
+    )
     assert result == {"success": False, "reason": "empty_close", "object": -1}
 
 
@@ -55,8 +66,9 @@ def test_fingers_landing_on_a_part_collide_on_approach(hand):
     # Block B is 3 cm wide; a 1 cm opening puts the fingers on top of it.
     (uv,), _ = cam_lib.project(np.array([[-0.12, 0.1, 0.03]]), r["K"], r["T_base_cam"])
     f = float(r["K"][0, 0])
-    result = gripper.execute_grasp(spec_json, [uv[0], uv[1], 0.01 * f / 0.57, 4.0, 0.0], r["depth"], r["K"],
-                                   r["T_base_cam"])
+    result = gripper.execute_grasp(
+        spec_json, [uv[0], uv[1], 0.01 * f / 0.57, 4.0, 0.0], r["depth"], r["K"], r["T_base_cam"]
+    )
     assert result["reason"] == "collision_on_approach" and not result["success"]
 
 

@@ -91,10 +91,17 @@ def test_mixed_stacking_has_occlusion(samples_per_scenario):
 
 
 def _box_part(half, rgba=(0.8, 0.2, 0.2, 1.0)):
-    return {"class": "block", "shapes": [{"kind": "box", "half_extents": list(half), "pos": [0, 0, 0],
-                                          "quat": [0, 0, 0, 1]}],
-            "grasp_boxes": [{"half_extents": list(half), "pos": [0, 0, 0], "quat": [0, 0, 0, 1]}],
-            "mass": 0.1, "friction": 0.8, "rgba": list(rgba), "metal": False}
+    return {
+        "class": "block",
+        "shapes": [
+            {"kind": "box", "half_extents": list(half), "pos": [0, 0, 0], "quat": [0, 0, 0, 1]}
+        ],
+        "grasp_boxes": [{"half_extents": list(half), "pos": [0, 0, 0], "quat": [0, 0, 0, 1]}],
+        "mass": 0.1,
+        "friction": 0.8,
+        "rgba": list(rgba),
+        "metal": False,
+    }
 
 
 def hand_scene():
@@ -102,21 +109,52 @@ def hand_scene():
 
     Camera straight down from 0.6 m, up vector +y. Returns (spec, rendered).
     """
-    spec = {"version": scenes.SPEC_VERSION, "scenario": "part_sorting", "support_z": 0.0,
-            "statics": [{"kind": "box", "half_extents": [0.6, 0.6, 0.02], "pos": [0, 0, -0.02],
-                         "quat": [0, 0, 0, 1], "rgba": [0.5, 0.5, 0.5, 1]},
-                        {"kind": "box", "half_extents": [0.03, 0.05, 0.002], "pos": [0.03, 0.0, 0.15],
-                         "quat": [0, 0, 0, 1], "rgba": [0.2, 0.2, 0.8, 1]}],
-            "objects": [{"part": _box_part((0.02, 0.015, 0.02)), "pos": [0.0, 0.0, 0.02], "quat": [0, 0, 0, 1]},
-                        {"part": _box_part((0.015, 0.015, 0.015)), "pos": [-0.12, 0.1, 0.015],
-                         "quat": [0, 0, 0, 1]}],
-            "camera": {"eye": [0.0, 0.0, 0.6], "target": [0.0, 0.0, 0.0], "up": [0.0, 1.0, 0.0],
-                       "fov_deg": 50.0, "near": 0.05, "far": 2.0, "width": SIDE, "height": SIDE},
-            "appearance": render.sample_appearance(np.random.default_rng(0))}
+    spec = {
+        "version": scenes.SPEC_VERSION,
+        "scenario": "part_sorting",
+        "support_z": 0.0,
+        "statics": [
+            {
+                "kind": "box",
+                "half_extents": [0.6, 0.6, 0.02],
+                "pos": [0, 0, -0.02],
+                "quat": [0, 0, 0, 1],
+                "rgba": [0.5, 0.5, 0.5, 1],
+            },
+            {
+                "kind": "box",
+                "half_extents": [0.03, 0.05, 0.002],
+                "pos": [0.03, 0.0, 0.15],
+                "quat": [0, 0, 0, 1],
+                "rgba": [0.2, 0.2, 0.8, 1],
+            },
+        ],
+        "objects": [
+            {"part": _box_part((0.02, 0.015, 0.02)), "pos": [0.0, 0.0, 0.02], "quat": [0, 0, 0, 1]},
+            {
+                "part": _box_part((0.015, 0.015, 0.015)),
+                "pos": [-0.12, 0.1, 0.015],
+                "quat": [0, 0, 0, 1],
+            },
+        ],
+        "camera": {
+            "eye": [0.0, 0.0, 0.6],
+            "target": [0.0, 0.0, 0.0],
+            "up": [0.0, 1.0, 0.0],
+            "fov_deg": 50.0,
+            "near": 0.05,
+            "far": 2.0,
+            "width": SIDE,
+            "height": SIDE,
+        },
+        "appearance": render.sample_appearance(np.random.default_rng(0)),
+    }
     client = scenes.connect()
     try:
         static_ids, bodies = scenes.build_from_spec(client, spec)
-        rendered = render.render_scene(client, spec, bodies, static_ids, np.random.default_rng(0), _cfg())
+        rendered = render.render_scene(
+            client, spec, bodies, static_ids, np.random.default_rng(0), _cfg()
+        )
     finally:
         pybullet.disconnect(client)
     return spec, rendered
@@ -129,8 +167,11 @@ def hand():
 
 def test_projection_matches_pybullet_fov_matrix():
     camera = {"fov_deg": 50.0, "near": 0.05, "far": 2.0, "width": SIDE, "height": SIDE}
-    np.testing.assert_allclose(cam_lib.projection_matrix(camera),
-                               pybullet.computeProjectionMatrixFOV(50.0, 1.0, 0.05, 2.0), atol=1e-6)
+    np.testing.assert_allclose(
+        cam_lib.projection_matrix(camera),
+        pybullet.computeProjectionMatrixFOV(50.0, 1.0, 0.05, 2.0),
+        atol=1e-6,
+    )
 
 
 def test_camera_conventions_on_the_hand_scene(hand):
@@ -145,7 +186,9 @@ def test_camera_conventions_on_the_hand_scene(hand):
     assert r["visible"][row, col] == 2
     assert abs(r["depth_clean"][row, col] - 0.57) < 2e-3 and abs(z - 0.57) < 1e-6
     # Back-projection inverts projection.
-    np.testing.assert_allclose(cam_lib.backproject(uv[None], [z], K, T)[0], [-0.12, 0.1, 0.03], atol=1e-6)
+    np.testing.assert_allclose(
+        cam_lib.backproject(uv[None], [z], K, T)[0], [-0.12, 0.1, 0.03], atol=1e-6
+    )
 
 
 def test_visibility_of_occluded_and_free_objects(hand):
@@ -160,7 +203,9 @@ def test_visibility_of_occluded_and_free_objects(hand):
 
 def test_geometric_grasps_close_across_the_short_side(hand):
     spec, r = hand
-    g, owner, q = labels.geometric_grasps(spec, r, np.array([False, True]), np.random.default_rng(0), 6, 0.3)
+    g, owner, q = labels.geometric_grasps(
+        spec, r, np.array([False, True]), np.random.default_rng(0), 6, 0.3
+    )
     assert len(g) >= 1 and (owner == 1).all()
     # B is a 3x3 cm cube: opening = 3 cm + 2 × 1 cm clearance = 5 cm at 0.57 m; jaw 2 cm.
     f = float(r["K"][0, 0])
@@ -182,10 +227,14 @@ def test_mesh_candidates_are_planned_on_the_surface_not_the_box_top(hand, mesh):
     spec, r = hand
     spec = copy.deepcopy(spec)
     part = spec["objects"][1]["part"]  # block B: a 3 cm cube, top at z = 0.03
-    part["grasp_boxes"] = [{"half_extents": [0.015, 0.015, 0.025], "pos": [0, 0, 0.01], "quat": [0, 0, 0, 1]}]
+    part["grasp_boxes"] = [
+        {"half_extents": [0.015, 0.015, 0.025], "pos": [0, 0, 0.01], "quat": [0, 0, 0, 1]}
+    ]
     if mesh:
         part["shapes"] = [{"kind": "urdf", "path": "random_urdfs/000/000.urdf", "scale": 1.0}]
-    g, owner, _ = labels.geometric_grasps(spec, r, np.array([False, True]), np.random.default_rng(0), 6, 0.3)
+    g, owner, _ = labels.geometric_grasps(
+        spec, r, np.array([False, True]), np.random.default_rng(0), 6, 0.3
+    )
     if not mesh:
         assert len(g) == 0
         return

@@ -28,8 +28,15 @@ def _image(t, arr: np.ndarray, encoding: str):
     Image = TS.types["sensor_msgs/msg/Image"]
     h, w = arr.shape[:2]
     data = np.ascontiguousarray(arr).view(np.uint8).reshape(-1)
-    return Image(header=_header(t, "cam"), height=h, width=w, encoding=encoding, is_bigendian=0,
-                 step=data.size // h, data=data)
+    return Image(
+        header=_header(t, "cam"),
+        height=h,
+        width=w,
+        encoding=encoding,
+        is_bigendian=0,
+        step=data.size // h,
+        data=data,
+    )
 
 
 def _info(t, K):
@@ -37,9 +44,19 @@ def _info(t, K):
     Roi = TS.types["sensor_msgs/msg/RegionOfInterest"]
     P = np.zeros((3, 4))
     P[:, :3] = K
-    return CameraInfo(header=_header(t, "cam"), height=st.SIZE, width=st.SIZE, distortion_model="plumb_bob",
-                      d=np.zeros(5), k=K.reshape(-1), r=np.eye(3).reshape(-1), p=P.reshape(-1), binning_x=0,
-                      binning_y=0, roi=Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+    return CameraInfo(
+        header=_header(t, "cam"),
+        height=st.SIZE,
+        width=st.SIZE,
+        distortion_model="plumb_bob",
+        d=np.zeros(5),
+        k=K.reshape(-1),
+        r=np.eye(3).reshape(-1),
+        p=P.reshape(-1),
+        binning_x=0,
+        binning_y=0,
+        roi=Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+    )
 
 
 def _write_bag(folder, storage, n=5, depth_encoding="16UC1", hole_frame=None, lone_rgb=True):
@@ -47,14 +64,18 @@ def _write_bag(folder, storage, n=5, depth_encoding="16UC1", hole_frame=None, lo
     one RGB image without depth; ``camera.json`` (extrinsics; a wrong K the bag's info must override)."""
     K, T = st.camera()
     folder.mkdir()
-    (folder / "camera.json").write_text(json.dumps({"K": (2 * K).tolist(), "T_base_cam": T.tolist()}))
+    (folder / "camera.json").write_text(
+        json.dumps({"K": (2 * K).tolist(), "T_base_cam": T.tolist()})
+    )
     path = folder / "rec"
     rng = np.random.default_rng(0)
     with Writer(path, version=9, storage_plugin=storage) as w:
         topics = {}
-        for key, topic, typ in (("info", bag_lib.INFO_TOPIC, "sensor_msgs/msg/CameraInfo"),
-                                ("rgb", bag_lib.RGB_TOPIC, "sensor_msgs/msg/Image"),
-                                ("depth", bag_lib.DEPTH_TOPIC, "sensor_msgs/msg/Image")):
+        for key, topic, typ in (
+            ("info", bag_lib.INFO_TOPIC, "sensor_msgs/msg/CameraInfo"),
+            ("rgb", bag_lib.RGB_TOPIC, "sensor_msgs/msg/Image"),
+            ("depth", bag_lib.DEPTH_TOPIC, "sensor_msgs/msg/Image"),
+        ):
             topics[key] = w.add_connection(topic, typ, typestore=TS)
 
         def put(key, t, msg):
@@ -67,7 +88,9 @@ def _write_bag(folder, storage, n=5, depth_encoding="16UC1", hole_frame=None, lo
             depth_m = np.full((st.SIZE, st.SIZE), st.HEIGHT_M, np.float32)
             if k == hole_frame:
                 depth_m[20:29, 36:45] = 0.0
-            depth = (np.round(depth_m * 1000).astype(np.uint16) if depth_encoding == "16UC1" else depth_m)
+            depth = (
+                np.round(depth_m * 1000).astype(np.uint16) if depth_encoding == "16UC1" else depth_m
+            )
             put("rgb", t, _image(t, rgb, "rgb8"))
             put("depth", t + 0.001, _image(t + 0.001, depth, depth_encoding))
         if lone_rgb:
@@ -76,12 +99,19 @@ def _write_bag(folder, storage, n=5, depth_encoding="16UC1", hole_frame=None, lo
     return path
 
 
-@pytest.mark.parametrize("storage", [StoragePlugin.SQLITE3, StoragePlugin.MCAP], ids=["sqlite3", "mcap"])
+@pytest.mark.parametrize(
+    "storage", [StoragePlugin.SQLITE3, StoragePlugin.MCAP], ids=["sqlite3", "mcap"]
+)
 def test_bag_frames_through_the_runner(tmp_path, storage):
     path = _write_bag(tmp_path / "bag", storage)
     src = bag_lib.BagSource(str(path))
-    res = runner.run(src, st.FixedPredictor([GRASP], [1], [0.9]), system_config.get_config(),
-                     str(tmp_path / "out"), progress=False)
+    res = runner.run(
+        src,
+        st.FixedPredictor([GRASP], [1], [0.9]),
+        system_config.get_config(),
+        str(tmp_path / "out"),
+        progress=False,
+    )
     assert res.summary["frames_read"] == res.summary["frames_processed"] == 5
     assert src.unpaired == 1  # the lone RGB image
     assert len(res.packets) == 1
@@ -90,8 +120,14 @@ def test_bag_frames_through_the_runner(tmp_path, storage):
 
 
 def test_bag_depth_units_and_holes(tmp_path):
-    path = _write_bag(tmp_path / "bag", StoragePlugin.SQLITE3, n=3, depth_encoding="32FC1", hole_frame=1,
-                      lone_rgb=False)
+    path = _write_bag(
+        tmp_path / "bag",
+        StoragePlugin.SQLITE3,
+        n=3,
+        depth_encoding="32FC1",
+        hole_frame=1,
+        lone_rgb=False,
+    )
     src = bag_lib.BagSource(str(path))
     frames = [src.read(float(k)) for k in range(3)]
     assert src.read(3.0) is None and src.unpaired == 0
@@ -110,7 +146,14 @@ def test_bag_errors_name_the_problem(tmp_path):
     with pytest.raises(FileNotFoundError, match="T_base_cam"):
         bag_lib.BagSource(str(path))
     Image = TS.types["sensor_msgs/msg/Image"]
-    msg = Image(header=_header(1.0, "cam"), height=2, width=2, encoding="yuv422", is_bigendian=0, step=4,
-                data=np.zeros(8, np.uint8))
+    msg = Image(
+        header=_header(1.0, "cam"),
+        height=2,
+        width=2,
+        encoding="yuv422",
+        is_bigendian=0,
+        step=4,
+        data=np.zeros(8, np.uint8),
+    )
     with pytest.raises(bag_lib.BagError, match="yuv422"):
         bag_lib.decode_image(msg, "here")

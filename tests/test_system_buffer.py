@@ -42,8 +42,13 @@ def test_first_match_gives_the_detection_exactly_no_start_up_bias():
 def test_weighted_mean_hand_worked():
     # λ = 0.5, scores 1 and 0.5: weights λ(1−λ)·1 = 0.25 and (1−λ)·0.5 = 0.25 -> the plain mean.
     cfg = _cfg(retention=0.5, birth_hits=1)
-    state = _run([_dets([100.0, 50.0, 40.0, 10.0, 0.0, 0, 1.0]),
-                  _dets([104.0, 52.0, 44.0, 10.0, 0.0, 0, 0.5])], cfg)
+    state = _run(
+        [
+            _dets([100.0, 50.0, 40.0, 10.0, 0.0, 0, 1.0]),
+            _dets([104.0, 52.0, 44.0, 10.0, 0.0, 0, 0.5]),
+        ],
+        cfg,
+    )
     (t,) = state.tracks
     np.testing.assert_allclose(t.box[:4], [102.0, 51.0, 42.0, 10.0], atol=1e-12)
     # Presence: (0.5·0.5·1 + 0.5·0.5) / (0.5·0.5 + 0.5) = 0.5 / 0.75.
@@ -64,8 +69,13 @@ def test_a_miss_keeps_the_geometry_and_lowers_the_score():
 def test_angles_average_on_the_doubled_circle_across_the_wrap():
     # 1.55 and −1.55 are 0.04 rad apart as grasps; a raw mean (0) would be at right angles to both.
     cfg = _cfg(retention=0.5, birth_hits=1)
-    state = _run([_dets([100.0, 50.0, 40.0, 10.0, 1.55, 0, 0.9]),
-                  _dets([100.0, 50.0, 40.0, 10.0, -1.55, 0, 0.9])], cfg)
+    state = _run(
+        [
+            _dets([100.0, 50.0, 40.0, 10.0, 1.55, 0, 0.9]),
+            _dets([100.0, 50.0, 40.0, 10.0, -1.55, 0, 0.9]),
+        ],
+        cfg,
+    )
     (t,) = state.tracks
     assert geometry.angle_difference(t.box[4], np.pi / 2) < 0.03
     assert t.angle_agreement > 0.99
@@ -73,9 +83,23 @@ def test_angles_average_on_the_doubled_circle_across_the_wrap():
 
 def test_a_pi_flipped_detection_does_not_flip_the_filtered_angle():
     cfg = _cfg(retention=0.5, birth_hits=1)
-    frames = [detections.from_dicts([{"cx": 100.0, "cy": 50.0, "w": 40.0, "h": 10.0, "theta": th,
-                                      "cls": 0, "class_name": "shaft", "score": 0.9}])
-              for th in (0.3, 0.3 + np.pi, 0.3, 0.3 - np.pi)]
+    frames = [
+        detections.from_dicts(
+            [
+                {
+                    "cx": 100.0,
+                    "cy": 50.0,
+                    "w": 40.0,
+                    "h": 10.0,
+                    "theta": th,
+                    "cls": 0,
+                    "class_name": "shaft",
+                    "score": 0.9,
+                }
+            ]
+        )
+        for th in (0.3, 0.3 + np.pi, 0.3, 0.3 - np.pi)
+    ]
     state = _run(frames, cfg)
     (t,) = state.tracks
     assert t.hits == 4
@@ -86,9 +110,13 @@ def test_assignment_is_the_minimum_total_cost():
     # Tracks A (x=100) and B (x=120) move right by 11 px. Pairing the closest pair first
     # (B with 111) would leave A with 131; the optimal assignment keeps both identities.
     cfg = _cfg(birth_hits=1, max_centre_frac=0.8, min_iou=0.0)
-    state = _run([_dets([100.0, 50.0, 40.0, 20.0, 0.0, 0, 0.9], [120.0, 50.0, 40.0, 20.0, 0.0, 0, 0.9]),
-                  _dets([111.0, 50.0, 40.0, 20.0, 0.0, 0, 0.9], [131.0, 50.0, 40.0, 20.0, 0.0, 0, 0.9])],
-                 cfg)
+    state = _run(
+        [
+            _dets([100.0, 50.0, 40.0, 20.0, 0.0, 0, 0.9], [120.0, 50.0, 40.0, 20.0, 0.0, 0, 0.9]),
+            _dets([111.0, 50.0, 40.0, 20.0, 0.0, 0, 0.9], [131.0, 50.0, 40.0, 20.0, 0.0, 0, 0.9]),
+        ],
+        cfg,
+    )
     by_id = {t.track_id: t for t in state.tracks}
     assert sorted(by_id) == [0, 1]
     np.testing.assert_allclose(by_id[0].detection[0], 111.0)
@@ -99,8 +127,12 @@ def test_association_prefers_the_same_class():
     cfg = _cfg(birth_hits=1)
     state = _run([_dets([100.0, 50.0, 40.0, 20.0, 0.0, 0, 0.9])], cfg)
     # A class-1 detection exactly on the track (cost 0.5) and a class-0 one 4 px off (cost ≈ 0.28).
-    state = buffer.update(state, _dets([100.0, 50.0, 40.0, 20.0, 0.0, 1, 0.9],
-                                       [104.0, 50.0, 40.0, 20.0, 0.0, 0, 0.9]), 1, cfg)
+    state = buffer.update(
+        state,
+        _dets([100.0, 50.0, 40.0, 20.0, 0.0, 1, 0.9], [104.0, 50.0, 40.0, 20.0, 0.0, 0, 0.9]),
+        1,
+        cfg,
+    )
     by_id = {t.track_id: t for t in state.tracks}
     np.testing.assert_allclose(by_id[0].detection[0], 104.0)
     assert by_id[1].cls == 1 and by_id[1].hits == 1  # the other class started its own track
@@ -137,13 +169,19 @@ def test_one_frame_false_positive_dies_unconfirmed():
 
 def test_detections_at_or_below_xi_are_gated_out():
     cfg = _cfg(retention_threshold=0.3, birth_hits=1)
-    state = _run([_dets([100.0, 50.0, 40.0, 20.0, 0.0, 0, 0.3],
-                        [10.0, 10.0, 8.0, 4.0, 0.0, 0, 0.31])], cfg)
+    state = _run(
+        [_dets([100.0, 50.0, 40.0, 20.0, 0.0, 0, 0.3], [10.0, 10.0, 8.0, 4.0, 0.0, 0, 0.31])], cfg
+    )
     assert len(state.tracks) == 1 and state.tracks[0].box[0] == pytest.approx(10.0)
     assert state.counts["gated"] == 1
     # The live ξ from feedback overrides the configured one.
-    state = buffer.update(buffer.Tracks(), _dets([10.0, 10.0, 8.0, 4.0, 0.0, 0, 0.31]), 0, cfg,
-                          retention_threshold=0.5)
+    state = buffer.update(
+        buffer.Tracks(),
+        _dets([10.0, 10.0, 8.0, 4.0, 0.0, 0, 0.31]),
+        0,
+        cfg,
+        retention_threshold=0.5,
+    )
     assert state.tracks == () and state.counts["gated"] == 1
 
 
@@ -156,8 +194,20 @@ def test_confidence_is_the_best_confirmed_presence():
 
 
 def test_predictor_dicts_are_accepted_and_bad_rectangles_rejected():
-    d = detections.from_dicts([{"cx": 1.0, "cy": 2.0, "w": 3.0, "h": 4.0, "theta": 2.0, "cls": 1,
-                                "class_name": "plate", "score": 0.5}])
+    d = detections.from_dicts(
+        [
+            {
+                "cx": 1.0,
+                "cy": 2.0,
+                "w": 3.0,
+                "h": 4.0,
+                "theta": 2.0,
+                "cls": 1,
+                "class_name": "plate",
+                "score": 0.5,
+            }
+        ]
+    )
     np.testing.assert_allclose(d.boxes, [[1.0, 2.0, 3.0, 4.0, 2.0 - np.pi]])
     assert d.cls.tolist() == [1] and d.score.tolist() == [0.5]
     assert len(detections.from_dicts([])) == 0

@@ -97,12 +97,19 @@ def test_a_detection_far_from_its_track_is_held_back():
     state = buffer.Tracks()
     for i in range(3):
         state = buffer.update(state, _dets((100.0, 100.0, 12.0, 6.0, 0.2, 1, 0.9)), i, cfg.buffer)
-    turned = buffer.update(state, _dets((100.0, 100.0, 12.0, 6.0, 0.2 + 0.8, 1, 0.9)), 3, cfg.buffer)
+    turned = buffer.update(
+        state, _dets((100.0, 100.0, 12.0, 6.0, 0.2 + 0.8, 1, 0.9)), 3, cfg.buffer
+    )
     # The buffer still matched it (IoU of a 0.8 rad turn ≥ min_iou), but it disagrees with the track.
     assert turned.tracks[0].detection is not None
-    assert check.check_track(turned.tracks[0], TABLE, K, T, cfg.check).reason is Reason.TRACK_DISAGREES
+    assert (
+        check.check_track(turned.tracks[0], TABLE, K, T, cfg.check).reason is Reason.TRACK_DISAGREES
+    )
     shifted = buffer.update(state, _dets((108.0, 100.0, 12.0, 6.0, 0.2, 1, 0.9)), 3, cfg.buffer)
-    assert check.check_track(shifted.tracks[0], TABLE, K, T, cfg.check).reason is Reason.TRACK_DISAGREES
+    assert (
+        check.check_track(shifted.tracks[0], TABLE, K, T, cfg.check).reason
+        is Reason.TRACK_DISAGREES
+    )
 
 
 def test_outside_workspace_image_and_stroke():

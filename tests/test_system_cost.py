@@ -16,8 +16,14 @@ def _cfg(**over):
 
 
 def _stats(**over):
-    base = dict(inference_s=[0.04, 0.06], feedback_times_s=[0.0, 1.0, 2.0, 3.0], executed=10,
-                succeeded=8, released=20, called=15)
+    base = dict(
+        inference_s=[0.04, 0.06],
+        feedback_times_s=[0.0, 1.0, 2.0, 3.0],
+        executed=10,
+        succeeded=8,
+        released=20,
+        called=15,
+    )
     return cost.RunStats(**{**base, **over})
 
 
@@ -27,7 +33,9 @@ def test_hand_worked_cost():
     out = cost.system_cost(_stats(), _cfg(latency_ref_s=0.05, jitter_ref_s=0.005))
     assert out["t_inf_s"] == pytest.approx(0.05) and out["sigma_fb_s"] == 0.0
     assert out["term_latency"] == pytest.approx(0.5) and out["term_jitter"] == 0.0
-    assert out["term_failure"] == pytest.approx(0.2) and out["term_dead_call"] == pytest.approx(0.25)
+    assert out["term_failure"] == pytest.approx(0.2) and out["term_dead_call"] == pytest.approx(
+        0.25
+    )
     assert out["J_sys"] == pytest.approx(0.95 / 4)
 
 
@@ -63,10 +71,13 @@ def test_a_run_that_never_grasps_is_not_a_good_run():
     assert out["term_failure"] == 1.0 and out["term_dead_call"] == 1.0
 
 
-@pytest.mark.parametrize("over, msg", [
-    ({"succeeded": 11}, "inconsistent"),
-    ({"inference_s": []}, "at least one"),
-])
+@pytest.mark.parametrize(
+    "over, msg",
+    [
+        ({"succeeded": 11}, "inconsistent"),
+        ({"inference_s": []}, "at least one"),
+    ],
+)
 def test_bad_statistics_are_errors(over, msg):
     with pytest.raises(ValueError, match=msg):
         cost.system_cost(_stats(**over), _cfg())

@@ -21,19 +21,24 @@ def test_each_result_moves_the_thresholds_by_its_configured_amount():
     cfg.feedback.miss = (0.03, 0.02, 0.2)
     s0 = feedback.FeedbackState(score_threshold=0.4, retention_threshold=0.3)
     s1, changed = feedback.apply(cfg.feedback, s0, "miss", source="cam1")
-    assert s1.score_threshold == pytest.approx(0.43) and s1.retention_threshold == pytest.approx(0.32)
+    assert s1.score_threshold == pytest.approx(0.43) and s1.retention_threshold == pytest.approx(
+        0.32
+    )
     assert s1.priority_boost == {"cam1": pytest.approx(0.2)}
-    assert changed == {"score_threshold": (0.4, pytest.approx(0.43)),
-                       "retention_threshold": (0.3, pytest.approx(0.32)),
-                       "priority_boost[cam1]": (0.0, pytest.approx(0.2))}
+    assert changed == {
+        "score_threshold": (0.4, pytest.approx(0.43)),
+        "retention_threshold": (0.3, pytest.approx(0.32)),
+        "priority_boost[cam1]": (0.0, pytest.approx(0.2)),
+    }
     assert s0.score_threshold == 0.4 and dict(s0.priority_boost) == {}  # pure
 
 
 def test_a_success_relaxes_and_lets_the_boost_fade():
     cfg = get_config()
     cfg.feedback.success = (-0.01, 0.0, -0.1)
-    s0 = feedback.FeedbackState(score_threshold=0.5, retention_threshold=0.3,
-                                priority_boost={"cam0": 0.15})
+    s0 = feedback.FeedbackState(
+        score_threshold=0.5, retention_threshold=0.3, priority_boost={"cam0": 0.15}
+    )
     s1, changed = feedback.apply(cfg.feedback, s0, "success")
     assert s1.score_threshold == pytest.approx(0.49)
     assert s1.priority_boost["cam0"] == pytest.approx(0.05)

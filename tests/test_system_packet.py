@@ -28,8 +28,16 @@ def _down_camera(phi: float, height: float) -> tuple[np.ndarray, np.ndarray]:
 def _tilted_camera(tilt_deg: float, azimuth: float, roll: float, size: int = 320) -> dict:
     t = np.deg2rad(tilt_deg)
     eye = [0.6 * np.tan(t) * np.cos(azimuth), 0.6 * np.tan(t) * np.sin(azimuth), 0.6]
-    return {"eye": eye, "target": [0.0, 0.0, 0.0], "up": [np.cos(roll), np.sin(roll), 0.0],
-            "fov_deg": 50.0, "near": 0.05, "far": 2.0, "width": size, "height": size}
+    return {
+        "eye": eye,
+        "target": [0.0, 0.0, 0.0],
+        "up": [np.cos(roll), np.sin(roll), 0.0],
+        "fov_deg": 50.0,
+        "near": 0.05,
+        "far": 2.0,
+        "width": size,
+        "height": size,
+    }
 
 
 def _plane_depth(K, T, height: float, size: int) -> np.ndarray:
@@ -88,8 +96,10 @@ def test_round_trip_with_grasp_pose_to_pixels_on_tilted_cameras(tilt_deg):
         assert g.opening == pytest.approx(0.06, rel=5e-3)
         if tilt_deg <= 12.0:
             assert g.jaw == pytest.approx(0.02, rel=1e-2)
-        worst_paper = max(worst_paper, float(geometry.angle_difference(
-            box[4] + np.arctan2(T[1, 0], T[0, 0]), yaw)))
+        worst_paper = max(
+            worst_paper,
+            float(geometry.angle_difference(box[4] + np.arctan2(T[1, 0], T[0, 0]), yaw)),
+        )
     assert worst_paper > 0.1  # the paper's θ + atan2(r21, r11) is off by radians here
 
 
@@ -102,10 +112,16 @@ def test_depth_hole_at_the_centre_raises_before_any_position():
 
 
 def _packet() -> packet.TaskPacket:
-    g = packet.BaseGrasp(position=np.array([0.1, -0.2, 0.03]), closing=np.array([0.0, 1.0, 0.0]),
-                         yaw=float(np.pi / 2 - 1e-3), opening=0.05, jaw=0.02)
-    return packet.make_packet(g, cls=2, class_name="bracket", score=0.875, timestamp=12.5,
-                              track_id=7, frame_id=301)
+    g = packet.BaseGrasp(
+        position=np.array([0.1, -0.2, 0.03]),
+        closing=np.array([0.0, 1.0, 0.0]),
+        yaw=float(np.pi / 2 - 1e-3),
+        opening=0.05,
+        jaw=0.02,
+    )
+    return packet.make_packet(
+        g, cls=2, class_name="bracket", score=0.875, timestamp=12.5, track_id=7, frame_id=301
+    )
 
 
 def test_json_round_trip_is_exact_and_schema_valid():
@@ -114,21 +130,26 @@ def test_json_round_trip_is_exact_and_schema_valid():
     assert packet.from_json(text) == p
     d = json.loads(text)
     assert d["version"] == packet.SCHEMA_VERSION
-    assert set(packet.JSON_SCHEMA["required"]) == {f.name for f in dataclasses.fields(packet.TaskPacket)}
+    assert set(packet.JSON_SCHEMA["required"]) == {
+        f.name for f in dataclasses.fields(packet.TaskPacket)
+    }
     assert set(d) == set(packet.JSON_SCHEMA["properties"])
     json.dumps(packet.JSON_SCHEMA)  # the schema itself is JSON
 
 
-@pytest.mark.parametrize("change, field", [
-    ({"yaw": 2.0}, "yaw"),
-    ({"position": [0.0, 0.0]}, "position"),
-    ({"cls": 1.5}, "cls"),
-    ({"score": 1.2}, "score"),
-    ({"opening": 0.0}, "opening"),
-    ({"version": packet.SCHEMA_VERSION + 1}, "version"),
-    ({"timestamp": float("nan")}, "timestamp"),
-    ({"track_id": True}, "track_id"),
-])
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        ({"yaw": 2.0}, "yaw"),
+        ({"position": [0.0, 0.0]}, "position"),
+        ({"cls": 1.5}, "cls"),
+        ({"score": 1.2}, "score"),
+        ({"opening": 0.0}, "opening"),
+        ({"version": packet.SCHEMA_VERSION + 1}, "version"),
+        ({"timestamp": float("nan")}, "timestamp"),
+        ({"track_id": True}, "track_id"),
+    ],
+)
 def test_invalid_packets_are_rejected_naming_the_field(change, field):
     d = {**packet.to_dict(_packet()), **change}
     with pytest.raises(packet.PacketError, match=field):

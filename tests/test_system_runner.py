@@ -49,15 +49,20 @@ def test_one_target_released_once_at_the_known_point(tmp_path):
     assert sum(1 for r in rej if r["track_id"] == 1) == 1
     # Every log agrees with the summary.
     pk = _lines(tmp_path / "packets.jsonl")
-    assert len(pk) == 1 and packet_lib.from_json(json.dumps({k: v for k, v in pk[0].items()
-                                                            if k != "source_id"})) == p
+    assert (
+        len(pk) == 1
+        and packet_lib.from_json(json.dumps({k: v for k, v in pk[0].items() if k != "source_id"}))
+        == p
+    )
     assert len(rej) == sum(v for k, v in s["reasons"].items() if k != "released")
     assert s["reasons"]["released"] == 1
     assert len(_lines(tmp_path / "frames.jsonl")) == 8
     with open(tmp_path / "stats.json", encoding="utf-8") as f:
         assert json.load(f)["packets"] == 1
     assert s["latency_s"]["total_s"]["n"] == 8
-    assert s["cost"] is None and "jitter" in s["cost_missing"]  # no feedback: Eq. 17 cannot be scored
+    assert (
+        s["cost"] is None and "jitter" in s["cost_missing"]
+    )  # no feedback: Eq. 17 cannot be scored
     # Cache: 9 detections entered the buffer; those of frames 3..7 updated an already confirmed track.
     assert s["cache_hit_rate"] == pytest.approx(5 / 9)
 
@@ -72,8 +77,14 @@ def test_module_switches_of_the_ablation(tmp_path):
     assert sorted((p.frame_id, p.track_id) for p in res.packets) == [(0, 0), (0, 1)]
     cfg = _cfg()
     cfg.stream.use_feedback = False
-    res = runner.run(st.TableSource(6), st.FixedPredictor([GRASP], [0], [0.9]), cfg, str(tmp_path / "nofb"),
-                     executors=[st.AnswerAll("collision")], progress=False)
+    res = runner.run(
+        st.TableSource(6),
+        st.FixedPredictor([GRASP], [0], [0.9]),
+        cfg,
+        str(tmp_path / "nofb"),
+        executors=[st.AnswerAll("collision")],
+        progress=False,
+    )
     assert res.summary["feedback"]["collision"] == len(res.packets) == 4
     assert res.summary["thresholds"]["score_threshold"] == cfg.check.min_score
     assert all(not r["changed"] for r in res.feedback)
@@ -81,8 +92,13 @@ def test_module_switches_of_the_ablation(tmp_path):
 
 def test_depth_hole_gives_no_packet(tmp_path):
     pred = st.FixedPredictor([GRASP], [0], [0.9])
-    res = runner.run(st.TableSource(6, hole=lambda k: True, hole_at=GRASP[:2]), pred, _cfg(), str(tmp_path),
-                     progress=False)
+    res = runner.run(
+        st.TableSource(6, hole=lambda k: True, hole_at=GRASP[:2]),
+        pred,
+        _cfg(),
+        str(tmp_path),
+        progress=False,
+    )
     assert res.packets == []
     assert res.summary["reasons"]["depth_invalid"] == 6 - _cfg().check.min_hits + 1
     assert not os.path.getsize(tmp_path / "packets.jsonl")
@@ -101,13 +117,19 @@ def test_feedback_moves_thresholds_and_frees_the_target(tmp_path):
     want = min(cfg.check.min_score + n * cfg.feedback.miss[0], cfg.feedback.score_range[1])
     assert s["thresholds"]["score_threshold"] == pytest.approx(want)
     assert s["thresholds"]["priority_boost"]["cam0"] == pytest.approx(
-        min(n * cfg.feedback.miss[2], cfg.feedback.priority_boost_max))
+        min(n * cfg.feedback.miss[2], cfg.feedback.priority_boost_max)
+    )
     fb = _lines(tmp_path / "feedback.jsonl")
     assert len(fb) == n and all(r["result"] == "miss" for r in fb)
     assert fb[0]["changed"]["score_threshold"] == pytest.approx(
-        [cfg.check.min_score, cfg.check.min_score + cfg.feedback.miss[0]])
+        [cfg.check.min_score, cfg.check.min_score + cfg.feedback.miss[0]]
+    )
     # Every grasp failed: Eq. 17's failure term is 1, and every packet was called.
-    assert s["cost"]["p_succ"] == 0.0 and s["cost"]["term_failure"] == 1.0 and s["cost"]["r_call"] == 1.0
+    assert (
+        s["cost"]["p_succ"] == 0.0
+        and s["cost"]["term_failure"] == 1.0
+        and s["cost"]["r_call"] == 1.0
+    )
     assert 0.0 <= s["cost"]["J_sys"] <= 1.0
 
 
@@ -117,10 +139,13 @@ def test_bad_frame_is_dropped_and_counted(tmp_path):
             f = super().read(now)
             if f is not None and f.frame_id == 1:
                 import dataclasses
+
                 f = dataclasses.replace(f, rgb=f.rgb[..., 0])
             return f
 
-    res = runner.run(Gray(4), st.FixedPredictor([GRASP], [0], [0.9]), _cfg(), str(tmp_path), progress=False)
+    res = runner.run(
+        Gray(4), st.FixedPredictor([GRASP], [0], [0.9]), _cfg(), str(tmp_path), progress=False
+    )
     assert res.summary["drops"][runner.BAD_FRAME] == 1
     assert res.summary["frames_processed"] == 3
     bad = [r for r in _lines(tmp_path / "frames.jsonl") if r.get("dropped")]
@@ -135,8 +160,15 @@ def test_overload_bounded_queue_stale_dropped_no_packet_from_invalid_depth(tmp_p
     pred = st.FixedPredictor([GRASP], [0], [0.9], sleep_s=infer_s)
     ex = st.AnswerAll("skipped")  # frees the target at once: every valid frame may release
     n = 90
-    res = runner.run(st.TableSource(n, hole=invalid, hole_at=GRASP[:2]), pred, cfg, str(tmp_path),
-                     executors=[ex], rate_hz=2.0 / infer_s, progress=False)
+    res = runner.run(
+        st.TableSource(n, hole=invalid, hole_at=GRASP[:2]),
+        pred,
+        cfg,
+        str(tmp_path),
+        executors=[ex],
+        rate_hz=2.0 / infer_s,
+        progress=False,
+    )
     s = res.summary
     dropped = sum(s["drops"].values())
     assert s["frames_read"] == n
@@ -175,8 +207,14 @@ def test_packet_cap_sends_the_best_target_first_and_defers_the_rest(tmp_path):
     cfg.stream.max_packets_per_frame = 1
     second = (20.0, 44.0, 6.0, 3.0, -1.0)
     pred = st.FixedPredictor([second, GRASP], [0, 1], [0.7, 0.9])
-    res = runner.run(st.TableSource(5), pred, cfg, str(tmp_path), executors=[st.AnswerAll("skipped")],
-                     progress=False)
+    res = runner.run(
+        st.TableSource(5),
+        pred,
+        cfg,
+        str(tmp_path),
+        executors=[st.AnswerAll("skipped")],
+        progress=False,
+    )
     per_frame = [r["packets"] for r in res.frames]
     assert per_frame == [0, 0, 1, 1, 1]
     assert [p.track_id for p in res.packets] == [1, 1, 1]  # GRASP's track (score 0.9) every time

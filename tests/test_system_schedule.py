@@ -24,8 +24,13 @@ def _push_all(frames, cfg, state=None):
 
 
 def test_score_hand_worked():
-    cfg = _cfg(w_confidence=0.5, w_freshness=0.3, w_priority=0.2, freshness_decay_per_s=10.0,
-               prior_confidence=0.5)
+    cfg = _cfg(
+        w_confidence=0.5,
+        w_freshness=0.3,
+        w_priority=0.2,
+        freshness_decay_per_s=10.0,
+        prior_confidence=0.5,
+    )
     frames = (Frame(0, 1.0, "a", 0.0), Frame(1, 0.9, "b", 0.5))
     s = schedule.scores(frames, now=1.0, confidence={"b": 0.8}, boost={"b": 0.75}, cfg=cfg)
     # a: 0.5·0.5 (prior) + 0.3·e^0 + 0.2·0;  b: 0.5·0.8 + 0.3·e^(−1) + 0.2·min(0.5 + 0.75, 1).
@@ -44,8 +49,9 @@ def test_confidence_of_the_source_decides_between_equally_fresh_frames():
 
 
 def test_priority_can_outweigh_freshness():
-    cfg = _cfg(max_age_s=1.0, w_confidence=0.0, w_freshness=0.3, w_priority=0.7,
-               freshness_decay_per_s=1.0)
+    cfg = _cfg(
+        max_age_s=1.0, w_confidence=0.0, w_freshness=0.3, w_priority=0.7, freshness_decay_per_s=1.0
+    )
     state = _push_all([Frame(0, 0.9, "a", priority=1.0), Frame(1, 1.0, "b", priority=0.0)], cfg)
     assert schedule.select(state, 1.0, cfg)[1].frame_id == 0
     # With no priority weight the newer frame wins.
@@ -106,6 +112,11 @@ def test_state_is_not_mutated():
 @pytest.mark.parametrize("mu", [1.0, 10.0])
 def test_freshness_halves_every_ln2_over_mu(mu):
     cfg = _cfg(w_confidence=0.0, w_freshness=1.0, w_priority=0.0, freshness_decay_per_s=mu)
-    s = schedule.scores((Frame(0, 0.0), Frame(1, np.log(2) / mu)), now=np.log(2) / mu,
-                        confidence={}, boost={}, cfg=cfg)
+    s = schedule.scores(
+        (Frame(0, 0.0), Frame(1, np.log(2) / mu)),
+        now=np.log(2) / mu,
+        confidence={},
+        boost={},
+        cfg=cfg,
+    )
     np.testing.assert_allclose(s, [0.5, 1.0], atol=1e-12)

@@ -25,8 +25,9 @@ def _write_folder(folder, n=3, camera=True):
         cv2.imwrite(str(folder / f"f{k:03d}_depth.png"), depth_mm)
     if camera:
         K, T = st.camera()
-        (folder / "camera.json").write_text(json.dumps({"K": K.tolist(), "T_base_cam": T.tolist(),
-                                                        "source_id": "left"}))
+        (folder / "camera.json").write_text(
+            json.dumps({"K": K.tolist(), "T_base_cam": T.tolist(), "source_id": "left"})
+        )
     return folder
 
 
@@ -36,7 +37,11 @@ def test_folder_source_reads_frames_camera_and_metres(tmp_path):
     K, T = st.camera()
     frames = [src.read(float(k)) for k in range(3)]
     assert src.read(3.0) is None
-    assert [f.frame_id for f in frames] == [0, 1, 2] and [f.timestamp for f in frames] == [0.0, 1.0, 2.0]
+    assert [f.frame_id for f in frames] == [0, 1, 2] and [f.timestamp for f in frames] == [
+        0.0,
+        1.0,
+        2.0,
+    ]
     for k, f in enumerate(frames):
         np.testing.assert_array_equal(f.K, K)
         np.testing.assert_array_equal(f.T_base_cam, T)
@@ -49,8 +54,9 @@ def test_folder_source_loops_and_runs_through_the_runner(tmp_path):
     folder = _write_folder(tmp_path / "frames", n=2)
     src = sources.FolderSource(str(folder), loop=True)
     pred = st.FixedPredictor([(40.0, 24.0, 8.0, 4.0, 0.3)], [0], [0.9])
-    res = runner.run(src, pred, system_config.get_config(), str(tmp_path / "out"), max_frames=5,
-                     progress=False)
+    res = runner.run(
+        src, pred, system_config.get_config(), str(tmp_path / "out"), max_frames=5, progress=False
+    )
     assert res.summary["frames_read"] == res.summary["frames_processed"] == 5
     assert len(res.packets) == 1  # looped frames are new frames of the same target: one packet
     assert res.packets[0].position[2] == pytest.approx(st.HEIGHT_M - 0.600, abs=2e-3)
@@ -60,7 +66,9 @@ def test_folder_source_errors_name_the_problem(tmp_path):
     with pytest.raises(FileNotFoundError, match="camera.json"):
         sources.FolderSource(str(_write_folder(tmp_path / "nocam", camera=False)))
     bad = _write_folder(tmp_path / "badcam")
-    (bad / "camera.json").write_text(json.dumps({"K": np.eye(3).tolist(), "T_base_cam": (2 * np.eye(4)).tolist()}))
+    (bad / "camera.json").write_text(
+        json.dumps({"K": np.eye(3).tolist(), "T_base_cam": (2 * np.eye(4)).tolist()})
+    )
     with pytest.raises(ValueError, match="rigid"):
         sources.FolderSource(str(bad))
     nodepth = _write_folder(tmp_path / "nodepth", n=1)
@@ -84,8 +92,15 @@ def test_synthetic_cell_closed_loop_lifts_parts_and_feeds_back(tmp_path):
     cell = sources.SyntheticCell(scenes, seed=0, cell_cfg=cfg.cell)
     parts0 = len(cell.bodies)
     tap = st.TruthTap(cell)
-    res = runner.run(tap, st.OraclePredictor(tap), cfg, str(tmp_path), executors=[cell], max_frames=14,
-                     progress=False)
+    res = runner.run(
+        tap,
+        st.OraclePredictor(tap),
+        cfg,
+        str(tmp_path),
+        executors=[cell],
+        max_frames=14,
+        progress=False,
+    )
     s = res.summary
     log = cell.log
     assert s["executed"] == len(log) >= 2
@@ -95,7 +110,9 @@ def test_synthetic_cell_closed_loop_lifts_parts_and_feeds_back(tmp_path):
     assert s["executors"]["SyntheticCell"]["executed"] == len(log)
     # Every frame shows the parts left after the lifts of the frames before it.
     lifts = [r["frame_id"] for r in res.feedback if r["result"] == "success"]
-    assert [f["parts"] for f in tap.frames] == [parts0 - sum(k < f["frame_id"] for k in lifts) for f in tap.frames]
+    assert [f["parts"] for f in tap.frames] == [
+        parts0 - sum(k < f["frame_id"] for k in lifts) for f in tap.frames
+    ]
     if lifted == parts0:  # a cleared scene ends a one-scene cell
         assert s["executors"]["SyntheticCell"]["scenes_cleared"] == 1 and s["frames_read"] < 14
     # Executed packets were released by the check (after min_hits frames), one per executed frame at most.

@@ -18,8 +18,13 @@ pytestmark = pytest.mark.xdist_group("predict")
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "jgrasp.app.cli", *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "jgrasp.app.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_stream_on_a_folder_writes_the_logs(tmp_path, capsys):
@@ -40,7 +45,12 @@ def test_stream_on_a_folder_writes_the_logs(tmp_path, capsys):
 
 
 def test_stream_with_an_unknown_source_is_one_line(tmp_path):
-    r = _cli("stream", "--config=experiments/tiny.py", f"--ckpt={tmp_path}", f"--source={tmp_path / 'nope'}")
+    r = _cli(
+        "stream",
+        "--config=experiments/tiny.py",
+        f"--ckpt={tmp_path}",
+        f"--source={tmp_path / 'nope'}",
+    )
     assert r.returncode == 2
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("jgrasp stream: error:") and "nope" in last

@@ -37,13 +37,22 @@ def test_subscriber_receives_every_packet_as_valid_json(tmp_path):
         try:
             assert transport.wait_for_subscriber(5.0)
             # Two sources, so the envelope's source id is checked too.
-            res_a = runner.run(st.TableSource(5, source_id="camA"), st.FixedPredictor([GRASP], [2], [0.9]),
-                               system_config.get_config(), str(tmp_path / "a"), executors=[transport],
-                               progress=False)
-            res_b = runner.run(st.TableSource(4, source_id="camB"),
-                               st.FixedPredictor([GRASP, (20.0, 20.0, 6.0, 3.0, -1.0)], [2, 4], [0.9, 0.8]),
-                               system_config.get_config(), str(tmp_path / "b"), executors=[transport],
-                               progress=False)
+            res_a = runner.run(
+                st.TableSource(5, source_id="camA"),
+                st.FixedPredictor([GRASP], [2], [0.9]),
+                system_config.get_config(),
+                str(tmp_path / "a"),
+                executors=[transport],
+                progress=False,
+            )
+            res_b = runner.run(
+                st.TableSource(4, source_id="camB"),
+                st.FixedPredictor([GRASP, (20.0, 20.0, 6.0, 3.0, -1.0)], [2, 4], [0.9, 0.8]),
+                system_config.get_config(),
+                str(tmp_path / "b"),
+                executors=[transport],
+                progress=False,
+            )
             got = []
             for _ in range(len(res_a.packets) + len(res_b.packets)):
                 assert sub.poll(TIMEOUT_MS, zmq.POLLIN), f"only {len(got)} packets arrived"
@@ -76,16 +85,31 @@ def test_feedback_round_trip_over_push_pull(tmp_path):
                 _, source, body = sub.recv_multipart()
                 p = packet_lib.from_json(body.decode())
                 seen.append(p)
-                push.send(json.dumps({"track_id": p.track_id, "frame_id": p.frame_id,
-                                      "source_id": source.decode(), "result": "success"}).encode())
+                push.send(
+                    json.dumps(
+                        {
+                            "track_id": p.track_id,
+                            "frame_id": p.frame_id,
+                            "source_id": source.decode(),
+                            "result": "success",
+                        }
+                    ).encode()
+                )
 
     try:
         assert transport.wait_for_subscriber(5.0)
         thread = threading.Thread(target=executor, daemon=True)
         thread.start()
         cfg = system_config.get_config()
-        res = runner.run(st.TableSource(12), st.FixedPredictor([GRASP], [0], [0.9]), cfg, str(tmp_path),
-                         executors=[transport], drain_s=5.0, progress=False)
+        res = runner.run(
+            st.TableSource(12),
+            st.FixedPredictor([GRASP], [0], [0.9]),
+            cfg,
+            str(tmp_path),
+            executors=[transport],
+            drain_s=5.0,
+            progress=False,
+        )
         stop.set()
         thread.join(timeout=5.0)
         assert not thread.is_alive()
@@ -99,7 +123,11 @@ def test_feedback_round_trip_over_push_pull(tmp_path):
     assert len(res.packets) >= 1 and seen == res.packets
     assert s["feedback"]["success"] == len(res.packets) and s["in_flight_at_end"] == 0
     assert s["thresholds"]["score_threshold"] == pytest.approx(
-        max(cfg.check.min_score + len(res.packets) * cfg.feedback.success[0], cfg.feedback.score_range[0]))
+        max(
+            cfg.check.min_score + len(res.packets) * cfg.feedback.success[0],
+            cfg.feedback.score_range[0],
+        )
+    )
     assert s["executors"]["ZmqTransport"]["feedback_received"] == len(res.packets)
 
 
@@ -110,8 +138,12 @@ def test_malformed_feedback_is_counted_not_fatal():
         push.setsockopt(zmq.LINGER, 0)
         push.connect(transport.feedback_endpoint)
         good = {"track_id": 1, "frame_id": 2, "source_id": "cam0", "result": "slip"}
-        for msg in (b"not json", json.dumps({"track_id": 1}).encode(),
-                    json.dumps({**good, "result": "exploded"}).encode(), json.dumps(good).encode()):
+        for msg in (
+            b"not json",
+            json.dumps({"track_id": 1}).encode(),
+            json.dumps({**good, "result": "exploded"}).encode(),
+            json.dumps(good).encode(),
+        ):
             push.send(msg)
         got = []
         for _ in range(100):  # bounded: messages arrive within milliseconds on loopback

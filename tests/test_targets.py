@@ -5,7 +5,9 @@ import numpy as np
 from data_pipeline import targets
 from jgrasp.core import grid
 
-SIZE = 64  # levels: 8x8 (stride 8, locations 0..63), 4x4 (stride 16, 64..79), 2x2 (stride 32, 80..83)
+SIZE = (
+    64  # levels: 8x8 (stride 8, locations 0..63), 4x4 (stride 16, 64..79), 2x2 (stride 32, 80..83)
+)
 
 
 def _encode(grasps, quality=None, weight=None, classes=None, att=None, **kw):
@@ -17,7 +19,9 @@ def _encode(grasps, quality=None, weight=None, classes=None, att=None, **kw):
         np.ones(n) if quality is None else np.asarray(quality, np.float64),
         np.ones(n) if weight is None else np.asarray(weight, np.float64),
         np.zeros((SIZE, SIZE), np.float32) if att is None else att,
-        SIZE, **kw)
+        SIZE,
+        **kw,
+    )
 
 
 def test_shapes_match_the_grid():
@@ -25,7 +29,13 @@ def test_shapes_match_the_grid():
     p = grid.num_locations(SIZE)
     assert p == 84
     assert {k: v.shape for k, v in t.items()} == {
-        "obj": (p,), "cls": (p,), "box": (p, 4), "angle": (p, 2), "weight": (p,), "att": (p,)}
+        "obj": (p,),
+        "cls": (p,),
+        "box": (p, 4),
+        "angle": (p, 2),
+        "weight": (p,),
+        "att": (p,),
+    }
     assert t["obj"].sum() == 0 and (t["angle"] == [0, 1]).all()
 
 
@@ -83,8 +93,13 @@ def test_conflict_keeps_higher_quality_then_smaller_area():
 def test_grasps_per_object_keeps_objectness_on_each_objects_best_grasps():
     # Object 0: three grasps of quality 0.5 / 0.9 / 0.7 in separate cells; object 1: two grasps.
     # Grasp 3's centre is outside the image, so object 1's best *inside* grasp (4) is its positive.
-    g = [[4.0, 4.0, 8.0, 4.0, 0.0], [28.0, 4.0, 8.0, 4.0, 0.0], [52.0, 4.0, 8.0, 4.0, 0.3],
-         [70.0, 40.0, 8.0, 4.0, 0.0], [28.0, 44.0, 8.0, 4.0, 0.0]]
+    g = [
+        [4.0, 4.0, 8.0, 4.0, 0.0],
+        [28.0, 4.0, 8.0, 4.0, 0.0],
+        [52.0, 4.0, 8.0, 4.0, 0.3],
+        [70.0, 40.0, 8.0, 4.0, 0.0],
+        [28.0, 44.0, 8.0, 4.0, 0.0],
+    ]
     quality, owner, classes = [0.5, 0.9, 0.7, 1.0, 0.2], np.array([0, 0, 0, 1, 1]), [1, 1, 1, 2, 2]
     every = _encode(g, quality=quality, classes=classes, grasp_object=owner)
     # Grasps 0, 1, 2 and 4 claim 3 cells each; e.g. grasp 0 at (4, 4): fx = fy = 0.5 -> cell (0, 0)
@@ -99,7 +114,9 @@ def test_grasps_per_object_keeps_objectness_on_each_objects_best_grasps():
     for key in ("cls", "box", "angle", "weight"):
         np.testing.assert_array_equal(best[key], every[key], err_msg=key)
     two = _encode(g, quality=quality, classes=classes, grasp_object=owner, grasps_per_object=2)
-    np.testing.assert_array_equal(np.flatnonzero(two["obj"]), sorted(cells[1] + cells[2] + cells[4]))
+    np.testing.assert_array_equal(
+        np.flatnonzero(two["obj"]), sorted(cells[1] + cells[2] + cells[4])
+    )
     with np.testing.assert_raises(ValueError):
         _encode(g, grasps_per_object=1)
 
@@ -130,8 +147,12 @@ def test_attention_target_is_visibility_on_visible_pixels_area_averaged():
 
 
 def test_max_gt_pads_the_ground_truth_in_claim_order_and_leaves_the_grid_targets_alone():
-    grasps = [[19.0, 29.0, 16.0, 8.0, 0.1], [40.0, 10.0, 12.0, 6.0, -0.4], [70.0, 10.0, 9.0, 9.0, 0.0],
-              [30.0, 30.0, 20.0, 4.0, 1.0]]  # the third is outside the image
+    grasps = [
+        [19.0, 29.0, 16.0, 8.0, 0.1],
+        [40.0, 10.0, 12.0, 6.0, -0.4],
+        [70.0, 10.0, 9.0, 9.0, 0.0],
+        [30.0, 30.0, 20.0, 4.0, 1.0],
+    ]  # the third is outside the image
     kw = dict(quality=[0.5, 1.0, 1.0, 0.5], weight=[0.9, 0.1, 0.8, 0.6], classes=[1, 2, 3, 4])
     plain = _encode(grasps, **kw)
     t = _encode(grasps, max_gt=5, **kw)

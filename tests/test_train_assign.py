@@ -32,7 +32,9 @@ def test_candidates_inside_the_rectangle_and_reachable_by_the_offset():
     # (20 or 28 px) are inside the 30 px square. Stride 16: x, y in {0, 1} (centres 8, 24 px).
     # Stride 32: only cell (0, 0) (the centre 48 px of cell 1 is outside).
     square = [21.0, 22.0, 30.0, 30.0, 0.0]
-    expected = {loc(8, x, y) for x in (2, 3) for y in (2, 3)} | {loc(16, x, y) for x in (0, 1) for y in (0, 1)}
+    expected = {loc(8, x, y) for x in (2, 3) for y in (2, 3)} | {
+        loc(16, x, y) for x in (0, 1) for y in (0, 1)
+    }
     assert _cands(square) == expected | {loc(32, 0, 0)}
     # A 1 px thin rectangle covers no cell centre: only the cell holding its centre, on each level.
     assert _cands([44.3, 44.6, 40.0, 1.0, 0.0]) == {loc(8, 5, 5), loc(16, 2, 2), loc(32, 1, 1)}
@@ -45,8 +47,15 @@ def test_candidates_inside_the_rectangle_and_reachable_by_the_offset():
 
 def _run(scores, pred_box, gt_box, gt_cls, gt_valid, topk, alpha, beta):
     f = jax.jit(lambda *a: assign.task_aligned(*a, topk=topk, alpha=alpha, beta=beta))
-    out = f(jnp.asarray(scores, jnp.float32), jnp.asarray(pred_box, jnp.float32), CELL_XY, STRIDE,
-            jnp.asarray(gt_box, jnp.float32), jnp.asarray(gt_cls, jnp.int32), jnp.asarray(gt_valid))
+    out = f(
+        jnp.asarray(scores, jnp.float32),
+        jnp.asarray(pred_box, jnp.float32),
+        CELL_XY,
+        STRIDE,
+        jnp.asarray(gt_box, jnp.float32),
+        jnp.asarray(gt_cls, jnp.int32),
+        jnp.asarray(gt_valid),
+    )
     return [np.asarray(x) for x in out]
 
 
@@ -64,13 +73,15 @@ def test_topk_by_score_and_conflicts_go_to_the_larger_metric():
     scores[loc(8, 7, 7), :] = 1.0  # high score but a candidate of neither: never positive
     pred = np.tile(np.asarray(A, np.float32), (P, 1))
     gt = [A, E, A]
-    positive, index, metric = _run(scores, pred, gt, [0, 1, 0], [True, True, False], topk=2, alpha=1.0,
-                                   beta=0.0)
+    positive, index, metric = _run(
+        scores, pred, gt, [0, 1, 0], [True, True, False], topk=2, alpha=1.0, beta=0.0
+    )
     # A's top 2: (2,2) 0.9 and (3,3) 0.8; E's: (3,3) 0.95 and stride-16 (1,1) 0.7; (3,3) goes to E.
     assert set(np.flatnonzero(positive).tolist()) == {loc(8, 2, 2), loc(8, 3, 3), loc(16, 1, 1)}
     assert index[loc(8, 2, 2)] == 0 and index[loc(8, 3, 3)] == 1 and index[loc(16, 1, 1)] == 1
-    np.testing.assert_allclose(metric[[loc(8, 2, 2), loc(8, 3, 3), loc(16, 1, 1)]], [0.9, 0.95, 0.7],
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        metric[[loc(8, 2, 2), loc(8, 3, 3), loc(16, 1, 1)]], [0.9, 0.95, 0.7], rtol=1e-6
+    )
     assert not np.any(index == 2)  # the padded gt takes nothing
     assert metric[~positive].max() == 0.0
 

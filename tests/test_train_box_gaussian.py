@@ -18,7 +18,14 @@ def _doubled(theta):
 def _args(box1, box2):
     """Two (cx, cy, w, h, θ) rectangles -> the six ``[..., 2]`` arguments."""
     b1, b2 = np.asarray(box1, np.float32), np.asarray(box2, np.float32)
-    return (b1[..., :2], b1[..., 2:4], _doubled(b1[..., 4]), b2[..., :2], b2[..., 2:4], _doubled(b2[..., 4]))
+    return (
+        b1[..., :2],
+        b1[..., 2:4],
+        _doubled(b1[..., 4]),
+        b2[..., :2],
+        b2[..., 2:4],
+        _doubled(b2[..., 4]),
+    )
 
 
 def _sigma_ref(w, h, theta, k):
@@ -32,7 +39,9 @@ def probiou_ref(box1, box2):
     s2 = _sigma_ref(*box2[2:5], 1 / 12)
     s = 0.5 * (s1 + s2)
     dm = np.asarray(box1[:2], np.float64) - np.asarray(box2[:2], np.float64)
-    b = dm @ np.linalg.inv(s) @ dm / 8 + 0.5 * np.log(np.linalg.det(s) / np.sqrt(np.linalg.det(s1) * np.linalg.det(s2)))
+    b = dm @ np.linalg.inv(s) @ dm / 8 + 0.5 * np.log(
+        np.linalg.det(s) / np.sqrt(np.linalg.det(s1) * np.linalg.det(s2))
+    )
     return 1.0 - np.sqrt(1.0 - np.exp(-b))
 
 
@@ -42,7 +51,9 @@ def kld_ref(pred, target):
     st = _sigma_ref(*target[2:5], 0.25)
     dm = np.asarray(pred[:2], np.float64) - np.asarray(target[:2], np.float64)
     inv = np.linalg.inv(sp)
-    d = 0.5 * (dm @ inv @ dm + np.trace(inv @ st) + np.log(np.linalg.det(sp) / np.linalg.det(st)) - 2.0)
+    d = 0.5 * (
+        dm @ inv @ dm + np.trace(inv @ st) + np.log(np.linalg.det(sp) / np.linalg.det(st)) - 2.0
+    )
     return 1.0 - 1.0 / (1.0 + np.log1p(np.sqrt(max(d, 0.0))))
 
 
@@ -87,8 +98,15 @@ def test_grows_with_centre_offset_and_angle_error():
 
 def test_matches_float64_reference_and_is_scale_invariant():
     rng = np.random.default_rng(0)
-    a = np.column_stack([rng.uniform(-5, 5, 50), rng.uniform(-5, 5, 50), rng.uniform(1, 30, 50),
-                         rng.uniform(1, 30, 50), rng.uniform(-np.pi, np.pi, 50)])
+    a = np.column_stack(
+        [
+            rng.uniform(-5, 5, 50),
+            rng.uniform(-5, 5, 50),
+            rng.uniform(1, 30, 50),
+            rng.uniform(1, 30, 50),
+            rng.uniform(-np.pi, np.pi, 50),
+        ]
+    )
     b = a + np.column_stack([rng.normal(0, 3, (50, 2)), np.zeros((50, 2)), rng.normal(0, 0.5, 50)])
     b[:, 2:4] = a[:, 2:4] * rng.uniform(0.5, 2.0, (50, 2))
     got = np.asarray(bg.probiou(*_args(a, b)))

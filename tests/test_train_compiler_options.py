@@ -21,12 +21,18 @@ BOGUS = {"xla_jgrasp_no_such_option": True}  # XLA refuses unknown options: proo
 def _step(mode="pmap", options=None):
     model = ts.TinyDetector()
     optimizer = st.make_optimizer(ts.optim_cfg(), 10)
-    forward = sp.make_loss_fn(model, ts.tiny_loss, ts.loss_cfg(), ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3)))
+    forward = sp.make_loss_fn(
+        model, ts.tiny_loss, ts.loss_cfg(), ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3))
+    )
     parallel = sp.Parallel(mode, tuple(jax.local_devices()[:1]), compiler_options=options)
-    fn = parallel.wrap(sp.make_train_step(forward, optimizer, ema_decay=None, lr_shape=lambda c: 1.0,
-                                          reduce=parallel.reduce))
-    state = st.create_train_state(model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3), ts.loss_cfg(),
-                                  ema=False)
+    fn = parallel.wrap(
+        sp.make_train_step(
+            forward, optimizer, ema_decay=None, lr_shape=lambda c: 1.0, reduce=parallel.reduce
+        )
+    )
+    state = st.create_train_state(
+        model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3), ts.loss_cfg(), ema=False
+    )
     return parallel, fn, jax.device_get(state)
 
 
@@ -67,7 +73,9 @@ def test_pmap_step_with_options_trains_like_the_plain_step_and_compiles_once_per
     # a second batch shape (a crop phase ending) compiles a second executable, then reuses it
     device_state = parallel.put_state(got)
     for _ in range(2):
-        device_state, _ = fast(device_state, parallel.put_batch(ts.batch(5, b=2)), jax.random.key(1))
+        device_state, _ = fast(
+            device_state, parallel.put_batch(ts.batch(5, b=2)), jax.random.key(1)
+        )
     assert fast.num_executables == 2
 
 
@@ -80,7 +88,9 @@ def test_setup_passes_fast_compile_to_the_train_and_eval_steps(monkeypatch):
     config.train.fast_compile = True
     program = TrainProgram.create(config)
     assert program.parallel.compiler_options == BOGUS
-    state = program.init_state(program.keys(config.seed)[0], None)  # init keeps XLA's defaults: no error here
+    state = program.init_state(
+        program.keys(config.seed)[0], None
+    )  # init keeps XLA's defaults: no error here
     batch = jax.tree.map(lambda x: x[:1], {k: _tiny_batch(config)[k] for k in sp.TRAIN_KEYS})
     with pytest.raises(Exception, match="xla_jgrasp_no_such_option"):
         program.eval_step()(state.params, state.loss_weights, batch)

@@ -13,8 +13,10 @@ from tests.helpers import train_standin as ts
 
 def _tree(rng, lead=()):
     return {
-        "conv": {"kernel": rng.normal(size=(*lead, 3, 3, 2, 4)).astype(np.float32),
-                 "bias": rng.normal(size=(*lead, 4)).astype(np.float32)},
+        "conv": {
+            "kernel": rng.normal(size=(*lead, 3, 3, 2, 4)).astype(np.float32),
+            "bias": rng.normal(size=(*lead, 4)).astype(np.float32),
+        },
         "norm": {"scale": rng.normal(size=(*lead, 4)).astype(np.float32)},
         "dense": {"kernel": rng.normal(size=(*lead, 4, 5)).astype(np.float32)},
         "gain": rng.normal(size=lead).astype(np.float32),  # a scalar parameter
@@ -58,8 +60,11 @@ def test_gradient_through_unravel_is_the_raveled_tree_gradient():
     layout = ParamLayout.from_tree(tree)
 
     def loss(t):
-        return (jnp.sum(t["conv"]["kernel"] ** 2) + jnp.sum(jnp.sin(t["conv"]["bias"]) * t["norm"]["scale"])
-                + jnp.sum(t["dense"]["kernel"]) * t["gain"])
+        return (
+            jnp.sum(t["conv"]["kernel"] ** 2)
+            + jnp.sum(jnp.sin(t["conv"]["bias"]) * t["norm"]["scale"])
+            + jnp.sum(t["dense"]["kernel"]) * t["gain"]
+        )
 
     flat_grad = jax.grad(lambda f: loss(layout.unravel(f)))(layout.ravel(tree))
     tree_grad = layout.ravel(jax.grad(loss)(tree))
@@ -74,8 +79,16 @@ def test_of_model_matches_init_and_state_round_trip():
     layout = ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3))
     params = model.init(jax.random.key(0), jnp.zeros((1, ts.SIZE, ts.SIZE, 3)))["params"]
     assert jax.tree.structure(layout.unravel(layout.ravel(params))) == jax.tree.structure(params)
-    state = jax.device_get(st.create_train_state(model, st.make_optimizer(ts.optim_cfg(), 10), jax.random.key(0),
-                                                 (ts.SIZE, ts.SIZE, 3), ts.loss_cfg(), ema=True))
+    state = jax.device_get(
+        st.create_train_state(
+            model,
+            st.make_optimizer(ts.optim_cfg(), 10),
+            jax.random.key(0),
+            (ts.SIZE, ts.SIZE, 3),
+            ts.loss_cfg(),
+            ema=True,
+        )
+    )
     tree_state = layout.tree_state(state)
     assert jax.tree.structure(tree_state.params) == jax.tree.structure(params)
     again = layout.flat_state(tree_state)

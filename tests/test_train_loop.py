@@ -67,7 +67,9 @@ def tiny_config(data_root: str, workdir: str, num_workers: int = 0):
 
 def params_hash(params) -> str:
     h = hashlib.sha256()
-    for path, leaf in sorted(jax.tree_util.tree_leaves_with_path(params), key=lambda kv: str(kv[0])):
+    for path, leaf in sorted(
+        jax.tree_util.tree_leaves_with_path(params), key=lambda kv: str(kv[0])
+    ):
         h.update(str(path).encode())
         h.update(np.ascontiguousarray(leaf).tobytes())
     return h.hexdigest()
@@ -82,7 +84,13 @@ def reference_run(cache_dir, data_root, scratch):
 
 def test_tiny_end_to_end_writes_everything_and_loads_back(reference_run):
     workdir, result = reference_run
-    for name in ("config.json", "run_info.json", "dataset_manifest.json", "metrics.jsonl", "curves.png"):
+    for name in (
+        "config.json",
+        "run_info.json",
+        "dataset_manifest.json",
+        "metrics.jsonl",
+        "curves.png",
+    ):
         assert os.path.exists(os.path.join(workdir, name)), name
     info = json.load(open(os.path.join(workdir, "run_info.json")))
     assert info["packages"]["jax"] == jax.__version__
@@ -93,12 +101,17 @@ def test_tiny_end_to_end_writes_everything_and_loads_back(reference_run):
     steps = checkpoint.checkpoint_steps(workdir)
     kept = sorted(int(d) for d in os.listdir(os.path.join(workdir, "ckpt")) if d.isdigit())
     assert steps["latest"] == STEPS and kept == [2, 4, 6, 8]
-    best = min(kept, key=lambda s: [r["val/loss"] for r in records if r["step"] == s and "val/loss" in r][0])
+    best = min(
+        kept,
+        key=lambda s: [r["val/loss"] for r in records if r["step"] == s and "val/loss" in r][0],
+    )
     assert steps["best"] == best
     params, config = checkpoint.load_params(os.path.join(workdir, "ckpt", str(STEPS)))
     assert config.train.steps == STEPS and config.model.variant == "n"
     assert params_hash(params) == params_hash(result["layout"].unravel(result["state"].params))
-    assert set(params) == set(result["layout"].unravel(result["state"].params))  # the model's named tree
+    assert set(params) == set(
+        result["layout"].unravel(result["state"].params)
+    )  # the model's named tree
     with pytest.raises(FileNotFoundError, match="not a run directory"):
         checkpoint.load_params(os.path.join(workdir, "tb"))
 
@@ -111,7 +124,9 @@ def test_two_runs_are_bitwise_identical(reference_run, data_root, scratch):
 
 
 @pytest.mark.parametrize("num_workers", [0, 1], ids=["in-process-data", "grain-worker"])
-def test_sigkill_then_resume_ends_bitwise_equal(reference_run, data_root, cache_dir, scratch, num_workers):
+def test_sigkill_then_resume_ends_bitwise_equal(
+    reference_run, data_root, cache_dir, scratch, num_workers
+):
     """Killed and resumed (with the data read in-process or by a grain worker process) == uninterrupted."""
     reference_dir, reference = reference_run
     workdir = os.path.join(scratch, f"killed-{num_workers}")
@@ -127,19 +142,32 @@ def test_sigkill_then_resume_ends_bitwise_equal(reference_run, data_root, cache_
         "checkpoint.save = killing_save\n"
         f"loop.train(tiny_config({data_root!r}, {workdir!r}, {num_workers}))"
     )
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": cache_dir, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-           "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0", "JAX_PLATFORMS": "cpu"}
+    env = {
+        **os.environ,
+        "JAX_COMPILATION_CACHE_DIR": cache_dir,
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+        "JAX_PLATFORMS": "cpu",
+    }
     # Own process group: the kill takes the run's grain worker processes with it (orphaned
     # workers of a SIGKILLed parent do not exit by themselves).
-    proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script],
+        cwd=ROOT,
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         _, stderr = proc.communicate(timeout=600)
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         _, stderr = proc.communicate()
     stderr = stderr.decode()[-2000:]
-    assert proc.returncode == -signal.SIGKILL, f"the run was not killed (exit {proc.returncode}):\n{stderr}"
+    assert proc.returncode == -signal.SIGKILL, (
+        f"the run was not killed (exit {proc.returncode}):\n{stderr}"
+    )
     killed_at = checkpoint.checkpoint_steps(workdir)["latest"]
     assert killed_at == 2
     logged = [json.loads(line)["step"] for line in open(os.path.join(workdir, "metrics.jsonl"))]
@@ -147,9 +175,13 @@ def test_sigkill_then_resume_ends_bitwise_equal(reference_run, data_root, cache_
 
     resumed = loop.train(tiny_config(data_root, workdir, num_workers))
     for step in range(killed_at, STEPS + 1, 2):  # the first step that differs, if any
-        a, _ = checkpoint.load_params(os.path.join(reference_dir, "ckpt", str(step)), prefer_ema=False)
+        a, _ = checkpoint.load_params(
+            os.path.join(reference_dir, "ckpt", str(step)), prefer_ema=False
+        )
         b, _ = checkpoint.load_params(os.path.join(workdir, "ckpt", str(step)), prefer_ema=False)
-        assert params_hash(a) == params_hash(b), f"resumed from step {killed_at}, differs at step {step}"
+        assert params_hash(a) == params_hash(b), (
+            f"resumed from step {killed_at}, differs at step {step}"
+        )
     assert params_hash(resumed["state"].params) == params_hash(reference["state"].params)
     assert int(resumed["state"].step) == STEPS
     # The redone steps are logged once: metrics.jsonl has each step once, in order.
@@ -158,8 +190,11 @@ def test_sigkill_then_resume_ends_bitwise_equal(reference_run, data_root, cache_
     assert train_steps == sorted(set(train_steps)) and train_steps[-1] == STEPS
 
 
-def test_crop_then_whole_frame_run_resumes_bitwise_across_the_switch(reference_run, data_root, scratch):
+def test_crop_then_whole_frame_run_resumes_bitwise_across_the_switch(
+    reference_run, data_root, scratch
+):
     """``data.train_crop``: crops for the first half (steps 1-4), whole frames after; resumable exactly."""
+
     def config(workdir):
         c = tiny_config(data_root, workdir)
         c.data.train_crop = 32
@@ -204,7 +239,9 @@ def test_bfloat16_compute_trains_with_float32_state(reference_run, data_root, sc
     assert all(np.isfinite(np.asarray(x)).all() for x in leaves)
     # bf16 really ran (not identical to float32) and trains like it (same loss to a few %).
     assert params_hash(result["state"].params) != params_hash(reference["state"].params)
-    np.testing.assert_allclose(result["metrics"]["train/loss"], reference["metrics"]["train/loss"], rtol=0.05)
+    np.testing.assert_allclose(
+        result["metrics"]["train/loss"], reference["metrics"]["train/loss"], rtol=0.05
+    )
 
 
 def test_dataset_from_other_scene_settings_is_used_with_a_warning(tmp_path, capsys):
@@ -234,7 +271,9 @@ def _copy_of_reference(reference_run, scratch, name):
     return path
 
 
-def test_steps_below_the_last_checkpoint_is_an_error_and_equal_says_so(reference_run, data_root, scratch, capsys):
+def test_steps_below_the_last_checkpoint_is_an_error_and_equal_says_so(
+    reference_run, data_root, scratch, capsys
+):
     from jgrasp.core.errors import ConfigError
 
     workdir = _copy_of_reference(reference_run, scratch, "already")
@@ -243,7 +282,10 @@ def test_steps_below_the_last_checkpoint_is_an_error_and_equal_says_so(reference
     with pytest.raises(ConfigError, match=r"already trained to step 8, past this config's 6 steps"):
         loop.train(config)
     result = loop.train(tiny_config(data_root, workdir))
-    assert f"{workdir}: already trained to step 8 (config.train.steps); nothing to train" in capsys.readouterr().out
+    assert (
+        f"{workdir}: already trained to step 8 (config.train.steps); nothing to train"
+        in capsys.readouterr().out
+    )
     assert params_hash(result["state"].params) == params_hash(reference_run[1]["state"].params)
 
 
@@ -254,23 +296,34 @@ def test_changed_config_on_resume_is_one_visible_line(reference_run, data_root, 
     config.data.num_workers = 0
     loop.train(config)
     lines = [line for line in capsys.readouterr().err.splitlines() if "differs" in line]
-    assert lines == [f"warning: resuming {workdir} with a config that differs from its config.json in: "
-                     "optim.weight_decay 0.0005 -> 0.001"]
+    assert lines == [
+        f"warning: resuming {workdir} with a config that differs from its config.json in: "
+        "optim.weight_decay 0.0005 -> 0.001"
+    ]
 
 
-def test_another_experiments_workdir_and_an_unwritable_one(reference_run, data_root, scratch, tmp_path, monkeypatch):
+def test_another_experiments_workdir_and_an_unwritable_one(
+    reference_run, data_root, scratch, tmp_path, monkeypatch
+):
     from jgrasp.core.errors import CheckpointError
 
     config = tiny_config(data_root, reference_run[0])
     config.name = "quickstart"
-    with pytest.raises(CheckpointError, match=r"holds a run of experiment 'tiny', not 'quickstart': set "
-                                              r"--config.workdir to another folder"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"holds a run of experiment 'tiny', not 'quickstart': set "
+        r"--config.workdir to another folder",
+    ):
         loop.train(config)
     (tmp_path / "file").write_text("")
     with pytest.raises(CheckpointError, match=r"file/run: cannot create the run folder"):
         checkpoint.check_workdir(str(tmp_path / "file" / "run"), config)
-    monkeypatch.setattr(checkpoint.os, "access", lambda path, mode: False)  # root ignores chmod: pretend
-    with pytest.raises(CheckpointError, match=r"the run folder is not writable: set --config.workdir"):
+    monkeypatch.setattr(
+        checkpoint.os, "access", lambda path, mode: False
+    )  # root ignores chmod: pretend
+    with pytest.raises(
+        CheckpointError, match=r"the run folder is not writable: set --config.workdir"
+    ):
         checkpoint.check_workdir(str(tmp_path), config)
 
 
@@ -280,6 +333,10 @@ def test_labels_that_never_land_in_the_image_stop_the_run(cache_dir, scratch):
 
     root = train_data.write_dataset(os.path.join(scratch, "data-missed"), size=64, shift=3.0)
     config = tiny_config(root, os.path.join(scratch, "missed"))
-    with pytest.raises(UserError, match=r"the first 2 batches from .*data-missed have no positive targets"):
+    with pytest.raises(
+        UserError, match=r"the first 2 batches from .*data-missed have no positive targets"
+    ):
         loop.train(config)
-    assert checkpoint.checkpoint_steps(config.workdir)["latest"] is None  # stopped before the first save
+    assert (
+        checkpoint.checkpoint_steps(config.workdir)["latest"] is None
+    )  # stopped before the first save

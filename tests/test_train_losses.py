@@ -229,8 +229,10 @@ def test_gradients_finite_including_empty_images(cfg, variant):
             rng.normal(scale=50.0, size=(2, p, grid.num_channels(NUM_CLASSES))), jnp.float32
         ),
     ]
-    full = _batch(_targets(GRASPS, [1, 3, 4], [0.9, 0.5, 0.1], max_gt=max_gt),
-                  _targets(GRASPS[:1], [0], [0.3], max_gt=max_gt))
+    full = _batch(
+        _targets(GRASPS, [1, 3, 4], [0.9, 0.5, 0.1], max_gt=max_gt),
+        _targets(GRASPS[:1], [0], [0.3], max_gt=max_gt),
+    )
     for targets in (empty, full):
         for raw in cases:
             att_logits = jnp.asarray(rng.normal(scale=30.0, size=(2, p)), jnp.float32)
@@ -319,7 +321,8 @@ def test_iou_term_zero_at_targets_positive_away_and_part_of_box(batch, cfg, kind
     # η4 scales the term (a traced *_weight field like the others).
     cfg.iou_term_weight = 1.0
     assert float(total_loss(jnp.asarray(rotated), aux, batch, cfg)[1]["iou"]) == pytest.approx(
-        0.5 * float(t["iou"]), rel=1e-5)
+        0.5 * float(t["iou"]), rel=1e-5
+    )
 
 
 def test_probiou_objectness_target_is_the_detached_probiou(cfg):
@@ -343,7 +346,13 @@ def test_probiou_objectness_target_is_the_detached_probiou(cfg):
         raw[0, k, NUM_CLASSES + 1] = np.log(x) - np.log1p(-x)
         raw[0, k, NUM_CLASSES + 3] = box[2] + np.log(1.4)
         raw[0, k, NUM_CLASSES + 5 :] = [np.sin(2 * (grasp[4] + 0.2)), np.cos(2 * (grasp[4] + 0.2))]
-        true = [(table["gx"][k] + box[0]) * s, (table["gy"][k] + box[1]) * s, grasp[2], grasp[3], grasp[4]]
+        true = [
+            (table["gx"][k] + box[0]) * s,
+            (table["gy"][k] + box[1]) * s,
+            grasp[2],
+            grasp[3],
+            grasp[4],
+        ]
         pred = [true[0] + 0.3 * s, true[1], 1.4 * grasp[2], grasp[3], grasp[4] + 0.2]
         expected.append(probiou_ref(pred, true))
     expected = np.asarray(expected)
@@ -364,7 +373,9 @@ def test_probiou_objectness_target_is_the_detached_probiou(cfg):
     # ~0 relative to it (ProbIoU's sqrt(ε) guard leaves q ≈ 2e-4 off the textbook value; a target
     # 0.05 off would give ~0.1 here).
     assert np.max(np.abs(g_obj[pos])) < 5e-3 * np.min(np.abs(g_bin[pos]))
-    assert np.min(np.abs(g_obj[np.setdiff1d(np.arange(len(g_obj)), pos)])) > 0  # negatives still pull
+    assert (
+        np.min(np.abs(g_obj[np.setdiff1d(np.arange(len(g_obj)), pos)])) > 0
+    )  # negatives still pull
     # The target is detached: the objectness term sends no gradient into the box channels.
     assert float(jnp.max(jnp.abs(grads[..., NUM_CLASSES + 1 :]))) == 0.0
 

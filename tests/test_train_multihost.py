@@ -37,11 +37,26 @@ def _run_two_hosts(data_root: str, workdir: str, outs: list[str]) -> list[tuple[
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     for _ in range(PORT_TRIES):
         port = str(_free_port())
-        procs = [subprocess.Popen([sys.executable, os.path.join(HERE, "helpers", "train_multihost.py"), str(i), port,
-                                   data_root, workdir, outs[i], str(LATE_S if i == 1 else 0)],
-                                  cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                  text=True)
-                 for i in range(2)]
+        procs = [
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    os.path.join(HERE, "helpers", "train_multihost.py"),
+                    str(i),
+                    port,
+                    data_root,
+                    workdir,
+                    outs[i],
+                    str(LATE_S if i == 1 else 0),
+                ],
+                cwd=ROOT,
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            for i in range(2)
+        ]
         results = []
         for p in procs:
             try:
@@ -70,4 +85,6 @@ def test_two_process_run_trains_one_model_and_checkpoints_both_hosts(tmp_path):
     assert out[0]["loss"] == out[1]["loss"]
     # The checkpoint holds one grain iterator state per host.
     data_dir = os.path.join(workdir, "ckpt", "4", "data")
-    assert len([f for f in os.listdir(data_dir) if "process" in f or f.endswith(".json")]) >= 2, os.listdir(data_dir)
+    assert len([f for f in os.listdir(data_dir) if "process" in f or f.endswith(".json")]) >= 2, (
+        os.listdir(data_dir)
+    )

@@ -26,12 +26,18 @@ def _setup(optim=None, loss=None, mode="pmap", replicas=1, ema=None, replica_bat
     optim = optim or ts.optim_cfg()
     loss = loss or ts.loss_cfg()
     optimizer = st.make_optimizer(optim, 10)
-    forward = sp.make_loss_fn(model, ts.tiny_loss, loss, ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3)))
-    parallel = sp.Parallel(mode, tuple(jax.local_devices()[:1]), replicas=replicas,
-                           replica_batch=replica_batch)
+    forward = sp.make_loss_fn(
+        model, ts.tiny_loss, loss, ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3))
+    )
+    parallel = sp.Parallel(
+        mode, tuple(jax.local_devices()[:1]), replicas=replicas, replica_batch=replica_batch
+    )
     lr_shape = st.lr_shape(optim, 10)
-    fn = parallel.wrap(sp.make_train_step(forward, optimizer, ema_decay=ema, lr_shape=lr_shape,
-                                          reduce=parallel.reduce))
+    fn = parallel.wrap(
+        sp.make_train_step(
+            forward, optimizer, ema_decay=ema, lr_shape=lr_shape, reduce=parallel.reduce
+        )
+    )
     return model, optimizer, parallel, fn, loss
 
 
@@ -46,8 +52,14 @@ def _train(fn, parallel, state, batches, key):
 
 def test_two_device_pmap_and_shard_map_give_the_same_update_as_one_device():
     env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
-    out = subprocess.run([sys.executable, os.path.join(HERE, "helpers", "train_two_devices.py")], env=env, cwd=ROOT,
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, os.path.join(HERE, "helpers", "train_two_devices.py")],
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
     # Gradient norms: the mean gradient over the 4 images, whatever the split over devices
@@ -61,24 +73,36 @@ def test_two_device_pmap_and_shard_map_give_the_same_update_as_one_device():
 
 
 def test_vmapped_replicas_equal_the_same_configs_trained_alone():
-    hparams = [{"lr": 1e-2, "box_weight": 0.5}, {"lr": 3e-3, "box_weight": 2.0}, {"lr": 1e-3, "box_weight": 0.0}]
+    hparams = [
+        {"lr": 1e-2, "box_weight": 0.5},
+        {"lr": 3e-3, "box_weight": 2.0},
+        {"lr": 1e-3, "box_weight": 0.0},
+    ]
     seeds = [0, 1, 2]
     batches = [ts.batch(i) for i in range(3)]
     model, optimizer, parallel, fn, loss = _setup(replicas=len(hparams))
     stacked_hp = {k: jnp.asarray([h[k] for h in hparams], jnp.float32) for k in hparams[0]}
     init_keys = jnp.stack([jax.random.key_data(jax.random.key(s)) for s in seeds])
     init_keys = jax.random.wrap_key_data(init_keys)
-    together = jax.vmap(lambda k, hp: st.create_train_state(model, optimizer, k, (ts.SIZE, ts.SIZE, 3), loss,
-                                                            ema=False, hparams=hp))(init_keys, stacked_hp)
-    train_keys = jax.random.wrap_key_data(jnp.stack([jax.random.key_data(jax.random.key(100 + s)) for s in seeds]))
+    together = jax.vmap(
+        lambda k, hp: st.create_train_state(
+            model, optimizer, k, (ts.SIZE, ts.SIZE, 3), loss, ema=False, hparams=hp
+        )
+    )(init_keys, stacked_hp)
+    train_keys = jax.random.wrap_key_data(
+        jnp.stack([jax.random.key_data(jax.random.key(100 + s)) for s in seeds])
+    )
     together, _ = _train(fn, parallel, jax.device_get(together), batches, train_keys)
 
     _, _, parallel1, fn1, _ = _setup()
     for r, (h, s) in enumerate(zip(hparams, seeds, strict=True)):
-        alone = st.create_train_state(model, optimizer, jax.random.key(s), (ts.SIZE, ts.SIZE, 3), loss,
-                                      ema=False, hparams=h)
+        alone = st.create_train_state(
+            model, optimizer, jax.random.key(s), (ts.SIZE, ts.SIZE, 3), loss, ema=False, hparams=h
+        )
         alone, _ = _train(fn1, parallel1, jax.device_get(alone), batches, jax.random.key(100 + s))
-        for a, b in zip(jax.tree.leaves(alone.params), jax.tree.leaves(together.params), strict=True):
+        for a, b in zip(
+            jax.tree.leaves(alone.params), jax.tree.leaves(together.params), strict=True
+        ):
             np.testing.assert_allclose(b[r], a, rtol=1e-5, atol=1e-6)
         assert float(together.opt_state.hyperparams["learning_rate"][r]) == pytest.approx(h["lr"])
     # The replicas really differ (a broken vmap that trained one config three times would not).
@@ -92,8 +116,11 @@ def test_replica_batches_train_each_replica_on_its_own_data(mode):
     streams = [[ts.batch(i) for i in (0, 1)], [ts.batch(i) for i in (5, 6)]]
     stacked = [jax.tree.map(lambda *x: np.stack(x), a, b) for a, b in zip(*streams, strict=True)]
     model, optimizer, parallel, fn, loss = _setup(mode=mode, replicas=2, replica_batch=True)
-    init = jax.device_get(st.create_train_state(model, optimizer, jax.random.key(0),
-                                                (ts.SIZE, ts.SIZE, 3), loss, ema=False))
+    init = jax.device_get(
+        st.create_train_state(
+            model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3), loss, ema=False
+        )
+    )
     together = jax.tree.map(lambda x: np.stack([x, x]), init)  # same start: only the data differ
     keys = jax.random.wrap_key_data(jnp.stack([jax.random.key_data(jax.random.key(7))] * 2))
     together, _ = _train(fn, parallel, together, stacked, keys)
@@ -109,7 +136,9 @@ def test_replica_batches_train_each_replica_on_its_own_data(mode):
 
 def test_nan_stops_with_a_message_naming_the_step_and_the_term():
     model, optimizer, parallel, fn, loss = _setup()
-    state = st.create_train_state(model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3), loss, ema=False)
+    state = st.create_train_state(
+        model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3), loss, ema=False
+    )
     batches = [ts.batch(i) for i in range(5)]
     batches[3]["targets"]["box"][0, 0, 0] = np.nan  # only the box term sees it
     device_state = parallel.put_state(state)
@@ -133,7 +162,9 @@ def test_accumulator_means_and_finite_windows():
 
 
 def test_warmup_then_cosine_lr_and_decay_only_on_kernels():
-    optim = ts.optim_cfg(lr=0.1, warmup_steps=2, weight_decay=0.5, grad_clip_norm=0.0, end_lr_ratio=0.0)
+    optim = ts.optim_cfg(
+        lr=0.1, warmup_steps=2, weight_decay=0.5, grad_clip_norm=0.0, end_lr_ratio=0.0
+    )
     optimizer = st.make_optimizer(optim, total_steps=4)
     tree = {"kernel": jnp.ones((2, 2)), "bias": jnp.ones((2,))}
     layout = ParamLayout.from_tree(tree)
@@ -154,5 +185,12 @@ def test_warmup_then_cosine_lr_and_decay_only_on_kernels():
 def test_unknown_replica_hparam_is_a_clear_error():
     model, optimizer, _, _, loss = _setup()
     with pytest.raises(KeyError, match="not a per-replica hyper-parameter"):
-        st.create_train_state(model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3), loss, ema=False,
-                              hparams={"focal_alpha": 0.3})
+        st.create_train_state(
+            model,
+            optimizer,
+            jax.random.key(0),
+            (ts.SIZE, ts.SIZE, 3),
+            loss,
+            ema=False,
+            hparams={"focal_alpha": 0.3},
+        )

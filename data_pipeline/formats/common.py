@@ -55,10 +55,14 @@ def read_rgb(path: str) -> np.ndarray:
     require_file(path, "image")
     image = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
-        raise SampleError(f"{path}: cannot decode the image (corrupt, truncated or not an image file)")
+        raise SampleError(
+            f"{path}: cannot decode the image (corrupt, truncated or not an image file)"
+        )
     channels = 1 if image.ndim == 2 else image.shape[2]
     if channels != 3:
-        raise SampleError(f"{path}: expected a 3-channel colour image, got {channels} channel(s) {image.shape}")
+        raise SampleError(
+            f"{path}: expected a 3-channel colour image, got {channels} channel(s) {image.shape}"
+        )
     if image.dtype != np.uint8:
         raise SampleError(f"{path}: expected an 8-bit colour image, got {image.dtype}")
     return np.ascontiguousarray(image[..., ::-1])  # OpenCV decodes BGR
@@ -76,9 +80,13 @@ def read_depth(path: str, nan_depth: str) -> np.ndarray:
         try:
             raw = tifffile.imread(path)
         except Exception as e:
-            raise SampleError(f"{path}: cannot read the depth TIFF ({type(e).__name__}: {e})") from e
+            raise SampleError(
+                f"{path}: cannot read the depth TIFF ({type(e).__name__}: {e})"
+            ) from e
         if raw.size == 0:  # tifffile warns and returns an empty array for a broken page table
-            raise SampleError(f"{path}: cannot read the depth TIFF (no image data: corrupt or truncated?)")
+            raise SampleError(
+                f"{path}: cannot read the depth TIFF (no image data: corrupt or truncated?)"
+            )
     else:
         raw = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_UNCHANGED)
         if raw is None:
@@ -93,7 +101,9 @@ def read_depth(path: str, nan_depth: str) -> np.ndarray:
     elif raw.dtype in (np.uint16, np.int32, np.uint32):
         depth = (raw.astype(np.float64) * MM).astype(np.float32)
     else:
-        raise SampleError(f"{path}: depth must be float metres or 16-bit millimetres, got {raw.dtype}")
+        raise SampleError(
+            f"{path}: depth must be float metres or 16-bit millimetres, got {raw.dtype}"
+        )
     return clean_depth(depth, nan_depth, path)
 
 
@@ -102,8 +112,10 @@ def clean_depth(depth: np.ndarray, nan_depth: str, source: str) -> np.ndarray:
     bad = ~np.isfinite(depth)
     if bad.any():
         if nan_depth == "error":
-            raise SampleError(f"{source}: depth has {int(bad.sum())} NaN/inf pixels "
-                              "(nan_depth='error'; 'zero' would treat them as holes)")
+            raise SampleError(
+                f"{source}: depth has {int(bad.sum())} NaN/inf pixels "
+                "(nan_depth='error'; 'zero' would treat them as holes)"
+            )
         depth = np.where(bad, 0.0, depth).astype(np.float32)
     if (depth < 0).any():
         raise SampleError(f"{source}: depth has negative values (min {float(depth.min()):.4g} m)")
@@ -121,9 +133,13 @@ def keep_valid_grasps(grasps: np.ndarray, degenerate: str, source: str) -> np.nd
     if not ok.all():
         i = int(np.argmax(~ok))
         if degenerate == "error":
-            raise SampleError(f"{source}: grasp rectangle {i} is degenerate (cx, cy, w, h, θ = {g[i].round(3)}); "
-                              "degenerate='skip' would drop it")
-        logging.warning("%s: skipped %d degenerate grasp rectangle(s) of %d", source, int((~ok).sum()), len(g))
+            raise SampleError(
+                f"{source}: grasp rectangle {i} is degenerate (cx, cy, w, h, θ = {g[i].round(3)}); "
+                "degenerate='skip' would drop it"
+            )
+        logging.warning(
+            "%s: skipped %d degenerate grasp rectangle(s) of %d", source, int((~ok).sum()), len(g)
+        )
     return ok
 
 
@@ -188,4 +204,6 @@ class FolderSource:
         raise NotImplementedError
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(root={self.root!r}, split={self.split!r}, images={len(self)})"
+        return (
+            f"{type(self).__name__}(root={self.root!r}, split={self.split!r}, images={len(self)})"
+        )

@@ -68,7 +68,9 @@ def read_rectangles(path: str) -> np.ndarray:
         except ValueError as e:
             raise SampleError(f"{path}:{lineno}: expected two numbers 'x y' ({e})") from e
     if len(lines) % 4:
-        raise SampleError(f"{path}: {len(lines)} coordinate lines, not a multiple of 4 (four corners per rectangle)")
+        raise SampleError(
+            f"{path}: {len(lines)} coordinate lines, not a multiple of 4 (four corners per rectangle)"
+        )
     points = np.array([[float(v) for v in ln] for _, ln in lines], np.float64).reshape(-1, 4, 2)
     return points[np.isfinite(points).all(axis=(1, 2))]
 
@@ -89,7 +91,9 @@ def read_pcd_depth(path: str, height: int, width: int) -> np.ndarray:
                 fields = rest
             elif key == "DATA":
                 if rest != ["ascii"]:
-                    raise SampleError(f"{path}: only ASCII PCD files are supported, got DATA {' '.join(rest)}")
+                    raise SampleError(
+                        f"{path}: only ASCII PCD files are supported, got DATA {' '.join(rest)}"
+                    )
                 break
         else:
             raise SampleError(f"{path}: no 'DATA ascii' line: not a PCD file")
@@ -98,7 +102,9 @@ def read_pcd_depth(path: str, height: int, width: int) -> np.ndarray:
         try:
             values = np.array(f.read().split(), np.float64).reshape(-1, len(fields))
         except ValueError as e:
-            raise SampleError(f"{path}: PCD data block is not a table of {len(fields)} numbers ({e})") from e
+            raise SampleError(
+                f"{path}: PCD data block is not a table of {len(fields)} numbers ({e})"
+            ) from e
     xyz = values[:, [fields.index("x"), fields.index("y"), fields.index("z")]]
     index = values[:, fields.index("index")].astype(np.int64)
     if len(index) and (index.min() < 0 or index.max() >= height * width):
@@ -115,8 +121,17 @@ class CornellSource(common.FolderSource):
 
     FORMAT = "Cornell"
 
-    def __init__(self, root: str, split: str = "train", *, depth: str = "auto", include_negatives: bool = False,
-                 nan_depth: str = "zero", degenerate: str = "error", class_id: int = 0):
+    def __init__(
+        self,
+        root: str,
+        split: str = "train",
+        *,
+        depth: str = "auto",
+        include_negatives: bool = False,
+        nan_depth: str = "zero",
+        degenerate: str = "error",
+        class_id: int = 0,
+    ):
         super().__init__(root, split, nan_depth=nan_depth, degenerate=degenerate)
         self.depth = common.check_choice("depth", depth, DEPTH_CHOICES)
         self.include_negatives = include_negatives
@@ -144,10 +159,15 @@ class CornellSource(common.FolderSource):
         positive = quality[keep] > 0
         mask = (rasterize_grasps(grasps[positive], h, w) > 0).astype(np.int32)
         return make_sample(
-            image_id=image_id, source=cpos, rgb=rgb, depth=self._depth(prefix, h, w),
-            grasps=grasps, grasp_quality=quality[keep],
+            image_id=image_id,
+            source=cpos,
+            rgb=rgb,
+            depth=self._depth(prefix, h, w),
+            grasps=grasps,
+            grasp_quality=quality[keep],
             grasp_class=np.full(n, self.class_id, np.int32),
-            grasp_object=np.zeros(n, np.int32), object_class=np.array([self.class_id], np.int32),
+            grasp_object=np.zeros(n, np.int32),
+            object_class=np.array([self.class_id], np.int32),
             instance_mask=mask,
         )
 

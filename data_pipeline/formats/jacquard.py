@@ -54,11 +54,21 @@ def read_grasp_file(path: str) -> np.ndarray:
                     raise ValueError(f"{len(parts)} fields")
                 rows.append([float(v) for v in parts])
             except ValueError as e:
-                raise SampleError(f"{path}:{lineno}: expected 'x;y;theta;w;h', got {line.strip()!r} ({e})") from e
+                raise SampleError(
+                    f"{path}:{lineno}: expected 'x;y;theta;w;h', got {line.strip()!r} ({e})"
+                ) from e
     g = np.array(rows, np.float64).reshape(-1, 5)
     x, y, theta_deg, w, h = g.T
-    return np.stack([x + common.INDEX_TO_CORNER, y + common.INDEX_TO_CORNER, w, h,
-                     geometry.wrap_angle(geometry.deg2rad(theta_deg))], axis=-1)
+    return np.stack(
+        [
+            x + common.INDEX_TO_CORNER,
+            y + common.INDEX_TO_CORNER,
+            w,
+            h,
+            geometry.wrap_angle(geometry.deg2rad(theta_deg)),
+        ],
+        axis=-1,
+    )
 
 
 class JacquardSource(common.FolderSource):
@@ -66,8 +76,16 @@ class JacquardSource(common.FolderSource):
 
     FORMAT = "Jacquard"
 
-    def __init__(self, root: str, split: str = "train", *, depth: str = "perfect", nan_depth: str = "zero",
-                 degenerate: str = "error", class_id: int = 0):
+    def __init__(
+        self,
+        root: str,
+        split: str = "train",
+        *,
+        depth: str = "perfect",
+        nan_depth: str = "zero",
+        degenerate: str = "error",
+        class_id: int = 0,
+    ):
         super().__init__(root, split, nan_depth=nan_depth, degenerate=degenerate)
         self.depth = common.check_choice("depth", depth, DEPTH_CHOICES)
         self.class_id = int(class_id)
@@ -85,9 +103,15 @@ class JacquardSource(common.FolderSource):
         grasps = grasps[common.keep_valid_grasps(grasps, self.degenerate, grasp_file)]
         n = len(grasps)
         return make_sample(
-            image_id=os.path.basename(prefix), source=grasp_file, rgb=rgb, depth=depth, grasps=grasps,
-            grasp_class=np.full(n, self.class_id, np.int32), grasp_object=np.zeros(n, np.int32),
-            instance_mask=self._mask(prefix + "_mask.png", h, w), object_class=np.array([self.class_id]),
+            image_id=os.path.basename(prefix),
+            source=grasp_file,
+            rgb=rgb,
+            depth=depth,
+            grasps=grasps,
+            grasp_class=np.full(n, self.class_id, np.int32),
+            grasp_object=np.zeros(n, np.int32),
+            instance_mask=self._mask(prefix + "_mask.png", h, w),
+            object_class=np.array([self.class_id]),
             object_visibility=np.ones(1, np.float32),
         )
 

@@ -126,7 +126,9 @@ def decode_sample(data: bytes, source: str) -> Sample:
     except SampleError:
         raise
     except Exception as e:
-        raise SampleError(f"{source}: corrupt record field {key!r} ({type(e).__name__}: {e})") from e
+        raise SampleError(
+            f"{source}: corrupt record field {key!r} ({type(e).__name__}: {e})"
+        ) from e
     sample["source"] = source
     validate_sample(sample)
     return sample
@@ -146,14 +148,25 @@ def _encode_field(key: str, value: Any, src: str) -> dict:
     if key == "instance_mask":
         mask = np.asarray(value)
         if mask.size and (mask.min() < 0 or mask.max() > 65535):
-            raise SampleError(f"{src}: instance ids must lie in [0, 65535] to be stored, got [{mask.min()}, {mask.max()}]")
-        return {"codec": "png_u16", "dtype": mask.dtype.str, "png": _png(mask.astype(np.uint16), key, src)}
+            raise SampleError(
+                f"{src}: instance ids must lie in [0, 65535] to be stored, got [{mask.min()}, {mask.max()}]"
+            )
+        return {
+            "codec": "png_u16",
+            "dtype": mask.dtype.str,
+            "png": _png(mask.astype(np.uint16), key, src),
+        }
     if key == "amodal_masks":
         masks = np.asarray(value)
         if masks.dtype != np.bool_ or masks.ndim != 3:
-            raise SampleError(f"{src}: amodal_masks must be [M, H, W] bool, got {masks.shape} {masks.dtype}")
-        return {"codec": "bits_zlib", "shape": list(masks.shape),
-                "data": zlib.compress(np.packbits(masks, axis=None).tobytes(), 6)}
+            raise SampleError(
+                f"{src}: amodal_masks must be [M, H, W] bool, got {masks.shape} {masks.dtype}"
+            )
+        return {
+            "codec": "bits_zlib",
+            "shape": list(masks.shape),
+            "data": zlib.compress(np.packbits(masks, axis=None).tobytes(), 6),
+        }
     if isinstance(value, str):
         return {"codec": "str", "value": value}
     if isinstance(value, (np.ndarray, np.generic)):
@@ -172,7 +185,9 @@ def _decode_field(field: dict) -> Any:
     if codec == "png_rgb":
         return _unpng(field["png"], cv2.IMREAD_COLOR)[..., ::-1].copy()
     if codec == "png_depth":
-        return (_unpng(field["png"], cv2.IMREAD_UNCHANGED).astype(np.float64) * field["unit_m"]).astype(np.float32)
+        return (
+            _unpng(field["png"], cv2.IMREAD_UNCHANGED).astype(np.float64) * field["unit_m"]
+        ).astype(np.float32)
     if codec == "png_u16":
         return _unpng(field["png"], cv2.IMREAD_UNCHANGED).astype(np.dtype(field["dtype"]))
     if codec == "bits_zlib":
@@ -346,5 +361,7 @@ class NativeSource:
         return decode_sample(data, source)
 
     def __repr__(self) -> str:
-        return (f"NativeSource(root={self.root!r}, split={self.split!r}, "
-                f"shards={len(self.shards)}, records={len(self)})")
+        return (
+            f"NativeSource(root={self.root!r}, split={self.split!r}, "
+            f"shards={len(self.shards)}, records={len(self)})"
+        )

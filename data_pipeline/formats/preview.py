@@ -22,7 +22,9 @@ JAW_RGB = (255, 0, 0)
 OPENING_RGB = (0, 200, 0)
 
 
-def draw_grasps(rgb: np.ndarray, grasps: np.ndarray, quality: np.ndarray | None = None) -> np.ndarray:
+def draw_grasps(
+    rgb: np.ndarray, grasps: np.ndarray, quality: np.ndarray | None = None
+) -> np.ndarray:
     """``[H, W, 3]`` uint8 RGB with grasps ``[N, 5]`` drawn -> a new ``[H, W, 3]`` uint8 RGB image.
 
     Jaws thick red, opening edges thin green; failed grasps (quality < 0.5) thin and grey.
@@ -44,18 +46,31 @@ def contact_sheet(source, count: int = 8, columns: int = 4, tile: int = 320) -> 
         s = source[i]
         image = draw_grasps(s["rgb"], s["grasps"], s["grasp_quality"])
         scale = tile / max(image.shape[:2])
-        image = cv2.resize(image, (int(image.shape[1] * scale), int(image.shape[0] * scale)),
-                           interpolation=cv2.INTER_AREA)
+        image = cv2.resize(
+            image,
+            (int(image.shape[1] * scale), int(image.shape[0] * scale)),
+            interpolation=cv2.INTER_AREA,
+        )
         r, c = divmod(i, columns)
-        sheet[r * tile: r * tile + image.shape[0], c * tile: c * tile + image.shape[1]] = image
-        cv2.putText(sheet, s["image_id"][:28], (c * tile + 4, r * tile + 14), cv2.FONT_HERSHEY_PLAIN, 1.0,
-                    (255, 255, 0), 1, cv2.LINE_AA)  # Hershey fonts are built into OpenCV: nothing to download
+        sheet[r * tile : r * tile + image.shape[0], c * tile : c * tile + image.shape[1]] = image
+        cv2.putText(
+            sheet,
+            s["image_id"][:28],
+            (c * tile + 4, r * tile + 14),
+            cv2.FONT_HERSHEY_PLAIN,
+            1.0,
+            (255, 255, 0),
+            1,
+            cv2.LINE_AA,
+        )  # Hershey fonts are built into OpenCV: nothing to download
     return sheet
 
 
 def main(_):
 
-    data_cfg = ml_collections.ConfigDict({"format": _FORMAT.value, "root": _ROOT.value, "nan_depth": "zero"})
+    data_cfg = ml_collections.ConfigDict(
+        {"format": _FORMAT.value, "root": _ROOT.value, "nan_depth": "zero"}
+    )
     source = sources.make_source(data_cfg, _SPLIT.value)
     sheet = contact_sheet(source, _COUNT.value)
     if not cv2.imwrite(_OUT.value, sheet[..., ::-1]):
@@ -66,9 +81,13 @@ def main(_):
 if __name__ == "__main__":
     # Flags are defined here, not at import, so importing this module next to jgrasp.app.cli
     # (which defines --out too) cannot raise DuplicateFlagError.
-    _FORMAT = flags.DEFINE_enum("format", "native", ["native", "cornell", "jacquard", "yolo_obb"], "Dataset format.")
+    _FORMAT = flags.DEFINE_enum(
+        "format", "native", ["native", "cornell", "jacquard", "yolo_obb"], "Dataset format."
+    )
     _ROOT = flags.DEFINE_string("root", None, "Dataset folder.", required=True)
-    _SPLIT = flags.DEFINE_string("split", "train", "train | val | test (public formats also 'all').")
+    _SPLIT = flags.DEFINE_string(
+        "split", "train", "train | val | test (public formats also 'all')."
+    )
     _COUNT = flags.DEFINE_integer("count", 8, "Samples to draw.")
     _OUT = flags.DEFINE_string("out", "preview.png", "Output PNG.")
     app.run(main)

@@ -34,14 +34,29 @@ def make_source(data_cfg, split: str):
     if fmt == "native":
         return native.NativeSource(root, split)
     elif fmt == "cornell":
-        return cornell.CornellSource(root, split, depth=data_cfg.get("cornell_depth", "auto"),
-                                     nan_depth=nan_depth, degenerate=degenerate)
+        return cornell.CornellSource(
+            root,
+            split,
+            depth=data_cfg.get("cornell_depth", "auto"),
+            nan_depth=nan_depth,
+            degenerate=degenerate,
+        )
     elif fmt == "jacquard":
-        return jacquard.JacquardSource(root, split, depth=data_cfg.get("jacquard_depth", "perfect"),
-                                       nan_depth=nan_depth, degenerate=degenerate)
+        return jacquard.JacquardSource(
+            root,
+            split,
+            depth=data_cfg.get("jacquard_depth", "perfect"),
+            nan_depth=nan_depth,
+            degenerate=degenerate,
+        )
     elif fmt == "yolo_obb":
-        return yolo_obb.YoloObbSource(root, split, nan_depth=nan_depth, degenerate=degenerate,
-                                      missing_labels=data_cfg.get("missing_labels", "error"))
+        return yolo_obb.YoloObbSource(
+            root,
+            split,
+            nan_depth=nan_depth,
+            degenerate=degenerate,
+            missing_labels=data_cfg.get("missing_labels", "error"),
+        )
     raise ValueError(f"config.data.format must be one of {FORMATS}, got {fmt!r}")
 
 
@@ -52,9 +67,13 @@ def dataset_num_classes(data_cfg) -> tuple[int | None, str]:
     Jacquard carry no classes (every grasp is class 0).
     """
     if data_cfg.format == "yolo_obb":
-        return len(yolo_obb.read_class_names(data_cfg.root)), os.path.join(data_cfg.root, yolo_obb.DATA_YAML)
+        return len(yolo_obb.read_class_names(data_cfg.root)), os.path.join(
+            data_cfg.root, yolo_obb.DATA_YAML
+        )
     if data_cfg.format == "native":
-        return len(vocabulary.PART_CLASSES), "the synthetic part vocabulary (data_pipeline.vocabulary)"
+        return len(
+            vocabulary.PART_CLASSES
+        ), "the synthetic part vocabulary (data_pipeline.vocabulary)"
     return None, ""
 
 
@@ -66,5 +85,7 @@ def check_num_classes(data_cfg) -> None:
     """
     n, where = dataset_num_classes(data_cfg)
     if n is not None and n != int(data_cfg.num_classes):
-        raise ConfigError(f"config.data.num_classes = {data_cfg.num_classes} but {where} names {n} classes: "
-                          f"set --config.data.num_classes={n}")
+        raise ConfigError(
+            f"config.data.num_classes = {data_cfg.num_classes} but {where} names {n} classes: "
+            f"set --config.data.num_classes={n}"
+        )

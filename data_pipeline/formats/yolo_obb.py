@@ -67,11 +67,15 @@ def read_class_names(root: str) -> list[str]:
     if isinstance(names, dict):
         ids = sorted(int(k) for k in names)
         if ids != list(range(len(ids))):
-            raise ValueError(f"{os.path.join(root, DATA_YAML)}: names ids must be 0..{len(ids) - 1}, got {ids}")
+            raise ValueError(
+                f"{os.path.join(root, DATA_YAML)}: names ids must be 0..{len(ids) - 1}, got {ids}"
+            )
         return [str(names[k]) for k in sorted(names, key=int)]
     if isinstance(names, list) and names:
         return [str(n) for n in names]
-    raise ValueError(f"{os.path.join(root, DATA_YAML)}: 'names' must be a non-empty list or dict, got {names!r}")
+    raise ValueError(
+        f"{os.path.join(root, DATA_YAML)}: 'names' must be a non-empty list or dict, got {names!r}"
+    )
 
 
 def _read_yaml(root: str) -> dict:
@@ -94,8 +98,9 @@ def sibling_path(image_path: str, folder: str, ext: str) -> str:
     return os.path.splitext(sb.join(image_path.rsplit(sa, 1)))[0] + ext
 
 
-def read_label_file(path: str, width: int, height: int, num_classes: int,
-                    jaw_edge_first: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def read_label_file(
+    path: str, width: int, height: int, num_classes: int, jaw_edge_first: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """A label file -> ``(grasps [N, 5] px/rad, class ids [N] int32)``."""
     classes, polys = [], []
     with open(path, encoding="utf-8") as f:
@@ -109,14 +114,19 @@ def read_label_file(path: str, width: int, height: int, num_classes: int,
                 cls = int(parts[0])
                 xy = np.array([float(v) for v in parts[1:]], np.float64).reshape(4, 2)
             except ValueError as e:
-                raise SampleError(f"{path}:{lineno}: expected 'class x1 y1 x2 y2 x3 y3 x4 y4' ({e})") from e
+                raise SampleError(
+                    f"{path}:{lineno}: expected 'class x1 y1 x2 y2 x3 y3 x4 y4' ({e})"
+                ) from e
             if not 0 <= cls < num_classes:
-                raise SampleError(f"{path}:{lineno}: class {cls} not in data.yaml's {num_classes} names")
+                raise SampleError(
+                    f"{path}:{lineno}: class {cls} not in data.yaml's {num_classes} names"
+                )
             outside = (xy < -COORD_TOLERANCE) | (xy > 1 + COORD_TOLERANCE) | ~np.isfinite(xy)
             if outside.any():
                 raise SampleError(
                     f"{path}:{lineno}: coordinate {xy[outside][0]:g} is outside [0, 1]: YOLO-OBB corners are "
-                    f"normalised by the image size (x / width, y / height), not pixels")
+                    f"normalised by the image size (x / width, y / height), not pixels"
+                )
             classes.append(cls)
             polys.append(xy * (width, height))
     corners = np.array(polys, np.float64).reshape(-1, 4, 2)
@@ -129,10 +139,20 @@ class YoloObbSource(common.FolderSource):
 
     FORMAT = "YOLO-OBB"
 
-    def __init__(self, root: str, split: str = "train", *, nan_depth: str = "zero", degenerate: str = "error",
-                 missing_labels: str = "error", jaw_edge_first: bool = False):
+    def __init__(
+        self,
+        root: str,
+        split: str = "train",
+        *,
+        nan_depth: str = "zero",
+        degenerate: str = "error",
+        missing_labels: str = "error",
+        jaw_edge_first: bool = False,
+    ):
         super().__init__(root, split, nan_depth=nan_depth, degenerate=degenerate)
-        self.missing_labels = common.check_choice("missing_labels", missing_labels, MISSING_LABEL_POLICIES)
+        self.missing_labels = common.check_choice(
+            "missing_labels", missing_labels, MISSING_LABEL_POLICIES
+        )
         self.jaw_edge_first = bool(jaw_edge_first)
         self.class_names = tuple(read_class_names(self.root))
         self._items = self._find_images(_read_yaml(self.root))
@@ -143,16 +163,22 @@ class YoloObbSource(common.FolderSource):
             base = data.get("path") or self.root
             base = base if os.path.isabs(base) else os.path.join(self.root, base)
             dirs = data[self.split] if isinstance(data[self.split], list) else [data[self.split]]
-            dirs = [d if os.path.isabs(d) else os.path.normpath(os.path.join(base, d)) for d in dirs]
+            dirs = [
+                d if os.path.isabs(d) else os.path.normpath(os.path.join(base, d)) for d in dirs
+            ]
             for d in dirs:
                 if not os.path.isdir(d):
-                    raise FileNotFoundError(f"{os.path.join(self.root, DATA_YAML)}: {self.split} folder {d} does not exist")
+                    raise FileNotFoundError(
+                        f"{os.path.join(self.root, DATA_YAML)}: {self.split} folder {d} does not exist"
+                    )
             return tuple(p for d in dirs for p in _list_images(d))
         if self.split != splits.ALL and os.path.isdir(os.path.join(images_dir, self.split)):
             return tuple(_list_images(os.path.join(images_dir, self.split)))
         paths = _list_images(images_dir)
         if not paths:
-            raise FileNotFoundError(f"{images_dir}: no images ({', '.join(IMAGE_EXTENSIONS)}) found")
+            raise FileNotFoundError(
+                f"{images_dir}: no images ({', '.join(IMAGE_EXTENSIONS)}) found"
+            )
         stems = [os.path.splitext(os.path.relpath(p, images_dir))[0] for p in paths]
         return self._select(paths, stems)
 
@@ -161,16 +187,24 @@ class YoloObbSource(common.FolderSource):
         h, w = rgb.shape[:2]
         label_path = sibling_path(image_path, "labels", ".txt")
         if os.path.isfile(label_path):
-            grasps, classes = read_label_file(label_path, w, h, len(self.class_names), self.jaw_edge_first)
+            grasps, classes = read_label_file(
+                label_path, w, h, len(self.class_names), self.jaw_edge_first
+            )
         elif self.missing_labels == "empty":  # Ultralytics' reading: a background image
             grasps, classes = np.zeros((0, 5)), np.zeros(0, np.int32)
         else:
-            raise SampleError(f"{label_path}: label file for {image_path} is missing (set "
-                              "config.data.missing_labels='empty' to read such images as images without grasps)")
+            raise SampleError(
+                f"{label_path}: label file for {image_path} is missing (set "
+                "config.data.missing_labels='empty' to read such images as images without grasps)"
+            )
         keep = common.keep_valid_grasps(grasps, self.degenerate, label_path)
         return make_sample(
-            image_id=os.path.splitext(os.path.basename(image_path))[0], source=label_path, rgb=rgb,
-            depth=self._depth(image_path, h, w), grasps=grasps[keep], grasp_class=classes[keep],
+            image_id=os.path.splitext(os.path.basename(image_path))[0],
+            source=label_path,
+            rgb=rgb,
+            depth=self._depth(image_path, h, w),
+            grasps=grasps[keep],
+            grasp_class=classes[keep],
         )
 
     def _depth(self, image_path: str, h: int, w: int) -> np.ndarray | None:
@@ -184,19 +218,31 @@ class YoloObbSource(common.FolderSource):
 def _list_images(folder: str) -> list[str]:
     out = []
     for dirpath, _, files in os.walk(folder):
-        out += [os.path.join(dirpath, f) for f in files if os.path.splitext(f)[1].lower() in IMAGE_EXTENSIONS]
+        out += [
+            os.path.join(dirpath, f)
+            for f in files
+            if os.path.splitext(f)[1].lower() in IMAGE_EXTENSIONS
+        ]
     return sorted(out)
 
 
 # --------------------------------------------------------------------------- writing
 
 
-def label_lines(grasps: np.ndarray, classes: np.ndarray, width: int, height: int) -> tuple[list[str], int]:
+def label_lines(
+    grasps: np.ndarray, classes: np.ndarray, width: int, height: int
+) -> tuple[list[str], int]:
     """Grasps ``[N, 5]`` -> YOLO-OBB label lines (corners in grasps_to_corners order), and the clipped count."""
-    corners = geometry.grasps_to_corners(np.asarray(grasps, np.float64).reshape(-1, 5)) / (width, height)
+    corners = geometry.grasps_to_corners(np.asarray(grasps, np.float64).reshape(-1, 5)) / (
+        width,
+        height,
+    )
     clipped = int(((corners < 0) | (corners > 1)).any(axis=(1, 2)).sum())
     corners = np.clip(corners, 0.0, 1.0).reshape(-1, 8)
-    lines = [f"{int(c)} " + " ".join(f"{v:.6f}" for v in xy) for c, xy in zip(classes, corners, strict=True)]
+    lines = [
+        f"{int(c)} " + " ".join(f"{v:.6f}" for v in xy)
+        for c, xy in zip(classes, corners, strict=True)
+    ]
     return lines, clipped
 
 
@@ -215,7 +261,9 @@ def write_sample(out: str, split: str, name: str, sample: Sample, min_quality: f
         f.write("".join(line + "\n" for line in lines))
     depth = sample["depth"]
     if depth.any():  # all-zero depth = no depth: the reader gives zeros without a file
-        depth_mm = np.clip(np.round(depth.astype(np.float64) / common.MM), 0, 65535).astype(np.uint16)
+        depth_mm = np.clip(np.round(depth.astype(np.float64) / common.MM), 0, 65535).astype(
+            np.uint16
+        )
         if not cv2.imwrite(os.path.join(paths["depth"], name + ".png"), depth_mm):
             raise OSError(f"{paths['depth']}/{name}.png: could not write the depth image")
     return clipped
@@ -233,7 +281,12 @@ def export_source(source, out: str, split: str, min_quality: float = 0.5) -> int
         used.add(name)
         clipped += write_sample(out, split, name, sample, min_quality)
     if clipped:
-        logging.warning("%s/%s: %d grasp rectangle(s) reached outside the image and were clipped", out, split, clipped)
+        logging.warning(
+            "%s/%s: %d grasp rectangle(s) reached outside the image and were clipped",
+            out,
+            split,
+            clipped,
+        )
     return len(source)
 
 
@@ -255,7 +308,9 @@ def export_dataset_for_config(config, out: str | None = None) -> str:
     out = out or root.rstrip("/\\") + "_yolo_obb"
     if os.path.isdir(out) and os.listdir(out):
         # Writing over an old export would mix its leftover images into the new splits.
-        raise FileExistsError(f"{out}: already exists and is not empty; remove it or choose another --out")
+        raise FileExistsError(
+            f"{out}: already exists and is not empty; remove it or choose another --out"
+        )
     written = []
     for split in splits.SPLITS:
         if not native.list_shards(root, split):

@@ -45,7 +45,9 @@ def focal_px(camera: dict) -> float:
 def intrinsics(camera: dict) -> np.ndarray:
     """``K [3, 3] float64`` (pixels) of ``camera``; square pixels, principal point at the centre."""
     f = focal_px(camera)
-    return np.array([[f, 0.0, camera["width"] / 2], [0.0, f, camera["height"] / 2], [0.0, 0.0, 1.0]])
+    return np.array(
+        [[f, 0.0, camera["width"] / 2], [0.0, f, camera["height"] / 2], [0.0, 0.0, 1.0]]
+    )
 
 
 def extrinsics(camera: dict) -> np.ndarray:
@@ -81,7 +83,9 @@ def zbuffer_to_depth(zbuf: np.ndarray, camera: dict) -> np.ndarray:
     return (f * n / (f - (f - n) * np.asarray(zbuf, np.float64))).astype(np.float32)
 
 
-def project(points_base: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project(
+    points_base: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """``[N, 3]`` base points -> (``[N, 2]`` pixels (u, v), ``[N]`` depth z in metres)."""
     pts = np.asarray(points_base, np.float64).reshape(-1, 3)
     t_cam_base = np.linalg.inv(np.asarray(T_base_cam, np.float64))
@@ -113,8 +117,9 @@ def backproject(uv: np.ndarray, z: np.ndarray, K: np.ndarray, T_base_cam: np.nda
     return pc @ T[:3, :3].T + T[:3, 3]
 
 
-def backproject_to_height(uv: np.ndarray, height: float, K: np.ndarray,
-                          T_base_cam: np.ndarray) -> np.ndarray:
+def backproject_to_height(
+    uv: np.ndarray, height: float, K: np.ndarray, T_base_cam: np.ndarray
+) -> np.ndarray:
     """Pixels ``[N, 2]`` -> ``[N, 3]`` base points where their rays meet the plane ``z_base = height`` (m).
 
     NaN rows where a ray runs (nearly) parallel to the plane or meets it behind the camera.
@@ -139,12 +144,16 @@ def centre_depth(depth: np.ndarray, cx: float, cy: float, patch: int = 2) -> flo
     """
     H, W = depth.shape
     col, row = int(np.clip(np.floor(cx), 0, W - 1)), int(np.clip(np.floor(cy), 0, H - 1))
-    win = np.asarray(depth[max(row - patch, 0):row + patch + 1, max(col - patch, 0):col + patch + 1])
+    win = np.asarray(
+        depth[max(row - patch, 0) : row + patch + 1, max(col - patch, 0) : col + patch + 1]
+    )
     valid = win[np.isfinite(win) & (win > 0)]
     return float(np.percentile(valid, 25)) if valid.size else float("nan")
 
 
-def grasp_pose_to_pixels(centre, closing_dir, opening_m: float, jaw_m: float, K, T_base_cam) -> np.ndarray:
+def grasp_pose_to_pixels(
+    centre, closing_dir, opening_m: float, jaw_m: float, K, T_base_cam
+) -> np.ndarray:
     """A top-down 3-D grasp -> its pixel rectangle ``[5]`` (cx, cy, w, h, θ) in the geometry.py convention.
 
     The jaw direction is ``z_base × closing``; ``w``/``h`` are the projected
@@ -155,7 +164,9 @@ def grasp_pose_to_pixels(centre, closing_dir, opening_m: float, jaw_m: float, K,
     u = np.asarray(closing_dir, np.float64)
     u = u / np.linalg.norm(u)
     v = np.cross([0.0, 0.0, 1.0], u)
-    pts = np.stack([c, c - u * opening_m / 2, c + u * opening_m / 2, c - v * jaw_m / 2, c + v * jaw_m / 2])
+    pts = np.stack(
+        [c, c - u * opening_m / 2, c + u * opening_m / 2, c - v * jaw_m / 2, c + v * jaw_m / 2]
+    )
     uv, _ = project(pts, K, T_base_cam)
     d_close = uv[2] - uv[1]
     w = np.linalg.norm(d_close)

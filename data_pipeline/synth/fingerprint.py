@@ -9,7 +9,9 @@ from __future__ import annotations
 import hashlib
 import json
 
-GENERATOR_VERSION = "jgrasp-synth-2"  # part of the fingerprint: bump it whenever a code change alters scenes
+GENERATOR_VERSION = (
+    "jgrasp-synth-2"  # part of the fingerprint: bump it whenever a code change alters scenes
+)
 # (2: mesh-part grasp candidates moved onto the part surface, data_pipeline.synth.labels)
 
 # Fields that do not change the data (only how fast or how much of it is made).
@@ -24,6 +26,9 @@ def root_seed(config) -> int:
 def fingerprint(config) -> str:
     """16 hex digits hashing what defines the content of every scene (version, seed, content fields)."""
     scenes = {k: v for k, v in config.scenes.to_dict().items() if k not in _NON_CONTENT_FIELDS}
-    blob = json.dumps({"version": GENERATOR_VERSION, "seed": root_seed(config), "scenes": scenes},
-                      sort_keys=True, default=list)
+    blob = json.dumps(
+        {"version": GENERATOR_VERSION, "seed": root_seed(config), "scenes": scenes},
+        sort_keys=True,
+        default=list,
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

@@ -42,7 +42,9 @@ from jgrasp.core import files
 
 # 7 : 1.5 : 1.5 in every 20 consecutive scenes; val and test come early so that even a handful of
 # scenes (the tiny preset) has all three splits.
-SPLIT_PATTERN = tuple("val" if k in (1, 7, 14) else "test" if k in (2, 10, 17) else "train" for k in range(20))
+SPLIT_PATTERN = tuple(
+    "val" if k in (1, 7, 14) else "test" if k in (2, 10, 17) else "train" for k in range(20)
+)
 _MAX_LAYOUT_ATTEMPTS = 5
 
 
@@ -61,7 +63,9 @@ def label_mode(scenes_cfg) -> str:
 
 def _scene_streams(seed: int, index: int):
     """The three independent random streams of a scene: layout, rendering, labels."""
-    return [np.random.default_rng(s) for s in np.random.SeedSequence((int(seed), int(index))).spawn(3)]
+    return [
+        np.random.default_rng(s) for s in np.random.SeedSequence((int(seed), int(index))).spawn(3)
+    ]
 
 
 def scene_scenario(scenes_cfg, seed: int, index: int) -> str:
@@ -81,13 +85,19 @@ def scene_sample(scenes_cfg, seed: int, index: int) -> dict:
     layout_rng, render_rng, label_rng = _scene_streams(seed, index)
     scenario = scenes_lib.scenario_of(scenes_cfg, seed, index)
     min_px = float(scenes_cfg.min_visible_px) * (int(scenes_cfg.image_size) / 320.0) ** 2
-    for _attempt in range(_MAX_LAYOUT_ATTEMPTS):  # redraw (deterministically) a scene showing nothing
+    for _attempt in range(
+        _MAX_LAYOUT_ATTEMPTS
+    ):  # redraw (deterministically) a scene showing nothing
         client = scenes_lib.connect()
         try:
-            spec, static_bodies, bodies = scenes_lib.simulate_scene(client, scenes_cfg, layout_rng, scenario)
+            spec, static_bodies, bodies = scenes_lib.simulate_scene(
+                client, scenes_cfg, layout_rng, scenario
+            )
             spec["camera"] = render_lib.sample_camera(render_rng, scenes_cfg, spec["support_z"])
             spec["appearance"] = render_lib.sample_appearance(render_rng)
-            rendered = render_lib.render_scene(client, spec, bodies, static_bodies, render_rng, scenes_cfg)
+            rendered = render_lib.render_scene(
+                client, spec, bodies, static_bodies, render_rng, scenes_cfg
+            )
         finally:
             pybullet.disconnect(client)
         counts = np.array([(rendered["visible"] == i + 1).sum() for i in range(len(bodies))])
@@ -95,14 +105,23 @@ def scene_sample(scenes_cfg, seed: int, index: int) -> dict:
         if keep.any():
             break
     else:
-        raise RuntimeError(f"scene {index} (seed {seed}): no visible object in {_MAX_LAYOUT_ATTEMPTS} layouts")
+        raise RuntimeError(
+            f"scene {index} (seed {seed}): no visible object in {_MAX_LAYOUT_ATTEMPTS} layouts"
+        )
 
     grasps, owners, quality = labels_lib.geometric_grasps(
-        spec, rendered, keep, label_rng, int(scenes_cfg.candidates_per_object), float(scenes_cfg.min_quality))
+        spec,
+        rendered,
+        keep,
+        label_rng,
+        int(scenes_cfg.candidates_per_object),
+        float(scenes_cfg.min_quality),
+    )
     trials = []
     if int(scenes_cfg.sim_trials_per_object) > 0:
         grasps, owners, quality, trials = labels_lib.simulated_grasps(
-            spec, rendered, grasps, owners, int(scenes_cfg.sim_trials_per_object))
+            spec, rendered, grasps, owners, int(scenes_cfg.sim_trials_per_object)
+        )
 
     kept = np.flatnonzero(keep)
     new_index = np.full(len(bodies) + 1, -1, np.int64)
@@ -113,18 +132,34 @@ def scene_sample(scenes_cfg, seed: int, index: int) -> dict:
     amodal = rendered["amodal"][kept]
     grasp_object = new_index[owners + 1].astype(np.int32)
     object_class = np.array([_class_id(spec["objects"][i]) for i in kept], np.int32)
-    visibility = np.array([features.visibility(instance_mask == j + 1, amodal[j]) for j in range(len(kept))],
-                          np.float32)
+    visibility = np.array(
+        [features.visibility(instance_mask == j + 1, amodal[j]) for j in range(len(kept))],
+        np.float32,
+    )
     centres, angles = _object_centres_angles(amodal, grasps, grasp_object)
-    spec["labels"] = {"object_index": kept.tolist(), "trials": trials, "mode": label_mode(scenes_cfg)}
+    spec["labels"] = {
+        "object_index": kept.tolist(),
+        "trials": trials,
+        "mode": label_mode(scenes_cfg),
+    }
     spec["seed"] = [int(seed), int(index)]
     sample = sample_lib.make_sample(
-        image_id=f"scene-{index:06d}", source=f"synth(seed={seed}, scene={index})",
-        rgb=rendered["rgb"], depth=rendered["depth"], grasps=grasps, grasp_class=object_class[grasp_object],
-        grasp_quality=quality, grasp_object=grasp_object, instance_mask=instance_mask,
-        object_class=object_class, object_visibility=visibility,
-        adjacency=features.adjacency_matrix(centres, angles), K=rendered["K"],
-        T_base_cam=rendered["T_base_cam"], scenario=scenario_id(scenario))
+        image_id=f"scene-{index:06d}",
+        source=f"synth(seed={seed}, scene={index})",
+        rgb=rendered["rgb"],
+        depth=rendered["depth"],
+        grasps=grasps,
+        grasp_class=object_class[grasp_object],
+        grasp_quality=quality,
+        grasp_object=grasp_object,
+        instance_mask=instance_mask,
+        object_class=object_class,
+        object_visibility=visibility,
+        adjacency=features.adjacency_matrix(centres, angles),
+        K=rendered["K"],
+        T_base_cam=rendered["T_base_cam"],
+        scenario=scenario_id(scenario),
+    )
     sample["amodal_masks"] = amodal
     sample["scene_spec"] = json.dumps(spec, separators=(",", ":"))
     return sample
@@ -166,7 +201,7 @@ def plan_shards(num_scenes: int, shard_size: int) -> list[tuple[str, int, list[i
     for split in native.SPLITS:
         idx = [i for i in range(num_scenes) if split_of(i) == split]
         for k in range(0, len(idx), shard_size):
-            units.append((split, k // shard_size, idx[k:k + shard_size]))
+            units.append((split, k // shard_size, idx[k : k + shard_size]))
     return units
 
 
@@ -187,15 +222,30 @@ def generate_shard(job: tuple) -> dict:
     """Worker: generates one shard ``(scenes_dict, seed, root, split, shard, indices, fp)``; returns its stats."""
     scenes_dict, seed, root, split, shard, indices, fp = job
     scenes_cfg = ml_collections.ConfigDict(scenes_dict)
-    samples, stats = [], {"fingerprint": fp, "split": split, "shard": shard, "indices": indices,
-                          "scenario": [], "seconds": [], "num_objects": [], "grasps": [], "quality": [],
-                          "image_hw": [int(scenes_cfg.image_size)] * 2, "trial_reasons": {}}
+    samples, stats = (
+        [],
+        {
+            "fingerprint": fp,
+            "split": split,
+            "shard": shard,
+            "indices": indices,
+            "scenario": [],
+            "seconds": [],
+            "num_objects": [],
+            "grasps": [],
+            "quality": [],
+            "image_hw": [int(scenes_cfg.image_size)] * 2,
+            "trial_reasons": {},
+        },
+    )
     for i in indices:
         t0 = time.perf_counter()
         try:
             s = scene_sample(scenes_cfg, seed, i)
         except Exception as e:
-            raise RuntimeError(f"{native.shard_path(root, split, shard)}: scene {i} (seed {seed}) failed: {e}") from e
+            raise RuntimeError(
+                f"{native.shard_path(root, split, shard)}: scene {i} (seed {seed}) failed: {e}"
+            ) from e
         stats["seconds"].append(time.perf_counter() - t0)
         stats["scenario"].append(SCENARIOS[int(s["scenario"])])
         stats["num_objects"].append(len(s["object_class"]))
@@ -205,7 +255,9 @@ def generate_shard(job: tuple) -> dict:
             stats["trial_reasons"][t["reason"]] = stats["trial_reasons"].get(t["reason"], 0) + 1
         samples.append(s)
     native.write_shard(native.shard_path(root, split, shard), samples)
-    files.write_json(_stats_path(root, split, shard), stats, sort_keys=True)  # after the shard: marks it complete
+    files.write_json(
+        _stats_path(root, split, shard), stats, sort_keys=True
+    )  # after the shard: marks it complete
     return stats
 
 
@@ -217,7 +269,8 @@ def _check_generator_file(root: str, fp: str) -> None:
         if old != fp and any(native.list_shards(root, s) for s in native.SPLITS):
             raise ValueError(
                 f"{path}: {root} holds a dataset made with a different generator config "
-                f"(fingerprint {old}, now {fp}); choose another config.data.root or delete that folder")
+                f"(fingerprint {old}, now {fp}); choose another config.data.root or delete that folder"
+            )
     files.write_json(path, {"fingerprint": fp, "version": GENERATOR_VERSION}, sort_keys=True)
 
 
@@ -237,9 +290,12 @@ def generate_for_config(config) -> dict:
         manifest = native.read_manifest(root)
     except (FileNotFoundError, ValueError):
         manifest = None
-    if (manifest and manifest.get("fingerprint") == fp
-            and manifest.get("num_scenes_total") == int(scenes_cfg.num_scenes)
-            and all(os.path.isfile(native.shard_path(root, s, k)) for s, k, _ in units)):
+    if (
+        manifest
+        and manifest.get("fingerprint") == fp
+        and manifest.get("num_scenes_total") == int(scenes_cfg.num_scenes)
+        and all(os.path.isfile(native.shard_path(root, s, k)) for s, k, _ in units)
+    ):
         print(f"dataset {root} is complete ({manifest['num_scenes_total']} scenes); nothing to do")
         return manifest
     os.makedirs(root, exist_ok=True)
@@ -256,7 +312,9 @@ def generate_for_config(config) -> dict:
         else:
             todo.append((scenes_cfg.to_dict(), seed, root, split, shard, indices, fp))
     t0 = time.perf_counter()
-    bar = tqdm.tqdm(total=len(units), initial=len(units) - len(todo), desc=f"scenes -> {root}", unit="shard")
+    bar = tqdm.tqdm(
+        total=len(units), initial=len(units) - len(todo), desc=f"scenes -> {root}", unit="shard"
+    )
     workers = int(scenes_cfg.num_workers)
     if workers > 0 and len(todo) > 1:
         with multiprocessing.get_context("spawn").Pool(min(workers, len(todo))) as pool:
@@ -274,7 +332,10 @@ def generate_for_config(config) -> dict:
     ordered = [stats[(s, k)] for s, k, _ in units]
     prior = features.grasp_prior_from_grasps(
         (np.asarray(g, np.float32).reshape(-1, 5), np.asarray(q, np.float32), tuple(st["image_hw"]))
-        for st in ordered if st["split"] == "train" for g, q in zip(st["grasps"], st["quality"], strict=True))
+        for st in ordered
+        if st["split"] == "train"
+        for g, q in zip(st["grasps"], st["quality"], strict=True)
+    )
     native.write_grasp_prior(root, prior)
     manifest = _manifest(config, fp, units, ordered, wall, len(todo))
     native.write_manifest(root, manifest)
@@ -317,11 +378,17 @@ def _manifest(config, fp, units, ordered, wall_s, generated_shards) -> dict:
         "num_objects": n_obj,
         "num_grasps": n_grasp,
         "trial_reasons": trial_reasons,
-        "shards": {split: [os.path.basename(native.shard_path("", s, k)) for s, k, _ in units if s == split]
-                   for split in native.SPLITS},
+        "shards": {
+            split: [
+                os.path.basename(native.shard_path("", s, k)) for s, k, _ in units if s == split
+            ]
+            for split in native.SPLITS
+        },
         "timings": {
             "seconds_per_scene": float(np.mean(all_s)) if all_s else 0.0,
-            "seconds_per_scene_by_scenario": {k: float(np.mean(v)) if v else None for k, v in seconds.items()},
+            "seconds_per_scene_by_scenario": {
+                k: float(np.mean(v)) if v else None for k, v in seconds.items()
+            },
             "scene_cpu_s_total": float(np.sum(all_s)),
             "wall_s_last_run": float(wall_s),
             "shards_generated_last_run": int(generated_shards),

@@ -54,24 +54,41 @@ def build_gripper(client: int) -> tuple[int, int]:
     palm_half = (MAX_OPENING_M / 2 + FINGER_THICKNESS_M, JAW_M / 2 + 0.005, PALM_HALF_Z_M)
     finger_half = (FINGER_THICKNESS_M / 2, JAW_M / 2, FINGER_LENGTH_M / 2)
     palm_col = pybullet.createCollisionShape(pybullet.GEOM_BOX, halfExtents=palm_half, **kw)
-    palm_vis = pybullet.createVisualShape(pybullet.GEOM_BOX, halfExtents=palm_half, rgbaColor=[0.2, 0.2, 0.2, 1], **kw)
+    palm_vis = pybullet.createVisualShape(
+        pybullet.GEOM_BOX, halfExtents=palm_half, rgbaColor=[0.2, 0.2, 0.2, 1], **kw
+    )
     fing_col = pybullet.createCollisionShape(pybullet.GEOM_BOX, halfExtents=finger_half, **kw)
-    fing_vis = pybullet.createVisualShape(pybullet.GEOM_BOX, halfExtents=finger_half, rgbaColor=[0.8, 0.8, 0.8, 1], **kw)
+    fing_vis = pybullet.createVisualShape(
+        pybullet.GEOM_BOX, halfExtents=finger_half, rgbaColor=[0.8, 0.8, 0.8, 1], **kw
+    )
     x_open = MAX_OPENING_M / 2 + FINGER_THICKNESS_M / 2  # finger centre when fully open
     z = -(PALM_HALF_Z_M + FINGER_LENGTH_M / 2)
     body = pybullet.createMultiBody(
-        baseMass=0.5, baseCollisionShapeIndex=palm_col, baseVisualShapeIndex=palm_vis,
-        basePosition=_PARKED, baseOrientation=(0, 0, 0, 1),
-        linkMasses=[0.05, 0.05], linkCollisionShapeIndices=[fing_col, fing_col],
+        baseMass=0.5,
+        baseCollisionShapeIndex=palm_col,
+        baseVisualShapeIndex=palm_vis,
+        basePosition=_PARKED,
+        baseOrientation=(0, 0, 0, 1),
+        linkMasses=[0.05, 0.05],
+        linkCollisionShapeIndices=[fing_col, fing_col],
         linkVisualShapeIndices=[fing_vis, fing_vis],
-        linkPositions=[[-x_open, 0, z], [x_open, 0, z]], linkOrientations=[[0, 0, 0, 1]] * 2,
-        linkInertialFramePositions=[[0, 0, 0]] * 2, linkInertialFrameOrientations=[[0, 0, 0, 1]] * 2,
-        linkParentIndices=[0, 0], linkJointTypes=[pybullet.JOINT_PRISMATIC] * 2,
+        linkPositions=[[-x_open, 0, z], [x_open, 0, z]],
+        linkOrientations=[[0, 0, 0, 1]] * 2,
+        linkInertialFramePositions=[[0, 0, 0]] * 2,
+        linkInertialFrameOrientations=[[0, 0, 0, 1]] * 2,
+        linkParentIndices=[0, 0],
+        linkJointTypes=[pybullet.JOINT_PRISMATIC] * 2,
         # Joint q > 0 moves each finger inward; q = MAX_OPENING_M / 2 closes the gap completely.
-        linkJointAxis=[[1, 0, 0], [-1, 0, 0]], **kw)
+        linkJointAxis=[[1, 0, 0], [-1, 0, 0]],
+        **kw,
+    )
     for j in (-1, 0, 1):
-        pybullet.changeDynamics(body, j, lateralFriction=FINGER_FRICTION, spinningFriction=0.01, **kw)
-    cid = pybullet.createConstraint(body, -1, -1, -1, pybullet.JOINT_FIXED, [0, 0, 0], [0, 0, 0], _PARKED, **kw)
+        pybullet.changeDynamics(
+            body, j, lateralFriction=FINGER_FRICTION, spinningFriction=0.01, **kw
+        )
+    cid = pybullet.createConstraint(
+        body, -1, -1, -1, pybullet.JOINT_FIXED, [0, 0, 0], [0, 0, 0], _PARKED, **kw
+    )
     pybullet.changeConstraint(cid, maxForce=500.0, **kw)
     return body, cid
 
@@ -85,12 +102,25 @@ def _move_palm(client, body, cid, tip, quat, *, teleport=False):
     if teleport:
         pybullet.resetBasePositionAndOrientation(body, palm, quat, physicsClientId=client)
         pybullet.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=client)
-    pybullet.changeConstraint(cid, jointChildPivot=palm, jointChildFrameOrientation=quat, maxForce=500.0,
-                              physicsClientId=client)
+    pybullet.changeConstraint(
+        cid,
+        jointChildPivot=palm,
+        jointChildFrameOrientation=quat,
+        maxForce=500.0,
+        physicsClientId=client,
+    )
 
 
-def run_trial(client: int, gripper: tuple[int, int], scene_bodies: list[int], object_bodies: list[int],
-              centre, closing_dir, opening_m: float, support_z: float) -> dict:
+def run_trial(
+    client: int,
+    gripper: tuple[int, int],
+    scene_bodies: list[int],
+    object_bodies: list[int],
+    centre,
+    closing_dir,
+    opening_m: float,
+    support_z: float,
+) -> dict:
     """Executes one top-down grasp in ``client`` (scene at rest, gripper parked).
 
     ``centre`` [3] is the visible top-surface point of the grasp in base
@@ -114,8 +144,15 @@ def run_trial(client: int, gripper: tuple[int, int], scene_bodies: list[int], ob
     _move_palm(client, body, cid, start, quat, teleport=True)
     for j in (0, 1):
         pybullet.resetJointState(body, j, q_open, 0.0, **kw)
-        pybullet.setJointMotorControl2(body, j, pybullet.POSITION_CONTROL, targetPosition=q_open,
-                                       force=GRIP_FORCE_N, maxVelocity=FINGER_SPEED_M_S, **kw)
+        pybullet.setJointMotorControl2(
+            body,
+            j,
+            pybullet.POSITION_CONTROL,
+            targetPosition=q_open,
+            force=GRIP_FORCE_N,
+            maxVelocity=FINGER_SPEED_M_S,
+            **kw,
+        )
     for b in scene_bodies:
         if any(c[8] < -0.001 for c in pybullet.getClosestPoints(body, b, 0.0, **kw)):
             return result(False, "collision_on_approach")
@@ -133,8 +170,15 @@ def run_trial(client: int, gripper: tuple[int, int], scene_bodies: list[int], ob
 
     # 3. close.
     for j in (0, 1):
-        pybullet.setJointMotorControl2(body, j, pybullet.POSITION_CONTROL, targetPosition=MAX_OPENING_M / 2,
-                                       force=GRIP_FORCE_N, maxVelocity=FINGER_SPEED_M_S, **kw)
+        pybullet.setJointMotorControl2(
+            body,
+            j,
+            pybullet.POSITION_CONTROL,
+            targetPosition=MAX_OPENING_M / 2,
+            force=GRIP_FORCE_N,
+            maxVelocity=FINGER_SPEED_M_S,
+            **kw,
+        )
     for _ in range(40):
         pybullet.stepSimulation(**kw)
     q = [pybullet.getJointState(body, j, **kw)[0] for j in (0, 1)]
@@ -192,8 +236,16 @@ class TrialScene:
         """Executes pixel grasp ``(cx, cy, w, h, θ)``; see :func:`execute_grasp`."""
         pybullet.restoreState(self.state, physicsClientId=self.client)
         centre, closing, opening, _ = _grasp_pose(grasp_px, depth, K, T_base_cam)
-        return run_trial(self.client, self.gripper, [*self.static_bodies, *self.object_bodies],
-                         self.object_bodies, centre, closing, opening, self.spec["support_z"])
+        return run_trial(
+            self.client,
+            self.gripper,
+            [*self.static_bodies, *self.object_bodies],
+            self.object_bodies,
+            centre,
+            closing,
+            opening,
+            self.spec["support_z"],
+        )
 
 
 def _grasp_pose(grasp_px, depth, K, T_base_cam):

@@ -72,7 +72,9 @@ def candidate_poses(part: dict, pos, quat, rng: np.random.Generator, n: int) -> 
             d = rot[:, k].copy()
             d[2] = 0.0
             dirs.append(d / max(np.linalg.norm(d), 1e-9))
-        extent = [float(np.abs(rot.T @ d) @ half) for d in dirs]  # footprint half extent along each dir
+        extent = [
+            float(np.abs(rot.T @ d) @ half) for d in dirs
+        ]  # footprint half extent along each dir
         long_i = int(np.argmax(extent))
         d_long = dirs[long_i]
         d_close = np.cross(z, d_long)
@@ -82,12 +84,23 @@ def candidate_poses(part: dict, pos, quat, rng: np.random.Generator, n: int) -> 
             reach = max(e_long - gripper_lib.JAW_M / 2, 0.0)
             for t in rng.uniform(-0.7, 0.7, per_box) * reach:
                 c = centre + d_long * t
-                out.append({"centre": [c[0], c[1], top], "closing": d_close.tolist(),
-                            "opening": 2 * e_close + 2 * CLEARANCE_M,
-                            "prior": seat * (1.0 - 0.4 * abs(t) / max(e_long, 1e-9))})
+                out.append(
+                    {
+                        "centre": [c[0], c[1], top],
+                        "closing": d_close.tolist(),
+                        "opening": 2 * e_close + 2 * CLEARANCE_M,
+                        "prior": seat * (1.0 - 0.4 * abs(t) / max(e_long, 1e-9)),
+                    }
+                )
         if 2 * e_long + 2 * CLEARANCE_M <= gripper_lib.MAX_OPENING_M and e_long > 1.2 * e_close:
-            out.append({"centre": [centre[0], centre[1], top], "closing": d_long.tolist(),
-                        "opening": 2 * e_long + 2 * CLEARANCE_M, "prior": 0.7 * seat})
+            out.append(
+                {
+                    "centre": [centre[0], centre[1], top],
+                    "closing": d_long.tolist(),
+                    "opening": 2 * e_long + 2 * CLEARANCE_M,
+                    "prior": 0.7 * seat,
+                }
+            )
     return out
 
 
@@ -98,8 +111,17 @@ def _rect_mask(grasp: np.ndarray, shape) -> np.ndarray:
     return mask.astype(bool)
 
 
-def score_candidate(grasp_px: np.ndarray, obj: int, visible: np.ndarray, amodal: np.ndarray,
-                    depth_clean: np.ndarray, K, T_base_cam, tip_z: float, finger_px: float) -> float:
+def score_candidate(
+    grasp_px: np.ndarray,
+    obj: int,
+    visible: np.ndarray,
+    amodal: np.ndarray,
+    depth_clean: np.ndarray,
+    K,
+    T_base_cam,
+    tip_z: float,
+    finger_px: float,
+) -> float:
     """Mask-based part of the geometric quality (``visible · clear``) of one pixel grasp of object ``obj``.
 
     ``visible [H, W]`` instance map (index + 1), ``amodal [H, W]`` bool of the
@@ -120,11 +142,15 @@ def score_candidate(grasp_px: np.ndarray, obj: int, visible: np.ndarray, amodal:
     blocked = total = 0
     for side in (-1.0, 1.0):
         c = grasp_px[:2] + side * u * (grasp_px[2] / 2 + finger_px / 2)
-        foot = _rect_mask(np.array([c[0], c[1], max(finger_px, 1.0), grasp_px[3], grasp_px[4]]), (H, W))
+        foot = _rect_mask(
+            np.array([c[0], c[1], max(finger_px, 1.0), grasp_px[3], grasp_px[4]]), (H, W)
+        )
         total += int(foot.sum())
         rows, cols = np.nonzero(foot & (visible != obj + 1))
         if len(rows):
-            pts = cam_lib.backproject(np.stack([cols + 0.5, rows + 0.5], 1), depth_clean[rows, cols], K, T_base_cam)
+            pts = cam_lib.backproject(
+                np.stack([cols + 0.5, rows + 0.5], 1), depth_clean[rows, cols], K, T_base_cam
+            )
             blocked += int((pts[:, 2] > tip_z + 0.003).sum())
     clear = max(0.0, 1.0 - 3.0 * blocked / max(total, 1))
     return vis_frac * clear
@@ -133,8 +159,9 @@ def score_candidate(grasp_px: np.ndarray, obj: int, visible: np.ndarray, amodal:
 def _recoverable(grasp_px: np.ndarray, centre, rendered: dict) -> bool:
     """True if the grasp's 3-D centre is read back from the sensor depth close to where it was planned."""
     try:
-        c, _, _, _ = cam_lib.pixels_to_grasp_pose(grasp_px, rendered["depth"], rendered["K"],
-                                                  rendered["T_base_cam"])
+        c, _, _, _ = cam_lib.pixels_to_grasp_pose(
+            grasp_px, rendered["depth"], rendered["K"], rendered["T_base_cam"]
+        )
     except ValueError:  # only holes around the centre
         return False
     d = c - np.asarray(centre, np.float64)
@@ -153,18 +180,28 @@ def _onto_surface(grasp_px: np.ndarray, cand: dict, obj: int, rendered: dict) ->
     """
     visible = rendered["visible"]
     col, row = int(np.floor(grasp_px[0])), int(np.floor(grasp_px[1]))
-    if not (0 <= row < visible.shape[0] and 0 <= col < visible.shape[1]) or visible[row, col] != obj + 1:
+    if (
+        not (0 <= row < visible.shape[0] and 0 <= col < visible.shape[1])
+        or visible[row, col] != obj + 1
+    ):
         return cand  # the centre check rejects it anyway
     try:
-        centre, _, _, _ = cam_lib.pixels_to_grasp_pose(grasp_px, rendered["depth_clean"], rendered["K"],
-                                                       rendered["T_base_cam"])
+        centre, _, _, _ = cam_lib.pixels_to_grasp_pose(
+            grasp_px, rendered["depth_clean"], rendered["K"], rendered["T_base_cam"]
+        )
     except ValueError:
         return cand
     return {**cand, "centre": centre.tolist()}
 
 
-def geometric_grasps(spec: dict, rendered: dict, keep: np.ndarray, rng: np.random.Generator,
-                     n_per_object: int, min_quality: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def geometric_grasps(
+    spec: dict,
+    rendered: dict,
+    keep: np.ndarray,
+    rng: np.random.Generator,
+    n_per_object: int,
+    min_quality: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scored pixel grasps for the objects with ``keep[i]``: (grasps [N, 5], object index [N], quality [N]).
 
     Per object the candidates are sorted by quality (best first).
@@ -178,29 +215,44 @@ def geometric_grasps(spec: dict, rendered: dict, keep: np.ndarray, rng: np.rando
         found = []
         mesh = _is_mesh(obj["part"])
         for cand in candidate_poses(obj["part"], obj["pos"], obj["quat"], rng, n_per_object):
-            g = cam_lib.grasp_pose_to_pixels(cand["centre"], cand["closing"], cand["opening"],
-                                             gripper_lib.JAW_M, K, T)
+            g = cam_lib.grasp_pose_to_pixels(
+                cand["centre"], cand["closing"], cand["opening"], gripper_lib.JAW_M, K, T
+            )
             if mesh:
                 cand = _onto_surface(g, cand, i, rendered)
-                g = cam_lib.grasp_pose_to_pixels(cand["centre"], cand["closing"], cand["opening"],
-                                                 gripper_lib.JAW_M, K, T)
-            tip_z = max(cand["centre"][2] - gripper_lib.DESCEND_BELOW_TOP_M,
-                        spec["support_z"] + gripper_lib.SUPPORT_CLEARANCE_M)
+                g = cam_lib.grasp_pose_to_pixels(
+                    cand["centre"], cand["closing"], cand["opening"], gripper_lib.JAW_M, K, T
+                )
+            tip_z = max(
+                cand["centre"][2] - gripper_lib.DESCEND_BELOW_TOP_M,
+                spec["support_z"] + gripper_lib.SUPPORT_CLEARANCE_M,
+            )
             finger_px = g[2] * gripper_lib.FINGER_THICKNESS_M / cand["opening"]
-            q = cand["prior"] * score_candidate(g, i, visible, amodal[i], depth_clean, K, T, tip_z, finger_px)
-            if q >= min_quality and g[2] > 1.0 and g[3] > 1.0 and _recoverable(g, cand["centre"], rendered):
+            q = cand["prior"] * score_candidate(
+                g, i, visible, amodal[i], depth_clean, K, T, tip_z, finger_px
+            )
+            if (
+                q >= min_quality
+                and g[2] > 1.0
+                and g[3] > 1.0
+                and _recoverable(g, cand["centre"], rendered)
+            ):
                 found.append((q, g))
         found.sort(key=lambda item: -item[0])
         for q, g in found:
             grasps.append(g)
             owners.append(i)
             quality.append(q)
-    return (np.asarray(grasps, np.float32).reshape(-1, 5), np.asarray(owners, np.int32),
-            np.asarray(quality, np.float32))
+    return (
+        np.asarray(grasps, np.float32).reshape(-1, 5),
+        np.asarray(owners, np.int32),
+        np.asarray(quality, np.float32),
+    )
 
 
-def simulated_grasps(spec: dict, rendered: dict, grasps: np.ndarray, owners: np.ndarray,
-                     trials_per_object: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+def simulated_grasps(
+    spec: dict, rendered: dict, grasps: np.ndarray, owners: np.ndarray, trials_per_object: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
     """Tries the best ``trials_per_object`` candidates of each object with the simulated gripper.
 
     ``grasps``/``owners`` as from :func:`geometric_grasps` (best first per object).
@@ -224,9 +276,14 @@ def simulated_grasps(spec: dict, rendered: dict, grasps: np.ndarray, owners: np.
             tried[int(obj)] = tried.get(int(obj), 0) + 1
             r = scene.execute(g, rendered["depth"], rendered["K"], rendered["T_base_cam"])
             ok = r["success"] and r["object"] == int(obj)
-            records.append({"object": int(obj), "grasp": [round(float(v), 4) for v in g],
-                            "reason": r["reason"] if ok or not r["success"] else "other_object",
-                            "success": bool(ok)})
+            records.append(
+                {
+                    "object": int(obj),
+                    "grasp": [round(float(v), 4) for v in g],
+                    "reason": r["reason"] if ok or not r["success"] else "other_object",
+                    "success": bool(ok),
+                }
+            )
             if ok:
                 keep.append(n)
     keep = np.asarray(keep, np.int64)

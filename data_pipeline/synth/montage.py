@@ -21,7 +21,9 @@ from data_pipeline.vocabulary import PART_CLASSES, SCENARIOS
 _CLASS_BGR = ((60, 200, 255), (255, 160, 40), (80, 220, 80), (60, 60, 240), (220, 80, 220))
 
 
-def draw_grasps(rgb: np.ndarray, grasps: np.ndarray, grasp_class: np.ndarray, scale: int = 2) -> np.ndarray:
+def draw_grasps(
+    rgb: np.ndarray, grasps: np.ndarray, grasp_class: np.ndarray, scale: int = 2
+) -> np.ndarray:
     """BGR image ``[scale·H, scale·W, 3]`` with the grasps drawn (jaws thick, opening edges thin)."""
     img = cv2.resize(rgb[..., ::-1], None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
@@ -32,7 +34,7 @@ def draw_grasps(rgb: np.ndarray, grasps: np.ndarray, grasp_class: np.ndarray, sc
 
 def _depth_bgr(depth: np.ndarray) -> np.ndarray:
     valid = depth > 0
-    lo, hi = (np.percentile(depth[valid], [1, 99]) if valid.any() else (0.0, 1.0))
+    lo, hi = np.percentile(depth[valid], [1, 99]) if valid.any() else (0.0, 1.0)
     d = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)
     img = cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
     img[~valid] = 0
@@ -55,16 +57,25 @@ def scene_panel(sample: dict) -> np.ndarray:
     g = draw_grasps(sample["rgb"], sample["grasps"], sample["grasp_class"])
     H, W = sample["rgb"].shape[:2]
     depth = _depth_bgr(sample["depth"])
-    masks = _masks_bgr(sample["instance_mask"], sample.get("amodal_masks", np.zeros((0, H, W), bool)))
+    masks = _masks_bgr(
+        sample["instance_mask"], sample.get("amodal_masks", np.zeros((0, H, W), bool))
+    )
     amodal_union = np.zeros((H, W, 3), np.uint8)
     if len(sample.get("amodal_masks", [])):
         counts = sample["amodal_masks"].sum(axis=0)
         amodal_union[..., 1] = np.clip(counts * 90, 0, 255).astype(np.uint8)
-    right = np.concatenate([np.concatenate([depth, masks], axis=0),
-                            np.concatenate([amodal_union, np.zeros_like(depth)], axis=0)], axis=1)
+    right = np.concatenate(
+        [
+            np.concatenate([depth, masks], axis=0),
+            np.concatenate([amodal_union, np.zeros_like(depth)], axis=0),
+        ],
+        axis=1,
+    )
     panel = np.concatenate([g, right], axis=1)
     text = f"{SCENARIOS[int(sample['scenario'])]}: {len(sample['object_class'])} objects, {len(sample['grasps'])} grasps"
-    cv2.putText(panel, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(
+        panel, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA
+    )
     return panel
 
 
@@ -73,10 +84,20 @@ def _legend(width: int) -> np.ndarray:
     x = 6
     for name, colour in zip(PART_CLASSES, _CLASS_BGR, strict=True):
         cv2.rectangle(bar, (x, 8), (x + 12, 20), colour, -1)
-        cv2.putText(bar, name, (x + 16, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            bar, name, (x + 16, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA
+        )
         x += 30 + 9 * len(name)
-    cv2.putText(bar, "thick = jaws (h), thin = opening (w)", (x + 10, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                (200, 200, 200), 1, cv2.LINE_AA)
+    cv2.putText(
+        bar,
+        "thick = jaws (h), thin = opening (w)",
+        (x + 10, 19),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.45,
+        (200, 200, 200),
+        1,
+        cv2.LINE_AA,
+    )
     return bar
 
 

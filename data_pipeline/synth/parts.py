@@ -40,21 +40,43 @@ _MESH_URDF_SCALE = 0.015  # the mesh scale written in every random_urdfs/NNN/NNN
 DENSITY_KG_M3 = 2700.0
 ANGULAR_DAMPING = 0.4  # with rolling/spinning friction: keeps shafts from rolling out of view
 
-METAL_COLOURS = np.array([[0.72, 0.72, 0.75], [0.62, 0.60, 0.58], [0.78, 0.70, 0.52],
-                          [0.55, 0.57, 0.62], [0.80, 0.80, 0.82]])
-PAINT_COLOURS = np.array([[0.85, 0.45, 0.10], [0.15, 0.35, 0.75], [0.20, 0.55, 0.25],
-                          [0.80, 0.75, 0.15], [0.70, 0.15, 0.15], [0.25, 0.25, 0.28],
-                          [0.10, 0.55, 0.60]])
+METAL_COLOURS = np.array(
+    [
+        [0.72, 0.72, 0.75],
+        [0.62, 0.60, 0.58],
+        [0.78, 0.70, 0.52],
+        [0.55, 0.57, 0.62],
+        [0.80, 0.80, 0.82],
+    ]
+)
+PAINT_COLOURS = np.array(
+    [
+        [0.85, 0.45, 0.10],
+        [0.15, 0.35, 0.75],
+        [0.20, 0.55, 0.25],
+        [0.80, 0.75, 0.15],
+        [0.70, 0.15, 0.15],
+        [0.25, 0.25, 0.28],
+        [0.10, 0.55, 0.60],
+    ]
+)
 
 
 def _box_shape(half_extents, pos=(0.0, 0.0, 0.0), quat=IDENTITY_QUAT) -> dict:
-    return {"kind": "box", "half_extents": [float(v) for v in half_extents],
-            "pos": [float(v) for v in pos], "quat": [float(v) for v in quat]}
+    return {
+        "kind": "box",
+        "half_extents": [float(v) for v in half_extents],
+        "pos": [float(v) for v in pos],
+        "quat": [float(v) for v in quat],
+    }
 
 
 def _grasp_box(half_extents, pos=(0.0, 0.0, 0.0), quat=IDENTITY_QUAT) -> dict:
-    return {"half_extents": [float(v) for v in half_extents],
-            "pos": [float(v) for v in pos], "quat": [float(v) for v in quat]}
+    return {
+        "half_extents": [float(v) for v in half_extents],
+        "pos": [float(v) for v in pos],
+        "quat": [float(v) for v in quat],
+    }
 
 
 def _colour(rng: np.random.Generator, metal: bool) -> list[float]:
@@ -69,8 +91,15 @@ def sample_part(class_name: str, rng: np.random.Generator, metal_prob: float) ->
     if class_name == "shaft":
         radius = rng.uniform(0.006, 0.016)
         length = rng.uniform(0.06, 0.16)
-        shapes = [{"kind": "cylinder", "radius": float(radius), "length": float(length),
-                   "pos": [0.0, 0.0, 0.0], "quat": list(IDENTITY_QUAT)}]
+        shapes = [
+            {
+                "kind": "cylinder",
+                "radius": float(radius),
+                "length": float(length),
+                "pos": [0.0, 0.0, 0.0],
+                "quat": list(IDENTITY_QUAT),
+            }
+        ]
         boxes = [_grasp_box((radius, radius, length / 2))]
         volume = np.pi * radius**2 * length
     elif class_name == "plate":
@@ -107,8 +136,15 @@ def sample_part(class_name: str, rng: np.random.Generator, metal_prob: float) ->
     else:
         raise ValueError(f"unknown part class {class_name!r}; classes are {PART_CLASSES}")
     mass = float(np.clip(DENSITY_KG_M3 * volume, 0.02, 0.4))
-    return {"class": class_name, "shapes": shapes, "grasp_boxes": boxes, "mass": mass,
-            "friction": float(rng.uniform(0.6, 0.9)), "rgba": _colour(rng, metal), "metal": metal}
+    return {
+        "class": class_name,
+        "shapes": shapes,
+        "grasp_boxes": boxes,
+        "mass": mass,
+        "friction": float(rng.uniform(0.6, 0.9)),
+        "rgba": _colour(rng, metal),
+        "metal": metal,
+    }
 
 
 @functools.cache
@@ -117,7 +153,9 @@ def _mesh_principal_box(mesh_id: int) -> tuple[tuple, tuple, tuple]:
 
     Cached: a pure function of an immutable file of the installed pybullet_data.
     """
-    path = os.path.join(pybullet_data.getDataPath(), f"random_urdfs/{mesh_id:03d}/{mesh_id:03d}.obj")
+    path = os.path.join(
+        pybullet_data.getDataPath(), f"random_urdfs/{mesh_id:03d}/{mesh_id:03d}.obj"
+    )
     with open(path, encoding="utf-8") as f:
         verts = np.array([line.split()[1:4] for line in f if line.startswith("v ")], np.float64)
     verts = verts[np.isfinite(verts).all(axis=1)] * _MESH_URDF_SCALE
@@ -130,7 +168,9 @@ def _mesh_principal_box(mesh_id: int) -> tuple[tuple, tuple, tuple]:
     local = (verts - mean) @ vecs
     lo, hi = local.min(axis=0), local.max(axis=0)
     centre = mean + vecs @ ((lo + hi) / 2)
-    quat = tuple(float(v) for v in Rotation.from_matrix(vecs).as_quat())  # (x, y, z, w), as PyBullet
+    quat = tuple(
+        float(v) for v in Rotation.from_matrix(vecs).as_quat()
+    )  # (x, y, z, w), as PyBullet
     return tuple(centre.tolist()), quat, tuple(((hi - lo) / 2).tolist())
 
 
@@ -140,13 +180,23 @@ def create_part_body(client: int, part: dict, pos, quat) -> int:
     shapes = part["shapes"]
     if shapes[0]["kind"] == "urdf":
         body = pybullet.loadURDF(
-            os.path.join(pybullet_data.getDataPath(), shapes[0]["path"]), pos, quat,
-            globalScaling=shapes[0]["scale"], **kw)
+            os.path.join(pybullet_data.getDataPath(), shapes[0]["path"]),
+            pos,
+            quat,
+            globalScaling=shapes[0]["scale"],
+            **kw,
+        )
         pybullet.changeVisualShape(body, -1, rgbaColor=part["rgba"], **kw)
         pybullet.changeDynamics(body, -1, mass=part["mass"], **kw)
     else:
-        col_kw = {"shapeTypes": [], "halfExtents": [], "radii": [], "lengths": [],
-                  "collisionFramePositions": [], "collisionFrameOrientations": []}
+        col_kw = {
+            "shapeTypes": [],
+            "halfExtents": [],
+            "radii": [],
+            "lengths": [],
+            "collisionFramePositions": [],
+            "collisionFrameOrientations": [],
+        }
         for s in shapes:
             is_box = s["kind"] == "box"
             col_kw["shapeTypes"].append(pybullet.GEOM_BOX if is_box else pybullet.GEOM_CYLINDER)
@@ -157,16 +207,27 @@ def create_part_body(client: int, part: dict, pos, quat) -> int:
             col_kw["collisionFrameOrientations"].append(s["quat"])
         col = pybullet.createCollisionShapeArray(**col_kw, **kw)
         vis = pybullet.createVisualShapeArray(
-            shapeTypes=col_kw["shapeTypes"], halfExtents=col_kw["halfExtents"],
-            radii=col_kw["radii"], lengths=col_kw["lengths"],
+            shapeTypes=col_kw["shapeTypes"],
+            halfExtents=col_kw["halfExtents"],
+            radii=col_kw["radii"],
+            lengths=col_kw["lengths"],
             rgbaColors=[part["rgba"]] * len(shapes),
             visualFramePositions=col_kw["collisionFramePositions"],
-            visualFrameOrientations=col_kw["collisionFrameOrientations"], **kw)
+            visualFrameOrientations=col_kw["collisionFrameOrientations"],
+            **kw,
+        )
         body = pybullet.createMultiBody(part["mass"], col, vis, pos, quat, **kw)
     # Rolling and spinning friction plus angular damping: shafts must not roll out of view.
-    pybullet.changeDynamics(body, -1, lateralFriction=part["friction"], rollingFriction=0.002,
-                            spinningFriction=0.002, angularDamping=ANGULAR_DAMPING,
-                            linearDamping=0.04, **kw)
+    pybullet.changeDynamics(
+        body,
+        -1,
+        lateralFriction=part["friction"],
+        rollingFriction=0.002,
+        spinningFriction=0.002,
+        angularDamping=ANGULAR_DAMPING,
+        linearDamping=0.04,
+        **kw,
+    )
     return body
 
 

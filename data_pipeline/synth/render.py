@@ -31,41 +31,74 @@ def sample_camera(rng: np.random.Generator, scenes_cfg, support_z: float) -> dic
     tilt = np.deg2rad(rng.uniform(0.0, scenes_cfg.camera_tilt_deg))
     azimuth = rng.uniform(-np.pi, np.pi)
     target = np.array([*rng.uniform(-0.02, 0.02, 2), support_z])
-    eye = target + np.array([h * np.tan(tilt) * np.cos(azimuth), h * np.tan(tilt) * np.sin(azimuth), h])
-    roll = rng.uniform(-np.pi, np.pi)  # image rotation about the optical axis: all grasp angles occur
+    eye = target + np.array(
+        [h * np.tan(tilt) * np.cos(azimuth), h * np.tan(tilt) * np.sin(azimuth), h]
+    )
+    roll = rng.uniform(
+        -np.pi, np.pi
+    )  # image rotation about the optical axis: all grasp angles occur
     side = int(scenes_cfg.image_size)
-    return {"eye": eye.tolist(), "target": target.tolist(), "up": [float(np.cos(roll)), float(np.sin(roll)), 0.0],
-            "fov_deg": float(rng.uniform(*scenes_cfg.fov_deg)), "near": 0.05, "far": 2.0,
-            "width": side, "height": side}
+    return {
+        "eye": eye.tolist(),
+        "target": target.tolist(),
+        "up": [float(np.cos(roll)), float(np.sin(roll)), 0.0],
+        "fov_deg": float(rng.uniform(*scenes_cfg.fov_deg)),
+        "near": 0.05,
+        "far": 2.0,
+        "width": side,
+        "height": side,
+    }
 
 
 def sample_appearance(rng: np.random.Generator) -> dict:
     """Light direction and strengths, surface texture and metal shininess of one scene."""
     elevation = rng.uniform(np.deg2rad(40), np.deg2rad(90))
     azimuth = rng.uniform(-np.pi, np.pi)
-    light = [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
-    return {"light_dir": [float(v) for v in light], "ambient": float(rng.uniform(0.45, 0.65)),
-            "diffuse": float(rng.uniform(0.35, 0.55)), "specular": float(rng.uniform(0.05, 0.2)),
-            "shininess": float(rng.uniform(60.0, 200.0)), "highlight": float(rng.uniform(0.35, 0.6)),
-            "texture_strength": float(rng.uniform(0.05, 0.2)), "texture_seed": int(rng.integers(2**31))}
+    light = [
+        np.cos(elevation) * np.cos(azimuth),
+        np.cos(elevation) * np.sin(azimuth),
+        np.sin(elevation),
+    ]
+    return {
+        "light_dir": [float(v) for v in light],
+        "ambient": float(rng.uniform(0.45, 0.65)),
+        "diffuse": float(rng.uniform(0.35, 0.55)),
+        "specular": float(rng.uniform(0.05, 0.2)),
+        "shininess": float(rng.uniform(60.0, 200.0)),
+        "highlight": float(rng.uniform(0.35, 0.6)),
+        "texture_strength": float(rng.uniform(0.05, 0.2)),
+        "texture_seed": int(rng.integers(2**31)),
+    }
 
 
 def _render(client: int, camera: dict, appearance: dict, window=None, shadow: bool = True):
     W, H = (camera["width"], camera["height"]) if window is None else window[2:]
     _, _, rgba, zbuf, seg = pybullet.getCameraImage(
-        W, H, cam_lib.view_matrix(camera), cam_lib.projection_matrix(camera, window),
-        renderer=pybullet.ER_TINY_RENDERER, shadow=int(shadow),
-        lightDirection=appearance["light_dir"], lightAmbientCoeff=appearance["ambient"],
-        lightDiffuseCoeff=appearance["diffuse"], lightSpecularCoeff=appearance["specular"],
-        physicsClientId=client)
-    return (np.asarray(rgba, np.uint8).reshape(H, W, 4), np.asarray(zbuf, np.float32).reshape(H, W),
-            np.asarray(seg, np.int32).reshape(H, W))
+        W,
+        H,
+        cam_lib.view_matrix(camera),
+        cam_lib.projection_matrix(camera, window),
+        renderer=pybullet.ER_TINY_RENDERER,
+        shadow=int(shadow),
+        lightDirection=appearance["light_dir"],
+        lightAmbientCoeff=appearance["ambient"],
+        lightDiffuseCoeff=appearance["diffuse"],
+        lightSpecularCoeff=appearance["specular"],
+        physicsClientId=client,
+    )
+    return (
+        np.asarray(rgba, np.uint8).reshape(H, W, 4),
+        np.asarray(zbuf, np.float32).reshape(H, W),
+        np.asarray(seg, np.int32).reshape(H, W),
+    )
 
 
 def _object_window(client: int, body: int, camera: dict, K, T_base_cam, pad: int = 2):
     """Pixel window ``(u0, v0, w, h)`` holding the projection of ``body``'s AABB, or None if off-image."""
     a0, a1 = (np.asarray(v) for v in pybullet.getAABB(body, physicsClientId=client))
-    corners = np.array([[x, y, z] for x in (a0[0], a1[0]) for y in (a0[1], a1[1]) for z in (a0[2], a1[2])])
+    corners = np.array(
+        [[x, y, z] for x in (a0[0], a1[0]) for y in (a0[1], a1[1]) for z in (a0[2], a1[2])]
+    )
     uv, z = cam_lib.project(corners, K, T_base_cam)
     if (z <= camera["near"]).any():
         return (0, 0, camera["width"], camera["height"])
@@ -78,7 +111,9 @@ def _object_window(client: int, body: int, camera: dict, K, T_base_cam, pad: int
     return (u0, v0, u1 - u0, v1 - v0)
 
 
-def amodal_masks(client: int, bodies: list[int], other_bodies: list[int], camera: dict) -> np.ndarray:
+def amodal_masks(
+    client: int, bodies: list[int], other_bodies: list[int], camera: dict
+) -> np.ndarray:
     """``[M, H, W] bool``: each object's full silhouette as if nothing occluded it.
 
     Moves every body away, then brings each object back alone and renders its
@@ -98,7 +133,7 @@ def amodal_masks(client: int, bodies: list[int], other_bodies: list[int], camera
         pybullet.resetBasePositionAndOrientation(b, *pose, **kw)
         _, _, seg = _render(client, camera, neutral, window=win, shadow=False)
         u0, v0, w, h = win
-        masks[i, v0:v0 + h, u0:u0 + w] = seg == b
+        masks[i, v0 : v0 + h, u0 : u0 + w] = seg == b
         pybullet.resetBasePositionAndOrientation(b, _PARKED, (0, 0, 0, 1), **kw)
     return masks
 
@@ -107,7 +142,9 @@ def _camera_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Depth ``[H, W]`` metres -> camera-frame points ``[H, W, 3]`` (pixel centres)."""
     H, W = depth.shape
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    return np.stack([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth], axis=-1)
+    return np.stack(
+        [(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth], axis=-1
+    )
 
 
 def depth_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -136,8 +173,14 @@ def _low_frequency_noise(rng: np.random.Generator, shape, cells: int) -> np.ndar
     return cv2.resize(coarse, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
 
 
-def render_scene(client: int, spec: dict, bodies: list[int], static_bodies: list[int],
-                 rng: np.random.Generator, scenes_cfg) -> dict:
+def render_scene(
+    client: int,
+    spec: dict,
+    bodies: list[int],
+    static_bodies: list[int],
+    rng: np.random.Generator,
+    scenes_cfg,
+) -> dict:
     """Renders the settled scene of ``spec`` (its ``camera`` and ``appearance`` filled in).
 
     Returns ``rgb [H, W, 3] uint8``, ``depth [H, W] float32`` metres (0 = hole),
@@ -162,8 +205,9 @@ def render_scene(client: int, spec: dict, bodies: list[int], static_bodies: list
 
     rgb = rgba[..., :3].astype(np.float32)
     tex_rng = np.random.default_rng(appearance["texture_seed"])
-    texture = (0.7 * _low_frequency_noise(tex_rng, (H, W), 6)
-               + 0.3 * cv2.GaussianBlur(tex_rng.standard_normal((H, W)).astype(np.float32), (0, 0), 0.7))
+    texture = 0.7 * _low_frequency_noise(tex_rng, (H, W), 6) + 0.3 * cv2.GaussianBlur(
+        tex_rng.standard_normal((H, W)).astype(np.float32), (0, 0), 0.7
+    )
     rgb[table] *= 1.0 + appearance["texture_strength"] * texture[table][:, None]
     # Brushed/turned metal: fine streaks (noise smeared along one image direction).
     streaks = cv2.blur(tex_rng.standard_normal((H, W)).astype(np.float32), (9, 1))
@@ -179,17 +223,30 @@ def render_scene(client: int, spec: dict, bodies: list[int], static_bodies: list
 
     # Depth sensor: noise ∝ z², speckle holes, holes at discontinuities and on metal highlights.
     depth = depth_clean + rng.normal(0.0, 1.0, (H, W)).astype(np.float32) * (
-        scenes_cfg.depth_noise_m * depth_clean**2)
+        scenes_cfg.depth_noise_m * depth_clean**2
+    )
     blobs = _low_frequency_noise(rng, (H, W), max(H // 3, 2))
     speckle = blobs > np.quantile(blobs, 1.0 - scenes_cfg.depth_hole_rate)  # exactly that fraction
     edges = cv2.morphologyEx(depth_clean, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0.01
-    holes = speckle | (edges & (rng.random((H, W)) < 0.3)) | (
-        (highlight > 0.5) & (rng.random((H, W)) < 0.6))
+    holes = (
+        speckle
+        | (edges & (rng.random((H, W)) < 0.3))
+        | ((highlight > 0.5) & (rng.random((H, W)) < 0.6))
+    )
     depth = np.where(holes, 0.0, np.maximum(depth, 0.0))
     # Quantise exactly as the native format stores depth, so the grasps checked here against this
     # depth map are re-executed bit-identically from a decoded sample (gripper.execute_grasp).
-    depth = (np.round(depth / DEPTH_UNIT_M).astype(np.uint16).astype(np.float64) * DEPTH_UNIT_M).astype(np.float32)
+    depth = (
+        np.round(depth / DEPTH_UNIT_M).astype(np.uint16).astype(np.float64) * DEPTH_UNIT_M
+    ).astype(np.float32)
 
     amodal = amodal_masks(client, bodies, static_bodies, camera)
-    return {"rgb": rgb, "depth": depth, "depth_clean": depth_clean, "visible": visible, "amodal": amodal,
-            "K": K.astype(np.float32), "T_base_cam": T.astype(np.float32)}
+    return {
+        "rgb": rgb,
+        "depth": depth,
+        "depth_clean": depth_clean,
+        "visible": visible,
+        "amodal": amodal,
+        "K": K.astype(np.float32),
+        "T_base_cam": T.astype(np.float32),
+    }

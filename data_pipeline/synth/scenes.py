@@ -40,8 +40,12 @@ TRAY_INNER_HALF = 0.2 * TRAY_SCALE
 _FAR_AWAY = (0.0, 0.0, 50.0)  # where new bodies wait while their size is measured
 
 # Half size of the square (metres, about the table centre) where parts are dropped, per scenario.
-SPREAD_HALF = {"part_sorting": 0.15, "in_box": TRAY_INNER_HALF - 0.03, "assembly": 0.16,
-               "mixed_stacking": 0.07}
+SPREAD_HALF = {
+    "part_sorting": 0.15,
+    "in_box": TRAY_INNER_HALF - 0.03,
+    "assembly": 0.16,
+    "mixed_stacking": 0.07,
+}
 
 
 def connect() -> int:
@@ -56,7 +60,9 @@ def connect() -> int:
 def _mix_choice(rng: np.random.Generator, mix, names) -> str:
     weights = np.array([float(mix.get(n, 0.0)) for n in names])
     if weights.sum() <= 0 or (weights < 0).any():
-        raise ValueError(f"mix weights must be >= 0 with a positive sum, got {dict(zip(names, weights, strict=True))}")
+        raise ValueError(
+            f"mix weights must be >= 0 with a positive sum, got {dict(zip(names, weights, strict=True))}"
+        )
     return names[int(rng.choice(len(names), p=weights / weights.sum()))]
 
 
@@ -74,7 +80,9 @@ def scenario_of(scenes_cfg, seed: int, index: int) -> str:
     """
     weights = np.array([float(scenes_cfg.scenario_mix.get(n, 0.0)) for n in SCENARIOS])
     if weights.sum() <= 0 or (weights < 0).any():
-        raise ValueError(f"config.scenes.scenario_mix needs weights >= 0 with a positive sum, got {weights}")
+        raise ValueError(
+            f"config.scenes.scenario_mix needs weights >= 0 with a positive sum, got {weights}"
+        )
     offset = np.random.SeedSequence(int(seed)).generate_state(1)[0] / 2.0**32
     u = (offset + int(index) * _GOLDEN) % 1.0
     cumulative = np.cumsum(weights) / weights.sum()
@@ -82,25 +90,36 @@ def scenario_of(scenes_cfg, seed: int, index: int) -> str:
 
 
 def _static_box(half, pos, rgba, yaw=0.0) -> dict:
-    return {"kind": "box", "half_extents": [float(v) for v in half], "pos": [float(v) for v in pos],
-            "quat": list(pybullet.getQuaternionFromEuler((0.0, 0.0, float(yaw)))),
-            "rgba": [float(v) for v in rgba]}
+    return {
+        "kind": "box",
+        "half_extents": [float(v) for v in half],
+        "pos": [float(v) for v in pos],
+        "quat": list(pybullet.getQuaternionFromEuler((0.0, 0.0, float(yaw)))),
+        "rgba": [float(v) for v in rgba],
+    }
 
 
 def _statics(rng: np.random.Generator, scenario: str) -> tuple[list[dict], float]:
     """Table (+ tray or fixtures) for ``scenario``: (static specs, support height z of the parts)."""
     grey = rng.uniform(0.25, 0.7)
     tint = rng.normal(0, 0.05, 3)
-    table = _static_box(TABLE_HALF, (0.0, 0.0, -TABLE_HALF[2]),
-                        [*np.clip(grey + tint, 0.05, 0.95).tolist(), 1.0])
+    table = _static_box(
+        TABLE_HALF, (0.0, 0.0, -TABLE_HALF[2]), [*np.clip(grey + tint, 0.05, 0.95).tolist(), 1.0]
+    )
     statics = [table]
     support_z = 0.0
     if scenario == "in_box":
         colour = [[0.2, 0.3, 0.6], [0.6, 0.6, 0.62], [0.15, 0.15, 0.17], [0.7, 0.5, 0.2]]
-        statics.append({"kind": "urdf", "path": "tray/traybox.urdf", "scale": TRAY_SCALE,
-                        "pos": [0.0, 0.0, 0.0],
-                        "quat": list(pybullet.getQuaternionFromEuler((0, 0, rng.uniform(-0.3, 0.3)))),
-                        "rgba": [*colour[rng.integers(4)], 1.0]})
+        statics.append(
+            {
+                "kind": "urdf",
+                "path": "tray/traybox.urdf",
+                "scale": TRAY_SCALE,
+                "pos": [0.0, 0.0, 0.0],
+                "quat": list(pybullet.getQuaternionFromEuler((0, 0, rng.uniform(-0.3, 0.3)))),
+                "rgba": [*colour[rng.integers(4)], 1.0],
+            }
+        )
         support_z = TRAY_FLOOR_Z
     elif scenario == "assembly":
         fixture_rgba = [*np.clip(rng.uniform(0.2, 0.5, 3), 0, 1).tolist(), 1.0]
@@ -111,7 +130,9 @@ def _statics(rng: np.random.Generator, scenario: str) -> tuple[list[dict], float
         for _ in range(int(rng.integers(1, 4))):
             half = rng.uniform([0.015, 0.015, 0.015], [0.035, 0.035, 0.03])
             xy = rng.uniform(-0.13, 0.13, 2)
-            statics.append(_static_box(half, (xy[0], xy[1], half[2]), fixture_rgba, rng.uniform(0, np.pi)))
+            statics.append(
+                _static_box(half, (xy[0], xy[1], half[2]), fixture_rgba, rng.uniform(0, np.pi))
+            )
     return statics, support_z
 
 
@@ -119,12 +140,21 @@ def create_static(client: int, spec: dict) -> int:
     """Builds one static (fixed) body from its spec; returns the body id."""
     kw = {"physicsClientId": client}
     if spec["kind"] == "urdf":
-        body = pybullet.loadURDF(os.path.join(pybullet_data.getDataPath(), spec["path"]), spec["pos"],
-                                 spec["quat"], globalScaling=spec["scale"], useFixedBase=True, **kw)
+        body = pybullet.loadURDF(
+            os.path.join(pybullet_data.getDataPath(), spec["path"]),
+            spec["pos"],
+            spec["quat"],
+            globalScaling=spec["scale"],
+            useFixedBase=True,
+            **kw,
+        )
     elif spec["kind"] == "box":
-        col = pybullet.createCollisionShape(pybullet.GEOM_BOX, halfExtents=spec["half_extents"], **kw)
-        vis = pybullet.createVisualShape(pybullet.GEOM_BOX, halfExtents=spec["half_extents"],
-                                         rgbaColor=spec["rgba"], **kw)
+        col = pybullet.createCollisionShape(
+            pybullet.GEOM_BOX, halfExtents=spec["half_extents"], **kw
+        )
+        vis = pybullet.createVisualShape(
+            pybullet.GEOM_BOX, halfExtents=spec["half_extents"], rgbaColor=spec["rgba"], **kw
+        )
         body = pybullet.createMultiBody(0.0, col, vis, spec["pos"], spec["quat"], **kw)
     else:
         raise ValueError(f"unknown static kind {spec['kind']!r} in scene spec")
@@ -149,11 +179,14 @@ def _resting_quat(part: dict, rng: np.random.Generator, tilt: float) -> tuple[fl
 
 def _footprints_overlap(a, b, margin: float) -> bool:
     """Axis-aligned xy boxes ``(xmin, ymin, xmax, ymax)`` overlap (with ``margin``)."""
-    return not (a[2] + margin < b[0] or b[2] + margin < a[0] or a[3] + margin < b[1] or b[3] + margin < a[1])
+    return not (
+        a[2] + margin < b[0] or b[2] + margin < a[0] or a[3] + margin < b[1] or b[3] + margin < a[1]
+    )
 
 
-def simulate_scene(client: int, scenes_cfg, rng: np.random.Generator,
-                   scenario: str) -> tuple[dict, list[int], list[int]]:
+def simulate_scene(
+    client: int, scenes_cfg, rng: np.random.Generator, scenario: str
+) -> tuple[dict, list[int], list[int]]:
     """Lays out, drops and settles one scene of ``scenario`` in ``client`` (a fresh client).
 
     Returns (spec without camera/appearance, static body ids (table first),
@@ -177,8 +210,9 @@ def simulate_scene(client: int, scenes_cfg, rng: np.random.Generator,
             placed.append(((a0[0], a0[1], a1[0], a1[1]), a1[2]))
     objects, bodies = [], []
     for _ in range(n_parts):
-        part = parts_lib.sample_part(_mix_choice(rng, scenes_cfg.class_mix, PART_CLASSES), rng,
-                                     scenes_cfg.metal_prob)
+        part = parts_lib.sample_part(
+            _mix_choice(rng, scenes_cfg.class_mix, PART_CLASSES), rng, scenes_cfg.metal_prob
+        )
         quat = _resting_quat(part, rng, tilt)
         body = parts_lib.create_part_body(client, part, _FAR_AWAY, quat)
         a0, a1 = (np.asarray(v) for v in pybullet.getAABB(body, **kw))
@@ -209,8 +243,13 @@ def simulate_scene(client: int, scenes_cfg, rng: np.random.Generator,
         pos, quat = pybullet.getBasePositionAndOrientation(body, **kw)
         obj["pos"] = [float(v) for v in pos]
         obj["quat"] = [float(v) for v in quat]
-    spec = {"version": SPEC_VERSION, "scenario": scenario, "support_z": float(support_z),
-            "statics": statics, "objects": objects}
+    spec = {
+        "version": SPEC_VERSION,
+        "scenario": scenario,
+        "support_z": float(support_z),
+        "statics": statics,
+        "objects": objects,
+    }
     return spec, static_ids, bodies
 
 
@@ -222,5 +261,7 @@ def build_from_spec(client: int, spec: dict) -> tuple[list[int], list[int]]:
     if spec.get("version") != SPEC_VERSION:
         raise ValueError(f"scene spec version {spec.get('version')!r} is not {SPEC_VERSION}")
     static_ids = [create_static(client, s) for s in spec["statics"]]
-    bodies = [parts_lib.create_part_body(client, o["part"], o["pos"], o["quat"]) for o in spec["objects"]]
+    bodies = [
+        parts_lib.create_part_body(client, o["part"], o["pos"], o["quat"]) for o in spec["objects"]
+    ]
     return static_ids, bodies

@@ -21,8 +21,15 @@ BASE = "quickstart"
 SEEDS = (0,)
 
 # config.model switch of each paper module (jgrasp.model.config).
-MODULES = ("scale_coding", "channel_attention", "spatial_attention", "weighted_fusion",
-           "gradient_enhance", "context_compensation", "rotation_aggregation")
+MODULES = (
+    "scale_coding",
+    "channel_attention",
+    "spatial_attention",
+    "weighted_fusion",
+    "gradient_enhance",
+    "context_compensation",
+    "rotation_aggregation",
+)
 
 
 def switches(off: tuple[str, ...]) -> dict:

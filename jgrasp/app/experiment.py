@@ -38,10 +38,12 @@ def ensure_dataset(config) -> None:
         made_with = native.read_manifest(config.data.root).get("fingerprint")
         wanted = fingerprint.fingerprint(config)
         if made_with is not None and made_with != wanted and jax.process_index() == 0:
-            message = (f"{manifest_path}: this dataset was generated from other scene settings "
-                       f"(fingerprint {made_with}) than config.scenes ({wanted}); training on it as it is. "
-                       f"Delete {config.data.root} (or set config.data.root elsewhere) to generate the "
-                       f"dataset of this config.")
+            message = (
+                f"{manifest_path}: this dataset was generated from other scene settings "
+                f"(fingerprint {made_with}) than config.scenes ({wanted}); training on it as it is. "
+                f"Delete {config.data.root} (or set config.data.root elsewhere) to generate the "
+                f"dataset of this config."
+            )
             log.warning(message)
             print(f"warning: {message}")
         return
@@ -49,8 +51,10 @@ def ensure_dataset(config) -> None:
         # The generator imports pybullet, which prints a build line on import: only load it to generate.
         from data_pipeline.synth import generate
 
-        print(f"dataset {config.data.root} not found: generating it ({config.scenes.num_scenes} scenes, "
-              f"preset {config.scenes.preset!r})")
+        print(
+            f"dataset {config.data.root} not found: generating it ({config.scenes.num_scenes} scenes, "
+            f"preset {config.scenes.preset!r})"
+        )
         generate.generate_for_config(config)
     if jax.process_count() > 1:
         multihost_utils.sync_global_devices("dataset ready")
@@ -73,7 +77,9 @@ def train_and_evaluate(config) -> dict[str, Any]:
     curves = loop.plot_curves(config.workdir)
     workdir = os.path.abspath(config.workdir)
     print(f"checkpoints: {os.path.join(workdir, checkpoint.CKPT_DIR)}")
-    print(f"logs:        {os.path.join(workdir, 'metrics.jsonl')}, TensorBoard: tensorboard --logdir {workdir}/tb")
+    print(
+        f"logs:        {os.path.join(workdir, 'metrics.jsonl')}, TensorBoard: tensorboard --logdir {workdir}/tb"
+    )
     if os.path.exists(os.path.join(workdir, run_log.LOG_FILE)):
         print(f"library log: {os.path.join(workdir, run_log.LOG_FILE)}")
     if curves:

@@ -60,14 +60,16 @@ REPLICA_FIELDS_FIXED = ("seed", "optim.lr", "optim.weight_decay")
 
 def is_replica_field(key: str) -> bool:
     """Whether runs differing in ``key`` can be trained together by the vmapped step."""
-    return key in REPLICA_FIELDS_FIXED or (key.startswith("loss.") and key.endswith("_weight")
-                                           and key.count(".") == 1)
+    return key in REPLICA_FIELDS_FIXED or (
+        key.startswith("loss.") and key.endswith("_weight") and key.count(".") == 1
+    )
 
 
 def _hparam_name(key: str) -> str:
     """Dotted config key -> the name ``loop.train(hparams=...)`` uses."""
     return {"seed": "seed", "optim.lr": "lr", "optim.weight_decay": "weight_decay"}.get(
-        key, key.split(".", 1)[-1])
+        key, key.split(".", 1)[-1]
+    )
 
 
 EXPERIMENT_DIR = "experiments"
@@ -93,8 +95,14 @@ def load_sweep(name_or_path: str):
     working directory, as ``--config=experiments/NAME.py`` is.
     """
     if not name_or_path:
-        raise ValueError("--sweep is required: a name in experiments/sweeps/ or a path to a sweep file")
-    path = name_or_path if name_or_path.endswith(".py") else os.path.join(SWEEP_DIR, f"{name_or_path}.py")
+        raise ValueError(
+            "--sweep is required: a name in experiments/sweeps/ or a path to a sweep file"
+        )
+    path = (
+        name_or_path
+        if name_or_path.endswith(".py")
+        else os.path.join(SWEEP_DIR, f"{name_or_path}.py")
+    )
     name = os.path.splitext(os.path.basename(path))[0]
     module = _load_module(path, "sweep")
     if not hasattr(module, "get_sweep"):
@@ -120,7 +128,9 @@ def run_id(overrides: dict[str, Any]) -> str:
     return ",".join(parts).replace("/", "_").replace(" ", "")
 
 
-def apply_overrides(base: ml_collections.ConfigDict, overrides: dict[str, Any]) -> ml_collections.ConfigDict:
+def apply_overrides(
+    base: ml_collections.ConfigDict, overrides: dict[str, Any]
+) -> ml_collections.ConfigDict:
     """A copy of ``base`` with dotted-path overrides (``{"optim.lr": 3e-4}``), type-checked by ConfigDict."""
     # update_from_flattened_dict would add a misspelt leaf as a new field: refuse unknown keys first.
     unknown = sorted(set(overrides) - set(_field_paths(base)))
@@ -139,8 +149,12 @@ def _field_paths(config: ml_collections.ConfigDict, prefix: str = ""):
             yield f"{prefix}{key}"
 
 
-def plan(name: str, base: ml_collections.ConfigDict, overrides: Sequence[dict[str, Any]],
-         root: str = "runs/sweeps") -> list[dict[str, Any]]:
+def plan(
+    name: str,
+    base: ml_collections.ConfigDict,
+    overrides: Sequence[dict[str, Any]],
+    root: str = "runs/sweeps",
+) -> list[dict[str, Any]]:
     """Groups the runs: ``[{"workdir", "config", "runs": [{"id", "overrides", "config", "hparams"}]}]``.
 
     Two runs share a group iff their configs are equal once the replica fields
@@ -161,7 +175,9 @@ def plan(name: str, base: ml_collections.ConfigDict, overrides: Sequence[dict[st
     for k, group in enumerate(groups.values()):
         ids = [r["id"] for r in group["runs"]]
         if len(set(ids)) != len(ids):
-            raise ValueError(f"sweep {name}: duplicate runs {sorted(i for i in ids if ids.count(i) > 1)}")
+            raise ValueError(
+                f"sweep {name}: duplicate runs {sorted(i for i in ids if ids.count(i) > 1)}"
+            )
         config = apply_overrides(base, group["shape_overrides"])
         # The group's config takes the first run's replica fields (its seed: the data stream when
         # config.train.replica_data shares one); each replica's own values come from hparams.
@@ -197,8 +213,12 @@ def _train_group(group) -> list[dict[str, Any]]:
             checkpoint.save(manager, result["steps"], state_i, result["layout"])
         # Scalars are the group's (train/images_per_s: images per second through each replica,
         # the group's step rate times the batch size; the program handles R times as many).
-        per_replica = {k: float(np.asarray(v)[i]) for part in (result["metrics"], result["val"])
-                       for k, v in part.items() if np.ndim(v) == 1}
+        per_replica = {
+            k: float(np.asarray(v)[i])
+            for part in (result["metrics"], result["val"])
+            for k, v in part.items()
+            if np.ndim(v) == 1
+        }
         rows.append({**loop.flat_metrics(result["metrics"]), **per_replica})
     return rows
 
@@ -243,8 +263,9 @@ def _evaluate(run, predict_fns: dict) -> dict[str, float]:
     ``predict_fns``: kept across the runs of a group (same network), so they share one
     jitted predict function: one compile for the group instead of one per run.
     """
-    written = eval_run.evaluate_for_config(run["config"], ckpt=run["config"].workdir, compare=[],
-                                           out=None, predict_fns=predict_fns)
+    written = eval_run.evaluate_for_config(
+        run["config"], ckpt=run["config"].workdir, compare=[], out=None, predict_fns=predict_fns
+    )
     with open(written["metrics"]) as f:
         return eval_columns(json.load(f))
 
@@ -253,8 +274,9 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per run rows, then ``mean`` and ``std`` rows over the runs that differ only in ``seed``."""
     by_config: dict[str, list[dict[str, Any]]] = {}
     for row in rows:
-        key = json.dumps({k: v for k, v in row["overrides"].items() if k != "seed"}, sort_keys=True,
-                         default=str)
+        key = json.dumps(
+            {k: v for k, v in row["overrides"].items() if k != "seed"}, sort_keys=True, default=str
+        )
         by_config.setdefault(key, []).append(row)
     out = [{"row": "run", **r} for r in rows]
     for key, members in by_config.items():
@@ -262,9 +284,19 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             continue
         metrics = sorted({k for r in members for k in r["metrics"]})
         for stat, fn in (("mean", np.mean), ("std", np.std)):
-            values = {m: float(fn([r["metrics"][m] for r in members if m in r["metrics"]])) for m in metrics}
-            out.append({"row": stat, "id": f"{len(members)} seeds", "overrides": json.loads(key),
-                        "group": members[0]["group"], "metrics": values})
+            values = {
+                m: float(fn([r["metrics"][m] for r in members if m in r["metrics"]]))
+                for m in metrics
+            }
+            out.append(
+                {
+                    "row": stat,
+                    "id": f"{len(members)} seeds",
+                    "overrides": json.loads(key),
+                    "group": members[0]["group"],
+                    "metrics": values,
+                }
+            )
     return out
 
 
@@ -274,8 +306,15 @@ def write_csv(path: str, rows: list[dict[str, Any]]) -> None:
         writer = csv.writer(f)
         writer.writerow(["row", "id", "group", "overrides", *metrics])
         for r in rows:
-            writer.writerow([r["row"], r["id"], r["group"], json.dumps(r["overrides"], sort_keys=True),
-                             *[r["metrics"].get(m, "") for m in metrics]])
+            writer.writerow(
+                [
+                    r["row"],
+                    r["id"],
+                    r["group"],
+                    json.dumps(r["overrides"], sort_keys=True),
+                    *[r["metrics"].get(m, "") for m in metrics],
+                ]
+            )
 
 
 def _config_value(config: ml_collections.ConfigDict, key: str) -> Any:
@@ -287,19 +326,23 @@ def _config_value(config: ml_collections.ConfigDict, key: str) -> Any:
 
 def switch_of(base: ml_collections.ConfigDict, overrides: dict[str, Any]) -> dict[str, Any]:
     """The overrides of a run other than ``seed`` that change ``base`` (``{}``: the base itself)."""
+
     def same(a, b):
         if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
             return list(a) == list(b)
         return a == b
-    return {k: v for k, v in overrides.items()
-            if k != "seed" and not same(_config_value(base, k), v)}
+
+    return {
+        k: v for k, v in overrides.items() if k != "seed" and not same(_config_value(base, k), v)
+    }
 
 
 def _switch_label(switch: dict[str, Any]) -> str:
     if not switch:
         return "base"
-    return ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
-                     for k, v in sorted(switch.items()))
+    return ", ".join(
+        f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in sorted(switch.items())
+    )
 
 
 def _mean_std_cell(values: list[float], digits: int) -> str:
@@ -325,15 +368,20 @@ def ablation_table(name: str, base: ml_collections.ConfigDict, rows: list[dict[s
     ordered = sorted(switches.values(), key=lambda item: bool(item[0]))  # stable: base first
     split = base.eval.split
     present = {m for r in rows for m in r["metrics"]}
-    columns = [(f"{split}/{suffix}", title, digits) for suffix, title, digits, _ in EVAL_COLUMNS
-               if f"{split}/{suffix}" in present]
+    columns = [
+        (f"{split}/{suffix}", title, digits)
+        for suffix, title, digits, _ in EVAL_COLUMNS
+        if f"{split}/{suffix}" in present
+    ]
     columns.append(("val/loss", "val loss", 4))
     header = ["switch", "seeds", *[title for _, title, _ in columns]]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     for switch, members in ordered:
         seeds = ", ".join(str(r["overrides"].get("seed", base.seed)) for r in members)
-        cells = [_mean_std_cell([r["metrics"].get(m) for r in members], digits)
-                 for m, _, digits in columns]
+        cells = [
+            _mean_std_cell([r["metrics"].get(m) for r in members], digits)
+            for m, _, digits in columns
+        ]
         lines.append("| " + " | ".join([_switch_label(switch), seeds, *cells]) + " |")
     sim = f"{split}/sim_success_top1" in present
     notes = [
@@ -352,9 +400,12 @@ def ablation_table(name: str, base: ml_collections.ConfigDict, rows: list[dict[s
         f"{base.eval.rect_angle_deg:g}° and IoU > {base.eval.rect_iou:g} of a labelled grasp. "
         "IoU of matched, angle error: means over detections "
         f"assigned to a ground truth with IoU ≥ {base.eval.error_match_iou:g}"
-        + (f". Sim. success top-1: share of {split} scenes whose best-scored grasp succeeds "
-           "with the simulated gripper." if sim else
-           "; no simulated trials (the data have no scene_spec or pybullet is missing).")
+        + (
+            f". Sim. success top-1: share of {split} scenes whose best-scored grasp succeeds "
+            "with the simulated gripper."
+            if sim
+            else "; no simulated trials (the data have no scene_spec or pybullet is missing)."
+        )
         + " `(k/n)`: only k of the n seeds gave a value (no matched detection); `–`: none did.",
         "",
     ]
@@ -368,8 +419,10 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
     name, base, overrides = load_sweep(name_or_path)
     compile_cache.enable(base.train.compilation_cache_dir)
     groups = plan(name, base, overrides, root)
-    print(f"sweep {name}: {len(overrides)} runs in {len(groups)} programs "
-          f"({', '.join(str(len(g['runs'])) for g in groups)} replicas)")
+    print(
+        f"sweep {name}: {len(overrides)} runs in {len(groups)} programs "
+        f"({', '.join(str(len(g['runs'])) for g in groups)} replicas)"
+    )
     experiment.ensure_dataset(base)
     rows = []
     for k, group in enumerate(groups):
@@ -384,15 +437,25 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
             # Host 0 evaluates and writes (as make train does); the others wait for its files.
             if jax.process_index() == 0:
                 for run, metrics in zip(runs, results, strict=True):
-                    files.write_json(_result_path(run), {**metrics, **_evaluate(run, predict_fns)},
-                                     indent=2, sort_keys=True)
+                    files.write_json(
+                        _result_path(run),
+                        {**metrics, **_evaluate(run, predict_fns)},
+                        indent=2,
+                        sort_keys=True,
+                    )
             if jax.process_count() > 1:
                 multihost_utils.sync_global_devices(f"sweep {name}: group-{k} evaluated")
         for run in runs:
             with open(_result_path(run)) as f:
                 metrics = json.load(f)
-            rows.append({"id": run["id"], "overrides": run["overrides"], "group": f"group-{k}",
-                         "metrics": metrics})
+            rows.append(
+                {
+                    "id": run["id"],
+                    "overrides": run["overrides"],
+                    "group": f"group-{k}",
+                    "metrics": metrics,
+                }
+            )
     path = os.path.join(root, name, "results.csv")
     if jax.process_index() == 0:
         write_csv(path, summarize(rows))

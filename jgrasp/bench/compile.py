@@ -34,8 +34,15 @@ from jgrasp.train.layout import ParamLayout
 from jgrasp.train.loop import TrainProgram
 from jgrasp.train.step import make_loss_fn
 
-MODULES = ("scale_coding", "channel_attention", "spatial_attention", "weighted_fusion",
-           "gradient_enhance", "context_compensation", "rotation_aggregation")
+MODULES = (
+    "scale_coding",
+    "channel_attention",
+    "spatial_attention",
+    "weighted_fusion",
+    "gradient_enhance",
+    "context_compensation",
+    "rotation_aggregation",
+)
 
 
 def _config(variant: str, size: int, batch: int):
@@ -102,12 +109,23 @@ def train_step_time(config, optimizer=None) -> dict[str, float]:
     if optimizer is not None:
         program = dataclasses.replace(program, optimizer=optimizer)
     ema = config.optim.ema_decay is not None
-    state = jax.eval_shape(lambda k: state_lib.create_train_state(
-        program.model, program.optimizer, k, data_config.image_shape(config.data), config.loss, ema=ema), jax.random.key(0))
+    state = jax.eval_shape(
+        lambda k: state_lib.create_train_state(
+            program.model,
+            program.optimizer,
+            k,
+            data_config.image_shape(config.data),
+            config.loss,
+            ema=ema,
+        ),
+        jax.random.key(0),
+    )
     batch = _abstract_batch(config)
     if program.parallel.mode == "pmap":  # leading device axis (one device)
+
         def lead(x):
             return jax.ShapeDtypeStruct((1, *x.shape), x.dtype)
+
         state, batch = jax.tree.map(lead, state), jax.tree.map(lead, batch)
     step = program.train_step()
     t0 = time.perf_counter()
@@ -121,15 +139,24 @@ def init_time(config, impl: str = "threefry2x32") -> dict[str, float]:
     """Trace/lower and compile seconds of ``model.init`` (one image) under ``jit``."""
     model = detector.build_model(config.model, config.data.num_classes)
     key = jax.random.key(0, impl=impl)
-    return _timed(lambda k: model.init(k, jnp.zeros((1, *data_config.image_shape(config.data)), jnp.float32)), key)
+    return _timed(
+        lambda k: model.init(k, jnp.zeros((1, *data_config.image_shape(config.data)), jnp.float32)),
+        key,
+    )
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--variant", default="s")
     parser.add_argument("--size", type=int, default=320)
     parser.add_argument("--batch", type=int, default=8)
-    parser.add_argument("--only", choices=("full", "ablate", "all_off", "optimizer", "step", "init"), action="append")
+    parser.add_argument(
+        "--only",
+        choices=("full", "ablate", "all_off", "optimizer", "step", "init"),
+        action="append",
+    )
     parser.add_argument("--out", default="runs/bench/compile.json")
     args = parser.parse_args(argv)
     only = set(args.only or ("full", "ablate", "all_off", "optimizer", "step", "init"))
@@ -137,7 +164,9 @@ def main(argv=None) -> dict:
 
     def report(name, r):
         results[name] = r
-        print(f"{name:32s} lower {r['lower_s']:6.1f} s  compile {r['compile_s']:6.1f} s", flush=True)
+        print(
+            f"{name:32s} lower {r['lower_s']:6.1f} s  compile {r['compile_s']:6.1f} s", flush=True
+        )
 
     base = _config(args.variant, args.size, args.batch)
     if "full" in only:

@@ -45,12 +45,18 @@ def _source(roots: list[str]):
     for root in roots:
         if os.path.exists(os.path.join(root, "manifest.json")):
             return root, None, f"native dataset {root}"
-    return "<in-memory>", synthetic_samples(64, 480, 640), "in-memory synthetic source (64 samples, 640x480)"
+    return (
+        "<in-memory>",
+        synthetic_samples(64, 480, 640),
+        "in-memory synthetic source (64 samples, 640x480)",
+    )
 
 
 def measure(root: str, size: int, workers: int, batches: int, batch_size: int, source) -> float:
     """Samples/s of the train iterator after one warm-up batch (worker start-up excluded)."""
-    it = pipeline.make_iterator(_config(root, size, workers, batch_size), "train", train=True, source=source)
+    it = pipeline.make_iterator(
+        _config(root, size, workers, batch_size), "train", train=True, source=source
+    )
     try:
         next(it)
         start = time.perf_counter()
@@ -70,15 +76,22 @@ def draw_batch(batch: dict, path: str, rows: int = 4) -> None:
     level0 = grid.level_slices(size)[0]
     g0 = size // grid.STRIDES[0]
     names = ["RGB + gt", "D", "M_e", "M_g"][: 1 + max(0, c - 3)] + ["obj (s=8)", "att (s=8)"]
-    fig, axes = plt.subplots(rows, len(names), figsize=(2.2 * len(names), 2.2 * rows), squeeze=False)
+    fig, axes = plt.subplots(
+        rows, len(names), figsize=(2.2 * len(names), 2.2 * rows), squeeze=False
+    )
     for r in range(rows):
         rgb = np.ascontiguousarray((image[r, ..., :3] * 255).astype(np.uint8))
         gt = batch["gt_grasps"][r][batch["gt_valid"][r]]
         for corners in geometry.grasps_to_corners(gt):
             cv2.polylines(rgb, [np.round(corners - 0.5).astype(np.int32)], True, (255, 0, 0), 1)
-            cv2.line(rgb, *[tuple(np.round(p - 0.5).astype(int)) for p in corners[:2]], (0, 255, 0), 1)
+            cv2.line(
+                rgb, *[tuple(np.round(p - 0.5).astype(int)) for p in corners[:2]], (0, 255, 0), 1
+            )
         maps = [rgb] + [image[r, ..., 3 + k] for k in range(c - 3)]
-        maps += [batch["targets"]["obj"][r, level0].reshape(g0, g0), batch["targets"]["att"][r, level0].reshape(g0, g0)]
+        maps += [
+            batch["targets"]["obj"][r, level0].reshape(g0, g0),
+            batch["targets"]["att"][r, level0].reshape(g0, g0),
+        ]
         for ax, name, m in zip(axes[r], names, maps, strict=True):
             ax.imshow(m, cmap=None if m.ndim == 3 else "viridis", interpolation="nearest")
             ax.set_xticks([])
@@ -94,18 +107,27 @@ def draw_batch(batch: dict, path: str, rows: int = 4) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--root", action="append", default=None,
-                        help="dataset folder(s) to try in order (default: data/quickstart, data/tiny)")
+    parser.add_argument(
+        "--root",
+        action="append",
+        default=None,
+        help="dataset folder(s) to try in order (default: data/quickstart, data/tiny)",
+    )
     parser.add_argument("--batches", type=int, default=6)
     parser.add_argument("--batch_size", type=int, default=8)
     parser.add_argument("--draw", default=None, help="also draw one 320 px train batch to this PNG")
     args = parser.parse_args()
     root, source, what = _source(args.root or ["data/quickstart", "data/tiny"])
-    print(f"data: {what}; train mode, channels=full, batch_size={args.batch_size}, "
-          f"{args.batches} timed batches after 1 warm-up")
+    print(
+        f"data: {what}; train mode, channels=full, batch_size={args.batch_size}, "
+        f"{args.batches} timed batches after 1 warm-up"
+    )
     if args.draw:
-        batch = next(pipeline.make_iterator(_config(root, 320, 0, args.batch_size), "train", train=True,
-                                            source=source))
+        batch = next(
+            pipeline.make_iterator(
+                _config(root, 320, 0, args.batch_size), "train", train=True, source=source
+            )
+        )
         draw_batch(batch, args.draw)
         print(f"wrote {args.draw}")
     print(f"{'size':>6} {'workers':>8} {'samples/s':>10}")

@@ -47,8 +47,17 @@ from jgrasp.export.predictor import JaxBackend, OnnxBackend, Predictor
 from jgrasp.model import config as model_config
 from jgrasp.model import detector
 
-_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16",
-          "amx_int8")
+_FLAGS = (
+    "avx2",
+    "fma",
+    "avx512f",
+    "avx512_vnni",
+    "avx512_bf16",
+    "avx512_fp16",
+    "amx_tile",
+    "amx_bf16",
+    "amx_int8",
+)
 STAGES = ("pre", "infer", "post", "total")
 BACKENDS = {"jax": "JAX jit", "onnxruntime": "ONNX Runtime"}
 
@@ -84,14 +93,20 @@ def random_run(config, seed: int = 0) -> trained.TrainedRun:
     """A :class:`~jgrasp.export.trained.TrainedRun` of random parameters (abstract init + numpy fill)."""
     model = detector.build_model(config.model, int(config.data.num_classes))
     s = int(config.data.image_size)
-    shapes = jax.eval_shape(model.init, jax.random.key(0), jax.ShapeDtypeStruct((1, s, s, 6), np.float32))["params"]
+    shapes = jax.eval_shape(
+        model.init, jax.random.key(0), jax.ShapeDtypeStruct((1, s, s, 6), np.float32)
+    )["params"]
     rng = np.random.default_rng(seed)
 
     def draw(path, leaf):
         name = str(path[-1].key)
         if name == "kernel":
-            return rng.normal(0.0, np.sqrt(1.0 / np.prod(leaf.shape[:-1])), leaf.shape).astype(np.float32)
-        return ((1.0 if name == "scale" else 0.0) + rng.normal(0.0, 0.05, leaf.shape)).astype(np.float32)
+            return rng.normal(0.0, np.sqrt(1.0 / np.prod(leaf.shape[:-1])), leaf.shape).astype(
+                np.float32
+            )
+        return ((1.0 if name == "scale" else 0.0) + rng.normal(0.0, 0.05, leaf.shape)).astype(
+            np.float32
+        )
 
     params = jax.tree_util.tree_map_with_path(draw, shapes)
     yy, xx = np.mgrid[0:64, 0:64] / 63.0
@@ -113,12 +128,26 @@ def time_frame(predictor: Predictor, rgb: np.ndarray, depth: np.ndarray) -> dict
 
 
 def summarise(times: list[dict[str, float]]) -> dict[str, dict[str, float]]:
-    return {k: {"median_ms": float(np.median([t[k] for t in times]) * 1e3),
-                "p95_ms": float(np.percentile([t[k] for t in times], 95) * 1e3)} for k in STAGES}
+    return {
+        k: {
+            "median_ms": float(np.median([t[k] for t in times]) * 1e3),
+            "p95_ms": float(np.percentile([t[k] for t in times], 95) * 1e3),
+        }
+        for k in STAGES
+    }
 
 
-def bench_one(variant: str, size: int, frame: dict, *, frames: int, warmup: int, threads: int,
-              workdir: str, spin: bool = False) -> dict:
+def bench_one(
+    variant: str,
+    size: int,
+    frame: dict,
+    *,
+    frames: int,
+    warmup: int,
+    threads: int,
+    workdir: str,
+    spin: bool = False,
+) -> dict:
     """Both backends on one (variant, size): ``{"jax": stats, "onnxruntime": stats, ...}``."""
     config = bench_config(variant, size)
     run = random_run(config)
@@ -130,8 +159,12 @@ def bench_one(variant: str, size: int, frame: dict, *, frames: int, warmup: int,
         f.write(onnx_export.to_onnx(run).SerializeToString())
     np.save(os.path.join(out, contract_lib.PRIOR_FILE), run.prior)
     export_s = time.perf_counter() - t
-    predictors = {"jax": Predictor(run.contract, JaxBackend(run.model, run.params), run.prior, "jax"),
-                  "onnxruntime": Predictor(run.contract, OnnxBackend(path, threads, spin=spin), run.prior, path)}
+    predictors = {
+        "jax": Predictor(run.contract, JaxBackend(run.model, run.params), run.prior, "jax"),
+        "onnxruntime": Predictor(
+            run.contract, OnnxBackend(path, threads, spin=spin), run.prior, path
+        ),
+    }
     # Same answer from both before timing them.
     image, letterbox = predictors["jax"].preprocess(frame["rgb"], frame["depth"])
     raw = {k: p.infer(image[None]) for k, p in predictors.items()}
@@ -142,27 +175,42 @@ def bench_one(variant: str, size: int, frame: dict, *, frames: int, warmup: int,
             if i >= warmup:
                 times[name].append(t_frame)
     dets = len(predictors["onnxruntime"].postprocess(raw["onnxruntime"], letterbox[None])[0])
-    return {"variant": variant, "size": size, "export_s": export_s,
-            "max_abs_diff": float(np.abs(raw["jax"] - raw["onnxruntime"]).max()), "detections": dets,
-            "parameters": detector.parameter_count(run.params),
-            **{k: summarise(v) for k, v in times.items()}}
+    return {
+        "variant": variant,
+        "size": size,
+        "export_s": export_s,
+        "max_abs_diff": float(np.abs(raw["jax"] - raw["onnxruntime"]).max()),
+        "detections": dets,
+        "parameters": detector.parameter_count(run.params),
+        **{k: summarise(v) for k, v in times.items()},
+    }
 
 
 def markdown(rows: list[dict], header: str) -> str:
-    lines = [header, "",
-             "| variant | px | backend | pre ms | infer ms | post ms | total ms (p95) | pre+post % |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        header,
+        "",
+        "| variant | px | backend | pre ms | infer ms | post ms | total ms (p95) | pre+post % |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         for backend in BACKENDS:
             s = r[backend]
             share = 100 * (s["pre"]["median_ms"] + s["post"]["median_ms"]) / s["total"]["median_ms"]
-            lines.append(f"| {r['variant']} | {r['size']} | {BACKENDS[backend]} | "
-                         f"{s['pre']['median_ms']:.2f} | {s['infer']['median_ms']:.2f} | {s['post']['median_ms']:.2f} "
-                         f"| {s['total']['median_ms']:.2f} ({s['total']['p95_ms']:.2f}) | {share:.0f} |")
+            lines.append(
+                f"| {r['variant']} | {r['size']} | {BACKENDS[backend]} | "
+                f"{s['pre']['median_ms']:.2f} | {s['infer']['median_ms']:.2f} | {s['post']['median_ms']:.2f} "
+                f"| {s['total']['median_ms']:.2f} ({s['total']['p95_ms']:.2f}) | {share:.0f} |"
+            )
     lines.append("")
-    lines.append("ONNX Runtime / JAX speed-up (median inference, median total): " + "; ".join(
-        f"{r['variant']}@{r['size']} {r['jax']['infer']['median_ms'] / r['onnxruntime']['infer']['median_ms']:.2f}x, "
-        f"{r['jax']['total']['median_ms'] / r['onnxruntime']['total']['median_ms']:.2f}x" for r in rows))
+    lines.append(
+        "ONNX Runtime / JAX speed-up (median inference, median total): "
+        + "; ".join(
+            f"{r['variant']}@{r['size']} {r['jax']['infer']['median_ms'] / r['onnxruntime']['infer']['median_ms']:.2f}x, "
+            f"{r['jax']['total']['median_ms'] / r['onnxruntime']['total']['median_ms']:.2f}x"
+            for r in rows
+        )
+    )
     return "\n".join(lines)
 
 
@@ -173,13 +221,19 @@ def targets(rows: list[dict]) -> list[str]:
         ort_, jax_ = r["onnxruntime"], r["jax"]
         if (r["variant"], r["size"]) == ("n", 320):
             v = ort_["infer"]["median_ms"]
-            out.append(f"ORT inference n@320 {v:.2f} ms (target <= 8 ms): {'met' if v <= 8 else f'missed by {v - 8:.2f} ms'}")
+            out.append(
+                f"ORT inference n@320 {v:.2f} ms (target <= 8 ms): {'met' if v <= 8 else f'missed by {v - 8:.2f} ms'}"
+            )
         share = (ort_["pre"]["median_ms"] + ort_["post"]["median_ms"]) / ort_["total"]["median_ms"]
-        out.append(f"ORT {r['variant']}@{r['size']} pre+post {100 * share:.0f} % of total (target <= 25 %): "
-                   f"{'met' if share <= 0.25 else 'missed'}")
+        out.append(
+            f"ORT {r['variant']}@{r['size']} pre+post {100 * share:.0f} % of total (target <= 25 %): "
+            f"{'met' if share <= 0.25 else 'missed'}"
+        )
         speedup = jax_["infer"]["median_ms"] / ort_["infer"]["median_ms"]
-        out.append(f"ORT vs JAX inference {r['variant']}@{r['size']} {speedup:.2f}x (target >= 1.5x): "
-                   f"{'met' if speedup >= 1.5 else 'missed'}")
+        out.append(
+            f"ORT vs JAX inference {r['variant']}@{r['size']} {speedup:.2f}x (target >= 1.5x): "
+            f"{'met' if speedup >= 1.5 else 'missed'}"
+        )
     return out
 
 
@@ -189,36 +243,64 @@ def main() -> None:
     parser.add_argument("--sizes", default="320,640")
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--warmup", type=int, default=10)
-    parser.add_argument("--threads", type=int, default=os.cpu_count(), help="ONNX Runtime intra-op threads")
-    parser.add_argument("--ort-spin", action="store_true", help="ONNX Runtime pool threads busy-wait")
+    parser.add_argument(
+        "--threads", type=int, default=os.cpu_count(), help="ONNX Runtime intra-op threads"
+    )
+    parser.add_argument(
+        "--ort-spin", action="store_true", help="ONNX Runtime pool threads busy-wait"
+    )
     parser.add_argument("--out", default="runs/bench/infer.json")
     args = parser.parse_args()
 
     cpu = cpu_description()
-    threads = {"onnxruntime_intra_op": args.threads, "onnxruntime_spinning": args.ort_spin, "jax": f"XLA:CPU default ({os.cpu_count()} cores)",
-               "opencv": cv2.getNumThreads()}
+    threads = {
+        "onnxruntime_intra_op": args.threads,
+        "onnxruntime_spinning": args.ort_spin,
+        "jax": f"XLA:CPU default ({os.cpu_count()} cores)",
+        "opencv": cv2.getNumThreads(),
+    }
     print(f"CPU: {cpu['model']}, {cpu['cores']} cores, flags: {' '.join(cpu['flags'])}")
-    print(f"threads: ONNX Runtime intra-op {args.threads} (spinning {'on' if args.ort_spin else 'off'}), JAX {threads['jax']}, OpenCV {threads['opencv']}")
-    res = results_lib.start(cpu=cpu, threads=threads, frames=args.frames, warmup=args.warmup, batch=1,
-                            versions={"jax": jax.__version__, "onnxruntime": onnxruntime.__version__},
-                            date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+    print(
+        f"threads: ONNX Runtime intra-op {args.threads} (spinning {'on' if args.ort_spin else 'off'}), JAX {threads['jax']}, OpenCV {threads['opencv']}"
+    )
+    res = results_lib.start(
+        cpu=cpu,
+        threads=threads,
+        frames=args.frames,
+        warmup=args.warmup,
+        batch=1,
+        versions={"jax": jax.__version__, "onnxruntime": onnxruntime.__version__},
+        date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    )
     sample = synthetic_samples(1, 480, 640, seed=0)[0]
     frame = {"rgb": sample["rgb"], "depth": sample["depth"]}
     rows = []
     with tempfile.TemporaryDirectory(prefix="jgrasp-bench-infer-") as workdir:
         for variant in args.variants.split(","):
             for size in (int(s) for s in args.sizes.split(",")):
-                row = bench_one(variant, size, frame, frames=args.frames, warmup=args.warmup, threads=args.threads,
-                                workdir=workdir, spin=args.ort_spin)
+                row = bench_one(
+                    variant,
+                    size,
+                    frame,
+                    frames=args.frames,
+                    warmup=args.warmup,
+                    threads=args.threads,
+                    workdir=workdir,
+                    spin=args.ort_spin,
+                )
                 rows.append(row)
-                print(f"{variant}@{size}: JAX total {row['jax']['total']['median_ms']:.2f} ms, ORT total "
-                      f"{row['onnxruntime']['total']['median_ms']:.2f} ms (max |Δraw| {row['max_abs_diff']:.2g})",
-                      flush=True)
+                print(
+                    f"{variant}@{size}: JAX total {row['jax']['total']['median_ms']:.2f} ms, ORT total "
+                    f"{row['onnxruntime']['total']['median_ms']:.2f} ms (max |Δraw| {row['max_abs_diff']:.2g})",
+                    flush=True,
+                )
     res["rows"] = rows
-    header = (f"Inference latency, batch 1, 640x480 RGB-D frame, channels full; {cpu['model']} "
-              f"({cpu['cores']} cores; {' '.join(cpu['flags'])}); ONNX Runtime {onnxruntime.__version__} with "
-              f"{args.threads} intra-op threads (spinning {'on' if args.ort_spin else 'off'}), JAX {jax.__version__}; median (p95) over {args.frames} frames "
-              f"after {args.warmup}; {res['date']}.")
+    header = (
+        f"Inference latency, batch 1, 640x480 RGB-D frame, channels full; {cpu['model']} "
+        f"({cpu['cores']} cores; {' '.join(cpu['flags'])}); ONNX Runtime {onnxruntime.__version__} with "
+        f"{args.threads} intra-op threads (spinning {'on' if args.ort_spin else 'off'}), JAX {jax.__version__}; median (p95) over {args.frames} frames "
+        f"after {args.warmup}; {res['date']}."
+    )
     table = markdown(rows, header)
     res["targets"] = targets(rows)
     print(table)

@@ -14,8 +14,10 @@ def start(**fields) -> dict:
 def finish(results: dict, out: str) -> dict:
     """Stamps the final load average, prints both, writes ``results`` as JSON to ``out``."""
     results["load_avg_end"] = os.getloadavg()
-    print(f"load average (1, 5, 15 min) at start {results['load_avg']}, at end {results['load_avg_end']} "
-          f"on {results['cpu_count']} cores")
+    print(
+        f"load average (1, 5, 15 min) at start {results['load_avg']}, at end {results['load_avg_end']} "
+        f"on {results['cpu_count']} cores"
+    )
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     with open(out, "w") as f:
         json.dump(results, f, indent=2)

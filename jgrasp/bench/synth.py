@@ -26,7 +26,9 @@ _TRIAL_SCENES = flags.DEFINE_integer("trial_scenes", 1, "Scenes per scenario wit
 _TRIALS = flags.DEFINE_integer("trials", 3, "Gripper trials per object in the 'with trials' runs.")
 
 
-def time_scenes(scenes_cfg, scenario: str, n: int, first_index: int = 1000) -> tuple[float, float, float]:
+def time_scenes(
+    scenes_cfg, scenario: str, n: int, first_index: int = 1000
+) -> tuple[float, float, float]:
     """Generates ``n`` scenes of ``scenario``: (wall s/scene, CPU s/scene, grasps/scene)."""
     cfg = scenes_cfg.copy_and_resolve_references()
     for name in SCENARIOS:
@@ -47,21 +49,29 @@ def main(argv):
     cfg.image_size = _SIZE.value
     generate.scene_sample(cfg, 0, 0)  # warm-up: imports, mesh cache
     print(f"synthetic scenes at {_SIZE.value} px (one process)")
-    print(f"{'scenario':16s} {'mode':26s} {'wall s/scene':>12s} {'CPU s/scene':>12s} {'scenes/s/core':>14s} {'grasps':>7s}")
+    print(
+        f"{'scenario':16s} {'mode':26s} {'wall s/scene':>12s} {'CPU s/scene':>12s} {'scenes/s/core':>14s} {'grasps':>7s}"
+    )
     totals = {"geometric": [], "simulated": []}
     for scenario in SCENARIOS:
-        for mode, n, trials in (("geometric", _SCENES.value, 0),
-                                ("simulated", _TRIAL_SCENES.value, _TRIALS.value)):
+        for mode, n, trials in (
+            ("geometric", _SCENES.value, 0),
+            ("simulated", _TRIAL_SCENES.value, _TRIALS.value),
+        ):
             if n <= 0:
                 continue
             cfg.sim_trials_per_object = trials
             wall, cpu, grasps = time_scenes(cfg, scenario, n)
             totals[mode].append(cpu)
             label = mode if trials == 0 else f"{mode} ({trials} trials/obj)"
-            print(f"{scenario:16s} {label:26s} {wall:12.3f} {cpu:12.3f} {1 / cpu:14.2f} {grasps:7.1f}")
+            print(
+                f"{scenario:16s} {label:26s} {wall:12.3f} {cpu:12.3f} {1 / cpu:14.2f} {grasps:7.1f}"
+            )
     for mode, cpus in totals.items():
         if cpus:
-            print(f"{'all (mean)':16s} {mode:26s} {'':12s} {np.mean(cpus):12.3f} {1 / np.mean(cpus):14.2f}")
+            print(
+                f"{'all (mean)':16s} {mode:26s} {'':12s} {np.mean(cpus):12.3f} {1 / np.mean(cpus):14.2f}"
+            )
 
 
 if __name__ == "__main__":

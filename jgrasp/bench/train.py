@@ -57,8 +57,9 @@ def synthetic_batch(config, rng: np.random.Generator) -> dict:
         "targets": {
             "obj": obj,
             "cls": rng.integers(0, config.data.num_classes, (b, p)).astype(np.int32),
-            "box": np.concatenate([rng.uniform(-0.5, 1.5, (b, p, 2)), rng.normal(1.0, 0.5, (b, p, 2))],
-                                  -1).astype(np.float32),
+            "box": np.concatenate(
+                [rng.uniform(-0.5, 1.5, (b, p, 2)), rng.normal(1.0, 0.5, (b, p, 2))], -1
+            ).astype(np.float32),
             "angle": np.stack([np.sin(2 * theta), np.cos(2 * theta)], -1).astype(np.float32),
             "weight": (rng.uniform(0.25, 1.0, (b, p)) * obj).astype(np.float32),
             "att": rng.random((b, p), dtype=np.float32),
@@ -66,8 +67,9 @@ def synthetic_batch(config, rng: np.random.Generator) -> dict:
     }
 
 
-def bench_config(variant: str, size: int, batch: int, steps: int, fast_compile: bool = False
-                 ) -> ml_collections.ConfigDict:
+def bench_config(
+    variant: str, size: int, batch: int, steps: int, fast_compile: bool = False
+) -> ml_collections.ConfigDict:
     """A train config of the sections ``TrainProgram`` reads, at their defaults but for the network
     ``variant``, the ``size`` px input, the ``batch``, ``steps`` (the lr schedule's length),
     ``fast_compile`` and an EMA of the parameters (as the quickstart trains: its update is part
@@ -114,8 +116,14 @@ def compile_time(config) -> dict[str, float]:
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
-    return {"lower_s": t1 - t0, "compile_s": t2 - t1, "compiled": compiled, "state": state, "batch": batch,
-            "key": train_key}
+    return {
+        "lower_s": t1 - t0,
+        "compile_s": t2 - t1,
+        "compiled": compiled,
+        "state": state,
+        "batch": batch,
+        "key": train_key,
+    }
 
 
 def cached_compile_time(config) -> dict[str, float]:
@@ -145,8 +153,15 @@ def repeated_compile_time(configs: dict[str, Any], repeats: int) -> dict[str, di
     for _ in range(repeats):
         for name, config in configs.items():
             times[name].append(compile_time(config)["compile_s"])
-    return {name: {"compile_s": t, "median_s": float(np.median(t)), "min_s": float(np.min(t)),
-                   "max_s": float(np.max(t))} for name, t in times.items()}
+    return {
+        name: {
+            "compile_s": t,
+            "median_s": float(np.median(t)),
+            "min_s": float(np.min(t)),
+            "max_s": float(np.max(t)),
+        }
+        for name, t in times.items()
+    }
 
 
 def throughput(config, steps: int) -> dict[str, float]:
@@ -160,12 +175,17 @@ def throughput(config, steps: int) -> dict[str, float]:
         state, metrics = fn(state, batch, key)
     jax.block_until_ready(metrics)
     dt = time.perf_counter() - t0
-    return {"lower_s": out["lower_s"], "compile_s": out["compile_s"],
-            "images_per_s": steps * int(config.data.batch_size) / dt, "step_s": dt / steps}
+    return {
+        "lower_s": out["lower_s"],
+        "compile_s": out["compile_s"],
+        "images_per_s": steps * int(config.data.batch_size) / dt,
+        "step_s": dt / steps,
+    }
 
 
-def seeds_vmapped_vs_sequential(config, num_seeds: int, steps: int, measured_runs: int | None = None
-                                ) -> dict[str, float]:
+def seeds_vmapped_vs_sequential(
+    config, num_seeds: int, steps: int, measured_runs: int | None = None
+) -> dict[str, float]:
     """Wall time (init + compile + ``steps`` steps) of ``num_seeds`` runs, vmapped vs one by one.
 
     Each sequential run builds, initialises and compiles its own program, as separate
@@ -190,67 +210,116 @@ def seeds_vmapped_vs_sequential(config, num_seeds: int, steps: int, measured_run
     measured = min(measured_runs or num_seeds, num_seeds)
     times = [run(0, [s]) for s in seeds[:measured]]
     sequential = float(np.mean(times)) * num_seeds
-    return {"vmapped_s": vmapped, "sequential_s": sequential, "single_runs_s": times,
-            "sequential_extrapolated": measured < num_seeds, "speedup": sequential / vmapped}
+    return {
+        "vmapped_s": vmapped,
+        "sequential_s": sequential,
+        "single_runs_s": times,
+        "sequential_extrapolated": measured < num_seeds,
+        "speedup": sequential / vmapped,
+    }
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--size", type=int, default=320)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--steps", type=int, default=5, help="timed steps for images/s")
-    parser.add_argument("--crop", type=int, default=192, help="train_crop side of the n crop throughput (0: skip)")
-    parser.add_argument("--compile-repeats", type=int, default=3,
-                        help="fresh compiles of the s step behind the reported median (compile only)")
+    parser.add_argument(
+        "--crop", type=int, default=192, help="train_crop side of the n crop throughput (0: skip)"
+    )
+    parser.add_argument(
+        "--compile-repeats",
+        type=int,
+        default=3,
+        help="fresh compiles of the s step behind the reported median (compile only)",
+    )
     parser.add_argument("--seeds", type=int, default=8)
-    parser.add_argument("--seed-steps", type=int, default=10, help="steps of each run in the seeds benchmark")
-    parser.add_argument("--sequential-runs", type=int, default=None,
-                        help="time only this many of the one-after-another runs and scale (default: all)")
-    parser.add_argument("--only", choices=("compile", "throughput", "cache", "seeds"), action="append")
+    parser.add_argument(
+        "--seed-steps", type=int, default=10, help="steps of each run in the seeds benchmark"
+    )
+    parser.add_argument(
+        "--sequential-runs",
+        type=int,
+        default=None,
+        help="time only this many of the one-after-another runs and scale (default: all)",
+    )
+    parser.add_argument(
+        "--only", choices=("compile", "throughput", "cache", "seeds"), action="append"
+    )
     parser.add_argument("--out", default="runs/bench/train.json")
     args = parser.parse_args(argv)
     only = set(args.only or ("compile", "throughput", "cache", "seeds"))
     results = bench_results.start(devices=[str(d) for d in jax.devices()])
     if "compile" in only:
-        configs = {"": bench_config("s", args.size, args.batch, 1000),
-                   "_fast": bench_config("s", args.size, args.batch, 1000, fast_compile=True)}
+        configs = {
+            "": bench_config("s", args.size, args.batch, 1000),
+            "_fast": bench_config("s", args.size, args.batch, 1000, fast_compile=True),
+        }
         for suffix, r in repeated_compile_time(configs, args.compile_repeats).items():
             results[f"s@{args.size}_compile{suffix}"] = r
-            print(f"s @ {args.size}px, batch {args.batch}{', fast_compile' if suffix else ''}: compile median "
-                  f"{r['median_s']:.1f} s (min {r['min_s']:.1f}, max {r['max_s']:.1f}, "
-                  f"{len(r['compile_s'])} fresh compiles)")
-        ratio = results[f"s@{args.size}_compile_fast"]["median_s"] / results[f"s@{args.size}_compile"]["median_s"]
+            print(
+                f"s @ {args.size}px, batch {args.batch}{', fast_compile' if suffix else ''}: compile median "
+                f"{r['median_s']:.1f} s (min {r['min_s']:.1f}, max {r['max_s']:.1f}, "
+                f"{len(r['compile_s'])} fresh compiles)"
+            )
+        ratio = (
+            results[f"s@{args.size}_compile_fast"]["median_s"]
+            / results[f"s@{args.size}_compile"]["median_s"]
+        )
         results[f"s@{args.size}_compile_fast"]["ratio_to_default"] = ratio
         print(f"  fast_compile / default compile: {ratio:.2f}")
     if "throughput" in only:
-        shapes = [("n", args.size, ""), ("s", args.size, "")] + ([("n", args.crop, "_crop")] if args.crop else [])
+        shapes = [("n", args.size, ""), ("s", args.size, "")] + (
+            [("n", args.crop, "_crop")] if args.crop else []
+        )
         for variant, size, suffix in shapes:
             for fast in (False, True):
-                r = throughput(bench_config(variant, size, args.batch, 1000, fast_compile=fast), args.steps)
+                r = throughput(
+                    bench_config(variant, size, args.batch, 1000, fast_compile=fast), args.steps
+                )
                 name = f"{variant}@{size}{suffix}{'_fast' if fast else ''}"
                 results[name] = r
                 what = f"{variant} on {size}px train crops" if suffix else f"{variant} @ {size}px"
-                print(f"{what}, batch {args.batch}{', fast_compile' if fast else ''}: lower {r['lower_s']:.1f} s, "
-                      f"compile {r['compile_s']:.1f} s, {r['images_per_s']:.2f} images/s")
-            fast_ratio = results[name]["images_per_s"] / results[name[:-len("_fast")]]["images_per_s"]
+                print(
+                    f"{what}, batch {args.batch}{', fast_compile' if fast else ''}: lower {r['lower_s']:.1f} s, "
+                    f"compile {r['compile_s']:.1f} s, {r['images_per_s']:.2f} images/s"
+                )
+            fast_ratio = (
+                results[name]["images_per_s"] / results[name[: -len("_fast")]]["images_per_s"]
+            )
             results[name]["throughput_ratio_to_default"] = fast_ratio
             print(f"  fast_compile / default images/s: {fast_ratio:.2f}")
         if args.crop:
             r = results[f"n@{args.crop}_crop"]
-            r["speedup_vs_full_frame"] = r["images_per_s"] / results[f"n@{args.size}"]["images_per_s"]
-            print(f"n on {args.crop}px crops: {r['speedup_vs_full_frame']:.2f}x the images/s of n @ {args.size}px")
+            r["speedup_vs_full_frame"] = (
+                r["images_per_s"] / results[f"n@{args.size}"]["images_per_s"]
+            )
+            print(
+                f"n on {args.crop}px crops: {r['speedup_vs_full_frame']:.2f}x the images/s of n @ {args.size}px"
+            )
     if "cache" in only:
         r = cached_compile_time(bench_config("s", args.size, args.batch, 1000))
         results[f"s@{args.size}_compile_cache"] = r
-        print(f"s @ {args.size}px compile with an empty persistent cache: cold {r['cold_compile_s']:.1f} s, "
-              f"read back {r['cached_compile_s']:.1f} s")
+        print(
+            f"s @ {args.size}px compile with an empty persistent cache: cold {r['cold_compile_s']:.1f} s, "
+            f"read back {r['cached_compile_s']:.1f} s"
+        )
     if "seeds" in only:
-        r = seeds_vmapped_vs_sequential(seeds_config(args.seed_steps), args.seeds, args.seed_steps,
-                                        args.sequential_runs)
+        r = seeds_vmapped_vs_sequential(
+            seeds_config(args.seed_steps), args.seeds, args.seed_steps, args.sequential_runs
+        )
         results[f"{args.seeds}_seeds"] = r
-        how = f" (mean of {len(r['single_runs_s'])} run(s) x {args.seeds})" if r["sequential_extrapolated"] else ""
-        print(f"{args.seeds} seeds of the seconds-scale network, {args.seed_steps} steps: vmapped {r['vmapped_s']:.1f} s, "
-              f"one after another {r['sequential_s']:.1f} s{how}, speed-up {r['speedup']:.2f}x")
+        how = (
+            f" (mean of {len(r['single_runs_s'])} run(s) x {args.seeds})"
+            if r["sequential_extrapolated"]
+            else ""
+        )
+        print(
+            f"{args.seeds} seeds of the seconds-scale network, {args.seed_steps} steps: vmapped {r['vmapped_s']:.1f} s, "
+            f"one after another {r['sequential_s']:.1f} s{how}, speed-up {r['speedup']:.2f}x"
+        )
     return bench_results.finish(results, args.out)
 
 

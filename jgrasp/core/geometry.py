@@ -69,14 +69,20 @@ def validate_grasps(grasps: np.ndarray, source: str = "<array>") -> np.ndarray:
     """
     g = np.asarray(grasps, dtype=np.float64)
     if g.ndim != 2 or g.shape[1] != 5:
-        raise DegenerateGraspError(f"{source}: grasps must be [N, 5] (cx, cy, w, h, θ), got {g.shape}")
+        raise DegenerateGraspError(
+            f"{source}: grasps must be [N, 5] (cx, cy, w, h, θ), got {g.shape}"
+        )
     bad = ~np.isfinite(g).all(axis=1)
     if bad.any():
-        raise DegenerateGraspError(f"{source}: grasp {int(np.argmax(bad))} has non-finite values {g[bad][0]}")
+        raise DegenerateGraspError(
+            f"{source}: grasp {int(np.argmax(bad))} has non-finite values {g[bad][0]}"
+        )
     small = (g[:, 2] <= 0) | (g[:, 3] <= 0)
     if small.any():
         i = int(np.argmax(small))
-        raise DegenerateGraspError(f"{source}: grasp {i} is degenerate (w={g[i, 2]:.3g}, h={g[i, 3]:.3g})")
+        raise DegenerateGraspError(
+            f"{source}: grasp {i} is degenerate (w={g[i, 2]:.3g}, h={g[i, 3]:.3g})"
+        )
     g[:, 4] = wrap_angle(g[:, 4])
     return g.astype(np.float32)
 

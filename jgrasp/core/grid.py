@@ -108,8 +108,13 @@ def _sigmoid(x):
 def head_slices(num_classes: int) -> dict[str, slice]:
     """Channel slices of one location's raw head output (see the module docstring)."""
     c = num_classes
-    return {"cls": slice(0, c), "obj": slice(c, c + 1), "offset": slice(c + 1, c + 3),
-            "log_size": slice(c + 3, c + 5), "angle": slice(c + 5, c + 7)}
+    return {
+        "cls": slice(0, c),
+        "obj": slice(c, c + 1),
+        "offset": slice(c + 1, c + 3),
+        "log_size": slice(c + 3, c + 5),
+        "angle": slice(c + 5, c + 7),
+    }
 
 
 def split_head(raw) -> dict:
@@ -122,8 +127,10 @@ def split_head(raw) -> dict:
     """
     num_classes = raw.shape[-1] - _HEAD_CHANNELS
     if num_classes < 1:
-        raise ValueError(f"raw head output has {raw.shape[-1]} channels, expected C + "
-                         f"{_HEAD_CHANNELS} with C >= 1 classes")
+        raise ValueError(
+            f"raw head output has {raw.shape[-1]} channels, expected C + "
+            f"{_HEAD_CHANNELS} with C >= 1 classes"
+        )
     parts = {name: raw[..., s] for name, s in head_slices(num_classes).items()}
     parts["obj"] = parts["obj"][..., 0]
     return parts

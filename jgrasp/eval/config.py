@@ -23,41 +23,43 @@ def default() -> ml_collections.ConfigDict:
     Table 2 and the localisation errors; see :mod:`jgrasp.eval.metrics`.
     """
     c = ml_collections.ConfigDict()
-    c.split = "test"                      # split the tables are computed on
-    c.threshold_split = "val"             # split the operating score threshold is chosen on (max F1)
+    c.split = "test"  # split the tables are computed on
+    c.threshold_split = "val"  # split the operating score threshold is chosen on (max F1)
     c.table2_splits = ("train", "val", "test")  # rows of Table 2
-    c.max_images = 0                      # per split; 0 = the whole split
-    c.train_max_images = 512              # cap for the train row of Table 2 (0 = all)
+    c.max_images = 0  # per split; 0 = the whole split
+    c.train_max_images = 512  # cap for the train row of Table 2 (0 = all)
 
     # Decoding (jgrasp.eval.decode) and NMS (jgrasp.eval.nms).
-    c.score_threshold = 0.05              # candidates below this score are dropped before NMS
-    c.top_k = 300                         # candidates per image kept by the jitted decoder (static)
-    c.per_class_scores = False            # True: one candidate per (location, class); False: max class
+    c.score_threshold = 0.05  # candidates below this score are dropped before NMS
+    c.top_k = 300  # candidates per image kept by the jitted decoder (static)
+    c.per_class_scores = False  # True: one candidate per (location, class); False: max class
     # Rotated IoU above which a lower-scored candidate is suppressed. Lower than the usual 0.45 because
     # an object's alternative grasps overlap a little, and in object matching the second one is a false
     # positive (chosen by the side-by-side evaluations in README § Results).
     c.nms_iou = 0.2
-    c.nms_class_agnostic = False          # True: suppress across classes
-    c.max_detections = 100                # per image, after NMS
+    c.nms_class_agnostic = False  # True: suppress across classes
+    c.max_detections = 100  # per image, after NMS
 
     # Metrics (jgrasp.eval.metrics).
-    c.match = "object"                    # ground-truth targets: "object" (rectangle sets) | "grasp" (see above)
-    c.map_iou = 0.5                       # mAP@0.5 (rotated IoU, same class)
-    c.map_iou_range = (0.5, 0.95, 0.05)   # mAP@0.5:0.95 thresholds: start, stop (inclusive), step
-    c.rect_angle_deg = 30.0               # rectangle metric: |Δθ| (mod π) ≤ this ...
-    c.rect_iou = 0.25                     # ... and IoU > this
-    c.rect_top_k = 5                      # rectangle metric top-k
-    c.error_match_iou = 0.25              # localisation errors: assigned pairs with IoU ≥ this count
-    c.size_bins = (0.0025, 0.0225)        # area-fraction edges small | medium | large (see docstring)
+    c.match = "object"  # ground-truth targets: "object" (rectangle sets) | "grasp" (see above)
+    c.map_iou = 0.5  # mAP@0.5 (rotated IoU, same class)
+    c.map_iou_range = (0.5, 0.95, 0.05)  # mAP@0.5:0.95 thresholds: start, stop (inclusive), step
+    c.rect_angle_deg = 30.0  # rectangle metric: |Δθ| (mod π) ≤ this ...
+    c.rect_iou = 0.25  # ... and IoU > this
+    c.rect_top_k = 5  # rectangle metric top-k
+    c.error_match_iou = 0.25  # localisation errors: assigned pairs with IoU ≥ this count
+    c.size_bins = (0.0025, 0.0225)  # area-fraction edges small | medium | large (see docstring)
     # Table 3 slices of synthetic scenes (jgrasp.eval.slices), from each sample's scene_spec:
-    c.reflection_metal_fraction = 0.5     # strong_reflection: metal share of the objects' visible pixels ≥ this
-    c.deflection_tilt_deg = 8.0           # pose_deflection: camera tilt from vertical ≥ this, degrees
+    c.reflection_metal_fraction = (
+        0.5  # strong_reflection: metal share of the objects' visible pixels ≥ this
+    )
+    c.deflection_tilt_deg = 8.0  # pose_deflection: camera tilt from vertical ≥ this, degrees
 
     # Report (jgrasp.eval.report).
-    c.num_overlays = 8                    # hard samples (lowest mean GT visibility) drawn in the montage
-    c.pr_iou = 0.5                        # IoU of the PR curves
+    c.num_overlays = 8  # hard samples (lowest mean GT visibility) drawn in the montage
+    c.pr_iou = 0.5  # IoU of the PR curves
 
     # Simulated grasp trials (jgrasp.eval.sim_success); ~0.3-0.5 s per trial.
-    c.sim_num_scenes = 20                 # test scenes with a scene_spec to execute on; 0 = skip
-    c.sim_top_k = 3                       # top-k: a scene succeeds if any of its k best grasps succeeds
+    c.sim_num_scenes = 20  # test scenes with a scene_spec to execute on; 0 = skip
+    c.sim_top_k = 3  # top-k: a scene succeeds if any of its k best grasps succeeds
     return c

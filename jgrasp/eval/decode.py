@@ -28,9 +28,18 @@ from jgrasp.core import grid
 _LOG_SIZE_CLIP = 10.0
 
 
-@functools.partial(jax.jit, static_argnames=("image_size", "num_classes", "top_k", "per_class", "strides"))
-def decode(raw: jax.Array, *, image_size: int, num_classes: int, top_k: int,
-           per_class: bool = False, strides: tuple[int, ...] = grid.STRIDES) -> dict[str, jax.Array]:
+@functools.partial(
+    jax.jit, static_argnames=("image_size", "num_classes", "top_k", "per_class", "strides")
+)
+def decode(
+    raw: jax.Array,
+    *,
+    image_size: int,
+    num_classes: int,
+    top_k: int,
+    per_class: bool = False,
+    strides: tuple[int, ...] = grid.STRIDES,
+) -> dict[str, jax.Array]:
     """Decodes a batch of raw head outputs into its ``top_k`` best candidates.
 
     Args:
@@ -48,17 +57,22 @@ def decode(raw: jax.Array, *, image_size: int, num_classes: int, top_k: int,
     table = grid.location_table(image_size, strides)
     p = len(table["gx"])
     if raw.shape[1:] != (p, grid.num_channels(num_classes)):
-        raise ValueError(f"raw outputs have shape {raw.shape}, expected [B, {p}, {grid.num_channels(num_classes)}] "
-                         f"for image size {image_size} and {num_classes} classes")
+        raise ValueError(
+            f"raw outputs have shape {raw.shape}, expected [B, {p}, {grid.num_channels(num_classes)}] "
+            f"for image size {image_size} and {num_classes} classes"
+        )
     head = grid.split_head(raw.astype(jnp.float32))
     c = num_classes
     stride = jnp.asarray(table["stride"])[:, None]  # [P, 1]
     cell = jnp.asarray(np.stack([table["gx"], table["gy"]], -1))  # [P, 2]
-    grasps = jnp.concatenate([
-        grid.decode_centres(grid.decode_offsets(head["offset"]), cell, stride),
-        grid.decode_sizes(head["log_size"], stride, clip=_LOG_SIZE_CLIP),
-        grid.decode_angles(head["angle"])[..., None],
-    ], axis=-1)  # [B, P, 5]
+    grasps = jnp.concatenate(
+        [
+            grid.decode_centres(grid.decode_offsets(head["offset"]), cell, stride),
+            grid.decode_sizes(head["log_size"], stride, clip=_LOG_SIZE_CLIP),
+            grid.decode_angles(head["angle"])[..., None],
+        ],
+        axis=-1,
+    )  # [B, P, 5]
 
     class_scores = grid.class_scores(head["cls"], head["obj"])  # [B, P, C]
     if per_class:

@@ -107,10 +107,10 @@ MATCH_MODES = ("object", "grasp")
 class ImageTargets(NamedTuple):
     """One image's ground-truth targets (module docstring) and their IoU with its ``D`` detections."""
 
-    rect_iou: np.ndarray   # [D, G] rotated IoU of every detection with every labelled rectangle
-    target: np.ndarray     # [G] int, the target each rectangle belongs to, in [0, T)
-    cls: np.ndarray        # [T] int, class of each target
-    iou: np.ndarray        # [D, T] best rectangle IoU of each detection with each target
+    rect_iou: np.ndarray  # [D, G] rotated IoU of every detection with every labelled rectangle
+    target: np.ndarray  # [G] int, the target each rectangle belongs to, in [0, T)
+    cls: np.ndarray  # [T] int, class of each target
+    iou: np.ndarray  # [D, T] best rectangle IoU of each detection with each target
     best_rect: np.ndarray  # [D, T] int, the rectangle (index into G) attaining ``iou``
 
 
@@ -127,7 +127,9 @@ def ground_truth_targets(result: dict, match: str = "object") -> tuple[np.ndarra
         return np.arange(len(gt_class)), gt_class
     gt_object = np.asarray(result["gt_object"], np.int64).reshape(-1)
     if gt_object.shape != gt_class.shape:
-        raise ValueError(f"gt_object has {len(gt_object)} entries for {len(gt_class)} ground-truth grasps")
+        raise ValueError(
+            f"gt_object has {len(gt_object)} entries for {len(gt_class)} ground-truth grasps"
+        )
     keys, target = np.unique(np.stack([gt_object, gt_class], axis=1), axis=0, return_inverse=True)
     return target.reshape(-1).astype(np.int64), keys[:, 1]
 
@@ -149,8 +151,13 @@ def image_targets(results: list[dict], match: str = "object") -> list[ImageTarge
     return out
 
 
-def match_image(iou: np.ndarray, pred_score: np.ndarray, pred_class: np.ndarray,
-                target_class: np.ndarray, iou_threshold: float) -> np.ndarray:
+def match_image(
+    iou: np.ndarray,
+    pred_score: np.ndarray,
+    pred_class: np.ndarray,
+    target_class: np.ndarray,
+    iou_threshold: float,
+) -> np.ndarray:
     """Greedy same-class matching of one image (module docstring) -> matched target per detection ``[D]``, −1 = FP.
 
     Args:
@@ -160,7 +167,9 @@ def match_image(iou: np.ndarray, pred_score: np.ndarray, pred_class: np.ndarray,
     matched = np.full(d, -1, np.int64)
     if d == 0 or g == 0:
         return matched
-    eligible = (np.asarray(pred_class)[:, None] == np.asarray(target_class)[None, :]) & (iou >= iou_threshold)
+    eligible = (np.asarray(pred_class)[:, None] == np.asarray(target_class)[None, :]) & (
+        iou >= iou_threshold
+    )
     free = np.ones(g, bool)
     order = np.argsort(-np.asarray(pred_score), kind="stable")
     # Detections with no eligible target at all are false positives whatever the order: skip them.
@@ -173,12 +182,18 @@ def match_image(iou: np.ndarray, pred_score: np.ndarray, pred_class: np.ndarray,
     return matched
 
 
-def match_results(results: list[dict], iou_threshold: float, targets: list[ImageTargets] | None = None,
-                  match: str = "object") -> list[np.ndarray]:
+def match_results(
+    results: list[dict],
+    iou_threshold: float,
+    targets: list[ImageTargets] | None = None,
+    match: str = "object",
+) -> list[np.ndarray]:
     """:func:`match_image` over all images (``targets`` default: :func:`image_targets` with ``match``)."""
     targets = image_targets(results, match) if targets is None else targets
-    return [match_image(t.iou, r["pred_score"], r["pred_class"], t.cls, iou_threshold)
-            for r, t in zip(results, targets, strict=True)]
+    return [
+        match_image(t.iou, r["pred_score"], r["pred_class"], t.cls, iou_threshold)
+        for r, t in zip(results, targets, strict=True)
+    ]
 
 
 def num_targets(targets: list[ImageTargets]) -> int:
@@ -189,7 +204,9 @@ def num_targets(targets: list[ImageTargets]) -> int:
 # --------------------------------------------------------------------------- AP
 
 
-def average_precision(tp: np.ndarray, scores: np.ndarray, num_gt: int) -> tuple[float, np.ndarray, np.ndarray]:
+def average_precision(
+    tp: np.ndarray, scores: np.ndarray, num_gt: int
+) -> tuple[float, np.ndarray, np.ndarray]:
     """VOC all-point AP of detections ``tp [N] bool`` with ``scores [N]`` against ``num_gt`` ground truths.
 
     Returns ``(ap, precision [N], recall [N])``, the curve by descending score;
@@ -210,29 +227,49 @@ def average_precision(tp: np.ndarray, scores: np.ndarray, num_gt: int) -> tuple[
     return float(np.sum((mrec[step + 1] - mrec[step]) * mpre[step + 1])), precision, recall
 
 
-def per_class_detections(results: list[dict], matches: list[np.ndarray], num_classes: int,
-                         targets: list[ImageTargets]):
+def per_class_detections(
+    results: list[dict], matches: list[np.ndarray], num_classes: int, targets: list[ImageTargets]
+):
     """Pools detections per class -> list over classes of ``(tp [N] bool, scores [N], num_targets)``."""
-    pred_cls = np.concatenate([np.asarray(r["pred_class"], np.int64).reshape(-1) for r in results] + [np.zeros(0, np.int64)])
-    scores = np.concatenate([np.asarray(r["pred_score"], np.float64).reshape(-1) for r in results] + [np.zeros(0)])
+    pred_cls = np.concatenate(
+        [np.asarray(r["pred_class"], np.int64).reshape(-1) for r in results]
+        + [np.zeros(0, np.int64)]
+    )
+    scores = np.concatenate(
+        [np.asarray(r["pred_score"], np.float64).reshape(-1) for r in results] + [np.zeros(0)]
+    )
     tp = np.concatenate([m >= 0 for m in matches] + [np.zeros(0, bool)])
     target_cls = np.concatenate([t.cls for t in targets] + [np.zeros(0, np.int64)])
-    return [(tp[pred_cls == c], scores[pred_cls == c], int((target_cls == c).sum())) for c in range(num_classes)]
+    return [
+        (tp[pred_cls == c], scores[pred_cls == c], int((target_cls == c).sum()))
+        for c in range(num_classes)
+    ]
 
 
-def map_from_matches(results: list[dict], matches: list[np.ndarray], num_classes: int,
-                     targets: list[ImageTargets]) -> dict:
+def map_from_matches(
+    results: list[dict], matches: list[np.ndarray], num_classes: int, targets: list[ImageTargets]
+) -> dict:
     """``{"ap": [C] (NaN for classes without targets), "map": mean over classes with targets (NaN if none)}``."""
-    ap = [average_precision(tp, s, n)[0] for tp, s, n in per_class_detections(results, matches, num_classes, targets)]
+    ap = [
+        average_precision(tp, s, n)[0]
+        for tp, s, n in per_class_detections(results, matches, num_classes, targets)
+    ]
     valid = [a for a in ap if not np.isnan(a)]
     return {"ap": ap, "map": float(np.mean(valid)) if valid else float("nan")}
 
 
-def mean_average_precision(results: list[dict], num_classes: int, iou_threshold: float = 0.5,
-                           targets: list[ImageTargets] | None = None, match: str = "object") -> dict:
+def mean_average_precision(
+    results: list[dict],
+    num_classes: int,
+    iou_threshold: float = 0.5,
+    targets: list[ImageTargets] | None = None,
+    match: str = "object",
+) -> dict:
     """mAP at one IoU threshold: :func:`map_from_matches` of :func:`match_results`."""
     targets = image_targets(results, match) if targets is None else targets
-    return map_from_matches(results, match_results(results, iou_threshold, targets), num_classes, targets)
+    return map_from_matches(
+        results, match_results(results, iou_threshold, targets), num_classes, targets
+    )
 
 
 def iou_thresholds(iou_range) -> np.ndarray:
@@ -241,16 +278,29 @@ def iou_thresholds(iou_range) -> np.ndarray:
     return np.round(np.arange(start, stop + step / 2, step), 6)
 
 
-def map_over_range(results: list[dict], num_classes: int, iou_range=(0.5, 0.95, 0.05),
-                   targets: list[ImageTargets] | None = None, match: str = "object") -> float:
+def map_over_range(
+    results: list[dict],
+    num_classes: int,
+    iou_range=(0.5, 0.95, 0.05),
+    targets: list[ImageTargets] | None = None,
+    match: str = "object",
+) -> float:
     """mAP@0.5:0.95: mean of :func:`mean_average_precision`'s ``map`` over the thresholds."""
     targets = image_targets(results, match) if targets is None else targets
-    maps = [mean_average_precision(results, num_classes, t, targets)["map"] for t in iou_thresholds(iou_range)]
+    maps = [
+        mean_average_precision(results, num_classes, t, targets)["map"]
+        for t in iou_thresholds(iou_range)
+    ]
     return float(np.mean(maps))
 
 
-def pr_curves(results: list[dict], num_classes: int, iou_threshold: float = 0.5,
-              targets: list[ImageTargets] | None = None, match: str = "object") -> list[dict]:
+def pr_curves(
+    results: list[dict],
+    num_classes: int,
+    iou_threshold: float = 0.5,
+    targets: list[ImageTargets] | None = None,
+    match: str = "object",
+) -> list[dict]:
     """Per class ``{"precision": [N], "recall": [N], "ap": float, "num_gt": int}`` (``num_gt`` counts targets)."""
     targets = image_targets(results, match) if targets is None else targets
     matches = match_results(results, iou_threshold, targets)
@@ -264,8 +314,13 @@ def pr_curves(results: list[dict], num_classes: int, iou_threshold: float = 0.5,
 # --------------------------------------------------------------------------- rectangle metric
 
 
-def rectangle_correct(pred: np.ndarray, gt: np.ndarray, angle_deg: float = 30.0, min_iou: float = 0.25,
-                      iou: np.ndarray | None = None) -> np.ndarray:
+def rectangle_correct(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    angle_deg: float = 30.0,
+    min_iou: float = 0.25,
+    iou: np.ndarray | None = None,
+) -> np.ndarray:
     """``[D] bool``: prediction i matches some GT with ``|Δθ| ≤ angle_deg`` (mod π) and IoU ``> min_iou``."""
     pred = np.asarray(pred, np.float64).reshape(-1, 5)
     gt = np.asarray(gt, np.float64).reshape(-1, 5)
@@ -278,45 +333,71 @@ def rectangle_correct(pred: np.ndarray, gt: np.ndarray, angle_deg: float = 30.0,
     return (close & (iou > min_iou)).any(axis=1)
 
 
-def rectangle_metric(results: list[dict], angle_deg: float = 30.0, min_iou: float = 0.25, top_k: int = 5,
-                     targets: list[ImageTargets] | None = None) -> dict:
+def rectangle_metric(
+    results: list[dict],
+    angle_deg: float = 30.0,
+    min_iou: float = 0.25,
+    top_k: int = 5,
+    targets: list[ImageTargets] | None = None,
+) -> dict:
     """Top-1 and top-k rectangle-metric accuracy over images with ground truth (module docstring)."""
-    rect_ious = ([rotated_iou_sparse(r["pred_grasps"], r["gt_grasps"]) for r in results] if targets is None
-                 else [t.rect_iou for t in targets])
+    rect_ious = (
+        [rotated_iou_sparse(r["pred_grasps"], r["gt_grasps"]) for r in results]
+        if targets is None
+        else [t.rect_iou for t in targets]
+    )
     top1, topk = [], []
     for r, iou in zip(results, rect_ious, strict=True):
         if len(r["gt_grasps"]) == 0:
             continue
         order = np.argsort(-np.asarray(r["pred_score"]), kind="stable")
-        ok = rectangle_correct(np.asarray(r["pred_grasps"]).reshape(-1, 5)[order], r["gt_grasps"],
-                               angle_deg, min_iou, iou[order])
+        ok = rectangle_correct(
+            np.asarray(r["pred_grasps"]).reshape(-1, 5)[order],
+            r["gt_grasps"],
+            angle_deg,
+            min_iou,
+            iou[order],
+        )
         top1.append(bool(ok[:1].any()))
         topk.append(bool(ok[:top_k].any()))
     n = len(top1)
-    return {"top1": float(np.mean(top1)) if n else float("nan"),
-            "topk": float(np.mean(topk)) if n else float("nan"), "k": int(top_k), "num_images": n}
+    return {
+        "top1": float(np.mean(top1)) if n else float("nan"),
+        "topk": float(np.mean(topk)) if n else float("nan"),
+        "k": int(top_k),
+        "num_images": n,
+    }
 
 
 # --------------------------------------------------------------------------- Table 2
 
 
-def score_labels(results: list[dict], matches: list[np.ndarray],
-                 targets: list[ImageTargets]) -> tuple[np.ndarray, np.ndarray, int]:
+def score_labels(
+    results: list[dict], matches: list[np.ndarray], targets: list[ImageTargets]
+) -> tuple[np.ndarray, np.ndarray, int]:
     """All detections pooled: ``(scores [N], matched [N] bool, number of targets)``."""
-    scores = np.concatenate([np.asarray(r["pred_score"], np.float64).reshape(-1) for r in results] + [np.zeros(0)])
+    scores = np.concatenate(
+        [np.asarray(r["pred_score"], np.float64).reshape(-1) for r in results] + [np.zeros(0)]
+    )
     labels = np.concatenate([m >= 0 for m in matches] + [np.zeros(0, bool)])
     return scores, labels, num_targets(targets)
 
 
-def f1_optimal_threshold(results: list[dict], iou_threshold: float = 0.5,
-                         targets: list[ImageTargets] | None = None, match: str = "object") -> float:
+def f1_optimal_threshold(
+    results: list[dict],
+    iou_threshold: float = 0.5,
+    targets: list[ImageTargets] | None = None,
+    match: str = "object",
+) -> float:
     """Score threshold τ maximising F1 (Table 2's operating point); 0.5 when there are no detections.
 
     Matching takes detections by score, so the matches of the detections above
     any τ are the same as in one matching of all detections: one pass suffices.
     """
     targets = image_targets(results, match) if targets is None else targets
-    scores, labels, num_gt = score_labels(results, match_results(results, iou_threshold, targets), targets)
+    scores, labels, num_gt = score_labels(
+        results, match_results(results, iou_threshold, targets), targets
+    )
     if len(scores) == 0 or num_gt == 0:
         return 0.5
     order = np.argsort(-scores, kind="stable")
@@ -344,11 +425,18 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
     return float(np.trapezoid(tpr, fpr))
 
 
-def detection_scores(results: list[dict], score_threshold: float, iou_threshold: float = 0.5,
-                     targets: list[ImageTargets] | None = None, match: str = "object") -> dict:
+def detection_scores(
+    results: list[dict],
+    score_threshold: float,
+    iou_threshold: float = 0.5,
+    targets: list[ImageTargets] | None = None,
+    match: str = "object",
+) -> dict:
     """Table 2 row: ``accuracy`` (precision), ``recall``, ``f1`` at ``score_threshold``, ``auc``, and the counts."""
     targets = image_targets(results, match) if targets is None else targets
-    scores, labels, num_gt = score_labels(results, match_results(results, iou_threshold, targets), targets)
+    scores, labels, num_gt = score_labels(
+        results, match_results(results, iou_threshold, targets), targets
+    )
     kept = scores >= score_threshold
     tp = int((labels & kept).sum())
     fp = int((~labels & kept).sum())
@@ -356,8 +444,16 @@ def detection_scores(results: list[dict], score_threshold: float, iou_threshold:
     precision = tp / (tp + fp) if tp + fp else 0.0
     recall = tp / num_gt if num_gt else float("nan")
     f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
-    return {"accuracy": precision, "recall": recall, "f1": f1, "auc": roc_auc(scores, labels),
-            "tp": tp, "fp": fp, "fn": fn, "score_threshold": float(score_threshold)}
+    return {
+        "accuracy": precision,
+        "recall": recall,
+        "f1": f1,
+        "auc": roc_auc(scores, labels),
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+        "score_threshold": float(score_threshold),
+    }
 
 
 # --------------------------------------------------------------------------- localisation errors
@@ -377,9 +473,14 @@ def assign_pairs(iou: np.ndarray, min_iou: float) -> tuple[np.ndarray, np.ndarra
     return pi[ok].astype(np.int64), gi[ok].astype(np.int64)
 
 
-def localization_pairs(results: list[dict], score_threshold: float, min_iou: float = 0.25,
-                       size_edges=(0.0025, 0.0225), targets: list[ImageTargets] | None = None,
-                       match: str = "object") -> dict[str, np.ndarray]:
+def localization_pairs(
+    results: list[dict],
+    score_threshold: float,
+    min_iou: float = 0.25,
+    size_edges=(0.0025, 0.0225),
+    targets: list[ImageTargets] | None = None,
+    match: str = "object",
+) -> dict[str, np.ndarray]:
     """Assigned (detection, target) pairs of every image as columns ``[K]`` (module docstring).
 
     Keys: ``iou``, ``centre_error_px``, ``angle_error_deg``, ``width_error_px``,
@@ -388,9 +489,21 @@ def localization_pairs(results: list[dict], score_threshold: float, min_iou: flo
     the ground-truth side of a pair is the target's best-IoU rectangle.
     """
     targets = image_targets(results, match) if targets is None else targets
-    cols: dict[str, list] = {k: [] for k in ("iou", "centre_error_px", "angle_error_deg", "width_error_px",
-                                            "height_error_px", "score", "scenario", "size_bin", "visibility",
-                                            "image")}
+    cols: dict[str, list] = {
+        k: []
+        for k in (
+            "iou",
+            "centre_error_px",
+            "angle_error_deg",
+            "width_error_px",
+            "height_error_px",
+            "score",
+            "scenario",
+            "size_bin",
+            "visibility",
+            "image",
+        )
+    }
     for image, (r, t) in enumerate(zip(results, targets, strict=True)):
         keep = np.asarray(r["pred_score"]).reshape(-1) >= score_threshold
         pred_idx = np.flatnonzero(keep)
@@ -401,21 +514,32 @@ def localization_pairs(results: list[dict], score_threshold: float, min_iou: flo
         g = np.asarray(r["gt_grasps"], np.float64).reshape(-1, 5)[gi]
         cols["iou"].append(t.rect_iou[pi, gi])
         cols["centre_error_px"].append(np.linalg.norm(p[:, :2] - g[:, :2], axis=1))
-        cols["angle_error_deg"].append(geometry.rad2deg(geometry.angle_difference(p[:, 4], g[:, 4])))
+        cols["angle_error_deg"].append(
+            geometry.rad2deg(geometry.angle_difference(p[:, 4], g[:, 4]))
+        )
         cols["width_error_px"].append(np.abs(p[:, 2] - g[:, 2]))
         cols["height_error_px"].append(np.abs(p[:, 3] - g[:, 3]))
         cols["score"].append(np.asarray(r["pred_score"], np.float64).reshape(-1)[pi])
         cols["scenario"].append(np.full(len(pi), int(r["scenario"]), np.int64))
-        area = (np.asarray(r["gt_object_area"], np.float64).reshape(-1)[gi] if "gt_object_area" in r
-                else g[:, 2] * g[:, 3])
+        area = (
+            np.asarray(r["gt_object_area"], np.float64).reshape(-1)[gi]
+            if "gt_object_area" in r
+            else g[:, 2] * g[:, 3]
+        )
         cols["size_bin"].append(size_bin(area / float(r["image_area"]), size_edges))
         cols["visibility"].append(np.asarray(r["gt_visibility"], np.float64).reshape(-1)[gi])
         cols["image"].append(np.full(len(pi), image, np.int64))
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
 
 
-def confusion_matrix(results: list[dict], num_classes: int, score_threshold: float, iou_threshold: float = 0.5,
-                     targets: list[ImageTargets] | None = None, match: str = "object") -> np.ndarray:
+def confusion_matrix(
+    results: list[dict],
+    num_classes: int,
+    score_threshold: float,
+    iou_threshold: float = 0.5,
+    targets: list[ImageTargets] | None = None,
+    match: str = "object",
+) -> np.ndarray:
     """``[C + 1, C + 1] int`` confusion matrix (module docstring): rows true class, columns predicted, last = background."""
     targets = image_targets(results, match) if targets is None else targets
     c = int(num_classes)
@@ -435,19 +559,33 @@ def confusion_matrix(results: list[dict], num_classes: int, score_threshold: flo
 def summarize_pairs(pairs: dict[str, np.ndarray], select: np.ndarray | None = None) -> dict:
     """Means of the error columns over the selected pairs (``count`` = 0 gives NaNs)."""
     select = np.ones(len(pairs["iou"]), bool) if select is None else select
+
     def mean(key):
         v = pairs[key][select]
         return float(v.mean()) if len(v) else float("nan")
-    return {"count": int(select.sum()), "iou": mean("iou"), "centre_error_px": mean("centre_error_px"),
-            "angle_error_deg": mean("angle_error_deg"), "width_error_px": mean("width_error_px"),
-            "height_error_px": mean("height_error_px"), "prior_score": mean("score")}
+
+    return {
+        "count": int(select.sum()),
+        "iou": mean("iou"),
+        "centre_error_px": mean("centre_error_px"),
+        "angle_error_deg": mean("angle_error_deg"),
+        "width_error_px": mean("width_error_px"),
+        "height_error_px": mean("height_error_px"),
+        "prior_score": mean("score"),
+    }
 
 
 # --------------------------------------------------------------------------- everything for one split
 
 
-def evaluate_results(results: list[dict], *, num_classes: int, scenarios: tuple[str, ...], eval_cfg,
-                     score_threshold: float) -> dict:
+def evaluate_results(
+    results: list[dict],
+    *,
+    num_classes: int,
+    scenarios: tuple[str, ...],
+    eval_cfg,
+    score_threshold: float,
+) -> dict:
     """All metrics of one split at operating threshold ``score_threshold``; JSON-ready except the PR arrays.
 
     Targets follow ``eval_cfg.match`` (module docstring). Returns keys
@@ -463,17 +601,28 @@ def evaluate_results(results: list[dict], *, num_classes: int, scenarios: tuple[
     targets = image_targets(results, match)
     # One matching per IoU threshold, shared by the overall and the per-scenario numbers.
     thresholds = [float(t) for t in iou_thresholds(tuple(eval_cfg.map_iou_range))]
-    matches = {t: match_results(results, t, targets) for t in dict.fromkeys([eval_cfg.map_iou, *thresholds])}
+    matches = {
+        t: match_results(results, t, targets)
+        for t in dict.fromkeys([eval_cfg.map_iou, *thresholds])
+    }
 
     def maps(idx):
         sub, sub_targets = [results[i] for i in idx], [targets[i] for i in idx]
-        at50 = map_from_matches(sub, [matches[eval_cfg.map_iou][i] for i in idx], num_classes, sub_targets)
-        coco = np.mean([map_from_matches(sub, [matches[t][i] for i in idx], num_classes, sub_targets)["map"]
-                        for t in thresholds])
+        at50 = map_from_matches(
+            sub, [matches[eval_cfg.map_iou][i] for i in idx], num_classes, sub_targets
+        )
+        coco = np.mean(
+            [
+                map_from_matches(sub, [matches[t][i] for i in idx], num_classes, sub_targets)["map"]
+                for t in thresholds
+            ]
+        )
         return at50, float(coco)
 
     overall, overall_coco = maps(range(len(results)))
-    pairs = localization_pairs(results, score_threshold, eval_cfg.error_match_iou, tuple(eval_cfg.size_bins), targets)
+    pairs = localization_pairs(
+        results, score_threshold, eval_cfg.error_match_iou, tuple(eval_cfg.size_bins), targets
+    )
     out = {
         "num_images": len(results),
         "match": match,
@@ -483,13 +632,21 @@ def evaluate_results(results: list[dict], *, num_classes: int, scenarios: tuple[
         "map50": overall["map"],
         "ap50": overall["ap"],
         "map50_95": overall_coco,
-        "rectangle": rectangle_metric(results, eval_cfg.rect_angle_deg, eval_cfg.rect_iou, eval_cfg.rect_top_k,
-                                      targets),
+        "rectangle": rectangle_metric(
+            results, eval_cfg.rect_angle_deg, eval_cfg.rect_iou, eval_cfg.rect_top_k, targets
+        ),
         "overall_errors": summarize_pairs(pairs),
         "per_scenario": {},
-        "per_size": {name: summarize_pairs(pairs, pairs["size_bin"] == i) for i, name in enumerate(SIZE_NAMES)},
-        "size_basis": "object" if results and all("gt_object_area" in r for r in results) else "rectangle",
-        "confusion": confusion_matrix(results, num_classes, score_threshold, eval_cfg.map_iou, targets).tolist(),
+        "per_size": {
+            name: summarize_pairs(pairs, pairs["size_bin"] == i)
+            for i, name in enumerate(SIZE_NAMES)
+        },
+        "size_basis": "object"
+        if results and all("gt_object_area" in r for r in results)
+        else "rectangle",
+        "confusion": confusion_matrix(
+            results, num_classes, score_threshold, eval_cfg.map_iou, targets
+        ).tolist(),
         "per_slice": {},
         "pr_curves": pr_curves(results, num_classes, eval_cfg.pr_iou, targets),
     }

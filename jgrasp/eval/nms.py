@@ -35,8 +35,13 @@ def rotated_iou_sparse(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return iou
 
 
-def rotated_nms(grasps: np.ndarray, scores: np.ndarray, iou_threshold: float,
-                classes: np.ndarray | None = None, max_detections: int | None = None) -> np.ndarray:
+def rotated_nms(
+    grasps: np.ndarray,
+    scores: np.ndarray,
+    iou_threshold: float,
+    classes: np.ndarray | None = None,
+    max_detections: int | None = None,
+) -> np.ndarray:
     """Greedy NMS: keep the best candidate, drop those overlapping it by IoU > ``iou_threshold``, repeat.
 
     Args:
@@ -57,7 +62,9 @@ def rotated_nms(grasps: np.ndarray, scores: np.ndarray, iou_threshold: float,
     classes = np.zeros(n, np.int64) if classes is None else np.asarray(classes).reshape(-1)
     polys = geometry.grasp_polygons(g)
     area = g[:, 2] * g[:, 3]
-    qi, qj = shapely.STRtree(polys).query(polys)  # candidate neighbour pairs (bounding boxes overlap)
+    qi, qj = shapely.STRtree(polys).query(
+        polys
+    )  # candidate neighbour pairs (bounding boxes overlap)
     by_i = np.argsort(qi, kind="stable")
     qi, qj = qi[by_i], qj[by_i]
     starts = np.searchsorted(qi, np.arange(n + 1))
@@ -71,9 +78,12 @@ def rotated_nms(grasps: np.ndarray, scores: np.ndarray, iou_threshold: float,
         suppressed[i] = True  # kept ones leave the pool too
         if max_detections is not None and len(keep) >= max_detections:
             break
-        j = qj[starts[i]:starts[i + 1]]
-        j = j[~suppressed[j] & (classes[j] == classes[i])
-              & (np.minimum(area[j], area[i]) > iou_threshold * np.maximum(area[j], area[i]))]
+        j = qj[starts[i] : starts[i + 1]]
+        j = j[
+            ~suppressed[j]
+            & (classes[j] == classes[i])
+            & (np.minimum(area[j], area[i]) > iou_threshold * np.maximum(area[j], area[i]))
+        ]
         if len(j) == 0:
             continue
         inter = shapely.area(shapely.intersection(polys[i], polys[j]))

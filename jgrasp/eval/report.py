@@ -37,11 +37,11 @@ import numpy as np  # noqa: E402
 from data_pipeline import drawing
 from jgrasp.eval.metrics import SIZE_NAMES  # noqa: E402
 
-GT_COLOUR = (40, 200, 40)       # RGB
+GT_COLOUR = (40, 200, 40)  # RGB
 PRED_COLOUR = (230, 60, 30)
 AXIS_COLOUR = (30, 120, 255)
-OVERLAY_SIDE = 256              # px of one montage tile
-OVERLAY_MAX_PRED = 3            # predictions drawn per tile (best first, score ≥ τ)
+OVERLAY_SIDE = 256  # px of one montage tile
+OVERLAY_MAX_PRED = 3  # predictions drawn per tile (best first, score ≥ τ)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -59,7 +59,9 @@ def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-def _grouped_table(runs: list[dict], groups: list[str], metrics: list[tuple[str, callable]], group_title: str) -> str:
+def _grouped_table(
+    runs: list[dict], groups: list[str], metrics: list[tuple[str, callable]], group_title: str
+) -> str:
     """One run: the paper's layout (a row per group, a column per metric).
 
     Several runs: a row per (group, metric), a column per run, so checkpoints sit side by side.
@@ -110,11 +112,22 @@ def summary_json(runs: list[dict]) -> dict:
         splits = {}
         for s, m in r["splits"].items():
             splits[s] = {k: v for k, v in m.items() if k != "pr_curves"}
-            splits[s]["pr_curves"] = [{"ap": c["ap"], "num_gt": c["num_gt"], "precision_at_recall": interpolated_pr(c)}
-                                      for c in m["pr_curves"]]
-        out.append({"name": r["name"], "ckpt": r.get("ckpt"), "eval_split": r["eval_split"],
-                    "score_threshold": r["score_threshold"], "threshold_split": r["threshold_split"],
-                    "splits": splits, "sim": r.get("sim"), "skipped": r.get("skipped", {})})
+            splits[s]["pr_curves"] = [
+                {"ap": c["ap"], "num_gt": c["num_gt"], "precision_at_recall": interpolated_pr(c)}
+                for c in m["pr_curves"]
+            ]
+        out.append(
+            {
+                "name": r["name"],
+                "ckpt": r.get("ckpt"),
+                "eval_split": r["eval_split"],
+                "score_threshold": r["score_threshold"],
+                "threshold_split": r["threshold_split"],
+                "splits": splits,
+                "sim": r.get("sim"),
+                "skipped": r.get("skipped", {}),
+            }
+        )
     return _jsonable({"runs": out})
 
 
@@ -129,11 +142,16 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
         "# Evaluation report",
         f"Checkpoints: {names}. Tables on the **{runs[0]['eval_split']}** split "
         f"({ev[0]['num_images']} images, {ev[0]['num_gt']} ground-truth grasps"
-        + (f" on {ev[0]['num_targets']} objects; matching per object: a detection is right if it fits any of "
-           "its object's grasps, each object counts once" if ev[0].get("match", "grasp") == "object"
-           else "; matching per grasp: every labelled grasp is a separate ground truth")
+        + (
+            f" on {ev[0]['num_targets']} objects; matching per object: a detection is right if it fits any of "
+            "its object's grasps, each object counts once"
+            if ev[0].get("match", "grasp") == "object"
+            else "; matching per grasp: every labelled grasp is a separate ground truth"
+        )
         + "). Operating score threshold τ "
-        "maximising F1 on the " + runs[0]["threshold_split"] + " split: "
+        "maximising F1 on the "
+        + runs[0]["threshold_split"]
+        + " split: "
         + ", ".join(f"{r['name']} τ = {r['score_threshold']:.3f}" for r in runs)
         + ". Definitions: `jgrasp/eval/metrics.py` docstring. Accuracy is detection precision at τ; "
         "AUC is the ROC area of the detection score, matched-to-GT detections as positives.",
@@ -142,93 +160,187 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
         for split, items in (r.get("skipped") or {}).items():
             listed = "; ".join(f"#{it['index']}: {it['reason']}" for it in items[:10])
             more = f"; and {len(items) - 10} more" if len(items) > 10 else ""
-            parts.append(f"**Skipped samples** (`{r['name']}`, {split} split): {len(items)} images could not be used "
-                         f"(`config.data.bad_sample='skip'`) and are not scored: {listed}{more}.")
+            parts.append(
+                f"**Skipped samples** (`{r['name']}`, {split} split): {len(items)} images could not be used "
+                f"(`config.data.bad_sample='skip'`) and are not scored: {listed}{more}."
+            )
 
     splits = [s for s in runs[0]["splits"]]
-    parts += ["## Table 2: recognition performance per data subset",
-              _grouped_table(runs, splits, [
-                  ("Accuracy / %", lambda r, s: _fmt(r["splits"].get(s, {}).get("table2", {}).get("accuracy"), percent=True)),
-                  ("Recall / %", lambda r, s: _fmt(r["splits"].get(s, {}).get("table2", {}).get("recall"), percent=True)),
-                  ("F1", lambda r, s: _fmt(r["splits"].get(s, {}).get("table2", {}).get("f1"), 4)),
-                  ("AUC", lambda r, s: _fmt(r["splits"].get(s, {}).get("table2", {}).get("auc"), 4)),
-                  ("images", lambda r, s: str(r["splits"].get(s, {}).get("num_images", "–"))),
-              ], "Data subset")]
+    parts += [
+        "## Table 2: recognition performance per data subset",
+        _grouped_table(
+            runs,
+            splits,
+            [
+                (
+                    "Accuracy / %",
+                    lambda r, s: _fmt(
+                        r["splits"].get(s, {}).get("table2", {}).get("accuracy"), percent=True
+                    ),
+                ),
+                (
+                    "Recall / %",
+                    lambda r, s: _fmt(
+                        r["splits"].get(s, {}).get("table2", {}).get("recall"), percent=True
+                    ),
+                ),
+                ("F1", lambda r, s: _fmt(r["splits"].get(s, {}).get("table2", {}).get("f1"), 4)),
+                ("AUC", lambda r, s: _fmt(r["splits"].get(s, {}).get("table2", {}).get("auc"), 4)),
+                ("images", lambda r, s: str(r["splits"].get(s, {}).get("num_images", "–"))),
+            ],
+            "Data subset",
+        ),
+    ]
 
     scen = list(ev[0]["per_scenario"])
     slice_rows = list(ev[0].get("per_slice", {}))
     has_sim = any(r.get("sim") for r in runs)
+
     def row(r, g):  # a scenario or one of the slices (jgrasp.eval.slices)
         e = _eval(r)
         return e["per_scenario"].get(g) or e.get("per_slice", {}).get(g) or {}
+
     def scenario_cell(key, digits=3, percent=False):
         return lambda r, g: _fmt(row(r, g).get(key), digits, percent)
+
     def sim_cell(key):
-        return lambda r, g: _fmt(((r.get("sim") or {}).get("per_scenario", {}).get(g) or {}).get(key), percent=True)
-    t3 = [("IoU", scenario_cell("iou")),
-          ("Centre error / px", scenario_cell("centre_error_px", 2)),
-          ("Angle error / °", scenario_cell("angle_error_deg", 2)),
-          ("Width error / px", scenario_cell("width_error_px", 2)),
-          ("Height error / px", scenario_cell("height_error_px", 2)),
-          ("Grasp success prior score", scenario_cell("prior_score")),
-          ("matched", lambda r, g: str(row(r, g).get("count", "–")))]
+        return lambda r, g: _fmt(
+            ((r.get("sim") or {}).get("per_scenario", {}).get(g) or {}).get(key), percent=True
+        )
+
+    t3 = [
+        ("IoU", scenario_cell("iou")),
+        ("Centre error / px", scenario_cell("centre_error_px", 2)),
+        ("Angle error / °", scenario_cell("angle_error_deg", 2)),
+        ("Width error / px", scenario_cell("width_error_px", 2)),
+        ("Height error / px", scenario_cell("height_error_px", 2)),
+        ("Grasp success prior score", scenario_cell("prior_score")),
+        ("matched", lambda r, g: str(row(r, g).get("count", "–"))),
+    ]
     if has_sim:
-        t3 += [("Sim success top-1 / %", sim_cell("top1")),
-               (f"Sim success top-{runs[0]['sim']['top_k']} / %", sim_cell("topk"))]
-    parts += ["## Table 3: localisation per scenario",
-              "IoU and errors are means over detections (score ≥ τ) assigned one-to-one to ground truth "
-              "(Hungarian, IoU ≥ `error_match_iou`; per object, against its best-fitting grasp, in object "
-              "matching); the prior score is their mean predicted score; "
-              "sim success is the simulated gripper's success rate (`jgrasp/eval/sim_success.py`)."
-              + (" Rows " + ", ".join(f"`{g}`" for g in slice_rows) + " are slices of the split across scenarios, "
-                 "from each scene's stored settings (`jgrasp/eval/slices.py`: metal share of the visible object "
-                 "pixels, camera tilt)." if slice_rows else ""),
-              _grouped_table(runs, scen + slice_rows, t3, "Scenario")]
+        t3 += [
+            ("Sim success top-1 / %", sim_cell("top1")),
+            (f"Sim success top-{runs[0]['sim']['top_k']} / %", sim_cell("topk")),
+        ]
+    parts += [
+        "## Table 3: localisation per scenario",
+        "IoU and errors are means over detections (score ≥ τ) assigned one-to-one to ground truth "
+        "(Hungarian, IoU ≥ `error_match_iou`; per object, against its best-fitting grasp, in object "
+        "matching); the prior score is their mean predicted score; "
+        "sim success is the simulated gripper's success rate (`jgrasp/eval/sim_success.py`)."
+        + (
+            " Rows "
+            + ", ".join(f"`{g}`" for g in slice_rows)
+            + " are slices of the split across scenarios, "
+            "from each scene's stored settings (`jgrasp/eval/slices.py`: metal share of the visible object "
+            "pixels, camera tilt)."
+            if slice_rows
+            else ""
+        ),
+        _grouped_table(runs, scen + slice_rows, t3, "Scenario"),
+    ]
 
     def size_cell(name, key, digits=3):
         return lambda r: _fmt(_eval(r)["per_size"][name][key], digits)
-    t4 = [("Small IoU", size_cell("small", "iou")), ("Medium IoU", size_cell("medium", "iou")),
-          ("Large IoU", size_cell("large", "iou")),
-          ("Small centre error / px", size_cell("small", "centre_error_px", 2)),
-          ("Mean angle error / °", lambda r: _fmt(_eval(r)["overall_errors"]["angle_error_deg"], 2)),
-          ("small / medium / large matched", lambda r: " / ".join(str(_eval(r)["per_size"][n]["count"]) for n in SIZE_NAMES))]
-    parts += ["## Table 4: localisation per object size",
-              ("Size = the object's area (its amodal mask) / image area"
-               if ev[0].get("size_basis") == "object" else
-               "Size = ground-truth rectangle area / image area (the samples carry no amodal masks)")
-              + "; bins in `config.eval.size_bins` "
-              "(default COCO's 32² and 96² px on a 640² image: 0.25 % and 2.25 %).",
-              _markdown_table(["Checkpoint"] + [t for t, _ in t4], [[r["name"]] + [fn(r) for _, fn in t4] for r in runs])]
 
-    parts += ["## mAP per scenario (Fig. 6)",
-              _grouped_table(runs, scen + ["all"], [
-                  ("mAP@0.5 / %", lambda r, g: _fmt((_eval(r) if g == "all" else _eval(r)["per_scenario"][g])["map50"], percent=True)),
-                  ("mAP@0.5:0.95 / %", lambda r, g: _fmt((_eval(r) if g == "all" else _eval(r)["per_scenario"][g])["map50_95"], percent=True)),
-              ], "Scenario"),
-              "AP per class (IoU 0.5, VOC all-point interpolation):",
-              _grouped_table(runs, list(class_names), [
-                  ("AP@0.5 / %", lambda r, g: _fmt(_eval(r)["ap50"][class_names.index(g)], percent=True)),
-              ], "Class")]
+    t4 = [
+        ("Small IoU", size_cell("small", "iou")),
+        ("Medium IoU", size_cell("medium", "iou")),
+        ("Large IoU", size_cell("large", "iou")),
+        ("Small centre error / px", size_cell("small", "centre_error_px", 2)),
+        ("Mean angle error / °", lambda r: _fmt(_eval(r)["overall_errors"]["angle_error_deg"], 2)),
+        (
+            "small / medium / large matched",
+            lambda r: " / ".join(str(_eval(r)["per_size"][n]["count"]) for n in SIZE_NAMES),
+        ),
+    ]
+    parts += [
+        "## Table 4: localisation per object size",
+        (
+            "Size = the object's area (its amodal mask) / image area"
+            if ev[0].get("size_basis") == "object"
+            else "Size = ground-truth rectangle area / image area (the samples carry no amodal masks)"
+        )
+        + "; bins in `config.eval.size_bins` "
+        "(default COCO's 32² and 96² px on a 640² image: 0.25 % and 2.25 %).",
+        _markdown_table(
+            ["Checkpoint"] + [t for t, _ in t4],
+            [[r["name"]] + [fn(r) for _, fn in t4] for r in runs],
+        ),
+    ]
+
+    parts += [
+        "## mAP per scenario (Fig. 6)",
+        _grouped_table(
+            runs,
+            scen + ["all"],
+            [
+                (
+                    "mAP@0.5 / %",
+                    lambda r, g: _fmt(
+                        (_eval(r) if g == "all" else _eval(r)["per_scenario"][g])["map50"],
+                        percent=True,
+                    ),
+                ),
+                (
+                    "mAP@0.5:0.95 / %",
+                    lambda r, g: _fmt(
+                        (_eval(r) if g == "all" else _eval(r)["per_scenario"][g])["map50_95"],
+                        percent=True,
+                    ),
+                ),
+            ],
+            "Scenario",
+        ),
+        "AP per class (IoU 0.5, VOC all-point interpolation):",
+        _grouped_table(
+            runs,
+            list(class_names),
+            [
+                (
+                    "AP@0.5 / %",
+                    lambda r, g: _fmt(_eval(r)["ap50"][class_names.index(g)], percent=True),
+                ),
+            ],
+            "Class",
+        ),
+    ]
 
     if "confusion" in ev[0]:
         labels = list(class_names) + ["background"]
-        parts += ["## Confusion matrix",
-                  "Detections with score ≥ τ assigned one-to-one to objects (class-agnostic, maximal total IoU, "
-                  "IoU ≥ `map_iou`); rows: true class, columns: predicted class. The background row counts "
-                  "unmatched detections (false positives), the background column missed objects."]
+        parts += [
+            "## Confusion matrix",
+            "Detections with score ≥ τ assigned one-to-one to objects (class-agnostic, maximal total IoU, "
+            "IoU ≥ `map_iou`); rows: true class, columns: predicted class. The background row counts "
+            "unmatched detections (false positives), the background column missed objects.",
+        ]
         for r in runs:
             m = _eval(r)["confusion"]
             if len(runs) > 1:
                 parts.append(f"`{r['name']}`:")
-            parts.append(_markdown_table(["true ↓ predicted →"] + labels,
-                                         [[labels[i]] + [str(v) for v in m[i]] for i in range(len(m))]))
+            parts.append(
+                _markdown_table(
+                    ["true ↓ predicted →"] + labels,
+                    [[labels[i]] + [str(v) for v in m[i]] for i in range(len(m))],
+                )
+            )
 
     rect = _eval(runs[0])["rectangle"]
-    parts += ["## Rectangle metric (Cornell/Jacquard: |Δθ| ≤ 30° and IoU > 0.25)",
-              _markdown_table(["Checkpoint", "top-1 / %", f"top-{rect['k']} / %", "images"],
-                              [[r["name"], _fmt(_eval(r)["rectangle"]["top1"], percent=True),
-                                _fmt(_eval(r)["rectangle"]["topk"], percent=True), str(_eval(r)["rectangle"]["num_images"])]
-                               for r in runs])]
+    parts += [
+        "## Rectangle metric (Cornell/Jacquard: |Δθ| ≤ 30° and IoU > 0.25)",
+        _markdown_table(
+            ["Checkpoint", "top-1 / %", f"top-{rect['k']} / %", "images"],
+            [
+                [
+                    r["name"],
+                    _fmt(_eval(r)["rectangle"]["top1"], percent=True),
+                    _fmt(_eval(r)["rectangle"]["topk"], percent=True),
+                    str(_eval(r)["rectangle"]["num_images"]),
+                ]
+                for r in runs
+            ],
+        ),
+    ]
 
     if has_sim:
         rows = []
@@ -237,12 +349,24 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
             if not s:
                 continue
             reasons = ", ".join(f"{k}: {v}" for k, v in sorted(s["reasons"].items()))
-            rows.append([r["name"], str(s["num_scenes"]), _fmt(s["top1"], percent=True), _fmt(s["topk"], percent=True),
-                         str(s["num_trials"]), reasons])
-        parts += ["## Simulated grasp success",
-                  f"Each scene rebuilt from its `scene_spec`; its best grasps executed in turn until one succeeds "
-                  f"(at most top-{runs[0]['sim']['top_k']}). Failure reasons counted over all trials.",
-                  _markdown_table(["Checkpoint", "scenes", "top-1 / %", "top-k / %", "trials", "outcomes"], rows)]
+            rows.append(
+                [
+                    r["name"],
+                    str(s["num_scenes"]),
+                    _fmt(s["top1"], percent=True),
+                    _fmt(s["topk"], percent=True),
+                    str(s["num_trials"]),
+                    reasons,
+                ]
+            )
+        parts += [
+            "## Simulated grasp success",
+            f"Each scene rebuilt from its `scene_spec`; its best grasps executed in turn until one succeeds "
+            f"(at most top-{runs[0]['sim']['top_k']}). Failure reasons counted over all trials.",
+            _markdown_table(
+                ["Checkpoint", "scenes", "top-1 / %", "top-k / %", "trials", "outcomes"], rows
+            ),
+        ]
 
     parts += ["## Figures"] + [f"![{k}]({os.path.basename(v)})" for k, v in figures.items()]
     return "\n\n".join(parts) + "\n"
@@ -254,8 +378,17 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
 def plot_map_heatmap(runs: list[dict], path: str) -> str:
     """Fig. 6 equivalent: mAP@0.5 (%) as a checkpoints × scenarios heatmap (last column: all scenarios)."""
     scen = list(_eval(runs[0])["per_scenario"])
-    values = np.array([[_eval(r)["per_scenario"].get(s, {}).get("map50", np.nan) for s in scen] + [_eval(r)["map50"]]
-                       for r in runs], dtype=np.float64) * 100
+    values = (
+        np.array(
+            [
+                [_eval(r)["per_scenario"].get(s, {}).get("map50", np.nan) for s in scen]
+                + [_eval(r)["map50"]]
+                for r in runs
+            ],
+            dtype=np.float64,
+        )
+        * 100
+    )
     scen = scen + ["all"]
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * max(len(scen), 1), 1.2 + 0.6 * len(runs)))
     im = ax.imshow(np.nan_to_num(values, nan=0.0), cmap="viridis", vmin=0, vmax=100, aspect="auto")
@@ -264,7 +397,9 @@ def plot_map_heatmap(runs: list[dict], path: str) -> str:
     for i in range(values.shape[0]):
         for j in range(values.shape[1]):
             txt = "–" if np.isnan(values[i, j]) else f"{values[i, j]:.1f}"
-            ax.text(j, i, txt, ha="center", va="center", color="white" if values[i, j] < 60 else "black")
+            ax.text(
+                j, i, txt, ha="center", va="center", color="white" if values[i, j] < 60 else "black"
+            )
     fig.colorbar(im, ax=ax, label="mAP@0.5 / %")
     ax.set_title("mAP@0.5 per scenario")
     fig.tight_layout()
@@ -284,8 +419,12 @@ def plot_pr_curves(runs: list[dict], class_names: tuple[str, ...], path: str) ->
         for r in runs:
             curve = _eval(r)["pr_curves"][c]
             if len(curve["recall"]):
-                ax.step(np.r_[0, curve["recall"]], np.r_[1, curve["precision"]], where="post",
-                        label=f"{r['name']} AP {_fmt(curve['ap'], percent=True)}")
+                ax.step(
+                    np.r_[0, curve["recall"]],
+                    np.r_[1, curve["precision"]],
+                    where="post",
+                    label=f"{r['name']} AP {_fmt(curve['ap'], percent=True)}",
+                )
         ax.set_title(f"{name} (n GT = {_eval(runs[0])['pr_curves'][c]['num_gt']})")
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1.02)
@@ -305,8 +444,12 @@ def plot_pr_curves(runs: list[dict], class_names: tuple[str, ...], path: str) ->
 def plot_confusion(runs: list[dict], class_names: tuple[str, ...], path: str) -> str:
     """The confusion matrix of each run (one panel each): counts, colour = share of the true-class row."""
     labels = list(class_names) + ["background"]
-    fig, axes = plt.subplots(1, len(runs), figsize=(1.2 + 0.9 * len(labels) * len(runs), 0.9 * len(labels) + 1.2),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        1,
+        len(runs),
+        figsize=(1.2 + 0.9 * len(labels) * len(runs), 0.9 * len(labels) + 1.2),
+        squeeze=False,
+    )
     for ax, r in zip(axes[0], runs, strict=True):
         m = np.asarray(_eval(r)["confusion"], np.float64)
         share = m / np.maximum(m.sum(axis=1, keepdims=True), 1.0)
@@ -317,8 +460,14 @@ def plot_confusion(runs: list[dict], class_names: tuple[str, ...], path: str) ->
         ax.set_ylabel("true")
         for i in range(m.shape[0]):
             for j in range(m.shape[1]):
-                ax.text(j, i, str(int(m[i, j])), ha="center", va="center",
-                        color="white" if share[i, j] > 0.6 else "black")
+                ax.text(
+                    j,
+                    i,
+                    str(int(m[i, j])),
+                    ha="center",
+                    va="center",
+                    color="white" if share[i, j] > 0.6 else "black",
+                )
         ax.set_title(r["name"])
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -326,21 +475,33 @@ def plot_confusion(runs: list[dict], class_names: tuple[str, ...], path: str) ->
     return path
 
 
-def draw_grasps(image: np.ndarray, grasps: np.ndarray, colour, thickness: int = 2, axis: bool = True) -> np.ndarray:
+def draw_grasps(
+    image: np.ndarray, grasps: np.ndarray, colour, thickness: int = 2, axis: bool = True
+) -> np.ndarray:
     """Rectangles (jaws thicker) and, with ``axis``, centre + closing axis of ``[N, 5]`` grasps on RGB ``image``."""
-    return drawing.draw_grasps(image, grasps, colour, opening_thickness=thickness, jaw_thickness=thickness + 1,
-                               axis_colour=AXIS_COLOUR if axis else None)
+    return drawing.draw_grasps(
+        image,
+        grasps,
+        colour,
+        opening_thickness=thickness,
+        jaw_thickness=thickness + 1,
+        axis_colour=AXIS_COLOUR if axis else None,
+    )
 
 
 def _tile(image: np.ndarray, grasps: np.ndarray, colour, label: str) -> np.ndarray:
     h, w = image.shape[:2]
     s = OVERLAY_SIDE / max(h, w)
-    big = cv2.resize(np.ascontiguousarray(image), (round(w * s), round(h * s)), interpolation=cv2.INTER_LINEAR)
+    big = cv2.resize(
+        np.ascontiguousarray(image), (round(w * s), round(h * s)), interpolation=cv2.INTER_LINEAR
+    )
     g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
     g[:, :4] *= s
     out = draw_grasps(big, g, colour)
     cv2.rectangle(out, (0, 0), (OVERLAY_SIDE, 16), (0, 0, 0), -1)
-    cv2.putText(out, label[:42], (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(
+        out, label[:42], (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1, cv2.LINE_AA
+    )
     return out
 
 
@@ -359,8 +520,14 @@ def overlay_montage(runs: list[dict], path: str) -> str | None:
             o = r["overlays"][k]
             keep = np.flatnonzero(np.asarray(o["score"]) >= r["score_threshold"])[:OVERLAY_MAX_PRED]
             best = f"{o['score'][keep[0]]:.2f}" if len(keep) else "none"
-            row.append(_tile(o["image"], np.asarray(o["pred"]).reshape(-1, 5)[keep], PRED_COLOUR,
-                             f"{r['name']} top score {best}"))
+            row.append(
+                _tile(
+                    o["image"],
+                    np.asarray(o["pred"]).reshape(-1, 5)[keep],
+                    PRED_COLOUR,
+                    f"{r['name']} top score {best}",
+                )
+            )
         rows.append(np.concatenate(row, axis=1))
     montage = np.concatenate(rows, axis=0)
     cv2.imwrite(path, cv2.cvtColor(montage, cv2.COLOR_RGB2BGR))
@@ -375,13 +542,19 @@ def write_report(runs: list[dict], out: str, class_names: tuple[str, ...]) -> di
     if not runs:
         raise ValueError("write_report needs at least one run")
     os.makedirs(out, exist_ok=True)
-    figures = {"mAP@0.5 per scenario": plot_map_heatmap(runs, os.path.join(out, "map_heatmap.png")),
-               "PR curves": plot_pr_curves(runs, class_names, os.path.join(out, "pr_curves.png"))}
+    figures = {
+        "mAP@0.5 per scenario": plot_map_heatmap(runs, os.path.join(out, "map_heatmap.png")),
+        "PR curves": plot_pr_curves(runs, class_names, os.path.join(out, "pr_curves.png")),
+    }
     if "confusion" in _eval(runs[0]):
-        figures["confusion matrix"] = plot_confusion(runs, class_names, os.path.join(out, "confusion.png"))
+        figures["confusion matrix"] = plot_confusion(
+            runs, class_names, os.path.join(out, "confusion.png")
+        )
     montage = overlay_montage(runs, os.path.join(out, "overlays.png"))
     if montage:
-        figures["hard samples: ground truth (green) and predictions (red), centre and closing axis (blue)"] = montage
+        figures[
+            "hard samples: ground truth (green) and predictions (red), centre and closing axis (blue)"
+        ] = montage
     paths = {"report": os.path.join(out, "report.md"), "metrics": os.path.join(out, "metrics.json")}
     with open(paths["metrics"], "w") as f:
         json.dump(summary_json(runs), f, indent=1, allow_nan=False)

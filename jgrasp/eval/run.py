@@ -45,7 +45,9 @@ def default_checkpoint(config: ml_collections.ConfigDict) -> str:
     """``<workdir>/ckpt/<step>`` of the best checkpoint by ``train.best_metric`` (chosen on the
     validation split), else the latest; a clear error when the experiment has not been trained."""
     ckpt_dir = os.path.join(config.workdir, "ckpt")
-    missing = FileNotFoundError(f"no checkpoint under {ckpt_dir}: run make train EXP={config.name} first")
+    missing = FileNotFoundError(
+        f"no checkpoint under {ckpt_dir}: run make train EXP={config.name} first"
+    )
     if not os.path.isdir(ckpt_dir) or not os.listdir(ckpt_dir):
         raise missing
     steps = checkpoint.checkpoint_steps(config.workdir)
@@ -65,8 +67,9 @@ def _run_name(path: str) -> str:
     return parts[-1] if parts else path
 
 
-def eval_data_config(config: ml_collections.ConfigDict, trained: ml_collections.ConfigDict | None,
-                     ckpt: str) -> ml_collections.ConfigDict:
+def eval_data_config(
+    config: ml_collections.ConfigDict, trained: ml_collections.ConfigDict | None, ckpt: str
+) -> ml_collections.ConfigDict:
     """``config`` with the checkpoint's input contract (size, channels, normalisation; a network reads only
     what it was trained on) and a class count that agrees: :func:`jgrasp.runtime.checkpoint.trained_input_config`."""
     return checkpoint.trained_input_config(config, trained, ckpt)
@@ -77,19 +80,33 @@ def eval_data_config(config: ml_collections.ConfigDict, trained: ml_collections.
 
 def make_predict_fn(model, eval_cfg, image_size: int, num_classes: int):
     """``(params, images [B, S, S, C]) -> decoded top-k candidates`` (input pixels), jitted."""
+
     def predict(params, images):
         raw, _ = model.apply({"params": params}, images)
-        return decode_lib.decode(raw, image_size=image_size, num_classes=num_classes, top_k=int(eval_cfg.top_k),
-                                 per_class=bool(eval_cfg.per_class_scores))
+        return decode_lib.decode(
+            raw,
+            image_size=image_size,
+            num_classes=num_classes,
+            top_k=int(eval_cfg.top_k),
+            per_class=bool(eval_cfg.per_class_scores),
+        )
+
     return jax.jit(predict)
 
 
-def postprocess(grasps: np.ndarray, cls: np.ndarray, score: np.ndarray, eval_cfg) -> dict[str, np.ndarray]:
+def postprocess(
+    grasps: np.ndarray, cls: np.ndarray, score: np.ndarray, eval_cfg
+) -> dict[str, np.ndarray]:
     """One image's ``[K]`` candidates (input px) -> score filter -> rotated NMS -> at most ``max_detections``."""
     keep = np.flatnonzero(score >= eval_cfg.score_threshold)
     grasps, cls, score = grasps[keep].astype(np.float64), cls[keep], score[keep].astype(np.float64)
-    kept = nms.rotated_nms(grasps, score, eval_cfg.nms_iou, classes=None if eval_cfg.nms_class_agnostic else cls,
-                           max_detections=int(eval_cfg.max_detections))
+    kept = nms.rotated_nms(
+        grasps,
+        score,
+        eval_cfg.nms_iou,
+        classes=None if eval_cfg.nms_class_agnostic else cls,
+        max_detections=int(eval_cfg.max_detections),
+    )
     return {"grasps": grasps[kept], "cls": cls[kept].astype(np.int64), "score": score[kept]}
 
 
@@ -99,8 +116,16 @@ def original_image_area(letterbox: np.ndarray, image_size: int) -> float:
     return (image_size - 2 * pad_x) * (image_size - 2 * pad_y) / scale**2
 
 
-def collect_results(config: ml_collections.ConfigDict, split: str, predict, params, source, *,
-                    max_images: int = 0, num_overlays: int = 0) -> tuple[list[dict], list[dict], list[dict]]:
+def collect_results(
+    config: ml_collections.ConfigDict,
+    split: str,
+    predict,
+    params,
+    source,
+    *,
+    max_images: int = 0,
+    num_overlays: int = 0,
+) -> tuple[list[dict], list[dict], list[dict]]:
     """Runs the network over ``split`` -> (per-image results in original px, hard-sample overlays in input px,
     skipped samples).
 
@@ -117,8 +142,15 @@ def collect_results(config: ml_collections.ConfigDict, split: str, predict, para
     with tqdm(total=total, desc=f"eval {split}", unit="img") as bar:
         for batch in iterator:
             out = jax.device_get(predict(params, batch["image"]))
-            for b in np.flatnonzero(~np.asarray(batch["valid"]) & (np.asarray(batch["index"]) >= 0)):
-                skipped.append({"index": int(batch["index"][b]), "reason": _skip_reason(source, int(batch["index"][b]))})
+            for b in np.flatnonzero(
+                ~np.asarray(batch["valid"]) & (np.asarray(batch["index"]) >= 0)
+            ):
+                skipped.append(
+                    {
+                        "index": int(batch["index"][b]),
+                        "reason": _skip_reason(source, int(batch["index"][b])),
+                    }
+                )
             for b in np.flatnonzero(batch["valid"]):
                 if len(results) >= total:
                     break
@@ -128,26 +160,36 @@ def collect_results(config: ml_collections.ConfigDict, split: str, predict, para
                 letterbox = batch["letterbox"][b]
                 gt_input = batch["gt_grasps"][b][valid].astype(np.float64)
                 visibility = batch["gt_visibility"][b][valid].astype(np.float64)
-                results.append({
-                    "index": int(batch["index"][b]),
-                    "pred_grasps": augment.unletterbox_grasps(det["grasps"], letterbox).astype(np.float64),
-                    "pred_class": det["cls"],
-                    "pred_score": det["score"],
-                    "gt_grasps": augment.unletterbox_grasps(gt_input, letterbox).astype(np.float64),
-                    "gt_class": batch["gt_class"][b][valid].astype(np.int64),
-                    "gt_object": batch["gt_object"][b][valid].astype(np.int64),
-                    "gt_visibility": visibility,
-                    "scenario": int(batch["scenario"][b]),
-                    "image_area": original_image_area(letterbox, size),
-                })
+                results.append(
+                    {
+                        "index": int(batch["index"][b]),
+                        "pred_grasps": augment.unletterbox_grasps(det["grasps"], letterbox).astype(
+                            np.float64
+                        ),
+                        "pred_class": det["cls"],
+                        "pred_score": det["score"],
+                        "gt_grasps": augment.unletterbox_grasps(gt_input, letterbox).astype(
+                            np.float64
+                        ),
+                        "gt_class": batch["gt_class"][b][valid].astype(np.int64),
+                        "gt_object": batch["gt_object"][b][valid].astype(np.int64),
+                        "gt_visibility": visibility,
+                        "scenario": int(batch["scenario"][b]),
+                        "image_area": original_image_area(letterbox, size),
+                    }
+                )
                 if num_overlays and len(gt_input):
                     key = (-float(visibility.mean()), -int(batch["index"][b]))
                     scen = int(batch["scenario"][b])
-                    item = {"image": np.clip(batch["image"][b, ..., :3] * 255, 0, 255).astype(np.uint8),
-                            "gt": gt_input, "pred": det["grasps"], "score": det["score"],
-                            "title": f"#{int(batch['index'][b])} "
-                                     f"{vocabulary.SCENARIOS[scen] if 0 <= scen < len(vocabulary.SCENARIOS) else ''}"
-                                     f" vis {visibility.mean():.2f}"}
+                    item = {
+                        "image": np.clip(batch["image"][b, ..., :3] * 255, 0, 255).astype(np.uint8),
+                        "gt": gt_input,
+                        "pred": det["grasps"],
+                        "score": det["score"],
+                        "title": f"#{int(batch['index'][b])} "
+                        f"{vocabulary.SCENARIOS[scen] if 0 <= scen < len(vocabulary.SCENARIOS) else ''}"
+                        f" vis {visibility.mean():.2f}",
+                    }
                     if len(hardest) < num_overlays:
                         heapq.heappush(hardest, (key, len(results), item))
                     elif key > hardest[0][0]:
@@ -158,9 +200,14 @@ def collect_results(config: ml_collections.ConfigDict, split: str, predict, para
     if hasattr(iterator, "close"):
         iterator.close()
     if truncated:
-        logging.warning("%s: %d %s images have config.data.max_grasps=%d ground-truth grasps, probably truncated "
-                        "by the pipeline (raise max_grasps for exact recall)", config.data.root, truncated, split,
-                        config.data.max_grasps)
+        logging.warning(
+            "%s: %d %s images have config.data.max_grasps=%d ground-truth grasps, probably truncated "
+            "by the pipeline (raise max_grasps for exact recall)",
+            config.data.root,
+            truncated,
+            split,
+            config.data.max_grasps,
+        )
     overlays = [item for _, _, item in sorted(hardest, key=lambda t: t[0], reverse=True)]
     return results, overlays, skipped
 
@@ -180,11 +227,20 @@ def _skip_reason(source, index: int) -> str:
 def _default_source_fn(config: ml_collections.ConfigDict) -> SourceFn:
     def make(split: str):
         return sources_lib.make_source(config.data, split)
+
     return make
 
 
-def evaluate_params(config: ml_collections.ConfigDict, predict, params, *, name: str, ckpt: str,
-                    source_fn: SourceFn | None = None, execute=None) -> dict:
+def evaluate_params(
+    config: ml_collections.ConfigDict,
+    predict,
+    params,
+    *,
+    name: str,
+    ckpt: str,
+    source_fn: SourceFn | None = None,
+    execute=None,
+) -> dict:
     """Evaluates one parameter set on the configured splits -> a run dict for :func:`report.write_report`.
 
     Args:
@@ -199,7 +255,10 @@ def evaluate_params(config: ml_collections.ConfigDict, predict, params, *, name:
     num_classes = int(config.data.num_classes)
     source_fn = source_fn or _default_source_fn(config)
 
-    wanted = [s for s in dict.fromkeys([*eval_cfg.table2_splits, eval_cfg.threshold_split, eval_cfg.split])]
+    wanted = [
+        s
+        for s in dict.fromkeys([*eval_cfg.table2_splits, eval_cfg.threshold_split, eval_cfg.split])
+    ]
     results, overlays, sources, skipped = {}, [], {}, {}
     for split in wanted:
         try:
@@ -211,39 +270,76 @@ def evaluate_params(config: ml_collections.ConfigDict, predict, params, *, name:
                 raise
             logging.warning("skipping split %r: %s", split, e)
             continue
-        cap = eval_cfg.train_max_images if split == "train" and eval_cfg.train_max_images else eval_cfg.max_images
+        cap = (
+            eval_cfg.train_max_images
+            if split == "train" and eval_cfg.train_max_images
+            else eval_cfg.max_images
+        )
         is_eval = split == eval_cfg.split
         results[split], ov, skipped[split] = collect_results(
-            config, split, predict, params, source, max_images=int(cap),
-            num_overlays=int(eval_cfg.num_overlays) if is_eval else 0)
+            config,
+            split,
+            predict,
+            params,
+            source,
+            max_images=int(cap),
+            num_overlays=int(eval_cfg.num_overlays) if is_eval else 0,
+        )
         sources[split] = source
         if is_eval:
             overlays = ov
-            slices.annotate(results[split], source, eval_cfg)  # Table 3 slices, Table 4 object areas
+            slices.annotate(
+                results[split], source, eval_cfg
+            )  # Table 3 slices, Table 4 object areas
 
-    threshold_split = eval_cfg.threshold_split if eval_cfg.threshold_split in results else eval_cfg.split
+    threshold_split = (
+        eval_cfg.threshold_split if eval_cfg.threshold_split in results else eval_cfg.split
+    )
     if threshold_split != eval_cfg.threshold_split:
-        logging.warning("no %r split: choosing the score threshold on %r itself", eval_cfg.threshold_split,
-                        eval_cfg.split)
-    tau = metrics.f1_optimal_threshold(results[threshold_split], eval_cfg.map_iou, match=eval_cfg.match)
+        logging.warning(
+            "no %r split: choosing the score threshold on %r itself",
+            eval_cfg.threshold_split,
+            eval_cfg.split,
+        )
+    tau = metrics.f1_optimal_threshold(
+        results[threshold_split], eval_cfg.map_iou, match=eval_cfg.match
+    )
     splits = {}
     for split in [s for s in wanted if s in results]:
-        splits[split] = metrics.evaluate_results(results[split], num_classes=num_classes,
-                                                 scenarios=vocabulary.SCENARIOS, eval_cfg=eval_cfg, score_threshold=tau)
+        splits[split] = metrics.evaluate_results(
+            results[split],
+            num_classes=num_classes,
+            scenarios=vocabulary.SCENARIOS,
+            eval_cfg=eval_cfg,
+            score_threshold=tau,
+        )
 
     sim = None
     if eval_cfg.sim_num_scenes > 0:
         try:
-            sim = sim_success.simulate(results[eval_cfg.split], sources[eval_cfg.split],
-                                       num_scenes=int(eval_cfg.sim_num_scenes), top_k=int(eval_cfg.sim_top_k),
-                                       scenarios=vocabulary.SCENARIOS, execute=execute)
+            sim = sim_success.simulate(
+                results[eval_cfg.split],
+                sources[eval_cfg.split],
+                num_scenes=int(eval_cfg.sim_num_scenes),
+                top_k=int(eval_cfg.sim_top_k),
+                scenarios=vocabulary.SCENARIOS,
+                execute=execute,
+            )
         except ImportError as e:
             logging.warning("simulated grasp trials skipped (%s)", e)
     # Table 2 rows in the configured order, the eval split last if it is not a Table 2 row.
     ordered = {s: splits[s] for s in [*eval_cfg.table2_splits, eval_cfg.split] if s in splits}
-    return {"name": name, "ckpt": ckpt, "eval_split": eval_cfg.split, "score_threshold": tau,
-            "threshold_split": threshold_split, "splits": ordered, "sim": sim, "overlays": overlays,
-            "skipped": {s: v for s, v in skipped.items() if v}}
+    return {
+        "name": name,
+        "ckpt": ckpt,
+        "eval_split": eval_cfg.split,
+        "score_threshold": tau,
+        "threshold_split": threshold_split,
+        "splits": ordered,
+        "sim": sim,
+        "overlays": overlays,
+        "skipped": {s: v for s, v in skipped.items() if v},
+    }
 
 
 def _cached_predict_fn(cache: dict, model, run_config: ml_collections.ConfigDict):
@@ -254,8 +350,13 @@ def _cached_predict_fn(cache: dict, model, run_config: ml_collections.ConfigDict
     what it closes over (the model, the input size, the class count, the decoder settings).
     """
     size, num_classes = int(run_config.data.image_size), int(run_config.data.num_classes)
-    key = (repr(model), size, num_classes, int(run_config.eval.top_k),
-           bool(run_config.eval.per_class_scores))
+    key = (
+        repr(model),
+        size,
+        num_classes,
+        int(run_config.eval.top_k),
+        bool(run_config.eval.per_class_scores),
+    )
     if key not in cache:
         cache[key] = make_predict_fn(model, run_config.eval, size, num_classes)
     return cache[key]
@@ -264,8 +365,13 @@ def _cached_predict_fn(cache: dict, model, run_config: ml_collections.ConfigDict
 # --------------------------------------------------------------------------- entry point
 
 
-def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = None, compare=(), out: str | None = None,
-                        predict_fns: dict | None = None) -> dict[str, str]:
+def evaluate_for_config(
+    config: ml_collections.ConfigDict,
+    ckpt: str | None = None,
+    compare=(),
+    out: str | None = None,
+    predict_fns: dict | None = None,
+) -> dict[str, str]:
     """Evaluates ``ckpt`` (default: :func:`default_checkpoint`, the best by validation) and every ``compare`` checkpoint.
 
     Writes ``report.md``, ``metrics.json`` and PNGs into ``out`` (default
@@ -283,7 +389,9 @@ def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = No
         if not os.path.exists(path):
             raise FileNotFoundError(f"checkpoint {path} does not exist")
     if len(_default_source_fn(config)(config.eval.split)) == 0:
-        raise SampleError(f"{config.data.root}: split {config.eval.split!r} (config.eval.split) is empty")
+        raise SampleError(
+            f"{config.data.root}: split {config.eval.split!r} (config.eval.split) is empty"
+        )
     if "train" in config:  # eval-only configs may have no train section: no cache then
         compile_cache.enable(config.train.compilation_cache_dir)
     loaded = []
@@ -301,7 +409,7 @@ def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = No
         predict = _cached_predict_fn(predict_fns, model, run_config)
         runs.append(evaluate_params(run_config, predict, params, name=_run_name(path), ckpt=path))
     out = out or os.path.join(config.workdir, "eval")
-    class_names = vocabulary.PART_CLASSES[:int(config.data.num_classes)]
+    class_names = vocabulary.PART_CLASSES[: int(config.data.num_classes)]
     if len(class_names) < int(config.data.num_classes):
         class_names = tuple(f"class{i}" for i in range(int(config.data.num_classes)))
     written = report.write_report(runs, out, class_names)
@@ -309,6 +417,8 @@ def evaluate_for_config(config: ml_collections.ConfigDict, ckpt: str | None = No
         print(f"{kind:>12}: {path}")
     for r in runs:
         for split, items in r["skipped"].items():
-            print(f"warning: {r['name']}: {len(items)} {split} images skipped (config.data.bad_sample='skip') and "
-                  f"not scored, e.g. #{items[0]['index']}: {items[0]['reason']} (listed in the report)")
+            print(
+                f"warning: {r['name']}: {len(items)} {split} images skipped (config.data.bad_sample='skip') and "
+                f"not scored, e.g. #{items[0]['index']}: {items[0]['reason']} (listed in the report)"
+            )
     return written

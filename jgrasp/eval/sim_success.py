@@ -33,8 +33,15 @@ def _default_execute() -> ExecuteFn:
     return gripper.execute_grasp
 
 
-def simulate(results: list[dict], source, *, num_scenes: int, top_k: int, scenarios: tuple[str, ...],
-             execute: ExecuteFn | None = None) -> dict | None:
+def simulate(
+    results: list[dict],
+    source,
+    *,
+    num_scenes: int,
+    top_k: int,
+    scenarios: tuple[str, ...],
+    execute: ExecuteFn | None = None,
+) -> dict | None:
     """Executes predictions of up to ``num_scenes`` results whose source sample has a ``scene_spec``.
 
     Args:
@@ -52,7 +59,7 @@ def simulate(results: list[dict], source, *, num_scenes: int, top_k: int, scenar
     if num_scenes <= 0:
         return None
     execute = _default_execute() if execute is None else execute
-    rows = []   # (scenario id, top-1 ok, top-k ok)
+    rows = []  # (scenario id, top-1 ok, top-k ok)
     reasons: Counter = Counter()
     bar = tqdm(total=num_scenes, desc="simulated grasps", unit="scene", leave=False)
     for r in results:
@@ -66,9 +73,16 @@ def simulate(results: list[dict], source, *, num_scenes: int, top_k: int, scenar
         outcomes = []
         for i in order:
             try:
-                trial = execute(spec, tuple(float(v) for v in np.asarray(r["pred_grasps"])[i]),
-                                sample["depth"], sample["K"], sample["T_base_cam"])
-            except ValueError:  # the gripper's "no valid depth near the grasp centre": a failed trial
+                trial = execute(
+                    spec,
+                    tuple(float(v) for v in np.asarray(r["pred_grasps"])[i]),
+                    sample["depth"],
+                    sample["K"],
+                    sample["T_base_cam"],
+                )
+            except (
+                ValueError
+            ):  # the gripper's "no valid depth near the grasp centre": a failed trial
                 trial = {"success": False, "reason": "no_depth_at_centre"}
             reasons[str(trial["reason"])] += 1
             outcomes.append(bool(trial["success"]))
@@ -86,7 +100,17 @@ def simulate(results: list[dict], source, *, num_scenes: int, top_k: int, scenar
     for s in sorted(set(sid.tolist())):
         name = scenarios[s] if 0 <= s < len(scenarios) else "unknown"
         sel = sid == s
-        per_scenario[name] = {"num_scenes": int(sel.sum()), "top1": float(top1[sel].mean()), "topk": float(topk[sel].mean())}
-    return {"num_scenes": len(rows), "num_trials": int(sum(v for k, v in reasons.items() if k != "no_detection")),
-            "top_k": int(top_k), "top1": float(top1.mean()), "topk": float(topk.mean()),
-            "reasons": dict(reasons), "per_scenario": per_scenario}
+        per_scenario[name] = {
+            "num_scenes": int(sel.sum()),
+            "top1": float(top1[sel].mean()),
+            "topk": float(topk[sel].mean()),
+        }
+    return {
+        "num_scenes": len(rows),
+        "num_trials": int(sum(v for k, v in reasons.items() if k != "no_detection")),
+        "top_k": int(top_k),
+        "top1": float(top1.mean()),
+        "topk": float(topk.mean()),
+        "reasons": dict(reasons),
+        "per_scenario": per_scenario,
+    }

@@ -47,7 +47,9 @@ def metal_fraction(spec: dict, instance_mask: np.ndarray) -> float:
     """
     kept = spec["labels"]["object_index"]
     metal = np.array([bool(spec["objects"][i]["part"].get("metal", False)) for i in kept], bool)
-    counts = np.bincount(np.asarray(instance_mask, np.int64).ravel(), minlength=len(kept) + 1)[1:len(kept) + 1]
+    counts = np.bincount(np.asarray(instance_mask, np.int64).ravel(), minlength=len(kept) + 1)[
+        1 : len(kept) + 1
+    ]
     total = counts.sum()
     return float(counts[metal].sum() / total) if total else 0.0
 

@@ -92,23 +92,39 @@ class Contract:
 
     def data_config(self) -> ml_collections.ConfigDict:
         """The ``config.data`` fields :func:`data_pipeline.pipeline.preprocess` reads, from the contract."""
-        return ml_collections.ConfigDict({
-            "image_size": self.image_size, "channels": self.channels, "depth_scale": self.depth_scale,
-            "depth_clip": self.depth_clip, "pad_value": self.pad_value})
+        return ml_collections.ConfigDict(
+            {
+                "image_size": self.image_size,
+                "channels": self.channels,
+                "depth_scale": self.depth_scale,
+                "depth_clip": self.depth_clip,
+                "pad_value": self.pad_value,
+            }
+        )
 
     def eval_config(self) -> ml_collections.ConfigDict:
         """The ``config.eval`` fields decoding and NMS read (:func:`jgrasp.eval.run.postprocess`)."""
         return ml_collections.ConfigDict(dict(self.decode))
 
 
-_DECODE_FIELDS = ("top_k", "per_class_scores", "score_threshold", "nms_iou", "nms_class_agnostic",
-                  "max_detections")
+_DECODE_FIELDS = (
+    "top_k",
+    "per_class_scores",
+    "score_threshold",
+    "nms_iou",
+    "nms_class_agnostic",
+    "max_detections",
+)
 
 
 def class_names_for(num_classes: int) -> tuple[str, ...]:
     """The vocabulary's part names when they cover ``num_classes``, else ``class0, class1, ...``."""
     names = vocabulary.PART_CLASSES[:num_classes]
-    return tuple(names) if len(names) == num_classes else tuple(f"class{i}" for i in range(num_classes))
+    return (
+        tuple(names)
+        if len(names) == num_classes
+        else tuple(f"class{i}" for i in range(num_classes))
+    )
 
 
 def jgrasp_version() -> str:
@@ -118,24 +134,41 @@ def jgrasp_version() -> str:
         return ""
 
 
-def from_run_config(config: ml_collections.ConfigDict, *, checkpoint: str = "", step: int | None = None,
-                    git_commit: str = "", train_git_commit: str = "", prior_sha256: str = "") -> Contract:
+def from_run_config(
+    config: ml_collections.ConfigDict,
+    *,
+    checkpoint: str = "",
+    step: int | None = None,
+    git_commit: str = "",
+    train_git_commit: str = "",
+    prior_sha256: str = "",
+) -> Contract:
     """The contract of a network trained with ``config`` (a run's resolved config)."""
     data = config.data
     channels = str(data.channels)
     data_config.num_input_channels(channels)  # raises on an unknown set
     eval_cfg = config.eval
     return Contract(
-        image_size=int(data.image_size), channels=channels,
+        image_size=int(data.image_size),
+        channels=channels,
         channel_order=tuple(data_config.CHANNEL_SETS[channels]),
-        depth_scale=float(data.depth_scale), depth_clip=float(data.depth_clip), pad_value=float(data.pad_value),
-        class_names=class_names_for(int(data.num_classes)), strides=tuple(grid.STRIDES),
+        depth_scale=float(data.depth_scale),
+        depth_clip=float(data.depth_clip),
+        pad_value=float(data.pad_value),
+        class_names=class_names_for(int(data.num_classes)),
+        strides=tuple(grid.STRIDES),
         decode={k: eval_cfg[k] for k in _DECODE_FIELDS},
-        source={"experiment": str(config.get("name", "")), "checkpoint": checkpoint,
-                "checkpoint_step": "" if step is None else str(int(step)), "jgrasp_version": jgrasp_version(),
-                "git_commit": git_commit or "", "train_git_commit": train_git_commit or ""},
+        source={
+            "experiment": str(config.get("name", "")),
+            "checkpoint": checkpoint,
+            "checkpoint_step": "" if step is None else str(int(step)),
+            "jgrasp_version": jgrasp_version(),
+            "git_commit": git_commit or "",
+            "train_git_commit": train_git_commit or "",
+        },
         prior_file=PRIOR_FILE if channels == "full" else "",
-        prior_sha256=prior_sha256 if channels == "full" else "")
+        prior_sha256=prior_sha256 if channels == "full" else "",
+    )
 
 
 # --------------------------------------------------------------------------- ONNX metadata
@@ -146,19 +179,26 @@ def to_metadata(contract: Contract) -> dict[str, str]:
     c = contract
     out = {
         "contract_version": str(CONTRACT_VERSION),
-        "input_name": INPUT_NAME, "output_name": OUTPUT_NAME,
+        "input_name": INPUT_NAME,
+        "output_name": OUTPUT_NAME,
         "input_layout": "NHWC [B, S, S, C] float32",
         "output_layout": "[B, P, C + 7] float32 raw head (jgrasp.core.grid): class logits | obj | tx ty | "
-                         "log w/s, log h/s | sin2θ cos2θ; P = Σ (S / stride)²",
+        "log w/s, log h/s | sin2θ cos2θ; P = Σ (S / stride)²",
         "image_size": str(c.image_size),
         "channels": c.channels,
         "channel_order": ",".join(c.channel_order),
-        "normalisation": json.dumps({
-            "rgb": "uint8 / 255", "depth_scale_m": c.depth_scale, "depth_clip": c.depth_clip,
-            "depth_reference": "median of the valid depth (> 0 m) inside the letterboxed image; holes -> 0",
-            "edge": "data_pipeline.features.edge_map, [0, 1]",
-            "prior": "data_pipeline.features.grasp_prior_map with the prior file, [0, 1]",
-            "pad_value": c.pad_value, "letterbox": "centred, aspect kept (data_pipeline.augment.letterbox_affine)"}),
+        "normalisation": json.dumps(
+            {
+                "rgb": "uint8 / 255",
+                "depth_scale_m": c.depth_scale,
+                "depth_clip": c.depth_clip,
+                "depth_reference": "median of the valid depth (> 0 m) inside the letterboxed image; holes -> 0",
+                "edge": "data_pipeline.features.edge_map, [0, 1]",
+                "prior": "data_pipeline.features.grasp_prior_map with the prior file, [0, 1]",
+                "pad_value": c.pad_value,
+                "letterbox": "centred, aspect kept (data_pipeline.augment.letterbox_affine)",
+            }
+        ),
         "class_names": json.dumps(list(c.class_names)),
         "strides": ",".join(str(s) for s in c.strides),
         "angle_encoding": ANGLE_ENCODING,
@@ -170,47 +210,88 @@ def to_metadata(contract: Contract) -> dict[str, str]:
     return {PREFIX + k: v for k, v in out.items()}
 
 
-_REQUIRED = ("contract_version", "image_size", "channels", "channel_order", "normalisation", "class_names",
-             "strides", "angle_encoding", "decode")
+_REQUIRED = (
+    "contract_version",
+    "image_size",
+    "channels",
+    "channel_order",
+    "normalisation",
+    "class_names",
+    "strides",
+    "angle_encoding",
+    "decode",
+)
 
 
 def from_metadata(props: dict[str, str], path: str) -> Contract:
     """Parses ``metadata_props`` back into a Contract; :class:`ContractError` naming ``path`` if unusable."""
-    got = {k[len(PREFIX):]: v for k, v in props.items() if k.startswith(PREFIX)}
+    got = {k[len(PREFIX) :]: v for k, v in props.items() if k.startswith(PREFIX)}
     missing = [k for k in _REQUIRED if k not in got]
     if missing:
-        what = "has no jgrasp contract metadata" if len(missing) == len(_REQUIRED) else \
-            f"lacks contract metadata {[PREFIX + k for k in missing]}"
-        raise ContractError(f"{path}: {what}; export it with `jgrasp export` (make export EXP=<name>)")
+        what = (
+            "has no jgrasp contract metadata"
+            if len(missing) == len(_REQUIRED)
+            else f"lacks contract metadata {[PREFIX + k for k in missing]}"
+        )
+        raise ContractError(
+            f"{path}: {what}; export it with `jgrasp export` (make export EXP=<name>)"
+        )
     if got["contract_version"] != str(CONTRACT_VERSION):
-        raise ContractError(f"{path}: contract version {got['contract_version']}, this jgrasp reads "
-                            f"{CONTRACT_VERSION}; re-export it with this version")
+        raise ContractError(
+            f"{path}: contract version {got['contract_version']}, this jgrasp reads "
+            f"{CONTRACT_VERSION}; re-export it with this version"
+        )
     if got["angle_encoding"] != ANGLE_ENCODING:
-        raise ContractError(f"{path}: angle encoding {got['angle_encoding']!r}, expected {ANGLE_ENCODING!r}")
+        raise ContractError(
+            f"{path}: angle encoding {got['angle_encoding']!r}, expected {ANGLE_ENCODING!r}"
+        )
     try:
         strides = tuple(int(s) for s in got["strides"].split(","))
         norm = json.loads(got["normalisation"])
         contract = Contract(
-            image_size=int(got["image_size"]), channels=got["channels"],
+            image_size=int(got["image_size"]),
+            channels=got["channels"],
             channel_order=tuple(got["channel_order"].split(",")),
-            depth_scale=float(norm["depth_scale_m"]), depth_clip=float(norm["depth_clip"]),
-            pad_value=float(norm["pad_value"]), class_names=tuple(json.loads(got["class_names"])),
-            strides=strides, decode=json.loads(got["decode"]),
-            source={k: got.get(k, "") for k in ("experiment", "checkpoint", "checkpoint_step", "jgrasp_version",
-                                                 "git_commit", "train_git_commit")},
-            prior_file=got.get("prior_file", ""), prior_sha256=got.get("prior_sha256", ""))
+            depth_scale=float(norm["depth_scale_m"]),
+            depth_clip=float(norm["depth_clip"]),
+            pad_value=float(norm["pad_value"]),
+            class_names=tuple(json.loads(got["class_names"])),
+            strides=strides,
+            decode=json.loads(got["decode"]),
+            source={
+                k: got.get(k, "")
+                for k in (
+                    "experiment",
+                    "checkpoint",
+                    "checkpoint_step",
+                    "jgrasp_version",
+                    "git_commit",
+                    "train_git_commit",
+                )
+            },
+            prior_file=got.get("prior_file", ""),
+            prior_sha256=got.get("prior_sha256", ""),
+        )
     except (ValueError, KeyError, TypeError) as e:
-        raise ContractError(f"{path}: unreadable contract metadata ({type(e).__name__}: {e})") from e
+        raise ContractError(
+            f"{path}: unreadable contract metadata ({type(e).__name__}: {e})"
+        ) from e
     if contract.strides != tuple(grid.STRIDES):
-        raise ContractError(f"{path}: head strides {contract.strides}, this jgrasp decodes {grid.STRIDES}")
+        raise ContractError(
+            f"{path}: head strides {contract.strides}, this jgrasp decodes {grid.STRIDES}"
+        )
     if data_config.CHANNEL_SETS.get(contract.channels) != contract.channel_order:
-        raise ContractError(f"{path}: channel set {contract.channels!r} with order {contract.channel_order} "
-                            "is not one this jgrasp builds (data_pipeline.config.CHANNEL_SETS)")
+        raise ContractError(
+            f"{path}: channel set {contract.channels!r} with order {contract.channel_order} "
+            "is not one this jgrasp builds (data_pipeline.config.CHANNEL_SETS)"
+        )
     missing_decode = sorted(set(_DECODE_FIELDS) - set(contract.decode))
     if missing_decode:
         raise ContractError(f"{path}: decode settings lack {missing_decode}")
     if contract.channels == "full" and not (contract.prior_file and contract.prior_sha256):
-        raise ContractError(f"{path}: a channels='full' model must name its grasp-prior file and digest")
+        raise ContractError(
+            f"{path}: a channels='full' model must name its grasp-prior file and digest"
+        )
     return contract
 
 
@@ -229,12 +310,16 @@ def read_prior(contract: Contract, model_path: str) -> np.ndarray | None:
         return None
     path = os.path.join(os.path.dirname(os.path.abspath(model_path)), contract.prior_file)
     if not os.path.isfile(path):
-        raise ContractError(f"{path}: grasp-prior file of {model_path} is missing (it must travel with the model)")
+        raise ContractError(
+            f"{path}: grasp-prior file of {model_path} is missing (it must travel with the model)"
+        )
     try:
         prior = features.load_grasp_prior(path)
     except UserError as e:
         raise ContractError(str(e)) from e
     if prior_digest(prior) != contract.prior_sha256:
-        raise ContractError(f"{path}: grasp prior does not match the digest in {model_path} "
-                            "(another model's prior?)")
+        raise ContractError(
+            f"{path}: grasp prior does not match the digest in {model_path} "
+            "(another model's prior?)"
+        )
     return prior

@@ -46,13 +46,19 @@ def depth_path_for(image_path: str) -> str | None:
     """The depth file beside ``image_path`` by the naming rules above, or ``None``."""
     folder, name = os.path.split(os.path.abspath(image_path))
     stem, ext = os.path.splitext(name)
-    bases = [stem] + [stem[:-len(s)] for s in _COLOUR_SUFFIXES if stem.endswith(s) and len(stem) > len(s)]
+    bases = [stem] + [
+        stem[: -len(s)] for s in _COLOUR_SUFFIXES if stem.endswith(s) and len(stem) > len(s)
+    ]
     candidates = [os.path.join(folder, f"{b}_depth{e}") for b in bases for e in DEPTH_EXTENSIONS]
     marker = f"{os.sep}images{os.sep}"
     if marker in os.path.abspath(image_path):
-        sibling = os.path.splitext(f"{os.sep}depth{os.sep}".join(os.path.abspath(image_path).rsplit(marker, 1)))[0]
+        sibling = os.path.splitext(
+            f"{os.sep}depth{os.sep}".join(os.path.abspath(image_path).rsplit(marker, 1))
+        )[0]
         candidates += [sibling + e for e in DEPTH_EXTENSIONS]
-    candidates += [os.path.join(folder, stem + e) for e in (".npy", ".tiff", ".tif") if e != ext.lower()]
+    candidates += [
+        os.path.join(folder, stem + e) for e in (".npy", ".tiff", ".tif") if e != ext.lower()
+    ]
     return next((c for c in candidates if os.path.isfile(c)), None)
 
 
@@ -67,8 +73,10 @@ def read_depth(path: str) -> np.ndarray:
     if depth.ndim == 3 and depth.shape[2] == 1:
         depth = depth[..., 0]
     if depth.ndim != 2 or depth.dtype.kind != "f":
-        raise SampleError(f"{path}: depth .npy must be a float [H, W] array in metres, got {depth.dtype} "
-                          f"{depth.shape}")
+        raise SampleError(
+            f"{path}: depth .npy must be a float [H, W] array in metres, got {depth.dtype} "
+            f"{depth.shape}"
+        )
     return common.clean_depth(depth.astype(np.float32), "zero", path)
 
 
@@ -81,9 +89,13 @@ def read_observation(image_path: str, want_depth: bool = True) -> Observation:
         if depth_source:
             depth = read_depth(depth_source)
             if depth.shape != rgb.shape[:2]:
-                raise SampleError(f"{depth_source}: depth is {depth.shape}, its image {image_path} "
-                                  f"{rgb.shape[:2]}: they must match")
-    return Observation(os.path.splitext(os.path.basename(image_path))[0], rgb, depth, image_path, depth_source)
+                raise SampleError(
+                    f"{depth_source}: depth is {depth.shape}, its image {image_path} "
+                    f"{rgb.shape[:2]}: they must match"
+                )
+    return Observation(
+        os.path.splitext(os.path.basename(image_path))[0], rgb, depth, image_path, depth_source
+    )
 
 
 def list_images(folder: str) -> list[str]:
@@ -93,21 +105,34 @@ def list_images(folder: str) -> list[str]:
         paths = [os.path.join(d, f) for d, _, files in os.walk(images_dir) for f in files]
     else:
         paths = [os.path.join(folder, f) for f in os.listdir(folder)]
-    paths = sorted(p for p in paths if os.path.isfile(p) and os.path.splitext(p)[1].lower() in IMAGE_EXTENSIONS)
+    paths = sorted(
+        p for p in paths if os.path.isfile(p) and os.path.splitext(p)[1].lower() in IMAGE_EXTENSIONS
+    )
     depths = {os.path.abspath(d) for d in map(depth_path_for, paths) if d}
-    return [p for p in paths if os.path.abspath(p) not in depths
-            and not os.path.splitext(os.path.basename(p))[0].endswith("_depth")]
+    return [
+        p
+        for p in paths
+        if os.path.abspath(p) not in depths
+        and not os.path.splitext(os.path.basename(p))[0].endswith("_depth")
+    ]
 
 
-def count(path: str, data_cfg: ml_collections.ConfigDict | None = None, split: str | None = None) -> int:
+def count(
+    path: str, data_cfg: ml_collections.ConfigDict | None = None, split: str | None = None
+) -> int:
     """How many observations :func:`observations` will yield."""
     if split:
         return len(_dataset_source(path, data_cfg, split))
     return len(list_images(path)) if os.path.isdir(path) else 1
 
 
-def observations(path: str, *, want_depth: bool, data_cfg: ml_collections.ConfigDict | None = None,
-                 split: str | None = None) -> Iterator[Observation]:
+def observations(
+    path: str,
+    *,
+    want_depth: bool,
+    data_cfg: ml_collections.ConfigDict | None = None,
+    split: str | None = None,
+) -> Iterator[Observation]:
     """The observations at ``path`` (an image, a folder, or with ``split`` a dataset folder), one at a time."""
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path}: no such image or folder")
@@ -121,7 +146,9 @@ def observations(path: str, *, want_depth: bool, data_cfg: ml_collections.Config
     if os.path.isdir(path):
         paths = list_images(path)
         if not paths:
-            raise FileNotFoundError(f"{path}: no images ({', '.join(IMAGE_EXTENSIONS)}) in this folder")
+            raise FileNotFoundError(
+                f"{path}: no images ({', '.join(IMAGE_EXTENSIONS)}) in this folder"
+            )
         seen: dict[str, int] = {}
         for p in paths:
             obs = read_observation(p, want_depth)

@@ -51,22 +51,28 @@ def to_onnx(run: trained.TrainedRun):
     level = quiet.level
     quiet.setLevel(pylogging.ERROR)
     try:
-        proto = jax2onnx.to_onnx(forward, [("B", c.image_size, c.image_size, c.num_channels)],
-                                 model_name=f"jgrasp_{c.source.get('experiment') or 'model'}",
-                                 input_names=[contract_lib.INPUT_NAME],
-                                 output_names=[contract_lib.OUTPUT_NAME],
-                                 # ONNX GroupNormalization computes the variance as flax does
-                                 # (E[x²] − E[x]²); jax2onnx's default two-pass graph differs from it by
-                                 # that formula's rounding, enough to fail the parity gate.
-                                 normalization_mode="prefer_native")
+        proto = jax2onnx.to_onnx(
+            forward,
+            [("B", c.image_size, c.image_size, c.num_channels)],
+            model_name=f"jgrasp_{c.source.get('experiment') or 'model'}",
+            input_names=[contract_lib.INPUT_NAME],
+            output_names=[contract_lib.OUTPUT_NAME],
+            # ONNX GroupNormalization computes the variance as flax does
+            # (E[x²] − E[x]²); jax2onnx's default two-pass graph differs from it by
+            # that formula's rounding, enough to fail the parity gate.
+            normalization_mode="prefer_native",
+        )
     finally:
         quiet.setLevel(level)
     onnx.helper.set_model_props(proto, contract_lib.to_metadata(c))
     return proto
 
 
-def sample_inputs(predictor: Predictor, data_cfg: ml_collections.ConfigDict, count: int,
-                  ) -> tuple[np.ndarray, np.ndarray] | None:
+def sample_inputs(
+    predictor: Predictor,
+    data_cfg: ml_collections.ConfigDict,
+    count: int,
+) -> tuple[np.ndarray, np.ndarray] | None:
     """Up to ``count`` real observations of the experiment's data (val, else test, else train),
     preprocessed by ``predictor``: ``(images [N, S, S, C], letterboxes [N, 3])``, or ``None`` if
     the dataset cannot be read."""
@@ -76,19 +82,31 @@ def sample_inputs(predictor: Predictor, data_cfg: ml_collections.ConfigDict, cou
             n = min(count, len(source))
             if n == 0:
                 continue
-            inputs = [predictor.preprocess(s["rgb"], s["depth"], s.get("source", "")) for s in
-                      (source[i] for i in range(n))]
+            inputs = [
+                predictor.preprocess(s["rgb"], s["depth"], s.get("source", ""))
+                for s in (source[i] for i in range(n))
+            ]
         except (FileNotFoundError, SampleError, OSError) as e:
-            logging.warning("parity on real samples: %s split %r unusable (%s)", data_cfg.root, split, e)
+            logging.warning(
+                "parity on real samples: %s split %r unusable (%s)", data_cfg.root, split, e
+            )
             continue
-        return (np.stack([image for image, _ in inputs]),
-                np.stack([letterbox for _, letterbox in inputs]))
+        return (
+            np.stack([image for image, _ in inputs]),
+            np.stack([letterbox for _, letterbox in inputs]),
+        )
     return None
 
 
-def export_run(run: trained.TrainedRun, out_dir: str, data_cfg: ml_collections.ConfigDict | None = None, *,
-               random_images: int = 4, real_images: int = 4, tol: float = parity.RAW_TOLERANCE,
-               ) -> tuple[str, parity.ParityReport]:
+def export_run(
+    run: trained.TrainedRun,
+    out_dir: str,
+    data_cfg: ml_collections.ConfigDict | None = None,
+    *,
+    random_images: int = 4,
+    real_images: int = 4,
+    tol: float = parity.RAW_TOLERANCE,
+) -> tuple[str, parity.ParityReport]:
     """Exports ``run`` into ``out_dir`` (``model.onnx`` + prior) after the parity gate passes.
 
     Args:
@@ -107,24 +125,34 @@ def export_run(run: trained.TrainedRun, out_dir: str, data_cfg: ml_collections.C
     with open(tmp, "wb") as f:
         f.write(proto.SerializeToString())
     if run.prior is not None:
-        with files.atomic_path(os.path.join(out_dir, contract_lib.PRIOR_FILE), suffix=".npy") as tmp_prior:
+        with files.atomic_path(
+            os.path.join(out_dir, contract_lib.PRIOR_FILE), suffix=".npy"
+        ) as tmp_prior:
             np.save(tmp_prior, run.prior)
 
     reference = Predictor.from_trained(run)
     candidate = Predictor.from_onnx(tmp)
     batches = {"random": _in_batches(*parity.random_inputs(run.contract, random_images))}
-    real = sample_inputs(reference, data_cfg, real_images) if data_cfg is not None and real_images else None
+    real = (
+        sample_inputs(reference, data_cfg, real_images)
+        if data_cfg is not None and real_images
+        else None
+    )
     if real is not None:
         batches["samples"] = _in_batches(*real)
     else:
-        logging.warning("parity checked on random inputs only: no readable dataset for real samples")
+        logging.warning(
+            "parity checked on random inputs only: no readable dataset for real samples"
+        )
     try:
         report = parity.compare(reference, candidate, batches, tol)
     except parity.ParityError as e:
         rejected = os.path.join(out_dir, "model.rejected.onnx")
         os.replace(tmp, rejected)
-        raise parity.ParityError(f"export of {run.step_dir} failed the parity gate: {e} "
-                                 f"(the rejected model is {rejected})") from e
+        raise parity.ParityError(
+            f"export of {run.step_dir} failed the parity gate: {e} "
+            f"(the rejected model is {rejected})"
+        ) from e
     os.replace(tmp, final)
     return final, report
 
@@ -133,13 +161,15 @@ def _in_batches(images: np.ndarray, letterboxes: np.ndarray) -> list[tuple[np.nd
     """Batches of 2, 1, 2, 1, ...: the dynamic batch dimension at two sizes."""
     out, i, size = [], 0, 2
     while i < len(images):
-        out.append((images[i:i + size], letterboxes[i:i + size]))
+        out.append((images[i : i + size], letterboxes[i : i + size]))
         i += size
         size = 3 - size
     return out
 
 
-def export_for_config(config: ml_collections.ConfigDict, ckpt: str | None = None, out: str | None = None) -> str:
+def export_for_config(
+    config: ml_collections.ConfigDict, ckpt: str | None = None, out: str | None = None
+) -> str:
     """``jgrasp export``: ``ckpt`` (default: the experiment's best, as ``make eval``) -> ONNX + parity.
 
     Writes into ``out`` (default ``<workdir>/export``), prints the parity figures and the path.

@@ -45,8 +45,10 @@ class ParityReport:
     detections: int
 
     def summary(self) -> str:
-        parts = [f"{k}: {self.images[k]} images, max |Δraw| {v:.3g} (float32 noise floor {self.noise_floor[k]:.2g})"
-                 for k, v in self.max_abs_diff.items()]
+        parts = [
+            f"{k}: {self.images[k]} images, max |Δraw| {v:.3g} (float32 noise floor {self.noise_floor[k]:.2g})"
+            for k, v in self.max_abs_diff.items()
+        ]
         return "; ".join(parts) + f"; {self.detections} detections identical after decode + NMS"
 
 
@@ -57,7 +59,9 @@ def random_inputs(contract, count: int, seed: int = 0) -> tuple[np.ndarray, np.n
     images = rng.uniform(0.0, 1.0, (count, s, s, c)).astype(np.float32)
     if "depth" in contract.channel_order:
         d = contract.channel_order.index("depth")
-        images[..., d] = np.clip(rng.normal(0.0, 1.5, (count, s, s)), -contract.depth_clip, contract.depth_clip)
+        images[..., d] = np.clip(
+            rng.normal(0.0, 1.5, (count, s, s)), -contract.depth_clip, contract.depth_clip
+        )
     return images, np.tile(np.array([1.0, 0.0, 0.0], np.float32), (count, 1))
 
 
@@ -80,8 +84,12 @@ def same_detections(a, b) -> str | None:
     return None
 
 
-def compare(reference, candidate, batches: dict[str, list[tuple[np.ndarray, np.ndarray]]],
-            tol: float = RAW_TOLERANCE) -> ParityReport:
+def compare(
+    reference,
+    candidate,
+    batches: dict[str, list[tuple[np.ndarray, np.ndarray]]],
+    tol: float = RAW_TOLERANCE,
+) -> ParityReport:
     """Runs both predictors on every ``(images, letterboxes)`` batch; :class:`ParityError` past ``tol``.
 
     Args:
@@ -95,22 +103,35 @@ def compare(reference, candidate, batches: dict[str, list[tuple[np.ndarray, np.n
         worst[kind], floor[kind], images[kind] = 0.0, 0.0, 0
         for x, letterboxes in kind_batches:
             # The reference image by image (one compiled batch size), the candidate in the batch.
-            raw_ref = np.concatenate([reference.infer(x[i:i + 1]) for i in range(len(x))])
+            raw_ref = np.concatenate([reference.infer(x[i : i + 1]) for i in range(len(x))])
             raw_new = candidate.infer(x)
             if raw_ref.shape != raw_new.shape:
-                raise ParityError(f"{kind} batch of {len(x)}: ONNX output {raw_new.shape}, JAX {raw_ref.shape}")
+                raise ParityError(
+                    f"{kind} batch of {len(x)}: ONNX output {raw_new.shape}, JAX {raw_ref.shape}"
+                )
             ulp = (1.0 + rng.choice([-1.0, 1.0], x[:1].shape) * 2.0**-23).astype(np.float32)
-            floor[kind] = max(floor[kind], float(np.abs(reference.infer(x[:1] * ulp) - raw_ref[:1]).max()))
+            floor[kind] = max(
+                floor[kind], float(np.abs(reference.infer(x[:1] * ulp) - raw_ref[:1]).max())
+            )
             diff = float(np.abs(raw_ref.astype(np.float64) - raw_new).max())
             worst[kind] = max(worst[kind], diff)
             if not diff <= tol:  # NaN fails too
-                raise ParityError(f"{kind} batch of {len(x)}: max |raw_onnx − raw_jax| = {diff:.3g} > {tol:g} "
-                                  f"(float32 noise floor of the JAX model on these inputs: {floor[kind]:.2g})")
-            for i, (d_ref, d_new) in enumerate(zip(reference.postprocess(raw_ref, letterboxes),
-                                                   candidate.postprocess(raw_new, letterboxes), strict=True)):
+                raise ParityError(
+                    f"{kind} batch of {len(x)}: max |raw_onnx − raw_jax| = {diff:.3g} > {tol:g} "
+                    f"(float32 noise floor of the JAX model on these inputs: {floor[kind]:.2g})"
+                )
+            for i, (d_ref, d_new) in enumerate(
+                zip(
+                    reference.postprocess(raw_ref, letterboxes),
+                    candidate.postprocess(raw_new, letterboxes),
+                    strict=True,
+                )
+            ):
                 why = same_detections(d_ref, d_new)
                 if why:
-                    raise ParityError(f"{kind} image {images[kind] + i}: detections differ after decode + NMS ({why})")
+                    raise ParityError(
+                        f"{kind} image {images[kind] + i}: detections differ after decode + NMS ({why})"
+                    )
                 detections += len(d_ref)
             images[kind] += len(x)
     return ParityReport(worst, floor, images, detections)

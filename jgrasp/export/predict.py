@@ -29,8 +29,16 @@ from jgrasp.export import inputs as inputs_lib
 from jgrasp.export.predictor import Detections, Predictor
 
 # One colour per class (RGB), cycled; the jaws are drawn darker than the opening edges.
-_COLOURS = ((230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180), (70, 240, 240),
-            (240, 50, 230), (210, 245, 60))
+_COLOURS = (
+    (230, 25, 75),
+    (60, 180, 75),
+    (0, 130, 200),
+    (245, 130, 48),
+    (145, 30, 180),
+    (70, 240, 240),
+    (240, 50, 230),
+    (210, 245, 60),
+)
 
 
 def draw(rgb: np.ndarray, det: Detections, min_score: float = 0.25) -> np.ndarray:
@@ -40,22 +48,34 @@ def draw(rgb: np.ndarray, det: Detections, min_score: float = 0.25) -> np.ndarra
     above the contract's score threshold): drawn, dozens of overlapping rectangles hide the good ones.
     """
     keep = np.asarray(det.score) >= min_score
-    det = dataclasses.replace(det, grasps=det.grasps[keep], cls=det.cls[keep], score=det.score[keep])
+    det = dataclasses.replace(
+        det, grasps=det.grasps[keep], cls=det.cls[keep], score=det.score[keep]
+    )
     colours = [_COLOURS[int(c) % len(_COLOURS)] for c in det.cls]
     jaws = [tuple(int(v * 0.6) for v in c) for c in colours]
     thick = max(2, round(max(rgb.shape[:2]) / 250))
-    out = drawing.draw_grasps(rgb, det.grasps, colours, jaw_colours=jaws, jaw_thickness=thick) if len(det) else rgb.copy()
+    out = (
+        drawing.draw_grasps(rgb, det.grasps, colours, jaw_colours=jaws, jaw_thickness=thick)
+        if len(det)
+        else rgb.copy()
+    )
     scale = max(0.35, max(rgb.shape[:2]) / 1200)
     for g, c, s in zip(det.grasps, det.cls, det.score, strict=True):
         org = (int(round(g[0])), int(round(g[1])))
         text = f"{det.class_names[int(c)]} {s:.2f}"
         cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA
+        )
     return out
 
 
-def make_predictor(config: ml_collections.ConfigDict | None, ckpt: str | None, onnx_path: str | None,
-                   threads: int = 0) -> Predictor:
+def make_predictor(
+    config: ml_collections.ConfigDict | None,
+    ckpt: str | None,
+    onnx_path: str | None,
+    threads: int = 0,
+) -> Predictor:
     """The predictor of ``--onnx`` or ``--ckpt`` (default: the experiment's best checkpoint)."""
     if ckpt and onnx_path:
         raise UserError("give --ckpt or --onnx, not both")
@@ -67,8 +87,15 @@ def make_predictor(config: ml_collections.ConfigDict | None, ckpt: str | None, o
     return Predictor.from_checkpoint(ckpt, image_size=size)
 
 
-def predict_folder(predictor: Predictor, path: str, out: str, *, data_cfg=None, split: str | None = None,
-                   draw_images: bool = True) -> dict[str, str]:
+def predict_folder(
+    predictor: Predictor,
+    path: str,
+    out: str,
+    *,
+    data_cfg=None,
+    split: str | None = None,
+    draw_images: bool = True,
+) -> dict[str, str]:
     """Runs ``predictor`` on everything at ``path``; writes the PNGs and ``detections.json`` into ``out``.
 
     Returns ``{"json": path, "images": out}``.
@@ -76,8 +103,9 @@ def predict_folder(predictor: Predictor, path: str, out: str, *, data_cfg=None, 
     os.makedirs(out, exist_ok=True)
     total = inputs_lib.count(path, data_cfg, split)
     results: dict[str, list[dict]] = {}
-    observations = inputs_lib.observations(path, want_depth=predictor.contract.needs_depth, data_cfg=data_cfg,
-                                           split=split)
+    observations = inputs_lib.observations(
+        path, want_depth=predictor.contract.needs_depth, data_cfg=data_cfg, split=split
+    )
     with tqdm(total=total, desc="predict", unit="img", disable=total <= 1) as bar:
         for obs in observations:
             det = predictor.predict(obs.rgb, obs.depth, name=obs.source)
@@ -92,12 +120,21 @@ def predict_folder(predictor: Predictor, path: str, out: str, *, data_cfg=None, 
     return {"json": path_json, "images": out}
 
 
-def predict_for_config(config: ml_collections.ConfigDict, *, input_path: str, ckpt: str | None = None,
-                       onnx_path: str | None = None, split: str | None = None, out: str | None = None,
-                       threads: int = 0) -> dict[str, str]:
+def predict_for_config(
+    config: ml_collections.ConfigDict,
+    *,
+    input_path: str,
+    ckpt: str | None = None,
+    onnx_path: str | None = None,
+    split: str | None = None,
+    out: str | None = None,
+    threads: int = 0,
+) -> dict[str, str]:
     """``jgrasp predict``: see the module docstring; ``out`` defaults to ``<workdir>/predict``."""
     if not input_path:
-        raise UserError("--input PATH is required (an image, a folder, or a dataset folder with --split)")
+        raise UserError(
+            "--input PATH is required (an image, a folder, or a dataset folder with --split)"
+        )
     predictor = make_predictor(config, ckpt, onnx_path, threads)
     out = out or os.path.join(config.workdir, "predict")
     written = predict_folder(predictor, input_path, out, data_cfg=config.data, split=split)

@@ -53,9 +53,19 @@ class Detections:
 
     def to_json(self) -> list[dict]:
         """``[{cx, cy, w, h, theta, cls, class_name, score}]`` (plain floats/ints)."""
-        return [{"cx": float(g[0]), "cy": float(g[1]), "w": float(g[2]), "h": float(g[3]), "theta": float(g[4]),
-                 "cls": int(c), "class_name": self.class_names[int(c)], "score": float(s)}
-                for g, c, s in zip(self.grasps, self.cls, self.score, strict=True)]
+        return [
+            {
+                "cx": float(g[0]),
+                "cy": float(g[1]),
+                "w": float(g[2]),
+                "h": float(g[3]),
+                "theta": float(g[4]),
+                "cls": int(c),
+                "class_name": self.class_names[int(c)],
+                "score": float(s),
+            }
+            for g, c, s in zip(self.grasps, self.cls, self.score, strict=True)
+        ]
 
 
 class OnnxBackend:
@@ -79,7 +89,9 @@ class OnnxBackend:
         self.input_name = self.session.get_inputs()[0].name
 
     def __call__(self, images: np.ndarray) -> np.ndarray:
-        return self.session.run(None, {self.input_name: np.ascontiguousarray(images, np.float32)})[0]
+        return self.session.run(None, {self.input_name: np.ascontiguousarray(images, np.float32)})[
+            0
+        ]
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -109,9 +121,13 @@ class Predictor:
     ``postprocess`` are the three stages, separately callable (the latency benchmark times them).
     """
 
-    def __init__(self, contract: contract_lib.Contract, backend, prior: np.ndarray | None, name: str = ""):
+    def __init__(
+        self, contract: contract_lib.Contract, backend, prior: np.ndarray | None, name: str = ""
+    ):
         if contract.channels == "full" and prior is None:
-            raise contract_lib.ContractError(f"{name or 'model'}: a channels='full' model needs its grasp prior")
+            raise contract_lib.ContractError(
+                f"{name or 'model'}: a channels='full' model needs its grasp prior"
+            )
         self.contract, self.backend, self.prior, self.name = contract, backend, prior, name
         self._data_cfg = contract.data_config()
         self._eval_cfg = contract.eval_config()
@@ -125,16 +141,22 @@ class Predictor:
         ``image_size``: when given, the file must have been exported for this input side.
         """
         if not os.path.isfile(path):
-            raise FileNotFoundError(f"{path}: no such ONNX file (make export EXP=<name> writes one)")
+            raise FileNotFoundError(
+                f"{path}: no such ONNX file (make export EXP=<name> writes one)"
+            )
         try:
             model = onnx.load(path, load_external_data=False)
         except Exception as e:  # noqa: BLE001 - any parse failure means the same to the user
-            raise contract_lib.ContractError(f"{path}: not a readable ONNX model ({type(e).__name__}: {e})") from e
+            raise contract_lib.ContractError(
+                f"{path}: not a readable ONNX model ({type(e).__name__}: {e})"
+            ) from e
         contract = contract_lib.from_metadata({p.key: p.value for p in model.metadata_props}, path)
         _check_graph_input(model, contract, path)
         if image_size is not None and int(image_size) != contract.image_size:
-            raise contract_lib.ContractError(f"{path}: exported for {contract.image_size} px inputs, but "
-                                             f"{image_size} px are asked for (config.data.image_size)")
+            raise contract_lib.ContractError(
+                f"{path}: exported for {contract.image_size} px inputs, but "
+                f"{image_size} px are asked for (config.data.image_size)"
+            )
         prior = contract_lib.read_prior(contract, path)
         return cls(contract, OnnxBackend(path, threads), prior, name=path)
 
@@ -143,8 +165,10 @@ class Predictor:
         """A JAX predictor for a run directory (its best checkpoint), its ``ckpt/`` or a step folder."""
         run = trained_lib.load_trained(path)
         if image_size is not None and int(image_size) != run.contract.image_size:
-            raise contract_lib.ContractError(f"{run.step_dir}: trained on {run.contract.image_size} px inputs, "
-                                             f"but {image_size} px are asked for (config.data.image_size)")
+            raise contract_lib.ContractError(
+                f"{run.step_dir}: trained on {run.contract.image_size} px inputs, "
+                f"but {image_size} px are asked for (config.data.image_size)"
+            )
         return cls.from_trained(run)
 
     @classmethod
@@ -154,7 +178,9 @@ class Predictor:
 
     # --------------------------------------------------------------------------- stages
 
-    def preprocess(self, rgb: np.ndarray, depth: np.ndarray | None, name: str = "") -> tuple[np.ndarray, np.ndarray]:
+    def preprocess(
+        self, rgb: np.ndarray, depth: np.ndarray | None, name: str = ""
+    ) -> tuple[np.ndarray, np.ndarray]:
         """One observation -> ``(image [S, S, C] float32, letterbox [3])`` (:func:`pipeline.preprocess`).
 
         ``rgb [H, W, 3] uint8``; ``depth [H, W]`` metres (0 or NaN = hole), or ``None`` for a
@@ -164,21 +190,27 @@ class Predictor:
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3:
             channels = 1 if rgb.ndim == 2 else (rgb.shape[2] if rgb.ndim == 3 else "?")
-            raise SampleError(f"{name}: expected an RGB image [H, W, 3], got {channels} channel(s) {rgb.shape}")
+            raise SampleError(
+                f"{name}: expected an RGB image [H, W, 3], got {channels} channel(s) {rgb.shape}"
+            )
         if rgb.dtype != np.uint8:
             raise SampleError(f"{name}: expected an 8-bit RGB image, got {rgb.dtype}")
         if depth is None:
             if self.contract.needs_depth:
-                raise SampleError(f"{name}: no depth, but {self.name or 'the model'} was trained on channels="
-                                  f"{self.contract.channels!r} ({', '.join(self.contract.channel_order)}) and "
-                                  "needs a depth image beside it")
+                raise SampleError(
+                    f"{name}: no depth, but {self.name or 'the model'} was trained on channels="
+                    f"{self.contract.channels!r} ({', '.join(self.contract.channel_order)}) and "
+                    "needs a depth image beside it"
+                )
             depth = np.zeros(rgb.shape[:2], np.float32)  # unused by the "rgb" channel set
         else:
             depth = np.asarray(depth)
             if depth.ndim == 3 and depth.shape[2] == 1:
                 depth = depth[..., 0]
             if depth.shape != rgb.shape[:2]:
-                raise SampleError(f"{name}: depth is {depth.shape}, the image {rgb.shape[:2]}: they must match")
+                raise SampleError(
+                    f"{name}: depth is {depth.shape}, the image {rgb.shape[:2]}: they must match"
+                )
             depth = common.clean_depth(depth.astype(np.float32), "zero", name)
         return pipeline.preprocess(rgb, depth, self._data_cfg, self.prior)
 
@@ -189,8 +221,15 @@ class Predictor:
     def postprocess(self, raw: np.ndarray, letterboxes: np.ndarray) -> list[Detections]:
         """``raw [B, P, C + 7]``, ``letterboxes [B, 3]`` -> one :class:`Detections` per image."""
         c, e = self.contract, self._eval_cfg
-        out = jax.device_get(decode_lib.decode(raw, image_size=c.image_size, num_classes=c.num_classes,
-                                               top_k=int(e.top_k), per_class=bool(e.per_class_scores)))
+        out = jax.device_get(
+            decode_lib.decode(
+                raw,
+                image_size=c.image_size,
+                num_classes=c.num_classes,
+                top_k=int(e.top_k),
+                per_class=bool(e.per_class_scores),
+            )
+        )
         dets = []
         for b in range(len(raw)):
             d = eval_run.postprocess(out["grasps"][b], out["cls"][b], out["score"][b], e)
@@ -200,17 +239,25 @@ class Predictor:
 
     # --------------------------------------------------------------------------- end to end
 
-    def predict(self, rgb: np.ndarray, depth: np.ndarray | None = None, name: str = "") -> Detections:
+    def predict(
+        self, rgb: np.ndarray, depth: np.ndarray | None = None, name: str = ""
+    ) -> Detections:
         """One image -> its detections (see :meth:`preprocess` for the inputs)."""
         return self.predict_batch([rgb], None if depth is None else [depth], names=[name])[0]
 
-    def predict_batch(self, rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray | None] | None = None,
-                      names: Sequence[str] | None = None) -> list[Detections]:
+    def predict_batch(
+        self,
+        rgbs: Sequence[np.ndarray],
+        depths: Sequence[np.ndarray | None] | None = None,
+        names: Sequence[str] | None = None,
+    ) -> list[Detections]:
         """Several images (any sizes) -> detections per image, with one forward pass of ``[B, S, S, C]``."""
         depths = [None] * len(rgbs) if depths is None else list(depths)
         names = [""] * len(rgbs) if names is None else list(names)
         if not (len(rgbs) == len(depths) == len(names)) or not len(rgbs):
-            raise ValueError(f"{len(rgbs)} images, {len(depths)} depths, {len(names)} names: need as many of each, > 0")
+            raise ValueError(
+                f"{len(rgbs)} images, {len(depths)} depths, {len(names)} names: need as many of each, > 0"
+            )
         inputs = [self.preprocess(r, d, n) for r, d, n in zip(rgbs, depths, names, strict=True)]
         images = np.stack([i for i, _ in inputs])
         letterboxes = np.stack([letterbox for _, letterbox in inputs])
@@ -219,12 +266,20 @@ class Predictor:
 
 def _check_graph_input(model, contract: contract_lib.Contract, path: str) -> None:
     """The ONNX graph must take ``[B, S, S, C]`` with the contract's ``S`` and ``C``."""
-    inputs = [i for i in model.graph.input if i.name not in {t.name for t in model.graph.initializer}]
+    inputs = [
+        i for i in model.graph.input if i.name not in {t.name for t in model.graph.initializer}
+    ]
     if len(inputs) != 1:
-        raise contract_lib.ContractError(f"{path}: expected one graph input, got {[i.name for i in inputs]}")
-    dims = [d.dim_value if d.HasField("dim_value") else d.dim_param for d in inputs[0].type.tensor_type.shape.dim]
+        raise contract_lib.ContractError(
+            f"{path}: expected one graph input, got {[i.name for i in inputs]}"
+        )
+    dims = [
+        d.dim_value if d.HasField("dim_value") else d.dim_param
+        for d in inputs[0].type.tensor_type.shape.dim
+    ]
     want = [contract.image_size, contract.image_size, contract.num_channels]
     if len(dims) != 4 or dims[1:] != want:
         raise contract_lib.ContractError(
             f"{path}: graph input {inputs[0].name} is {dims}, but its metadata says [B, {want[0]}, {want[1]}, "
-            f"{want[2]}] ({contract.channels}: {', '.join(contract.channel_order)})")
+            f"{want[2]}] ({contract.channels}: {', '.join(contract.channel_order)})"
+        )

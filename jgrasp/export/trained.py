@@ -44,19 +44,24 @@ def resolve_checkpoint(path: str) -> tuple[str, str, int]:
     ``train.best_metric``, else its latest: the one ``make eval`` uses), its ``ckpt/`` or a step folder."""
     path = os.path.abspath(path)
     if not os.path.exists(path):
-        raise FileNotFoundError(f"{path}: no such checkpoint or run directory (train it first: "
-                                "make train EXP=<name>)")
+        raise FileNotFoundError(
+            f"{path}: no such checkpoint or run directory (train it first: make train EXP=<name>)"
+        )
     base, parent = os.path.basename(path.rstrip("/")), os.path.dirname(path.rstrip("/"))
     if base.isdigit() and os.path.basename(parent) == checkpoint.CKPT_DIR:
         return os.path.dirname(parent), path, int(base)
     workdir = parent if base == checkpoint.CKPT_DIR else path
     if not os.path.isdir(os.path.join(workdir, checkpoint.CKPT_DIR)):
-        raise FileNotFoundError(f"{path}: not a run directory (no {checkpoint.CKPT_DIR}/ inside), a "
-                                f"{checkpoint.CKPT_DIR}/ folder or a {checkpoint.CKPT_DIR}/<step> checkpoint")
+        raise FileNotFoundError(
+            f"{path}: not a run directory (no {checkpoint.CKPT_DIR}/ inside), a "
+            f"{checkpoint.CKPT_DIR}/ folder or a {checkpoint.CKPT_DIR}/<step> checkpoint"
+        )
     steps = checkpoint.checkpoint_steps(workdir)
     step = steps["best"] if steps["best"] is not None else steps["latest"]
     if step is None:
-        raise FileNotFoundError(f"{os.path.join(workdir, checkpoint.CKPT_DIR)}: no complete checkpoint")
+        raise FileNotFoundError(
+            f"{os.path.join(workdir, checkpoint.CKPT_DIR)}: no complete checkpoint"
+        )
     return workdir, os.path.join(workdir, checkpoint.CKPT_DIR, str(step)), int(step)
 
 
@@ -71,8 +76,12 @@ def training_prior(workdir: str, config: ml_collections.ConfigDict) -> np.ndarra
             return features.load_grasp_prior(path)
         except UserError as e:
             raise contract_lib.ContractError(str(e)) from e
-    logging.warning("%s: missing (run trained before the prior was kept with it); using the prior of "
-                    "its data folder %s", path, config.data.root)
+    logging.warning(
+        "%s: missing (run trained before the prior was kept with it); using the prior of "
+        "its data folder %s",
+        path,
+        config.data.root,
+    )
     return features.load_grasp_prior(os.path.join(config.data.root, native.GRASP_PRIOR_FILE))
 
 
@@ -93,7 +102,11 @@ def load_trained(path: str) -> TrainedRun:
     detector.check_params(model, params, data_config.image_shape(config.data), step_dir)
     prior = training_prior(workdir, config)
     contract = contract_lib.from_run_config(
-        config, checkpoint=step_dir, step=step, git_commit=checkpoint.run_info()["git_commit"] or "",
+        config,
+        checkpoint=step_dir,
+        step=step,
+        git_commit=checkpoint.run_info()["git_commit"] or "",
         train_git_commit=_train_git_commit(workdir),
-        prior_sha256=contract_lib.prior_digest(prior) if prior is not None else "")
+        prior_sha256=contract_lib.prior_digest(prior) if prior is not None else "",
+    )
     return TrainedRun(model, params, config, contract, prior, workdir, step_dir, step)

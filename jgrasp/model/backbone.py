@@ -54,7 +54,11 @@ class C3(nn.Module):
         # doubled group count keeps every group inside one half, so it is the same function with
         # one conv and one norm less to compile and run.
         ab = ConvNormAct(
-            2 * hidden, 1, groups=2 * norm_groups(hidden, self.groups), dtype=self.dtype, name="cv12"
+            2 * hidden,
+            1,
+            groups=2 * norm_groups(hidden, self.groups),
+            dtype=self.dtype,
+            name="cv12",
         )(x)
         a, b = ab[..., :hidden], ab[..., hidden:]
         for i in range(self.depth):

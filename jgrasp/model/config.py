@@ -94,7 +94,9 @@ def loss_default() -> ml_collections.ConfigDict:
     c.size_weight = 1.0  # η2: ‖ŝ − s‖₁ on log sizes
     c.angle_term_weight = 1.0  # η3: |1 − cos(2θ̂ − 2θ)|
     # IoU-aware rotated box term (jgrasp.train.box_gaussian), added to L_box as η4 · ℓ:
-    c.box_iou = "none"  # "none" (Eq. 13 only, the paper) | "probiou" (1 − ProbIoU) | "kld" (MMRotate KLD)
+    c.box_iou = (
+        "none"  # "none" (Eq. 13 only, the paper) | "probiou" (1 − ProbIoU) | "kld" (MMRotate KLD)
+    )
     c.iou_term_weight = 1.0  # η4 (only read when box_iou != "none"); η1 = η2 = 0 leaves ℓ alone
     # objectness target at positives: "binary" (1) | "probiou" (detached ProbIoU of the prediction)
     c.obj_target = "binary"

@@ -190,10 +190,15 @@ def parameter_count(params) -> int:
 
 def _shapes_by_path(tree) -> dict[str, tuple[int, ...]]:
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    return {jax.tree_util.keystr(path, simple=True, separator="/"): tuple(np.shape(x)) for path, x in leaves}
+    return {
+        jax.tree_util.keystr(path, simple=True, separator="/"): tuple(np.shape(x))
+        for path, x in leaves
+    }
 
 
-def check_params(model: GraspDetector, params, image_shape: tuple[int, int, int], source: str) -> None:
+def check_params(
+    model: GraspDetector, params, image_shape: tuple[int, int, int], source: str
+) -> None:
     """Raises ``ValueError`` naming ``source`` unless ``params`` has exactly ``model``'s parameter names and shapes.
 
     ``image_shape``: ``(S, S, C_in)`` of the inputs (fixes the stem's input
@@ -220,7 +225,11 @@ def check_params(model: GraspDetector, params, image_shape: tuple[int, int, int]
     if unexpected:
         problems.append(f"unexpected {len(unexpected)}: {first(unexpected)}")
     if reshaped:
-        problems.append(f"other shape {len(reshaped)}: "
-                        + first(reshaped, lambda k: f"{k} {got[k]} (model wants {want[k]})"))
-    raise ValueError(f"{source}: parameters do not fit the model ({'; '.join(problems)}); "
-                     "the checkpoint was written by another model config or code version")
+        problems.append(
+            f"other shape {len(reshaped)}: "
+            + first(reshaped, lambda k: f"{k} {got[k]} (model wants {want[k]})")
+        )
+    raise ValueError(
+        f"{source}: parameters do not fit the model ({'; '.join(problems)}); "
+        "the checkpoint was written by another model config or code version"
+    )

@@ -59,7 +59,9 @@ def print_model_info(config, image_shape: tuple[int, int, int]) -> None:
     """
     size, width, c_in = (int(v) for v in image_shape)
     if size != width:
-        raise ValueError(f"image_shape {tuple(image_shape)}: the network takes square inputs (S, S, C)")
+        raise ValueError(
+            f"image_shape {tuple(image_shape)}: the network takes square inputs (S, S, C)"
+        )
     s = model_summary(config.model, int(config.data.num_classes), size, c_in)
     m = config.model
     print(

@@ -54,47 +54,85 @@ CONFIG_FILE = "config.json"
 CKPT_DIR = "ckpt"
 CORRUPT_DIR = "ckpt_corrupt"  # where a resume moves checkpoints that fail their digest
 DIGEST_ITEM = "digest"
-_PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "grain", "numpy", "ml-collections",
-             "opencv-python-headless", "pybullet")
+_PACKAGES = (
+    "jax",
+    "jaxlib",
+    "flax",
+    "optax",
+    "orbax-checkpoint",
+    "grain",
+    "numpy",
+    "ml-collections",
+    "opencv-python-headless",
+    "pybullet",
+)
 
 
 def make_manager(workdir: str, train_cfg, *, read_only: bool = False) -> ocp.CheckpointManager:
     """The run's manager over ``<workdir>/ckpt`` with items ``state`` and ``data``."""
     reverse = {"min": True, "max": False}.get(train_cfg.best_mode)
     if reverse is None:
-        raise ValueError(f"config.train.best_mode must be 'min' or 'max', got {train_cfg.best_mode!r}")
+        raise ValueError(
+            f"config.train.best_mode must be 'min' or 'max', got {train_cfg.best_mode!r}"
+        )
     metric = train_cfg.best_metric
-    policy = checkpoint_managers.AnyPreservationPolicy([
-        checkpoint_managers.LatestN(n=int(train_cfg.keep_last)),
-        # BestN sorts ascending (descending with reverse=True) and keeps the last n.
-        checkpoint_managers.BestN(get_metric_fn=lambda m: m[metric], reverse=reverse, n=1,
-                                  keep_checkpoints_without_metrics=False),
-    ])
+    policy = checkpoint_managers.AnyPreservationPolicy(
+        [
+            checkpoint_managers.LatestN(n=int(train_cfg.keep_last)),
+            # BestN sorts ascending (descending with reverse=True) and keeps the last n.
+            checkpoint_managers.BestN(
+                get_metric_fn=lambda m: m[metric],
+                reverse=reverse,
+                n=1,
+                keep_checkpoints_without_metrics=False,
+            ),
+        ]
+    )
     options = ocp.CheckpointManagerOptions(
         preservation_policy=policy,
         # best_fn/best_mode make orbax write each step's metrics and answer best_step().
-        best_fn=lambda m: m[metric], best_mode=train_cfg.best_mode, create=not read_only, read_only=read_only,
+        best_fn=lambda m: m[metric],
+        best_mode=train_cfg.best_mode,
+        create=not read_only,
+        read_only=read_only,
         cleanup_tmp_directories=not read_only,
         # Synchronous: a checkpoint is on disk when save() returns, which is what the
         # kill/resume guarantee needs; the state of the models here is megabytes.
-        enable_async_checkpointing=False)
-    return ocp.CheckpointManager(os.path.abspath(os.path.join(workdir, CKPT_DIR)), options=options,
-                                 item_names=("state", "data", DIGEST_ITEM))
+        enable_async_checkpointing=False,
+    )
+    return ocp.CheckpointManager(
+        os.path.abspath(os.path.join(workdir, CKPT_DIR)),
+        options=options,
+        item_names=("state", "data", DIGEST_ITEM),
+    )
 
 
-def save(manager: ocp.CheckpointManager, step: int, state, layout, data_iterator=None,
-         metrics: dict[str, float] | None = None) -> None:
+def save(
+    manager: ocp.CheckpointManager,
+    step: int,
+    state,
+    layout,
+    data_iterator=None,
+    metrics: dict[str, float] | None = None,
+) -> None:
     """Saves host ``state`` (and the iterator position) as checkpoint ``step``.
 
     ``layout``: the state's :class:`~jgrasp.train.layout.ParamLayout`; parameters
     and EMA are written as trees, so they read back as ``model.init(...)["params"]``.
     """
     tree = layout.tree_state(state)
-    items = {"state": ocp.args.StandardSave(tree), DIGEST_ITEM: ocp.args.JsonSave(state_digest(tree))}
+    items = {
+        "state": ocp.args.StandardSave(tree),
+        DIGEST_ITEM: ocp.args.JsonSave(state_digest(tree)),
+    }
     if data_iterator is not None:
         items["data"] = grain.checkpoint.CheckpointSave(data_iterator)
-    manager.save(step, args=ocp.args.Composite(**items),
-                 metrics={k: float(v) for k, v in (metrics or {}).items()} or None, force=True)
+    manager.save(
+        step,
+        args=ocp.args.Composite(**items),
+        metrics={k: float(v) for k, v in (metrics or {}).items()} or None,
+        force=True,
+    )
 
 
 def restore_latest(manager: ocp.CheckpointManager, state_template, layout, data_iterator=None):
@@ -113,15 +151,19 @@ def restore_latest(manager: ocp.CheckpointManager, state_template, layout, data_
             restored = _restore_step(manager, step, template, data_iterator)
         except CorruptCheckpointError as e:
             moved = _quarantine(manager, step)
-            message = f"warning: {e}; moved it to {moved} and resuming from the checkpoint before it"
+            message = (
+                f"warning: {e}; moved it to {moved} and resuming from the checkpoint before it"
+            )
             if jax.process_index() == 0:
                 print(message, file=sys.stderr)
             continue
         return layout.flat_state(restored), step
     if manager.all_steps() or os.path.isdir(_corrupt_dir(manager)):
-        raise CheckpointError(f"{_corrupt_dir(manager)}: no intact checkpoint left to resume from; delete "
-                              f"{os.path.dirname(os.fspath(manager.directory))} (or set another config.workdir) "
-                              "to train from scratch")
+        raise CheckpointError(
+            f"{_corrupt_dir(manager)}: no intact checkpoint left to resume from; delete "
+            f"{os.path.dirname(os.fspath(manager.directory))} (or set another config.workdir) "
+            "to train from scratch"
+        )
     return None
 
 
@@ -132,8 +174,10 @@ def _restore_step(manager, step: int, template, data_iterator):
     if digest is not None:
         wanted = {k for k, v in _flat_arrays(template).items() if v is not None}
         if set(digest) != wanted:
-            raise CheckpointError(f"{path}: cannot resume from this checkpoint ({_tree_difference(digest, wanted)}). "
-                                  + _OTHER_MODEL_HINT)
+            raise CheckpointError(
+                f"{path}: cannot resume from this checkpoint ({_tree_difference(digest, wanted)}). "
+                + _OTHER_MODEL_HINT
+            )
     items = {"state": ocp.args.StandardRestore(template)}
     if data_iterator is not None:
         items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
@@ -141,26 +185,37 @@ def _restore_step(manager, step: int, template, data_iterator):
         restored = manager.restore(step, args=ocp.args.Composite(**items))
     except Exception as e:  # noqa: BLE001 - re-raised naming the checkpoint
         if digest is not None:  # the structure matched: the files themselves are damaged
-            raise CorruptCheckpointError(f"{path}: checkpoint cannot be read, truncated or corrupt "
-                                         f"({_read_problem(e)})", path=path, step=step) from e
-        raise CheckpointError(f"{path}: cannot resume from this checkpoint ({_restore_problem(e)}). "
-                              + _OTHER_MODEL_HINT) from e
+            raise CorruptCheckpointError(
+                f"{path}: checkpoint cannot be read, truncated or corrupt ({_read_problem(e)})",
+                path=path,
+                step=step,
+            ) from e
+        raise CheckpointError(
+            f"{path}: cannot resume from this checkpoint ({_restore_problem(e)}). "
+            + _OTHER_MODEL_HINT
+        ) from e
     verify_state(restored["state"], digest, path, step)
     return restored["state"]
 
 
-_OTHER_MODEL_HINT = ("If the model, optimizer or code version changed since it was written, train into a new "
-                     "config.workdir (or go back to the code and config that wrote it)")
+_OTHER_MODEL_HINT = (
+    "If the model, optimizer or code version changed since it was written, train into a new "
+    "config.workdir (or go back to the code and config that wrote it)"
+)
 
 
 def _tree_difference(digest: dict, wanted: set, shown: int = 3) -> str:
     def listed(names):
         names = sorted(names)
-        return ", ".join(names[:shown]) + (f" and {len(names) - shown} more" if len(names) > shown else "")
+        return ", ".join(names[:shown]) + (
+            f" and {len(names) - shown} more" if len(names) > shown else ""
+        )
 
     only_checkpoint, only_run = set(digest) - wanted, wanted - set(digest)
-    parts = [f"only in the checkpoint: {listed(only_checkpoint)}" if only_checkpoint else "",
-             f"only in this run: {listed(only_run)}" if only_run else ""]
+    parts = [
+        f"only in the checkpoint: {listed(only_checkpoint)}" if only_checkpoint else "",
+        f"only in this run: {listed(only_run)}" if only_run else "",
+    ]
     return "; ".join(p for p in parts if p)
 
 
@@ -172,8 +227,12 @@ def _flat_arrays(tree) -> dict[str, np.ndarray | None]:
     """``{"params.Conv_0.kernel": array}`` of a state tree, keyed as orbax names it on disk
     (so a template-free restore gives the same keys)."""
     flat = ocp.tree.to_flat_dict(ocp.tree.serialize_tree(tree, keep_empty_nodes=True))
-    return {".".join(map(str, k)): (None if v is None or isinstance(v, dict | list | tuple) else np.asarray(v))
-            for k, v in flat.items()}
+    return {
+        ".".join(map(str, k)): (
+            None if v is None or isinstance(v, dict | list | tuple) else np.asarray(v)
+        )
+        for k, v in flat.items()
+    }
 
 
 def _array_digest(a: np.ndarray) -> str:
@@ -198,13 +257,29 @@ def verify_state(tree, digest: dict[str, str] | None, path: str, step: int | Non
     arrays = {k: v for k, v in _flat_arrays(tree).items() if v is not None}
     if digest is not None:
         for name in sorted(set(digest) | set(arrays)):
-            if name not in arrays or name not in digest or _array_digest(arrays[name]) != digest[name]:
-                raise CorruptCheckpointError(f"{path}: checkpoint is corrupt: array {name} does not match the "
-                                             "digest written with it", path=path, step=step)
+            if (
+                name not in arrays
+                or name not in digest
+                or _array_digest(arrays[name]) != digest[name]
+            ):
+                raise CorruptCheckpointError(
+                    f"{path}: checkpoint is corrupt: array {name} does not match the "
+                    "digest written with it",
+                    path=path,
+                    step=step,
+                )
     for name, a in arrays.items():
-        if name.split(".")[0] in ("params", "ema_params") and a.dtype.kind == "f" and not np.isfinite(a).all():
-            raise CorruptCheckpointError(f"{path}: checkpoint is corrupt: array {name} has "
-                                         f"{int((~np.isfinite(a)).sum())} non-finite values", path=path, step=step)
+        if (
+            name.split(".")[0] in ("params", "ema_params")
+            and a.dtype.kind == "f"
+            and not np.isfinite(a).all()
+        ):
+            raise CorruptCheckpointError(
+                f"{path}: checkpoint is corrupt: array {name} has "
+                f"{int((~np.isfinite(a)).sum())} non-finite values",
+                path=path,
+                step=step,
+            )
 
 
 def _step_dir(manager, step: int) -> str:
@@ -221,13 +296,19 @@ def _read_digest(manager, step: int) -> dict[str, str] | None:
     if not os.path.isdir(os.path.join(path, DIGEST_ITEM)):
         return None
     try:
-        digest = manager.restore(step, args=ocp.args.Composite(**{DIGEST_ITEM: ocp.args.JsonRestore()}))[DIGEST_ITEM]
+        digest = manager.restore(
+            step, args=ocp.args.Composite(**{DIGEST_ITEM: ocp.args.JsonRestore()})
+        )[DIGEST_ITEM]
     except Exception as e:  # noqa: BLE001 - a damaged digest is a damaged checkpoint
-        raise CorruptCheckpointError(f"{path}: checkpoint is corrupt: its digest cannot be read "
-                                     f"({type(e).__name__})", path=path, step=step) from e
+        raise CorruptCheckpointError(
+            f"{path}: checkpoint is corrupt: its digest cannot be read ({type(e).__name__})",
+            path=path,
+            step=step,
+        ) from e
     if not isinstance(digest, dict):
-        raise CorruptCheckpointError(f"{path}: checkpoint is corrupt: its digest is not a mapping", path=path,
-                                     step=step)
+        raise CorruptCheckpointError(
+            f"{path}: checkpoint is corrupt: its digest is not a mapping", path=path, step=step
+        )
     return digest
 
 
@@ -251,7 +332,11 @@ def _read_problem(error: Exception) -> str:
     array = re.search(r'Error reading "([^"]+?)/\.z', text)
     code = re.match(r"\s*([A-Z_]{4,}):", text)
     if array or code:
-        return ": ".join(p for p in (f"array {array.group(1)}" if array else "", code.group(1) if code else "") if p)
+        return ": ".join(
+            p
+            for p in (f"array {array.group(1)}" if array else "", code.group(1) if code else "")
+            if p
+        )
     return f"{type(error).__name__}: {text.splitlines()[0][:200] if text else ''}"
 
 
@@ -274,11 +359,15 @@ def _restore_problem(error: Exception, shown: int = 3) -> str:
             only_run.append(path)
 
     def listed(names):
-        return ", ".join(names[:shown]) + (f" and {len(names) - shown} more" if len(names) > shown else "")
+        return ", ".join(names[:shown]) + (
+            f" and {len(names) - shown} more" if len(names) > shown else ""
+        )
 
     if only_checkpoint or only_run:
-        parts = [f"only in the checkpoint: {listed(only_checkpoint)}" if only_checkpoint else "",
-                 f"only in this run: {listed(only_run)}" if only_run else ""]
+        parts = [
+            f"only in the checkpoint: {listed(only_checkpoint)}" if only_checkpoint else "",
+            f"only in this run: {listed(only_run)}" if only_run else "",
+        ]
         return "; ".join(p for p in parts if p)
     first = lines[0].strip() if lines else ""
     return f"{type(error).__name__}: {first[:300]}"
@@ -301,15 +390,19 @@ def _find_checkpoint(path: str) -> tuple[str, str, int | None]:
     parent = os.path.dirname(path)
     if base.isdigit() and os.path.basename(parent) == CKPT_DIR:
         return os.path.dirname(parent), parent, int(base)
-    raise FileNotFoundError(f"{path}: not a run directory (no {CKPT_DIR}/ inside), a {CKPT_DIR}/ "
-                            f"folder or a {CKPT_DIR}/<step> checkpoint")
+    raise FileNotFoundError(
+        f"{path}: not a run directory (no {CKPT_DIR}/ inside), a {CKPT_DIR}/ "
+        f"folder or a {CKPT_DIR}/<step> checkpoint"
+    )
 
 
 def read_config(workdir: str) -> ml_collections.ConfigDict:
     """The resolved config a run wrote to ``<workdir>/config.json``."""
     path = os.path.join(workdir, CONFIG_FILE)
     if not os.path.exists(path):
-        raise FileNotFoundError(f"{path}: missing; this run directory was not written by jgrasp.train")
+        raise FileNotFoundError(
+            f"{path}: missing; this run directory was not written by jgrasp.train"
+        )
     with open(path) as f:
         return ml_collections.ConfigDict(json.load(f))
 
@@ -318,8 +411,9 @@ def read_config(workdir: str) -> ml_collections.ConfigDict:
 TRAINED_INPUT_FIELDS = ("image_size", "channels", "depth_scale", "depth_clip", "pad_value")
 
 
-def trained_input_config(config: ml_collections.ConfigDict, trained: ml_collections.ConfigDict | None,
-                         ckpt: str) -> ml_collections.ConfigDict:
+def trained_input_config(
+    config: ml_collections.ConfigDict, trained: ml_collections.ConfigDict | None, ckpt: str
+) -> ml_collections.ConfigDict:
     """``config`` (a copy) with the network's input contract taken from the run's own config ``trained``.
 
     For evaluation, prediction and export: the input size, channel set and depth/padding
@@ -330,14 +424,20 @@ def trained_input_config(config: ml_collections.ConfigDict, trained: ml_collecti
     config = copy.deepcopy(config)
     if trained is None or "data" not in trained:
         return config
-    if "num_classes" in trained.data and int(trained.data.num_classes) != int(config.data.num_classes):
-        raise ConfigError(f"{ckpt}: trained for {trained.data.num_classes} classes, but config.data.num_classes = "
-                          f"{config.data.num_classes}: set --config.data.num_classes={trained.data.num_classes} "
-                          "(and data with those classes)")
+    if "num_classes" in trained.data and int(trained.data.num_classes) != int(
+        config.data.num_classes
+    ):
+        raise ConfigError(
+            f"{ckpt}: trained for {trained.data.num_classes} classes, but config.data.num_classes = "
+            f"{config.data.num_classes}: set --config.data.num_classes={trained.data.num_classes} "
+            "(and data with those classes)"
+        )
     changed = []
     for field in TRAINED_INPUT_FIELDS:
         if field in trained.data and trained.data[field] != config.data.get(field):
-            changed.append(f"data.{field}={trained.data[field]!r} (config: {config.data.get(field)!r})")
+            changed.append(
+                f"data.{field}={trained.data[field]!r} (config: {config.data.get(field)!r})"
+            )
             with config.data.ignore_type():
                 config.data[field] = trained.data[field]
     if changed:
@@ -351,16 +451,22 @@ def check_workdir(workdir: str, config: ml_collections.ConfigDict) -> None:
     try:
         os.makedirs(workdir, exist_ok=True)
     except OSError as e:
-        raise CheckpointError(f"{workdir}: cannot create the run folder ({e.strerror}): set --config.workdir "
-                              "to a folder you can write to") from e
+        raise CheckpointError(
+            f"{workdir}: cannot create the run folder ({e.strerror}): set --config.workdir "
+            "to a folder you can write to"
+        ) from e
     if not os.access(workdir, os.W_OK | os.X_OK):
-        raise CheckpointError(f"{workdir}: the run folder is not writable: set --config.workdir to a folder you "
-                              "can write to")
+        raise CheckpointError(
+            f"{workdir}: the run folder is not writable: set --config.workdir to a folder you "
+            "can write to"
+        )
     if os.path.exists(os.path.join(workdir, CONFIG_FILE)):
         saved = read_config(workdir).get("name")
         if saved is not None and saved != config.get("name"):
-            raise CheckpointError(f"{workdir}: holds a run of experiment {saved!r}, not {config.get('name')!r}: "
-                                  f"set --config.workdir to another folder (or delete {workdir})")
+            raise CheckpointError(
+                f"{workdir}: holds a run of experiment {saved!r}, not {config.get('name')!r}: "
+                f"set --config.workdir to another folder (or delete {workdir})"
+            )
 
 
 def checkpoint_steps(workdir: str) -> dict[str, int | None]:
@@ -392,17 +498,24 @@ def load_params(path: str, *, prefer_ema: bool = True) -> tuple[Any, ml_collecti
             if step is None:
                 step = manager.latest_step()
         if step is None or step not in manager.all_steps():
-            raise FileNotFoundError(f"{ckpt_dir}: no complete checkpoint"
-                                    + ("" if step is None else f" for step {step}")
-                                    + f" (steps found: {list(manager.all_steps())})")
+            raise FileNotFoundError(
+                f"{ckpt_dir}: no complete checkpoint"
+                + ("" if step is None else f" for step {step}")
+                + f" (steps found: {list(manager.all_steps())})"
+            )
         path = _step_dir(manager, step)
         digest = _read_digest(manager, step)
         try:
-            restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+            restored = manager.restore(
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore())
+            )
         except Exception as e:  # noqa: BLE001 - re-raised naming the checkpoint
             raise CorruptCheckpointError(
                 f"{path}: checkpoint cannot be read, truncated or corrupt ({_read_problem(e)}); use another "
-                f"step (--ckpt={ckpt_dir}/<step>, steps: {list(manager.all_steps())})", path=path, step=step) from e
+                f"step (--ckpt={ckpt_dir}/<step>, steps: {list(manager.all_steps())})",
+                path=path,
+                step=step,
+            ) from e
     state = restored["state"]
     verify_state(state, digest, path, step)
     params = state.get("ema_params") if prefer_ema else None
@@ -418,10 +531,21 @@ def load_params(path: str, *, prefer_ema: bool = True) -> tuple[Any, ml_collecti
 def _git_commit() -> str | None:
     here = os.path.dirname(os.path.abspath(__file__))
     try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
-                                check=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
     return commit + ("-dirty" if dirty else "")

@@ -21,7 +21,9 @@ MAX_BYTES = 4 << 30  # least-recently-used entries are evicted past this size
 
 def default_dir() -> str:
     """``$XDG_CACHE_HOME/jgrasp/xla`` (``~/.cache/jgrasp/xla``)."""
-    return os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.join("~", ".cache"), "jgrasp", "xla")
+    return os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join("~", ".cache"), "jgrasp", "xla"
+    )
 
 
 def enable(cache_dir: str | None) -> str | None:

@@ -17,7 +17,9 @@ from data_pipeline.formats.sources import FORMATS
 from jgrasp.core.errors import ConfigError
 from jgrasp.model.config import VARIANTS
 
-_STRIDE = 32  # the coarsest feature stride (jgrasp.core.grid): input and crop sides are multiples of it
+_STRIDE = (
+    32  # the coarsest feature stride (jgrasp.core.grid): input and crop sides are multiples of it
+)
 
 
 def _int(v) -> bool:
@@ -53,11 +55,15 @@ def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
         "data.format": choice(*FORMATS),
         "data.channels": choice(*CHANNEL_SETS),
         "data.num_classes": at_least(1),
-        "data.image_size": ((lambda v: _int(v) and v >= _STRIDE and v % _STRIDE == 0),
-                            f"must be a positive multiple of {_STRIDE} (the coarsest feature stride)"),
-        "data.train_crop": ((lambda v: _int(v) and (v == 0 or (v % _STRIDE == 0 and _STRIDE <= v <= image_size))),
-                            f"must be 0 (off) or a multiple of {_STRIDE} no larger than "
-                            f"config.data.image_size = {image_size}"),
+        "data.image_size": (
+            (lambda v: _int(v) and v >= _STRIDE and v % _STRIDE == 0),
+            f"must be a positive multiple of {_STRIDE} (the coarsest feature stride)",
+        ),
+        "data.train_crop": (
+            (lambda v: _int(v) and (v == 0 or (v % _STRIDE == 0 and _STRIDE <= v <= image_size))),
+            f"must be 0 (off) or a multiple of {_STRIDE} no larger than "
+            f"config.data.image_size = {image_size}",
+        ),
         "data.train_crop_fraction": unit(),
         "data.batch_size": at_least(1),
         "data.max_grasps": at_least(1),
@@ -78,7 +84,10 @@ def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
         "optim.eps": positive(),
         "optim.warmup_steps": at_least(0),
         "optim.grad_clip_norm": non_negative(),
-        "optim.ema_decay": ((lambda v: v is None or (_num(v) and 0 <= v < 1)), "must be None (no EMA) or in [0, 1)"),
+        "optim.ema_decay": (
+            (lambda v: v is None or (_num(v) and 0 <= v < 1)),
+            "must be None (no EMA) or in [0, 1)",
+        ),
         "train.steps": at_least(0),
         "train.epochs": at_least(0),
         "train.log_every": at_least(0),
@@ -112,4 +121,6 @@ def check_config(config) -> None:
     present_steps, steps = _lookup(config, "train.steps")
     present_epochs, epochs = _lookup(config, "train.epochs")
     if present_steps and present_epochs and steps == 0 and epochs == 0:
-        raise ConfigError("config.train.steps = 0 and config.train.epochs = 0: set one of them to a positive number")
+        raise ConfigError(
+            "config.train.steps = 0 and config.train.epochs = 0: set one of them to a positive number"
+        )

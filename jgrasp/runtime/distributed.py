@@ -31,9 +31,11 @@ JOIN_TIMEOUT_S = 600
 
 def launcher_detected(env=os.environ) -> bool:
     """Whether the environment describes a job of more than one process."""
-    return bool(env.get("JAX_COORDINATOR_ADDRESS")
-                or int(env.get("SLURM_NTASKS", "1")) > 1
-                or int(env.get("OMPI_COMM_WORLD_SIZE", "1")) > 1)
+    return bool(
+        env.get("JAX_COORDINATOR_ADDRESS")
+        or int(env.get("SLURM_NTASKS", "1")) > 1
+        or int(env.get("OMPI_COMM_WORLD_SIZE", "1")) > 1
+    )
 
 
 def maybe_initialize_distributed() -> None:

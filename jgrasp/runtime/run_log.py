@@ -21,9 +21,11 @@ LOG_FILE = "log.txt"
 # by how they start. orbax warns at every checkpoint saved between two evaluations (the
 # best-checkpoint policy, train.best_metric, scores only the evaluated ones, by design), and
 # twice whenever eval or export open a run's checkpoints read-only (as they mean to).
-_CONSOLE_NOISE = ("Requested `tracked_metric`; did not provide metrics.",
-                  "CheckpointManagerOptions.read_only=True, setting save_interval_steps=0.",
-                  "Given directory is read only=")
+_CONSOLE_NOISE = (
+    "Requested `tracked_metric`; did not provide metrics.",
+    "CheckpointManagerOptions.read_only=True, setting save_interval_steps=0.",
+    "Given directory is read only=",
+)
 
 
 def _not_noise(record: logging.LogRecord) -> bool:

@@ -47,22 +47,26 @@ def decode_image(msg, where: str) -> np.ndarray:
     data = np.frombuffer(np.asarray(msg.data, np.uint8).tobytes(), np.uint8)
     channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4}
     if data.size < h * step:
-        raise BagError(f"{where}: {h} rows of {step} bytes expected, {data.size} bytes in the message")
-    rows = data[:h * step].reshape(h, step)
+        raise BagError(
+            f"{where}: {h} rows of {step} bytes expected, {data.size} bytes in the message"
+        )
+    rows = data[: h * step].reshape(h, step)
     if enc in channels:
         c = channels[enc]
-        img = rows[:, :w * c].reshape(h, w, c)[..., :3]
+        img = rows[:, : w * c].reshape(h, w, c)[..., :3]
         return np.ascontiguousarray(img[..., ::-1] if enc.startswith("bgr") else img)
     if enc in ("16uc1", "mono16", "32fc1"):
         kind = "<u2" if enc != "32fc1" else "<f4"
         itemsize = 2 if enc != "32fc1" else 4
         dtype = np.dtype(kind).newbyteorder(">" if msg.is_bigendian else "<")
-        depth = rows[:, :w * itemsize].copy().view(dtype).reshape(h, w).astype(np.float32)
+        depth = rows[:, : w * itemsize].copy().view(dtype).reshape(h, w).astype(np.float32)
         if enc != "32fc1":
             depth = depth / 1000.0
         return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-    raise BagError(f"{where}: image encoding {msg.encoding!r} is not one of rgb8, bgr8, rgba8, bgra8 "
-                   "(colour) or 16UC1, mono16, 32FC1 (depth)")
+    raise BagError(
+        f"{where}: image encoding {msg.encoding!r} is not one of rgb8, bgr8, rgba8, bgra8 "
+        "(colour) or 16UC1, mono16, 32FC1 (depth)"
+    )
 
 
 def _camera_near(path: str) -> dict:
@@ -72,17 +76,29 @@ def _camera_near(path: str) -> dict:
             return read_camera_file(folder)
         except FileNotFoundError:
             continue
-    raise FileNotFoundError(f"{path}: no camera.json / camera.yaml with T_base_cam in {here} or its parent "
-                            "(the bag's topics carry K, not the camera-to-base extrinsics)")
+    raise FileNotFoundError(
+        f"{path}: no camera.json / camera.yaml with T_base_cam in {here} or its parent "
+        "(the bag's topics carry K, not the camera-to-base extrinsics)"
+    )
 
 
 class BagSource:
     """Paired RGB-D frames of a bag, in recorded order (see the module docstring)."""
 
-    def __init__(self, path: str, *, rgb_topic: str = RGB_TOPIC, depth_topic: str = DEPTH_TOPIC,
-                 info_topic: str = INFO_TOPIC, max_skew_s: float = 0.02, source_id: str | None = None):
+    def __init__(
+        self,
+        path: str,
+        *,
+        rgb_topic: str = RGB_TOPIC,
+        depth_topic: str = DEPTH_TOPIC,
+        info_topic: str = INFO_TOPIC,
+        max_skew_s: float = 0.02,
+        source_id: str | None = None,
+    ):
         if not os.path.exists(path):
-            raise FileNotFoundError(f"{path}: no such bag (a rosbag2 folder, an .mcap or a .bag file)")
+            raise FileNotFoundError(
+                f"{path}: no such bag (a rosbag2 folder, an .mcap or a .bag file)"
+            )
         self.path, self.max_skew_s = path, float(max_skew_s)
         self.camera = _camera_near(path)
         self.source_id = source_id or self.camera["source_id"]
@@ -96,7 +112,9 @@ class BagSource:
         missing = [t for k, t in self.topics.items() if k != "info" and t not in present]
         if missing:
             self.reader.close()
-            raise BagError(f"{path}: topics {missing} are not in the bag (it has {sorted(present)})")
+            raise BagError(
+                f"{path}: topics {missing} are not in the bag (it has {sorted(present)})"
+            )
         conns = [c for c in self.reader.connections if c.topic in self.topics.values()]
         self._messages = self.reader.messages(connections=conns)
         self.K = self.camera["K"]
@@ -124,7 +142,9 @@ class BagSource:
             if conn.topic == self.topics["info"]:
                 K = np.asarray(msg.k, np.float64).reshape(3, 3)
                 if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-                    raise BagError(f"{where}: camera info k = {K.ravel().tolist()} is not a pinhole K")
+                    raise BagError(
+                        f"{where}: camera info k = {K.ravel().tolist()} is not a pinhole K"
+                    )
                 self.K = K
                 continue
             kind = "rgb" if conn.topic == self.topics["rgb"] else "depth"
@@ -134,9 +154,17 @@ class BagSource:
                 t, rgb, depth = pair
                 k = self._next_id
                 self._next_id += 1
-                return SensorFrame(rgb=rgb, depth=depth, K=self.K, T_base_cam=self.camera["T_base_cam"],
-                                   timestamp=float(now), frame_id=k, source_id=self.source_id,
-                                   name=f"{self.path} frame {k} @ {t:.6f} s", extras={"stamp_s": t})
+                return SensorFrame(
+                    rgb=rgb,
+                    depth=depth,
+                    K=self.K,
+                    T_base_cam=self.camera["T_base_cam"],
+                    timestamp=float(now),
+                    frame_id=k,
+                    source_id=self.source_id,
+                    name=f"{self.path} frame {k} @ {t:.6f} s",
+                    extras={"stamp_s": t},
+                )
         self.unpaired += len(self._pending["rgb"]) + len(self._pending["depth"])
         self._pending = {"rgb": [], "depth": []}
         return None

@@ -113,15 +113,17 @@ class Tracks:
     tracks: tuple[Track, ...] = ()
     next_id: int = 0
     counts: Mapping[str, int] = dataclasses.field(
-        default_factory=lambda: {"gated": 0, "born": 0, "confirmed": 0, "died": 0})
+        default_factory=lambda: {"gated": 0, "born": 0, "confirmed": 0, "died": 0}
+    )
 
 
 def _z(box: np.ndarray) -> np.ndarray:
     return np.array([box[0], box[1], box[2], box[3], np.cos(2 * box[4]), np.sin(2 * box[4])])
 
 
-def association_cost(tracks: tuple[Track, ...], dets: Detections,
-                     cfg: ml_collections.ConfigDict) -> tuple[np.ndarray, np.ndarray]:
+def association_cost(
+    tracks: tuple[Track, ...], dets: Detections, cfg: ml_collections.ConfigDict
+) -> tuple[np.ndarray, np.ndarray]:
     """(cost ``[T, D]``, allowed ``[T, D] bool``) of pairing tracks with detections (see module doc)."""
     if not tracks or not len(dets):
         return np.zeros((len(tracks), len(dets))), np.zeros((len(tracks), len(dets)), bool)
@@ -135,8 +137,9 @@ def association_cost(tracks: tuple[Track, ...], dets: Detections,
     return cost, allowed
 
 
-def associate(tracks: tuple[Track, ...], dets: Detections,
-              cfg: ml_collections.ConfigDict) -> list[tuple[int, int]]:
+def associate(
+    tracks: tuple[Track, ...], dets: Detections, cfg: ml_collections.ConfigDict
+) -> list[tuple[int, int]]:
     """Minimum-cost (track index, detection index) pairs among the allowed ones."""
     cost, allowed = association_cost(tracks, dets, cfg)
     if not allowed.any():
@@ -145,37 +148,80 @@ def associate(tracks: tuple[Track, ...], dets: Detections,
     return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if allowed[r, c]]
 
 
-def _matched(t: Track, box: np.ndarray, cls: int, score: float, frame_id: int,
-             lam: float, cfg: ml_collections.ConfigDict) -> Track:
+def _matched(
+    t: Track,
+    box: np.ndarray,
+    cls: int,
+    score: float,
+    frame_id: int,
+    lam: float,
+    cfg: ml_collections.ConfigDict,
+) -> Track:
     g = (1.0 - lam) * score
     votes = {c: lam * v for c, v in t.votes.items()}
     votes[cls] = votes.get(cls, 0.0) + g
     hits = t.hits + 1
     return dataclasses.replace(
-        t, sums=lam * t.sums + g * _z(box), weight=lam * t.weight + g, votes=votes,
+        t,
+        sums=lam * t.sums + g * _z(box),
+        weight=lam * t.weight + g,
+        votes=votes,
         presence=lam * t.presence + (1.0 - lam) * score,
-        presence_weight=lam * t.presence_weight + (1.0 - lam), hits=hits, misses=0,
-        confirmed=t.confirmed or hits >= cfg.birth_hits, frame_id=frame_id,
-        detection=np.array(box, np.float64), detection_score=float(score))
+        presence_weight=lam * t.presence_weight + (1.0 - lam),
+        hits=hits,
+        misses=0,
+        confirmed=t.confirmed or hits >= cfg.birth_hits,
+        frame_id=frame_id,
+        detection=np.array(box, np.float64),
+        detection_score=float(score),
+    )
 
 
 def _missed(t: Track, frame_id: int, lam: float) -> Track:
     return dataclasses.replace(
-        t, presence=lam * t.presence, presence_weight=lam * t.presence_weight + (1.0 - lam),
-        misses=t.misses + 1, frame_id=frame_id, detection=None, detection_score=0.0)
+        t,
+        presence=lam * t.presence,
+        presence_weight=lam * t.presence_weight + (1.0 - lam),
+        misses=t.misses + 1,
+        frame_id=frame_id,
+        detection=None,
+        detection_score=0.0,
+    )
 
 
-def _born(track_id: int, box: np.ndarray, cls: int, score: float, frame_id: int,
-          lam: float, cfg: ml_collections.ConfigDict) -> Track:
+def _born(
+    track_id: int,
+    box: np.ndarray,
+    cls: int,
+    score: float,
+    frame_id: int,
+    lam: float,
+    cfg: ml_collections.ConfigDict,
+) -> Track:
     g = (1.0 - lam) * score
-    return Track(track_id=track_id, sums=g * _z(box), weight=g, votes={cls: g},
-                 presence=(1.0 - lam) * score, presence_weight=1.0 - lam, hits=1, misses=0,
-                 confirmed=cfg.birth_hits <= 1, frame_id=frame_id,
-                 detection=np.array(box, np.float64), detection_score=float(score))
+    return Track(
+        track_id=track_id,
+        sums=g * _z(box),
+        weight=g,
+        votes={cls: g},
+        presence=(1.0 - lam) * score,
+        presence_weight=1.0 - lam,
+        hits=1,
+        misses=0,
+        confirmed=cfg.birth_hits <= 1,
+        frame_id=frame_id,
+        detection=np.array(box, np.float64),
+        detection_score=float(score),
+    )
 
 
-def update(state: Tracks, dets: Detections, frame_id: int, cfg: ml_collections.ConfigDict,
-           retention_threshold: float | None = None) -> Tracks:
+def update(
+    state: Tracks,
+    dets: Detections,
+    frame_id: int,
+    cfg: ml_collections.ConfigDict,
+    retention_threshold: float | None = None,
+) -> Tracks:
     """One frame of Eq. 15: gate by ξ, associate, update, miss, birth, confirm, death.
 
     ``retention_threshold``: the live ξ from the feedback state (default
@@ -194,7 +240,9 @@ def update(state: Tracks, dets: Detections, frame_id: int, cfg: ml_collections.C
     for i, t in enumerate(state.tracks):
         if i in pairs:
             j = pairs[i]
-            new = _matched(t, kept.boxes[j], int(kept.cls[j]), float(kept.score[j]), frame_id, lam, cfg)
+            new = _matched(
+                t, kept.boxes[j], int(kept.cls[j]), float(kept.score[j]), frame_id, lam, cfg
+            )
             counts["confirmed"] += int(new.confirmed and not t.confirmed)
             out.append(new)
             continue
@@ -207,7 +255,9 @@ def update(state: Tracks, dets: Detections, frame_id: int, cfg: ml_collections.C
     for j in range(len(kept)):
         if j in used:
             continue
-        new = _born(next_id, kept.boxes[j], int(kept.cls[j]), float(kept.score[j]), frame_id, lam, cfg)
+        new = _born(
+            next_id, kept.boxes[j], int(kept.cls[j]), float(kept.score[j]), frame_id, lam, cfg
+        )
         counts["born"] += 1
         counts["confirmed"] += int(new.confirmed)
         out.append(new)

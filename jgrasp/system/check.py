@@ -64,8 +64,14 @@ class Verdict:
     grasp: packet_lib.BaseGrasp | None = None
 
 
-def check_track(track: Track, depth: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray,
-                cfg: ml_collections.ConfigDict, min_score: float | None = None) -> Verdict:
+def check_track(
+    track: Track,
+    depth: np.ndarray,
+    K: np.ndarray,
+    T_base_cam: np.ndarray,
+    cfg: ml_collections.ConfigDict,
+    min_score: float | None = None,
+) -> Verdict:
     """Applies the rules of the module docstring to ``track`` on this frame.
 
     ``depth [H, W]`` float m along the optical axis (0 or NaN = no reading),
@@ -96,7 +102,10 @@ def check_track(track: Track, depth: np.ndarray, K: np.ndarray, T_base_cam: np.n
     lo, hi = np.asarray(cfg.workspace_min, np.float64), np.asarray(cfg.workspace_max, np.float64)
     if not (np.all(grasp.position >= lo) and np.all(grasp.position <= hi)):
         return Verdict(Reason.OUTSIDE_WORKSPACE)
-    if grasp.opening + 2 * cfg.finger_clearance_m > cfg.stroke_max_m or grasp.opening < cfg.stroke_min_m:
+    if (
+        grasp.opening + 2 * cfg.finger_clearance_m > cfg.stroke_max_m
+        or grasp.opening < cfg.stroke_min_m
+    ):
         return Verdict(Reason.OUTSIDE_STROKE)
     return Verdict(Reason.RELEASED, grasp)
 

@@ -71,7 +71,9 @@ def get_config() -> ml_collections.ConfigDict:
     r.rate_hz = 0.0  # camera rate; 0 = as fast as possible (one frame per tick)
     r.max_frames = 200  # frames read before the run ends (0 = until the source ends)
     r.drain_s = 2.0  # after the last frame, how long to wait for feedback on packets in flight
-    r.zmq_pub = ""  # e.g. "tcp://127.0.0.1:5556": publish packets there (JSON frames); "" = no transport
+    r.zmq_pub = (
+        ""  # e.g. "tcp://127.0.0.1:5556": publish packets there (JSON frames); "" = no transport
+    )
     r.zmq_feedback = ""  # e.g. "tcp://127.0.0.1:5557": PULL socket for executor feedback
     # Best-first cap on one frame's packets; 0 = none, except with the synthetic cell, where 0 means
     # cell.executions_per_frame (it takes no more per frame).
@@ -82,12 +84,18 @@ def get_config() -> ml_collections.ConfigDict:
 
     # The closed-loop synthetic cell (jgrasp.system.sources.SyntheticCell).
     e = c.cell = ml_collections.ConfigDict()
-    e.scenario = ""  # one of vocabulary.SCENARIOS, or "" = the generator's scenario of each scene index
-    e.first_scene = -1  # generator scene index the cell starts from; -1 = the first after the dataset
+    e.scenario = (
+        ""  # one of vocabulary.SCENARIOS, or "" = the generator's scenario of each scene index
+    )
+    e.first_scene = (
+        -1
+    )  # generator scene index the cell starts from; -1 = the first after the dataset
     e.max_scenes = 0  # scenes before the source ends (0 = no limit)
     e.max_attempts_per_scene = 12  # executions before the cell moves on to the next scene
     e.max_idle_frames = 20  # frames without an execution before the cell moves on to the next scene
-    e.executions_per_frame = 1  # packets of one frame executed (best score first); the rest "skipped"
+    e.executions_per_frame = (
+        1  # packets of one frame executed (best score first); the rest "skipped"
+    )
     e.camera_jitter_m = 0.001  # σ of the camera eye/target jitter per frame, m
     e.settle_s = 0.3  # simulated seconds the scene settles after each execution
     e.truth = False  # attach the generator's labels of each render to the frame (oracle stand-ins)

@@ -73,18 +73,27 @@ def system_cost(stats: RunStats, cfg: ml_collections.ConfigDict) -> dict[str, fl
     if len(stats.inference_s) == 0:
         raise ValueError("system cost needs at least one inference latency")
     if stats.succeeded > stats.executed or stats.called > stats.released:
-        raise ValueError(f"inconsistent counts: {stats.succeeded} successes of {stats.executed} "
-                         f"executed, {stats.called} called of {stats.released} released")
+        raise ValueError(
+            f"inconsistent counts: {stats.succeeded} successes of {stats.executed} "
+            f"executed, {stats.called} called of {stats.released} released"
+        )
     w = np.asarray(cfg.weights, np.float64)
     if w.shape != (4,) or (w < 0).any() or w.sum() <= 0:
-        raise ValueError(f"config.system.cost.weights must be 4 non-negative numbers, got {cfg.weights}")
-    out = {"t_inf_s": float(np.mean(stats.inference_s)),
-           "sigma_fb_s": jitter_s(stats.feedback_times_s),
-           "p_succ": _rate(stats.succeeded, stats.executed),
-           "r_call": _rate(stats.called, stats.released)}
-    terms = {"term_latency": saturate(out["t_inf_s"], cfg.latency_ref_s),
-             "term_jitter": saturate(out["sigma_fb_s"], cfg.jitter_ref_s),
-             "term_failure": 1.0 - out["p_succ"], "term_dead_call": 1.0 - out["r_call"]}
+        raise ValueError(
+            f"config.system.cost.weights must be 4 non-negative numbers, got {cfg.weights}"
+        )
+    out = {
+        "t_inf_s": float(np.mean(stats.inference_s)),
+        "sigma_fb_s": jitter_s(stats.feedback_times_s),
+        "p_succ": _rate(stats.succeeded, stats.executed),
+        "r_call": _rate(stats.called, stats.released),
+    }
+    terms = {
+        "term_latency": saturate(out["t_inf_s"], cfg.latency_ref_s),
+        "term_jitter": saturate(out["sigma_fb_s"], cfg.jitter_ref_s),
+        "term_failure": 1.0 - out["p_succ"],
+        "term_dead_call": 1.0 - out["r_call"],
+    }
     out.update(terms)
     out["J_sys"] = float(np.dot(w / w.sum(), list(terms.values())))
     return out

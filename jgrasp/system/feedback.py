@@ -47,12 +47,15 @@ class FeedbackState:
 
 def initial_state(system_cfg: ml_collections.ConfigDict) -> FeedbackState:
     """The configured thresholds (``check.min_score``, ``buffer.retention_threshold``), no boost."""
-    return FeedbackState(score_threshold=float(system_cfg.check.min_score),
-                         retention_threshold=float(system_cfg.buffer.retention_threshold))
+    return FeedbackState(
+        score_threshold=float(system_cfg.check.min_score),
+        retention_threshold=float(system_cfg.buffer.retention_threshold),
+    )
 
 
-def apply(cfg: ml_collections.ConfigDict, state: FeedbackState, result: str,
-          source: str = "cam0") -> tuple[FeedbackState, dict[str, tuple[float, float]]]:
+def apply(
+    cfg: ml_collections.ConfigDict, state: FeedbackState, result: str, source: str = "cam0"
+) -> tuple[FeedbackState, dict[str, tuple[float, float]]]:
     """One executor result -> (new state, ``{quantity: (old, new)}`` for what changed).
 
     ``cfg``: ``config.system.feedback``; ``result``: one of :data:`RESULTS`;
@@ -65,9 +68,14 @@ def apply(cfg: ml_collections.ConfigDict, state: FeedbackState, result: str,
     new = FeedbackState(
         score_threshold=float(np.clip(state.score_threshold + d_score, *cfg.score_range)),
         retention_threshold=float(np.clip(state.retention_threshold + d_xi, *cfg.retention_range)),
-        priority_boost={**state.priority_boost,
-                        source: float(np.clip(old_boost + d_boost, 0.0, cfg.priority_boost_max))})
-    pairs = {"score_threshold": (state.score_threshold, new.score_threshold),
-             "retention_threshold": (state.retention_threshold, new.retention_threshold),
-             f"priority_boost[{source}]": (old_boost, new.priority_boost[source])}
+        priority_boost={
+            **state.priority_boost,
+            source: float(np.clip(old_boost + d_boost, 0.0, cfg.priority_boost_max)),
+        },
+    )
+    pairs = {
+        "score_threshold": (state.score_threshold, new.score_threshold),
+        "retention_threshold": (state.retention_threshold, new.retention_threshold),
+        f"priority_boost[{source}]": (old_boost, new.priority_boost[source]),
+    }
     return new, {k: v for k, v in pairs.items() if v[0] != v[1]}

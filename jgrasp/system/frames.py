@@ -40,11 +40,17 @@ def check_frame(f: SensorFrame) -> None:
     name = f.name or f"{f.source_id} frame {f.frame_id}"
     rgb, depth = np.asarray(f.rgb), np.asarray(f.depth)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise ValueError(f"{name}: expected an RGB image [H, W, 3] uint8, got {rgb.dtype} {rgb.shape}")
+        raise ValueError(
+            f"{name}: expected an RGB image [H, W, 3] uint8, got {rgb.dtype} {rgb.shape}"
+        )
     if depth.shape != rgb.shape[:2]:
-        raise ValueError(f"{name}: depth is {depth.shape}, the image {rgb.shape[:2]}: they must match")
+        raise ValueError(
+            f"{name}: depth is {depth.shape}, the image {rgb.shape[:2]}: they must match"
+        )
     if np.shape(f.K) != (3, 3) or np.shape(f.T_base_cam) != (4, 4):
-        raise ValueError(f"{name}: K must be [3, 3] and T_base_cam [4, 4], got {np.shape(f.K)} and "
-                         f"{np.shape(f.T_base_cam)}")
+        raise ValueError(
+            f"{name}: K must be [3, 3] and T_base_cam [4, 4], got {np.shape(f.K)} and "
+            f"{np.shape(f.T_base_cam)}"
+        )
     if not (np.isfinite(f.K).all() and np.isfinite(f.T_base_cam).all()):
         raise ValueError(f"{name}: K or T_base_cam holds NaN or inf")

@@ -31,7 +31,9 @@ class TruthTap:
         f = self.cell.read(now)
         if f is not None:
             self.truth[f.name] = f.extras["truth"]
-            self.frames.append({"frame_id": f.frame_id, "parts": f.extras["parts"], "scene": f.extras["scene"]})
+            self.frames.append(
+                {"frame_id": f.frame_id, "parts": f.extras["parts"], "scene": f.extras["scene"]}
+            )
             while len(self.truth) > self.keep:
                 self.truth.popitem(last=False)
         return f
@@ -53,6 +55,10 @@ class OraclePredictor:
             if obj not in best or t["quality"][i] > t["quality"][best[obj]]:
                 best[obj] = i
         idx = np.array(sorted(best.values()), np.int64)
-        g = np.asarray(t["grasps"], np.float64).reshape(-1, 5)[idx] if len(idx) else np.zeros((0, 5))
+        g = (
+            np.asarray(t["grasps"], np.float64).reshape(-1, 5)[idx]
+            if len(idx)
+            else np.zeros((0, 5))
+        )
         cls = t["cls"][idx] if len(idx) else np.zeros(0, np.int64)
         return Detections(g, cls, np.full(len(idx), 0.9), PART_CLASSES)

@@ -93,10 +93,19 @@ JSON_SCHEMA: dict = {
     "additionalProperties": False,
     "required": [f.name for f in dataclasses.fields(TaskPacket)],
     "properties": {
-        "position": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3,
-                     "description": "grasp centre (x, y, z) in the robot base frame, m"},
-        "yaw": {"type": "number", "minimum": -np.pi / 2, "exclusiveMaximum": np.pi / 2,
-                "description": "closing direction from base +x towards +y, rad, π-periodic"},
+        "position": {
+            "type": "array",
+            "items": {"type": "number"},
+            "minItems": 3,
+            "maxItems": 3,
+            "description": "grasp centre (x, y, z) in the robot base frame, m",
+        },
+        "yaw": {
+            "type": "number",
+            "minimum": -np.pi / 2,
+            "exclusiveMaximum": np.pi / 2,
+            "description": "closing direction from base +x towards +y, rad, π-periodic",
+        },
         "opening": {"type": "number", "exclusiveMinimum": 0, "description": "jaw opening, m"},
         "cls": {"type": "integer", "minimum": 0, "description": "class index"},
         "class_name": {"type": "string"},
@@ -117,20 +126,27 @@ def _check_value(name: str, value, spec: Mapping) -> None:
         raise PacketError(f"task packet field {name!r}: expected {kind}, got {value!r}")
     if kind == "array":
         if not spec["minItems"] <= len(value) <= spec["maxItems"]:
-            raise PacketError(f"task packet field {name!r}: expected {spec['minItems']} items, "
-                              f"got {len(value)}")
+            raise PacketError(
+                f"task packet field {name!r}: expected {spec['minItems']} items, got {len(value)}"
+            )
         for i, item in enumerate(value):
             _check_value(f"{name}[{i}]", item, spec["items"])
         return
     if kind in ("number", "integer") and not np.isfinite(value):
         raise PacketError(f"task packet field {name!r} is not finite: {value!r}")
-    bounds = (("minimum", np.less), ("maximum", np.greater),
-              ("exclusiveMinimum", np.less_equal), ("exclusiveMaximum", np.greater_equal))
+    bounds = (
+        ("minimum", np.less),
+        ("maximum", np.greater),
+        ("exclusiveMinimum", np.less_equal),
+        ("exclusiveMaximum", np.greater_equal),
+    )
     for key, out_of_range in bounds:
         if key in spec and out_of_range(value, spec[key]):
             raise PacketError(f"task packet field {name!r} = {value!r} violates {key} {spec[key]}")
     if "const" in spec and value != spec["const"]:
-        raise PacketError(f"task packet field {name!r} = {value!r}, this reader knows {spec['const']}")
+        raise PacketError(
+            f"task packet field {name!r} = {value!r}, this reader knows {spec['const']}"
+        )
 
 
 def validate(d: Mapping) -> None:
@@ -175,23 +191,42 @@ def yaw_of(closing) -> float:
     return float(geometry.wrap_angle(np.arctan2(c[1], c[0])))
 
 
-def to_base(box_px, depth: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray,
-            patch: int = 2) -> BaseGrasp:
+def to_base(
+    box_px, depth: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray, patch: int = 2
+) -> BaseGrasp:
     """Eq. 16: a pixel grasp ``[5]`` (cx, cy, w, h px, θ rad) + depth ``[H, W]`` m -> :class:`BaseGrasp`.
 
     ``K [3, 3]`` intrinsics (px), ``T_base_cam [4, 4]`` camera -> base (m).
     Raises ``ValueError`` where no valid depth lies within ``patch`` px of the centre
     (:mod:`jgrasp.system.check` turns that into a counted reason before it gets here).
     """
-    centre, closing, opening, jaw = cam_lib.pixels_to_grasp_pose(box_px, depth, K, T_base_cam,
-                                                                 patch=patch)
-    return BaseGrasp(position=centre, closing=closing, yaw=yaw_of(closing), opening=opening, jaw=jaw)
+    centre, closing, opening, jaw = cam_lib.pixels_to_grasp_pose(
+        box_px, depth, K, T_base_cam, patch=patch
+    )
+    return BaseGrasp(
+        position=centre, closing=closing, yaw=yaw_of(closing), opening=opening, jaw=jaw
+    )
 
 
-def make_packet(grasp: BaseGrasp, *, cls: int, class_name: str, score: float, timestamp: float,
-                track_id: int, frame_id: int) -> TaskPacket:
+def make_packet(
+    grasp: BaseGrasp,
+    *,
+    cls: int,
+    class_name: str,
+    score: float,
+    timestamp: float,
+    track_id: int,
+    frame_id: int,
+) -> TaskPacket:
     """Packs a base-frame grasp and its track's class, score and ids (see :class:`TaskPacket`)."""
-    return TaskPacket(position=tuple(float(v) for v in grasp.position), yaw=float(grasp.yaw),
-                      opening=float(grasp.opening), cls=int(cls),
-                      class_name=str(class_name), score=float(np.clip(score, 0.0, 1.0)),
-                      timestamp=float(timestamp), track_id=int(track_id), frame_id=int(frame_id))
+    return TaskPacket(
+        position=tuple(float(v) for v in grasp.position),
+        yaw=float(grasp.yaw),
+        opening=float(grasp.opening),
+        cls=int(cls),
+        class_name=str(class_name),
+        score=float(np.clip(score, 0.0, 1.0)),
+        timestamp=float(timestamp),
+        track_id=int(track_id),
+        frame_id=int(frame_id),
+    )

@@ -58,10 +58,19 @@ from jgrasp.system.stream import system_config_of
 matplotlib.use("Agg")  # files only
 import matplotlib.pyplot as plt  # noqa: E402  (after the headless backend is chosen)
 
-STAGES = (("pre_s", "pre-processing"), ("infer_s", "inference"), ("post_s", "decode + NMS"),
-          ("packaging_s", "packaging"), ("total_s", "total"))
-ABLATIONS = (("full system", {}), ("no temporal buffer", {"use_buffer": False}),
-             ("no consistency check", {"use_check": False}), ("no feedback", {"use_feedback": False}))
+STAGES = (
+    ("pre_s", "pre-processing"),
+    ("infer_s", "inference"),
+    ("post_s", "decode + NMS"),
+    ("packaging_s", "packaging"),
+    ("total_s", "total"),
+)
+ABLATIONS = (
+    ("full system", {}),
+    ("no temporal buffer", {"use_buffer": False}),
+    ("no consistency check", {"use_check": False}),
+    ("no feedback", {"use_feedback": False}),
+)
 
 
 def cpu_name() -> str:
@@ -94,8 +103,16 @@ def _cell_run(config, cfg, predictor, out_dir: str, frames: int, oracle: bool = 
     cell = sources.SyntheticCell(config.scenes, fingerprint.root_seed(config), cfg.cell)
     source = oracle_lib.TruthTap(cell) if oracle else cell
     predictor = oracle_lib.OraclePredictor(source) if oracle else predictor
-    return runner.run(source, predictor, cfg, out_dir, executors=[cell], max_frames=frames,
-                      drain_s=0.0, progress=False)
+    return runner.run(
+        source,
+        predictor,
+        cfg,
+        out_dir,
+        executors=[cell],
+        max_frames=frames,
+        drain_s=0.0,
+        progress=False,
+    )
 
 
 def _warm_up(predictor, config, cfg) -> None:
@@ -113,33 +130,48 @@ def loop_metrics(res: runner.RunResult) -> dict:
     cell = s["executors"].get("SyntheticCell", {})
     times = [r["received_s"] for r in res.feedback if r["result"] != runner.SKIPPED]
     jitter = float(np.std(np.diff(times))) if len(times) >= 3 else None
-    return {"frames": s["frames_processed"], "packets": s["packets"], "executed": s["executed"],
-            "jitter_ms": None if jitter is None else 1e3 * jitter, "cache_hit_rate": s["cache_hit_rate"],
-            "call_success_rate": s["executed"] / s["packets"] if s["packets"] else 0.0,
-            "task_success_rate": cell.get("task_success_rate", 0.0),
-            "longest_success_streak": cell.get("longest_success_streak", 0),
-            "J_sys": None if s["cost"] is None else s["cost"]["J_sys"]}
+    return {
+        "frames": s["frames_processed"],
+        "packets": s["packets"],
+        "executed": s["executed"],
+        "jitter_ms": None if jitter is None else 1e3 * jitter,
+        "cache_hit_rate": s["cache_hit_rate"],
+        "call_success_rate": s["executed"] / s["packets"] if s["packets"] else 0.0,
+        "task_success_rate": cell.get("task_success_rate", 0.0),
+        "longest_success_streak": cell.get("longest_success_streak", 0),
+        "J_sys": None if s["cost"] is None else s["cost"]["J_sys"],
+    }
 
 
 def _fmt(v, pct=False, digits=1) -> str:
     if v is None:
         return "n/a"
-    return f"{100 * v:.{digits}f} %" if pct else (f"{v:.{digits}f}" if isinstance(v, float) else str(v))
+    return (
+        f"{100 * v:.{digits}f} %"
+        if pct
+        else (f"{v:.{digits}f}" if isinstance(v, float) else str(v))
+    )
 
 
 def _loop_table(rows: dict[str, dict], first: str, cost: bool) -> list[str]:
-    head = (f"| {first} | frames | packets | executed | jitter σ_fb (ms) | cache hit rate | call success | "
-            "task success | longest streak |" + (" J_sys |" if cost else ""))
+    head = (
+        f"| {first} | frames | packets | executed | jitter σ_fb (ms) | cache hit rate | call success | "
+        "task success | longest streak |" + (" J_sys |" if cost else "")
+    )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for name, m in rows.items():
-        lines.append(f"| {name} | {m['frames']} | {m['packets']} | {m['executed']} | {_fmt(m['jitter_ms'])} | "
-                     f"{_fmt(m['cache_hit_rate'], True)} | {_fmt(m['call_success_rate'], True)} | "
-                     f"{_fmt(m['task_success_rate'], True)} | {m['longest_success_streak']} |"
-                     + (f" {_fmt(m['J_sys'], digits=3)} |" if cost else ""))
+        lines.append(
+            f"| {name} | {m['frames']} | {m['packets']} | {m['executed']} | {_fmt(m['jitter_ms'])} | "
+            f"{_fmt(m['cache_hit_rate'], True)} | {_fmt(m['call_success_rate'], True)} | "
+            f"{_fmt(m['task_success_rate'], True)} | {m['longest_success_streak']} |"
+            + (f" {_fmt(m['J_sys'], digits=3)} |" if cost else "")
+        )
     return lines
 
 
-def _plots(out: str, latency_runs: dict[str, runner.RunResult], overload: runner.RunResult | None) -> list[str]:
+def _plots(
+    out: str, latency_runs: dict[str, runner.RunResult], overload: runner.RunResult | None
+) -> list[str]:
     written = []
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for name, res in latency_runs.items():
@@ -168,8 +200,13 @@ def _plots(out: str, latency_runs: dict[str, runner.RunResult], overload: runner
     return written
 
 
-def system_report_for_config(config: ml_collections.ConfigDict, *, ckpt: str | None = None,
-                             onnx_path: str | None = None, out: str | None = None) -> dict:
+def system_report_for_config(
+    config: ml_collections.ConfigDict,
+    *,
+    ckpt: str | None = None,
+    onnx_path: str | None = None,
+    out: str | None = None,
+) -> dict:
     """Measures and writes Tables 5-7 and the overload run (module docstring); returns the JSON."""
     cfg = system_config_of(config)
     rep = cfg.report
@@ -189,33 +226,70 @@ def system_report_for_config(config: ml_collections.ConfigDict, *, ckpt: str | N
     for name, predictor in backends.items():
         c = _cell_cfg(cfg, "")
         _warm_up(predictor, config, c)
-        res = _cell_run(config, c, predictor, os.path.join(out, "runs", f"latency-{name}"), int(rep.latency_frames))
+        res = _cell_run(
+            config,
+            c,
+            predictor,
+            os.path.join(out, "runs", f"latency-{name}"),
+            int(rep.latency_frames),
+        )
         latency_runs[name] = res
-        t5[name] = {k: {q: 1e3 * res.summary["latency_s"][k].get(q, float("nan")) for q in ("p50", "p95", "p99")}
-                    for k, _ in STAGES}
+        t5[name] = {
+            k: {
+                q: 1e3 * res.summary["latency_s"][k].get(q, float("nan"))
+                for q in ("p50", "p95", "p99")
+            }
+            for k, _ in STAGES
+        }
         bar.update(1)
     for scenario in SCENARIOS:
-        res = _cell_run(config, _cell_cfg(cfg, scenario), primary, os.path.join(out, "runs", f"scenario-{scenario}"),
-                        int(rep.cycles))
+        res = _cell_run(
+            config,
+            _cell_cfg(cfg, scenario),
+            primary,
+            os.path.join(out, "runs", f"scenario-{scenario}"),
+            int(rep.cycles),
+        )
         t6[scenario] = loop_metrics(res)
         bar.update(1)
-        res = _cell_run(config, _cell_cfg(cfg, scenario), None,
-                        os.path.join(out, "runs", f"labels-{scenario}"), int(rep.cycles), oracle=True)
+        res = _cell_run(
+            config,
+            _cell_cfg(cfg, scenario),
+            None,
+            os.path.join(out, "runs", f"labels-{scenario}"),
+            int(rep.cycles),
+            oracle=True,
+        )
         t6_labels[scenario] = loop_metrics(res)
         bar.update(1)
     for name, switches in ABLATIONS:
-        res = _cell_run(config, _cell_cfg(cfg, "", **switches), primary,
-                        os.path.join(out, "runs", "ablation-" + name.replace(" ", "-")), int(rep.ablation_frames))
+        res = _cell_run(
+            config,
+            _cell_cfg(cfg, "", **switches),
+            primary,
+            os.path.join(out, "runs", "ablation-" + name.replace(" ", "-")),
+            int(rep.ablation_frames),
+        )
         t7[name] = loop_metrics(res)
         bar.update(1)
     overload = _overload(config, cfg, primary, latency_runs[primary_name], out)
     bar.update(1)
     bar.close()
-    result = {"experiment": config.get("name", ""), "seed": seed, "first_scene": first,
-              "cpu": cpu_name(), "primary_backend": primary_name, "table5_ms": t5, "table6": t6, "table6_labels": t6_labels,
-              "table7": t7,
-              "overload": overload["summary"], "latency_frames": int(rep.latency_frames),
-              "cycles": int(rep.cycles), "ablation_frames": int(rep.ablation_frames)}
+    result = {
+        "experiment": config.get("name", ""),
+        "seed": seed,
+        "first_scene": first,
+        "cpu": cpu_name(),
+        "primary_backend": primary_name,
+        "table5_ms": t5,
+        "table6": t6,
+        "table6_labels": t6_labels,
+        "table7": t7,
+        "overload": overload["summary"],
+        "latency_frames": int(rep.latency_frames),
+        "cycles": int(rep.cycles),
+        "ablation_frames": int(rep.ablation_frames),
+    }
     with open(os.path.join(out, "report.json"), "w", encoding="utf-8") as f:
         json.dump(result, f, indent=2)
     pngs = _plots(out, latency_runs, overload["result"])
@@ -223,7 +297,10 @@ def system_report_for_config(config: ml_collections.ConfigDict, *, ckpt: str | N
     with open(os.path.join(out, "report.md"), "w", encoding="utf-8") as f:
         f.write(md)
     print(md)
-    print(f"written: {os.path.join(out, 'report.md')}, report.json, " + ", ".join(os.path.basename(p) for p in pngs))
+    print(
+        f"written: {os.path.join(out, 'report.md')}, report.json, "
+        + ", ".join(os.path.basename(p) for p in pngs)
+    )
     return result
 
 
@@ -236,51 +313,96 @@ def _overload(config, cfg, predictor, latency_run: runner.RunResult, out: str) -
     finally:
         cell.close()
     # The layer's own time per frame (the predictor and packaging), measured in the latency run.
-    model_s = np.median([r["pre_s"] + r["infer_s"] + r["post_s"] + r["packaging_s"] for r in latency_run.frames])
+    model_s = np.median(
+        [r["pre_s"] + r["infer_s"] + r["post_s"] + r["packaging_s"] for r in latency_run.frames]
+    )
     rate = 2.0 / max(float(model_s), 1e-4)
     every = int(rep.invalid_every)
-    res = runner.run(sources.ReplaySource(frames, invalid_every=every), predictor, c,
-                     os.path.join(out, "runs", "overload"), rate_hz=rate, max_frames=int(rep.overload_frames),
-                     progress=False)
+    res = runner.run(
+        sources.ReplaySource(frames, invalid_every=every),
+        predictor,
+        c,
+        os.path.join(out, "runs", "overload"),
+        rate_hz=rate,
+        max_frames=int(rep.overload_frames),
+        progress=False,
+    )
     s = res.summary
     released = [r["total_s"] for r in res.frames if r["packets"]]
     bad = [p for p in res.packets if every and p.frame_id % every == 0]
-    return {"result": res, "summary": {
-        "frames": s["frames_read"], "processed": s["frames_processed"], "rate_hz": rate,
-        "processing_median_ms": 1e3 * float(model_s), "drops": s["drops"], "queue_max": s["queue"]["max"],
-        "queue_size": s["queue"]["size"], "packets": s["packets"],
-        "p99_total_ms_released": 1e3 * float(np.percentile(released, 99)) if released else None,
-        "p99_total_ms_all": 1e3 * s["latency_s"]["total_s"].get("p99", float("nan")),
-        "packets_from_dropped_depth": len(bad), "depth_invalid": s["reasons"]["depth_invalid"],
-        "invalid_every": every}}
+    return {
+        "result": res,
+        "summary": {
+            "frames": s["frames_read"],
+            "processed": s["frames_processed"],
+            "rate_hz": rate,
+            "processing_median_ms": 1e3 * float(model_s),
+            "drops": s["drops"],
+            "queue_max": s["queue"]["max"],
+            "queue_size": s["queue"]["size"],
+            "packets": s["packets"],
+            "p99_total_ms_released": 1e3 * float(np.percentile(released, 99)) if released else None,
+            "p99_total_ms_all": 1e3 * s["latency_s"]["total_s"].get("p99", float("nan")),
+            "packets_from_dropped_depth": len(bad),
+            "depth_invalid": s["reasons"]["depth_invalid"],
+            "invalid_every": every,
+        },
+    }
 
 
 def _markdown(r: dict, cfg) -> str:
-    lines = [f"# System report: {r['experiment']}", "",
-             f"CPU: {r['cpu']}; seed {r['seed']}, cell scenes from index {r['first_scene']}; "
-             f"Tables 6-7 and the overload run use {r['primary_backend']}.", "",
-             f"## Table 5: latency (ms), {r['latency_frames']} frames per backend, mixed scenarios", "",
-             "| backend | " + " | ".join(f"{label} p50 / p95 / p99" for _, label in STAGES) + " |",
-             "|---|" + "---|" * len(STAGES)]
+    lines = [
+        f"# System report: {r['experiment']}",
+        "",
+        f"CPU: {r['cpu']}; seed {r['seed']}, cell scenes from index {r['first_scene']}; "
+        f"Tables 6-7 and the overload run use {r['primary_backend']}.",
+        "",
+        f"## Table 5: latency (ms), {r['latency_frames']} frames per backend, mixed scenarios",
+        "",
+        "| backend | " + " | ".join(f"{label} p50 / p95 / p99" for _, label in STAGES) + " |",
+        "|---|" + "---|" * len(STAGES),
+    ]
     for name, row in r["table5_ms"].items():
-        lines.append(f"| {name} | " + " | ".join(
-            f"{row[k]['p50']:.1f} / {row[k]['p95']:.1f} / {row[k]['p99']:.1f}" for k, _ in STAGES) + " |")
+        lines.append(
+            f"| {name} | "
+            + " | ".join(
+                f"{row[k]['p50']:.1f} / {row[k]['p95']:.1f} / {row[k]['p99']:.1f}"
+                for k, _ in STAGES
+            )
+            + " |"
+        )
     lines += ["", f"## Table 6: closed loop per scenario, {r['cycles']} frames each", ""]
     lines += _loop_table(r["table6"], "scenario", cost=False)
-    lines += ["", f"Table 6, labels: the same scenes with the generator's labels as detections (perception "
-              f"upper bound: what the loop, the check and the gripper allow), {r['cycles']} frames each", ""]
+    lines += [
+        "",
+        f"Table 6, labels: the same scenes with the generator's labels as detections (perception "
+        f"upper bound: what the loop, the check and the gripper allow), {r['cycles']} frames each",
+        "",
+    ]
     lines += _loop_table(r["table6_labels"], "scenario", cost=False)
-    lines += ["", f"## Table 7: module ablation, {r['ablation_frames']} frames each, mixed scenarios", ""]
+    lines += [
+        "",
+        f"## Table 7: module ablation, {r['ablation_frames']} frames each, mixed scenarios",
+        "",
+    ]
     lines += _loop_table(r["table7"], "variant", cost=True)
     o = r["overload"]
-    lines += ["", "## Overload", "",
-              f"{o['frames']} frames at {o['rate_hz']:.1f} Hz (2 / the median processing time {o['processing_median_ms']:.1f} ms), "
-              f"every {o['invalid_every']}th with its depth dropped out: {o['processed']} processed, dropped "
-              f"{o['drops']}, queue max {o['queue_max']} of {o['queue_size']}, {o['packets']} packets "
-              f"({o['packets_from_dropped_depth']} from dropped-out depth), p99 total latency "
-              f"{_fmt(o['p99_total_ms_released'])} ms for frames that released packets, "
-              f"{_fmt(o['p99_total_ms_all'])} ms over all processed frames.", ""]
+    lines += [
+        "",
+        "## Overload",
+        "",
+        f"{o['frames']} frames at {o['rate_hz']:.1f} Hz (2 / the median processing time {o['processing_median_ms']:.1f} ms), "
+        f"every {o['invalid_every']}th with its depth dropped out: {o['processed']} processed, dropped "
+        f"{o['drops']}, queue max {o['queue_max']} of {o['queue_size']}, {o['packets']} packets "
+        f"({o['packets_from_dropped_depth']} from dropped-out depth), p99 total latency "
+        f"{_fmt(o['p99_total_ms_released'])} ms for frames that released packets, "
+        f"{_fmt(o['p99_total_ms_all'])} ms over all processed frames.",
+        "",
+    ]
     w = cfg.cost
-    lines += [f"J_sys weights {tuple(w.weights)}, latency reference {w.latency_ref_s} s, jitter reference "
-              f"{w.jitter_ref_s} s (jgrasp.system.cost).", ""]
+    lines += [
+        f"J_sys weights {tuple(w.weights)}, latency reference {w.latency_ref_s} s, jitter reference "
+        f"{w.jitter_ref_s} s (jgrasp.system.cost).",
+        "",
+    ]
     return "\n".join(lines)

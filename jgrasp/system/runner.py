@@ -108,10 +108,16 @@ def parse_feedback(d, where: str = "feedback") -> dict:
     if missing:
         raise FeedbackError(f"{where}: missing fields {missing} in {d}")
     if d["result"] not in (*feedback_lib.RESULTS, SKIPPED):
-        raise FeedbackError(f"{where}: result {d['result']!r} is not one of "
-                            f"{(*feedback_lib.RESULTS, SKIPPED)}")
-    return {**d, "track_id": int(d["track_id"]), "frame_id": int(d["frame_id"]),
-            "source_id": str(d["source_id"]), "result": str(d["result"])}
+        raise FeedbackError(
+            f"{where}: result {d['result']!r} is not one of {(*feedback_lib.RESULTS, SKIPPED)}"
+        )
+    return {
+        **d,
+        "track_id": int(d["track_id"]),
+        "frame_id": int(d["frame_id"]),
+        "source_id": str(d["source_id"]),
+        "result": str(d["result"]),
+    }
 
 
 @dataclasses.dataclass
@@ -137,7 +143,9 @@ def ablated(system_cfg: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     return cfg
 
 
-def _release_unchecked(track: buffer_lib.Track, frame: SensorFrame, patch: int) -> check_lib.Verdict:
+def _release_unchecked(
+    track: buffer_lib.Track, frame: SensorFrame, patch: int
+) -> check_lib.Verdict:
     """The consistency check switched off: only what a packet cannot be made without."""
     if track.detection is None:
         return check_lib.Verdict(check_lib.Reason.NOT_SEEN_THIS_FRAME)
@@ -175,9 +183,14 @@ def _percentiles(values) -> dict:
     v = np.asarray(values, np.float64)
     if not v.size:
         return {"n": 0}
-    return {"n": int(v.size), "mean": float(v.mean()), "p50": float(np.percentile(v, 50)),
-            "p95": float(np.percentile(v, 95)), "p99": float(np.percentile(v, 99)),
-            "max": float(v.max())}
+    return {
+        "n": int(v.size),
+        "mean": float(v.mean()),
+        "p50": float(np.percentile(v, 50)),
+        "p95": float(np.percentile(v, 95)),
+        "p99": float(np.percentile(v, 99)),
+        "max": float(v.max()),
+    }
 
 
 class _Logs:
@@ -185,8 +198,10 @@ class _Logs:
 
     def __init__(self, out_dir: str):
         os.makedirs(out_dir, exist_ok=True)
-        self.files = {k: open(os.path.join(out_dir, f"{k}.jsonl"), "w", encoding="utf-8", buffering=1)  # noqa: SIM115
-                      for k in ("packets", "rejections", "feedback", "frames")}
+        self.files = {
+            k: open(os.path.join(out_dir, f"{k}.jsonl"), "w", encoding="utf-8", buffering=1)  # noqa: SIM115
+            for k in ("packets", "rejections", "feedback", "frames")
+        }
 
     def write(self, kind: str, record: dict) -> None:
         self.files[kind].write(json.dumps(record, sort_keys=True) + "\n")
@@ -196,11 +211,20 @@ class _Logs:
             f.close()
 
 
-def run(source, predictor, system_cfg: ml_collections.ConfigDict, out_dir: str, *,
-        executors: Sequence = (), rate_hz: float = 0.0, max_frames: int | None = None,
-        drain_s: float = 0.0, progress: bool = True,
-        clock: Callable[[], float] = time.perf_counter,
-        sleep: Callable[[float], None] = time.sleep) -> RunResult:
+def run(
+    source,
+    predictor,
+    system_cfg: ml_collections.ConfigDict,
+    out_dir: str,
+    *,
+    executors: Sequence = (),
+    rate_hz: float = 0.0,
+    max_frames: int | None = None,
+    drain_s: float = 0.0,
+    progress: bool = True,
+    clock: Callable[[], float] = time.perf_counter,
+    sleep: Callable[[float], None] = time.sleep,
+) -> RunResult:
     """Runs ``source`` through the online layer until it ends or ``max_frames`` frames were read.
 
     ``system_cfg``: ``config.system`` (:mod:`jgrasp.system.config`); ``rate_hz``:
@@ -228,15 +252,24 @@ def run(source, predictor, system_cfg: ml_collections.ConfigDict, out_dir: str, 
     period = 1.0 / rate_hz if rate_hz > 0 else 0.0
     t0 = clock()
     next_arrival = t0
-    bar = tqdm.tqdm(total=max_frames, desc="stream", unit="frame", disable=not progress,
-                    dynamic_ncols=True)
+    bar = tqdm.tqdm(
+        total=max_frames, desc="stream", unit="frame", disable=not progress, dynamic_ncols=True
+    )
     last_postfix = t0
 
     def reject(frame: SensorFrame, track: buffer_lib.Track, reason: str) -> None:
         reasons[reason] += 1
-        logs.write("rejections", {"frame_id": frame.frame_id, "source_id": frame.source_id,
-                                  "track_id": track.track_id, "reason": reason,
-                                  "score": round(track.score, 4), "hits": track.hits})
+        logs.write(
+            "rejections",
+            {
+                "frame_id": frame.frame_id,
+                "source_id": frame.source_id,
+                "track_id": track.track_id,
+                "reason": reason,
+                "score": round(track.score, 4),
+                "hits": track.hits,
+            },
+        )
 
     def poll(now: float) -> None:
         nonlocal fb
@@ -248,10 +281,15 @@ def run(source, predictor, system_cfg: ml_collections.ConfigDict, out_dir: str, 
                 changed = {}
                 if msg["result"] != SKIPPED:
                     if use_feedback:
-                        fb, changed = feedback_lib.apply(cfg.feedback, fb, msg["result"], msg["source_id"])
+                        fb, changed = feedback_lib.apply(
+                            cfg.feedback, fb, msg["result"], msg["source_id"]
+                        )
                     feedback_times.append(now)
-                rec = {**msg, "received_s": now - t0,
-                       "changed": {k: list(v) for k, v in changed.items()}}
+                rec = {
+                    **msg,
+                    "received_s": now - t0,
+                    "changed": {k: list(v) for k, v in changed.items()},
+                }
                 feedback_records.append(rec)
                 logs.write("feedback", rec)
 
@@ -273,12 +311,26 @@ def run(source, predictor, system_cfg: ml_collections.ConfigDict, out_dir: str, 
                 check_frame(frame)
             except ValueError as e:
                 drops[BAD_FRAME] += 1
-                logs.write("frames", {"frame_id": frame.frame_id, "source_id": frame.source_id,
-                                      "dropped": BAD_FRAME, "error": str(e)})
+                logs.write(
+                    "frames",
+                    {
+                        "frame_id": frame.frame_id,
+                        "source_id": frame.source_id,
+                        "dropped": BAD_FRAME,
+                        "error": str(e),
+                    },
+                )
                 continue
-            queue = schedule_lib.push(queue, schedule_lib.Frame(
-                frame_id=frame.frame_id, timestamp=frame.timestamp, source=frame.source_id, data=frame),
-                cfg.schedule)
+            queue = schedule_lib.push(
+                queue,
+                schedule_lib.Frame(
+                    frame_id=frame.frame_id,
+                    timestamp=frame.timestamp,
+                    source=frame.source_id,
+                    data=frame,
+                ),
+                cfg.schedule,
+            )
             if not period:
                 return
         if max_frames is not None and read >= max_frames:
@@ -306,20 +358,37 @@ def run(source, predictor, system_cfg: ml_collections.ConfigDict, out_dir: str, 
             t1 = clock()
             before = tracks.get(src, buffer_lib.Tracks())
             was_confirmed = {t.track_id for t in before.tracks if t.confirmed}
-            state = buffer_lib.update(before, dets, frame.frame_id, cfg.buffer,
-                                      retention_threshold=fb.retention_threshold)
+            state = buffer_lib.update(
+                before, dets, frame.frame_id, cfg.buffer, retention_threshold=fb.retention_threshold
+            )
             tracks[src] = state
             entered = len(dets) - (state.counts["gated"] - before.counts["gated"])
-            hits = sum(t.detection is not None and t.frame_id == frame.frame_id and t.track_id in was_confirmed
-                       for t in state.tracks)
+            hits = sum(
+                t.detection is not None
+                and t.frame_id == frame.frame_id
+                and t.track_id in was_confirmed
+                for t in state.tracks
+            )
             queue = schedule_lib.report_confidence(queue, src, buffer_lib.confidence(state))
             ready = []
             for track in state.tracks:
-                verdict = (check_lib.check_track(track, frame.depth, frame.K, frame.T_base_cam, cfg.check,
-                                                 min_score=fb.score_threshold) if use_check
-                           else _release_unchecked(track, frame, cfg.check.depth_patch))
+                verdict = (
+                    check_lib.check_track(
+                        track,
+                        frame.depth,
+                        frame.K,
+                        frame.T_base_cam,
+                        cfg.check,
+                        min_score=fb.score_threshold,
+                    )
+                    if use_check
+                    else _release_unchecked(track, frame, cfg.check.depth_patch)
+                )
                 reason = verdict.reason.value
-                if verdict.reason is check_lib.Reason.RELEASED and (src, track.track_id) in in_flight:
+                if (
+                    verdict.reason is check_lib.Reason.RELEASED
+                    and (src, track.track_id) in in_flight
+                ):
                     reason = AWAITING_FEEDBACK
                 if reason == check_lib.Reason.RELEASED.value:
                     ready.append((track, verdict.grasp))
@@ -335,9 +404,14 @@ def run(source, predictor, system_cfg: ml_collections.ConfigDict, out_dir: str, 
                 reasons[check_lib.Reason.RELEASED.value] += 1
                 cls = track.cls
                 pkt = packet_lib.make_packet(
-                    grasp, cls=cls, class_name=names[cls] if cls < len(names) else str(cls),
-                    score=track.score, timestamp=frame.timestamp, track_id=track.track_id,
-                    frame_id=frame.frame_id)
+                    grasp,
+                    cls=cls,
+                    class_name=names[cls] if cls < len(names) else str(cls),
+                    score=track.score,
+                    timestamp=frame.timestamp,
+                    track_id=track.track_id,
+                    frame_id=frame.frame_id,
+                )
                 released.append(pkt)
                 in_flight[(src, track.track_id)] = frame.frame_id
                 logs.write("packets", {**packet_lib.to_dict(pkt), "source_id": src})
@@ -346,11 +420,23 @@ def run(source, predictor, system_cfg: ml_collections.ConfigDict, out_dir: str, 
                 ex.publish(released, frame)
             packets.extend(released)
             t3 = clock()
-            rec = {"frame_id": frame.frame_id, "source_id": src, "t_s": frame.timestamp - t0,
-                   "queue": queue_lengths[-1], "detections": len(dets), "tracks": len(state.tracks),
-                   "buffer_in": entered, "cache_hits": hits,
-                   "packets": len(released), "pre_s": t_pre, "infer_s": t_inf, "post_s": t_post,
-                   "packaging_s": t2 - t1, "total_s": t2 - frame.timestamp, "publish_s": t3 - t2}
+            rec = {
+                "frame_id": frame.frame_id,
+                "source_id": src,
+                "t_s": frame.timestamp - t0,
+                "queue": queue_lengths[-1],
+                "detections": len(dets),
+                "tracks": len(state.tracks),
+                "buffer_in": entered,
+                "cache_hits": hits,
+                "packets": len(released),
+                "pre_s": t_pre,
+                "infer_s": t_inf,
+                "post_s": t_post,
+                "packaging_s": t2 - t1,
+                "total_s": t2 - frame.timestamp,
+                "publish_s": t3 - t2,
+            }
             records.append(rec)
             logs.write("frames", rec)
             poll(clock())
@@ -358,10 +444,14 @@ def run(source, predictor, system_cfg: ml_collections.ConfigDict, out_dir: str, 
             if progress and t2 - last_postfix > 0.5:
                 last_postfix = t2
                 total = [r["total_s"] for r in records[-200:]]
-                bar.set_postfix(fps=f"{len(records) / max(t2 - t0, 1e-9):.1f}",
-                                queue=queue_lengths[-1], p50=f"{1e3 * np.percentile(total, 50):.0f}ms",
-                                p99=f"{1e3 * np.percentile(total, 99):.0f}ms", packets=len(packets),
-                                dropped=sum(queue.counts[k] for k in ("overflow", "stale", "superseded")))
+                bar.set_postfix(
+                    fps=f"{len(records) / max(t2 - t0, 1e-9):.1f}",
+                    queue=queue_lengths[-1],
+                    p50=f"{1e3 * np.percentile(total, 50):.0f}ms",
+                    p99=f"{1e3 * np.percentile(total, 99):.0f}ms",
+                    packets=len(packets),
+                    dropped=sum(queue.counts[k] for k in ("overflow", "stale", "superseded")),
+                )
         end = clock() + drain_s
         while in_flight and executors and clock() < end:
             poll(clock())
@@ -372,42 +462,85 @@ def run(source, predictor, system_cfg: ml_collections.ConfigDict, out_dir: str, 
         logs.close()
         source.close()
     wall = clock() - t0
-    summary = summarise(records, queue.counts, drops, reasons, packets, feedback_records,
-                        feedback_times, queue_lengths, read, wall, fb, cfg)
+    summary = summarise(
+        records,
+        queue.counts,
+        drops,
+        reasons,
+        packets,
+        feedback_records,
+        feedback_times,
+        queue_lengths,
+        read,
+        wall,
+        fb,
+        cfg,
+    )
     summary["in_flight_at_end"] = len(in_flight)
     summary["queued_at_end"] = len(queue.frames)
-    summary["executors"] = {type(ex).__name__: ex.stats() for ex in executors if hasattr(ex, "stats")}
+    summary["executors"] = {
+        type(ex).__name__: ex.stats() for ex in executors if hasattr(ex, "stats")
+    }
     with open(os.path.join(out_dir, "stats.json"), "w", encoding="utf-8") as f:
         json.dump(summary, f, indent=2, sort_keys=True)
     return RunResult(summary, records, packets, feedback_records, out_dir)
 
 
-def summarise(records, queue_counts, drops, reasons, packets, feedback_records, feedback_times,
-              queue_lengths, read, wall_s, fb, cfg) -> dict:
+def summarise(
+    records,
+    queue_counts,
+    drops,
+    reasons,
+    packets,
+    feedback_records,
+    feedback_times,
+    queue_lengths,
+    read,
+    wall_s,
+    fb,
+    cfg,
+) -> dict:
     """The run's statistics: counts, latency percentiles (s), queue, feedback, Eq. 17."""
     results = {r: 0 for r in (*feedback_lib.RESULTS, SKIPPED)}
     for rec in feedback_records:
         results[rec["result"]] += 1
     executed = sum(results[r] for r in feedback_lib.RESULTS)
     out = {
-        "frames_read": int(read), "frames_processed": len(records), "wall_s": float(wall_s),
+        "frames_read": int(read),
+        "frames_processed": len(records),
+        "wall_s": float(wall_s),
         "fps": len(records) / wall_s if wall_s > 0 else 0.0,
-        "drops": {**{k: int(queue_counts.get(k, 0)) for k in ("overflow", "stale", "superseded")},
-                  **drops},
-        "queue": {"max": int(max(queue_lengths, default=0)),
-                  "mean": float(np.mean(queue_lengths)) if queue_lengths else 0.0,
-                  "size": int(cfg.schedule.queue_size)},
+        "drops": {
+            **{k: int(queue_counts.get(k, 0)) for k in ("overflow", "stale", "superseded")},
+            **drops,
+        },
+        "queue": {
+            "max": int(max(queue_lengths, default=0)),
+            "mean": float(np.mean(queue_lengths)) if queue_lengths else 0.0,
+            "size": int(cfg.schedule.queue_size),
+        },
         "latency_s": {k: _percentiles([r[k] for r in records]) for k in LATENCY_KEYS},
-        "packets": len(packets), "reasons": dict(reasons),
-        "cache_hit_rate": (sum(r["cache_hits"] for r in records) / max(sum(r["buffer_in"] for r in records), 1)),
-        "feedback": results, "executed": executed,
-        "thresholds": {"score_threshold": fb.score_threshold,
-                       "retention_threshold": fb.retention_threshold,
-                       "priority_boost": dict(fb.priority_boost)},
+        "packets": len(packets),
+        "reasons": dict(reasons),
+        "cache_hit_rate": (
+            sum(r["cache_hits"] for r in records) / max(sum(r["buffer_in"] for r in records), 1)
+        ),
+        "feedback": results,
+        "executed": executed,
+        "thresholds": {
+            "score_threshold": fb.score_threshold,
+            "retention_threshold": fb.retention_threshold,
+            "priority_boost": dict(fb.priority_boost),
+        },
     }
-    stats = cost_lib.RunStats(inference_s=[r["pre_s"] + r["infer_s"] + r["post_s"] for r in records],
-                              feedback_times_s=feedback_times, executed=executed,
-                              succeeded=results["success"], released=len(packets), called=executed)
+    stats = cost_lib.RunStats(
+        inference_s=[r["pre_s"] + r["infer_s"] + r["post_s"] for r in records],
+        feedback_times_s=feedback_times,
+        executed=executed,
+        succeeded=results["success"],
+        released=len(packets),
+        called=executed,
+    )
     try:
         out["cost"] = cost_lib.system_cost(stats, cfg.cost)
     except ValueError as e:  # too few inferences or feedback messages for Eq. 17's terms

@@ -58,7 +58,9 @@ class QueueState:
     frames: tuple[Frame, ...] = ()
     confidence: Mapping[str, float] = dataclasses.field(default_factory=dict)
     last_scheduled: Mapping[str, float] = dataclasses.field(default_factory=dict)
-    counts: Mapping[str, int] = dataclasses.field(default_factory=lambda: dict.fromkeys(COUNTERS, 0))
+    counts: Mapping[str, int] = dataclasses.field(
+        default_factory=lambda: dict.fromkeys(COUNTERS, 0)
+    )
 
 
 def _count(state: QueueState, **inc: int) -> dict[str, int]:
@@ -73,7 +75,9 @@ def push(state: QueueState, frame: Frame, cfg: ml_collections.ConfigDict) -> Que
     frames = state.frames
     overflow = max(len(frames) + 1 - cfg.queue_size, 0)
     frames = frames[overflow:] + (frame,)
-    return dataclasses.replace(state, frames=frames, counts=_count(state, pushed=1, overflow=overflow))
+    return dataclasses.replace(
+        state, frames=frames, counts=_count(state, pushed=1, overflow=overflow)
+    )
 
 
 def report_confidence(state: QueueState, source: str, score: float) -> QueueState:
@@ -81,8 +85,13 @@ def report_confidence(state: QueueState, source: str, score: float) -> QueueStat
     return dataclasses.replace(state, confidence={**state.confidence, source: float(score)})
 
 
-def scores(frames: tuple[Frame, ...], now: float, confidence: Mapping[str, float],
-           boost: Mapping[str, float], cfg: ml_collections.ConfigDict) -> np.ndarray:
+def scores(
+    frames: tuple[Frame, ...],
+    now: float,
+    confidence: Mapping[str, float],
+    boost: Mapping[str, float],
+    cfg: ml_collections.ConfigDict,
+) -> np.ndarray:
     """Eq. 14's weighted score ``[N] float64`` of each frame at time ``now`` (s)."""
     age = np.array([now - f.timestamp for f in frames], np.float64)
     s = np.array([confidence.get(f.source, cfg.prior_confidence) for f in frames], np.float64)
@@ -102,12 +111,17 @@ def drop_stale(state: QueueState, now: float, cfg: ml_collections.ConfigDict) ->
             late += 1
         else:
             keep.append(f)
-    return dataclasses.replace(state, frames=tuple(keep),
-                               counts=_count(state, stale=stale, superseded=late))
+    return dataclasses.replace(
+        state, frames=tuple(keep), counts=_count(state, stale=stale, superseded=late)
+    )
 
 
-def select(state: QueueState, now: float, cfg: ml_collections.ConfigDict,
-           boost: Mapping[str, float] | None = None) -> tuple[QueueState, Frame | None]:
+def select(
+    state: QueueState,
+    now: float,
+    cfg: ml_collections.ConfigDict,
+    boost: Mapping[str, float] | None = None,
+) -> tuple[QueueState, Frame | None]:
     """One tick at ``now`` (s): drops stale frames, then takes out the Eq. 14 argmax (None if empty).
 
     ``boost``: per-source priority boost from the feedback state.
@@ -119,8 +133,9 @@ def select(state: QueueState, now: float, cfg: ml_collections.ConfigDict,
     timestamps = np.array([f.timestamp for f in state.frames])
     best = int(np.lexsort((timestamps, frame_scores))[-1])  # highest score, then newest
     frame = state.frames[best]
-    rest = state.frames[:best] + state.frames[best + 1:]
+    rest = state.frames[:best] + state.frames[best + 1 :]
     last = {**state.last_scheduled, frame.source: frame.timestamp}
-    state = dataclasses.replace(state, frames=rest, last_scheduled=last,
-                                counts=_count(state, scheduled=1))
+    state = dataclasses.replace(
+        state, frames=rest, last_scheduled=last, counts=_count(state, scheduled=1)
+    )
     return state, frame

@@ -58,18 +58,26 @@ from jgrasp.export import inputs
 from jgrasp.system.frames import SensorFrame
 
 CAMERA_FILES = ("camera.json", "camera.yaml", "camera.yml")
-GRIPPER_TO_RESULT = {"ok": "success", "slip": "slip", "empty_close": "miss",
-                     "collision_on_approach": "collision"}
+GRIPPER_TO_RESULT = {
+    "ok": "success",
+    "slip": "slip",
+    "empty_close": "miss",
+    "collision_on_approach": "collision",
+}
 _PARK = (5.0, 5.0, 1.0)  # far outside every camera frustum
 
 
 def read_camera_file(folder: str) -> dict:
     """``{"K" [3, 3], "T_base_cam" [4, 4] float64, "source_id"}`` from the folder's camera file."""
-    path = next((os.path.join(folder, n) for n in CAMERA_FILES if os.path.isfile(os.path.join(folder, n))),
-                None)
+    path = next(
+        (os.path.join(folder, n) for n in CAMERA_FILES if os.path.isfile(os.path.join(folder, n))),
+        None,
+    )
     if path is None:
-        raise FileNotFoundError(f"{folder}: no {' / '.join(CAMERA_FILES)} with the camera's K and "
-                                "T_base_cam next to the frames")
+        raise FileNotFoundError(
+            f"{folder}: no {' / '.join(CAMERA_FILES)} with the camera's K and "
+            "T_base_cam next to the frames"
+        )
     with open(path, encoding="utf-8") as f:
         try:
             d = json.load(f) if path.endswith(".json") else yaml.safe_load(f)
@@ -78,11 +86,21 @@ def read_camera_file(folder: str) -> dict:
     if not isinstance(d, dict) or "K" not in d or "T_base_cam" not in d:
         raise UserError(f"{path}: needs the keys K ([3, 3], px) and T_base_cam ([4, 4], m)")
     K, T = np.asarray(d["K"], np.float64), np.asarray(d["T_base_cam"], np.float64)
-    if K.shape != (3, 3) or T.shape != (4, 4) or not (np.isfinite(K).all() and np.isfinite(T).all()):
-        raise UserError(f"{path}: K must be a finite [3, 3] and T_base_cam a finite [4, 4], got "
-                         f"{K.shape} and {T.shape}")
-    if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4):
-        raise UserError(f"{path}: T_base_cam is not a rigid transform (rotation and [0, 0, 0, 1] last row)")
+    if (
+        K.shape != (3, 3)
+        or T.shape != (4, 4)
+        or not (np.isfinite(K).all() and np.isfinite(T).all())
+    ):
+        raise UserError(
+            f"{path}: K must be a finite [3, 3] and T_base_cam a finite [4, 4], got "
+            f"{K.shape} and {T.shape}"
+        )
+    if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(
+        T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4
+    ):
+        raise UserError(
+            f"{path}: T_base_cam is not a rigid transform (rotation and [0, 0, 0, 1] last row)"
+        )
     return {"K": K, "T_base_cam": T, "source_id": str(d.get("source_id", "cam0"))}
 
 
@@ -96,7 +114,9 @@ class FolderSource:
         self.camera = read_camera_file(folder)
         self.paths = inputs.list_images(folder)
         if not self.paths:
-            raise FileNotFoundError(f"{folder}: no images ({', '.join(inputs.IMAGE_EXTENSIONS)}) in this folder")
+            raise FileNotFoundError(
+                f"{folder}: no images ({', '.join(inputs.IMAGE_EXTENSIONS)}) in this folder"
+            )
         self._next = 0
 
     def __len__(self) -> int:
@@ -110,10 +130,20 @@ class FolderSource:
         path = self.paths[k % len(self.paths)]
         obs = inputs.read_observation(path, want_depth=True)
         if obs.depth is None:
-            raise FileNotFoundError(f"{path}: no depth file beside it (foo.png -> foo_depth.png / .tiff / .npy); "
-                                    "the stream needs depth for the task packets")
-        return SensorFrame(rgb=obs.rgb, depth=obs.depth, K=self.camera["K"], T_base_cam=self.camera["T_base_cam"],
-                           timestamp=float(now), frame_id=k, source_id=self.camera["source_id"], name=path)
+            raise FileNotFoundError(
+                f"{path}: no depth file beside it (foo.png -> foo_depth.png / .tiff / .npy); "
+                "the stream needs depth for the task packets"
+            )
+        return SensorFrame(
+            rgb=obs.rgb,
+            depth=obs.depth,
+            K=self.camera["K"],
+            T_base_cam=self.camera["T_base_cam"],
+            timestamp=float(now),
+            frame_id=k,
+            source_id=self.camera["source_id"],
+            name=path,
+        )
 
     def close(self) -> None:
         pass
@@ -139,8 +169,13 @@ class ReplaySource:
         depth = f.depth
         if self.invalid_every and k % self.invalid_every == 0:
             depth = np.full_like(f.depth, np.nan)
-        return dataclasses.replace(f, depth=depth, timestamp=float(now), frame_id=k,
-                                   extras={**f.extras, "depth_dropout": depth is not f.depth})
+        return dataclasses.replace(
+            f,
+            depth=depth,
+            timestamp=float(now),
+            frame_id=k,
+            extras={**f.extras, "depth_dropout": depth is not f.depth},
+        )
 
     def close(self) -> None:
         pass
@@ -169,9 +204,19 @@ class SyntheticCell:
     generator seed; ``cell_cfg``: ``config.system.cell``.
     """
 
-    def __init__(self, scenes_cfg: ml_collections.ConfigDict, seed: int, cell_cfg: ml_collections.ConfigDict,
-                 source_id: str = "cell0"):
-        self.scenes_cfg, self.seed, self.cfg, self.source_id = scenes_cfg, int(seed), cell_cfg, source_id
+    def __init__(
+        self,
+        scenes_cfg: ml_collections.ConfigDict,
+        seed: int,
+        cell_cfg: ml_collections.ConfigDict,
+        source_id: str = "cell0",
+    ):
+        self.scenes_cfg, self.seed, self.cfg, self.source_id = (
+            scenes_cfg,
+            int(seed),
+            cell_cfg,
+            source_id,
+        )
         self.rng = np.random.default_rng(np.random.SeedSequence((self.seed, 7919)))
         self.client = None
         self.scene_index = first_scene(scenes_cfg, cell_cfg) - 1
@@ -190,12 +235,17 @@ class SyntheticCell:
             pybullet.disconnect(self.client)
         self.scene_index += 1
         self.scenes_started += 1
-        layout_rng, render_rng = (np.random.default_rng(s) for s in
-                                  np.random.SeedSequence((self.seed, self.scene_index)).spawn(2))
-        scenario = self.cfg.scenario or scenes_lib.scenario_of(self.scenes_cfg, self.seed, self.scene_index)
+        layout_rng, render_rng = (
+            np.random.default_rng(s)
+            for s in np.random.SeedSequence((self.seed, self.scene_index)).spawn(2)
+        )
+        scenario = self.cfg.scenario or scenes_lib.scenario_of(
+            self.scenes_cfg, self.seed, self.scene_index
+        )
         self.client = scenes_lib.connect()
         spec, self.static_bodies, self.bodies = scenes_lib.simulate_scene(
-            self.client, self.scenes_cfg, layout_rng, scenario)
+            self.client, self.scenes_cfg, layout_rng, scenario
+        )
         spec["camera"] = render_lib.sample_camera(render_rng, self.scenes_cfg, spec["support_z"])
         spec["appearance"] = render_lib.sample_appearance(render_rng)
         self.spec = spec
@@ -222,15 +272,18 @@ class SyntheticCell:
         state = pybullet.saveState(physicsClientId=self.client)
         try:
             spec = {**self.spec, "camera": self._jittered_camera()}
-            rendered = render_lib.render_scene(self.client, spec, self.bodies, self.static_bodies, self.rng,
-                                               self.scenes_cfg)
+            rendered = render_lib.render_scene(
+                self.client, spec, self.bodies, self.static_bodies, self.rng, self.scenes_cfg
+            )
         finally:
             pybullet.restoreState(state, physicsClientId=self.client)
             pybullet.removeState(state, physicsClientId=self.client)
         return rendered
 
     def _visible(self, rendered: dict) -> np.ndarray:
-        min_px = float(self.scenes_cfg.min_visible_px) * (int(self.scenes_cfg.image_size) / 320.0) ** 2
+        min_px = (
+            float(self.scenes_cfg.min_visible_px) * (int(self.scenes_cfg.image_size) / 320.0) ** 2
+        )
         counts = np.array([(rendered["visible"] == i + 1).sum() for i in range(len(self.bodies))])
         return counts >= max(min_px, 1.0)
 
@@ -243,27 +296,56 @@ class SyntheticCell:
         rendered = self._render()
         visible = self._visible(rendered)
         self.idle_frames += 1
-        if (not visible.any() or self.attempts >= int(self.cfg.max_attempts_per_scene)
-                or self.idle_frames > int(self.cfg.max_idle_frames)):
+        if (
+            not visible.any()
+            or self.attempts >= int(self.cfg.max_attempts_per_scene)
+            or self.idle_frames > int(self.cfg.max_idle_frames)
+        ):
             self.scenes_cleared += int(not visible.any())
             if self.cfg.max_scenes and self.scenes_started >= int(self.cfg.max_scenes):
                 self.done = True
                 return None
             self._new_scene()
             return self.read(now)
-        extras = {"scene": self.scene_index, "scenario": self.spec["scenario"], "parts": len(self.bodies)}
-        if self.cfg.truth:  # the generator's own labels of this very render (an oracle stand-in reads them)
+        extras = {
+            "scene": self.scene_index,
+            "scenario": self.spec["scenario"],
+            "parts": len(self.bodies),
+        }
+        if (
+            self.cfg.truth
+        ):  # the generator's own labels of this very render (an oracle stand-in reads them)
             # Same candidates for the same part poses: a fixed stream per scene, not per frame.
-            label_rng = np.random.default_rng(np.random.SeedSequence((self.seed, self.scene_index, 1)))
+            label_rng = np.random.default_rng(
+                np.random.SeedSequence((self.seed, self.scene_index, 1))
+            )
             grasps, owners, quality = labels_lib.geometric_grasps(
-                self.spec, rendered, visible, label_rng, int(self.scenes_cfg.candidates_per_object),
-                float(self.scenes_cfg.min_quality))
-            extras["truth"] = {"grasps": grasps, "object": owners, "quality": quality,
-                               "cls": np.array([class_id(self.spec["objects"][i]["part"]["class"]) for i in owners],
-                                               np.int64)}
-        frame = SensorFrame(rgb=rendered["rgb"], depth=rendered["depth"], K=self.K, T_base_cam=self.T_base_cam,
-                            timestamp=float(now), frame_id=self.frame_id, source_id=self.source_id,
-                            name=f"{self.source_id} scene {self.scene_index} frame {self.frame_id}", extras=extras)
+                self.spec,
+                rendered,
+                visible,
+                label_rng,
+                int(self.scenes_cfg.candidates_per_object),
+                float(self.scenes_cfg.min_quality),
+            )
+            extras["truth"] = {
+                "grasps": grasps,
+                "object": owners,
+                "quality": quality,
+                "cls": np.array(
+                    [class_id(self.spec["objects"][i]["part"]["class"]) for i in owners], np.int64
+                ),
+            }
+        frame = SensorFrame(
+            rgb=rendered["rgb"],
+            depth=rendered["depth"],
+            K=self.K,
+            T_base_cam=self.T_base_cam,
+            timestamp=float(now),
+            frame_id=self.frame_id,
+            source_id=self.source_id,
+            name=f"{self.source_id} scene {self.scene_index} frame {self.frame_id}",
+            extras=extras,
+        )
         self.frame_id += 1
         return frame
 
@@ -284,9 +366,16 @@ class SyntheticCell:
         Returns ``{"result", "reason", "scene", "part_class"}`` (``part_class``: what was lifted, or "")."""
         kw = {"physicsClientId": self.client}
         closing = np.array([np.cos(packet.yaw), np.sin(packet.yaw), 0.0])
-        out = gripper_lib.run_trial(self.client, self.gripper, [*self.static_bodies, *self.bodies], self.bodies,
-                                    np.asarray(packet.position, np.float64), closing, float(packet.opening),
-                                    float(self.spec["support_z"]))
+        out = gripper_lib.run_trial(
+            self.client,
+            self.gripper,
+            [*self.static_bodies, *self.bodies],
+            self.bodies,
+            np.asarray(packet.position, np.float64),
+            closing,
+            float(packet.opening),
+            float(self.spec["support_z"]),
+        )
         self.attempts += 1
         self.idle_frames = 0
         lifted = ""
@@ -299,8 +388,12 @@ class SyntheticCell:
         self._park_gripper()
         for _ in range(int(round(float(self.cfg.settle_s) * scenes_lib.SIM_HZ))):
             pybullet.stepSimulation(**kw)
-        rec = {"result": GRIPPER_TO_RESULT[out["reason"]], "reason": out["reason"], "scene": self.scene_index,
-               "part_class": lifted}
+        rec = {
+            "result": GRIPPER_TO_RESULT[out["reason"]],
+            "reason": out["reason"],
+            "scene": self.scene_index,
+            "part_class": lifted,
+        }
         self.log.append(rec)
         return rec
 
@@ -309,12 +402,23 @@ class SyntheticCell:
         body, cid = self.gripper
         pybullet.resetBasePositionAndOrientation(body, _PARK, (0, 0, 0, 1), **kw)
         pybullet.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], **kw)
-        pybullet.changeConstraint(cid, jointChildPivot=_PARK, jointChildFrameOrientation=(0, 0, 0, 1),
-                                  maxForce=500.0, **kw)
+        pybullet.changeConstraint(
+            cid,
+            jointChildPivot=_PARK,
+            jointChildFrameOrientation=(0, 0, 0, 1),
+            maxForce=500.0,
+            **kw,
+        )
         for j in (0, 1):
             pybullet.resetJointState(body, j, 0.0, 0.0, **kw)
-            pybullet.setJointMotorControl2(body, j, pybullet.POSITION_CONTROL, targetPosition=0.0,
-                                           force=gripper_lib.GRIP_FORCE_N, **kw)
+            pybullet.setJointMotorControl2(
+                body,
+                j,
+                pybullet.POSITION_CONTROL,
+                targetPosition=0.0,
+                force=gripper_lib.GRIP_FORCE_N,
+                **kw,
+            )
 
     def poll_feedback(self) -> list[dict]:
         out, self.pending = self.pending, []
@@ -327,10 +431,14 @@ class SyntheticCell:
         for r in results:
             streak = streak + 1 if r == "success" else 0
             best = max(best, streak)
-        return {"executed": len(results), "by_result": {k: results.count(k) for k in GRIPPER_TO_RESULT.values()},
-                "task_success_rate": results.count("success") / len(results) if results else 0.0,
-                "longest_success_streak": best, "scenes_started": self.scenes_started,
-                "scenes_cleared": self.scenes_cleared}
+        return {
+            "executed": len(results),
+            "by_result": {k: results.count(k) for k in GRIPPER_TO_RESULT.values()},
+            "task_success_rate": results.count("success") / len(results) if results else 0.0,
+            "longest_success_streak": best,
+            "scenes_started": self.scenes_started,
+            "scenes_cleared": self.scenes_cleared,
+        }
 
     def close(self) -> None:
         if self.client is not None:

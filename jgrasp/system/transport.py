@@ -91,7 +91,9 @@ class ZmqTransport:
         """Sends each packet of ``frame`` (its ``source_id`` in the envelope)."""
         self._read_subscriptions(0)
         for p in packets:
-            self.pub.send_multipart([TOPIC, frame.source_id.encode(), packet_lib.to_json(p).encode()])
+            self.pub.send_multipart(
+                [TOPIC, frame.source_id.encode(), packet_lib.to_json(p).encode()]
+            )
             self.published += 1
 
     def poll_feedback(self) -> list[dict]:
@@ -101,15 +103,28 @@ class ZmqTransport:
             raw = self.pull.recv()
             self.received += 1
             try:
-                out.append(runner.parse_feedback(json.loads(raw), f"feedback on {self.feedback_endpoint}"))
-            except (json.JSONDecodeError, UnicodeDecodeError, runner.FeedbackError, TypeError, ValueError) as e:
+                out.append(
+                    runner.parse_feedback(json.loads(raw), f"feedback on {self.feedback_endpoint}")
+                )
+            except (
+                json.JSONDecodeError,
+                UnicodeDecodeError,
+                runner.FeedbackError,
+                TypeError,
+                ValueError,
+            ) as e:
                 self.errors.append(f"{type(e).__name__}: {e}")
         return out
 
     def stats(self) -> dict:
-        return {"published": self.published, "feedback_received": self.received,
-                "feedback_malformed": len(self.errors), "first_errors": self.errors[:5],
-                "pub_endpoint": self.pub_endpoint, "feedback_endpoint": self.feedback_endpoint}
+        return {
+            "published": self.published,
+            "feedback_received": self.received,
+            "feedback_malformed": len(self.errors),
+            "first_errors": self.errors[:5],
+            "pub_endpoint": self.pub_endpoint,
+            "feedback_endpoint": self.feedback_endpoint,
+        }
 
     def close(self) -> None:
         for sock in (getattr(self, "pub", None), getattr(self, "pull", None)):

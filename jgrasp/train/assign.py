@@ -51,8 +51,19 @@ def candidates(cell_xy, stride, gt_box):
     return (inside & reachable) | own_cell
 
 
-def task_aligned(scores, pred_box, cell_xy, stride, gt_box, gt_cls, gt_valid, *, topk: int,
-                 alpha: float, beta: float):
+def task_aligned(
+    scores,
+    pred_box,
+    cell_xy,
+    stride,
+    gt_box,
+    gt_cls,
+    gt_valid,
+    *,
+    topk: int,
+    alpha: float,
+    beta: float,
+):
     """Assigns one image's locations to its ground truth (rules 1-4).
 
     Args:
@@ -71,8 +82,12 @@ def task_aligned(scores, pred_box, cell_xy, stride, gt_box, gt_cls, gt_valid, *,
     pred_doubled = jnp.stack([jnp.sin(2 * pred_box[:, 4]), jnp.cos(2 * pred_box[:, 4])], -1)
     gt_doubled = jnp.stack([jnp.sin(2 * gt_box[:, 4]), jnp.cos(2 * gt_box[:, 4])], -1)
     iou = box_gaussian.probiou(
-        pred_box[:, None, :2], pred_box[:, None, 2:4], pred_doubled[:, None],
-        gt_box[None, :, :2], gt_box[None, :, 2:4], gt_doubled[None],
+        pred_box[:, None, :2],
+        pred_box[:, None, 2:4],
+        pred_doubled[:, None],
+        gt_box[None, :, :2],
+        gt_box[None, :, 2:4],
+        gt_doubled[None],
     )  # [P, G]
     score = jnp.take_along_axis(scores, jnp.broadcast_to(gt_cls[None, :], (p, gt_cls.shape[0])), 1)
     metric = jnp.power(jnp.maximum(score, 0.0), alpha) * jnp.power(jnp.maximum(iou, 0.0), beta)
@@ -80,7 +95,11 @@ def task_aligned(scores, pred_box, cell_xy, stride, gt_box, gt_cls, gt_valid, *,
     ranked = jnp.where(cand, metric, -1.0).T  # [G, P]
     k = min(int(topk), p)
     _, top_idx = jax.lax.top_k(ranked, k)  # [G, k]
-    in_top = jnp.zeros((gt_box.shape[0], p), bool).at[jnp.arange(gt_box.shape[0])[:, None], top_idx].set(True)
+    in_top = (
+        jnp.zeros((gt_box.shape[0], p), bool)
+        .at[jnp.arange(gt_box.shape[0])[:, None], top_idx]
+        .set(True)
+    )
     taken = in_top.T & cand  # [P, G]
     contest = jnp.where(taken, metric, -1.0)
     gt_index = jnp.argmax(contest, axis=1).astype(jnp.int32)

@@ -57,7 +57,9 @@ class ParamLayout:
         leaves, treedef = jax.tree.flatten(params)
         dtypes = {np.dtype(leaf.dtype) for leaf in leaves}
         if len(dtypes) > 1:
-            raise ValueError(f"parameters must share one dtype to be laid out flat, got {sorted(map(str, dtypes))}")
+            raise ValueError(
+                f"parameters must share one dtype to be laid out flat, got {sorted(map(str, dtypes))}"
+            )
         shapes = tuple(tuple(leaf.shape) for leaf in leaves)
         groups = tuple(DECAY if len(s) > 1 else NO_DECAY for s in shapes)
         return cls(treedef, shapes, groups, dtypes.pop() if dtypes else np.dtype(np.float32))
@@ -65,14 +67,18 @@ class ParamLayout:
     @classmethod
     def of_model(cls, model, image_shape: tuple[int, int, int]) -> ParamLayout:
         """The layout of ``model.init(key, [1, *image_shape])["params"]`` (abstract: nothing is initialised)."""
-        params = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, *image_shape), jnp.float32)))
+        params = jax.eval_shape(
+            lambda: model.init(jax.random.key(0), jnp.zeros((1, *image_shape), jnp.float32))
+        )
         return cls.from_tree(params["params"])
 
     @property
     def sizes(self) -> dict[str, int]:
         """Length of each group's vector."""
-        return {g: sum(math.prod(s) for s, gg in zip(self.shapes, self.groups, strict=True) if gg == g)
-                for g in GROUPS}
+        return {
+            g: sum(math.prod(s) for s, gg in zip(self.shapes, self.groups, strict=True) if gg == g)
+            for g in GROUPS
+        }
 
     def ravel(self, params: PyTree) -> dict[str, Any]:
         """Parameter tree (leaves ``[*lead, *shape]``) -> ``{group: [*lead, N_group]}``.
@@ -84,8 +90,11 @@ class ParamLayout:
         lead = _lead(leaves[0], self.shapes[0]) if leaves else ()
         out = {}
         for g in GROUPS:
-            parts = [xp.reshape(x, (*_lead(x, s), math.prod(s)))
-                     for x, s, gg in zip(leaves, self.shapes, self.groups, strict=True) if gg == g]
+            parts = [
+                xp.reshape(x, (*_lead(x, s), math.prod(s)))
+                for x, s, gg in zip(leaves, self.shapes, self.groups, strict=True)
+                if gg == g
+            ]
             out[g] = xp.concatenate(parts, axis=-1) if parts else xp.zeros((*lead, 0), self.dtype)
         return out
 
@@ -95,7 +104,9 @@ class ParamLayout:
         for g in GROUPS:
             vector = flat[g]
             xp = np if isinstance(vector, np.ndarray) else jnp
-            sizes = [math.prod(s) for s, gg in zip(self.shapes, self.groups, strict=True) if gg == g]
+            sizes = [
+                math.prod(s) for s, gg in zip(self.shapes, self.groups, strict=True) if gg == g
+            ]
             # One split, not a slice per leaf: its transpose is one concatenation, where
             # per-leaf slices would transpose to one full-length zero pad per leaf.
             pieces[g] = iter(xp.split(vector, np.cumsum(sizes)[:-1], axis=-1) if sizes else [])

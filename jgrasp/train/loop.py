@@ -59,8 +59,10 @@ def num_train_steps(config) -> int:
     n = len(sources.make_source(config.data, "train")) // jax.process_count()
     per_epoch = n // int(config.data.batch_size)
     if per_epoch == 0:
-        raise ConfigError(f"{config.data.root}: {n} train samples per host, fewer than one batch "
-                         f"of {config.data.batch_size}")
+        raise ConfigError(
+            f"{config.data.root}: {n} train samples per host, fewer than one batch "
+            f"of {config.data.batch_size}"
+        )
     return int(config.train.epochs) * per_epoch
 
 
@@ -108,35 +110,54 @@ class TrainProgram:
         devices = jax.local_devices() if mode == "pmap" else jax.devices()
         if config.train.num_devices:
             devices = devices[: int(config.train.num_devices)]
-        parallel = step_lib.Parallel(mode, tuple(devices), replicas=max(replicas, 1),
-                                     compiler_options=compiler_options.of_config(config.train),
-                                     replica_batch=replica_batch)
+        parallel = step_lib.Parallel(
+            mode,
+            tuple(devices),
+            replicas=max(replicas, 1),
+            compiler_options=compiler_options.of_config(config.train),
+            replica_batch=replica_batch,
+        )
         layout = ParamLayout.of_model(model, data_config.image_shape(config.data))
         forward = step_lib.make_loss_fn(model, losses.total_loss, config.loss, layout)
         return cls(config, model, optimizer, total, parallel, forward, layout, replicas)
 
     def keys(self, seeds: np.ndarray):
         """``(init_key, train_key)`` from each root seed (stacked when there are replicas)."""
+
         def split(seed):
             init_key, train_key = jax.random.split(jax.random.key(seed))
             return init_key, train_key
+
         if self.replicas:
             return jax.vmap(split)(jnp.asarray(seeds, jnp.uint32))
         return split(int(seeds))
 
     def init_state(self, init_key, hparams: dict[str, np.ndarray] | None):
         """Host numpy state (stacked over replicas when there are some)."""
+
         def init(key, hp):
             return state_lib.create_train_state(
-                self.model, self.optimizer, key, data_config.image_shape(self.config.data), self.config.loss,
-                ema=self.config.optim.ema_decay is not None, hparams=hp)
+                self.model,
+                self.optimizer,
+                key,
+                data_config.image_shape(self.config.data),
+                self.config.loss,
+                ema=self.config.optim.ema_decay is not None,
+                hparams=hp,
+            )
+
         fn = jax.vmap(init) if self.replicas else init
         return jax.device_get(jax.jit(fn)(init_key, hparams or {}))
 
     def train_step(self):
         lr_shape = state_lib.lr_shape(self.config.optim, self.total_steps)
-        fn = step_lib.make_train_step(self.forward, self.optimizer, ema_decay=self.config.optim.ema_decay,
-                                      lr_shape=lr_shape, reduce=self.parallel.reduce)
+        fn = step_lib.make_train_step(
+            self.forward,
+            self.optimizer,
+            ema_decay=self.config.optim.ema_decay,
+            lr_shape=lr_shape,
+            reduce=self.parallel.reduce,
+        )
         return self.parallel.wrap(fn)
 
     def eval_step(self):
@@ -146,8 +167,9 @@ class TrainProgram:
         return jax.jit(fn, compiler_options=self.parallel.compiler_options)
 
 
-def validation_loss(program: TrainProgram, eval_fn, host_state,
-                    max_batches: int = 0) -> dict[str, np.ndarray]:
+def validation_loss(
+    program: TrainProgram, eval_fn, host_state, max_batches: int = 0
+) -> dict[str, np.ndarray]:
     """Mean validation loss terms over the val split (per replica when vmapped).
 
     Padding rows of the last batch (``batch["valid"] == False``) are dropped first;
@@ -157,8 +179,13 @@ def validation_loss(program: TrainProgram, eval_fn, host_state,
     params = host_state.ema_params if host_state.ema_params is not None else host_state.params
     params = jax.device_put(params)
     weights = jax.device_put(host_state.loss_weights)
-    iterator = pipeline.make_iterator(config, "val", train=False, process_index=jax.process_index(),
-                                      process_count=jax.process_count())
+    iterator = pipeline.make_iterator(
+        config,
+        "val",
+        train=False,
+        process_index=jax.process_index(),
+        process_count=jax.process_count(),
+    )
     sums, count = None, 0
     for i, batch in enumerate(iterator):
         if max_batches and i >= max_batches:
@@ -166,16 +193,23 @@ def validation_loss(program: TrainProgram, eval_fn, host_state,
         valid = np.asarray(batch.get("valid", np.ones(len(batch["image"]), bool)))
         if not valid.any():
             continue
-        batch = {k: jax.tree.map(lambda x, valid=valid: x[valid], batch[k]) for k in step_lib.TRAIN_KEYS}
+        batch = {
+            k: jax.tree.map(lambda x, valid=valid: x[valid], batch[k]) for k in step_lib.TRAIN_KEYS
+        }
         out = jax.device_get(eval_fn(params, weights, batch))
         n = int(valid.sum())
-        sums = {k: n * np.asarray(v) for k, v in out.items()} if sums is None else {
-            k: sums[k] + n * np.asarray(v) for k, v in out.items()}
+        sums = (
+            {k: n * np.asarray(v) for k, v in out.items()}
+            if sums is None
+            else {k: sums[k] + n * np.asarray(v) for k, v in out.items()}
+        )
         count += n
     if hasattr(iterator, "close"):
         iterator.close()
     if sums is None:
-        raise UserError(f"{config.data.root}: the val split gave no images (config.train.eval_every needs one)")
+        raise UserError(
+            f"{config.data.root}: the val split gave no images (config.train.eval_every needs one)"
+        )
     if jax.process_count() > 1:
         gathered = multihost_utils.process_allgather({"sums": sums, "count": np.asarray(count)})
         sums = {k: v.sum(axis=0) for k, v in gathered["sums"].items()}
@@ -253,8 +287,10 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
 
     if replicas:
         seeds = np.asarray([h.get("seed", config.seed) for h in hparams])
-        stacked = {k: np.asarray([h.get(k, _default_hparam(config, k)) for h in hparams], np.float32)
-                   for k in sorted({k for h in hparams for k in h} - {"seed"})}
+        stacked = {
+            k: np.asarray([h.get(k, _default_hparam(config, k)) for h in hparams], np.float32)
+            for k in sorted({k for h in hparams for k in h} - {"seed"})
+        }
         init_key, train_key = program.keys(seeds)
     else:
         stacked = None
@@ -262,25 +298,34 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
     host_state = program.init_state(init_key, stacked)
 
     # Crop steps and whole-frame steps are two shapes: two compiles (the second at the switch).
-    train_iter = pipeline.make_iterator(config, "train", train=True, process_index=jax.process_index(),
-                                        process_count=jax.process_count(),
-                                        crop_batches=crop_batches(config, program.total_steps),
-                                        replica_seeds=data_seeds)
+    train_iter = pipeline.make_iterator(
+        config,
+        "train",
+        train=True,
+        process_index=jax.process_index(),
+        process_count=jax.process_count(),
+        crop_batches=crop_batches(config, program.total_steps),
+        replica_seeds=data_seeds,
+    )
     manager = checkpoint.make_manager(workdir, train_cfg)
     latest = manager.latest_step()
     if latest is not None and latest > program.total_steps:
         manager.close()
         if hasattr(train_iter, "close"):
             train_iter.close()
-        raise ConfigError(f"{workdir}: already trained to step {latest}, past this config's "
-                          f"{program.total_steps} steps (config.train.steps): raise config.train.steps "
-                          "to go on, or set another config.workdir")
+        raise ConfigError(
+            f"{workdir}: already trained to step {latest}, past this config's "
+            f"{program.total_steps} steps (config.train.steps): raise config.train.steps "
+            "to go on, or set another config.workdir"
+        )
     restored = checkpoint.restore_latest(manager, host_state, program.layout, train_iter)
     if restored is not None:
         host_state, start = restored
         _check_same_run(workdir, config)
         if start == program.total_steps:
-            print(f"{workdir}: already trained to step {start} (config.train.steps); nothing to train")
+            print(
+                f"{workdir}: already trained to step {start} (config.train.steps); nothing to train"
+            )
         else:
             print(f"resuming {workdir} from step {start}")
     else:
@@ -295,8 +340,14 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
     logger.drop_after(start)
     total = program.total_steps
     global_batch = int(config.data.batch_size) * jax.process_count()
-    bar = tqdm.tqdm(total=total, initial=start, desc=config.name, unit="step", dynamic_ncols=True,
-                    disable=not (train_cfg.progress_bar and host0))
+    bar = tqdm.tqdm(
+        total=total,
+        initial=start,
+        desc=config.name,
+        unit="step",
+        dynamic_ncols=True,
+        disable=not (train_cfg.progress_bar and host0),
+    )
     acc, train_metrics, val_metrics = None, {}, {}
     t_window, steps_window = time.perf_counter(), 0
     try:
@@ -305,14 +356,18 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
             batch = next(train_iter)
             if step - start <= _POSITIVES_WITHIN:
                 positives += int(np.count_nonzero(np.asarray(batch["targets"]["weight"])))
-                saving = (_due(step, train_cfg.eval_every, total)
-                          or _due(step, train_cfg.checkpoint_every, total))
-                if not positives and (step - start == min(_POSITIVES_WITHIN, total - start) or saving):
+                saving = _due(step, train_cfg.eval_every, total) or _due(
+                    step, train_cfg.checkpoint_every, total
+                )
+                if not positives and (
+                    step - start == min(_POSITIVES_WITHIN, total - start) or saving
+                ):
                     raise UserError(
                         f"training stopped: the first {step - start} batches from {config.data.root} have no "
                         "positive targets (no labelled grasp lands in the image), so nothing would be learnt. "
                         "Check the labels, e.g. with python -m data_pipeline.formats.preview (YOLO-OBB corners "
-                        "in pixels instead of normalised to [0, 1]? grasps outside the image?)")
+                        "in pixels instead of normalised to [0, 1]? grasps outside the image?)"
+                    )
             device_state, metrics = train_step(device_state, parallel.put_batch(batch), train_key)
             metrics = parallel.unreplicate(metrics)
             acc = step_lib.accumulate(acc or step_lib.init_accumulator(metrics), metrics, step)
@@ -325,21 +380,32 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
                 train_metrics = {f"train/{k}": v for k, v in step_lib.summarize(acc).items()}
                 acc = None
                 elapsed = time.perf_counter() - t_window
-                train_metrics["train/images_per_s"] = np.asarray(steps_window * global_batch / elapsed)
+                train_metrics["train/images_per_s"] = np.asarray(
+                    steps_window * global_batch / elapsed
+                )
                 t_window, steps_window = time.perf_counter(), 0
                 logger.write(step, train_metrics)
-                bar.set_postfix(loss=format_loss(train_metrics["train/loss"]),
-                                img_s=f"{float(train_metrics['train/images_per_s']):.1f}")
+                bar.set_postfix(
+                    loss=format_loss(train_metrics["train/loss"]),
+                    img_s=f"{float(train_metrics['train/images_per_s']):.1f}",
+                )
             if ckpt_now:
                 host_state = parallel.get_state(device_state)
                 if eval_now:
-                    val_metrics = validation_loss(program, eval_step, host_state,
-                                                  train_cfg.val_batches)
+                    val_metrics = validation_loss(
+                        program, eval_step, host_state, train_cfg.val_batches
+                    )
                     logger.write(step, val_metrics)
                     if host0:
                         bar.write(f"step {step}: val loss {format_loss(val_metrics['val/loss'])}")
-                best = {k: float(np.min(v) if train_cfg.best_mode == "min" else np.max(v))
-                        for k, v in val_metrics.items()} if eval_now else None
+                best = (
+                    {
+                        k: float(np.min(v) if train_cfg.best_mode == "min" else np.max(v))
+                        for k, v in val_metrics.items()
+                    }
+                    if eval_now
+                    else None
+                )
                 checkpoint.save(manager, step, host_state, program.layout, train_iter, best)
             bar.update(1)
     finally:
@@ -351,8 +417,13 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
             train_iter.close()
     if start >= total:
         host_state = parallel.get_state(device_state)
-    return {"state": host_state, "metrics": train_metrics, "val": val_metrics, "steps": total,
-            "layout": program.layout}
+    return {
+        "state": host_state,
+        "metrics": train_metrics,
+        "val": val_metrics,
+        "steps": total,
+        "layout": program.layout,
+    }
 
 
 # A run stops if none of its first batches has a positive target (checked before any checkpoint is
@@ -377,8 +448,10 @@ def replica_data_seeds(config, hparams: list[dict[str, float]] | None) -> list[i
     """
     mode = config.train.get("replica_data", "auto")
     if mode not in REPLICA_DATA:
-        raise ConfigError(f"config.train.replica_data = {mode!r}: must be one of "
-                          f"{', '.join(map(repr, REPLICA_DATA))}")
+        raise ConfigError(
+            f"config.train.replica_data = {mode!r}: must be one of "
+            f"{', '.join(map(repr, REPLICA_DATA))}"
+        )
     if hparams is None or len(hparams) < 2 or mode == "shared":
         return None
     seeds = [int(h.get("seed", config.seed)) for h in hparams]
@@ -397,13 +470,24 @@ def _default_hparam(config, name: str) -> float:
 
 def format_loss(value) -> str:
     v = np.asarray(value)
-    return f"{float(v):.4f}" if v.ndim == 0 else "[" + ", ".join(f"{x:.3f}" for x in v.ravel()) + "]"
+    return (
+        f"{float(v):.4f}" if v.ndim == 0 else "[" + ", ".join(f"{x:.3f}" for x in v.ravel()) + "]"
+    )
 
 
 # Fields that do not change what is trained (where the run lives, how fast data arrive, the bar).
-_NO_EFFECT = frozenset({"workdir", "train.progress_bar", "train.evaluate_at_end", "train.compilation_cache_dir",
-                        "data.num_workers", "data.worker_buffer_size", "data.prefetch_buffer_size",
-                        "data.num_threads"})
+_NO_EFFECT = frozenset(
+    {
+        "workdir",
+        "train.progress_bar",
+        "train.evaluate_at_end",
+        "train.compilation_cache_dir",
+        "data.num_workers",
+        "data.worker_buffer_size",
+        "data.prefetch_buffer_size",
+        "data.num_threads",
+    }
+)
 
 
 def _check_same_run(workdir: str, config) -> None:
@@ -414,11 +498,17 @@ def _check_same_run(workdir: str, config) -> None:
         return
     now = json.loads(config.to_json_best_effort())
     before, after = _flat(saved), _flat(now)
-    diffs = [f"{k} {before.get(k, '(none)')} -> {after.get(k, '(none)')}"
-             for k in sorted(set(before) | set(after)) if before.get(k) != after.get(k) and k not in _NO_EFFECT]
+    diffs = [
+        f"{k} {before.get(k, '(none)')} -> {after.get(k, '(none)')}"
+        for k in sorted(set(before) | set(after))
+        if before.get(k) != after.get(k) and k not in _NO_EFFECT
+    ]
     if diffs and jax.process_index() == 0:
-        print(f"warning: resuming {workdir} with a config that differs from its config.json in: "
-              f"{'; '.join(diffs)}", file=sys.stderr)
+        print(
+            f"warning: resuming {workdir} with a config that differs from its config.json in: "
+            f"{'; '.join(diffs)}",
+            file=sys.stderr,
+        )
 
 
 def _flat(d, prefix=""):
@@ -461,4 +551,8 @@ def plot_curves(workdir: str) -> str | None:
 
 def flat_metrics(metrics: dict[str, Any]) -> dict[str, float]:
     """Scalar metrics -> floats (for CSV rows)."""
-    return {k: float(np.asarray(v)) for k, v in metrics.items() if np.ndim(v) == 0 and math.isfinite(float(np.asarray(v)))}
+    return {
+        k: float(np.asarray(v))
+        for k, v in metrics.items()
+        if np.ndim(v) == 0 and math.isfinite(float(np.asarray(v)))
+    }

@@ -94,18 +94,23 @@ def _binary_loss(kind: str, logits, targets, loss_cfg):
 def _tal_targets(raw, targets, loss_cfg, size_px: int):
     """Targets with ``obj, cls, box, angle, weight`` replaced by task-aligned assignment."""
     if "gt_box" not in targets:
-        raise ConfigError('loss.assigner="tal" needs the padded ground truth in the targets: '
-                         "set data.targets.max_gt > 0 (e.g. 128)")
+        raise ConfigError(
+            'loss.assigner="tal" needs the padded ground truth in the targets: '
+            "set data.targets.max_gt > 0 (e.g. 128)"
+        )
     table = grid.location_table(size_px)
     cell_xy = jnp.asarray(np.stack([table["gx"], table["gy"]], -1))  # [P, 2]
     stride = jnp.asarray(table["stride"])  # [P]
     head = grid.split_head(jax.lax.stop_gradient(raw))
     scores = grid.class_scores(head["cls"], head["obj"])
-    pred_box = jnp.concatenate([
-        grid.decode_centres(grid.decode_offsets(head["offset"]), cell_xy, stride[:, None]),
-        grid.decode_sizes(head["log_size"], stride[:, None], clip=_LOG_SIZE_CLIP),
-        grid.decode_angles(head["angle"])[..., None],
-    ], -1)  # [B, P, 5] px
+    pred_box = jnp.concatenate(
+        [
+            grid.decode_centres(grid.decode_offsets(head["offset"]), cell_xy, stride[:, None]),
+            grid.decode_sizes(head["log_size"], stride[:, None], clip=_LOG_SIZE_CLIP),
+            grid.decode_angles(head["angle"])[..., None],
+        ],
+        -1,
+    )  # [B, P, 5] px
 
     gt_box = targets["gt_box"].astype(jnp.float32)
     gt_cls = targets["gt_cls"].astype(jnp.int32)
@@ -113,14 +118,26 @@ def _tal_targets(raw, targets, loss_cfg, size_px: int):
 
     def one(scores, pred_box, gt_box, gt_cls, gt_weight):
         positive, index, _ = assign.task_aligned(
-            scores, pred_box, cell_xy, stride, gt_box, gt_cls, gt_weight > 0,
-            topk=int(loss_cfg.tal_topk), alpha=float(loss_cfg.tal_alpha), beta=float(loss_cfg.tal_beta))
+            scores,
+            pred_box,
+            cell_xy,
+            stride,
+            gt_box,
+            gt_cls,
+            gt_weight > 0,
+            topk=int(loss_cfg.tal_topk),
+            alpha=float(loss_cfg.tal_alpha),
+            beta=float(loss_cfg.tal_beta),
+        )
         g = gt_box[index]  # [P, 5]
         pos = positive.astype(jnp.float32)
-        box = jnp.concatenate([
-            grid.encode_centres(g[:, :2], cell_xy, stride[:, None]),
-            grid.encode_sizes(jnp.maximum(g[:, 2:4], 1e-6), stride[:, None]),
-        ], -1)
+        box = jnp.concatenate(
+            [
+                grid.encode_centres(g[:, :2], cell_xy, stride[:, None]),
+                grid.encode_sizes(jnp.maximum(g[:, 2:4], 1e-6), stride[:, None]),
+            ],
+            -1,
+        )
         angle = grid.encode_angles(g[:, 4])
         return {
             "obj": pos,

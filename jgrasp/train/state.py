@@ -49,8 +49,11 @@ def loss_weight_fields(loss_cfg) -> dict[str, float]:
     """The ``*_weight`` fields of ``config.loss`` (λ, η of Eq. 9/13): plain multipliers,
     so they can be traced arrays and differ between the replicas of a vmapped sweep.
     Other float fields (focal α, …) steer Python control flow in the loss and stay static."""
-    return {k: float(v) for k, v in loss_cfg.items() if k.endswith("_weight") and isinstance(v, (int, float))
-            and not isinstance(v, bool)}
+    return {
+        k: float(v)
+        for k, v in loss_cfg.items()
+        if k.endswith("_weight") and isinstance(v, (int, float)) and not isinstance(v, bool)
+    }
 
 
 def _decay_mask(params: dict[str, jax.Array]) -> dict[str, bool]:
@@ -64,8 +67,12 @@ def lr_shape(optim_cfg, total_steps: int):
     ``total_steps``; the lr of a step is the (per-replica) peak lr times this factor."""
     warmup = int(optim_cfg.warmup_steps)
     return optax.warmup_cosine_decay_schedule(
-        init_value=0.0, peak_value=1.0, warmup_steps=warmup, decay_steps=max(int(total_steps), warmup + 1),
-        end_value=float(optim_cfg.end_lr_ratio))
+        init_value=0.0,
+        peak_value=1.0,
+        warmup_steps=warmup,
+        decay_steps=max(int(total_steps), warmup + 1),
+        end_value=float(optim_cfg.end_lr_ratio),
+    )
 
 
 def make_optimizer(optim_cfg, total_steps: int) -> optax.GradientTransformation:
@@ -86,18 +93,30 @@ def make_optimizer(optim_cfg, total_steps: int) -> optax.GradientTransformation:
     def make(learning_rate, weight_decay):
         adamw = optax.adamw(
             learning_rate=lambda count: learning_rate * shape(count),
-            b1=optim_cfg.b1, b2=optim_cfg.b2, eps=optim_cfg.eps,
-            weight_decay=weight_decay, mask=_decay_mask)
+            b1=optim_cfg.b1,
+            b2=optim_cfg.b2,
+            eps=optim_cfg.eps,
+            weight_decay=weight_decay,
+            mask=_decay_mask,
+        )
         if optim_cfg.grad_clip_norm:
             return optax.chain(optax.clip_by_global_norm(optim_cfg.grad_clip_norm), adamw)
         return adamw
 
     return optax.inject_hyperparams(make)(
-        learning_rate=float(optim_cfg.lr), weight_decay=float(optim_cfg.weight_decay))
+        learning_rate=float(optim_cfg.lr), weight_decay=float(optim_cfg.weight_decay)
+    )
 
 
-def create_train_state(model, optimizer, key: jax.Array, image_shape: tuple[int, int, int],
-                       loss_cfg, ema: bool, hparams: dict[str, Any] | None = None) -> TrainState:
+def create_train_state(
+    model,
+    optimizer,
+    key: jax.Array,
+    image_shape: tuple[int, int, int],
+    loss_cfg,
+    ema: bool,
+    hparams: dict[str, Any] | None = None,
+) -> TrainState:
     """Initialises parameters (flat, :class:`~jgrasp.train.layout.ParamLayout`) and optimiser state.
 
     Pure, so it can be vmapped over replicas.
@@ -125,8 +144,10 @@ def create_train_state(model, optimizer, key: jax.Array, image_shape: tuple[int,
     loss_weights = {k: jnp.asarray(v, jnp.float32) for k, v in loss_weight_fields(loss_cfg).items()}
     for name, value in hparams.items():
         if name not in loss_weights:
-            raise KeyError(f"{name!r} is not a per-replica hyper-parameter: use lr, weight_decay "
-                           f"or a *_weight field of config.loss ({sorted(loss_weights)})")
+            raise KeyError(
+                f"{name!r} is not a per-replica hyper-parameter: use lr, weight_decay "
+                f"or a *_weight field of config.loss ({sorted(loss_weights)})"
+            )
         loss_weights[name] = jnp.asarray(value, jnp.float32)
     return TrainState(
         step=jnp.zeros((), jnp.int32),

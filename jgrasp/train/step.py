@@ -61,7 +61,9 @@ def make_loss_fn(model, loss_fn: Callable, loss_cfg, layout: ParamLayout):
     """
 
     def forward(params, loss_weights, batch, key):
-        raw, aux = model.apply({"params": layout.unravel(params)}, batch["image"], rngs={"dropout": key})
+        raw, aux = model.apply(
+            {"params": layout.unravel(params)}, batch["image"], rngs={"dropout": key}
+        )
         raw = raw.astype(jnp.float32)
         aux = jax.tree.map(lambda a: a.astype(jnp.float32), aux)
         return loss_fn(raw, aux, batch["targets"], _loss_cfg_with(loss_cfg, loss_weights))
@@ -69,8 +71,14 @@ def make_loss_fn(model, loss_fn: Callable, loss_cfg, layout: ParamLayout):
     return forward
 
 
-def make_train_step(forward: Callable, optimizer: optax.GradientTransformation, *,
-                    ema_decay: float | None, lr_shape: Callable, reduce: str):
+def make_train_step(
+    forward: Callable,
+    optimizer: optax.GradientTransformation,
+    *,
+    ema_decay: float | None,
+    lr_shape: Callable,
+    reduce: str,
+):
     """The per-shard step.
 
     Args:
@@ -108,13 +116,16 @@ def make_train_step(forward: Callable, optimizer: optax.GradientTransformation, 
         ema_params = state.ema_params
         if ema_decay is not None:
             decay = jnp.minimum(ema_decay, (1.0 + state.step) / (10.0 + state.step))
-            ema_params = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema_params, params)
+            ema_params = jax.tree.map(
+                lambda e, p: decay * e + (1.0 - decay) * p, ema_params, params
+            )
         metrics = {"loss": loss, **{f"loss/{k}": v for k, v in terms.items() if k != "loss"}}
         metrics = jax.lax.pmean(metrics, AXIS)
         metrics["grad_norm"] = optax.tree.norm(grads)
         metrics["lr"] = state.opt_state.hyperparams["learning_rate"] * lr_shape(state.step)
-        new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state,
-                                  ema_params=ema_params)
+        new_state = state.replace(
+            step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema_params
+        )
         return new_state, metrics
 
     return train_step
@@ -159,7 +170,9 @@ class Parallel:
 
     def __post_init__(self):
         if self.mode not in ("pmap", "shard_map"):
-            raise ValueError(f"config.train.devices must be 'pmap' or 'shard_map', got {self.mode!r}")
+            raise ValueError(
+                f"config.train.devices must be 'pmap' or 'shard_map', got {self.mode!r}"
+            )
 
     @property
     def num_devices(self) -> int:
@@ -181,19 +194,24 @@ class Parallel:
         if self.mode == "pmap":
             # devices=None (all) where possible: a multi-host pmap must span every host's devices.
             devices = None if len(self.devices) == jax.local_device_count() else self.devices
-            pmapped = jax.pmap(fn, axis_name=AXIS, in_axes=(0, 0, None), devices=devices,
-                               donate_argnums=(0,))
+            pmapped = jax.pmap(
+                fn, axis_name=AXIS, in_axes=(0, 0, None), devices=devices, donate_argnums=(0,)
+            )
             if not self.compiler_options:
                 return pmapped
             if jax.process_count() > 1:
                 # A multi-host pmap's executable takes global shapes; only pmap's own call
                 # turns this host's arrays into them, and it takes no compiler options.
-                logging.warning("compiler options %s are not applied to a multi-host pmap step; "
-                                "config.train.devices='shard_map' applies them", self.compiler_options)
+                logging.warning(
+                    "compiler options %s are not applied to a multi-host pmap step; "
+                    "config.train.devices='shard_map' applies them",
+                    self.compiler_options,
+                )
                 return pmapped
             return compiler_options.CompiledPerSignature(pmapped, self.compiler_options)
-        sharded = jax.shard_map(fn, mesh=self.mesh, in_specs=(P(), self._batch_spec, P()),
-                                out_specs=(P(), P()))
+        sharded = jax.shard_map(
+            fn, mesh=self.mesh, in_specs=(P(), self._batch_spec, P()), out_specs=(P(), P())
+        )
         return jax.jit(sharded, donate_argnums=(0,), compiler_options=self.compiler_options)
 
     def put_state(self, state):
@@ -207,15 +225,19 @@ class Parallel:
             sharding = NamedSharding(self.mesh, P(AXIS))
             d = self.num_devices
             return jax.tree.map(
-                lambda x: jax.device_put(np.broadcast_to(np.asarray(x), (d, *np.shape(x))), sharding,
-                                         may_alias=False),
-                state)
+                lambda x: jax.device_put(
+                    np.broadcast_to(np.asarray(x), (d, *np.shape(x))), sharding, may_alias=False
+                ),
+                state,
+            )
         return jax.device_put(state, NamedSharding(self.mesh, P()), may_alias=False)
 
     def get_state(self, state):
         """Device state -> host numpy (one copy, owned by numpy: never a view of a device buffer)."""
         if self.mode == "pmap":
-            return jax.tree.map(lambda x: np.array(np.asarray(x.addressable_shards[0].data)[0], copy=True), state)
+            return jax.tree.map(
+                lambda x: np.array(np.asarray(x.addressable_shards[0].data)[0], copy=True), state
+            )
         return jax.tree.map(lambda x: np.array(x, copy=True), state)
 
     @property
@@ -230,19 +252,23 @@ class Parallel:
         d = self.num_devices
         b_axis = 1 if self.replica_batch else 0
         if self.mode == "pmap":
+
             def split(x):
                 b = x.shape[b_axis]
                 if b % d:
                     raise ValueError(f"batch size {b} is not divisible by {d} devices")
-                x = x.reshape(*x.shape[:b_axis], d, b // d, *x.shape[b_axis + 1:])
+                x = x.reshape(*x.shape[:b_axis], d, b // d, *x.shape[b_axis + 1 :])
                 return np.moveaxis(x, b_axis, 0)  # [D, (R,) B/D, ...]
+
             batch = jax.tree.map(split, batch)
         sharding = NamedSharding(self.mesh, P(AXIS) if self.mode == "pmap" else self._batch_spec)
         if self.mode == "pmap" or jax.process_count() == 1:
             # pmap's mesh is this host's devices; copies, so no device buffer aliases the loader's memory.
             return jax.device_put(batch, sharding, may_alias=False)
-        return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.array(x, copy=True)),
-                            batch)
+        return jax.tree.map(
+            lambda x: jax.make_array_from_process_local_data(sharding, np.array(x, copy=True)),
+            batch,
+        )
 
     def unreplicate(self, metrics):
         """Step metrics -> one copy: they are ``pmean``-ed, so every device holds the same values;
@@ -270,8 +296,10 @@ def init_accumulator(metrics) -> dict:
 @jax.jit
 def accumulate(acc: dict, metrics, step) -> dict:
     """Adds one step's metrics (``step``: the step that produced them)."""
+
     def bad(first, m):
         return jnp.where((first < 0) & ~jnp.isfinite(m), step, first)
+
     return {
         "sum": jax.tree.map(jnp.add, acc["sum"], metrics),
         "count": acc["count"] + 1,
@@ -297,6 +325,7 @@ def summarize(acc: dict) -> dict[str, np.ndarray]:
             name, v = item
             rank = 0 if name.startswith("loss/") else 1 if name == "loss" else 2
             return (int(v[v >= 0].min()), rank, name)
+
         name, first = min(bad.items(), key=when)
         step = int(first[first >= 0].min())
         where = ""
@@ -305,6 +334,7 @@ def summarize(acc: dict) -> dict[str, np.ndarray]:
         raise NonFiniteLossError(
             f"training stopped: '{name}' is not finite at step {step}{where}. Other terms not finite "
             f"in this window: {sorted(set(bad) - {name}) or 'none'}. Try a lower config.optim.lr, "
-            "a tighter config.optim.grad_clip_norm or check the data of that step.")
+            "a tighter config.optim.grad_clip_norm or check the data of that step."
+        )
     count = max(int(host["count"]), 1)
     return {k: np.asarray(v) / count for k, v in host["sum"].items()}

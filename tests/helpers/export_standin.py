@@ -29,8 +29,15 @@ def tiny_config(data_root: str, workdir: str, *, modules: bool = True):
     c.data.root = data_root
     c.workdir = workdir
     if not modules:
-        for name in ("scale_coding", "channel_attention", "spatial_attention", "weighted_fusion",
-                     "gradient_enhance", "context_compensation", "rotation_aggregation"):
+        for name in (
+            "scale_coding",
+            "channel_attention",
+            "spatial_attention",
+            "weighted_fusion",
+            "gradient_enhance",
+            "context_compensation",
+            "rotation_aggregation",
+        ):
             c.model[name] = False
         c.loss.attention_loss = False
     return c
@@ -39,7 +46,9 @@ def tiny_config(data_root: str, workdir: str, *, modules: bool = True):
 def random_params(model, shape, seed: int = 0):
     """Parameters of ``model`` for ``[1, *shape]`` inputs, drawn in numpy (no init compile, which costs
     minutes on a loaded CPU): kernels LeCun-normal (flax's default), GroupNorm scales 1 + N(0, 0.05²), the rest N(0, 0.05²)."""
-    abstract = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, *shape), jnp.float32)))["params"]
+    abstract = jax.eval_shape(
+        lambda: model.init(jax.random.key(0), jnp.zeros((1, *shape), jnp.float32))
+    )["params"]
     rng = np.random.default_rng(seed)
 
     def draw(path, leaf):
@@ -61,9 +70,15 @@ def write_checkpoint(config, step: int = 2, seed: int = 0) -> str:
     layout = ParamLayout.of_model(model, shape)
     params = layout.ravel(random_params(model, shape, seed))
     optimizer = state_lib.make_optimizer(config.optim, int(config.train.steps))
-    state = state_lib.TrainState(step=np.int32(step), params=params, opt_state=optimizer.init(params),
-                                 ema_params=None, loss_weights={
-                                     k: np.float32(v) for k, v in state_lib.loss_weight_fields(config.loss).items()})
+    state = state_lib.TrainState(
+        step=np.int32(step),
+        params=params,
+        opt_state=optimizer.init(params),
+        ema_params=None,
+        loss_weights={
+            k: np.float32(v) for k, v in state_lib.loss_weight_fields(config.loss).items()
+        },
+    )
     state = jax.device_get(state)
     checkpoint.write_run_files(config.workdir, config)
     with checkpoint.make_manager(config.workdir, config.train) as manager:

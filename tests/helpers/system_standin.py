@@ -57,10 +57,18 @@ class TableSource:
         depth = np.full((SIZE, SIZE), HEIGHT_M, np.float32)
         if self.hole(k):
             u, v = (int(c) for c in self.hole_at)
-            depth[v - 4:v + 5, u - 4:u + 5] = np.nan
+            depth[v - 4 : v + 5, u - 4 : u + 5] = np.nan
         rgb = np.full((SIZE, SIZE, 3), 128, np.uint8)
-        return SensorFrame(rgb=rgb, depth=depth, K=self.K, T_base_cam=self.T, timestamp=float(now),
-                           frame_id=k, source_id=self.source_id, name=f"table frame {k}")
+        return SensorFrame(
+            rgb=rgb,
+            depth=depth,
+            K=self.K,
+            T_base_cam=self.T,
+            timestamp=float(now),
+            frame_id=k,
+            source_id=self.source_id,
+            name=f"table frame {k}",
+        )
 
     def close(self):
         self.closed = True
@@ -94,8 +102,15 @@ class AnswerAll:
 
     def publish(self, packets, frame):
         self.published.extend(packets)
-        self.pending += [{"track_id": p.track_id, "frame_id": p.frame_id, "source_id": frame.source_id,
-                          "result": self.result} for p in packets]
+        self.pending += [
+            {
+                "track_id": p.track_id,
+                "frame_id": p.frame_id,
+                "source_id": frame.source_id,
+                "result": self.result,
+            }
+            for p in packets
+        ]
 
     def poll_feedback(self):
         out, self.pending = self.pending, []

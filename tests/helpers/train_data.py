@@ -32,10 +32,17 @@ def write_dataset(root: str, size: int = 64, seed: int = 0, shift: float = 0.0) 
             grasps = np.concatenate([centres, wh, theta], axis=1).astype(np.float32)
             rgb = rng.integers(0, 255, (size, size, 3), dtype=np.uint8)
             depth = rng.uniform(0.5, 0.7, (size, size)).astype(np.float32)
-            samples.append(make_sample(image_id=f"{split}{i}", source=f"{root}/{split}{i}", rgb=rgb,
-                                       depth=depth, grasps=grasps,
-                                       grasp_class=rng.integers(0, 5, k).astype(np.int32),
-                                       scenario=int(rng.integers(0, 4))))
+            samples.append(
+                make_sample(
+                    image_id=f"{split}{i}",
+                    source=f"{root}/{split}{i}",
+                    rgb=rgb,
+                    depth=depth,
+                    grasps=grasps,
+                    grasp_class=rng.integers(0, 5, k).astype(np.int32),
+                    scenario=int(rng.integers(0, 4)),
+                )
+            )
             if split == "train":
                 train_sets.append((grasps, np.ones(k, np.float32), (size, size)))
         native.write_shard(native.shard_path(root, split, 0), samples)

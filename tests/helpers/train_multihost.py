@@ -20,8 +20,14 @@ import time
 
 process_id, port, data_root, workdir, out = sys.argv[1:6]
 late_s = float(sys.argv[6]) if len(sys.argv) > 6 else 0.0
-os.environ.update({"JAX_COORDINATOR_ADDRESS": f"localhost:{port}", "JAX_NUM_PROCESSES": "2",
-                   "JAX_PROCESS_ID": process_id, "JAX_PLATFORMS": "cpu"})
+os.environ.update(
+    {
+        "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
+        "JAX_NUM_PROCESSES": "2",
+        "JAX_PROCESS_ID": process_id,
+        "JAX_PLATFORMS": "cpu",
+    }
+)
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 import jax  # noqa: E402
@@ -44,6 +50,14 @@ h = hashlib.sha256()
 for leaf in jax.tree.leaves(result["state"].params):
     h.update(np.ascontiguousarray(leaf).tobytes())
 with open(out, "w") as f:
-    json.dump({"process_index": jax.process_index(), "process_count": jax.process_count(),
-               "devices": jax.device_count(), "step": int(result["state"].step), "params": h.hexdigest(),
-               "loss": float(np.asarray(result["metrics"]["train/loss"]))}, f)
+    json.dump(
+        {
+            "process_index": jax.process_index(),
+            "process_count": jax.process_count(),
+            "devices": jax.device_count(),
+            "step": int(result["state"].step),
+            "params": h.hexdigest(),
+            "loss": float(np.asarray(result["metrics"]["train/loss"])),
+        },
+        f,
+    )

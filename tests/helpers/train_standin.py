@@ -29,7 +29,7 @@ class TinyDetector(nn.Module):
 
 def tiny_loss(raw, aux, targets, loss_cfg):
     obj = jnp.mean(optax_bce(raw[..., NUM_CLASSES], targets["obj"]))
-    box = jnp.mean(jnp.abs(raw[..., NUM_CLASSES + 1:NUM_CLASSES + 5] - targets["box"]))
+    box = jnp.mean(jnp.abs(raw[..., NUM_CLASSES + 1 : NUM_CLASSES + 5] - targets["box"]))
     att = jnp.mean((aux["attention"] - targets["att"]) ** 2)
     terms = {"obj": obj, "box": box, "att": att}
     total = loss_cfg.obj_weight * obj + loss_cfg.box_weight * box + loss_cfg.att_weight * att
@@ -50,6 +50,7 @@ def loss_cfg():
 
 def optim_cfg(**overrides):
     from jgrasp.train.config import optim_default
+
     c = optim_default()
     c.warmup_steps = 2
     c.lr = 1e-2

@@ -25,12 +25,18 @@ from jgrasp.train.layout import ParamLayout  # noqa: E402
 def run(mode: str, devices, steps: int = 2):
     model = ts.TinyDetector()
     optimizer = st.make_optimizer(ts.optim_cfg(), 10)
-    forward = sp.make_loss_fn(model, ts.tiny_loss, ts.loss_cfg(), ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3)))
+    forward = sp.make_loss_fn(
+        model, ts.tiny_loss, ts.loss_cfg(), ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3))
+    )
     parallel = sp.Parallel(mode, tuple(devices))
-    state = st.create_train_state(model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3), ts.loss_cfg(),
-                                  ema=True)
-    fn = parallel.wrap(sp.make_train_step(forward, optimizer, ema_decay=0.9, lr_shape=lambda c: 1.0,
-                                          reduce=parallel.reduce))
+    state = st.create_train_state(
+        model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3), ts.loss_cfg(), ema=True
+    )
+    fn = parallel.wrap(
+        sp.make_train_step(
+            forward, optimizer, ema_decay=0.9, lr_shape=lambda c: 1.0, reduce=parallel.reduce
+        )
+    )
     state = parallel.put_state(state)
     norms = []
     for i in range(steps):
@@ -40,7 +46,10 @@ def run(mode: str, devices, steps: int = 2):
 
 
 def max_diff(a, b) -> float:
-    return max(float(np.max(np.abs(x - y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+    return max(
+        float(np.max(np.abs(x - y)))
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
 
 
 if __name__ == "__main__":
@@ -48,10 +57,16 @@ if __name__ == "__main__":
     one, norms_one = run("pmap", jax.devices()[:1])
     pm, norms_pm = run("pmap", jax.devices())
     sm, norms_sm = run("shard_map", jax.devices())
-    print(json.dumps({
-        "norms_one": norms_one, "norms_pmap": norms_pm, "norms_shard_map": norms_sm,
-        "pmap_vs_shard_map": max_diff(pm.params, sm.params),
-        "pmap_vs_one": max_diff(pm.params, one.params),
-        "ema_pmap_vs_shard_map": max_diff(pm.ema_params, sm.ema_params),
-        "steps": [int(pm.step), int(sm.step)],
-    }))
+    print(
+        json.dumps(
+            {
+                "norms_one": norms_one,
+                "norms_pmap": norms_pm,
+                "norms_shard_map": norms_sm,
+                "pmap_vs_shard_map": max_diff(pm.params, sm.params),
+                "pmap_vs_one": max_diff(pm.params, one.params),
+                "ema_pmap_vs_shard_map": max_diff(pm.ema_params, sm.ema_params),
+                "steps": [int(pm.step), int(sm.step)],
+            }
+        )
+    )
