@@ -30,6 +30,7 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check jgrasp data_pipeline experiments tests
+	$(VENV)/bin/ruff format --check jgrasp data_pipeline experiments tests
 	$(VENV)/bin/lint-imports
 
 data: $(STAMP)

@@ -200,7 +200,7 @@ def transform_labels(
 
 
 def crop_window(points: np.ndarray, size: int, crop: int, shift: np.ndarray) -> tuple[float, float]:
-    """Top-left ``(x0, y0)`` (whole px) of a ``crop × crop`` window inside the ``size × size`` frame.
+    """Top-left ``(x0, y0)`` (whole px) of a ``crop × crop`` window in the ``size × size`` frame.
 
     The window is centred on the bounding box of the ``points [N, 2]`` (px) that lie inside
     the frame (on the frame's centre if none do), moved by ``shift [2]`` px and clamped so it

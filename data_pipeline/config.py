@@ -38,60 +38,53 @@ def default() -> ml_collections.ConfigDict:
 
     # --- Dataset -----------------------------------------------------------------------------
     c.root = "data/quickstart"  # dataset folder (native: manifest.json + shards + grasp_prior.npy)
-    c.format = (
-        "native"  # "native" | "cornell" | "jacquard" | "yolo_obb" (formats.sources.make_source)
-    )
+    # Dataset format: "native" | "cornell" | "jacquard" | "yolo_obb" (formats.sources.make_source)
+    c.format = "native"
     c.num_classes = 5  # part classes (data_pipeline.vocabulary.PART_CLASSES)
-    c.nan_depth = (
-        "zero"  # NaN/inf depth pixels: "zero" -> hole (0 m), "error" -> SampleError naming the file
-    )
-    c.degenerate_grasps = (
-        "error"  # public formats: zero-size/non-finite rectangle -> "error" | "skip" it
-    )
-    c.cornell_depth = (
-        "auto"  # Cornell depth source: "auto" | "tiff" | "pcd" | "none" (formats.cornell)
-    )
+    # NaN/inf depth pixels: "zero" -> hole (0 m), "error" -> SampleError naming the file
+    c.nan_depth = "zero"
+    # Public formats: zero-size/non-finite rectangle -> "error" | "skip" it
+    c.degenerate_grasps = "error"
+    # Cornell depth source: "auto" | "tiff" | "pcd" | "none" (formats.cornell)
+    c.cornell_depth = "auto"
     c.jacquard_depth = "perfect"  # Jacquard depth: "perfect" | "stereo" | "none" (formats.jacquard)
     c.missing_labels = "error"  # YOLO-OBB image without a label file: "error" | "empty" (no grasps)
-    c.bad_sample = (
-        "error"  # unreadable/invalid sample: "error" raises (naming the file), "skip" logs and
-    )
-    #                         counts it; train then uses the next good sample, eval marks it valid=False
+    # Unreadable/invalid sample: "error" raises (naming the file), "skip" logs and counts it;
+    # train then uses the next good sample, eval marks it valid=False.
+    c.bad_sample = "error"
 
     # --- Network input -----------------------------------------------------------------------
     c.image_size = 320  # square input side S in pixels, a multiple of 32 (the coarsest stride)
     c.channels = "full"  # "rgb" (3) | "rgbd" (4) | "full" (6): RGB, D, M_e, M_g of Eq. 1
-    # Depth channel D = clip((depth_m − median of valid depth) / depth_scale, ±depth_clip); holes -> 0.
+    # Depth channel D = clip((depth_m − median of valid depth) / depth_scale, ±depth_clip);
+    # holes -> 0.
     c.depth_scale = 0.1  # metres per unit of the normalised depth channel
     c.depth_clip = 5.0  # |D| bound after scaling (so far-away outliers cannot dominate)
-    c.pad_value = (
-        0.0  # value of letterbox padding and of pixels rotated in from outside, all channels
-    )
+    # Value of letterbox padding and of pixels rotated in from outside, all channels
+    c.pad_value = 0.0
     # Train on square crops of this side (px, a multiple of 32, <= image_size) of the augmented
-    # image_size frame; 0 = the whole frame. A crop step costs ~(crop / image_size)² of a whole-frame
-    # step. The window is centred on the labelled grasps' bounding box, moved by U(−j, j) · crop per
-    # axis (j = train_crop_jitter) and kept inside the frame (augment.crop_window).
+    # image_size frame; 0 = the whole frame. A crop step costs ~(crop / image_size)² of a
+    # whole-frame step. The window is centred on the labelled grasps' bounding box, moved by
+    # U(−j, j) · crop per axis (j = train_crop_jitter) and kept inside the frame
+    # (augment.crop_window).
     c.train_crop = 0
     c.train_crop_jitter = 0.125
-    # Fraction of the run's steps (the first ones) that train on crops; the rest see the whole frame.
-    # The network is evaluated on the whole frame, and its GroupNorm and attention statistics differ
-    # there: trained on crops only, the size regression stays off at eval, and a whole-frame tail of
-    # 20 % of the steps brings it back (README § Results).
+    # Fraction of the run's steps (the first ones) that train on crops; the rest see the whole
+    # frame. The network is evaluated on the whole frame, and its GroupNorm and attention
+    # statistics differ there: trained on crops only, the size regression stays off at eval, and a
+    # whole-frame tail of 20 % of the steps brings it back (README § Results).
     c.train_crop_fraction = 0.8
 
     # --- Batching ----------------------------------------------------------------------------
     c.batch_size = 8  # per host; eval keeps the last partial batch, padded, with batch["valid"]
-    c.max_grasps = (
-        128  # Nmax: gt_* arrays padded/truncated to this many grasps (best quality kept, logged)
-    )
+    # Nmax: gt_* arrays padded/truncated to this many grasps (best quality kept, logged)
+    c.max_grasps = 128
     c.num_workers = 0  # grain worker processes; 0 = transform in the calling process
     # Host memory held ≈ num_workers × worker_buffer_size × one batch (B·S²·C·4 bytes + targets).
-    c.worker_buffer_size = (
-        2  # finished batches each worker keeps ready (grain MultiprocessingOptions)
-    )
-    c.prefetch_buffer_size = (
-        2  # num_workers == 0 only: batches read ahead in-process (grain ReadOptions)
-    )
+    # Finished batches each worker keeps ready (grain MultiprocessingOptions)
+    c.worker_buffer_size = 2
+    # num_workers == 0 only: batches read ahead in-process (grain ReadOptions)
+    c.prefetch_buffer_size = 2
     c.num_threads = 1  # num_workers == 0 only: in-process reader threads (grain ReadOptions)
 
     # --- Augmentation (train only; each op drawn independently per sample) --------------------
@@ -114,13 +107,12 @@ def default() -> ml_collections.ConfigDict:
 
     # --- Target encoding (data_pipeline.targets.encode_targets) ------------------------------
     t = c.targets = ml_collections.ConfigDict()
-    t.size_ratio = (
-        8.0  # a grasp of size max(w, h) goes to the first level with ratio · stride >= size
-    )
+    # A grasp of size max(w, h) goes to the first level with ratio · stride >= size
+    t.size_ratio = 8.0
     t.min_weight = 0.25  # floor of the visibility weight of a positive
-    t.grasps_per_object = (
-        0  # objectness positives per object: its k best grasps (0 = every grasp); see targets.py
-    )
-    # padded gt slots carried in the targets (gt_box/gt_cls/gt_weight) for loss.assigner="tal"; 0 = none
+    # Objectness positives per object: its k best grasps (0 = every grasp); see targets.py
+    t.grasps_per_object = 0
+    # Padded gt slots carried in the targets (gt_box/gt_cls/gt_weight) for loss.assigner="tal";
+    # 0 = none.
     t.max_gt = 0
     return c

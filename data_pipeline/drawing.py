@@ -1,4 +1,4 @@
-"""Drawing grasp rectangles: the one drawer behind the montage, the format preview and the eval overlays.
+"""Drawing grasp rectangles: the one drawer behind the montage, format preview and eval overlays.
 
 Every picture shows the convention of :mod:`jgrasp.core.geometry` the same way: the
 jaws (edges 1→2 and 3→0, length ``h``) thick, the opening edges (0→1 and 2→3,

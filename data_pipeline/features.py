@@ -178,7 +178,7 @@ def grasp_prior_map(prior: np.ndarray, depth: np.ndarray, height: int, width: in
 
 
 def load_grasp_prior(path: str) -> np.ndarray:
-    """The grasp-prior table stored at ``path`` (:func:`grasp_prior_from_grasps`): ``[G, G] float32``.
+    """The ``[G, G] float32`` grasp-prior table at ``path`` (:func:`grasp_prior_from_grasps`).
 
     The one reader of the prior file (``data_pipeline.formats.native.GRASP_PRIOR_FILE``), wherever
     it lies: a dataset folder, a run folder, beside an exported model. A missing file gives a

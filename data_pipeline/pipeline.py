@@ -44,13 +44,15 @@ key                 shape, dtype         meaning
 ``targets``         dict of [B, P, ...]  obj, cls, box, angle, weight, att (data_pipeline.targets)
 ``gt_grasps``       [B, N, 5] f32        (cx, cy, w, h, θ) in input pixels after letterbox
 ``gt_class``        [B, N] int32         class id, 0 where padded
-``gt_object``       [B, N] int32         index of the grasp's object in the sample (``grasp_object``):
-                                         the alternative grasps of one object share it; -1 where padded
+``gt_object``       [B, N] int32         index of the grasp's object in the sample
+                                         (``grasp_object``): the alternative grasps of one
+                                         object share it; -1 where padded
 ``gt_valid``        [B, N] bool          real grasp (not padding)
 ``gt_visibility``   [B, N] f32           v_i of the grasp's object (Eq. 2)
 ``scenario``        [B] int32            vocabulary.SCENARIOS id, -1 unknown
-``letterbox``       [B, 3] f32           (scale, pad_x, pad_y): original px = (input px − pad)/scale;
-                                         in train mode "original" is the augmented image
+``letterbox``       [B, 3] f32           (scale, pad_x, pad_y): original px =
+                                         (input px − pad)/scale; in train mode "original" is
+                                         the augmented image
 ``index``           [B] int32            sample index in the split, -1 for padding rows
 ``valid``           [B] bool             False for eval padding rows and skipped bad samples
 ==================  ===================  ==================================================
@@ -90,7 +92,7 @@ def preprocess(
     data_cfg: ml_collections.ConfigDict,
     prior: np.ndarray | None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One raw observation -> ``(image [S, S, C] float32, letterbox [3])``, exactly as in eval batches.
+    """One raw observation -> ``(image [S, S, C] float32, letterbox [3])``, as in eval batches.
 
     For inference outside the pipeline (ONNX predictor, online layer).
     """
@@ -143,7 +145,7 @@ class ExampleBuilder:
                 f"config.data.train_crop = {self._crop}: must be 0 or a multiple of "
                 f"{grid.STRIDES[-1]} <= config.data.image_size = {self._size}"
             )
-        # Stream positions below this are cropped (None: all); whole batches, so shapes stay uniform.
+        # Stream positions below this are cropped (None: all); whole batches keep shapes uniform.
         self._crop_elements = (
             None if crop_batches is None else int(crop_batches) * int(data_cfg.batch_size)
         )
@@ -169,7 +171,10 @@ class ExampleBuilder:
         )
 
     def map(self, index: int) -> dict[str, np.ndarray]:
-        """Eval: builds element ``index`` unaugmented; ``-1`` (padding) or a skipped sample -> ``valid=False``."""
+        """Eval: builds element ``index`` unaugmented.
+
+        ``-1`` (padding) or a skipped sample gives ``valid=False``.
+        """
         if index < 0:
             return self.padding_example(-1)
         try:
@@ -312,7 +317,8 @@ class ExampleBuilder:
         if bad.any():
             if self._cfg.nan_depth == "error":
                 raise SampleError(
-                    f"{src}: depth has {int(bad.sum())} NaN/inf pixels (config.data.nan_depth='error')"
+                    f"{src}: depth has {int(bad.sum())} NaN/inf pixels "
+                    f"(config.data.nan_depth='error')"
                 )
             depth = np.where(bad, 0.0, depth).astype(np.float32)
         return depth
@@ -419,16 +425,16 @@ def make_dataset(
     Args:
       config: the experiment config; reads ``config.seed`` and ``config.data``.
       split: "train", "val" or "test".
-      train: shuffle + augment + drop the last partial batch (True), or one fixed-order pass with the
-        last batch padded (False).
+      train: shuffle + augment + drop the last partial batch (True), or one fixed-order pass with
+        the last batch padded (False).
       num_epochs: train passes over the data, None = forever. Eval always makes one pass.
       process_index, process_count: this host's shard of the split (pass ``jax.process_index()``,
         ``jax.process_count()``): host k reads indices k, k + count, ...; all hosts yield the same
         number of batches.
       source: a random-access source of sample dicts (``__len__``, ``__getitem__``); default
         ``data_pipeline.formats.sources.make_source(config.data, split)``.
-      crop_batches: train with ``config.data.train_crop > 0``: the first this many batches are crops,
-        the later ones whole frames (None: every batch is cropped). The trainer passes
+      crop_batches: train with ``config.data.train_crop > 0``: the first this many batches are
+        crops, the later ones whole frames (None: every batch is cropped). The trainer passes
         ``train_crop_fraction`` of its steps (``jgrasp.train.loop.crop_batches``).
       replica_seeds: train only: one stream per seed in place of ``config.seed``'s, stacked
         (every leaf ``[R, B, ...]``, replica r = the stream of ``replica_seeds[r]``); see the
@@ -448,7 +454,7 @@ def make_dataset(
     batch_size = int(data_cfg.batch_size)
     n = len(source)
     # Hosts step in lockstep, so every host must yield the same number of batches: train drops
-    # the < process_count samples that do not divide evenly, eval pads every host to the same length.
+    # the < process_count samples that do not divide evenly, eval pads all hosts to one length.
     usable = n if not train else n // process_count * process_count
     shard = np.arange(usable)[process_index::process_count]
 
@@ -518,9 +524,10 @@ def make_iterator(
     """``iter(make_dataset(...))``: a grain iterator with ``get_state()`` / ``set_state(state)``.
 
     Checkpoint it with orbax through ``grain.checkpoint.CheckpointSave(iterator)`` /
-    ``grain.checkpoint.CheckpointRestore(iterator)`` (handler ``grain.checkpoint.CheckpointHandler``);
-    restoring into a fresh iterator yields exactly the batch that would have come next. With
-    ``num_workers > 0`` call ``iterator.close()`` (or drop it) when done to stop the workers.
+    ``grain.checkpoint.CheckpointRestore(iterator)`` (handler
+    ``grain.checkpoint.CheckpointHandler``); restoring into a fresh iterator yields exactly the
+    batch that would have come next. With ``num_workers > 0`` call ``iterator.close()`` (or drop
+    it) when done to stop the workers.
     """
     return iter(
         make_dataset(

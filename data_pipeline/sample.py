@@ -12,7 +12,8 @@ key                    shape, dtype         meaning, units
                                             ``0.0`` = no reading (sensor hole). Never NaN:
                                             readers turn NaN into 0 or raise (config).
 ``instance_mask``      [H, W] int32         visible instance map: 0 background, ``i + 1`` = object i
-``grasps``             [N, 5] float32       (cx, cy, w, h, θ): pixels, radians (see jgrasp.core.geometry)
+``grasps``             [N, 5] float32       (cx, cy, w, h, θ): pixels, radians, in the convention
+                                            of jgrasp.core.geometry
 ``grasp_class``        [N] int32            class id of the grasped part (data_pipeline.vocabulary)
 ``grasp_object``       [N] int32            index of the object each grasp belongs to
 ``grasp_quality``      [N] float32          1.0 = succeeded in simulation / human label;
@@ -176,7 +177,7 @@ def _object_centres_angles(grasps, grasp_object, m):
 
 
 def validate_sample(sample: Sample) -> None:
-    """Raises :class:`SampleError` (naming ``sample['source']``) if a key, shape or value is wrong."""
+    """Raises :class:`SampleError` naming ``sample['source']`` if a key, shape or value is wrong."""
     src = sample.get("source", "<unknown source>")
     missing = [k for k in REQUIRED_KEYS if k not in sample]
     if missing:
@@ -195,7 +196,8 @@ def validate_sample(sample: Sample) -> None:
         raise SampleError(f"{src}: depth has negative values (min {float(d.min()):.3g} m)")
     if sample["instance_mask"].shape != (h, w):
         raise SampleError(
-            f"{src}: instance mask shape {sample['instance_mask'].shape} does not match RGB {(h, w)}"
+            f"{src}: instance mask shape {sample['instance_mask'].shape} "
+            f"does not match RGB {(h, w)}"
         )
     n = len(sample["grasps"])
     for k in ("grasp_class", "grasp_object", "grasp_quality"):

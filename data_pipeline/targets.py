@@ -184,7 +184,7 @@ def encode_targets(
 
 
 def attention_target(instance_mask: np.ndarray, object_visibility: np.ndarray) -> np.ndarray:
-    """``[H, W] float32``: each visible object pixel carries its object's visibility v_i, background 0."""
+    """``[H, W] float32``: a visible object's pixels hold its visibility v_i; background 0."""
     lut = np.concatenate([[0.0], np.asarray(object_visibility, np.float32)])
     idx = np.clip(instance_mask, 0, len(lut) - 1)
     return lut[idx].astype(np.float32)

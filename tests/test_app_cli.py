@@ -50,7 +50,7 @@ def test_missing_config_file_and_unknown_field_are_one_line():
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert out.stderr.strip() == (
         "jgrasp train: error: experiments/doesnotexist.py: no such config file; "
-        "experiments in experiments/: paper, quickstart, tiny"
+        "experiments in experiments/: cpu_long, paper, quickstart, tiny"
     )
     out = _cli("train", "--config=experiments/tiny.py", "--config.model.nonexistent=1")
     assert out.returncode == 2 and "Traceback" not in out.stderr

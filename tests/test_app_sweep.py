@@ -20,6 +20,7 @@ from data_pipeline import pipeline
 from experiments import tiny
 from jgrasp.app import sweep
 from jgrasp.core.errors import ConfigError
+from jgrasp.eval import headline
 from jgrasp.runtime import checkpoint
 from jgrasp.train import loop
 from tests.helpers import train_data
@@ -195,7 +196,7 @@ def _fake_metrics(map50, iou, sim):
 
 
 def test_eval_columns_pick_the_metrics_json_keys():
-    cols = sweep.eval_columns(_fake_metrics(0.4, 0.6, {"top1": 0.25, "topk": 0.5}))
+    cols = headline.eval_columns(_fake_metrics(0.4, 0.6, {"top1": 0.25, "topk": 0.5}))
     assert cols == {
         "test/map50": 0.4,
         "test/map50_95": 0.2,
@@ -205,7 +206,7 @@ def test_eval_columns_pick_the_metrics_json_keys():
         "test/sim_success_top1": 0.25,
     }
     # No matched detection: null in metrics.json -> NaN; no simulated trial -> no column.
-    cols = sweep.eval_columns(_fake_metrics(0.0, None, None))
+    cols = headline.eval_columns(_fake_metrics(0.0, None, None))
     assert math.isnan(cols["test/matched_iou"]) and "test/sim_success_top1" not in cols
 
 

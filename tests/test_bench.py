@@ -1,4 +1,4 @@
-"""The benchmarks' own inputs: their configs, the train step's synthetic batch, the batch drawing."""
+"""The benchmarks' inputs: their configs, the train step's synthetic batch, the batch drawing."""
 
 from __future__ import annotations
 

@@ -19,7 +19,9 @@ def result(
     image_area=100.0 * 100.0,
     gt_object=None,
 ):
-    """One image's result; without ``gt_object`` every rectangle is its own object (the pre-object cases)."""
+    """One image's result.
+
+    Without ``gt_object`` every rectangle is its own object (the pre-object cases)."""
     pred = np.asarray(pred, np.float64).reshape(-1, 5)
     gt = np.asarray(gt, np.float64).reshape(-1, 5)
     return {
@@ -60,7 +62,7 @@ def test_rotated_iou_matches_shapely_on_random_rectangles():
         [rng.uniform(0, 50, (n, 2)), rng.uniform(2, 30, (n, 2)), rng.uniform(-np.pi, np.pi, n)]
     )
     got = geometry.rotated_iou_matrix(g[:20], g[20:])
-    # Reference: shapely's own rotated rectangle built from a box + affinity rotation, not our corners.
+    # Reference: shapely's rotated rectangle built from a box + affinity rotation, not our corners.
     from shapely import affinity
 
     def poly(x):
@@ -90,7 +92,8 @@ def test_perfect_prediction_scores_ap_one():
 
 @pytest.mark.parametrize("shift, expected_ap", [(3.0, 1.0), (4.0, 0.0)])
 def test_shifted_square_crosses_iou_half(shift, expected_ap):
-    # Two 10x10 squares shifted by d along x: IoU = (10 - d) / (10 + d); 7/13 = 0.538 for d=3, 6/14 = 0.429 for d=4.
+    # Two 10x10 squares shifted by d along x: IoU = (10 - d) / (10 + d);
+    # 7/13 = 0.538 for d=3, 6/14 = 0.429 for d=4.
     pred = [SQUARE[0] + shift, *SQUARE[1:]]
     iou = geometry.rotated_iou_matrix([pred], [SQUARE])[0, 0]
     assert iou == pytest.approx((10 - shift) / (10 + shift))
@@ -149,7 +152,8 @@ def test_rectangle_metric_30_degree_boundary(angle_deg, correct):
 
 
 def test_rectangle_metric_iou_boundary():
-    # Shifted 10x10 squares: IoU (10-d)/(10+d) = 0.25 at d = 6. d=5.9 -> 0.2516 correct, d=6.1 -> 0.2484 not.
+    # Shifted 10x10 squares: IoU (10-d)/(10+d) = 0.25 at d = 6.
+    # d=5.9 -> 0.2516 correct, d=6.1 -> 0.2484 not.
     for d, correct in ((5.9, True), (6.1, False)):
         pred = [SQUARE[0] + d, *SQUARE[1:]]
         assert metrics.rectangle_correct(np.array([pred]), np.array([SQUARE]))[0] == correct
@@ -167,7 +171,7 @@ def test_rectangle_top1_and_topk():
 
 
 def test_roc_auc_hand_computed_with_ties():
-    # pos scores {0.9, 0.5}, neg {0.5, 0.1}: pairs (0.9>0.5) (0.9>0.1) (0.5=0.5 -> 1/2) (0.5>0.1) -> 3.5/4.
+    # pos {0.9, 0.5}, neg {0.5, 0.1}: pairs (0.9>0.5) (0.9>0.1) (0.5=0.5 -> 1/2) (0.5>0.1) -> 3.5/4.
     auc = metrics.roc_auc(np.array([0.9, 0.5, 0.5, 0.1]), np.array([True, True, False, False]))
     assert auc == pytest.approx(0.875)
     assert metrics.roc_auc(np.array([0.1, 0.9]), np.array([True, False])) == pytest.approx(0.0)
@@ -176,7 +180,8 @@ def test_roc_auc_hand_computed_with_ties():
 def test_detection_scores_and_f1_threshold():
     far = [80, 80, 10, 10, 0]
     gt = [SQUARE, [20, 20, 10, 10, 0]]
-    # TP 0.9, FP 0.6, TP 0.4: F1 at τ=0.9: 2·1/(1+2)=0.667; τ=0.6: 2/(2+2)=0.5; τ=0.4: 4/(3+2)=0.8 -> τ=0.4.
+    # TP 0.9, FP 0.6, TP 0.4: F1 at τ=0.9: 2·1/(1+2)=0.667; τ=0.6: 2/(2+2)=0.5;
+    # τ=0.4: 4/(3+2)=0.8 -> τ=0.4.
     r = result([SQUARE, far, [20, 20, 10, 10, 0]], gt, scores=[0.9, 0.6, 0.4])
     assert metrics.f1_optimal_threshold([r]) == pytest.approx(0.4)
     t2 = metrics.detection_scores([r], 0.5)
@@ -222,10 +227,11 @@ def test_evaluate_results_groups_by_scenario():
     assert out["per_scenario"]["s0"]["iou"] == pytest.approx(1.0)
 
 
-# ------------------------------------------------------------------ object-level matching (rectangle sets)
+# ------------------------------------------------------------------ object-level matching
 
-# One object labelled with 3 alternative grasps: GRIP_A, the same jaw across it (GRIP_B, IoU 36/204 = 0.18
-# with A) and A shifted 10 px along the closing axis (GRIP_C, IoU 60/180 = 0.33 with A).
+# One object labelled with 3 alternative grasps: GRIP_A, the same jaw across it (GRIP_B,
+# IoU 36/204 = 0.18 with A) and A shifted 10 px along the closing axis (GRIP_C, IoU 60/180 = 0.33
+# with A).
 GRIP_A = [50.0, 50.0, 20.0, 6.0, 0.0]
 GRIP_B = [50.0, 50.0, 20.0, 6.0, np.pi / 2 - 0.01]
 GRIP_C = [60.0, 50.0, 20.0, 6.0, 0.0]
@@ -282,10 +288,10 @@ def test_detection_matching_no_rectangle_is_a_false_positive():
 
 
 def test_detection_takes_the_best_free_object_of_its_class():
-    # Object 0 (class 0): GRIP_A, GRIP_C. Object 1 (class 0): a rectangle 4 px right of A (IoU 16/24 = 0.67
-    # with A). Object 2 (class 1): exactly A. The first detection sits on A: best object 0 (IoU 1; object
-    # 2 is of another class). The second, on the object-1 rectangle, has IoU 0.67 with object 0's A but
-    # object 0 is taken, so it matches object 1.
+    # Object 0 (class 0): GRIP_A, GRIP_C. Object 1 (class 0): a rectangle 4 px right of A
+    # (IoU 16/24 = 0.67 with A). Object 2 (class 1): exactly A. The first detection sits on A: best
+    # object 0 (IoU 1; object 2 is of another class). The second, on the object-1 rectangle, has
+    # IoU 0.67 with object 0's A but object 0 is taken, so it matches object 1.
     near = [54.0, 50.0, 20.0, 6.0, 0.0]
     gt = [GRIP_A, GRIP_C, near, GRIP_A]
     r = result([GRIP_A, near], gt, scores=[0.9, 0.8], gt_object=[0, 0, 1, 2], gt_class=[0, 0, 0, 1])
@@ -311,9 +317,9 @@ def test_ground_truth_targets_group_by_object_and_class_and_reject_unknown_modes
 
 
 def test_localization_errors_use_the_best_rectangle_of_the_matched_object():
-    # A detection 1 px right of GRIP_C: IoU 9/31 = 0.29 with A, 19/21 = 0.90 with C -> measured against C.
-    # A second one, 2 px right of A (IoU 18/22 = 0.82 with A), loses the one-to-one assignment of
-    # the single object to the first (0.90 > 0.82), so there is one pair only.
+    # A detection 1 px right of GRIP_C: IoU 9/31 = 0.29 with A, 19/21 = 0.90 with C -> measured
+    # against C. A second one, 2 px right of A (IoU 18/22 = 0.82 with A), loses the one-to-one
+    # assignment of the single object to the first (0.90 > 0.82), so there is one pair only.
     pred = [[61.0, 50.0, 20.0, 6.0, 0.0], [52.0, 50.0, 20.0, 6.0, 0.0]]
     r = result(pred, **ONE_OBJECT, scores=[0.9, 0.8])
     pairs = metrics.localization_pairs([r], score_threshold=0.0)
@@ -348,7 +354,7 @@ def test_evaluate_results_follows_config_match():
     assert out["rectangle"]["top1"] == 1.0  # set-based in both modes
 
 
-# ------------------------------------------------------------------ confusion matrix, slices, object-area size bins
+# ------------------------------------------------------------------ confusion matrix, slices, sizes
 
 
 def test_confusion_matrix_by_hand():

@@ -116,7 +116,8 @@ def test_report_writes_files(tmp_path, names):
 def test_draw_grasps_marks_the_rectangle():
     img = np.zeros((50, 50, 3), np.uint8)
     out = report.draw_grasps(img, np.array([[25, 25, 30, 10, 0.0]]), (255, 0, 0), thickness=1)
-    # Top/bottom edges at y = 20 and 30 (corners 19.5/29.5 in OpenCV's integer-centred pixels), antialiased.
+    # Top/bottom edges at y = 20 and 30, antialiased (corners 19.5/29.5 in OpenCV's
+    # integer-centred pixels).
     assert out[20, 25, 0] > 150 and out[30, 25, 0] > 150 and out[22, 25].sum() == 0
     assert out[24:26, 25, 2].max() > 0  # centre dot in the axis colour
     assert out[5, 5].sum() == 0 and img.sum() == 0  # far away untouched, input not modified
@@ -149,7 +150,8 @@ def test_simulate_counts_top1_topk_and_reasons():
     out = sim_success.simulate(
         results, source, num_scenes=10, top_k=3, scenarios=SCENARIOS, execute=execute
     )
-    # Scene 0: top-1 ok (1 trial). Scene 2: 10, 20, 70 -> ok at the 3rd (3 trials). Scene 3: no detection.
+    # Scene 0: top-1 ok (1 trial). Scene 2: 10, 20, 70 -> ok at the 3rd (3 trials).
+    # Scene 3: no detection.
     assert out["num_scenes"] == 3 and out["num_trials"] == 4 and len(calls) == 4
     assert out["top1"] == pytest.approx(1 / 3) and out["topk"] == pytest.approx(2 / 3)
     assert out["reasons"] == {"ok": 2, "empty_close": 2, "no_detection": 1}

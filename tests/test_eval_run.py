@@ -66,7 +66,7 @@ def test_oracle_predictions_score_perfect_map(tmp_path, splits):
     cfg = make_config(tmp_path)
     cfg.eval.table2_splits = ("test",)
     cfg.eval.threshold_split = "test"
-    # The oracle reads the targets of the very batch whose images it is given (same fixed eval order).
+    # The oracle reads the targets of the batch whose images it is given (same fixed eval order).
     truth = pipeline.make_iterator(cfg, "test", train=False, source=splits["test"])
 
     def oracle(params, images):
@@ -138,7 +138,9 @@ def test_results_carry_each_grasps_object(tmp_path, splits):
 
 
 class StandInDetector(nn.Module):
-    """A one-conv-per-level network with the detector's output contract (the real one takes ~20 s to compile)."""
+    """A one-conv-per-level network with the detector's output contract.
+
+    The real one takes ~20 s to compile."""
 
     @nn.compact
     def __call__(self, images):
@@ -214,7 +216,8 @@ def test_evaluate_for_config_writes_report_for_checkpoints(tmp_path, splits, mon
     out = capsys.readouterr().out
     assert str(tmp_path / "out" / "report.md") in out
     assert (
-        f"note: {a} was trained with data.image_size=64 (config: 128), data.channels='rgb' (config: 'full'); "
+        f"note: {a} was trained with data.image_size=64 (config: 128), "
+        "data.channels='rgb' (config: 'full'); "
         "using the checkpoint's values"
     ) in out
     with pytest.raises(FileNotFoundError, match="does not exist"):

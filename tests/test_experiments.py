@@ -1,4 +1,4 @@
-"""The shipped experiments and sweeps: each builds a valid run, and each trains what its docstring says."""
+"""Shipped experiments and sweeps: each builds a valid run and trains what its docstring says."""
 
 from __future__ import annotations
 
@@ -60,7 +60,7 @@ def test_experiment_is_valid_and_trains_into_its_own_folder(name):
 
 @pytest.mark.parametrize("name", SWEEPS)
 def test_sweep_plans_only_valid_runs(name, tmp_path):
-    """Every run of ``make sweep SWEEP=<name>``, and every vmapped group, passes the start-up checks."""
+    """Every run of ``make sweep SWEEP=<name>`` and every vmapped group passes start-up checks."""
     name, base, runs = sweep.load_sweep(name)
     groups = sweep.plan(name, base, runs, root=str(tmp_path))
     assert groups

@@ -87,7 +87,7 @@ def test_metadata_carries_the_contract_and_the_prior_travels(exported):
     assert props["jgrasp.experiment"] == "tiny"
     assert props["jgrasp.jgrasp_version"] and props["jgrasp.git_commit"]
     assert json.loads(props["jgrasp.decode"])["nms_iou"] == config.eval.nms_iou
-    # The prior the network trained with: written into the run at train time, copied beside the model.
+    # The prior the network trained with: written to the run at train time, copied beside the model.
     data_prior = np.load(os.path.join(config.data.root, "grasp_prior.npy"))
     run_prior = np.load(os.path.join(config.workdir, native.GRASP_PRIOR_FILE))
     side = np.load(os.path.join(os.path.dirname(path), props["jgrasp.prior_file"]))
@@ -116,7 +116,7 @@ def test_predictor_uses_the_exported_prior_not_the_data_folder(exported, tmp_pat
 
 
 class _Shifted:
-    """A backend that adds ``delta`` to chosen raw channels of another (a model exported wrongly)."""
+    """A backend adding ``delta`` to chosen raw channels of another (a model exported wrongly)."""
 
     name = "shifted"
 

@@ -1,4 +1,4 @@
-"""``jgrasp predict`` and the Predictor: both backends on files, folders and a dataset split; bad input.
+"""``jgrasp predict`` and the Predictor: both backends on files, folders and a split; bad input.
 
 The network is the ``tiny`` one with the paper modules off (a small graph: the
 ops are test_export's business; here it is the predictor around them).
@@ -46,8 +46,9 @@ def run(scratch):
 
 @pytest.fixture(scope="module")
 def images(scratch):
-    """A folder: a.png + a_depth.png (16-bit mm), b.jpg + b.npy (metres), c_rgb.png + c_depth.tiff (float m),
-    all of other sizes than the network input, and a grey image elsewhere."""
+    """A folder: a.png + a_depth.png (16-bit mm), b.jpg + b.npy (metres),
+    c_rgb.png + c_depth.tiff (float m), all of other sizes than the network input, and a grey
+    image elsewhere."""
     folder = os.path.join(scratch, "images")
     os.makedirs(folder)
     rng = np.random.default_rng(1)
@@ -117,7 +118,7 @@ def test_detections_are_in_original_pixels(run, images):
     )
     assert len(small) > 0
     top = small.grasps[0]
-    # The input is resampled from another image, so only nearby detections are expected: check the best.
+    # The input is resampled from another image, so expect only nearby detections: check the best.
     assert np.abs(big.grasps[:, :2] / 2 - top[:2]).sum(axis=1).min() < 2.0
 
 

@@ -1,4 +1,4 @@
-"""YOLO-OBB reader and exporter: hand-worked corners, native -> export -> read round trip, bad input."""
+"""YOLO-OBB reader/exporter: hand-worked corners, native -> export -> read round trip, bad input."""
 
 import logging
 import pickle
@@ -124,7 +124,8 @@ def test_export_clips_outside_corners():
         (["0 0.1 0.2 0.1 0.2 0.1 0.2 0.1 0.2"], r"img0\.txt: grasp rectangle 0 is degenerate"),
         (
             None,
-            r"img0\.txt: label file for .*img0\.png is missing \(set config\.data\.missing_labels='empty'",
+            r"img0\.txt: label file for .*img0\.png is missing "
+            r"\(set config\.data\.missing_labels='empty'",
         ),
         # Pixel coordinates, or corners far outside the image, are not normalised labels.
         (

@@ -1,4 +1,4 @@
-"""The whole detector: shapes, dtypes, variants, vmap over the batch and over seeds, module switches."""
+"""The whole detector: shapes, dtypes, variants, vmap over batch and seeds, module switches."""
 
 from __future__ import annotations
 
@@ -14,9 +14,11 @@ from jgrasp.model import detector
 SIZE = 64
 NUM_CLASSES = 5
 P = grid.num_locations(SIZE)
-# unsafe_rbg keys: XLA:CPU compiles threefry (flax's default) slowly; no test here needs a particular stream.
+# unsafe_rbg keys: XLA:CPU compiles threefry (flax's default) slowly; no test here needs a
+# particular stream.
 KEY = jax.random.key(0, impl="unsafe_rbg")
-# Compile without XLA's backend optimisations: half the compile time, and these tests check values, not speed.
+# Compile without XLA's backend optimisations: half the compile time, and these tests check
+# values, not speed.
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
@@ -69,7 +71,7 @@ def random_params(model, channels=6, scale=0.05, seed=0):
 
 @pytest.fixture(scope="module")
 def tiny():
-    """The all-on tiny model and parameters for two seeds, initialised by ``vmap(init)`` over keys."""
+    """The all-on tiny model and parameters for two seeds, made by ``vmap(init)`` over keys."""
     model = detector.build_model(tiny_config(), NUM_CLASSES)
     keys = jax.random.split(KEY, 2)
     seeds_params = compiled(jax.vmap(model.init, in_axes=(0, None)), keys, images(1))(

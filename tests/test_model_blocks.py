@@ -20,7 +20,8 @@ from jgrasp.model import (
 )
 
 RNG = np.random.default_rng(0)
-# unsafe_rbg keys: XLA:CPU compiles threefry (flax's default) slowly; no test here needs a particular stream.
+# unsafe_rbg keys: XLA:CPU compiles threefry (flax's default) slowly; no test here needs a
+# particular stream.
 KEY = jax.random.key(0, impl="unsafe_rbg")
 
 
@@ -41,7 +42,7 @@ def _perturbed(params):
 
 
 def test_c3_stem_conv_is_cv1_and_cv2_side_by_side():
-    """C3's one ``cv12`` conv to 2·hidden channels with doubled groups == YOLOv5's separate cv1, cv2."""
+    """C3's one ``cv12`` conv (2·hidden channels, doubled groups) == YOLOv5's separate cv1, cv2."""
     hidden, groups = 12, 4  # norm_groups(12, 4) = 4 groups of 3 channels per half
     x = _rand(2, 5, 6, 7)
     merged = layers.ConvNormAct(2 * hidden, 1, groups=2 * layers.norm_groups(hidden, groups))

@@ -212,7 +212,7 @@ def test_hosts_read_disjoint_shards_of_equal_length(samples):
 
 
 class _CorruptAt:
-    """A source whose record ``bad`` fails the way a reader reports it (SampleError naming the file)."""
+    """A source whose record ``bad`` fails as a reader reports it (SampleError naming the file)."""
 
     def __init__(self, samples, bad, error=None):
         self.samples, self.bad, self.error = samples, bad, error
@@ -400,7 +400,8 @@ def test_bad_config_values_are_rejected_up_front(samples, field, value, message)
 
 
 def test_grasps_per_object_reaches_the_targets(samples):
-    """``data.targets.grasps_per_object`` is passed through: fewer objectness positives, same geometry mask."""
+    """``data.targets.grasps_per_object`` is passed through: fewer objectness positives, same
+    geometry mask."""
     # Every grasp of an image on its object 0 (the synthetic samples have one grasp per object).
     one_object = [dict(s, grasp_object=np.zeros_like(s["grasp_object"])) for s in samples]
     assert sum(len(s["grasps"]) > 1 for s in one_object) >= 5
@@ -417,7 +418,8 @@ def test_grasps_per_object_reaches_the_targets(samples):
 
 
 def test_train_crop_is_a_window_of_the_frame_with_labels_that_map_back(samples):
-    """``data.train_crop``: train batches are crop × crop windows; labels and letterbox stay consistent."""
+    """``data.train_crop``: train batches are crop × crop windows; labels and letterbox stay
+    consistent."""
     crop = 32
     plain = _config()
     plain.data.augment.enabled = False
@@ -456,7 +458,8 @@ def test_train_crop_is_a_window_of_the_frame_with_labels_that_map_back(samples):
 
 
 def test_crop_batches_switches_to_whole_frames_at_a_batch_boundary(samples):
-    """The first ``crop_batches`` batches are crops, later ones whole frames; the data stream is unchanged."""
+    """The first ``crop_batches`` batches are crops, later ones whole frames; the data stream is
+    unchanged."""
     cfg = _config(train_crop=32)
     mixed = _take(
         pipeline.make_iterator(cfg, "train", train=True, source=samples, crop_batches=2), 4

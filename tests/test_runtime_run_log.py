@@ -1,4 +1,4 @@
-"""jgrasp.runtime.run_log: library INFO records go to the run's log file, the console keeps warnings."""
+"""jgrasp.runtime.run_log: library INFO goes to the run's log file, the console keeps warnings."""
 
 from __future__ import annotations
 

@@ -1,4 +1,7 @@
-"""The simulated parallel-jaw gripper: easy grasps succeed, empty ones close on nothing; pose mapping."""
+"""The simulated parallel-jaw gripper.
+
+Easy grasps succeed, empty ones close on nothing; pose mapping.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Synthetic scenes: determinism, valid samples per scenario, camera conventions, masks and grasps."""
+"""Synthetic scenes: determinism, valid samples per scenario, camera conventions, masks, grasps."""
 
 from __future__ import annotations
 
@@ -105,7 +105,7 @@ def _box_part(half, rgba=(0.8, 0.2, 0.2, 1.0)):
 
 
 def hand_scene():
-    """Table; block A (4x3x4 cm) at the origin, half covered by a floating static plate; block B apart.
+    """Table; block A (4x3x4 cm) at the origin, half under a floating static plate; block B apart.
 
     Camera straight down from 0.6 m, up vector +y. Returns (spec, rendered).
     """
@@ -177,7 +177,7 @@ def test_projection_matches_pybullet_fov_matrix():
 def test_camera_conventions_on_the_hand_scene(hand):
     spec, r = hand
     K, T = r["K"], r["T_base_cam"]
-    # Looking straight down from 0.6 m: the camera sits at the eye, its optical axis is −z of the base.
+    # Straight down from 0.6 m: the camera sits at the eye, its optical axis is −z of the base.
     np.testing.assert_allclose(T[:3, 3], [0, 0, 0.6], atol=1e-6)
     np.testing.assert_allclose(T[:3, 2], [0, 0, -1], atol=1e-6)
     # Block B's top centre projects into B's visible mask, and the depth there is 0.6 − 0.03 m.

@@ -1,4 +1,4 @@
-"""The ROS 2 bag source: a bag written here with ``rosbags`` itself, read back through the runner."""
+"""ROS 2 bag source: a bag written here with ``rosbags`` itself, read back through the runner."""
 
 from __future__ import annotations
 
@@ -60,8 +60,9 @@ def _info(t, K):
 
 
 def _write_bag(folder, storage, n=5, depth_encoding="16UC1", hole_frame=None, lone_rgb=True):
-    """``n`` RGB-D pairs of the flat table (1 ms skew between RGB and depth stamps), camera info first,
-    one RGB image without depth; ``camera.json`` (extrinsics; a wrong K the bag's info must override)."""
+    """``n`` RGB-D pairs of the flat table (1 ms skew between RGB and depth stamps), camera info
+    first, one RGB image without depth; ``camera.json`` (extrinsics; a wrong K the bag's info must
+    override)."""
     K, T = st.camera()
     folder.mkdir()
     (folder / "camera.json").write_text(
@@ -115,7 +116,7 @@ def test_bag_frames_through_the_runner(tmp_path, storage):
     assert res.summary["frames_read"] == res.summary["frames_processed"] == 5
     assert src.unpaired == 1  # the lone RGB image
     assert len(res.packets) == 1
-    # K from the bag's camera info (the camera file's K is twice as large: it would halve the offsets).
+    # K from the bag's camera info (the camera file's K, twice as large, would halve the offsets).
     np.testing.assert_allclose(res.packets[0].position, st.pixel_to_table(*GRASP[:2]), atol=1e-6)
 
 

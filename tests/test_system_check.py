@@ -100,7 +100,7 @@ def test_a_detection_far_from_its_track_is_held_back():
     turned = buffer.update(
         state, _dets((100.0, 100.0, 12.0, 6.0, 0.2 + 0.8, 1, 0.9)), 3, cfg.buffer
     )
-    # The buffer still matched it (IoU of a 0.8 rad turn ≥ min_iou), but it disagrees with the track.
+    # The buffer still matched it (IoU of a 0.8 rad turn ≥ min_iou), but disagrees with the track.
     assert turned.tracks[0].detection is not None
     assert (
         check.check_track(turned.tracks[0], TABLE, K, T, cfg.check).reason is Reason.TRACK_DISAGREES

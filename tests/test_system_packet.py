@@ -62,7 +62,8 @@ def test_known_pixel_maps_to_known_point():
 
 
 def test_straight_down_yaw_is_camera_angle_minus_theta():
-    # The image is the table seen from below (y down, θ clockwise): yaw = φ − θ, not the paper's φ + θ.
+    # The image is the table seen from below (y down, θ clockwise):
+    # yaw = φ − θ, not the paper's φ + θ.
     phi, theta = 0.5, 0.3
     K, T = _down_camera(phi, 0.6)
     g = packet.to_base([50.0, 50.0, 20.0, 8.0, theta], np.full((100, 100), 0.6), K, T)

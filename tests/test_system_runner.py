@@ -43,7 +43,7 @@ def test_one_target_released_once_at_the_known_point(tmp_path):
     assert p.opening == pytest.approx(GRASP[2] / st.FOCAL_PX * st.HEIGHT_M, rel=1e-6)
     assert p.class_name == "block" and p.cls == 3
     assert s["reasons"][runner.AWAITING_FEEDBACK] == 8 - cfg.check.min_hits
-    # The one-frame false positive (track 1) is never released; it never even reaches the check twice.
+    # The one-frame false positive (track 1) is never released; it never reaches the check twice.
     rej = _lines(tmp_path / "rejections.jsonl")
     assert {r["track_id"] for r in rej if r["reason"] == "too_few_frames"} == {0, 1}
     assert sum(1 for r in rej if r["track_id"] == 1) == 1
@@ -63,7 +63,7 @@ def test_one_target_released_once_at_the_known_point(tmp_path):
     assert (
         s["cost"] is None and "jitter" in s["cost_missing"]
     )  # no feedback: Eq. 17 cannot be scored
-    # Cache: 9 detections entered the buffer; those of frames 3..7 updated an already confirmed track.
+    # Cache: 9 detections entered the buffer; those of frames 3..7 updated a confirmed track.
     assert s["cache_hit_rate"] == pytest.approx(5 / 9)
 
 
@@ -183,7 +183,7 @@ def test_overload_bounded_queue_stale_dropped_no_packet_from_invalid_depth(tmp_p
 
 @pytest.mark.xdist_group("predict")
 def test_real_predictor_runs_through_the_stream(tmp_path):
-    """The tiny stand-in checkpoint's Predictor (JAX): every stage timed, detections as predict gives."""
+    """The stand-in checkpoint's Predictor (JAX): every stage timed, detections as predict gives."""
     from jgrasp.export.predictor import Predictor
     from tests.helpers import export_standin, train_data
 

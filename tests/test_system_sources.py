@@ -1,4 +1,4 @@
-"""Stream sources: a folder of RGB-D frames with its camera file, and the closed-loop synthetic cell."""
+"""Stream sources: a folder of RGB-D frames with its camera file; the closed-loop synthetic cell."""
 
 from __future__ import annotations
 
@@ -115,6 +115,7 @@ def test_synthetic_cell_closed_loop_lifts_parts_and_feeds_back(tmp_path):
     ]
     if lifted == parts0:  # a cleared scene ends a one-scene cell
         assert s["executors"]["SyntheticCell"]["scenes_cleared"] == 1 and s["frames_read"] < 14
-    # Executed packets were released by the check (after min_hits frames), one per executed frame at most.
+    # Executed packets were released by the check (after min_hits frames), at most one per
+    # executed frame.
     assert min(p.frame_id for p in res.packets) >= cfg.check.min_hits - 1
     assert cell.client is None  # the runner closed the source

@@ -1,4 +1,4 @@
-"""``jgrasp stream``: a folder of frames through a stand-in checkpoint; a bad source from the command line."""
+"""``jgrasp stream``: a folder of frames through a stand-in checkpoint; a bad source on the CLI."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ def _cli(*args):
 
 
 def test_stream_on_a_folder_writes_the_logs(tmp_path, capsys):
-    """What ``jgrasp stream --source <folder> --frames 0`` runs (in-process: one JAX start-up less)."""
+    """What ``jgrasp stream --source DIR --frames 0`` runs (in-process: one JAX start-up less)."""
     from jgrasp.system import stream
 
     data = train_data.write_dataset(str(tmp_path / "data"), size=64)

@@ -1,4 +1,4 @@
-"""ZeroMQ transport on the loopback interface: packets a subscriber receives, feedback round trip."""
+"""ZeroMQ transport over loopback: packets a subscriber receives, feedback round trip."""
 
 from __future__ import annotations
 
@@ -69,7 +69,7 @@ def test_subscriber_receives_every_packet_as_valid_json(tmp_path):
 
 
 def test_feedback_round_trip_over_push_pull(tmp_path):
-    """An executor thread subscribes, answers each packet over PUSH; the runner applies the answers."""
+    """An executor thread subscribes, answers each packet over PUSH; the runner applies them."""
     transport = ZmqTransport(LOOPBACK, LOOPBACK)
     ctx = zmq.Context()
     stop = threading.Event()

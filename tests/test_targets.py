@@ -73,7 +73,8 @@ def test_level_follows_grasp_size():
     t = _encode([[40.0, 40.0, 100.0, 20.0, 0.0]])
     cells = np.flatnonzero(t["obj"])
     assert len(cells) == 3 and cells.min() >= 64 and cells.max() < 80
-    # Centre (40, 40) on stride 16 -> cell (2, 2) = 64 + 2*4 + 2 = 74; fractions 0.5 -> +1 neighbours.
+    # Centre (40, 40) on stride 16 -> cell (2, 2) = 64 + 2*4 + 2 = 74;
+    # fractions 0.5 -> +1 neighbours.
     np.testing.assert_array_equal(cells, [74, 75, 78])
     t = _encode([[40.0, 40.0, 200.0, 20.0, 0.0]])
     assert (np.flatnonzero(t["obj"]) >= 80).all()
@@ -109,7 +110,7 @@ def test_grasps_per_object_keeps_objectness_on_each_objects_best_grasps():
     np.testing.assert_array_equal(np.flatnonzero(every["obj"]), all_cells)
     best = _encode(g, quality=quality, classes=classes, grasp_object=owner, grasps_per_object=1)
     np.testing.assert_array_equal(np.flatnonzero(best["obj"]), cells[1] + cells[4])
-    # The other grasps keep their geometry, class and weight: they only stop being objectness positives.
+    # The other grasps keep geometry, class and weight: they only stop being objectness positives.
     np.testing.assert_array_equal(np.flatnonzero(best["weight"]), all_cells)
     for key in ("cls", "box", "angle", "weight"):
         np.testing.assert_array_equal(best[key], every[key], err_msg=key)
@@ -159,7 +160,8 @@ def test_max_gt_pads_the_ground_truth_in_claim_order_and_leaves_the_grid_targets
     assert set(t) == set(plain) | {"gt_box", "gt_cls", "gt_weight"}
     for k in plain:
         np.testing.assert_array_equal(t[k], plain[k])
-    # Claim order: quality 1.0 first (grasp 1), then quality 0.5 by area (grasp 3: 80 px², grasp 0: 128).
+    # Claim order: quality 1.0 first (grasp 1), then quality 0.5 by area
+    # (grasp 3: 80 px², grasp 0: 128).
     np.testing.assert_array_equal(t["gt_cls"], [2, 4, 1, 0, 0])
     np.testing.assert_allclose(t["gt_box"][:3], np.asarray(grasps, np.float32)[[1, 3, 0]])
     np.testing.assert_allclose(t["gt_weight"], [0.25, 0.6, 0.9, 0.0, 0.0])  # floored at min_weight

@@ -1,4 +1,7 @@
-"""Task-aligned assignment on a hand-built 64 px grid: candidates, top-k per gt, conflicts, padding."""
+"""Task-aligned assignment on a hand-built 64 px grid.
+
+Candidates, top-k per gt, conflicts, padding.
+"""
 
 from __future__ import annotations
 

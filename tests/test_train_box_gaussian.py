@@ -1,4 +1,7 @@
-"""ProbIoU and KLD between rotated rectangles: hand-worked symmetries, a float64 numpy reference, finite gradients."""
+"""ProbIoU and KLD between rotated rectangles.
+
+Hand-worked symmetries, a float64 numpy reference, finite gradients.
+"""
 
 from __future__ import annotations
 

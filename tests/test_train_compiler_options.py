@@ -99,6 +99,6 @@ def test_setup_passes_fast_compile_to_the_train_and_eval_steps(monkeypatch):
 
 
 def _tiny_batch(config):
-    """One train batch of the real pipeline at ``config``'s shapes, from painted rectangles in memory."""
+    """A real-pipeline train batch at ``config``'s shapes, from painted rectangles in memory."""
     source = synthetic_samples(int(config.data.batch_size), 48, 64)
     return next(pipeline.make_iterator(config, "train", train=True, source=source))

@@ -127,14 +127,15 @@ def test_two_runs_are_bitwise_identical(reference_run, data_root, scratch):
 def test_sigkill_then_resume_ends_bitwise_equal(
     reference_run, data_root, cache_dir, scratch, num_workers
 ):
-    """Killed and resumed (with the data read in-process or by a grain worker process) == uninterrupted."""
+    """Killed and resumed (data read in-process or by a grain worker process) == uninterrupted."""
     reference_dir, reference = reference_run
     workdir = os.path.join(scratch, f"killed-{num_workers}")
     # The run kills itself (and its grain workers) as it starts to save step 4: a fixed point
     # whatever the machine's speed, after the step-4 metrics are logged and step 2 is on disk.
     script = (
         f"import os, signal, sys; sys.path.insert(0, {ROOT!r});"
-        "from tests.test_train_loop import tiny_config; from jgrasp.runtime import checkpoint; from jgrasp.train import loop;"
+        "from tests.test_train_loop import tiny_config; "
+        "from jgrasp.runtime import checkpoint; from jgrasp.train import loop;"
         "save = checkpoint.save\n"
         "def killing_save(manager, step, *args, **kwargs):\n"
         "    if step == 4: os.killpg(os.getpgrp(), signal.SIGKILL)\n"
@@ -193,7 +194,7 @@ def test_sigkill_then_resume_ends_bitwise_equal(
 def test_crop_then_whole_frame_run_resumes_bitwise_across_the_switch(
     reference_run, data_root, scratch
 ):
-    """``data.train_crop``: crops for the first half (steps 1-4), whole frames after; resumable exactly."""
+    """``data.train_crop``: crops in steps 1-4 (first half), whole frames after; resumes exactly."""
 
     def config(workdir):
         c = tiny_config(data_root, workdir)
@@ -206,7 +207,7 @@ def test_crop_then_whole_frame_run_resumes_bitwise_across_the_switch(
     full = loop.train(config(full_dir))
     # The crops reached the model: not the whole-frame reference run.
     assert params_hash(full["state"].params) != params_hash(reference_run[1]["state"].params)
-    # "Interrupted" after step 2, in the crop phase: resume from a copy cut back to its step-2 checkpoint.
+    # "Interrupted" after step 2 (crop phase): resume from a copy cut back to its step-2 checkpoint.
     cut_dir = os.path.join(scratch, "crop-cut")
     shutil.copytree(full_dir, cut_dir)
     for step in range(3, STEPS + 1):
@@ -228,7 +229,7 @@ def test_resumed_run_forgets_metrics_past_its_checkpoint(tmp_path):
 
 
 def test_bfloat16_compute_trains_with_float32_state(reference_run, data_root, scratch):
-    """Mixed precision (config.model.compute_dtype): bf16 compute, float32 params and optimiser state."""
+    """Mixed precision (model.compute_dtype): bf16 compute, float32 params and optimiser state."""
     _, reference = reference_run
     config = tiny_config(data_root, os.path.join(scratch, "bf16"))
     config.model.compute_dtype = "bfloat16"
@@ -328,7 +329,7 @@ def test_another_experiments_workdir_and_an_unwritable_one(
 
 
 def test_labels_that_never_land_in_the_image_stop_the_run(cache_dir, scratch):
-    """Labels read at the wrong scale give no positive targets and a low loss that looks like success."""
+    """Labels at the wrong scale give no positive targets and a low loss that looks like success."""
     from jgrasp.core.errors import UserError
 
     root = train_data.write_dataset(os.path.join(scratch, "data-missed"), size=64, shift=3.0)

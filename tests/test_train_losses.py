@@ -1,4 +1,7 @@
-"""Eq. 9 / Eq. 13 loss: minimal at the targets, positive away from them, π-symmetric, finite gradients."""
+"""The Eq. 9 / Eq. 13 loss.
+
+Minimal at the targets, positive away from them, π-symmetric, finite gradients.
+"""
 
 from __future__ import annotations
 
@@ -182,7 +185,7 @@ def test_visibility_weights_positives(cfg):
 
 
 def test_grasp_without_objectness_still_trains_geometry_and_is_an_objectness_negative(cfg):
-    """``data.targets.grasps_per_object``: a cell with weight > 0 and obj = 0 (rule 3 of targets.py)."""
+    """``data.targets.grasps_per_object``: a cell with weight > 0, obj = 0 (targets.py rule 3)."""
     grasp = [[30.0, 30.0, 12.0, 6.0, 0.4]]
     positive = _targets(grasp, [2], [1.0])
     geometry_only = dict(positive, obj=np.zeros_like(positive["obj"]))
@@ -280,7 +283,7 @@ def test_total_is_the_weighted_sum(batch, cfg):
 
 
 def test_weights_may_be_traced_and_vmapped(batch, cfg):
-    """The train step hands the ``*_weight`` fields in as arrays (one per replica of a vmapped sweep)."""
+    """The train step passes ``*_weight`` fields as arrays (one per replica of a vmapped sweep)."""
     raw, aux = raw_from_targets(batch)
     raw = raw + 0.1
 
@@ -357,7 +360,7 @@ def test_probiou_objectness_target_is_the_detached_probiou(cfg):
         expected.append(probiou_ref(pred, true))
     expected = np.asarray(expected)
     assert np.all((expected > 0.3) & (expected < 0.95))
-    # With the objectness logit at logit(q) the BCE's gradient σ(x) − q vanishes iff q is the target.
+    # With the objectness logit at logit(q) the BCE gradient σ(x) − q vanishes iff q is the target.
     raw[0, pos, NUM_CLASSES] = _logit(expected)
     raw = jnp.asarray(raw)
     only_obj = cfg.copy_and_resolve_references()

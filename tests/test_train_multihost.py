@@ -33,7 +33,8 @@ def _free_port() -> int:
 
 
 def _run_two_hosts(data_root: str, workdir: str, outs: list[str]) -> list[tuple[int, str]]:
-    """Both processes' ``(returncode, stderr)``; a new port when the coordinator's was taken meanwhile."""
+    """Both processes' ``(returncode, stderr)``; a new port when the coordinator's was taken
+    meanwhile."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     for _ in range(PORT_TRIES):
         port = str(_free_port())
@@ -80,7 +81,8 @@ def test_two_process_run_trains_one_model_and_checkpoints_both_hosts(tmp_path):
     out = [json.load(open(path)) for path in outs]
     assert [o["process_index"] for o in out] == [0, 1]
     assert all(o["process_count"] == 2 and o["devices"] == 2 and o["step"] == 4 for o in out)
-    # One model: the gradient was averaged over both hosts' batches, so both end with the same parameters.
+    # One model: the gradient was averaged over both hosts' batches, so both end with the same
+    # parameters.
     assert out[0]["params"] == out[1]["params"]
     assert out[0]["loss"] == out[1]["loss"]
     # The checkpoint holds one grain iterator state per host.

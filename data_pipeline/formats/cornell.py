@@ -5,7 +5,7 @@ Folder layout (any nesting; files are found by ``**/pcd*cpos.txt``)::
     01/pcd0100r.png       RGB, 640 x 480
     01/pcd0100cpos.txt    positive grasp rectangles
     01/pcd0100cneg.txt    negative grasp rectangles (optional)
-    01/pcd0100d.tiff      depth, float32 metres (optional; made by ggcnn's generate_cornell_depth.py)
+    01/pcd0100d.tiff      depth, float32 metres (optional; from ggcnn's generate_cornell_depth.py)
     01/pcd0100.txt        point cloud, PCD v0.7 ASCII (optional)
 
 Rectangle files hold four ``x y`` lines per rectangle (pixel indices, x right,
@@ -56,7 +56,7 @@ DEPTH_CHOICES = ("auto", "tiff", "pcd", "none")
 
 
 def read_rectangles(path: str) -> np.ndarray:
-    """A ``cpos``/``cneg`` file -> corners ``[N, 4, 2]`` (x, y) pixel indices; NaN rectangles dropped."""
+    """A ``cpos``/``cneg`` file -> corners ``[N, 4, 2]`` (x, y) pixel indices, NaN ones dropped."""
     common.require_file(path, "grasp rectangle")
     with open(path, encoding="utf-8") as f:
         lines = [(lineno, ln.split()) for lineno, ln in enumerate(f, 1) if ln.strip()]
@@ -69,7 +69,8 @@ def read_rectangles(path: str) -> np.ndarray:
             raise SampleError(f"{path}:{lineno}: expected two numbers 'x y' ({e})") from e
     if len(lines) % 4:
         raise SampleError(
-            f"{path}: {len(lines)} coordinate lines, not a multiple of 4 (four corners per rectangle)"
+            f"{path}: {len(lines)} coordinate lines, not a multiple of 4 "
+            f"(four corners per rectangle)"
         )
     points = np.array([[float(v) for v in ln] for _, ln in lines], np.float64).reshape(-1, 4, 2)
     return points[np.isfinite(points).all(axis=(1, 2))]
@@ -81,7 +82,10 @@ def rectangles_to_grasps(corners: np.ndarray) -> np.ndarray:
 
 
 def read_pcd_depth(path: str, height: int, width: int) -> np.ndarray:
-    """Cornell PCD (ASCII) -> ``[H, W] float32`` metres: ``‖(x, y, z)‖ / 1000`` per pixel, 0 where no point."""
+    """Cornell PCD (ASCII) -> ``[H, W] float32`` metres.
+
+    Each pixel holds ``‖(x, y, z)‖ / 1000`` of its point, 0 where there is no point.
+    """
     common.require_file(path, "point cloud")
     with open(path, encoding="utf-8") as f:
         fields = None

@@ -41,7 +41,7 @@ _SUFFIX = "_grasps.txt"
 
 
 def read_grasp_file(path: str) -> np.ndarray:
-    """A Jacquard ``*_grasps.txt`` -> ``[N, 5]`` (cx, cy, w, h, θ) in jgrasp's convention (px, rad)."""
+    """Jacquard ``*_grasps.txt`` -> ``[N, 5]`` (cx, cy, w, h, θ) in jgrasp convention (px, rad)."""
     common.require_file(path, "grasp")
     rows = []
     with open(path, encoding="utf-8") as f:

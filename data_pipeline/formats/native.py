@@ -4,7 +4,8 @@ Layout of a dataset folder ``<root>/``::
 
     manifest.json                  what the generator wrote (JSON, sorted keys)
     grasp_prior.npy                [S, S] float32 grasp-prior table (written by
-                                   features.grasp_prior_from_grasps, read by features.load_grasp_prior)
+                                   features.grasp_prior_from_grasps, read by
+                                   features.load_grasp_prior)
     train-00000.array_record       shards: one ArrayRecord file per unit of work,
     train-00001.array_record       one record per sample, written with group_size:1
     val-00000.array_record         (grain's requirement for fast random access)
@@ -116,7 +117,8 @@ def decode_sample(data: bytes, source: str) -> Sample:
         raise SampleError(f"{source}: not a {FORMAT_NAME} record")
     if record.get("version") != FORMAT_VERSION:
         raise SampleError(
-            f"{source}: record format version {record.get('version')!r}, this reader reads {FORMAT_VERSION}"
+            f"{source}: record format version {record.get('version')!r}, "
+            f"this reader reads {FORMAT_VERSION}"
         )
     sample: Sample = {}
     key = "fields"
@@ -141,7 +143,8 @@ def _encode_field(key: str, value: Any, src: str) -> dict:
         depth = np.asarray(value, np.float64)
         if depth.max(initial=0.0) > MAX_DEPTH_M:
             raise SampleError(
-                f"{src}: depth {depth.max():.4g} m exceeds the storable {MAX_DEPTH_M:.4f} m (uint16 × 0.1 mm)"
+                f"{src}: depth {depth.max():.4g} m exceeds the storable {MAX_DEPTH_M:.4f} m "
+                f"(uint16 × 0.1 mm)"
             )
         quantised = np.round(depth / DEPTH_UNIT_M).astype(np.uint16)
         return {"codec": "png_depth", "unit_m": DEPTH_UNIT_M, "png": _png(quantised, key, src)}
@@ -149,7 +152,8 @@ def _encode_field(key: str, value: Any, src: str) -> dict:
         mask = np.asarray(value)
         if mask.size and (mask.min() < 0 or mask.max() > 65535):
             raise SampleError(
-                f"{src}: instance ids must lie in [0, 65535] to be stored, got [{mask.min()}, {mask.max()}]"
+                f"{src}: instance ids must lie in [0, 65535] to be stored, "
+                f"got [{mask.min()}, {mask.max()}]"
             )
         return {
             "codec": "png_u16",
@@ -328,7 +332,8 @@ class NativeSource:
         self.shards = tuple(list_shards(self.root, split))
         if not self.shards:
             raise FileNotFoundError(
-                f"{self.root}: no complete '{split}-NNNNN{SHARD_SUFFIX}' shards; {_MISSING_DATA_HINT}"
+                f"{self.root}: no complete '{split}-NNNNN{SHARD_SUFFIX}' shards; "
+                f"{_MISSING_DATA_HINT}"
             )
         counts = [count_records(p) for p in self.shards]
         self._ends = tuple(np.cumsum(counts).tolist())

@@ -1,4 +1,4 @@
-"""A contact sheet of a Source's samples with their grasps drawn: the eye check of a reader's conventions.
+"""A contact sheet of a Source's samples, grasps drawn: the eye check of a reader's conventions.
 
 Each grasp is drawn with its two jaws (edges 1→2 and 3→0 of
 ``geometry.grasps_to_corners``) thick red and its opening sides thin green: on
@@ -37,7 +37,7 @@ def draw_grasps(
 
 
 def contact_sheet(source, count: int = 8, columns: int = 4, tile: int = 320) -> np.ndarray:
-    """The first ``count`` samples of ``source`` drawn and tiled, ``[rows·tile, columns·tile, 3]`` uint8 RGB."""
+    """``[rows·tile, columns·tile, 3]`` uint8 RGB: the first ``count`` samples, drawn and tiled."""
     count = min(count, len(source))
     columns = max(1, min(columns, count))
     rows = max(1, -(-count // columns))

@@ -7,7 +7,8 @@ Fields read from ``data_cfg`` (``config.data``):
 * ``nan_depth``: ``"zero"`` | ``"error"`` (public formats; native data has no NaN);
 * ``degenerate_grasps`` (optional, default ``"error"``): ``"error"`` | ``"skip"``;
 * ``jacquard_depth`` (optional, default ``"perfect"``): ``"perfect"`` | ``"stereo"`` | ``"none"``;
-* ``cornell_depth`` (optional, default ``"auto"``): ``"auto"`` | ``"tiff"`` | ``"pcd"`` | ``"none"``;
+* ``cornell_depth`` (optional, default ``"auto"``): ``"auto"`` | ``"tiff"`` | ``"pcd"`` |
+  ``"none"``;
 * ``missing_labels`` (optional, default ``"error"``): YOLO-OBB images without a label file,
   ``"error"`` | ``"empty"`` (an image without grasps).
 
@@ -61,7 +62,7 @@ def make_source(data_cfg, split: str):
 
 
 def dataset_num_classes(data_cfg) -> tuple[int | None, str]:
-    """``(class count, where it comes from)`` of the dataset, ``None`` where the format has no names.
+    """``(class count, where it comes from)`` of the dataset; ``None`` if the format has no names.
 
     YOLO-OBB: the names of ``data.yaml``; native (synthetic): the part vocabulary; Cornell and
     Jacquard carry no classes (every grasp is class 0).

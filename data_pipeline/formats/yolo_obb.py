@@ -6,7 +6,8 @@ Folder layout::
                               path / train / val / test (image folders, Ultralytics style)
     images/{train,val,test}/  colour images (or a flat images/ folder: split by image-id hash)
     labels/{train,val,test}/  one <stem>.txt per image: lines "class x1 y1 x2 y2 x3 y3 x4 y4"
-    depth/{train,val,test}/   optional <stem>.png (16-bit millimetres) or <stem>.tif[f] (float metres)
+    depth/{train,val,test}/   optional <stem>.png (16-bit millimetres) or <stem>.tif[f]
+                              (float metres)
 
 Label paths follow the Ultralytics rule: the last ``/images/`` of an image
 path becomes ``/labels/`` and the extension ``.txt``; depth likewise with
@@ -124,8 +125,9 @@ def read_label_file(
             outside = (xy < -COORD_TOLERANCE) | (xy > 1 + COORD_TOLERANCE) | ~np.isfinite(xy)
             if outside.any():
                 raise SampleError(
-                    f"{path}:{lineno}: coordinate {xy[outside][0]:g} is outside [0, 1]: YOLO-OBB corners are "
-                    f"normalised by the image size (x / width, y / height), not pixels"
+                    f"{path}:{lineno}: coordinate {xy[outside][0]:g} is outside [0, 1]: "
+                    f"YOLO-OBB corners are normalised by the image size "
+                    f"(x / width, y / height), not pixels"
                 )
             classes.append(cls)
             polys.append(xy * (width, height))
@@ -169,7 +171,8 @@ class YoloObbSource(common.FolderSource):
             for d in dirs:
                 if not os.path.isdir(d):
                     raise FileNotFoundError(
-                        f"{os.path.join(self.root, DATA_YAML)}: {self.split} folder {d} does not exist"
+                        f"{os.path.join(self.root, DATA_YAML)}: "
+                        f"{self.split} folder {d} does not exist"
                     )
             return tuple(p for d in dirs for p in _list_images(d))
         if self.split != splits.ALL and os.path.isdir(os.path.join(images_dir, self.split)):
@@ -232,7 +235,10 @@ def _list_images(folder: str) -> list[str]:
 def label_lines(
     grasps: np.ndarray, classes: np.ndarray, width: int, height: int
 ) -> tuple[list[str], int]:
-    """Grasps ``[N, 5]`` -> YOLO-OBB label lines (corners in grasps_to_corners order), and the clipped count."""
+    """Grasps ``[N, 5]`` -> ``(YOLO-OBB label lines, how many were clipped)``.
+
+    Corners are written in ``geometry.grasps_to_corners`` order.
+    """
     corners = geometry.grasps_to_corners(np.asarray(grasps, np.float64).reshape(-1, 5)) / (
         width,
         height,
@@ -247,7 +253,10 @@ def label_lines(
 
 
 def write_sample(out: str, split: str, name: str, sample: Sample, min_quality: float = 0.5) -> int:
-    """Writes one sample as ``images/<split>/<name>.png``, its label and depth; returns the clipped count."""
+    """Writes one sample as ``images/<split>/<name>.png``, its label and depth.
+
+    Returns how many of its grasps were clipped to the image.
+    """
     h, w = sample["rgb"].shape[:2]
     keep = sample["grasp_quality"] >= min_quality
     lines, clipped = label_lines(sample["grasps"][keep], sample["grasp_class"][keep], w, h)
@@ -270,7 +279,7 @@ def write_sample(out: str, split: str, name: str, sample: Sample, min_quality: f
 
 
 def export_source(source, out: str, split: str, min_quality: float = 0.5) -> int:
-    """Writes every sample of a Source (any format) into ``out`` as ``split``; returns the image count."""
+    """Writes every sample of any Source to ``out`` as ``split``; returns the image count."""
     used: set[str] = set()
     clipped = 0
     for i in tqdm(range(len(source)), desc=f"YOLO-OBB {split}", unit="img"):

@@ -78,7 +78,7 @@ def projection_matrix(camera: dict, window: tuple[int, int, int, int] | None = N
 
 
 def zbuffer_to_depth(zbuf: np.ndarray, camera: dict) -> np.ndarray:
-    """OpenGL z-buffer in [0, 1] -> metric depth along the optical axis, metres (far plane -> ``far``)."""
+    """OpenGL z-buffer in [0, 1] -> depth along the optical axis, metres (far plane -> ``far``)."""
     n, f = camera["near"], camera["far"]
     return (f * n / (f - (f - n) * np.asarray(zbuf, np.float64))).astype(np.float32)
 
@@ -95,7 +95,7 @@ def project(
 
 
 def _camera_rays(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixels ``[N, 2]`` -> viewing rays ``K⁻¹ ũ`` ``[N, 3]`` in the camera frame, scaled to ``z = 1``.
+    """Pixels ``[N, 2]`` -> viewing rays ``K⁻¹ ũ`` ``[N, 3]``, camera frame, scaled to ``z = 1``.
 
     ``K`` has no skew (as :func:`intrinsics` builds it).
     """
@@ -120,7 +120,7 @@ def backproject(uv: np.ndarray, z: np.ndarray, K: np.ndarray, T_base_cam: np.nda
 def backproject_to_height(
     uv: np.ndarray, height: float, K: np.ndarray, T_base_cam: np.ndarray
 ) -> np.ndarray:
-    """Pixels ``[N, 2]`` -> ``[N, 3]`` base points where their rays meet the plane ``z_base = height`` (m).
+    """Pixels ``[N, 2]`` -> ``[N, 3]`` base points where their rays meet ``z_base = height`` (m).
 
     NaN rows where a ray runs (nearly) parallel to the plane or meets it behind the camera.
     """
@@ -133,7 +133,7 @@ def backproject_to_height(
 
 
 def centre_depth(depth: np.ndarray, cx: float, cy: float, patch: int = 2) -> float:
-    """Depth (m along the optical axis) read for a grasp centre ``(cx, cy)`` px; NaN if there is none.
+    """Depth (m along the optical axis) read for a grasp centre ``(cx, cy)`` px; NaN if none.
 
     The 25th percentile of the valid (finite, > 0) readings within ``patch``
     pixels of the centre pixel: sensor holes are skipped and the estimate is
@@ -154,7 +154,7 @@ def centre_depth(depth: np.ndarray, cx: float, cy: float, patch: int = 2) -> flo
 def grasp_pose_to_pixels(
     centre, closing_dir, opening_m: float, jaw_m: float, K, T_base_cam
 ) -> np.ndarray:
-    """A top-down 3-D grasp -> its pixel rectangle ``[5]`` (cx, cy, w, h, θ) in the geometry.py convention.
+    """A top-down 3-D grasp -> pixel rectangle ``[5]`` (cx, cy, w, h, θ), geometry.py convention.
 
     The jaw direction is ``z_base × closing``; ``w``/``h`` are the projected
     lengths of the opening/jaw segments through the centre, θ the image angle
@@ -176,22 +176,22 @@ def grasp_pose_to_pixels(
 
 
 def pixels_to_grasp_pose(grasp_px, depth: np.ndarray, K, T_base_cam, patch: int = 2):
-    """Pixel grasp ``(cx, cy, w, h, θ)`` + depth -> ``(centre [3], closing [3], opening m, jaw m)`` in base.
+    """Pixel grasp ``(cx, cy, w, h, θ)`` + depth -> ``(centre [3], closing [3], opening m, jaw m)``.
 
-    The inverse of :func:`grasp_pose_to_pixels`. The centre is the centre pixel
-    back-projected at :func:`centre_depth`. The grasp is top-down (the gripper
-    approaches along −z of the base), so its closing and jaw segments lie in
-    the horizontal plane through the centre: the rays through their image
-    end points are intersected with that plane. This gives a tilted camera's
-    closing direction exactly and its opening up to perspective's second order
-    (the projected centre is not the projected segment's midpoint). The jaw is
-    only approximate on a tilted camera: the rectangle's jaw axis is drawn at
-    right angles to the closing direction in the *image*, which is not the
-    table's right angle under a tilt. End points placed at the centre's
-    *depth* would lie in the fronto-parallel plane, tilted out of the table
-    plane, and bias yaw and opening by degrees and millimetres on a tilted
-    camera. Where the plane cannot be used (a ray parallel to it), the end
-    points fall back to the centre's depth.
+    In the base frame; the inverse of :func:`grasp_pose_to_pixels`. The centre
+    is the centre pixel back-projected at :func:`centre_depth`. The grasp is
+    top-down (the gripper approaches along −z of the base), so its closing and
+    jaw segments lie in the horizontal plane through the centre: the rays
+    through their image end points are intersected with that plane. This gives a
+    tilted camera's closing direction exactly and its opening up to
+    perspective's second order (the projected centre is not the projected
+    segment's midpoint). The jaw is only approximate on a tilted camera: the
+    rectangle's jaw axis is drawn at right angles to the closing direction in
+    the *image*, which is not the table's right angle under a tilt. End points
+    placed at the centre's *depth* would lie in the fronto-parallel plane,
+    tilted out of the table plane, and bias yaw and opening by degrees and
+    millimetres on a tilted camera. Where the plane cannot be used (a ray
+    parallel to it), the end points fall back to the centre's depth.
 
     Raises ``ValueError`` if there is no valid depth near the centre.
     """

@@ -19,17 +19,14 @@ PRESETS = ("tiny", "quickstart", "paper")
 def default() -> ml_collections.ConfigDict:
     """The ``config.scenes`` section (equal to ``preset("quickstart")``)."""
     c = ml_collections.ConfigDict()
-    c.preset = (
-        "quickstart"  # name of the size preset these numbers came from (recorded in the manifest)
-    )
+    # Name of the size preset these numbers came from (recorded in the manifest)
+    c.preset = "quickstart"
 
     # --- Size of the dataset ------------------------------------------------------------------
-    c.num_scenes = (
-        300  # scenes in all splits together; split 7:1.5:1.5 by scene index (generate.split_of)
-    )
-    c.image_size = (
-        320  # rendered side in pixels (square); the pipeline letterboxes to config.data.image_size
-    )
+    # Scenes in all splits together; split 7:1.5:1.5 by scene index (generate.split_of)
+    c.num_scenes = 300
+    # Rendered side in pixels (square); the pipeline letterboxes to config.data.image_size
+    c.image_size = 320
     c.shard_size = 16  # scenes per shard = unit of work and of resume
     c.num_workers = 2  # generator processes (multiprocessing "spawn"); 0 = in the calling process
     c.seed_offset = 0  # scene i is drawn from numpy SeedSequence((config.seed + seed_offset, i))
@@ -51,33 +48,30 @@ def default() -> ml_collections.ConfigDict:
     c.class_mix = ml_collections.ConfigDict(
         {"shaft": 1.0, "plate": 1.0, "bracket": 1.0, "block": 1.0, "irregular": 1.0}
     )
-    c.metal_prob = (
-        0.6  # probability that a shaft/plate/bracket/block is metal (specular, depth holes)
-    )
-    c.settle_s = (
-        0.4  # simulated seconds the parts fall and settle before the camera fires (0.5 for piles)
-    )
+    # Probability that a shaft/plate/bracket/block is metal (specular, depth holes)
+    c.metal_prob = 0.6
+    # Simulated seconds the parts fall and settle before the camera fires (0.5 for piles)
+    c.settle_s = 0.4
 
     # --- Camera and sensor --------------------------------------------------------------------
     c.camera_height_m = (0.55, 0.75)  # camera height above the table, uniform range, metres
     c.camera_tilt_deg = 12.0  # max tilt of the optical axis from vertical, degrees
     c.fov_deg = (46.0, 52.0)  # vertical (= horizontal) field of view range, degrees
     c.depth_noise_m = 0.0008  # depth noise σ at 1 m, metres; grows with z² (structured-light like)
-    c.depth_hole_rate = (
-        0.02  # fraction of pixels lost as random small holes; metal highlights lose more
-    )
+    # Fraction of pixels lost as random small holes; metal highlights lose more
+    c.depth_hole_rate = 0.02
     c.rgb_noise = 3.0  # σ of Gaussian RGB sensor noise, in 8-bit levels
 
     # --- Grasp labels -------------------------------------------------------------------------
     c.candidates_per_object = 6  # geometric candidate grasps drawn per object (before filtering)
     c.min_quality = 0.3  # geometric candidates scoring below this are not labelled
-    # Simulated gripper trials per object (the best-scoring candidates are tried). 0 = geometric labels
-    # only (label mode "geometric": grasp_quality is the geometric score). > 0 = label mode "simulated":
-    # only candidates that lifted their part are kept, with grasp_quality 1.0.
+    # Simulated gripper trials per object (the best-scoring candidates are tried).
+    # 0 = geometric labels only (label mode "geometric": grasp_quality is the geometric score).
+    # > 0 = label mode "simulated": only candidates that lifted their part are kept, with
+    # grasp_quality 1.0.
     c.sim_trials_per_object = 0
-    c.min_visible_px = (
-        40  # objects with fewer visible pixels (at 320 px; scaled by area) get no labels
-    )
+    # Objects with fewer visible pixels (at 320 px; scaled by area) get no labels
+    c.min_visible_px = 40
     return c
 
 

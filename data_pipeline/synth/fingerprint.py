@@ -9,22 +9,21 @@ from __future__ import annotations
 import hashlib
 import json
 
-GENERATOR_VERSION = (
-    "jgrasp-synth-2"  # part of the fingerprint: bump it whenever a code change alters scenes
-)
-# (2: mesh-part grasp candidates moved onto the part surface, data_pipeline.synth.labels)
+# Part of the fingerprint: bump it whenever a code change alters scenes
+# (2: mesh-part grasp candidates moved onto the part surface, data_pipeline.synth.labels).
+GENERATOR_VERSION = "jgrasp-synth-2"
 
 # Fields that do not change the data (only how fast or how much of it is made).
 _NON_CONTENT_FIELDS = ("num_workers", "num_scenes", "preset")
 
 
 def root_seed(config) -> int:
-    """The seed scene ``i``'s random streams derive from: ``config.seed + config.scenes.seed_offset``."""
+    """Root seed of every scene's random streams: ``config.seed + config.scenes.seed_offset``."""
     return int(config.seed) + int(config.scenes.seed_offset)
 
 
 def fingerprint(config) -> str:
-    """16 hex digits hashing what defines the content of every scene (version, seed, content fields)."""
+    """16 hex digits hashing what defines every scene's content (version, seed, content fields)."""
     scenes = {k: v for k, v in config.scenes.to_dict().items() if k not in _NON_CONTENT_FIELDS}
     blob = json.dumps(
         {"version": GENERATOR_VERSION, "seed": root_seed(config), "scenes": scenes},

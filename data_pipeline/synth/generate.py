@@ -49,7 +49,10 @@ _MAX_LAYOUT_ATTEMPTS = 5
 
 
 def split_of(index: int) -> str:
-    """Split of scene ``index``: position ``index % 20`` in :data:`SPLIT_PATTERN` (14 train, 3 val, 3 test)."""
+    """Split of scene ``index``: entry ``index % 20`` of :data:`SPLIT_PATTERN`.
+
+    The pattern holds 14 train, 3 val and 3 test entries.
+    """
     return SPLIT_PATTERN[index % len(SPLIT_PATTERN)]
 
 
@@ -172,7 +175,8 @@ def _class_id(obj: dict) -> int:
 def _object_centres_angles(amodal: np.ndarray, grasps: np.ndarray, grasp_object: np.ndarray):
     """Eq. 4 inputs per object: amodal-mask centroid (pixels) and its best grasp's angle.
 
-    Objects without a grasp take the minor-axis angle of their mask (the direction a grasp would close).
+    Objects without a grasp take the minor-axis angle of their mask (the direction a grasp would
+    close).
     """
     m = len(amodal)
     centres = np.zeros((m, 2), np.float64)
@@ -219,7 +223,10 @@ def _shard_done(root: str, split: str, shard: int, indices: list[int], fp: str) 
 
 
 def generate_shard(job: tuple) -> dict:
-    """Worker: generates one shard ``(scenes_dict, seed, root, split, shard, indices, fp)``; returns its stats."""
+    """Worker: generates one shard; returns its stats.
+
+    ``job`` is ``(scenes_dict, seed, root, split, shard, indices, fp)``.
+    """
     scenes_dict, seed, root, split, shard, indices, fp = job
     scenes_cfg = ml_collections.ConfigDict(scenes_dict)
     samples, stats = (
@@ -269,17 +276,18 @@ def _check_generator_file(root: str, fp: str) -> None:
         if old != fp and any(native.list_shards(root, s) for s in native.SPLITS):
             raise ValueError(
                 f"{path}: {root} holds a dataset made with a different generator config "
-                f"(fingerprint {old}, now {fp}); choose another config.data.root or delete that folder"
+                f"(fingerprint {old}, now {fp}); "
+                f"choose another config.data.root or delete that folder"
             )
     files.write_json(path, {"fingerprint": fp, "version": GENERATOR_VERSION}, sort_keys=True)
 
 
 def generate_for_config(config) -> dict:
-    """Writes (or completes) the synthetic dataset of ``config`` into ``config.data.root``; returns the manifest.
+    """Writes (or completes) the synthetic dataset of ``config`` in ``config.data.root``.
 
-    Returns immediately if a complete dataset with the same config is there.
-    Uses ``config.scenes.num_workers`` spawned processes (0 = this process)
-    and shows a tqdm bar over shards.
+    Returns the manifest, immediately if a complete dataset with the same config
+    is there. Uses ``config.scenes.num_workers`` spawned processes (0 = this
+    process) and shows a tqdm bar over shards.
     """
     scenes_cfg = config.scenes
     synth_config.validate(scenes_cfg)
@@ -343,7 +351,10 @@ def generate_for_config(config) -> dict:
 
 
 def _remove_unplanned_shards(root: str, units) -> None:
-    """Deletes shards this config does not plan (left by a larger ``num_scenes``): readers glob shards."""
+    """Deletes shards this config does not plan (left by a larger ``num_scenes``).
+
+    Readers glob the shards of a split, so a stale one would be read.
+    """
     planned = {native.shard_path(root, s, k) for s, k, _ in units}
     for split in native.SPLITS:
         for path in native.list_shards(root, split):

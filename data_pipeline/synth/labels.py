@@ -1,4 +1,4 @@
-"""Grasp labels: geometric parallel-jaw candidates per object, scored, optionally checked in simulation.
+"""Grasp labels: geometric parallel-jaw candidates, scored, optionally checked in simulation.
 
 Candidates are top-down grasps built in 3-D from each part's grasp boxes
 (:mod:`data_pipeline.synth.parts`): the jaws close across the box's shorter
@@ -12,7 +12,8 @@ rendered masks:
 ``quality = seat · position · visible · clear``, with
 
 * ``seat``: how level the grasped face is (``0.5 + 0.5 |axis_up · z|``);
-* ``position``: 1 at the middle of the part, down to 0.6 at the ends; 0.7 × for the long-axis family;
+* ``position``: 1 at the middle of the part, down to 0.6 at the ends; 0.7 × for the long-axis
+  family;
 * ``visible``: fraction of the part's amodal pixels inside the rectangle that are visible;
 * ``clear``: 1 − 3 × the fraction of finger-footprint pixels taken by *other* things standing
   higher than the finger tips (clipped at 0).
@@ -122,7 +123,7 @@ def score_candidate(
     tip_z: float,
     finger_px: float,
 ) -> float:
-    """Mask-based part of the geometric quality (``visible · clear``) of one pixel grasp of object ``obj``.
+    """Mask-based factor (``visible · clear``) of the geometric quality of one grasp of ``obj``.
 
     ``visible [H, W]`` instance map (index + 1), ``amodal [H, W]`` bool of the
     object, ``depth_clean`` metres (noise-free), ``tip_z`` base height of the
@@ -157,7 +158,7 @@ def score_candidate(
 
 
 def _recoverable(grasp_px: np.ndarray, centre, rendered: dict) -> bool:
-    """True if the grasp's 3-D centre is read back from the sensor depth close to where it was planned."""
+    """True if the sensor depth reads the grasp's 3-D centre back close to where it was planned."""
     try:
         c, _, _, _ = cam_lib.pixels_to_grasp_pose(
             grasp_px, rendered["depth"], rendered["K"], rendered["T_base_cam"]
@@ -173,7 +174,7 @@ def _is_mesh(part: dict) -> bool:
 
 
 def _onto_surface(grasp_px: np.ndarray, cand: dict, obj: int, rendered: dict) -> dict:
-    """``cand`` with its centre where the noise-free depth puts it (on the part's surface), if visible there.
+    """``cand`` with its centre moved onto the part's surface (noise-free depth), if visible there.
 
     Uses :func:`camera.pixels_to_grasp_pose`, the evaluator's read-back, on ``depth_clean``: the
     centre stays on the same viewing ray (same pixel), only its depth along the ray changes.
@@ -202,7 +203,9 @@ def geometric_grasps(
     n_per_object: int,
     min_quality: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Scored pixel grasps for the objects with ``keep[i]``: (grasps [N, 5], object index [N], quality [N]).
+    """Scored pixel grasps of the objects with ``keep[i]``.
+
+    Returns ``(grasps [N, 5], object index [N], quality [N])``.
 
     Per object the candidates are sorted by quality (best first).
     """

@@ -24,7 +24,7 @@ _CLASS_BGR = ((60, 200, 255), (255, 160, 40), (80, 220, 80), (60, 60, 240), (220
 def draw_grasps(
     rgb: np.ndarray, grasps: np.ndarray, grasp_class: np.ndarray, scale: int = 2
 ) -> np.ndarray:
-    """BGR image ``[scale·H, scale·W, 3]`` with the grasps drawn (jaws thick, opening edges thin)."""
+    """BGR image ``[scale·H, scale·W, 3]``, grasps drawn (jaws thick, opening edges thin)."""
     img = cv2.resize(rgb[..., ::-1], None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     g = np.asarray(grasps, np.float64).reshape(-1, 5).copy()
     g[:, :4] *= scale
@@ -53,7 +53,7 @@ def _masks_bgr(instance_mask: np.ndarray, amodal: np.ndarray) -> np.ndarray:
 
 
 def scene_panel(sample: dict) -> np.ndarray:
-    """One montage row for one sample: [RGB + grasps (2x) | depth | masks] stacked as 2x2 quarters."""
+    """One montage row for one sample: [RGB + grasps (2x) | depth | masks] as 2x2 quarters."""
     g = draw_grasps(sample["rgb"], sample["grasps"], sample["grasp_class"])
     H, W = sample["rgb"].shape[:2]
     depth = _depth_bgr(sample["depth"])
@@ -72,7 +72,9 @@ def scene_panel(sample: dict) -> np.ndarray:
         axis=1,
     )
     panel = np.concatenate([g, right], axis=1)
-    text = f"{SCENARIOS[int(sample['scenario'])]}: {len(sample['object_class'])} objects, {len(sample['grasps'])} grasps"
+    scenario = SCENARIOS[int(sample["scenario"])]
+    n_objects, n_grasps = len(sample["object_class"]), len(sample["grasps"])
+    text = f"{scenario}: {n_objects} objects, {n_grasps} grasps"
     cv2.putText(
         panel, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA
     )
@@ -102,7 +104,7 @@ def _legend(width: int) -> np.ndarray:
 
 
 def montage_for_config(config, out: str | None = None) -> str:
-    """Renders one scene per scenario of ``config.scenes`` (the first scene indices of each scenario).
+    """Renders one scene per scenario of ``config.scenes`` (each scenario's first scene index).
 
     Scenes are generated afresh (same seeds as the dataset, so they are
     dataset scenes); the PNG goes to ``out`` or ``<config.workdir>/montage.png``.

@@ -149,7 +149,7 @@ def sample_part(class_name: str, rng: np.random.Generator, metal_prob: float) ->
 
 @functools.cache
 def _mesh_principal_box(mesh_id: int) -> tuple[tuple, tuple, tuple]:
-    """Principal-axes bounding box of a random_urdfs mesh at URDF scale: (centre, quat, half extents).
+    """Principal-axes bounding box of a random_urdfs mesh, URDF scale: (centre, quat, half extents).
 
     Cached: a pure function of an immutable file of the installed pybullet_data.
     """
@@ -175,7 +175,7 @@ def _mesh_principal_box(mesh_id: int) -> tuple[tuple, tuple, tuple]:
 
 
 def create_part_body(client: int, part: dict, pos, quat) -> int:
-    """Builds ``part`` (dynamic) in PyBullet client ``client`` at pose (pos, quat); returns the body id."""
+    """Builds ``part`` (dynamic) in PyBullet ``client`` at pose (pos, quat); returns the body id."""
     kw = {"physicsClientId": client}
     shapes = part["shapes"]
     if shapes[0]["kind"] == "urdf":
@@ -232,7 +232,10 @@ def create_part_body(client: int, part: dict, pos, quat) -> int:
 
 
 def grasp_boxes_world(part: dict, pos, quat) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """The part's grasp boxes at pose (pos, quat): list of (centre [3], R [3, 3] columns = axes, half [3])."""
+    """The part's grasp boxes at pose (pos, quat).
+
+    A list of ``(centre [3], R [3, 3] whose columns are the axes, half extents [3])``.
+    """
     r_part = np.asarray(pybullet.getMatrixFromQuaternion(quat), np.float64).reshape(3, 3)
     out = []
     for b in part["grasp_boxes"]:

@@ -94,7 +94,7 @@ def _render(client: int, camera: dict, appearance: dict, window=None, shadow: bo
 
 
 def _object_window(client: int, body: int, camera: dict, K, T_base_cam, pad: int = 2):
-    """Pixel window ``(u0, v0, w, h)`` holding the projection of ``body``'s AABB, or None if off-image."""
+    """Pixel window ``(u0, v0, w, h)`` around ``body``'s projected AABB; None if off-image."""
     a0, a1 = (np.asarray(v) for v in pybullet.getAABB(body, physicsClientId=client))
     corners = np.array(
         [[x, y, z] for x in (a0[0], a1[0]) for y in (a0[1], a1[1]) for z in (a0[2], a1[2])]
@@ -148,7 +148,7 @@ def _camera_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def depth_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Unit surface normals ``[H, W, 3]`` in the camera frame, facing the camera, from a depth map."""
+    """Unit surface normals ``[H, W, 3]`` from a depth map: camera frame, facing the camera."""
     p = _camera_points(depth, K)
     dx = np.gradient(p, axis=1)
     dy = np.gradient(p, axis=0)
@@ -159,7 +159,7 @@ def depth_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def blinn_phong_highlight(depth, K, light_dir_cam, shininess: float) -> np.ndarray:
-    """Specular term ``max(n·h, 0)^shininess`` per pixel ``[H, W]`` (directional light, pinhole view)."""
+    """Specular term ``max(n·h, 0)^shininess`` per pixel ``[H, W]``, directional light, pinhole."""
     p = _camera_points(depth, K)
     view = -p / np.maximum(np.linalg.norm(p, axis=-1, keepdims=True), 1e-12)
     half = view + np.asarray(light_dir_cam, np.float64)
@@ -184,8 +184,9 @@ def render_scene(
     """Renders the settled scene of ``spec`` (its ``camera`` and ``appearance`` filled in).
 
     Returns ``rgb [H, W, 3] uint8``, ``depth [H, W] float32`` metres (0 = hole),
-    quantised to the native format's 0.1 mm, ``depth_clean`` (no noise/holes), ``visible [H, W] int32`` (object index + 1,
-    0 elsewhere), ``amodal [M, H, W] bool``, ``K [3, 3]``, ``T_base_cam [4, 4]``.
+    quantised to the native format's 0.1 mm, ``depth_clean`` (no noise/holes),
+    ``visible [H, W] int32`` (object index + 1, 0 elsewhere), ``amodal [M, H, W] bool``,
+    ``K [3, 3]``, ``T_base_cam [4, 4]``.
     Moves bodies in ``client`` (amodal pass): the client is spent afterwards.
     """
     camera, appearance = spec["camera"], spec["appearance"]

@@ -34,7 +34,8 @@ SIM_HZ = 240.0
 GRAVITY = -9.81
 TABLE_HALF = (0.6, 0.6, 0.02)
 TRAY_SCALE = 0.65
-# traybox.urdf: floor collision box .02 thick centred 0.005 above the origin, walls at ±0.25 (scaled).
+# traybox.urdf: floor collision box .02 thick centred 0.005 above the origin, walls at ±0.25
+# (URDF units, scaled here by TRAY_SCALE).
 TRAY_FLOOR_Z = 0.015 * TRAY_SCALE
 TRAY_INNER_HALF = 0.2 * TRAY_SCALE
 _FAR_AWAY = (0.0, 0.0, 50.0)  # where new bodies wait while their size is measured
@@ -49,7 +50,7 @@ SPREAD_HALF = {
 
 
 def connect() -> int:
-    """A fresh headless PyBullet client (DIRECT: TinyRenderer on the CPU, no GUI); returns its id."""
+    """A fresh headless PyBullet client (DIRECT: TinyRenderer on CPU, no GUI); returns its id."""
     client = pybullet.connect(pybullet.DIRECT)
     pybullet.setGravity(0, 0, GRAVITY, physicsClientId=client)
     pybullet.setTimeStep(1.0 / SIM_HZ, physicsClientId=client)
@@ -61,7 +62,8 @@ def _mix_choice(rng: np.random.Generator, mix, names) -> str:
     weights = np.array([float(mix.get(n, 0.0)) for n in names])
     if weights.sum() <= 0 or (weights < 0).any():
         raise ValueError(
-            f"mix weights must be >= 0 with a positive sum, got {dict(zip(names, weights, strict=True))}"
+            f"mix weights must be >= 0 with a positive sum, "
+            f"got {dict(zip(names, weights, strict=True))}"
         )
     return names[int(rng.choice(len(names), p=weights / weights.sum()))]
 
@@ -100,7 +102,7 @@ def _static_box(half, pos, rgba, yaw=0.0) -> dict:
 
 
 def _statics(rng: np.random.Generator, scenario: str) -> tuple[list[dict], float]:
-    """Table (+ tray or fixtures) for ``scenario``: (static specs, support height z of the parts)."""
+    """Table (+ tray or fixtures) for ``scenario``: (static specs, support height z of parts)."""
     grey = rng.uniform(0.25, 0.7)
     tint = rng.normal(0, 0.05, 3)
     table = _static_box(
@@ -254,9 +256,9 @@ def simulate_scene(
 
 
 def build_from_spec(client: int, spec: dict) -> tuple[list[int], list[int]]:
-    """Rebuilds a settled scene in (fresh) ``client``: (static body ids, object body ids in spec order).
+    """Rebuilds a settled scene in (fresh) ``client``: (static body ids, object body ids).
 
-    Objects are dynamic, at rest at their settled poses.
+    Object body ids follow the spec's order. Objects are dynamic, at rest at their settled poses.
     """
     if spec.get("version") != SPEC_VERSION:
         raise ValueError(f"scene spec version {spec.get('version')!r} is not {SPEC_VERSION}")

@@ -215,7 +215,9 @@ COMMANDS: dict[str, Command] = {
         {
             "config": None,
             "ckpt": "The JAX backend's checkpoint (default: the experiment's best).",
-            "onnx": "The ONNX backend's model (default <config.workdir>/export/model.onnx, if there).",
+            "onnx": (
+                "The ONNX backend's model (default <config.workdir>/export/model.onnx, if there)."
+            ),
             "out": "The report's folder (default <config.workdir>/system_report).",
         },
         "jgrasp system-report --config=experiments/tiny.py",
@@ -325,7 +327,10 @@ def _fail(command: str, message: str) -> None:
 
 
 def _run_reporting_input_errors(command: str) -> None:
-    """Runs ``command``; errors about the user's files, config or run end with one clear line, no traceback."""
+    """Runs ``command``; an error about the user's files, config or run ends in one clear line.
+
+    No traceback, unless ``-v`` asks for it.
+    """
     config = _CONFIG.value
     # ``config`` only reads: it starts no run, so no run log either.
     run_log.route(
@@ -407,8 +412,11 @@ def config_sources(
 
 
 def print_config(config: ml_collections.ConfigDict, spec: str, overrides) -> None:
-    """``jgrasp config``: every field of ``config`` (see :func:`config_sources`), a line each, grouped
-    by section (top-level fields first): dotted path, value in Python syntax, where it was set."""
+    """``jgrasp config``: every field of ``config`` (see :func:`config_sources`), a line each.
+
+    Grouped by section (top-level fields first): dotted path, value in Python syntax, where it
+    was set.
+    """
     rows, base = config_sources(config, spec, overrides)
     counts = {source: sum(row[2] == source for row in rows) for source in SOURCES}
     print(f"{spec}: {len(rows)} fields ({', '.join(f'{n} {s}' for s, n in counts.items())})")
@@ -452,8 +460,11 @@ def _config_args(argv: list[str]) -> tuple[str | None, list[str]]:
 
 
 def _check_config_args(command: str, argv: list[str]) -> None:
-    """A missing config file or an unknown ``--config.<field>`` ends in one line naming it (and the closest
-    fields), instead of ml_collections' chained tracebacks; checked before anything is parsed."""
+    """A missing config file or an unknown ``--config.<field>`` ends in one line naming it.
+
+    The line names the closest fields too, instead of ml_collections' chained tracebacks;
+    checked before anything is parsed.
+    """
     spec, fields = _config_args(argv)
     if spec is None:
         return
@@ -508,14 +519,16 @@ def usage() -> str:
     width = max(map(len, COMMANDS))
     return "\n".join(
         [
-            "usage: jgrasp COMMAND --config=experiments/NAME.py[:VARIANT] [--config.FIELD=VALUE ...] "
-            "[flags]",
+            "usage: jgrasp COMMAND --config=experiments/NAME.py[:VARIANT] "
+            "[--config.FIELD=VALUE ...] [flags]",
             "",
             "Commands:",
             *(f"  {name:<{width}}  {command.summary}" for name, command in COMMANDS.items()),
             "",
-            "jgrasp COMMAND --help (or jgrasp help COMMAND): what it does, the flags it reads, an example.",
-            "Overrides: --config.FIELD=VALUE, e.g. --config.optim.lr=3e-4 (jgrasp config lists the fields).",
+            "jgrasp COMMAND --help (or jgrasp help COMMAND): "
+            "what it does, the flags it reads, an example.",
+            "Overrides: --config.FIELD=VALUE, e.g. --config.optim.lr=3e-4 "
+            "(jgrasp config lists the fields).",
             "-v: the libraries' logs on the console, and the traceback of a user error.",
             'make runs the same: make train EXP=quickstart ARGS="--config.train.steps=20".',
         ]
@@ -523,7 +536,7 @@ def usage() -> str:
 
 
 def command_help(name: str) -> str:
-    """``jgrasp NAME --help``: what the command does, the flags it reads (only those), an example."""
+    """``jgrasp NAME --help``: what the command does, only the flags it reads, an example."""
     command = COMMANDS[name]
     others = [flag for flag in command.flags if flag != "config"]
     rows = []

@@ -8,6 +8,7 @@ import each other; this module is where they meet.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from typing import Any
@@ -17,6 +18,7 @@ from jax.experimental import multihost_utils
 
 from data_pipeline.formats import native
 from data_pipeline.synth import fingerprint
+from jgrasp.eval import headline
 from jgrasp.eval import run as eval_run
 from jgrasp.runtime import checkpoint, compile_cache, config_check, distributed, run_log
 from jgrasp.train import loop
@@ -40,7 +42,8 @@ def ensure_dataset(config) -> None:
         if made_with is not None and made_with != wanted and jax.process_index() == 0:
             message = (
                 f"{manifest_path}: this dataset was generated from other scene settings "
-                f"(fingerprint {made_with}) than config.scenes ({wanted}); training on it as it is. "
+                f"(fingerprint {made_with}) than config.scenes ({wanted}); "
+                "training on it as it is. "
                 f"Delete {config.data.root} (or set config.data.root elsewhere) to generate the "
                 f"dataset of this config."
             )
@@ -48,12 +51,12 @@ def ensure_dataset(config) -> None:
             print(f"warning: {message}")
         return
     if jax.process_index() == 0:
-        # The generator imports pybullet, which prints a build line on import: only load it to generate.
+        # The generator's pybullet import prints a build line: load it only when generating.
         from data_pipeline.synth import generate
 
         print(
-            f"dataset {config.data.root} not found: generating it ({config.scenes.num_scenes} scenes, "
-            f"preset {config.scenes.preset!r})"
+            f"dataset {config.data.root} not found: "
+            f"generating it ({config.scenes.num_scenes} scenes, preset {config.scenes.preset!r})"
         )
         generate.generate_for_config(config)
     if jax.process_count() > 1:
@@ -77,9 +80,8 @@ def train_and_evaluate(config) -> dict[str, Any]:
     curves = loop.plot_curves(config.workdir)
     workdir = os.path.abspath(config.workdir)
     print(f"checkpoints: {os.path.join(workdir, checkpoint.CKPT_DIR)}")
-    print(
-        f"logs:        {os.path.join(workdir, 'metrics.jsonl')}, TensorBoard: tensorboard --logdir {workdir}/tb"
-    )
+    metrics = os.path.join(workdir, "metrics.jsonl")
+    print(f"logs:        {metrics}, TensorBoard: tensorboard --logdir {workdir}/tb")
     if os.path.exists(os.path.join(workdir, run_log.LOG_FILE)):
         print(f"library log: {os.path.join(workdir, run_log.LOG_FILE)}")
     if curves:
@@ -88,4 +90,6 @@ def train_and_evaluate(config) -> dict[str, Any]:
         print(f"final val loss: {loop.format_loss(result['val']['val/loss'])}")
     if config.train.evaluate_at_end:
         result["eval"] = eval_run.evaluate_for_config(config, ckpt=None, compare=[], out=None)
+        with open(result["eval"]["metrics"]) as f:
+            print(headline.summary_line(headline.eval_columns(json.load(f))))
     return result

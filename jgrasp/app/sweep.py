@@ -27,8 +27,8 @@ eval`` work on it), ``group-<k>/`` with the shared logs and resumable
 checkpoints of each vmapped group, and
 
 * ``results.csv``: a row per run (train and val losses, ``train/images_per_s``,
-  the evaluation columns of :data:`EVAL_COLUMNS`), then for every set of runs that
-  differ only in ``seed`` a ``mean`` and a ``std`` row;
+  the evaluation columns of :data:`jgrasp.eval.headline.EVAL_COLUMNS`), then for
+  every set of runs that differ only in ``seed`` a ``mean`` and a ``std`` row;
 * ``results.md``: the ablation table, one row per *switch* (a set of overrides
   other than ``seed``; the base config first), mean ± std over its seeds of the
   evaluation columns.
@@ -51,6 +51,7 @@ from jax.experimental import multihost_utils
 
 from jgrasp.app import experiment
 from jgrasp.core import files
+from jgrasp.eval import headline
 from jgrasp.eval import run as eval_run
 from jgrasp.runtime import checkpoint, compile_cache, distributed
 from jgrasp.train import loop
@@ -77,7 +78,7 @@ SWEEP_DIR = os.path.join(EXPERIMENT_DIR, "sweeps")
 
 
 def _load_module(path: str, kind: str):
-    """The Python file at ``path`` as a module (experiments are loaded by path, not by package name)."""
+    """The Python file at ``path`` as a module (experiments load by path, not by package name)."""
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path}: no such {kind} file")
     name = os.path.splitext(os.path.basename(path))[0]
@@ -131,8 +132,8 @@ def run_id(overrides: dict[str, Any]) -> str:
 def apply_overrides(
     base: ml_collections.ConfigDict, overrides: dict[str, Any]
 ) -> ml_collections.ConfigDict:
-    """A copy of ``base`` with dotted-path overrides (``{"optim.lr": 3e-4}``), type-checked by ConfigDict."""
-    # update_from_flattened_dict would add a misspelt leaf as a new field: refuse unknown keys first.
+    """A copy of ``base`` with dotted-path overrides (``{"optim.lr": 3e-4}``), type-checked."""
+    # update_from_flattened_dict would add a misspelt leaf as a new field: refuse unknowns first.
     unknown = sorted(set(overrides) - set(_field_paths(base)))
     if unknown:
         raise KeyError(f"sweep overrides {unknown}: no such config field")
@@ -155,8 +156,9 @@ def plan(
     overrides: Sequence[dict[str, Any]],
     root: str = "runs/sweeps",
 ) -> list[dict[str, Any]]:
-    """Groups the runs: ``[{"workdir", "config", "runs": [{"id", "overrides", "config", "hparams"}]}]``.
+    """Groups the runs that train together (one vmapped program), one dict per group.
 
+    ``[{"workdir", "config", "runs": [{"id", "overrides", "config", "hparams"}]}]``.
     Two runs share a group iff their configs are equal once the replica fields
     are reset to the base's values.
     """
@@ -223,42 +225,8 @@ def _train_group(group) -> list[dict[str, Any]]:
     return rows
 
 
-# The evaluation columns: (column suffix, title in results.md, digits, path in the eval split's
-# entry of metrics.json (jgrasp.eval.report.summary_json), or ("sim", ...) for the simulated
-# trials). Column names are "<config.eval.split>/<suffix>", e.g. "test/map50".
-EVAL_COLUMNS = (
-    ("map50", "mAP@0.5", 3, ("map50",)),
-    ("map50_95", "mAP@0.5:0.95", 3, ("map50_95",)),
-    ("rect_top1", "rectangle top-1", 3, ("rectangle", "top1")),
-    ("matched_iou", "IoU of matched", 3, ("overall_errors", "iou")),
-    ("angle_error_deg", "angle error (°)", 1, ("overall_errors", "angle_error_deg")),
-    ("sim_success_top1", "sim. success top-1", 3, ("sim", "top1")),
-)
-
-
-def eval_columns(metrics_json: dict) -> dict[str, float]:
-    """:data:`EVAL_COLUMNS` of an eval ``metrics.json`` (its first run).
-
-    A value the evaluation could not give is NaN (no matched detection: IoU and angle
-    error; stored as null); the simulated success is left out when no trial ran (the data
-    have no ``scene_spec``, or pybullet is missing).
-    """
-    run = metrics_json["runs"][0]
-    split = run["eval_split"]
-    sources = {"sim": run.get("sim")}
-    out = {}
-    for suffix, _, _, path in EVAL_COLUMNS:
-        node = sources[path[0]] if path[0] in sources else run["splits"][split][path[0]]
-        for key in path[1:]:
-            node = None if node is None else node.get(key)
-        if node is None and path[0] in sources:
-            continue
-        out[f"{split}/{suffix}"] = float("nan") if node is None else float(node)
-    return out
-
-
 def _evaluate(run, predict_fns: dict) -> dict[str, float]:
-    """The :data:`EVAL_COLUMNS` of a finished run; its report goes to ``<run workdir>/eval``.
+    """The evaluation columns of a finished run; its report goes to ``<run workdir>/eval``.
 
     ``predict_fns``: kept across the runs of a group (same network), so they share one
     jitted predict function: one compile for the group instead of one per run.
@@ -267,7 +235,7 @@ def _evaluate(run, predict_fns: dict) -> dict[str, float]:
         run["config"], ckpt=run["config"].workdir, compare=[], out=None, predict_fns=predict_fns
     )
     with open(written["metrics"]) as f:
-        return eval_columns(json.load(f))
+        return headline.eval_columns(json.load(f))
 
 
 def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -359,7 +327,7 @@ def _mean_std_cell(values: list[float], digits: int) -> str:
 
 def ablation_table(name: str, base: ml_collections.ConfigDict, rows: list[dict[str, Any]]) -> str:
     """``results.md``: one row per switch (:func:`switch_of`; the base first, then in sweep
-    order), mean ± std over its seeds of :data:`EVAL_COLUMNS` and the val loss."""
+    order), mean ± std over its seeds of the evaluation columns and the val loss."""
     switches: dict[str, tuple[dict[str, Any], list[dict[str, Any]]]] = {}
     for row in rows:
         switch = switch_of(base, row["overrides"])
@@ -370,7 +338,7 @@ def ablation_table(name: str, base: ml_collections.ConfigDict, rows: list[dict[s
     present = {m for r in rows for m in r["metrics"]}
     columns = [
         (f"{split}/{suffix}", title, digits)
-        for suffix, title, digits, _ in EVAL_COLUMNS
+        for suffix, title, digits, _ in headline.EVAL_COLUMNS
         if f"{split}/{suffix}" in present
     ]
     columns.append(("val/loss", "val loss", 4))

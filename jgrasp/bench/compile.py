@@ -10,7 +10,8 @@ Times ``jax.jit(f).lower(...)`` (trace + lower) and ``.compile()`` (XLA) separat
 * ``init``: ``model.init`` under ``jit``.
 
 Parameters and inputs are abstract (``jax.ShapeDtypeStruct``), so nothing is
-initialised or run. The configs are :func:`jgrasp.bench.train.bench_config`'s. Compile times on a shared CPU are noisy: report the load.
+initialised or run. The configs are :func:`jgrasp.bench.train.bench_config`'s.
+Compile times on a shared CPU are noisy: report the load.
 """
 
 from __future__ import annotations
@@ -68,7 +69,10 @@ def _abstract_flat(layout) -> dict[str, jax.ShapeDtypeStruct]:
 
 
 def fwd_bwd_time(config) -> dict[str, float]:
-    """Trace/lower and compile seconds of ``grad`` of the loss of ``config``'s model (flat parameters, as trained)."""
+    """Trace/lower and compile seconds of ``grad`` of the loss of ``config``'s model.
+
+    Taken with respect to the flat parameters, as the trainer does.
+    """
     model = detector.build_model(config.model, config.data.num_classes)
     batch = _abstract_batch(config)
     layout = ParamLayout.of_model(model, data_config.image_shape(config.data))
@@ -83,7 +87,7 @@ def fwd_bwd_time(config) -> dict[str, float]:
 
 
 def optimizer_time(config) -> dict[str, float]:
-    """Trace/lower and compile seconds of the optimiser update + EMA on the model's (flat) parameters."""
+    """Trace/lower and compile seconds of the optimiser update + EMA on the flat parameters."""
     model = detector.build_model(config.model, config.data.num_classes)
     params = _abstract_flat(ParamLayout.of_model(model, data_config.image_shape(config.data)))
     optimizer = state_lib.make_optimizer(config.optim, 1000)

@@ -1,4 +1,4 @@
-"""Input-pipeline throughput: ``python -m jgrasp.bench.data [--root data/quickstart] [--batches 6]``.
+"""Pipeline throughput: ``python -m jgrasp.bench.data [--root data/quickstart] [--batches 6]``.
 
 ``--draw batch.png`` also draws one augmented train batch (RGB with the ground
 truth rectangles, D, M_e, M_g, and the stride-8 objectness/attention targets).
@@ -41,7 +41,7 @@ def _config(root: str, size: int, workers: int, batch_size: int):
 
 
 def _source(roots: list[str]):
-    """``(root, None, description)`` for the first native dataset found, else an in-memory source."""
+    """``(root, None, description)`` of the first native dataset found, else an in-memory one."""
     for root in roots:
         if os.path.exists(os.path.join(root, "manifest.json")):
             return root, None, f"native dataset {root}"
@@ -69,7 +69,7 @@ def measure(root: str, size: int, workers: int, batches: int, batch_size: int, s
 
 
 def draw_batch(batch: dict, path: str, rows: int = 4) -> None:
-    """Draws up to ``rows`` examples of a batch as a PNG: one row per example, one column per map."""
+    """Draws up to ``rows`` examples of a batch as a PNG: a row per example, a column per map."""
     image = batch["image"]
     b, size, _, c = image.shape
     rows = min(rows, b)

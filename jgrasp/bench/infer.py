@@ -1,4 +1,4 @@
-"""Inference latency: ``python -m jgrasp.bench.infer [--variants n,s] [--sizes 320,640] [--frames 100]``.
+"""Inference latency: ``python -m jgrasp.bench.infer [--variants n,s] [--sizes 320,640] ...``.
 
 Per model variant and input size, the same randomly initialised network behind
 both :class:`~jgrasp.export.predictor.Predictor` backends (JAX jit on CPU and
@@ -90,7 +90,11 @@ def bench_config(variant: str, size: int) -> ml_collections.ConfigDict:
 
 
 def random_run(config, seed: int = 0) -> trained.TrainedRun:
-    """A :class:`~jgrasp.export.trained.TrainedRun` of random parameters (abstract init + numpy fill)."""
+    """A :class:`~jgrasp.export.trained.TrainedRun` of random parameters.
+
+    Shapes from an abstract init (``jax.eval_shape``), values drawn in numpy: ``model.init`` is
+    only traced, never compiled.
+    """
     model = detector.build_model(config.model, int(config.data.num_classes))
     s = int(config.data.image_size)
     shapes = jax.eval_shape(
@@ -196,22 +200,27 @@ def markdown(rows: list[dict], header: str) -> str:
     for r in rows:
         for backend in BACKENDS:
             s = r[backend]
-            share = 100 * (s["pre"]["median_ms"] + s["post"]["median_ms"]) / s["total"]["median_ms"]
+            pre_ms, infer_ms, post_ms, total_ms = (s[stage]["median_ms"] for stage in STAGES)
+            share = 100 * (pre_ms + post_ms) / total_ms
             lines.append(
                 f"| {r['variant']} | {r['size']} | {BACKENDS[backend]} | "
-                f"{s['pre']['median_ms']:.2f} | {s['infer']['median_ms']:.2f} | {s['post']['median_ms']:.2f} "
-                f"| {s['total']['median_ms']:.2f} ({s['total']['p95_ms']:.2f}) | {share:.0f} |"
+                f"{pre_ms:.2f} | {infer_ms:.2f} | {post_ms:.2f} | "
+                f"{total_ms:.2f} ({s['total']['p95_ms']:.2f}) | {share:.0f} |"
             )
     lines.append("")
     lines.append(
         "ONNX Runtime / JAX speed-up (median inference, median total): "
         + "; ".join(
-            f"{r['variant']}@{r['size']} {r['jax']['infer']['median_ms'] / r['onnxruntime']['infer']['median_ms']:.2f}x, "
-            f"{r['jax']['total']['median_ms'] / r['onnxruntime']['total']['median_ms']:.2f}x"
+            f"{r['variant']}@{r['size']} {_speedup(r, 'infer'):.2f}x, {_speedup(r, 'total'):.2f}x"
             for r in rows
         )
     )
     return "\n".join(lines)
+
+
+def _speedup(row: dict, stage: str) -> float:
+    """JAX's median ``stage`` time over ONNX Runtime's in one result row (> 1: ORT is faster)."""
+    return row["jax"][stage]["median_ms"] / row["onnxruntime"][stage]["median_ms"]
 
 
 def targets(rows: list[dict]) -> list[str]:
@@ -221,13 +230,12 @@ def targets(rows: list[dict]) -> list[str]:
         ort_, jax_ = r["onnxruntime"], r["jax"]
         if (r["variant"], r["size"]) == ("n", 320):
             v = ort_["infer"]["median_ms"]
-            out.append(
-                f"ORT inference n@320 {v:.2f} ms (target <= 8 ms): {'met' if v <= 8 else f'missed by {v - 8:.2f} ms'}"
-            )
+            verdict = "met" if v <= 8 else f"missed by {v - 8:.2f} ms"
+            out.append(f"ORT inference n@320 {v:.2f} ms (target <= 8 ms): {verdict}")
         share = (ort_["pre"]["median_ms"] + ort_["post"]["median_ms"]) / ort_["total"]["median_ms"]
         out.append(
-            f"ORT {r['variant']}@{r['size']} pre+post {100 * share:.0f} % of total (target <= 25 %): "
-            f"{'met' if share <= 0.25 else 'missed'}"
+            f"ORT {r['variant']}@{r['size']} pre+post {100 * share:.0f} % of total "
+            f"(target <= 25 %): {'met' if share <= 0.25 else 'missed'}"
         )
         speedup = jax_["infer"]["median_ms"] / ort_["infer"]["median_ms"]
         out.append(
@@ -260,8 +268,10 @@ def main() -> None:
         "opencv": cv2.getNumThreads(),
     }
     print(f"CPU: {cpu['model']}, {cpu['cores']} cores, flags: {' '.join(cpu['flags'])}")
+    spinning = "on" if args.ort_spin else "off"
     print(
-        f"threads: ONNX Runtime intra-op {args.threads} (spinning {'on' if args.ort_spin else 'off'}), JAX {threads['jax']}, OpenCV {threads['opencv']}"
+        f"threads: ONNX Runtime intra-op {args.threads} (spinning {spinning}), "
+        f"JAX {threads['jax']}, OpenCV {threads['opencv']}"
     )
     res = results_lib.start(
         cpu=cpu,
@@ -289,17 +299,20 @@ def main() -> None:
                     spin=args.ort_spin,
                 )
                 rows.append(row)
+                jax_ms = row["jax"]["total"]["median_ms"]
+                ort_ms = row["onnxruntime"]["total"]["median_ms"]
                 print(
-                    f"{variant}@{size}: JAX total {row['jax']['total']['median_ms']:.2f} ms, ORT total "
-                    f"{row['onnxruntime']['total']['median_ms']:.2f} ms (max |Δraw| {row['max_abs_diff']:.2g})",
+                    f"{variant}@{size}: JAX total {jax_ms:.2f} ms, ORT total {ort_ms:.2f} ms "
+                    f"(max |Δraw| {row['max_abs_diff']:.2g})",
                     flush=True,
                 )
     res["rows"] = rows
     header = (
         f"Inference latency, batch 1, 640x480 RGB-D frame, channels full; {cpu['model']} "
-        f"({cpu['cores']} cores; {' '.join(cpu['flags'])}); ONNX Runtime {onnxruntime.__version__} with "
-        f"{args.threads} intra-op threads (spinning {'on' if args.ort_spin else 'off'}), JAX {jax.__version__}; median (p95) over {args.frames} frames "
-        f"after {args.warmup}; {res['date']}."
+        f"({cpu['cores']} cores; {' '.join(cpu['flags'])}); "
+        f"ONNX Runtime {onnxruntime.__version__} with {args.threads} intra-op threads "
+        f"(spinning {spinning}), JAX {jax.__version__}; "
+        f"median (p95) over {args.frames} frames after {args.warmup}; {res['date']}."
     )
     table = markdown(rows, header)
     res["targets"] = targets(rows)

@@ -1,4 +1,4 @@
-"""Model benchmark: ``python -m jgrasp.bench.model [--variants n,s,m] [--sizes 320,640] [--out bench.json]``.
+"""Model benchmark: ``python -m jgrasp.bench.model [--variants n,s,m] [--sizes 320,640] ...``.
 
 For each variant and input size: parameter count, forward GFLOPs per image
 (XLA cost analysis), compile time of the forward, and the median wall time
@@ -70,7 +70,7 @@ def bench_one(
     images = jnp.asarray(
         np.random.default_rng(0).uniform(size=(batch, size, size, in_channels)), jnp.float32
     )
-    # Parameter values do not change the timings; abstract init + a cheap fill avoids compiling init.
+    # Parameter values do not change timings; abstract init + a cheap fill avoids compiling init.
     shapes = jax.eval_shape(model.init, jax.random.key(0), images)["params"]
     leaves, treedef = jax.tree_util.tree_flatten(shapes)
     rng = np.random.default_rng(0)
@@ -116,7 +116,8 @@ def format_table(rows: list[dict]) -> str:
     for r in rows:
         lines.append(
             f"| {r['variant']} | {r['size']} | {r['dtype']} | {r['params_M']:.2f} | "
-            f"{r['gflops_per_image']:.2f} | {r['fwd_ms_per_image']:.1f} | {r['fwd_bwd_ms_per_image']:.1f} | "
+            f"{r['gflops_per_image']:.2f} | {r['fwd_ms_per_image']:.1f} | "
+            f"{r['fwd_bwd_ms_per_image']:.1f} | "
             f"{r['compile_fwd_s']:.1f} | {r['compile_fwd_bwd_s']:.1f} |"
         )
     return "\n".join(lines)
@@ -154,8 +155,9 @@ def main(argv=None) -> None:
         )
     device = jax.devices()[0]
     print(
-        f"device: {device.platform} {device.device_kind}, {os.cpu_count()} CPUs, load average at start {load:.2f}, "
-        f"batch {args.batch}, {args.channels} input channels, median of {args.repeats} after {args.warmup} warm-up"
+        f"device: {device.platform} {device.device_kind}, {os.cpu_count()} CPUs, "
+        f"load average at start {load:.2f}, batch {args.batch}, {args.channels} input channels, "
+        f"median of {args.repeats} after {args.warmup} warm-up"
     )
     print(format_table(rows))
     if args.out:

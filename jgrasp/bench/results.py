@@ -1,4 +1,4 @@
-"""What every benchmark records next to its figures: the load it ran under, and where it wrote them."""
+"""What every benchmark records next to its figures: the load it ran under, where it wrote them."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import os
 
 
 def start(**fields) -> dict:
-    """A results dict stamped with the CPU count and the load average (1, 5, 15 min) at the start."""
+    """A results dict stamped with the CPU count and the load average (1, 5, 15 min) at start."""
     return {"load_avg": os.getloadavg(), "cpu_count": os.cpu_count(), **fields}
 
 
@@ -15,8 +15,8 @@ def finish(results: dict, out: str) -> dict:
     """Stamps the final load average, prints both, writes ``results`` as JSON to ``out``."""
     results["load_avg_end"] = os.getloadavg()
     print(
-        f"load average (1, 5, 15 min) at start {results['load_avg']}, at end {results['load_avg_end']} "
-        f"on {results['cpu_count']} cores"
+        f"load average (1, 5, 15 min) at start {results['load_avg']}, "
+        f"at end {results['load_avg_end']} on {results['cpu_count']} cores"
     )
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     with open(out, "w") as f:

@@ -50,7 +50,8 @@ def main(argv):
     generate.scene_sample(cfg, 0, 0)  # warm-up: imports, mesh cache
     print(f"synthetic scenes at {_SIZE.value} px (one process)")
     print(
-        f"{'scenario':16s} {'mode':26s} {'wall s/scene':>12s} {'CPU s/scene':>12s} {'scenes/s/core':>14s} {'grasps':>7s}"
+        f"{'scenario':16s} {'mode':26s} {'wall s/scene':>12s} {'CPU s/scene':>12s} "
+        f"{'scenes/s/core':>14s} {'grasps':>7s}"
     )
     totals = {"geometric": [], "simulated": []}
     for scenario in SCENARIOS:
@@ -69,9 +70,8 @@ def main(argv):
             )
     for mode, cpus in totals.items():
         if cpus:
-            print(
-                f"{'all (mean)':16s} {mode:26s} {'':12s} {np.mean(cpus):12.3f} {1 / np.mean(cpus):14.2f}"
-            )
+            mean = np.mean(cpus)
+            print(f"{'all (mean)':16s} {mode:26s} {'':12s} {mean:12.3f} {1 / mean:14.2f}")
 
 
 if __name__ == "__main__":

@@ -142,7 +142,7 @@ def cached_compile_time(config) -> dict[str, float]:
 
 
 def repeated_compile_time(configs: dict[str, Any], repeats: int) -> dict[str, dict]:
-    """Compile seconds of ``repeats`` fresh traces and compiles of each config's step (no persistent cache).
+    """Seconds of ``repeats`` fresh traces + compiles of each config's step (no persistent cache).
 
     Interleaved (each repeat compiles every config once), so a slow spell of a
     shared machine hits them alike. Each compile builds its own step function,
@@ -259,8 +259,9 @@ def main(argv=None) -> dict:
         }
         for suffix, r in repeated_compile_time(configs, args.compile_repeats).items():
             results[f"s@{args.size}_compile{suffix}"] = r
+            compile_mode = ", fast_compile" if suffix else ""
             print(
-                f"s @ {args.size}px, batch {args.batch}{', fast_compile' if suffix else ''}: compile median "
+                f"s @ {args.size}px, batch {args.batch}{compile_mode}: compile median "
                 f"{r['median_s']:.1f} s (min {r['min_s']:.1f}, max {r['max_s']:.1f}, "
                 f"{len(r['compile_s'])} fresh compiles)"
             )
@@ -282,8 +283,9 @@ def main(argv=None) -> dict:
                 name = f"{variant}@{size}{suffix}{'_fast' if fast else ''}"
                 results[name] = r
                 what = f"{variant} on {size}px train crops" if suffix else f"{variant} @ {size}px"
+                compile_mode = ", fast_compile" if fast else ""
                 print(
-                    f"{what}, batch {args.batch}{', fast_compile' if fast else ''}: lower {r['lower_s']:.1f} s, "
+                    f"{what}, batch {args.batch}{compile_mode}: lower {r['lower_s']:.1f} s, "
                     f"compile {r['compile_s']:.1f} s, {r['images_per_s']:.2f} images/s"
                 )
             fast_ratio = (
@@ -297,14 +299,15 @@ def main(argv=None) -> dict:
                 r["images_per_s"] / results[f"n@{args.size}"]["images_per_s"]
             )
             print(
-                f"n on {args.crop}px crops: {r['speedup_vs_full_frame']:.2f}x the images/s of n @ {args.size}px"
+                f"n on {args.crop}px crops: {r['speedup_vs_full_frame']:.2f}x the images/s "
+                f"of n @ {args.size}px"
             )
     if "cache" in only:
         r = cached_compile_time(bench_config("s", args.size, args.batch, 1000))
         results[f"s@{args.size}_compile_cache"] = r
         print(
-            f"s @ {args.size}px compile with an empty persistent cache: cold {r['cold_compile_s']:.1f} s, "
-            f"read back {r['cached_compile_s']:.1f} s"
+            f"s @ {args.size}px compile with an empty persistent cache: "
+            f"cold {r['cold_compile_s']:.1f} s, read back {r['cached_compile_s']:.1f} s"
         )
     if "seeds" in only:
         r = seeds_vmapped_vs_sequential(
@@ -317,8 +320,9 @@ def main(argv=None) -> dict:
             else ""
         )
         print(
-            f"{args.seeds} seeds of the seconds-scale network, {args.seed_steps} steps: vmapped {r['vmapped_s']:.1f} s, "
-            f"one after another {r['sequential_s']:.1f} s{how}, speed-up {r['speedup']:.2f}x"
+            f"{args.seeds} seeds of the seconds-scale network, {args.seed_steps} steps: "
+            f"vmapped {r['vmapped_s']:.1f} s, one after another {r['sequential_s']:.1f} s{how}, "
+            f"speed-up {r['speedup']:.2f}x"
         )
     return bench_results.finish(results, args.out)
 

@@ -21,7 +21,7 @@ class ConfigError(UserError):
 
 
 class CheckpointError(UserError):
-    """A run folder or checkpoint that cannot be used as it is (corrupt, another run's, read-only)."""
+    """A run folder or checkpoint unusable as it is (corrupt, another run's, read-only)."""
 
 
 class CorruptCheckpointError(CheckpointError):

@@ -88,7 +88,7 @@ def validate_grasps(grasps: np.ndarray, source: str = "<array>") -> np.ndarray:
 
 
 def grasp_axes(theta):
-    """Unit closing direction ``u`` and jaw direction ``v`` for angles ``[...]`` -> ``[..., 2]`` each."""
+    """Unit closing (``u``) and jaw (``v``) directions: angles ``[...]`` -> ``[..., 2]`` each."""
     theta = np.asarray(theta, dtype=np.float64)
     u = np.stack([np.cos(theta), np.sin(theta)], axis=-1)
     v = np.stack([-np.sin(theta), np.cos(theta)], axis=-1)
@@ -156,7 +156,7 @@ def rotated_iou_matrix(a, b) -> np.ndarray:
 
 
 def transform_grasps(grasps, affine: np.ndarray) -> np.ndarray:
-    """Applies a 2x3 pixel affine (rotation, uniform scale, flips, translation) to ``[N, 5]`` grasps.
+    """Maps ``[N, 5]`` grasps through a 2x3 pixel affine (rotation, uniform scale, flips, shift).
 
     The centre is mapped exactly; ``w`` and ``h`` are scaled by the lengths of
     the mapped axes and θ follows the mapped closing direction, so flips (which

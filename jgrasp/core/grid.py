@@ -49,7 +49,10 @@ def num_locations(size: int, strides=STRIDES) -> int:
 
 
 def location_table(size: int, strides=STRIDES) -> dict[str, np.ndarray]:
-    """Per flattened location: ``gx, gy`` (cell indices, float32), ``stride`` (float32), ``level`` (int32)."""
+    """Per flattened location, ``[P]`` arrays by name: its cell, stride and level.
+
+    ``gx, gy`` (cell indices, float32), ``stride`` (float32), ``level`` (int32).
+    """
     gx, gy, st, lv = [], [], [], []
     for level, (s, (h, w)) in enumerate(zip(strides, level_shapes(size, strides), strict=True)):
         yy, xx = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")

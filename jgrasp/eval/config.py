@@ -33,9 +33,9 @@ def default() -> ml_collections.ConfigDict:
     c.score_threshold = 0.05  # candidates below this score are dropped before NMS
     c.top_k = 300  # candidates per image kept by the jitted decoder (static)
     c.per_class_scores = False  # True: one candidate per (location, class); False: max class
-    # Rotated IoU above which a lower-scored candidate is suppressed. Lower than the usual 0.45 because
-    # an object's alternative grasps overlap a little, and in object matching the second one is a false
-    # positive (chosen by the side-by-side evaluations in README § Results).
+    # Rotated IoU above which a lower-scored candidate is suppressed. Lower than the usual 0.45
+    # because an object's alternative grasps overlap a little, and in object matching the second
+    # one is a false positive (chosen by the side-by-side evaluations in README § Results).
     c.nms_iou = 0.2
     c.nms_class_agnostic = False  # True: suppress across classes
     c.max_detections = 100  # per image, after NMS

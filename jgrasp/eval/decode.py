@@ -56,9 +56,10 @@ def decode(
     """
     table = grid.location_table(image_size, strides)
     p = len(table["gx"])
-    if raw.shape[1:] != (p, grid.num_channels(num_classes)):
+    channels = grid.num_channels(num_classes)
+    if raw.shape[1:] != (p, channels):
         raise ValueError(
-            f"raw outputs have shape {raw.shape}, expected [B, {p}, {grid.num_channels(num_classes)}] "
+            f"raw outputs have shape {raw.shape}, expected [B, {p}, {channels}] "
             f"for image size {image_size} and {num_classes} classes"
         )
     head = grid.split_head(raw.astype(jnp.float32))

@@ -105,7 +105,7 @@ MATCH_MODES = ("object", "grasp")
 
 
 class ImageTargets(NamedTuple):
-    """One image's ground-truth targets (module docstring) and their IoU with its ``D`` detections."""
+    """One image's ground-truth targets (module docstring), their IoU with its ``D`` detections."""
 
     rect_iou: np.ndarray  # [D, G] rotated IoU of every detection with every labelled rectangle
     target: np.ndarray  # [G] int, the target each rectangle belongs to, in [0, T)
@@ -115,7 +115,7 @@ class ImageTargets(NamedTuple):
 
 
 def ground_truth_targets(result: dict, match: str = "object") -> tuple[np.ndarray, np.ndarray]:
-    """``(target [G] int, target_class [T] int)``: each labelled rectangle's target, and the targets' classes.
+    """``(target [G] int, target_class [T] int)``: each labelled rectangle's target, target classes.
 
     ``"object"``: one target per distinct ``(gt_object, gt_class)`` (per rectangle
     when the result has no ``gt_object``); ``"grasp"``: one per rectangle.
@@ -135,7 +135,7 @@ def ground_truth_targets(result: dict, match: str = "object") -> tuple[np.ndarra
 
 
 def image_targets(results: list[dict], match: str = "object") -> list[ImageTargets]:
-    """:class:`ImageTargets` of every image (the rotated IoUs, computed once and shared by all metrics)."""
+    """:class:`ImageTargets` of every image (rotated IoUs computed once, shared by all metrics)."""
     out = []
     for r in results:
         rect_iou = rotated_iou_sparse(r["pred_grasps"], r["gt_grasps"])
@@ -158,7 +158,9 @@ def match_image(
     target_class: np.ndarray,
     iou_threshold: float,
 ) -> np.ndarray:
-    """Greedy same-class matching of one image (module docstring) -> matched target per detection ``[D]``, −1 = FP.
+    """Greedy same-class matching of one image (module docstring).
+
+    Returns the matched target of each detection, ``[D]`` int, −1 for a false positive.
 
     Args:
       iou: ``[D, T]`` IoU of each detection with each target (:attr:`ImageTargets.iou`).
@@ -188,7 +190,10 @@ def match_results(
     targets: list[ImageTargets] | None = None,
     match: str = "object",
 ) -> list[np.ndarray]:
-    """:func:`match_image` over all images (``targets`` default: :func:`image_targets` with ``match``)."""
+    """:func:`match_image` over all images.
+
+    ``targets`` defaults to :func:`image_targets` with ``match``.
+    """
     targets = image_targets(results, match) if targets is None else targets
     return [
         match_image(t.iou, r["pred_score"], r["pred_class"], t.cls, iou_threshold)
@@ -207,8 +212,9 @@ def num_targets(targets: list[ImageTargets]) -> int:
 def average_precision(
     tp: np.ndarray, scores: np.ndarray, num_gt: int
 ) -> tuple[float, np.ndarray, np.ndarray]:
-    """VOC all-point AP of detections ``tp [N] bool`` with ``scores [N]`` against ``num_gt`` ground truths.
+    """VOC all-point AP of ``N`` detections against ``num_gt`` ground truths.
 
+    ``tp [N] bool`` marks the true positives, ``scores [N]`` ranks the detections.
     Returns ``(ap, precision [N], recall [N])``, the curve by descending score;
     ``ap`` is NaN when ``num_gt == 0``.
     """
@@ -230,7 +236,7 @@ def average_precision(
 def per_class_detections(
     results: list[dict], matches: list[np.ndarray], num_classes: int, targets: list[ImageTargets]
 ):
-    """Pools detections per class -> list over classes of ``(tp [N] bool, scores [N], num_targets)``."""
+    """Pools detections per class -> per class ``(tp [N] bool, scores [N], num_targets)``."""
     pred_cls = np.concatenate(
         [np.asarray(r["pred_class"], np.int64).reshape(-1) for r in results]
         + [np.zeros(0, np.int64)]
@@ -249,7 +255,10 @@ def per_class_detections(
 def map_from_matches(
     results: list[dict], matches: list[np.ndarray], num_classes: int, targets: list[ImageTargets]
 ) -> dict:
-    """``{"ap": [C] (NaN for classes without targets), "map": mean over classes with targets (NaN if none)}``."""
+    """``{"ap": [C], "map": float}``: AP per class and their mean over classes with targets.
+
+    A class without targets has AP NaN; ``map`` is NaN when no class has targets.
+    """
     ap = [
         average_precision(tp, s, n)[0]
         for tp, s, n in per_class_detections(results, matches, num_classes, targets)
@@ -301,7 +310,10 @@ def pr_curves(
     targets: list[ImageTargets] | None = None,
     match: str = "object",
 ) -> list[dict]:
-    """Per class ``{"precision": [N], "recall": [N], "ap": float, "num_gt": int}`` (``num_gt`` counts targets)."""
+    """Per class ``{"precision": [N], "recall": [N], "ap": float, "num_gt": int}``.
+
+    ``num_gt`` counts targets (module docstring), not labelled rectangles.
+    """
     targets = image_targets(results, match) if targets is None else targets
     matches = match_results(results, iou_threshold, targets)
     out = []
@@ -321,7 +333,7 @@ def rectangle_correct(
     min_iou: float = 0.25,
     iou: np.ndarray | None = None,
 ) -> np.ndarray:
-    """``[D] bool``: prediction i matches some GT with ``|Δθ| ≤ angle_deg`` (mod π) and IoU ``> min_iou``."""
+    """``[D] bool``: prediction i has a GT with ``|Δθ| ≤ angle_deg`` (mod π), IoU ``> min_iou``."""
     pred = np.asarray(pred, np.float64).reshape(-1, 5)
     gt = np.asarray(gt, np.float64).reshape(-1, 5)
     if len(pred) == 0 or len(gt) == 0:
@@ -340,7 +352,7 @@ def rectangle_metric(
     top_k: int = 5,
     targets: list[ImageTargets] | None = None,
 ) -> dict:
-    """Top-1 and top-k rectangle-metric accuracy over images with ground truth (module docstring)."""
+    """Top-1 / top-k rectangle-metric accuracy over images with ground truth (module docstring)."""
     rect_ious = (
         [rotated_iou_sparse(r["pred_grasps"], r["gt_grasps"]) for r in results]
         if targets is None
@@ -389,7 +401,7 @@ def f1_optimal_threshold(
     targets: list[ImageTargets] | None = None,
     match: str = "object",
 ) -> float:
-    """Score threshold τ maximising F1 (Table 2's operating point); 0.5 when there are no detections.
+    """Score threshold τ maximising F1 (Table 2's operating point); 0.5 without detections.
 
     Matching takes detections by score, so the matches of the detections above
     any τ are the same as in one matching of all detections: one pass suffices.
@@ -411,7 +423,10 @@ def f1_optimal_threshold(
 
 
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
-    """Trapezoid area under the ROC of ``scores`` for binary ``labels`` (ties = one step); NaN if one class is absent."""
+    """Trapezoid area under the ROC of ``scores`` for binary ``labels``; tied scores are one step.
+
+    NaN when one of the two classes is absent.
+    """
     scores = np.asarray(scores, np.float64)
     labels = np.asarray(labels, bool)
     pos, neg = int(labels.sum()), int((~labels).sum())
@@ -432,7 +447,10 @@ def detection_scores(
     targets: list[ImageTargets] | None = None,
     match: str = "object",
 ) -> dict:
-    """Table 2 row: ``accuracy`` (precision), ``recall``, ``f1`` at ``score_threshold``, ``auc``, and the counts."""
+    """Table 2 row: ``accuracy`` (precision), ``recall``, ``f1`` at ``score_threshold``, ``auc``.
+
+    Also the counts they are computed from.
+    """
     targets = image_targets(results, match) if targets is None else targets
     scores, labels, num_gt = score_labels(
         results, match_results(results, iou_threshold, targets), targets
@@ -460,12 +478,15 @@ def detection_scores(
 
 
 def size_bin(area_fraction, edges=(0.0025, 0.0225)) -> np.ndarray:
-    """Area fraction(s) -> size-bin index 0 small, 1 medium, 2 large (``edges`` are the bin boundaries)."""
+    """Area fraction(s) -> size-bin index 0 small, 1 medium, 2 large (``edges``: bin boundaries)."""
     return np.digitize(np.asarray(area_fraction, np.float64), np.asarray(edges, np.float64))
 
 
 def assign_pairs(iou: np.ndarray, min_iou: float) -> tuple[np.ndarray, np.ndarray]:
-    """One-to-one assignment maximising total IoU; returns ``(pred_idx, gt_idx)`` of pairs with IoU ≥ ``min_iou``."""
+    """One-to-one assignment maximising total IoU.
+
+    Returns ``(pred_idx, gt_idx)`` of the assigned pairs with IoU ≥ ``min_iou``.
+    """
     if iou.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     pi, gi = linear_sum_assignment(iou, maximize=True)
@@ -540,7 +561,10 @@ def confusion_matrix(
     targets: list[ImageTargets] | None = None,
     match: str = "object",
 ) -> np.ndarray:
-    """``[C + 1, C + 1] int`` confusion matrix (module docstring): rows true class, columns predicted, last = background."""
+    """``[C + 1, C + 1] int`` confusion matrix (module docstring).
+
+    Rows are the true class, columns the predicted one; the last row and column are background.
+    """
     targets = image_targets(results, match) if targets is None else targets
     c = int(num_classes)
     out = np.zeros((c + 1, c + 1), np.int64)
@@ -575,7 +599,7 @@ def summarize_pairs(pairs: dict[str, np.ndarray], select: np.ndarray | None = No
     }
 
 
-# --------------------------------------------------------------------------- everything for one split
+# --------------------------------------------------------------------------- one split's metrics
 
 
 def evaluate_results(
@@ -586,16 +610,15 @@ def evaluate_results(
     eval_cfg,
     score_threshold: float,
 ) -> dict:
-    """All metrics of one split at operating threshold ``score_threshold``; JSON-ready except the PR arrays.
+    """All metrics of one split at operating threshold ``score_threshold``.
 
-    Targets follow ``eval_cfg.match`` (module docstring). Returns keys
-    ``num_images``, ``match``, ``num_gt`` (labelled rectangles), ``num_targets``
-    (the recall denominator), ``table2`` (:func:`detection_scores`),
-    ``map50``/``map50_95``/``ap50`` (all images), ``per_scenario`` (name ->
-    ``{map50, map50_95, num_images, **errors}``), ``per_slice`` (the same for each
-    slice the results carry; ``{}`` without), ``per_size`` (name -> errors),
-    ``size_basis`` (``"object"`` or ``"rectangle"``), ``overall_errors``,
-    ``confusion`` (:func:`confusion_matrix` as nested lists), ``rectangle`` and ``pr_curves``.
+    Targets follow ``eval_cfg.match`` (module docstring). JSON-ready except the PR arrays; returns
+    keys ``num_images``, ``match``, ``num_gt`` (labelled rectangles), ``num_targets`` (the recall
+    denominator), ``table2`` (:func:`detection_scores`), ``map50``/``map50_95``/``ap50`` (all
+    images), ``per_scenario`` (name -> ``{map50, map50_95, num_images, **errors}``), ``per_slice``
+    (the same for each slice the results carry; ``{}`` without), ``per_size`` (name -> errors),
+    ``size_basis`` (``"object"`` or ``"rectangle"``), ``overall_errors``, ``confusion``
+    (:func:`confusion_matrix` as nested lists), ``rectangle`` and ``pr_curves``.
     """
     match = eval_cfg.match
     targets = image_targets(results, match)

@@ -42,7 +42,7 @@ def rotated_nms(
     classes: np.ndarray | None = None,
     max_detections: int | None = None,
 ) -> np.ndarray:
-    """Greedy NMS: keep the best candidate, drop those overlapping it by IoU > ``iou_threshold``, repeat.
+    """Greedy NMS: keep the best candidate, drop those with IoU > ``iou_threshold`` to it, repeat.
 
     Args:
       grasps: ``[N, 5]`` (cx, cy, w, h, θ) pixels, radians.

@@ -1,4 +1,4 @@
-"""The evaluation report: Markdown tables laid out like the paper's, a JSON of every number, PNG figures.
+"""Evaluation report: Markdown tables in the paper's layout, a JSON of every number, PNG figures.
 
 Input is a list of **runs**, one per checkpoint (several = side by side, one
 column each)::
@@ -42,6 +42,9 @@ PRED_COLOUR = (230, 60, 30)
 AXIS_COLOUR = (30, 120, 255)
 OVERLAY_SIDE = 256  # px of one montage tile
 OVERLAY_MAX_PRED = 3  # predictions drawn per tile (best first, score ≥ τ)
+OVERLAY_TITLE = (  # the montage's entry in the report's figure list
+    "hard samples: ground truth (green) and predictions (red), centre and closing axis (blue)"
+)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -95,7 +98,10 @@ def _jsonable(x):
 
 
 def interpolated_pr(curve: dict, points: int = 101) -> list[float]:
-    """Precision envelope (max precision at recall ≥ r) on ``points`` recalls 0, 0.01, ..., 1 (COCO's grid)."""
+    """Precision envelope (max precision at recall ≥ r) on ``points`` recalls 0, 0.01, ..., 1.
+
+    The same 101-point recall grid as COCO's evaluation.
+    """
     recall, precision = np.asarray(curve["recall"]), np.asarray(curve["precision"])
     grid = np.linspace(0.0, 1.0, points)
     if len(recall) == 0:
@@ -106,7 +112,10 @@ def interpolated_pr(curve: dict, points: int = 101) -> list[float]:
 
 
 def summary_json(runs: list[dict]) -> dict:
-    """Every number of the report (overlay images left out; PR curves on a 101-point recall grid), NaN -> null."""
+    """Every number of the report, NaN -> null.
+
+    Overlay images are left out; PR curves are sampled on a 101-point recall grid.
+    """
     out = []
     for r in runs:
         splits = {}
@@ -131,6 +140,80 @@ def summary_json(runs: list[dict]) -> dict:
     return _jsonable({"runs": out})
 
 
+# --------------------------------------------------------------------------- table cells
+# A cell is ``fn(run, group) -> str`` for _grouped_table (``fn(run) -> str`` in Table 4); "–"
+# marks a number the run does not have.
+
+
+def _table2_cell(key: str, digits: int = 3, percent: bool = False):
+    """Table 2: ``key`` of one split's ``table2`` block."""
+
+    def cell(run: dict, split: str) -> str:
+        table2 = run["splits"].get(split, {}).get("table2", {})
+        return _fmt(table2.get(key), digits, percent)
+
+    return cell
+
+
+def _split_images(run: dict, split: str) -> str:
+    return str(run["splits"].get(split, {}).get("num_images", "–"))
+
+
+def _scenario_row(run: dict, group: str) -> dict:
+    """Table 3: the metrics of a scenario or of one of the slices (jgrasp.eval.slices)."""
+    e = _eval(run)
+    return e["per_scenario"].get(group) or e.get("per_slice", {}).get(group) or {}
+
+
+def _scenario_cell(key: str, digits: int = 3, percent: bool = False):
+    def cell(run: dict, group: str) -> str:
+        return _fmt(_scenario_row(run, group).get(key), digits, percent)
+
+    return cell
+
+
+def _matched_count(run: dict, group: str) -> str:
+    return str(_scenario_row(run, group).get("count", "–"))
+
+
+def _sim_cell(key: str):
+    """Table 3: simulated success rate ``key`` ("top1" or "topk") of one scenario."""
+
+    def cell(run: dict, group: str) -> str:
+        per_scenario = (run.get("sim") or {}).get("per_scenario", {})
+        return _fmt((per_scenario.get(group) or {}).get(key), percent=True)
+
+    return cell
+
+
+def _size_cell(size: str, key: str, digits: int = 3):
+    """Table 4: ``key`` of the size bin ``size`` ("small", "medium" or "large")."""
+
+    def cell(run: dict) -> str:
+        return _fmt(_eval(run)["per_size"][size][key], digits)
+
+    return cell
+
+
+def _mean_angle_error(run: dict) -> str:
+    return _fmt(_eval(run)["overall_errors"]["angle_error_deg"], 2)
+
+
+def _size_counts(run: dict) -> str:
+    """Matched detections per size bin, "small / medium / large"."""
+    return " / ".join(str(_eval(run)["per_size"][size]["count"]) for size in SIZE_NAMES)
+
+
+def _map_cell(key: str):
+    """mAP table: ``key`` of one scenario, or of the whole split for the group "all"."""
+
+    def cell(run: dict, group: str) -> str:
+        e = _eval(run)
+        return _fmt((e if group == "all" else e["per_scenario"][group])[key], percent=True)
+
+    return cell
+
+
 # --------------------------------------------------------------------------- tables
 
 
@@ -138,22 +221,21 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
     """The Markdown text of the report (see the module docstring)."""
     ev = [_eval(r) for r in runs]
     names = ", ".join(f"`{r['name']}` ({r.get('ckpt')})" for r in runs)
+    if ev[0].get("match", "grasp") == "object":
+        matching = (
+            f" on {ev[0]['num_targets']} objects; matching per object: a detection is right "
+            "if it fits any of its object's grasps, each object counts once"
+        )
+    else:
+        matching = "; matching per grasp: every labelled grasp is a separate ground truth"
+    thresholds = ", ".join(f"{r['name']} τ = {r['score_threshold']:.3f}" for r in runs)
     parts = [
         "# Evaluation report",
         f"Checkpoints: {names}. Tables on the **{runs[0]['eval_split']}** split "
-        f"({ev[0]['num_images']} images, {ev[0]['num_gt']} ground-truth grasps"
-        + (
-            f" on {ev[0]['num_targets']} objects; matching per object: a detection is right if it fits any of "
-            "its object's grasps, each object counts once"
-            if ev[0].get("match", "grasp") == "object"
-            else "; matching per grasp: every labelled grasp is a separate ground truth"
-        )
-        + "). Operating score threshold τ "
-        "maximising F1 on the "
-        + runs[0]["threshold_split"]
-        + " split: "
-        + ", ".join(f"{r['name']} τ = {r['score_threshold']:.3f}" for r in runs)
-        + ". Definitions: `jgrasp/eval/metrics.py` docstring. Accuracy is detection precision at τ; "
+        f"({ev[0]['num_images']} images, {ev[0]['num_gt']} ground-truth grasps{matching}). "
+        f"Operating score threshold τ maximising F1 on the {runs[0]['threshold_split']} split: "
+        f"{thresholds}. Definitions: `jgrasp/eval/metrics.py` docstring. "
+        "Accuracy is detection precision at τ; "
         "AUC is the ROC area of the detection score, matched-to-GT detections as positives.",
     ]
     for r in runs:
@@ -161,107 +243,76 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
             listed = "; ".join(f"#{it['index']}: {it['reason']}" for it in items[:10])
             more = f"; and {len(items) - 10} more" if len(items) > 10 else ""
             parts.append(
-                f"**Skipped samples** (`{r['name']}`, {split} split): {len(items)} images could not be used "
-                f"(`config.data.bad_sample='skip'`) and are not scored: {listed}{more}."
+                f"**Skipped samples** (`{r['name']}`, {split} split): "
+                f"{len(items)} images could not be used (`config.data.bad_sample='skip'`) "
+                f"and are not scored: {listed}{more}."
             )
 
     splits = [s for s in runs[0]["splits"]]
+    t2 = [
+        ("Accuracy / %", _table2_cell("accuracy", percent=True)),
+        ("Recall / %", _table2_cell("recall", percent=True)),
+        ("F1", _table2_cell("f1", 4)),
+        ("AUC", _table2_cell("auc", 4)),
+        ("images", _split_images),
+    ]
     parts += [
         "## Table 2: recognition performance per data subset",
-        _grouped_table(
-            runs,
-            splits,
-            [
-                (
-                    "Accuracy / %",
-                    lambda r, s: _fmt(
-                        r["splits"].get(s, {}).get("table2", {}).get("accuracy"), percent=True
-                    ),
-                ),
-                (
-                    "Recall / %",
-                    lambda r, s: _fmt(
-                        r["splits"].get(s, {}).get("table2", {}).get("recall"), percent=True
-                    ),
-                ),
-                ("F1", lambda r, s: _fmt(r["splits"].get(s, {}).get("table2", {}).get("f1"), 4)),
-                ("AUC", lambda r, s: _fmt(r["splits"].get(s, {}).get("table2", {}).get("auc"), 4)),
-                ("images", lambda r, s: str(r["splits"].get(s, {}).get("num_images", "–"))),
-            ],
-            "Data subset",
-        ),
+        _grouped_table(runs, splits, t2, "Data subset"),
     ]
 
     scen = list(ev[0]["per_scenario"])
     slice_rows = list(ev[0].get("per_slice", {}))
     has_sim = any(r.get("sim") for r in runs)
-
-    def row(r, g):  # a scenario or one of the slices (jgrasp.eval.slices)
-        e = _eval(r)
-        return e["per_scenario"].get(g) or e.get("per_slice", {}).get(g) or {}
-
-    def scenario_cell(key, digits=3, percent=False):
-        return lambda r, g: _fmt(row(r, g).get(key), digits, percent)
-
-    def sim_cell(key):
-        return lambda r, g: _fmt(
-            ((r.get("sim") or {}).get("per_scenario", {}).get(g) or {}).get(key), percent=True
-        )
-
     t3 = [
-        ("IoU", scenario_cell("iou")),
-        ("Centre error / px", scenario_cell("centre_error_px", 2)),
-        ("Angle error / °", scenario_cell("angle_error_deg", 2)),
-        ("Width error / px", scenario_cell("width_error_px", 2)),
-        ("Height error / px", scenario_cell("height_error_px", 2)),
-        ("Grasp success prior score", scenario_cell("prior_score")),
-        ("matched", lambda r, g: str(row(r, g).get("count", "–"))),
+        ("IoU", _scenario_cell("iou")),
+        ("Centre error / px", _scenario_cell("centre_error_px", 2)),
+        ("Angle error / °", _scenario_cell("angle_error_deg", 2)),
+        ("Width error / px", _scenario_cell("width_error_px", 2)),
+        ("Height error / px", _scenario_cell("height_error_px", 2)),
+        ("Grasp success prior score", _scenario_cell("prior_score")),
+        ("matched", _matched_count),
     ]
     if has_sim:
         t3 += [
-            ("Sim success top-1 / %", sim_cell("top1")),
-            (f"Sim success top-{runs[0]['sim']['top_k']} / %", sim_cell("topk")),
+            ("Sim success top-1 / %", _sim_cell("top1")),
+            (f"Sim success top-{runs[0]['sim']['top_k']} / %", _sim_cell("topk")),
         ]
+    slice_note = ""
+    if slice_rows:
+        listed_slices = ", ".join(f"`{g}`" for g in slice_rows)
+        slice_note = (
+            f" Rows {listed_slices} are slices of the split across scenarios, "
+            "from each scene's stored settings (`jgrasp/eval/slices.py`: "
+            "metal share of the visible object pixels, camera tilt)."
+        )
     parts += [
         "## Table 3: localisation per scenario",
         "IoU and errors are means over detections (score ≥ τ) assigned one-to-one to ground truth "
-        "(Hungarian, IoU ≥ `error_match_iou`; per object, against its best-fitting grasp, in object "
-        "matching); the prior score is their mean predicted score; "
+        "(Hungarian, IoU ≥ `error_match_iou`; per object, against its best-fitting grasp, "
+        "in object matching); the prior score is their mean predicted score; "
         "sim success is the simulated gripper's success rate (`jgrasp/eval/sim_success.py`)."
-        + (
-            " Rows "
-            + ", ".join(f"`{g}`" for g in slice_rows)
-            + " are slices of the split across scenarios, "
-            "from each scene's stored settings (`jgrasp/eval/slices.py`: metal share of the visible object "
-            "pixels, camera tilt)."
-            if slice_rows
-            else ""
-        ),
+        + slice_note,
         _grouped_table(runs, scen + slice_rows, t3, "Scenario"),
     ]
 
-    def size_cell(name, key, digits=3):
-        return lambda r: _fmt(_eval(r)["per_size"][name][key], digits)
-
     t4 = [
-        ("Small IoU", size_cell("small", "iou")),
-        ("Medium IoU", size_cell("medium", "iou")),
-        ("Large IoU", size_cell("large", "iou")),
-        ("Small centre error / px", size_cell("small", "centre_error_px", 2)),
-        ("Mean angle error / °", lambda r: _fmt(_eval(r)["overall_errors"]["angle_error_deg"], 2)),
-        (
-            "small / medium / large matched",
-            lambda r: " / ".join(str(_eval(r)["per_size"][n]["count"]) for n in SIZE_NAMES),
-        ),
+        ("Small IoU", _size_cell("small", "iou")),
+        ("Medium IoU", _size_cell("medium", "iou")),
+        ("Large IoU", _size_cell("large", "iou")),
+        ("Small centre error / px", _size_cell("small", "centre_error_px", 2)),
+        ("Mean angle error / °", _mean_angle_error),
+        ("small / medium / large matched", _size_counts),
     ]
+    if ev[0].get("size_basis") == "object":
+        size_basis = "Size = the object's area (its amodal mask) / image area"
+    else:
+        size_basis = (
+            "Size = ground-truth rectangle area / image area (the samples carry no amodal masks)"
+        )
     parts += [
         "## Table 4: localisation per object size",
-        (
-            "Size = the object's area (its amodal mask) / image area"
-            if ev[0].get("size_basis") == "object"
-            else "Size = ground-truth rectangle area / image area (the samples carry no amodal masks)"
-        )
-        + "; bins in `config.eval.size_bins` "
+        f"{size_basis}; bins in `config.eval.size_bins` "
         "(default COCO's 32² and 96² px on a 640² image: 0.25 % and 2.25 %).",
         _markdown_table(
             ["Checkpoint"] + [t for t, _ in t4],
@@ -269,50 +320,25 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
         ),
     ]
 
+    def class_ap50(run: dict, name: str) -> str:
+        return _fmt(_eval(run)["ap50"][class_names.index(name)], percent=True)
+
+    map_cells = [("mAP@0.5 / %", _map_cell("map50")), ("mAP@0.5:0.95 / %", _map_cell("map50_95"))]
     parts += [
         "## mAP per scenario (Fig. 6)",
-        _grouped_table(
-            runs,
-            scen + ["all"],
-            [
-                (
-                    "mAP@0.5 / %",
-                    lambda r, g: _fmt(
-                        (_eval(r) if g == "all" else _eval(r)["per_scenario"][g])["map50"],
-                        percent=True,
-                    ),
-                ),
-                (
-                    "mAP@0.5:0.95 / %",
-                    lambda r, g: _fmt(
-                        (_eval(r) if g == "all" else _eval(r)["per_scenario"][g])["map50_95"],
-                        percent=True,
-                    ),
-                ),
-            ],
-            "Scenario",
-        ),
+        _grouped_table(runs, scen + ["all"], map_cells, "Scenario"),
         "AP per class (IoU 0.5, VOC all-point interpolation):",
-        _grouped_table(
-            runs,
-            list(class_names),
-            [
-                (
-                    "AP@0.5 / %",
-                    lambda r, g: _fmt(_eval(r)["ap50"][class_names.index(g)], percent=True),
-                ),
-            ],
-            "Class",
-        ),
+        _grouped_table(runs, list(class_names), [("AP@0.5 / %", class_ap50)], "Class"),
     ]
 
     if "confusion" in ev[0]:
         labels = list(class_names) + ["background"]
         parts += [
             "## Confusion matrix",
-            "Detections with score ≥ τ assigned one-to-one to objects (class-agnostic, maximal total IoU, "
-            "IoU ≥ `map_iou`); rows: true class, columns: predicted class. The background row counts "
-            "unmatched detections (false positives), the background column missed objects.",
+            "Detections with score ≥ τ assigned one-to-one to objects "
+            "(class-agnostic, maximal total IoU, IoU ≥ `map_iou`); rows: true class, "
+            "columns: predicted class. The background row counts unmatched detections "
+            "(false positives), the background column missed objects.",
         ]
         for r in runs:
             m = _eval(r)["confusion"]
@@ -361,8 +387,9 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
             )
         parts += [
             "## Simulated grasp success",
-            f"Each scene rebuilt from its `scene_spec`; its best grasps executed in turn until one succeeds "
-            f"(at most top-{runs[0]['sim']['top_k']}). Failure reasons counted over all trials.",
+            "Each scene rebuilt from its `scene_spec`; its best grasps executed in turn "
+            f"until one succeeds (at most top-{runs[0]['sim']['top_k']}). "
+            "Failure reasons counted over all trials.",
             _markdown_table(
                 ["Checkpoint", "scenes", "top-1 / %", "top-k / %", "trials", "outcomes"], rows
             ),
@@ -376,7 +403,10 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
 
 
 def plot_map_heatmap(runs: list[dict], path: str) -> str:
-    """Fig. 6 equivalent: mAP@0.5 (%) as a checkpoints × scenarios heatmap (last column: all scenarios)."""
+    """Fig. 6 equivalent: mAP@0.5 (%) as a checkpoints × scenarios heatmap.
+
+    The last column is all scenarios together.
+    """
     scen = list(_eval(runs[0])["per_scenario"])
     values = (
         np.array(
@@ -409,7 +439,7 @@ def plot_map_heatmap(runs: list[dict], path: str) -> str:
 
 
 def plot_pr_curves(runs: list[dict], class_names: tuple[str, ...], path: str) -> str:
-    """Precision-recall curve (IoU ``pr_iou``) per class, one line per checkpoint, AP in the legend."""
+    """Per-class precision-recall curves (IoU ``pr_iou``), a line per checkpoint, AP in legends."""
     n = len(class_names)
     cols = min(n, 3)
     rows = -(-n // cols)
@@ -442,7 +472,10 @@ def plot_pr_curves(runs: list[dict], class_names: tuple[str, ...], path: str) ->
 
 
 def plot_confusion(runs: list[dict], class_names: tuple[str, ...], path: str) -> str:
-    """The confusion matrix of each run (one panel each): counts, colour = share of the true-class row."""
+    """The confusion matrix of each run, one panel each.
+
+    Cells show counts; the colour is the share of the true-class row.
+    """
     labels = list(class_names) + ["background"]
     fig, axes = plt.subplots(
         1,
@@ -478,7 +511,10 @@ def plot_confusion(runs: list[dict], class_names: tuple[str, ...], path: str) ->
 def draw_grasps(
     image: np.ndarray, grasps: np.ndarray, colour, thickness: int = 2, axis: bool = True
 ) -> np.ndarray:
-    """Rectangles (jaws thicker) and, with ``axis``, centre + closing axis of ``[N, 5]`` grasps on RGB ``image``."""
+    """Draws ``[N, 5]`` grasps on the RGB ``image``: rectangles with thicker jaws.
+
+    With ``axis``, also each grasp's centre and closing axis.
+    """
     return drawing.draw_grasps(
         image,
         grasps,
@@ -506,7 +542,10 @@ def _tile(image: np.ndarray, grasps: np.ndarray, colour, label: str) -> np.ndarr
 
 
 def overlay_montage(runs: list[dict], path: str) -> str | None:
-    """Figs. 7/8: one row per hard sample; ground truth, then each checkpoint's best predictions (score ≥ τ)."""
+    """Figs. 7/8: one row per hard sample.
+
+    Each row shows the ground truth, then each checkpoint's best predictions (score ≥ τ).
+    """
     samples = runs[0].get("overlays") or []
     if not samples:
         return None
@@ -552,9 +591,7 @@ def write_report(runs: list[dict], out: str, class_names: tuple[str, ...]) -> di
         )
     montage = overlay_montage(runs, os.path.join(out, "overlays.png"))
     if montage:
-        figures[
-            "hard samples: ground truth (green) and predictions (red), centre and closing axis (blue)"
-        ] = montage
+        figures[OVERLAY_TITLE] = montage
     paths = {"report": os.path.join(out, "report.md"), "metrics": os.path.join(out, "metrics.json")}
     with open(paths["metrics"], "w") as f:
         json.dump(summary_json(runs), f, indent=1, allow_nan=False)

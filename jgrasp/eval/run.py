@@ -2,8 +2,10 @@
 
 Per checkpoint::
 
-    load_params ──► jit(model.apply + decode)  ──► host: score filter, rotated NMS,   ──► metrics.evaluate_results
-    (runtime)        per eval batch (grain)          undo letterbox (original px)          per split, τ from val
+    load_params (runtime)
+      ──► jit(model.apply + decode), per eval batch (grain)
+      ──► host: score filter, rotated NMS, undo letterbox (original px)
+      ──► metrics.evaluate_results, per split, τ from val
 
 Splits: ``config.eval.split`` (default "test") carries Tables 3/4, mAP, PR
 curves, overlays and simulated trials; ``config.eval.threshold_split`` ("val")
@@ -70,8 +72,11 @@ def _run_name(path: str) -> str:
 def eval_data_config(
     config: ml_collections.ConfigDict, trained: ml_collections.ConfigDict | None, ckpt: str
 ) -> ml_collections.ConfigDict:
-    """``config`` with the checkpoint's input contract (size, channels, normalisation; a network reads only
-    what it was trained on) and a class count that agrees: :func:`jgrasp.runtime.checkpoint.trained_input_config`."""
+    """``config`` with the checkpoint's input contract and a class count that agrees.
+
+    The contract is size, channels and normalisation: a network reads only what it was trained
+    on. See :func:`jgrasp.runtime.checkpoint.trained_input_config`.
+    """
     return checkpoint.trained_input_config(config, trained, ckpt)
 
 
@@ -97,7 +102,10 @@ def make_predict_fn(model, eval_cfg, image_size: int, num_classes: int):
 def postprocess(
     grasps: np.ndarray, cls: np.ndarray, score: np.ndarray, eval_cfg
 ) -> dict[str, np.ndarray]:
-    """One image's ``[K]`` candidates (input px) -> score filter -> rotated NMS -> at most ``max_detections``."""
+    """One image's ``[K]`` candidates (input px) -> score filter -> rotated NMS.
+
+    Keeps at most ``eval_cfg.max_detections``.
+    """
     keep = np.flatnonzero(score >= eval_cfg.score_threshold)
     grasps, cls, score = grasps[keep].astype(np.float64), cls[keep], score[keep].astype(np.float64)
     kept = nms.rotated_nms(
@@ -111,9 +119,14 @@ def postprocess(
 
 
 def original_image_area(letterbox: np.ndarray, image_size: int) -> float:
-    """Area (px²) of the image before letterboxing: the padded input minus the (centred) pads, rescaled."""
+    """Area (px²) of the image before letterboxing: the input minus the (centred) pads, rescaled."""
     scale, pad_x, pad_y = (float(v) for v in letterbox)
     return (image_size - 2 * pad_x) * (image_size - 2 * pad_y) / scale**2
+
+
+def _scenario_name(scenario: int) -> str:
+    """The name of scenario id ``scenario`` for an overlay title; "" if the vocabulary has none."""
+    return vocabulary.SCENARIOS[scenario] if 0 <= scenario < len(vocabulary.SCENARIOS) else ""
 
 
 def collect_results(
@@ -126,17 +139,18 @@ def collect_results(
     max_images: int = 0,
     num_overlays: int = 0,
 ) -> tuple[list[dict], list[dict], list[dict]]:
-    """Runs the network over ``split`` -> (per-image results in original px, hard-sample overlays in input px,
-    skipped samples).
+    """Runs the network over ``split`` -> ``(results, overlays, skipped)``.
 
-    Results follow :mod:`jgrasp.eval.metrics`' layout plus ``index``. Overlays are the
-    ``num_overlays`` images with the lowest mean ground-truth visibility (ties: lower index).
-    Skipped: ``{"index", "reason"}`` of each sample ``config.data.bad_sample="skip"`` left out.
+    Results, in original pixels, follow :mod:`jgrasp.eval.metrics`' layout plus ``index``.
+    Overlays, in input pixels, are the ``num_overlays`` images with the lowest mean ground-truth
+    visibility (ties: lower index). Skipped: ``{"index", "reason"}`` of each sample
+    ``config.data.bad_sample="skip"`` left out.
     """
     eval_cfg, size = config.eval, int(config.data.image_size)
     total = len(source) if max_images <= 0 else min(max_images, len(source))
     iterator = pipeline.make_iterator(config, split, train=False, source=source)
-    # hardest: a min-heap of ((−mean visibility, −index), arrival, overlay) holding the num_overlays hardest.
+    # hardest: a min-heap of ((−mean visibility, −index), arrival, overlay), the num_overlays
+    # hardest so far.
     results, hardest, skipped = [], [], []
     truncated = 0
     with tqdm(total=total, desc=f"eval {split}", unit="img") as bar:
@@ -186,8 +200,7 @@ def collect_results(
                         "gt": gt_input,
                         "pred": det["grasps"],
                         "score": det["score"],
-                        "title": f"#{int(batch['index'][b])} "
-                        f"{vocabulary.SCENARIOS[scen] if 0 <= scen < len(vocabulary.SCENARIOS) else ''}"
+                        "title": f"#{int(batch['index'][b])} {_scenario_name(scen)}"
                         f" vis {visibility.mean():.2f}",
                     }
                     if len(hardest) < num_overlays:
@@ -201,8 +214,8 @@ def collect_results(
         iterator.close()
     if truncated:
         logging.warning(
-            "%s: %d %s images have config.data.max_grasps=%d ground-truth grasps, probably truncated "
-            "by the pipeline (raise max_grasps for exact recall)",
+            "%s: %d %s images have config.data.max_grasps=%d ground-truth grasps, "
+            "probably truncated by the pipeline (raise max_grasps for exact recall)",
             config.data.root,
             truncated,
             split,
@@ -213,7 +226,7 @@ def collect_results(
 
 
 def _skip_reason(source, index: int) -> str:
-    """Why sample ``index`` was skipped: the reader's error, read again (the pipeline only logged it)."""
+    """Why sample ``index`` was skipped: the reader's error, read again (the pipeline logged it)."""
     try:
         source[index]
     except Exception as e:  # noqa: BLE001 - the message is the point
@@ -241,7 +254,7 @@ def evaluate_params(
     source_fn: SourceFn | None = None,
     execute=None,
 ) -> dict:
-    """Evaluates one parameter set on the configured splits -> a run dict for :func:`report.write_report`.
+    """Evaluates ``params`` on the configured splits -> a run dict for :func:`report.write_report`.
 
     Args:
       config: the experiment config (``data`` and ``eval`` are read).
@@ -372,10 +385,11 @@ def evaluate_for_config(
     out: str | None = None,
     predict_fns: dict | None = None,
 ) -> dict[str, str]:
-    """Evaluates ``ckpt`` (default: :func:`default_checkpoint`, the best by validation) and every ``compare`` checkpoint.
+    """Evaluates ``ckpt`` and every ``compare`` checkpoint.
 
-    Writes ``report.md``, ``metrics.json`` and PNGs into ``out`` (default
-    ``<workdir>/eval``), prints and returns their paths.
+    ``ckpt`` defaults to :func:`default_checkpoint`, the best by validation. Writes
+    ``report.md``, ``metrics.json`` and PNGs into ``out`` (default ``<workdir>/eval``), prints and
+    returns their paths.
 
     ``predict_fns``: a dict the caller keeps across calls (e.g. one per sweep group) so that
     checkpoints of the same network reuse one jitted predict function and so one compile
@@ -418,7 +432,8 @@ def evaluate_for_config(
     for r in runs:
         for split, items in r["skipped"].items():
             print(
-                f"warning: {r['name']}: {len(items)} {split} images skipped (config.data.bad_sample='skip') and "
-                f"not scored, e.g. #{items[0]['index']}: {items[0]['reason']} (listed in the report)"
+                f"warning: {r['name']}: {len(items)} {split} images skipped "
+                f"(config.data.bad_sample='skip') and not scored, "
+                f"e.g. #{items[0]['index']}: {items[0]['reason']} (listed in the report)"
             )
     return written

@@ -1,4 +1,4 @@
-"""Simulated grasp success: execute predicted grasps on synthetic test scenes with the pybullet gripper.
+"""Simulated grasp success: the pybullet gripper executes predicted grasps on synthetic test scenes.
 
 For each scene (a test sample carrying a ``scene_spec``), its best predicted
 grasps (original pixels, by descending score) are executed one by one with
@@ -42,11 +42,13 @@ def simulate(
     scenarios: tuple[str, ...],
     execute: ExecuteFn | None = None,
 ) -> dict | None:
-    """Executes predictions of up to ``num_scenes`` results whose source sample has a ``scene_spec``.
+    """Executes the predictions of up to ``num_scenes`` results whose sample has a ``scene_spec``.
 
     Args:
-      results: per-image results (:mod:`jgrasp.eval.metrics` layout) with an ``index`` into ``source``.
-      source: the split's random-access source of sample dicts (``scene_spec``, ``depth``, ``K``, ``T_base_cam``).
+      results: per-image results (:mod:`jgrasp.eval.metrics` layout) with an ``index`` into
+        ``source``.
+      source: the split's random-access source of sample dicts (``scene_spec``, ``depth``, ``K``,
+        ``T_base_cam``).
       num_scenes: scenes to try (the first ones in split order, for reproducibility).
       top_k: grasps tried per scene at most.
       scenarios: names of the scenario ids.
@@ -54,7 +56,8 @@ def simulate(
         default the synth gripper.
 
     Returns ``None`` if no scene could be simulated, else ``{"num_scenes", "num_trials", "top_k",
-    "top1", "topk", "reasons": {reason: count}, "per_scenario": {name: {"num_scenes", "top1", "topk"}}}``.
+    "top1", "topk", "reasons": {reason: count},
+    "per_scenario": {name: {"num_scenes", "top1", "topk"}}}``.
     """
     if num_scenes <= 0:
         return None

@@ -61,7 +61,7 @@ def scene_slices(sample: dict, eval_cfg) -> dict[str, bool]:
         return {}
     spec = json.loads(raw) if isinstance(raw, str) else raw
     out = {}
-    # A spec from another generator version may lack a setting: that slice is then unknown, not False.
+    # A spec from another generator version may lack a setting: that slice is unknown, not False.
     if "object_index" in spec.get("labels", {}) and "objects" in spec:
         fraction = metal_fraction(spec, sample["instance_mask"])
         out["strong_reflection"] = fraction >= float(eval_cfg.reflection_metal_fraction)
@@ -72,7 +72,7 @@ def scene_slices(sample: dict, eval_cfg) -> dict[str, bool]:
 
 
 def object_areas(sample: dict) -> np.ndarray | None:
-    """``[M] float64`` amodal-mask area (px², original image) of each object, or None without masks."""
+    """``[M] float64`` amodal-mask area (px², original image) per object; None without masks."""
     masks = sample.get("amodal_masks")
     if masks is None:
         return None

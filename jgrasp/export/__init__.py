@@ -8,5 +8,6 @@ model, the checkpoints and the data side's Eq. 1 input); nothing below imports i
 * :mod:`~jgrasp.export.onnx_export`: ``jgrasp export`` (jax2onnx + the parity gate of
   :mod:`~jgrasp.export.parity`);
 * :mod:`~jgrasp.export.predictor`: ``Predictor.from_onnx`` / ``from_checkpoint``, ``predict``;
-* :mod:`~jgrasp.export.inputs`, :mod:`~jgrasp.export.predict`: ``jgrasp predict`` over files and folders.
+* :mod:`~jgrasp.export.inputs`, :mod:`~jgrasp.export.predict`: ``jgrasp predict`` over files
+  and folders.
 """

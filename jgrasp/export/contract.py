@@ -33,14 +33,17 @@ from jgrasp.core.errors import UserError
 
 CONTRACT_VERSION = 1
 ANGLE_ENCODING = "sin2theta_cos2theta"
-"""Head channels ``C+5:C+7`` are ``(sin 2θ, cos 2θ)`` unnormalised; θ = atan2 / 2 (:mod:`jgrasp.core.grid`)."""
+"""Head channels ``C+5:C+7`` are ``(sin 2θ, cos 2θ)``, unnormalised; θ = atan2 / 2.
+
+See :mod:`jgrasp.core.grid`.
+"""
 INPUT_NAME, OUTPUT_NAME = "images", "raw"
 PREFIX = "jgrasp."
 PRIOR_FILE = native.GRASP_PRIOR_FILE
 
 
 class ContractError(UserError):
-    """An exported model whose contract is missing, incomplete or does not fit what is asked of it."""
+    """An exported model whose contract is missing, incomplete or does not fit what is asked."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,7 +94,7 @@ class Contract:
         return self.channels != "rgb"
 
     def data_config(self) -> ml_collections.ConfigDict:
-        """The ``config.data`` fields :func:`data_pipeline.pipeline.preprocess` reads, from the contract."""
+        """The ``config.data`` fields that :func:`data_pipeline.pipeline.preprocess` reads."""
         return ml_collections.ConfigDict(
             {
                 "image_size": self.image_size,
@@ -103,7 +106,7 @@ class Contract:
         )
 
     def eval_config(self) -> ml_collections.ConfigDict:
-        """The ``config.eval`` fields decoding and NMS read (:func:`jgrasp.eval.run.postprocess`)."""
+        """The decoding and NMS fields of ``config.eval`` (:func:`jgrasp.eval.run.postprocess`)."""
         return ml_collections.ConfigDict(dict(self.decode))
 
 
@@ -182,8 +185,8 @@ def to_metadata(contract: Contract) -> dict[str, str]:
         "input_name": INPUT_NAME,
         "output_name": OUTPUT_NAME,
         "input_layout": "NHWC [B, S, S, C] float32",
-        "output_layout": "[B, P, C + 7] float32 raw head (jgrasp.core.grid): class logits | obj | tx ty | "
-        "log w/s, log h/s | sin2θ cos2θ; P = Σ (S / stride)²",
+        "output_layout": "[B, P, C + 7] float32 raw head (jgrasp.core.grid): "
+        "class logits | obj | tx ty | log w/s, log h/s | sin2θ cos2θ; P = Σ (S / stride)²",
         "image_size": str(c.image_size),
         "channels": c.channels,
         "channel_order": ",".join(c.channel_order),
@@ -192,7 +195,9 @@ def to_metadata(contract: Contract) -> dict[str, str]:
                 "rgb": "uint8 / 255",
                 "depth_scale_m": c.depth_scale,
                 "depth_clip": c.depth_clip,
-                "depth_reference": "median of the valid depth (> 0 m) inside the letterboxed image; holes -> 0",
+                "depth_reference": (
+                    "median of the valid depth (> 0 m) inside the letterboxed image; holes -> 0"
+                ),
                 "edge": "data_pipeline.features.edge_map, [0, 1]",
                 "prior": "data_pipeline.features.grasp_prior_map with the prior file, [0, 1]",
                 "pad_value": c.pad_value,
@@ -224,7 +229,10 @@ _REQUIRED = (
 
 
 def from_metadata(props: dict[str, str], path: str) -> Contract:
-    """Parses ``metadata_props`` back into a Contract; :class:`ContractError` naming ``path`` if unusable."""
+    """Parses ``metadata_props`` back into a Contract.
+
+    Raises :class:`ContractError` naming ``path`` if the metadata is unusable.
+    """
     got = {k[len(PREFIX) :]: v for k, v in props.items() if k.startswith(PREFIX)}
     missing = [k for k in _REQUIRED if k not in got]
     if missing:
@@ -305,7 +313,10 @@ def prior_digest(prior: np.ndarray) -> str:
 
 
 def read_prior(contract: Contract, model_path: str) -> np.ndarray | None:
-    """The prior side file named by ``contract`` (beside ``model_path``), digest-checked; ``None`` if unused."""
+    """The prior side file named by ``contract`` (beside ``model_path``), digest-checked.
+
+    ``None`` when the contract's channels use no prior.
+    """
     if contract.channels != "full":
         return None
     path = os.path.join(os.path.dirname(os.path.abspath(model_path)), contract.prior_file)

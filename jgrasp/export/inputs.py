@@ -2,10 +2,10 @@
 
 An image's depth is found beside it by name (first match wins)::
 
-    <dir>/<stem>_depth.{png,tiff,tif,npy}        foo.png -> foo_depth.png
-    <dir>/<base>_depth.*                          foo_rgb.png / foo_color.png -> foo_depth.*
-    .../depth/<stem>.{png,tiff,tif,npy}           YOLO-OBB layout: .../images/foo.png -> .../depth/foo.png
-    <dir>/<stem>.{npy,tiff,tif}                   foo.png -> foo.npy (not for a TIFF image itself)
+    <dir>/<stem>_depth.{png,tiff,tif,npy}  foo.png -> foo_depth.png
+    <dir>/<base>_depth.*                    foo_rgb.png / foo_color.png -> foo_depth.*
+    .../depth/<stem>.{png,tiff,tif,npy}     YOLO-OBB layout: .../images/foo.png -> .../depth/foo.png
+    <dir>/<stem>.{npy,tiff,tif}             foo.png -> foo.npy (not for a TIFF image itself)
 
 Units by file type (data_pipeline.formats.common.read_depth): 16-bit PNG or integer
 TIFF = millimetres, float TIFF = metres, ``.npy`` = float metres. A folder is every
@@ -33,7 +33,7 @@ _COLOUR_SUFFIXES = ("_rgb", "_RGB", "_color", "_colour")
 
 @dataclasses.dataclass(frozen=True)
 class Observation:
-    """One input: ``rgb [H, W, 3] uint8``, ``depth [H, W] float32`` metres or ``None``, its id and file."""
+    """One input: ``rgb [H, W, 3] uint8``, ``depth [H, W] float32`` metres or ``None``, id, file."""
 
     image_id: str
     rgb: np.ndarray
@@ -133,7 +133,10 @@ def observations(
     data_cfg: ml_collections.ConfigDict | None = None,
     split: str | None = None,
 ) -> Iterator[Observation]:
-    """The observations at ``path`` (an image, a folder, or with ``split`` a dataset folder), one at a time."""
+    """The observations at ``path``, one at a time.
+
+    ``path`` is an image, a folder of images, or with ``split`` a dataset folder.
+    """
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path}: no such image or folder")
     if split:

@@ -2,7 +2,8 @@
 
 ::
 
-    load checkpoint (best by validation, as make eval) ──► jax2onnx.to_onnx(model.apply, [B, S, S, C])
+    load checkpoint (best by validation, as make eval)
+      ──► jax2onnx.to_onnx(model.apply, [B, S, S, C])
       ──► metadata_props = the contract (jgrasp.export.contract) ──► grasp_prior.npy beside it
       ──► parity gate (jgrasp.export.parity): ONNX Runtime vs JAX on random inputs and real samples
       ──► rename into place (a model that fails the gate is kept only as model.rejected.onnx)
@@ -170,9 +171,10 @@ def _in_batches(images: np.ndarray, letterboxes: np.ndarray) -> list[tuple[np.nd
 def export_for_config(
     config: ml_collections.ConfigDict, ckpt: str | None = None, out: str | None = None
 ) -> str:
-    """``jgrasp export``: ``ckpt`` (default: the experiment's best, as ``make eval``) -> ONNX + parity.
+    """``jgrasp export``: ``ckpt`` -> ONNX, gated by parity.
 
-    Writes into ``out`` (default ``<workdir>/export``), prints the parity figures and the path.
+    ``ckpt`` defaults to the experiment's best checkpoint, as in ``make eval``. Writes into ``out``
+    (default ``<workdir>/export``), prints the parity figures and the path.
     """
     path = ckpt or eval_run.default_checkpoint(config)
     run = trained.load_trained(path)

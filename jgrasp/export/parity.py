@@ -25,8 +25,8 @@ import numpy as np
 from jgrasp.core import geometry
 
 RAW_TOLERANCE = 1e-4
-# What a raw difference within RAW_TOLERANCE can do to a decoded grasp: sizes are s·exp(raw), so they
-# move relatively; θ = atan2 / 2 of an unnormalised vector moves more where the vector is short.
+# What a raw difference within RAW_TOLERANCE can do to a decoded grasp: sizes are s·exp(raw), so
+# they move relatively; θ = atan2 / 2 of an unnormalised vector moves more where it is short.
 BOX_ATOL, BOX_RTOL, ANGLE_ATOL, SCORE_ATOL = 1e-2, 5e-4, 5e-3, 1e-4
 
 
@@ -46,14 +46,18 @@ class ParityReport:
 
     def summary(self) -> str:
         parts = [
-            f"{k}: {self.images[k]} images, max |Δraw| {v:.3g} (float32 noise floor {self.noise_floor[k]:.2g})"
+            f"{k}: {self.images[k]} images, max |Δraw| {v:.3g} "
+            f"(float32 noise floor {self.noise_floor[k]:.2g})"
             for k, v in self.max_abs_diff.items()
         ]
         return "; ".join(parts) + f"; {self.detections} detections identical after decode + NMS"
 
 
 def random_inputs(contract, count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """``(images [count, S, S, C], letterboxes [count, 3])`` in the channels' ranges ([0, 1]; depth ±clip)."""
+    """``(images [count, S, S, C], letterboxes [count, 3])`` in the channels' ranges.
+
+    Every channel is uniform in [0, 1] except depth, normal and clipped to ±``depth_clip``.
+    """
     rng = np.random.default_rng(seed)
     s, c = contract.image_size, contract.num_channels
     images = rng.uniform(0.0, 1.0, (count, s, s, c)).astype(np.float32)
@@ -66,7 +70,7 @@ def random_inputs(contract, count: int, seed: int = 0) -> tuple[np.ndarray, np.n
 
 
 def same_detections(a, b) -> str | None:
-    """``None`` if two :class:`~jgrasp.export.predictor.Detections` are the same set, else why not."""
+    """``None`` if two :class:`~jgrasp.export.predictor.Detections` are the same set, else why."""
     if len(a) != len(b):
         return f"{len(a)} vs {len(b)} detections"
     if not np.array_equal(a.cls, b.cls):
@@ -90,7 +94,10 @@ def compare(
     batches: dict[str, list[tuple[np.ndarray, np.ndarray]]],
     tol: float = RAW_TOLERANCE,
 ) -> ParityReport:
-    """Runs both predictors on every ``(images, letterboxes)`` batch; :class:`ParityError` past ``tol``.
+    """Runs both predictors on every ``(images, letterboxes)`` batch.
+
+    Raises :class:`ParityError` at the first batch whose output shape, raw values (by more than
+    ``tol``) or decoded detections differ.
 
     Args:
       reference: the JAX :class:`~jgrasp.export.predictor.Predictor`.
@@ -130,7 +137,8 @@ def compare(
                 why = same_detections(d_ref, d_new)
                 if why:
                     raise ParityError(
-                        f"{kind} image {images[kind] + i}: detections differ after decode + NMS ({why})"
+                        f"{kind} image {images[kind] + i}: "
+                        f"detections differ after decode + NMS ({why})"
                     )
                 detections += len(d_ref)
             images[kind] += len(x)

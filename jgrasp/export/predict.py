@@ -45,7 +45,8 @@ def draw(rgb: np.ndarray, det: Detections, min_score: float = 0.25) -> np.ndarra
     """``rgb [H, W, 3] uint8`` with the detections scoring ``>= min_score`` drawn (RGB, same size).
 
     The picture leaves out the low-scoring tail that ``detections.json`` keeps (every detection
-    above the contract's score threshold): drawn, dozens of overlapping rectangles hide the good ones.
+    above the contract's score threshold): drawn, its dozens of overlapping rectangles hide the
+    good ones.
     """
     keep = np.asarray(det.score) >= min_score
     det = dataclasses.replace(
@@ -96,7 +97,7 @@ def predict_folder(
     split: str | None = None,
     draw_images: bool = True,
 ) -> dict[str, str]:
-    """Runs ``predictor`` on everything at ``path``; writes the PNGs and ``detections.json`` into ``out``.
+    """Runs ``predictor`` on everything at ``path``; writes PNGs and ``detections.json`` to ``out``.
 
     Returns ``{"json": path, "images": out}``.
     """

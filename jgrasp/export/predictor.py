@@ -69,10 +69,10 @@ class Detections:
 
 
 class OnnxBackend:
-    """``images [B, S, S, C] float32 -> raw [B, P, C + 7] float32`` through an ONNX Runtime CPU session.
+    """``images [B, S, S, C] float32 -> raw [B, P, C + 7] float32`` in an ONNX Runtime CPU session.
 
-    ``threads``: intra-op threads (0 = ONNX Runtime's default, the physical cores). ``spin``: let idle
-    pool threads busy-wait for the next op (ONNX Runtime's default). Off here: host pre- and
+    ``threads``: intra-op threads (0 = ONNX Runtime's default, the physical cores). ``spin``: let
+    idle pool threads busy-wait for the next op (ONNX Runtime's default). Off here: host pre- and
     post-processing run between two inferences and other processes share the cores, and spinning
     threads take the cores they need; alone on an idle CPU spinning is faster
     (``make bench-infer ARGS=--ort-spin``).
@@ -136,7 +136,7 @@ class Predictor:
 
     @classmethod
     def from_onnx(cls, path: str, *, threads: int = 0, image_size: int | None = None) -> Predictor:
-        """An ONNX Runtime predictor for an exported ``model.onnx`` (its contract and prior side file).
+        """An ONNX Runtime predictor for an exported ``model.onnx``, its contract and prior file.
 
         ``image_size``: when given, the file must have been exported for this input side.
         """
@@ -162,7 +162,7 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, path: str, *, image_size: int | None = None) -> Predictor:
-        """A JAX predictor for a run directory (its best checkpoint), its ``ckpt/`` or a step folder."""
+        """A JAX predictor for a run directory (best checkpoint), its ``ckpt/`` or a step folder."""
         run = trained_lib.load_trained(path)
         if image_size is not None and int(image_size) != run.contract.image_size:
             raise contract_lib.ContractError(
@@ -181,7 +181,9 @@ class Predictor:
     def preprocess(
         self, rgb: np.ndarray, depth: np.ndarray | None, name: str = ""
     ) -> tuple[np.ndarray, np.ndarray]:
-        """One observation -> ``(image [S, S, C] float32, letterbox [3])`` (:func:`pipeline.preprocess`).
+        """One observation -> ``(image [S, S, C] float32, letterbox [3])``.
+
+        The preprocessing of eval batches: :func:`pipeline.preprocess`.
 
         ``rgb [H, W, 3] uint8``; ``depth [H, W]`` metres (0 or NaN = hole), or ``None`` for a
         model trained on RGB only. ``name`` (a file) goes into error messages.
@@ -251,12 +253,13 @@ class Predictor:
         depths: Sequence[np.ndarray | None] | None = None,
         names: Sequence[str] | None = None,
     ) -> list[Detections]:
-        """Several images (any sizes) -> detections per image, with one forward pass of ``[B, S, S, C]``."""
+        """Several images (any sizes) -> detections per image, one ``[B, S, S, C]`` forward pass."""
         depths = [None] * len(rgbs) if depths is None else list(depths)
         names = [""] * len(rgbs) if names is None else list(names)
         if not (len(rgbs) == len(depths) == len(names)) or not len(rgbs):
             raise ValueError(
-                f"{len(rgbs)} images, {len(depths)} depths, {len(names)} names: need as many of each, > 0"
+                f"{len(rgbs)} images, {len(depths)} depths, {len(names)} names: "
+                "need as many of each, > 0"
             )
         inputs = [self.preprocess(r, d, n) for r, d, n in zip(rgbs, depths, names, strict=True)]
         images = np.stack([i for i, _ in inputs])
@@ -280,6 +283,7 @@ def _check_graph_input(model, contract: contract_lib.Contract, path: str) -> Non
     want = [contract.image_size, contract.image_size, contract.num_channels]
     if len(dims) != 4 or dims[1:] != want:
         raise contract_lib.ContractError(
-            f"{path}: graph input {inputs[0].name} is {dims}, but its metadata says [B, {want[0]}, {want[1]}, "
-            f"{want[2]}] ({contract.channels}: {', '.join(contract.channel_order)})"
+            f"{path}: graph input {inputs[0].name} is {dims}, "
+            f"but its metadata says [B, {want[0]}, {want[1]}, {want[2]}] "
+            f"({contract.channels}: {', '.join(contract.channel_order)})"
         )

@@ -1,4 +1,4 @@
-"""A trained run's checkpoint as the export and the JAX predictor need it: model, params, contract, prior."""
+"""A trained checkpoint as export and the JAX predictor need it: model, params, contract, prior."""
 
 from __future__ import annotations
 
@@ -40,8 +40,11 @@ class TrainedRun:
 
 
 def resolve_checkpoint(path: str) -> tuple[str, str, int]:
-    """``(workdir, <workdir>/ckpt/<step>, step)`` for a run directory (its best checkpoint by
-    ``train.best_metric``, else its latest: the one ``make eval`` uses), its ``ckpt/`` or a step folder."""
+    """``(workdir, step_dir, step)`` for a run directory, its ``ckpt/`` or a step folder.
+
+    ``step_dir`` is ``<workdir>/ckpt/<step>``. A run directory or ``ckpt/`` resolves to its best
+    checkpoint by ``train.best_metric``, else its latest: the one ``make eval`` uses.
+    """
     path = os.path.abspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(
@@ -66,8 +69,10 @@ def resolve_checkpoint(path: str) -> tuple[str, str, int]:
 
 
 def training_prior(workdir: str, config: ml_collections.ConfigDict) -> np.ndarray | None:
-    """The grasp prior a run trained with: ``<workdir>/grasp_prior.npy`` (written at train time), or for
-    runs older than that file the data folder's, which is only right if the data did not change."""
+    """The grasp prior a run trained with: ``<workdir>/grasp_prior.npy``, written at train time.
+
+    Runs older than that file get the data folder's, which is only right if the data did not change.
+    """
     if config.data.channels != "full":
         return None
     path = os.path.join(workdir, native.GRASP_PRIOR_FILE)
@@ -94,7 +99,7 @@ def _train_git_commit(workdir: str) -> str:
 
 
 def load_trained(path: str) -> TrainedRun:
-    """Loads the checkpoint at ``path`` (see :func:`resolve_checkpoint`) with its model and contract."""
+    """Loads the checkpoint at ``path`` (:func:`resolve_checkpoint`) with its model and contract."""
 
     workdir, step_dir, step = resolve_checkpoint(path)
     params, config = checkpoint.load_params(step_dir)

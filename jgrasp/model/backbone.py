@@ -91,8 +91,9 @@ class SPPF(nn.Module):
 
 
 class CSPBackbone(nn.Module):
-    """``[B, S, S, C_in] -> (X_1 [B, S/8, S/8, w2], X_2 [B, S/16, S/16, w3], X_3 [B, S/32, S/32, w4])``.
+    """CSP backbone: ``[B, S, S, C_in]`` -> ``(X_1, X_2, X_3)`` at strides 8, 16 and 32.
 
+    ``X_1 [B, S/8, S/8, w2]``, ``X_2 [B, S/16, S/16, w3]``, ``X_3 [B, S/32, S/32, w4]``.
     ``widths``: five already-scaled widths (stem, strides 4, 8, 16, 32);
     ``depths``: four already-scaled C3 repeats (strides 4, 8, 16, 32).
     """

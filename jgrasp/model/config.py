@@ -37,8 +37,8 @@ def model_default() -> ml_collections.ConfigDict:
     c.backbone_widths = (64, 128, 256, 512, 1024)
     # C3 repeats at strides 4, 8, 16, 32 (scaled by depth_multiple).
     c.backbone_depths = (3, 6, 9, 3)
-    # Neck/head width of the stride 8, 16, 32 levels (scaled by width_multiple); chosen so the
-    # full model matches YOLOv5's sizes: n 1.82M (v5n 1.9M), s 7.24M (v5s 7.2M), m 19.6M (v5m 21.2M).
+    # Neck/head width of the stride 8, 16, 32 levels (scaled by width_multiple); chosen so the full
+    # model matches YOLOv5's sizes: n 1.82M (v5n 1.9M), s 7.24M (v5s 7.2M), m 19.6M (v5m 21.2M).
     c.neck_widths = (256, 320, 448)
     c.neck_depth = 3  # bottlenecks in each level's C3 (scaled by depth_multiple)
     c.norm_groups = 16  # GroupNorm groups (gcd with the channel count is used)

@@ -199,11 +199,11 @@ def _shapes_by_path(tree) -> dict[str, tuple[int, ...]]:
 def check_params(
     model: GraspDetector, params, image_shape: tuple[int, int, int], source: str
 ) -> None:
-    """Raises ``ValueError`` naming ``source`` unless ``params`` has exactly ``model``'s parameter names and shapes.
+    """Raises ``ValueError`` naming ``source`` unless ``params`` has exactly ``model``'s parameters.
 
-    ``image_shape``: ``(S, S, C_in)`` of the inputs (fixes the stem's input
-    channels). Catches a checkpoint written by another model version or config
-    before ``apply`` fails deep inside a module.
+    Compares parameter names and shapes. ``image_shape``: ``(S, S, C_in)`` of the
+    inputs (fixes the stem's input channels). Catches a checkpoint written by another
+    model version or config before ``apply`` fails deep inside a module.
     """
     expected = jax.eval_shape(
         lambda: model.init(jax.random.key(0), jnp.zeros((1, *image_shape), jnp.float32))

@@ -12,7 +12,7 @@ Dtype = Any
 
 
 def finite_difference(x, axis: int):
-    """``np.gradient`` along ``axis`` by slicing: central differences inside, one-sided at the borders.
+    """``np.gradient`` along ``axis`` by slicing: central differences inside, one-sided at the ends.
 
     Unit spacing (one cell). A single sample has no variation: its gradient is 0
     (the stride-32 map of a 32-pixel input). Slices and a concatenate are cheaper
@@ -39,7 +39,10 @@ def spatial_gradients(x):
 
 
 class GradientEnhance(nn.Module):
-    """Eq. 10 with learned per-channel ``γ1, γ2`` (initialised to ``gamma_init``). Shape-preserving."""
+    """Eq. 10 with learned per-channel ``γ1, γ2`` (initialised to ``gamma_init``).
+
+    Shape-preserving.
+    """
 
     gamma_init: float = 0.1
 

@@ -30,7 +30,10 @@ def neighbours(level: int, num_levels: int) -> list[int]:
 
 
 class WeightedFusion(nn.Module):
-    """``(F_1, F_2, F_3)`` -> ``(F̃_1, F̃_2, F̃_3)``, shapes unchanged. Strides must double per level."""
+    """``(F_1, F_2, F_3)`` -> ``(F̃_1, F̃_2, F̃_3)``, shapes unchanged.
+
+    The levels' strides must double from one level to the next.
+    """
 
     downsample: str = "avg_pool"
     groups: int = 16
@@ -45,7 +48,8 @@ class WeightedFusion(nn.Module):
     def __call__(self, features):
         if self.downsample not in ("avg_pool", "strided_conv"):
             raise ValueError(
-                f"model.fusion_downsample must be 'avg_pool' or 'strided_conv', got {self.downsample!r}"
+                "model.fusion_downsample must be 'avg_pool' or 'strided_conv', "
+                f"got {self.downsample!r}"
             )
         outputs = []
         for level, target in enumerate(features):

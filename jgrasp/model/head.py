@@ -1,4 +1,4 @@
-"""Anchor-free grasp head: one 1x1 conv per level, raw channels in the :mod:`jgrasp.core.grid` layout.
+"""Anchor-free grasp head: a 1x1 conv per level, raw channels in the :mod:`jgrasp.core.grid` layout.
 
 Per location ``C + 7`` raw values::
 

@@ -1,4 +1,4 @@
-"""``python -m jgrasp.app.cli model-info``: parameter count and forward FLOPs of the configured model.
+"""``jgrasp model-info``: parameter count and forward FLOPs of the configured model.
 
 The network knows nothing of the data side: callers pass the input shape
 (``data_pipeline.config.image_shape(config.data)``).
@@ -14,7 +14,10 @@ from jgrasp.model import detector
 
 
 def forward_flops(model, params, image_shape) -> float:
-    """Forward FLOPs of one batch of shape ``image_shape`` from XLA's cost analysis (compiled for this host)."""
+    """Forward FLOPs of one batch of shape ``image_shape``, from XLA's cost analysis.
+
+    The program is compiled for this host, so the count is this backend's.
+    """
     images = jax.ShapeDtypeStruct(image_shape, jnp.float32)
     compiled = jax.jit(lambda p, x: model.apply({"params": p}, x)).lower(params, images).compile()
     return compiled_flops(compiled)
@@ -31,8 +34,9 @@ def compiled_flops(compiled) -> float:
 def model_summary(
     model_cfg, num_classes: int, image_size: int, in_channels: int, flops: bool = True
 ) -> dict:
-    """``{"params", "gflops_per_image", "num_locations", "raw_shape", "param_groups"}`` for one image.
+    """The size and cost of the model for one image, as a dict.
 
+    ``{"params", "gflops_per_image", "num_locations", "raw_shape", "param_groups"}``.
     Parameters are counted from abstract shapes (nothing is initialised).
     """
     model = detector.build_model(model_cfg, num_classes)
@@ -53,7 +57,7 @@ def model_summary(
 
 
 def print_model_info(config, image_shape: tuple[int, int, int]) -> None:
-    """Prints ``config.model`` for inputs of ``image_shape`` ``(S, S, C_in)``: size, FLOPs, switches.
+    """Prints ``config.model`` for ``image_shape`` ``(S, S, C_in)`` inputs: size, FLOPs, switches.
 
     ``config.data`` gives only the class count and the channel set's name for the printout.
     """

@@ -22,7 +22,7 @@ def scaled_depth(n: int, depth_multiple: float) -> int:
 
 
 def norm_groups(channels: int, groups: int) -> int:
-    """GroupNorm groups for ``channels``: the largest divisor of ``channels`` not above ``groups``."""
+    """GroupNorm groups for ``channels``: ``gcd(channels, groups)``, which divides both."""
     return math.gcd(channels, groups)
 
 
@@ -69,7 +69,7 @@ def upsample_nearest(x, factor: int):
 
 
 def avg_pool_down(x, factor: int):
-    """Mean over non-overlapping ``factor x factor`` blocks: ``[B, H, W, C] -> [B, H/f, W/f, C]``."""
+    """Mean over disjoint ``factor x factor`` blocks: ``[B, H, W, C] -> [B, H/f, W/f, C]``."""
     if factor == 1:
         return x
     b, h, w, c = x.shape

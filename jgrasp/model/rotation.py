@@ -31,7 +31,7 @@ Dtype = Any
 
 
 def rotation_resampling(size: int, angle: float) -> np.ndarray:
-    """``[size², size²]`` matrix ``M`` with ``vec(R W) = M vec(W)`` for a rotation by ``angle`` (rad).
+    """``M [size², size²]`` with ``vec(R W) = M vec(W)`` for a rotation by ``angle`` (rad).
 
     Tap ``(i, j)`` (row, column) of the rotated kernel sits at ``p = (j − c, i − c)``
     (x, y) from the centre ``c``; it takes the source kernel's bilinear

@@ -25,7 +25,7 @@ Dtype = Any
 
 
 class ScaleCoding(nn.Module):
-    """``(X_1, X_2, X_3)`` backbone features (strides 8/16/32) -> ``(F_1, F_2, F_3)`` of ``widths``."""
+    """Backbone ``(X_1, X_2, X_3)`` (strides 8/16/32) -> ``(F_1, F_2, F_3)`` of ``widths``."""
 
     widths: Sequence[int]
     lateral: bool = True

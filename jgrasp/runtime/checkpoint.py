@@ -341,7 +341,7 @@ def _read_problem(error: Exception) -> str:
 
 
 def _restore_problem(error: Exception, shown: int = 3) -> str:
-    """A one-line summary of an orbax restore error: the tree paths only one side has, when it lists them.
+    """A one-line summary of an orbax restore error: the tree paths only one side has, if listed.
 
     orbax reports a structure mismatch as blocks ``<path>:`` / ``- Source: ...`` (this
     run's state) / ``- Target: ...`` (the checkpoint), with ``MISSING`` on the side that
@@ -378,7 +378,7 @@ def _restore_problem(error: Exception, shown: int = 3) -> str:
 
 
 def _find_checkpoint(path: str) -> tuple[str, str, int | None]:
-    """``(workdir, ckpt_dir, step or None = best/latest)`` for a workdir, its ckpt/ or a step dir."""
+    """``(workdir, ckpt_dir, step or None = best/latest)`` of a workdir, its ckpt/ or a step dir."""
     path = os.path.abspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path}: no such run or checkpoint directory")
@@ -414,7 +414,7 @@ TRAINED_INPUT_FIELDS = ("image_size", "channels", "depth_scale", "depth_clip", "
 def trained_input_config(
     config: ml_collections.ConfigDict, trained: ml_collections.ConfigDict | None, ckpt: str
 ) -> ml_collections.ConfigDict:
-    """``config`` (a copy) with the network's input contract taken from the run's own config ``trained``.
+    """``config`` (a copy) with the network's input contract from the run's own config ``trained``.
 
     For evaluation, prediction and export: the input size, channel set and depth/padding
     normalisation (:data:`TRAINED_INPUT_FIELDS`) come from the checkpoint, and one line
@@ -428,8 +428,9 @@ def trained_input_config(
         config.data.num_classes
     ):
         raise ConfigError(
-            f"{ckpt}: trained for {trained.data.num_classes} classes, but config.data.num_classes = "
-            f"{config.data.num_classes}: set --config.data.num_classes={trained.data.num_classes} "
+            f"{ckpt}: trained for {trained.data.num_classes} classes, "
+            f"but config.data.num_classes = {config.data.num_classes}: "
+            f"set --config.data.num_classes={trained.data.num_classes} "
             "(and data with those classes)"
         )
     changed = []
@@ -446,8 +447,11 @@ def trained_input_config(
 
 
 def check_workdir(workdir: str, config: ml_collections.ConfigDict) -> None:
-    """Raises CheckpointError (naming the folder and what to do) when training cannot use ``workdir``:
-    it cannot be created or written, or it holds the run of another experiment (``config.name``)."""
+    """Raises CheckpointError, naming the folder and what to do, if training cannot use ``workdir``.
+
+    It cannot when the folder cannot be created or written, or holds the run of another
+    experiment (``config.name``).
+    """
     try:
         os.makedirs(workdir, exist_ok=True)
     except OSError as e:
@@ -511,8 +515,8 @@ def load_params(path: str, *, prefer_ema: bool = True) -> tuple[Any, ml_collecti
             )
         except Exception as e:  # noqa: BLE001 - re-raised naming the checkpoint
             raise CorruptCheckpointError(
-                f"{path}: checkpoint cannot be read, truncated or corrupt ({_read_problem(e)}); use another "
-                f"step (--ckpt={ckpt_dir}/<step>, steps: {list(manager.all_steps())})",
+                f"{path}: checkpoint cannot be read, truncated or corrupt ({_read_problem(e)}); "
+                f"use another step (--ckpt={ckpt_dir}/<step>, steps: {list(manager.all_steps())})",
                 path=path,
                 step=step,
             ) from e
@@ -570,8 +574,11 @@ def run_info() -> dict[str, Any]:
 
 
 def write_run_files(workdir: str, config: ml_collections.ConfigDict) -> None:
-    """Writes config.json, run_info.json, dataset_manifest.json and (channels "full") the grasp prior
-    ``grasp_prior.npy`` the pipeline reads, ``[G, G] float32`` (host 0 only, atomically)."""
+    """Writes the run's files into ``workdir`` (host 0 only, atomically).
+
+    config.json, run_info.json, dataset_manifest.json and, for channels "full", the grasp
+    prior ``grasp_prior.npy`` the pipeline reads, ``[G, G] float32``.
+    """
     if jax.process_index() != 0:
         return
     os.makedirs(workdir, exist_ok=True)

@@ -27,7 +27,7 @@ def default_dir() -> str:
 
 
 def enable(cache_dir: str | None) -> str | None:
-    """Points JAX's persistent cache at ``cache_dir`` (created); returns the folder in use, or None if off.
+    """Points JAX's persistent cache at ``cache_dir`` (created); the folder in use, or None if off.
 
     ``JAX_COMPILATION_CACHE_DIR`` wins over ``cache_dir``; with neither (``""``/``None``)
     the cache is off for what compiles from now on.

@@ -113,7 +113,7 @@ def _lookup(config, path: str):
 
 
 def check_config(config) -> None:
-    """Raises ConfigError for the first field of ``config`` outside its range (see the module doc)."""
+    """Raises ConfigError for the first field of ``config`` outside its range (module doc)."""
     for path, ok, rule in _rules(config):
         present, value = _lookup(config, path)
         if present and not ok(value):
@@ -122,5 +122,6 @@ def check_config(config) -> None:
     present_epochs, epochs = _lookup(config, "train.epochs")
     if present_steps and present_epochs and steps == 0 and epochs == 0:
         raise ConfigError(
-            "config.train.steps = 0 and config.train.epochs = 0: set one of them to a positive number"
+            "config.train.steps = 0 and config.train.epochs = 0: "
+            "set one of them to a positive number"
         )

@@ -62,7 +62,10 @@ def maybe_initialize_distributed() -> None:
 
 
 def open_cpu_collectives(timeout_s: int = JOIN_TIMEOUT_S) -> None:
-    """Every process meets at a coordination-service barrier, then runs one collective over all devices."""
+    """Every process meets at a coordination-service barrier, then all run one collective.
+
+    The collective spans all devices, so gloo makes its communicator now (module docstring).
+    """
     barrier = ocp.multihost.get_barrier_sync_fn()
     barrier(key="jgrasp/open-cpu-collectives", timeout_ms=timeout_s * 1000)
     multihost_utils.sync_global_devices("jgrasp/open-cpu-collectives")

@@ -46,7 +46,7 @@ class _RunFileHandler(logging.FileHandler):
 
 
 def route(log_dir: str | None, *, verbose: bool) -> str | None:
-    """Sends INFO-and-above records to ``<log_dir>/log.txt`` (appended), the console keeps WARNING-and-above.
+    """Sends INFO-and-above records to ``<log_dir>/log.txt`` (appended); the console keeps WARNING+.
 
     Call after ``absl.app`` has parsed the flags (it installs the console handler).
     ``log_dir`` ``None`` keeps no file. Returns the log file's path, or ``None``.

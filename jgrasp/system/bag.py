@@ -42,7 +42,7 @@ def _stamp(msg) -> float:
 
 
 def decode_image(msg, where: str) -> np.ndarray:
-    """``sensor_msgs/msg/Image`` -> ``[H, W, 3] uint8`` RGB or ``[H, W] float32`` depth in metres."""
+    """``sensor_msgs/msg/Image`` -> ``[H, W, 3] uint8`` RGB or ``[H, W] float32`` depth (m)."""
     h, w, enc, step = int(msg.height), int(msg.width), str(msg.encoding).lower(), int(msg.step)
     data = np.frombuffer(np.asarray(msg.data, np.uint8).tobytes(), np.uint8)
     channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4}
@@ -123,7 +123,10 @@ class BagSource:
         self._next_id = 0
 
     def _pair(self):
-        """The oldest RGB/depth pair within ``max_skew_s``; drops (counts) images that can no longer pair."""
+        """The oldest RGB/depth pair within ``max_skew_s`` as ``(t, rgb, depth)``, or None.
+
+        Images that can no longer pair are dropped (and counted in ``unpaired``).
+        """
         rgbs, depths = self._pending["rgb"], self._pending["depth"]
         while rgbs and depths:
             (tr, r), (td, d) = rgbs[0], depths[0]

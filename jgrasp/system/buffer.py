@@ -124,7 +124,7 @@ def _z(box: np.ndarray) -> np.ndarray:
 def association_cost(
     tracks: tuple[Track, ...], dets: Detections, cfg: ml_collections.ConfigDict
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(cost ``[T, D]``, allowed ``[T, D] bool``) of pairing tracks with detections (see module doc)."""
+    """(cost ``[T, D]``, allowed ``[T, D] bool``) of pairing tracks with detections (module doc)."""
     if not tracks or not len(dets):
         return np.zeros((len(tracks), len(dets))), np.zeros((len(tracks), len(dets)), bool)
     tb = np.stack([t.box for t in tracks])

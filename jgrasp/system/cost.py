@@ -45,7 +45,7 @@ class RunStats:
 
 
 def jitter_s(times_s: Sequence[float]) -> float:
-    """Standard deviation (s) of the intervals between consecutive ``times_s``; needs three or more."""
+    """σ (s) of the intervals between consecutive ``times_s`` (sorted); needs three or more."""
     t = np.sort(np.asarray(times_s, np.float64))
     if len(t) < 3:
         raise ValueError(f"jitter needs at least 3 timestamps (2 intervals), got {len(t)}")

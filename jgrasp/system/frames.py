@@ -36,7 +36,10 @@ class SensorFrame:
 
 
 def check_frame(f: SensorFrame) -> None:
-    """Raises ``ValueError`` naming the frame when shapes or types do not fit (see :class:`SensorFrame`)."""
+    """Raises ``ValueError`` naming the frame when its shapes or types do not fit.
+
+    The shapes and types are those :class:`SensorFrame` documents.
+    """
     name = f.name or f"{f.source_id} frame {f.frame_id}"
     rgb, depth = np.asarray(f.rgb), np.asarray(f.depth)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:

@@ -19,8 +19,11 @@ from jgrasp.export.predictor import Detections
 
 
 class TruthTap:
-    """A :class:`~jgrasp.system.sources.SyntheticCell` (``cell.truth`` on) as a source that keeps the
-    labels of its last ``keep`` frames by frame name (and ``frames``: id, parts left, scene of each)."""
+    """A :class:`~jgrasp.system.sources.SyntheticCell` (``cell.truth`` on) as a source.
+
+    The source keeps the labels of its last ``keep`` frames by frame name (and ``frames``: the
+    id, parts left and scene of each).
+    """
 
     def __init__(self, cell, keep: int = 64):
         self.cell, self.truth = cell, collections.OrderedDict()

@@ -150,7 +150,7 @@ def _check_value(name: str, value, spec: Mapping) -> None:
 
 
 def validate(d: Mapping) -> None:
-    """Checks a packet dict against :data:`JSON_SCHEMA`; raises :class:`PacketError` naming the field."""
+    """Checks ``d`` against :data:`JSON_SCHEMA`; raises :class:`PacketError` naming the field."""
     if not isinstance(d, Mapping):
         raise PacketError(f"task packet must be a JSON object, got {type(d).__name__}")
     props = JSON_SCHEMA["properties"]
@@ -194,9 +194,10 @@ def yaw_of(closing) -> float:
 def to_base(
     box_px, depth: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray, patch: int = 2
 ) -> BaseGrasp:
-    """Eq. 16: a pixel grasp ``[5]`` (cx, cy, w, h px, θ rad) + depth ``[H, W]`` m -> :class:`BaseGrasp`.
+    """Eq. 16: a pixel grasp + the depth image -> :class:`BaseGrasp`.
 
-    ``K [3, 3]`` intrinsics (px), ``T_base_cam [4, 4]`` camera -> base (m).
+    ``box_px [5]`` (cx, cy, w, h px, θ rad), ``depth [H, W]`` (m), ``K [3, 3]``
+    intrinsics (px), ``T_base_cam [4, 4]`` camera -> base (m).
     Raises ``ValueError`` where no valid depth lies within ``patch`` px of the centre
     (:mod:`jgrasp.system.check` turns that into a counted reason before it gets here).
     """

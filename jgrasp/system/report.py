@@ -1,4 +1,4 @@
-"""``make system-report EXP=<name>``: the paper's Tables 5-7, measured on the closed-loop synthetic cell.
+"""``make system-report EXP=<name>``: the paper's Tables 5-7 on the closed-loop synthetic cell.
 
 Every row is one run of :func:`jgrasp.system.runner.run` on a
 :class:`~jgrasp.system.sources.SyntheticCell` of the experiment's ``config.scenes``
@@ -96,7 +96,7 @@ def _cell_cfg(cfg: ml_collections.ConfigDict, scenario: str, **stream) -> ml_col
 
 
 def _cell_run(config, cfg, predictor, out_dir: str, frames: int, oracle: bool = False):
-    """One closed-loop run; ``oracle``: the generator's labels as detections instead of ``predictor``."""
+    """One closed-loop run; ``oracle``: the generator's labels stand in for the detections."""
     if oracle:
         cfg = ml_collections.ConfigDict(cfg.to_dict())
         cfg.cell.truth = True
@@ -153,19 +153,21 @@ def _fmt(v, pct=False, digits=1) -> str:
     )
 
 
+def _table_row(cells) -> str:
+    return "| " + " | ".join(map(str, cells)) + " |"
+
+
 def _loop_table(rows: dict[str, dict], first: str, cost: bool) -> list[str]:
-    head = (
-        f"| {first} | frames | packets | executed | jitter σ_fb (ms) | cache hit rate | call success | "
-        "task success | longest streak |" + (" J_sys |" if cost else "")
-    )
-    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    """Tables 6 and 7: a row per scenario or variant; ``cost`` adds the J_sys column."""
+    titles = [first, "frames", "packets", "executed", "jitter σ_fb (ms)", "cache hit rate"]
+    titles += ["call success", "task success", "longest streak"] + (["J_sys"] if cost else [])
+    lines = [_table_row(titles), "|" + "---|" * len(titles)]
     for name, m in rows.items():
-        lines.append(
-            f"| {name} | {m['frames']} | {m['packets']} | {m['executed']} | {_fmt(m['jitter_ms'])} | "
-            f"{_fmt(m['cache_hit_rate'], True)} | {_fmt(m['call_success_rate'], True)} | "
-            f"{_fmt(m['task_success_rate'], True)} | {m['longest_success_streak']} |"
-            + (f" {_fmt(m['J_sys'], digits=3)} |" if cost else "")
-        )
+        cells = [name, m["frames"], m["packets"], m["executed"], _fmt(m["jitter_ms"])]
+        cells += [_fmt(m[k], True) for k in ("cache_hit_rate", "call_success_rate")]
+        cells += [_fmt(m["task_success_rate"], True), m["longest_success_streak"]]
+        cells += [_fmt(m["J_sys"], digits=3)] if cost else []
+        lines.append(_table_row(cells))
     return lines
 
 
@@ -391,18 +393,20 @@ def _markdown(r: dict, cfg) -> str:
         "",
         "## Overload",
         "",
-        f"{o['frames']} frames at {o['rate_hz']:.1f} Hz (2 / the median processing time {o['processing_median_ms']:.1f} ms), "
-        f"every {o['invalid_every']}th with its depth dropped out: {o['processed']} processed, dropped "
-        f"{o['drops']}, queue max {o['queue_max']} of {o['queue_size']}, {o['packets']} packets "
-        f"({o['packets_from_dropped_depth']} from dropped-out depth), p99 total latency "
-        f"{_fmt(o['p99_total_ms_released'])} ms for frames that released packets, "
+        f"{o['frames']} frames at {o['rate_hz']:.1f} Hz "
+        f"(2 / the median processing time {o['processing_median_ms']:.1f} ms), "
+        f"every {o['invalid_every']}th with its depth dropped out: {o['processed']} processed, "
+        f"dropped {o['drops']}, queue max {o['queue_max']} of {o['queue_size']}, "
+        f"{o['packets']} packets ({o['packets_from_dropped_depth']} from dropped-out depth), "
+        f"p99 total latency {_fmt(o['p99_total_ms_released'])} ms "
+        "for frames that released packets, "
         f"{_fmt(o['p99_total_ms_all'])} ms over all processed frames.",
         "",
     ]
     w = cfg.cost
     lines += [
-        f"J_sys weights {tuple(w.weights)}, latency reference {w.latency_ref_s} s, jitter reference "
-        f"{w.jitter_ref_s} s (jgrasp.system.cost).",
+        f"J_sys weights {tuple(w.weights)}, latency reference {w.latency_ref_s} s, "
+        f"jitter reference {w.jitter_ref_s} s (jgrasp.system.cost).",
         "",
     ]
     return "\n".join(lines)

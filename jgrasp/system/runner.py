@@ -1,8 +1,9 @@
-"""The stream runner: frames -> Eq. 14 -> predictor -> Eq. 15 -> check -> Eq. 16 -> executors, and back.
+"""Stream runner: frames -> Eq. 14 -> predictor -> Eq. 15 -> check -> Eq. 16 -> executors, and back.
 
 One tick of :func:`run`::
 
-    source.read(t) ─► schedule.push (bounded queue) ─► schedule.select (Eq. 14; stale/superseded dropped)
+    source.read(t) ─► schedule.push (bounded queue)
+        ─► schedule.select (Eq. 14; stale/superseded dropped)
         ─► predictor (pre-processing, inference, decode + NMS) ─► buffer.update (Eq. 15, live ξ)
         ─► check.check_track per track (live score threshold) ─► packet.make_packet (Eq. 16)
         ─► every executor's ``publish`` ─► every executor's ``poll_feedback`` ─► feedback.apply
@@ -133,7 +134,7 @@ class RunResult:
 
 
 def ablated(system_cfg: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-    """``system_cfg`` with the switched-off modules of ``system_cfg.stream`` replaced (module doc)."""
+    """``system_cfg`` with the modules ``system_cfg.stream`` switches off replaced (module doc)."""
     cfg = ml_collections.ConfigDict(system_cfg.to_dict())
     if not cfg.stream.get("use_buffer", True):
         cfg.buffer.retention = 0.0
@@ -194,7 +195,7 @@ def _percentiles(values) -> dict:
 
 
 class _Logs:
-    """The run's JSONL files, one line per record, line-buffered: a killed run keeps what it logged."""
+    """The run's JSONL files (a line per record), line-buffered: a killed run keeps its logs."""
 
     def __init__(self, out_dir: str):
         os.makedirs(out_dir, exist_ok=True)

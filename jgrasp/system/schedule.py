@@ -81,7 +81,7 @@ def push(state: QueueState, frame: Frame, cfg: ml_collections.ConfigDict) -> Que
 
 
 def report_confidence(state: QueueState, source: str, score: float) -> QueueState:
-    """Records the presence score (in [0, 1]) the buffer gave ``source``'s tracks after inference."""
+    """Records the presence score in [0, 1] the buffer gave ``source``'s tracks after inference."""
     return dataclasses.replace(state, confidence={**state.confidence, source: float(score)})
 
 
@@ -122,7 +122,7 @@ def select(
     cfg: ml_collections.ConfigDict,
     boost: Mapping[str, float] | None = None,
 ) -> tuple[QueueState, Frame | None]:
-    """One tick at ``now`` (s): drops stale frames, then takes out the Eq. 14 argmax (None if empty).
+    """One tick at ``now`` (s): drops stale frames, then pops the Eq. 14 argmax (None if empty).
 
     ``boost``: per-source priority boost from the feedback state.
     """

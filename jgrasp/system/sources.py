@@ -150,9 +150,11 @@ class FolderSource:
 
 
 class ReplaySource:
-    """Recorded frames again, in order and looped, each with a new frame id and the runner's timestamp
-    (for overload runs: a source that costs nothing per frame). ``invalid_every``: every n-th frame's
-    depth is replaced by NaN (a sensor dropout), 0 = never."""
+    """Recorded frames again, in order and looped, each with a new frame id and timestamp.
+
+    The timestamp is the runner's. For overload runs: a source that costs nothing per frame.
+    ``invalid_every``: every n-th frame's depth is replaced by NaN (a sensor dropout), 0 = never.
+    """
 
     def __init__(self, frames, *, loop: bool = True, invalid_every: int = 0):
         self.frames, self.loop, self.invalid_every = list(frames), loop, int(invalid_every)
@@ -268,7 +270,10 @@ class SyntheticCell:
         return cam
 
     def _render(self) -> dict:
-        """Renders the world as it is (render_scene's amodal pass moves bodies: state saved and restored)."""
+        """Renders the world as it is.
+
+        render_scene's amodal pass moves bodies, so the state is saved and restored around it.
+        """
         state = pybullet.saveState(physicsClientId=self.client)
         try:
             spec = {**self.spec, "camera": self._jittered_camera()}
@@ -363,7 +368,9 @@ class SyntheticCell:
     def execute(self, packet) -> dict:
         """Runs one packet in the world; removes a lifted part and lets the rest settle.
 
-        Returns ``{"result", "reason", "scene", "part_class"}`` (``part_class``: what was lifted, or "")."""
+        Returns ``{"result", "reason", "scene", "part_class"}`` (``part_class``: what was lifted,
+        or "").
+        """
         kw = {"physicsClientId": self.client}
         closing = np.array([np.cos(packet.yaw), np.sin(packet.yaw), 0.0])
         out = gripper_lib.run_trial(
@@ -425,7 +432,7 @@ class SyntheticCell:
         return out
 
     def stats(self) -> dict:
-        """Executions by result, success rate, longest run of successes, scenes started / cleared."""
+        """Executions by result, success rate, longest success streak, scenes started / cleared."""
         results = [r["result"] for r in self.log]
         streak = best = 0
         for r in results:

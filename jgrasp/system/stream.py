@@ -60,7 +60,10 @@ def stream_for_config(
     max_frames: int | None = None,
     threads: int = 0,
 ) -> runner.RunResult:
-    """Runs the stream (module docstring); ``rate_hz`` / ``max_frames`` override ``config.system.stream``."""
+    """Runs the stream (module docstring).
+
+    ``rate_hz`` / ``max_frames``, when given, override those of ``config.system.stream``.
+    """
     cfg = system_config_of(config)
     if source == "synthetic":
         cfg = sources.with_cell_cap(cfg)
@@ -122,8 +125,9 @@ def print_summary(res: runner.RunResult, what: str) -> None:
     print(f" packets {s['packets']}; not released: {shown}")
     for name, st in s.get("executors", {}).items():
         if "task_success_rate" in st:
+            success = 100 * st["task_success_rate"]
             print(
-                f" {name}: {st['executed']} executed, task success {100 * st['task_success_rate']:.0f} %, "
+                f" {name}: {st['executed']} executed, task success {success:.0f} %, "
                 f"by result {st['by_result']}"
             )
     if s.get("cost"):

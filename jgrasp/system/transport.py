@@ -33,8 +33,11 @@ TOPIC = b"packet"
 
 
 class ZmqTransport:
-    """Binds the packet PUB socket on ``pub_endpoint`` and, when given, the feedback PULL socket on
-    ``feedback_endpoint``. An executor for :func:`jgrasp.system.runner.run`; close it (or use ``with``)."""
+    """An executor for :func:`jgrasp.system.runner.run` over ZeroMQ; close it (or use ``with``).
+
+    Binds the packet PUB socket on ``pub_endpoint`` and, when given, the feedback PULL socket
+    on ``feedback_endpoint``.
+    """
 
     def __init__(self, pub_endpoint: str, feedback_endpoint: str = "", *, linger_ms: int = 200):
         self.context = zmq.Context()
@@ -54,7 +57,10 @@ class ZmqTransport:
         self.errors: list[str] = []
 
     def _bind(self, socket, endpoint: str, what: str) -> str:
-        """Binds ``socket`` on ``endpoint``; the endpoint it got (a ``*`` port resolved), or a UserError naming it."""
+        """Binds ``socket`` on ``endpoint``; returns the endpoint it got (a ``*`` port resolved).
+
+        A failed bind closes the transport and raises a UserError naming the endpoint.
+        """
         try:
             socket.bind(endpoint)
         except zmq.ZMQError as e:
@@ -97,7 +103,7 @@ class ZmqTransport:
             self.published += 1
 
     def poll_feedback(self) -> list[dict]:
-        """Every feedback message waiting now (non-blocking); malformed ones are counted, not returned."""
+        """Every feedback message waiting now (non-blocking); malformed ones are only counted."""
         out = []
         while self.pull is not None and self.pull.poll(0, zmq.POLLIN):
             raw = self.pull.recv()

@@ -1,6 +1,7 @@
-"""Task-aligned assignment (TOOD / YOLOv8-11 "TAL") on the anchor-free grid, static shapes (pure jnp).
+"""Task-aligned assignment (TOOD / YOLOv8-11 "TAL") on the anchor-free grid.
 
-For one image with ``P`` locations and ``G`` padded ground-truth rectangles:
+Static shapes, pure jnp. For one image with ``P`` locations and ``G`` padded
+ground-truth rectangles:
 
 1. **Candidates.** Location ``p`` (cell ``(gx, gy)`` of stride ``s``) is a candidate for
    gt ``g`` when the cell centre ``((gx + ½)s, (gy + ½)s)`` lies inside the rotated
@@ -71,7 +72,8 @@ def task_aligned(
       pred_box: ``[P, 5]`` predicted (cx, cy, w, h, θ) in pixels; only ``(sin 2θ, cos 2θ)``
         of the angle matters, passed as ``pred_box[:, 4]`` = θ.
       cell_xy, stride: the grid (``jgrasp.core.grid.location_table``), ``[P, 2]`` and ``[P]``.
-      gt_box: ``[G, 5]`` in pixels; ``gt_cls`` ``[G]`` int; ``gt_valid`` ``[G]`` bool (padding False).
+      gt_box: ``[G, 5]`` in pixels; ``gt_cls`` ``[G]`` int; ``gt_valid`` ``[G]`` bool
+        (padding False).
       topk, alpha, beta: rule 3's ``k`` and rule 2's exponents.
 
     Returns:

@@ -91,7 +91,10 @@ def probiou(center1, size1, doubled1, center2, size2, doubled2):
 
 
 def kl_divergence(center_p, size_p, doubled_p, center_t, size_t, doubled_t):
-    """``KL(N_t ‖ N_p) ≥ 0`` of the target's Gaussian from the prediction's (``k = 1/4``), ``[...]``."""
+    """``KL(N_t ‖ N_p) ≥ 0``, ``[...]``: the target's Gaussian from the prediction's.
+
+    Both Gaussians are built with ``k = 1/4`` (``KLD_K``).
+    """
     ap, bp, cp, detp = gaussian(size_p, doubled_p, KLD_K)
     at, bt, ct, dett = gaussian(size_t, doubled_t, KLD_K)
     inv = 1.0 / (detp + 1e-30)
@@ -105,6 +108,9 @@ def kl_divergence(center_p, size_p, doubled_p, center_t, size_t, doubled_t):
 
 
 def kld_loss(center_p, size_p, doubled_p, center_t, size_t, doubled_t):
-    """MMRotate's KLD loss ``1 − 1/(1 + log1p(sqrt D))`` in [0, 1), ``[...]``; 0 for identical boxes."""
+    """MMRotate's KLD loss ``1 − 1/(1 + log1p(sqrt D))``, ``[...]`` in [0, 1).
+
+    ``D`` is :func:`kl_divergence`; the loss is 0 for identical boxes.
+    """
     d = kl_divergence(center_p, size_p, doubled_p, center_t, size_t, doubled_t)
     return 1.0 - 1.0 / (1.0 + jnp.log1p(_safe_sqrt(d)))

@@ -34,7 +34,7 @@ def of_config(train_cfg) -> dict[str, Any] | None:
 
 
 class CompiledPerSignature:
-    """``fn`` (a ``jax.pmap``/``jax.jit`` function) compiled ahead of time with ``compiler_options``.
+    """``fn`` (``jax.pmap`` or ``jax.jit``) compiled ahead of time with ``compiler_options``.
 
     ``jax.pmap`` takes no ``compiler_options``, its ``lower(...).compile`` does.
     One executable per argument signature (tree structure, shapes, dtypes and

@@ -69,8 +69,9 @@ def train_default() -> ml_collections.ConfigDict:
       parameters and optimiser state.)
       progress_bar: show a tqdm bar (off in tests and sweeps' inner runs).
       evaluate_at_end: run ``jgrasp.eval`` on the test split after training (if present).
-      compilation_cache_dir: JAX's persistent compilation cache (:mod:`jgrasp.runtime.compile_cache`):
-        repeated runs of the same program skip XLA compilation; "" turns it off.
+      compilation_cache_dir: JAX's persistent compilation cache
+        (:mod:`jgrasp.runtime.compile_cache`): repeated runs of the same program skip XLA
+        compilation; "" turns it off.
       fast_compile: compile the train and eval steps with XLA:CPU's legacy loop emitters
         (:mod:`jgrasp.train.compiler_options`): faster compiles, slower steps. For short
         runs (tests, smoke runs); ignored off CPU.

@@ -37,7 +37,9 @@ PyTree = Any
 
 @dataclasses.dataclass(frozen=True)
 class ParamLayout:
-    """Where each parameter leaf lives in the flat ``{"decay": [..., N1], "no_decay": [..., N2]}`` dict.
+    """Where each parameter leaf lives in the flat parameter dict.
+
+    The flat dict is ``{"decay": [..., N1], "no_decay": [..., N2]}``.
 
     Attributes:
       treedef: the parameter tree's structure.
@@ -53,12 +55,13 @@ class ParamLayout:
 
     @classmethod
     def from_tree(cls, params: PyTree) -> ParamLayout:
-        """The layout of a parameter tree (arrays or ``jax.ShapeDtypeStruct``; values are not read)."""
+        """The layout of a parameter tree (arrays or ``jax.ShapeDtypeStruct``; values unread)."""
         leaves, treedef = jax.tree.flatten(params)
         dtypes = {np.dtype(leaf.dtype) for leaf in leaves}
         if len(dtypes) > 1:
             raise ValueError(
-                f"parameters must share one dtype to be laid out flat, got {sorted(map(str, dtypes))}"
+                "parameters must share one dtype to be laid out flat, "
+                f"got {sorted(map(str, dtypes))}"
             )
         shapes = tuple(tuple(leaf.shape) for leaf in leaves)
         groups = tuple(DECAY if len(s) > 1 else NO_DECAY for s in shapes)
@@ -66,7 +69,10 @@ class ParamLayout:
 
     @classmethod
     def of_model(cls, model, image_shape: tuple[int, int, int]) -> ParamLayout:
-        """The layout of ``model.init(key, [1, *image_shape])["params"]`` (abstract: nothing is initialised)."""
+        """The layout of ``model.init(key, [1, *image_shape])["params"]``.
+
+        Abstract: from shapes only, nothing is initialised.
+        """
         params = jax.eval_shape(
             lambda: model.init(jax.random.key(0), jnp.zeros((1, *image_shape), jnp.float32))
         )
@@ -117,7 +123,10 @@ class ParamLayout:
         return self.treedef.unflatten(leaves)
 
     def tree_state(self, state):
-        """A flat :class:`~jgrasp.train.state.TrainState` -> the same with parameter *trees* (checkpoint form)."""
+        """A flat :class:`~jgrasp.train.state.TrainState` -> the same with parameter *trees*.
+
+        The tree form is what checkpoints hold.
+        """
         ema = None if state.ema_params is None else self.unravel(state.ema_params)
         return state.replace(params=self.unravel(state.params), ema_params=ema)
 

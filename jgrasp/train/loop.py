@@ -67,9 +67,10 @@ def num_train_steps(config) -> int:
 
 
 def crop_batches(config, total_steps: int) -> int | None:
-    """Steps that train on ``config.data.train_crop`` crops: the first ``train_crop_fraction`` of the run.
+    """Steps that train on ``config.data.train_crop`` crops, at the start of the run.
 
-    ``None`` when cropping is off (the pipeline's "every batch", moot without a crop).
+    The first ``config.data.train_crop_fraction`` of ``total_steps``. ``None`` when cropping
+    is off (the pipeline's "every batch", moot without a crop).
     """
     if not int(config.data.train_crop):
         return None
@@ -363,10 +364,12 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
                     step - start == min(_POSITIVES_WITHIN, total - start) or saving
                 ):
                     raise UserError(
-                        f"training stopped: the first {step - start} batches from {config.data.root} have no "
-                        "positive targets (no labelled grasp lands in the image), so nothing would be learnt. "
-                        "Check the labels, e.g. with python -m data_pipeline.formats.preview (YOLO-OBB corners "
-                        "in pixels instead of normalised to [0, 1]? grasps outside the image?)"
+                        f"training stopped: the first {step - start} batches "
+                        f"from {config.data.root} have no positive targets "
+                        "(no labelled grasp lands in the image), so nothing would be learnt. "
+                        "Check the labels, e.g. with python -m data_pipeline.formats.preview "
+                        "(YOLO-OBB corners in pixels instead of normalised to [0, 1]? "
+                        "grasps outside the image?)"
                     )
             device_state, metrics = train_step(device_state, parallel.put_batch(batch), train_key)
             metrics = parallel.unreplicate(metrics)
@@ -396,8 +399,6 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
                         program, eval_step, host_state, train_cfg.val_batches
                     )
                     logger.write(step, val_metrics)
-                    if host0:
-                        bar.write(f"step {step}: val loss {format_loss(val_metrics['val/loss'])}")
                 best = (
                     {
                         k: float(np.min(v) if train_cfg.best_mode == "min" else np.max(v))
@@ -407,6 +408,10 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
                     else None
                 )
                 checkpoint.save(manager, step, host_state, program.layout, train_iter, best)
+                if eval_now and host0:
+                    step_dir = os.path.join(workdir, checkpoint.CKPT_DIR, str(step))
+                    val_loss = format_loss(val_metrics["val/loss"])
+                    bar.write(f"step {step}: val loss {val_loss}, checkpoint {step_dir}")
             bar.update(1)
     finally:
         bar.close()

@@ -74,7 +74,7 @@ def sigmoid_bce(logits, targets):
 
 
 def sigmoid_focal(logits, targets, gamma: float, alpha: float):
-    """Elementwise focal loss (Lin et al. 2017) on sigmoid logits; ``alpha < 0`` disables α-balancing."""
+    """Elementwise focal loss (Lin et al. 2017) of sigmoid logits; ``alpha < 0``: no α-balancing."""
     p = jax.nn.sigmoid(logits)
     p_t = targets * p + (1 - targets) * (1 - p)
     loss = sigmoid_bce(logits, targets) * (1 - p_t) ** gamma

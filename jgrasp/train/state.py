@@ -57,7 +57,7 @@ def loss_weight_fields(loss_cfg) -> dict[str, float]:
 
 
 def _decay_mask(params: dict[str, jax.Array]) -> dict[str, bool]:
-    """Weight decay on kernels only (the ``"decay"`` group): biases and norm scales are left alone."""
+    """Weight decay on kernels only (the ``"decay"`` group), not on biases or norm scales."""
     return {group: group == DECAY for group in params}
 
 

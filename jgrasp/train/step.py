@@ -233,7 +233,7 @@ class Parallel:
         return jax.device_put(state, NamedSharding(self.mesh, P()), may_alias=False)
 
     def get_state(self, state):
-        """Device state -> host numpy (one copy, owned by numpy: never a view of a device buffer)."""
+        """Device state -> host numpy (one copy, numpy-owned: never a view of a device buffer)."""
         if self.mode == "pmap":
             return jax.tree.map(
                 lambda x: np.array(np.asarray(x.addressable_shards[0].data)[0], copy=True), state
@@ -263,7 +263,7 @@ class Parallel:
             batch = jax.tree.map(split, batch)
         sharding = NamedSharding(self.mesh, P(AXIS) if self.mode == "pmap" else self._batch_spec)
         if self.mode == "pmap" or jax.process_count() == 1:
-            # pmap's mesh is this host's devices; copies, so no device buffer aliases the loader's memory.
+            # pmap's mesh is this host's devices; copied so no device buffer aliases loader memory.
             return jax.device_put(batch, sharding, may_alias=False)
         return jax.tree.map(
             lambda x: jax.make_array_from_process_local_data(sharding, np.array(x, copy=True)),
@@ -332,9 +332,10 @@ def summarize(acc: dict) -> dict[str, np.ndarray]:
         if first.ndim:
             where = f" (replica {', '.join(map(str, np.flatnonzero(first >= 0)))})"
         raise NonFiniteLossError(
-            f"training stopped: '{name}' is not finite at step {step}{where}. Other terms not finite "
-            f"in this window: {sorted(set(bad) - {name}) or 'none'}. Try a lower config.optim.lr, "
-            "a tighter config.optim.grad_clip_norm or check the data of that step."
+            f"training stopped: '{name}' is not finite at step {step}{where}. "
+            f"Other terms not finite in this window: {sorted(set(bad) - {name}) or 'none'}. "
+            "Try a lower config.optim.lr, a tighter config.optim.grad_clip_norm "
+            "or check the data of that step."
         )
     count = max(int(host["count"]), 1)
     return {k: np.asarray(v) / count for k, v in host["sum"].items()}

@@ -44,8 +44,9 @@ def tiny_config(data_root: str, workdir: str, *, modules: bool = True):
 
 
 def random_params(model, shape, seed: int = 0):
-    """Parameters of ``model`` for ``[1, *shape]`` inputs, drawn in numpy (no init compile, which costs
-    minutes on a loaded CPU): kernels LeCun-normal (flax's default), GroupNorm scales 1 + N(0, 0.05²), the rest N(0, 0.05²)."""
+    """Parameters of ``model`` for ``[1, *shape]`` inputs, drawn in numpy (no init compile, which
+    costs minutes on a loaded CPU): kernels LeCun-normal (flax's default), GroupNorm scales
+    1 + N(0, 0.05²), the rest N(0, 0.05²)."""
     abstract = jax.eval_shape(
         lambda: model.init(jax.random.key(0), jnp.zeros((1, *shape), jnp.float32))
     )["params"]
@@ -63,8 +64,8 @@ def random_params(model, shape, seed: int = 0):
 
 
 def write_checkpoint(config, step: int = 2, seed: int = 0) -> str:
-    """Saves :func:`random_params` of ``config``'s model as checkpoint ``step`` (with the run files the
-    trainer writes: config, grasp prior); returns the step folder."""
+    """Saves :func:`random_params` of ``config``'s model as checkpoint ``step`` (with the run files
+    the trainer writes: config, grasp prior); returns the step folder."""
     model = detector.build_model(config.model, int(config.data.num_classes))
     shape = data_config.image_shape(config.data)
     layout = ParamLayout.of_model(model, shape)

@@ -1,5 +1,5 @@
-"""Stand-ins for the stream-runner tests: a flat-table camera, fixed-detection and oracle predictors,
-and executors that answer every packet the same way.
+"""Stand-ins for the stream-runner tests: a flat-table camera, fixed-detection and oracle
+predictors, and executors that answer every packet the same way.
 
 The predictor is not what these tests are about (the Predictor has its own), so
 they use objects with the same ``predict(rgb, depth, name)`` method returning
@@ -40,8 +40,8 @@ def pixel_to_table(u: float, v: float) -> np.ndarray:
 
 
 class TableSource:
-    """``n`` frames of a flat table (depth ``HEIGHT_M``) seen by :func:`camera`; ``hole(k)`` says which
-    frames have a depth hole (NaN) around ``hole_at`` (px)."""
+    """``n`` frames of a flat table (depth ``HEIGHT_M``) seen by :func:`camera`; ``hole(k)`` says
+    which frames have a depth hole (NaN) around ``hole_at`` (px)."""
 
     def __init__(self, n: int, hole=lambda k: False, hole_at=(40.0, 24.0), source_id: str = "cam0"):
         self.n, self.hole, self.hole_at, self.source_id = n, hole, hole_at, source_id

@@ -19,7 +19,7 @@ SPLITS = {"train": 6, "val": 2, "test": 2}
 
 
 def write_dataset(root: str, size: int = 64, seed: int = 0, shift: float = 0.0) -> str:
-    """``shift``: moves every grasp centre by ``shift * size`` px (> 1: labels that miss the image)."""
+    """``shift``: moves every grasp centre by ``shift * size`` px (> 1: labels off the image)."""
     rng = np.random.default_rng(seed)
     train_sets = []
     for split, n in SPLITS.items():

@@ -1,6 +1,7 @@
-"""One process of a 2-process (2 "hosts") tiny training run on this CPU; ``tests/test_train_multihost.py`` starts two.
+"""One process of a 2-process (2 "hosts") tiny training run on this CPU.
 
-Usage: ``python tests/helpers/train_multihost.py PROCESS_ID PORT DATA_ROOT WORKDIR OUT_JSON [LATE_S]``.
+``tests/test_train_multihost.py`` starts two, each as
+``python tests/helpers/train_multihost.py PROCESS_ID PORT DATA_ROOT WORKDIR OUT_JSON [LATE_S]``.
 The process joins the job the way a launcher would have it (``JAX_COORDINATOR_ADDRESS``,
 ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID`` read by
 ``distributed.maybe_initialize_distributed``), waits ``LATE_S`` seconds after joining
