@@ -24,8 +24,8 @@ pixel rectangle ``(cx, cy, w, h, θ)``.
 from __future__ import annotations
 
 import numpy as np
-import pybullet
 
+from data_pipeline.synth.bullet import pybullet
 from jgrasp.core import geometry
 
 # OpenGL camera (x right, y up, z backward) -> OpenCV camera (x right, y down, z forward).

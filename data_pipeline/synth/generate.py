@@ -26,7 +26,6 @@ import time
 
 import ml_collections
 import numpy as np
-import pybullet
 import tqdm
 
 from data_pipeline import features
@@ -36,6 +35,7 @@ from data_pipeline.synth import config as synth_config
 from data_pipeline.synth import labels as labels_lib
 from data_pipeline.synth import render as render_lib
 from data_pipeline.synth import scenes as scenes_lib
+from data_pipeline.synth.bullet import pybullet
 from data_pipeline.synth.fingerprint import GENERATOR_VERSION, fingerprint, root_seed
 from data_pipeline.vocabulary import SCENARIOS, class_id, scenario_id
 from jgrasp.core import files

@@ -24,10 +24,10 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pybullet
 
 from data_pipeline.synth import camera as cam_lib
 from data_pipeline.synth import scenes as scenes_lib
+from data_pipeline.synth.bullet import pybullet
 
 REASONS = ("ok", "collision_on_approach", "empty_close", "slip")
 

@@ -22,10 +22,9 @@ import functools
 import os
 
 import numpy as np
-import pybullet
-import pybullet_data
 from scipy.spatial.transform import Rotation
 
+from data_pipeline.synth.bullet import pybullet, pybullet_data
 from data_pipeline.vocabulary import PART_CLASSES
 
 IDENTITY_QUAT = (0.0, 0.0, 0.0, 1.0)

@@ -17,10 +17,10 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-import pybullet
 
 from data_pipeline.formats.native import DEPTH_UNIT_M
 from data_pipeline.synth import camera as cam_lib
+from data_pipeline.synth.bullet import pybullet
 
 _PARKED = (0.0, 0.0, -100.0)  # far behind the table: out of every frustum
 

@@ -23,10 +23,9 @@ from __future__ import annotations
 import os
 
 import numpy as np
-import pybullet
-import pybullet_data
 
 from data_pipeline.synth import parts as parts_lib
+from data_pipeline.synth.bullet import pybullet, pybullet_data
 from data_pipeline.vocabulary import PART_CLASSES, SCENARIOS
 
 SPEC_VERSION = 1

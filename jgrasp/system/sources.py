@@ -44,7 +44,6 @@ import os
 
 import ml_collections
 import numpy as np
-import pybullet
 import yaml
 
 from data_pipeline.synth import camera as cam_lib
@@ -52,6 +51,7 @@ from data_pipeline.synth import gripper as gripper_lib
 from data_pipeline.synth import labels as labels_lib
 from data_pipeline.synth import render as render_lib
 from data_pipeline.synth import scenes as scenes_lib
+from data_pipeline.synth.bullet import pybullet
 from data_pipeline.vocabulary import class_id
 from jgrasp.core.errors import UserError
 from jgrasp.export import inputs
