@@ -17,19 +17,12 @@ from __future__ import annotations
 
 import itertools
 
+from jgrasp.model import config as model_config
+
 BASE = "quickstart"
 SEEDS = (0,)
 
-# config.model switch of each paper module (jgrasp.model.config).
-MODULES = (
-    "scale_coding",
-    "channel_attention",
-    "spatial_attention",
-    "weighted_fusion",
-    "gradient_enhance",
-    "context_compensation",
-    "rotation_aggregation",
-)
+MODULES = model_config.PAPER_MODULES
 
 
 def switches(off: tuple[str, ...]) -> dict:

@@ -28,22 +28,13 @@ import optax
 from data_pipeline import config as data_config
 from jgrasp.bench import results as bench_results
 from jgrasp.bench.train import bench_config, synthetic_batch
+from jgrasp.model import config as model_config
 from jgrasp.model import detector
 from jgrasp.train import losses
 from jgrasp.train import state as state_lib
 from jgrasp.train.layout import ParamLayout
 from jgrasp.train.loop import TrainProgram
 from jgrasp.train.step import make_loss_fn
-
-MODULES = (
-    "scale_coding",
-    "channel_attention",
-    "spatial_attention",
-    "weighted_fusion",
-    "gradient_enhance",
-    "context_compensation",
-    "rotation_aggregation",
-)
 
 
 def _config(variant: str, size: int, batch: int):
@@ -176,13 +167,13 @@ def main(argv=None) -> dict:
     if "full" in only:
         report("fwd+bwd full", fwd_bwd_time(base))
     if "ablate" in only:
-        for m in MODULES:
+        for m in model_config.PAPER_MODULES:
             c = _config(args.variant, args.size, args.batch)
             setattr(c.model, m, False)
             report(f"fwd+bwd -{m}", fwd_bwd_time(c))
     if "all_off" in only:
         c = _config(args.variant, args.size, args.batch)
-        for m in MODULES:
+        for m in model_config.PAPER_MODULES:
             setattr(c.model, m, False)
         report("fwd+bwd all off", fwd_bwd_time(c))
     if "optimizer" in only:

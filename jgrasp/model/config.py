@@ -17,6 +17,17 @@ import math
 import ml_collections
 from ml_collections import config_dict
 
+# The ``config.model`` switch of each paper module (Eq. 5, 6, 7, 8, 10, 11, 12), in network order.
+PAPER_MODULES = (
+    "scale_coding",
+    "channel_attention",
+    "spatial_attention",
+    "weighted_fusion",
+    "gradient_enhance",
+    "context_compensation",
+    "rotation_aggregation",
+)
+
 # YOLOv5's compound scaling: variant -> (depth_multiple, width_multiple).
 VARIANTS: dict[str, tuple[float, float]] = {
     "n": (0.33, 0.25),

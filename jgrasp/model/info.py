@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from jgrasp.core import grid
+from jgrasp.model import config as model_config
 from jgrasp.model import detector
 
 
@@ -72,16 +73,8 @@ def print_model_info(config, image_shape: tuple[int, int, int]) -> None:
         f"model: variant {m.variant}, input {size}x{size}x{c_in} ({config.data.channels}), "
         f"{config.data.num_classes} classes, compute {m.compute_dtype}"
     )
-    switches = (
-        "scale_coding",
-        "channel_attention",
-        "spatial_attention",
-        "weighted_fusion",
-        "gradient_enhance",
-        "context_compensation",
-        "rotation_aggregation",
-    )
-    print("modules: " + ", ".join(f"{k}={'on' if m[k] else 'off'}" for k in switches))
+    modules = ", ".join(f"{k}={'on' if m[k] else 'off'}" for k in model_config.PAPER_MODULES)
+    print(f"modules: {modules}")
     print(
         f"raw output: {s['raw_shape']} (P = {s['num_locations']} locations, strides {grid.STRIDES})"
     )

@@ -16,6 +16,7 @@ import numpy as np
 
 from data_pipeline import config as data_config
 from experiments import tiny
+from jgrasp.model import config as model_config
 from jgrasp.model import detector
 from jgrasp.runtime import checkpoint
 from jgrasp.train import state as state_lib
@@ -29,15 +30,7 @@ def tiny_config(data_root: str, workdir: str, *, modules: bool = True):
     c.data.root = data_root
     c.workdir = workdir
     if not modules:
-        for name in (
-            "scale_coding",
-            "channel_attention",
-            "spatial_attention",
-            "weighted_fusion",
-            "gradient_enhance",
-            "context_compensation",
-            "rotation_aggregation",
-        ):
+        for name in model_config.PAPER_MODULES:
             c.model[name] = False
         c.loss.attention_loss = False
     return c
