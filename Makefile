@@ -6,6 +6,8 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+NATIVE := $(VENV)/lib/jgrasp/libjgrasp_onednn.so
+ENV := $(STAMP) $(NATIVE)
 EXP ?= quickstart
 ARGS ?=
 CKPT ?=
@@ -14,10 +16,10 @@ ONNX ?=
 INPUT ?=
 SOURCE ?= synthetic
 
-.PHONY: venv test lint data montage export-yolo train eval sweep bench bench-data bench-train model-info clean \
+.PHONY: venv test lint data montage export-yolo train eval sweep bench bench-data bench-train bench-profile bench-torch model-info clean \
 	export predict bench-infer stream system-report config
 
-venv: $(STAMP)
+venv: $(ENV)
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,63 +27,76 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
-test: $(STAMP)
+# oneDNN convolutions (config.model.conv_impl): compiled into the environment, rebuilt when the
+# source changes. A failed build is reported and leaves conv_impl="auto" on XLA.
+$(NATIVE): $(STAMP) jgrasp/ops/onednn/conv.cc
+	$(PY) -m jgrasp.ops.onednn.build || echo "jgrasp: continuing without oneDNN convolutions"
+
+test: $(ENV)
 	$(PY) -m pytest tests -n 2 --dist loadgroup --durations=15
 
-lint: $(STAMP)
+lint: $(ENV)
 	$(VENV)/bin/ruff check jgrasp data_pipeline experiments tests
 	$(VENV)/bin/ruff format --check jgrasp data_pipeline experiments tests
 	$(VENV)/bin/lint-imports
 
-data: $(STAMP)
+data: $(ENV)
 	$(PY) -m jgrasp.app.cli data --config=experiments/$(EXP).py $(ARGS)
 
-montage: $(STAMP)
+montage: $(ENV)
 	$(PY) -m jgrasp.app.cli montage --config=experiments/$(EXP).py $(ARGS)
 
-export-yolo: $(STAMP)
+export-yolo: $(ENV)
 	$(PY) -m jgrasp.app.cli export-yolo --config=experiments/$(EXP).py $(ARGS)
 
-train: $(STAMP)
+train: $(ENV)
 	$(PY) -m jgrasp.app.cli train --config=experiments/$(EXP).py $(ARGS)
 
-eval: $(STAMP)
+eval: $(ENV)
 	$(PY) -m jgrasp.app.cli eval --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) $(ARGS)
 
-export: $(STAMP)
+export: $(ENV)
 	$(PY) -m jgrasp.app.cli export --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) $(ARGS)
 
-predict: $(STAMP)
+predict: $(ENV)
 	$(PY) -m jgrasp.app.cli predict --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) \
 		$(if $(ONNX),--onnx $(ONNX)) $(if $(INPUT),--input $(INPUT)) $(ARGS)
 
-stream: $(STAMP)
+stream: $(ENV)
 	$(PY) -m jgrasp.app.cli stream --config=experiments/$(EXP).py --source $(SOURCE) $(if $(CKPT),--ckpt $(CKPT)) \
 		$(if $(ONNX),--onnx $(ONNX)) $(ARGS)
 
-system-report: $(STAMP)
+system-report: $(ENV)
 	$(PY) -m jgrasp.app.cli system-report --config=experiments/$(EXP).py $(if $(CKPT),--ckpt $(CKPT)) \
 		$(if $(ONNX),--onnx $(ONNX)) $(ARGS)
 
-sweep: $(STAMP)
+sweep: $(ENV)
 	$(PY) -m jgrasp.app.cli sweep --sweep $(SWEEP) $(ARGS)
 
-model-info: $(STAMP)
+model-info: $(ENV)
 	$(PY) -m jgrasp.app.cli model-info --config=experiments/$(EXP).py $(ARGS)
 
-config: $(STAMP)
+config: $(ENV)
 	$(PY) -m jgrasp.app.cli config --config=experiments/$(EXP).py $(ARGS)
 
-bench-data: $(STAMP)
+bench-data: $(ENV)
 	$(PY) -m jgrasp.bench.data $(ARGS)
 
-bench-train: $(STAMP)
+bench-train: $(ENV)
 	$(PY) -m jgrasp.bench.train $(ARGS)
 
-bench-infer: $(STAMP)
+bench-infer: $(ENV)
 	$(PY) -m jgrasp.bench.infer $(ARGS)
 
-bench: $(STAMP)
+bench-profile: $(ENV)
+	$(PY) -m jgrasp.bench.profile $(ARGS)
+
+# The PyTorch twin needs torch (the `bench` extra, a CPU build from this machine's disk).
+bench-torch: $(ENV)
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q -e ".[bench]"
+	$(PY) -m jgrasp.bench.torch_step $(ARGS)
+
+bench: $(ENV)
 	$(PY) -m jgrasp.bench.run_all $(ARGS)
 
 clean:

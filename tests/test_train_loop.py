@@ -55,8 +55,9 @@ def data_root(scratch):
     return train_data.write_dataset(os.path.join(scratch, "data"), size=64)
 
 
-def tiny_config(data_root: str, workdir: str, num_workers: int = 0):
+def tiny_config(data_root: str, workdir: str, num_workers: int = 0, conv_impl: str = "xla"):
     c = tiny.get_config()
+    c.model.conv_impl = conv_impl
     c.data.num_workers = num_workers
     c.data.root = data_root
     c.workdir = workdir
@@ -130,6 +131,27 @@ def test_sigkill_then_resume_ends_bitwise_equal(
     """Killed and resumed (data read in-process or by a grain worker process) == uninterrupted."""
     reference_dir, reference = reference_run
     workdir = os.path.join(scratch, f"killed-{num_workers}")
+    _kill_at_step_4_and_resume(reference_dir, reference, data_root, cache_dir, workdir, num_workers)
+
+
+def test_onednn_convolutions_train_reproducibly_through_a_kill_and_resume(
+    reference_run, data_root, cache_dir, scratch
+):
+    """conv_impl="onednn": an uninterrupted run == a killed (other process) and resumed one."""
+    reference_dir = os.path.join(scratch, "onednn-reference")
+    reference = loop.train(tiny_config(data_root, reference_dir, conv_impl="onednn"))
+    _, xla = reference_run
+    # Same function, other kernels: close to the XLA run, but not its bits (so oneDNN ran).
+    assert params_hash(reference["state"].params) != params_hash(xla["state"].params)
+    workdir = os.path.join(scratch, "onednn-killed")
+    _kill_at_step_4_and_resume(
+        reference_dir, reference, data_root, cache_dir, workdir, 0, conv_impl="onednn"
+    )
+
+
+def _kill_at_step_4_and_resume(
+    reference_dir, reference, data_root, cache_dir, workdir, num_workers, conv_impl="xla"
+):
     # The run kills itself (and its grain workers) as it starts to save step 4: a fixed point
     # whatever the machine's speed, after the step-4 metrics are logged and step 2 is on disk.
     script = (
@@ -141,7 +163,7 @@ def test_sigkill_then_resume_ends_bitwise_equal(
         "    if step == 4: os.killpg(os.getpgrp(), signal.SIGKILL)\n"
         "    save(manager, step, *args, **kwargs)\n"
         "checkpoint.save = killing_save\n"
-        f"loop.train(tiny_config({data_root!r}, {workdir!r}, {num_workers}))"
+        f"loop.train(tiny_config({data_root!r}, {workdir!r}, {num_workers}, {conv_impl!r}))"
     )
     env = {
         **os.environ,
@@ -174,7 +196,7 @@ def test_sigkill_then_resume_ends_bitwise_equal(
     logged = [json.loads(line)["step"] for line in open(os.path.join(workdir, "metrics.jsonl"))]
     assert max(logged) == 4  # steps 3-4 were logged before the kill: the resume redoes them
 
-    resumed = loop.train(tiny_config(data_root, workdir, num_workers))
+    resumed = loop.train(tiny_config(data_root, workdir, num_workers, conv_impl))
     for step in range(killed_at, STEPS + 1, 2):  # the first step that differs, if any
         a, _ = checkpoint.load_params(
             os.path.join(reference_dir, "ckpt", str(step)), prefer_ema=False

@@ -21,8 +21,10 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 
 
-def _setup(optim=None, loss=None, mode="pmap", replicas=1, ema=None, replica_batch=False):
-    model = ts.TinyDetector()
+def _setup(
+    optim=None, loss=None, mode="pmap", replicas=1, ema=None, replica_batch=False, conv_impl="xla"
+):
+    model = ts.TinyDetector(conv_impl)
     optim = optim or ts.optim_cfg()
     loss = loss or ts.loss_cfg()
     optimizer = st.make_optimizer(optim, 10)
@@ -50,10 +52,11 @@ def _train(fn, parallel, state, batches, key):
     return parallel.get_state(state), metrics
 
 
-def test_two_device_pmap_and_shard_map_give_the_same_update_as_one_device():
+@pytest.mark.parametrize("conv_impl", ["xla", "onednn"])
+def test_two_device_pmap_and_shard_map_give_the_same_update_as_one_device(conv_impl):
     env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
     out = subprocess.run(
-        [sys.executable, os.path.join(HERE, "helpers", "train_two_devices.py")],
+        [sys.executable, os.path.join(HERE, "helpers", "train_two_devices.py"), conv_impl],
         env=env,
         cwd=ROOT,
         capture_output=True,
@@ -72,7 +75,8 @@ def test_two_device_pmap_and_shard_map_give_the_same_update_as_one_device():
     assert r["steps"] == [2, 2]
 
 
-def test_vmapped_replicas_equal_the_same_configs_trained_alone():
+@pytest.mark.parametrize("conv_impl", ["xla", "onednn"])
+def test_vmapped_replicas_equal_the_same_configs_trained_alone(conv_impl):
     hparams = [
         {"lr": 1e-2, "box_weight": 0.5},
         {"lr": 3e-3, "box_weight": 2.0},
@@ -80,7 +84,7 @@ def test_vmapped_replicas_equal_the_same_configs_trained_alone():
     ]
     seeds = [0, 1, 2]
     batches = [ts.batch(i) for i in range(3)]
-    model, optimizer, parallel, fn, loss = _setup(replicas=len(hparams))
+    model, optimizer, parallel, fn, loss = _setup(replicas=len(hparams), conv_impl=conv_impl)
     stacked_hp = {k: jnp.asarray([h[k] for h in hparams], jnp.float32) for k in hparams[0]}
     init_keys = jnp.stack([jax.random.key_data(jax.random.key(s)) for s in seeds])
     init_keys = jax.random.wrap_key_data(init_keys)
@@ -94,7 +98,7 @@ def test_vmapped_replicas_equal_the_same_configs_trained_alone():
     )
     together, _ = _train(fn, parallel, jax.device_get(together), batches, train_keys)
 
-    _, _, parallel1, fn1, _ = _setup()
+    _, _, parallel1, fn1, _ = _setup(conv_impl=conv_impl)
     for r, (h, s) in enumerate(zip(hparams, seeds, strict=True)):
         alone = st.create_train_state(
             model, optimizer, jax.random.key(s), (ts.SIZE, ts.SIZE, 3), loss, ema=False, hparams=h
@@ -110,12 +114,15 @@ def test_vmapped_replicas_equal_the_same_configs_trained_alone():
     assert np.max(np.abs(k0[0] - k0[1])) > 1e-4
 
 
+@pytest.mark.parametrize("conv_impl", ["xla", "onednn"])
 @pytest.mark.parametrize("mode", ["pmap", "shard_map"])
-def test_replica_batches_train_each_replica_on_its_own_data(mode):
+def test_replica_batches_train_each_replica_on_its_own_data(mode, conv_impl):
     """``replica_batch``: batches ``[R, B, ...]``, replica r steps on its own slice, as if alone."""
     streams = [[ts.batch(i) for i in (0, 1)], [ts.batch(i) for i in (5, 6)]]
     stacked = [jax.tree.map(lambda *x: np.stack(x), a, b) for a, b in zip(*streams, strict=True)]
-    model, optimizer, parallel, fn, loss = _setup(mode=mode, replicas=2, replica_batch=True)
+    model, optimizer, parallel, fn, loss = _setup(
+        mode=mode, replicas=2, replica_batch=True, conv_impl=conv_impl
+    )
     init = jax.device_get(
         st.create_train_state(
             model, optimizer, jax.random.key(0), (ts.SIZE, ts.SIZE, 3), loss, ema=False
@@ -124,7 +131,7 @@ def test_replica_batches_train_each_replica_on_its_own_data(mode):
     together = jax.tree.map(lambda x: np.stack([x, x]), init)  # same start: only the data differ
     keys = jax.random.wrap_key_data(jnp.stack([jax.random.key_data(jax.random.key(7))] * 2))
     together, _ = _train(fn, parallel, together, stacked, keys)
-    _, _, parallel1, fn1, _ = _setup(mode=mode)
+    _, _, parallel1, fn1, _ = _setup(mode=mode, conv_impl=conv_impl)
     for r, batches in enumerate(streams):
         alone, _ = _train(fn1, parallel1, init, batches, jax.random.key(7))
         pairs = zip(jax.tree.leaves(alone.params), jax.tree.leaves(together.params), strict=True)

@@ -42,7 +42,8 @@ def to_onnx(run: trained.TrainedRun):
     # everything else this module imports, and only the export itself needs it.
     import jax2onnx
 
-    model, params, c = run.model, run.params, run.contract
+    # ONNX has no oneDNN custom call: the exported graph is traced with XLA's convolutions.
+    model, params, c = run.model.clone(conv_impl="xla"), run.params, run.contract
 
     def forward(images):
         return model.apply({"params": params}, images)[0]

@@ -7,6 +7,8 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
+from jgrasp.ops.conv import conv_general_dilated
+
 Dtype = Any
 
 
@@ -46,6 +48,7 @@ class SpatialAttention(nn.Module):
 
     kernel: int = 7
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
 
     @nn.compact
     def __call__(self, x):
@@ -58,6 +61,7 @@ class SpatialAttention(nn.Module):
             (self.kernel, self.kernel),
             padding=((pad, pad), (pad, pad)),
             dtype=self.dtype,
+            conv_general_dilated=conv_general_dilated(self.conv_impl),
             name="conv",
         )(pooled)[..., 0]
         logits = logits.astype(jnp.float32)

@@ -19,6 +19,8 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from jgrasp.model.layers import ConvNormAct, norm_groups
+from jgrasp.model.norm import GroupNorm
+from jgrasp.ops.conv import conv_general_dilated
 
 Dtype = Any
 
@@ -30,11 +32,26 @@ class Bottleneck(nn.Module):
     shortcut: bool = True
     groups: int = 16
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
 
     @nn.compact
     def __call__(self, x):
-        y = ConvNormAct(self.features, 1, groups=self.groups, dtype=self.dtype, name="cv1")(x)
-        y = ConvNormAct(self.features, 3, groups=self.groups, dtype=self.dtype, name="cv2")(y)
+        y = ConvNormAct(
+            self.features,
+            1,
+            groups=self.groups,
+            dtype=self.dtype,
+            conv_impl=self.conv_impl,
+            name="cv1",
+        )(x)
+        y = ConvNormAct(
+            self.features,
+            3,
+            groups=self.groups,
+            dtype=self.dtype,
+            conv_impl=self.conv_impl,
+            name="cv2",
+        )(y)
         return x + y if self.shortcut and x.shape[-1] == self.features else y
 
 
@@ -46,6 +63,7 @@ class C3(nn.Module):
     shortcut: bool = True
     groups: int = 16
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
 
     @nn.compact
     def __call__(self, x):
@@ -58,14 +76,27 @@ class C3(nn.Module):
             1,
             groups=2 * norm_groups(hidden, self.groups),
             dtype=self.dtype,
+            conv_impl=self.conv_impl,
             name="cv12",
         )(x)
         a, b = ab[..., :hidden], ab[..., hidden:]
         for i in range(self.depth):
-            a = Bottleneck(hidden, self.shortcut, self.groups, self.dtype, name=f"m{i}")(a)
-        return ConvNormAct(self.features, 1, groups=self.groups, dtype=self.dtype, name="cv3")(
-            jnp.concatenate([a, b], axis=-1)
-        )
+            a = Bottleneck(
+                hidden,
+                self.shortcut,
+                self.groups,
+                self.dtype,
+                self.conv_impl,
+                name=f"m{i}",
+            )(a)
+        return ConvNormAct(
+            self.features,
+            1,
+            groups=self.groups,
+            dtype=self.dtype,
+            conv_impl=self.conv_impl,
+            name="cv3",
+        )(jnp.concatenate([a, b], axis=-1))
 
 
 class SPPF(nn.Module):
@@ -74,20 +105,28 @@ class SPPF(nn.Module):
     features: int
     groups: int = 16
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
 
     @nn.compact
     def __call__(self, x):
         hidden = x.shape[-1] // 2
-        x = ConvNormAct(hidden, 1, groups=self.groups, dtype=self.dtype, name="cv1")(x)
+        x = ConvNormAct(
+            hidden, 1, groups=self.groups, dtype=self.dtype, conv_impl=self.conv_impl, name="cv1"
+        )(x)
         pools = [x]
         for _ in range(3):
             # Keyword window_shape: jax2onnx's max_pool plugin accepts only that form.
             pools.append(
                 nn.max_pool(pools[-1], window_shape=(5, 5), strides=(1, 1), padding="SAME")
             )
-        return ConvNormAct(self.features, 1, groups=self.groups, dtype=self.dtype, name="cv2")(
-            jnp.concatenate(pools, axis=-1)
-        )
+        return ConvNormAct(
+            self.features,
+            1,
+            groups=self.groups,
+            dtype=self.dtype,
+            conv_impl=self.conv_impl,
+            name="cv2",
+        )(jnp.concatenate(pools, axis=-1))
 
 
 class CSPBackbone(nn.Module):
@@ -102,10 +141,11 @@ class CSPBackbone(nn.Module):
     depths: Sequence[int]
     groups: int = 16
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
 
     @nn.compact
     def __call__(self, x):
-        kw = dict(groups=self.groups, dtype=self.dtype)
+        kw = dict(groups=self.groups, dtype=self.dtype, conv_impl=self.conv_impl)
         # 6x6 stride-2 stem, padding 2: S -> S/2 exactly.
         x = nn.Conv(
             self.widths[0],
@@ -114,15 +154,12 @@ class CSPBackbone(nn.Module):
             padding=((2, 2), (2, 2)),
             use_bias=False,
             dtype=self.dtype,
+            conv_general_dilated=conv_general_dilated(self.conv_impl),
             name="stem_conv",
         )(x)
-        x = nn.silu(
-            nn.GroupNorm(
-                num_groups=norm_groups(self.widths[0], self.groups),
-                dtype=self.dtype,
-                name="stem_norm",
-            )(x)
-        )
+        x = GroupNorm(
+            norm_groups(self.widths[0], self.groups), act=True, dtype=self.dtype, name="stem_norm"
+        )(x)
         outputs = []
         for stage, (width, depth) in enumerate(zip(self.widths[1:], self.depths, strict=True)):
             x = ConvNormAct(width, 3, stride=2, name=f"down{stage}", **kw)(x)

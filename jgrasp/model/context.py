@@ -16,6 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jgrasp.ops.conv import conv_general_dilated
+
 Dtype = Any
 
 
@@ -82,12 +84,20 @@ class ContextCompensation(nn.Module):
     beta_init: float = 1.0
     residual: bool = True
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
 
     @nn.compact
     def __call__(self, x):
         d = max(x.shape[-1] // self.key_reduction, self.min_key_dim)
         # Q and K as one 1x1 conv to 2d channels (query first): one conv less to compile and run.
-        qk = nn.Conv(2 * d, (1, 1), use_bias=False, dtype=self.dtype, name="query_key")(x)
+        qk = nn.Conv(
+            2 * d,
+            (1, 1),
+            use_bias=False,
+            dtype=self.dtype,
+            conv_general_dilated=conv_general_dilated(self.conv_impl),
+            name="query_key",
+        )(x)
         query, key = qk[..., :d], qk[..., d:]
         beta = self.param("beta", nn.initializers.constant(self.beta_init), (), jnp.float32)
         h = local_softmax_aggregate(query, key, x, self.window, beta)

@@ -43,6 +43,7 @@ from jgrasp.model.head import GraspHead
 from jgrasp.model.layers import make_divisible, scaled_depth
 from jgrasp.model.rotation import RotationAggregation
 from jgrasp.model.scale_coding import ScaleCoding
+from jgrasp.ops import conv
 
 Dtype = Any
 
@@ -67,6 +68,7 @@ class GraspDetector(nn.Module):
     neck_depth: int
     cfg: Any  # the model ConfigDict (switches and module hyper-parameters), read-only
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
 
     @nn.compact
     def __call__(self, images):
@@ -75,9 +77,10 @@ class GraspDetector(nn.Module):
                 f"images must be [B, S, S, C] with S a multiple of 32, got {images.shape}"
             )
         cfg, groups, dtype = self.cfg, self.cfg.norm_groups, self.dtype
+        conv = dict(conv_impl=self.conv_impl)
         x = images.astype(dtype)
         feats = CSPBackbone(
-            self.backbone_widths, self.backbone_depths, groups, dtype, name="backbone"
+            self.backbone_widths, self.backbone_depths, groups, dtype, name="backbone", **conv
         )(x)
         feats = ScaleCoding(
             self.neck_widths,
@@ -85,6 +88,7 @@ class GraspDetector(nn.Module):
             groups=groups,
             dtype=dtype,
             name="scale_coding",
+            **conv,
         )(feats)
 
         att_logits = []
@@ -96,14 +100,16 @@ class GraspDetector(nn.Module):
                 )(f)
             if cfg.spatial_attention:
                 f, logits = SpatialAttention(
-                    cfg.spatial_attention_kernel, dtype=dtype, name=f"spatial_att{level}"
+                    cfg.spatial_attention_kernel, dtype=dtype, name=f"spatial_att{level}", **conv
                 )(f)
                 att_logits.append(logits.reshape(logits.shape[0], -1))
             attended.append(f)
         feats = tuple(attended)
 
         if cfg.weighted_fusion:
-            feats = WeightedFusion(cfg.fusion_downsample, groups, dtype, name="fusion")(feats)
+            feats = WeightedFusion(cfg.fusion_downsample, groups, dtype, name="fusion", **conv)(
+                feats
+            )
 
         raws = []
         for level, f in enumerate(feats):
@@ -114,6 +120,7 @@ class GraspDetector(nn.Module):
                 groups=groups,
                 dtype=dtype,
                 name=f"neck{level}",
+                **conv,
             )(f)
             if cfg.gradient_enhance:
                 f = GradientEnhance(cfg.gradient_gamma_init, name=f"enhance{level}")(f)
@@ -125,6 +132,7 @@ class GraspDetector(nn.Module):
                     residual=cfg.context_residual,
                     dtype=dtype,
                     name=f"context{level}",
+                    **conv,
                 )(f)
             if cfg.rotation_aggregation:
                 f = RotationAggregation(
@@ -135,6 +143,7 @@ class GraspDetector(nn.Module):
                     groups,
                     dtype,
                     name=f"rotation{level}",
+                    **conv,
                 )(f)
             raws.append(
                 GraspHead(
@@ -143,6 +152,7 @@ class GraspDetector(nn.Module):
                     cfg.head_log_size_init,
                     dtype,
                     name=f"head{level}",
+                    **conv,
                 )(f)
             )
 
@@ -155,7 +165,7 @@ class GraspDetector(nn.Module):
         return raw, aux
 
 
-def build_model(model_cfg, num_classes: int) -> GraspDetector:
+def build_model(model_cfg, num_classes: int, conv_impl: str | None = None) -> GraspDetector:
     """The detector for ``config.model`` and ``num_classes`` (input channels are inferred at init).
 
     Usage::
@@ -163,6 +173,10 @@ def build_model(model_cfg, num_classes: int) -> GraspDetector:
         model = build_model(config.model, config.data.num_classes)
         params = model.init(key, images)["params"]
         raw, aux = model.apply({"params": params}, images)
+
+    ``conv_impl`` overrides ``config.model.conv_impl`` (export traces ``"xla"``);
+    ``"auto"`` is resolved here (:func:`jgrasp.ops.conv.resolve`), so the module
+    holds ``"xla"`` or ``"onednn"``.
     """
     if num_classes < 1:
         raise ValueError(f"num_classes must be >= 1, got {num_classes}")
@@ -180,6 +194,7 @@ def build_model(model_cfg, num_classes: int) -> GraspDetector:
         # Immutable copy: linen module attributes must not change after construction.
         cfg=ml_collections.FrozenConfigDict(model_cfg),
         dtype=_DTYPES[model_cfg.compute_dtype],
+        conv_impl=conv.resolve(conv_impl or model_cfg.conv_impl),
     )
 
 

@@ -38,6 +38,7 @@ class WeightedFusion(nn.Module):
     downsample: str = "avg_pool"
     groups: int = 16
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
 
     def fusion_weights(self, level: int, count: int):
         """Softmax of the learned ``α_l`` [count] (float32)."""
@@ -63,7 +64,7 @@ class WeightedFusion(nn.Module):
             for i, k in enumerate(ks):
                 weight = weights[i]
                 src = features[k]
-                kw = dict(groups=self.groups, dtype=self.dtype)
+                kw = dict(groups=self.groups, dtype=self.dtype, conv_impl=self.conv_impl)
                 if k == level:
                     aligned = src
                 elif k > level:  # coarser: align channels, then upsample

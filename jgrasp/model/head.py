@@ -28,6 +28,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from jgrasp.core import grid
+from jgrasp.ops.conv import conv_general_dilated
 
 Dtype = Any
 
@@ -54,6 +55,7 @@ class GraspHead(nn.Module):
     obj_prior: float = 0.01
     log_size_init: float = math.log(4.0)
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
 
     @nn.compact
     def __call__(self, x):
@@ -62,6 +64,7 @@ class GraspHead(nn.Module):
             grid.num_channels(self.num_classes),
             (1, 1),
             dtype=self.dtype,
+            conv_general_dilated=conv_general_dilated(self.conv_impl),
             kernel_init=nn.initializers.normal(0.01),
             bias_init=lambda *_: bias,
             name="pred",

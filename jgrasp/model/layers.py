@@ -8,6 +8,9 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
+from jgrasp.model.norm import GroupNorm
+from jgrasp.ops.conv import conv_general_dilated
+
 Dtype = Any
 
 
@@ -39,6 +42,7 @@ class ConvNormAct(nn.Module):
     groups: int = 16
     act: bool = True
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
 
     @nn.compact
     def __call__(self, x):
@@ -50,12 +54,12 @@ class ConvNormAct(nn.Module):
             padding=((pad, pad), (pad, pad)),
             use_bias=False,
             dtype=self.dtype,
+            conv_general_dilated=conv_general_dilated(self.conv_impl),
             name="conv",
         )(x)
-        x = nn.GroupNorm(
-            num_groups=norm_groups(self.features, self.groups), dtype=self.dtype, name="norm"
+        return GroupNorm(
+            norm_groups(self.features, self.groups), act=self.act, dtype=self.dtype, name="norm"
         )(x)
-        return nn.silu(x) if self.act else x
 
 
 def upsample_nearest(x, factor: int):

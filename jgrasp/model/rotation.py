@@ -26,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jgrasp.model.layers import norm_groups
+from jgrasp.model.norm import GroupNorm
+from jgrasp.ops.conv import conv2d, conv_general_dilated
 
 Dtype = Any
 
@@ -76,18 +78,12 @@ def rotate_kernels(kernel, orientations: int):
     return jnp.einsum("kpq,qio->kpio", bank, flat).reshape(orientations, *kernel.shape)
 
 
-def _conv(x, kernel):
+def _conv(x, kernel, conv_impl: str):
     pad = kernel.shape[0] // 2
-    return jax.lax.conv_general_dilated(
-        x,
-        kernel.astype(x.dtype),
-        (1, 1),
-        ((pad, pad), (pad, pad)),
-        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-    )
+    return conv2d(x, kernel.astype(x.dtype), (1, 1), ((pad, pad), (pad, pad)), conv_impl)
 
 
-def rotation_conv_folded(x, kernel, omega):
+def rotation_conv_folded(x, kernel, omega, conv_impl: str = "xla"):
     """``conv(x, Σ_k ω_k R_k W)``: ``x [B, H, W, Cin]``, ``omega [K]`` -> ``[B, H, W, Cout]``.
 
     The resampling matrices are mixed first (``Σ_k ω_k M_k``, ``[k², k²]``), so
@@ -97,16 +93,16 @@ def rotation_conv_folded(x, kernel, omega):
     bank = jnp.asarray(rotation_bank(k, omega.shape[0]), kernel.dtype)
     mixed = jnp.einsum("k,kpq->pq", omega.astype(kernel.dtype), bank)
     flat = kernel.reshape(k * k, *kernel.shape[2:])
-    return _conv(x, jnp.einsum("pq,qio->pio", mixed, flat).reshape(kernel.shape))
+    return _conv(x, jnp.einsum("pq,qio->pio", mixed, flat).reshape(kernel.shape), conv_impl)
 
 
-def rotation_conv_explicit(x, kernel, omega):
+def rotation_conv_explicit(x, kernel, omega, conv_impl: str = "xla"):
     """``Σ_k ω_k conv(x, R_k W)``; ``omega`` is ``[K]`` or per location ``[B, H, W, K]``."""
     rotated = rotate_kernels(kernel, omega.shape[-1])
     out = 0.0
     for k in range(rotated.shape[0]):
         w = omega[k] if omega.ndim == 1 else omega[..., k : k + 1]
-        out = out + w.astype(x.dtype) * _conv(x, rotated[k])
+        out = out + w.astype(x.dtype) * _conv(x, rotated[k], conv_impl)
     return out
 
 
@@ -124,6 +120,7 @@ class RotationAggregation(nn.Module):
     fold: bool = True
     groups: int = 16
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
 
     @nn.compact
     def __call__(self, x):
@@ -140,16 +137,22 @@ class RotationAggregation(nn.Module):
             )
             omega = jax.nn.softmax(logits)
             conv = rotation_conv_folded if self.fold else rotation_conv_explicit
-            r = conv(x, kernel, omega)
+            r = conv(x, kernel, omega, self.conv_impl)
         elif self.weights == "spatial":
-            logits = nn.Conv(self.orientations, (1, 1), dtype=self.dtype, name="omega")(x)
+            logits = nn.Conv(
+                self.orientations,
+                (1, 1),
+                dtype=self.dtype,
+                conv_general_dilated=conv_general_dilated(self.conv_impl),
+                name="omega",
+            )(x)
             omega = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
-            r = rotation_conv_explicit(x, kernel, omega)
+            r = rotation_conv_explicit(x, kernel, omega, self.conv_impl)
         else:
             raise ValueError(
                 f"model.rotation_weights must be 'global' or 'spatial', got {self.weights!r}"
             )
-        r = nn.GroupNorm(
-            num_groups=norm_groups(channels, self.groups), dtype=self.dtype, name="norm"
-        )(r)
-        return x + nn.silu(r)
+        r = GroupNorm(norm_groups(channels, self.groups), act=True, dtype=self.dtype, name="norm")(
+            r
+        )
+        return x + r

@@ -20,6 +20,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from jgrasp.model.layers import ConvNormAct, upsample_nearest
+from jgrasp.ops.conv import conv_general_dilated
 
 Dtype = Any
 
@@ -31,16 +32,29 @@ class ScaleCoding(nn.Module):
     lateral: bool = True
     groups: int = 16
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
 
     @nn.compact
     def __call__(self, features):
         outputs = []
         for level, (x, width) in enumerate(zip(features, self.widths, strict=True)):
-            f = ConvNormAct(width, 3, groups=self.groups, dtype=self.dtype, name=f"proj{level}")(x)
+            f = ConvNormAct(
+                width,
+                3,
+                groups=self.groups,
+                dtype=self.dtype,
+                conv_impl=self.conv_impl,
+                name=f"proj{level}",
+            )(x)
             if self.lateral and level + 1 < len(features):
                 coarser = features[level + 1]
                 up = nn.Conv(
-                    width, (1, 1), use_bias=False, dtype=self.dtype, name=f"lateral{level}"
+                    width,
+                    (1, 1),
+                    use_bias=False,
+                    dtype=self.dtype,
+                    conv_general_dilated=conv_general_dilated(self.conv_impl),
+                    name=f"lateral{level}",
                 )(coarser)
                 f = f + upsample_nearest(up, x.shape[1] // coarser.shape[1])
             outputs.append(f)

@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 
 import matplotlib
 import ml_collections
@@ -51,6 +50,7 @@ from data_pipeline.synth import fingerprint
 from data_pipeline.vocabulary import SCENARIOS
 from jgrasp.export import predict as predict_lib
 from jgrasp.export.onnx_export import MODEL_FILE
+from jgrasp.ops import cpu
 from jgrasp.system import oracle as oracle_lib
 from jgrasp.system import runner, sources
 from jgrasp.system.stream import system_config_of
@@ -71,18 +71,6 @@ ABLATIONS = (
     ("no consistency check", {"use_check": False}),
     ("no feedback", {"use_feedback": False}),
 )
-
-
-def cpu_name() -> str:
-    """The CPU model (``/proc/cpuinfo``), else ``platform.processor()``."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _cell_cfg(cfg: ml_collections.ConfigDict, scenario: str, **stream) -> ml_collections.ConfigDict:
@@ -281,7 +269,7 @@ def system_report_for_config(
         "experiment": config.get("name", ""),
         "seed": seed,
         "first_scene": first,
-        "cpu": cpu_name(),
+        "cpu": cpu.model_name(),
         "primary_backend": primary_name,
         "table5_ms": t5,
         "table6": t6,

@@ -22,8 +22,8 @@ from jgrasp.train import step as sp  # noqa: E402
 from jgrasp.train.layout import ParamLayout  # noqa: E402
 
 
-def run(mode: str, devices, steps: int = 2):
-    model = ts.TinyDetector()
+def run(mode: str, devices, conv_impl: str, steps: int = 2):
+    model = ts.TinyDetector(conv_impl)
     optimizer = st.make_optimizer(ts.optim_cfg(), 10)
     forward = sp.make_loss_fn(
         model, ts.tiny_loss, ts.loss_cfg(), ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3))
@@ -54,9 +54,10 @@ def max_diff(a, b) -> float:
 
 if __name__ == "__main__":
     assert jax.device_count() == 2, jax.devices()
-    one, norms_one = run("pmap", jax.devices()[:1])
-    pm, norms_pm = run("pmap", jax.devices())
-    sm, norms_sm = run("shard_map", jax.devices())
+    impl = sys.argv[1] if len(sys.argv) > 1 else "xla"
+    one, norms_one = run("pmap", jax.devices()[:1], impl)
+    pm, norms_pm = run("pmap", jax.devices(), impl)
+    sm, norms_sm = run("shard_map", jax.devices(), impl)
     print(
         json.dumps(
             {

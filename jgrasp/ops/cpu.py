@@ -1,0 +1,71 @@
+"""What this CPU is and which vector units it has (Linux ``/proc/cpuinfo``).
+
+Printed next to every benchmark figure, and read by ``conv_impl="auto"`` and
+``compute_dtype="auto"``-style choices: a kernel that pays on one machine of a
+kind can lose on the next.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import platform
+
+# The flags that decide which kernels pay here: AVX2 / AVX-512 for float32,
+# avx512_bf16 and AMX for bfloat16.
+FLAGS = (
+    "avx2",
+    "fma",
+    "avx512f",
+    "avx512bw",
+    "avx512vl",
+    "avx512_vnni",
+    "avx512_bf16",
+    "avx512_fp16",
+    "amx_tile",
+    "amx_bf16",
+    "amx_int8",
+)
+
+
+@functools.cache
+def _cpuinfo() -> tuple[str, frozenset[str]]:
+    model, flags = "", frozenset()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name") and not model:
+                    model = line.split(":", 1)[1].strip()
+                elif line.startswith("flags") and not flags:
+                    flags = frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return model or platform.processor() or "unknown CPU", flags
+
+
+def model_name() -> str:
+    """The CPU model, e.g. ``"Intel(R) Xeon(R) Processor"``."""
+    return _cpuinfo()[0]
+
+
+def has(flag: str) -> bool:
+    """Whether ``/proc/cpuinfo`` lists ``flag`` (False where it cannot be read)."""
+    return flag in _cpuinfo()[1]
+
+
+def describe() -> dict:
+    """``{"model", "flags" (those of FLAGS present), "cores"}`` for benchmark records."""
+    return {
+        "model": model_name(),
+        "flags": [f for f in FLAGS if has(f)],
+        "cores": os.cpu_count(),
+    }
+
+
+def has_bf16_units() -> bool:
+    """AMX or AVX-512 BF16: where bfloat16 convolutions beat float32 ones."""
+    return has("amx_bf16") or has("avx512_bf16")
+
+
+def has_avx512() -> bool:
+    return has("avx512f")

@@ -1,0 +1,201 @@
+"""oneDNN 2-D convolution as a JAX function: ``jit``, ``grad``, ``vmap``, ``pmap``.
+
+:func:`conv` is differentiable through ``jax.custom_vjp`` (backward-data and
+backward-weights are oneDNN primitives too). Each of the three FFI ops has a
+``custom_vmap`` rule that folds a mapped axis into oneDNN's own dimensions,
+never a loop: a mapped input alone joins the batch, mapped weights (the
+sweep's per-replica parameters) become ``R x groups`` groups of one grouped
+convolution.
+
+Layouts are XLA's: ``x [N, H, W, C]``, ``w [KH, KW, C / groups, O]``,
+``y [N, OH, OW, O]``; float32 or bfloat16, accumulated in float32, the output
+in the inputs' dtype.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from jgrasp.ops.onednn import library
+
+
+@dataclasses.dataclass(frozen=True)
+class Geometry:
+    """A convolution's static settings (XLA conventions; dilation 1 = dense)."""
+
+    strides: tuple[int, int] = (1, 1)
+    padding: tuple[tuple[int, int], tuple[int, int]] = ((0, 0), (0, 0))
+    dilation: tuple[int, int] = (1, 1)
+    groups: int = 1
+
+    def attrs(self) -> dict:
+        (pt, pb), (pl, pr) = self.padding
+        values = dict(
+            sh=self.strides[0],
+            sw=self.strides[1],
+            pt=pt,
+            pb=pb,
+            pl=pl,
+            pr=pr,
+            dh=self.dilation[0],
+            dw=self.dilation[1],
+            groups=self.groups,
+        )
+        return {k: np.int64(v) for k, v in values.items()}
+
+    def out_hw(self, hw: tuple[int, int], khw: tuple[int, int]) -> tuple[int, int]:
+        return tuple(
+            (n + lo + hi - ((k - 1) * d + 1)) // s + 1
+            for n, k, s, (lo, hi), d in zip(
+                hw, khw, self.strides, self.padding, self.dilation, strict=True
+            )
+        )
+
+    def regrouped(self, factor: int) -> Geometry:
+        return dataclasses.replace(self, groups=self.groups * factor)
+
+
+def same_varying(a, b):
+    """``a``, ``b`` cast to the union of their ``shard_map`` varying axes (unchanged outside).
+
+    An FFI result carries no such type of its own: :func:`_call` gives it its
+    operands', so they must agree. Done outside :func:`conv`'s ``custom_vjp``,
+    JAX transposes the cast into the ``psum`` a replicated kernel's gradient needs.
+    """
+    va, vb = jax.typeof(a).manual_axis_type.varying, jax.typeof(b).manual_axis_type.varying
+    if va - vb:
+        b = jax.lax.pcast(b, tuple(sorted(va - vb)), to="varying")
+    if vb - va:
+        a = jax.lax.pcast(a, tuple(sorted(vb - va)), to="varying")
+    return a, b
+
+
+def _call(kind: str, shape: tuple[int, ...], a, b, geo: Geometry):
+    library.registered()
+    mat = jax.typeof(a).manual_axis_type
+    if mat.varying != jax.typeof(b).manual_axis_type.varying:
+        raise ValueError(f"oneDNN {kind}: operands vary over different shard_map axes")
+    if mat.empty:
+        out = jax.ShapeDtypeStruct(shape, a.dtype)
+    else:  # inside shard_map: the result varies as its operands do
+        sharding = NamedSharding(jax.typeof(a).sharding.mesh, PartitionSpec())
+        out = jax.ShapeDtypeStruct(shape, a.dtype, sharding=sharding, manual_axis_type=mat)
+    return jax.ffi.ffi_call(library.TARGETS[kind][0], out)(a, b, **geo.attrs())
+
+
+# The replica axis R of a vmapped operand, folded into channels (replica-major), and back.
+def _broadcast(a, batched: bool, size: int):
+    return a if batched else jnp.broadcast_to(a, (size, *a.shape))
+
+
+def _fold_channels(a):
+    """``[R, N, H, W, C] -> [N, H, W, R·C]``."""
+    r, n, h, w, c = a.shape
+    return jnp.moveaxis(a, 0, 3).reshape(n, h, w, r * c)
+
+
+def _unfold_channels(a, r: int):
+    """``[N, H, W, R·C] -> [R, N, H, W, C]``."""
+    n, h, w, rc = a.shape
+    return jnp.moveaxis(a.reshape(n, h, w, r, rc // r), 3, 0)
+
+
+def _fold_out(w):
+    """``[R, KH, KW, I, O] -> [KH, KW, I, R·O]``."""
+    r, kh, kw, i, o = w.shape
+    return jnp.moveaxis(w, 0, 3).reshape(kh, kw, i, r * o)
+
+
+def _unfold_out(w, r: int):
+    kh, kw, i, ro = w.shape
+    return jnp.moveaxis(w.reshape(kh, kw, i, r, ro // r), 3, 0)
+
+
+def _fold_batch(a):
+    return a.reshape(-1, *a.shape[2:])
+
+
+def forward(x, w, geo: Geometry):
+    """``y [N, OH, OW, O] = conv(x [N, H, W, C], w [KH, KW, C/G, O])``."""
+
+    @jax.custom_batching.custom_vmap
+    def op(x, w):
+        oh, ow = geo.out_hw(x.shape[1:3], w.shape[:2])
+        return _call("fwd", (x.shape[0], oh, ow, w.shape[3]), x, w, geo)
+
+    @op.def_vmap
+    def rule(size, in_batched, x, w):
+        xb, wb = in_batched
+        if xb and not wb:
+            y = forward(_fold_batch(x), w, geo)
+            return y.reshape(size, -1, *y.shape[1:]), True
+        x, w = _broadcast(x, xb, size), _broadcast(w, wb, size)
+        y = forward(_fold_channels(x), _fold_out(w), geo.regrouped(size))
+        return _unfold_channels(y, size), True
+
+    return op(x, w)
+
+
+def backward_data(dy, w, geo: Geometry, in_hw: tuple[int, int]):
+    """``dx [N, H, W, C]`` of :func:`forward` from ``dy [N, OH, OW, O]``; ``in_hw = (H, W)``."""
+
+    @jax.custom_batching.custom_vmap
+    def op(dy, w):
+        c = w.shape[2] * geo.groups
+        return _call("bwd_data", (dy.shape[0], *in_hw, c), dy, w, geo)
+
+    @op.def_vmap
+    def rule(size, in_batched, dy, w):
+        db, wb = in_batched
+        if db and not wb:
+            dx = backward_data(_fold_batch(dy), w, geo, in_hw)
+            return dx.reshape(size, -1, *dx.shape[1:]), True
+        dy, w = _broadcast(dy, db, size), _broadcast(w, wb, size)
+        dx = backward_data(_fold_channels(dy), _fold_out(w), geo.regrouped(size), in_hw)
+        return _unfold_channels(dx, size), True
+
+    return op(dy, w)
+
+
+def backward_weights(x, dy, geo: Geometry, kernel_hw: tuple[int, int]):
+    """``dw [KH, KW, C/G, O]`` of :func:`forward` from ``x`` and ``dy``; ``kernel_hw = (KH, KW)``"""
+
+    @jax.custom_batching.custom_vmap
+    def op(x, dy):
+        shape = (*kernel_hw, x.shape[3] // geo.groups, dy.shape[3])
+        return _call("bwd_weights", shape, x, dy, geo)
+
+    @op.def_vmap
+    def rule(size, in_batched, x, dy):
+        x, dy = _broadcast(x, in_batched[0], size), _broadcast(dy, in_batched[1], size)
+        dw = backward_weights(_fold_channels(x), _fold_channels(dy), geo.regrouped(size), kernel_hw)
+        return _unfold_out(dw, size), True
+
+    return op(x, dy)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def conv(x, w, geo: Geometry):
+    """Differentiable oneDNN convolution; ``x`` and ``w`` share a dtype (float32 or bfloat16)."""
+    return forward(x, w, geo)
+
+
+def _conv_fwd(x, w, geo):
+    return forward(x, w, geo), (x, w)
+
+
+def _conv_bwd(geo, residuals, dy):
+    x, w = residuals
+    dy = dy.astype(x.dtype)
+    dx = backward_data(dy, w, geo, x.shape[1:3])
+    dw = backward_weights(x, dy, geo, w.shape[:2])
+    return dx, dw
+
+
+conv.defvjp(_conv_fwd, _conv_bwd)
