@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import tempfile
 import time
 
@@ -46,35 +45,10 @@ from jgrasp.export import onnx_export, trained
 from jgrasp.export.predictor import JaxBackend, OnnxBackend, Predictor
 from jgrasp.model import config as model_config
 from jgrasp.model import detector
+from jgrasp.ops import cpu as cpu_info
 
-_FLAGS = (
-    "avx2",
-    "fma",
-    "avx512f",
-    "avx512_vnni",
-    "avx512_bf16",
-    "avx512_fp16",
-    "amx_tile",
-    "amx_bf16",
-    "amx_int8",
-)
 STAGES = ("pre", "infer", "post", "total")
 BACKENDS = {"jax": "JAX jit", "onnxruntime": "ONNX Runtime"}
-
-
-def cpu_description() -> dict:
-    """CPU model name and which of the SIMD flags that matter here it has (Linux /proc/cpuinfo)."""
-    model, flags = platform.processor() or "unknown", set()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name") and model in ("unknown", "", "x86_64"):
-                    model = line.split(":", 1)[1].strip()
-                elif line.startswith("flags") and not flags:
-                    flags = set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return {"model": model, "flags": [f for f in _FLAGS if f in flags], "cores": os.cpu_count()}
 
 
 def bench_config(variant: str, size: int) -> ml_collections.ConfigDict:
@@ -260,7 +234,7 @@ def main() -> None:
     parser.add_argument("--out", default="runs/bench/infer.json")
     args = parser.parse_args()
 
-    cpu = cpu_description()
+    cpu = cpu_info.describe()
     threads = {
         "onnxruntime_intra_op": args.threads,
         "onnxruntime_spinning": args.ort_spin,

@@ -5,10 +5,21 @@ from __future__ import annotations
 import json
 import os
 
+from jgrasp.ops import cpu
+from jgrasp.ops.onednn import library
+
 
 def start(**fields) -> dict:
-    """A results dict stamped with the CPU count and the load average (1, 5, 15 min) at start."""
-    return {"load_avg": os.getloadavg(), "cpu_count": os.cpu_count(), **fields}
+    """A results dict stamped with the CPU (model, vector flags), the oneDNN ISA where the
+    library is built, and the load average (1, 5, 15 min) at start; prints the CPU line."""
+    machine = cpu.describe()
+    reason = library.unavailable_reason()
+    machine["onednn"] = library.effective_isa() if reason is None else f"unavailable: {reason}"
+    print(
+        f"CPU: {machine['model']}, {machine['cores']} cores, flags {' '.join(machine['flags'])}; "
+        f"oneDNN {machine['onednn']}"
+    )
+    return {"load_avg": os.getloadavg(), "cpu_count": os.cpu_count(), "cpu": machine, **fields}
 
 
 def finish(results: dict, out: str) -> dict:

@@ -219,6 +219,10 @@ def seeds_vmapped_vs_sequential(
     }
 
 
+def _impl_suffix(impl: str) -> str:
+    return "" if impl == "xla" else f"_{impl}"
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -248,6 +252,13 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--only", choices=("compile", "throughput", "cache", "seeds"), action="append"
     )
+    parser.add_argument(
+        "--conv-impl",
+        nargs="+",
+        choices=("xla", "onednn"),
+        default=["xla", "onednn"],
+        help="convolution kernels of the throughput runs (config.model.conv_impl), side by side",
+    )
     parser.add_argument("--out", default="runs/bench/train.json")
     args = parser.parse_args(argv)
     only = set(args.only or ("compile", "throughput", "cache", "seeds"))
@@ -276,23 +287,36 @@ def main(argv=None) -> dict:
             [("n", args.crop, "_crop")] if args.crop else []
         )
         for variant, size, suffix in shapes:
-            for fast in (False, True):
-                r = throughput(
-                    bench_config(variant, size, args.batch, 1000, fast_compile=fast), args.steps
+            for impl in args.conv_impl:
+                for fast in (False, True):
+                    c = bench_config(variant, size, args.batch, 1000, fast_compile=fast)
+                    c.model.conv_impl = impl
+                    r = throughput(c, args.steps)
+                    name = f"{variant}@{size}{suffix}{_impl_suffix(impl)}{'_fast' if fast else ''}"
+                    results[name] = r
+                    what = f"{variant} on {size}px crops" if suffix else f"{variant} @ {size}px"
+                    compile_mode = ", fast_compile" if fast else ""
+                    print(
+                        f"{what}, batch {args.batch}, conv {impl}{compile_mode}: lower "
+                        f"{r['lower_s']:.1f} s, compile {r['compile_s']:.1f} s, "
+                        f"{r['images_per_s']:.2f} images/s"
+                    )
+                fast_ratio = (
+                    results[name]["images_per_s"] / results[name[: -len("_fast")]]["images_per_s"]
                 )
-                name = f"{variant}@{size}{suffix}{'_fast' if fast else ''}"
-                results[name] = r
-                what = f"{variant} on {size}px train crops" if suffix else f"{variant} @ {size}px"
-                compile_mode = ", fast_compile" if fast else ""
-                print(
-                    f"{what}, batch {args.batch}{compile_mode}: lower {r['lower_s']:.1f} s, "
-                    f"compile {r['compile_s']:.1f} s, {r['images_per_s']:.2f} images/s"
-                )
-            fast_ratio = (
-                results[name]["images_per_s"] / results[name[: -len("_fast")]]["images_per_s"]
-            )
-            results[name]["throughput_ratio_to_default"] = fast_ratio
-            print(f"  fast_compile / default images/s: {fast_ratio:.2f}")
+                results[name]["throughput_ratio_to_default"] = fast_ratio
+                print(f"  fast_compile / default images/s: {fast_ratio:.2f}")
+            if len(args.conv_impl) > 1 and "xla" in args.conv_impl:
+                base = f"{variant}@{size}{suffix}"
+                for impl in args.conv_impl:
+                    if impl == "xla":
+                        continue
+                    for fast in ("", "_fast"):
+                        other = results[f"{base}{_impl_suffix(impl)}{fast}"]
+                        ratio = other["images_per_s"] / results[f"{base}{fast}"]["images_per_s"]
+                        other["throughput_ratio_to_xla"] = ratio
+                        mode = " (fast_compile)" if fast else ""
+                        print(f"  conv {impl} / xla images/s{mode}: {ratio:.2f}")
         if args.crop:
             r = results[f"n@{args.crop}_crop"]
             r["speedup_vs_full_frame"] = (
