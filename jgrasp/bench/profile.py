@@ -613,7 +613,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--size", type=int, default=320)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--steps", type=int, default=3, help="timed steps, and traced steps")
-    parser.add_argument("--conv-impl", choices=("xla", "onednn", "auto"), default="xla")
+    parser.add_argument(
+        "--conv-impl",
+        choices=("xla", "onednn", "auto"),
+        default="auto",
+        help="config.model.conv_impl of the profiled step (default: the model's default)",
+    )
     parser.add_argument("--matmul-size", type=int, default=2048, help="side of the peak matmul")
     parser.add_argument("--out", default="runs/bench/profile.json")
     args = parser.parse_args(argv)
