@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import platform
 import sys
+import zlib
 
 import flax.linen as nn
 import jax
@@ -68,7 +69,7 @@ CASES = {
 def _operands(case, dtype=jnp.float32, replicas: int | None = None):
     n, h, c, o, k, geo = CASES[case]
     lead = () if replicas is None else (replicas,)
-    kx, kw = jax.random.split(jax.random.key(hash(case) % 2**31))
+    kx, kw = jax.random.split(jax.random.key(zlib.crc32(case.encode())))
     x = jax.random.normal(kx, (*lead, n, h, h, c), dtype)
     w = (jax.random.normal(kw, (*lead, k, k, c // geo.groups, o)) / np.sqrt(k * k * c)).astype(
         dtype
@@ -109,12 +110,6 @@ def test_bfloat16_in_bfloat16_out_close_to_the_float32_result(case):
     assert rel(got[0], want[0]) < 2e-2 and rel(got[1], want[1]) < 2e-2
 
 
-def _ffi_calls(fn, *args) -> list[str]:
-    """The oneDNN custom calls in ``fn``'s lowered program, one line each."""
-    text = jax.jit(fn).lower(*args).as_text()
-    return [line for line in text.splitlines() if "custom_call @jgrasp_onednn_conv" in line]
-
-
 @pytest.mark.parametrize(
     "in_axes", [(0, 0), (0, None), (None, 0)], ids=["both", "inputs", "kernels"]
 )
@@ -134,9 +129,12 @@ def test_vmap_folds_the_mapped_axis_into_one_call_and_matches_xla(case, in_axes)
     for g, r, what in zip(got, want, ("input", "kernel"), strict=True):
         assert g.shape == r.shape
         assert rel(g, r) < 1e-5, f"{what} gradient"
-    calls = _ffi_calls(grads(ops.conv), x, w)
-    # forward, backward-data, backward-weights: one each, whatever the replica count (no loop)
+    text = jax.jit(grads(ops.conv)).lower(x, w).as_text()
+    calls = [line for line in text.splitlines() if "custom_call @jgrasp_onednn_conv" in line]
+    # forward, backward-data, backward-weights: one each, whatever the replica count, and no loop
+    # around them (a sequential batching rule lowers to a while loop over one call)
     assert len(calls) == 3, calls
+    assert "stablehlo.while" not in text
 
 
 def test_gradient_of_a_vmapped_conv_matches_xla():

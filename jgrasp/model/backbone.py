@@ -36,22 +36,9 @@ class Bottleneck(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        y = ConvNormAct(
-            self.features,
-            1,
-            groups=self.groups,
-            dtype=self.dtype,
-            conv_impl=self.conv_impl,
-            name="cv1",
-        )(x)
-        y = ConvNormAct(
-            self.features,
-            3,
-            groups=self.groups,
-            dtype=self.dtype,
-            conv_impl=self.conv_impl,
-            name="cv2",
-        )(y)
+        kw = dict(groups=self.groups, dtype=self.dtype, conv_impl=self.conv_impl)
+        y = ConvNormAct(self.features, 1, name="cv1", **kw)(x)
+        y = ConvNormAct(self.features, 3, name="cv2", **kw)(y)
         return x + y if self.shortcut and x.shape[-1] == self.features else y
 
 

@@ -1,8 +1,8 @@
 """What this CPU is and which vector units it has (Linux ``/proc/cpuinfo``).
 
-Printed next to every benchmark figure, and read by ``conv_impl="auto"`` and
-``compute_dtype="auto"``-style choices: a kernel that pays on one machine of a
-kind can lose on the next.
+Printed next to every benchmark figure (:mod:`jgrasp.bench.results`) and read
+by ``conv_impl="auto"``: a kernel that pays on one machine of a kind can lose
+on the next.
 """
 
 from __future__ import annotations
@@ -60,11 +60,6 @@ def describe() -> dict:
         "flags": [f for f in FLAGS if has(f)],
         "cores": os.cpu_count(),
     }
-
-
-def has_bf16_units() -> bool:
-    """AMX or AVX-512 BF16: where bfloat16 convolutions beat float32 ones."""
-    return has("amx_bf16") or has("avx512_bf16")
 
 
 def has_avx512() -> bool:

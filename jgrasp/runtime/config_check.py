@@ -76,6 +76,7 @@ def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
         "data.missing_labels": choice("error", "empty"),
         "model.variant": choice(*VARIANTS),
         "model.compute_dtype": choice("float32", "bfloat16"),
+        "model.conv_impl": choice("xla", "onednn", "auto"),
         "optim.lr": positive(),
         "optim.end_lr_ratio": non_negative(),
         "optim.weight_decay": non_negative(),

@@ -43,7 +43,7 @@ def _load() -> ctypes.CDLL | str:
     version = lib.jgrasp_onednn_abi_version()
     if version != ABI_VERSION:
         return f"{path} has ABI {version}, this jgrasp needs {ABI_VERSION}: rebuild it (make venv)"
-    if path.stat().st_mtime < SOURCE.stat().st_mtime:
+    if SOURCE.exists() and path.stat().st_mtime < SOURCE.stat().st_mtime:
         return f"{path} is older than {SOURCE}: rebuild it (make venv)"
     return lib
 
