@@ -52,6 +52,13 @@ def default() -> ml_collections.ConfigDict:
     # Unreadable/invalid sample: "error" raises (naming the file), "skip" logs and counts it;
     # train then uses the next good sample, eval marks it valid=False.
     c.bad_sample = "error"
+    # Native format: keep each record's decoded RGB, depth and instance mask on disk after its
+    # first read (formats.decode_cache: atomic, checksummed, rebuilt when a shard changes) and
+    # read them back instead of decoding the PNGs again; the batches are bit-identical. Costs
+    # 11 bytes per pixel on disk (1.07 MiB per 320 × 320 scene, ~4× the shards) for the splits
+    # read. Saves ~4 ms per 320 × 320 sample (a 192 px crop costs ~13 ms) from its second read.
+    c.decode_cache = True
+    c.decode_cache_dir = ""  # its folder; "" = <root>/decode_cache
 
     # --- Network input -----------------------------------------------------------------------
     c.image_size = 320  # square input side S in pixels, a multiple of 32 (the coarsest stride)

@@ -3,7 +3,9 @@
 Flow of one element (all host-side numpy, in grain worker processes when
 ``config.data.num_workers > 0``)::
 
-    source index ──► source[i] (sample dict, data_pipeline.sample)
+    source index ──► source[i] (sample dict, data_pipeline.sample; native data: its PNG
+                     fields decoded once and then read from the decode cache,
+                     config.data.decode_cache, formats.decode_cache)
                  ──► one affine = letterbox ∘ (rotation, flips, zoom/shift; train only),
                      then (train, config.data.train_crop > 0) a crop × crop window of that frame
                      around the grasps (augment.crop_window):

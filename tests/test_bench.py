@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import jax
 import ml_collections
 import numpy as np
@@ -13,6 +15,7 @@ from data_pipeline.synth.rectangles import synthetic_samples
 from jgrasp.bench import data as bench_data
 from jgrasp.bench import train as bench_train
 from jgrasp.runtime import config_check
+from tests.helpers import train_data
 
 
 @pytest.mark.parametrize(
@@ -56,3 +59,17 @@ def test_draw_batch_writes_a_png(tmp_path):
     )
     bench_data.draw_batch(batch, str(tmp_path / "batch.png"), rows=2)
     assert (tmp_path / "batch.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_stage_costs_cover_the_sample_path_for_both_cache_arms(tmp_path):
+    root = train_data.write_dataset(str(tmp_path / "data"), size=64)
+    costs = bench_data.stage_costs(root, size=64, crop=32, samples=4, batch_size=2)
+    off, first, on = (costs[arm] for arm in (bench_data._OFF, bench_data._BUILD, bench_data._ON))
+    assert costs["identical"] is True
+    assert "read: decode-cache load" not in off and "read: decode-cache write" in first
+    assert on["read: decode-cache load"] > 0 and "read: decode-cache write" not in on
+    for arm in (off, first, on):
+        assert {"warp: RGB", "Eq. 1: M_e", "targets: encode", bench_data._BATCH} <= arm.keys()
+        parts = sum(ms for stage, ms in arm.items() if stage != bench_data._TOTAL)
+        assert arm[bench_data._TOTAL] == pytest.approx(parts)
+    assert not os.path.exists(os.path.join(root, "decode_cache"))  # a temporary one was used

@@ -11,6 +11,8 @@ Layout of a dataset folder ``<root>/``::
     val-00000.array_record         (grain's requirement for fast random access)
     test-00000.array_record
     *.tmp                          a shard being written; never read
+    decode_cache/                  decoded PNG fields, written by the pipeline's reads
+                                   (config.data.decode_cache; formats.decode_cache)
 
 Shards are written atomically (``write_shard`` writes a ``.tmp`` file beside the
 shard and ``os.replace``-s it), so a folder only ever shows complete shards and a killed
@@ -54,6 +56,8 @@ from __future__ import annotations
 
 import bisect
 import dataclasses
+import hashlib
+import inspect
 import json
 import os
 import re
@@ -66,6 +70,7 @@ import msgpack
 import numpy as np
 from array_record.python import array_record_module
 
+from data_pipeline.formats import decode_cache
 from data_pipeline.sample import Sample, SampleError, validate_sample
 from jgrasp.core import files
 
@@ -109,6 +114,11 @@ def decode_sample(data: bytes, source: str) -> Sample:
     ``source`` names where the bytes came from (e.g. ``"shard.array_record#12"``);
     any corrupt, truncated or foreign record raises :class:`SampleError` naming it.
     """
+    return _decode_record(_unpack_record(data, source), source)
+
+
+def _unpack_record(data: bytes, source: str) -> dict:
+    """One record's bytes -> its checked msgpack map (fields still encoded)."""
     try:
         record = msgpack.unpackb(data, raw=False)
     except Exception as e:  # msgpack raises several unrelated types on bad bytes.
@@ -120,11 +130,17 @@ def decode_sample(data: bytes, source: str) -> Sample:
             f"{source}: record format version {record.get('version')!r}, "
             f"this reader reads {FORMAT_VERSION}"
         )
+    return record
+
+
+def _decode_record(record: dict, source: str, decoded: dict[str, Any] | None = None) -> Sample:
+    """A record's map -> the validated sample; fields in ``decoded`` are taken from there."""
+    decoded = decoded or {}
     sample: Sample = {}
     key = "fields"
     try:
         for key, field in record["fields"].items():
-            sample[key] = _decode_field(field)
+            sample[key] = decoded[key] if key in decoded else _decode_field(field)
     except SampleError:
         raise
     except Exception as e:
@@ -206,6 +222,27 @@ def _decode_field(field: dict) -> Any:
     if codec in ("str", "py"):
         return field["value"]
     raise ValueError(f"unknown codec {codec!r}")
+
+
+# The fields a decode cache keeps: the PNGs, most of a record's decoding time. The rest
+# (small arrays, strings, the zlib-packed amodal masks) is cheaper to unpack than to cache.
+_CACHED_CODECS = ("png_rgb", "png_depth", "png_u16")
+
+
+def _cached_fields(record: dict) -> set[str]:
+    """Names of ``record``'s fields a decode cache keeps (none if the map is malformed)."""
+    fields = record.get("fields")
+    if not isinstance(fields, dict):
+        return set()
+    return {
+        k for k, f in fields.items() if isinstance(f, dict) and f.get("codec") in _CACHED_CODECS
+    }
+
+
+def _decoder_digest() -> str:
+    """Digest of the decoding code: a cache written by a different decoder is never read."""
+    code = "".join(inspect.getsource(f) for f in (_decode_field, _unpng))
+    return hashlib.sha256(code.encode("utf-8")).hexdigest()[:16]
 
 
 def _png(image: np.ndarray, key: str, src: str) -> bytes:
@@ -323,9 +360,14 @@ class NativeSource:
     this class adds decoding and errors that name ``<shard>#<record>``.
     The object holds only the root, the split, the shard paths and their record
     counts, so it pickles small and is cheap to send to grain workers.
+
+    ``cache_dir``: a folder (:mod:`data_pipeline.formats.decode_cache`) where each record's
+    decoded PNG fields are kept after its first read and read back afterwards, instead of
+    decoding them again; the samples are the same, bit for bit. None: decode every read.
+    Each shard's cache key is taken here, from the shard as it is when the source is made.
     """
 
-    def __init__(self, root: str, split: str):
+    def __init__(self, root: str, split: str, cache_dir: str | os.PathLike | None = None):
         self.root = os.fspath(root)
         self.split = split
         read_manifest(self.root)  # a missing dataset fails here with the `make data` hint
@@ -340,6 +382,11 @@ class NativeSource:
         slices = [_ShardSlice(p, 0, n, n) for p, n in zip(self.shards, counts, strict=True)]
         # grain opens its readers with readahead_buffer_size:0, right for random access.
         self._records = grain.sources.ArrayRecordDataSource(slices)
+        self._cache, self._cache_keys = None, {}
+        if cache_dir is not None:
+            self._cache = decode_cache.DecodeCache(cache_dir)
+            digest = _decoder_digest()
+            self._cache_keys = {p: decode_cache.shard_key(p, digest) for p in self.shards}
 
     def __len__(self) -> int:
         return self._ends[-1]
@@ -363,7 +410,16 @@ class NativeSource:
             data = self._records[index]
         except Exception as e:
             raise SampleError(f"{source}: cannot read record ({type(e).__name__}: {e})") from e
-        return decode_sample(data, source)
+        if self._cache is None:
+            return decode_sample(data, source)
+        record = _unpack_record(data, source)
+        names = _cached_fields(record)
+        path = self._cache.entry_path(shard, self._cache_keys[shard], position)
+        decoded = self._cache.load(path, names) if names else None
+        sample = _decode_record(record, source, decoded)
+        if names and decoded is None:
+            self._cache.save(path, {k: sample[k] for k in names})
+        return sample
 
     def __repr__(self) -> str:
         return (

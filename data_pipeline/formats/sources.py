@@ -10,7 +10,10 @@ Fields read from ``data_cfg`` (``config.data``):
 * ``cornell_depth`` (optional, default ``"auto"``): ``"auto"`` | ``"tiff"`` | ``"pcd"`` |
   ``"none"``;
 * ``missing_labels`` (optional, default ``"error"``): YOLO-OBB images without a label file,
-  ``"error"`` | ``"empty"`` (an image without grasps).
+  ``"error"`` | ``"empty"`` (an image without grasps);
+* ``decode_cache`` (optional, default True), ``decode_cache_dir`` (optional, default ``""`` =
+  ``<root>/decode_cache``): native only, where decoded PNG fields are kept between reads
+  (:mod:`data_pipeline.formats.decode_cache`); the public formats decode every read.
 
 Every Source has ``__len__`` and ``__getitem__(i) -> sample dict`` and pickles
 as paths and options (grain's ``RandomAccessDataSource`` protocol).
@@ -33,7 +36,7 @@ def make_source(data_cfg, split: str):
     nan_depth = data_cfg.get("nan_depth", "zero")
     degenerate = data_cfg.get("degenerate_grasps", "error")
     if fmt == "native":
-        return native.NativeSource(root, split)
+        return native.NativeSource(root, split, cache_dir=decode_cache_dir(data_cfg))
     elif fmt == "cornell":
         return cornell.CornellSource(
             root,
@@ -59,6 +62,17 @@ def make_source(data_cfg, split: str):
             missing_labels=data_cfg.get("missing_labels", "error"),
         )
     raise ValueError(f"config.data.format must be one of {FORMATS}, got {fmt!r}")
+
+
+def decode_cache_dir(data_cfg) -> str | None:
+    """The native decode-cache folder ``config.data`` asks for, None when the cache is off.
+
+    ``decode_cache`` (optional, default True) switches it; ``decode_cache_dir`` (optional,
+    default "") names the folder, "" = ``<root>/decode_cache``.
+    """
+    if not data_cfg.get("decode_cache", True):
+        return None
+    return data_cfg.get("decode_cache_dir", "") or os.path.join(data_cfg.root, "decode_cache")
 
 
 def dataset_num_classes(data_cfg) -> tuple[int | None, str]:

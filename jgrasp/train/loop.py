@@ -491,6 +491,8 @@ _NO_EFFECT = frozenset(
         "data.worker_buffer_size",
         "data.prefetch_buffer_size",
         "data.num_threads",
+        "data.decode_cache",  # bit-identical batches either way
+        "data.decode_cache_dir",
     }
 )
 
