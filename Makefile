@@ -6,7 +6,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-NATIVE := $(VENV)/lib/jgrasp/libjgrasp_onednn.so
+NATIVE := $(VENV)/lib/jgrasp/libjgrasp_native.so
 ENV := $(STAMP) $(NATIVE)
 EXP ?= quickstart
 ARGS ?=
@@ -27,10 +27,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
-# oneDNN convolutions (config.model.conv_impl): compiled into the environment, rebuilt when the
-# source changes. A failed build is reported and leaves conv_impl="auto" on XLA.
-$(NATIVE): $(STAMP) jgrasp/ops/onednn/conv.cc
-	$(PY) -m jgrasp.ops.onednn.build || echo "jgrasp: continuing without oneDNN convolutions"
+# The native kernels (oneDNN convolutions, fused GroupNorm: config.model.conv_impl, norm_impl):
+# compiled into the environment, rebuilt when a source changes. A failed build is reported and
+# leaves "auto" on XLA.
+$(NATIVE): $(STAMP) jgrasp/ops/native/conv.cc jgrasp/ops/native/group_norm.cc
+	$(PY) -m jgrasp.ops.native.build || echo "jgrasp: continuing without the native kernels (XLA convolutions and GroupNorm)"
 
 test: $(ENV)
 	$(PY) -m pytest tests -n 2 --dist loadgroup --durations=15

@@ -11,7 +11,6 @@ tests fail, not skip, when it is missing, so a broken build cannot pass CI.
 
 from __future__ import annotations
 
-import logging
 import platform
 import sys
 import zlib
@@ -23,7 +22,7 @@ import numpy as np
 import pytest
 
 from jgrasp.ops import conv
-from jgrasp.ops.onednn import build, library, ops
+from jgrasp.ops.native import conv as ops
 
 SUPPORTED = sys.platform == "linux" and platform.machine() == "x86_64"
 if not SUPPORTED:
@@ -193,46 +192,3 @@ def test_unsupported_options_are_refused_by_name():
         fn(x.astype(jnp.float16), w.astype(jnp.float16), (1, 1), "SAME", dimension_numbers=dn)
     with pytest.raises(ValueError, match="resolve 'auto' first"):
         conv.conv_general_dilated("auto")
-    with pytest.raises(ValueError, match="model.conv_impl"):
-        conv.resolve("mkl")
-
-
-def test_the_library_is_built_and_auto_picks_it_on_avx512():
-    assert library.unavailable_reason() is None, library.unavailable_reason()
-    assert conv.resolve("onednn") == "onednn"
-    assert conv.resolve("xla") == "xla"
-    from jgrasp.ops import cpu
-
-    assert conv.resolve("auto") == ("onednn" if cpu.has_avx512() else "xla")
-
-
-def test_missing_library_auto_falls_back_with_one_line_and_onednn_refuses(
-    monkeypatch, tmp_path, caplog
-):
-    from jgrasp.ops import cpu
-
-    missing = tmp_path / "libjgrasp_onednn.so"
-    monkeypatch.setattr(library, "library_path", lambda: missing)
-    monkeypatch.setattr(cpu, "has_avx512", lambda: True)
-    library._load.cache_clear()
-    library.registered.cache_clear()
-    conv._log_fallback.cache_clear()
-    try:
-        with caplog.at_level(logging.WARNING, logger="jgrasp.ops.conv"):
-            assert conv.resolve("auto") == "xla"
-            assert conv.resolve("auto") == "xla"
-        lines = [r.getMessage() for r in caplog.records]
-        assert len(lines) == 1 and str(missing) in lines[0] and "XLA" in lines[0]
-        with pytest.raises(library.Unavailable, match="is not built"):
-            conv.resolve("onednn")
-    finally:
-        library._load.cache_clear()
-        library.registered.cache_clear()
-        conv._log_fallback.cache_clear()
-
-
-def test_build_without_onednn_headers_names_what_is_missing(monkeypatch, tmp_path):
-    monkeypatch.setenv("DNNL_ROOT", str(tmp_path))
-    with pytest.raises(RuntimeError, match="oneDNN headers not found at .*dnnl.hpp"):
-        build.build(tmp_path / "lib.so")
-    assert build.main(["--output", str(tmp_path / "lib.so")]) == 1

@@ -55,9 +55,13 @@ def data_root(scratch):
     return train_data.write_dataset(os.path.join(scratch, "data"), size=64)
 
 
-def tiny_config(data_root: str, workdir: str, num_workers: int = 0, conv_impl: str = "xla"):
+# kernels= of tiny_config -> (config.model.conv_impl, config.model.norm_impl)
+KERNELS = {"xla": ("xla", "xla"), "native": ("onednn", "native")}
+
+
+def tiny_config(data_root: str, workdir: str, num_workers: int = 0, kernels: str = "xla"):
     c = tiny.get_config()
-    c.model.conv_impl = conv_impl
+    c.model.conv_impl, c.model.norm_impl = KERNELS[kernels]
     c.data.num_workers = num_workers
     c.data.root = data_root
     c.workdir = workdir
@@ -134,23 +138,24 @@ def test_sigkill_then_resume_ends_bitwise_equal(
     _kill_at_step_4_and_resume(reference_dir, reference, data_root, cache_dir, workdir, num_workers)
 
 
-def test_onednn_convolutions_train_reproducibly_through_a_kill_and_resume(
+def test_native_kernels_train_reproducibly_through_a_kill_and_resume(
     reference_run, data_root, cache_dir, scratch
 ):
-    """conv_impl="onednn": an uninterrupted run == a killed (other process) and resumed one."""
-    reference_dir = os.path.join(scratch, "onednn-reference")
-    reference = loop.train(tiny_config(data_root, reference_dir, conv_impl="onednn"))
+    """oneDNN convolutions and the native GroupNorm: an uninterrupted run == a killed (other
+    process) and resumed one."""
+    reference_dir = os.path.join(scratch, "native-reference")
+    reference = loop.train(tiny_config(data_root, reference_dir, kernels="native"))
     _, xla = reference_run
-    # Same function, other kernels: close to the XLA run, but not its bits (so oneDNN ran).
+    # Same function, other kernels: close to the XLA run, but not its bits (so they ran).
     assert params_hash(reference["state"].params) != params_hash(xla["state"].params)
-    workdir = os.path.join(scratch, "onednn-killed")
+    workdir = os.path.join(scratch, "native-killed")
     _kill_at_step_4_and_resume(
-        reference_dir, reference, data_root, cache_dir, workdir, 0, conv_impl="onednn"
+        reference_dir, reference, data_root, cache_dir, workdir, 0, kernels="native"
     )
 
 
 def _kill_at_step_4_and_resume(
-    reference_dir, reference, data_root, cache_dir, workdir, num_workers, conv_impl="xla"
+    reference_dir, reference, data_root, cache_dir, workdir, num_workers, kernels="xla"
 ):
     # The run kills itself (and its grain workers) as it starts to save step 4: a fixed point
     # whatever the machine's speed, after the step-4 metrics are logged and step 2 is on disk.
@@ -163,7 +168,7 @@ def _kill_at_step_4_and_resume(
         "    if step == 4: os.killpg(os.getpgrp(), signal.SIGKILL)\n"
         "    save(manager, step, *args, **kwargs)\n"
         "checkpoint.save = killing_save\n"
-        f"loop.train(tiny_config({data_root!r}, {workdir!r}, {num_workers}, {conv_impl!r}))"
+        f"loop.train(tiny_config({data_root!r}, {workdir!r}, {num_workers}, {kernels!r}))"
     )
     env = {
         **os.environ,
@@ -196,7 +201,7 @@ def _kill_at_step_4_and_resume(
     logged = [json.loads(line)["step"] for line in open(os.path.join(workdir, "metrics.jsonl"))]
     assert max(logged) == 4  # steps 3-4 were logged before the kill: the resume redoes them
 
-    resumed = loop.train(tiny_config(data_root, workdir, num_workers, conv_impl))
+    resumed = loop.train(tiny_config(data_root, workdir, num_workers, kernels))
     for step in range(killed_at, STEPS + 1, 2):  # the first step that differs, if any
         a, _ = checkpoint.load_params(
             os.path.join(reference_dir, "ckpt", str(step)), prefer_ema=False

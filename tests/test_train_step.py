@@ -22,9 +22,9 @@ ROOT = os.path.dirname(HERE)
 
 
 def _setup(
-    optim=None, loss=None, mode="pmap", replicas=1, ema=None, replica_batch=False, conv_impl="xla"
+    optim=None, loss=None, mode="pmap", replicas=1, ema=None, replica_batch=False, kernels="xla"
 ):
-    model = ts.TinyDetector(conv_impl)
+    model = ts.TinyDetector(kernels)
     optim = optim or ts.optim_cfg()
     loss = loss or ts.loss_cfg()
     optimizer = st.make_optimizer(optim, 10)
@@ -52,11 +52,11 @@ def _train(fn, parallel, state, batches, key):
     return parallel.get_state(state), metrics
 
 
-@pytest.mark.parametrize("conv_impl", ["xla", "onednn"])
-def test_two_device_pmap_and_shard_map_give_the_same_update_as_one_device(conv_impl):
+@pytest.mark.parametrize("kernels", ["xla", "native"])
+def test_two_device_pmap_and_shard_map_give_the_same_update_as_one_device(kernels):
     env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
     out = subprocess.run(
-        [sys.executable, os.path.join(HERE, "helpers", "train_two_devices.py"), conv_impl],
+        [sys.executable, os.path.join(HERE, "helpers", "train_two_devices.py"), kernels],
         env=env,
         cwd=ROOT,
         capture_output=True,
@@ -75,8 +75,8 @@ def test_two_device_pmap_and_shard_map_give_the_same_update_as_one_device(conv_i
     assert r["steps"] == [2, 2]
 
 
-@pytest.mark.parametrize("conv_impl", ["xla", "onednn"])
-def test_vmapped_replicas_equal_the_same_configs_trained_alone(conv_impl):
+@pytest.mark.parametrize("kernels", ["xla", "native"])
+def test_vmapped_replicas_equal_the_same_configs_trained_alone(kernels):
     hparams = [
         {"lr": 1e-2, "box_weight": 0.5},
         {"lr": 3e-3, "box_weight": 2.0},
@@ -84,7 +84,7 @@ def test_vmapped_replicas_equal_the_same_configs_trained_alone(conv_impl):
     ]
     seeds = [0, 1, 2]
     batches = [ts.batch(i) for i in range(3)]
-    model, optimizer, parallel, fn, loss = _setup(replicas=len(hparams), conv_impl=conv_impl)
+    model, optimizer, parallel, fn, loss = _setup(replicas=len(hparams), kernels=kernels)
     stacked_hp = {k: jnp.asarray([h[k] for h in hparams], jnp.float32) for k in hparams[0]}
     init_keys = jnp.stack([jax.random.key_data(jax.random.key(s)) for s in seeds])
     init_keys = jax.random.wrap_key_data(init_keys)
@@ -98,7 +98,7 @@ def test_vmapped_replicas_equal_the_same_configs_trained_alone(conv_impl):
     )
     together, _ = _train(fn, parallel, jax.device_get(together), batches, train_keys)
 
-    _, _, parallel1, fn1, _ = _setup(conv_impl=conv_impl)
+    _, _, parallel1, fn1, _ = _setup(kernels=kernels)
     for r, (h, s) in enumerate(zip(hparams, seeds, strict=True)):
         alone = st.create_train_state(
             model, optimizer, jax.random.key(s), (ts.SIZE, ts.SIZE, 3), loss, ema=False, hparams=h
@@ -114,14 +114,14 @@ def test_vmapped_replicas_equal_the_same_configs_trained_alone(conv_impl):
     assert np.max(np.abs(k0[0] - k0[1])) > 1e-4
 
 
-@pytest.mark.parametrize("conv_impl", ["xla", "onednn"])
+@pytest.mark.parametrize("kernels", ["xla", "native"])
 @pytest.mark.parametrize("mode", ["pmap", "shard_map"])
-def test_replica_batches_train_each_replica_on_its_own_data(mode, conv_impl):
+def test_replica_batches_train_each_replica_on_its_own_data(mode, kernels):
     """``replica_batch``: batches ``[R, B, ...]``, replica r steps on its own slice, as if alone."""
     streams = [[ts.batch(i) for i in (0, 1)], [ts.batch(i) for i in (5, 6)]]
     stacked = [jax.tree.map(lambda *x: np.stack(x), a, b) for a, b in zip(*streams, strict=True)]
     model, optimizer, parallel, fn, loss = _setup(
-        mode=mode, replicas=2, replica_batch=True, conv_impl=conv_impl
+        mode=mode, replicas=2, replica_batch=True, kernels=kernels
     )
     init = jax.device_get(
         st.create_train_state(
@@ -131,7 +131,7 @@ def test_replica_batches_train_each_replica_on_its_own_data(mode, conv_impl):
     together = jax.tree.map(lambda x: np.stack([x, x]), init)  # same start: only the data differ
     keys = jax.random.wrap_key_data(jnp.stack([jax.random.key_data(jax.random.key(7))] * 2))
     together, _ = _train(fn, parallel, together, stacked, keys)
-    _, _, parallel1, fn1, _ = _setup(mode=mode, conv_impl=conv_impl)
+    _, _, parallel1, fn1, _ = _setup(mode=mode, kernels=kernels)
     for r, batches in enumerate(streams):
         alone, _ = _train(fn1, parallel1, init, batches, jax.random.key(7))
         pairs = zip(jax.tree.leaves(alone.params), jax.tree.leaves(together.params), strict=True)

@@ -31,8 +31,9 @@ Categories (a thunk is the first of these that fits):
   is backward-weights if its output has the dims of a kernel of the model;
 * ``attention``: the other ops of the channel / spatial attention and
   context compensation blocks (forward and backward);
-* ``groupnorm``: GroupNorm (modules ``norm`` / ``*_norm``), forward and
-  backward, with the activation XLA fuses into its normalisation;
+* ``groupnorm``: GroupNorm (modules ``norm`` / ``*_norm``, or the native
+  library's GroupNorm custom calls), forward and backward, with the activation
+  fused into its normalisation;
 * ``loss``: the loss and its gradient (differentiated, outside the model);
 * ``other``: the rest of the model, forward and backward (activations,
   residual adds, concatenations, resampling, the head);
@@ -50,8 +51,8 @@ one whose instructions all lack metadata and compute something (a pooling
 window), the category of the nearest instruction it feeds or is fed by.
 
 Also reported: the step's FLOPs (XLA's ``cost_analysis`` of the compiled
-step; of the step with XLA's convolutions where they are oneDNN's custom
-calls, which XLA does not count) per second of untraced wall time, against
+step; of the step on XLA's kernels where they are the native library's
+custom calls, which XLA does not count) per second of untraced wall time, against
 this machine's float32 and bfloat16 matmul rates measured in the same run
 (``jnp.matmul`` of two ``--matmul-size`` squares, best of 3).
 
@@ -79,8 +80,8 @@ import jax.numpy as jnp
 from jgrasp.bench import results as bench_results
 from jgrasp.bench import train as bench_train
 from jgrasp.core.errors import UserError
-from jgrasp.ops import conv
-from jgrasp.ops.onednn import library as onednn_library
+from jgrasp.ops import kernels as kernels_lib
+from jgrasp.ops.native import library as native_library
 from jgrasp.train.loop import TrainProgram
 
 CATEGORIES = (
@@ -111,7 +112,11 @@ LABELS = {
     "host": "host (wall minus device ops)",
 }
 
-_ONEDNN_CONV = {target: f"conv_{kind}" for kind, (target, _) in onednn_library.TARGETS.items()}
+# The native library's custom calls: oneDNN's convolutions and the fused GroupNorm.
+_NATIVE = {
+    target: ("groupnorm" if kind.startswith("group_norm") else f"conv_{kind}")
+    for kind, (target, _) in native_library.TARGETS.items()
+}
 # Thunks that run other thunks: their own time is what their body thunks leave.
 _CONTAINERS = frozenset({"while", "conditional", "call"})
 # Instructions that compute nothing: left out of a fusion's vote.
@@ -341,7 +346,7 @@ class Categoriser:
 
     def _conv(self, leaf: Instruction, thunk: Instruction) -> str | None:
         if leaf.opcode == "custom-call":
-            return _ONEDNN_CONV.get(leaf.target)
+            return _NATIVE.get(leaf.target)
         if leaf.opcode not in ("convolution", "dot"):
             return None
         shape = tuple(_significant(leaf.dims))
@@ -482,19 +487,22 @@ def _flops(compiled) -> float:
     return float(cost.get("flops", 0.0)) if cost else 0.0
 
 
-def profile_config(variant: str, size: int, batch: int, conv_impl: str):
+def profile_config(variant: str, size: int, batch: int, conv_impl: str, norm_impl: str):
     """:func:`jgrasp.bench.train.bench_config`'s config (what ``make bench-train`` times), with
-    ``model.conv_impl`` set where the model has the field."""
+    ``model.conv_impl`` and ``model.norm_impl`` set where the model has the fields."""
     config = bench_train.bench_config(variant, size, batch, 1000)
-    set_conv_impl(config, conv_impl)
+    set_kernels(config, conv_impl=conv_impl, norm_impl=norm_impl)
     return config
 
 
-def set_conv_impl(config, conv_impl: str) -> None:
-    if "conv_impl" in config.model:
-        config.model.conv_impl = conv_impl
-    elif conv_impl != "xla":
-        raise UserError(f"--conv-impl={conv_impl}: this model config has no conv_impl field")
+def set_kernels(config, **impls: str) -> None:
+    """Sets ``config.model.<field>`` for each ``field=impl``; an older checkout's config without
+    the field only accepts ``"xla"`` (all it runs)."""
+    for field, impl in impls.items():
+        if field in config.model:
+            config.model[field] = impl
+        elif impl != "xla":
+            raise UserError(f"{field}={impl}: this model config has no {field} field")
 
 
 def profile_step(config, steps: int, top_thunks: int = 20) -> dict:
@@ -537,11 +545,15 @@ def profile_step(config, steps: int, top_thunks: int = 20) -> dict:
         by_thunk[op.name] += (op.end_ns - op.start_ns) / 1e6 / steps
     top = sorted(by_thunk.items(), key=lambda kv: -kv[1])[:top_thunks]
     flops = _flops(fn)
-    if "conv_impl" in config.model and conv.resolve(config.model.conv_impl) != "xla":
-        # XLA counts no FLOPs in custom calls (the oneDNN convolutions): count those of the
-        # step with XLA's convolutions, the same arithmetic.
+    if (
+        "conv_impl" in config.model
+        and kernels_lib.resolve(config.model.conv_impl, config.model.get("norm_impl", "xla"))
+        != kernels_lib.Kernels()
+    ):
+        # XLA counts no FLOPs in custom calls (the native kernels): count those of the step on
+        # XLA's kernels, the same arithmetic.
         xla_config = config.copy_and_resolve_references()
-        xla_config.model.conv_impl = "xla"
+        set_kernels(xla_config, conv_impl="xla", norm_impl="xla")
         flops = _flops(bench_train.compile_time(xla_config)["compiled"])
     return {
         "step_ms": wall * 1e3 / steps,
@@ -615,9 +627,15 @@ def main(argv=None) -> dict:
     parser.add_argument("--steps", type=int, default=3, help="timed steps, and traced steps")
     parser.add_argument(
         "--conv-impl",
-        choices=("xla", "onednn", "auto"),
+        choices=kernels_lib.CONV_IMPLS,
         default="auto",
         help="config.model.conv_impl of the profiled step (default: the model's default)",
+    )
+    parser.add_argument(
+        "--norm-impl",
+        choices=kernels_lib.NORM_IMPLS,
+        default="auto",
+        help="config.model.norm_impl of the profiled step (default: the model's default)",
     )
     parser.add_argument("--matmul-size", type=int, default=2048, help="side of the peak matmul")
     parser.add_argument("--out", default="runs/bench/profile.json")
@@ -634,15 +652,16 @@ def main(argv=None) -> dict:
         f"bfloat16 {peak['bfloat16']:.1f} GFLOP/s"
     )
     for variant in args.variants:
-        config = profile_config(variant, args.size, args.batch, args.conv_impl)
+        config = profile_config(variant, args.size, args.batch, args.conv_impl, args.norm_impl)
         r = profile_step(config, args.steps)
         dtype = str(config.model.compute_dtype)
         r["compute_dtype"] = dtype
-        r["conv_impl"] = args.conv_impl
+        r["conv_impl"], r["norm_impl"] = args.conv_impl, args.norm_impl
         r["fraction_of_matmul_peak"] = r["gflops_per_s"] / peak.get(dtype, peak["float32"])
         name = f"{variant}@{args.size}"
         results[name] = r
-        print_table(f"{name}, batch {args.batch}, {dtype}, conv_impl={args.conv_impl}", r)
+        kernels = f"conv_impl={args.conv_impl}, norm_impl={args.norm_impl}"
+        print_table(f"{name}, batch {args.batch}, {dtype}, {kernels}", r)
         print(f"  {100 * r['fraction_of_matmul_peak']:.1f} % of the {dtype} matmul rate")
     return bench_results.finish(results, args.out)
 

@@ -6,7 +6,7 @@ import json
 import os
 
 from jgrasp.ops import cpu
-from jgrasp.ops.onednn import library
+from jgrasp.ops.native import library
 
 
 def start(**fields) -> dict:

@@ -5,8 +5,9 @@ converted from our init), the same loss and optimiser (clip, AdamW with our
 schedule, EMA) on the same synthetic batch (:func:`jgrasp.bench.train.synthetic_batch`)
 of the same config (:func:`jgrasp.bench.train.bench_config`), variants ``n`` and ``s``:
 
-* ours: the real ``TrainProgram`` step, compiled once (``--conv-impl`` sets
-  ``config.model.conv_impl``), as :mod:`jgrasp.bench.train` times it;
+* ours: the real ``TrainProgram`` step, compiled once (``--conv-impl`` and
+  ``--norm-impl`` set ``config.model.conv_impl`` and ``norm_impl``), as
+  :mod:`jgrasp.bench.train` times it;
 * the twin at its best settings here: ``channels_last``, ``torch.compile`` of
   forward + loss + backward (eager, with the reason printed, where it fails),
   fused AdamW, ``torch.set_num_threads(os.cpu_count())``; with ``--dtype bfloat16``
@@ -31,6 +32,7 @@ import numpy as np
 
 from jgrasp.bench import results as bench_results
 from jgrasp.bench import train as bench_train
+from jgrasp.ops import kernels as kernels_lib
 from jgrasp.train.loop import TrainProgram, num_train_steps
 
 
@@ -67,7 +69,8 @@ def time_ours(config, batch: dict, warmup: int, steps: int) -> dict:
         jax.block_until_ready((holder["state"], metrics))
 
     median, times = _median_step_s(run_step, warmup, steps)
-    impl = getattr(program.model, "conv_impl", "xla")
+    kernels = getattr(program.model, "kernels", None)
+    impl = f"conv {kernels.conv}, norm {kernels.norm}" if kernels else "xla"
     return {
         "impl": f"jax/{impl}",
         "compile_s": compile_s,
@@ -112,9 +115,15 @@ def main(argv=None) -> dict:
     parser.add_argument("--variants", nargs="+", default=["n", "s"], choices=("n", "s", "m"))
     parser.add_argument(
         "--conv-impl",
-        choices=("xla", "onednn", "auto"),
+        choices=kernels_lib.CONV_IMPLS,
         default=None,
         help="our config.model.conv_impl (default: the config's own)",
+    )
+    parser.add_argument(
+        "--norm-impl",
+        choices=kernels_lib.NORM_IMPLS,
+        default=None,
+        help="our config.model.norm_impl (default: the config's own)",
     )
     parser.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
     parser.add_argument(
@@ -143,10 +152,11 @@ def main(argv=None) -> dict:
     for variant in args.variants:
         config = bench_train.bench_config(variant, args.size, args.batch, 1000)
         config.model.compute_dtype = args.dtype
-        if args.conv_impl is not None:
-            if "conv_impl" not in config.model:
-                raise SystemExit("--conv-impl: this checkout's config.model has no conv_impl")
-            config.model.conv_impl = args.conv_impl
+        for field in ("conv_impl", "norm_impl"):
+            if getattr(args, field) is not None:
+                if field not in config.model:
+                    raise SystemExit(f"--{field}: this checkout's config.model has no {field}")
+                config.model[field] = getattr(args, field)
         batch = bench_train.synthetic_batch(config, np.random.default_rng(0))
         ours = time_ours(config, batch, args.warmup, args.steps)
         twin = time_twin(config, ours.pop("params"), batch, args.warmup, args.steps, args.compile)

@@ -10,8 +10,9 @@ Measures, on synthetic batches of the right shapes (no dataset needed):
    (:mod:`jgrasp.runtime.compile_cache`, what a repeated run pays);
 2. train throughput (images/s) of ``n`` and ``s`` at 320 px after compilation,
    and of ``n`` on ``--crop`` px crops (``config.data.train_crop``, the
-   quickstart's crop phase), each with and without ``fast_compile``, with the
-   ratios from the same run;
+   quickstart's crop phase), each with and without ``fast_compile``, on each
+   ``--kernels`` set side by side (:data:`KERNEL_SETS`: XLA's kernels, oneDNN
+   convolutions alone, all native kernels), with the ratios from the same run;
 3. wall time of 8 seeds trained together by the vmapped step vs the same 8
    runs one after another (same config, same steps, init + compile included),
    on a seconds-scale network (:func:`seeds_config`).
@@ -219,8 +220,16 @@ def seeds_vmapped_vs_sequential(
     }
 
 
-def _impl_suffix(impl: str) -> str:
-    return "" if impl == "xla" else f"_{impl}"
+# --kernels: name -> (config.model.conv_impl, config.model.norm_impl).
+KERNEL_SETS = {
+    "xla": ("xla", "xla"),
+    "onednn": ("onednn", "xla"),  # oneDNN convolutions, XLA's GroupNorm
+    "native": ("onednn", "native"),  # and the native GroupNorm
+}
+
+
+def _impl_suffix(kernels: str) -> str:
+    return "" if kernels == "xla" else f"_{kernels}"
 
 
 def main(argv=None) -> dict:
@@ -253,11 +262,12 @@ def main(argv=None) -> dict:
         "--only", choices=("compile", "throughput", "cache", "seeds"), action="append"
     )
     parser.add_argument(
-        "--conv-impl",
+        "--kernels",
         nargs="+",
-        choices=("xla", "onednn"),
-        default=["xla", "onednn"],
-        help="convolution kernels of the throughput runs (config.model.conv_impl), side by side",
+        choices=tuple(KERNEL_SETS),
+        default=["xla", "onednn", "native"],
+        help="kernel sets of the throughput runs (KERNEL_SETS: config.model.conv_impl and "
+        "norm_impl), side by side",
     )
     parser.add_argument("--out", default="runs/bench/train.json")
     args = parser.parse_args(argv)
@@ -287,17 +297,17 @@ def main(argv=None) -> dict:
             [("n", args.crop, "_crop")] if args.crop else []
         )
         for variant, size, suffix in shapes:
-            for impl in args.conv_impl:
+            for impl in args.kernels:
                 for fast in (False, True):
                     c = bench_config(variant, size, args.batch, 1000, fast_compile=fast)
-                    c.model.conv_impl = impl
+                    c.model.conv_impl, c.model.norm_impl = KERNEL_SETS[impl]
                     r = throughput(c, args.steps)
                     name = f"{variant}@{size}{suffix}{_impl_suffix(impl)}{'_fast' if fast else ''}"
                     results[name] = r
                     what = f"{variant} on {size}px crops" if suffix else f"{variant} @ {size}px"
                     compile_mode = ", fast_compile" if fast else ""
                     print(
-                        f"{what}, batch {args.batch}, conv {impl}{compile_mode}: lower "
+                        f"{what}, batch {args.batch}, kernels {impl}{compile_mode}: lower "
                         f"{r['lower_s']:.1f} s, compile {r['compile_s']:.1f} s, "
                         f"{r['images_per_s']:.2f} images/s"
                     )
@@ -306,9 +316,9 @@ def main(argv=None) -> dict:
                 )
                 results[name]["throughput_ratio_to_default"] = fast_ratio
                 print(f"  fast_compile / default images/s: {fast_ratio:.2f}")
-            if len(args.conv_impl) > 1 and "xla" in args.conv_impl:
+            if len(args.kernels) > 1 and "xla" in args.kernels:
                 base = f"{variant}@{size}{suffix}"
-                for impl in args.conv_impl:
+                for impl in args.kernels:
                     if impl == "xla":
                         continue
                     for fast in ("", "_fast"):
@@ -316,7 +326,7 @@ def main(argv=None) -> dict:
                         ratio = other["images_per_s"] / results[f"{base}{fast}"]["images_per_s"]
                         other["throughput_ratio_to_xla"] = ratio
                         mode = " (fast_compile)" if fast else ""
-                        print(f"  conv {impl} / xla images/s{mode}: {ratio:.2f}")
+                        print(f"  kernels {impl} / xla images/s{mode}: {ratio:.2f}")
         if args.crop:
             r = results[f"n@{args.crop}_crop"]
             r["speedup_vs_full_frame"] = (

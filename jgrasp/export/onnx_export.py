@@ -31,6 +31,7 @@ from jgrasp.eval import run as eval_run
 from jgrasp.export import contract as contract_lib
 from jgrasp.export import parity, trained
 from jgrasp.export.predictor import Predictor
+from jgrasp.ops.kernels import Kernels
 from jgrasp.runtime import checkpoint
 
 MODEL_FILE = "model.onnx"
@@ -42,8 +43,8 @@ def to_onnx(run: trained.TrainedRun):
     # everything else this module imports, and only the export itself needs it.
     import jax2onnx
 
-    # ONNX has no oneDNN custom call: the exported graph is traced with XLA's convolutions.
-    model, params, c = run.model.clone(conv_impl="xla"), run.params, run.contract
+    # ONNX has no native custom calls: the exported graph is traced with XLA's kernels.
+    model, params, c = run.model.clone(kernels=Kernels()), run.params, run.contract
 
     def forward(images):
         return model.apply({"params": params}, images)[0]

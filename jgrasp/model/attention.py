@@ -8,6 +8,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from jgrasp.ops.conv import conv_general_dilated
+from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
 
@@ -48,7 +49,7 @@ class SpatialAttention(nn.Module):
 
     kernel: int = 7
     dtype: Dtype = jnp.float32
-    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
 
     @nn.compact
     def __call__(self, x):
@@ -61,7 +62,7 @@ class SpatialAttention(nn.Module):
             (self.kernel, self.kernel),
             padding=((pad, pad), (pad, pad)),
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(self.conv_impl),
+            conv_general_dilated=conv_general_dilated(self.kernels.conv),
             name="conv",
         )(pooled)[..., 0]
         logits = logits.astype(jnp.float32)

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from jgrasp.model.layers import ConvNormAct, norm_groups
 from jgrasp.model.norm import GroupNorm
 from jgrasp.ops.conv import conv_general_dilated
+from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
 
@@ -32,11 +33,11 @@ class Bottleneck(nn.Module):
     shortcut: bool = True
     groups: int = 16
     dtype: Dtype = jnp.float32
-    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
 
     @nn.compact
     def __call__(self, x):
-        kw = dict(groups=self.groups, dtype=self.dtype, conv_impl=self.conv_impl)
+        kw = dict(groups=self.groups, dtype=self.dtype, kernels=self.kernels)
         y = ConvNormAct(self.features, 1, name="cv1", **kw)(x)
         y = ConvNormAct(self.features, 3, name="cv2", **kw)(y)
         return x + y if self.shortcut and x.shape[-1] == self.features else y
@@ -50,7 +51,7 @@ class C3(nn.Module):
     shortcut: bool = True
     groups: int = 16
     dtype: Dtype = jnp.float32
-    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
 
     @nn.compact
     def __call__(self, x):
@@ -63,7 +64,7 @@ class C3(nn.Module):
             1,
             groups=2 * norm_groups(hidden, self.groups),
             dtype=self.dtype,
-            conv_impl=self.conv_impl,
+            kernels=self.kernels,
             name="cv12",
         )(x)
         a, b = ab[..., :hidden], ab[..., hidden:]
@@ -73,7 +74,7 @@ class C3(nn.Module):
                 self.shortcut,
                 self.groups,
                 self.dtype,
-                self.conv_impl,
+                self.kernels,
                 name=f"m{i}",
             )(a)
         return ConvNormAct(
@@ -81,7 +82,7 @@ class C3(nn.Module):
             1,
             groups=self.groups,
             dtype=self.dtype,
-            conv_impl=self.conv_impl,
+            kernels=self.kernels,
             name="cv3",
         )(jnp.concatenate([a, b], axis=-1))
 
@@ -92,13 +93,13 @@ class SPPF(nn.Module):
     features: int
     groups: int = 16
     dtype: Dtype = jnp.float32
-    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
 
     @nn.compact
     def __call__(self, x):
         hidden = x.shape[-1] // 2
         x = ConvNormAct(
-            hidden, 1, groups=self.groups, dtype=self.dtype, conv_impl=self.conv_impl, name="cv1"
+            hidden, 1, groups=self.groups, dtype=self.dtype, kernels=self.kernels, name="cv1"
         )(x)
         pools = [x]
         for _ in range(3):
@@ -111,7 +112,7 @@ class SPPF(nn.Module):
             1,
             groups=self.groups,
             dtype=self.dtype,
-            conv_impl=self.conv_impl,
+            kernels=self.kernels,
             name="cv2",
         )(jnp.concatenate(pools, axis=-1))
 
@@ -128,11 +129,11 @@ class CSPBackbone(nn.Module):
     depths: Sequence[int]
     groups: int = 16
     dtype: Dtype = jnp.float32
-    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
 
     @nn.compact
     def __call__(self, x):
-        kw = dict(groups=self.groups, dtype=self.dtype, conv_impl=self.conv_impl)
+        kw = dict(groups=self.groups, dtype=self.dtype, kernels=self.kernels)
         # 6x6 stride-2 stem, padding 2: S -> S/2 exactly.
         x = nn.Conv(
             self.widths[0],
@@ -141,11 +142,15 @@ class CSPBackbone(nn.Module):
             padding=((2, 2), (2, 2)),
             use_bias=False,
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(self.conv_impl),
+            conv_general_dilated=conv_general_dilated(self.kernels.conv),
             name="stem_conv",
         )(x)
         x = GroupNorm(
-            norm_groups(self.widths[0], self.groups), act=True, dtype=self.dtype, name="stem_norm"
+            norm_groups(self.widths[0], self.groups),
+            act=True,
+            dtype=self.dtype,
+            impl=self.kernels.norm,
+            name="stem_norm",
         )(x)
         outputs = []
         for stage, (width, depth) in enumerate(zip(self.widths[1:], self.depths, strict=True)):

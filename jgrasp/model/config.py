@@ -55,10 +55,12 @@ def model_default() -> ml_collections.ConfigDict:
     c.norm_groups = 16  # GroupNorm groups (gcd with the channel count is used)
     # --- numerics -----------------------------------------------------------
     c.compute_dtype = "float32"  # "float32" | "bfloat16"; parameters stay float32
-    # Convolution kernels (jgrasp.ops.conv): "xla" | "onednn" (oneDNN through XLA FFI, CPU) |
-    # "auto" (oneDNN on an AVX-512 CPU where the library is built, else XLA, with one log line).
-    # Same function, different rounding: runs are bitwise reproducible for one setting and CPU.
+    # Kernels (jgrasp.ops.kernels): convolutions "xla" | "onednn" (oneDNN through XLA FFI, CPU),
+    # GroupNorm + SiLU "xla" | "native" (jgrasp's fused CPU kernel); "auto": the native kernel
+    # on an AVX-512 CPU where the library is built, else XLA, with one log line. Same function,
+    # different rounding: runs are bitwise reproducible for one setting and CPU.
     c.conv_impl = "auto"
+    c.norm_impl = "auto"
 
     # --- Eq. 5 scale coding: F_l = φ(W3*X_l + b) + Up(W1*X_{l+1}) ------------
     c.scale_coding = True

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jgrasp.ops.conv import conv_general_dilated
+from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
 
@@ -84,7 +85,7 @@ class ContextCompensation(nn.Module):
     beta_init: float = 1.0
     residual: bool = True
     dtype: Dtype = jnp.float32
-    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
 
     @nn.compact
     def __call__(self, x):
@@ -95,7 +96,7 @@ class ContextCompensation(nn.Module):
             (1, 1),
             use_bias=False,
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(self.conv_impl),
+            conv_general_dilated=conv_general_dilated(self.kernels.conv),
             name="query_key",
         )(x)
         query, key = qk[..., :d], qk[..., d:]

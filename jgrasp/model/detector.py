@@ -43,7 +43,8 @@ from jgrasp.model.head import GraspHead
 from jgrasp.model.layers import make_divisible, scaled_depth
 from jgrasp.model.rotation import RotationAggregation
 from jgrasp.model.scale_coding import ScaleCoding
-from jgrasp.ops import conv
+from jgrasp.ops import kernels as kernels_lib
+from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
 
@@ -68,7 +69,7 @@ class GraspDetector(nn.Module):
     neck_depth: int
     cfg: Any  # the model ConfigDict (switches and module hyper-parameters), read-only
     dtype: Dtype = jnp.float32
-    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
 
     @nn.compact
     def __call__(self, images):
@@ -77,10 +78,10 @@ class GraspDetector(nn.Module):
                 f"images must be [B, S, S, C] with S a multiple of 32, got {images.shape}"
             )
         cfg, groups, dtype = self.cfg, self.cfg.norm_groups, self.dtype
-        conv = dict(conv_impl=self.conv_impl)
+        kw = dict(kernels=self.kernels)
         x = images.astype(dtype)
         feats = CSPBackbone(
-            self.backbone_widths, self.backbone_depths, groups, dtype, name="backbone", **conv
+            self.backbone_widths, self.backbone_depths, groups, dtype, name="backbone", **kw
         )(x)
         feats = ScaleCoding(
             self.neck_widths,
@@ -88,7 +89,7 @@ class GraspDetector(nn.Module):
             groups=groups,
             dtype=dtype,
             name="scale_coding",
-            **conv,
+            **kw,
         )(feats)
 
         att_logits = []
@@ -100,16 +101,14 @@ class GraspDetector(nn.Module):
                 )(f)
             if cfg.spatial_attention:
                 f, logits = SpatialAttention(
-                    cfg.spatial_attention_kernel, dtype=dtype, name=f"spatial_att{level}", **conv
+                    cfg.spatial_attention_kernel, dtype=dtype, name=f"spatial_att{level}", **kw
                 )(f)
                 att_logits.append(logits.reshape(logits.shape[0], -1))
             attended.append(f)
         feats = tuple(attended)
 
         if cfg.weighted_fusion:
-            feats = WeightedFusion(cfg.fusion_downsample, groups, dtype, name="fusion", **conv)(
-                feats
-            )
+            feats = WeightedFusion(cfg.fusion_downsample, groups, dtype, name="fusion", **kw)(feats)
 
         raws = []
         for level, f in enumerate(feats):
@@ -120,7 +119,7 @@ class GraspDetector(nn.Module):
                 groups=groups,
                 dtype=dtype,
                 name=f"neck{level}",
-                **conv,
+                **kw,
             )(f)
             if cfg.gradient_enhance:
                 f = GradientEnhance(cfg.gradient_gamma_init, name=f"enhance{level}")(f)
@@ -132,7 +131,7 @@ class GraspDetector(nn.Module):
                     residual=cfg.context_residual,
                     dtype=dtype,
                     name=f"context{level}",
-                    **conv,
+                    **kw,
                 )(f)
             if cfg.rotation_aggregation:
                 f = RotationAggregation(
@@ -143,7 +142,7 @@ class GraspDetector(nn.Module):
                     groups,
                     dtype,
                     name=f"rotation{level}",
-                    **conv,
+                    **kw,
                 )(f)
             raws.append(
                 GraspHead(
@@ -152,7 +151,7 @@ class GraspDetector(nn.Module):
                     cfg.head_log_size_init,
                     dtype,
                     name=f"head{level}",
-                    **conv,
+                    **kw,
                 )(f)
             )
 
@@ -165,7 +164,7 @@ class GraspDetector(nn.Module):
         return raw, aux
 
 
-def build_model(model_cfg, num_classes: int, conv_impl: str | None = None) -> GraspDetector:
+def build_model(model_cfg, num_classes: int, kernels: Kernels | None = None) -> GraspDetector:
     """The detector for ``config.model`` and ``num_classes`` (input channels are inferred at init).
 
     Usage::
@@ -174,9 +173,9 @@ def build_model(model_cfg, num_classes: int, conv_impl: str | None = None) -> Gr
         params = model.init(key, images)["params"]
         raw, aux = model.apply({"params": params}, images)
 
-    ``conv_impl`` overrides ``config.model.conv_impl`` (export traces ``"xla"``);
-    ``"auto"`` is resolved here (:func:`jgrasp.ops.conv.resolve`), so the module
-    holds ``"xla"`` or ``"onednn"``.
+    ``kernels`` overrides ``config.model.conv_impl`` and ``norm_impl`` (export traces
+    XLA's, ``Kernels()``); else ``"auto"`` is resolved here
+    (:func:`jgrasp.ops.kernels.resolve`), so the module holds resolved kernels.
     """
     if num_classes < 1:
         raise ValueError(f"num_classes must be >= 1, got {num_classes}")
@@ -194,7 +193,7 @@ def build_model(model_cfg, num_classes: int, conv_impl: str | None = None) -> Gr
         # Immutable copy: linen module attributes must not change after construction.
         cfg=ml_collections.FrozenConfigDict(model_cfg),
         dtype=_DTYPES[model_cfg.compute_dtype],
-        conv_impl=conv.resolve(conv_impl or model_cfg.conv_impl),
+        kernels=kernels or kernels_lib.resolve(model_cfg.conv_impl, model_cfg.norm_impl),
     )
 
 

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from jgrasp.model.layers import ConvNormAct, avg_pool_down, upsample_nearest
+from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
 
@@ -38,7 +39,7 @@ class WeightedFusion(nn.Module):
     downsample: str = "avg_pool"
     groups: int = 16
     dtype: Dtype = jnp.float32
-    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
 
     def fusion_weights(self, level: int, count: int):
         """Softmax of the learned ``α_l`` [count] (float32)."""
@@ -64,7 +65,7 @@ class WeightedFusion(nn.Module):
             for i, k in enumerate(ks):
                 weight = weights[i]
                 src = features[k]
-                kw = dict(groups=self.groups, dtype=self.dtype, conv_impl=self.conv_impl)
+                kw = dict(groups=self.groups, dtype=self.dtype, kernels=self.kernels)
                 if k == level:
                     aligned = src
                 elif k > level:  # coarser: align channels, then upsample

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 
 from jgrasp.core import grid
 from jgrasp.ops.conv import conv_general_dilated
+from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
 
@@ -55,7 +56,7 @@ class GraspHead(nn.Module):
     obj_prior: float = 0.01
     log_size_init: float = math.log(4.0)
     dtype: Dtype = jnp.float32
-    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
 
     @nn.compact
     def __call__(self, x):
@@ -64,7 +65,7 @@ class GraspHead(nn.Module):
             grid.num_channels(self.num_classes),
             (1, 1),
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(self.conv_impl),
+            conv_general_dilated=conv_general_dilated(self.kernels.conv),
             kernel_init=nn.initializers.normal(0.01),
             bias_init=lambda *_: bias,
             name="pred",

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 
 from jgrasp.model.norm import GroupNorm
 from jgrasp.ops.conv import conv_general_dilated
+from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
 
@@ -42,7 +43,7 @@ class ConvNormAct(nn.Module):
     groups: int = 16
     act: bool = True
     dtype: Dtype = jnp.float32
-    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
 
     @nn.compact
     def __call__(self, x):
@@ -54,11 +55,15 @@ class ConvNormAct(nn.Module):
             padding=((pad, pad), (pad, pad)),
             use_bias=False,
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(self.conv_impl),
+            conv_general_dilated=conv_general_dilated(self.kernels.conv),
             name="conv",
         )(x)
         return GroupNorm(
-            norm_groups(self.features, self.groups), act=self.act, dtype=self.dtype, name="norm"
+            norm_groups(self.features, self.groups),
+            act=self.act,
+            dtype=self.dtype,
+            impl=self.kernels.norm,
+            name="norm",
         )(x)
 
 

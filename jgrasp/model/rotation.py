@@ -28,6 +28,7 @@ import numpy as np
 from jgrasp.model.layers import norm_groups
 from jgrasp.model.norm import GroupNorm
 from jgrasp.ops.conv import conv2d, conv_general_dilated
+from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
 
@@ -120,7 +121,7 @@ class RotationAggregation(nn.Module):
     fold: bool = True
     groups: int = 16
     dtype: Dtype = jnp.float32
-    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
 
     @nn.compact
     def __call__(self, x):
@@ -137,22 +138,26 @@ class RotationAggregation(nn.Module):
             )
             omega = jax.nn.softmax(logits)
             conv = rotation_conv_folded if self.fold else rotation_conv_explicit
-            r = conv(x, kernel, omega, self.conv_impl)
+            r = conv(x, kernel, omega, self.kernels.conv)
         elif self.weights == "spatial":
             logits = nn.Conv(
                 self.orientations,
                 (1, 1),
                 dtype=self.dtype,
-                conv_general_dilated=conv_general_dilated(self.conv_impl),
+                conv_general_dilated=conv_general_dilated(self.kernels.conv),
                 name="omega",
             )(x)
             omega = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
-            r = rotation_conv_explicit(x, kernel, omega, self.conv_impl)
+            r = rotation_conv_explicit(x, kernel, omega, self.kernels.conv)
         else:
             raise ValueError(
                 f"model.rotation_weights must be 'global' or 'spatial', got {self.weights!r}"
             )
-        r = GroupNorm(norm_groups(channels, self.groups), act=True, dtype=self.dtype, name="norm")(
-            r
-        )
+        r = GroupNorm(
+            norm_groups(channels, self.groups),
+            act=True,
+            dtype=self.dtype,
+            impl=self.kernels.norm,
+            name="norm",
+        )(r)
         return x + r

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from jgrasp.model.layers import ConvNormAct, upsample_nearest
 from jgrasp.ops.conv import conv_general_dilated
+from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
 
@@ -32,7 +33,7 @@ class ScaleCoding(nn.Module):
     lateral: bool = True
     groups: int = 16
     dtype: Dtype = jnp.float32
-    conv_impl: str = "xla"  # resolved jgrasp.ops.conv impl: "xla" | "onednn"
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
 
     @nn.compact
     def __call__(self, features):
@@ -43,7 +44,7 @@ class ScaleCoding(nn.Module):
                 3,
                 groups=self.groups,
                 dtype=self.dtype,
-                conv_impl=self.conv_impl,
+                kernels=self.kernels,
                 name=f"proj{level}",
             )(x)
             if self.lateral and level + 1 < len(features):
@@ -53,7 +54,7 @@ class ScaleCoding(nn.Module):
                     (1, 1),
                     use_bias=False,
                     dtype=self.dtype,
-                    conv_general_dilated=conv_general_dilated(self.conv_impl),
+                    conv_general_dilated=conv_general_dilated(self.kernels.conv),
                     name=f"lateral{level}",
                 )(coarser)
                 f = f + upsample_nearest(up, x.shape[1] // coarser.shape[1])

@@ -3,62 +3,22 @@
 Every convolution of the network goes through :func:`conv_general_dilated`
 (the ``flax.linen.Conv`` hook, same signature as ``lax.conv_general_dilated``)
 or :func:`conv2d`. ``impl`` is the model's ``conv_impl`` after
-:func:`resolve`: ``"xla"`` (``lax.conv_general_dilated``: every backend, and
-what ONNX export traces) or ``"onednn"`` (:mod:`jgrasp.ops.onednn.ops`:
+:func:`jgrasp.ops.kernels.resolve`: ``"xla"`` (``lax.conv_general_dilated``: every backend, and
+what ONNX export traces) or ``"onednn"`` (:mod:`jgrasp.ops.native.conv`:
 NHWC/HWIO, float32 or bfloat16, any stride, explicit padding, dilation and
 groups, no input dilation).
 """
 
 from __future__ import annotations
 
-import functools
-import logging
 from collections.abc import Callable, Sequence
 
-import jax
 from jax import lax
 
-from jgrasp.ops import cpu
-from jgrasp.ops.onednn import library, ops
+from jgrasp.ops.native import call
+from jgrasp.ops.native import conv as native_conv
 
-IMPLS = ("xla", "onednn", "auto")
-
-_LOG = logging.getLogger(__name__)
 _NHWC = ("NHWC", "HWIO", "NHWC")
-
-
-def resolve(impl: str) -> str:
-    """``"auto"`` -> ``"onednn"`` where it pays (AVX-512 CPU, library built), else ``"xla"``.
-
-    ``"auto"`` logs one line when it falls back; ``"onednn"`` raises
-    :class:`~jgrasp.ops.onednn.library.Unavailable` if the library cannot be used.
-    """
-    if impl not in IMPLS:
-        raise ValueError(f"model.conv_impl must be one of {IMPLS}, got {impl!r}")
-    if impl == "onednn":
-        library.registered()
-        return impl
-    if impl == "xla":
-        return impl
-    reason = _auto_fallback_reason()
-    if reason is None:
-        return "onednn"
-    _log_fallback(reason)
-    return "xla"
-
-
-def _auto_fallback_reason() -> str | None:
-    if jax.default_backend() != "cpu":
-        return f"the default backend is {jax.default_backend()}, oneDNN runs on the CPU only"
-    if not cpu.has_avx512():
-        # oneDNN beat XLA where measured (AVX-512 with and without AMX); not measured on AVX2.
-        return f"{cpu.model_name()} has no AVX-512"
-    return library.unavailable_reason()
-
-
-@functools.cache
-def _log_fallback(reason: str) -> None:
-    _LOG.warning("conv_impl='auto': convolutions run on XLA (%s)", reason)
 
 
 def _is_nhwc(dimension_numbers, lhs_ndim: int) -> bool:
@@ -102,13 +62,13 @@ def _onednn_conv_general_dilated(
     if isinstance(padding, str):
         window = [(k - 1) * d + 1 for k, d in zip(rhs.shape[:2], dilation, strict=True)]
         padding = lax.padtype_to_pads(lhs.shape[1:3], window, window_strides, padding)
-    geo = ops.Geometry(
+    geo = native_conv.Geometry(
         strides=tuple(int(s) for s in window_strides),
         padding=tuple((int(lo), int(hi)) for lo, hi in padding),
         dilation=tuple(int(d) for d in dilation),
         groups=int(feature_group_count),
     )
-    return ops.conv(*ops.same_varying(lhs, rhs), geo)
+    return native_conv.conv(*call.same_varying(lhs, rhs), geo)
 
 
 def conv_general_dilated(impl: str) -> Callable:

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from jgrasp.model.norm import GroupNorm
 from jgrasp.ops.conv import conv_general_dilated
 
 NUM_CLASSES = 2
@@ -20,13 +21,16 @@ P = (SIZE // 8) ** 2  # one level only: enough for the step
 
 
 class TinyDetector(nn.Module):
-    conv_impl: str = "xla"  # "xla" | "onednn": the device, replica and resume tests run both
+    # "xla" | "native" (oneDNN convolutions, native GroupNorm): the device and replica tests run
+    # both.
+    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, images):
-        conv = conv_general_dilated(self.conv_impl)
+        native = self.kernels == "native"
+        conv = conv_general_dilated("onednn" if native else "xla")
         x = nn.Conv(4, (3, 3), strides=(2, 2), conv_general_dilated=conv)(images)
-        x = nn.gelu(x)
+        x = GroupNorm(2, act=True, impl="native" if native else "xla")(x)
         x = nn.Conv(NUM_CLASSES + 7, (3, 3), strides=(4, 4), conv_general_dilated=conv)(x)
         raw = x.reshape(x.shape[0], -1, NUM_CLASSES + 7)
         return raw, {"attention": jax.nn.sigmoid(raw[..., 0])}

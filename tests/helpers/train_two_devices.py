@@ -22,8 +22,8 @@ from jgrasp.train import step as sp  # noqa: E402
 from jgrasp.train.layout import ParamLayout  # noqa: E402
 
 
-def run(mode: str, devices, conv_impl: str, steps: int = 2):
-    model = ts.TinyDetector(conv_impl)
+def run(mode: str, devices, kernels: str, steps: int = 2):
+    model = ts.TinyDetector(kernels)
     optimizer = st.make_optimizer(ts.optim_cfg(), 10)
     forward = sp.make_loss_fn(
         model, ts.tiny_loss, ts.loss_cfg(), ParamLayout.of_model(model, (ts.SIZE, ts.SIZE, 3))

@@ -19,6 +19,7 @@ from jgrasp.bench.torch_twin import blocks
 from jgrasp.core import grid
 from jgrasp.model import config as model_config
 from jgrasp.model import detector
+from jgrasp.ops.kernels import Kernels
 
 # config.model fields the twin reads (any supported value). Those marked init only set initial
 # values that the converter overwrites with ours, so every value of them is mirrored.
@@ -50,7 +51,7 @@ MIRRORED = frozenset(
     }
 )
 # Fields that pick how our side computes, not what: the twin has torch's kernels.
-IGNORED = frozenset({"conv_impl"})
+IGNORED = frozenset({"conv_impl", "norm_impl"})
 
 
 def check_supported(model_cfg) -> None:
@@ -82,7 +83,7 @@ class GraspDetectorTwin(nn.Module):
     def __init__(self, model_cfg, num_classes: int, in_channels: int):
         super().__init__()
         check_supported(model_cfg)
-        ours = detector.build_model(model_cfg, num_classes, conv_impl="xla")  # resolved sizes
+        ours = detector.build_model(model_cfg, num_classes, Kernels())  # resolved sizes
         cfg, groups = model_cfg, model_cfg.norm_groups
         bw, nw, levels = ours.backbone_widths, ours.neck_widths, range(len(grid.STRIDES))
         self.cfg = cfg

@@ -1,13 +1,17 @@
-"""Compiles ``conv.cc`` into :func:`library.library_path` for this environment.
+"""Compiles ``conv.cc`` and ``group_norm.cc`` into :func:`library.library_path` for this
+environment.
 
-``python -m jgrasp.ops.onednn.build`` (the Makefile's set-up runs it). Needs a
+``python -m jgrasp.ops.native.build`` (the Makefile's set-up runs it). Needs a
 C++17 compiler (``$CXX``, default ``g++``), jaxlib's FFI headers
 (``jax.ffi.include_dir()``) and oneDNN 3.x headers and ``libdnnl``: by default
 from the ``onednn-cpu-gomp`` / ``onednn-devel-cpu-gomp`` wheels in this
 environment (``<prefix>/include``, ``<prefix>/lib``), else ``$DNNL_ROOT``.
 Exits non-zero with the compiler's message when the build fails; the model
-then runs its convolutions on XLA (``conv_impl="auto"``) or refuses
-(``conv_impl="onednn"``).
+then runs its convolutions and GroupNorms on XLA (``conv_impl="auto"``,
+``norm_impl="auto"``) or refuses (``conv_impl="onednn"``, ``norm_impl="native"``).
+``group_norm.cc``'s loops are compiled for AVX-512, AVX2 and baseline x86-64
+(``target_clones``), picked when the library loads, so the library also runs on
+a CPU other than the one that built it.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import tempfile
 
 import jax
 
-from jgrasp.ops.onednn import library
+from jgrasp.ops.native import library
 
 
 def dnnl_root() -> pathlib.Path:
@@ -35,7 +39,7 @@ def compile_command(output: pathlib.Path) -> list[str]:
     lib = root / "lib"
     return [
         os.environ.get("CXX", "g++"),
-        "-O2",
+        "-O3",
         "-std=c++17",
         "-fPIC",
         "-shared",
@@ -43,7 +47,7 @@ def compile_command(output: pathlib.Path) -> list[str]:
         "-Wall",
         "-o",
         str(output),
-        str(library.SOURCE),
+        *(str(source) for source in library.SOURCES),
         # -isystem: jaxlib's and oneDNN's headers warn under -Wall; ours must not.
         "-isystem",
         jax.ffi.include_dir(),
@@ -91,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         path = build(args.output, args.verbose)
     except RuntimeError as e:
-        print(f"jgrasp: oneDNN convolutions not built: {e}", file=sys.stderr)
+        print(f"jgrasp: native kernels not built: {e}", file=sys.stderr)
         return 1
     print(f"jgrasp: built {path}")
     return 0

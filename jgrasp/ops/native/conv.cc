@@ -31,7 +31,7 @@ using dt = dnnl::memory::data_type;
 namespace {
 
 // Bumped whenever a handler's signature changes; ops.py refuses a stale build.
-constexpr int64_t kAbiVersion = 3;
+constexpr int64_t kAbiVersion = 4;
 
 dnnl::engine& Engine() {
   static dnnl::engine e(dnnl::engine::kind::cpu, 0);

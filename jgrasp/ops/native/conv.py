@@ -20,9 +20,8 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
-from jgrasp.ops.onednn import library
+from jgrasp.ops.native import call
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,32 +60,8 @@ class Geometry:
         return dataclasses.replace(self, groups=self.groups * factor)
 
 
-def same_varying(a, b):
-    """``a``, ``b`` cast to the union of their ``shard_map`` varying axes (unchanged outside).
-
-    An FFI result carries no such type of its own: :func:`_call` gives it its
-    operands', so they must agree. Done outside :func:`conv`'s ``custom_vjp``,
-    JAX transposes the cast into the ``psum`` a replicated kernel's gradient needs.
-    """
-    va, vb = jax.typeof(a).manual_axis_type.varying, jax.typeof(b).manual_axis_type.varying
-    if va - vb:
-        b = jax.lax.pcast(b, tuple(sorted(va - vb)), to="varying")
-    if vb - va:
-        a = jax.lax.pcast(a, tuple(sorted(vb - va)), to="varying")
-    return a, b
-
-
 def _call(kind: str, shape: tuple[int, ...], a, b, geo: Geometry):
-    library.registered()
-    mat = jax.typeof(a).manual_axis_type
-    if mat.varying != jax.typeof(b).manual_axis_type.varying:
-        raise ValueError(f"oneDNN {kind}: operands vary over different shard_map axes")
-    if mat.empty:
-        out = jax.ShapeDtypeStruct(shape, a.dtype)
-    else:  # inside shard_map: the result varies as its operands do
-        sharding = NamedSharding(jax.typeof(a).sharding.mesh, PartitionSpec())
-        out = jax.ShapeDtypeStruct(shape, a.dtype, sharding=sharding, manual_axis_type=mat)
-    return jax.ffi.ffi_call(library.TARGETS[kind][0], out)(a, b, **geo.attrs())
+    return call.ffi_call(kind, [(shape, a.dtype)], a, b, **geo.attrs())[0]
 
 
 # The replica axis R of a vmapped operand, folded into channels (replica-major), and back.

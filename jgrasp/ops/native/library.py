@@ -1,4 +1,5 @@
-"""Where the compiled handler library lives, whether it loads, and its FFI registration."""
+"""Where the native library (``conv.cc`` + ``group_norm.cc``) lives, whether it loads, and its
+FFI registration."""
 
 from __future__ import annotations
 
@@ -10,31 +11,33 @@ import sys
 import jax
 
 # Must equal kAbiVersion in conv.cc: a library built from older sources is refused.
-ABI_VERSION = 3
+ABI_VERSION = 4
 
 TARGETS = {
     "fwd": ("jgrasp_onednn_conv_fwd", "JgraspOnednnConvFwd"),
     "bwd_data": ("jgrasp_onednn_conv_bwd_data", "JgraspOnednnConvBwdData"),
     "bwd_weights": ("jgrasp_onednn_conv_bwd_weights", "JgraspOnednnConvBwdWeights"),
+    "group_norm_fwd": ("jgrasp_group_norm_fwd", "JgraspGroupNormFwd"),
+    "group_norm_bwd": ("jgrasp_group_norm_bwd", "JgraspGroupNormBwd"),
 }
 
-SOURCE = pathlib.Path(__file__).with_name("conv.cc")
+SOURCES = tuple(pathlib.Path(__file__).with_name(n) for n in ("conv.cc", "group_norm.cc"))
 
 
 def library_path() -> pathlib.Path:
-    """``<environment>/lib/jgrasp/libjgrasp_onednn.so``: built per environment, as its jaxlib."""
-    return pathlib.Path(sys.prefix) / "lib" / "jgrasp" / "libjgrasp_onednn.so"
+    """``<environment>/lib/jgrasp/libjgrasp_native.so``: built per environment, as its jaxlib."""
+    return pathlib.Path(sys.prefix) / "lib" / "jgrasp" / "libjgrasp_native.so"
 
 
 class Unavailable(RuntimeError):
-    """The oneDNN library is missing, stale or does not load; the message says which and why."""
+    """The native library is missing, stale or does not load; the message says which and why."""
 
 
 @functools.cache
 def _load() -> ctypes.CDLL | str:
     path = library_path()
     if not path.exists():
-        return f"{path} is not built (run `make venv` or `python -m jgrasp.ops.onednn.build`)"
+        return f"{path} is not built (run `make venv` or `python -m jgrasp.ops.native.build`)"
     try:
         lib = ctypes.CDLL(str(path))
     except OSError as e:
@@ -43,8 +46,9 @@ def _load() -> ctypes.CDLL | str:
     version = lib.jgrasp_onednn_abi_version()
     if version != ABI_VERSION:
         return f"{path} has ABI {version}, this jgrasp needs {ABI_VERSION}: rebuild it (make venv)"
-    if SOURCE.exists() and path.stat().st_mtime < SOURCE.stat().st_mtime:
-        return f"{path} is older than {SOURCE}: rebuild it (make venv)"
+    for source in SOURCES:
+        if source.exists() and path.stat().st_mtime < source.stat().st_mtime:
+            return f"{path} is older than {source}: rebuild it (make venv)"
     return lib
 
 
@@ -56,14 +60,14 @@ def unavailable_reason() -> str | None:
 
 @functools.cache
 def registered() -> ctypes.CDLL:
-    """Loads the library and registers its three FFI targets with JAX (once per process).
+    """Loads the library and registers its FFI targets with JAX (once per process).
 
     Raises:
       Unavailable: with the reason, when the library cannot be used.
     """
     lib = _load()
     if isinstance(lib, str):
-        raise Unavailable(f"conv_impl='onednn': {lib}")
+        raise Unavailable(f"the native kernels (conv_impl='onednn', norm_impl='native'): {lib}")
     for name, symbol in TARGETS.values():
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
     return lib

@@ -1,0 +1,83 @@
+"""Which kernels the model runs on: ``config.model.conv_impl`` and ``config.model.norm_impl``.
+
+``"xla"``: XLA's own (every backend, and what ONNX export traces). The native
+kernels (:mod:`jgrasp.ops.native`, CPU only): ``conv_impl="onednn"``
+(oneDNN convolutions) and ``norm_impl="native"`` (jgrasp's fused GroupNorm +
+SiLU). ``"auto"`` picks the native kernel where it was measured to pay (an
+AVX-512 CPU with the library built) and falls back to XLA with one logged
+line elsewhere; naming the native kernel where the library cannot load raises
+:class:`~jgrasp.ops.native.library.Unavailable`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+
+import jax
+
+from jgrasp.ops import cpu
+from jgrasp.ops.native import library
+
+CONV_IMPLS = ("xla", "onednn", "auto")
+NORM_IMPLS = ("xla", "native", "auto")
+
+_LOG = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class Kernels:
+    """The resolved kernels of one model (a static, hashable module attribute).
+
+    Attributes:
+      conv: ``"xla"`` or ``"onednn"`` (:func:`jgrasp.ops.conv.conv_general_dilated`).
+      norm: ``"xla"`` or ``"native"`` (:func:`jgrasp.ops.group_norm.group_norm`).
+    """
+
+    conv: str = "xla"
+    norm: str = "xla"
+
+    def __post_init__(self):
+        if self.conv not in ("xla", "onednn") or self.norm not in ("xla", "native"):
+            raise ValueError(f"unresolved kernels {self} (resolve 'auto' first)")
+
+
+def resolve(conv_impl: str = "xla", norm_impl: str = "xla") -> Kernels:
+    """``config.model.conv_impl``, ``norm_impl`` -> :class:`Kernels`, ``"auto"`` decided here."""
+    return Kernels(
+        conv=_resolve("model.conv_impl", conv_impl, CONV_IMPLS),
+        norm=_resolve("model.norm_impl", norm_impl, NORM_IMPLS),
+    )
+
+
+def _resolve(setting: str, impl: str, choices: tuple[str, ...]) -> str:
+    if impl not in choices:
+        raise ValueError(f"{setting} must be one of {choices}, got {impl!r}")
+    native = choices[1]
+    if impl == native:
+        library.registered()
+        return impl
+    if impl == "xla":
+        return impl
+    reason = fallback_reason()
+    if reason is None:
+        return native
+    _log_fallback(setting, reason)
+    return "xla"
+
+
+def fallback_reason() -> str | None:
+    """Why ``"auto"`` does not pick the native kernels here (one line), ``None`` if it does."""
+    if jax.default_backend() != "cpu":
+        return f"the default backend is {jax.default_backend()}, the native kernels are CPU only"
+    if not cpu.has_avx512():
+        # The native kernels beat XLA where measured (AVX-512, with and without AMX); AVX2 is
+        # unmeasured.
+        return f"{cpu.model_name()} has no AVX-512"
+    return library.unavailable_reason()
+
+
+@functools.cache
+def _log_fallback(setting: str, reason: str) -> None:
+    _LOG.warning("%s='auto': runs on XLA (%s)", setting, reason)

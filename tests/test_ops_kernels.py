@@ -1,0 +1,72 @@
+"""Which kernels the model runs on (jgrasp.ops.kernels) and the native library's build."""
+
+from __future__ import annotations
+
+import logging
+import platform
+import sys
+
+import pytest
+
+from jgrasp.ops import cpu, kernels
+from jgrasp.ops.native import build, library
+
+if not (sys.platform == "linux" and platform.machine() == "x86_64"):
+    pytest.skip(
+        f"the native kernels are built for x86-64 Linux only, not {sys.platform}/"
+        f"{platform.machine()}",
+        allow_module_level=True,
+    )
+
+
+def test_the_library_is_built_and_auto_picks_it_on_avx512():
+    assert library.unavailable_reason() is None, library.unavailable_reason()
+    assert kernels.resolve("onednn", "native") == kernels.Kernels("onednn", "native")
+    assert kernels.resolve("xla", "xla") == kernels.Kernels()
+    assert kernels.resolve("onednn", "xla") == kernels.Kernels("onednn", "xla")
+    want = kernels.Kernels("onednn", "native") if cpu.has_avx512() else kernels.Kernels()
+    assert kernels.resolve("auto", "auto") == want
+
+
+def test_unknown_or_unresolved_settings_are_named():
+    with pytest.raises(ValueError, match="model.conv_impl"):
+        kernels.resolve("mkl", "xla")
+    with pytest.raises(ValueError, match="model.norm_impl"):
+        kernels.resolve("xla", "onednn")
+    with pytest.raises(ValueError, match="resolve 'auto' first"):
+        kernels.Kernels("auto", "xla")
+
+
+def test_missing_library_auto_falls_back_with_one_line_and_native_refuses(
+    monkeypatch, tmp_path, caplog
+):
+    missing = tmp_path / "libjgrasp_native.so"
+    monkeypatch.setattr(library, "library_path", lambda: missing)
+    monkeypatch.setattr(cpu, "has_avx512", lambda: True)
+    library._load.cache_clear()
+    library.registered.cache_clear()
+    kernels._log_fallback.cache_clear()
+    try:
+        with caplog.at_level(logging.WARNING, logger="jgrasp.ops.kernels"):
+            assert kernels.resolve("auto", "xla") == kernels.Kernels()
+            assert kernels.resolve("auto", "xla") == kernels.Kernels()
+            assert kernels.resolve("xla", "auto") == kernels.Kernels()
+        lines = [r.getMessage() for r in caplog.records]
+        assert len(lines) == 2, lines  # one per setting, not per call
+        assert "model.conv_impl" in lines[0] and "model.norm_impl" in lines[1]
+        assert all(str(missing) in line and "XLA" in line for line in lines)
+        with pytest.raises(library.Unavailable, match="is not built"):
+            kernels.resolve("onednn", "xla")
+        with pytest.raises(library.Unavailable, match="is not built"):
+            kernels.resolve("xla", "native")
+    finally:
+        library._load.cache_clear()
+        library.registered.cache_clear()
+        kernels._log_fallback.cache_clear()
+
+
+def test_build_without_onednn_headers_names_what_is_missing(monkeypatch, tmp_path):
+    monkeypatch.setenv("DNNL_ROOT", str(tmp_path))
+    with pytest.raises(RuntimeError, match="oneDNN headers not found at .*dnnl.hpp"):
+        build.build(tmp_path / "lib.so")
+    assert build.main(["--output", str(tmp_path / "lib.so")]) == 1
