@@ -178,10 +178,10 @@ def main(argv=None) -> dict:
         f"median of {args.steps} steps after {args.warmup} warm-up"
     )
     print(
-        f"{'variant':8s} {'ours':14s} {'img/s':>8s}   {'twin':24s} {'img/s':>8s} {'ours/twin':>10s}"
+        f"{'variant':8s} {'ours':32s} {'img/s':>8s}   {'twin':24s} {'img/s':>8s} {'ours/twin':>10s}"
     )
     for variant, oi, o, ti, t, r in rows:
-        print(f"{variant:8s} {oi:14s} {o:8.2f}   {ti[:24]:24s} {t:8.2f} {r:10.2f}")
+        print(f"{variant:8s} {oi:32s} {o:8.2f}   {ti[:24]:24s} {t:8.2f} {r:10.2f}")
     return bench_results.finish(results, args.out)
 
 
