@@ -1,6 +1,8 @@
 """Array operations the model is built from, with a choice of kernels.
 
-``conv``: the one 2-D convolution entry point (XLA's, or oneDNN's through XLA
-FFI, ``config.model.conv_impl``); ``cpu``: what this CPU can do; ``onednn``:
-the native library, its build and its JAX ops.
+``kernels``: which kernels a model runs on (``config.model.conv_impl``,
+``norm_impl``, and the "auto" rule); ``conv``: the one 2-D convolution entry
+point (XLA's, or oneDNN's through XLA FFI); ``group_norm``: the one GroupNorm
+(+ SiLU) entry point (XLA's passes, or the native fused kernel); ``cpu``: what
+this CPU can do; ``native``: the native library, its build and its JAX ops.
 """

@@ -1,5 +1,5 @@
 // XLA FFI handlers for 2-D convolution on oneDNN's CPU engine: forward,
-// backward-data and backward-weights, the three ops of jgrasp/ops/onednn/ops.py.
+// backward-data and backward-weights, the three ops of jgrasp/ops/native/conv.py.
 //
 // Layouts are XLA's: activations NHWC, weights HWIO with I = C / groups (the
 // `feature_group_count` convention). Padding is explicit (lo/hi per spatial
