@@ -31,7 +31,7 @@ $(STAMP): pyproject.toml
 # compiled into the environment, rebuilt when a source changes. A failed build is reported and
 # leaves "auto" on XLA.
 $(NATIVE): $(STAMP) jgrasp/ops/native/conv.cc jgrasp/ops/native/group_norm.cc
-	$(PY) -m jgrasp.ops.native.build || echo "jgrasp: continuing without the native kernels (XLA convolutions and GroupNorm)"
+	$(PY) -m jgrasp.ops.native.build || echo "jgrasp: continuing on XLA's kernels (no native build)"
 
 test: $(ENV)
 	$(PY) -m pytest tests -n 2 --dist loadgroup --durations=15

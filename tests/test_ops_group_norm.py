@@ -21,8 +21,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from experiments import tiny
+from jgrasp.model import detector
 from jgrasp.model.norm import GroupNorm
 from jgrasp.ops import group_norm as gn
+from jgrasp.ops.kernels import Kernels
 
 SUPPORTED = sys.platform == "linux" and platform.machine() == "x86_64"
 
@@ -31,7 +34,10 @@ SHAPES = {
     "groups-of-4": (2, 5, 7, 16, 4),
     "one-group": (3, 4, 4, 8, 1),
     "per-channel": (2, 3, 5, 6, 6),
-    "blocks": (2, 13, 11, 32, 16),  # 143 rows: two full row blocks of the kernel and a tail
+    "tail-tile": (2, 13, 11, 32, 16),  # 143 rows: 17 tiles of 8 rows and a 7-row tail
+    # 575 rows of 32 channels: two full float32 blocks (256 rows each) summed in double, a tail,
+    # and 147,200 elements: a team of 2 threads where the machine has 2 cores
+    "blocks": (8, 23, 25, 32, 16),
 }
 
 
@@ -136,16 +142,41 @@ def test_vmap_folds_replicas_into_one_call_per_direction_and_matches_xla(in_axes
 
 @needs_native
 def test_native_kernel_is_bitwise_repeatable_and_per_sample():
+    """Same bits on every call, and each sample's values and gradient are those it gets alone
+    (one thread, no team): whatever thread a sample lands on, its sums run in one order."""
     shape = SHAPES["blocks"]
     x, s, b = operands(shape)
     f = jax.jit(jax.value_and_grad(loss_of(impl_fn("native", 16, True)), (0, 1, 2)))
     first, second = f(x, s, b), f(x, s, b)
     for u, v in zip(jax.tree.leaves(first), jax.tree.leaves(second), strict=True):
         assert np.array_equal(np.asarray(u), np.asarray(v))
-    # GroupNorm keeps no cross-sample state: one sample alone gives the batched call's bits.
-    y = jax.jit(impl_fn("native", 16, True))(x, s, b)
-    alone = jax.jit(impl_fn("native", 16, True))(x[1:], s, b)
-    assert np.array_equal(np.asarray(y[1:]), np.asarray(alone))
+    norm = jax.jit(impl_fn("native", 16, True))
+    dx = jax.jit(jax.grad(lambda x: jnp.sum(jnp.sin(impl_fn("native", 16, True)(x, s, b)))))
+    y, grads = norm(x, s, b), dx(x)
+    for i in (0, 5):
+        alone = x[i : i + 1]
+        assert np.array_equal(np.asarray(y[i : i + 1]), np.asarray(norm(alone, s, b)))
+        assert np.array_equal(np.asarray(grads[i : i + 1]), np.asarray(dx(alone)))
+
+
+@needs_native
+def test_every_group_norm_of_the_model_runs_on_the_kernel_it_was_given():
+    """The model passes its Kernels down: as many native GroupNorm calls as GroupNorm layers."""
+    cfg = tiny.get_config()
+    images = jnp.zeros((1, 64, 64, 6), jnp.float32)
+    model = detector.build_model(cfg.model, 3, Kernels("onednn", "native"))
+    params = model.init(jax.random.key(0), images)["params"]
+    layers = sum(
+        1
+        for path, _ in jax.tree_util.tree_leaves_with_path(params)
+        if path[-1].key == "scale" and "norm" in str(path[-2].key)
+    )
+    text = jax.jit(lambda p: model.apply({"params": p}, images)[0]).lower(params).as_text()
+    assert layers > 5
+    assert text.count("custom_call @jgrasp_group_norm_fwd") == layers
+    xla = detector.build_model(cfg.model, 3, Kernels())
+    text = jax.jit(lambda p: xla.apply({"params": p}, images)[0]).lower(params).as_text()
+    assert "jgrasp_" not in text
 
 
 @needs_native

@@ -11,14 +11,14 @@ import pytest
 from jgrasp.ops import cpu, kernels
 from jgrasp.ops.native import build, library
 
-if not (sys.platform == "linux" and platform.machine() == "x86_64"):
-    pytest.skip(
-        f"the native kernels are built for x86-64 Linux only, not {sys.platform}/"
-        f"{platform.machine()}",
-        allow_module_level=True,
-    )
+needs_native = pytest.mark.skipif(
+    not (sys.platform == "linux" and platform.machine() == "x86_64"),
+    reason=f"the native kernels are built for x86-64 Linux only, not {sys.platform}/"
+    f"{platform.machine()}",
+)
 
 
+@needs_native
 def test_the_library_is_built_and_auto_picks_it_on_avx512():
     assert library.unavailable_reason() is None, library.unavailable_reason()
     assert kernels.resolve("onednn", "native") == kernels.Kernels("onednn", "native")
@@ -37,6 +37,7 @@ def test_unknown_or_unresolved_settings_are_named():
         kernels.Kernels("auto", "xla")
 
 
+@needs_native
 def test_missing_library_auto_falls_back_with_one_line_and_native_refuses(
     monkeypatch, tmp_path, caplog
 ):
@@ -65,6 +66,7 @@ def test_missing_library_auto_falls_back_with_one_line_and_native_refuses(
         kernels._log_fallback.cache_clear()
 
 
+@needs_native
 def test_build_without_onednn_headers_names_what_is_missing(monkeypatch, tmp_path):
     monkeypatch.setenv("DNNL_ROOT", str(tmp_path))
     with pytest.raises(RuntimeError, match="oneDNN headers not found at .*dnnl.hpp"):

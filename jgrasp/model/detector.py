@@ -193,7 +193,12 @@ def build_model(model_cfg, num_classes: int, kernels: Kernels | None = None) -> 
         # Immutable copy: linen module attributes must not change after construction.
         cfg=ml_collections.FrozenConfigDict(model_cfg),
         dtype=_DTYPES[model_cfg.compute_dtype],
-        kernels=kernels or kernels_lib.resolve(model_cfg.conv_impl, model_cfg.norm_impl),
+        # .get: a run's config.json from before a setting existed lacks it; the kernels are not
+        # part of the trained model.
+        kernels=kernels
+        or kernels_lib.resolve(
+            model_cfg.get("conv_impl", "auto"), model_cfg.get("norm_impl", "auto")
+        ),
     )
 
 

@@ -43,7 +43,8 @@ def compile_command(output: pathlib.Path) -> list[str]:
         "-std=c++17",
         "-fPIC",
         "-shared",
-        "-fopenmp",  # omp_set_num_threads: oneDNN's GNU OpenMP runtime, one team size per call
+        # GNU OpenMP, oneDNN's runtime: its team size per convolution, GroupNorm's parallel loops
+        "-fopenmp",
         "-Wall",
         "-o",
         str(output),

@@ -30,7 +30,8 @@ using dt = dnnl::memory::data_type;
 
 namespace {
 
-// Bumped whenever a handler's signature changes; ops.py refuses a stale build.
+// Bumped whenever a handler's signature changes, here or in group_norm.cc; library.py refuses a
+// stale build.
 constexpr int64_t kAbiVersion = 4;
 
 dnnl::engine& Engine() {
@@ -102,8 +103,11 @@ Geo MakeGeo(ffi::Span<const int64_t> x, ffi::Span<const int64_t> w, const Attrs&
 // work takes (measured: a 2.4 MFLOP backward 20x slower on two threads than on one).
 constexpr double kFlopsPerThread = 32e6;
 
+// Read when the library loads, before any omp_set_num_threads below lowers it on a thread.
+const int kMaxThreads = omp_get_max_threads();
+
 int ThreadsFor(const Geo& g) {
-  static const int max_threads = omp_get_max_threads();
+  const int max_threads = kMaxThreads;
   double flops = 2.0 * g.N * g.OH * g.OW * g.O * g.KH * g.KW * (g.C / g.a.groups);
   int t = static_cast<int>(flops / kFlopsPerThread);
   return std::max(1, std::min(max_threads, t));

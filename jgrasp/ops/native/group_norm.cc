@@ -9,12 +9,15 @@
 // sample lands on (bitwise reproducible). Samples are handed out dynamically: a thread slowed
 // by another process (the input pipeline's worker on the same cores) does not hold up the rest.
 // Each float32 partial sum adds up kBlock values; partial sums add up in double.
+// A change to a handler's signature must bump kAbiVersion (conv.cc: one version for the library).
 #include <omp.h>
 
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <initializer_list>
+#include <string>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -27,7 +30,7 @@ constexpr int64_t kBlock = 32;
 
 // exp(v) for v in float32 range, vectorisable (no libm call): v = k ln2 + r, |r| <= ln2 / 2,
 // e^r by its degree-6 Taylor polynomial (relative error < 3e-7 on that interval), 2^k through
-// the exponent bits. Saturates to 0 / +inf outside [-87, 88].
+// the exponent bits. v is clamped to [-87, 88] first (e^-87, e^88: finite, normal floats).
 inline float Exp(float v) {
   v = std::min(88.0f, std::max(-87.0f, v));
   const float k = std::nearbyint(v * 1.44269504f);
@@ -197,10 +200,13 @@ void GradInput(const float* x, const float* dy, int64_t n, int64_t T, const floa
 // to pay for waking the team, never more than one per sample.
 constexpr int64_t kElementsPerThread = 1 << 16;
 
+// Read when the library loads, on the loading thread: conv.cc's omp_set_num_threads on XLA's
+// threads must not lower this.
+const int kMaxThreads = omp_get_max_threads();
+
 int ThreadsFor(const Dims& d) {
-  static const int max_threads = omp_get_max_threads();
   const int64_t t = std::min<int64_t>(d.N, d.N * d.P * d.C / kElementsPerThread);
-  return static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(max_threads, t)));
+  return static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(kMaxThreads, t)));
 }
 
 ffi::Error CheckDims(ffi::Span<const int64_t> x, ffi::Span<const int64_t> scale,
@@ -208,12 +214,18 @@ ffi::Error CheckDims(ffi::Span<const int64_t> x, ffi::Span<const int64_t> scale,
   if (x.size() != 3 || scale.size() != 2 || bias.size() != 2)
     return ffi::Error::InvalidArgument("group norm wants x [N, P, C], scale and bias [R, C]");
   *d = Dims{x[0], x[1], x[2], groups, scale[0]};
+  const std::string shape = " (x [" + std::to_string(d->N) + ", " + std::to_string(d->P) + ", " +
+                            std::to_string(d->C) + "], scale [" + std::to_string(scale[0]) +
+                            ", " + std::to_string(scale[1]) + "], groups " +
+                            std::to_string(groups) + ")";
+  if (d->C <= 0 || d->P <= 0)
+    return ffi::Error::InvalidArgument("group norm: empty channels or rows" + shape);
   if (scale[1] != d->C || bias[0] != d->R || bias[1] != d->C)
-    return ffi::Error::InvalidArgument("group norm: scale and bias must be [R, C] with x's C");
+    return ffi::Error::InvalidArgument("group norm: scale and bias must be [R, C]" + shape);
   if (d->G <= 0 || d->C % d->G != 0)
-    return ffi::Error::InvalidArgument("group norm: groups must divide the channels");
+    return ffi::Error::InvalidArgument("group norm: groups must divide the channels" + shape);
   if (d->R <= 0 || d->N % d->R != 0)
-    return ffi::Error::InvalidArgument("group norm: the replicas R must divide the batch N");
+    return ffi::Error::InvalidArgument("group norm: the replicas R must divide the batch" + shape);
   return ffi::Error::Success();
 }
 
@@ -270,6 +282,13 @@ ffi::Error Bwd(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy, ffi::Buffer<ff
   Dims d;
   ffi::Error e = CheckDims(x.dimensions(), scale.dimensions(), bias.dimensions(), groups, &d);
   if (e.failure()) return e;
+  auto same = [](ffi::Span<const int64_t> a, std::initializer_list<int64_t> b) {
+    return a.size() == b.size() && std::equal(a.begin(), a.end(), b.begin());
+  };
+  if (!same(dy.dimensions(), {d.N, d.P, d.C}) || !same(mean.dimensions(), {d.N, d.G}) ||
+      !same(rstd.dimensions(), {d.N, d.G}))
+    return ffi::Error::InvalidArgument(
+        "group norm backward: dy must have x's shape, mean and rstd [N, G]");
   const float* xp = x.typed_data();
   const float* gp = dy.typed_data();
   const float* mp = mean.typed_data();
