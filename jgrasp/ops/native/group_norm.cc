@@ -86,32 +86,6 @@ void Fold(const float* acc, int64_t C, int64_t T, double* s) {
     for (int64_t c = 0; c < C; ++c) s[c] += acc[r + c];
 }
 
-// Per-channel sums over the n = P * C floats of x [P, C] (s1) and of x^2 (s2): float32 within a
-// block, double across blocks. acc1, acc2: T floats of scratch.
-__attribute__((target_clones("avx512f", "avx2", "default")))
-void ChannelSums(const float* x, int64_t n, int64_t C, int64_t T, float* acc1, float* acc2,
-                 double* s1, double* s2) {
-  std::fill(s1, s1 + C, 0.0);
-  std::fill(s2, s2 + C, 0.0);
-  const int64_t block = BlockFor(T);
-  for (int64_t i0 = 0; i0 < n; i0 += block) {
-    std::fill(acc1, acc1 + T, 0.0f);
-    std::fill(acc2, acc2 + T, 0.0f);
-    const int64_t i1 = std::min(n, i0 + block);
-    for (int64_t j = i0; j < i1; j += T) {
-      const float* r = x + j;
-      const int64_t len = std::min(T, i1 - j);
-#pragma omp simd
-      for (int64_t k = 0; k < len; ++k) {
-        acc1[k] += r[k];
-        acc2[k] += r[k] * r[k];
-      }
-    }
-    Fold(acc1, C, T, s1);
-    Fold(acc2, C, T, s2);
-  }
-}
-
 // y = x * a + shift (then SiLU) over n floats, a and shift tiled to T.
 __attribute__((target_clones("avx512f", "avx2", "default")))
 void Normalize(const float* x, int64_t n, int64_t T, const float* a, const float* shift, bool act,
@@ -134,7 +108,9 @@ void Normalize(const float* x, int64_t n, int64_t T, const float* a, const float
 }
 
 // dz = dy * d(SiLU)/dz at z = x * a + shift (dz = dy without the activation); per-channel sums
-// of dz (s1) and dz * x (s2) as ChannelSums'.
+// of dz (s1) and dz * x (s2) over the n floats of x, dy [P, C]: float32 within a block, double
+// across blocks; acc1, acc2: T floats of scratch. With dy = x and no activation (a, shift unused):
+// the forward's sums of x and x^2.
 __attribute__((target_clones("avx512f", "avx2", "default")))
 void GradSums(const float* x, const float* dy, int64_t n, int64_t C, int64_t T, const float* a,
               const float* shift, bool act, float* acc1, float* acc2, double* s1, double* s2) {
@@ -249,8 +225,8 @@ ffi::Error Fwd(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> scale, ffi::Buffer
 #pragma omp for schedule(dynamic, 1)
     for (int64_t n = 0; n < d.N; ++n) {
       const float* xs = xp + n * n_floats;
-      ChannelSums(xs, n_floats, d.C, T, acc.data(), acc.data() + T, sums.data(),
-                  sums.data() + d.C);
+      GradSums(xs, xs, n_floats, d.C, T, nullptr, nullptr, false, acc.data(), acc.data() + T,
+               sums.data(), sums.data() + d.C);
       for (int64_t g = 0; g < d.G; ++g) {
         double m = 0.0, msq = 0.0;
         for (int64_t c = g * d.cg(); c < (g + 1) * d.cg(); ++c) {
