@@ -239,7 +239,12 @@ class ExampleBuilder:
                 cls,
                 quality,
                 grasp_vis,
-                targets_lib.attention_target(mask, visibility),
+                targets_lib.attention_target(
+                    mask,
+                    visibility,
+                    sample["adjacency"],
+                    seam_px=int(cfg.targets.get("att_seam_px", 0)),
+                ),
                 size,
                 size_ratio=cfg.targets.size_ratio,
                 min_weight=cfg.targets.min_weight,

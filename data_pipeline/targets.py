@@ -42,7 +42,9 @@ key            shape, dtype   meaning
 ``weight``     [P] float32    positive weight (visibility) where a grasp is assigned, else 0:
                               the mask of the box, angle and class terms
 ``att``        [P] float32    attention target: the visibility-weighted visible
-                              object mask, area-averaged to each cell
+                              object mask (with ``att_seam_px > 0``, Eq. 4's seams
+                              between adjacent objects lowered, :func:`attention_target`),
+                              area-averaged to each cell
 =============  =============  ===============================================
 
 With ``max_gt = G > 0`` the dict also carries the image's ground truth for assigners that
@@ -183,8 +185,49 @@ def encode_targets(
     return out
 
 
-def attention_target(instance_mask: np.ndarray, object_visibility: np.ndarray) -> np.ndarray:
-    """``[H, W] float32``: a visible object's pixels hold its visibility v_i; background 0."""
+def attention_target(
+    instance_mask: np.ndarray,
+    object_visibility: np.ndarray,
+    adjacency: np.ndarray | None = None,
+    seam_px: int = 0,
+) -> np.ndarray:
+    """The spatial-attention target ``a``, ``[H, W] float32`` in [0, 1].
+
+    A visible object's pixels hold its visibility ``v_i`` (Eq. 2); background 0.
+
+    With the adjacency matrix ``A`` of Eq. 4 (``[M, M]``, object ``i`` = mask label ``i + 1``)
+    and ``seam_px > 0``, the pixels of object ``i`` within ``seam_px`` pixels of another object
+    ``j`` hold ``v_i · (1 − max_j A_ij)`` instead. The seam between two adjacent, similarly
+    oriented parts (``A`` near 1) becomes background for the attention map of Eq. 7, so the
+    map learns to separate them: Eq. 4's structural prior for dense regions. Distant or
+    differently oriented neighbours (``A`` near 0) leave the target as it was.
+    """
     lut = np.concatenate([[0.0], np.asarray(object_visibility, np.float32)])
     idx = np.clip(instance_mask, 0, len(lut) - 1)
-    return lut[idx].astype(np.float32)
+    att = lut[idx].astype(np.float32)
+    if adjacency is None or seam_px <= 0:
+        return att
+    m = len(lut) - 1
+    a = np.asarray(adjacency, np.float32)
+    if a.shape != (m, m):
+        raise ValueError(f"adjacency has shape {a.shape}, expected ({m}, {m}) for {m} objects")
+    off_diagonal = np.where(np.eye(m, dtype=bool), 0.0, a)
+    strength = np.concatenate([np.zeros((1, m), np.float32), off_diagonal])  # row 0: background
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * seam_px + 1, 2 * seam_px + 1))
+    closeness = np.zeros(idx.shape, np.float32)
+    h, w = idx.shape
+    present = np.flatnonzero(np.bincount(idx.ravel(), minlength=m + 1))
+    for label in present[present > 0]:
+        j = int(label) - 1
+        # A seam lowered by under 1 % is not worth its dilation.
+        if strength[present, j].max() < 0.01:
+            continue
+        # Dilating only the neighbourhood of object j's box keeps this O(object area).
+        x, y, bw, bh = cv2.boundingRect((idx == label).astype(np.uint8))
+        x0, y0 = max(x - seam_px, 0), max(y - seam_px, 0)
+        x1, y1 = min(x + bw + seam_px, w), min(y + bh + seam_px, h)
+        window = idx[y0:y1, x0:x1]
+        near = cv2.dilate((window == label).astype(np.uint8), kernel).astype(bool)
+        pull = np.where(near, strength[window, j], 0.0)
+        np.maximum(closeness[y0:y1, x0:x1], pull, out=closeness[y0:y1, x0:x1])
+    return att * (1.0 - closeness)

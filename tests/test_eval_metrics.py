@@ -381,6 +381,42 @@ def test_confusion_matrix_by_hand():
     np.testing.assert_array_equal(metrics.confusion_matrix([c], 1, 0.5), [[0, 1], [1, 0]])
 
 
+def test_error_breakdown_by_hand():
+    # Object 0 (class 0) has two grasps, at (50, 50) and (20, 20); object 1 (class 1) at (80, 80);
+    # object 2 (class 0) at (80, 20); object 3 (class 0) at (20, 80). Detections, best first:
+    # object 0's first grasp (tp), its second grasp (duplicate: object 0 is taken), object 1 as
+    # class 0 (wrong class), object 2 shifted by 4 px (IoU 60/140 = 0.43: poor localisation), a
+    # detection far from everything (background) and one below τ on object 3 (ignored).
+    gt = [SQUARE, [20.0, 20.0, 10.0, 10.0, 0.0], [80.0, 80.0, 10.0, 10.0, 0.0]]
+    gt += [[80.0, 20.0, 10.0, 10.0, 0.0], [20.0, 80.0, 10.0, 10.0, 0.0]]
+    pred = [SQUARE, [20.0, 20.0, 10.0, 10.0, 0.0], [80.0, 80.0, 10.0, 10.0, 0.0]]
+    pred += [[84.0, 20.0, 10.0, 10.0, 0.0], [50.0, 90.0, 10.0, 10.0, 0.0]]
+    pred += [[20.0, 80.0, 10.0, 10.0, 0.0]]
+    a = result(
+        pred,
+        gt,
+        scores=[0.9, 0.85, 0.8, 0.75, 0.7, 0.3],
+        pred_class=[0, 0, 0, 0, 0, 0],
+        gt_class=[0, 0, 1, 0, 0],
+        gt_object=[0, 0, 1, 2, 3],
+    )
+    b = result(np.zeros((0, 5)), [SQUARE], scores=[])  # no detections: its object is missed
+    out = metrics.error_breakdown([a, b], score_threshold=0.5)
+    assert out == {
+        "tp": 1,
+        "duplicate": 1,
+        "wrong_class": 1,
+        "poor_localisation": 1,
+        "background": 1,
+        "missed_near": 2,  # objects 1 and 2 have a detection on them, not a match
+        "missed": 2,  # object 3 (its only detection is below τ) and image b's object
+    }
+    # A stricter near_iou turns the shifted detection into background and object 2 into a miss.
+    strict = metrics.error_breakdown([a, b], score_threshold=0.5, near_iou=0.5)
+    assert strict["poor_localisation"] == 0 and strict["background"] == 2
+    assert strict["missed_near"] == 1 and strict["missed"] == 3
+
+
 def test_slices_and_object_area_size_bins():
     cfg = eval_config.default()
     a = result([SQUARE], [SQUARE], scenario=0)
@@ -394,6 +430,11 @@ def test_slices_and_object_area_size_bins():
     assert refl["num_images"] == 2 and refl["map50"] == pytest.approx(0.5) and refl["count"] == 1
     assert tilt["num_images"] == 1 and tilt["map50"] == 0.0 and tilt["count"] == 0
     assert out["confusion"] == [[1, 1], [0, 0]]
+    assert out["errors"] == {
+        **dict.fromkeys(metrics.ERROR_KINDS + metrics.MISS_KINDS, 0),
+        "tp": 1,
+        "missed": 1,
+    }
     assert (
         out["size_basis"] == "rectangle" and out["per_size"]["medium"]["count"] == 1
     )  # 1 % of the image

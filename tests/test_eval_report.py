@@ -227,6 +227,15 @@ def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
     for i, name in enumerate([*CLASSES, "background"]):
         assert f"| {name} | " + " | ".join(str(v) for v in m[i]) + " |" in text
     assert "| strong_reflection |" in text and "| pose_deflection |" in text
+    errors = ev["errors"]
+    kinds = metrics.ERROR_KINDS + metrics.MISS_KINDS
+    assert "## Error breakdown" in text
+    assert "| a | " + " | ".join(str(errors[k]) for k in kinds) + " |" in text
+    # Every detection at τ is one kind; every object is a tp or one kind of miss.
+    num_det = sum(int((r["pred_score"] >= tau).sum()) for r in res)
+    assert sum(errors[k] for k in metrics.ERROR_KINDS) == num_det
+    assert errors["tp"] == ev["table2"]["tp"] and num_det - errors["tp"] == ev["table2"]["fp"]
+    assert errors["tp"] + errors["missed_near"] + errors["missed"] == ev["num_targets"]
     assert ev["per_slice"]["strong_reflection"]["num_images"] == 2
     assert ev["per_slice"]["pose_deflection"]["num_images"] == 2
     assert (

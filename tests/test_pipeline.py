@@ -491,3 +491,26 @@ def test_max_gt_carries_the_padded_ground_truth_in_the_targets(samples):
     for b in pipeline.make_iterator(cfg, "test", train=False, source=samples):
         assert b["targets"]["gt_box"].shape[1:] == (6, 5)
         assert (b["targets"]["gt_weight"][~b["valid"]] == 0).all()
+
+
+def test_att_seam_px_lowers_the_attention_target_between_adjacent_objects(samples):
+    """``data.targets.att_seam_px`` reaches the targets: with every object pair adjacent
+    (A = 1) and two objects side by side, the cells on their seam get a lower ``att``."""
+    halves = []
+    for s in samples:
+        if len(s["object_visibility"]) < 2:
+            continue
+        mask = np.zeros_like(s["instance_mask"])
+        w = mask.shape[1]
+        mask[:, : w // 2], mask[:, w // 2 :] = 1, 2
+        m = len(s["object_visibility"])
+        halves.append(dict(s, instance_mask=mask, adjacency=np.ones((m, m), np.float32)))
+    assert len(halves) >= 3
+    plain = list(pipeline.make_iterator(_config(), "test", train=False, source=halves))
+    cfg = _config()
+    cfg.data.targets.att_seam_px = 2
+    seams = list(pipeline.make_iterator(cfg, "test", train=False, source=halves))
+    for a, b in zip(plain, seams, strict=True):
+        assert (b["targets"]["att"] <= a["targets"]["att"] + 1e-6).all()
+        valid = a["valid"]
+        assert (b["targets"]["att"][valid].sum(1) < a["targets"]["att"][valid].sum(1)).all()

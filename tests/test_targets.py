@@ -1,6 +1,7 @@
 """Target encoding (data_pipeline.targets): hand-worked cells, offsets, sizes, angles, conflicts."""
 
 import numpy as np
+import pytest
 
 from data_pipeline import targets
 from jgrasp.core import grid
@@ -170,3 +171,38 @@ def test_max_gt_pads_the_ground_truth_in_claim_order_and_leaves_the_grid_targets
     np.testing.assert_array_equal(short["gt_cls"], [2, 4])
     empty = _encode(np.zeros((0, 5)), max_gt=3)
     assert empty["gt_weight"].tolist() == [0.0, 0.0, 0.0]
+
+
+def test_attention_target_eq4_seams_lower_only_pixels_next_to_an_adjacent_object():
+    mask = np.zeros((SIZE, SIZE), np.int32)
+    mask[10:30, 10:20] = 1  # objects 1 and 2 touch along x = 19 | 20
+    mask[10:30, 20:30] = 2
+    mask[50:60, 50:60] = 3  # far from both
+    vis = np.array([0.5, 1.0, 0.8], np.float32)
+    a = np.array([[1.0, 0.6, 0.9], [0.6, 1.0, 0.9], [0.9, 0.9, 1.0]], np.float32)
+    plain = targets.attention_target(mask, vis)
+    seams = targets.attention_target(mask, vis, a, seam_px=2)
+    # Within 2 px of the other object: v_i (1 − A_12); farther in: v_i; background stays 0.
+    np.testing.assert_allclose(seams[20, 18:20], 0.5 * 0.4)
+    np.testing.assert_allclose(seams[20, 20:22], 1.0 * 0.4)
+    np.testing.assert_allclose(seams[20, 10:17], 0.5)
+    np.testing.assert_allclose(seams[20, 23:30], 1.0)
+    np.testing.assert_array_equal(seams[mask == 3], plain[mask == 3])  # A = 0.9, but no neighbour
+    np.testing.assert_array_equal(seams[mask == 0], 0.0)
+    # Unrelated neighbours (A = 0) and seam_px = 0 leave the map as it was.
+    np.testing.assert_array_equal(targets.attention_target(mask, vis, np.eye(3), seam_px=2), plain)
+    np.testing.assert_array_equal(targets.attention_target(mask, vis, a, seam_px=0), plain)
+
+
+def test_attention_target_takes_the_strongest_neighbour_and_checks_the_adjacency_shape():
+    mask = np.zeros((SIZE, SIZE), np.int32)
+    mask[10:20, 10:20] = 1
+    mask[10:20, 20:30] = 2  # right of 1
+    mask[20:30, 10:20] = 3  # below 1
+    a = np.array([[1.0, 0.2, 0.7], [0.2, 1.0, 0.0], [0.7, 0.0, 1.0]], np.float32)
+    seams = targets.attention_target(mask, np.ones(3, np.float32), a, seam_px=3)
+    np.testing.assert_allclose(seams[19, 19], 1.0 - 0.7)  # corner pixel near both 2 and 3
+    np.testing.assert_allclose(seams[12, 19], 1.0 - 0.2)  # near 2 only
+    np.testing.assert_allclose(seams[19, 12], 1.0 - 0.7)  # near 3 only
+    with pytest.raises(ValueError, match=r"adjacency has shape \(2, 2\), expected \(3, 3\)"):
+        targets.attention_target(mask, np.ones(3, np.float32), np.eye(2), seam_px=3)

@@ -48,6 +48,9 @@ def default() -> ml_collections.ConfigDict:
     c.rect_iou = 0.25  # ... and IoU > this
     c.rect_top_k = 5  # rectangle metric top-k
     c.error_match_iou = 0.25  # localisation errors: assigned pairs with IoU ≥ this count
+    # Error breakdown: below map_iou but IoU ≥ this with a target is "poor localisation", not
+    # "background" (jgrasp.eval.metrics.error_breakdown)
+    c.near_iou = 0.1
     c.size_bins = (0.0025, 0.0225)  # area-fraction edges small | medium | large (see docstring)
     # Table 3 slices of synthetic scenes (jgrasp.eval.slices), from each sample's scene_spec:
     c.reflection_metal_fraction = (

@@ -84,6 +84,15 @@ Definitions (all counts pooled over images):
   predicted class ``j``; row ``C`` (background) counts unmatched detections by
   predicted class (false positives), column ``C`` unmatched targets by true class
   (misses); ``matrix[C][C]`` is 0.
+* **Error breakdown** (detections with score ≥ τ, in the spirit of TIDE): the mAP
+  matching above at IoU ``map_iou``, then each detection is one of ``tp``
+  (matched), ``duplicate`` (IoU ≥ ``map_iou`` with a target of its class that a
+  higher-scored detection took: a second grasp on a found object), ``wrong_class``
+  (IoU ≥ ``map_iou`` only with targets of other classes), ``poor_localisation``
+  (best IoU with any target in [``near_iou``, ``map_iou``)) or ``background``
+  (best IoU < ``near_iou``); each unmatched target is ``missed_near`` (some
+  detection has IoU ≥ ``near_iou`` with it: found, but not well enough) or
+  ``missed`` (none has).
 """
 
 from __future__ import annotations
@@ -580,6 +589,55 @@ def confusion_matrix(
     return out
 
 
+ERROR_KINDS = ("tp", "duplicate", "wrong_class", "poor_localisation", "background")
+MISS_KINDS = ("missed_near", "missed")
+
+
+def error_breakdown(
+    results: list[dict],
+    score_threshold: float,
+    iou_threshold: float = 0.5,
+    near_iou: float = 0.1,
+    targets: list[ImageTargets] | None = None,
+    match: str = "object",
+) -> dict[str, int]:
+    """Counts of every detection and unmatched target by kind (module docstring).
+
+    Returns ``{kind: count}`` for :data:`ERROR_KINDS` (detections with score ≥ τ, which sum
+    to their number) and :data:`MISS_KINDS` (unmatched targets, which sum to the targets
+    minus ``tp``).
+    """
+    targets = image_targets(results, match) if targets is None else targets
+    out = dict.fromkeys(ERROR_KINDS + MISS_KINDS, 0)
+    for r, t in zip(results, targets, strict=True):
+        keep = np.flatnonzero(np.asarray(r["pred_score"]).reshape(-1) >= score_threshold)
+        iou = t.iou[keep]
+        pred_cls = np.asarray(r["pred_class"], np.int64).reshape(-1)[keep]
+        matched = match_image(
+            iou, np.asarray(r["pred_score"]).reshape(-1)[keep], pred_cls, t.cls, iou_threshold
+        )
+        same_class = pred_cls[:, None] == t.cls[None, :]
+        best = iou.max(axis=1) if iou.shape[1] else np.zeros(len(keep))
+        good = iou >= iou_threshold
+        kind = np.select(
+            [
+                matched >= 0,
+                (good & same_class).any(axis=1),
+                good.any(axis=1),
+                best >= near_iou,
+            ],
+            [0, 1, 2, 3],
+            default=4,
+        )
+        for k, name in enumerate(ERROR_KINDS):
+            out[name] += int((kind == k).sum())
+        unmatched = np.setdiff1d(np.arange(len(t.cls)), matched[matched >= 0])
+        near = (iou[:, unmatched] >= near_iou).any(axis=0) if len(keep) else np.zeros(0, bool)
+        out["missed_near"] += int(near.sum())
+        out["missed"] += int(len(unmatched) - near.sum())
+    return out
+
+
 def summarize_pairs(pairs: dict[str, np.ndarray], select: np.ndarray | None = None) -> dict:
     """Means of the error columns over the selected pairs (``count`` = 0 gives NaNs)."""
     select = np.ones(len(pairs["iou"]), bool) if select is None else select
@@ -618,7 +676,8 @@ def evaluate_results(
     images), ``per_scenario`` (name -> ``{map50, map50_95, num_images, **errors}``), ``per_slice``
     (the same for each slice the results carry; ``{}`` without), ``per_size`` (name -> errors),
     ``size_basis`` (``"object"`` or ``"rectangle"``), ``overall_errors``, ``confusion``
-    (:func:`confusion_matrix` as nested lists), ``rectangle`` and ``pr_curves``.
+    (:func:`confusion_matrix` as nested lists), ``errors`` (:func:`error_breakdown`),
+    ``rectangle`` and ``pr_curves``.
     """
     match = eval_cfg.match
     targets = image_targets(results, match)
@@ -670,6 +729,9 @@ def evaluate_results(
         "confusion": confusion_matrix(
             results, num_classes, score_threshold, eval_cfg.map_iou, targets
         ).tolist(),
+        "errors": error_breakdown(
+            results, score_threshold, eval_cfg.map_iou, eval_cfg.near_iou, targets
+        ),
         "per_slice": {},
         "pr_curves": pr_curves(results, num_classes, eval_cfg.pr_iou, targets),
     }

@@ -35,7 +35,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from data_pipeline import drawing
-from jgrasp.eval.metrics import SIZE_NAMES  # noqa: E402
+from jgrasp.eval.metrics import ERROR_KINDS, MISS_KINDS, SIZE_NAMES  # noqa: E402
 
 GT_COLOUR = (40, 200, 40)  # RGB
 PRED_COLOUR = (230, 60, 30)
@@ -350,6 +350,22 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
                     [[labels[i]] + [str(v) for v in m[i]] for i in range(len(m))],
                 )
             )
+
+    if "errors" in ev[0]:
+        kinds = ERROR_KINDS + MISS_KINDS
+        parts += [
+            "## Error breakdown",
+            "Detections with score ≥ τ after the mAP@0.5 matching: `tp` matched; `duplicate` "
+            "IoU ≥ 0.5 with an object of its class already found; `wrong_class` IoU ≥ 0.5 only "
+            "with objects of other classes; `poor_localisation` best IoU in [`near_iou`, 0.5); "
+            "`background` below `near_iou`. Objects not matched: `missed_near` some detection "
+            "overlaps them by IoU ≥ `near_iou`, `missed` none does. "
+            "Definitions: `jgrasp/eval/metrics.py`.",
+            _markdown_table(
+                ["Checkpoint", *[f"`{k}`" for k in kinds]],
+                [[r["name"], *[str(_eval(r)["errors"][k]) for k in kinds]] for r in runs],
+            ),
+        ]
 
     rect = _eval(runs[0])["rectangle"]
     parts += [
