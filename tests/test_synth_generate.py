@@ -33,6 +33,34 @@ def test_split_pattern_is_7_15_15():
     assert {generate.split_of(i) for i in range(3)} == {"train", "val", "test"}
 
 
+def test_the_dataset_depends_on_scenes_seed_not_on_the_training_seed(tmp_path):
+    config = _config(tmp_path)
+    base = fingerprint.fingerprint(config), fingerprint.root_seed(config)
+    config.seed = 7  # another training seed: the same scenes
+    assert (fingerprint.fingerprint(config), fingerprint.root_seed(config)) == base
+    config.scenes.seed = 7  # another dataset
+    assert fingerprint.root_seed(config) == 7 and fingerprint.fingerprint(config) != base[0]
+
+
+def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
+    """Before ``scenes.seed`` the root seed was ``config.seed + scenes.seed_offset`` and the
+    hashed scene settings held ``seed_offset``; a dataset made then with both 0 must not turn
+    into "other scene settings" now."""
+    import hashlib
+    import json
+
+    config = _config(tmp_path)
+    old_scenes = {k: v for k, v in config.scenes.to_dict().items() if k != "seed"}
+    old_scenes = {k: v for k, v in old_scenes.items() if k not in fingerprint._NON_CONTENT_FIELDS}
+    old_scenes["seed_offset"] = 0
+    blob = json.dumps(
+        {"version": fingerprint.GENERATOR_VERSION, "seed": 0, "scenes": old_scenes},
+        sort_keys=True,
+        default=list,
+    )
+    assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
 def test_plan_covers_every_scene_once():
     units = generate.plan_shards(45, 4)
     flat = sorted(i for _, _, idx in units for i in idx)

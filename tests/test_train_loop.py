@@ -281,6 +281,9 @@ def test_dataset_from_other_scene_settings_is_used_with_a_warning(tmp_path, caps
     manifest.write_text(json.dumps({"fingerprint": fingerprint.fingerprint(config)}))
     experiment.ensure_dataset(config)
     assert "warning" not in capsys.readouterr().out
+    config.seed = 3  # the training seed is not a scene setting: no warning
+    experiment.ensure_dataset(config)
+    assert "warning" not in capsys.readouterr().out
     config.scenes.camera_height_m = (0.3, 0.4)
     experiment.ensure_dataset(config)
     out = capsys.readouterr().out

@@ -3,8 +3,9 @@
 ``default()`` is the section every experiment starts from (the ``quickstart``
 preset); :func:`preset` returns the named size presets. Every field is
 documented where it is set. Scene ``i`` of a dataset depends only on
-``(config.seed + scenes.seed_offset, i)`` and these fields, so the dataset is
-a pure function of the config and a generator run can be resumed exactly.
+``(scenes.seed, i)`` and these fields, so the dataset is a pure function of
+the config and a generator run can be resumed exactly; the training seed
+``config.seed`` does not enter it.
 """
 
 from __future__ import annotations
@@ -29,7 +30,9 @@ def default() -> ml_collections.ConfigDict:
     c.image_size = 320
     c.shard_size = 16  # scenes per shard = unit of work and of resume
     c.num_workers = 2  # generator processes (multiprocessing "spawn"); 0 = in the calling process
-    c.seed_offset = 0  # scene i is drawn from numpy SeedSequence((config.seed + seed_offset, i))
+    # Scene i is drawn from numpy SeedSequence((seed, i)); config.seed (training) is not used, so
+    # runs over training seeds share one dataset.
+    c.seed = 0
 
     # --- Scene content ------------------------------------------------------------------------
     # Relative frequency of each scenario (keyed by name). Scenes follow it by a golden-ratio

@@ -18,13 +18,24 @@ _NON_CONTENT_FIELDS = ("num_workers", "num_scenes", "preset")
 
 
 def root_seed(config) -> int:
-    """Root seed of every scene's random streams: ``config.seed + config.scenes.seed_offset``."""
-    return int(config.seed) + int(config.scenes.seed_offset)
+    """Root seed of every scene's random streams: ``config.scenes.seed``.
+
+    Not ``config.seed``: runs that differ only in their training seed (repeated-seed studies,
+    seed sweeps) train and are scored on one and the same dataset.
+    """
+    return int(config.scenes.seed)
 
 
 def fingerprint(config) -> str:
     """16 hex digits hashing what defines every scene's content (version, seed, content fields)."""
-    scenes = {k: v for k, v in config.scenes.to_dict().items() if k not in _NON_CONTENT_FIELDS}
+    scenes = {
+        k: v
+        for k, v in config.scenes.to_dict().items()
+        if k not in _NON_CONTENT_FIELDS and k != "seed"
+    }
+    # Datasets made when the root seed was config.seed + scenes.seed_offset (offset 0) keep their
+    # fingerprint: the same streams, hashed the same way.
+    scenes["seed_offset"] = 0
     blob = json.dumps(
         {"version": GENERATOR_VERSION, "seed": root_seed(config), "scenes": scenes},
         sort_keys=True,

@@ -2,8 +2,8 @@
 
 Entry point: :func:`generate_for_config` (``python -m jgrasp.app.cli data``).
 
-Determinism: scene ``i`` is a pure function of ``(config.seed +
-config.scenes.seed_offset, i)`` and ``config.scenes``: its random streams come
+Determinism: scene ``i`` is a pure function of ``(config.scenes.seed, i)``
+and ``config.scenes``: its random streams come
 from ``numpy.random.SeedSequence((seed, i))`` and it is simulated in its own
 fresh PyBullet client. Which split and shard a scene goes to depends only on
 ``i`` (:func:`split_of`) and ``config.scenes.shard_size``, so a killed run
