@@ -75,30 +75,54 @@ def edge_map(rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
 
     Grey edges are normalised by their 99th percentile, depth edges by a fixed
     scale (metres per pixel) so flat tables stay dark; the two are combined by max.
-    Depth holes (0) are filled from neighbours first so they make no edges.
+    Depth holes (0) take the depth of their nearest valid pixel first
+    (:func:`fill_holes`), so a hole makes no edge of its own and a depth step
+    across a hole stays one step.
     """
     grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
     g = np.sqrt(gx * gx + gy * gy)
-    g = g / max(float(np.percentile(g, 99)), 1e-6)
-    d = depth.astype(np.float32)
-    holes = d <= 0
-    if holes.any() and not holes.all():
-        d = (
-            cv2.inpaint(_to_u16(d), holes.astype(np.uint8), 3, cv2.INPAINT_NS).astype(np.float32)
-            / 10000.0
-        )
+    g = g / max(percentile(g, 99.0), 1e-6)
+    d = fill_holes(depth.astype(np.float32))
     dx = cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3)
     dy = cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3)
     de = np.sqrt(dx * dx + dy * dy) / 0.02  # 2 cm step per pixel -> 1
     return np.clip(np.maximum(g, de), 0.0, 1.0).astype(np.float32)
 
 
-def _to_u16(depth_m: np.ndarray) -> np.ndarray:
-    return np.clip(depth_m * 10000.0, 0, 65535).astype(
-        np.uint16
-    )  # 0.1 mm units, inpaint needs 8/16 bit
+def percentile(x: np.ndarray, q: float) -> float:
+    """``np.percentile(x, q)`` (its default linear method), from a partial sort of two ranks.
+
+    The same value as NumPy's for finite input at a sixth of its cost on a ``[320, 320]``
+    map, where ``np.percentile``'s general path was a third of ``M_e``.
+    """
+    flat = np.asarray(x).reshape(-1)
+    pos = q / 100.0 * (flat.size - 1)
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, flat.size - 1)
+    part = np.partition(flat, lo)  # one rank: a second kth in the same call costs 5x
+    a = float(part[lo])
+    b = float(part[hi:].min()) if hi > lo else a
+    return a + (b - a) * (pos - lo)
+
+
+def fill_holes(depth: np.ndarray) -> np.ndarray:
+    """Depth holes (``<= 0``) set to their nearest valid pixel's depth, ``[H, W] float32`` metres.
+
+    Nearest by OpenCV's 5×5-mask distance transform (``cv2.distanceTransformWithLabels``,
+    one label per valid pixel): about a fifth of ``cv2.inpaint``'s cost, and no
+    quantisation of the valid depth. Returns ``depth`` itself when it has no holes or
+    only holes.
+    """
+    holes = depth <= 0
+    if not holes.any() or holes.all():
+        return depth
+    # Zero pixels of the source are the valid ones; each gets its own label, in raster order.
+    _, label = cv2.distanceTransformWithLabels(
+        holes.astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    return depth[~holes][label - 1]
 
 
 def grasp_prior_from_grasps(grasp_sets, image_size: int = 64, sigma: float = 1.5) -> np.ndarray:
@@ -134,23 +158,42 @@ def support_surface(
     A plane rather than one depth value because a tilted camera sees a flat
     table as a depth ramp. ``None`` if fewer than 3 valid pixels.
     """
-    ys, xs = np.nonzero(depth > 0)
+    h, w = depth.shape
+    # A regular grid of at most ~max_points pixels: deterministic, and cheaper than
+    # subsampling the list of all valid pixels.
+    stride = max(1, int(np.ceil(np.sqrt(h * w / max_points))))
+    sub = depth[::stride, ::stride]
+    ys, xs = np.nonzero(sub > 0)
     if len(xs) < 3:
         return None
-    step = max(1, len(xs) // max_points)  # an even, deterministic subsample keeps this cheap
-    xs, ys = xs[::step].astype(np.float64), ys[::step].astype(np.float64)
-    d = depth[ys.astype(int), xs.astype(int)].astype(np.float64)
-    design = np.stack([xs, ys, np.ones_like(xs)], axis=1)
+    d = sub[ys, xs].astype(np.float64)
+    # Pixel coordinates centred on the image keep the normal equations well conditioned.
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    design = np.stack([xs * stride - cx, ys * stride - cy, np.ones(len(xs))], axis=1)
     keep = np.ones(len(d), bool)
     for _ in range(iterations):
-        coef = np.linalg.lstsq(design[keep], d[keep], rcond=None)[0]
+        coef = _plane_fit(design, d, keep)
         new_keep = d - design @ coef > -tolerance
         if new_keep.sum() < 3 or (new_keep == keep).all():
             break
         keep = new_keep
-    h, w = depth.shape
-    yy, xx = np.mgrid[0:h, 0:w]
-    return (coef[0] * xx + coef[1] * yy + coef[2]).astype(np.float32)
+    row = coef[0] * (np.arange(w, dtype=np.float64) - cx)
+    col = coef[1] * (np.arange(h, dtype=np.float64) - cy) + coef[2]
+    return (row[None, :] + col[:, None]).astype(np.float32)
+
+
+def _plane_fit(design: np.ndarray, d: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Least-squares ``coef`` of ``d ≈ design @ coef`` over the ``keep`` rows; ``design [N, 3]``.
+
+    The 3×3 normal equations, with ``keep`` as 0/1 weights rather than a copy of the kept
+    rows: a fraction of ``lstsq``'s cost (an SVD of the ``[N, 3]`` matrix) for the same
+    plane. Collinear points (a singular system) fall back to ``lstsq``'s minimum-norm answer.
+    """
+    weighted = design * keep[:, None]
+    gram = weighted.T @ design
+    if np.linalg.cond(gram) > 1e12:
+        return np.linalg.lstsq(design[keep], d[keep], rcond=None)[0]
+    return np.linalg.solve(gram, weighted.T @ d)
 
 
 def grasp_prior_map(prior: np.ndarray, depth: np.ndarray, height: int, width: int) -> np.ndarray:

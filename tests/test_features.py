@@ -95,3 +95,52 @@ def test_grasp_prior_sees_parts_not_a_tilted_table():
     support = features.support_surface(depth)
     np.testing.assert_allclose(support[30, 57], 0.70 + 0.10 * 57 / (w - 1), atol=1e-4)
     assert features.support_surface(np.zeros((4, 4), np.float32)) is None
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 100, 320 * 320])
+@pytest.mark.parametrize("q", [0.0, 50.0, 99.0, 100.0])
+def test_percentile_matches_numpy(n, q):
+    x = np.random.default_rng(n).standard_normal(n).astype(np.float32) ** 2
+    np.testing.assert_allclose(features.percentile(x, q), np.percentile(x, q), rtol=1e-6)
+
+
+def test_fill_holes_takes_the_nearest_valid_depth():
+    depth = np.zeros((5, 8), np.float32)
+    depth[:, :3] = 0.5  # left: near
+    depth[:, 6:] = 0.9  # right: far; columns 3-5 are a hole
+    filled = features.fill_holes(depth)
+    np.testing.assert_array_equal(filled[:, :4], np.float32(0.5))  # column 3 is nearest the left
+    np.testing.assert_array_equal(filled[:, 5:], np.float32(0.9))  # column 5 is nearest the right
+    assert (filled[:, 4] == np.float32(0.5)).all() or (
+        filled[:, 4] == np.float32(0.9)
+    ).all()  # a tie, either side
+    np.testing.assert_array_equal(features.fill_holes(depth[:, :3]), depth[:, :3])  # no holes
+    assert (features.fill_holes(np.zeros((3, 3), np.float32)) == 0).all()  # nothing to fill from
+
+
+def test_depth_step_across_a_hole_stays_one_edge():
+    rgb = np.full((32, 32, 3), 100, np.uint8)
+    depth = np.full((32, 32), 0.8, np.float32)
+    depth[:, 16:] = 0.7  # a 10 cm step at column 16
+    depth[:, 13:19] = 0.0  # with a hole over it
+    edge = features.edge_map(rgb, depth)
+    assert edge[16, 15:17].max() == 1.0  # the step, at the hole's middle
+    assert edge[16, :12].max() < 0.05 and edge[16, 20:].max() < 0.05  # flat on either side
+
+
+def test_support_surface_ignores_objects_and_fits_the_plane():
+    h, w = 240, 320
+    yy, xx = np.mgrid[0:h, 0:w]
+    depth = (0.6 + 0.0004 * xx + 0.0002 * yy).astype(np.float32)
+    depth[50:120, 40:200] -= 0.05  # a large box in front of the table
+    depth[::9, ::7] = 0.0  # holes
+    support = features.support_surface(depth)
+    np.testing.assert_allclose(support, 0.6 + 0.0004 * xx + 0.0002 * yy, atol=1e-5)
+
+
+def test_support_surface_of_collinear_points_is_finite():
+    depth = np.zeros((16, 16), np.float32)
+    depth[5, :] = np.linspace(0.5, 0.6, 16)  # one valid row: the plane's y slope is free
+    support = features.support_surface(depth, max_points=1024)
+    assert np.isfinite(support).all()
+    np.testing.assert_allclose(support[5], depth[5], atol=1e-5)
