@@ -417,6 +417,54 @@ def test_error_breakdown_by_hand():
     assert strict["missed_near"] == 1 and strict["missed"] == 3
 
 
+def test_fixed_error_maps_by_hand():
+    # The error-breakdown image above over all detections (no τ), plus image b's missed object.
+    # Class 0 has 4 targets (objects 0, 2, 3 and b's), class 1 one (object 1). By score, class 0
+    # is TP (object 0), duplicate, wrong class, poor localisation, background, TP (object 3);
+    # class 1 has no detection, AP 0. VOC all-point AP of class 0: 0.25·1 + 0.25·(2/6) = 1/3.
+    gt = [SQUARE, [20.0, 20.0, 10.0, 10.0, 0.0], [80.0, 80.0, 10.0, 10.0, 0.0]]
+    gt += [[80.0, 20.0, 10.0, 10.0, 0.0], [20.0, 80.0, 10.0, 10.0, 0.0]]
+    pred = [SQUARE, [20.0, 20.0, 10.0, 10.0, 0.0], [80.0, 80.0, 10.0, 10.0, 0.0]]
+    pred += [[84.0, 20.0, 10.0, 10.0, 0.0], [50.0, 90.0, 10.0, 10.0, 0.0]]
+    pred += [[20.0, 80.0, 10.0, 10.0, 0.0]]
+    a = result(
+        pred,
+        gt,
+        scores=[0.9, 0.85, 0.8, 0.75, 0.7, 0.3],
+        pred_class=[0, 0, 0, 0, 0, 0],
+        gt_class=[0, 0, 1, 0, 0],
+        gt_object=[0, 0, 1, 2, 3],
+    )
+    b = result(np.zeros((0, 5)), [SQUARE], scores=[])
+    out = metrics.fixed_error_maps([a, b], num_classes=2)
+    assert set(out) == {"base", *metrics.FIXES}
+    expected = {
+        "base": (1 / 3 + 0) / 2,
+        # one FP fewer before the second TP: 0.25 + 0.25·(2/5)
+        "duplicate": (0.35 + 0) / 2,
+        "background": (0.35 + 0) / 2,
+        # the class-0 detection on object 1 becomes its class-1 match: class 1 AP 1
+        "wrong_class": (0.35 + 1) / 2,
+        # the shifted detection matches object 2: 0.25 + 0.25·(2/4) + 0.25·(3/6)
+        "poor_localisation": (0.5 + 0) / 2,
+        # b's object, which nothing overlaps, leaves class 0's targets: 1/3 + 1/3·(2/6)
+        "missed": (4 / 9 + 0) / 2,
+    }
+    assert out == pytest.approx(expected)
+    # A detection whose target is taken is removed, not a second match: the shifted
+    # detection moved onto object 0 (taken by the first) only leaves the ranking.
+    pred[3] = [54.0, 50.0, 10.0, 10.0, 0.0]
+    c = result(
+        pred,
+        gt,
+        scores=[0.9, 0.85, 0.8, 0.75, 0.7, 0.3],
+        pred_class=[0, 0, 0, 0, 0, 0],
+        gt_class=[0, 0, 1, 0, 0],
+        gt_object=[0, 0, 1, 2, 3],
+    )
+    assert metrics.fixed_error_maps([c, b], 2)["poor_localisation"] == pytest.approx(0.35 / 2)
+
+
 def test_slices_and_object_area_size_bins():
     cfg = eval_config.default()
     a = result([SQUARE], [SQUARE], scenario=0)

@@ -236,6 +236,11 @@ def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
     assert sum(errors[k] for k in metrics.ERROR_KINDS) == num_det
     assert errors["tp"] == ev["table2"]["tp"] and num_det - errors["tp"] == ev["table2"]["fp"]
     assert errors["tp"] + errors["missed_near"] + errors["missed"] == ev["num_targets"]
+    # The oracle table: the plain mAP is the headline's, and no fix lowers it.
+    fixed = ev["fixed_map50"]
+    assert fixed["base"] == pytest.approx(ev["map50"])
+    assert all(fixed[k] >= fixed["base"] - 1e-12 for k in metrics.FIXES)
+    assert "| a | " + report._fixed_row(run_)[1] + " | " in text
     assert ev["per_slice"]["strong_reflection"]["num_images"] == 2
     assert ev["per_slice"]["pose_deflection"]["num_images"] == 2
     assert (

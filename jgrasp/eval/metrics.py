@@ -93,6 +93,9 @@ Definitions (all counts pooled over images):
   (best IoU < ``near_iou``); each unmatched target is ``missed_near`` (some
   detection has IoU ≥ ``near_iou`` with it: found, but not well enough) or
   ``missed`` (none has).
+* **What each kind costs** (:func:`fixed_error_maps`, TIDE's oracle ΔAP): mAP at
+  ``map_iou`` over all detections (no τ) with one kind of error fixed and nothing
+  else, the kinds as above.
 """
 
 from __future__ import annotations
@@ -593,6 +596,29 @@ ERROR_KINDS = ("tp", "duplicate", "wrong_class", "poor_localisation", "backgroun
 MISS_KINDS = ("missed_near", "missed")
 
 
+def detection_kinds(
+    iou: np.ndarray,
+    pred_class: np.ndarray,
+    target_class: np.ndarray,
+    matched: np.ndarray,
+    iou_threshold: float,
+    near_iou: float,
+) -> np.ndarray:
+    """Kind of each detection of one image, ``[D]`` int index into :data:`ERROR_KINDS`.
+
+    ``iou [D, T]`` (:attr:`ImageTargets.iou`), ``matched [D]`` from :func:`match_image` at
+    ``iou_threshold``; the rules are the module docstring's error breakdown.
+    """
+    same_class = np.asarray(pred_class)[:, None] == np.asarray(target_class)[None, :]
+    best = iou.max(axis=1) if iou.shape[1] else np.zeros(len(matched))
+    good = iou >= iou_threshold
+    return np.select(
+        [matched >= 0, (good & same_class).any(axis=1), good.any(axis=1), best >= near_iou],
+        [0, 1, 2, 3],
+        default=4,
+    )
+
+
 def error_breakdown(
     results: list[dict],
     score_threshold: float,
@@ -616,25 +642,109 @@ def error_breakdown(
         matched = match_image(
             iou, np.asarray(r["pred_score"]).reshape(-1)[keep], pred_cls, t.cls, iou_threshold
         )
-        same_class = pred_cls[:, None] == t.cls[None, :]
-        best = iou.max(axis=1) if iou.shape[1] else np.zeros(len(keep))
-        good = iou >= iou_threshold
-        kind = np.select(
-            [
-                matched >= 0,
-                (good & same_class).any(axis=1),
-                good.any(axis=1),
-                best >= near_iou,
-            ],
-            [0, 1, 2, 3],
-            default=4,
-        )
+        kind = detection_kinds(iou, pred_cls, t.cls, matched, iou_threshold, near_iou)
         for k, name in enumerate(ERROR_KINDS):
             out[name] += int((kind == k).sum())
         unmatched = np.setdiff1d(np.arange(len(t.cls)), matched[matched >= 0])
         near = (iou[:, unmatched] >= near_iou).any(axis=0) if len(keep) else np.zeros(0, bool)
         out["missed_near"] += int(near.sum())
         out["missed"] += int(len(unmatched) - near.sum())
+    return out
+
+
+FIXES = ("duplicate", "wrong_class", "poor_localisation", "background", "missed")
+
+
+def fixed_error_maps(
+    results: list[dict],
+    num_classes: int,
+    iou_threshold: float = 0.5,
+    near_iou: float = 0.1,
+    targets: list[ImageTargets] | None = None,
+    matches: list[np.ndarray] | None = None,
+    match: str = "object",
+) -> dict[str, float]:
+    """mAP at ``iou_threshold`` with one kind of error fixed by an oracle (TIDE's ΔAP, rotated).
+
+    Over *all* detections (no τ), each fix applied alone to the plain result (module docstring,
+    "Error breakdown", for the kinds):
+
+    * ``duplicate``, ``background``: those detections removed;
+    * ``wrong_class``: each takes the class of its best target of IoU ≥ ``iou_threshold`` and
+      becomes its match if that target is still free (by descending score), else is removed;
+    * ``poor_localisation``: each becomes the match of its best same-class target if that is
+      still free, else is removed (one with only other-class targets nearby stays as it is);
+    * ``missed``: targets no detection overlaps by IoU ≥ ``near_iou`` leave the recall
+      denominators.
+
+    Returns ``{"base": mAP, fix: mAP, ...}`` over :data:`FIXES`; subtract ``base`` for ΔAP. The
+    gains do not add up: a detection can be several kinds' fix at once.
+    ``matches`` (the plain matching at ``iou_threshold``) is recomputed when not given.
+    """
+    targets = image_targets(results, match) if targets is None else targets
+    if matches is None:
+        matches = match_results(results, iou_threshold, targets)
+    plain = [
+        (
+            np.asarray(r["pred_class"], np.int64).reshape(-1),
+            np.asarray(r["pred_score"], np.float64).reshape(-1),
+        )
+        for r in results
+    ]
+    kinds = [
+        detection_kinds(t.iou, cls, t.cls, m, iou_threshold, near_iou)
+        for (cls, _), t, m in zip(plain, targets, matches, strict=True)
+    ]
+
+    def score(images, image_targets_=None):
+        """mAP of per-image ``(class [D], score [D], tp [D] bool)`` lists."""
+        sub = [{"pred_class": c, "pred_score": s} for c, s, _ in images]
+        return map_from_matches(
+            sub,
+            [np.where(tp, 0, -1) for _, _, tp in images],
+            num_classes,
+            targets if image_targets_ is None else image_targets_,
+        )["map"]
+
+    out = {"base": score([(c, s, m >= 0) for (c, s), m in zip(plain, matches, strict=True)])}
+    for fix in ("duplicate", "background"):
+        drop = ERROR_KINDS.index(fix)
+        out[fix] = score(
+            [
+                (c[k != drop], s[k != drop], m[k != drop] >= 0)
+                for (c, s), m, k in zip(plain, matches, kinds, strict=True)
+            ]
+        )
+    for fix in ("wrong_class", "poor_localisation"):
+        kind = ERROR_KINDS.index(fix)
+        images = []
+        for (c, s), m, k, t in zip(plain, matches, kinds, targets, strict=True):
+            c, tp, keep = c.copy(), m >= 0, np.ones(len(c), bool)
+            taken = np.zeros(len(t.cls), bool)
+            taken[m[m >= 0]] = True
+            for i in np.argsort(-s, kind="stable"):
+                if k[i] != kind:
+                    continue
+                if fix == "wrong_class":
+                    cand = np.where(t.iou[i] >= iou_threshold, t.iou[i], -1.0)
+                else:
+                    cand = np.where((t.cls == c[i]) & (t.iou[i] >= near_iou), t.iou[i], -1.0)
+                if not cand.size or cand.max() < 0:
+                    continue  # poor localisation against other classes only: left as it is
+                j = int(np.argmax(cand))
+                if taken[j]:
+                    keep[i] = False
+                else:
+                    taken[j], tp[i], c[i] = True, True, t.cls[j]
+            images.append((c[keep], s[keep], tp[keep]))
+        out[fix] = score(images)
+    found = []
+    for t, m in zip(targets, matches, strict=True):
+        near = (t.iou >= near_iou).any(axis=0) if t.iou.shape[0] else np.zeros(len(t.cls), bool)
+        seen = near.copy()
+        seen[m[m >= 0]] = True
+        found.append(ImageTargets(None, None, t.cls[seen], None, None))
+    out["missed"] = score([(c, s, m >= 0) for (c, s), m in zip(plain, matches, strict=True)], found)
     return out
 
 
@@ -731,6 +841,14 @@ def evaluate_results(
         ).tolist(),
         "errors": error_breakdown(
             results, score_threshold, eval_cfg.map_iou, eval_cfg.near_iou, targets
+        ),
+        "fixed_map50": fixed_error_maps(
+            results,
+            num_classes,
+            eval_cfg.map_iou,
+            eval_cfg.near_iou,
+            targets,
+            matches[eval_cfg.map_iou],
         ),
         "per_slice": {},
         "pr_curves": pr_curves(results, num_classes, eval_cfg.pr_iou, targets),

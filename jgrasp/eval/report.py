@@ -35,7 +35,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from data_pipeline import drawing
-from jgrasp.eval.metrics import ERROR_KINDS, MISS_KINDS, SIZE_NAMES  # noqa: E402
+from jgrasp.eval.metrics import ERROR_KINDS, FIXES, MISS_KINDS, SIZE_NAMES  # noqa: E402
 
 GT_COLOUR = (40, 200, 40)  # RGB
 PRED_COLOUR = (230, 60, 30)
@@ -153,6 +153,13 @@ def _table2_cell(key: str, digits: int = 3, percent: bool = False):
         return _fmt(table2.get(key), digits, percent)
 
     return cell
+
+
+def _fixed_row(run: dict) -> list[str]:
+    fixed = _eval(run)["fixed_map50"]
+    base = fixed["base"]
+    cells = [f"{_fmt(fixed[k], percent=True)} ({100 * (fixed[k] - base):+.2f})" for k in FIXES]
+    return [run["name"], _fmt(base, percent=True), *cells]
 
 
 def _split_images(run: dict, split: str) -> str:
@@ -364,6 +371,19 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
             _markdown_table(
                 ["Checkpoint", *[f"`{k}`" for k in kinds]],
                 [[r["name"], *[str(_eval(r)["errors"][k]) for k in kinds]] for r in runs],
+            ),
+        ]
+    if "fixed_map50" in ev[0]:
+        parts += [
+            "What each kind costs (TIDE's oracle, over all detections, no τ): mAP@0.5 with that "
+            "kind fixed alone, its gain in brackets. Duplicates and background detections "
+            "removed; a wrong-class or poorly placed detection made the match of its object if "
+            "that object is still free, else removed; `missed` objects (no detection overlaps "
+            "them by `near_iou`) left out of the recall. The gains do not add up. "
+            "Definitions: `jgrasp/eval/metrics.py` (`fixed_error_maps`).",
+            _markdown_table(
+                ["Checkpoint", "mAP@0.5 / %", *[f"`{k}` fixed / %" for k in FIXES]],
+                [_fixed_row(r) for r in runs],
             ),
         ]
 
