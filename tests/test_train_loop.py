@@ -121,11 +121,24 @@ def test_tiny_end_to_end_writes_everything_and_loads_back(reference_run):
         checkpoint.load_params(os.path.join(workdir, "tb"))
 
 
+def val_rows(workdir: str) -> list[dict]:
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    return [
+        {k: v for k, v in r.items() if k == "step" or k.startswith("val/")}
+        for r in rows
+        if "val/loss" in r
+    ]
+
+
 def test_two_runs_are_bitwise_identical(reference_run, data_root, scratch):
-    _, reference = reference_run
-    again = loop.train(tiny_config(data_root, os.path.join(scratch, "again")))
+    reference_dir, reference = reference_run
+    config = tiny_config(data_root, os.path.join(scratch, "again"))
+    config.train.val_num_workers = 1  # validation through a grain worker: the same losses
+    again = loop.train(config)
     assert params_hash(again["state"].params) == params_hash(reference["state"].params)
     assert params_hash(again["state"].opt_state) == params_hash(reference["state"].opt_state)
+    assert val_rows(reference_dir) and val_rows(config.workdir) == val_rows(reference_dir)
 
 
 @pytest.mark.parametrize("num_workers", [0, 1], ids=["in-process-data", "grain-worker"])

@@ -50,6 +50,9 @@ def train_default() -> ml_collections.ConfigDict:
         and the NaN/inf check; metrics are accumulated on device in between.
       eval_every: steps between validation passes (val loss); 0 = only at the end.
       val_batches: at most this many validation batches per pass (0 = the whole split).
+      val_num_workers: grain worker processes of a validation pass (the batches are the same
+        for any number). 0 (default): in the training process, which on a small split is
+        cheaper than starting a worker for every pass (README § Train step).
       checkpoint_every: steps between orbax checkpoints (the last step is always saved).
       keep_last: how many of the latest checkpoints to keep.
       best_metric: validation metric whose best checkpoint is kept as well
@@ -82,6 +85,7 @@ def train_default() -> ml_collections.ConfigDict:
     c.log_every = 50
     c.eval_every = 500
     c.val_batches = 0
+    c.val_num_workers = 0
     c.checkpoint_every = 500
     c.keep_last = 3
     c.best_metric = "val/loss"

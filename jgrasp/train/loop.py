@@ -14,6 +14,7 @@ each replica on the data stream of its own seed or all on one shared stream
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import logging
@@ -180,6 +181,9 @@ def validation_loss(
     params = host_state.ema_params if host_state.ema_params is not None else host_state.params
     params = jax.device_put(params)
     weights = jax.device_put(host_state.loss_weights)
+    if int(config.data.num_workers) != int(config.train.val_num_workers):
+        config = copy.deepcopy(config)
+        config.data.num_workers = int(config.train.val_num_workers)
     iterator = pipeline.make_iterator(
         config,
         "val",
