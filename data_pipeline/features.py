@@ -92,7 +92,7 @@ def edge_map(rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
 
 
 def percentile(x: np.ndarray, q: float) -> float:
-    """``np.percentile(x, q)`` (its default linear method), from a partial sort of two ranks.
+    """``np.percentile(x, q)`` (its default linear method), from one partial sort.
 
     The same value as NumPy's for finite input at a sixth of its cost on a ``[320, 320]``
     map, where ``np.percentile``'s general path was a third of ``M_e``.
@@ -111,7 +111,7 @@ def fill_holes(depth: np.ndarray) -> np.ndarray:
     """Depth holes (``<= 0``) set to their nearest valid pixel's depth, ``[H, W] float32`` metres.
 
     Nearest by OpenCV's 5×5-mask distance transform (``cv2.distanceTransformWithLabels``,
-    one label per valid pixel): about a fifth of ``cv2.inpaint``'s cost, and no
+    one label per valid pixel): an eighth of ``cv2.inpaint``'s cost here, and no
     quantisation of the valid depth. Returns ``depth`` itself when it has no holes or
     only holes.
     """
@@ -152,7 +152,8 @@ def support_surface(
 ) -> np.ndarray | None:
     """Depth of the support surface (table, bin floor) at every pixel, ``[H, W] float32`` metres.
 
-    A plane ``d = a·x + b·y + c`` fitted by least squares to the valid depth and
+    A plane ``d = a·x + b·y + c`` fitted by least squares to the valid depth (on a
+    regular grid of at most ~``max_points`` pixels) and
     refitted on the points that do not stand more than ``tolerance`` in front of
     it, so objects drop out and the fit settles on the farthest large surface.
     A plane rather than one depth value because a tilted camera sees a flat

@@ -123,3 +123,35 @@ def test_nms_removes_duplicate_keeps_distinct():
     np.testing.assert_array_equal(keep, [1, 0, 2, 3])
     assert len(nms.rotated_nms(g, np.ones(4), 0.45, max_detections=2)) == 2
     assert len(nms.rotated_nms(np.zeros((0, 5)), np.zeros(0), 0.45)) == 0
+
+
+def test_box_voting_by_hand():
+    kept = [30.0, 30.0, 20.0, 8.0, 0.0]
+    shifted = [32.0, 30.0, 24.0, 8.0, 0.1]  # IoU with kept ≈ 0.7: a voter
+    # The same rectangle as `shifted` written the other way round: (h, w, θ + 90°).
+    turned = [32.0, 30.0, 8.0, 24.0, 0.1 + np.pi / 2]
+    far = [70.0, 70.0, 20.0, 8.0, 0.0]  # overlaps nothing: no voter
+    other_class = [30.0, 30.0, 20.0, 8.0, 0.3]
+    g = np.array([kept, shifted, turned, far, other_class])
+    scores = np.array([0.9, 0.6, 0.3, 0.8, 0.95])
+    classes = np.array([0, 0, 0, 0, 1])
+    out = nms.vote_boxes([0, 3], g, scores, 0.5, classes)
+    # Kept, shifted and turned (as shifted) with weights 0.9, 0.6, 0.3.
+    w = np.array([0.9, 0.6, 0.3])
+    np.testing.assert_allclose(
+        out[0, :4], (w[:, None] * np.array([kept, shifted, shifted])[:, :4]).sum(0) / w.sum()
+    )
+    expected_angle = 0.5 * np.arctan2(
+        (w * np.sin([0.0, 0.2, 0.2])).sum(), (w * np.cos([0.0, 0.2, 0.2])).sum()
+    )
+    np.testing.assert_allclose(out[0, 4], expected_angle)
+    np.testing.assert_array_equal(out[1], far)  # nothing to vote with
+    # Class-agnostic: the other class's rectangle votes too and pulls the angle up.
+    assert nms.vote_boxes([0], g, scores, 0.5)[0, 4] > out[0, 4]
+    np.testing.assert_array_equal(nms.vote_boxes([0, 3], g, scores, 0.0, classes), g[[0, 3]])
+    # Angles near ±90° average across the wrap: θ = 89° and −89° vote for 90°, not 0°.
+    a = np.array(
+        [[0.0, 0.0, 20.0, 8.0, np.deg2rad(89.0)], [0.0, 0.0, 20.0, 8.0, np.deg2rad(-89.0)]]
+    )
+    voted = nms.vote_boxes([0], a, np.ones(2), 0.5)
+    assert geometry.angle_difference(voted[0, 4], np.pi / 2) < 1e-9

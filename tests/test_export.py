@@ -87,6 +87,7 @@ def test_metadata_carries_the_contract_and_the_prior_travels(exported):
     assert props["jgrasp.experiment"] == "tiny"
     assert props["jgrasp.jgrasp_version"] and props["jgrasp.git_commit"]
     assert json.loads(props["jgrasp.decode"])["nms_iou"] == config.eval.nms_iou
+    assert json.loads(props["jgrasp.decode"])["vote_iou"] == config.eval.vote_iou
     # The prior the network trained with: written to the run at train time, copied beside the model.
     data_prior = np.load(os.path.join(config.data.root, "grasp_prior.npy"))
     run_prior = np.load(os.path.join(config.workdir, native.GRASP_PRIOR_FILE))

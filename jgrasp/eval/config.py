@@ -39,6 +39,11 @@ def default() -> ml_collections.ConfigDict:
     c.nms_iou = 0.2
     c.nms_class_agnostic = False  # True: suppress across classes
     c.max_detections = 100  # per image, after NMS
+    # Box voting after NMS (jgrasp.eval.nms.vote_boxes): each kept rectangle becomes the
+    # score-weighted mean of the candidates it overlaps by rotated IoU >= this; 0 = off.
+    # Off: +0.6 points of test mAP@0.5 on average over five checkpoints but -0.9 on one
+    # (README § Results).
+    c.vote_iou = 0.0
 
     # Metrics (jgrasp.eval.metrics).
     c.match = "object"  # ground-truth targets: "object" (rectangle sets) | "grasp" (see above)

@@ -90,3 +90,44 @@ def rotated_nms(
         iou = inter / np.maximum(area[i] + area[j] - inter, 1e-12)
         suppressed[j[iou > iou_threshold]] = True
     return np.asarray(keep, np.int64)
+
+
+def vote_boxes(
+    kept: np.ndarray,
+    grasps: np.ndarray,
+    scores: np.ndarray,
+    vote_iou: float,
+    classes: np.ndarray | None = None,
+) -> np.ndarray:
+    """Box voting after NMS: each kept rectangle becomes the score-weighted mean of the candidates
+    of its class that overlap it by rotated IoU ≥ ``vote_iou`` (itself included).
+
+    ``kept [K]`` indices into ``grasps [N, 5]`` (cx, cy, w, h, θ; pixels, radians), ``scores [N]``,
+    ``classes [N]`` (``None``: class-agnostic). Returns the ``[K, 5]`` voted rectangles; a kept one
+    with no other voter is returned unchanged. Centres and sizes are averaged directly, angles as
+    doubled-angle unit vectors (θ and θ + π are the same grasp); a voter whose angle is more than
+    45° from the kept one's describes the same rectangle as ``(h, w, θ ± 90°)`` and is turned into
+    that form first, so sizes are averaged along the same axes.
+    """
+    g = np.asarray(grasps, np.float64).reshape(-1, 5)
+    kept = np.asarray(kept, np.int64).reshape(-1)
+    scores = np.asarray(scores, np.float64).reshape(-1)
+    out = g[kept].copy()
+    if len(kept) == 0 or vote_iou <= 0:
+        return out
+    classes = np.zeros(len(g), np.int64) if classes is None else np.asarray(classes).reshape(-1)
+    iou = rotated_iou_sparse(g[kept], g)
+    for k, i in enumerate(kept):
+        voters = np.flatnonzero((iou[k] >= vote_iou) & (classes == classes[i]))
+        if len(voters) < 2:
+            continue
+        v = g[voters].copy()
+        turned = geometry.angle_difference(v[:, 4], g[i, 4]) > np.pi / 4
+        v[turned, 2], v[turned, 3] = v[turned, 3], v[turned, 2].copy()
+        v[turned, 4] += np.pi / 2
+        w = scores[voters]
+        out[k, :4] = (v[:, :4] * w[:, None]).sum(axis=0) / w.sum()
+        out[k, 4] = geometry.wrap_angle(
+            0.5 * np.arctan2((w * np.sin(2 * v[:, 4])).sum(), (w * np.cos(2 * v[:, 4])).sum())
+        )
+    return out

@@ -102,20 +102,25 @@ def make_predict_fn(model, eval_cfg, image_size: int, num_classes: int):
 def postprocess(
     grasps: np.ndarray, cls: np.ndarray, score: np.ndarray, eval_cfg
 ) -> dict[str, np.ndarray]:
-    """One image's ``[K]`` candidates (input px) -> score filter -> rotated NMS.
+    """One image's ``[K]`` candidates (input px) -> score filter -> rotated NMS -> box voting.
 
-    Keeps at most ``eval_cfg.max_detections``.
+    Keeps at most ``eval_cfg.max_detections``. With ``eval_cfg.vote_iou > 0`` each kept
+    rectangle is the score-weighted mean of the candidates it overlaps by that IoU
+    (:func:`jgrasp.eval.nms.vote_boxes`); configs and exported models without the field do not vote.
     """
     keep = np.flatnonzero(score >= eval_cfg.score_threshold)
     grasps, cls, score = grasps[keep].astype(np.float64), cls[keep], score[keep].astype(np.float64)
+    classes = None if eval_cfg.nms_class_agnostic else cls
     kept = nms.rotated_nms(
         grasps,
         score,
         eval_cfg.nms_iou,
-        classes=None if eval_cfg.nms_class_agnostic else cls,
+        classes=classes,
         max_detections=int(eval_cfg.max_detections),
     )
-    return {"grasps": grasps[kept], "cls": cls[kept].astype(np.int64), "score": score[kept]}
+    vote_iou = float(eval_cfg.get("vote_iou", 0.0))
+    out = nms.vote_boxes(kept, grasps, score, vote_iou, classes) if vote_iou > 0 else grasps[kept]
+    return {"grasps": out, "cls": cls[kept].astype(np.int64), "score": score[kept]}
 
 
 def original_image_area(letterbox: np.ndarray, image_size: int) -> float:

@@ -60,7 +60,8 @@ class Contract:
       class_names: one name per class ``C``.
       strides: head levels' strides in px.
       decode: ``top_k``, ``per_class_scores``, ``score_threshold``, ``nms_iou``,
-        ``nms_class_agnostic``, ``max_detections`` (``config.eval``'s fields).
+        ``nms_class_agnostic``, ``max_detections``, ``vote_iou`` (``config.eval``'s fields;
+        ``vote_iou`` is 0 for models exported before it existed).
       source: provenance: ``experiment``, ``checkpoint``, ``checkpoint_step``, ``jgrasp_version``,
         ``git_commit``, ``train_git_commit`` (strings; empty when unknown).
       prior_file, prior_sha256: the grasp-prior side file (a name beside the model) and its
@@ -107,7 +108,7 @@ class Contract:
 
     def eval_config(self) -> ml_collections.ConfigDict:
         """The decoding and NMS fields of ``config.eval`` (:func:`jgrasp.eval.run.postprocess`)."""
-        return ml_collections.ConfigDict(dict(self.decode))
+        return ml_collections.ConfigDict({**_OPTIONAL_DECODE_FIELDS, **dict(self.decode)})
 
 
 _DECODE_FIELDS = (
@@ -118,6 +119,8 @@ _DECODE_FIELDS = (
     "nms_class_agnostic",
     "max_detections",
 )
+# Decode fields added later, with the value that reproduces a model exported without them.
+_OPTIONAL_DECODE_FIELDS = {"vote_iou": 0.0}
 
 
 def class_names_for(num_classes: int) -> tuple[str, ...]:
@@ -160,7 +163,10 @@ def from_run_config(
         pad_value=float(data.pad_value),
         class_names=class_names_for(int(data.num_classes)),
         strides=tuple(grid.STRIDES),
-        decode={k: eval_cfg[k] for k in _DECODE_FIELDS},
+        decode={
+            **{k: eval_cfg[k] for k in _DECODE_FIELDS},
+            **{k: eval_cfg.get(k, v) for k, v in _OPTIONAL_DECODE_FIELDS.items()},
+        },
         source={
             "experiment": str(config.get("name", "")),
             "checkpoint": checkpoint,
