@@ -94,7 +94,7 @@ def edge_map(rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
 def percentile(x: np.ndarray, q: float) -> float:
     """``np.percentile(x, q)`` (its default linear method), from one partial sort.
 
-    The same value as NumPy's for finite input at a sixth of its cost on a ``[320, 320]``
+    NumPy's value up to float rounding, for finite input, at a sixth of its cost on a ``[320, 320]``
     map, where ``np.percentile``'s general path was a third of ``M_e``.
     """
     flat = np.asarray(x).reshape(-1)
@@ -157,7 +157,8 @@ def support_surface(
     refitted on the points that do not stand more than ``tolerance`` in front of
     it, so objects drop out and the fit settles on the farthest large surface.
     A plane rather than one depth value because a tilted camera sees a flat
-    table as a depth ramp. ``None`` if fewer than 3 valid pixels.
+    table as a depth ramp. The grid's stride counts all pixels, so a map with many holes
+    fits on fewer points. ``None`` if fewer than 3 of the grid's pixels are valid.
     """
     h, w = depth.shape
     # A regular grid of at most ~max_points pixels: deterministic, and cheaper than

@@ -155,3 +155,22 @@ def test_box_voting_by_hand():
     )
     voted = nms.vote_boxes([0], a, np.ones(2), 0.5)
     assert geometry.angle_difference(voted[0, 4], np.pi / 2) < 1e-9
+
+
+def test_postprocess_votes_only_when_asked():
+    import ml_collections
+
+    from jgrasp.eval import config as eval_config
+    from jgrasp.eval import run
+
+    g = np.array([[30.0, 30.0, 20.0, 8.0, 0.0], [32.0, 30.0, 24.0, 8.0, 0.1]], np.float32)
+    cls, score = np.zeros(2, np.int64), np.array([0.9, 0.6], np.float32)
+    cfg = eval_config.default()
+    without = ml_collections.ConfigDict({k: v for k, v in cfg.items() if k != "vote_iou"})
+    plain = run.postprocess(g, cls, score, without)  # a config from before the field
+    np.testing.assert_array_equal(plain["grasps"], g[:1])  # NMS keeps the first; no vote
+    np.testing.assert_array_equal(run.postprocess(g, cls, score, cfg)["grasps"], g[:1])  # 0: off
+    cfg.vote_iou = 0.5
+    voted = run.postprocess(g, cls, score, cfg)
+    np.testing.assert_allclose(voted["grasps"], nms.vote_boxes([0], g, score, 0.5, cls))
+    assert voted["grasps"][0, 0] > 30.0 and voted["score"][0] == np.float32(0.9)

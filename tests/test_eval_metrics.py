@@ -465,6 +465,23 @@ def test_fixed_error_maps_by_hand():
     assert metrics.fixed_error_maps([c, b], 2)["poor_localisation"] == pytest.approx(0.35 / 2)
 
 
+def test_fixed_wrong_class_on_a_found_object_is_removed():
+    # Object A (class 1) is found by a class-1 detection; a lower-scored class-0 detection on A
+    # is a wrong class whose object is taken, so the fix removes it; object B (class 0) is found.
+    b_box = [80.0, 20.0, 10.0, 10.0, 0.0]
+    r = result(
+        [SQUARE, SQUARE, b_box],
+        [SQUARE, b_box],
+        scores=[0.9, 0.8, 0.7],
+        pred_class=[1, 0, 0],
+        gt_class=[1, 0],
+        gt_object=[0, 1],
+    )
+    out = metrics.fixed_error_maps([r], num_classes=2)
+    assert out["base"] == pytest.approx((0.5 + 1.0) / 2)  # class 0: FP then TP
+    assert out["wrong_class"] == pytest.approx(1.0)
+
+
 def test_slices_and_object_area_size_bins():
     cfg = eval_config.default()
     a = result([SQUARE], [SQUARE], scenario=0)

@@ -98,6 +98,11 @@ def test_metadata_carries_the_contract_and_the_prior_travels(exported):
     # Parsing gives back what the checkpoint's config gives.
     parsed = contract_lib.from_metadata(props, path)
     assert parsed == trained.load_trained(config.workdir).contract
+    # A model exported before box voting existed has no vote_iou: it loads, and does not vote.
+    decode = json.loads(props["jgrasp.decode"])
+    del decode["vote_iou"]
+    old = contract_lib.from_metadata({**props, "jgrasp.decode": json.dumps(decode)}, path)
+    assert old.eval_config().vote_iou == 0.0 and old.eval_config().nms_iou == config.eval.nms_iou
 
 
 def test_predictor_uses_the_exported_prior_not_the_data_folder(exported, tmp_path):

@@ -131,11 +131,21 @@ def val_rows(workdir: str) -> list[dict]:
     ]
 
 
-def test_two_runs_are_bitwise_identical(reference_run, data_root, scratch):
+def test_two_runs_are_bitwise_identical(reference_run, data_root, scratch, monkeypatch):
     reference_dir, reference = reference_run
     config = tiny_config(data_root, os.path.join(scratch, "again"))
     config.train.val_num_workers = 1  # validation through a grain worker: the same losses
+    val_workers = []
+    make_iterator = loop.pipeline.make_iterator
+
+    def spy(cfg, split, **kwargs):
+        if split == "val":
+            val_workers.append(int(cfg.data.num_workers))
+        return make_iterator(cfg, split, **kwargs)
+
+    monkeypatch.setattr(loop.pipeline, "make_iterator", spy)
     again = loop.train(config)
+    assert val_workers and set(val_workers) == {1}  # the worker path was taken
     assert params_hash(again["state"].params) == params_hash(reference["state"].params)
     assert params_hash(again["state"].opt_state) == params_hash(reference["state"].opt_state)
     assert val_rows(reference_dir) and val_rows(config.workdir) == val_rows(reference_dir)

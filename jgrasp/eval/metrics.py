@@ -678,7 +678,7 @@ def fixed_error_maps(
       denominators.
 
     Returns ``{"base": mAP, fix: mAP, ...}`` over :data:`FIXES`; subtract ``base`` for ΔAP. The
-    gains do not add up: a detection can be several kinds' fix at once.
+    gains do not add up: each detection is one kind, but AP is not additive over the ranking.
     ``matches`` (the plain matching at ``iou_threshold``) is recomputed when not given.
     """
     targets = image_targets(results, match) if targets is None else targets
@@ -787,6 +787,7 @@ def evaluate_results(
     (the same for each slice the results carry; ``{}`` without), ``per_size`` (name -> errors),
     ``size_basis`` (``"object"`` or ``"rectangle"``), ``overall_errors``, ``confusion``
     (:func:`confusion_matrix` as nested lists), ``errors`` (:func:`error_breakdown`),
+    ``fixed_map50`` (:func:`fixed_error_maps` at ``map_iou``),
     ``rectangle`` and ``pr_curves``.
     """
     match = eval_cfg.match

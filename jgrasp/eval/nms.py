@@ -126,6 +126,8 @@ def vote_boxes(
         v[turned, 2], v[turned, 3] = v[turned, 3], v[turned, 2].copy()
         v[turned, 4] += np.pi / 2
         w = scores[voters]
+        if w.sum() <= 0:
+            continue  # zero-score candidates (score_threshold 0) carry no vote
         out[k, :4] = (v[:, :4] * w[:, None]).sum(axis=0) / w.sum()
         out[k, 4] = geometry.wrap_angle(
             0.5 * np.arctan2((w * np.sin(2 * v[:, 4])).sum(), (w * np.cos(2 * v[:, 4])).sum())

@@ -158,7 +158,12 @@ def _table2_cell(key: str, digits: int = 3, percent: bool = False):
 def _fixed_row(run: dict) -> list[str]:
     fixed = _eval(run)["fixed_map50"]
     base = fixed["base"]
-    cells = [f"{_fmt(fixed[k], percent=True)} ({100 * (fixed[k] - base):+.2f})" for k in FIXES]
+    cells = [
+        "–"
+        if math.isnan(fixed[k]) or math.isnan(base)
+        else f"{_fmt(fixed[k], percent=True)} ({100 * (fixed[k] - base):+.2f})"
+        for k in FIXES
+    ]
     return [run["name"], _fmt(base, percent=True), *cells]
 
 
