@@ -492,6 +492,7 @@ _NO_EFFECT = frozenset(
         "train.evaluate_at_end",
         "train.compilation_cache_dir",
         "data.num_workers",
+        "train.val_num_workers",
         "data.worker_buffer_size",
         "data.prefetch_buffer_size",
         "data.num_threads",
