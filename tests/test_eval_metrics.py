@@ -381,16 +381,20 @@ def test_confusion_matrix_by_hand():
     np.testing.assert_array_equal(metrics.confusion_matrix([c], 1, 0.5), [[0, 1], [1, 0]])
 
 
-def test_error_breakdown_by_hand():
-    # Object 0 (class 0) has two grasps, at (50, 50) and (20, 20); object 1 (class 1) at (80, 80);
-    # object 2 (class 0) at (80, 20); object 3 (class 0) at (20, 80). Detections, best first:
-    # object 0's first grasp (tp), its second grasp (duplicate: object 0 is taken), object 1 as
-    # class 0 (wrong class), object 2 shifted by 4 px (IoU 60/140 = 0.43: poor localisation), a
-    # detection far from everything (background) and one below τ on object 3 (ignored).
+def breakdown_images(shifted=(84.0, 20.0)):
+    """One image with a detection of every kind, and one whose only object nothing detects.
+
+    Object 0 (class 0) has two grasps, at (50, 50) and (20, 20); object 1 (class 1) at (80, 80);
+    object 2 (class 0) at (80, 20); object 3 (class 0) at (20, 80). Detections, best first:
+    object 0's first grasp (tp), its second grasp (duplicate: object 0 is taken), object 1 as
+    class 0 (wrong class), a square at ``shifted`` (by default object 2 shifted by 4 px, IoU
+    60/140 = 0.43: poor localisation), a detection far from everything (background) and one at
+    score 0.3 on object 3.
+    """
     gt = [SQUARE, [20.0, 20.0, 10.0, 10.0, 0.0], [80.0, 80.0, 10.0, 10.0, 0.0]]
     gt += [[80.0, 20.0, 10.0, 10.0, 0.0], [20.0, 80.0, 10.0, 10.0, 0.0]]
     pred = [SQUARE, [20.0, 20.0, 10.0, 10.0, 0.0], [80.0, 80.0, 10.0, 10.0, 0.0]]
-    pred += [[84.0, 20.0, 10.0, 10.0, 0.0], [50.0, 90.0, 10.0, 10.0, 0.0]]
+    pred += [[*shifted, 10.0, 10.0, 0.0], [50.0, 90.0, 10.0, 10.0, 0.0]]
     pred += [[20.0, 80.0, 10.0, 10.0, 0.0]]
     a = result(
         pred,
@@ -401,7 +405,13 @@ def test_error_breakdown_by_hand():
         gt_object=[0, 0, 1, 2, 3],
     )
     b = result(np.zeros((0, 5)), [SQUARE], scores=[])  # no detections: its object is missed
-    out = metrics.error_breakdown([a, b], score_threshold=0.5)
+    return [a, b]
+
+
+def test_error_breakdown_by_hand():
+    # At τ = 0.5 the detection on object 3 (score 0.3) is ignored.
+    images = breakdown_images()
+    out = metrics.error_breakdown(images, score_threshold=0.5)
     assert out == {
         "tp": 1,
         "duplicate": 1,
@@ -412,31 +422,17 @@ def test_error_breakdown_by_hand():
         "missed": 2,  # object 3 (its only detection is below τ) and image b's object
     }
     # A stricter near_iou turns the shifted detection into background and object 2 into a miss.
-    strict = metrics.error_breakdown([a, b], score_threshold=0.5, near_iou=0.5)
+    strict = metrics.error_breakdown(images, score_threshold=0.5, near_iou=0.5)
     assert strict["poor_localisation"] == 0 and strict["background"] == 2
     assert strict["missed_near"] == 1 and strict["missed"] == 3
 
 
 def test_fixed_error_maps_by_hand():
-    # The error-breakdown image above over all detections (no τ), plus image b's missed object.
-    # Class 0 has 4 targets (objects 0, 2, 3 and b's), class 1 one (object 1). By score, class 0
-    # is TP (object 0), duplicate, wrong class, poor localisation, background, TP (object 3);
-    # class 1 has no detection, AP 0. VOC all-point AP of class 0: 0.25·1 + 0.25·(2/6) = 1/3.
-    gt = [SQUARE, [20.0, 20.0, 10.0, 10.0, 0.0], [80.0, 80.0, 10.0, 10.0, 0.0]]
-    gt += [[80.0, 20.0, 10.0, 10.0, 0.0], [20.0, 80.0, 10.0, 10.0, 0.0]]
-    pred = [SQUARE, [20.0, 20.0, 10.0, 10.0, 0.0], [80.0, 80.0, 10.0, 10.0, 0.0]]
-    pred += [[84.0, 20.0, 10.0, 10.0, 0.0], [50.0, 90.0, 10.0, 10.0, 0.0]]
-    pred += [[20.0, 80.0, 10.0, 10.0, 0.0]]
-    a = result(
-        pred,
-        gt,
-        scores=[0.9, 0.85, 0.8, 0.75, 0.7, 0.3],
-        pred_class=[0, 0, 0, 0, 0, 0],
-        gt_class=[0, 0, 1, 0, 0],
-        gt_object=[0, 0, 1, 2, 3],
-    )
-    b = result(np.zeros((0, 5)), [SQUARE], scores=[])
-    out = metrics.fixed_error_maps([a, b], num_classes=2)
+    # breakdown_images over all detections (no τ). Class 0 has 4 targets (objects 0, 2, 3 and
+    # b's), class 1 one (object 1). By score, class 0 is TP (object 0), duplicate, wrong class,
+    # poor localisation, background, TP (object 3); class 1 has no detection, AP 0. VOC
+    # all-point AP of class 0: 0.25·1 + 0.25·(2/6) = 1/3.
+    out = metrics.fixed_error_maps(breakdown_images(), num_classes=2)
     assert set(out) == {"base", *metrics.FIXES}
     expected = {
         "base": (1 / 3 + 0) / 2,
@@ -453,16 +449,8 @@ def test_fixed_error_maps_by_hand():
     assert out == pytest.approx(expected)
     # A detection whose target is taken is removed, not a second match: the shifted
     # detection moved onto object 0 (taken by the first) only leaves the ranking.
-    pred[3] = [54.0, 50.0, 10.0, 10.0, 0.0]
-    c = result(
-        pred,
-        gt,
-        scores=[0.9, 0.85, 0.8, 0.75, 0.7, 0.3],
-        pred_class=[0, 0, 0, 0, 0, 0],
-        gt_class=[0, 0, 1, 0, 0],
-        gt_object=[0, 0, 1, 2, 3],
-    )
-    assert metrics.fixed_error_maps([c, b], 2)["poor_localisation"] == pytest.approx(0.35 / 2)
+    taken = metrics.fixed_error_maps(breakdown_images(shifted=(54.0, 50.0)), 2)
+    assert taken["poor_localisation"] == pytest.approx(0.35 / 2)
 
 
 def test_fixed_wrong_class_on_a_found_object_is_removed():

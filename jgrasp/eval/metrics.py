@@ -696,14 +696,15 @@ def fixed_error_maps(
         for (cls, _), t, m in zip(plain, targets, matches, strict=True)
     ]
 
-    def score(images, image_targets_=None):
-        """mAP of per-image ``(class [D], score [D], tp [D] bool)`` lists."""
+    def score(images, denominators=None):
+        """mAP of per-image ``(class [D], score [D], tp [D] bool)``; ``denominators``: the targets
+        counted in recall (default all)."""
         sub = [{"pred_class": c, "pred_score": s} for c, s, _ in images]
         return map_from_matches(
             sub,
             [np.where(tp, 0, -1) for _, _, tp in images],
             num_classes,
-            targets if image_targets_ is None else image_targets_,
+            targets if denominators is None else denominators,
         )["map"]
 
     out = {"base": score([(c, s, m >= 0) for (c, s), m in zip(plain, matches, strict=True)])}
