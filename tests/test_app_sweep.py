@@ -190,7 +190,11 @@ def _fake_metrics(map50, iou, sim):
         "map50": map50,
         "map50_95": map50 / 2,
         "rectangle": {"top1": 0.5},
-        "overall_errors": {"iou": iou, "angle_error_deg": None if iou is None else 7.0},
+        "overall_errors": {
+            "iou": iou,
+            "angle_error_deg": None if iou is None else 7.0,
+            "centre_error_h_px": None if iou is None else 1.5,
+        },
     }
     return {"runs": [{"eval_split": "test", "splits": {"test": test}, "sim": sim}]}
 
@@ -203,11 +207,25 @@ def test_eval_columns_pick_the_metrics_json_keys():
         "test/rect_top1": 0.5,
         "test/matched_iou": 0.6,
         "test/angle_error_deg": 7.0,
+        "test/centre_error_h_px": 1.5,
         "test/sim_success_top1": 0.25,
     }
     # No matched detection: null in metrics.json -> NaN; no simulated trial -> no column.
     cols = headline.eval_columns(_fake_metrics(0.0, None, None))
     assert math.isnan(cols["test/matched_iou"]) and "test/sim_success_top1" not in cols
+
+
+def test_summary_line_formats_each_column_in_its_unit():
+    line = headline.summary_line(
+        headline.eval_columns(_fake_metrics(0.4, 0.6, {"top1": 0.25, "topk": 0.5}))
+    )
+    assert line == (
+        "test: mAP@0.5 40.0 %, mAP@0.5:0.95 20.0 %, rectangle top-1 50.0 %, IoU of matched 0.60, "
+        "angle error (°) 7.0, centre error along the jaws (px) 1.50, sim. success top-1 25.0 %"
+    )
+    assert "IoU of matched n/a" in headline.summary_line(
+        headline.eval_columns(_fake_metrics(0.0, None, None))
+    )
 
 
 def test_ablation_table_has_one_row_per_switch_base_first():
@@ -294,6 +312,7 @@ def _run_mini_sweep(tmp_path):
         "test/rect_top1",
         "test/matched_iou",
         "test/angle_error_deg",
+        "test/centre_error_h_px",
     ):
         assert all(r[column] != "" for r in rows), column
     assert all(

@@ -196,6 +196,17 @@ def test_detection_scores_and_f1_threshold():
     )  # pos {0.9, 0.4} vs neg {0.6}: one of two pairs ranked right
 
 
+def test_centre_error_split_along_a_rotated_rectangle():
+    """GT at 90°: its w side runs along y, its jaws (h) along x; a detection 3 px off in x and
+    1 px in y is 1 px off along the closing direction and 3 px along the jaws."""
+    gt = [[50, 50, 30, 10, np.pi / 2]]
+    r = result([[53, 51, 30, 10, np.pi / 2]], gt, scores=[0.9])
+    pairs = metrics.localization_pairs([r], score_threshold=0.0, min_iou=0.1)
+    np.testing.assert_allclose(pairs["centre_error_w_px"], [1.0], atol=1e-9)
+    np.testing.assert_allclose(pairs["centre_error_h_px"], [3.0], atol=1e-9)
+    np.testing.assert_allclose(pairs["centre_error_px"], [np.sqrt(10.0)])
+
+
 def test_localization_errors_by_hand():
     # GT small (10x10 = 1 % of 100x100 -> medium with the default edges) and large (40x40 = 16 %).
     gt = [SQUARE, [20, 20, 40, 40, 0.0]]
@@ -204,11 +215,15 @@ def test_localization_errors_by_hand():
     pairs = metrics.localization_pairs([r], score_threshold=0.0)
     order = np.argsort(pairs["size_bin"])
     np.testing.assert_allclose(pairs["centre_error_px"][order], [5.0, 0.0])
+    # The (3, 4) px offset split along the ground truth's sides (θ = 0: w along x, h along y).
+    np.testing.assert_allclose(pairs["centre_error_w_px"][order], [3.0, 0.0])
+    np.testing.assert_allclose(pairs["centre_error_h_px"][order], [4.0, 0.0])
     np.testing.assert_allclose(pairs["angle_error_deg"][order], [10.0, 5.0])
     np.testing.assert_allclose(pairs["width_error_px"][order], [2.0, 0.0])
     np.testing.assert_array_equal(pairs["size_bin"][order], [1, 2])
     s = metrics.summarize_pairs(pairs)
     assert s["prior_score"] == pytest.approx(0.7) and s["count"] == 2
+    assert s["centre_error_h_px"] == pytest.approx(2.0)
     # Above the threshold only the first detection is assessed.
     assert (
         metrics.summarize_pairs(metrics.localization_pairs([r], score_threshold=0.7))["count"] == 1

@@ -50,15 +50,27 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
     import json
 
     config = _config(tmp_path)
+    config.scenes.grasp_positions = "random"  # what every dataset of that time used
     old_scenes = {k: v for k, v in config.scenes.to_dict().items() if k != "seed"}
     old_scenes = {k: v for k, v in old_scenes.items() if k not in fingerprint._NON_CONTENT_FIELDS}
     old_scenes["seed_offset"] = 0
+    del old_scenes["grasp_positions"]  # the field did not exist then
     blob = json.dumps(
-        {"version": fingerprint.GENERATOR_VERSION, "seed": 0, "scenes": old_scenes},
+        {"version": "jgrasp-synth-2", "seed": 0, "scenes": old_scenes},
         sort_keys=True,
         default=list,
     )
     assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
+    assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-2"
+
+
+def test_even_grasp_positions_are_another_dataset(tmp_path):
+    config = _config(tmp_path)
+    assert config.scenes.grasp_positions == "even"  # the default
+    even = fingerprint.fingerprint(config)
+    assert fingerprint.generator_version(config.scenes) == fingerprint.GENERATOR_VERSION
+    config.scenes.grasp_positions = "random"
+    assert fingerprint.fingerprint(config) != even
 
 
 def test_plan_covers_every_scene_once():

@@ -241,3 +241,43 @@ def test_mesh_candidates_are_planned_on_the_surface_not_the_box_top(hand, mesh):
     assert len(g) >= 1 and (owner == 1).all()
     f = float(r["K"][0, 0])
     np.testing.assert_allclose(g[:, 2], 0.05 * f / 0.57, rtol=0.01)
+
+
+def test_even_positions_by_hand():
+    rng = np.random.default_rng(0)
+    np.testing.assert_allclose(labels.along_positions(1, "even", rng), [0.0])
+    np.testing.assert_allclose(labels.along_positions(3, "even", rng), [-0.7, 0.0, 0.7])
+    # An even count is rounded up to odd, so the middle of the part is always a candidate.
+    np.testing.assert_allclose(
+        labels.along_positions(6, "even", rng), [-0.7, -7 / 15, -7 / 30, 0.0, 7 / 30, 7 / 15, 0.7]
+    )
+    t = labels.along_positions(500, "random", np.random.default_rng(1))
+    assert len(t) == 500 and t.min() >= -0.7 and t.max() <= 0.7 and len(np.unique(t)) == 500
+    with pytest.raises(ValueError, match="grasp_positions"):
+        labels.along_positions(3, "uniform", rng)
+
+
+@pytest.mark.parametrize("positions", synth_config.GRASP_POSITIONS)
+def test_candidates_along_a_bar(positions):
+    """A 10 x 2 x 2 cm bar along x at (0.1, 0.2): the jaws close along y, the candidates lie on
+    its axis at t · reach (reach = 5 cm − half a jaw); "even" ones are the same for any label
+    stream, "random" ones are not."""
+    from data_pipeline.synth import gripper
+
+    part = _box_part((0.05, 0.01, 0.01))
+    pose = ([0.1, 0.2, 0.01], [0, 0, 0, 1])
+    a = labels.candidate_poses(part, *pose, np.random.default_rng(0), 3, positions)
+    b = labels.candidate_poses(part, *pose, np.random.default_rng(1), 3, positions)
+    cross = [c for c in a if abs(c["closing"][1]) > 0.99]
+    assert len(cross) == 3
+    centres = np.array([c["centre"] for c in cross])
+    np.testing.assert_allclose(centres[:, 1:], [[0.2, 0.02]] * 3, atol=1e-9)
+    np.testing.assert_allclose([c["opening"] for c in cross], 0.02 + 2 * labels.CLEARANCE_M)
+    reach = 0.05 - gripper.JAW_M / 2
+    t = (centres[:, 0] - 0.1) / reach
+    if positions == "even":
+        np.testing.assert_allclose(t, [-0.7, 0.0, 0.7], atol=1e-9)
+        assert [c["centre"] for c in a] == [c["centre"] for c in b]
+    else:
+        assert np.abs(t).max() <= 0.7 + 1e-9
+        assert [c["centre"] for c in a] != [c["centre"] for c in b]

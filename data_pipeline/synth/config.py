@@ -15,6 +15,9 @@ import ml_collections
 from data_pipeline.vocabulary import PART_CLASSES, SCENARIOS
 
 PRESETS = ("tiny", "quickstart", "paper")
+# config.scenes.grasp_positions: where along a part the grasp candidates lie
+# (data_pipeline.synth.labels.along_positions)
+GRASP_POSITIONS = ("even", "random")
 
 
 def default() -> ml_collections.ConfigDict:
@@ -68,6 +71,9 @@ def default() -> ml_collections.ConfigDict:
     # --- Grasp labels -------------------------------------------------------------------------
     c.candidates_per_object = 6  # geometric candidate grasps drawn per object (before filtering)
     c.min_quality = 0.3  # geometric candidates scoring below this are not labelled
+    # Where along a part the candidates lie (GRASP_POSITIONS, data_pipeline.synth.labels); the
+    # datasets jgrasp-synth-1 and -2 were made with "random"
+    c.grasp_positions = "even"
     # Simulated gripper trials per object (the best-scoring candidates are tried).
     # 0 = geometric labels only (label mode "geometric": grasp_quality is the geometric score).
     # > 0 = label mode "simulated": only candidates that lifted their part are kept, with
@@ -134,5 +140,7 @@ def validate(c: ml_collections.ConfigDict) -> None:
                 fail("objects_per_scene", f"{name} needs 1 <= min <= max, got ({lo}, {hi})")
     if int(c.sim_trials_per_object) < 0 or int(c.candidates_per_object) < 1:
         fail("sim_trials_per_object", "trials must be >= 0 and candidates_per_object >= 1")
+    if str(c.grasp_positions) not in GRASP_POSITIONS:
+        fail("grasp_positions", f"must be one of {GRASP_POSITIONS}")
     if not 0.0 <= float(c.min_quality) <= 1.0:
         fail("min_quality", "must be in [0, 1]")

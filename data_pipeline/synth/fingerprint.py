@@ -10,8 +10,12 @@ import hashlib
 import json
 
 # Part of the fingerprint: bump it whenever a code change alters scenes
-# (2: mesh-part grasp candidates moved onto the part surface, data_pipeline.synth.labels).
-GENERATOR_VERSION = "jgrasp-synth-2"
+# (2: mesh-part grasp candidates moved onto the part surface, data_pipeline.synth.labels;
+# 3: grasp candidates evenly spaced along the part, config.scenes.grasp_positions = "even").
+GENERATOR_VERSION = "jgrasp-synth-3"
+# The version of datasets made with grasp_positions = "random", which is what every dataset before
+# that field existed used: they keep their fingerprint.
+_RANDOM_POSITIONS_VERSION = "jgrasp-synth-2"
 
 # Fields that do not change the data (only how fast or how much of it is made).
 _NON_CONTENT_FIELDS = ("num_workers", "num_scenes", "preset")
@@ -26,6 +30,13 @@ def root_seed(config) -> int:
     return int(config.scenes.seed)
 
 
+def generator_version(scenes) -> str:
+    """The generator version that makes ``scenes`` (a ``config.scenes``)."""
+    if str(scenes.get("grasp_positions", "random")) == "random":
+        return _RANDOM_POSITIONS_VERSION
+    return GENERATOR_VERSION
+
+
 def fingerprint(config) -> str:
     """16 hex digits hashing what defines every scene's content (version, seed, content fields)."""
     scenes = {
@@ -36,8 +47,14 @@ def fingerprint(config) -> str:
     # Datasets made when the root seed was config.seed + scenes.seed_offset (offset 0) keep their
     # fingerprint: the same streams, hashed the same way.
     scenes["seed_offset"] = 0
+    # grasp_positions is carried by the version (generator_version).
+    scenes.pop("grasp_positions", None)
     blob = json.dumps(
-        {"version": GENERATOR_VERSION, "seed": root_seed(config), "scenes": scenes},
+        {
+            "version": generator_version(config.scenes),
+            "seed": root_seed(config),
+            "scenes": scenes,
+        },
         sort_keys=True,
         default=list,
     )

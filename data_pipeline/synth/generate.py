@@ -36,7 +36,7 @@ from data_pipeline.synth import labels as labels_lib
 from data_pipeline.synth import render as render_lib
 from data_pipeline.synth import scenes as scenes_lib
 from data_pipeline.synth.bullet import pybullet
-from data_pipeline.synth.fingerprint import GENERATOR_VERSION, fingerprint, root_seed
+from data_pipeline.synth.fingerprint import fingerprint, generator_version, root_seed
 from data_pipeline.vocabulary import SCENARIOS, class_id, scenario_id
 from jgrasp.core import files
 
@@ -119,6 +119,7 @@ def scene_sample(scenes_cfg, seed: int, index: int) -> dict:
         label_rng,
         int(scenes_cfg.candidates_per_object),
         float(scenes_cfg.min_quality),
+        str(scenes_cfg.grasp_positions),
     )
     trials = []
     if int(scenes_cfg.sim_trials_per_object) > 0:
@@ -268,7 +269,7 @@ def generate_shard(job: tuple) -> dict:
     return stats
 
 
-def _check_generator_file(root: str, fp: str) -> None:
+def _check_generator_file(root: str, fp: str, version: str) -> None:
     path = os.path.join(root, "generator.json")
     if os.path.isfile(path):
         with open(path, encoding="utf-8") as f:
@@ -279,7 +280,7 @@ def _check_generator_file(root: str, fp: str) -> None:
                 f"(fingerprint {old}, now {fp}); "
                 f"choose another config.data.root or delete that folder"
             )
-    files.write_json(path, {"fingerprint": fp, "version": GENERATOR_VERSION}, sort_keys=True)
+    files.write_json(path, {"fingerprint": fp, "version": version}, sort_keys=True)
 
 
 def generate_for_config(config) -> dict:
@@ -307,7 +308,7 @@ def generate_for_config(config) -> dict:
         print(f"dataset {root} is complete ({manifest['num_scenes_total']} scenes); nothing to do")
         return manifest
     os.makedirs(root, exist_ok=True)
-    _check_generator_file(root, fp)
+    _check_generator_file(root, fp, generator_version(config.scenes))
     _remove_unplanned_shards(root, units)
 
     seed = root_seed(config)
@@ -377,7 +378,7 @@ def _manifest(config, fp, units, ordered, wall_s, generated_shards) -> dict:
             trial_reasons[k] = trial_reasons.get(k, 0) + v
     all_s = [s for v in seconds.values() for s in v]
     return {
-        "generator": GENERATOR_VERSION,
+        "generator": generator_version(config.scenes),
         "fingerprint": fp,
         "seed": root_seed(config),
         "config": json.loads(json.dumps(config.to_dict(), default=list)),

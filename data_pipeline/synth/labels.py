@@ -3,9 +3,9 @@
 Candidates are top-down grasps built in 3-D from each part's grasp boxes
 (:mod:`data_pipeline.synth.parts`): the jaws close across the box's shorter
 horizontal extent (across a shaft, across a plate's width, across a bracket
-leg), at positions spread along the longer one, with the opening = part width
-+ 2 × :data:`CLEARANCE_M`; a second family closes across the longer extent
-when it fits the gripper. Each 3-D grasp goes to pixels through
+leg), at positions spread along the longer one (:func:`along_positions`), with the
+opening = part width + 2 × :data:`CLEARANCE_M`; a second family closes across
+the longer extent when it fits the gripper. Each 3-D grasp goes to pixels through
 :func:`camera.grasp_pose_to_pixels` (the one mapping), then is scored on the
 rendered masks:
 
@@ -43,6 +43,7 @@ import cv2
 import numpy as np
 
 from data_pipeline.synth import camera as cam_lib
+from data_pipeline.synth import config as synth_config
 from data_pipeline.synth import gripper as gripper_lib
 from data_pipeline.synth import parts as parts_lib
 from jgrasp.core import geometry
@@ -52,9 +53,40 @@ CLEARANCE_M = 0.01  # free space each side between the part and an open finger
 MAX_XY_ERROR_M = 0.005
 MAX_Z_ERROR_M = 0.015
 
+# Where along a grasp box's long axis the candidates of the cross family lie
+# (``config.scenes.grasp_positions``, one of :data:`config.GRASP_POSITIONS`), as fractions
+# ``t`` of the reach:
+#
+# * ``"even"`` (default): ``t`` evenly spaced over [−0.7, 0.7], an odd count so the middle is one
+#   of them; a fixed function of the part's visible extent, so a detector can learn where the
+#   labelled rectangles are.
+# * ``"random"`` (datasets ``jgrasp-synth-1``/``-2``): ``t`` uniform in [−0.7, 0.7], drawn from the
+#   label stream. A rectangle on the part between two draws then matches no label: the jaw
+#   side is ~11 px at 320 px, so a 4 px shift along the part already takes the IoU under 0.5,
+#   whatever the network sees (README § Results, "Where the labels lie").
+_REACH_FRACTION = 0.7
 
-def candidate_poses(part: dict, pos, quat, rng: np.random.Generator, n: int) -> list[dict]:
-    """Up to about ``n`` 3-D top-down grasps on a part at pose (pos, quat).
+
+def along_positions(n: int, positions: str, rng: np.random.Generator) -> np.ndarray:
+    """``[m]`` fractions ``t`` of the reach at which one grasp box's candidates lie.
+
+    ``"even"``: ``m = n`` rounded up to odd; ``"random"``: ``n`` uniform draws from ``rng``.
+    """
+    if positions == "random":
+        return rng.uniform(-_REACH_FRACTION, _REACH_FRACTION, n)
+    if positions != "even":
+        raise ValueError(
+            f"config.scenes.grasp_positions must be one of {synth_config.GRASP_POSITIONS}, "
+            f"got {positions!r}"
+        )
+    m = n + 1 - n % 2
+    return np.linspace(-_REACH_FRACTION, _REACH_FRACTION, m) if m > 1 else np.zeros(1)
+
+
+def candidate_poses(
+    part: dict, pos, quat, rng: np.random.Generator, n: int, positions: str = "even"
+) -> list[dict]:
+    """About ``n`` 3-D top-down grasps on a part at pose (pos, quat), at :func:`along_positions`.
 
     Each is ``{"centre": [3] top-surface point, "closing": [3] horizontal unit,
     "opening": m, "prior": score in (0, 1]}`` in base coordinates.
@@ -83,7 +115,7 @@ def candidate_poses(part: dict, pos, quat, rng: np.random.Generator, n: int) -> 
         seat = 0.5 + 0.5 * float(ups[k_up])
         if 2 * e_close + 2 * CLEARANCE_M <= gripper_lib.MAX_OPENING_M:
             reach = max(e_long - gripper_lib.JAW_M / 2, 0.0)
-            for t in rng.uniform(-0.7, 0.7, per_box) * reach:
+            for t in along_positions(per_box, positions, rng) * reach:
                 c = centre + d_long * t
                 out.append(
                     {
@@ -202,8 +234,9 @@ def geometric_grasps(
     rng: np.random.Generator,
     n_per_object: int,
     min_quality: float,
+    positions: str = "even",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Scored pixel grasps of the objects with ``keep[i]``.
+    """Scored pixel grasps of the objects with ``keep[i]`` (``positions``: :func:`along_positions`).
 
     Returns ``(grasps [N, 5], object index [N], quality [N])``.
 
@@ -217,7 +250,9 @@ def geometric_grasps(
             continue
         found = []
         mesh = _is_mesh(obj["part"])
-        for cand in candidate_poses(obj["part"], obj["pos"], obj["quat"], rng, n_per_object):
+        for cand in candidate_poses(
+            obj["part"], obj["pos"], obj["quat"], rng, n_per_object, positions
+        ):
             g = cam_lib.grasp_pose_to_pixels(
                 cand["centre"], cand["closing"], cand["opening"], gripper_lib.JAW_M, K, T
             )

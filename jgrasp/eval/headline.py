@@ -18,6 +18,14 @@ EVAL_COLUMNS = (
     ("rect_top1", "rectangle top-1", 3, ("rectangle", "top1")),
     ("matched_iou", "IoU of matched", 3, ("overall_errors", "iou")),
     ("angle_error_deg", "angle error (°)", 1, ("overall_errors", "angle_error_deg")),
+    # The matched centres' error along the jaws: along a bar, where the label's position is
+    # decided (data_pipeline.synth.labels.along_positions).
+    (
+        "centre_error_h_px",
+        "centre error along the jaws (px)",
+        2,
+        ("overall_errors", "centre_error_h_px"),
+    ),
     ("sim_success_top1", "sim. success top-1", 3, ("sim", "top1")),
 )
 
@@ -53,6 +61,8 @@ def summary_line(columns: dict[str, float]) -> str:
             continue
         if suffix == "angle_error_deg":
             parts.append(f"{title} {value:.1f}" if math.isfinite(value) else f"{title} n/a")
+        elif suffix == "centre_error_h_px":
+            parts.append(f"{title} {value:.2f}" if math.isfinite(value) else f"{title} n/a")
         elif suffix == "matched_iou":
             parts.append(f"{title} {value:.2f}" if math.isfinite(value) else f"{title} n/a")
         else:

@@ -516,9 +516,11 @@ def localization_pairs(
 ) -> dict[str, np.ndarray]:
     """Assigned (detection, target) pairs of every image as columns ``[K]`` (module docstring).
 
-    Keys: ``iou``, ``centre_error_px``, ``angle_error_deg``, ``width_error_px``,
-    ``height_error_px``, ``score``, ``scenario``, ``size_bin``, ``visibility``, ``image``
-    (index into ``results``);
+    Keys: ``iou``, ``centre_error_px``, ``centre_error_w_px`` and ``centre_error_h_px`` (the
+    centre error's size along the ground-truth rectangle's ``w`` side, the closing direction,
+    and along its ``h`` side, the jaws: on a grasp across a bar, the latter is the error along
+    the bar), ``angle_error_deg``, ``width_error_px``, ``height_error_px``, ``score``,
+    ``scenario``, ``size_bin``, ``visibility``, ``image`` (index into ``results``);
     the ground-truth side of a pair is the target's best-IoU rectangle.
     """
     targets = image_targets(results, match) if targets is None else targets
@@ -527,6 +529,8 @@ def localization_pairs(
         for k in (
             "iou",
             "centre_error_px",
+            "centre_error_w_px",
+            "centre_error_h_px",
             "angle_error_deg",
             "width_error_px",
             "height_error_px",
@@ -546,7 +550,11 @@ def localization_pairs(
         p = np.asarray(r["pred_grasps"], np.float64).reshape(-1, 5)[pi]
         g = np.asarray(r["gt_grasps"], np.float64).reshape(-1, 5)[gi]
         cols["iou"].append(t.rect_iou[pi, gi])
-        cols["centre_error_px"].append(np.linalg.norm(p[:, :2] - g[:, :2], axis=1))
+        offset = p[:, :2] - g[:, :2]
+        u, v = geometry.grasp_axes(g[:, 4])
+        cols["centre_error_px"].append(np.linalg.norm(offset, axis=1))
+        cols["centre_error_w_px"].append(np.abs((offset * u).sum(axis=1)))
+        cols["centre_error_h_px"].append(np.abs((offset * v).sum(axis=1)))
         cols["angle_error_deg"].append(
             geometry.rad2deg(geometry.angle_difference(p[:, 4], g[:, 4]))
         )
@@ -761,6 +769,8 @@ def summarize_pairs(pairs: dict[str, np.ndarray], select: np.ndarray | None = No
         "count": int(select.sum()),
         "iou": mean("iou"),
         "centre_error_px": mean("centre_error_px"),
+        "centre_error_w_px": mean("centre_error_w_px"),
+        "centre_error_h_px": mean("centre_error_h_px"),
         "angle_error_deg": mean("angle_error_deg"),
         "width_error_px": mean("width_error_px"),
         "height_error_px": mean("height_error_px"),

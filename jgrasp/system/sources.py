@@ -331,6 +331,7 @@ class SyntheticCell:
                 label_rng,
                 int(self.scenes_cfg.candidates_per_object),
                 float(self.scenes_cfg.min_quality),
+                str(self.scenes_cfg.grasp_positions),
             )
             extras["truth"] = {
                 "grasps": grasps,
