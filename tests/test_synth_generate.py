@@ -62,6 +62,9 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
     )
     assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
     assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-2"
+    # A scenes config of that time, without the field at all, hashes the same.
+    del config.scenes["grasp_positions"]
+    assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def test_even_grasp_positions_are_another_dataset(tmp_path):

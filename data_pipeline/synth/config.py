@@ -69,7 +69,9 @@ def default() -> ml_collections.ConfigDict:
     c.rgb_noise = 3.0  # σ of Gaussian RGB sensor noise, in 8-bit levels
 
     # --- Grasp labels -------------------------------------------------------------------------
-    c.candidates_per_object = 6  # geometric candidate grasps drawn per object (before filtering)
+    # Geometric candidates per object (before filtering): ceil(n / boxes) along each grasp box,
+    # rounded up to odd with grasp_positions = "even", plus one across its long side where it fits
+    c.candidates_per_object = 6
     c.min_quality = 0.3  # geometric candidates scoring below this are not labelled
     # Where along a part the candidates lie (GRASP_POSITIONS, data_pipeline.synth.labels); the
     # datasets jgrasp-synth-1 and -2 were made with "random"

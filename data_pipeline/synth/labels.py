@@ -58,8 +58,8 @@ MAX_Z_ERROR_M = 0.015
 # ``t`` of the reach:
 #
 # * ``"even"`` (default): ``t`` evenly spaced over [−0.7, 0.7], an odd count so the middle is one
-#   of them; a fixed function of the part's visible extent, so a detector can learn where the
-#   labelled rectangles are.
+#   of them; a fixed function of the part's extent, which the camera sees, so a detector can learn
+#   where the labelled rectangles are (occluded positions are dropped by the scoring).
 # * ``"random"`` (datasets ``jgrasp-synth-1``/``-2``): ``t`` uniform in [−0.7, 0.7], drawn from the
 #   label stream. A rectangle on the part between two draws then matches no label: the jaw
 #   side is ~11 px at 320 px, so a 4 px shift along the part already takes the IoU under 0.5,

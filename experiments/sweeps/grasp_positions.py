@@ -12,7 +12,9 @@ labels, so the rows measure two benchmarks as much as two detectors: the point i
 detector can learn where the labels are. The middle row keeps only each object's best-scoring
 grasp as an objectness positive (``data.targets.grasps_per_object = 1``), which on evenly spaced
 labels is usually the middle one. Rows run one after another (their data differ); the seeds of
-a row train together in one vmapped program, each on its own data order.
+a row train together in one vmapped program, each on its own data order. A ``data/quickstart`` made
+before ``jgrasp-synth-3`` is used as it is (with a warning naming both fingerprints): delete it
+first.
 """
 
 from __future__ import annotations

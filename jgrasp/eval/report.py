@@ -279,8 +279,11 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
     t3 = [
         ("IoU", _scenario_cell("iou")),
         ("Centre error / px", _scenario_cell("centre_error_px", 2)),
-        ("  along the closing direction (w) / px", _scenario_cell("centre_error_w_px", 2)),
-        ("  along the jaws (h) / px", _scenario_cell("centre_error_h_px", 2)),
+        (
+            "Centre error along the closing direction (w) / px",
+            _scenario_cell("centre_error_w_px", 2),
+        ),
+        ("Centre error along the jaws (h) / px", _scenario_cell("centre_error_h_px", 2)),
         ("Angle error / °", _scenario_cell("angle_error_deg", 2)),
         ("Width error / px", _scenario_cell("width_error_px", 2)),
         ("Height error / px", _scenario_cell("height_error_px", 2)),
