@@ -33,10 +33,11 @@ def default() -> ml_collections.ConfigDict:
     c.score_threshold = 0.05  # candidates below this score are dropped before NMS
     c.top_k = 300  # candidates per image kept by the jitted decoder (static)
     c.per_class_scores = False  # True: one candidate per (location, class); False: max class
-    # Rotated IoU above which a lower-scored candidate is suppressed. Lower than the usual 0.45
-    # because an object's alternative grasps overlap a little, and in object matching the second
-    # one is a false positive (chosen by the side-by-side evaluations in README § Results).
-    c.nms_iou = 0.2
+    # Rotated IoU above which a lower-scored candidate is suppressed. Far lower than the usual 0.45
+    # because an object's alternative grasps (evenly spaced along a part) overlap only a little,
+    # and in object matching the second one is a false positive (chosen on the val split,
+    # README § Results, "Where the labels lie").
+    c.nms_iou = 0.05
     c.nms_class_agnostic = False  # True: suppress across classes
     c.max_detections = 100  # per image, after NMS
     # Box voting after NMS (jgrasp.eval.nms.vote_boxes): each kept rectangle becomes the
