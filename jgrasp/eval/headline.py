@@ -61,9 +61,7 @@ def summary_line(columns: dict[str, float]) -> str:
             continue
         if suffix == "angle_error_deg":
             parts.append(f"{title} {value:.1f}" if math.isfinite(value) else f"{title} n/a")
-        elif suffix == "centre_error_h_px":
-            parts.append(f"{title} {value:.2f}" if math.isfinite(value) else f"{title} n/a")
-        elif suffix == "matched_iou":
+        elif suffix in ("matched_iou", "centre_error_h_px"):
             parts.append(f"{title} {value:.2f}" if math.isfinite(value) else f"{title} n/a")
         else:
             parts.append(f"{title} {100 * value:.1f} %")
