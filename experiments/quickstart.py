@@ -8,12 +8,14 @@ Run it (makes the 300-scene dataset first if ``data/quickstart`` is missing)::
 320 px RGB-D + edge + grasp-prior input (Eq. 1), the ``quickstart`` scenes
 preset (300 scenes, split 7:1.5:1.5), model variant ``n`` with every paper
 module on, batch 8, AdamW 2e-3 with warm-up and cosine decay. The first 80 %
-of the 1000 steps train on 192 px crops around the objects
+of the 1750 steps train on 192 px crops around the objects
 (``config.data.train_crop``: a crop step is several times cheaper than a
-whole-frame one), the last 200 on whole frames, which evaluation sees; then the
+whole-frame one), the last 350 on whole frames, which evaluation sees; then the
 test split is evaluated. The schedule is sized for about ten minutes on a 2-core
-CPU and was chosen by the side-by-side runs in README § Results, which also hold
-its measured time and scores. The model is undertrained at this budget.
+CPU (the 1000 steps it had before the native kernels took the same time) and
+was chosen by the side-by-side runs in README § Results (``make sweep
+SWEEP=quickstart_budget``), which also hold its measured time and scores. The
+model is undertrained at this budget.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ def get_config():
     c.data.image_size = 320
     c.data.batch_size = 8
     c.data.num_workers = 1
-    # 800 cheap crop steps, then 200 whole-frame steps: more steps in the same time than whole
+    # 1400 cheap crop steps, then 350 whole-frame steps: more steps in the same time than whole
     # frames alone, and the whole-frame tail matches what evaluation sees (README § Results).
     c.data.train_crop = 192
     c.data.train_crop_fraction = 0.8
@@ -38,8 +40,8 @@ def get_config():
     c.optim.lr = 2e-3
     c.optim.warmup_steps = 20
     c.optim.ema_decay = 0.99
-    # Two step programs are compiled: crops, then whole frames at step 800.
-    c.train.steps = 1000
+    # Two step programs are compiled: crops, then whole frames at step 1400.
+    c.train.steps = 1750
     c.train.log_every = 10
     c.train.eval_every = 200
     c.train.val_batches = 0

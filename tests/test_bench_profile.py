@@ -18,6 +18,22 @@ def test_attribute_shares_overlaps_and_gives_containers_only_the_rest():
     assert ns == pytest.approx({"conv_fwd": 7.5, "groupnorm": 7.5, "other": 5.0})
 
 
+def test_copies_and_loop_fusions_end_with_their_own_event():
+    hlo = """HloModule m
+
+ENTRY %main (p: f32[4]) -> f32[4] {
+  %p = f32[4]{0} parameter(0)
+  %copy.1 = f32[4]{0} copy(%p)
+  %add_fusion = f32[4]{0} fusion(%copy.1), kind=kLoop, calls=%fused_add
+  %ynn_fusion = f32[4]{0} fusion(%add_fusion), kind=kCustom, calls=%fused_ynn
+  ROOT %convolution.2 = f32[4]{0} convolution(%ynn_fusion, %p), dim_labels=b0f_0io->b0f
+}
+"""
+    instructions, _ = profile.parse_hlo(hlo)
+    assert instructions["add_fusion"].kind == "kLoop"
+    assert profile.synchronous_ops(instructions) == {"copy.1", "add_fusion"}
+
+
 @pytest.fixture(scope="module")
 def tiny_profile():
     config = bench_train.seeds_config(2)  # n at 1/16 widths, 64 px, batch 2

@@ -91,7 +91,7 @@ def test_paper_trains_section_3_1s_schedule(monkeypatch):
     assert summary["raw_shape"][1] == 80 * 80 + 40 * 40 + 20 * 20  # strides 8, 16, 32 of 640 px
 
 
-def test_quickstart_trains_800_crop_steps_then_200_whole_frames():
+def test_quickstart_trains_1400_crop_steps_then_350_whole_frames():
     q = quickstart.get_config()
     total = loop.num_train_steps(q)
-    assert (total, loop.crop_batches(q, total)) == (1000, 800)
+    assert (total, loop.crop_batches(q, total)) == (1750, 1400)

@@ -17,9 +17,13 @@ import itertools
 
 SEAM_PX = (0, 4)
 SEEDS = (0, 1, 2)
+# The quickstart's schedule when README § Results recorded this sweep (1750 steps since
+# ``make sweep SWEEP=quickstart_budget``): pinned so the sweep reproduces its table.
+SCHEDULE = {"train.steps": 1000}
 
 
 def get_sweep():
     return "quickstart", [
-        {"data.targets.att_seam_px": px, "seed": s} for px, s in itertools.product(SEAM_PX, SEEDS)
+        {**SCHEDULE, "data.targets.att_seam_px": px, "seed": s}
+        for px, s in itertools.product(SEAM_PX, SEEDS)
     ]

@@ -20,6 +20,9 @@ first.
 from __future__ import annotations
 
 SEEDS = (0, 1, 2)
+# The quickstart's schedule when README § Results recorded this sweep (1750 steps since
+# ``make sweep SWEEP=quickstart_budget``): pinned so the sweep reproduces its table.
+SCHEDULE = {"train.steps": 1000}
 ROWS = (
     {},
     {"data.targets.grasps_per_object": 1},
@@ -28,4 +31,4 @@ ROWS = (
 
 
 def get_sweep():
-    return "quickstart", [{**row, "seed": s} for row in ROWS for s in SEEDS]
+    return "quickstart", [{**SCHEDULE, **row, "seed": s} for row in ROWS for s in SEEDS]

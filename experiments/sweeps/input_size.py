@@ -18,9 +18,13 @@ import itertools
 
 SIZES = (320, 448)
 SEEDS = (0, 1, 2)
+# The quickstart's schedule when README § Results recorded this sweep (1750 steps since
+# ``make sweep SWEEP=quickstart_budget``): pinned so the sweep reproduces its table.
+SCHEDULE = {"train.steps": 1000}
 
 
 def get_sweep():
     return "quickstart", [
-        {"data.image_size": size, "seed": s} for size, s in itertools.product(SIZES, SEEDS)
+        {**SCHEDULE, "data.image_size": size, "seed": s}
+        for size, s in itertools.product(SIZES, SEEDS)
     ]

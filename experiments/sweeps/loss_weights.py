@@ -16,7 +16,10 @@ from __future__ import annotations
 
 SEEDS = (0, 1, 2)
 SWITCHES = ({"loss.box_weight": 3.0}, {"loss.angle_weight": 3.0})
+# The quickstart's schedule when README § Results recorded this sweep (1750 steps since
+# ``make sweep SWEEP=quickstart_budget``): pinned so the sweep reproduces its table.
+SCHEDULE = {"train.steps": 1000}
 
 
 def get_sweep():
-    return "quickstart", [{**switch, "seed": s} for switch in SWITCHES for s in SEEDS]
+    return "quickstart", [{**SCHEDULE, **switch, "seed": s} for switch in SWITCHES for s in SEEDS]

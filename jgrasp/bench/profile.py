@@ -10,7 +10,9 @@ compiled exactly as :func:`jgrasp.bench.train.throughput` builds it (what
    event per executed thunk (an HLO instruction: a fusion, a convolution, a
    copy...) on the thread that ran it, its completion as an ``end: <name>``
    event (later than the event's own end for the asynchronous convolution and
-   dot thunks);
+   dot thunks). A copy or loop fusion runs inside its own event; its ``end:``
+   comes when the executor gets round to it, up to tens of ms later on a busy
+   pool, so those keep their own event's end (:func:`synchronous_ops`);
 3. each thunk is given a category from the compiled HLO
    (``compiled.as_text()``, :class:`Categoriser`), and the traced wall time is
    split among the categories (:func:`attribute`): at every instant the time
@@ -146,6 +148,7 @@ class Instruction:
     called: tuple[str, ...]
     op_name: str
     target: str
+    kind: str = ""  # a fusion's kind (``kLoop``, ``kCustom``, ...)
 
 
 _HEADER = re.compile(r"^(?:ENTRY\s+)?%([\w.\-]+)\s.*\{\s*$")
@@ -157,6 +160,7 @@ _CALLED = re.compile(
     r"\{?(%[\w.\-]+(?:,\s*%[\w.\-]+)*)\}?"
 )
 _OP_NAME = re.compile(r'op_name="([^"]*)"')
+_KIND = re.compile(r"\bkind=(k\w+)")
 _TARGET = re.compile(r'custom_call_target="([^"]*)"')
 
 
@@ -206,6 +210,7 @@ def parse_hlo(text: str) -> tuple[dict[str, Instruction], dict[str, list[str]]]:
         )
         op_name = _OP_NAME.search(rest)
         target = _TARGET.search(rest)
+        kind = _KIND.search(rest)
         instructions[name] = Instruction(
             name,
             dims,
@@ -214,6 +219,7 @@ def parse_hlo(text: str) -> tuple[dict[str, Instruction], dict[str, list[str]]]:
             called,
             op_name.group(1) if op_name else "",
             target.group(1) if target else "",
+            kind.group(1) if kind else "",
         )
         if current is not None:
             current.append(name)
@@ -411,9 +417,19 @@ class Op:
     thread: str
 
 
-def read_ops(trace_dir: str, module: str) -> list[Op]:
+def synchronous_ops(instructions: dict[str, Instruction]) -> frozenset[str]:
+    """The thunks that finish inside their own trace event: copies and loop fusions."""
+    return frozenset(
+        name
+        for name, inst in instructions.items()
+        if inst.opcode == "copy" or (inst.opcode == "fusion" and inst.kind == "kLoop")
+    )
+
+
+def read_ops(trace_dir: str, module: str, synchronous: frozenset[str] = frozenset()) -> list[Op]:
     """The thunks of HLO module ``module`` in the trace ``jax.profiler.trace`` wrote to
-    ``trace_dir``."""
+    ``trace_dir``; those in ``synchronous`` end with their own event, the others at their
+    ``end:`` event where it is later."""
     files = glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True)
     if len(files) != 1:
         raise RuntimeError(f"expected one .xplane.pb under {trace_dir}, found {files}")
@@ -429,7 +445,12 @@ def read_ops(trace_dir: str, module: str) -> list[Op]:
                 elif stats.get("hlo_module") == module and "hlo_op" in stats:
                     starts.append((stats["hlo_op"], event, stats.get("_p"), line.name))
     ops = [
-        Op(name, e.start_ns, max(e.start_ns + e.duration_ns, ends.get(flow, 0.0)), thread)
+        Op(
+            name,
+            e.start_ns,
+            max(e.start_ns + e.duration_ns, 0.0 if name in synchronous else ends.get(flow, 0.0)),
+            thread,
+        )
         for name, e, flow, thread in starts
     ]
     return ops
@@ -524,14 +545,14 @@ def profile_step(config, steps: int, top_thunks: int = 20) -> dict:
         return time.perf_counter() - t0
 
     wall = run()
+    categoriser = Categoriser(hlo_text, kernel_dims(TrainProgram.create(config).layout))
     with tempfile.TemporaryDirectory(prefix="jgrasp-profile-") as trace_dir:
         with jax.profiler.trace(trace_dir):
             traced = run()
-        ops = read_ops(trace_dir, module_name(hlo_text))
+        ops = read_ops(trace_dir, module_name(hlo_text), synchronous_ops(categoriser.instructions))
     if not ops:
         raise RuntimeError("the profiler trace holds no events of the train step")
 
-    categoriser = Categoriser(hlo_text, kernel_dims(TrainProgram.create(config).layout))
     categories = [categoriser.category(op.name) for op in ops]
     containers = [categoriser.is_container(op.name) for op in ops]
     device_ns = attribute(ops, categories, containers)

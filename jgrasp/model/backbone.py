@@ -22,6 +22,7 @@ from jgrasp.model.layers import ConvNormAct, norm_groups
 from jgrasp.model.norm import GroupNorm
 from jgrasp.ops.conv import conv_general_dilated
 from jgrasp.ops.kernels import Kernels
+from jgrasp.ops.pool import max_pool_same
 
 Dtype = Any
 
@@ -88,7 +89,11 @@ class C3(nn.Module):
 
 
 class SPPF(nn.Module):
-    """Spatial pyramid pooling, fast: three chained 5x5 max-pools, concatenated."""
+    """Spatial pyramid pooling, fast: three chained 5x5 max-pools, concatenated.
+
+    The pools are :func:`jgrasp.ops.pool.max_pool_same` (XLA:CPU runs the gradient of
+    ``nn.max_pool`` through a serial scatter).
+    """
 
     features: int
     groups: int = 16
@@ -103,10 +108,7 @@ class SPPF(nn.Module):
         )(x)
         pools = [x]
         for _ in range(3):
-            # Keyword window_shape: jax2onnx's max_pool plugin accepts only that form.
-            pools.append(
-                nn.max_pool(pools[-1], window_shape=(5, 5), strides=(1, 1), padding="SAME")
-            )
+            pools.append(max_pool_same(pools[-1], 5))
         return ConvNormAct(
             self.features,
             1,

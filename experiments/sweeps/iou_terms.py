@@ -1,0 +1,27 @@
+"""The ProbIoU box term and objectness target on today's quickstart schedule, 3 seeds.
+
+Run it::
+
+    make sweep SWEEP=iou_terms
+
+At the quickstart's 1000 steps the two IoU-aware options (``loss.box_iou = "probiou"``: the
+Gaussian rotated-box term of ``jgrasp.train.box_gaussian`` beside Eq. 13's; ``loss.obj_target
+= "probiou"``: objectness trained towards the predicted box's ProbIoU) gave +1.7 points of
+mAP@0.5 inside the seed spread, and at ``cpu_long``'s 12,000 steps better geometry at the same
+mAP@0.5 (README § Results). This sweep asks the same at the 1750 steps the quickstart trains
+since ``make sweep SWEEP=quickstart_budget``. Loss options do not change shapes, but they are
+not replica fields, so the rows run one after another; the seeds of a row train together in
+one vmapped program, each on its own data order.
+"""
+
+from __future__ import annotations
+
+SEEDS = (0, 1, 2)
+ROWS = (
+    {},
+    {"loss.box_iou": "probiou", "loss.obj_target": "probiou"},
+)
+
+
+def get_sweep():
+    return "quickstart", [{**row, "seed": s} for row in ROWS for s in SEEDS]
