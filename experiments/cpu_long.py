@@ -9,8 +9,8 @@ interrupted run resumes from its last checkpoint when started again)::
 
 The quickstart's recipe (320 px Eq. 1 input, variant ``n``, every paper module on,
 batch 8, AdamW with warm-up and cosine decay, 80 % of the steps on 192 px crops,
-the rest on whole frames) on 8x the scenes (2400: 1680 train images) for 12x the
-steps (12,000: about 57 epochs): what this network reaches on this data when the
+the rest on whole frames) on 8x the scenes (2400: 1680 train images) for 6.9x the
+steps (12,000 against 1750: about 57 epochs): what this network reaches on this data when the
 budget stops being the limit. The first command is today's default recipe, the
 second adds the IoU-aware box loss and objectness target, in its own run folder (the same
 folder would resume the first run); README § Results holds

@@ -31,7 +31,12 @@ ENTRY %main (p: f32[4]) -> f32[4] {
 """
     instructions, _ = profile.parse_hlo(hlo)
     assert instructions["add_fusion"].kind == "kLoop"
-    assert profile.synchronous_ops(instructions) == {"copy.1", "add_fusion"}
+    synchronous = profile.synchronous_ops(instructions)
+    assert synchronous == {"copy.1", "add_fusion"}
+    # A copy's late "end:" is the executor's bookkeeping; a convolution's is its completion.
+    assert profile.end_ns("copy.1", 10.0, 60.0, synchronous) == 10.0
+    assert profile.end_ns("convolution.2", 10.0, 60.0, synchronous) == 60.0
+    assert profile.end_ns("convolution.2", 10.0, None, synchronous) == 10.0
 
 
 @pytest.fixture(scope="module")

@@ -91,6 +91,27 @@ def test_paper_trains_section_3_1s_schedule(monkeypatch):
     assert summary["raw_shape"][1] == 80 * 80 + 40 * 40 + 20 * 20  # strides 8, 16, 32 of 640 px
 
 
+@pytest.mark.parametrize("name", ["eq4_seams", "grasp_positions", "input_size", "loss_weights"])
+def test_sweeps_recorded_at_1000_steps_keep_that_schedule(name):
+    _, base, runs = sweep.load_sweep(name)
+    for group in sweep.plan(name, base, runs):
+        for run in group["runs"]:
+            assert loop.num_train_steps(run["config"]) == 1000, run["id"]
+
+
+def test_quickstart_budget_rows_train_their_schedules():
+    name, base, runs = sweep.load_sweep("quickstart_budget")
+    got = [
+        (
+            loop.num_train_steps(g["config"]),
+            loop.crop_batches(g["config"], loop.num_train_steps(g["config"])),
+            len(g["runs"]),
+        )
+        for g in sweep.plan(name, base, runs)
+    ]
+    assert got == [(1000, 800, 3), (1750, 1400, 3), (1950, 1755, 3)]
+
+
 def test_quickstart_trains_1400_crop_steps_then_350_whole_frames():
     q = quickstart.get_config()
     total = loop.num_train_steps(q)

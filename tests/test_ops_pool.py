@@ -49,6 +49,34 @@ def test_gradient_of_chained_pools_matches_flax():
     np.testing.assert_allclose(ours, theirs, rtol=1e-5, atol=1e-5)
 
 
+def test_bfloat16_values_match_flax_max_pool():
+    x = jax.random.normal(jax.random.key(3), (1, 6, 6, 2)).astype(jnp.bfloat16)
+    np.testing.assert_array_equal(max_pool_same(x, 5), _flax_pool(x, 5))
+
+
+@pytest.mark.parametrize("window", [3, 4])
+def test_gradient_matches_flax_without_ties(window):
+    x = jax.random.normal(jax.random.key(4), (2, 7, 6, 3))
+    w = jax.random.normal(jax.random.key(5), x.shape)
+
+    def loss(pool):
+        return lambda x: jnp.sum(pool(x, window) * w)
+
+    np.testing.assert_allclose(
+        jax.grad(loss(max_pool_same))(x), jax.grad(loss(_flax_pool))(x), rtol=1e-6, atol=1e-6
+    )
+
+
+def test_ties_in_the_input_split_the_gradient_and_keep_its_sum():
+    # A constant image: every window's max is a tie. flax gives each output's gradient to one
+    # position, the slices share it; both hand on the same total.
+    x = jnp.ones((1, 4, 4, 1))
+    ours = jax.grad(lambda x: jnp.sum(max_pool_same(x, 3)))(x)
+    theirs = jax.grad(lambda x: jnp.sum(_flax_pool(x, 3)))(x)
+    assert float(jnp.sum(ours)) == pytest.approx(16.0) == float(jnp.sum(theirs))
+    assert int(jnp.sum(theirs > 0)) < int(jnp.sum(ours > 0))
+
+
 def test_rejects_other_ranks():
     with pytest.raises(ValueError, match="B, H, W, C"):
         max_pool_same(jnp.zeros((3, 3)), 3)

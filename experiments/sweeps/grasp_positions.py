@@ -21,7 +21,7 @@ from __future__ import annotations
 
 SEEDS = (0, 1, 2)
 # The quickstart's schedule when README § Results recorded this sweep (1750 steps since
-# ``make sweep SWEEP=quickstart_budget``): pinned so the sweep reproduces its table.
+# ``make sweep SWEEP=quickstart_budget``): the sweep keeps the schedule its table was recorded at.
 SCHEDULE = {"train.steps": 1000}
 ROWS = (
     {},

@@ -4,11 +4,11 @@ Run it::
 
     make sweep SWEEP=quickstart_budget
 
-Issue 15's kernels made a quickstart step ~1.6x cheaper, so the 1000 steps that took 8 min 23 s
-of training on this project's 2-core machine took ~5 min. The rows spend that time again on
+Issue 15's kernels made the quickstart's 1000 steps ~1.45x faster (8 min 23 s of training for
+the commit before it, 5 min 47 s after, README § Train step). The rows spend that time again on
 learning: the 1000 steps it had (800 on 192 px crops, 200 on whole frames), 1750 steps at the
 same crop share (its default since this sweep), and 1950 steps with 90 % of them on crops (a
-crop step costs ~0.45x a whole-frame one). The step counts are sized from the logged step times
+crop step costs ~0.47x a whole-frame one). The step counts are sized from the logged step times
 (~0.22 s per crop step, ~0.47 s per whole-frame step, ~30 s of validation and checkpoints) to
 about the old 8 min 23 s; the seeds of a row train together in one vmapped program, each on its
 own data order, so a row's wall time here is not a single run's: README § Results has the single

@@ -5,7 +5,7 @@ Run it::
     make sweep SWEEP=quickstart_lr_seeds
 
 ``results.csv``: a row per run, and mean ± std over the 4 seeds of each lr; ``results.md``: a row
-per lr (the base's 1e-3 first), mean ± std over its seeds.
+per lr (3e-3, 1e-3, 3e-4 around the quickstart's own 2e-3), mean ± std over its seeds.
 """
 
 from __future__ import annotations

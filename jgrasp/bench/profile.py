@@ -418,7 +418,12 @@ class Op:
 
 
 def synchronous_ops(instructions: dict[str, Instruction]) -> frozenset[str]:
-    """The thunks that finish inside their own trace event: copies and loop fusions."""
+    """The thunks that finish inside their own trace event: copies and loop fusions.
+
+    Measured on the ``n`` step at 320 px: with these ending at their own event the categories
+    still add up to the traced wall time within 6-12 ms (the rest is ``host``), so at most that
+    much of their work (a loop fusion XLA splits over the pool's threads) lies outside their
+    events."""
     return frozenset(
         name
         for name, inst in instructions.items()
@@ -444,16 +449,23 @@ def read_ops(trace_dir: str, module: str, synchronous: frozenset[str] = frozense
                     ends[stats["_c"]] = event.start_ns + event.duration_ns
                 elif stats.get("hlo_module") == module and "hlo_op" in stats:
                     starts.append((stats["hlo_op"], event, stats.get("_p"), line.name))
-    ops = [
+    return [
         Op(
             name,
             e.start_ns,
-            max(e.start_ns + e.duration_ns, 0.0 if name in synchronous else ends.get(flow, 0.0)),
+            end_ns(name, e.start_ns + e.duration_ns, ends.get(flow), synchronous),
             thread,
         )
         for name, e, flow, thread in starts
     ]
-    return ops
+
+
+def end_ns(name: str, event_end: float, completion: float | None, synchronous) -> float:
+    """When thunk ``name`` ended: its own event's end, or its ``end:`` event's (``completion``)
+    where that is later and the thunk is not in ``synchronous``."""
+    if name in synchronous or completion is None:
+        return event_end
+    return max(event_end, completion)
 
 
 def attribute(ops: list[Op], categories: list[str], containers: list[bool]) -> dict[str, float]:

@@ -6,8 +6,11 @@ gradient is what matters: autodiff of XLA's ``reduce_window`` max becomes a
 argmax's four indices, a concatenation of them and a serial ``scatter``. Separable maxima (k
 along W, then k along H: ``2(k − 1)`` elementwise maxima of shifted slices) differentiate into
 selects XLA fuses with their neighbours. Where a window holds equal values the gradient is
-shared between them instead of going to the first; the sum, and so every upstream gradient,
-is the same.
+split between them (unevenly: each ``jnp.maximum`` halves it at a tie) instead of going to the
+first: another valid subgradient. Where the equal values are copies of one input element (the
+plateaus a previous pool leaves, as in SPPF's chain) it reaches the same input, so the input's
+gradient is flax's; where the input itself holds equal values at several positions, the two
+differ.
 """
 
 from __future__ import annotations
