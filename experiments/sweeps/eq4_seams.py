@@ -15,15 +15,14 @@ from __future__ import annotations
 
 import itertools
 
+from experiments.sweeps import QUICKSTART_1000_STEPS
+
 SEAM_PX = (0, 4)
 SEEDS = (0, 1, 2)
-# The quickstart's schedule when README § Results recorded this sweep (1750 steps since
-# ``make sweep SWEEP=quickstart_budget``): the sweep keeps the schedule its table was recorded at.
-SCHEDULE = {"train.steps": 1000}
 
 
 def get_sweep():
     return "quickstart", [
-        {**SCHEDULE, "data.targets.att_seam_px": px, "seed": s}
+        {**QUICKSTART_1000_STEPS, "data.targets.att_seam_px": px, "seed": s}
         for px, s in itertools.product(SEAM_PX, SEEDS)
     ]

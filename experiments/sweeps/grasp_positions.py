@@ -19,10 +19,9 @@ first.
 
 from __future__ import annotations
 
+from experiments.sweeps import QUICKSTART_1000_STEPS
+
 SEEDS = (0, 1, 2)
-# The quickstart's schedule when README § Results recorded this sweep (1750 steps since
-# ``make sweep SWEEP=quickstart_budget``): the sweep keeps the schedule its table was recorded at.
-SCHEDULE = {"train.steps": 1000}
 ROWS = (
     {},
     {"data.targets.grasps_per_object": 1},
@@ -31,4 +30,6 @@ ROWS = (
 
 
 def get_sweep():
-    return "quickstart", [{**SCHEDULE, **row, "seed": s} for row in ROWS for s in SEEDS]
+    return "quickstart", [
+        {**QUICKSTART_1000_STEPS, **row, "seed": s} for row in ROWS for s in SEEDS
+    ]

@@ -16,15 +16,14 @@ from __future__ import annotations
 
 import itertools
 
+from experiments.sweeps import QUICKSTART_1000_STEPS
+
 SIZES = (320, 448)
 SEEDS = (0, 1, 2)
-# The quickstart's schedule when README § Results recorded this sweep (1750 steps since
-# ``make sweep SWEEP=quickstart_budget``): the sweep keeps the schedule its table was recorded at.
-SCHEDULE = {"train.steps": 1000}
 
 
 def get_sweep():
     return "quickstart", [
-        {**SCHEDULE, "data.image_size": size, "seed": s}
+        {**QUICKSTART_1000_STEPS, "data.image_size": size, "seed": s}
         for size, s in itertools.product(SIZES, SEEDS)
     ]

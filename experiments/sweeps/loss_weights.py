@@ -14,12 +14,13 @@ on its own data order. The shipped recipe is the 320 px row of ``make sweep SWEE
 
 from __future__ import annotations
 
+from experiments.sweeps import QUICKSTART_1000_STEPS
+
 SEEDS = (0, 1, 2)
 SWITCHES = ({"loss.box_weight": 3.0}, {"loss.angle_weight": 3.0})
-# The quickstart's schedule when README § Results recorded this sweep (1750 steps since
-# ``make sweep SWEEP=quickstart_budget``): the sweep keeps the schedule its table was recorded at.
-SCHEDULE = {"train.steps": 1000}
 
 
 def get_sweep():
-    return "quickstart", [{**SCHEDULE, **switch, "seed": s} for switch in SWITCHES for s in SEEDS]
+    return "quickstart", [
+        {**QUICKSTART_1000_STEPS, **switch, "seed": s} for switch in SWITCHES for s in SEEDS
+    ]
