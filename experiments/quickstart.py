@@ -15,7 +15,10 @@ test split is evaluated. The schedule is sized for about ten minutes on a 2-core
 CPU (the 1000 steps it had before the native kernels took the same time) and
 was chosen by the side-by-side runs in README § Results (``make sweep
 SWEEP=quickstart_budget``), which also hold its measured time and scores. The
-model is undertrained at this budget.
+loss adds the ProbIoU box term to Eq. 13's and trains objectness towards each
+positive's ProbIoU (``loss.box_iou``, ``loss.obj_target``; ``make sweep
+SWEEP=iou_terms``); the paper's Eq. 13 alone is ``--config.loss.box_iou=none
+--config.loss.obj_target=binary``. The model is undertrained at this budget.
 """
 
 from __future__ import annotations
@@ -36,6 +39,10 @@ def get_config():
     c.data.train_crop = 192
     c.data.train_crop_fraction = 0.8
     c.model.variant = "n"
+    # IoU-aware terms beside Eq. 13's (``experiments.base`` keeps the paper's Eq. 13 alone): at
+    # this budget they fit the thin grasp rectangles better (README § Results, ``iou_terms``).
+    c.loss.box_iou = "probiou"
+    c.loss.obj_target = "probiou"
     # Above the paper's 1e-3: the budget is short; chosen by side-by-side runs (README § Results).
     c.optim.lr = 2e-3
     c.optim.warmup_steps = 20

@@ -92,11 +92,28 @@ def test_paper_trains_section_3_1s_schedule(monkeypatch):
 
 
 @pytest.mark.parametrize("name", ["eq4_seams", "grasp_positions", "input_size", "loss_weights"])
-def test_sweeps_recorded_at_1000_steps_keep_that_schedule(name):
+def test_sweeps_recorded_at_1000_steps_keep_that_schedule_and_loss(name):
     _, base, runs = sweep.load_sweep(name)
     for group in sweep.plan(name, base, runs):
         for run in group["runs"]:
             assert loop.num_train_steps(run["config"]) == 1000, run["id"]
+            loss = run["config"].loss
+            assert (loss.box_iou, loss.obj_target) == ("none", "binary"), run["id"]
+
+
+def test_quickstart_trains_the_probiou_terms_and_the_paper_keeps_eq13():
+    q, p = quickstart.get_config(), paper.get_config()
+    assert (q.loss.box_iou, q.loss.obj_target) == ("probiou", "probiou")
+    assert (p.loss.box_iou, p.loss.obj_target) == ("none", "binary")
+
+
+def test_iou_terms_compares_eq13_with_todays_default():
+    name, base, runs = sweep.load_sweep("iou_terms")
+    got = [
+        (g["config"].loss.box_iou, g["config"].loss.obj_target)
+        for g in sweep.plan(name, base, runs)
+    ]
+    assert got == [("none", "binary"), ("probiou", "probiou")]
 
 
 def test_quickstart_budget_rows_train_their_schedules():
@@ -110,6 +127,8 @@ def test_quickstart_budget_rows_train_their_schedules():
         for g in sweep.plan(name, base, runs)
     ]
     assert got == [(1000, 800, 3), (1750, 1400, 3), (1950, 1755, 3)]
+    for g in sweep.plan(name, base, runs):
+        assert (g["config"].loss.box_iou, g["config"].loss.obj_target) == ("none", "binary")
 
 
 def test_quickstart_trains_1400_crop_steps_then_350_whole_frames():

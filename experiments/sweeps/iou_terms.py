@@ -11,15 +11,18 @@ mAP@0.5 inside the seed spread, and at ``cpu_long``'s 12,000 steps better geomet
 mAP@0.5 (README § Results). This sweep asks the same at the 1750 steps the quickstart trains
 since ``make sweep SWEEP=quickstart_budget``. Loss options do not change shapes, but they are
 not replica fields, so the rows run one after another; the seeds of a row train together in
-one vmapped program, each on its own data order.
+one vmapped program, each on its own data order. Since this sweep the two options are the
+quickstart's default, so the first row spells out the Eq. 13 loss it compared them with.
 """
 
 from __future__ import annotations
 
+from experiments.sweeps import QUICKSTART_EQ13_LOSS
+
 SEEDS = (0, 1, 2)
 ROWS = (
-    {},
-    {"loss.box_iou": "probiou", "loss.obj_target": "probiou"},
+    QUICKSTART_EQ13_LOSS,  # the quickstart's loss when this sweep ran
+    {},  # the ProbIoU terms: the quickstart's default since this sweep
 )
 
 

@@ -12,10 +12,13 @@ crop step costs ~0.47x a whole-frame one). The step counts are sized from the lo
 (~0.22 s per crop step, ~0.47 s per whole-frame step, ~30 s of validation and checkpoints) to
 about the old 8 min 23 s; the seeds of a row train together in one vmapped program, each on its
 own data order, so a row's wall time here is not a single run's: README § Results has the single
-run's, measured with ``make train EXP=quickstart``.
+run's, measured with ``make train EXP=quickstart``. The rows keep the loss of then (Eq. 13 alone,
+``QUICKSTART_EQ13_LOSS``; the ProbIoU terms are the quickstart's default since ``iou_terms``).
 """
 
 from __future__ import annotations
+
+from experiments.sweeps import QUICKSTART_EQ13_LOSS
 
 SEEDS = (0, 1, 2)
 ROWS = (
@@ -26,4 +29,4 @@ ROWS = (
 
 
 def get_sweep():
-    return "quickstart", [{**row, "seed": s} for row in ROWS for s in SEEDS]
+    return "quickstart", [{**QUICKSTART_EQ13_LOSS, **row, "seed": s} for row in ROWS for s in SEEDS]
