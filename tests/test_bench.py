@@ -48,6 +48,20 @@ def test_synthetic_batch_has_the_pipeline_batch_layout():
     assert fake["image"].shape[-1] == data_config.image_shape(config.data)[-1] == 6
 
 
+def test_throughput_of_vmapped_seeds_counts_every_replica_and_reports_the_cores():
+    """``--replicas``: the timed step is a sweep group's (a replica axis on state and batch,
+    each replica its own batch), and its images/s count every replica's images."""
+    config = bench_train.seeds_config(10)
+    out = bench_train.compile_time(config, replicas=2)
+    images = np.asarray(out["batch"]["image"])[0]  # the one device's share: [R, B, S, S, C]
+    assert images.shape[:2] == (2, config.data.batch_size)
+    assert not np.array_equal(images[0], images[1])
+    assert jax.tree.leaves(out["state"].params)[0].shape[:2] == (1, 2)  # [devices, R, ...]
+    r = bench_train.throughput(config, steps=2, replicas=2)
+    assert r["images_per_s"] == pytest.approx(2 * config.data.batch_size / r["step_s"])
+    assert r["cores_busy"] > 0 and r["page_faults_per_step"] >= 0 and r["kernel_s_per_step"] >= 0
+
+
 def test_draw_batch_writes_a_png(tmp_path):
     c = ml_collections.ConfigDict({"seed": 0})
     c.data = data_config.default()

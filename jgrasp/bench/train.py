@@ -17,6 +17,10 @@ Measures, on synthetic batches of the right shapes (no dataset needed):
    runs one after another (same config, same steps, init + compile included),
    on a seconds-scale network (:func:`seeds_config`).
 
+Each throughput figure comes with the process's page faults, kernel time and busy
+cores (CPU time of all threads over wall time) per step: on a 2-core machine a step
+that keeps both cores busy shows 2.0.
+
 The configs are built here from each section's defaults (:func:`bench_config`),
 not read from ``experiments/``: the library does not depend on it.
 
@@ -27,6 +31,7 @@ machine and on whatever else runs on it: report the load with them.
 from __future__ import annotations
 
 import argparse
+import resource
 import shutil
 import tempfile
 import time
@@ -105,12 +110,16 @@ def seeds_config(steps: int) -> ml_collections.ConfigDict:
     return c
 
 
-def compile_time(config) -> dict[str, float]:
-    """Seconds to trace + lower and to compile one train step of ``config``."""
-    program = TrainProgram.create(config)
-    init_key, train_key = program.keys(config.seed)
+def compile_time(config, replicas: int = 0) -> dict[str, float]:
+    """Seconds to trace + lower and to compile one train step of ``config``; with ``replicas``
+    > 0, the vmapped step of that many seeds, each on its own batch (a sweep group's step)."""
+    program = TrainProgram.create(config, replicas, replica_batch=replicas > 0)
+    init_key, train_key = program.keys(np.arange(replicas) if replicas else config.seed)
     state = program.parallel.put_state(program.init_state(init_key, None))
-    batch = program.parallel.put_batch(synthetic_batch(config, np.random.default_rng(0)))
+    rngs = [np.random.default_rng(r) for r in range(max(replicas, 1))]
+    batches = [synthetic_batch(config, rng) for rng in rngs]
+    batch = batches[0] if not replicas else jax.tree.map(lambda *x: np.stack(x), *batches)
+    batch = program.parallel.put_batch(batch)
     step = program.train_step()
     t0 = time.perf_counter()
     lowered = step.lower(state, batch, train_key)
@@ -165,22 +174,30 @@ def repeated_compile_time(configs: dict[str, Any], repeats: int) -> dict[str, di
     }
 
 
-def throughput(config, steps: int) -> dict[str, float]:
-    """Images/s of the compiled step over ``steps`` steps (after one warm-up step)."""
-    out = compile_time(config)
+def throughput(config, steps: int, replicas: int = 0) -> dict[str, float]:
+    """Images/s of the compiled step over ``steps`` steps (after one warm-up step), with the
+    process's page faults, kernel CPU time and CPU time (all threads) per step; with
+    ``replicas`` > 0, of the vmapped step of that many seeds (images/s of all replicas)."""
+    out = compile_time(config, replicas)
     fn, state, batch, key = out["compiled"], out["state"], out["batch"], out["key"]
     state, metrics = fn(state, batch, key)
     jax.block_until_ready(metrics)
+    before = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     for _ in range(steps):
         state, metrics = fn(state, batch, key)
     jax.block_until_ready(metrics)
     dt = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_s = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     return {
         "lower_s": out["lower_s"],
         "compile_s": out["compile_s"],
-        "images_per_s": steps * int(config.data.batch_size) / dt,
+        "images_per_s": steps * int(config.data.batch_size) * max(replicas, 1) / dt,
         "step_s": dt / steps,
+        "page_faults_per_step": (after.ru_minflt - before.ru_minflt) / steps,
+        "kernel_s_per_step": (after.ru_stime - before.ru_stime) / steps,
+        "cores_busy": cpu_s / dt,
     }
 
 
@@ -259,8 +276,23 @@ def main(argv=None) -> dict:
         help="time only this many of the one-after-another runs and scale (default: all)",
     )
     parser.add_argument(
-        "--only", choices=("compile", "throughput", "cache", "seeds"), action="append"
+        "--only",
+        choices=("compile", "throughput", "cache", "seeds"),
+        action="append",
+        help="parts to run (default: all)",
     )
+    parser.add_argument(
+        "--variants", nargs="+", choices=("n", "s"), default=["n", "s"],
+        help="networks of the throughput runs at --size",
+    )  # fmt: skip
+    parser.add_argument(
+        "--fast-compile", choices=("both", "off"), default="both",
+        help="throughput with and without config.train.fast_compile, or only without",
+    )  # fmt: skip
+    parser.add_argument(
+        "--replicas", type=int, default=0,
+        help="also time n's step vmapped over this many seeds (a sweep group) on --crop px",
+    )  # fmt: skip
     parser.add_argument(
         "--kernels",
         nargs="+",
@@ -293,48 +325,59 @@ def main(argv=None) -> dict:
         results[f"s@{args.size}_compile_fast"]["ratio_to_default"] = ratio
         print(f"  fast_compile / default compile: {ratio:.2f}")
     if "throughput" in only:
-        shapes = [("n", args.size, ""), ("s", args.size, "")] + (
+        shapes = [(v, args.size, "") for v in args.variants] + (
             [("n", args.crop, "_crop")] if args.crop else []
         )
+        if args.replicas:
+            shapes.append(("n", args.crop or args.size, f"_x{args.replicas}"))
+        fast_modes = (False, True) if args.fast_compile == "both" else (False,)
         for variant, size, suffix in shapes:
             for impl in args.kernels:
-                for fast in (False, True):
+                for fast in fast_modes:
                     c = bench_config(variant, size, args.batch, 1000, fast_compile=fast)
                     c.model.conv_impl, c.model.norm_impl = KERNEL_SETS[impl]
-                    r = throughput(c, args.steps)
+                    vmapped = suffix.startswith("_x")
+                    r = throughput(c, args.steps, args.replicas if vmapped else 0)
                     name = f"{variant}@{size}{suffix}{_impl_suffix(impl)}{'_fast' if fast else ''}"
                     results[name] = r
                     what = f"{variant} on {size}px crops" if suffix else f"{variant} @ {size}px"
+                    if vmapped:
+                        what = f"{variant} @ {size}px, {args.replicas} vmapped seeds"
                     compile_mode = ", fast_compile" if fast else ""
                     print(
                         f"{what}, batch {args.batch}, kernels {impl}{compile_mode}: lower "
                         f"{r['lower_s']:.1f} s, compile {r['compile_s']:.1f} s, "
-                        f"{r['images_per_s']:.2f} images/s"
+                        f"{r['images_per_s']:.2f} images/s, {r['cores_busy']:.2f} cores busy, "
+                        f"{r['page_faults_per_step']:.0f} page faults and "
+                        f"{r['kernel_s_per_step'] * 1e3:.0f} ms of kernel time per step"
                     )
-                fast_ratio = (
-                    results[name]["images_per_s"] / results[name[: -len("_fast")]]["images_per_s"]
-                )
-                results[name]["throughput_ratio_to_default"] = fast_ratio
-                print(f"  fast_compile / default images/s: {fast_ratio:.2f}")
+                if len(fast_modes) == 2:
+                    fast_ratio = (
+                        results[name]["images_per_s"]
+                        / results[name[: -len("_fast")]]["images_per_s"]
+                    )
+                    results[name]["throughput_ratio_to_default"] = fast_ratio
+                    print(f"  fast_compile / default images/s: {fast_ratio:.2f}")
             if len(args.kernels) > 1 and "xla" in args.kernels:
                 base = f"{variant}@{size}{suffix}"
                 for impl in args.kernels:
                     if impl == "xla":
                         continue
-                    for fast in ("", "_fast"):
+                    for fast in ("", "_fast")[: len(fast_modes)]:
                         other = results[f"{base}{_impl_suffix(impl)}{fast}"]
                         ratio = other["images_per_s"] / results[f"{base}{fast}"]["images_per_s"]
                         other["throughput_ratio_to_xla"] = ratio
                         mode = " (fast_compile)" if fast else ""
                         print(f"  kernels {impl} / xla images/s{mode}: {ratio:.2f}")
-        if args.crop:
-            r = results[f"n@{args.crop}_crop"]
+        if args.crop and "n" in args.variants:
+            suffix = _impl_suffix(args.kernels[0])
+            r = results[f"n@{args.crop}_crop{suffix}"]
             r["speedup_vs_full_frame"] = (
-                r["images_per_s"] / results[f"n@{args.size}"]["images_per_s"]
+                r["images_per_s"] / results[f"n@{args.size}{suffix}"]["images_per_s"]
             )
             print(
                 f"n on {args.crop}px crops: {r['speedup_vs_full_frame']:.2f}x the images/s "
-                f"of n @ {args.size}px"
+                f"of n @ {args.size}px (kernels {args.kernels[0]})"
             )
     if "cache" in only:
         r = cached_compile_time(bench_config("s", args.size, args.batch, 1000))
