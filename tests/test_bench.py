@@ -57,7 +57,7 @@ def test_throughput_of_vmapped_seeds_counts_every_replica_and_reports_the_cores(
     assert images.shape[:2] == (2, config.data.batch_size)
     assert not np.array_equal(images[0], images[1])
     assert jax.tree.leaves(out["state"].params)[0].shape[:2] == (1, 2)  # [devices, R, ...]
-    r = bench_train.throughput(config, steps=2, replicas=2)
+    r = bench_train.throughput(config, steps=2, replicas=2, compiled=out)
     assert r["images_per_s"] == pytest.approx(2 * config.data.batch_size / r["step_s"])
     assert r["cores_busy"] > 0 and r["page_faults_per_step"] >= 0 and r["kernel_s_per_step"] >= 0
 

@@ -174,11 +174,12 @@ def repeated_compile_time(configs: dict[str, Any], repeats: int) -> dict[str, di
     }
 
 
-def throughput(config, steps: int, replicas: int = 0) -> dict[str, float]:
+def throughput(config, steps: int, replicas: int = 0, compiled: dict | None = None) -> dict:
     """Images/s of the compiled step over ``steps`` steps (after one warm-up step), with the
     process's page faults, kernel CPU time and CPU time (all threads) per step; with
-    ``replicas`` > 0, of the vmapped step of that many seeds (images/s of all replicas)."""
-    out = compile_time(config, replicas)
+    ``replicas`` > 0, of the vmapped step of that many seeds (images/s of all replicas).
+    ``compiled``: :func:`compile_time`'s result for the same arguments, if already made."""
+    out = compiled or compile_time(config, replicas)
     fn, state, batch, key = out["compiled"], out["state"], out["batch"], out["key"]
     state, metrics = fn(state, batch, key)
     jax.block_until_ready(metrics)
