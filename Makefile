@@ -30,7 +30,7 @@ $(STAMP): pyproject.toml
 # The native kernels (oneDNN convolutions, fused GroupNorm: config.model.conv_impl, norm_impl):
 # compiled into the environment, rebuilt when a source changes. A failed build is reported and
 # leaves "auto" on XLA.
-$(NATIVE): $(STAMP) jgrasp/ops/native/conv.cc jgrasp/ops/native/group_norm.cc
+$(NATIVE): $(STAMP) jgrasp/ops/native/conv.cc jgrasp/ops/native/group_norm.cc jgrasp/ops/native/build.py
 	$(PY) -m jgrasp.ops.native.build || echo "jgrasp: continuing on XLA's kernels (no native build)"
 
 test: $(ENV)

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jgrasp.ops import conv
+from jgrasp.ops import conv, cpu
 from jgrasp.ops.native import conv as ops
 
 SUPPORTED = sys.platform == "linux" and platform.machine() == "x86_64"
@@ -106,6 +106,31 @@ def test_bfloat16_in_bfloat16_out_close_to_the_float32_result(case):
     got = jax.jit(jax.grad(_loss(ops.conv, geo), (0, 1)))(xb, wb)
     want = jax.jit(jax.grad(_loss(reference, geo), (0, 1)))(x, w)
     assert got[1].dtype == jnp.bfloat16
+    assert rel(got[0], want[0]) < 2e-2 and rel(got[1], want[1]) < 2e-2
+
+
+def test_bfloat16_where_onednn_has_none_is_convolved_in_float32(monkeypatch):
+    """AVX2 alone (an AMD EPYC): oneDNN cannot create a bfloat16 convolution, so the operands go
+    up to float32 and the result comes back as bfloat16, bitwise the float32 convolution of the
+    rounded operands, gradients included."""
+    monkeypatch.setattr(cpu, "onednn_has_bfloat16", lambda: False)
+    x, w, geo = _operands("3x3-s2")
+    xb, wb = x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)
+    # fresh functions: a trace cached by another test under the machine's own answer must not
+    # be reused
+    fn = jax.jit(lambda a, b: ops.conv(a, b, geo))
+    calls = [ln for ln in fn.lower(xb, wb).as_text().splitlines() if "@jgrasp_onednn_conv" in ln]
+    assert calls and not any("bf16" in ln for ln in calls), calls
+    y = fn(xb, wb)
+    assert y.dtype == jnp.bfloat16
+    up = (xb.astype(jnp.float32), wb.astype(jnp.float32))
+    np.testing.assert_array_equal(
+        np.asarray(y, np.float32),
+        np.asarray(jax.jit(lambda a, b: ops.conv(a, b, geo))(*up).astype(jnp.bfloat16), np.float32),
+    )
+    got = jax.jit(jax.grad(_loss(lambda a, b, g: ops.conv(a, b, g), geo), (0, 1)))(xb, wb)
+    want = jax.jit(jax.grad(_loss(reference, geo), (0, 1)))(x, w)
+    assert got[0].dtype == got[1].dtype == jnp.bfloat16
     assert rel(got[0], want[0]) < 2e-2 and rel(got[1], want[1]) < 2e-2
 
 

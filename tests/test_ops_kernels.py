@@ -19,13 +19,46 @@ needs_native = pytest.mark.skipif(
 
 
 @needs_native
-def test_the_library_is_built_and_auto_picks_it_on_avx512():
+def test_the_library_is_built_and_auto_picks_it_where_it_pays():
     assert library.unavailable_reason() is None, library.unavailable_reason()
     assert kernels.resolve("onednn", "native") == kernels.Kernels("onednn", "native")
     assert kernels.resolve("xla", "xla") == kernels.Kernels()
     assert kernels.resolve("onednn", "xla") == kernels.Kernels("onednn", "xla")
-    want = kernels.Kernels("onednn", "native") if cpu.has_avx512() else kernels.Kernels()
+    want = kernels.Kernels("onednn", "native") if cpu.native_kernels_pay() else kernels.Kernels()
     assert kernels.resolve("auto", "auto") == want
+
+
+@needs_native
+@pytest.mark.parametrize(
+    "flags, native",
+    [
+        ({"avx2", "fma", "avx512f"}, True),
+        ({"avx2", "fma"}, True),
+        ({"avx2"}, False),
+        (set(), False),
+    ],
+    ids=["avx512", "avx2-fma", "avx2-no-fma", "baseline"],
+)
+def test_auto_takes_the_native_kernels_on_the_cpus_they_were_measured_on(
+    monkeypatch, caplog, flags, native
+):
+    """AVX-512 (Intel Xeon) and AVX2 + FMA (AMD EPYC): measured faster than XLA; else XLA, and
+    the logged line names the CPU."""
+    monkeypatch.setattr(cpu, "_cpuinfo", lambda: ("Some CPU", frozenset(flags)))
+    kernels._log_fallback.cache_clear()
+    try:
+        with caplog.at_level(logging.WARNING, logger="jgrasp.ops.kernels"):
+            got = kernels.resolve("auto", "auto")
+        if native:
+            assert got == kernels.Kernels("onednn", "native") and not caplog.records
+        else:
+            assert got == kernels.Kernels()
+            assert all(
+                "Some CPU has neither AVX-512 nor AVX2" in r.getMessage() for r in caplog.records
+            )
+            assert len(caplog.records) == 2
+    finally:
+        kernels._log_fallback.cache_clear()
 
 
 def test_unknown_or_unresolved_settings_are_named():

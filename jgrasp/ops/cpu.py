@@ -64,3 +64,16 @@ def describe() -> dict:
 
 def has_avx512() -> bool:
     return has("avx512f")
+
+
+def native_kernels_pay() -> bool:
+    """Whether the native kernels were measured faster than XLA's on this kind of CPU: AVX-512
+    (Intel Xeon, with and without AMX) or AVX2 with FMA (AMD EPYC); README § Train step."""
+    return has_avx512() or (has("avx2") and has("fma"))
+
+
+def onednn_has_bfloat16() -> bool:
+    """Whether oneDNN has bfloat16 convolutions here: AVX-512 (F, BW, VL; native or emulated
+    bf16) or AVX-NE-CONVERT. On AVX2 alone (an AMD EPYC of this project's machines) it has
+    none: creating the primitive fails."""
+    return all(has(f) for f in ("avx512f", "avx512bw", "avx512vl")) or has("avx_ne_convert")

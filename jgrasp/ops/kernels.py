@@ -4,8 +4,9 @@
 kernels (:mod:`jgrasp.ops.native`, CPU only): ``conv_impl="onednn"``
 (oneDNN convolutions) and ``norm_impl="native"`` (jgrasp's fused GroupNorm +
 SiLU). ``"auto"`` picks the native kernel where it was measured to pay (an
-AVX-512 CPU with the library built) and falls back to XLA with one logged
-line elsewhere; naming the native kernel where the library cannot load raises
+AVX-512 or AVX2 + FMA CPU with the library built,
+:func:`jgrasp.ops.cpu.native_kernels_pay`) and falls back to XLA with one
+logged line elsewhere; naming the native kernel where the library cannot load raises
 :class:`~jgrasp.ops.native.library.Unavailable`.
 """
 
@@ -71,10 +72,8 @@ def fallback_reason() -> str | None:
     """Why ``"auto"`` does not pick the native kernels here (one line), ``None`` if it does."""
     if jax.default_backend() != "cpu":
         return f"the default backend is {jax.default_backend()}, the native kernels are CPU only"
-    if not cpu.has_avx512():
-        # The native kernels beat XLA where measured (AVX-512, with and without AMX); AVX2 is
-        # unmeasured.
-        return f"{cpu.model_name()} has no AVX-512"
+    if not cpu.native_kernels_pay():
+        return f"{cpu.model_name()} has neither AVX-512 nor AVX2 with FMA"
     return library.unavailable_reason()
 
 

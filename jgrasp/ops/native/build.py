@@ -42,6 +42,10 @@ def compile_command(output: pathlib.Path) -> list[str]:
         "-O3",
         "-std=c++17",
         "-fPIC",
+        # GroupNorm's SiLU loops clamp before a float -> int conversion, which GCC will not
+        # speculate while FP traps are observable: without this flag its AVX2 clones stay scalar
+        # (AVX-512's masks vectorize them anyway). Values are unchanged (no fast-math).
+        "-fno-trapping-math",
         "-shared",
         # GNU OpenMP, oneDNN's runtime: its team size per convolution, GroupNorm's parallel loops
         "-fopenmp",

@@ -9,7 +9,10 @@ convolution.
 
 Layouts are XLA's: ``x [N, H, W, C]``, ``w [KH, KW, C / groups, O]``,
 ``y [N, OH, OW, O]``; float32 or bfloat16, accumulated in float32, the output
-in the inputs' dtype.
+in the inputs' dtype. Where oneDNN has no bfloat16 convolution (AVX2 alone, e.g.
+this project's AMD EPYC machines: :func:`jgrasp.ops.cpu.onednn_has_bfloat16`),
+bfloat16 operands are convolved in float32 and the result rounded to bfloat16:
+the same contract, without bfloat16's speed.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jgrasp.ops import cpu
 from jgrasp.ops.native import call
 
 
@@ -155,9 +159,15 @@ def backward_weights(x, dy, geo: Geometry, kernel_hw: tuple[int, int]):
     return op(x, dy)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def conv(x, w, geo: Geometry):
     """Differentiable oneDNN convolution; ``x`` and ``w`` share a dtype (float32 or bfloat16)."""
+    if x.dtype == jnp.bfloat16 and not cpu.onednn_has_bfloat16():
+        return _conv(x.astype(jnp.float32), w.astype(jnp.float32), geo).astype(jnp.bfloat16)
+    return _conv(x, w, geo)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _conv(x, w, geo: Geometry):
     return forward(x, w, geo)
 
 
@@ -173,4 +183,4 @@ def _conv_bwd(geo, residuals, dy):
     return dx, dw
 
 
-conv.defvjp(_conv_fwd, _conv_bwd)
+_conv.defvjp(_conv_fwd, _conv_bwd)
