@@ -16,6 +16,7 @@ in the :mod:`jgrasp.core.grid` layout; decoding and the rotated NMS stay on the 
 
 from __future__ import annotations
 
+import dataclasses
 import logging as pylogging
 import os
 
@@ -37,14 +38,20 @@ from jgrasp.runtime import checkpoint
 MODEL_FILE = "model.onnx"
 
 
+def on_xla_kernels(run: trained.TrainedRun) -> trained.TrainedRun:
+    """``run`` with its network on XLA's kernels: the function the ONNX graph is traced from."""
+    # ONNX has no native custom calls. The trained network's native kernels (oneDNN, the fused
+    # GroupNorm) compute the same function with other rounding (tests/test_ops_*).
+    return dataclasses.replace(run, model=run.model.clone(kernels=Kernels()))
+
+
 def to_onnx(run: trained.TrainedRun):
     """The run's network as an ``onnx.ModelProto`` with the contract in ``metadata_props``."""
     # Lazy: jax2onnx (with onnx_ir) takes 0.5-1.7 s to import on this 2-core CPU, about a fifth of
     # everything else this module imports, and only the export itself needs it.
     import jax2onnx
 
-    # ONNX has no native custom calls: the exported graph is traced with XLA's kernels.
-    model, params, c = run.model.clone(kernels=Kernels()), run.params, run.contract
+    model, params, c = on_xla_kernels(run).model, run.params, run.contract
 
     def forward(images):
         return model.apply({"params": params}, images)[0]
@@ -133,7 +140,9 @@ def export_run(
         ) as tmp_prior:
             np.save(tmp_prior, run.prior)
 
-    reference = Predictor.from_trained(run)
+    # Against the function that was converted: where the run trained on native kernels their
+    # rounding differs from XLA's by about the gate's tolerance (1.05e-4 seen on an AMD EPYC).
+    reference = Predictor.from_trained(on_xla_kernels(run))
     candidate = Predictor.from_onnx(tmp)
     batches = {"random": _in_batches(*parity.random_inputs(run.contract, random_images))}
     real = (

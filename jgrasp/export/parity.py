@@ -8,7 +8,9 @@ Two checks per input batch:
   same set: as many detections, the same classes in the same order, centres and sizes
   within 1e-2 px + 5e-4 of their value, angles within 5e-3 rad, scores within 1e-4.
 
-Either failing raises :class:`ParityError`; the export is then not written.
+Either failing raises :class:`ParityError`; the export is then not written. The JAX side runs
+the network on XLA's kernels, the function the ONNX graph was traced from
+(:func:`jgrasp.export.onnx_export.on_xla_kernels`), whatever kernels it trained on.
 
 Next to the difference the report gives the float32 noise floor of the network itself: how far
 the JAX output moves when every input value is moved by one unit in the last place
