@@ -6,6 +6,7 @@ so the run that is killed and the run that resumes it do not pay the compile aga
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -14,6 +15,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import time
 
 import jax
 import numpy as np
@@ -21,7 +23,7 @@ import pytest
 
 from experiments import tiny
 from jgrasp.app import experiment
-from jgrasp.runtime import checkpoint
+from jgrasp.runtime import checkpoint, termination
 from jgrasp.train import loop
 from tests.helpers import train_data
 
@@ -174,6 +176,71 @@ def test_native_kernels_train_reproducibly_through_a_kill_and_resume(
     workdir = os.path.join(scratch, "native-killed")
     _kill_at_step_4_and_resume(
         reference_dir, reference, data_root, cache_dir, workdir, 0, kernels="native"
+    )
+
+
+def test_sigterm_unwinds_the_run_and_its_grain_worker_exits(data_root, cache_dir, scratch):
+    """``kill`` (SIGTERM) on a run with a grain worker: the run exits with status 143 through its
+    ``finally`` blocks, and no process of its group is left (the signal's default action leaves
+    the spawned worker running with no parent)."""
+    workdir = os.path.join(scratch, "terminated")
+    # The run signals itself as it starts to save step 4: a fixed point whatever the machine.
+    script = (
+        f"import os, signal, sys; sys.path.insert(0, {ROOT!r});"
+        "from tests.test_train_loop import tiny_config; "
+        "from jgrasp.runtime import checkpoint, termination; from jgrasp.train import loop;"
+        "termination.exit_on_sigterm(); save = checkpoint.save\n"
+        "def terminating_save(manager, step, *args, **kwargs):\n"
+        "    save(manager, step, *args, **kwargs)\n"
+        "    if step == 4: os.kill(os.getpid(), signal.SIGTERM)\n"
+        "checkpoint.save = terminating_save\n"
+        f"config = tiny_config({data_root!r}, {workdir!r}, 1)\n"
+        "config.train.steps = 1000\n"
+        "loop.train(config)"
+    )
+    env = {
+        **os.environ,
+        "JAX_COMPILATION_CACHE_DIR": cache_dir,
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+        "JAX_PLATFORMS": "cpu",
+    }
+    # stderr to a file, not a pipe: an orphaned worker would hold a pipe open
+    log = open(os.path.join(scratch, "terminated.log"), "w+b")  # noqa: SIM115
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script],
+        cwd=ROOT,
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=log,
+    )
+
+    def group() -> list[int]:
+        pids = []
+        for entry in os.listdir("/proc"):
+            try:
+                if entry.isdigit() and os.getpgid(int(entry)) == proc.pid:
+                    pids.append(int(entry))
+            except ProcessLookupError:
+                pass
+        return pids
+
+    try:
+        proc.wait(timeout=600)
+        log.seek(0)
+        assert proc.returncode == termination.SIGTERM_STATUS, log.read().decode()[-3000:]
+        deadline = time.monotonic() + 60
+        while group() and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert not group(), f"left running after SIGTERM: {group()}"
+    finally:
+        log.close()
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    # the save in flight when the signal came finished
+    assert os.path.isdir(os.path.join(workdir, "ckpt", "4")), os.listdir(
+        os.path.join(workdir, "ckpt")
     )
 
 

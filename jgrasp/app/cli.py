@@ -30,7 +30,7 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from jgrasp.core.errors import UserError
-from jgrasp.runtime import run_log
+from jgrasp.runtime import run_log, termination
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config",
@@ -600,6 +600,7 @@ def main(argv: list[str] | None = None) -> None:
         for i, a in enumerate(argv)
     ]
     _check_config_args(command, argv[1:])
+    termination.exit_on_sigterm()
     app.run(lambda _: _run_reporting_input_errors(command), argv=argv)
 
 
