@@ -179,6 +179,17 @@ def test_native_kernels_train_reproducibly_through_a_kill_and_resume(
     )
 
 
+def _subprocess_env(cache_dir: str) -> dict[str, str]:
+    """The environment of a run in a child process: CPU, the tests' compilation cache."""
+    return {
+        **os.environ,
+        "JAX_COMPILATION_CACHE_DIR": cache_dir,
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+        "JAX_PLATFORMS": "cpu",
+    }
+
+
 def test_sigterm_unwinds_the_run_and_its_grain_worker_exits(data_root, cache_dir, scratch):
     """``kill`` (SIGTERM) on a run with a grain worker: the run exits with status 143 through its
     ``finally`` blocks, and no process of its group is left (the signal's default action leaves
@@ -198,13 +209,7 @@ def test_sigterm_unwinds_the_run_and_its_grain_worker_exits(data_root, cache_dir
         "config.train.steps = 1000\n"
         "loop.train(config)"
     )
-    env = {
-        **os.environ,
-        "JAX_COMPILATION_CACHE_DIR": cache_dir,
-        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
-        "JAX_PLATFORMS": "cpu",
-    }
+    env = _subprocess_env(cache_dir)
     # stderr to a file, not a pipe: an orphaned worker would hold a pipe open
     log = open(os.path.join(scratch, "terminated.log"), "w+b")  # noqa: SIM115
     proc = subprocess.Popen(
@@ -260,13 +265,7 @@ def _kill_at_step_4_and_resume(
         "checkpoint.save = killing_save\n"
         f"loop.train(tiny_config({data_root!r}, {workdir!r}, {num_workers}, {kernels!r}))"
     )
-    env = {
-        **os.environ,
-        "JAX_COMPILATION_CACHE_DIR": cache_dir,
-        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
-        "JAX_PLATFORMS": "cpu",
-    }
+    env = _subprocess_env(cache_dir)
     # Own process group: the kill takes the run's grain worker processes with it (orphaned
     # workers of a SIGKILLed parent do not exit by themselves).
     proc = subprocess.Popen(
