@@ -242,6 +242,35 @@ def test_evaluate_results_groups_by_scenario():
     assert out["per_scenario"]["s0"]["iou"] == pytest.approx(1.0)
 
 
+def test_per_class_errors_follow_the_ground_truth_class_by_hand():
+    """Class 0: a square found 3 px off in x (IoU 7/13). Class 1: a square found in place but
+    called class 0, so its AP is 0 while its pair (IoU 1, no error) is counted under class 1.
+    Class 2 has no object: AP NaN, no pairs."""
+    far = [20.0, 20.0, 10.0, 10.0, 0.0]
+    r = result(
+        [[53.0, 50.0, 10.0, 10.0, 0.0], far],
+        [SQUARE, far],
+        scores=[0.9, 0.8],
+        pred_class=[0, 0],
+        gt_class=[0, 1],
+    )
+    out = metrics.evaluate_results(
+        [r],
+        num_classes=3,
+        scenarios=("s0",),
+        eval_cfg=eval_config.default(),
+        score_threshold=0.5,
+    )
+    c0, c1, c2 = out["per_class"]
+    assert c0["ap50"] == pytest.approx(1.0) and c1["ap50"] == 0.0 and np.isnan(c2["ap50"])
+    assert (c0["num_targets"], c1["num_targets"], c2["num_targets"]) == (1, 1, 0)
+    assert (c0["count"], c1["count"], c2["count"]) == (1, 1, 0)
+    assert c0["iou"] == pytest.approx(7 / 13) and c0["centre_error_w_px"] == pytest.approx(3.0)
+    assert c0["centre_error_h_px"] == pytest.approx(0.0, abs=1e-9)
+    assert c1["iou"] == pytest.approx(1.0) and c1["centre_error_px"] == pytest.approx(0.0)
+    assert np.isnan(c2["iou"])
+
+
 # ------------------------------------------------------------------ object-level matching
 
 # One object labelled with 3 alternative grasps: GRIP_A, the same jaw across it (GRIP_B,

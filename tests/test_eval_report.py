@@ -227,6 +227,11 @@ def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
     for i, name in enumerate([*CLASSES, "background"]):
         assert f"| {name} | " + " | ".join(str(v) for v in m[i]) + " |" in text
     assert "| strong_reflection |" in text and "| pose_deflection |" in text
+    # The per-class table: each class's row starts with its AP and object count.
+    assert "## Localisation per class" in text
+    for name, entry in zip(CLASSES, ev["per_class"], strict=True):
+        assert f"| {name} | {100 * entry['ap50']:.2f} | {entry['num_targets']} | " in text
+    assert sum(e["count"] for e in ev["per_class"]) == ev["overall_errors"]["count"]
     errors = ev["errors"]
     kinds = metrics.ERROR_KINDS + metrics.MISS_KINDS
     assert "## Error breakdown" in text

@@ -520,8 +520,9 @@ def localization_pairs(
     centre error's size along the ground-truth rectangle's ``w`` side, the closing direction,
     and along its ``h`` side, the jaws: on a grasp across a bar, the latter is the error along
     the bar), ``angle_error_deg``, ``width_error_px``, ``height_error_px``, ``score``,
-    ``scenario``, ``size_bin``, ``visibility``, ``image`` (index into ``results``);
-    the ground-truth side of a pair is the target's best-IoU rectangle.
+    ``scenario``, ``size_bin``, ``visibility``, ``gt_class`` (the target's class, whatever the
+    detection's), ``image`` (index into ``results``); the ground-truth side of a pair is the
+    target's best-IoU rectangle.
     """
     targets = image_targets(results, match) if targets is None else targets
     cols: dict[str, list] = {
@@ -538,6 +539,7 @@ def localization_pairs(
             "scenario",
             "size_bin",
             "visibility",
+            "gt_class",
             "image",
         )
     }
@@ -569,6 +571,7 @@ def localization_pairs(
         )
         cols["size_bin"].append(size_bin(area / float(r["image_area"]), size_edges))
         cols["visibility"].append(np.asarray(r["gt_visibility"], np.float64).reshape(-1)[gi])
+        cols["gt_class"].append(np.asarray(t.cls, np.int64)[ti])
         cols["image"].append(np.full(len(pi), image, np.int64))
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
 
@@ -796,6 +799,9 @@ def evaluate_results(
     denominator), ``table2`` (:func:`detection_scores`), ``map50``/``map50_95``/``ap50`` (all
     images), ``per_scenario`` (name -> ``{map50, map50_95, num_images, **errors}``), ``per_slice``
     (the same for each slice the results carry; ``{}`` without), ``per_size`` (name -> errors),
+    ``per_class`` (a list indexed by class id of ``{ap50, num_targets, **errors}``: the errors
+    of the pairs whose target has that class, so a class's low AP reads as missed, misplaced or
+    mis-turned),
     ``size_basis`` (``"object"`` or ``"rectangle"``), ``overall_errors``, ``confusion``
     (:func:`confusion_matrix` as nested lists), ``errors`` (:func:`error_breakdown`),
     ``fixed_map50`` (:func:`fixed_error_maps` at ``map_iou``),
@@ -845,6 +851,14 @@ def evaluate_results(
             name: summarize_pairs(pairs, pairs["size_bin"] == i)
             for i, name in enumerate(SIZE_NAMES)
         },
+        "per_class": [
+            {
+                "ap50": overall["ap"][c],
+                "num_targets": int(sum((t.cls == c).sum() for t in targets)),
+                **summarize_pairs(pairs, pairs["gt_class"] == c),
+            }
+            for c in range(num_classes)
+        ],
         "size_basis": "object"
         if results and all("gt_object_area" in r for r in results)
         else "rectangle",

@@ -216,6 +216,16 @@ def _size_counts(run: dict) -> str:
     return " / ".join(str(_eval(run)["per_size"][size]["count"]) for size in SIZE_NAMES)
 
 
+def _class_cell(class_names: tuple[str, ...], key: str, digits: int = 3, percent: bool = False):
+    """Per-class table: ``key`` of one class's entry of ``per_class``."""
+
+    def cell(run: dict, name: str) -> str:
+        value = _eval(run)["per_class"][class_names.index(name)][key]
+        return str(value) if isinstance(value, int) else _fmt(value, digits, percent)
+
+    return cell
+
+
 def _map_cell(key: str):
     """mAP table: ``key`` of one scenario, or of the whole split for the group "all"."""
 
@@ -337,15 +347,28 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
         ),
     ]
 
-    def class_ap50(run: dict, name: str) -> str:
-        return _fmt(_eval(run)["ap50"][class_names.index(name)], percent=True)
-
     map_cells = [("mAP@0.5 / %", _map_cell("map50")), ("mAP@0.5:0.95 / %", _map_cell("map50_95"))]
     parts += [
         "## mAP per scenario (Fig. 6)",
         _grouped_table(runs, scen + ["all"], map_cells, "Scenario"),
-        "AP per class (IoU 0.5, VOC all-point interpolation):",
-        _grouped_table(runs, list(class_names), [("AP@0.5 / %", class_ap50)], "Class"),
+    ]
+    class_cells = [
+        ("AP@0.5 / %", _class_cell(class_names, "ap50", percent=True)),
+        ("objects", _class_cell(class_names, "num_targets")),
+        ("matched", _class_cell(class_names, "count")),
+        ("IoU", _class_cell(class_names, "iou")),
+        ("Centre error (w) / px", _class_cell(class_names, "centre_error_w_px", 2)),
+        ("Centre error (h) / px", _class_cell(class_names, "centre_error_h_px", 2)),
+        ("Angle error / °", _class_cell(class_names, "angle_error_deg", 2)),
+        ("Width error / px", _class_cell(class_names, "width_error_px", 2)),
+    ]
+    parts += [
+        "## Localisation per class",
+        "AP at IoU 0.5 (VOC all-point interpolation); the targets of the class (objects, in "
+        "object matching); the errors as in Table 3, over the pairs whose ground truth has "
+        "the class, whatever class the detection predicted. `matched` against `objects` says "
+        "how many of a class's objects a detection above τ lies on at all.",
+        _grouped_table(runs, list(class_names), class_cells, "Class"),
     ]
 
     if "confusion" in ev[0]:
