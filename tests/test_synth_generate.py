@@ -51,10 +51,11 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
 
     config = _config(tmp_path)
     config.scenes.grasp_positions = "random"  # what every dataset of that time used
+    config.scenes.mesh_opening = "box"
     old_scenes = {k: v for k, v in config.scenes.to_dict().items() if k != "seed"}
     old_scenes = {k: v for k, v in old_scenes.items() if k not in fingerprint._NON_CONTENT_FIELDS}
     old_scenes["seed_offset"] = 0
-    del old_scenes["grasp_positions"]  # the field did not exist then
+    del old_scenes["grasp_positions"], old_scenes["mesh_opening"]  # neither field existed then
     blob = json.dumps(
         {"version": "jgrasp-synth-2", "seed": 0, "scenes": old_scenes},
         sort_keys=True,
@@ -62,18 +63,47 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
     )
     assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
     assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-2"
-    # A scenes config of that time, without the field at all, hashes the same.
-    del config.scenes["grasp_positions"]
+    # A scenes config of that time, without the fields at all, hashes the same.
+    del config.scenes["grasp_positions"], config.scenes["mesh_opening"]
     assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def test_even_grasp_positions_are_another_dataset(tmp_path):
     config = _config(tmp_path)
+    config.scenes.mesh_opening = "box"
     assert config.scenes.grasp_positions == "even"  # the default
     even = fingerprint.fingerprint(config)
-    assert fingerprint.generator_version(config.scenes) == fingerprint.GENERATOR_VERSION
+    assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-3"
     config.scenes.grasp_positions = "random"
     assert fingerprint.fingerprint(config) != even
+
+
+def test_hull_openings_are_another_dataset_and_box_ones_keep_synth3s_fingerprint(tmp_path):
+    """A ``jgrasp-synth-3`` dataset (even positions, box openings) was hashed without the two
+    fields; with ``mesh_opening = "box"`` it still is. The default ``"hull"`` is version 4 and
+    hashes both fields, so its even and random positions are two datasets too."""
+    import hashlib
+    import json
+
+    config = _config(tmp_path)
+    assert config.scenes.mesh_opening == "hull"  # the default
+    assert fingerprint.generator_version(config.scenes) == fingerprint.GENERATOR_VERSION
+    assert fingerprint.GENERATOR_VERSION == "jgrasp-synth-4"
+    hull_even = fingerprint.fingerprint(config)
+    config.scenes.grasp_positions = "random"
+    assert fingerprint.fingerprint(config) != hull_even
+    config.scenes.grasp_positions = "even"
+    config.scenes.mesh_opening = "box"
+    old = {
+        k: v
+        for k, v in config.scenes.to_dict().items()
+        if k not in fingerprint._NON_CONTENT_FIELDS
+        and k not in ("seed", "grasp_positions", "mesh_opening")
+    }
+    old["seed_offset"] = 0
+    blob = json.dumps({"version": "jgrasp-synth-3", "seed": 0, "scenes": old}, sort_keys=True)
+    assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
+    assert fingerprint.fingerprint(config) != hull_even
 
 
 def test_plan_covers_every_scene_once():
@@ -175,6 +205,10 @@ def test_bad_scene_config_names_the_field(tmp_path):
     config = _config(tmp_path)
     config.scenes.scenario_mix.warehouse = 1.0
     with pytest.raises(ValueError, match=r"scenario_mix.*warehouse"):
+        generate.generate_for_config(config)
+    config = _config(tmp_path)
+    config.scenes.mesh_opening = "silhouette"
+    with pytest.raises(ValueError, match=r"config.scenes.mesh_opening = 'silhouette'"):
         generate.generate_for_config(config)
     assert not os.listdir(tmp_path)  # nothing written before the config was checked
 

@@ -232,8 +232,9 @@ def test_mesh_candidates_are_planned_on_the_surface_not_the_box_top(hand, mesh):
     ]
     if mesh:
         part["shapes"] = [{"kind": "urdf", "path": "random_urdfs/000/000.urdf", "scale": 1.0}]
+    # "box": the opening stays the grasp box's (the "hull" refit is tested below).
     g, owner, _ = labels.geometric_grasps(
-        spec, r, np.array([False, True]), np.random.default_rng(0), 6, 0.3
+        spec, r, np.array([False, True]), np.random.default_rng(0), 6, 0.3, mesh_opening="box"
     )
     if not mesh:
         assert len(g) == 0
@@ -241,6 +242,111 @@ def test_mesh_candidates_are_planned_on_the_surface_not_the_box_top(hand, mesh):
     assert len(g) >= 1 and (owner == 1).all()
     f = float(r["K"][0, 0])
     np.testing.assert_allclose(g[:, 2], 0.05 * f / 0.57, rtol=0.01)
+
+
+def _cube_hull(side: float = 1.0):
+    from scipy.spatial import ConvexHull
+
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    corners *= side / 2
+    tri = ConvexHull(corners).simplices
+    edges = np.unique(np.sort(np.concatenate([tri[:, :2], tri[:, 1:], tri[:, ::2]]), 1), axis=0)
+    return corners, edges
+
+
+def test_slab_extent_by_hand():
+    """A unit cube: across it along x the slab |y| ≤ 0.1 spans [−0.5, 0.5]; along the diagonal
+    it reaches the corners, ±√2/2; a slab beside the cube misses it. A flat triangle whose
+    corners all lie outside the slab |y| ≤ 0.1 is spanned by its edges' crossings: the edges
+    from (±1, −1) to (0, 2) cross y = −0.1 at x = ∓0.7."""
+    cube, edges = _cube_hull()
+    x = [1.0, 0.0, 0.0]
+    np.testing.assert_allclose(labels.slab_extent(cube, edges, [0, 0, 0], x, 0.2), [-0.5, 0.5])
+    np.testing.assert_allclose(labels.slab_extent(cube, edges, [0.2, 0.3, 0], x, 0.2), [-0.7, 0.3])
+    diagonal = [np.sqrt(0.5), np.sqrt(0.5), 0.0]
+    np.testing.assert_allclose(
+        labels.slab_extent(cube, edges, [0, 0, 0], diagonal, 0.2), [-np.sqrt(0.5), np.sqrt(0.5)]
+    )
+    assert labels.slab_extent(cube, edges, [0, 0.7, 0], x, 0.2) is None
+    triangle = np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [0.0, 2.0, 0.0]])
+    tri_edges = np.array([[0, 1], [1, 2], [0, 2]])
+    np.testing.assert_allclose(
+        labels.slab_extent(triangle, tri_edges, [0, 0, 0], x, 0.2), [-0.7, 0.7]
+    )
+
+
+def test_across_part_centres_the_opening_on_the_part():
+    """A 4 cm cube at the origin, a candidate planned 1 cm off its middle along the closing
+    direction with a box's 8 cm opening: refitted, it sits on the middle and opens 4 cm plus
+    the clearance each side; a cube wider than the gripper opens gives None."""
+    from data_pipeline.synth import gripper
+
+    hull = _cube_hull(0.04)
+    cand = {"centre": [0.01, 0.005, 0.02], "closing": [1.0, 0.0, 0.0], "opening": 0.08, "prior": 1}
+    fitted = labels.across_part(cand, hull)
+    np.testing.assert_allclose(fitted["centre"], [0.0, 0.005, 0.02], atol=1e-12)
+    assert fitted["opening"] == pytest.approx(0.04 + 2 * labels.CLEARANCE_M)
+    assert fitted["closing"] == cand["closing"] and fitted["prior"] == 1
+    wide = _cube_hull(gripper.MAX_OPENING_M)
+    assert labels.across_part(cand, wide) is None
+
+
+def test_mesh_hull_world_is_bounded_by_the_parts_grasp_box():
+    """The hull and the grasp box come from the same vertices: at any pose the hull's extent
+    along each box axis is the box's."""
+    from data_pipeline.synth import parts
+
+    part = parts.sample_part("irregular", np.random.default_rng(3), metal_prob=0.0)
+    pos, quat = [0.1, -0.05, 0.02], pybullet.getQuaternionFromEuler([0.3, -0.2, 1.1])
+    points, edges = parts.mesh_hull_world(part, pos, quat)
+    ((centre, rot, half),) = parts.grasp_boxes_world(part, pos, quat)
+    local = (points - centre) @ rot
+    np.testing.assert_allclose(np.abs(local).max(axis=0), half, rtol=1e-6)
+    assert edges.shape[1] == 2 and edges.max() < len(points)
+    with pytest.raises(ValueError, match="no mesh"):
+        parts.mesh_hull_world(_box_part((0.01, 0.01, 0.01)), pos, quat)
+
+
+def test_mesh_labels_open_across_the_hull_not_the_box(hand):
+    """Block B of the hand scene (a 3 cm cube at 0.57 m) given a mesh shape and a grasp box
+    5 cm across its closing direction (x) and 1 cm off in x: "box" labels open the box's 5 cm +
+    clearance (and 8 cm + clearance for the family closing along the box's long side); "hull"
+    labels open the mesh hull's span in the jaw slab + clearance, centred on it (read back
+    through the camera at the label's own depth)."""
+    import copy
+
+    from data_pipeline.synth import gripper, parts
+
+    spec, r = hand
+    spec = copy.deepcopy(spec)
+    obj = spec["objects"][1]
+    shape = {"kind": "urdf", "path": "random_urdfs/000/000.urdf", "scale": 0.5}
+    obj["part"]["shapes"] = [shape]
+    obj["part"]["grasp_boxes"] = [
+        {"half_extents": [0.025, 0.04, 0.015], "pos": [0.01, 0, 0], "quat": [0, 0, 0, 1]}
+    ]
+    keep = np.array([False, True])
+    box, _, _ = labels.geometric_grasps(
+        spec, r, keep, np.random.default_rng(0), 6, 0.3, "even", "box"
+    )
+    hull, _, _ = labels.geometric_grasps(
+        spec, r, keep, np.random.default_rng(0), 6, 0.3, "even", "hull"
+    )
+    assert len(box) >= 1 and len(hull) >= 1
+    f = float(r["K"][0, 0])
+    openings = np.array([0.05, 0.08]) + 2 * labels.CLEARANCE_M
+    np.testing.assert_allclose(np.unique(box[:, 2].round(3)), openings * f / 0.57, rtol=0.01)
+    points, edges = parts.mesh_hull_world(obj["part"], obj["pos"], obj["quat"])
+    for g in hull:
+        centre, closing, opening, _ = cam_lib.pixels_to_grasp_pose(
+            g, r["depth_clean"], r["K"], r["T_base_cam"]
+        )
+        lo, hi = labels.slab_extent(points, edges, centre, closing, gripper.JAW_M)
+        assert opening == pytest.approx(hi - lo + 2 * labels.CLEARANCE_M, rel=0.02)
+        assert abs(lo + hi) / 2 < 0.002  # centred across the hull (within 2 mm)
+    assert hull[:, 2].min() < box[:, 2].min()
+    with pytest.raises(ValueError, match="mesh_opening"):
+        labels.geometric_grasps(spec, r, keep, np.random.default_rng(0), 6, 0.3, "even", "fit")
 
 
 def test_even_positions_by_hand():

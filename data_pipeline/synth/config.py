@@ -18,6 +18,9 @@ PRESETS = ("tiny", "quickstart", "paper")
 # config.scenes.grasp_positions: where along a part the grasp candidates lie
 # (data_pipeline.synth.labels.along_positions)
 GRASP_POSITIONS = ("even", "random")
+# config.scenes.mesh_opening: how wide a mesh part's grasp opens and where its centre lies across
+# the part (data_pipeline.synth.labels.across_part)
+MESH_OPENINGS = ("hull", "box")
 
 
 def default() -> ml_collections.ConfigDict:
@@ -76,6 +79,11 @@ def default() -> ml_collections.ConfigDict:
     # Where along a part the candidates lie (GRASP_POSITIONS, data_pipeline.synth.labels); the
     # datasets jgrasp-synth-1 and -2 were made with "random"
     c.grasp_positions = "even"
+    # Opening and centre of a mesh part's (irregular) candidates (MESH_OPENINGS,
+    # data_pipeline.synth.labels): "hull" spans the part's convex hull where the jaws close;
+    # "box", the datasets up to jgrasp-synth-3, spans its principal box, which the blob fills
+    # about half of
+    c.mesh_opening = "hull"
     # Simulated gripper trials per object (the best-scoring candidates are tried).
     # 0 = geometric labels only (label mode "geometric": grasp_quality is the geometric score).
     # > 0 = label mode "simulated": only candidates that lifted their part are kept, with
@@ -144,5 +152,7 @@ def validate(c: ml_collections.ConfigDict) -> None:
         fail("sim_trials_per_object", "trials must be >= 0 and candidates_per_object >= 1")
     if str(c.grasp_positions) not in GRASP_POSITIONS:
         fail("grasp_positions", f"must be one of {GRASP_POSITIONS}")
+    if str(c.mesh_opening) not in MESH_OPENINGS:
+        fail("mesh_opening", f"must be one of {MESH_OPENINGS}")
     if not 0.0 <= float(c.min_quality) <= 1.0:
         fail("min_quality", "must be in [0, 1]")

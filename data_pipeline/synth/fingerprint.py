@@ -11,11 +11,16 @@ import json
 
 # Part of the fingerprint: bump it whenever a code change alters scenes
 # (2: mesh-part grasp candidates moved onto the part surface, data_pipeline.synth.labels;
-# 3: grasp candidates evenly spaced along the part, config.scenes.grasp_positions = "even").
-GENERATOR_VERSION = "jgrasp-synth-3"
-# The version of datasets made with grasp_positions = "random", which is what every dataset before
-# that field existed used: they keep their fingerprint.
-_RANDOM_POSITIONS_VERSION = "jgrasp-synth-2"
+# 3: grasp candidates evenly spaced along the part, config.scenes.grasp_positions = "even";
+# 4: mesh-part openings fitted across the part's convex hull, config.scenes.mesh_opening =
+# "hull").
+GENERATOR_VERSION = "jgrasp-synth-4"
+# The versions of datasets made before a field existed, with the value they were all made with:
+# such datasets keep their fingerprint.
+_BOX_OPENING_VERSION = "jgrasp-synth-3"  # mesh_opening = "box", grasp_positions = "even"
+_RANDOM_POSITIONS_VERSION = "jgrasp-synth-2"  # mesh_opening = "box", grasp_positions = "random"
+# Fields carried by the version string of those older datasets, not hashed for them.
+_VERSIONED_FIELDS = ("grasp_positions", "mesh_opening")
 
 # Fields that do not change the data (only how fast or how much of it is made).
 _NON_CONTENT_FIELDS = ("num_workers", "num_scenes", "preset")
@@ -32,9 +37,11 @@ def root_seed(config) -> int:
 
 def generator_version(scenes) -> str:
     """The generator version that makes ``scenes`` (a ``config.scenes``)."""
+    if str(scenes.get("mesh_opening", "box")) != "box":
+        return GENERATOR_VERSION
     if str(scenes.get("grasp_positions", "random")) == "random":
         return _RANDOM_POSITIONS_VERSION
-    return GENERATOR_VERSION
+    return _BOX_OPENING_VERSION
 
 
 def fingerprint(config) -> str:
@@ -47,11 +54,13 @@ def fingerprint(config) -> str:
     # Datasets made when the root seed was config.seed + scenes.seed_offset (offset 0) keep their
     # fingerprint: the same streams, hashed the same way.
     scenes["seed_offset"] = 0
-    # grasp_positions is carried by the version (generator_version).
-    scenes.pop("grasp_positions", None)
+    version = generator_version(config.scenes)
+    if version != GENERATOR_VERSION:
+        for field in _VERSIONED_FIELDS:
+            scenes.pop(field, None)
     blob = json.dumps(
         {
-            "version": generator_version(config.scenes),
+            "version": version,
             "seed": root_seed(config),
             "scenes": scenes,
         },

@@ -120,6 +120,7 @@ def scene_sample(scenes_cfg, seed: int, index: int) -> dict:
         int(scenes_cfg.candidates_per_object),
         float(scenes_cfg.min_quality),
         str(scenes_cfg.grasp_positions),
+        str(scenes_cfg.mesh_opening),
     )
     trials = []
     if int(scenes_cfg.sim_trials_per_object) > 0:

@@ -35,6 +35,16 @@ candidates that do lift their part in the simulated gripper failed the pose
 check, and fully visible irregular parts were left without a label; on the
 surface they are labelled, and the other classes' labels are unchanged
 (counts in README § Results).
+
+The blob also fills only about half of its box, so an opening of the box's width is wider
+than the part where the jaws close, by an amount that changes along the part and that no
+image shows, and the box's middle need not be the part's. With ``config.scenes.mesh_opening
+= "hull"`` (the default since ``jgrasp-synth-4``) each mesh candidate is therefore refitted
+across the part (:func:`across_part`): within the slab the jaws sweep, the part's convex hull
+(PyBullet's collision shape for it) spans some width along the closing direction; the opening
+becomes that width plus the clearance each side, centred on it, and the centre then goes onto
+the surface there. ``"box"`` keeps the box's opening (the datasets up to ``jgrasp-synth-3``).
+Box-shaped parts fill their boxes: their labels are the same either way.
 """
 
 from __future__ import annotations
@@ -227,6 +237,55 @@ def _onto_surface(grasp_px: np.ndarray, cand: dict, obj: int, rendered: dict) ->
     return {**cand, "centre": centre.tolist()}
 
 
+def slab_extent(points: np.ndarray, edges: np.ndarray, centre, closing, jaw_m: float):
+    """``(lo, hi)`` metres: a convex solid's extent along ``closing`` within the jaw slab, or None.
+
+    The solid is given by its vertices ``points [V, 3]`` and hull edges ``edges [E, 2]`` (vertex
+    indices); the slab is the vertical one ``|(p − centre) · v| ≤ jaw_m / 2``, ``v = z × closing``
+    (``closing`` a horizontal unit vector), i.e. the volume the closing fingers sweep. The
+    extreme points of a convex solid cut by two planes are its vertices inside the slab and its
+    edges' crossings of the planes; ``lo``/``hi`` are their extremes of ``(p − centre) · closing``.
+    None when the slab misses the solid.
+    """
+    u = np.asarray(closing, np.float64)
+    v = np.cross([0.0, 0.0, 1.0], u)
+    rel = np.asarray(points, np.float64) - np.asarray(centre, np.float64)
+    along, across = rel @ u, rel @ v
+    half = jaw_m / 2
+    values = [along[np.abs(across) <= half]]
+    a, b = np.asarray(edges, np.int64).T
+    for plane in (-half, half):
+        da, db = across[a] - plane, across[b] - plane
+        crossing = da * db < 0
+        t = da[crossing] / (da[crossing] - db[crossing])
+        values.append(along[a[crossing]] + t * (along[b[crossing]] - along[a[crossing]]))
+    values = np.concatenate(values)
+    if not len(values):
+        return None
+    return float(values.min()), float(values.max())
+
+
+def across_part(cand: dict, hull: tuple[np.ndarray, np.ndarray]) -> dict | None:
+    """A mesh part's candidate refitted across the part: ``cand`` with a new centre and opening.
+
+    ``hull``: the part's convex hull in base coordinates (:func:`parts.mesh_hull_world`), the
+    collision shape PyBullet gives a dynamic mesh body. Within the slab the jaws sweep
+    (:func:`slab_extent`, jaw :data:`gripper.JAW_M`) the hull spans ``[lo, hi]`` along the
+    closing direction: the centre moves there horizontally to the span's middle and the opening
+    becomes the span plus :data:`CLEARANCE_M` each side. None where the slab misses the part or
+    the opening exceeds :data:`gripper.MAX_OPENING_M`.
+    """
+    span = slab_extent(*hull, cand["centre"], cand["closing"], gripper_lib.JAW_M)
+    if span is None:
+        return None
+    lo, hi = span
+    opening = hi - lo + 2 * CLEARANCE_M
+    if opening > gripper_lib.MAX_OPENING_M:
+        return None
+    centre = np.asarray(cand["centre"], np.float64) + np.asarray(cand["closing"]) * (lo + hi) / 2
+    return {**cand, "centre": centre.tolist(), "opening": opening}
+
+
 def geometric_grasps(
     spec: dict,
     rendered: dict,
@@ -235,13 +294,20 @@ def geometric_grasps(
     n_per_object: int,
     min_quality: float,
     positions: str = "even",
+    mesh_opening: str = "hull",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Scored pixel grasps of the objects with ``keep[i]`` (``positions``: :func:`along_positions`).
+    """Scored pixel grasps of the objects with ``keep[i]`` (``positions``: :func:`along_positions`;
+    ``mesh_opening``: the module docstring, one of :data:`config.MESH_OPENINGS`).
 
     Returns ``(grasps [N, 5], object index [N], quality [N])``.
 
     Per object the candidates are sorted by quality (best first).
     """
+    if mesh_opening not in synth_config.MESH_OPENINGS:
+        raise ValueError(
+            f"config.scenes.mesh_opening must be one of {synth_config.MESH_OPENINGS}, "
+            f"got {mesh_opening!r}"
+        )
     K, T = rendered["K"], rendered["T_base_cam"]
     visible, amodal, depth_clean = rendered["visible"], rendered["amodal"], rendered["depth_clean"]
     grasps, owners, quality = [], [], []
@@ -250,6 +316,8 @@ def geometric_grasps(
             continue
         found = []
         mesh = _is_mesh(obj["part"])
+        if mesh and mesh_opening == "hull":
+            hull = parts_lib.mesh_hull_world(obj["part"], obj["pos"], obj["quat"])
         for cand in candidate_poses(
             obj["part"], obj["pos"], obj["quat"], rng, n_per_object, positions
         ):
@@ -261,6 +329,18 @@ def geometric_grasps(
                 g = cam_lib.grasp_pose_to_pixels(
                     cand["centre"], cand["closing"], cand["opening"], gripper_lib.JAW_M, K, T
                 )
+                if mesh_opening == "hull":
+                    cand = across_part(cand, hull)
+                    if cand is None:
+                        continue
+                    # The centre moved across the part: onto its surface there, as above.
+                    g = cam_lib.grasp_pose_to_pixels(
+                        cand["centre"], cand["closing"], cand["opening"], gripper_lib.JAW_M, K, T
+                    )
+                    cand = _onto_surface(g, cand, i, rendered)
+                    g = cam_lib.grasp_pose_to_pixels(
+                        cand["centre"], cand["closing"], cand["opening"], gripper_lib.JAW_M, K, T
+                    )
             tip_z = max(
                 cand["centre"][2] - gripper_lib.DESCEND_BELOW_TOP_M,
                 spec["support_z"] + gripper_lib.SUPPORT_CLEARANCE_M,

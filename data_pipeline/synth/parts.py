@@ -22,6 +22,7 @@ import functools
 import os
 
 import numpy as np
+from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from data_pipeline.synth.bullet import pybullet, pybullet_data
@@ -146,9 +147,14 @@ def sample_part(class_name: str, rng: np.random.Generator, metal_prob: float) ->
     }
 
 
+def _mesh_id(path: str) -> int:
+    """The random_urdfs mesh number of a part shape's ``path`` (``random_urdfs/NNN/NNN.urdf``)."""
+    return int(os.path.basename(os.path.dirname(path)))
+
+
 @functools.cache
-def _mesh_principal_box(mesh_id: int) -> tuple[tuple, tuple, tuple]:
-    """Principal-axes bounding box of a random_urdfs mesh, URDF scale: (centre, quat, half extents).
+def _mesh_vertices(mesh_id: int) -> np.ndarray:
+    """``[V, 3]`` finite vertices of a random_urdfs mesh, metres at URDF scale.
 
     Cached: a pure function of an immutable file of the installed pybullet_data.
     """
@@ -160,6 +166,42 @@ def _mesh_principal_box(mesh_id: int) -> tuple[tuple, tuple, tuple]:
     verts = verts[np.isfinite(verts).all(axis=1)] * _MESH_URDF_SCALE
     if len(verts) < 4:
         raise ValueError(f"{path}: mesh has fewer than 4 finite vertices")
+    return verts
+
+
+@functools.cache
+def _mesh_hull(mesh_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """Convex hull of a random_urdfs mesh at URDF scale: ``(vertices [V, 3], edges [E, 2])``.
+
+    PyBullet collides a dynamic body's mesh as its convex hull, so this is the solid the
+    simulated gripper meets.
+    """
+    verts = _mesh_vertices(mesh_id)
+    tri = ConvexHull(verts).simplices
+    edges = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    return verts, np.unique(np.sort(edges, axis=1), axis=0)
+
+
+def mesh_hull_world(part: dict, pos, quat) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh part's convex hull at pose (pos, quat): ``(vertices [V, 3], edges [E, 2])``.
+
+    Base frame; the part frame is the URDF's link frame, as for :func:`grasp_boxes_world`.
+    """
+    shape = part["shapes"][0]
+    if shape["kind"] != "urdf":
+        raise ValueError(f"a {part['class']} part has no mesh (its first shape is {shape['kind']})")
+    verts, edges = _mesh_hull(_mesh_id(shape["path"]))
+    r_part = np.asarray(pybullet.getMatrixFromQuaternion(quat), np.float64).reshape(3, 3)
+    return np.asarray(pos, np.float64) + (verts * float(shape["scale"])) @ r_part.T, edges
+
+
+@functools.cache
+def _mesh_principal_box(mesh_id: int) -> tuple[tuple, tuple, tuple]:
+    """Principal-axes bounding box of a random_urdfs mesh, URDF scale: (centre, quat, half extents).
+
+    Cached: a pure function of an immutable file of the installed pybullet_data.
+    """
+    verts = _mesh_vertices(mesh_id)
     mean = verts.mean(axis=0)
     _, vecs = np.linalg.eigh(np.cov((verts - mean).T))
     if np.linalg.det(vecs) < 0:

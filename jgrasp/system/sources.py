@@ -332,6 +332,7 @@ class SyntheticCell:
                 int(self.scenes_cfg.candidates_per_object),
                 float(self.scenes_cfg.min_quality),
                 str(self.scenes_cfg.grasp_positions),
+                str(self.scenes_cfg.mesh_opening),
             )
             extras["truth"] = {
                 "grasps": grasps,
