@@ -101,6 +101,41 @@ def test_sweeps_recorded_at_1000_steps_keep_that_schedule_and_loss(name):
             assert (loss.box_iou, loss.obj_target) == ("none", "binary"), run["id"]
 
 
+@pytest.mark.parametrize(
+    "name, version",
+    [
+        ("eq4_seams", "jgrasp-synth-2"),
+        ("input_size", "jgrasp-synth-2"),
+        ("loss_weights", "jgrasp-synth-2"),
+        ("iou_terms", "jgrasp-synth-3"),
+        ("quickstart_budget", "jgrasp-synth-3"),
+        ("quickstart_options", "jgrasp-synth-3"),
+    ],
+)
+def test_recorded_sweeps_train_on_the_labels_of_their_tables(name, version):
+    """Their README tables were measured before the hull openings (``jgrasp-synth-4``): each run
+    makes and reads that older dataset in a folder of its own, never today's ``data/quickstart``."""
+    from data_pipeline.synth import fingerprint
+
+    _, base, runs = sweep.load_sweep(name)
+    for group in sweep.plan(name, base, runs):
+        for run in group["runs"]:
+            c = run["config"]
+            assert fingerprint.generator_version(c.scenes) == version, run["id"]
+            assert c.data.root == f"data/quickstart_synth{version[-1]}", run["id"]
+
+
+def test_grasp_positions_compares_synth3_with_synth2():
+    from data_pipeline.synth import fingerprint
+
+    name, base, runs = sweep.load_sweep("grasp_positions")
+    versions = [
+        fingerprint.generator_version(g["config"].scenes) for g in sweep.plan(name, base, runs)
+    ]
+    assert versions == ["jgrasp-synth-3", "jgrasp-synth-3", "jgrasp-synth-2"]
+    assert quickstart.get_config().scenes.mesh_opening == "hull"  # today's labels
+
+
 def test_quickstart_trains_the_probiou_terms_and_the_paper_keeps_eq13():
     q, p = quickstart.get_config(), paper.get_config()
     assert (q.loss.box_iou, q.loss.obj_target) == ("probiou", "probiou")

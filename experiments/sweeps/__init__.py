@@ -8,3 +8,15 @@ QUICKSTART_EQ13_LOSS = {"loss.box_iou": "none", "loss.obj_target": "binary"}
 # The quickstart's recipe when README § Results recorded the sweeps made before
 # ``make sweep SWEEP=quickstart_budget`` (1750 steps since): its schedule and its loss.
 QUICKSTART_1000_STEPS = {"train.steps": 1000, **QUICKSTART_EQ13_LOSS}
+
+# The labels the recorded sweeps were measured on, before ``config.scenes.mesh_opening = "hull"``
+# (``jgrasp-synth-4``, README § Results "Synthetic labels of irregular parts"): each in a data
+# folder of its own, made on first use, so each sweep still trains and scores on the dataset of its
+# README table. ``jgrasp-synth-3``: evenly spaced positions, box openings; ``jgrasp-synth-2``:
+# random positions, box openings.
+SYNTH3_DATA = {"scenes.mesh_opening": "box", "data.root": "data/quickstart_synth3"}
+SYNTH2_DATA = {
+    "scenes.grasp_positions": "random",
+    "scenes.mesh_opening": "box",
+    "data.root": "data/quickstart_synth2",
+}

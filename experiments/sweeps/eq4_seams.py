@@ -9,13 +9,16 @@ seams between adjacent objects lowered in L_att's target (``att_seam_px = 4`` in
 ``data_pipeline.targets.attention_target``). The setting is a data one, so the two rows run one
 after another; the seeds of a row train together in one vmapped program, each on its own data
 order.
+
+Every row trains and is scored on the labels of its README table, ``jgrasp-synth-2``
+(``experiments.sweeps.SYNTH2_DATA``: its own data folder, made on first use).
 """
 
 from __future__ import annotations
 
 import itertools
 
-from experiments.sweeps import QUICKSTART_1000_STEPS
+from experiments.sweeps import QUICKSTART_1000_STEPS, SYNTH2_DATA
 
 SEAM_PX = (0, 4)
 SEEDS = (0, 1, 2)
@@ -23,6 +26,6 @@ SEEDS = (0, 1, 2)
 
 def get_sweep():
     return "quickstart", [
-        {**QUICKSTART_1000_STEPS, "data.targets.att_seam_px": px, "seed": s}
+        {**QUICKSTART_1000_STEPS, **SYNTH2_DATA, "data.targets.att_seam_px": px, "seed": s}
         for px, s in itertools.product(SEAM_PX, SEEDS)
     ]

@@ -10,13 +10,16 @@ detail but makes the stride-8 grid 1.4x finer on the objects. Training keeps its
 (``data.train_crop``), so 80 % of the steps cost the same, and the whole-frame tail and
 evaluation cost ~2x. Rows run one after another (the input shape differs); the seeds of a row
 train together in one vmapped program, each on its own data order.
+
+Every row trains and is scored on the labels of its README table, ``jgrasp-synth-2``
+(``experiments.sweeps.SYNTH2_DATA``: its own data folder, made on first use).
 """
 
 from __future__ import annotations
 
 import itertools
 
-from experiments.sweeps import QUICKSTART_1000_STEPS
+from experiments.sweeps import QUICKSTART_1000_STEPS, SYNTH2_DATA
 
 SIZES = (320, 448)
 SEEDS = (0, 1, 2)
@@ -24,6 +27,6 @@ SEEDS = (0, 1, 2)
 
 def get_sweep():
     return "quickstart", [
-        {**QUICKSTART_1000_STEPS, "data.image_size": size, "seed": s}
+        {**QUICKSTART_1000_STEPS, **SYNTH2_DATA, "data.image_size": size, "seed": s}
         for size, s in itertools.product(SIZES, SEEDS)
     ]

@@ -13,11 +13,14 @@ since ``make sweep SWEEP=quickstart_budget``. Loss options do not change shapes,
 not replica fields, so the rows run one after another; the seeds of a row train together in
 one vmapped program, each on its own data order. Since this sweep the two options are the
 quickstart's default, so the first row spells out the Eq. 13 loss it compared them with.
+
+Every row trains and is scored on the labels of its README table, ``jgrasp-synth-3``
+(``experiments.sweeps.SYNTH3_DATA``: its own data folder, made on first use).
 """
 
 from __future__ import annotations
 
-from experiments.sweeps import QUICKSTART_EQ13_LOSS
+from experiments.sweeps import QUICKSTART_EQ13_LOSS, SYNTH3_DATA
 
 SEEDS = (0, 1, 2)
 ROWS = (
@@ -27,4 +30,4 @@ ROWS = (
 
 
 def get_sweep():
-    return "quickstart", [{**row, "seed": s} for row in ROWS for s in SEEDS]
+    return "quickstart", [{**SYNTH3_DATA, **row, "seed": s} for row in ROWS for s in SEEDS]

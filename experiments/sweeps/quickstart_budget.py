@@ -14,11 +14,14 @@ about the old 8 min 23 s; the seeds of a row train together in one vmapped progr
 own data order, so a row's wall time here is not a single run's: README § Results has the single
 run's, measured with ``make train EXP=quickstart``. The rows keep the loss of then (Eq. 13 alone,
 ``QUICKSTART_EQ13_LOSS``; the ProbIoU terms are the quickstart's default since ``iou_terms``).
+
+Every row trains and is scored on the labels of its README table, ``jgrasp-synth-3``
+(``experiments.sweeps.SYNTH3_DATA``: its own data folder, made on first use).
 """
 
 from __future__ import annotations
 
-from experiments.sweeps import QUICKSTART_EQ13_LOSS
+from experiments.sweeps import QUICKSTART_EQ13_LOSS, SYNTH3_DATA
 
 SEEDS = (0, 1, 2)
 ROWS = (
@@ -29,4 +32,6 @@ ROWS = (
 
 
 def get_sweep():
-    return "quickstart", [{**QUICKSTART_EQ13_LOSS, **row, "seed": s} for row in ROWS for s in SEEDS]
+    return "quickstart", [
+        {**QUICKSTART_EQ13_LOSS, **SYNTH3_DATA, **row, "seed": s} for row in ROWS for s in SEEDS
+    ]

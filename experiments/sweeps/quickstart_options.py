@@ -11,9 +11,14 @@ and a larger step may pay); Eq. 12 with per-location rotation weights (``model.r
 least as well as ``"global"``. The first two rows differ only in the learning rate, a replica
 field, so their six replicas train together in one vmapped program (each seed on its own data
 order); the third changes the parameters and trains after them.
+
+Every row trains and is scored on the labels of its README table, ``jgrasp-synth-3``
+(``experiments.sweeps.SYNTH3_DATA``: its own data folder, made on first use).
 """
 
 from __future__ import annotations
+
+from experiments.sweeps import SYNTH3_DATA
 
 SEEDS = (0, 1, 2)
 ROWS = (
@@ -24,4 +29,4 @@ ROWS = (
 
 
 def get_sweep():
-    return "quickstart", [{**row, "seed": s} for row in ROWS for s in SEEDS]
+    return "quickstart", [{**SYNTH3_DATA, **row, "seed": s} for row in ROWS for s in SEEDS]
