@@ -179,15 +179,24 @@ def test_native_kernels_train_reproducibly_through_a_kill_and_resume(
     )
 
 
-def _subprocess_env(cache_dir: str) -> dict[str, str]:
-    """The environment of a run in a child process: CPU, the tests' compilation cache."""
-    return {
+def _start_run(script: str, cache_dir: str, stderr) -> subprocess.Popen:
+    """Runs ``script`` in a child Python in a process group of its own (its pid is the group's,
+    so a signal to the group reaches its grain workers): CPU, the tests' compilation cache."""
+    env = {
         **os.environ,
         "JAX_COMPILATION_CACHE_DIR": cache_dir,
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
         "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
         "JAX_PLATFORMS": "cpu",
     }
+    return subprocess.Popen(
+        [sys.executable, "-c", script],
+        cwd=ROOT,
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=stderr,
+    )
 
 
 def test_sigterm_unwinds_the_run_and_its_grain_worker_exits(data_root, cache_dir, scratch):
@@ -209,17 +218,9 @@ def test_sigterm_unwinds_the_run_and_its_grain_worker_exits(data_root, cache_dir
         "config.train.steps = 1000\n"
         "loop.train(config)"
     )
-    env = _subprocess_env(cache_dir)
     # stderr to a file, not a pipe: an orphaned worker would hold a pipe open
     log = open(os.path.join(scratch, "terminated.log"), "w+b")  # noqa: SIM115
-    proc = subprocess.Popen(
-        [sys.executable, "-c", script],
-        cwd=ROOT,
-        env=env,
-        start_new_session=True,
-        stdout=subprocess.DEVNULL,
-        stderr=log,
-    )
+    proc = _start_run(script, cache_dir, stderr=log)
 
     def group() -> list[int]:
         pids = []
@@ -265,17 +266,9 @@ def _kill_at_step_4_and_resume(
         "checkpoint.save = killing_save\n"
         f"loop.train(tiny_config({data_root!r}, {workdir!r}, {num_workers}, {kernels!r}))"
     )
-    env = _subprocess_env(cache_dir)
     # Own process group: the kill takes the run's grain worker processes with it (orphaned
     # workers of a SIGKILLed parent do not exit by themselves).
-    proc = subprocess.Popen(
-        [sys.executable, "-c", script],
-        cwd=ROOT,
-        env=env,
-        start_new_session=True,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
+    proc = _start_run(script, cache_dir, stderr=subprocess.PIPE)
     try:
         _, stderr = proc.communicate(timeout=600)
     except subprocess.TimeoutExpired:
