@@ -39,6 +39,9 @@ key            shape, dtype   meaning
 ``box``        [P, 4] f32     offset_x, offset_y (cells), log(w/s), log(h/s)
                               (:func:`jgrasp.core.grid.encode_centres`, ``encode_sizes``)
 ``angle``      [P, 2] f32     (sin 2θ, cos 2θ) of the assigned grasp (``grid.encode_angles``)
+``objc``       [P, 2] f32     offset (cells) from the assigned grasp's centre to its object's
+                              centre, the mean centre of that object's grasps
+                              (``grid.encode_object_centres``); 0 where none
 ``weight``     [P] float32    positive weight (visibility) where a grasp is assigned, else 0:
                               the mask of the box, angle and class terms
 ``att``        [P] float32    attention target: the visibility-weighted visible
@@ -56,6 +59,7 @@ static ``G`` (grasps whose centre is inside the image, in claim-priority order, 
 ``gt_box``     [G, 5] f32     (cx, cy, w, h, θ) in input pixels, radians
 ``gt_cls``     [G] int32      class id
 ``gt_weight``  [G] float32    visibility floored at ``min_weight`` (rule 5); 0 = padding
+``gt_objc``    [G, 2] f32     its object's centre (the mean of its grasps' centres), input pixels
 =============  =============  ===============================================
 """
 
@@ -90,7 +94,8 @@ def encode_targets(
       grasp_weight: ``[N]`` visibility of each grasp's object (Eq. 2).
       attention_map: ``[size, size]`` float32 in [0, 1] (visible objects × visibility).
       size: input side in pixels.
-      grasp_object: ``[N]`` int object of each grasp; needed when ``grasps_per_object > 0``.
+      grasp_object: ``[N]`` int object of each grasp; needed when ``grasps_per_object > 0``;
+        ``None``: each grasp is its own object (object centre = grasp centre).
       grasps_per_object: objectness positives per object (rule 3); 0 = every grasp.
       max_gt: padded ground-truth slots ``G`` added as ``gt_*`` keys; 0 = none (the default).
 
@@ -104,6 +109,7 @@ def encode_targets(
     angle = np.zeros((p, 2), np.float32)
     angle[:, 1] = 1.0
     weight = np.zeros(p, np.float32)
+    objc = np.zeros((p, 2), np.float32)
     shapes = grid.level_shapes(size, strides)
     offsets = np.cumsum([0] + [h * w for h, w in shapes])
 
@@ -113,6 +119,7 @@ def encode_targets(
     key = np.lexsort((np.arange(len(g)), g[:, 2] * g[:, 3], -np.asarray(grasp_quality, np.float64)))
     key = key[inside[key]]
     objectness = np.ones(len(g), np.float32)
+    object_centre = _object_centres(g[:, :2], grasp_object)
     if grasps_per_object > 0:
         if grasp_object is None:
             raise ValueError("grasps_per_object > 0 needs grasp_object (the object of each grasp)")
@@ -154,6 +161,7 @@ def encode_targets(
                 grid.encode_sizes(h, s),
             )
             angle[k] = grid.encode_angles(th)
+            objc[k] = grid.encode_object_centres(object_centre[i], g[i, :2], s)
             weight[k] = max(float(grasp_weight[i]), min_weight)
 
     att = np.concatenate(
@@ -169,6 +177,7 @@ def encode_targets(
         "cls": cls,
         "box": box,
         "angle": angle,
+        "objc": objc,
         "weight": weight,
         "att": att.astype(np.float32),
     }
@@ -177,12 +186,25 @@ def encode_targets(
         out["gt_box"] = np.zeros((max_gt, 5), np.float32)
         out["gt_cls"] = np.zeros(max_gt, np.int32)
         out["gt_weight"] = np.zeros(max_gt, np.float32)
+        out["gt_objc"] = np.zeros((max_gt, 2), np.float32)
+        out["gt_objc"][: len(keep)] = object_centre[keep]
         out["gt_box"][: len(keep)] = g[keep]
         out["gt_cls"][: len(keep)] = np.asarray(grasp_class, np.int64)[keep]
         out["gt_weight"][: len(keep)] = np.maximum(
             np.asarray(grasp_weight, np.float32)[keep], min_weight
         )
     return out
+
+
+def _object_centres(centres: np.ndarray, grasp_object: np.ndarray | None) -> np.ndarray:
+    """``[N, 2]``: for each grasp the mean centre of its object's grasps (``centres [N, 2]``)."""
+    if grasp_object is None or len(centres) == 0:
+        return centres.copy()
+    owner = np.asarray(grasp_object, np.int64).reshape(-1)
+    _, group = np.unique(owner, return_inverse=True)
+    count = np.bincount(group)[:, None]
+    sums = np.stack([np.bincount(group, weights=centres[:, d]) for d in range(2)], -1)
+    return (sums / count)[group]
 
 
 def attention_target(

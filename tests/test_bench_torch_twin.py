@@ -7,8 +7,9 @@ config (64 px, width 0.125) with every paper module on keeps it in seconds.
 Tolerances, float32: both sides sum convolutions and GroupNorm statistics in other orders (flax's
 GroupNorm also takes the variance as E[x²] − E[x]²), through ~60 layers, so elements differ by a
 few float32 roundings of the tensor's scale. Measured at this size: forward outputs ≤ 1e-5 of
-their largest value, gradients ≤ 1e-4, loss terms ≤ 1e-6 relative. The bounds sit ~10x above
-(``FORWARD_TOL`` 1e-4, ``GRAD_TOL`` 1e-3, ``LOSS_RTOL`` 1e-5), and a real mismatch, a
+their largest value, gradients ≤ 1e-4, loss terms ≤ 1e-6 relative but the angle term's (1 − cos of
+small angles) 1.5e-5. The bounds sit 2-10x above
+(``FORWARD_TOL`` 1e-4, ``GRAD_TOL`` 1e-3, ``LOSS_RTOL`` 3e-5), and a real mismatch, a
 transposed kernel for one, is off by O(1) (``test_a_transposed_kernel_is_caught``).
 """
 
@@ -40,12 +41,13 @@ from jgrasp.train.loop import TrainProgram, num_train_steps  # noqa: E402
 SIZE = 64
 FORWARD_TOL = 1e-4  # max |ours − twin| / max |ours|, head outputs and attention maps
 GRAD_TOL = 1e-3  # the same, per parameter's gradient
-LOSS_RTOL = 1e-5
+LOSS_RTOL = 3e-5  # float32 sums over B·P locations; 1 − cos of small angles loses digits
 
 
 def tiny_config(**model_overrides):
     config = bench_train.bench_config("n", SIZE, 2, 10, fast_compile=True)
     config.model.width_multiple = 0.125  # widths 8 ... 128, neck 32, 40, 56
+    config.loss.object_centre_weight = 0.3  # off by default: on here so the twin's term is checked
     for name, value in model_overrides.items():
         config.model[name] = value
     assert all(config.model[name] for name in model_config.PAPER_MODULES)
@@ -116,7 +118,7 @@ def case():
 def test_head_outputs_and_attention_maps_match(case):
     raw, aux, _, _ = case["ours"]
     t_raw, t_aux, _, _ = case["twin"]
-    assert t_raw.shape == (2, 64 + 16 + 4, 5 + 7) and t_raw.dtype == torch.float32
+    assert t_raw.shape == (2, 64 + 16 + 4, 5 + 9) and t_raw.dtype == torch.float32
     assert scaled_error(raw, t_raw) < FORWARD_TOL
     for name in ("attention", "attention_logits"):
         assert scaled_error(aux[name], t_aux[name]) < FORWARD_TOL, name
@@ -127,6 +129,7 @@ def test_loss_terms_match(case):
     _, _, t_terms, _ = case["twin"]
     assert set(t_terms) == set(terms)
     assert float(terms["num_pos"]) > 0 and float(terms["att"]) > 0  # every term is exercised
+    assert float(terms["object"]) > 0 and case["config"].loss.object_centre_weight > 0
     for name, value in terms.items():
         np.testing.assert_allclose(
             float(t_terms[name]), float(value), rtol=LOSS_RTOL, atol=1e-7, err_msg=name

@@ -17,8 +17,9 @@ def _sigmoid(x):
     return 1.0 / (1.0 + math.exp(-x))
 
 
-def _raw_for(grasp, cell, stride, cls=1):
-    """The raw head vector ``[C + 7]`` that encodes ``grasp`` (px, rad) at ``cell`` of a level."""
+def _raw_for(grasp, cell, stride, cls=1, object_centre=(40.0, 12.0)):
+    """The raw head vector ``[C + 9]`` that encodes ``grasp`` (px, rad) at ``cell`` of a level,
+    on an object centred at ``object_centre`` (px)."""
     cx, cy, w, h, theta = grasp
     offset = grid.encode_centres(np.array([cx, cy]), np.asarray(cell, np.float64), stride)
     raw = np.full(grid.num_channels(C), np.nan)
@@ -28,6 +29,9 @@ def _raw_for(grasp, cell, stride, cls=1):
     raw[s["offset"]] = grid.encode_offsets(offset)
     raw[s["log_size"]] = grid.encode_sizes(np.array([w, h]), stride)
     raw[s["angle"]] = 0.7 * grid.encode_angles(theta)  # only the direction counts
+    raw[s["object"]] = grid.encode_object_centres(
+        np.asarray(object_centre), np.array([cx, cy]), stride
+    )
     return raw
 
 
@@ -36,7 +40,8 @@ def _decode(raw, cell, stride):
     centre = grid.decode_centres(grid.decode_offsets(parts["offset"]), cell, stride)
     size = grid.decode_sizes(parts["log_size"], stride)
     theta = grid.decode_angles(parts["angle"])
-    return centre, size, theta, grid.class_scores(parts["cls"], parts["obj"])
+    object_centre = grid.decode_object_centres(centre, parts["object"], stride)
+    return centre, size, theta, grid.class_scores(parts["cls"], parts["obj"]), object_centre
 
 
 @pytest.mark.parametrize(
@@ -53,8 +58,9 @@ def test_encode_then_decode_gives_the_grasp_back(grasp, cell, stride):
     low, high = _sigmoid(2.0) * _sigmoid(-4.0), _sigmoid(2.0) * _sigmoid(4.0)
     for backend in (np.asarray, jnp.asarray):  # float64 numpy, float32 jax
         cell_xy = backend(np.asarray(cell, np.float32))
-        centre, size, theta, scores = _decode(backend(raw), cell_xy, stride)
+        centre, size, theta, scores, object_centre = _decode(backend(raw), cell_xy, stride)
         np.testing.assert_allclose(centre, grasp[:2], rtol=1e-5)
+        np.testing.assert_allclose(object_centre, [40.0, 12.0], rtol=1e-5)
         np.testing.assert_allclose(size, grasp[2:4], rtol=1e-5)
         assert geometry.angle_difference(float(theta), grasp[4]) < 1e-5
         np.testing.assert_allclose(scores, [low, high, low], rtol=1e-5)
@@ -79,7 +85,7 @@ def test_jitted_batched_decoding_matches_numpy():
     expected = _decode(raw, cell, stride)
     got = jax.jit(lambda r: _decode(r, jnp.asarray(cell), jnp.asarray(stride)))(jnp.asarray(raw))
     p = len(cell)
-    assert [g.shape for g in got] == [(2, p, 2), (2, p, 2), (2, p), (2, p, C)]
+    assert [g.shape for g in got] == [(2, p, 2), (2, p, 2), (2, p), (2, p, C), (2, p, 2)]
     for g, e in zip(got, expected, strict=True):
         np.testing.assert_allclose(np.asarray(g), e, rtol=2e-5, atol=2e-5)
 
@@ -91,12 +97,13 @@ def test_split_head_reads_the_layout_the_head_initialises():
     np.testing.assert_allclose(grid.decode_sizes(parts["log_size"]), [4.0, 4.0], rtol=1e-6)
     np.testing.assert_array_equal(parts["offset"], 0.0)  # the cell centre
     np.testing.assert_allclose(grid.decode_offsets(parts["offset"]), 0.5)
+    np.testing.assert_array_equal(parts["object"], 0.0)  # object centre = grasp centre
     assert parts["cls"].shape == (C,) and parts["angle"].shape == (2,)
 
 
 def test_split_head_rejects_too_few_channels():
-    with pytest.raises(ValueError, match="7 channels, expected C"):
-        grid.split_head(np.zeros((4, 7)))
+    with pytest.raises(ValueError, match="9 channels, expected C"):
+        grid.split_head(np.zeros((4, 9)))
 
 
 def test_decode_sizes_clips_before_exp():

@@ -24,6 +24,7 @@ def raw_from_targets(t, num_classes=C, confident=12.0):
     raw[:, num_classes + 5 : num_classes + 7] = (
         3.0 * t["angle"]
     )  # any positive scale: only the direction counts
+    raw[:, num_classes + 7 : num_classes + 9] = t.get("objc", 0.0)
     return raw
 
 
@@ -36,10 +37,21 @@ def raw_from_targets(t, num_classes=C, confident=12.0):
     ],
 )
 def test_decode_inverts_encode(grasp, cls):
-    g = np.array([grasp], np.float32)
+    # The grasp and a second one of the same object 12 px to the right (12 px further in x may
+    # leave the image: its centre still counts in the object's).
+    g = np.array([grasp, np.add(grasp, (12.0, 0, 0, 0, 0))], np.float32)
     t = targets.encode_targets(
-        g, np.array([cls]), np.ones(1), np.ones(1), np.zeros((SIZE, SIZE), np.float32), SIZE
+        g[:1], np.array([cls]), np.ones(1), np.ones(1), np.zeros((SIZE, SIZE), np.float32), SIZE
     )
+    t["objc"] = targets.encode_targets(
+        g,
+        np.array([cls, cls]),
+        np.array([1.0, 0.0]),  # the first grasp wins every cell both claim
+        np.ones(2),
+        np.zeros((SIZE, SIZE), np.float32),
+        SIZE,
+        grasp_object=np.array([0, 0]),
+    )["objc"] * (t["obj"][:, None] > 0)
     positives = int(t["obj"].sum())
     assert positives >= 1
     raw = raw_from_targets(t)[None]
@@ -51,6 +63,10 @@ def test_decode_inverts_encode(grasp, cls):
         assert geometry.angle_difference(row[4], g[0, 4]) < 1e-4
     assert (np.asarray(out["cls"][0]) == cls).all()
     assert (np.asarray(out["score"][0]) > 0.99).all()
+    # ... and names its object's centre, the mean of the two grasps' centres.
+    np.testing.assert_allclose(
+        np.asarray(out["object_centre"][0]), [[grasp[0] + 6.0, grasp[1]]] * positives, atol=1e-3
+    )
 
 
 def test_decode_per_class_and_sorting():
@@ -174,3 +190,47 @@ def test_postprocess_votes_only_when_asked():
     voted = run.postprocess(g, cls, score, cfg)
     np.testing.assert_allclose(voted["grasps"], nms.vote_boxes([0], g, score, 0.5, cls))
     assert voted["grasps"][0, 0] > 30.0 and voted["score"][0] == np.float32(0.9)
+
+
+def test_group_objects_keeps_one_grasp_per_predicted_object_by_hand():
+    # Three grasps along one shaft (object centre predicted near (40, 30)), a grasp on a parallel
+    # shaft 18 px beside it (opening 30 px, centre (40, 48)), one of another class on the first.
+    g = np.array(
+        [
+            [40.0, 30.0, 30.0, 10.0, 1.5708],
+            [25.0, 30.0, 30.0, 10.0, 1.5708],
+            [55.0, 30.0, 30.0, 10.0, 1.5708],
+            [40.0, 48.0, 30.0, 10.0, 1.5708],
+            [40.0, 30.0, 30.0, 10.0, 1.5708],
+        ]
+    )
+    centres = np.array([[40.0, 30.0], [41.0, 31.0], [38.2, 29.0], [40.0, 48.0], [40.0, 30.0]])
+    classes = np.array([0, 0, 0, 0, 1])
+    kept = np.array([1, 0, 3, 2, 4])  # by descending score: the end grasp 1 scores best
+    # radius 0.5 x 30 px = 15 px: grasps 0 (1.4 px from 1) and 2 (3.4 px) join grasp 1's object;
+    # grasp 3 is 17 px away: another object; grasp 4 has another class.
+    np.testing.assert_array_equal(nms.group_objects(kept, g, centres, 0.5, classes), [1, 3, 4])
+    # Class-agnostic: grasp 4 joins grasp 1's object too.
+    np.testing.assert_array_equal(nms.group_objects(kept, g, centres, 0.5), [1, 3])
+    # radius 0.1 (3 px): grasp 0 joins grasp 1's object; grasp 2 is 3.4 px from grasp 1's centre
+    # and stays, though it is 2.1 px from grasp 0's: a dropped detection claims nothing.
+    np.testing.assert_array_equal(nms.group_objects(kept, g, centres, 0.1, classes), [1, 3, 2, 4])
+    np.testing.assert_array_equal(nms.group_objects(kept, g, centres, 0.0), kept)  # off
+
+
+def test_postprocess_groups_objects_only_when_asked():
+    from jgrasp.eval import config as eval_config
+    from jgrasp.eval import run
+
+    # Two grasps at either end of one shaft (no overlap: NMS keeps both), one object centre.
+    g = np.array([[20.0, 30.0, 30.0, 10.0, 1.5708], [44.0, 30.0, 30.0, 10.0, 1.5708]], np.float32)
+    cls, score = np.zeros(2, np.int64), np.array([0.6, 0.9], np.float32)
+    centres = np.array([[32.0, 30.0], [33.0, 30.0]], np.float32)
+    cfg = eval_config.default()
+    assert cfg.group_radius == 0.0
+    np.testing.assert_allclose(run.postprocess(g, cls, score, cfg)["score"], [0.9, 0.6], rtol=1e-6)
+    cfg.group_radius = 0.5
+    grouped = run.postprocess(g, cls, score, cfg, centres)
+    np.testing.assert_array_equal(grouped["grasps"], g[1:])
+    with pytest.raises(ValueError, match="object centres"):
+        run.postprocess(g, cls, score, cfg)

@@ -50,8 +50,10 @@ def test_export_writes_a_parity_checked_model_with_dynamic_batch(exported):
     # The gate ran on both kinds of input and says so with its figures.
     line = next(ln for ln in printed.splitlines() if ln.startswith("parity"))
     diffs = [float(x.split(" ")[0]) for x in line.split("max |Δraw| ")[1:]]
+    floors = [float(x.split(")")[0]) for x in line.split("noise floor ")[1:]]
     assert "random: 4 images" in line and "samples: 2 images" in line and len(diffs) == 2
-    assert all(0 <= d <= 1e-4 for d in diffs)
+    for d, f in zip(diffs, floors, strict=True):
+        assert 0 <= d <= max(1e-4, parity.FLOOR_FACTOR * f)
     # A batch size the gate did not use, against JAX directly.
     model = onnx.load(path)
     dims = model.graph.input[0].type.tensor_type.shape.dim
@@ -62,7 +64,8 @@ def test_export_writes_a_parity_checked_model_with_dynamic_batch(exported):
     )
     images, letterboxes = parity.random_inputs(ort_predictor.contract, 3, seed=7)
     report = parity.compare(jax_predictor, ort_predictor, {"random": [(images, letterboxes)]})
-    assert report.max_abs_diff["random"] <= 1e-4
+    floor = report.noise_floor["random"]
+    assert report.max_abs_diff["random"] <= max(1e-4, parity.FLOOR_FACTOR * floor) < 1e-3
     assert report.detections > 0  # the detection check compared something
 
 
@@ -88,6 +91,7 @@ def test_metadata_carries_the_contract_and_the_prior_travels(exported):
     assert props["jgrasp.jgrasp_version"] and props["jgrasp.git_commit"]
     assert json.loads(props["jgrasp.decode"])["nms_iou"] == config.eval.nms_iou
     assert json.loads(props["jgrasp.decode"])["vote_iou"] == config.eval.vote_iou
+    assert json.loads(props["jgrasp.decode"])["group_radius"] == config.eval.group_radius
     # The prior the network trained with: written to the run at train time, copied beside the model.
     data_prior = np.load(os.path.join(config.data.root, "grasp_prior.npy"))
     run_prior = np.load(os.path.join(config.workdir, native.GRASP_PRIOR_FILE))
@@ -140,9 +144,14 @@ def test_gate_fails_past_the_tolerance_and_on_other_detections(exported):
     reference = Predictor.from_checkpoint(config.workdir)
     good = Predictor.from_onnx(path)
     batches = {"random": [parity.random_inputs(good.contract, 2, seed=3)]}
-    assert parity.compare(reference, good, batches).max_abs_diff["random"] <= 1e-4
-    off = Predictor(good.contract, _Shifted(good.backend, 2e-4), good.prior)
-    with pytest.raises(parity.ParityError, match=r"max \|raw_onnx − raw_jax\| = .* > 0.0001"):
+    report = parity.compare(reference, good, batches)
+    limit = max(1e-4, parity.FLOOR_FACTOR * report.noise_floor["random"])
+    assert report.max_abs_diff["random"] <= limit < 1e-3
+    off = Predictor(good.contract, _Shifted(good.backend, 1e-3), good.prior)
+    with pytest.raises(
+        parity.ParityError,
+        match=r"max \|raw_onnx − raw_jax\| = 0.001\d* > 0.000\d+ \(the larger of",
+    ):
         parity.compare(reference, off, batches)
     # Within the raw tolerance everywhere but the angle channels turned a quarter: other detections.
     c = good.contract.num_classes

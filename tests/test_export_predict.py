@@ -20,7 +20,7 @@ import tifffile
 
 from data_pipeline.sample import SampleError
 from jgrasp.export import contract as contract_lib
-from jgrasp.export import inputs, onnx_export, predict, trained
+from jgrasp.export import inputs, onnx_export, parity, predict, trained
 from jgrasp.export.predictor import Predictor
 from tests.helpers import export_standin, train_data
 
@@ -129,8 +129,10 @@ def test_batch_equals_one_by_one(run, images):
     batch = predictor.predict_batch([o.rgb for o in obs], [o.depth for o in obs])
     for o, d in zip(obs, batch, strict=True):
         single = predictor.predict(o.rgb, o.depth)
-        np.testing.assert_allclose(d.grasps, single.grasps, rtol=1e-4, atol=1e-3)
-        np.testing.assert_array_equal(d.cls, single.cls)
+        assert len(single) > 0
+        # The export gate's definition of the same detections (batched float32 sums round
+        # differently: measured up to 2e-3 px on these images).
+        assert parity.same_detections(d, single) is None
 
 
 def test_dataset_split(run, tmp_path):
@@ -224,6 +226,22 @@ def test_onnx_of_another_input_size(run, tmp_path):
         match=r"graph input images is \['B', 64, 64, 6\].*\[B, 96, 96, 6\]",
     ):
         Predictor.from_onnx(str(tmp_path / "lying.onnx"))
+
+
+def test_onnx_of_the_head_before_object_centres_is_refused(run, tmp_path):
+    # Contract version 1 files output C + 7 channels; decoding them as C + 9 would read two class
+    # logits as object-centre offsets.
+    _, path = run
+    model = onnx.load(path)
+    for p in model.metadata_props:
+        if p.key == "jgrasp.contract_version":
+            assert p.value == str(contract_lib.CONTRACT_VERSION) == "2"
+            p.value = "1"
+    onnx.save(model, str(tmp_path / "old.onnx"))
+    with pytest.raises(
+        contract_lib.ContractError, match=r"old\.onnx: contract version 1, this jgrasp reads 2"
+    ):
+        Predictor.from_onnx(str(tmp_path / "old.onnx"))
 
 
 def test_missing_checkpoint_or_model(run, tmp_path):

@@ -367,11 +367,12 @@ def test_head_layout_and_bias_prior():
     m = head.GraspHead(num_classes=5, obj_prior=0.01, log_size_init=np.log(4.0))
     params = m.init(KEY, x)
     out = m.apply(params, x)
-    assert out.shape == (2, 16, 12) and out.dtype == jnp.float32
+    assert out.shape == (2, 16, 14) and out.dtype == jnp.float32
     bias = np.asarray(params["params"]["pred"]["bias"])
     assert _sigmoid(bias[5]) == pytest.approx(0.01, rel=1e-5)
     np.testing.assert_allclose(bias[8:10], np.log(4.0), rtol=1e-6)
     np.testing.assert_allclose(bias[6:8], 0.0)
+    np.testing.assert_allclose(bias[10:14], 0.0)  # angle vector, object-centre offsets
     # Flattening is row-major: location y*W + x holds cell (x, y).
     xs = np.asarray(x)
     kernel = np.asarray(params["params"]["pred"]["kernel"])[0, 0]

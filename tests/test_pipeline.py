@@ -77,6 +77,7 @@ def test_batch_layout_matches_the_contract(samples, channels, c):
         "cls": ((BATCH, p), np.int32),
         "box": ((BATCH, p, 4), np.float32),
         "angle": ((BATCH, p, 2), np.float32),
+        "objc": ((BATCH, p, 2), np.float32),
         "weight": ((BATCH, p), np.float32),
         "att": ((BATCH, p), np.float32),
     }

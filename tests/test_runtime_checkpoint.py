@@ -12,6 +12,7 @@ import ml_collections
 import numpy as np
 import pytest
 
+from jgrasp.core import grid
 from jgrasp.runtime import checkpoint
 from jgrasp.train import config as train_config
 from jgrasp.train import state as st
@@ -137,8 +138,8 @@ class _RenamedDetector(nn.Module):
     @nn.compact
     def __call__(self, images):
         x = nn.gelu(nn.Conv(4, (3, 3), strides=(2, 2), name="renamed")(images))
-        x = nn.Conv(ts.NUM_CLASSES + 7, (3, 3), strides=(4, 4))(x)
-        raw = x.reshape(x.shape[0], -1, ts.NUM_CLASSES + 7)
+        x = nn.Conv(grid.num_channels(ts.NUM_CLASSES), (3, 3), strides=(4, 4))(x)
+        raw = x.reshape(x.shape[0], -1, grid.num_channels(ts.NUM_CLASSES))
         return raw, {"attention": jax.nn.sigmoid(raw[..., 0])}
 
 

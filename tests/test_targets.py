@@ -34,6 +34,7 @@ def test_shapes_match_the_grid():
         "cls": (p,),
         "box": (p, 4),
         "angle": (p, 2),
+        "objc": (p, 2),
         "weight": (p,),
         "att": (p,),
     }
@@ -113,8 +114,14 @@ def test_grasps_per_object_keeps_objectness_on_each_objects_best_grasps():
     np.testing.assert_array_equal(np.flatnonzero(best["obj"]), cells[1] + cells[4])
     # The other grasps keep geometry, class and weight: they only stop being objectness positives.
     np.testing.assert_array_equal(np.flatnonzero(best["weight"]), all_cells)
-    for key in ("cls", "box", "angle", "weight"):
+    for key in ("cls", "box", "angle", "objc", "weight"):
         np.testing.assert_array_equal(best[key], every[key], err_msg=key)
+    # Object centres: object 0's grasps are centred at (28, 4) + (0, 0) on average, object 1's
+    # at (49, 42), grasp 3 (outside the image) included; stride 8.
+    np.testing.assert_allclose(every["objc"][cells[0]], [[3.0, 0.0]] * 3, atol=1e-6)
+    np.testing.assert_allclose(every["objc"][cells[1]], [[0.0, 0.0]] * 3, atol=1e-6)
+    np.testing.assert_allclose(every["objc"][cells[2]], [[-3.0, 0.0]] * 3, atol=1e-6)
+    np.testing.assert_allclose(every["objc"][cells[4]], [[21 / 8, -2 / 8]] * 3, atol=1e-6)
     two = _encode(g, quality=quality, classes=classes, grasp_object=owner, grasps_per_object=2)
     np.testing.assert_array_equal(
         np.flatnonzero(two["obj"]), sorted(cells[1] + cells[2] + cells[4])
@@ -158,7 +165,7 @@ def test_max_gt_pads_the_ground_truth_in_claim_order_and_leaves_the_grid_targets
     kw = dict(quality=[0.5, 1.0, 1.0, 0.5], weight=[0.9, 0.1, 0.8, 0.6], classes=[1, 2, 3, 4])
     plain = _encode(grasps, **kw)
     t = _encode(grasps, max_gt=5, **kw)
-    assert set(t) == set(plain) | {"gt_box", "gt_cls", "gt_weight"}
+    assert set(t) == set(plain) | {"gt_box", "gt_cls", "gt_weight", "gt_objc"}
     for k in plain:
         np.testing.assert_array_equal(t[k], plain[k])
     # Claim order: quality 1.0 first (grasp 1), then quality 0.5 by area
@@ -167,6 +174,9 @@ def test_max_gt_pads_the_ground_truth_in_claim_order_and_leaves_the_grid_targets
     np.testing.assert_allclose(t["gt_box"][:3], np.asarray(grasps, np.float32)[[1, 3, 0]])
     np.testing.assert_allclose(t["gt_weight"], [0.25, 0.6, 0.9, 0.0, 0.0])  # floored at min_weight
     assert t["gt_box"].shape == (5, 5) and t["gt_box"].dtype == np.float32
+    # Without grasp_object every grasp is its own object: its object centre is its centre.
+    np.testing.assert_allclose(t["gt_objc"][:3], np.asarray(grasps, np.float32)[[1, 3, 0], :2])
+    np.testing.assert_array_equal(t["gt_objc"][3:], 0.0)
     short = _encode(grasps, max_gt=2, **kw)
     np.testing.assert_array_equal(short["gt_cls"], [2, 4])
     empty = _encode(np.zeros((0, 5)), max_gt=3)

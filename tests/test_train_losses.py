@@ -26,7 +26,7 @@ def total_loss(raw, aux, targets, cfg):
     return _jitted_loss(raw, aux, targets, ml_collections.FrozenConfigDict(cfg))
 
 
-def _targets(grasps, classes, visibility, att_value=0.3, max_gt=0):
+def _targets(grasps, classes, visibility, att_value=0.3, max_gt=0, grasp_object=None):
     att = np.zeros((SIZE, SIZE), np.float32)
     att[10:40, 12:50] = att_value
     return targets_lib.encode_targets(
@@ -36,6 +36,7 @@ def _targets(grasps, classes, visibility, att_value=0.3, max_gt=0):
         np.asarray(visibility, np.float32),
         att,
         SIZE,
+        grasp_object=grasp_object,
         max_gt=max_gt,
     )
 
@@ -59,7 +60,8 @@ def raw_from_targets(t, confident=30.0):
     box = np.asarray(t["box"])
     raw[..., NUM_CLASSES + 1 : NUM_CLASSES + 3] = _logit((box[..., :2] + 0.5) / 2.0)
     raw[..., NUM_CLASSES + 3 : NUM_CLASSES + 5] = box[..., 2:]
-    raw[..., NUM_CLASSES + 5 :] = 2.5 * np.asarray(t["angle"])  # the loss normalises the vector
+    raw[..., NUM_CLASSES + 5 : NUM_CLASSES + 7] = 2.5 * np.asarray(t["angle"])  # normalised
+    raw[..., NUM_CLASSES + 7 :] = np.asarray(t["objc"])
     att = np.clip(np.asarray(t["att"]), 1e-6, 1 - 1e-6)
     aux = {"attention": jnp.asarray(att), "attention_logits": jnp.asarray(_logit(att))}
     return jnp.asarray(raw), aux
@@ -107,7 +109,7 @@ def test_minimal_at_targets(batch, cfg):
     # The centre and angle gradients vanish at the targets (the L1 size term has a kink there).
     grads = jax.grad(lambda r: total_loss(r, aux, batch, cfg)[0])(raw)
     assert float(jnp.max(jnp.abs(grads[..., NUM_CLASSES + 1 : NUM_CLASSES + 3]))) < 1e-5
-    assert float(jnp.max(jnp.abs(grads[..., NUM_CLASSES + 5 :]))) < 1e-5
+    assert float(jnp.max(jnp.abs(grads[..., NUM_CLASSES + 5 : NUM_CLASSES + 7]))) < 1e-5
     # Moving any group of channels at positives increases the loss.
     pos = np.asarray(batch["obj"]) > 0
     raw_np = np.asarray(raw)
@@ -348,7 +350,10 @@ def test_probiou_objectness_target_is_the_detached_probiou(cfg):
         x = (box[0] + 0.3 + 0.5) / 2.0
         raw[0, k, NUM_CLASSES + 1] = np.log(x) - np.log1p(-x)
         raw[0, k, NUM_CLASSES + 3] = box[2] + np.log(1.4)
-        raw[0, k, NUM_CLASSES + 5 :] = [np.sin(2 * (grasp[4] + 0.2)), np.cos(2 * (grasp[4] + 0.2))]
+        raw[0, k, NUM_CLASSES + 5 : NUM_CLASSES + 7] = [
+            np.sin(2 * (grasp[4] + 0.2)),
+            np.cos(2 * (grasp[4] + 0.2)),
+        ]
         true = [
             (table["gx"][k] + box[0]) * s,
             (table["gy"][k] + box[1]) * s,
@@ -381,6 +386,36 @@ def test_probiou_objectness_target_is_the_detached_probiou(cfg):
     )  # negatives still pull
     # The target is detached: the objectness term sends no gradient into the box channels.
     assert float(jnp.max(jnp.abs(grads[..., NUM_CLASSES + 1 :]))) == 0.0
+
+
+def test_object_centre_term_by_hand(cfg):
+    # Two grasps of one object 20 px apart on stride 8: each one's object centre (the mean) is
+    # 10 px = 1.25 cells away, so the targets are ±1.25 cells in x at its cells.
+    grasps = [[18.3, 30.2, 12.0, 6.0, 0.0], [38.3, 30.2, 12.0, 6.0, 0.0]]
+    t = _batch(_targets(grasps, [1, 1], [1.0, 1.0], grasp_object=[0, 0]))
+    objc = np.asarray(t["objc"])[0]
+    pos = np.flatnonzero(np.asarray(t["weight"])[0])
+    assert len(pos) == 6
+    np.testing.assert_allclose(sorted(objc[pos, 0]), [-1.25] * 3 + [1.25] * 3, atol=1e-6)
+    np.testing.assert_allclose(objc[pos, 1], 0.0, atol=1e-6)
+    raw, aux = raw_from_targets(t)
+    off = total_loss(raw, aux, t, cfg)
+    on_cfg = cfg.copy_and_resolve_references()
+    on_cfg.object_centre_weight = 0.5
+    on = total_loss(raw, aux, t, on_cfg)
+    assert float(on[1]["object"]) < 1e-6 and float(off[1]["object"]) < 1e-6
+    # Predicting every object centre 0.4 cells off in y: L1 = 0.4 per positive (weights 1).
+    moved = np.asarray(raw).copy()
+    moved[..., NUM_CLASSES + 8] += 0.4
+    got = total_loss(jnp.asarray(moved), aux, t, on_cfg)
+    assert float(got[1]["object"]) == pytest.approx(0.4, rel=1e-5)
+    assert float(got[0]) == pytest.approx(float(on[0]) + 0.5 * 0.4, rel=1e-5)
+    # Off, the channels do not enter the loss (the term is still reported).
+    got_off = total_loss(jnp.asarray(moved), aux, t, cfg)
+    assert float(got_off[0]) == pytest.approx(float(off[0]))
+    assert float(got_off[1]["object"]) == pytest.approx(0.4, rel=1e-5)
+    with pytest.raises(ValueError, match="objc"):
+        total_loss(raw, aux, {k: v for k, v in t.items() if k != "objc"}, on_cfg)
 
 
 def test_tal_assigner_replaces_the_positives_and_needs_the_padded_ground_truth(cfg):

@@ -35,6 +35,7 @@ def _empty_targets(batch: int, size: int) -> dict:
         "cls": np.zeros((batch, p), np.int32),
         "box": np.zeros((batch, p, 4), np.float32),
         "angle": angle,
+        "objc": np.zeros((batch, p, 2), np.float32),
         "weight": np.zeros((batch, p), np.float32),
         "att": np.zeros((batch, p), np.float32),
     }

@@ -67,6 +67,7 @@ def synthetic_batch(config, rng: np.random.Generator) -> dict:
                 [rng.uniform(-0.5, 1.5, (b, p, 2)), rng.normal(1.0, 0.5, (b, p, 2))], -1
             ).astype(np.float32),
             "angle": np.stack([np.sin(2 * theta), np.cos(2 * theta)], -1).astype(np.float32),
+            "objc": rng.normal(0.0, 2.0, (b, p, 2)).astype(np.float32),
             "weight": (rng.uniform(0.25, 1.0, (b, p)) * obj).astype(np.float32),
             "att": rng.random((b, p), dtype=np.float32),
         },

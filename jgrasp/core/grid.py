@@ -14,11 +14,16 @@ Raw head channels per location (``num_channels(C)`` of them)::
     [C+1:C+3]  centre offset logits tx, ty: offset = 2·sigmoid(t) − 0.5, in cells
                from the cell's top-left corner, so in (−0.5, 1.5)
     [C+3:C+5]  log size: log(w / s), log(h / s)
-    [C+5:C+7]  doubled-angle vector (sin 2θ, cos 2θ), unnormalised
+    [C+5:C+9]  doubled-angle vector (sin 2θ, cos 2θ), unnormalised
+    [C+7:C+9]  object-centre offset (dx, dy): from the grasp's centre to the centre of the
+               object it grasps, in cells of the level (stride units)
 
 A grasp is then ``cx = (gx + offset_x)·s``, ``w = s·exp(log_w)``,
-``θ = atan2(sin 2θ, cos 2θ) / 2``. The loss, the decoder and the target encoder read and write
-these channels only through :func:`split_head` and the ``decode_*`` / ``encode_*`` pairs below.
+``θ = atan2(sin 2θ, cos 2θ) / 2``, and its object's centre ``cx + s·dx``. The object centre lets
+the evaluator and the robot keep one grasp per object (:func:`jgrasp.eval.nms.group_objects`):
+two grasps on one long part barely overlap, so NMS alone keeps both. The loss, the decoder and
+the target encoder read and write these channels only through :func:`split_head` and the
+``decode_*`` / ``encode_*`` pairs below.
 """
 
 from __future__ import annotations
@@ -30,7 +35,9 @@ import numpy as np
 STRIDES: tuple[int, ...] = (8, 16, 32)
 
 
-_HEAD_CHANNELS = 7  # objectness, 2 offsets, 2 log sizes, 2 angle components: after the C classes
+# After the C classes: objectness, 2 offsets, 2 log sizes, 2 angle components, 2 object-centre
+# offsets.
+_HEAD_CHANNELS = 9
 
 
 def num_channels(num_classes: int) -> int:
@@ -117,16 +124,18 @@ def head_slices(num_classes: int) -> dict[str, slice]:
         "offset": slice(c + 1, c + 3),
         "log_size": slice(c + 3, c + 5),
         "angle": slice(c + 5, c + 7),
+        "object": slice(c + 7, c + 9),
     }
 
 
 def split_head(raw) -> dict:
-    """``raw [..., C + 7]`` -> its named channels, ``C`` read from the last axis.
+    """``raw [..., C + 9]`` -> its named channels, ``C`` read from the last axis.
 
     Returns views (numpy) or slices (jax): ``cls [..., C]`` class logits, ``obj [...]``
     objectness logit, ``offset [..., 2]`` centre-offset logits (:func:`decode_offsets`),
     ``log_size [..., 2]`` ``log(w/s), log(h/s)``, ``angle [..., 2]`` ``(sin 2θ, cos 2θ)``
-    unnormalised.
+    unnormalised, ``object [..., 2]`` object-centre offsets in cells
+    (:func:`decode_object_centres`).
     """
     num_classes = raw.shape[-1] - _HEAD_CHANNELS
     if num_classes < 1:
@@ -197,3 +206,13 @@ def encode_angles(theta):
     """Inverse of :func:`decode_angles`: ``θ [...]`` radians -> ``(sin 2θ, cos 2θ) [..., 2]``."""
     xp = _xp(theta)
     return xp.stack([xp.sin(2 * theta), xp.cos(2 * theta)], axis=-1)
+
+
+def decode_object_centres(centre, offset, stride):
+    """Grasp centres (px) and object-centre offsets (cells) -> object centres (px): ``c + s·d``."""
+    return centre + stride * offset
+
+
+def encode_object_centres(object_centre, centre, stride):
+    """Inverse of :func:`decode_object_centres`: ``(object_centre − centre) / s``, in cells."""
+    return (object_centre - centre) / stride

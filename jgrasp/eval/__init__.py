@@ -4,7 +4,7 @@
 [ARGS="--compare=<other ckpt> --out=<dir>"]`` runs :func:`jgrasp.eval.run.evaluate_for_config`;
 modules, in the order data flows:
 
-* :mod:`~jgrasp.eval.decode`: raw ``[B, P, C+7]`` -> top-k candidates (jitted; the letterbox
+* :mod:`~jgrasp.eval.decode`: raw ``[B, P, C+9]`` -> top-k candidates (jitted; the letterbox
   is undone by ``data_pipeline.augment.unletterbox_grasps``);
 * :mod:`~jgrasp.eval.nms`: greedy rotated NMS (shapely);
 * :mod:`~jgrasp.eval.metrics`: mAP (VOC all-point), rectangle metric, Table 2-4 quantities;

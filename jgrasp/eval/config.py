@@ -45,6 +45,11 @@ def default() -> ml_collections.ConfigDict:
     # Off: +0.6 points of test mAP@0.5 on average over five checkpoints but -0.9 on one
     # (README § Results).
     c.vote_iou = 0.0
+    # One grasp per object (jgrasp.eval.nms.group_objects): after NMS a detection is dropped when
+    # the object centre it predicts lies within group_radius × the opening width of a higher-scored
+    # kept detection's predicted object centre, same class; 0 = off. Needs a model trained with
+    # config.loss.object_centre_weight > 0 (its object-centre channels are noise otherwise).
+    c.group_radius = 0.0
 
     # Metrics (jgrasp.eval.metrics).
     c.match = "object"  # ground-truth targets: "object" (rectangle sets) | "grasp" (see above)

@@ -4,7 +4,7 @@ The raw layout and its decoding are :mod:`jgrasp.core.grid`'s (``split_head``,
 ``decode_*``). A candidate is::
 
     cx = (gx + 2σ(tx) − 0.5)·s      w = s·exp(log w/s)      θ = atan2(sin2θ, cos2θ) / 2
-    score = σ(obj)·σ(cls_c)
+    score = σ(obj)·σ(cls_c)          object centre = (cx, cy) + s·(dx, dy)
 
 with ``c`` the best class (``per_class=False``) or every class in turn
 (``per_class=True``: a location may then give one candidate per class, as in
@@ -43,7 +43,7 @@ def decode(
     """Decodes a batch of raw head outputs into its ``top_k`` best candidates.
 
     Args:
-      raw: ``[B, P, C + 7]`` float32 logits in the :mod:`jgrasp.core.grid` layout.
+      raw: ``[B, P, C + 9]`` float32 logits in the :mod:`jgrasp.core.grid` layout.
       image_size: input side ``S`` in pixels (fixes ``P`` and the grid).
       num_classes: ``C``.
       top_k: candidates kept per image (static); clipped to the number available.
@@ -52,7 +52,8 @@ def decode(
     Returns:
       ``grasps [B, K, 5]`` (cx, cy, w, h, θ) in input pixels / radians, θ in
       [-π/2, π/2]; ``cls [B, K] int32``; ``score [B, K]`` in [0, 1], sorted
-      descending.
+      descending; ``object_centre [B, K, 2]`` the centre (input px) of the object each
+      candidate predicts it grasps.
     """
     table = grid.location_table(image_size, strides)
     p = len(table["gx"])
@@ -66,14 +67,16 @@ def decode(
     c = num_classes
     stride = jnp.asarray(table["stride"])[:, None]  # [P, 1]
     cell = jnp.asarray(np.stack([table["gx"], table["gy"]], -1))  # [P, 2]
+    centres = grid.decode_centres(grid.decode_offsets(head["offset"]), cell, stride)
     grasps = jnp.concatenate(
         [
-            grid.decode_centres(grid.decode_offsets(head["offset"]), cell, stride),
+            centres,
             grid.decode_sizes(head["log_size"], stride, clip=_LOG_SIZE_CLIP),
             grid.decode_angles(head["angle"])[..., None],
         ],
         axis=-1,
     )  # [B, P, 5]
+    object_centre = grid.decode_object_centres(centres, head["object"], stride)  # [B, P, 2]
 
     class_scores = grid.class_scores(head["cls"], head["obj"])  # [B, P, C]
     if per_class:
@@ -86,4 +89,10 @@ def decode(
         score, location = jax.lax.top_k(class_scores.max(axis=-1), k)
         cls = jnp.take_along_axis(class_scores.argmax(axis=-1), location, axis=1)
     grasps = jnp.take_along_axis(grasps, location[..., None], axis=1)
-    return {"grasps": grasps, "cls": cls.astype(jnp.int32), "score": score}
+    object_centre = jnp.take_along_axis(object_centre, location[..., None], axis=1)
+    return {
+        "grasps": grasps,
+        "cls": cls.astype(jnp.int32),
+        "score": score,
+        "object_centre": object_centre,
+    }

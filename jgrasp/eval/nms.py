@@ -133,3 +133,45 @@ def vote_boxes(
             0.5 * np.arctan2((w * np.sin(2 * v[:, 4])).sum(), (w * np.cos(2 * v[:, 4])).sum())
         )
     return out
+
+
+def group_objects(
+    kept: np.ndarray,
+    grasps: np.ndarray,
+    object_centres: np.ndarray,
+    radius: float,
+    classes: np.ndarray | None = None,
+) -> np.ndarray:
+    """One grasp per object: greedy over ``kept`` (indices, best first), a detection is dropped
+    when the object centre it predicts lies within ``radius · w`` of the predicted object centre
+    of a higher-ranked detection kept here, ``w`` that detection's opening width.
+
+    Rotated NMS cannot do this: two grasps at either end of one shaft do not overlap. Grasps on
+    two touching parallel parts predict object centres about one part width apart, a little
+    under one opening width (the opening adds the jaws' clearance), so ``radius`` below ~0.5
+    keeps them apart.
+
+    Args:
+      kept: ``[K]`` indices into ``grasps``, by descending score (what :func:`rotated_nms` returns).
+      grasps: ``[N, 5]`` (cx, cy, w, h, θ), pixels, radians.
+      object_centres: ``[N, 2]`` predicted object centres, pixels.
+      radius: in opening widths; ``<= 0`` keeps everything.
+      classes: ``[N]`` int; when given only detections of one class group (``None``: any).
+
+    Returns the indices of ``kept`` that remain ``[K'] int64``, in their order.
+    """
+    kept = np.asarray(kept, np.int64).reshape(-1)
+    if radius <= 0 or len(kept) < 2:
+        return kept
+    g = np.asarray(grasps, np.float64).reshape(-1, 5)
+    centres = np.asarray(object_centres, np.float64).reshape(-1, 2)
+    classes = np.zeros(len(g), np.int64) if classes is None else np.asarray(classes).reshape(-1)
+    c, cls, reach = centres[kept], classes[kept], radius * g[kept, 2]
+    dist = np.linalg.norm(c[:, None, :] - c[None, :, :], axis=-1)  # [K, K]
+    # [i, j]: i (ranked above j) claims j's object.
+    claims = (dist < reach[:, None]) & (cls[:, None] == cls[None, :])
+    alive = np.ones(len(kept), bool)
+    for i in range(len(kept)):
+        if alive[i]:
+            alive[i + 1 :] &= ~claims[i, i + 1 :]
+    return kept[alive]

@@ -100,24 +100,40 @@ def make_predict_fn(model, eval_cfg, image_size: int, num_classes: int):
 
 
 def postprocess(
-    grasps: np.ndarray, cls: np.ndarray, score: np.ndarray, eval_cfg
+    grasps: np.ndarray,
+    cls: np.ndarray,
+    score: np.ndarray,
+    eval_cfg,
+    object_centre: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """One image's ``[K]`` candidates (input px) -> score filter -> rotated NMS -> box voting.
+    """One image's ``[K]`` candidates (input px) -> score filter -> rotated NMS -> one grasp per
+    object -> box voting.
 
-    Keeps at most ``eval_cfg.max_detections``. With ``eval_cfg.vote_iou > 0`` each kept
-    rectangle is the score-weighted mean of the candidates it overlaps by that IoU
-    (:func:`jgrasp.eval.nms.vote_boxes`); configs and exported models without the field do not vote.
+    Keeps at most ``eval_cfg.max_detections``. With ``eval_cfg.group_radius > 0`` a detection
+    whose predicted object centre (``object_centre [K, 2]`` px, needed then) lies near a better
+    one's is dropped (:func:`jgrasp.eval.nms.group_objects`). With ``eval_cfg.vote_iou > 0`` each
+    kept rectangle is the score-weighted mean of the candidates it overlaps by that IoU
+    (:func:`jgrasp.eval.nms.vote_boxes`). Configs and exported models without these fields do
+    neither.
     """
     keep = np.flatnonzero(score >= eval_cfg.score_threshold)
     grasps, cls, score = grasps[keep].astype(np.float64), cls[keep], score[keep].astype(np.float64)
     classes = None if eval_cfg.nms_class_agnostic else cls
+    group_radius = float(eval_cfg.get("group_radius", 0.0))
     kept = nms.rotated_nms(
         grasps,
         score,
         eval_cfg.nms_iou,
         classes=classes,
-        max_detections=int(eval_cfg.max_detections),
+        # Grouping drops some of NMS's survivors, so NMS must not stop at the cap yet.
+        max_detections=None if group_radius > 0 else int(eval_cfg.max_detections),
     )
+    if group_radius > 0:
+        if object_centre is None:
+            raise ValueError("eval.group_radius > 0 needs the candidates' object centres")
+        centres = np.asarray(object_centre, np.float64)[keep]
+        kept = nms.group_objects(kept, grasps, centres, group_radius, classes)
+        kept = kept[: int(eval_cfg.max_detections)]
     vote_iou = float(eval_cfg.get("vote_iou", 0.0))
     out = nms.vote_boxes(kept, grasps, score, vote_iou, classes) if vote_iou > 0 else grasps[kept]
     return {"grasps": out, "cls": cls[kept].astype(np.int64), "score": score[kept]}
@@ -173,7 +189,13 @@ def collect_results(
             for b in np.flatnonzero(batch["valid"]):
                 if len(results) >= total:
                     break
-                det = postprocess(out["grasps"][b], out["cls"][b], out["score"][b], eval_cfg)
+                det = postprocess(
+                    out["grasps"][b],
+                    out["cls"][b],
+                    out["score"][b],
+                    eval_cfg,
+                    out["object_centre"][b],
+                )
                 valid = batch["gt_valid"][b]
                 truncated += int(valid.sum() == valid.shape[0])
                 letterbox = batch["letterbox"][b]

@@ -31,7 +31,8 @@ from data_pipeline.formats import native
 from jgrasp.core import grid
 from jgrasp.core.errors import UserError
 
-CONTRACT_VERSION = 1
+# 2: the raw head gained the object-centre channels C+7:C+9 (models of version 1 have C + 7).
+CONTRACT_VERSION = 2
 ANGLE_ENCODING = "sin2theta_cos2theta"
 """Head channels ``C+5:C+7`` are ``(sin 2θ, cos 2θ)``, unnormalised; θ = atan2 / 2.
 
@@ -60,8 +61,8 @@ class Contract:
       class_names: one name per class ``C``.
       strides: head levels' strides in px.
       decode: ``top_k``, ``per_class_scores``, ``score_threshold``, ``nms_iou``,
-        ``nms_class_agnostic``, ``max_detections``, ``vote_iou`` (``config.eval``'s fields;
-        ``vote_iou`` is 0 for models exported before it existed).
+        ``nms_class_agnostic``, ``max_detections``, ``vote_iou``, ``group_radius``
+        (``config.eval``'s fields; the last two are 0 for models exported before they existed).
       source: provenance: ``experiment``, ``checkpoint``, ``checkpoint_step``, ``jgrasp_version``,
         ``git_commit``, ``train_git_commit`` (strings; empty when unknown).
       prior_file, prior_sha256: the grasp-prior side file (a name beside the model) and its
@@ -120,7 +121,7 @@ _DECODE_FIELDS = (
     "max_detections",
 )
 # Decode fields added later, with the value that reproduces a model exported without them.
-_OPTIONAL_DECODE_FIELDS = {"vote_iou": 0.0}
+_OPTIONAL_DECODE_FIELDS = {"vote_iou": 0.0, "group_radius": 0.0}
 
 
 def class_names_for(num_classes: int) -> tuple[str, ...]:
@@ -191,8 +192,9 @@ def to_metadata(contract: Contract) -> dict[str, str]:
         "input_name": INPUT_NAME,
         "output_name": OUTPUT_NAME,
         "input_layout": "NHWC [B, S, S, C] float32",
-        "output_layout": "[B, P, C + 7] float32 raw head (jgrasp.core.grid): "
-        "class logits | obj | tx ty | log w/s, log h/s | sin2θ cos2θ; P = Σ (S / stride)²",
+        "output_layout": "[B, P, C + 9] float32 raw head (jgrasp.core.grid): "
+        "class logits | obj | tx ty | log w/s, log h/s | sin2θ cos2θ | object dx dy; "
+        "P = Σ (S / stride)²",
         "image_size": str(c.image_size),
         "channels": c.channels,
         "channel_order": ",".join(c.channel_order),

@@ -9,7 +9,7 @@
       ──► rename into place (a model that fails the gate is kept only as model.rejected.onnx)
 
 The graph takes ``images [B, S, S, C] float32`` (NHWC, ``B`` dynamic, channels
-as the contract orders them) and returns ``raw [B, P, C + 7] float32``, the head
+as the contract orders them) and returns ``raw [B, P, C + 9] float32``, the head
 in the :mod:`jgrasp.core.grid` layout; decoding and the rotated NMS stay on the host
 (:class:`~jgrasp.export.predictor.Predictor`). Parameters are baked in as initializers.
 """
@@ -194,7 +194,8 @@ def export_for_config(
     out = out or os.path.join(config.workdir, "export")
     print(f"exporting {run.step_dir} (step {run.step}) with jax2onnx ...")
     final, report = export_run(run, out, data_cfg)
-    print(f"parity ONNX Runtime vs JAX: {report.summary()} (gate: {parity.RAW_TOLERANCE:g})")
+    gate = f"the larger of {parity.RAW_TOLERANCE:g} and {parity.FLOOR_FACTOR:g}x the floor"
+    print(f"parity ONNX Runtime vs JAX: {report.summary()} (gate: {gate})")
     print(f"       onnx: {final}")
     if run.prior is not None:
         print(f"      prior: {os.path.join(out, contract_lib.PRIOR_FILE)}")

@@ -4,7 +4,7 @@
 
     rgb [H, W, 3] uint8, depth [H, W] m ──► pipeline.preprocess (letterbox + Eq. 1, the function
         training and eval use) ──► backend: ONNX Runtime session | jitted JAX model.apply
-        ──► raw head [B, P, C + 7] ──► eval.decode (top-k) ──► eval.run.postprocess (score filter,
+        ──► raw head [B, P, C + 9] ──► eval.decode (top-k) ──► eval.run.postprocess (score filter,
         rotated NMS) ──► augment.unletterbox_grasps ──► Detections
 
 Everything the predictor needs to know about the network comes from its
@@ -69,7 +69,7 @@ class Detections:
 
 
 class OnnxBackend:
-    """``images [B, S, S, C] float32 -> raw [B, P, C + 7] float32`` in an ONNX Runtime CPU session.
+    """``images [B, S, S, C] float32 -> raw [B, P, C + 9] float32`` in an ONNX Runtime CPU session.
 
     ``threads``: intra-op threads (0 = ONNX Runtime's default, the physical cores). ``spin``: let
     idle pool threads busy-wait for the next op (ONNX Runtime's default). Off here: host pre- and
@@ -217,11 +217,11 @@ class Predictor:
         return pipeline.preprocess(rgb, depth, self._data_cfg, self.prior)
 
     def infer(self, images: np.ndarray) -> np.ndarray:
-        """``images [B, S, S, C] float32 -> raw head [B, P, C + 7] float32`` on the backend."""
+        """``images [B, S, S, C] float32 -> raw head [B, P, C + 9] float32`` on the backend."""
         return self.backend(images)
 
     def postprocess(self, raw: np.ndarray, letterboxes: np.ndarray) -> list[Detections]:
-        """``raw [B, P, C + 7]``, ``letterboxes [B, 3]`` -> one :class:`Detections` per image."""
+        """``raw [B, P, C + 9]``, ``letterboxes [B, 3]`` -> one :class:`Detections` per image."""
         c, e = self.contract, self._eval_cfg
         out = jax.device_get(
             decode_lib.decode(
@@ -234,7 +234,9 @@ class Predictor:
         )
         dets = []
         for b in range(len(raw)):
-            d = eval_run.postprocess(out["grasps"][b], out["cls"][b], out["score"][b], e)
+            d = eval_run.postprocess(
+                out["grasps"][b], out["cls"][b], out["score"][b], e, out["object_centre"][b]
+            )
             grasps = augment.unletterbox_grasps(d["grasps"], letterboxes[b]).astype(np.float64)
             dets.append(Detections(grasps.reshape(-1, 5), d["cls"], d["score"], c.class_names))
         return dets

@@ -106,6 +106,9 @@ def loss_default() -> ml_collections.ConfigDict:
     c.box_weight = 1.0  # λ3 (L_box = η1 centre + η2 size)
     c.angle_weight = 1.0  # λ4 (L_ang = η3 angle)
     c.att_weight = 0.25  # λ5
+    # λ6: L1 on the offset from each grasp to its object's centre (not in the paper; 0 = off),
+    # what eval.group_radius needs to keep one grasp per object.
+    c.object_centre_weight = 0.0
     # Eq. 13
     c.center_weight = 1.0  # η1: ‖ĉ − c‖² on decoded offsets, cells
     c.size_weight = 1.0  # η2: ‖ŝ − s‖₁ on log sizes

@@ -52,7 +52,7 @@ _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
 
 class GraspDetector(nn.Module):
-    """``images [B, S, S, C_in] -> (raw [B, P, num_classes + 7] float32, aux)``.
+    """``images [B, S, S, C_in] -> (raw [B, P, num_classes + 9] float32, aux)``.
 
     ``aux["attention"]``: ``[B, P]`` float32 spatial-attention maps ``S_l`` of
     the three levels (sigmoid, in [0, 1]) flattened like the targets, and

@@ -1,12 +1,13 @@
 """Anchor-free grasp head: a 1x1 conv per level, raw channels in the :mod:`jgrasp.core.grid` layout.
 
-Per location ``C + 7`` raw values::
+Per location ``C + 9`` raw values::
 
     [0:C]      class logits (sigmoid per class; the loss uses one-hot BCE/focal)
     [C]        objectness logit
     [C+1:C+3]  tx, ty: centre offset = 2·sigmoid(t) − 0.5 cells from the cell's top-left corner
     [C+3:C+5]  log(w / stride), log(h / stride)
-    [C+5:C+7]  (sin 2θ, cos 2θ), unnormalised
+    [C+5:C+9]  (sin 2θ, cos 2θ), unnormalised
+    [C+7:C+9]  dx, dy: offset from the grasp's centre to its object's centre, cells
 
 Deviation from the paper's Eq. 3: the paper regresses ``(sin θ, cos θ)``; a
 parallel-jaw grasp is unchanged by a half turn (θ and θ + π are the same
@@ -16,7 +17,7 @@ unique over the π-periodic grasp angle. ``θ = atan2(sin 2θ, cos 2θ) / 2``.
 Bias initialisation: objectness at ``logit(obj_prior)`` (YOLO/RetinaNet prior,
 so the many negatives do not dominate the first steps), class logits at
 ``logit(1 / C)``, offsets at 0 (cell centre), log-sizes at ``log_size_init``,
-angle vector at 0.
+angle vector and object-centre offsets at 0.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ Dtype = Any
 
 
 def head_bias(num_classes: int, obj_prior: float, log_size_init: float):
-    """Initial bias vector ``[C + 7]`` (float32), see the module docstring."""
+    """Initial bias vector ``[C + 9]`` (float32), see the module docstring."""
     bias = [math.log(1.0 / max(num_classes - 1, 1))] * num_classes  # logit(1/C)
     bias += [
         math.log(obj_prior / (1.0 - obj_prior)),
@@ -45,12 +46,14 @@ def head_bias(num_classes: int, obj_prior: float, log_size_init: float):
         log_size_init,
         0.0,
         0.0,
+        0.0,
+        0.0,
     ]
     return jnp.asarray(bias, jnp.float32)
 
 
 class GraspHead(nn.Module):
-    """``[B, H, W, Cin] -> [B, H·W, C + 7]`` float32 (row-major flattening, as the targets)."""
+    """``[B, H, W, Cin] -> [B, H·W, C + 9]`` float32 (row-major flattening, as the targets)."""
 
     num_classes: int
     obj_prior: float = 0.01

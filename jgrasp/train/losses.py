@@ -1,6 +1,6 @@
 """Eq. 9 joint loss with the Eq. 13 regression terms, for one shard (pure jnp).
 
-``L = λ1 L_cls + λ2 L_obj + λ3 L_box + λ4 L_ang + λ5 L_att`` with, over the
+``L = λ1 L_cls + λ2 L_obj + λ3 L_box + λ4 L_ang + λ5 L_att (+ λ6 L_objc)`` with, over the
 shard's locations (batch × P, targets from :mod:`data_pipeline.targets`)::
 
     w_p     = targets["weight"]: visibility v_i (floored) where a grasp is assigned, 0 elsewhere
@@ -20,6 +20,9 @@ shard's locations (batch × P, targets from :mod:`data_pipeline.targets`)::
               the visibility-weighted visible-object mask area-averaged to each cell,
               so the visibility weighting lives in the soft target; skipped (0) when
               the switch is off or the model has no spatial attention.
+    L_objc  = Σ_p w_p ‖d̂_p − d_p‖₁ / N   (not in the paper; λ6 = object_centre_weight, 0 = off)
+              d the offset (cells) from the grasp's centre to its object's centre: what lets
+              the evaluator keep one grasp per object (jgrasp.eval.nms.group_objects)
 
 Options (``config.loss``; the defaults are the paper's Eq. 9 / Eq. 13 as above):
 
@@ -115,8 +118,10 @@ def _tal_targets(raw, targets, loss_cfg, size_px: int):
     gt_box = targets["gt_box"].astype(jnp.float32)
     gt_cls = targets["gt_cls"].astype(jnp.int32)
     gt_weight = targets["gt_weight"].astype(jnp.float32)
+    gt_objc = targets.get("gt_objc")
+    gt_objc = gt_box[..., :2] if gt_objc is None else gt_objc.astype(jnp.float32)
 
-    def one(scores, pred_box, gt_box, gt_cls, gt_weight):
+    def one(scores, pred_box, gt_box, gt_cls, gt_weight, gt_objc):
         positive, index, _ = assign.task_aligned(
             scores,
             pred_box,
@@ -139,15 +144,17 @@ def _tal_targets(raw, targets, loss_cfg, size_px: int):
             -1,
         )
         angle = grid.encode_angles(g[:, 4])
+        objc = grid.encode_object_centres(gt_objc[index], g[:, :2], stride[:, None])
         return {
             "obj": pos,
             "cls": jnp.where(positive, gt_cls[index], 0),
             "box": jnp.where(positive[:, None], box, 0.0),
             "angle": jnp.where(positive[:, None], angle, jnp.array([0.0, 1.0])),
+            "objc": jnp.where(positive[:, None], objc, 0.0),
             "weight": pos * gt_weight[index],
         }
 
-    assigned = jax.vmap(one)(scores, pred_box, gt_box, gt_cls, gt_weight)
+    assigned = jax.vmap(one)(scores, pred_box, gt_box, gt_cls, gt_weight, gt_objc)
     return {**targets, **assigned}
 
 
@@ -155,18 +162,19 @@ def total_loss(raw, aux, targets, loss_cfg):
     """Eq. 9 for one shard.
 
     Args:
-      raw: ``[B, P, C + 7]`` head output (grid.py layout).
+      raw: ``[B, P, C + 9]`` head output (grid.py layout).
       aux: the model's aux dict; ``aux["attention"]`` ``[B, P]`` in [0, 1] or
         ``None``; ``aux["attention_logits"]`` used for a stable BCE when present.
       targets: ``{obj [B,P], cls [B,P] int, box [B,P,4], angle [B,P,2], weight [B,P], att [B,P]}``,
-        plus ``gt_box [B,G,5], gt_cls [B,G], gt_weight [B,G]`` for ``assigner="tal"``.
+        ``objc [B,P,2]`` when ``object_centre_weight > 0``, plus ``gt_box [B,G,5], gt_cls [B,G],
+        gt_weight [B,G]`` (and ``gt_objc [B,G,2]``) for ``assigner="tal"``.
       loss_cfg: ``config.loss`` (see jgrasp.model.config.loss_default).
 
     Returns:
       ``(loss, terms)``: scalar float32 and a dict of scalars ``cls, obj, box,
-      center, size, angle, att`` (unweighted by λ; center and size already
-      carry η1, η2 and angle η3), ``iou`` (η4 · the ``box_iou`` term, 0 when off; part of
-      ``box``), ``num_pos`` and ``loss``.
+      center, size, angle, att, object`` (unweighted by λ; center and size already
+      carry η1, η2 and angle η3; ``object`` is 0 when λ6 is 0), ``iou`` (η4 · the ``box_iou``
+      term, 0 when off; part of ``box``), ``num_pos`` and ``loss``.
     """
     raw = raw.astype(jnp.float32)
     b, p, _ = raw.shape
@@ -242,6 +250,19 @@ def total_loss(raw, aux, targets, loss_cfg):
     obj_el = _binary_loss(loss_cfg.obj_loss, obj_logits, obj_t, loss_cfg)
     obj_l = jnp.sum(obj_w * obj_el * per_location) / b
 
+    # Object centres (one grasp per object at evaluation), on positives. λ6 may be traced (a
+    # vmapped sweep's replicas differ in it), so the term is computed whenever the targets have it.
+    objc_l = jnp.zeros((), jnp.float32)
+    objc_weight = loss_cfg.get("object_centre_weight", 0.0)
+    if "objc" in targets:
+        objc_el = jnp.sum(jnp.abs(head["object"] - targets["objc"].astype(jnp.float32)), axis=-1)
+        objc_l = jnp.sum(pos_w * objc_el) / norm
+    elif isinstance(objc_weight, (int, float)) and objc_weight > 0:
+        raise ConfigError(
+            "loss.object_centre_weight > 0 needs the targets' object-centre offsets "
+            "(targets['objc'], written by data_pipeline.targets.encode_targets)"
+        )
+
     # Attention consistency.
     att_l = jnp.zeros((), jnp.float32)
     attention = aux.get("attention") if aux else None
@@ -265,6 +286,7 @@ def total_loss(raw, aux, targets, loss_cfg):
         + loss_cfg.box_weight * box_l
         + loss_cfg.angle_weight * angle_l
         + loss_cfg.att_weight * att_l
+        + objc_weight * objc_l
     )
     terms = {
         "loss": loss,
@@ -276,6 +298,7 @@ def total_loss(raw, aux, targets, loss_cfg):
         "iou": iou_l,
         "angle": angle_l,
         "att": att_l,
+        "object": objc_l,
         "num_pos": num_pos,
     }
     return loss, terms

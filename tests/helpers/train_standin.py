@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from jgrasp.core import grid
 from jgrasp.model.norm import GroupNorm
 from jgrasp.ops.conv import conv_general_dilated
 
@@ -31,8 +32,9 @@ class TinyDetector(nn.Module):
         conv = conv_general_dilated("onednn" if native else "xla")
         x = nn.Conv(4, (3, 3), strides=(2, 2), conv_general_dilated=conv)(images)
         x = GroupNorm(2, act=True, impl="native" if native else "xla")(x)
-        x = nn.Conv(NUM_CLASSES + 7, (3, 3), strides=(4, 4), conv_general_dilated=conv)(x)
-        raw = x.reshape(x.shape[0], -1, NUM_CLASSES + 7)
+        channels = grid.num_channels(NUM_CLASSES)
+        x = nn.Conv(channels, (3, 3), strides=(4, 4), conv_general_dilated=conv)(x)
+        raw = x.reshape(x.shape[0], -1, channels)
         return raw, {"attention": jax.nn.sigmoid(raw[..., 0])}
 
 

@@ -7,7 +7,7 @@ user would (NCHW modules, ``channels_last``, ``torch.compile``), on the same
 batch and weights:
 
 * ``model.py``: :class:`~jgrasp.bench.torch_twin.model.GraspDetectorTwin`,
-  ``images [B, S, S, C_in]`` (NHWC, like ours) -> ``(raw [B, P, C + 7], aux)``;
+  ``images [B, S, S, C_in]`` (NHWC, like ours) -> ``(raw [B, P, C + 9], aux)``;
 * ``blocks.py``: its building blocks, one per block of :mod:`jgrasp.model`;
 * ``loss.py``: :class:`~jgrasp.bench.torch_twin.loss.TotalLossTwin`, Eq. 9/13 of
   :func:`jgrasp.train.losses.total_loss` for the default ``config.loss``;

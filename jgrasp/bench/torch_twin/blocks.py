@@ -318,7 +318,7 @@ class RotationAggregation(nn.Module):
 
 
 class GraspHead(nn.Module):
-    """1x1 conv: ``[B, Cin, H, W] -> [B, H·W, C + 7]`` float32, row-major like the targets."""
+    """1x1 conv: ``[B, Cin, H, W] -> [B, H·W, C + 9]`` float32, row-major like the targets."""
 
     def __init__(self, cin, channels):
         super().__init__()

@@ -1,13 +1,14 @@
 """The twin of :func:`jgrasp.train.losses.total_loss` (Eq. 9 with Eq. 13) for one batch.
 
-Same inputs as ours: ``raw [B, P, C + 7]`` (grid.py channel layout), the model's
+Same inputs as ours: ``raw [B, P, C + 9]`` (grid.py channel layout), the model's
 aux dict and the batch's targets ``{obj [B,P], cls [B,P] int, box [B,P,4],
-angle [B,P,2], weight [B,P], att [B,P]}`` as torch tensors; returns
+angle [B,P,2], objc [B,P,2], weight [B,P], att [B,P]}`` as torch tensors; returns
 ``(loss, terms)`` with the same scalar terms (``cls, obj, box, center, size,
-iou, angle, att, num_pos, loss``). Mirrored: the default ``config.loss`` (rule
+iou, angle, att, object, num_pos, loss``). Mirrored: the default ``config.loss`` (rule
 assigner, BCE objectness and classes, Eq. 13 box terms without an IoU term,
 binary objectness targets), any ``*_weight``, ``obj_level_balance``,
-``label_smoothing`` and ``att_loss`` ``"bce" | "l2"``.
+``label_smoothing``, ``att_loss`` ``"bce" | "l2"`` and the object-centre term
+(``object_centre_weight``, targets ``objc [B,P,2]``).
 """
 
 from __future__ import annotations
@@ -95,6 +96,12 @@ class TotalLossTwin(nn.Module):
         obj_el = F.binary_cross_entropy_with_logits(obj_logits, obj_t, reduction="none")
         obj_l = (obj_w * obj_el * self.per_location).sum() / b
 
+        objc_l = torch.zeros((), device=raw.device)
+        objc_weight = float(c.get("object_centre_weight", 0.0))
+        if "objc" in targets:
+            objc_el = (head["object"] - targets["objc"].float()).abs().sum(-1)
+            objc_l = (pos_w * objc_el).sum() / norm
+
         att_l = torch.zeros((), device=raw.device)
         attention = aux.get("attention") if aux else None
         if c["attention_loss"] and attention is not None:
@@ -112,6 +119,7 @@ class TotalLossTwin(nn.Module):
             + c["box_weight"] * box_l
             + c["angle_weight"] * angle_l
             + c["att_weight"] * att_l
+            + objc_weight * objc_l
         )
         terms = {
             "loss": loss,
@@ -123,6 +131,7 @@ class TotalLossTwin(nn.Module):
             "iou": iou_l,
             "angle": angle_l,
             "att": att_l,
+            "object": objc_l,
             "num_pos": num_pos,
         }
         return loss, terms

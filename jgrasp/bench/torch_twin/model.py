@@ -1,6 +1,6 @@
 """The twin of :class:`jgrasp.model.detector.GraspDetector`: same network, PyTorch modules.
 
-``GraspDetectorTwin(images [B, S, S, C_in] NHWC float32) -> (raw [B, P, C + 7] float32, aux)``
+``GraspDetectorTwin(images [B, S, S, C_in] NHWC float32) -> (raw [B, P, C + 9] float32, aux)``
 with ``aux["attention"]``, ``aux["attention_logits"]`` ``[B, P]`` float32 (``None``
 without spatial attention), exactly our model's outputs. Inside it runs NCHW: the
 NHWC input permuted is a ``channels_last`` NCHW tensor, so with
