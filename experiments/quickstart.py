@@ -18,7 +18,10 @@ SWEEP=quickstart_budget``), which also hold its measured time and scores. The
 loss adds the ProbIoU box term to Eq. 13's and trains objectness towards each
 positive's ProbIoU (``loss.box_iou``, ``loss.obj_target``; ``make sweep
 SWEEP=iou_terms``); the paper's Eq. 13 alone is ``--config.loss.box_iou=none
---config.loss.obj_target=binary``. The model is undertrained at this budget.
+--config.loss.obj_target=binary``. The head also learns where the centre of the object each grasp
+belongs to lies (``loss.object_centre_weight``), and evaluation keeps one grasp per object
+(``eval.group_radius``; off: ``--config.eval.group_radius=0``). The model is undertrained at this
+budget.
 """
 
 from __future__ import annotations
@@ -43,6 +46,11 @@ def get_config():
     # this budget they fit the thin grasp rectangles better (README § Results, ``iou_terms``).
     c.loss.box_iou = "probiou"
     c.loss.obj_target = "probiou"
+    # One grasp per object: object-matched scoring counts a second grasp on a found part as a false
+    # positive, and NMS keeps it (the two do not overlap). Radius chosen on the val split among
+    # 0.25-1.0 opening widths (README § Results, "One grasp per object").
+    c.loss.object_centre_weight = 0.25
+    c.eval.group_radius = 0.5
     # Above the paper's 1e-3: the budget is short; chosen by side-by-side runs (README § Results).
     c.optim.lr = 2e-3
     c.optim.warmup_steps = 20

@@ -35,6 +35,10 @@ def get_config():
     )  # one C3 bottleneck per stage: compile time is the cost here
     c.model.neck_depth = 1
     c.model.rotation_orientations = 4
+    # The quickstart's one-grasp-per-object decoding, so the tests run train -> eval -> export ->
+    # predictor with it on.
+    c.loss.object_centre_weight = 0.25
+    c.eval.group_radius = 0.5
     c.optim.lr = 1e-3
     c.optim.warmup_steps = 2
     c.train.steps = 6

@@ -15,7 +15,7 @@ from data_pipeline import config as data_config
 from data_pipeline.formats import sources
 from data_pipeline.synth import config as scenes_config
 from data_pipeline.synth import generate
-from experiments import paper, quickstart
+from experiments import cpu_long, paper, quickstart
 from jgrasp.app import sweep
 from jgrasp.model import info
 from jgrasp.runtime import config_check
@@ -123,6 +123,8 @@ def test_recorded_sweeps_train_on_the_labels_of_their_tables(name, version):
             c = run["config"]
             assert fingerprint.generator_version(c.scenes) == version, run["id"]
             assert c.data.root == f"data/quickstart_synth{version[-1]}", run["id"]
+            # ... and before the object-centre term and one-grasp-per-object decoding.
+            assert c.loss.object_centre_weight == 0.0 and c.eval.group_radius == 0.0, run["id"]
 
 
 def test_grasp_positions_compares_synth3_with_synth2():
@@ -140,6 +142,13 @@ def test_quickstart_trains_the_probiou_terms_and_the_paper_keeps_eq13():
     q, p = quickstart.get_config(), paper.get_config()
     assert (q.loss.box_iou, q.loss.obj_target) == ("probiou", "probiou")
     assert (p.loss.box_iou, p.loss.obj_target) == ("none", "binary")
+
+
+def test_quickstart_keeps_one_grasp_per_object_and_the_paper_does_not():
+    q, p, long = quickstart.get_config(), paper.get_config(), cpu_long.get_config()
+    for c in (q, long):
+        assert c.loss.object_centre_weight > 0 and c.eval.group_radius == 0.5
+    assert p.loss.object_centre_weight == 0.0 and p.eval.group_radius == 0.0
 
 
 def test_iou_terms_compares_eq13_with_todays_default():

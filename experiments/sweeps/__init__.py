@@ -5,9 +5,13 @@
 # what its README table measured.
 QUICKSTART_EQ13_LOSS = {"loss.box_iou": "none", "loss.obj_target": "binary"}
 
+# The quickstart before it learned object centres and kept one grasp per object (README § Results
+# "One grasp per object"): every sweep recorded before keeps neither, so its table still holds.
+BEFORE_OBJECT_CENTRES = {"loss.object_centre_weight": 0.0, "eval.group_radius": 0.0}
+
 # The quickstart's recipe when README § Results recorded the sweeps made before
 # ``make sweep SWEEP=quickstart_budget`` (1750 steps since): its schedule and its loss.
-QUICKSTART_1000_STEPS = {"train.steps": 1000, **QUICKSTART_EQ13_LOSS}
+QUICKSTART_1000_STEPS = {"train.steps": 1000, **QUICKSTART_EQ13_LOSS, **BEFORE_OBJECT_CENTRES}
 
 # The labels the recorded sweeps were measured on, before ``config.scenes.mesh_opening = "hull"``
 # (``jgrasp-synth-4``, README § Results "Synthetic labels of irregular parts"): each in a data

@@ -15,12 +15,13 @@ one vmapped program, each on its own data order. Since this sweep the two option
 quickstart's default, so the first row spells out the Eq. 13 loss it compared them with.
 
 Every row trains and is scored on the labels of its README table, ``jgrasp-synth-3``
-(``experiments.sweeps.SYNTH3_DATA``: its own data folder, made on first use).
+(``experiments.sweeps.SYNTH3_DATA``: its own data folder, made on first use), without the
+object-centre term and one-grasp-per-object decoding of later (``BEFORE_OBJECT_CENTRES``).
 """
 
 from __future__ import annotations
 
-from experiments.sweeps import QUICKSTART_EQ13_LOSS, SYNTH3_DATA
+from experiments.sweeps import BEFORE_OBJECT_CENTRES, QUICKSTART_EQ13_LOSS, SYNTH3_DATA
 
 SEEDS = (0, 1, 2)
 ROWS = (
@@ -30,4 +31,6 @@ ROWS = (
 
 
 def get_sweep():
-    return "quickstart", [{**SYNTH3_DATA, **row, "seed": s} for row in ROWS for s in SEEDS]
+    return "quickstart", [
+        {**BEFORE_OBJECT_CENTRES, **SYNTH3_DATA, **row, "seed": s} for row in ROWS for s in SEEDS
+    ]

@@ -16,12 +16,13 @@ run's, measured with ``make train EXP=quickstart``. The rows keep the loss of th
 ``QUICKSTART_EQ13_LOSS``; the ProbIoU terms are the quickstart's default since ``iou_terms``).
 
 Every row trains and is scored on the labels of its README table, ``jgrasp-synth-3``
-(``experiments.sweeps.SYNTH3_DATA``: its own data folder, made on first use).
+(``experiments.sweeps.SYNTH3_DATA``: its own data folder, made on first use), without the
+object-centre term and one-grasp-per-object decoding of later (``BEFORE_OBJECT_CENTRES``).
 """
 
 from __future__ import annotations
 
-from experiments.sweeps import QUICKSTART_EQ13_LOSS, SYNTH3_DATA
+from experiments.sweeps import BEFORE_OBJECT_CENTRES, QUICKSTART_EQ13_LOSS, SYNTH3_DATA
 
 SEEDS = (0, 1, 2)
 ROWS = (
@@ -33,5 +34,7 @@ ROWS = (
 
 def get_sweep():
     return "quickstart", [
-        {**QUICKSTART_EQ13_LOSS, **SYNTH3_DATA, **row, "seed": s} for row in ROWS for s in SEEDS
+        {**QUICKSTART_EQ13_LOSS, **BEFORE_OBJECT_CENTRES, **SYNTH3_DATA, **row, "seed": s}
+        for row in ROWS
+        for s in SEEDS
     ]

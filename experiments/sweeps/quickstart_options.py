@@ -13,12 +13,13 @@ field, so their six replicas train together in one vmapped program (each seed on
 order); the third changes the parameters and trains after them.
 
 Every row trains and is scored on the labels of its README table, ``jgrasp-synth-3``
-(``experiments.sweeps.SYNTH3_DATA``: its own data folder, made on first use).
+(``experiments.sweeps.SYNTH3_DATA``: its own data folder, made on first use), without the
+object-centre term and one-grasp-per-object decoding of later (``BEFORE_OBJECT_CENTRES``).
 """
 
 from __future__ import annotations
 
-from experiments.sweeps import SYNTH3_DATA
+from experiments.sweeps import BEFORE_OBJECT_CENTRES, SYNTH3_DATA
 
 SEEDS = (0, 1, 2)
 ROWS = (
@@ -29,4 +30,6 @@ ROWS = (
 
 
 def get_sweep():
-    return "quickstart", [{**SYNTH3_DATA, **row, "seed": s} for row in ROWS for s in SEEDS]
+    return "quickstart", [
+        {**BEFORE_OBJECT_CENTRES, **SYNTH3_DATA, **row, "seed": s} for row in ROWS for s in SEEDS
+    ]
