@@ -179,3 +179,11 @@ def test_quickstart_trains_1400_crop_steps_then_350_whole_frames():
     q = quickstart.get_config()
     total = loop.num_train_steps(q)
     assert (total, loop.crop_batches(q, total)) == (1750, 1400)
+
+
+def test_object_centres_compares_the_quickstart_before_and_after_in_two_groups():
+    name, base, runs = sweep.load_sweep("object_centres")
+    groups = sweep.plan(name, base, runs)
+    got = [(g["config"].loss.object_centre_weight, g["config"].eval.group_radius) for g in groups]
+    assert got == [(0.0, 0.0), (0.25, 0.5)]
+    assert [len(g["runs"]) for g in groups] == [3, 3]
