@@ -14,7 +14,7 @@ Raw head channels per location (``num_channels(C)`` of them)::
     [C+1:C+3]  centre offset logits tx, ty: offset = 2·sigmoid(t) − 0.5, in cells
                from the cell's top-left corner, so in (−0.5, 1.5)
     [C+3:C+5]  log size: log(w / s), log(h / s)
-    [C+5:C+9]  doubled-angle vector (sin 2θ, cos 2θ), unnormalised
+    [C+5:C+7]  doubled-angle vector (sin 2θ, cos 2θ), unnormalised
     [C+7:C+9]  object-centre offset (dx, dy): from the grasp's centre to the centre of the
                object it grasps, in cells of the level (stride units)
 

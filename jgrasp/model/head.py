@@ -6,7 +6,7 @@ Per location ``C + 9`` raw values::
     [C]        objectness logit
     [C+1:C+3]  tx, ty: centre offset = 2·sigmoid(t) − 0.5 cells from the cell's top-left corner
     [C+3:C+5]  log(w / stride), log(h / stride)
-    [C+5:C+9]  (sin 2θ, cos 2θ), unnormalised
+    [C+5:C+7]  (sin 2θ, cos 2θ), unnormalised
     [C+7:C+9]  dx, dy: offset from the grasp's centre to its object's centre, cells
 
 Deviation from the paper's Eq. 3: the paper regresses ``(sin θ, cos θ)``; a
