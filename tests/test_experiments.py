@@ -113,8 +113,9 @@ def test_sweeps_recorded_at_1000_steps_keep_that_schedule_and_loss(name):
     ],
 )
 def test_recorded_sweeps_train_on_the_labels_of_their_tables(name, version):
-    """Their README tables were measured before the hull openings (``jgrasp-synth-4``): each run
-    makes and reads that older dataset in a folder of its own, never today's ``data/quickstart``."""
+    """Their README tables were measured before the hull openings (``jgrasp-synth-4``) and the
+    footprint closing (``jgrasp-synth-5``): each run makes and reads that older dataset in a
+    folder of its own, never today's ``data/quickstart``."""
     from data_pipeline.synth import fingerprint
 
     _, base, runs = sweep.load_sweep(name)
@@ -135,7 +136,9 @@ def test_grasp_positions_compares_synth3_with_synth2():
         fingerprint.generator_version(g["config"].scenes) for g in sweep.plan(name, base, runs)
     ]
     assert versions == ["jgrasp-synth-3", "jgrasp-synth-3", "jgrasp-synth-2"]
-    assert quickstart.get_config().scenes.mesh_opening == "hull"  # today's labels
+    scenes = quickstart.get_config().scenes  # today's labels: jgrasp-synth-5
+    assert (scenes.mesh_opening, scenes.mesh_closing) == ("hull", "footprint")
+    assert fingerprint.generator_version(scenes) == fingerprint.GENERATOR_VERSION
 
 
 def test_quickstart_trains_the_probiou_terms_and_the_paper_keeps_eq13():

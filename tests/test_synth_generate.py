@@ -52,10 +52,12 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
     config = _config(tmp_path)
     config.scenes.grasp_positions = "random"  # what every dataset of that time used
     config.scenes.mesh_opening = "box"
+    config.scenes.mesh_closing = "box"
     old_scenes = {k: v for k, v in config.scenes.to_dict().items() if k != "seed"}
     old_scenes = {k: v for k, v in old_scenes.items() if k not in fingerprint._NON_CONTENT_FIELDS}
     old_scenes["seed_offset"] = 0
-    del old_scenes["grasp_positions"], old_scenes["mesh_opening"]  # neither field existed then
+    for field in ("grasp_positions", "mesh_opening", "mesh_closing"):
+        del old_scenes[field]  # none of them existed then
     blob = json.dumps(
         {"version": "jgrasp-synth-2", "seed": 0, "scenes": old_scenes},
         sort_keys=True,
@@ -64,13 +66,15 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
     assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
     assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-2"
     # A scenes config of that time, without the fields at all, hashes the same.
-    del config.scenes["grasp_positions"], config.scenes["mesh_opening"]
+    for field in ("grasp_positions", "mesh_opening", "mesh_closing"):
+        del config.scenes[field]
     assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def test_even_grasp_positions_are_another_dataset(tmp_path):
     config = _config(tmp_path)
     config.scenes.mesh_opening = "box"
+    config.scenes.mesh_closing = "box"
     assert config.scenes.grasp_positions == "even"  # the default
     even = fingerprint.fingerprint(config)
     assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-3"
@@ -78,32 +82,48 @@ def test_even_grasp_positions_are_another_dataset(tmp_path):
     assert fingerprint.fingerprint(config) != even
 
 
-def test_hull_openings_are_another_dataset_and_box_ones_keep_synth3s_fingerprint(tmp_path):
-    """A ``jgrasp-synth-3`` dataset (even positions, box openings) was hashed without the two
-    fields; with ``mesh_opening = "box"`` it still is. The default ``"hull"`` is version 4 and
-    hashes both fields, so its even and random positions are two datasets too."""
+def _hash_as_of(config, version: str, unhashed: tuple[str, ...]) -> str:
+    """The fingerprint a dataset of ``version`` was given, which hashed no ``unhashed`` field."""
     import hashlib
     import json
 
-    config = _config(tmp_path)
-    assert config.scenes.mesh_opening == "hull"  # the default
-    assert fingerprint.generator_version(config.scenes) == fingerprint.GENERATOR_VERSION
-    assert fingerprint.GENERATOR_VERSION == "jgrasp-synth-4"
-    hull_even = fingerprint.fingerprint(config)
-    config.scenes.grasp_positions = "random"
-    assert fingerprint.fingerprint(config) != hull_even
-    config.scenes.grasp_positions = "even"
-    config.scenes.mesh_opening = "box"
     old = {
         k: v
         for k, v in config.scenes.to_dict().items()
-        if k not in fingerprint._NON_CONTENT_FIELDS
-        and k not in ("seed", "grasp_positions", "mesh_opening")
+        if k not in fingerprint._NON_CONTENT_FIELDS and k != "seed" and k not in unhashed
     }
     old["seed_offset"] = 0
-    blob = json.dumps({"version": "jgrasp-synth-3", "seed": 0, "scenes": old}, sort_keys=True)
-    assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
-    assert fingerprint.fingerprint(config) != hull_even
+    blob = json.dumps({"version": version, "seed": 0, "scenes": old}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def test_each_label_change_is_another_dataset_and_older_ones_keep_their_fingerprints(tmp_path):
+    """The default closes mesh jaws across the footprint (``jgrasp-synth-5``, every field hashed).
+    ``mesh_closing = "box"`` with hull openings is ``jgrasp-synth-4``, hashed without
+    ``mesh_closing``; with box openings as well it is ``jgrasp-synth-3``, hashed without either
+    field or ``grasp_positions``. Each is a dataset of its own."""
+    config = _config(tmp_path)
+    assert (config.scenes.mesh_closing, config.scenes.mesh_opening) == ("footprint", "hull")
+    assert fingerprint.generator_version(config.scenes) == fingerprint.GENERATOR_VERSION
+    assert fingerprint.GENERATOR_VERSION == "jgrasp-synth-5"
+    assert fingerprint.fingerprint(config) == _hash_as_of(config, "jgrasp-synth-5", ())
+    today = fingerprint.fingerprint(config)
+    config.scenes.grasp_positions = "random"
+    assert fingerprint.fingerprint(config) != today
+    config.scenes.grasp_positions = "even"
+    config.scenes.mesh_opening = "box"  # footprint closing, box opening: synth-5 too
+    assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-5"
+    assert fingerprint.fingerprint(config) != today
+    config.scenes.mesh_opening = "hull"
+    config.scenes.mesh_closing = "box"
+    assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-4"
+    synth4 = fingerprint.fingerprint(config)
+    assert synth4 == _hash_as_of(config, "jgrasp-synth-4", ("mesh_closing",))
+    config.scenes.mesh_opening = "box"
+    assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-3"
+    unhashed = ("grasp_positions", "mesh_opening", "mesh_closing")
+    assert fingerprint.fingerprint(config) == _hash_as_of(config, "jgrasp-synth-3", unhashed)
+    assert len({today, synth4, fingerprint.fingerprint(config)}) == 3
 
 
 def test_plan_covers_every_scene_once():
@@ -209,6 +229,10 @@ def test_bad_scene_config_names_the_field(tmp_path):
     config = _config(tmp_path)
     config.scenes.mesh_opening = "silhouette"
     with pytest.raises(ValueError, match=r"config.scenes.mesh_opening = 'silhouette'"):
+        generate.generate_for_config(config)
+    config = _config(tmp_path)
+    config.scenes.mesh_closing = "principal"
+    with pytest.raises(ValueError, match=r"config.scenes.mesh_closing = 'principal'"):
         generate.generate_for_config(config)
     assert not os.listdir(tmp_path)  # nothing written before the config was checked
 

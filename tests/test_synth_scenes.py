@@ -232,9 +232,17 @@ def test_mesh_candidates_are_planned_on_the_surface_not_the_box_top(hand, mesh):
     ]
     if mesh:
         part["shapes"] = [{"kind": "urdf", "path": "random_urdfs/000/000.urdf", "scale": 1.0}]
-    # "box": the opening stays the grasp box's (the "hull" refit is tested below).
+    # "box": the opening and closing stay the grasp box's (the "hull" refit and the footprint
+    # closing are tested below).
     g, owner, _ = labels.geometric_grasps(
-        spec, r, np.array([False, True]), np.random.default_rng(0), 6, 0.3, mesh_opening="box"
+        spec,
+        r,
+        np.array([False, True]),
+        np.random.default_rng(0),
+        6,
+        0.3,
+        mesh_opening="box",
+        mesh_closing="box",
     )
     if not mesh:
         assert len(g) == 0
@@ -327,10 +335,10 @@ def test_mesh_labels_open_across_the_hull_not_the_box(hand):
     ]
     keep = np.array([False, True])
     box, _, _ = labels.geometric_grasps(
-        spec, r, keep, np.random.default_rng(0), 6, 0.3, "even", "box"
+        spec, r, keep, np.random.default_rng(0), 6, 0.3, "even", "box", "box"
     )
     hull, _, _ = labels.geometric_grasps(
-        spec, r, keep, np.random.default_rng(0), 6, 0.3, "even", "hull"
+        spec, r, keep, np.random.default_rng(0), 6, 0.3, "even", "hull", "box"
     )
     assert len(box) >= 1 and len(hull) >= 1
     f = float(r["K"][0, 0])
@@ -347,6 +355,80 @@ def test_mesh_labels_open_across_the_hull_not_the_box(hand):
     assert hull[:, 2].min() < box[:, 2].min()
     with pytest.raises(ValueError, match="mesh_opening"):
         labels.geometric_grasps(spec, r, keep, np.random.default_rng(0), 6, 0.3, "even", "fit")
+
+
+def _yaw_quat(phi: float, quat) -> list[float]:
+    """``quat`` turned by ``phi`` about base z (PyBullet's (x, y, z, w))."""
+    return list(
+        pybullet.multiplyTransforms(
+            [0, 0, 0], [0, 0, np.sin(phi / 2), np.cos(phi / 2)], [0, 0, 0], quat
+        )[1]
+    )
+
+
+def test_mesh_footprint_box_is_the_narrowest_strip_holding_the_outline():
+    """A tilted irregular part: its footprint box holds every hull vertex, is upright, and is as
+    narrow across as a brute-force search over 3600 directions finds the part's top-down outline
+    (the reference); turned by 0.7 rad about a vertical axis, the box turns with it."""
+    from data_pipeline.synth import parts
+
+    part = parts.sample_part("irregular", np.random.default_rng(5), metal_prob=0.0)
+    pos, quat = [0.1, -0.05, 0.02], pybullet.getQuaternionFromEuler([0.4, -0.3, 0.9])
+    points, _ = parts.mesh_hull_world(part, pos, quat)
+    centre, rot, half = parts.mesh_footprint_box(part, pos, quat)
+    np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-12)
+    assert np.linalg.det(rot) == pytest.approx(1.0) and np.allclose(rot[:, 2], [0, 0, 1])
+    local = (points - centre) @ rot
+    assert (np.abs(local) <= half + 1e-9).all()  # the box holds the hull ...
+    np.testing.assert_allclose(np.abs(local).max(axis=0), half, rtol=1e-9)  # ... tightly
+    phis = np.linspace(0, np.pi, 3600, endpoint=False)
+    across = points[:, :2] @ np.stack([np.cos(phis), np.sin(phis)])
+    widths = across.max(axis=0) - across.min(axis=0)
+    assert 2 * half[1] == pytest.approx(widths.min(), rel=1e-3)
+    assert 2 * half[1] <= widths.min() + 1e-12  # no direction is narrower
+    assert half[1] <= half[0]  # columns: along the part, across it, up
+
+    phi = 0.7
+    turn = np.array([[np.cos(phi), -np.sin(phi), 0], [np.sin(phi), np.cos(phi), 0], [0, 0, 1]])
+    centre2, rot2, half2 = parts.mesh_footprint_box(part, turn @ pos, _yaw_quat(phi, quat))
+    # (1e-8 m: PyBullet's quaternion arithmetic rounds the turned pose at ~1e-10 m)
+    np.testing.assert_allclose(centre2, turn @ centre, atol=1e-8)
+    np.testing.assert_allclose(half2, half, atol=1e-8)
+    np.testing.assert_allclose(np.abs(np.sum(rot2 * (turn @ rot), axis=0)), 1.0, atol=1e-6)
+
+
+def test_mesh_candidates_close_across_the_footprint():
+    """With ``mesh_closing = "footprint"`` an irregular part's jaws close across its footprint
+    box (the cross family) or along it (the family across the long side); with ``"box"`` across
+    its principal box, which for this tilted part points elsewhere. Primitive parts are the same
+    either way; another value is refused by name."""
+    from data_pipeline.synth import parts
+
+    part = parts.sample_part("irregular", np.random.default_rng(5), metal_prob=0.0)
+    pose = ([0.1, -0.05, 0.02], pybullet.getQuaternionFromEuler([0.4, -0.3, 0.9]))
+    _, rot, half = parts.mesh_footprint_box(part, *pose)
+    footprint = labels.candidate_poses(part, *pose, np.random.default_rng(0), 6, "even")
+    assert footprint  # the default
+    for c in footprint:
+        closing = np.asarray(c["closing"])
+        across, along = abs(closing @ rot[:, 1]), abs(closing @ rot[:, 0])
+        assert max(across, along) == pytest.approx(1.0, abs=1e-9)
+        if along > 0.5:
+            assert c["opening"] == pytest.approx(2 * half[0] + 2 * labels.CLEARANCE_M)
+        else:
+            assert c["opening"] == pytest.approx(2 * half[1] + 2 * labels.CLEARANCE_M)
+    assert sum(abs(np.asarray(c["closing"]) @ rot[:, 1]) > 0.5 for c in footprint) >= 3
+    box = labels.candidate_poses(part, *pose, np.random.default_rng(0), 6, "even", "box")
+    ((_, box_rot, _),) = parts.grasp_boxes_world(part, *pose)
+    for c in box:
+        assert abs(np.asarray(c["closing"]) @ rot[:, 1]) < 0.99  # not the footprint's
+    bar = _box_part((0.05, 0.01, 0.01))
+    bar_pose = ([0.1, 0.2, 0.01], [0, 0, 0, 1])
+    assert labels.candidate_poses(
+        bar, *bar_pose, np.random.default_rng(0), 3, "even", "footprint"
+    ) == labels.candidate_poses(bar, *bar_pose, np.random.default_rng(0), 3, "even", "box")
+    with pytest.raises(ValueError, match="mesh_closing"):
+        labels.candidate_poses(part, *pose, np.random.default_rng(0), 6, "even", "outline")
 
 
 def test_even_positions_by_hand():

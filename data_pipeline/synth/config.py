@@ -21,6 +21,9 @@ GRASP_POSITIONS = ("even", "random")
 # config.scenes.mesh_opening: how wide a mesh part's grasp opens and where its centre lies across
 # the part (data_pipeline.synth.labels.across_part)
 MESH_OPENINGS = ("hull", "box")
+# config.scenes.mesh_closing: the direction a mesh part's jaws close in
+# (data_pipeline.synth.labels.candidate_poses)
+MESH_CLOSINGS = ("footprint", "box")
 
 
 def default() -> ml_collections.ConfigDict:
@@ -84,6 +87,12 @@ def default() -> ml_collections.ConfigDict:
     # "box", the datasets up to jgrasp-synth-3, spans its principal box, which the blob fills
     # about half of
     c.mesh_opening = "hull"
+    # Closing direction of a mesh part's candidates (MESH_CLOSINGS, data_pipeline.synth.labels):
+    # "footprint" closes across the shorter side of the part's top-down outline (its convex
+    # hull's minimum-area rectangle on the table, parts.mesh_footprint_box); "box", the datasets
+    # up to jgrasp-synth-4, across the horizontal minor axis of its 3-D principal box, which the
+    # image need not show
+    c.mesh_closing = "footprint"
     # Simulated gripper trials per object (the best-scoring candidates are tried).
     # 0 = geometric labels only (label mode "geometric": grasp_quality is the geometric score).
     # > 0 = label mode "simulated": only candidates that lifted their part are kept, with
@@ -154,5 +163,7 @@ def validate(c: ml_collections.ConfigDict) -> None:
         fail("grasp_positions", f"must be one of {GRASP_POSITIONS}")
     if str(c.mesh_opening) not in MESH_OPENINGS:
         fail("mesh_opening", f"must be one of {MESH_OPENINGS}")
+    if str(c.mesh_closing) not in MESH_CLOSINGS:
+        fail("mesh_closing", f"must be one of {MESH_CLOSINGS}")
     if not 0.0 <= float(c.min_quality) <= 1.0:
         fail("min_quality", "must be in [0, 1]")

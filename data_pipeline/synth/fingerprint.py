@@ -13,14 +13,22 @@ import json
 # (2: mesh-part grasp candidates moved onto the part surface, data_pipeline.synth.labels;
 # 3: grasp candidates evenly spaced along the part, config.scenes.grasp_positions = "even";
 # 4: mesh-part openings fitted across the part's convex hull, config.scenes.mesh_opening =
-# "hull").
-GENERATOR_VERSION = "jgrasp-synth-4"
+# "hull"; 5: mesh-part jaws closing across the part's top-down footprint,
+# config.scenes.mesh_closing = "footprint").
+GENERATOR_VERSION = "jgrasp-synth-5"
 # The versions of datasets made before a field existed, with the value they were all made with:
 # such datasets keep their fingerprint.
-_BOX_OPENING_VERSION = "jgrasp-synth-3"  # mesh_opening = "box", grasp_positions = "even"
-_RANDOM_POSITIONS_VERSION = "jgrasp-synth-2"  # mesh_opening = "box", grasp_positions = "random"
+_BOX_CLOSING_VERSION = "jgrasp-synth-4"  # mesh_closing = "box", mesh_opening = "hull"
+_BOX_OPENING_VERSION = (
+    "jgrasp-synth-3"  # mesh_closing, mesh_opening = "box", grasp_positions "even"
+)
+_RANDOM_POSITIONS_VERSION = "jgrasp-synth-2"  # the same with grasp_positions = "random"
 # Fields carried by the version string of those older datasets, not hashed for them.
-_VERSIONED_FIELDS = ("grasp_positions", "mesh_opening")
+_VERSIONED_FIELDS = {
+    _BOX_CLOSING_VERSION: ("mesh_closing",),
+    _BOX_OPENING_VERSION: ("grasp_positions", "mesh_opening", "mesh_closing"),
+    _RANDOM_POSITIONS_VERSION: ("grasp_positions", "mesh_opening", "mesh_closing"),
+}
 
 # Fields that do not change the data (only how fast or how much of it is made).
 _NON_CONTENT_FIELDS = ("num_workers", "num_scenes", "preset")
@@ -37,8 +45,10 @@ def root_seed(config) -> int:
 
 def generator_version(scenes) -> str:
     """The generator version that makes ``scenes`` (a ``config.scenes``)."""
-    if str(scenes.get("mesh_opening", "box")) != "box":
+    if str(scenes.get("mesh_closing", "box")) != "box":
         return GENERATOR_VERSION
+    if str(scenes.get("mesh_opening", "box")) != "box":
+        return _BOX_CLOSING_VERSION
     if str(scenes.get("grasp_positions", "random")) == "random":
         return _RANDOM_POSITIONS_VERSION
     return _BOX_OPENING_VERSION
@@ -55,9 +65,8 @@ def fingerprint(config) -> str:
     # fingerprint: the same streams, hashed the same way.
     scenes["seed_offset"] = 0
     version = generator_version(config.scenes)
-    if version != GENERATOR_VERSION:
-        for field in _VERSIONED_FIELDS:
-            scenes.pop(field, None)
+    for field in _VERSIONED_FIELDS.get(version, ()):
+        scenes.pop(field, None)
     blob = json.dumps(
         {
             "version": version,

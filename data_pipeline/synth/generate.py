@@ -121,6 +121,7 @@ def scene_sample(scenes_cfg, seed: int, index: int) -> dict:
         float(scenes_cfg.min_quality),
         str(scenes_cfg.grasp_positions),
         str(scenes_cfg.mesh_opening),
+        str(scenes_cfg.mesh_closing),
     )
     trials = []
     if int(scenes_cfg.sim_trials_per_object) > 0:

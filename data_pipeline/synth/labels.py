@@ -45,6 +45,17 @@ across the part (:func:`across_part`): within the slab the jaws sweep, the part'
 becomes that width plus the clearance each side, centred on it, and the centre then goes onto
 the surface there. ``"box"`` keeps the box's opening (the datasets up to ``jgrasp-synth-3``).
 Box-shaped parts fill their boxes: their labels are the same either way.
+
+Which way a mesh candidate's jaws close is ``config.scenes.mesh_closing``. The principal box's
+horizontal minor axis (``"box"``, the datasets up to ``jgrasp-synth-4``) is an axis of the
+mesh's 3-D vertex cloud: for a tilted or near-round blob the image does not show it, and on 30
+quickstart scenes half the irregular labels closed more than 20° away from the shorter side of
+the part's outline (README § Results). ``"footprint"`` (the default since ``jgrasp-synth-5``)
+builds the mesh's candidates on one box standing on the table instead, the minimum-area
+rectangle of its convex hull seen from above (:func:`parts.mesh_footprint_box`): the jaws close
+across the outline's shorter side, at evenly spaced positions along the longer one, and across
+the longer side where it fits, as for the other classes. That box is level, so the ``seat``
+factor is 1 for these candidates (a blob's top is not a face of its principal box either way).
 """
 
 from __future__ import annotations
@@ -94,14 +105,30 @@ def along_positions(n: int, positions: str, rng: np.random.Generator) -> np.ndar
 
 
 def candidate_poses(
-    part: dict, pos, quat, rng: np.random.Generator, n: int, positions: str = "even"
+    part: dict,
+    pos,
+    quat,
+    rng: np.random.Generator,
+    n: int,
+    positions: str = "even",
+    mesh_closing: str = "footprint",
 ) -> list[dict]:
     """About ``n`` 3-D top-down grasps on a part at pose (pos, quat), at :func:`along_positions`.
 
     Each is ``{"centre": [3] top-surface point, "closing": [3] horizontal unit,
-    "opening": m, "prior": score in (0, 1]}`` in base coordinates.
+    "opening": m, "prior": score in (0, 1]}`` in base coordinates. A mesh part's grasps are built
+    on :func:`parts.mesh_footprint_box` with ``mesh_closing = "footprint"``, on its principal box
+    with ``"box"`` (the module docstring).
     """
-    boxes = parts_lib.grasp_boxes_world(part, pos, quat)
+    if mesh_closing not in synth_config.MESH_CLOSINGS:
+        raise ValueError(
+            f"config.scenes.mesh_closing must be one of {synth_config.MESH_CLOSINGS}, "
+            f"got {mesh_closing!r}"
+        )
+    if _is_mesh(part) and mesh_closing == "footprint":
+        boxes = [parts_lib.mesh_footprint_box(part, pos, quat)]
+    else:
+        boxes = parts_lib.grasp_boxes_world(part, pos, quat)
     per_box = max(1, int(np.ceil(n / len(boxes))))
     out = []
     z = np.array([0.0, 0.0, 1.0])
@@ -295,9 +322,11 @@ def geometric_grasps(
     min_quality: float,
     positions: str = "even",
     mesh_opening: str = "hull",
+    mesh_closing: str = "footprint",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scored pixel grasps of the objects with ``keep[i]`` (``positions``: :func:`along_positions`;
-    ``mesh_opening``: the module docstring, one of :data:`config.MESH_OPENINGS`).
+    ``mesh_opening`` and ``mesh_closing``: the module docstring, one of
+    :data:`config.MESH_OPENINGS` and of :data:`config.MESH_CLOSINGS`).
 
     Returns ``(grasps [N, 5], object index [N], quality [N])``.
 
@@ -319,7 +348,7 @@ def geometric_grasps(
         if mesh and mesh_opening == "hull":
             hull = parts_lib.mesh_hull_world(obj["part"], obj["pos"], obj["quat"])
         for cand in candidate_poses(
-            obj["part"], obj["pos"], obj["quat"], rng, n_per_object, positions
+            obj["part"], obj["pos"], obj["quat"], rng, n_per_object, positions, mesh_closing
         ):
             g = cam_lib.grasp_pose_to_pixels(
                 cand["centre"], cand["closing"], cand["opening"], gripper_lib.JAW_M, K, T

@@ -13,7 +13,8 @@ Units are metres, kilograms; quaternions are PyBullet's ``(x, y, z, w)``;
 ``pos``/``quat`` of a shape are in the part's frame. ``grasp_boxes`` are
 oriented boxes (part frame) that bound the graspable pieces of the part: the
 geometric grasp sampler (:mod:`data_pipeline.synth.labels`) grasps across them.
-For meshes the box is the principal-axes bounding box of the mesh vertices.
+For meshes the box is the principal-axes bounding box of the mesh vertices; the labels close
+their jaws across the mesh's footprint instead by default (:func:`mesh_footprint_box`).
 """
 
 from __future__ import annotations
@@ -193,6 +194,35 @@ def mesh_hull_world(part: dict, pos, quat) -> tuple[np.ndarray, np.ndarray]:
     verts, edges = _mesh_hull(_mesh_id(shape["path"]))
     r_part = np.asarray(pybullet.getMatrixFromQuaternion(quat), np.float64).reshape(3, 3)
     return np.asarray(pos, np.float64) + (verts * float(shape["scale"])) @ r_part.T, edges
+
+
+def mesh_footprint_box(part: dict, pos, quat) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A mesh part's grasp box as seen from above: ``(centre [3], R [3, 3], half extents [3])``.
+
+    The same form as one box of :func:`grasp_boxes_world`, base frame, metres. Horizontally it is
+    the narrowest strip holding the part's convex hull (:func:`mesh_hull_world`) projected onto
+    the table, cut to the hull's extent along the strip; vertically it spans the hull's height.
+    ``R``'s columns are the strip's direction, the direction across it and base z, so a grasp
+    across the box closes across the part's minimum width in a top-down view, the outline the
+    camera sees, rather than across an axis of the mesh's 3-D principal box, which a tilted or
+    near-round blob does not show.
+    """
+    verts, _ = mesh_hull_world(part, pos, quat)
+    ring = verts[ConvexHull(verts[:, :2]).vertices, :2]
+    # A convex polygon's minimum width is attained across one of its edges (rotating calipers).
+    edges = np.roll(ring, -1, axis=0) - ring
+    along = edges / np.linalg.norm(edges, axis=1, keepdims=True)  # [E, 2]
+    across = np.stack([-along[:, 1], along[:, 0]], axis=1)
+    a, c = ring @ along.T, ring @ across.T  # [V, E]
+    k = int(np.argmin(c.max(axis=0) - c.min(axis=0)))
+    u, n = along[k], across[k]  # u, n, z right-handed
+    a_lo, a_hi = a[:, k].min(), a[:, k].max()
+    c_lo, c_hi = c[:, k].min(), c[:, k].max()
+    z_lo, z_hi = float(verts[:, 2].min()), float(verts[:, 2].max())
+    rot = np.stack([np.r_[u, 0.0], np.r_[n, 0.0], np.array([0.0, 0.0, 1.0])], axis=1)
+    centre = np.r_[u * (a_lo + a_hi) / 2 + n * (c_lo + c_hi) / 2, (z_lo + z_hi) / 2]
+    half = np.array([(a_hi - a_lo) / 2, (c_hi - c_lo) / 2, (z_hi - z_lo) / 2])
+    return centre, rot, half  # half[0] >= half[1]: no direction is narrower than the minimum
 
 
 @functools.cache

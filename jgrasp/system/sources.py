@@ -333,6 +333,7 @@ class SyntheticCell:
                 float(self.scenes_cfg.min_quality),
                 str(self.scenes_cfg.grasp_positions),
                 str(self.scenes_cfg.mesh_opening),
+                str(self.scenes_cfg.mesh_closing),
             )
             extras["truth"] = {
                 "grasps": grasps,
