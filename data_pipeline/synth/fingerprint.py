@@ -18,11 +18,11 @@ import json
 GENERATOR_VERSION = "jgrasp-synth-5"
 # The versions of datasets made before a field existed, with the value they were all made with:
 # such datasets keep their fingerprint.
-_BOX_CLOSING_VERSION = "jgrasp-synth-4"  # mesh_closing = "box", mesh_opening = "hull"
-_BOX_OPENING_VERSION = (
-    "jgrasp-synth-3"  # mesh_closing, mesh_opening = "box", grasp_positions "even"
-)
-_RANDOM_POSITIONS_VERSION = "jgrasp-synth-2"  # the same with grasp_positions = "random"
+# jgrasp-synth-4: mesh_closing = "box", mesh_opening = "hull"; -3: both "box", grasp_positions =
+# "even"; -2: both "box", grasp_positions = "random".
+_BOX_CLOSING_VERSION = "jgrasp-synth-4"
+_BOX_OPENING_VERSION = "jgrasp-synth-3"
+_RANDOM_POSITIONS_VERSION = "jgrasp-synth-2"
 # Fields carried by the version string of those older datasets, not hashed for them.
 _VERSIONED_FIELDS = {
     _BOX_CLOSING_VERSION: ("mesh_closing",),

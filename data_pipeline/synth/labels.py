@@ -51,10 +51,11 @@ horizontal minor axis (``"box"``, the datasets up to ``jgrasp-synth-4``) is an a
 mesh's 3-D vertex cloud: for a tilted or near-round blob the image does not show it, and on 30
 quickstart scenes half the irregular labels closed more than 20° away from the shorter side of
 the part's outline (README § Results). ``"footprint"`` (the default since ``jgrasp-synth-5``)
-builds the mesh's candidates on one box standing on the table instead, the minimum-area
-rectangle of its convex hull seen from above (:func:`parts.mesh_footprint_box`): the jaws close
-across the outline's shorter side, at evenly spaced positions along the longer one, and across
-the longer side where it fits, as for the other classes. That box is level, so the ``seat``
+builds the mesh's candidates on one box standing on the table instead, the narrowest strip
+holding its convex hull seen from above, cut to the hull's extent along it
+(:func:`parts.mesh_footprint_box`): the jaws close across the outline's minimum width, at evenly
+spaced positions along the strip, and across the strip's length where that fits the gripper, as
+for the other classes. That box is level, so the ``seat``
 factor is 1 for these candidates (a blob's top is not a face of its principal box either way).
 """
 
