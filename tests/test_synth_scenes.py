@@ -419,7 +419,6 @@ def test_mesh_candidates_close_across_the_footprint():
             assert c["opening"] == pytest.approx(2 * half[1] + 2 * labels.CLEARANCE_M)
     assert sum(abs(np.asarray(c["closing"]) @ rot[:, 1]) > 0.5 for c in footprint) >= 3
     box = labels.candidate_poses(part, *pose, np.random.default_rng(0), 6, "even", "box")
-    ((_, box_rot, _),) = parts.grasp_boxes_world(part, *pose)
     for c in box:
         assert abs(np.asarray(c["closing"]) @ rot[:, 1]) < 0.99  # not the footprint's
     bar = _box_part((0.05, 0.01, 0.01))

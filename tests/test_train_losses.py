@@ -403,17 +403,17 @@ def test_object_centre_term_by_hand(cfg):
     on_cfg = cfg.copy_and_resolve_references()
     on_cfg.object_centre_weight = 0.5
     on = total_loss(raw, aux, t, on_cfg)
-    assert float(on[1]["object"]) < 1e-6 and float(off[1]["object"]) < 1e-6
+    assert float(on[1]["object"]) < 1e-6 and float(off[1]["object"]) == 0.0
     # Predicting every object centre 0.4 cells off in y: L1 = 0.4 per positive (weights 1).
     moved = np.asarray(raw).copy()
     moved[..., NUM_CLASSES + 8] += 0.4
     got = total_loss(jnp.asarray(moved), aux, t, on_cfg)
     assert float(got[1]["object"]) == pytest.approx(0.4, rel=1e-5)
     assert float(got[0]) == pytest.approx(float(on[0]) + 0.5 * 0.4, rel=1e-5)
-    # Off, the channels do not enter the loss (the term is still reported).
+    # Off (a plain λ6 of 0), the term is skipped: the channels do not enter the loss.
     got_off = total_loss(jnp.asarray(moved), aux, t, cfg)
     assert float(got_off[0]) == pytest.approx(float(off[0]))
-    assert float(got_off[1]["object"]) == pytest.approx(0.4, rel=1e-5)
+    assert float(got_off[1]["object"]) == 0.0
     with pytest.raises(ValueError, match="objc"):
         total_loss(raw, aux, {k: v for k, v in t.items() if k != "objc"}, on_cfg)
 

@@ -16,9 +16,8 @@ Next to the difference the report gives the float32 noise floor of the network i
 the JAX output moves when every input value is moved by one unit in the last place
 (``x·(1 ± 2⁻²³)``). An exact conversion differs from JAX by about that much, so a difference
 near the floor means the network amplifies rounding, not that an op converted wrongly: so the raw
-gate is the larger of ``tol`` and ``FLOOR_FACTOR`` floors. Measured on the tests' random-weight
-``tiny`` model: ONNX within 1.5e-4 of JAX on real samples whose floor is 5.6e-5 (2.7 floors), with
-the same 398 detections; a wrongly converted op moves outputs by O(1e-2) and more.
+gate is the larger of ``tol`` and ``FLOOR_FACTOR`` floors, while a wrongly converted op moves
+outputs by orders of magnitude more (the measured case: README § Results "Export parity").
 """
 
 from __future__ import annotations

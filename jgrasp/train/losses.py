@@ -173,8 +173,8 @@ def total_loss(raw, aux, targets, loss_cfg):
     Returns:
       ``(loss, terms)``: scalar float32 and a dict of scalars ``cls, obj, box,
       center, size, angle, att, object`` (unweighted by λ; center and size already
-      carry η1, η2 and angle η3; ``object`` is 0 when λ6 is 0), ``iou`` (η4 · the ``box_iou``
-      term, 0 when off; part of ``box``), ``num_pos`` and ``loss``.
+      carry η1, η2 and angle η3; ``object`` is 0 when λ6 is a plain 0), ``iou`` (η4 · the
+      ``box_iou`` term, 0 when off; part of ``box``), ``num_pos`` and ``loss``.
     """
     raw = raw.astype(jnp.float32)
     b, p, _ = raw.shape
@@ -251,13 +251,15 @@ def total_loss(raw, aux, targets, loss_cfg):
     obj_l = jnp.sum(obj_w * obj_el * per_location) / b
 
     # Object centres (one grasp per object at evaluation), on positives. λ6 may be traced (a
-    # vmapped sweep's replicas differ in it), so the term is computed whenever the targets have it.
+    # vmapped sweep's replicas differ in it): then the term is computed whenever the targets have
+    # it; a plain λ6 of 0 skips it.
     objc_l = jnp.zeros((), jnp.float32)
     objc_weight = loss_cfg.get("object_centre_weight", 0.0)
-    if "objc" in targets:
+    objc_off = isinstance(objc_weight, (int, float)) and objc_weight == 0
+    if "objc" in targets and not objc_off:
         objc_el = jnp.sum(jnp.abs(head["object"] - targets["objc"].astype(jnp.float32)), axis=-1)
         objc_l = jnp.sum(pos_w * objc_el) / norm
-    elif isinstance(objc_weight, (int, float)) and objc_weight > 0:
+    elif "objc" not in targets and not objc_off:
         raise ConfigError(
             "loss.object_centre_weight > 0 needs the targets' object-centre offsets "
             "(targets['objc'], written by data_pipeline.targets.encode_targets)"

@@ -98,7 +98,7 @@ class TotalLossTwin(nn.Module):
 
         objc_l = torch.zeros((), device=raw.device)
         objc_weight = float(c.get("object_centre_weight", 0.0))
-        if "objc" in targets:
+        if "objc" in targets and objc_weight != 0:  # as jgrasp.train.losses: 0 skips it
             objc_el = (head["object"] - targets["objc"].float()).abs().sum(-1)
             objc_l = (pos_w * objc_el).sum() / norm
 
