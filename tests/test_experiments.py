@@ -114,7 +114,8 @@ def test_sweeps_recorded_at_1000_steps_keep_that_schedule_and_loss(name):
 )
 def test_recorded_sweeps_train_on_the_labels_of_their_tables(name, version):
     """Their README tables were measured before the hull openings (``jgrasp-synth-4``) and the
-    footprint closing (``jgrasp-synth-5``): each run makes and reads that older dataset in a
+    footprint closing (``jgrasp-synth-5``) and both sides of near-square parts (``jgrasp-synth-6``):
+    each run makes and reads that older dataset in a
     folder of its own, never today's ``data/quickstart``."""
     from data_pipeline.synth import fingerprint
 
@@ -136,8 +137,9 @@ def test_grasp_positions_compares_synth3_with_synth2():
         fingerprint.generator_version(g["config"].scenes) for g in sweep.plan(name, base, runs)
     ]
     assert versions == ["jgrasp-synth-3", "jgrasp-synth-3", "jgrasp-synth-2"]
-    scenes = quickstart.get_config().scenes  # today's labels: jgrasp-synth-5
+    scenes = quickstart.get_config().scenes  # today's labels: jgrasp-synth-6
     assert (scenes.mesh_opening, scenes.mesh_closing) == ("hull", "footprint")
+    assert scenes.square_closing == "both"
     assert fingerprint.generator_version(scenes) == fingerprint.GENERATOR_VERSION
 
 

@@ -53,10 +53,11 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
     config.scenes.grasp_positions = "random"  # what every dataset of that time used
     config.scenes.mesh_opening = "box"
     config.scenes.mesh_closing = "box"
+    config.scenes.square_closing = "shorter"
     old_scenes = {k: v for k, v in config.scenes.to_dict().items() if k != "seed"}
     old_scenes = {k: v for k, v in old_scenes.items() if k not in fingerprint._NON_CONTENT_FIELDS}
     old_scenes["seed_offset"] = 0
-    for field in ("grasp_positions", "mesh_opening", "mesh_closing"):
+    for field in ("grasp_positions", "mesh_opening", "mesh_closing", "square_closing"):
         del old_scenes[field]  # none of them existed then
     blob = json.dumps(
         {"version": "jgrasp-synth-2", "seed": 0, "scenes": old_scenes},
@@ -66,7 +67,7 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
     assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
     assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-2"
     # A scenes config of that time, without the fields at all, hashes the same.
-    for field in ("grasp_positions", "mesh_opening", "mesh_closing"):
+    for field in ("grasp_positions", "mesh_opening", "mesh_closing", "square_closing"):
         del config.scenes[field]
     assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -75,6 +76,7 @@ def test_even_grasp_positions_are_another_dataset(tmp_path):
     config = _config(tmp_path)
     config.scenes.mesh_opening = "box"
     config.scenes.mesh_closing = "box"
+    config.scenes.square_closing = "shorter"
     assert config.scenes.grasp_positions == "even"  # the default
     even = fingerprint.fingerprint(config)
     assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-3"
@@ -98,32 +100,42 @@ def _hash_as_of(config, version: str, unhashed: tuple[str, ...]) -> str:
 
 
 def test_each_label_change_is_another_dataset_and_older_ones_keep_their_fingerprints(tmp_path):
-    """The default closes mesh jaws across the footprint (``jgrasp-synth-5``, every field hashed).
-    ``mesh_closing = "box"`` with hull openings is ``jgrasp-synth-4``, hashed without
-    ``mesh_closing``; with box openings as well it is ``jgrasp-synth-3``, hashed without either
-    field or ``grasp_positions``. Each is a dataset of its own."""
+    """The default closes a near-square part's jaws across either side (``jgrasp-synth-6``, every
+    field hashed). ``square_closing = "shorter"`` is ``jgrasp-synth-5``, hashed without it; with
+    ``mesh_closing = "box"`` as well it is ``jgrasp-synth-4``, hashed without either; with box
+    openings too it is ``jgrasp-synth-3``, hashed without those fields or ``grasp_positions``.
+    Each is a dataset of its own."""
     config = _config(tmp_path)
-    assert (config.scenes.mesh_closing, config.scenes.mesh_opening) == ("footprint", "hull")
-    assert fingerprint.generator_version(config.scenes) == fingerprint.GENERATOR_VERSION
-    assert fingerprint.GENERATOR_VERSION == "jgrasp-synth-5"
-    assert fingerprint.fingerprint(config) == _hash_as_of(config, "jgrasp-synth-5", ())
+    scenes = config.scenes
+    assert (scenes.square_closing, scenes.mesh_closing, scenes.mesh_opening) == (
+        "both",
+        "footprint",
+        "hull",
+    )
+    assert fingerprint.generator_version(scenes) == fingerprint.GENERATOR_VERSION
+    assert fingerprint.GENERATOR_VERSION == "jgrasp-synth-6"
+    assert fingerprint.fingerprint(config) == _hash_as_of(config, "jgrasp-synth-6", ())
     today = fingerprint.fingerprint(config)
-    config.scenes.grasp_positions = "random"
+    scenes.grasp_positions = "random"
     assert fingerprint.fingerprint(config) != today
-    config.scenes.grasp_positions = "even"
-    config.scenes.mesh_opening = "box"  # footprint closing, box opening: synth-5 too
-    assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-5"
+    scenes.grasp_positions = "even"
+    scenes.mesh_closing = "box"  # both sides of near-square parts, box closing: synth-6 too
+    assert fingerprint.generator_version(scenes) == "jgrasp-synth-6"
     assert fingerprint.fingerprint(config) != today
-    config.scenes.mesh_opening = "hull"
-    config.scenes.mesh_closing = "box"
-    assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-4"
+    scenes.mesh_closing = "footprint"
+    scenes.square_closing = "shorter"
+    assert fingerprint.generator_version(scenes) == "jgrasp-synth-5"
+    synth5 = fingerprint.fingerprint(config)
+    assert synth5 == _hash_as_of(config, "jgrasp-synth-5", ("square_closing",))
+    scenes.mesh_closing = "box"
+    assert fingerprint.generator_version(scenes) == "jgrasp-synth-4"
     synth4 = fingerprint.fingerprint(config)
-    assert synth4 == _hash_as_of(config, "jgrasp-synth-4", ("mesh_closing",))
-    config.scenes.mesh_opening = "box"
-    assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-3"
-    unhashed = ("grasp_positions", "mesh_opening", "mesh_closing")
+    assert synth4 == _hash_as_of(config, "jgrasp-synth-4", ("mesh_closing", "square_closing"))
+    scenes.mesh_opening = "box"
+    assert fingerprint.generator_version(scenes) == "jgrasp-synth-3"
+    unhashed = ("grasp_positions", "mesh_opening", "mesh_closing", "square_closing")
     assert fingerprint.fingerprint(config) == _hash_as_of(config, "jgrasp-synth-3", unhashed)
-    assert len({today, synth4, fingerprint.fingerprint(config)}) == 3
+    assert len({today, synth5, synth4, fingerprint.fingerprint(config)}) == 4
 
 
 def test_plan_covers_every_scene_once():
@@ -233,6 +245,10 @@ def test_bad_scene_config_names_the_field(tmp_path):
     config = _config(tmp_path)
     config.scenes.mesh_closing = "principal"
     with pytest.raises(ValueError, match=r"config.scenes.mesh_closing = 'principal'"):
+        generate.generate_for_config(config)
+    config = _config(tmp_path)
+    config.scenes.square_closing = "diagonal"
+    with pytest.raises(ValueError, match=r"config.scenes.square_closing = 'diagonal'"):
         generate.generate_for_config(config)
     assert not os.listdir(tmp_path)  # nothing written before the config was checked
 

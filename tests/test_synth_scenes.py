@@ -430,6 +430,44 @@ def test_mesh_candidates_close_across_the_footprint():
         labels.candidate_poses(part, *pose, np.random.default_rng(0), 6, "even", "outline")
 
 
+def test_near_square_parts_close_across_either_side():
+    """A 4 x 3.8 cm block top (sides within ``SQUARE_RATIO``) along x at (0.1, 0.2): with
+    ``square_closing = "both"`` its jaws close across y at three positions along x and across x
+    at three positions along y, the reach of each family its side's half less half a jaw; with
+    ``"shorter"`` only across y. A 6 x 4 cm top is not near-square: one grasp across its length
+    at the middle, whichever setting. Another value is refused by name."""
+    from data_pipeline.synth import gripper
+
+    pose = ([0.1, 0.2, 0.01], [0, 0, 0, 1])
+    square = _box_part((0.02, 0.019, 0.01))
+
+    def poses(part, closing):
+        return labels.candidate_poses(
+            part, *pose, np.random.default_rng(0), 3, "even", "footprint", closing
+        )
+
+    both = poses(square, "both")
+    across_y = [c for c in both if abs(c["closing"][1]) > 0.99]
+    across_x = [c for c in both if abs(c["closing"][0]) > 0.99]
+    assert len(across_y) == 3 and len(across_x) == 3 and len(both) == 6
+    half_jaw = gripper.JAW_M / 2
+    np.testing.assert_allclose(
+        [c["centre"][0] for c in across_y], 0.1 + np.array([-0.7, 0, 0.7]) * (0.02 - half_jaw)
+    )
+    np.testing.assert_allclose(
+        [c["centre"][1] for c in across_x], 0.2 + np.array([-0.7, 0, 0.7]) * (0.019 - half_jaw)
+    )
+    np.testing.assert_allclose([c["opening"] for c in across_y], 0.038 + 2 * labels.CLEARANCE_M)
+    np.testing.assert_allclose([c["opening"] for c in across_x], 0.04 + 2 * labels.CLEARANCE_M)
+    assert poses(square, "shorter") == across_y
+    oblong = _box_part((0.03, 0.02, 0.01))
+    assert poses(oblong, "both") == poses(oblong, "shorter")
+    lengthwise = [c for c in poses(oblong, "both") if abs(c["closing"][0]) > 0.99]
+    assert len(lengthwise) == 1 and lengthwise[0]["centre"][:2] == pytest.approx([0.1, 0.2])
+    with pytest.raises(ValueError, match="square_closing"):
+        poses(square, "longer")
+
+
 def test_even_positions_by_hand():
     rng = np.random.default_rng(0)
     np.testing.assert_allclose(labels.along_positions(1, "even", rng), [0.0])

@@ -24,6 +24,9 @@ MESH_OPENINGS = ("hull", "box")
 # config.scenes.mesh_closing: the direction a mesh part's jaws close in
 # (data_pipeline.synth.labels.candidate_poses)
 MESH_CLOSINGS = ("footprint", "box")
+# config.scenes.square_closing: which sides the jaws close across on a part whose top-down sides
+# are within labels.SQUARE_RATIO of each other (data_pipeline.synth.labels.candidate_poses)
+SQUARE_CLOSINGS = ("both", "shorter")
 
 
 def default() -> ml_collections.ConfigDict:
@@ -93,6 +96,12 @@ def default() -> ml_collections.ConfigDict:
     # up to jgrasp-synth-4, across the horizontal minor axis of its 3-D principal box, which the
     # image need not show
     c.mesh_closing = "footprint"
+    # A near-square part (top-down sides within labels.SQUARE_RATIO of each other, mesh parts'
+    # footprints included; SQUARE_CLOSINGS): "both" labels the jaws closing across either side,
+    # each at evenly spaced positions, since the image hardly tells which side is shorter and
+    # either grasp holds; "shorter", the datasets up to jgrasp-synth-5, only across the shorter
+    # side
+    c.square_closing = "both"
     # Simulated gripper trials per object (the best-scoring candidates are tried).
     # 0 = geometric labels only (label mode "geometric": grasp_quality is the geometric score).
     # > 0 = label mode "simulated": only candidates that lifted their part are kept, with
@@ -165,5 +174,7 @@ def validate(c: ml_collections.ConfigDict) -> None:
         fail("mesh_opening", f"must be one of {MESH_OPENINGS}")
     if str(c.mesh_closing) not in MESH_CLOSINGS:
         fail("mesh_closing", f"must be one of {MESH_CLOSINGS}")
+    if str(c.square_closing) not in SQUARE_CLOSINGS:
+        fail("square_closing", f"must be one of {SQUARE_CLOSINGS}")
     if not 0.0 <= float(c.min_quality) <= 1.0:
         fail("min_quality", "must be in [0, 1]")

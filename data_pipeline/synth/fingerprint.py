@@ -14,20 +14,29 @@ import json
 # 3: grasp candidates evenly spaced along the part, config.scenes.grasp_positions = "even";
 # 4: mesh-part openings fitted across the part's convex hull, config.scenes.mesh_opening =
 # "hull"; 5: mesh-part jaws closing across the part's top-down footprint,
-# config.scenes.mesh_closing = "footprint").
-GENERATOR_VERSION = "jgrasp-synth-5"
+# config.scenes.mesh_closing = "footprint"; 6: near-square parts closing across either side,
+# config.scenes.square_closing = "both").
+GENERATOR_VERSION = "jgrasp-synth-6"
 # The versions of datasets made before a field existed, with the value they were all made with:
 # such datasets keep their fingerprint.
-# jgrasp-synth-4: mesh_closing = "box", mesh_opening = "hull"; -3: both "box", grasp_positions =
-# "even"; -2: both "box", grasp_positions = "random".
+# jgrasp-synth-5: square_closing = "shorter" (and so every older one); -4: mesh_closing = "box",
+# mesh_opening = "hull"; -3: both "box", grasp_positions = "even"; -2: both "box",
+# grasp_positions = "random".
+_SHORTER_SIDE_VERSION = "jgrasp-synth-5"
 _BOX_CLOSING_VERSION = "jgrasp-synth-4"
 _BOX_OPENING_VERSION = "jgrasp-synth-3"
 _RANDOM_POSITIONS_VERSION = "jgrasp-synth-2"
 # Fields carried by the version string of those older datasets, not hashed for them.
 _VERSIONED_FIELDS = {
-    _BOX_CLOSING_VERSION: ("mesh_closing",),
-    _BOX_OPENING_VERSION: ("grasp_positions", "mesh_opening", "mesh_closing"),
-    _RANDOM_POSITIONS_VERSION: ("grasp_positions", "mesh_opening", "mesh_closing"),
+    _SHORTER_SIDE_VERSION: ("square_closing",),
+    _BOX_CLOSING_VERSION: ("mesh_closing", "square_closing"),
+    _BOX_OPENING_VERSION: ("grasp_positions", "mesh_opening", "mesh_closing", "square_closing"),
+    _RANDOM_POSITIONS_VERSION: (
+        "grasp_positions",
+        "mesh_opening",
+        "mesh_closing",
+        "square_closing",
+    ),
 }
 
 # Fields that do not change the data (only how fast or how much of it is made).
@@ -45,8 +54,10 @@ def root_seed(config) -> int:
 
 def generator_version(scenes) -> str:
     """The generator version that makes ``scenes`` (a ``config.scenes``)."""
-    if str(scenes.get("mesh_closing", "box")) != "box":
+    if str(scenes.get("square_closing", "shorter")) != "shorter":
         return GENERATOR_VERSION
+    if str(scenes.get("mesh_closing", "box")) != "box":
+        return _SHORTER_SIDE_VERSION
     if str(scenes.get("mesh_opening", "box")) != "box":
         return _BOX_CLOSING_VERSION
     if str(scenes.get("grasp_positions", "random")) == "random":

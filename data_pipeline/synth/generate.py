@@ -122,6 +122,7 @@ def scene_sample(scenes_cfg, seed: int, index: int) -> dict:
         str(scenes_cfg.grasp_positions),
         str(scenes_cfg.mesh_opening),
         str(scenes_cfg.mesh_closing),
+        str(scenes_cfg.square_closing),
     )
     trials = []
     if int(scenes_cfg.sim_trials_per_object) > 0:

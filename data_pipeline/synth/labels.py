@@ -57,6 +57,14 @@ holding its convex hull seen from above, cut to the hull's extent along it
 spaced positions along the strip, and across the strip's length where that fits the gripper, as
 for the other classes. That box is level, so the ``seat``
 factor is 1 for these candidates (a blob's top is not a face of its principal box either way).
+
+On a near-square part, one whose top-down sides are within :data:`SQUARE_RATIO` of each other
+(a block's top, a round blob's footprint), which side is the shorter is a few percent of its
+width that the image hardly shows, and either grasp holds. With ``config.scenes.square_closing
+= "both"`` (the default since ``jgrasp-synth-6``) its jaws close across either side, each family
+at evenly spaced positions along the other; ``"shorter"`` (the datasets up to
+``jgrasp-synth-5``) labels only the jaws closing across the shorter side, so a detector that
+picked the other one, or averaged the two directions, matched nothing (README § Results).
 """
 
 from __future__ import annotations
@@ -87,6 +95,9 @@ MAX_Z_ERROR_M = 0.015
 #   side is ~11 px at 320 px, so a 4 px shift along the part already takes the IoU under 0.5,
 #   whatever the network sees (README § Results, "Where the labels lie").
 _REACH_FRACTION = 0.7
+# A part whose top-down sides are within this ratio of each other is near-square
+# (config.scenes.square_closing); a longer one also gets one grasp across its length.
+SQUARE_RATIO = 1.2
 
 
 def along_positions(n: int, positions: str, rng: np.random.Generator) -> np.ndarray:
@@ -113,14 +124,21 @@ def candidate_poses(
     n: int,
     positions: str = "even",
     mesh_closing: str = "footprint",
+    square_closing: str = "both",
 ) -> list[dict]:
     """About ``n`` 3-D top-down grasps on a part at pose (pos, quat), at :func:`along_positions`.
 
     Each is ``{"centre": [3] top-surface point, "closing": [3] horizontal unit,
     "opening": m, "prior": score in (0, 1]}`` in base coordinates. A mesh part's grasps are built
     on :func:`parts.mesh_footprint_box` with ``mesh_closing = "footprint"``, on its principal box
-    with ``"box"`` (the module docstring).
+    with ``"box"`` (the module docstring). On a near-square part (``square_closing``, one of
+    :data:`config.SQUARE_CLOSINGS`) the jaws close across either side with ``"both"``.
     """
+    if square_closing not in synth_config.SQUARE_CLOSINGS:
+        raise ValueError(
+            f"config.scenes.square_closing must be one of {synth_config.SQUARE_CLOSINGS}, "
+            f"got {square_closing!r}"
+        )
     if mesh_closing not in synth_config.MESH_CLOSINGS:
         raise ValueError(
             f"config.scenes.mesh_closing must be one of {synth_config.MESH_CLOSINGS}, "
@@ -151,19 +169,25 @@ def candidate_poses(
         d_close = np.cross(z, d_long)
         e_long, e_close = extent[long_i], float(np.abs(rot.T @ d_close) @ half)
         seat = 0.5 + 0.5 * float(ups[k_up])
-        if 2 * e_close + 2 * CLEARANCE_M <= gripper_lib.MAX_OPENING_M:
-            reach = max(e_long - gripper_lib.JAW_M / 2, 0.0)
+        square = e_long <= SQUARE_RATIO * e_close
+        families = [(d_long, d_close, e_long, e_close)]
+        if square and square_closing == "both":
+            families.append((d_close, d_long, e_close, e_long))
+        for d_along, d_shut, e_along, e_shut in families:
+            if 2 * e_shut + 2 * CLEARANCE_M > gripper_lib.MAX_OPENING_M:
+                continue
+            reach = max(e_along - gripper_lib.JAW_M / 2, 0.0)
             for t in along_positions(per_box, positions, rng) * reach:
-                c = centre + d_long * t
+                c = centre + d_along * t
                 out.append(
                     {
                         "centre": [c[0], c[1], top],
-                        "closing": d_close.tolist(),
-                        "opening": 2 * e_close + 2 * CLEARANCE_M,
-                        "prior": seat * (1.0 - 0.4 * abs(t) / max(e_long, 1e-9)),
+                        "closing": d_shut.tolist(),
+                        "opening": 2 * e_shut + 2 * CLEARANCE_M,
+                        "prior": seat * (1.0 - 0.4 * abs(t) / max(e_along, 1e-9)),
                     }
                 )
-        if 2 * e_long + 2 * CLEARANCE_M <= gripper_lib.MAX_OPENING_M and e_long > 1.2 * e_close:
+        if 2 * e_long + 2 * CLEARANCE_M <= gripper_lib.MAX_OPENING_M and not square:
             out.append(
                 {
                     "centre": [centre[0], centre[1], top],
@@ -324,10 +348,11 @@ def geometric_grasps(
     positions: str = "even",
     mesh_opening: str = "hull",
     mesh_closing: str = "footprint",
+    square_closing: str = "both",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scored pixel grasps of the objects with ``keep[i]`` (``positions``: :func:`along_positions`;
-    ``mesh_opening`` and ``mesh_closing``: the module docstring, one of
-    :data:`config.MESH_OPENINGS` and of :data:`config.MESH_CLOSINGS`).
+    ``mesh_opening``, ``mesh_closing`` and ``square_closing``: the module docstring, one of
+    :data:`config.MESH_OPENINGS`, :data:`config.MESH_CLOSINGS` and :data:`config.SQUARE_CLOSINGS`).
 
     Returns ``(grasps [N, 5], object index [N], quality [N])``.
 
@@ -349,7 +374,14 @@ def geometric_grasps(
         if mesh and mesh_opening == "hull":
             hull = parts_lib.mesh_hull_world(obj["part"], obj["pos"], obj["quat"])
         for cand in candidate_poses(
-            obj["part"], obj["pos"], obj["quat"], rng, n_per_object, positions, mesh_closing
+            obj["part"],
+            obj["pos"],
+            obj["quat"],
+            rng,
+            n_per_object,
+            positions,
+            mesh_closing,
+            square_closing,
         ):
             g = cam_lib.grasp_pose_to_pixels(
                 cand["centre"], cand["closing"], cand["opening"], gripper_lib.JAW_M, K, T

@@ -14,18 +14,21 @@ BEFORE_OBJECT_CENTRES = {"loss.object_centre_weight": 0.0, "eval.group_radius": 
 QUICKSTART_1000_STEPS = {"train.steps": 1000, **QUICKSTART_EQ13_LOSS, **BEFORE_OBJECT_CENTRES}
 
 # The labels the recorded sweeps were measured on, before ``config.scenes.mesh_opening = "hull"``
-# (``jgrasp-synth-4``) and ``config.scenes.mesh_closing = "footprint"`` (``jgrasp-synth-5``, README
-# § Results "Synthetic labels of irregular parts"): each in a data
+# (``jgrasp-synth-4``), ``config.scenes.mesh_closing = "footprint"`` (``jgrasp-synth-5``, README
+# § Results "Synthetic labels of irregular parts") and ``config.scenes.square_closing = "both"``
+# (``jgrasp-synth-6``, README § Results "Near-square parts"): each in a data
 # folder of its own, made on first use, so each sweep still trains and scores on the dataset of its
 # README table. ``jgrasp-synth-3``: evenly spaced positions, box openings; ``jgrasp-synth-2``:
 # random positions, box openings.
 SYNTH3_DATA = {
+    "scenes.square_closing": "shorter",
     "scenes.mesh_closing": "box",
     "scenes.mesh_opening": "box",
     "data.root": "data/quickstart_synth3",
 }
 SYNTH2_DATA = {
     "scenes.grasp_positions": "random",
+    "scenes.square_closing": "shorter",
     "scenes.mesh_closing": "box",
     "scenes.mesh_opening": "box",
     "data.root": "data/quickstart_synth2",

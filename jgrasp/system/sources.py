@@ -334,6 +334,7 @@ class SyntheticCell:
                 str(self.scenes_cfg.grasp_positions),
                 str(self.scenes_cfg.mesh_opening),
                 str(self.scenes_cfg.mesh_closing),
+                str(self.scenes_cfg.square_closing),
             )
             extras["truth"] = {
                 "grasps": grasps,
