@@ -23,7 +23,15 @@ Assignment rule (documented once, mirrored by the loss):
    grasp an objectness positive; ``k = 1`` showed no clear gain on the
    quickstart (README § Results), so the default stays 0.
 4. **Conflicts.** A cell claimed by several grasps keeps the one with the
-   highest quality, then the smallest area, then the lowest index.
+   highest quality, then the smallest area, then the lowest index. The first
+   later claimant of the same object whose closing direction differs from the
+   kept one's by more than :data:`ALTERNATIVE_MIN_ANGLE_DEG` is the cell's
+   *alternative* (``*_alt`` keys; where there is none they repeat the kept
+   grasp): on a near-square part, or where a bracket's legs meet, two grasps in
+   different directions are both right at the cell and the image hardly says
+   which one the priority picked. ``config.loss.alternative_targets`` lets the
+   loss regress towards whichever of the two the prediction is closer to
+   (:mod:`jgrasp.train.losses`).
 5. **Weights.** A positive's regression/objectness weight is the visibility
    ``v_i`` (Eq. 2) of its object, floored at ``min_weight`` so heavily occluded
    parts still learn.
@@ -42,6 +50,9 @@ key            shape, dtype   meaning
 ``objc``       [P, 2] f32     offset (cells) from the assigned grasp's centre to its object's
                               centre, the mean centre of that object's grasps
                               (``grid.encode_object_centres``); 0 where none
+``box_alt``,   as ``box``,    the same for the cell's alternative grasp (rule 4); equal to
+``angle_alt``, ``angle``,     ``box``, ``angle``, ``objc`` where the cell has none
+``objc_alt``   ``objc``
 ``weight``     [P] float32    positive weight (visibility) where a grasp is assigned, else 0:
                               the mask of the box, angle and class terms
 ``att``        [P] float32    attention target: the visibility-weighted visible
@@ -68,7 +79,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from jgrasp.core import grid
+from jgrasp.core import geometry, grid
+
+# Rule 4: a later claimant of a cell is its alternative when its closing direction differs from
+# the kept grasp's by more than this (degrees): another grasp family, not a neighbouring position.
+ALTERNATIVE_MIN_ANGLE_DEG = 30.0
 
 
 def encode_targets(
@@ -131,6 +146,11 @@ def encode_targets(
             objectness[i] = float(rank < grasps_per_object)
             seen[int(owner[i])] = rank + 1
     taken = np.zeros(p, bool)
+    winner = np.full(p, -1, np.int64)
+    has_alt = np.zeros(p, bool)
+    box_alt, angle_alt, objc_alt = np.zeros_like(box), angle.copy(), np.zeros_like(objc)
+    owner = np.arange(len(g)) if grasp_object is None else np.asarray(grasp_object).reshape(-1)
+    min_turn = np.deg2rad(ALTERNATIVE_MIN_ANGLE_DEG)
     for i in key:
         cx, cy, w, h, th = g[i]
         level = next(
@@ -149,19 +169,30 @@ def encode_targets(
             if not (0 <= x < gw and 0 <= y < gh):
                 continue
             k = offsets[level] + y * gw + x
-            if taken[k]:
-                continue
-            taken[k] = True
-            obj[k] = objectness[i]
-            cls[k] = int(grasp_class[i])
-            box[k] = (
+            cell_box = (
                 grid.encode_centres(cx, x, s),
                 grid.encode_centres(cy, y, s),
                 grid.encode_sizes(w, s),
                 grid.encode_sizes(h, s),
             )
-            angle[k] = grid.encode_angles(th)
-            objc[k] = grid.encode_object_centres(object_centre[i], g[i, :2], s)
+            cell_objc = grid.encode_object_centres(object_centre[i], g[i, :2], s)
+            if taken[k]:
+                j = winner[k]
+                if (
+                    not has_alt[k]
+                    and owner[i] == owner[j]
+                    and geometry.angle_difference(th, g[j, 4]) > min_turn
+                ):
+                    has_alt[k] = True
+                    box_alt[k], angle_alt[k] = cell_box, grid.encode_angles(th)
+                    objc_alt[k] = cell_objc
+                continue
+            taken[k], winner[k] = True, i
+            obj[k] = objectness[i]
+            cls[k] = int(grasp_class[i])
+            box[k] = box_alt[k] = cell_box
+            angle[k] = angle_alt[k] = grid.encode_angles(th)
+            objc[k] = objc_alt[k] = cell_objc
             weight[k] = max(float(grasp_weight[i]), min_weight)
 
     att = np.concatenate(
@@ -178,6 +209,9 @@ def encode_targets(
         "box": box,
         "angle": angle,
         "objc": objc,
+        "box_alt": box_alt,
+        "angle_alt": angle_alt,
+        "objc_alt": objc_alt,
         "weight": weight,
         "att": att.astype(np.float32),
     }

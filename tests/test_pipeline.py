@@ -78,6 +78,9 @@ def test_batch_layout_matches_the_contract(samples, channels, c):
         "box": ((BATCH, p, 4), np.float32),
         "angle": ((BATCH, p, 2), np.float32),
         "objc": ((BATCH, p, 2), np.float32),
+        "box_alt": ((BATCH, p, 4), np.float32),
+        "angle_alt": ((BATCH, p, 2), np.float32),
+        "objc_alt": ((BATCH, p, 2), np.float32),
         "weight": ((BATCH, p), np.float32),
         "att": ((BATCH, p), np.float32),
     }

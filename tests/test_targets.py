@@ -35,10 +35,42 @@ def test_shapes_match_the_grid():
         "box": (p, 4),
         "angle": (p, 2),
         "objc": (p, 2),
+        "box_alt": (p, 4),
+        "angle_alt": (p, 2),
+        "objc_alt": (p, 2),
         "weight": (p,),
         "att": (p,),
     }
     assert t["obj"].sum() == 0 and (t["angle"] == [0, 1]).all()
+    assert (t["angle_alt"] == [0, 1]).all()
+
+
+def test_a_cells_alternative_is_its_objects_next_grasp_in_another_direction():
+    """Object 0 has three grasps centred at (19, 29), cells 25, 26, 34 (the test above): at
+    θ = 0.3 (quality 1, kept), 0.35 (0.95: the same direction, not an alternative) and
+    0.3 + π/2 (0.9, 24 x 8 px: the alternative of all three cells). Object 1's grasp at (21, 29)
+    (θ = 1.5) claims cells 26, 27, 34 after them: another object's grasp is no alternative, and
+    cell 27, which only it claims, has none (its ``*_alt`` repeat its own targets)."""
+    t = _encode(
+        [
+            [19.0, 29.0, 16.0, 8.0, 0.3],
+            [19.0, 29.0, 16.0, 8.0, 0.35],
+            [19.0, 29.0, 24.0, 8.0, 0.3 + np.pi / 2],
+            [21.0, 29.0, 16.0, 8.0, 1.5],
+        ],
+        quality=[1.0, 0.95, 0.9, 0.5],
+        grasp_object=np.array([0, 0, 0, 1]),
+    )
+    np.testing.assert_array_equal(np.flatnonzero(t["obj"]), [25, 26, 27, 34])
+    kept, alt = [np.sin(0.6), np.cos(0.6)], [-np.sin(0.6), -np.cos(0.6)]
+    np.testing.assert_allclose(t["angle"][[25, 26, 34]], [kept] * 3, atol=1e-6)
+    np.testing.assert_allclose(t["angle_alt"][[25, 26, 34]], [alt] * 3, atol=1e-6)
+    np.testing.assert_allclose(t["box_alt"][26], [0.375, 0.625, np.log(3.0), 0.0], atol=1e-6)
+    np.testing.assert_allclose(t["box_alt"][25], [1.375, 0.625, np.log(3.0), 0.0], atol=1e-6)
+    np.testing.assert_allclose(t["objc_alt"][[25, 26, 34]], t["objc"][[25, 26, 34]])
+    for key in ("box", "angle", "objc"):
+        np.testing.assert_array_equal(t[f"{key}_alt"][27], t[key][27])
+        np.testing.assert_array_equal(t[f"{key}_alt"][0], t[key][0])  # no claim: the defaults
 
 
 def test_grasp_claims_its_cell_and_the_two_nearest_neighbours():

@@ -432,3 +432,43 @@ def test_tal_assigner_replaces_the_positives_and_needs_the_padded_ground_truth(c
     assert float(total_loss(raw, aux, t, cfg)[1]["num_pos"]) == 6.0
     with pytest.raises(ValueError, match="max_gt"):
         total_loss(raw, aux, _batch(_targets(GRASPS, [1, 3, 4], [0.9, 0.5, 0.1])), cfg)
+
+
+@pytest.mark.parametrize("box_iou", ["none", "probiou"])
+def test_alternative_targets_follow_the_direction_the_prediction_is_closer_to(cfg, box_iou):
+    """One object with two grasps at one centre, 90° apart (targets rule 4: the second is the
+    alternative of every cell). A prediction that fits the alternative exactly costs nothing in
+    the geometric terms with ``alternative_targets``, as the kept grasp's fit does either way;
+    without the option the alternative's fit is penalised like any wrong rectangle. The switch
+    needs the ``*_alt`` targets and refuses the TAL assigner."""
+    grasps = [[21.3, 22.9, 14.0, 6.0, 0.4], [21.3, 22.9, 20.0, 6.0, 0.4 + np.pi / 2]]
+    t = _batch(_targets(grasps, [1, 1], [1.0, 1.0], grasp_object=np.array([0, 0])))
+    pos = np.asarray(t["obj"]) > 0
+    assert pos.sum() == 3 and np.all(np.asarray(t["angle_alt"])[pos] != np.asarray(t["angle"])[pos])
+    as_alt = {**t, **{k: t[f"{k}_alt"] for k in ("box", "angle", "objc")}}
+    on = ml_collections.ConfigDict(cfg.to_dict())
+    on.box_iou = box_iou
+    on.alternative_targets = True
+    off = ml_collections.ConfigDict(on.to_dict())
+    off.alternative_targets = False
+    geometric = ("center", "size", "angle", "iou")
+    for fitted in (t, as_alt):
+        raw, aux = raw_from_targets(fitted)
+        _, terms = total_loss(raw, aux, t, on)
+        for name in geometric:  # ProbIoU's epsilon leaves ~1e-4 at a perfect fit
+            assert float(terms[name]) < (1e-3 if name == "iou" else 1e-5), name
+        _, terms_off = total_loss(raw, aux, t, off)
+        if fitted is t:
+            assert float(terms_off["loss"]) == pytest.approx(float(terms["loss"]), rel=1e-6)
+        else:
+            assert float(terms_off["angle"]) > 0.5 and float(terms_off["size"]) > 0.1
+    raw, aux = raw_from_targets(t)
+    grads = jax.grad(lambda r: total_loss(r, aux, t, on)[0])(raw)
+    assert np.isfinite(np.asarray(grads)).all()
+    with pytest.raises(ValueError, match="box_alt"):
+        total_loss(raw, aux, {k: v for k, v in t.items() if k != "box_alt"}, on)
+    tal = ml_collections.ConfigDict(on.to_dict())
+    tal.assigner = "tal"
+    t_gt = _batch(_targets(grasps, [1, 1], [1.0, 1.0], max_gt=4, grasp_object=np.array([0, 0])))
+    with pytest.raises(ValueError, match="alternative_targets"):
+        total_loss(raw, aux, t_gt, tal)

@@ -126,6 +126,10 @@ def loss_default() -> ml_collections.ConfigDict:
     c.tal_topk = 10  # TAL: candidates kept per ground-truth grasp
     c.tal_alpha = 0.5  # TAL metric score^α · ProbIoU^β (YOLOv8's α, β)
     c.tal_beta = 6.0
+    # rule assigner: regress a positive towards its cell's alternative grasp in another direction
+    # where the prediction overlaps that one more (data_pipeline.targets rule 4; False: always the
+    # grasp the claim priority kept, the paper's single target)
+    c.alternative_targets = False
     # objectness / class
     c.obj_loss = "bce"  # "bce" | "focal"
     c.cls_loss = "bce"  # "bce" | "focal" (sigmoid per class, one-hot targets)

@@ -33,6 +33,13 @@ Options (``config.loss``; the defaults are the paper's Eq. 9 / Eq. 13 as above):
   η1 = η2 = 0 leaves it alone in L_box. L_ang stays: a square's Gaussian has no angle.
 * ``obj_target = "probiou"``: obj_p at positives is the detached ProbIoU of the
   predicted rectangle with its target instead of 1 (YOLOv5's IoU-valued objectness).
+* ``alternative_targets = True``: where a positive cell has an alternative grasp of its
+  object in another direction (``targets["box_alt"]``, ``"angle_alt"``, ``"objc_alt"``;
+  :mod:`data_pipeline.targets`, rule 4), its box, angle and object-centre targets are the
+  alternative's wherever the predicted rectangle overlaps that one more (larger ProbIoU,
+  chosen without gradient): either grasp is right there, and regressing towards a fixed one
+  of two directions the image does not tell apart teaches the mean of the two, which is
+  neither. Every term then uses the chosen target (the ProbIoU objectness target too).
 * ``assigner = "tal"``: positives are re-chosen inside the loss by task-aligned
   assignment (:mod:`jgrasp.train.assign`, top ``tal_topk`` per gt by
   ``score^tal_alpha · ProbIoU^tal_beta``) from the padded ground truth the targets carry
@@ -158,6 +165,33 @@ def _tal_targets(raw, targets, loss_cfg, size_px: int):
     return {**targets, **assigned}
 
 
+def _closer_alternative(targets, offsets, pred_size, unit):
+    """``targets`` with ``box``, ``angle`` and ``objc`` replaced by the ``*_alt`` ones where the
+    predicted rectangle (``offsets [B,P,2]``, ``pred_size [B,P,2]`` cells, ``unit [B,P,2]``)
+    has the larger ProbIoU with the alternative; the choice carries no gradient."""
+    missing = [k for k in ("box_alt", "angle_alt", "objc_alt") if k not in targets]
+    if missing:
+        raise ConfigError(
+            f"loss.alternative_targets needs the targets' {', '.join(missing)} "
+            "(written by data_pipeline.targets.encode_targets)"
+        )
+
+    def overlap(box, angle):
+        box = box.astype(jnp.float32)
+        size = grid.decode_sizes(box[..., 2:], clip=_LOG_SIZE_CLIP)
+        return box_gaussian.probiou(offsets, pred_size, unit, box[..., :2], size, angle)
+
+    take = jax.lax.stop_gradient(
+        overlap(targets["box_alt"], targets["angle_alt"].astype(jnp.float32))
+        > overlap(targets["box"], targets["angle"].astype(jnp.float32))
+    )[..., None]
+    chosen = {
+        k: jnp.where(take, targets[f"{k}_alt"].astype(jnp.float32), targets[k].astype(jnp.float32))
+        for k in ("box", "angle", "objc")
+    }
+    return {**targets, **chosen}
+
+
 def total_loss(raw, aux, targets, loss_cfg):
     """Eq. 9 for one shard.
 
@@ -196,12 +230,19 @@ def total_loss(raw, aux, targets, loss_cfg):
     cls_logits, obj_logits = head["cls"], head["obj"]
     offsets = grid.decode_offsets(head["offset"])  # [B, P, 2] cells
     log_size, vec = head["log_size"], head["angle"]
+    unit = vec * jax.lax.rsqrt(jnp.sum(jnp.square(vec), axis=-1, keepdims=True) + _EPS)
+    pred_size = grid.decode_sizes(log_size, clip=_LOG_SIZE_CLIP)  # cells
+    if loss_cfg.get("alternative_targets", False):
+        if assigner == "tal":
+            raise ConfigError(
+                'loss.alternative_targets applies to the rule assigner, not loss.assigner="tal"'
+            )
+        targets = _closer_alternative(targets, offsets, pred_size, unit)
 
     # Eq. 13 regression terms on positives.
     box_t = targets["box"].astype(jnp.float32)
     center = loss_cfg.center_weight * jnp.sum(jnp.square(offsets - box_t[..., :2]), axis=-1)
     size = loss_cfg.size_weight * jnp.sum(jnp.abs(log_size - box_t[..., 2:]), axis=-1)
-    unit = vec * jax.lax.rsqrt(jnp.sum(jnp.square(vec), axis=-1, keepdims=True) + _EPS)
     cos_diff = jnp.sum(unit * targets["angle"].astype(jnp.float32), axis=-1)
     angle = loss_cfg.angle_term_weight * jnp.abs(1.0 - cos_diff)
     center_l = jnp.sum(pos_w * center) / norm
@@ -215,7 +256,6 @@ def total_loss(raw, aux, targets, loss_cfg):
         raise ConfigError(f"loss.box_iou must be 'none', 'probiou' or 'kld', got {box_iou!r}")
     if obj_target not in ("binary", "probiou"):
         raise ConfigError(f"loss.obj_target must be 'binary' or 'probiou', got {obj_target!r}")
-    pred_size = grid.decode_sizes(log_size, clip=_LOG_SIZE_CLIP)  # cells
     true_size = grid.decode_sizes(box_t[..., 2:], clip=_LOG_SIZE_CLIP)
     true_angle = targets["angle"].astype(jnp.float32)
     rects = (offsets, pred_size, unit, box_t[..., :2], true_size, true_angle)

@@ -29,6 +29,7 @@ _REQUIRED = {
     "obj_target": "binary",
     "cls_loss": "bce",
     "obj_loss": "bce",
+    "alternative_targets": False,
 }
 
 
