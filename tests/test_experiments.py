@@ -192,3 +192,24 @@ def test_object_centres_compares_the_quickstart_before_and_after_in_two_groups()
     got = [(g["config"].loss.object_centre_weight, g["config"].eval.group_radius) for g in groups]
     assert got == [(0.0, 0.0), (0.25, 0.5)]
     assert [len(g["runs"]) for g in groups] == [3, 3]
+
+
+def test_square_parts_compares_both_label_sets_and_the_alternative_targets_in_three_groups():
+    from data_pipeline.synth import fingerprint
+
+    name, base, runs = sweep.load_sweep("square_parts")
+    groups = sweep.plan(name, base, runs)
+    got = [
+        (
+            fingerprint.generator_version(g["config"].scenes),
+            g["config"].data.root,
+            g["config"].loss.alternative_targets,
+        )
+        for g in groups
+    ]
+    assert got == [
+        ("jgrasp-synth-6", "data/quickstart", False),
+        ("jgrasp-synth-6", "data/quickstart", True),
+        ("jgrasp-synth-5", "data/quickstart_synth5", False),
+    ]
+    assert [len(g["runs"]) for g in groups] == [3, 3, 3]

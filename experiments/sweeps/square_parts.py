@@ -1,0 +1,30 @@
+"""Near-square parts on the quickstart: their labels and the alternative targets, 3 seeds each.
+
+Run it::
+
+    make sweep SWEEP=square_parts
+
+Rows: today's labels (``jgrasp-synth-6``: a near-square part's jaws close across either side)
+with the single target the claim priority keeps, today's labels with
+``loss.alternative_targets`` (each positive regressed towards whichever of its cell's two
+directions the prediction is closer to), and the labels before (``jgrasp-synth-5``: across the
+shorter side only, in ``data/quickstart_synth5``). README § Results "Near-square parts" measured them on
+one seed each; this sweep is the three-seed comparison. The last row scores on its own labels,
+the other two on today's, so it differs from the first by benchmark and detector together (the
+README also scores one checkpoint on both label sets). The rows differ in data, so they train as
+three vmapped groups of three replicas, each seed on its own data order.
+"""
+
+from __future__ import annotations
+
+SEEDS = (0, 1, 2)
+SYNTH5_DATA = {"scenes.square_closing": "shorter", "data.root": "data/quickstart_synth5"}
+ROWS = (
+    {"loss.alternative_targets": False},
+    {"loss.alternative_targets": True},
+    {**SYNTH5_DATA, "loss.alternative_targets": False},
+)
+
+
+def get_sweep():
+    return "quickstart", [{**row, "seed": s} for row in ROWS for s in SEEDS]
