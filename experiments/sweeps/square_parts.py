@@ -8,11 +8,12 @@ Rows: today's labels (``jgrasp-synth-6``: a near-square part's jaws close across
 with the single target the claim priority keeps, today's labels with
 ``loss.alternative_targets`` (each positive regressed towards whichever of its cell's two
 directions the prediction is closer to), and the labels before (``jgrasp-synth-5``: across the
-shorter side only, in ``data/quickstart_synth5``). README § Results "Near-square parts" measured them on
-one seed each; this sweep is the three-seed comparison. The last row scores on its own labels,
-the other two on today's, so it differs from the first by benchmark and detector together (the
-README also scores one checkpoint on both label sets). The rows differ in data, so they train as
-three vmapped groups of three replicas, each seed on its own data order.
+shorter side only, in ``data/quickstart_synth5``). README § Results "Near-square parts" measured
+the first two rows as single runs, three seeds each, and scored one checkpoint per label set on
+both; this sweep is the same comparison as vmapped replicas, with the older labels beside them.
+The last row scores on its own labels, so it differs from the first by benchmark and detector
+together. The rows differ in data or in a loss switch, so they train as three vmapped groups of
+three replicas, each seed on its own data order.
 """
 
 from __future__ import annotations
