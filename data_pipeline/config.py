@@ -122,6 +122,9 @@ def default() -> ml_collections.ConfigDict:
     # Padded gt slots carried in the targets (gt_box/gt_cls/gt_weight) for loss.assigner="tal";
     # 0 = none.
     t.max_gt = 0
+    # Each cell's alternative grasp in another direction carried in the targets (box_alt,
+    # angle_alt, objc_alt; targets.py rule 4), what loss.alternative_targets reads; False = none.
+    t.alternatives = False
     # Eq. 4 in the attention target: pixels within this many input pixels of an adjacent
     # object j get v_i·(1 − A_ij) (targets.attention_target); 0 = off, Eq. 4 unused.
     t.att_seam_px = 0

@@ -251,6 +251,7 @@ class ExampleBuilder:
                 grasp_object=grasp_object,
                 grasps_per_object=int(cfg.targets.grasps_per_object),
                 max_gt=int(cfg.targets.get("max_gt", 0)),
+                alternatives=bool(cfg.targets.get("alternatives", False)),
             )
             gt = self._padded_ground_truth(grasps, cls, grasp_object, quality, grasp_vis, src)
         except SampleError:
@@ -281,6 +282,7 @@ class ExampleBuilder:
             np.zeros((size, size), np.float32),
             size,
             max_gt=int(self._cfg.targets.get("max_gt", 0)),
+            alternatives=bool(self._cfg.targets.get("alternatives", False)),
         )
         return {
             "image": np.zeros((size, size, c), np.float32),

@@ -26,12 +26,12 @@ Assignment rule (documented once, mirrored by the loss):
    highest quality, then the smallest area, then the lowest index. The first
    later claimant of the same object whose closing direction differs from the
    kept one's by more than :data:`ALTERNATIVE_MIN_ANGLE_DEG` is the cell's
-   *alternative* (``*_alt`` keys; where there is none they repeat the kept
-   grasp): on a near-square part, or where a bracket's legs meet, two grasps in
-   different directions are both right at the cell and the image hardly says
-   which one the priority picked. ``config.loss.alternative_targets`` lets the
-   loss regress towards whichever of the two the prediction is closer to
-   (:mod:`jgrasp.train.losses`).
+   *alternative* (``*_alt`` keys, written with ``alternatives=True``; where
+   there is none they repeat the kept grasp): on a near-square part, or where
+   a bracket's legs meet, two grasps in different directions are both right at
+   the cell and the image hardly says which one the priority picked.
+   ``config.loss.alternative_targets`` lets the loss regress towards whichever
+   of the two the prediction is closer to (:mod:`jgrasp.train.losses`).
 5. **Weights.** A positive's regression/objectness weight is the visibility
    ``v_i`` (Eq. 2) of its object, floored at ``min_weight`` so heavily occluded
    parts still learn.
@@ -50,9 +50,9 @@ key            shape, dtype   meaning
 ``objc``       [P, 2] f32     offset (cells) from the assigned grasp's centre to its object's
                               centre, the mean centre of that object's grasps
                               (``grid.encode_object_centres``); 0 where none
-``box_alt``,   as ``box``,    the same for the cell's alternative grasp (rule 4); equal to
-``angle_alt``, ``angle``,     ``box``, ``angle``, ``objc`` where the cell has none
-``objc_alt``   ``objc``
+``box_alt``,   as ``box``,    with ``alternatives=True``: the same for the cell's
+``angle_alt``, ``angle``,     alternative grasp (rule 4); equal to ``box``, ``angle``,
+``objc_alt``   ``objc``       ``objc`` where the cell has none
 ``weight``     [P] float32    positive weight (visibility) where a grasp is assigned, else 0:
                               the mask of the box, angle and class terms
 ``att``        [P] float32    attention target: the visibility-weighted visible
@@ -99,6 +99,7 @@ def encode_targets(
     grasp_object: np.ndarray | None = None,
     grasps_per_object: int = 0,
     max_gt: int = 0,
+    alternatives: bool = False,
 ) -> dict[str, np.ndarray]:
     """Encodes one image's grasps.
 
@@ -113,6 +114,7 @@ def encode_targets(
         ``None``: each grasp is its own object (object centre = grasp centre).
       grasps_per_object: objectness positives per object (rule 3); 0 = every grasp.
       max_gt: padded ground-truth slots ``G`` added as ``gt_*`` keys; 0 = none (the default).
+      alternatives: add each cell's alternative grasp as the ``*_alt`` keys (rule 4).
 
     Returns the dict documented in the module docstring.
     """
@@ -135,22 +137,35 @@ def encode_targets(
     key = key[inside[key]]
     objectness = np.ones(len(g), np.float32)
     object_centre = _object_centres(g[:, :2], grasp_object)
+    # Each grasp its own object when none are given (object centre = grasp centre).
+    owner = np.arange(len(g)) if grasp_object is None else np.asarray(grasp_object).reshape(-1)
     if grasps_per_object > 0:
         if grasp_object is None:
             raise ValueError("grasps_per_object > 0 needs grasp_object (the object of each grasp)")
-        owner = np.asarray(grasp_object, np.int64).reshape(-1)
         # Rank of each grasp within its object, in claim-priority order.
         seen: dict[int, int] = {}
         for i in key.tolist():
             rank = seen.get(int(owner[i]), 0)
             objectness[i] = float(rank < grasps_per_object)
             seen[int(owner[i])] = rank + 1
-    taken = np.zeros(p, bool)
-    winner = np.full(p, -1, np.int64)
-    has_alt = np.zeros(p, bool)
-    box_alt, angle_alt, objc_alt = np.zeros_like(box), angle.copy(), np.zeros_like(objc)
-    owner = np.arange(len(g)) if grasp_object is None else np.asarray(grasp_object).reshape(-1)
-    min_turn = np.deg2rad(ALTERNATIVE_MIN_ANGLE_DEG)
+
+    def cell_targets(i, x, y, s):
+        """(box [4], angle [2], objc [2]) of grasp ``i`` at cell (x, y) of stride ``s``."""
+        cx, cy, w, h, th = g[i]
+        box_k = (
+            grid.encode_centres(cx, x, s),
+            grid.encode_centres(cy, y, s),
+            grid.encode_sizes(w, s),
+            grid.encode_sizes(h, s),
+        )
+        objc_k = grid.encode_object_centres(object_centre[i], g[i, :2], s)
+        return box_k, grid.encode_angles(th), objc_k
+
+    winner = np.full(p, -1, np.int64)  # the grasp kept at each cell, -1 where none
+    if alternatives:
+        has_alt = np.zeros(p, bool)
+        box_alt, angle_alt, objc_alt = np.zeros_like(box), angle.copy(), np.zeros_like(objc)
+        min_turn = np.deg2rad(ALTERNATIVE_MIN_ANGLE_DEG)
     for i in key:
         cx, cy, w, h, th = g[i]
         level = next(
@@ -169,31 +184,24 @@ def encode_targets(
             if not (0 <= x < gw and 0 <= y < gh):
                 continue
             k = offsets[level] + y * gw + x
-            cell_box = (
-                grid.encode_centres(cx, x, s),
-                grid.encode_centres(cy, y, s),
-                grid.encode_sizes(w, s),
-                grid.encode_sizes(h, s),
-            )
-            cell_objc = grid.encode_object_centres(object_centre[i], g[i, :2], s)
-            if taken[k]:
-                j = winner[k]
+            j = winner[k]
+            if j >= 0:
                 if (
-                    not has_alt[k]
+                    alternatives
+                    and not has_alt[k]
                     and owner[i] == owner[j]
                     and geometry.angle_difference(th, g[j, 4]) > min_turn
                 ):
                     has_alt[k] = True
-                    box_alt[k], angle_alt[k] = cell_box, grid.encode_angles(th)
-                    objc_alt[k] = cell_objc
+                    box_alt[k], angle_alt[k], objc_alt[k] = cell_targets(i, x, y, s)
                 continue
-            taken[k], winner[k] = True, i
+            winner[k] = i
             obj[k] = objectness[i]
             cls[k] = int(grasp_class[i])
-            box[k] = box_alt[k] = cell_box
-            angle[k] = angle_alt[k] = grid.encode_angles(th)
-            objc[k] = objc_alt[k] = cell_objc
+            box[k], angle[k], objc[k] = cell_targets(i, x, y, s)
             weight[k] = max(float(grasp_weight[i]), min_weight)
+            if alternatives:
+                box_alt[k], angle_alt[k], objc_alt[k] = box[k], angle[k], objc[k]
 
     att = np.concatenate(
         [
@@ -209,12 +217,11 @@ def encode_targets(
         "box": box,
         "angle": angle,
         "objc": objc,
-        "box_alt": box_alt,
-        "angle_alt": angle_alt,
-        "objc_alt": objc_alt,
         "weight": weight,
         "att": att.astype(np.float32),
     }
+    if alternatives:
+        out.update(box_alt=box_alt, angle_alt=angle_alt, objc_alt=objc_alt)
     if max_gt > 0:
         keep = key[:max_gt]
         out["gt_box"] = np.zeros((max_gt, 5), np.float32)

@@ -78,9 +78,6 @@ def test_batch_layout_matches_the_contract(samples, channels, c):
         "box": ((BATCH, p, 4), np.float32),
         "angle": ((BATCH, p, 2), np.float32),
         "objc": ((BATCH, p, 2), np.float32),
-        "box_alt": ((BATCH, p, 4), np.float32),
-        "angle_alt": ((BATCH, p, 2), np.float32),
-        "objc_alt": ((BATCH, p, 2), np.float32),
         "weight": ((BATCH, p), np.float32),
         "att": ((BATCH, p), np.float32),
     }
@@ -495,6 +492,21 @@ def test_max_gt_carries_the_padded_ground_truth_in_the_targets(samples):
     for b in pipeline.make_iterator(cfg, "test", train=False, source=samples):
         assert b["targets"]["gt_box"].shape[1:] == (6, 5)
         assert (b["targets"]["gt_weight"][~b["valid"]] == 0).all()
+
+
+def test_alternatives_reach_the_targets_of_train_and_eval_batches(samples):
+    """``data.targets.alternatives`` adds the ``*_alt`` targets (off: no such keys); where a
+    positive has no alternative they repeat its own targets, and eval padding has them too."""
+    off = next(pipeline.make_iterator(_config(), "train", train=True, source=samples))
+    assert not [k for k in off["targets"] if k.endswith("_alt")]
+    cfg = _config()
+    cfg.data.targets.alternatives = True
+    t = next(pipeline.make_iterator(cfg, "train", train=True, source=samples))["targets"]
+    for key in ("box", "angle", "objc"):
+        assert t[f"{key}_alt"].shape == t[key].shape
+        np.testing.assert_array_equal(t[f"{key}_alt"][t["weight"] == 0], t[key][t["weight"] == 0])
+    for b in pipeline.make_iterator(cfg, "test", train=False, source=samples):
+        assert b["targets"]["box_alt"].shape == b["targets"]["box"].shape
 
 
 def test_att_seam_px_lowers_the_attention_target_between_adjacent_objects(samples):

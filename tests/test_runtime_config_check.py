@@ -67,3 +67,15 @@ def test_no_steps_and_no_epochs():
 @pytest.mark.parametrize("experiment", [tiny, quickstart, paper])
 def test_shipped_experiments_pass(experiment):
     check_config(experiment.get_config())
+
+
+def test_alternative_targets_need_them_in_the_targets_and_the_rule_assigner():
+    config = tiny.get_config()
+    config.loss.alternative_targets = True
+    with pytest.raises(ConfigError, match=r"set config.data.targets.alternatives = True"):
+        check_config(config)
+    config.data.targets.alternatives = True
+    check_config(config)
+    config.loss.assigner = "tal"
+    with pytest.raises(ConfigError, match=r"not config.loss.assigner = \"tal\""):
+        check_config(config)

@@ -35,13 +35,16 @@ def test_shapes_match_the_grid():
         "box": (p, 4),
         "angle": (p, 2),
         "objc": (p, 2),
-        "box_alt": (p, 4),
-        "angle_alt": (p, 2),
-        "objc_alt": (p, 2),
         "weight": (p,),
         "att": (p,),
     }
     assert t["obj"].sum() == 0 and (t["angle"] == [0, 1]).all()
+    t = _encode(np.zeros((0, 5)), alternatives=True)
+    assert {k: t[k].shape for k in ("box_alt", "angle_alt", "objc_alt")} == {
+        "box_alt": (p, 4),
+        "angle_alt": (p, 2),
+        "objc_alt": (p, 2),
+    }
     assert (t["angle_alt"] == [0, 1]).all()
 
 
@@ -60,6 +63,7 @@ def test_a_cells_alternative_is_its_objects_next_grasp_in_another_direction():
         ],
         quality=[1.0, 0.95, 0.9, 0.5],
         grasp_object=np.array([0, 0, 0, 1]),
+        alternatives=True,
     )
     np.testing.assert_array_equal(np.flatnonzero(t["obj"]), [25, 26, 27, 34])
     kept, alt = [np.sin(0.6), np.cos(0.6)], [-np.sin(0.6), -np.cos(0.6)]

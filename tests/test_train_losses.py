@@ -26,7 +26,9 @@ def total_loss(raw, aux, targets, cfg):
     return _jitted_loss(raw, aux, targets, ml_collections.FrozenConfigDict(cfg))
 
 
-def _targets(grasps, classes, visibility, att_value=0.3, max_gt=0, grasp_object=None):
+def _targets(
+    grasps, classes, visibility, att_value=0.3, max_gt=0, grasp_object=None, alternatives=False
+):
     att = np.zeros((SIZE, SIZE), np.float32)
     att[10:40, 12:50] = att_value
     return targets_lib.encode_targets(
@@ -38,6 +40,7 @@ def _targets(grasps, classes, visibility, att_value=0.3, max_gt=0, grasp_object=
         SIZE,
         grasp_object=grasp_object,
         max_gt=max_gt,
+        alternatives=alternatives,
     )
 
 
@@ -440,9 +443,11 @@ def test_alternative_targets_follow_the_direction_the_prediction_is_closer_to(cf
     alternative of every cell). A prediction that fits the alternative exactly costs nothing in
     the geometric terms with ``alternative_targets``, as the kept grasp's fit does either way;
     without the option the alternative's fit is penalised like any wrong rectangle. The switch
-    needs the ``*_alt`` targets and refuses the TAL assigner."""
+    needs the ``*_alt`` targets (``data.targets.alternatives``) and refuses the TAL assigner."""
     grasps = [[21.3, 22.9, 14.0, 6.0, 0.4], [21.3, 22.9, 20.0, 6.0, 0.4 + np.pi / 2]]
-    t = _batch(_targets(grasps, [1, 1], [1.0, 1.0], grasp_object=np.array([0, 0])))
+    t = _batch(
+        _targets(grasps, [1, 1], [1.0, 1.0], grasp_object=np.array([0, 0]), alternatives=True)
+    )
     pos = np.asarray(t["obj"]) > 0
     assert pos.sum() == 3 and np.all(np.asarray(t["angle_alt"])[pos] != np.asarray(t["angle"])[pos])
     as_alt = {**t, **{k: t[f"{k}_alt"] for k in ("box", "angle", "objc")}}
@@ -469,6 +474,10 @@ def test_alternative_targets_follow_the_direction_the_prediction_is_closer_to(cf
         total_loss(raw, aux, {k: v for k, v in t.items() if k != "box_alt"}, on)
     tal = ml_collections.ConfigDict(on.to_dict())
     tal.assigner = "tal"
-    t_gt = _batch(_targets(grasps, [1, 1], [1.0, 1.0], max_gt=4, grasp_object=np.array([0, 0])))
+    t_gt = _batch(
+        _targets(
+            grasps, [1, 1], [1.0, 1.0], max_gt=4, grasp_object=np.array([0, 0]), alternatives=True
+        )
+    )
     with pytest.raises(ValueError, match="alternative_targets"):
         total_loss(raw, aux, t_gt, tal)

@@ -22,7 +22,7 @@ SEEDS = (0, 1, 2)
 SYNTH5_DATA = {"scenes.square_closing": "shorter", "data.root": "data/quickstart_synth5"}
 ROWS = (
     {"loss.alternative_targets": False},
-    {"loss.alternative_targets": True},
+    {"loss.alternative_targets": True, "data.targets.alternatives": True},
     {**SYNTH5_DATA, "loss.alternative_targets": False},
 )
 

@@ -36,9 +36,6 @@ def _empty_targets(batch: int, size: int) -> dict:
         "box": np.zeros((batch, p, 4), np.float32),
         "angle": angle,
         "objc": np.zeros((batch, p, 2), np.float32),
-        "box_alt": np.zeros((batch, p, 4), np.float32),
-        "angle_alt": angle.copy(),
-        "objc_alt": np.zeros((batch, p, 2), np.float32),
         "weight": np.zeros((batch, p), np.float32),
         "att": np.zeros((batch, p), np.float32),
     }

@@ -58,24 +58,16 @@ def synthetic_batch(config, rng: np.random.Generator) -> dict:
     p = grid.num_locations(s)
     theta = rng.uniform(-np.pi / 2, np.pi / 2, (b, p))
     obj = (rng.random((b, p)) < 0.02).astype(np.float32)
-    box = np.concatenate(
-        [rng.uniform(-0.5, 1.5, (b, p, 2)), rng.normal(1.0, 0.5, (b, p, 2))], -1
-    ).astype(np.float32)
-    angle = np.stack([np.sin(2 * theta), np.cos(2 * theta)], -1).astype(np.float32)
-    objc = rng.normal(0.0, 2.0, (b, p, 2)).astype(np.float32)
     return {
         "image": rng.random((b, s, s, c), dtype=np.float32),
         "targets": {
             "obj": obj,
             "cls": rng.integers(0, config.data.num_classes, (b, p)).astype(np.int32),
-            "box": box,
-            "angle": angle,
-            "objc": objc,
-            # Each cell's alternative (data_pipeline.targets rule 4): the grasp turned by 90° about
-            # its centre.
-            "box_alt": box.copy(),
-            "angle_alt": -angle,
-            "objc_alt": objc,
+            "box": np.concatenate(
+                [rng.uniform(-0.5, 1.5, (b, p, 2)), rng.normal(1.0, 0.5, (b, p, 2))], -1
+            ).astype(np.float32),
+            "angle": np.stack([np.sin(2 * theta), np.cos(2 * theta)], -1).astype(np.float32),
+            "objc": rng.normal(0.0, 2.0, (b, p, 2)).astype(np.float32),
             "weight": (rng.uniform(0.25, 1.0, (b, p)) * obj).astype(np.float32),
             "att": rng.random((b, p), dtype=np.float32),
         },

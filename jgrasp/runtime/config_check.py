@@ -122,6 +122,20 @@ def check_config(config) -> None:
         present, value = _lookup(config, path)
         if present and not ok(value):
             raise ConfigError(f"config.{path} = {value!r}: {rule}")
+    present_alt, alternative_targets = _lookup(config, "loss.alternative_targets")
+    if present_alt and alternative_targets:
+        _, carried = _lookup(config, "data.targets.alternatives")
+        _, assigner = _lookup(config, "loss.assigner")
+        if not carried:
+            raise ConfigError(
+                "config.loss.alternative_targets = True needs the alternatives in the targets: "
+                "set config.data.targets.alternatives = True"
+            )
+        if assigner == "tal":
+            raise ConfigError(
+                "config.loss.alternative_targets = True applies to the rule assigner, not "
+                'config.loss.assigner = "tal"'
+            )
     present_steps, steps = _lookup(config, "train.steps")
     present_epochs, epochs = _lookup(config, "train.epochs")
     if present_steps and present_epochs and steps == 0 and epochs == 0:

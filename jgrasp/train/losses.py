@@ -34,12 +34,13 @@ Options (``config.loss``; the defaults are the paper's Eq. 9 / Eq. 13 as above):
 * ``obj_target = "probiou"``: obj_p at positives is the detached ProbIoU of the
   predicted rectangle with its target instead of 1 (YOLOv5's IoU-valued objectness).
 * ``alternative_targets = True``: where a positive cell has an alternative grasp of its
-  object in another direction (``targets["box_alt"]``, ``"angle_alt"``, ``"objc_alt"``;
-  :mod:`data_pipeline.targets`, rule 4), its box, angle and object-centre targets are the
-  alternative's wherever the predicted rectangle overlaps that one more (larger ProbIoU,
-  chosen without gradient): either grasp is right there, and regressing towards a fixed one
-  of two directions the image does not tell apart teaches the mean of the two, which is
-  neither. Every term then uses the chosen target (the ProbIoU objectness target too).
+  object in another direction (``targets["box_alt"]``, ``"angle_alt"``, ``"objc_alt"``,
+  written with ``data.targets.alternatives = True``; :mod:`data_pipeline.targets`, rule 4),
+  its box, angle and object-centre targets are the alternative's wherever the predicted
+  rectangle overlaps that one more (larger ProbIoU, chosen without gradient): either grasp
+  is right there, and regressing towards a fixed one of two directions the image does not
+  tell apart teaches the mean of the two, which is neither. Every term then uses the chosen
+  target (the ProbIoU objectness target too).
 * ``assigner = "tal"``: positives are re-chosen inside the loss by task-aligned
   assignment (:mod:`jgrasp.train.assign`, top ``tal_topk`` per gt by
   ``score^tal_alpha · ProbIoU^tal_beta``) from the padded ground truth the targets carry
@@ -172,8 +173,8 @@ def _closer_alternative(targets, offsets, pred_size, unit):
     missing = [k for k in ("box_alt", "angle_alt", "objc_alt") if k not in targets]
     if missing:
         raise ConfigError(
-            f"loss.alternative_targets needs the targets' {', '.join(missing)} "
-            "(written by data_pipeline.targets.encode_targets)"
+            f"loss.alternative_targets needs the targets' {', '.join(missing)}: "
+            "set data.targets.alternatives = True"
         )
 
     def overlap(box, angle):
