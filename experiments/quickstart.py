@@ -1,27 +1,25 @@
 """Quickstart: a first real model in minutes on a laptop CPU.
 
-Run it (makes the 300-scene dataset first if ``data/quickstart`` is missing)::
+Run it (makes the 1200-scene dataset first if ``data/quickstart`` is missing, or completes a
+smaller one of the same settings)::
 
     make train EXP=quickstart
     make train EXP=quickstart ARGS="--config.optim.lr=3e-4 --config.train.steps=2000"
 
-320 px RGB-D + edge + grasp-prior input (Eq. 1), the ``quickstart`` scenes
-preset (300 scenes, split 7:1.5:1.5), model variant ``n`` with every paper
-module on, batch 8, AdamW 2e-3 with warm-up and cosine decay. The first 80 %
-of the 1750 steps train on 192 px crops around the objects
-(``config.data.train_crop``: a crop step is several times cheaper than a
-whole-frame one), the last 350 on whole frames, which evaluation sees; then the
-test split is evaluated. The schedule is sized for about ten minutes on a 2-core
-CPU (the 1000 steps it had before the native kernels took the same time) and
-was chosen by the side-by-side runs in README § Results (``make sweep
-SWEEP=quickstart_budget``), which also hold its measured time and scores. The
-loss adds the ProbIoU box term to Eq. 13's and trains objectness towards each
-positive's ProbIoU (``loss.box_iou``, ``loss.obj_target``; ``make sweep
-SWEEP=iou_terms``); the paper's Eq. 13 alone is ``--config.loss.box_iou=none
---config.loss.obj_target=binary``. The head also learns where the centre of the object each grasp
-belongs to lies (``loss.object_centre_weight``), and evaluation keeps one grasp per object
-(``eval.group_radius``; off: ``--config.eval.group_radius=0``). The model is undertrained at this
-budget.
+320 px RGB-D + edge + grasp-prior input (Eq. 1), the ``quickstart`` scenes preset (1200 scenes,
+split 7:1.5:1.5: 840 train, 180 val and 180 test images), model variant ``n`` with every paper
+module on, batch 8, AdamW 2e-3 with warm-up and cosine decay. The first 80 % of the 1750 steps
+train on 192 px crops around the objects (``config.data.train_crop``: a crop step is several times
+cheaper than a whole-frame one), the last 350 on whole frames, which evaluation sees; then the test
+split is evaluated. The schedule is sized for about ten minutes on a 2-core CPU (the 1000 steps it
+had before the native kernels took the same time) and was chosen by the side-by-side runs in README
+§ Results (``make sweep SWEEP=quickstart_budget``), which also hold its measured time and scores.
+The loss adds the ProbIoU box term to Eq. 13's and trains objectness towards each positive's
+ProbIoU (``loss.box_iou``, ``loss.obj_target``; ``make sweep SWEEP=iou_terms``); the paper's Eq. 13
+alone is ``--config.loss.box_iou=none --config.loss.obj_target=binary``. The head also learns where
+the centre of the object each grasp belongs to lies (``loss.object_centre_weight``), and evaluation
+keeps one grasp per object (``eval.group_radius``; off: ``--config.eval.group_radius=0``). The
+model is undertrained at this budget.
 """
 
 from __future__ import annotations

@@ -125,6 +125,7 @@ def test_recorded_sweeps_train_on_the_labels_of_their_tables(name, version):
             c = run["config"]
             assert fingerprint.generator_version(c.scenes) == version, run["id"]
             assert c.data.root == f"data/quickstart_synth{version[-1]}", run["id"]
+            assert c.scenes.num_scenes == 300, run["id"]  # the quickstart's size of then
             # ... and before the object-centre term and one-grasp-per-object decoding.
             assert c.loss.object_centre_weight == 0.0 and c.eval.group_radius == 0.0, run["id"]
 
@@ -208,8 +209,9 @@ def test_square_parts_compares_both_label_sets_and_the_alternative_targets_in_th
         for g in groups
     ]
     assert got == [
-        ("jgrasp-synth-6", "data/quickstart", False),
-        ("jgrasp-synth-6", "data/quickstart", True),
+        ("jgrasp-synth-6", "data/quickstart_300", False),
+        ("jgrasp-synth-6", "data/quickstart_300", True),
         ("jgrasp-synth-5", "data/quickstart_synth5", False),
     ]
+    assert {g["config"].scenes.num_scenes for g in groups} == {300}
     assert [len(g["runs"]) for g in groups] == [3, 3, 3]

@@ -258,7 +258,7 @@ def test_presets_are_valid(name):
     c = synth_config.preset(name)
     synth_config.validate(c)
     assert c.preset == name
-    assert {"tiny": 8, "quickstart": 300, "paper": 18240}[name] == c.num_scenes
+    assert {"tiny": 8, "quickstart": 1200, "paper": 18240}[name] == c.num_scenes
 
 
 def test_scenarios_follow_the_mix_even_in_few_scenes():

@@ -373,6 +373,39 @@ def test_dataset_from_other_scene_settings_is_used_with_a_warning(tmp_path, caps
     assert sorted(os.listdir(tmp_path)) == ["manifest.json"]  # nothing generated, nothing deleted
 
 
+def test_smaller_dataset_of_the_same_settings_is_completed_and_a_larger_one_refused(
+    tmp_path, capsys
+):
+    from data_pipeline.formats import native
+    from data_pipeline.synth import generate
+    from jgrasp.core import errors
+
+    config = tiny.get_config()
+    config.data.root = str(tmp_path)
+    config.scenes.num_scenes = 4
+    generate.generate_for_config(config)
+    shards = {
+        p: os.path.getmtime(p) for s in native.SPLITS for p in native.list_shards(str(tmp_path), s)
+    }
+    capsys.readouterr()
+    config.scenes.num_scenes = 8  # scene i does not depend on the count: complete, keep the rest
+    experiment.ensure_dataset(config)
+    assert "holds 4 of its 8 scenes" in capsys.readouterr().out
+    manifest = native.read_manifest(str(tmp_path))
+    assert manifest["num_scenes_total"] == 8
+    assert sum(manifest["num_scenes"].values()) == 8
+    made = manifest["timings"]["shards_generated_last_run"]
+    assert 0 < made < len(generate.plan_shards(8, int(config.scenes.shard_size)))
+    kept = [p for p, t in shards.items() if os.path.getmtime(p) == t]
+    assert kept  # full shards of the 4-scene set were not remade
+    experiment.ensure_dataset(config)  # complete now: nothing to do
+    assert capsys.readouterr().out == ""
+    config.scenes.num_scenes = 6
+    with pytest.raises(errors.ConfigError, match=r"holds 8 scenes.*config.scenes.num_scenes = 6"):
+        experiment.ensure_dataset(config)
+    assert native.read_manifest(str(tmp_path))["num_scenes_total"] == 8  # nothing deleted
+
+
 # --------------------------------------------------------------------------------------------
 # Start-up checks: wrong runs stop with one line instead of training garbage or doing nothing
 

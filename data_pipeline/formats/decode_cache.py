@@ -32,7 +32,7 @@ Safety:
   which then stops writing and decodes what it does not find there.
 
 Size on disk (and in the page cache, which the kernel may evict): 11 bytes per pixel (RGB 3,
-depth 4, instance ids 4), 1.07 MiB per 320 × 320 record: 0.3 GiB for the 300 quickstart scenes,
+depth 4, instance ids 4), 1.07 MiB per 320 × 320 record: 1.3 GiB for the 1200 quickstart scenes,
 2.5 GiB for the 2400 of ``cpu_long``, about 4× the PNG shards; only the splits read are
 written.
 """

@@ -36,8 +36,10 @@ def default() -> ml_collections.ConfigDict:
     c.preset = "quickstart"
 
     # --- Size of the dataset ------------------------------------------------------------------
-    # Scenes in all splits together; split 7:1.5:1.5 by scene index (generate.split_of)
-    c.num_scenes = 300
+    # Scenes in all splits together; split 7:1.5:1.5 by scene index (generate.split_of). 1200
+    # (840 train images) rather than 300: the quickstart's 1750 steps fitted 210 train images
+    # better than new ones (README § Results, "Scenes at the quickstart's budget")
+    c.num_scenes = 1200
     # Rendered side in pixels (square); the pipeline letterboxes to config.data.image_size
     c.image_size = 320
     c.shard_size = 16  # scenes per shard = unit of work and of resume
@@ -116,7 +118,7 @@ def preset(name: str) -> ml_collections.ConfigDict:
     """The ``config.scenes`` section of a size preset.
 
     * ``tiny``: 8 scenes at 128 px, one shard of 4 per split where possible; seconds. For tests.
-    * ``quickstart``: 300 scenes at 320 px, geometric labels; minutes on 2 cores.
+    * ``quickstart``: 1200 scenes at 320 px, geometric labels; minutes on 2 cores.
     * ``paper``: 18,240 scenes at 640×640 (the paper's section 3 count), simulated labels.
     """
     c = default()

@@ -20,13 +20,19 @@ QUICKSTART_1000_STEPS = {"train.steps": 1000, **QUICKSTART_EQ13_LOSS, **BEFORE_O
 # folder of its own, made on first use, so each sweep still trains and scores on the dataset of its
 # README table. ``jgrasp-synth-3``: evenly spaced positions, box openings; ``jgrasp-synth-2``:
 # random positions, box openings.
+# The quickstart's dataset size before README § Results "Scenes at the quickstart's budget"
+# made it 1200 scenes: every sweep recorded before trains and scores on 300, in a folder of its own
+# (a data folder holds one scene count: experiment.ensure_dataset).
+QUICKSTART_300_SCENES = {"scenes.num_scenes": 300}
 SYNTH3_DATA = {
+    **QUICKSTART_300_SCENES,
     "scenes.square_closing": "shorter",
     "scenes.mesh_closing": "box",
     "scenes.mesh_opening": "box",
     "data.root": "data/quickstart_synth3",
 }
 SYNTH2_DATA = {
+    **QUICKSTART_300_SCENES,
     "scenes.grasp_positions": "random",
     "scenes.square_closing": "shorter",
     "scenes.mesh_closing": "box",

@@ -18,6 +18,7 @@ from jax.experimental import multihost_utils
 
 from data_pipeline.formats import native
 from data_pipeline.synth import fingerprint
+from jgrasp.core import errors
 from jgrasp.eval import headline
 from jgrasp.eval import run as eval_run
 from jgrasp.runtime import checkpoint, compile_cache, config_check, distributed, run_log
@@ -31,15 +32,21 @@ def ensure_dataset(config) -> None:
 
     A dataset that is there but was made from other ``config.scenes`` (an older
     generator, or other overrides) is used as it is, with a warning naming both
-    fingerprints: it may be the user's own data, so it is never deleted here.
+    fingerprints: it may be the user's own data, so it is never deleted here. One made from
+    the same settings with fewer scenes than ``config.scenes.num_scenes`` (scene ``i`` does not
+    depend on the count) is completed: the generator keeps its finished shards and makes the
+    rest. One with more scenes is refused with an error naming both counts, since using it
+    would train on other data than the config says and shrinking it would delete scenes.
     """
     if config.data.format != "native":
         return
     manifest_path = os.path.join(config.data.root, "manifest.json")
+    wanted_scenes = int(config.scenes.num_scenes)
     if os.path.exists(manifest_path):
-        made_with = native.read_manifest(config.data.root).get("fingerprint")
+        manifest = native.read_manifest(config.data.root)
+        made_with = manifest.get("fingerprint")
         wanted = fingerprint.fingerprint(config)
-        if made_with is not None and made_with != wanted and jax.process_index() == 0:
+        if made_with is not None and made_with != wanted:
             message = (
                 f"{manifest_path}: this dataset was generated from other scene settings "
                 f"(fingerprint {made_with}) than config.scenes ({wanted}); "
@@ -47,17 +54,29 @@ def ensure_dataset(config) -> None:
                 f"Delete {config.data.root} (or set config.data.root elsewhere) to generate the "
                 f"dataset of this config."
             )
-            log.warning(message)
-            print(f"warning: {message}")
-        return
+            if jax.process_index() == 0:
+                log.warning(message)
+                print(f"warning: {message}")
+            return
+        have = manifest.get("num_scenes_total")
+        if made_with is None or have is None or int(have) == wanted_scenes:
+            return
+        if int(have) > wanted_scenes:
+            raise errors.ConfigError(
+                f"{manifest_path}: this dataset holds {have} scenes of these settings, "
+                f"config.scenes.num_scenes = {wanted_scenes}; set config.data.root elsewhere "
+                f"(or config.scenes.num_scenes = {have}) to train on what the config says"
+            )
+        reason = f"holds {have} of its {wanted_scenes} scenes: completing it"
+    else:
+        reason = (
+            f"not found: generating it ({wanted_scenes} scenes, preset {config.scenes.preset!r})"
+        )
     if jax.process_index() == 0:
         # The generator's pybullet import prints a build line: load it only when generating.
         from data_pipeline.synth import generate
 
-        print(
-            f"dataset {config.data.root} not found: "
-            f"generating it ({config.scenes.num_scenes} scenes, preset {config.scenes.preset!r})"
-        )
+        print(f"dataset {config.data.root} {reason}")
         generate.generate_for_config(config)
     if jax.process_count() > 1:
         multihost_utils.sync_global_devices("dataset ready")
