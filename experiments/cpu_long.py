@@ -9,7 +9,7 @@ interrupted run resumes from its last checkpoint when started again)::
 
 The quickstart's recipe (320 px Eq. 1 input, variant ``n``, every paper module on, batch 8,
 AdamW with warm-up and cosine decay, 80 % of the steps on 192 px crops, the rest on whole
-frames, one grasp per object at evaluation) on 8x the scenes (2400: 1680 train images) for 6.9x
+frames, one grasp per object at evaluation) on 2x its scenes (2400: 1680 train images) for 6.9x
 the steps (12,000 against 1750: about 57 epochs): what this network reaches on this data when
 the budget stops being the limit. The first command is today's default recipe (with the
 quickstart's ProbIoU box term and objectness target), the second the paper's Eq. 13 loss alone,

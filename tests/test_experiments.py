@@ -134,10 +134,10 @@ def test_grasp_positions_compares_synth3_with_synth2():
     from data_pipeline.synth import fingerprint
 
     name, base, runs = sweep.load_sweep("grasp_positions")
-    versions = [
-        fingerprint.generator_version(g["config"].scenes) for g in sweep.plan(name, base, runs)
-    ]
+    groups = sweep.plan(name, base, runs)
+    versions = [fingerprint.generator_version(g["config"].scenes) for g in groups]
     assert versions == ["jgrasp-synth-3", "jgrasp-synth-3", "jgrasp-synth-2"]
+    assert {g["config"].scenes.num_scenes for g in groups} == {300}
     scenes = quickstart.get_config().scenes  # today's labels: jgrasp-synth-6
     assert (scenes.mesh_opening, scenes.mesh_closing) == ("hull", "footprint")
     assert scenes.square_closing == "both"
@@ -215,3 +215,20 @@ def test_square_parts_compares_both_label_sets_and_the_alternative_targets_in_th
     ]
     assert {g["config"].scenes.num_scenes for g in groups} == {300}
     assert [len(g["runs"]) for g in groups] == [3, 3, 3]
+
+
+def test_each_data_folder_holds_one_dataset_across_experiments_and_sweeps():
+    """A folder named by two configs with other scene settings or another scene count would be
+    refused (a larger count) or read with the wrong labels (a warning) partway through a sweep."""
+    from data_pipeline.synth import fingerprint
+
+    configs = [importlib.import_module(f"experiments.{n}").get_config() for n in EXPERIMENTS]
+    for name in SWEEPS:
+        sweep_name, base, runs = sweep.load_sweep(name)
+        configs += [r["config"] for g in sweep.plan(sweep_name, base, runs) for r in g["runs"]]
+    datasets = collections.defaultdict(set)
+    for c in configs:
+        if c.data.format == "native":
+            datasets[c.data.root].add((fingerprint.fingerprint(c), int(c.scenes.num_scenes)))
+    assert len(datasets) > 5
+    assert {root: v for root, v in datasets.items() if len(v) > 1} == {}

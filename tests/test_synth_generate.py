@@ -138,6 +138,15 @@ def test_each_label_change_is_another_dataset_and_older_ones_keep_their_fingerpr
     assert len({today, synth5, synth4, fingerprint.fingerprint(config)}) == 4
 
 
+def test_a_larger_plan_keeps_every_full_shard_of_a_smaller_one():
+    """What lets ``make train`` complete a smaller dataset of the same settings in place."""
+    small, large = generate.plan_shards(45, 4), generate.plan_shards(180, 4)
+    full = [u for u in small if len(u[2]) == 4]
+    assert full and all(u in large for u in full)
+    partial = [u for u in small if len(u[2]) < 4]
+    assert partial and not any(u in large for u in partial)  # remade with more scenes in them
+
+
 def test_plan_covers_every_scene_once():
     units = generate.plan_shards(45, 4)
     flat = sorted(i for _, _, idx in units for i in idx)

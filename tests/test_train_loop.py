@@ -373,6 +373,22 @@ def test_dataset_from_other_scene_settings_is_used_with_a_warning(tmp_path, caps
     assert sorted(os.listdir(tmp_path)) == ["manifest.json"]  # nothing generated, nothing deleted
 
 
+def _records(root: str) -> dict:
+    from data_pipeline.formats import native
+
+    out = {}
+    for split in native.SPLITS:
+        src = native.NativeSource(root, split)
+        for k in range(len(src)):
+            rec = src[k]
+            out[(split, k)] = {  # "source" names the folder read
+                key: v.tobytes() if isinstance(v, np.ndarray) else v
+                for key, v in rec.items()
+                if key != "source"
+            }
+    return out
+
+
 def test_smaller_dataset_of_the_same_settings_is_completed_and_a_larger_one_refused(
     tmp_path, capsys
 ):
@@ -381,29 +397,87 @@ def test_smaller_dataset_of_the_same_settings_is_completed_and_a_larger_one_refu
     from jgrasp.core import errors
 
     config = tiny.get_config()
-    config.data.root = str(tmp_path)
+    config.data.root = str(tmp_path / "grown")
     config.scenes.num_scenes = 4
     generate.generate_for_config(config)
-    shards = {
-        p: os.path.getmtime(p) for s in native.SPLITS for p in native.list_shards(str(tmp_path), s)
-    }
     capsys.readouterr()
     config.scenes.num_scenes = 8  # scene i does not depend on the count: complete, keep the rest
     experiment.ensure_dataset(config)
     assert "holds 4 of its 8 scenes" in capsys.readouterr().out
-    manifest = native.read_manifest(str(tmp_path))
+    manifest = native.read_manifest(config.data.root)
     assert manifest["num_scenes_total"] == 8
-    assert sum(manifest["num_scenes"].values()) == 8
     made = manifest["timings"]["shards_generated_last_run"]
     assert 0 < made < len(generate.plan_shards(8, int(config.scenes.shard_size)))
-    kept = [p for p, t in shards.items() if os.path.getmtime(p) == t]
-    assert kept  # full shards of the 4-scene set were not remade
+    # ... and the completed folder is the 8-scene dataset, record for record, prior included.
+    fresh = tiny.get_config()
+    fresh.data.root = str(tmp_path / "fresh")
+    fresh.scenes.num_scenes = 8
+    generate.generate_for_config(fresh)
+    assert _records(config.data.root) == _records(fresh.data.root)
+    np.testing.assert_array_equal(
+        np.load(os.path.join(config.data.root, native.GRASP_PRIOR_FILE)),
+        np.load(os.path.join(fresh.data.root, native.GRASP_PRIOR_FILE)),
+    )
     experiment.ensure_dataset(config)  # complete now: nothing to do
     assert capsys.readouterr().out == ""
     config.scenes.num_scenes = 6
     with pytest.raises(errors.ConfigError, match=r"holds 8 scenes.*config.scenes.num_scenes = 6"):
         experiment.ensure_dataset(config)
-    assert native.read_manifest(str(tmp_path))["num_scenes_total"] == 8  # nothing deleted
+    assert native.read_manifest(config.data.root)["num_scenes_total"] == 8  # nothing deleted
+
+
+def test_interrupted_completion_never_reads_as_the_smaller_dataset(tmp_path, monkeypatch):
+    from data_pipeline.formats import native
+    from data_pipeline.synth import generate
+
+    config = tiny.get_config()
+    config.data.root = str(tmp_path)
+    config.scenes.num_scenes = 4
+    generate.generate_for_config(config)
+    real = generate.generate_shard
+    calls = []
+
+    def killed_after_one(job):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(job)
+        return real(job)
+
+    monkeypatch.setattr(generate, "generate_shard", killed_after_one)
+    config.scenes.num_scenes = 8
+    with pytest.raises(KeyboardInterrupt):
+        experiment.ensure_dataset(config)
+    monkeypatch.setattr(generate, "generate_shard", real)
+    # The 4-scene manifest is gone with the shards it described: the next call cannot take the
+    # half-grown folder for 4 scenes, it generates (here the 4 again, removing the extra shards).
+    assert not os.path.exists(os.path.join(str(tmp_path), "manifest.json"))
+    config.scenes.num_scenes = 4
+    experiment.ensure_dataset(config)
+    manifest = native.read_manifest(str(tmp_path))
+    assert manifest["num_scenes_total"] == 4
+    planned = {native.shard_path(str(tmp_path), s, k) for s, k, _ in generate.plan_shards(4, 2)}
+    on_disk = {p for s in native.SPLITS for p in native.list_shards(str(tmp_path), s)}
+    assert on_disk == planned
+
+
+@pytest.mark.parametrize("host", [0, 1])
+def test_every_host_reads_the_folder_before_host_0_writes_it(tmp_path, monkeypatch, host):
+    """Two hosts: both take the same branch from the folder as it was, meet at the barrier
+    between reading and writing and at the one after it; only host 0 generates."""
+    from data_pipeline.synth import generate
+
+    events = []
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    monkeypatch.setattr(jax, "process_index", lambda: host)
+    monkeypatch.setattr(
+        experiment.multihost_utils, "sync_global_devices", lambda name: events.append(name)
+    )
+    monkeypatch.setattr(generate, "generate_for_config", lambda c: events.append("generate"))
+    config = tiny.get_config()
+    config.data.root = str(tmp_path)
+    experiment.ensure_dataset(config)
+    generated = ["generate"] if host == 0 else []
+    assert events == ["dataset read", *generated, "dataset ready"]
 
 
 # --------------------------------------------------------------------------------------------

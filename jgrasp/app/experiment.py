@@ -30,35 +30,49 @@ log = logging.getLogger(__name__)
 def ensure_dataset(config) -> None:
     """Generates the synthetic dataset of a native-format experiment if ``data.root`` lacks it.
 
-    A dataset that is there but was made from other ``config.scenes`` (an older
-    generator, or other overrides) is used as it is, with a warning naming both
-    fingerprints: it may be the user's own data, so it is never deleted here. One made from
-    the same settings with fewer scenes than ``config.scenes.num_scenes`` (scene ``i`` does not
-    depend on the count) is completed: the generator keeps its finished shards and makes the
-    rest. One with more scenes is refused with an error naming both counts, since using it
-    would train on other data than the config says and shrinking it would delete scenes.
+    * Missing: generated.
+    * Made from other ``config.scenes`` (an older generator, or other overrides): used as it
+      is, with a warning naming both fingerprints; it may be the user's own data, so it is never
+      deleted here. So is a folder whose manifest records no fingerprint or no scene count
+      (data not made by the generator).
+    * Made from the same settings with fewer scenes than ``config.scenes.num_scenes``: completed.
+      Scene ``i`` and its split do not depend on the count, so the generator keeps the finished
+      shards and makes the rest. The manifest is removed first, so a completion that is
+      interrupted leaves a folder that reads as unfinished, never as the smaller dataset.
+    * Same settings, more scenes: refused (:class:`ConfigError` naming both counts), since
+      using it would train on other data than the config says and shrinking it would delete
+      scenes.
+
+    Every process reads the folder before host 0 writes to it (a barrier between the two), so
+    all of them take the same branch and meet at the same barriers.
     """
     if config.data.format != "native":
         return
-    manifest_path = os.path.join(config.data.root, "manifest.json")
+    root = config.data.root
+    manifest_path = os.path.join(root, "manifest.json")
     wanted_scenes = int(config.scenes.num_scenes)
-    if os.path.exists(manifest_path):
-        manifest = native.read_manifest(config.data.root)
-        made_with = manifest.get("fingerprint")
+    manifest = native.read_manifest(root) if os.path.exists(manifest_path) else None
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices("dataset read")
+    if manifest is None:
+        reason = (
+            f"not found: generating it ({wanted_scenes} scenes, preset {config.scenes.preset!r})"
+        )
+    else:
+        made_with, have = manifest.get("fingerprint"), manifest.get("num_scenes_total")
         wanted = fingerprint.fingerprint(config)
         if made_with is not None and made_with != wanted:
             message = (
                 f"{manifest_path}: this dataset was generated from other scene settings "
                 f"(fingerprint {made_with}) than config.scenes ({wanted}); "
                 "training on it as it is. "
-                f"Delete {config.data.root} (or set config.data.root elsewhere) to generate the "
+                f"Delete {root} (or set config.data.root elsewhere) to generate the "
                 f"dataset of this config."
             )
             if jax.process_index() == 0:
                 log.warning(message)
                 print(f"warning: {message}")
             return
-        have = manifest.get("num_scenes_total")
         if made_with is None or have is None or int(have) == wanted_scenes:
             return
         if int(have) > wanted_scenes:
@@ -68,15 +82,13 @@ def ensure_dataset(config) -> None:
                 f"(or config.scenes.num_scenes = {have}) to train on what the config says"
             )
         reason = f"holds {have} of its {wanted_scenes} scenes: completing it"
-    else:
-        reason = (
-            f"not found: generating it ({wanted_scenes} scenes, preset {config.scenes.preset!r})"
-        )
     if jax.process_index() == 0:
         # The generator's pybullet import prints a build line: load it only when generating.
         from data_pipeline.synth import generate
 
-        print(f"dataset {config.data.root} {reason}")
+        print(f"dataset {root} {reason}")
+        if manifest is not None:
+            os.remove(manifest_path)
         generate.generate_for_config(config)
     if jax.process_count() > 1:
         multihost_utils.sync_global_devices("dataset ready")

@@ -391,7 +391,6 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
         f"sweep {name}: {len(overrides)} runs in {len(groups)} programs "
         f"({', '.join(str(len(g['runs'])) for g in groups)} replicas)"
     )
-    experiment.ensure_dataset(base)
     rows = []
     for k, group in enumerate(groups):
         runs = group["runs"]
