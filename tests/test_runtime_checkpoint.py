@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from jgrasp.core import grid
+from jgrasp.ops import cpu
 from jgrasp.runtime import checkpoint
 from jgrasp.train import config as train_config
 from jgrasp.train import state as st
@@ -129,6 +130,7 @@ def test_run_files_record_config_versions_and_manifest(tmp_path):
     assert checkpoint.read_config(workdir).train.keep_last == config.train.keep_last
     info = json.load(open(os.path.join(workdir, "run_info.json")))
     assert info["packages"]["optax"] and "git_commit" in info
+    assert info["cpu"] == cpu.describe() and info["cpu"]["model"]  # which machine a time is from
     assert json.load(open(os.path.join(workdir, "dataset_manifest.json")))["num_scenes"] == 3
 
 

@@ -49,6 +49,7 @@ from data_pipeline import features
 from data_pipeline.formats import native
 from jgrasp.core import files
 from jgrasp.core.errors import CheckpointError, ConfigError, CorruptCheckpointError
+from jgrasp.ops import cpu
 
 CONFIG_FILE = "config.json"
 CKPT_DIR = "ckpt"
@@ -556,7 +557,11 @@ def _git_commit() -> str | None:
 
 
 def run_info() -> dict[str, Any]:
-    """Package versions, git commit, devices, command line."""
+    """Package versions, git commit, devices, CPU model and vector flags, command line.
+
+    The CPU is there because this project's machines of one name differ (an AMD EPYC with
+    AVX2 alone, another with AVX-512): a run's wall time means nothing without it.
+    """
     versions = {}
     for name in _PACKAGES:
         try:
@@ -568,6 +573,7 @@ def run_info() -> dict[str, Any]:
         "python": sys.version.split()[0],
         "git_commit": _git_commit(),
         "devices": [str(d) for d in jax.devices()],
+        "cpu": cpu.describe(),
         "process_count": jax.process_count(),
         "argv": sys.argv,
     }
