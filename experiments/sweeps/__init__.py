@@ -13,6 +13,11 @@ BEFORE_OBJECT_CENTRES = {"loss.object_centre_weight": 0.0, "eval.group_radius": 
 # ``make sweep SWEEP=quickstart_budget`` (1750 steps since): its schedule and its loss.
 QUICKSTART_1000_STEPS = {"train.steps": 1000, **QUICKSTART_EQ13_LOSS, **BEFORE_OBJECT_CENTRES}
 
+# The quickstart's dataset size before README § Results "Scenes at the quickstart's budget"
+# made it 1200 scenes: every sweep recorded before trains and scores on 300, in a folder of its own
+# (a data folder holds one scene count: experiment.ensure_dataset).
+QUICKSTART_300_SCENES = {"scenes.num_scenes": 300}
+
 # The labels the recorded sweeps were measured on, before ``config.scenes.mesh_opening = "hull"``
 # (``jgrasp-synth-4``), ``config.scenes.mesh_closing = "footprint"`` (``jgrasp-synth-5``, README
 # § Results "Synthetic labels of irregular parts") and ``config.scenes.square_closing = "both"``
@@ -20,10 +25,6 @@ QUICKSTART_1000_STEPS = {"train.steps": 1000, **QUICKSTART_EQ13_LOSS, **BEFORE_O
 # folder of its own, made on first use, so each sweep still trains and scores on the dataset of its
 # README table. ``jgrasp-synth-3``: evenly spaced positions, box openings; ``jgrasp-synth-2``:
 # random positions, box openings.
-# The quickstart's dataset size before README § Results "Scenes at the quickstart's budget"
-# made it 1200 scenes: every sweep recorded before trains and scores on 300, in a folder of its own
-# (a data folder holds one scene count: experiment.ensure_dataset).
-QUICKSTART_300_SCENES = {"scenes.num_scenes": 300}
 SYNTH3_DATA = {
     **QUICKSTART_300_SCENES,
     "scenes.square_closing": "shorter",
