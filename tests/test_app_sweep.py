@@ -118,11 +118,16 @@ def test_shipped_sweeps_expand_as_documented():
 
     name, base, runs = sweep.load_sweep("ablations")
     groups = sweep.plan(name, base, runs)
-    assert len(groups) == 9  # full, 7 modules off, baseline: each its own program
+    # full, 7 modules off, baseline: each its own program of three seeds, each its own data order.
+    assert [len(g["runs"]) for g in groups] == [3] * 9
+    for g in groups:
+        hparams = [r["hparams"] for r in g["runs"]]
+        assert loop.replica_data_seeds(g["config"], hparams) == [0, 1, 2]
     from experiments.sweeps import ablations
 
     off_counts = sorted(sum(not r[f"model.{m}"] for m in ablations.MODULES) for r in runs)
-    assert off_counts == [0] + [1] * 7 + [7]
+    assert off_counts == [0] * 3 + [1] * 21 + [7] * 3
+    assert sorted(r["seed"] for r in runs) == [0] * 9 + [1] * 9 + [2] * 9
     for r in runs:  # L_att goes with the spatial-attention module
         assert r["loss.attention_loss"] == r["model.spatial_attention"]
 
@@ -231,26 +236,32 @@ def test_summary_line_formats_each_column_in_its_unit():
 def test_ablation_table_has_one_row_per_switch_base_first():
     base = tiny.get_config()
 
-    def row(overrides, map50, iou=0.5):
+    def row(overrides, map50, iou=0.5, images_per_s=20.0):
         return {
             "id": sweep.run_id(overrides),
             "overrides": overrides,
             "group": "group-0",
-            "metrics": {"test/map50": map50, "test/matched_iou": iou, "val/loss": 1.0},
+            "metrics": {
+                "test/map50": map50,
+                "test/matched_iou": iou,
+                "train/images_per_s": images_per_s,
+                "val/loss": 1.0,
+            },
         }
 
     rows = [
         row({"model.scale_coding": False, "seed": 0}, 0.1),
         row({"model.scale_coding": False, "seed": 1}, 0.3, iou=float("nan")),
         row({"model.scale_coding": True, "seed": 0}, 0.5),  # the base's own value
-        row({"model.scale_coding": True, "seed": 1}, 0.7),
+        row({"model.scale_coding": True, "seed": 1}, 0.7, images_per_s=30.0),
     ]
     text = sweep.ablation_table("abl", base, rows)
     table = [line for line in text.splitlines() if line.startswith("| ")]
     assert table[0].split(" | ")[:4] == ["| switch", "seeds", "mAP@0.5", "IoU of matched"]
     assert "sim. success" not in table[0] and "mAP@0.5:0.95" not in table[0]  # absent columns
     assert len(table) == 3  # header + 2 switches
-    assert table[1].startswith("| base | 0, 1 | 0.600 ± 0.100 | 0.500 ± 0.000 |")
+    assert table[0].split(" | ")[-2:] == ["train images/s", "val loss |"]
+    assert table[1].startswith("| base | 0, 1 | 0.600 ± 0.100 | 0.500 ± 0.000 | 25.0 ± 5.0 |")
     assert table[2].startswith("| model.scale_coding=False | 0, 1 | 0.200 ± 0.100 | 0.500 (1/2) |")
 
 

@@ -10,7 +10,10 @@ Eq. 6 channel attention, Eq. 7 spatial attention + its L_att term, Eq. 8
 weighted fusion, Eq. 10 gradient enhancement, Eq. 11 context compensation,
 Eq. 12 rotation aggregation) and ``baseline`` (all off: the plain CSP
 detector). Each row changes the network, so rows run one after another; the
-seeds of one row (``SEEDS``) train together in one vmapped program.
+three seeds of one row (``SEEDS``) train together in one vmapped program, each on its own data
+order (``train.replica_data = "per_replica"``), so a row's mean ± std is over seeds that really
+differ. Finished rows are skipped when the command is started again, so the nine rows may be run
+over several sittings.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import itertools
 from jgrasp.model import config as model_config
 
 BASE = "quickstart"
-SEEDS = (0,)
+SEEDS = (0, 1, 2)
 
 MODULES = model_config.PAPER_MODULES
 

@@ -341,6 +341,10 @@ def ablation_table(name: str, base: ml_collections.ConfigDict, rows: list[dict[s
         for suffix, title, digits, _ in headline.EVAL_COLUMNS
         if f"{split}/{suffix}" in present
     ]
+    if "train/images_per_s" in present:
+        # What a module costs beside what it gives; rows train one after another, so this is a
+        # measure of the machine at that time as well.
+        columns.append(("train/images_per_s", "train images/s", 1))
     columns.append(("val/loss", "val loss", 4))
     header = ["switch", "seeds", *[title for _, title, _ in columns]]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
@@ -370,11 +374,18 @@ def ablation_table(name: str, base: ml_collections.ConfigDict, rows: list[dict[s
         f"assigned to a ground truth with IoU ≥ {base.eval.error_match_iou:g}"
         + (
             f". Sim. success top-1: share of {split} scenes whose best-scored grasp succeeds "
-            "with the simulated gripper."
+            "with the simulated gripper"
             if sim
-            else "; no simulated trials (the data have no scene_spec or pybullet is missing)."
+            else "; no simulated trials (the data have no scene_spec or pybullet is missing)"
         )
-        + " `(k/n)`: only k of the n seeds gave a value (no matched detection); `–`: none did.",
+        + (
+            ". Train images/s: images per second through each replica over the run's last "
+            "`train.log_every` steps (the group's step rate times the batch size); rows train "
+            "one after another, so other work on the machine shows in it"
+            if "train/images_per_s" in present
+            else ""
+        )
+        + ". `(k/n)`: only k of the n seeds gave a value (no matched detection); `–`: none did.",
         "",
     ]
     return "\n".join(notes)
