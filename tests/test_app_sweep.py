@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import json
 import logging
 import math
 import os
@@ -233,6 +234,18 @@ def test_summary_line_formats_each_column_in_its_unit():
     )
 
 
+def test_median_images_per_s_reads_the_logged_windows(tmp_path):
+    assert sweep.median_images_per_s(str(tmp_path)) is None  # no metrics.jsonl
+    records = [
+        {"step": 10, "train/images_per_s": 10.0},
+        {"step": 20, "train/images_per_s": 2.0},  # a window with a validation pass in it
+        {"step": 20, "val/loss": 1.0},
+        {"step": 30, "train/images_per_s": 12.0},
+    ]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert sweep.median_images_per_s(str(tmp_path)) == 10.0
+
+
 def test_ablation_table_has_one_row_per_switch_base_first():
     base = tiny.get_config()
 
@@ -244,7 +257,7 @@ def test_ablation_table_has_one_row_per_switch_base_first():
             "metrics": {
                 "test/map50": map50,
                 "test/matched_iou": iou,
-                "train/images_per_s": images_per_s,
+                "train/images_per_s_median": images_per_s,
                 "val/loss": 1.0,
             },
         }
@@ -332,6 +345,9 @@ def _run_mini_sweep(tmp_path):
         for c in ("val/loss", "test/map50", "test/map50_95", "test/rect_top1")
     )
     assert float(rows[0]["train/images_per_s"]) > 0
+    # The median over the logged windows of the program: the group's three replicas share it.
+    assert len({r["train/images_per_s_median"] for r in rows[:3]}) == 1
+    assert float(rows[0]["train/images_per_s_median"]) > 0
     assert rows[0]["val/loss"] != rows[1]["val/loss"]
     assert rows[3]["overrides"] == "{}" and float(rows[3]["val/loss"]) == pytest.approx(
         (float(rows[0]["val/loss"]) + float(rows[1]["val/loss"])) / 2

@@ -238,6 +238,19 @@ def _evaluate(run, predict_fns: dict) -> dict[str, float]:
         return headline.eval_columns(json.load(f))
 
 
+def median_images_per_s(workdir: str) -> float | None:
+    """The median over a training run's logged windows of ``train/images_per_s`` (per replica),
+    from ``<workdir>/metrics.jsonl``; ``None`` without one. A run's cost: robust to the odd slow
+    window (a validation pass, a checkpoint, other work), unlike the last window's rate; in the
+    quickstart most windows are crop steps, so it is mostly their rate."""
+    path = os.path.join(workdir, "metrics.jsonl")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        rates = [r["train/images_per_s"] for r in map(json.loads, f) if "train/images_per_s" in r]
+    return float(np.median(rates)) if rates else None
+
+
 def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per run rows, then ``mean`` and ``std`` rows over the runs that differ only in ``seed``."""
     by_config: dict[str, list[dict[str, Any]]] = {}
@@ -341,10 +354,10 @@ def ablation_table(name: str, base: ml_collections.ConfigDict, rows: list[dict[s
         for suffix, title, digits, _ in headline.EVAL_COLUMNS
         if f"{split}/{suffix}" in present
     ]
-    if "train/images_per_s" in present:
+    if "train/images_per_s_median" in present:
         # What a module costs beside what it gives; rows train one after another, so this is a
         # measure of the machine at that time as well.
-        columns.append(("train/images_per_s", "train images/s", 1))
+        columns.append(("train/images_per_s_median", "train images/s", 1))
     columns.append(("val/loss", "val loss", 4))
     header = ["switch", "seeds", *[title for _, title, _ in columns]]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
@@ -379,10 +392,11 @@ def ablation_table(name: str, base: ml_collections.ConfigDict, rows: list[dict[s
             else "; no simulated trials (the data have no scene_spec or pybullet is missing)"
         )
         + (
-            ". Train images/s: images per second through each replica over the run's last "
-            "`train.log_every` steps (the group's step rate times the batch size); rows train "
-            "one after another, so other work on the machine shows in it"
-            if "train/images_per_s" in present
+            ". Train images/s: images per second through each replica (the group's step rate "
+            "times the batch size), the median over the run's logged windows of "
+            "`train.log_every` steps (`metrics.jsonl`); rows train one after another, so other "
+            "work on the machine shows in it"
+            if "train/images_per_s_median" in present
             else ""
         )
         + ". `(k/n)`: only k of the n seeds gave a value (no matched detection); `–`: none did.",
@@ -423,9 +437,15 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
                     )
             if jax.process_count() > 1:
                 multihost_utils.sync_global_devices(f"sweep {name}: group-{k} evaluated")
+        # One log per program: a vmapped group's replicas share its step rate.
+        rate = median_images_per_s(
+            runs[0]["config"].workdir if len(runs) == 1 else group["workdir"]
+        )
         for run in runs:
             with open(_result_path(run)) as f:
                 metrics = json.load(f)
+            if rate is not None:
+                metrics["train/images_per_s_median"] = rate
             rows.append(
                 {
                     "id": run["id"],
