@@ -11,8 +11,8 @@ split 7:1.5:1.5: 840 train, 180 val and 180 test images), model variant ``n`` wi
 module on, batch 8, AdamW 2e-3 with warm-up and cosine decay. The first 80 % of the 1750 steps
 train on 192 px crops around the objects (``config.data.train_crop``: a crop step is several times
 cheaper than a whole-frame one), the last 350 on whole frames, which evaluation sees; then the test
-split is evaluated. The schedule is sized for about ten minutes on a 2-core CPU (the 1000 steps it
-had before the native kernels took the same time) and was chosen by the side-by-side runs in README
+split is evaluated. The schedule is sized for about a quarter of an hour on a 2-core CPU, training
+and evaluation, and was chosen by the side-by-side runs in README
 § Results (``make sweep SWEEP=quickstart_budget``), which also hold its measured time and scores.
 The loss adds the ProbIoU box term to Eq. 13's and trains objectness towards each positive's
 ProbIoU (``loss.box_iou``, ``loss.obj_target``; ``make sweep SWEEP=iou_terms``); the paper's Eq. 13
