@@ -278,6 +278,61 @@ def test_ablation_table_has_one_row_per_switch_base_first():
     assert table[2].startswith("| model.scale_coding=False | 0, 1 | 0.200 ± 0.100 | 0.500 (1/2) |")
 
 
+def test_tables_are_written_after_every_group_and_from_finished_runs_alone(tmp_path, monkeypatch):
+    """An interrupted sweep leaves the table of the groups it finished; ``table_only`` trains
+    nothing; a restart trains only the rest (training and evaluation faked: a table test)."""
+    sweep_file = tmp_path / "three.py"
+    sweep_file.write_text(
+        "def get_sweep():\n"
+        "    off = ({}, {'model.scale_coding': False}, {'model.channel_attention': False})\n"
+        "    return 'tiny', [{**o, 'seed': s} for o in off for s in (0, 1)]\n"
+    )
+    trained = []
+
+    def switch(run):
+        return sweep.run_id({k: v for k, v in run["overrides"].items() if k != "seed"})
+
+    def fake_train(group):
+        if "channel_attention" in switch(group["runs"][0]):
+            raise KeyboardInterrupt  # the sitting ends during the third group
+        trained.append(switch(group["runs"][0]))
+        return [{"val/loss": 1.0} for _ in group["runs"]]
+
+    def fake_evaluate(run, predict_fns):
+        return {"test/map50": 0.5 if switch(run) == "base" else 0.25}
+
+    monkeypatch.setattr(sweep, "_train_group", fake_train)
+    monkeypatch.setattr(sweep, "_evaluate", fake_evaluate)
+    monkeypatch.setattr(sweep.experiment, "ensure_dataset", lambda config: None)
+    root = tmp_path / "runs"
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(str(sweep_file), root=str(root))
+    first_two = ["base", "model.scale_coding=False"]
+    assert trained == first_two
+    text = (root / "three" / "results.md").read_text()
+    table = [line for line in text.splitlines() if line.startswith("| ")]
+    assert len(table) == 3  # header, base, scale coding off: the two finished groups
+    assert table[1].startswith("| base | 0, 1 | 0.500 ± 0.000 |")
+    assert table[2].startswith("| model.scale_coding=False | 0, 1 | 0.250 ± 0.000 |")
+    partial = (
+        "**Partial: 4 of 6 runs finished.** Not run yet: model.channel_attention=False (2 runs)"
+    )
+    assert partial in text
+    with open(root / "three" / "results.csv") as f:
+        assert [r["row"] for r in csv.DictReader(f)] == ["run"] * 4 + ["mean", "std"] * 2
+
+    os.remove(root / "three" / "results.md")
+    sweep.run_sweep(str(sweep_file), root=str(root), table_only=True)
+    assert trained == first_two  # nothing trained, the same table written again
+    assert (root / "three" / "results.md").read_text() == text
+
+    monkeypatch.setattr(sweep, "_train_group", lambda g: [{"val/loss": 0.0} for _ in g["runs"]])
+    sweep.run_sweep(str(sweep_file), root=str(root))
+    text = (root / "three" / "results.md").read_text()
+    assert "Partial" not in text
+    assert "| model.channel_attention=False | 0, 1 | 0.250 ± 0.000 |" in text
+
+
 @pytest.mark.slow
 def test_run_sweep_trains_seeds_in_one_vmapped_program_and_evaluates_them():
     """``run_sweep`` end to end on a 2-step tiny sweep: per-run folders, eval columns, results.csv

@@ -48,6 +48,11 @@ _OUT = flags.DEFINE_string(
     "out", None, "Where the output goes (jgrasp COMMAND --help says what and the default)."
 )
 _SWEEP = flags.DEFINE_string("sweep", None, "Sweep file experiments/sweeps/NAME.py, or NAME.")
+_TABLE_ONLY = flags.DEFINE_bool(
+    "table_only",
+    False,
+    "Train nothing: write results.csv and results.md from the runs already finished.",
+)
 _EXTRA = flags.DEFINE_multi_string(
     "compare", [], "More checkpoint folders, evaluated the same way and reported beside --ckpt."
 )
@@ -148,8 +153,10 @@ COMMANDS: dict[str, Command] = {
         "differ only in seed, learning rate, weight decay or loss weights train together as one "
         "vmapped program), evaluates every run on the test split and writes "
         "runs/sweeps/NAME/results.csv (a row per run with losses and test metrics, plus mean and "
-        "std rows over seeds) and results.md (one row per switch, mean ± std over seeds).",
-        {"sweep": None},
+        "std rows over seeds) and results.md (one row per switch, mean ± std over seeds), both "
+        "rewritten after every program with the runs finished so far. Finished runs are skipped "
+        "when it is started again.",
+        {"sweep": None, "table_only": None},
         "jgrasp sweep --sweep=tiny_sweep",
     ),
     "model-info": Command(
@@ -246,7 +253,7 @@ def _run(command: str) -> None:
             )
         from jgrasp.app import sweep
 
-        sweep.run_sweep(_SWEEP.value)
+        sweep.run_sweep(_SWEEP.value, table_only=_TABLE_ONLY.value)
         return
     if config is None:
         raise UserError(f"--config=experiments/NAME.py is required (jgrasp {command} --help)")

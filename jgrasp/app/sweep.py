@@ -32,6 +32,10 @@ checkpoints of each vmapped group, and
 * ``results.md``: the ablation table, one row per *switch* (a set of overrides
   other than ``seed``; the base config first), mean ± std over its seeds of the
   evaluation columns.
+
+Both are rewritten after every program with the runs finished so far (and the
+switches still to run named), so a sweep of hours spread over several sittings
+has its table at any time; ``--table_only`` writes them without training.
 """
 
 from __future__ import annotations
@@ -338,9 +342,18 @@ def _mean_std_cell(values: list[float], digits: int) -> str:
     return cell + (f" ({len(finite)}/{len(values)})" if len(finite) < len(values) else "")
 
 
-def ablation_table(name: str, base: ml_collections.ConfigDict, rows: list[dict[str, Any]]) -> str:
+def ablation_table(
+    name: str,
+    base: ml_collections.ConfigDict,
+    rows: list[dict[str, Any]],
+    pending: Sequence[dict[str, Any]] = (),
+) -> str:
     """``results.md``: one row per switch (:func:`switch_of`; the base first, then in sweep
-    order), mean ± std over its seeds of the evaluation columns and the val loss."""
+    order), mean ± std over its seeds of the evaluation columns and the val loss.
+
+    ``pending``: the override dicts of the runs not finished yet; the table then says which
+    switches (and how many of their seeds) are still to run, below the rows of the finished ones.
+    """
     switches: dict[str, tuple[dict[str, Any], list[dict[str, Any]]]] = {}
     for row in rows:
         switch = switch_of(base, row["overrides"])
@@ -402,12 +415,32 @@ def ablation_table(name: str, base: ml_collections.ConfigDict, rows: list[dict[s
         + ". `(k/n)`: only k of the n seeds gave a value (no matched detection); `–`: none did.",
         "",
     ]
+    if pending:
+        waiting: dict[str, tuple[dict[str, Any], int]] = {}
+        for overrides in pending:
+            switch = switch_of(base, overrides)
+            key = json.dumps(switch, sort_keys=True, default=str)
+            waiting[key] = (switch, waiting.get(key, (switch, 0))[1] + 1)
+        finished = len(rows)
+        notes[4:4] = [
+            f"**Partial: {finished} of {finished + len(pending)} runs finished.** Not run yet: "
+            + "; ".join(
+                f"{_switch_label(sw)} ({n} run{'s' * (n > 1)})" for sw, n in waiting.values()
+            )
+            + f". `make sweep SWEEP={name}` trains them (finished runs are skipped).",
+            "",
+        ]
     return "\n".join(notes)
 
 
-def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
+def run_sweep(name_or_path: str, root: str = "runs/sweeps", table_only: bool = False) -> str:
     """Runs every group of a sweep (skipping finished runs), evaluates every run and writes
-    ``results.csv`` and ``results.md``; returns the CSV's path."""
+    ``results.csv`` and ``results.md``; returns the CSV's path.
+
+    The two files are rewritten after every group, with the finished runs so far (a sweep of
+    hours, run over several sittings, has its table at any time). ``table_only``: train nothing,
+    only write them from the runs already finished.
+    """
     distributed.maybe_initialize_distributed()
     name, base, overrides = load_sweep(name_or_path)
     compile_cache.enable(base.train.compilation_cache_dir)
@@ -416,11 +449,14 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
         f"sweep {name}: {len(overrides)} runs in {len(groups)} programs "
         f"({', '.join(str(len(g['runs'])) for g in groups)} replicas)"
     )
-    rows = []
+    path = os.path.join(root, name, "results.csv")
+    table = os.path.join(root, name, "results.md")
+    finished = {
+        k for k, g in enumerate(groups) if all(os.path.exists(_result_path(r)) for r in g["runs"])
+    }
     for k, group in enumerate(groups):
         runs = group["runs"]
-        done = all(os.path.exists(_result_path(r)) for r in runs)
-        if not done:
+        if k not in finished and not table_only:
             for run in runs:
                 experiment.ensure_dataset(run["config"])
             print(f"[{k + 1}/{len(groups)}] {group['workdir']}: {len(runs)} run(s)")
@@ -437,27 +473,43 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps") -> str:
                     )
             if jax.process_count() > 1:
                 multihost_utils.sync_global_devices(f"sweep {name}: group-{k} evaluated")
-        # One log per program: a vmapped group's replicas share its step rate.
-        rate = median_images_per_s(
-            runs[0]["config"].workdir if len(runs) == 1 else group["workdir"]
-        )
-        for run in runs:
-            with open(_result_path(run)) as f:
-                metrics = json.load(f)
-            if rate is not None:
-                metrics["train/images_per_s_median"] = rate
-            rows.append(
-                {
-                    "id": run["id"],
-                    "overrides": run["overrides"],
-                    "group": f"group-{k}",
-                    "metrics": metrics,
-                }
-            )
-    path = os.path.join(root, name, "results.csv")
+            finished.add(k)
+        if jax.process_index() == 0 and (k in finished or k == len(groups) - 1):
+            rows = [row for i in sorted(finished) for row in _group_rows(i, groups[i])]
+            pending = [
+                run["overrides"]
+                for i, g in enumerate(groups)
+                if i not in finished
+                for run in g["runs"]
+            ]
+            _write_tables(path, table, name, base, rows, pending)
     if jax.process_index() == 0:
-        write_csv(path, summarize(rows))
-        table = os.path.join(root, name, "results.md")
-        files.write_text(table, ablation_table(name, base, rows))
         print(f"results: {path}\nablation table: {table}")
     return path
+
+
+def _group_rows(k: int, group) -> list[dict[str, Any]]:
+    """The rows of a finished group's runs: their ``result.json`` and the program's images/s."""
+    runs = group["runs"]
+    # One log per program: a vmapped group's replicas share its step rate.
+    rate = median_images_per_s(runs[0]["config"].workdir if len(runs) == 1 else group["workdir"])
+    rows = []
+    for run in runs:
+        with open(_result_path(run)) as f:
+            metrics = json.load(f)
+        if rate is not None:
+            metrics["train/images_per_s_median"] = rate
+        rows.append(
+            {
+                "id": run["id"],
+                "overrides": run["overrides"],
+                "group": f"group-{k}",
+                "metrics": metrics,
+            }
+        )
+    return rows
+
+
+def _write_tables(path, table, name, base, rows, pending) -> None:
+    write_csv(path, summarize(rows))
+    files.write_text(table, ablation_table(name, base, rows, pending))
