@@ -52,6 +52,59 @@ def test_tiny_sweep_groups_replica_fields_together_and_shapes_apart(tmp_path):
     assert alone.model.rotation_aggregation is False and base.model.rotation_aggregation is True
 
 
+def test_program_folders_are_named_by_what_they_train_not_by_their_place(tmp_path):
+    rows = [{"model.scale_coding": False}, {"model.channel_attention": False}, {}]
+    runs = [{**r, "seed": s} for r in rows for s in (0, 1)]
+    base = tiny.get_config()
+    groups = sweep.plan("abl", base, runs, root=str(tmp_path))
+    # The sweep file edited: rows reordered, one added. The same programs keep their folders.
+    edited = [
+        {**r, "seed": s} for r in [{}, {"model.weighted_fusion": False}, *rows[:2]] for s in (0, 1)
+    ]
+    moved = sweep.plan("abl", base, edited, root=str(tmp_path))
+
+    def folders(gs):
+        return {g["runs"][0]["id"].rsplit(",seed=", 1)[0]: g["workdir"] for g in gs}
+
+    before, after = folders(groups), folders(moved)
+    assert all(after[k] == v for k, v in before.items())
+    assert len(set(after.values())) == 4
+    assert all(os.path.basename(w).startswith("group-") for w in after.values())
+
+    # Other replicas (another seed, or the seeds in another order) are another program.
+    def workdir(seeds):
+        return sweep.plan("abl", base, [{"seed": s} for s in seeds], root=str(tmp_path))[0][
+            "workdir"
+        ]
+
+    assert workdir((0, 1)) == groups[2]["workdir"]
+    assert len({workdir((0, 1)), workdir((1, 0)), workdir((0, 1, 2))}) == 3
+    assert groups[0]["config"].name == f"abl/{os.path.basename(groups[0]['workdir'])}"
+
+
+def test_numbered_folders_of_an_older_sweep_are_adopted_by_their_config(tmp_path):
+    base = tiny.get_config()
+    runs = [{**r, "seed": s} for r in ({}, {"model.scale_coding": False}) for s in (0, 1)]
+    groups = sweep.plan("abl", base, runs, root=str(tmp_path))
+    sweep_dir = tmp_path / "abl"
+    # As the numbered layout left them, in another order than the plan's: group-0 holds the
+    # second program, group-1 the first; group-2 a program the sweep no longer has.
+    for k, config in enumerate([groups[1]["config"], groups[0]["config"], tiny.get_config()]):
+        folder = sweep_dir / f"group-{k}"
+        (folder / "ckpt").mkdir(parents=True)
+        (folder / "ckpt" / "marker").write_text(str(k))
+        saved = json.loads(config.to_json_best_effort())
+        saved.update(name=f"abl/group-{k}", workdir=str(folder))
+        (folder / "config.json").write_text(json.dumps(saved))
+    sweep.adopt_numbered_folders(str(tmp_path), "abl", groups)
+    for g, k in ((groups[0], 1), (groups[1], 0)):
+        assert (pathlib.Path(g["workdir"]) / "ckpt" / "marker").read_text() == str(k)
+        saved = checkpoint.read_config(g["workdir"])
+        assert saved.name == g["config"].name and saved.workdir == g["workdir"]
+    assert not (sweep_dir / "group-0").exists() and not (sweep_dir / "group-1").exists()
+    assert (sweep_dir / "group-2" / "ckpt" / "marker").read_text() == "2"  # not this sweep's
+
+
 @pytest.mark.parametrize(
     "key, together",
     [
@@ -128,6 +181,13 @@ def test_shipped_sweeps_expand_as_documented():
 
     off_counts = sorted(sum(not r[f"model.{m}"] for m in ablations.MODULES) for r in runs)
     assert off_counts == [0] * 3 + [1] * 21 + [7] * 3
+    # All on, then all off: a sweep cut short still compares the two ends.
+    first_runs = [g["runs"][0]["overrides"] for g in groups]
+    assert [sum(not o[f"model.{m}"] for m in ablations.MODULES) for o in first_runs] == [
+        0,
+        7,
+        *[1] * 7,
+    ]
     assert sorted(r["seed"] for r in runs) == [0] * 9 + [1] * 9 + [2] * 9
     for r in runs:  # L_att goes with the spatial-attention module
         assert r["loss.attention_loss"] == r["model.spatial_attention"]

@@ -5,15 +5,16 @@ Run it::
     make sweep SWEEP=ablations            # on the quickstart set-up (CPU-sized)
     make sweep SWEEP=ablations_paper      # the same table at the paper's set-up
 
-Rows: ``full`` (all modules on), one row per module off (Eq. 5 scale coding,
-Eq. 6 channel attention, Eq. 7 spatial attention + its L_att term, Eq. 8
-weighted fusion, Eq. 10 gradient enhancement, Eq. 11 context compensation,
-Eq. 12 rotation aggregation) and ``baseline`` (all off: the plain CSP
-detector). Each row changes the network, so rows run one after another; the
-three seeds of one row (``SEEDS``) train together in one vmapped program, each on its own data
-order (``train.replica_data = "per_replica"``), so a row's mean ± std is over seeds that really
-differ. Finished rows are skipped when the command is started again, so the nine rows may be run
-over several sittings.
+Rows: ``full`` (all modules on), ``baseline`` (all off: the plain CSP detector;
+second, so that a sweep cut short still says what the modules give together), then
+one row per module off (Eq. 5 scale coding, Eq. 6 channel attention, Eq. 7 spatial
+attention + its L_att term, Eq. 8 weighted fusion, Eq. 10 gradient enhancement,
+Eq. 11 context compensation, Eq. 12 rotation aggregation). Each row changes the
+network, so rows run one after another; the three seeds of one row (``SEEDS``) train
+together in one vmapped program, each on its own data order
+(``train.replica_data = "per_replica"``), so a row's mean ± std is over seeds that
+really differ. Finished rows are skipped when the command is started again, so the
+nine rows may be run over several sittings.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def switches(off: tuple[str, ...]) -> dict:
 
 
 def rows() -> list[tuple[str, tuple[str, ...]]]:
-    return [("full", ()), *[(f"no_{m}", (m,)) for m in MODULES], ("baseline", MODULES)]
+    return [("full", ()), ("baseline", MODULES), *[(f"no_{m}", (m,)) for m in MODULES]]
 
 
 def get_sweep(base: str = BASE, seeds=SEEDS):

@@ -23,8 +23,8 @@ the runs of a group share one jitted predict function, so one compile), whatever
 
 Output under ``runs/sweeps/<sweep>/``: one folder per run (``config.json``,
 final checkpoint, ``eval/`` report, ``result.json``; ``load_params`` and ``make
-eval`` work on it), ``group-<k>/`` with the shared logs and resumable
-checkpoints of each vmapped group, and
+eval`` work on it), ``group-<8 hex>/`` with the shared logs and resumable
+checkpoints of each vmapped group (named by what it trains: :func:`program_folder`), and
 
 * ``results.csv``: a row per run (train and val losses, ``train/images_per_s``,
   the evaluation columns of :data:`jgrasp.eval.headline.EVAL_COLUMNS`), then for
@@ -42,9 +42,11 @@ from __future__ import annotations
 
 import copy
 import csv
+import hashlib
 import importlib.util
 import json
 import os
+import re
 from collections.abc import Sequence
 from typing import Any
 
@@ -189,11 +191,59 @@ def plan(
         # config.train.replica_data shares one); each replica's own values come from hparams.
         first = group["runs"][0]["overrides"]
         config = apply_overrides(config, {k: v for k, v in first.items() if is_replica_field(k)})
-        config.name = f"{name}/group-{k}"
-        config.workdir = os.path.join(root, name, f"group-{k}")
+        # Named by what it trains, not by its place in the sweep file: rows added, removed or
+        # reordered there never resume another program's checkpoint.
+        folder = program_folder(group["shape_overrides"], ids)
+        config.name = f"{name}/{folder}"
+        config.workdir = os.path.join(root, name, folder)
         config.train.replicas = len(group["runs"])
         out.append({"workdir": config.workdir, "config": config, "runs": group["runs"]})
     return out
+
+
+def program_folder(shape_overrides: dict[str, Any], run_ids: Sequence[str]) -> str:
+    """``group-<8 hex>``: a digest of a program's own overrides and of its runs in replica order
+    (replica r of its checkpoints is run r)."""
+    key = json.dumps(
+        {"overrides": shape_overrides, "runs": list(run_ids)}, sort_keys=True, default=str
+    )
+    return f"group-{hashlib.sha256(key.encode()).hexdigest()[:8]}"
+
+
+def adopt_numbered_folders(root: str, name: str, groups: Sequence[dict[str, Any]]) -> None:
+    """Renames the ``group-<k>`` folders of a sweep started before program folders were named by
+    :func:`program_folder`: each one whose ``config.json`` is a planned group's config (name and
+    workdir aside) becomes that group's folder, so its checkpoints resume and its logs stay with
+    its rows. Others are left where they are."""
+    sweep_dir = os.path.join(root, name)
+    if not os.path.isdir(sweep_dir):
+        return
+    ignore = ("name", "workdir")
+
+    def key(config: dict) -> str:
+        return json.dumps({k: v for k, v in config.items() if k not in ignore}, sort_keys=True)
+
+    planned = {key(json.loads(g["config"].to_json_best_effort())): g for g in groups}
+    for entry in sorted(os.listdir(sweep_dir)):
+        old = os.path.join(sweep_dir, entry)
+        if not re.fullmatch(r"group-\d+", entry) or not os.path.exists(
+            os.path.join(old, checkpoint.CONFIG_FILE)
+        ):
+            continue
+        saved = checkpoint.read_config(old).to_dict()
+        group = planned.get(key(saved))
+        if group is None or os.path.exists(group["workdir"]):
+            continue
+        os.rename(old, group["workdir"])
+        saved.update(name=group["config"].name, workdir=group["workdir"])
+        files.write_json(
+            os.path.join(group["workdir"], checkpoint.CONFIG_FILE),
+            saved,
+            indent=2,
+            sort_keys=True,
+            default=str,
+        )
+        print(f"{old} -> {group['workdir']} (program folders are named by what they train)")
 
 
 def _result_path(run) -> str:
@@ -449,6 +499,10 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps", table_only: bool = F
         f"sweep {name}: {len(overrides)} runs in {len(groups)} programs "
         f"({', '.join(str(len(g['runs'])) for g in groups)} replicas)"
     )
+    if jax.process_index() == 0:
+        adopt_numbered_folders(root, name, groups)
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices(f"sweep {name}: folders adopted")
     path = os.path.join(root, name, "results.csv")
     table = os.path.join(root, name, "results.md")
     finished = {
@@ -475,7 +529,7 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps", table_only: bool = F
                 multihost_utils.sync_global_devices(f"sweep {name}: group-{k} evaluated")
             finished.add(k)
         if jax.process_index() == 0 and (k in finished or k == len(groups) - 1):
-            rows = [row for i in sorted(finished) for row in _group_rows(i, groups[i])]
+            rows = [row for i in sorted(finished) for row in _group_rows(groups[i])]
             pending = [
                 run["overrides"]
                 for i, g in enumerate(groups)
@@ -488,7 +542,7 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps", table_only: bool = F
     return path
 
 
-def _group_rows(k: int, group) -> list[dict[str, Any]]:
+def _group_rows(group) -> list[dict[str, Any]]:
     """The rows of a finished group's runs: their ``result.json`` and the program's images/s."""
     runs = group["runs"]
     # One log per program: a vmapped group's replicas share its step rate.
@@ -503,7 +557,7 @@ def _group_rows(k: int, group) -> list[dict[str, Any]]:
             {
                 "id": run["id"],
                 "overrides": run["overrides"],
-                "group": f"group-{k}",
+                "group": os.path.basename(group["workdir"]),
                 "metrics": metrics,
             }
         )
