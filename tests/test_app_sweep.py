@@ -172,7 +172,7 @@ def test_shipped_sweeps_expand_as_documented():
 
     name, base, runs = sweep.load_sweep("ablations")
     groups = sweep.plan(name, base, runs)
-    # full, 7 modules off, baseline: each its own program of three seeds, each its own data order.
+    # full, baseline, 7 modules off: each its own program of three seeds, each its own data order.
     assert [len(g["runs"]) for g in groups] == [3] * 9
     for g in groups:
         hparams = [r["hparams"] for r in g["runs"]]
@@ -386,8 +386,22 @@ def test_tables_are_written_after_every_group_and_from_finished_runs_alone(tmp_p
     assert trained == first_two  # nothing trained, the same table written again
     assert (root / "three" / "results.md").read_text() == text
 
+    # A sitting that ended inside a group's evaluation: its group trains again (a no-op for
+    # trained runs), and only the run without result.json is evaluated.
+    os.remove(root / "three" / "model.scale_coding=False,seed=1" / "result.json")
+    sweep.run_sweep(str(sweep_file), root=str(root), table_only=True)
+    assert "**Partial: 3 of 6 runs finished.**" in (root / "three" / "results.md").read_text()
+    evaluated = []
     monkeypatch.setattr(sweep, "_train_group", lambda g: [{"val/loss": 0.0} for _ in g["runs"]])
+    monkeypatch.setattr(
+        sweep, "_evaluate", lambda run, fns: evaluated.append(run["id"]) or fake_evaluate(run, fns)
+    )
     sweep.run_sweep(str(sweep_file), root=str(root))
+    assert evaluated == [
+        "model.scale_coding=False,seed=1",
+        "model.channel_attention=False,seed=0",
+        "model.channel_attention=False,seed=1",
+    ]
     text = (root / "three" / "results.md").read_text()
     assert "Partial" not in text
     assert "| model.channel_attention=False | 0, 1 | 0.250 ± 0.000 |" in text

@@ -507,6 +507,12 @@ def test_steps_below_the_last_checkpoint_is_an_error_and_equal_says_so(
         in capsys.readouterr().out
     )
     assert params_hash(result["state"].params) == params_hash(reference_run[1]["state"].params)
+    # Nothing trained: the last logged window and val pass stand for the run (a sweep's row).
+    for part in ("metrics", "val"):
+        expected = reference_run[1][part]
+        assert expected and set(result[part]) == set(expected), part
+        for k, v in expected.items():
+            np.testing.assert_allclose(result[part][k], np.asarray(v), rtol=1e-6, err_msg=k)
 
 
 def test_changed_config_on_resume_is_one_visible_line(reference_run, data_root, scratch, capsys):

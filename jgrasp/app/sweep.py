@@ -210,39 +210,55 @@ def program_folder(shape_overrides: dict[str, Any], run_ids: Sequence[str]) -> s
     return f"group-{hashlib.sha256(key.encode()).hexdigest()[:8]}"
 
 
-def adopt_numbered_folders(root: str, name: str, groups: Sequence[dict[str, Any]]) -> None:
-    """Renames the ``group-<k>`` folders of a sweep started before program folders were named by
-    :func:`program_folder`: each one whose ``config.json`` is a planned group's config (name and
-    workdir aside) becomes that group's folder, so its checkpoints resume and its logs stay with
-    its rows. Others are left where they are."""
+def numbered_folders(root: str, name: str, groups: Sequence[dict[str, Any]]) -> dict[int, str]:
+    """``{group index: folder}``: the ``group-<k>`` folders of a sweep started before program
+    folders were named by :func:`program_folder`, each matched to the planned group whose config
+    its ``config.json`` is (name, workdir and the fields without effect on training aside).
+
+    Only the group's first replica's seed and lr are in that config, so a folder trained on other
+    seeds after the first would match too; the sweep files of this project did not change their
+    seeds while a group was unfinished.
+    """
     sweep_dir = os.path.join(root, name)
     if not os.path.isdir(sweep_dir):
-        return
-    ignore = ("name", "workdir")
+        return {}
 
     def key(config: dict) -> str:
-        return json.dumps({k: v for k, v in config.items() if k not in ignore}, sort_keys=True)
+        fields = loop.training_fields(config)
+        fields.pop("name", None)
+        return json.dumps(fields, sort_keys=True)
 
-    planned = {key(json.loads(g["config"].to_json_best_effort())): g for g in groups}
-    for entry in sorted(os.listdir(sweep_dir)):
-        old = os.path.join(sweep_dir, entry)
-        if not re.fullmatch(r"group-\d+", entry) or not os.path.exists(
-            os.path.join(old, checkpoint.CONFIG_FILE)
+    planned = {key(json.loads(g["config"].to_json_best_effort())): k for k, g in enumerate(groups)}
+    found: dict[int, str] = {}
+    for entry in os.listdir(sweep_dir):
+        folder = os.path.join(sweep_dir, entry)
+        if re.fullmatch(r"group-\d+", entry) and os.path.exists(
+            os.path.join(folder, checkpoint.CONFIG_FILE)
         ):
+            k = planned.get(key(checkpoint.read_config(folder).to_dict()))
+            if k is not None:
+                if k in found:
+                    print(f"{folder}: the same program as {found[k]}; left where it is")
+                    continue
+                found[k] = folder
+    return found
+
+
+def adopt_numbered_folders(root: str, name: str, groups: Sequence[dict[str, Any]]) -> None:
+    """Renames each of :func:`numbered_folders` to its group's folder (its ``config.json`` first
+    rewritten to the new name and workdir), so that its checkpoints resume and its logs stay with
+    its rows. A folder whose group's folder exists already is left where it is."""
+    for k, old in sorted(numbered_folders(root, name, groups).items()):
+        group = groups[k]
+        if os.path.exists(group["workdir"]):
+            print(f"{old}: not moved to {group['workdir']}, which exists")
             continue
         saved = checkpoint.read_config(old).to_dict()
-        group = planned.get(key(saved))
-        if group is None or os.path.exists(group["workdir"]):
-            continue
-        os.rename(old, group["workdir"])
         saved.update(name=group["config"].name, workdir=group["workdir"])
         files.write_json(
-            os.path.join(group["workdir"], checkpoint.CONFIG_FILE),
-            saved,
-            indent=2,
-            sort_keys=True,
-            default=str,
+            os.path.join(old, checkpoint.CONFIG_FILE), saved, indent=2, sort_keys=True, default=str
         )
+        os.rename(old, group["workdir"])
         print(f"{old} -> {group['workdir']} (program folders are named by what they train)")
 
 
@@ -266,7 +282,9 @@ def _train_group(group) -> list[dict[str, Any]]:
         cfg = run["config"]
         checkpoint.write_run_files(cfg.workdir, cfg)
         with checkpoint.make_manager(cfg.workdir, cfg.train) as manager:
-            checkpoint.save(manager, result["steps"], state_i, result["layout"])
+            # Already there when a sitting ended while the group's runs were being evaluated.
+            if result["steps"] not in manager.all_steps():
+                checkpoint.save(manager, result["steps"], state_i, result["layout"])
         # Scalars are the group's (train/images_per_s: images per second through each replica,
         # the group's step rate times the batch size; the program handles R times as many).
         per_replica = {
@@ -401,8 +419,8 @@ def ablation_table(
     """``results.md``: one row per switch (:func:`switch_of`; the base first, then in sweep
     order), mean ± std over its seeds of the evaluation columns and the val loss.
 
-    ``pending``: the override dicts of the runs not finished yet; the table then says which
-    switches (and how many of their seeds) are still to run, below the rows of the finished ones.
+    ``pending``: the override dicts of the runs not finished yet; a paragraph above the table
+    then says how many runs are finished and which switches (how many runs each) are still to run.
     """
     switches: dict[str, tuple[dict[str, Any], list[dict[str, Any]]]] = {}
     for row in rows:
@@ -477,19 +495,19 @@ def ablation_table(
             + "; ".join(
                 f"{_switch_label(sw)} ({n} run{'s' * (n > 1)})" for sw, n in waiting.values()
             )
-            + f". `make sweep SWEEP={name}` trains them (finished runs are skipped).",
+            + ". Started again, the sweep trains them (finished runs are skipped).",
             "",
         ]
     return "\n".join(notes)
 
 
 def run_sweep(name_or_path: str, root: str = "runs/sweeps", table_only: bool = False) -> str:
-    """Runs every group of a sweep (skipping finished runs), evaluates every run and writes
-    ``results.csv`` and ``results.md``; returns the CSV's path.
+    """Trains every group of a sweep that has a run without ``result.json``, evaluates those runs
+    and writes ``results.csv`` and ``results.md``; returns the CSV's path.
 
-    The two files are rewritten after every group, with the finished runs so far (a sweep of
-    hours, run over several sittings, has its table at any time). ``table_only``: train nothing,
-    only write them from the runs already finished.
+    The two files are written at the start and after every group, with the finished runs so far
+    (a sweep of hours, run over several sittings, has its table at any time). ``table_only``:
+    train, evaluate and move nothing, only write them from the runs already finished.
     """
     distributed.maybe_initialize_distributed()
     name, base, overrides = load_sweep(name_or_path)
@@ -499,56 +517,68 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps", table_only: bool = F
         f"sweep {name}: {len(overrides)} runs in {len(groups)} programs "
         f"({', '.join(str(len(g['runs'])) for g in groups)} replicas)"
     )
-    if jax.process_index() == 0:
-        adopt_numbered_folders(root, name, groups)
-    if jax.process_count() > 1:
-        multihost_utils.sync_global_devices(f"sweep {name}: folders adopted")
     path = os.path.join(root, name, "results.csv")
     table = os.path.join(root, name, "results.md")
-    finished = {
-        k for k, g in enumerate(groups) if all(os.path.exists(_result_path(r)) for r in g["runs"])
-    }
+    if table_only:
+        logs = numbered_folders(root, name, groups)  # read where they are: nothing moves
+    else:
+        if jax.process_index() == 0:
+            adopt_numbered_folders(root, name, groups)
+        if jax.process_count() > 1:
+            multihost_utils.sync_global_devices(f"sweep {name}: folders adopted")
+        logs = {}
+
+    def write_tables():
+        if jax.process_index() != 0:
+            return
+        rows, pending = [], []
+        for k, group in enumerate(groups):
+            rows.extend(_finished_rows(group, logs.get(k, group["workdir"])))
+            pending.extend(r["overrides"] for r in group["runs"] if not _finished(r))
+        write_csv(path, summarize(rows))
+        files.write_text(table, ablation_table(name, base, rows, pending))
+
+    write_tables()
     for k, group in enumerate(groups):
         runs = group["runs"]
-        if k not in finished and not table_only:
-            for run in runs:
-                experiment.ensure_dataset(run["config"])
-            print(f"[{k + 1}/{len(groups)}] {group['workdir']}: {len(runs)} run(s)")
-            results = _train_group(group)
-            predict_fns: dict = {}  # one jitted predict per network: one compile per group
-            # Host 0 evaluates and writes (as make train does); the others wait for its files.
-            if jax.process_index() == 0:
-                for run, metrics in zip(runs, results, strict=True):
-                    files.write_json(
-                        _result_path(run),
-                        {**metrics, **_evaluate(run, predict_fns)},
-                        indent=2,
-                        sort_keys=True,
-                    )
-            if jax.process_count() > 1:
-                multihost_utils.sync_global_devices(f"sweep {name}: group-{k} evaluated")
-            finished.add(k)
-        if jax.process_index() == 0 and (k in finished or k == len(groups) - 1):
-            rows = [row for i in sorted(finished) for row in _group_rows(groups[i])]
-            pending = [
-                run["overrides"]
-                for i, g in enumerate(groups)
-                if i not in finished
-                for run in g["runs"]
-            ]
-            _write_tables(path, table, name, base, rows, pending)
+        if table_only or all(_finished(r) for r in runs):
+            continue
+        for run in runs:
+            experiment.ensure_dataset(run["config"])
+        print(f"[{k + 1}/{len(groups)}] {group['workdir']}: {len(runs)} run(s)")
+        results = _train_group(group)
+        predict_fns: dict = {}  # one jitted predict per network: one compile per group
+        # Host 0 evaluates and writes (as make train does); the others wait for its files.
+        if jax.process_index() == 0:
+            for run, metrics in zip(runs, results, strict=True):
+                if _finished(run):
+                    continue  # evaluated in an earlier sitting that ended inside this group
+                files.write_json(
+                    _result_path(run),
+                    {**metrics, **_evaluate(run, predict_fns)},
+                    indent=2,
+                    sort_keys=True,
+                )
+        if jax.process_count() > 1:
+            multihost_utils.sync_global_devices(f"sweep {name}: group-{k} evaluated")
+        write_tables()
     if jax.process_index() == 0:
         print(f"results: {path}\nablation table: {table}")
     return path
 
 
-def _group_rows(group) -> list[dict[str, Any]]:
-    """The rows of a finished group's runs: their ``result.json`` and the program's images/s."""
+def _finished(run) -> bool:
+    return os.path.exists(_result_path(run))
+
+
+def _finished_rows(group, log_dir: str) -> list[dict[str, Any]]:
+    """Rows of the group's runs that have a ``result.json``, with the program's median images/s
+    from the training log in ``log_dir`` (the group's folder)."""
     runs = group["runs"]
     # One log per program: a vmapped group's replicas share its step rate.
-    rate = median_images_per_s(runs[0]["config"].workdir if len(runs) == 1 else group["workdir"])
+    rate = median_images_per_s(runs[0]["config"].workdir if len(runs) == 1 else log_dir)
     rows = []
-    for run in runs:
+    for run in filter(_finished, runs):
         with open(_result_path(run)) as f:
             metrics = json.load(f)
         if rate is not None:
@@ -562,8 +592,3 @@ def _group_rows(group) -> list[dict[str, Any]]:
             }
         )
     return rows
-
-
-def _write_tables(path, table, name, base, rows, pending) -> None:
-    write_csv(path, summarize(rows))
-    files.write_text(table, ablation_table(name, base, rows, pending))

@@ -241,6 +241,20 @@ class _Logger:
             lines = [line for line in f if line.strip() and json.loads(line)["step"] <= step]
         files.write_text(self.path, "".join(lines))
 
+    def last_logged(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """The last logged train window and val pass (``{}`` where none): what a run resumed at its
+        last step returns, since it trains nothing."""
+        train, val = {}, {}
+        if self.enabled and os.path.exists(self.path):
+            with open(self.path) as f:
+                for record in map(json.loads, filter(str.strip, f)):
+                    values = {k: np.asarray(v) for k, v in record.items() if k != "step"}
+                    if "train/loss" in record:
+                        train = values
+                    if "val/loss" in record:
+                        val = values
+        return train, val
+
     def write(self, step: int, metrics: dict[str, np.ndarray]) -> None:
         if not self.enabled:
             return
@@ -354,6 +368,8 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
         disable=not (train_cfg.progress_bar and host0),
     )
     acc, train_metrics, val_metrics = None, {}, {}
+    if start >= total:
+        train_metrics, val_metrics = logger.last_logged()
     t_window, steps_window = time.perf_counter(), 0
     try:
         positives = 0
@@ -508,12 +524,12 @@ def _check_same_run(workdir: str, config) -> None:
         saved = checkpoint.read_config(workdir).to_dict()
     except FileNotFoundError:
         return
-    now = json.loads(config.to_json_best_effort())
-    before, after = _flat(saved), _flat(now)
+    before = training_fields(saved)
+    after = training_fields(json.loads(config.to_json_best_effort()))
     diffs = [
         f"{k} {before.get(k, '(none)')} -> {after.get(k, '(none)')}"
         for k in sorted(set(before) | set(after))
-        if before.get(k) != after.get(k) and k not in _NO_EFFECT
+        if before.get(k) != after.get(k)
     ]
     if diffs and jax.process_index() == 0:
         print(
@@ -521,6 +537,12 @@ def _check_same_run(workdir: str, config) -> None:
             f"{'; '.join(diffs)}",
             file=sys.stderr,
         )
+
+
+def training_fields(config: dict[str, Any]) -> dict[str, str]:
+    """``{dotted path: JSON value}`` of a config's fields (as a dict, e.g. a run's config.json)
+    that change what is trained: all but the run's folder, its input workers and its bar."""
+    return {k: v for k, v in _flat(config).items() if k not in _NO_EFFECT}
 
 
 def _flat(d, prefix=""):
