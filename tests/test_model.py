@@ -239,6 +239,20 @@ def test_model_info_summary():
     assert summary["raw_shape"] == (1, P, grid.num_channels(NUM_CLASSES))
 
 
+def test_model_info_counts_the_flops_of_every_kernel_set_alike():
+    """The native kernels are custom calls XLA's cost analysis does not count: the FLOPs must be
+    those of the network, whichever kernels it trains with."""
+    from jgrasp.model import info
+
+    def gflops(**kernels):
+        return info.model_summary(tiny_config(**kernels), NUM_CLASSES, SIZE, 4)["gflops_per_image"]
+
+    xla = gflops(conv_impl="xla", norm_impl="xla")
+    # At least the stem: a 6x6 stride-2 conv (YOLOv5's), 4 -> 8 channels on 32x32 outputs.
+    assert xla > 2 * 32 * 32 * 6 * 6 * 4 * 8 / 1e9
+    assert gflops() == pytest.approx(xla)  # "auto": the native kernels where they are built
+
+
 def test_model_info_reads_the_input_shape_it_is_given(capsys):
     """The network's input comes from the caller, not from config.data (the data side's)."""
     import ml_collections

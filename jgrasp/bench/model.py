@@ -21,8 +21,7 @@ from tqdm import tqdm
 
 from jgrasp.core import grid
 from jgrasp.model import config as model_config
-from jgrasp.model import detector
-from jgrasp.model.info import compiled_flops
+from jgrasp.model import detector, info
 from jgrasp.train import losses
 
 
@@ -99,7 +98,10 @@ def bench_one(
         "size": size,
         "dtype": compute_dtype,
         "params_M": detector.parameter_count(params) / 1e6,
-        "gflops_per_image": compiled_flops(forward_c) / batch / 1e9,
+        # Counted on XLA's kernels: XLA's cost analysis does not see the native custom calls.
+        "gflops_per_image": info.model_summary(cfg, num_classes, size, in_channels)[
+            "gflops_per_image"
+        ],
         "fwd_ms_per_image": _median_ms(forward_c, (params, images), warmup, repeats) / batch,
         "fwd_bwd_ms_per_image": _median_ms(grad_c, (params, images, targets), warmup, repeats)
         / batch,

@@ -12,12 +12,15 @@ import jax.numpy as jnp
 from jgrasp.core import grid
 from jgrasp.model import config as model_config
 from jgrasp.model import detector
+from jgrasp.ops import kernels as kernels_lib
 
 
 def forward_flops(model, params, image_shape) -> float:
     """Forward FLOPs of one batch of shape ``image_shape``, from XLA's cost analysis.
 
-    The program is compiled for this host, so the count is this backend's.
+    The program is compiled for this host, so the count is this backend's. The native kernels
+    (oneDNN convolutions, GroupNorm) are custom calls the analysis does not see: count a model
+    built with XLA's kernels (``build_model(..., kernels=Kernels())``), which computes the same.
     """
     images = jax.ShapeDtypeStruct(image_shape, jnp.float32)
     compiled = jax.jit(lambda p, x: model.apply({"params": p}, x)).lower(params, images).compile()
@@ -40,7 +43,8 @@ def model_summary(
     ``{"params", "gflops_per_image", "num_locations", "raw_shape", "param_groups"}``.
     Parameters are counted from abstract shapes (nothing is initialised).
     """
-    model = detector.build_model(model_cfg, num_classes)
+    # XLA's kernels: the same network and parameters, and every op visible to the FLOP count.
+    model = detector.build_model(model_cfg, num_classes, kernels=kernels_lib.Kernels())
     shape = (1, image_size, image_size, in_channels)
     params = jax.eval_shape(
         model.init, jax.random.key(0), jax.ShapeDtypeStruct(shape, jnp.float32)
