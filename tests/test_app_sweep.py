@@ -103,6 +103,10 @@ def test_numbered_folders_of_an_older_sweep_are_adopted_by_their_config(tmp_path
         assert saved.name == g["config"].name and saved.workdir == g["workdir"]
     assert not (sweep_dir / "group-0").exists() and not (sweep_dir / "group-1").exists()
     assert (sweep_dir / "group-2" / "ckpt" / "marker").read_text() == "2"  # not this sweep's
+    # A digest that is all decimal digits names a program folder, not an old numbered one.
+    os.rename(groups[0]["workdir"], sweep_dir / "group-12345678")
+    groups[0]["workdir"] = str(sweep_dir / "group-12345678")
+    assert sweep.numbered_folders(str(tmp_path), "abl", groups) == {}
 
 
 @pytest.mark.parametrize(

@@ -229,9 +229,13 @@ def numbered_folders(root: str, name: str, groups: Sequence[dict[str, Any]]) -> 
         return json.dumps(fields, sort_keys=True)
 
     planned = {key(json.loads(g["config"].to_json_best_effort())): k for k, g in enumerate(groups)}
+    # A digest of decimal digits alone looks like a number: the planned folders are never old ones.
+    current = {os.path.basename(g["workdir"]) for g in groups}
     found: dict[int, str] = {}
     for entry in os.listdir(sweep_dir):
         folder = os.path.join(sweep_dir, entry)
+        if entry in current:
+            continue
         if re.fullmatch(r"group-\d+", entry) and os.path.exists(
             os.path.join(folder, checkpoint.CONFIG_FILE)
         ):
