@@ -454,6 +454,21 @@ def ablation_table(
         ]
         lines.append("| " + " | ".join([_switch_label(switch), seeds, *cells]) + " |")
     sim = f"{split}/sim_success_top1" in present
+    partial = []
+    if pending:
+        waiting: dict[str, tuple[dict[str, Any], int]] = {}
+        for overrides in pending:
+            switch = switch_of(base, overrides)
+            key = json.dumps(switch, sort_keys=True, default=str)
+            waiting[key] = (switch, waiting.get(key, (switch, 0))[1] + 1)
+        partial = [
+            f"**Partial: {len(rows)} of {len(rows) + len(pending)} runs finished.** Not run yet: "
+            + "; ".join(
+                f"{_switch_label(sw)} ({n} run{'s' * (n > 1)})" for sw, n in waiting.values()
+            )
+            + ". Started again, the sweep trains them (finished runs are skipped).",
+            "",
+        ]
     notes = [
         f"# Sweep `{name}`: ablation table",
         "",
@@ -462,6 +477,7 @@ def ablation_table(
         f"`{split}` split's evaluation (`jgrasp.eval`; each run's full report is in "
         "`<run>/eval/report.md`).",
         "",
+        *partial,
         *lines,
         "",
         f"mAP@0.5, mAP@0.5:0.95: rotated-IoU mAP, `config.eval.match` = `{base.eval.match}` "
@@ -487,21 +503,6 @@ def ablation_table(
         + ". `(k/n)`: only k of the n seeds gave a value (no matched detection); `–`: none did.",
         "",
     ]
-    if pending:
-        waiting: dict[str, tuple[dict[str, Any], int]] = {}
-        for overrides in pending:
-            switch = switch_of(base, overrides)
-            key = json.dumps(switch, sort_keys=True, default=str)
-            waiting[key] = (switch, waiting.get(key, (switch, 0))[1] + 1)
-        finished = len(rows)
-        notes[4:4] = [
-            f"**Partial: {finished} of {finished + len(pending)} runs finished.** Not run yet: "
-            + "; ".join(
-                f"{_switch_label(sw)} ({n} run{'s' * (n > 1)})" for sw, n in waiting.values()
-            )
-            + ". Started again, the sweep trains them (finished runs are skipped).",
-            "",
-        ]
     return "\n".join(notes)
 
 
