@@ -196,6 +196,17 @@ def test_shipped_sweeps_expand_as_documented():
     for r in runs:  # L_att goes with the spatial-attention module
         assert r["loss.attention_loss"] == r["model.spatial_attention"]
 
+    # Seeds 3-5 of the base row and of the Eq. 7-off row: two programs, the ablation's switches.
+    name, base, runs = sweep.load_sweep("spatial_attention_seeds")
+    groups = sweep.plan(name, base, runs)
+    assert [len(g["runs"]) for g in groups] == [3, 3]
+    for g in groups:
+        hparams = [r["hparams"] for r in g["runs"]]
+        assert loop.replica_data_seeds(g["config"], hparams) == [3, 4, 5]
+    assert [g["config"].model.spatial_attention for g in groups] == [True, False]
+    assert [g["config"].loss.attention_loss for g in groups] == [True, False]
+    assert all(g["config"].model.channel_attention for g in groups)
+
     name, base, runs = sweep.load_sweep("quickstart_lr_seeds")
     assert [len(g["runs"]) for g in sweep.plan(name, base, runs)] == [12]
 
