@@ -2,6 +2,7 @@
 
 import json
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -258,3 +259,22 @@ def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
         "strong_reflection",
         "pose_deflection",
     }
+
+
+def test_figures_fit_a_sweep_run_name(tmp_path):
+    # A sweep's run name is its override list; whole, it overflowed the figures (matplotlib's
+    # "Tight layout not applied" on the console for every run of a sweep).
+    name = ",".join(f"model.module_{k}=True" for k in range(9)) + ",seed=2"
+    assert len(name) > 150
+    label = report._figure_label(name)
+    assert len(label) == report.FIGURE_LABEL_CHARS
+    assert label.startswith("model.module_0") and label.endswith("seed=2") and "…" in label
+    assert report._figure_label("quick@1000") == "quick@1000"
+    runs = [fake_run(name, 0), fake_run(name.replace("seed=2", "seed=3"), 1)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        report.plot_map_heatmap(runs, str(tmp_path / "heatmap.png"))
+        report.plot_pr_curves(runs, CLASSES, str(tmp_path / "pr.png"))
+        report.plot_confusion(runs, CLASSES, str(tmp_path / "confusion.png"))
+    for f in ("heatmap.png", "pr.png", "confusion.png"):
+        assert os.path.getsize(tmp_path / f) > 0

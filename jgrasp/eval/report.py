@@ -56,6 +56,22 @@ def _fmt(v, digits=3, percent=False) -> str:
     return f"{100 * v:.2f}" if percent else f"{v:.{digits}f}"
 
 
+FIGURE_LABEL_CHARS = 40  # longest run name a figure shows whole
+
+
+def _figure_label(name: str, limit: int = FIGURE_LABEL_CHARS) -> str:
+    """``name`` cut in the middle to ``limit`` characters for a figure's ticks, titles, legends.
+
+    A sweep's run names are their override lists (hundreds of characters); whole, they do
+    not fit any figure. The start and the end (where the seed is) are kept; the report's
+    tables carry the whole name.
+    """
+    if len(name) <= limit:
+        return name
+    head = (limit - 1) // 2
+    return name[:head] + "…" + name[len(name) - (limit - 1 - head) :]
+
+
 def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -492,7 +508,7 @@ def plot_map_heatmap(runs: list[dict], path: str) -> str:
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * max(len(scen), 1), 1.2 + 0.6 * len(runs)))
     im = ax.imshow(np.nan_to_num(values, nan=0.0), cmap="viridis", vmin=0, vmax=100, aspect="auto")
     ax.set_xticks(range(len(scen)), scen, rotation=20, ha="right")
-    ax.set_yticks(range(len(runs)), [r["name"] for r in runs])
+    ax.set_yticks(range(len(runs)), [_figure_label(r["name"]) for r in runs])
     for i in range(values.shape[0]):
         for j in range(values.shape[1]):
             txt = "–" if np.isnan(values[i, j]) else f"{values[i, j]:.1f}"
@@ -522,7 +538,7 @@ def plot_pr_curves(runs: list[dict], class_names: tuple[str, ...], path: str) ->
                     np.r_[0, curve["recall"]],
                     np.r_[1, curve["precision"]],
                     where="post",
-                    label=f"{r['name']} AP {_fmt(curve['ap'], percent=True)}",
+                    label=f"{_figure_label(r['name'])} AP {_fmt(curve['ap'], percent=True)}",
                 )
         ax.set_title(f"{name} (n GT = {_eval(runs[0])['pr_curves'][c]['num_gt']})")
         ax.set_xlim(0, 1)
@@ -570,7 +586,7 @@ def plot_confusion(runs: list[dict], class_names: tuple[str, ...], path: str) ->
                     va="center",
                     color="white" if share[i, j] > 0.6 else "black",
                 )
-        ax.set_title(r["name"])
+        ax.set_title(_figure_label(r["name"]))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -633,7 +649,7 @@ def overlay_montage(runs: list[dict], path: str) -> str | None:
                     o["image"],
                     np.asarray(o["pred"]).reshape(-1, 5)[keep],
                     PRED_COLOUR,
-                    f"{r['name']} top score {best}",
+                    f"{_figure_label(r['name'])} top score {best}",
                 )
             )
         rows.append(np.concatenate(row, axis=1))
