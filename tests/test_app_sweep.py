@@ -207,6 +207,17 @@ def test_shipped_sweeps_expand_as_documented():
     assert [g["config"].loss.attention_loss for g in groups] == [True, False]
     assert all(g["config"].model.channel_attention for g in groups)
 
+    # Eq. 7's gate kept, its L_att weighted 0: one program (λ5 is a replica field).
+    name, base, runs = sweep.load_sweep("attention_loss")
+    (group,) = sweep.plan(name, base, runs)
+    assert group["config"].model.spatial_attention and group["config"].loss.attention_loss
+    assert [r["hparams"]["att_weight"] for r in group["runs"]] == [0.0] * 3
+    assert loop.replica_data_seeds(group["config"], [r["hparams"] for r in group["runs"]]) == [
+        0,
+        1,
+        2,
+    ]
+
     name, base, runs = sweep.load_sweep("quickstart_lr_seeds")
     assert [len(g["runs"]) for g in sweep.plan(name, base, runs)] == [12]
 
