@@ -242,3 +242,36 @@ def test_unknown_command_exits_2_with_the_list_and_a_suggestion():
     assert out.returncode == 2 and "unknown command 'evl' (did you mean 'eval'?)" in out.stderr
     out = _cli("--config=experiments/tiny.py", "train")
     assert out.returncode == 2 and "no command: it comes first" in out.stderr
+
+
+_TUNABLES_PROBE = textwrap.dedent(
+    """
+    import atexit, os, sys
+    atexit.register(lambda: print("GLIBC_TUNABLES", os.environ.get("GLIBC_TUNABLES")))
+    sys.argv = ["jgrasp", "config", "--config=experiments/tiny.py"]
+    from jgrasp.app import cli
+    cli.main()
+    """
+)
+
+
+def test_the_command_restarts_itself_with_huge_pages():
+    """Started without glibc's huge-page tunable (not through make), the command replaces its
+    process by one with it, once: the exit hook of the first process never runs."""
+    from jgrasp.runtime import huge_pages
+
+    if huge_pages.thp_mode() != "madvise" or not huge_pages.glibc_has_tunable():
+        pytest.skip(f"needs glibc >= 2.35 and THP madvise (here: {huge_pages.thp_mode()})")
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    env.pop("JGRASP_HUGE_PAGES_RESTARTED", None)
+    out = subprocess.run(
+        [sys.executable, "-c", _TUNABLES_PROBE],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    lines = [line for line in out.stdout.splitlines() if line.startswith("GLIBC_TUNABLES")]
+    assert lines == ["GLIBC_TUNABLES glibc.malloc.hugetlb=1"]

@@ -30,7 +30,7 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from jgrasp.core.errors import UserError
-from jgrasp.runtime import run_log, termination
+from jgrasp.runtime import huge_pages, run_log, termination
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config",
@@ -576,6 +576,7 @@ def command_help(name: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from_command_line = argv is None
     argv = list(sys.argv if argv is None else argv)
     first = argv[1] if len(argv) > 1 else None
     if first is None or first == "help" or first in _HELP_FLAGS:
@@ -607,6 +608,11 @@ def main(argv: list[str] | None = None) -> None:
         for i, a in enumerate(argv)
     ]
     _check_config_args(command, argv[1:])
+    if from_command_line:
+        # glibc reads its tunables at process start: start again with them (once).
+        huge_pages.restart_with_huge_pages(sys.orig_argv)
+    if command in ("train", "sweep") and (hint := huge_pages.advice()):
+        print(hint, file=sys.stderr)
     termination.exit_on_sigterm()
     app.run(lambda _: _run_reporting_input_errors(command), argv=argv)
 

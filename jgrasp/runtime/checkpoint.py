@@ -50,6 +50,7 @@ from data_pipeline.formats import native
 from jgrasp.core import files
 from jgrasp.core.errors import CheckpointError, ConfigError, CorruptCheckpointError
 from jgrasp.ops import cpu
+from jgrasp.runtime import huge_pages
 
 CONFIG_FILE = "config.json"
 CKPT_DIR = "ckpt"
@@ -574,6 +575,7 @@ def run_info() -> dict[str, Any]:
         "git_commit": _git_commit(),
         "devices": [str(d) for d in jax.devices()],
         "cpu": cpu.describe(),
+        "huge_pages": huge_pages.status(),
         "process_count": jax.process_count(),
         "argv": sys.argv,
     }
