@@ -18,8 +18,9 @@ SOURCE ?= synthetic
 
 # XLA's per-step buffers on transparent huge pages: glibc reads this when a process starts, so
 # every target's processes inherit it (jgrasp/runtime/huge_pages.py, README § Train step). A
-# setting of the user's own for glibc.malloc.hugetlb wins; other tunables are kept.
-export GLIBC_TUNABLES := $(if $(findstring glibc.malloc.hugetlb=,$(GLIBC_TUNABLES)),$(GLIBC_TUNABLES),$(if $(GLIBC_TUNABLES),$(GLIBC_TUNABLES):)glibc.malloc.hugetlb=1)
+# setting of the user's own for glibc.malloc.hugetlb wins; other tunables are kept, also where
+# given on make's command line (hence override).
+override export GLIBC_TUNABLES := $(if $(findstring glibc.malloc.hugetlb=,$(GLIBC_TUNABLES)),$(GLIBC_TUNABLES),$(if $(GLIBC_TUNABLES),$(GLIBC_TUNABLES):)glibc.malloc.hugetlb=1)
 
 .PHONY: venv test lint data montage export-yolo train eval sweep bench bench-data bench-train bench-profile bench-torch model-info clean \
 	export predict bench-infer stream system-report config

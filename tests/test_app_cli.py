@@ -250,7 +250,7 @@ _TUNABLES_PROBE = textwrap.dedent(
     atexit.register(lambda: print("GLIBC_TUNABLES", os.environ.get("GLIBC_TUNABLES")))
     sys.argv = ["jgrasp", "config", "--config=experiments/tiny.py"]
     from jgrasp.app import cli
-    cli.main()
+    cli.entry()
     """
 )
 

@@ -3,6 +3,7 @@ tunable really changes how a large malloc block is faulted in."""
 
 from __future__ import annotations
 
+import ast
 import os
 import pathlib
 import platform
@@ -17,10 +18,17 @@ from jgrasp.runtime import huge_pages
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
-def _thp_file(tmp_path, text: str) -> str:
-    path = tmp_path / "enabled"
-    path.write_text(text)
-    return str(path)
+def _thp_file(tmp_path, text: str, per_size: str | None = None) -> str:
+    """A sysfs-like THP folder: ``enabled`` holds ``text``; ``per_size``, where given, is the
+    2 MiB size's own ``enabled``."""
+    root = tmp_path / f"thp{len(list(tmp_path.iterdir()))}"
+    root.mkdir()
+    (root / "enabled").write_text(text)
+    if per_size is not None:
+        (root / "hpage_pmd_size").write_text("2097152\n")
+        (root / "hugepages-2048kB").mkdir()
+        (root / "hugepages-2048kB" / "enabled").write_text(per_size)
+    return str(root)
 
 
 def test_thp_mode_reads_the_bracketed_mode(tmp_path):
@@ -28,6 +36,20 @@ def test_thp_mode_reads_the_bracketed_mode(tmp_path):
     assert huge_pages.thp_mode(_thp_file(tmp_path, "[always] madvise never\n")) == "always"
     assert huge_pages.thp_mode(str(tmp_path / "missing")) == "unavailable"
     assert huge_pages.thp_mode(_thp_file(tmp_path, "garbage")) == "unavailable"
+    # Per-size controls decide for the PMD size; "inherit" takes the top-level mode.
+    inherit = _thp_file(tmp_path, "always [madvise] never", "always [inherit] madvise never")
+    assert huge_pages.thp_mode(inherit) == "madvise"
+    off = _thp_file(tmp_path, "always [madvise] never", "always inherit madvise [never]")
+    assert huge_pages.thp_mode(off) == "never"
+    on = _thp_file(tmp_path, "always madvise [never]", "always inherit [madvise] never")
+    assert huge_pages.thp_mode(on) == "madvise"
+
+
+def test_start_environ_is_the_environment_the_process_started_with(monkeypatch):
+    before = huge_pages.start_environ()
+    assert before.get("PATH") == os.environ.get("PATH")
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=7")  # too late for glibc
+    assert huge_pages.start_environ().get("GLIBC_TUNABLES") == before.get("GLIBC_TUNABLES")
 
 
 def test_tunable_value_takes_the_last_setting_among_others():
@@ -74,13 +96,16 @@ def test_status_and_advice_follow_mode_and_tunable(tmp_path, monkeypatch):
         ("glibc.malloc.hugetlb=0", "glibc.malloc.hugetlb=0"),  # the user's own setting wins
     ],
 )
-def test_makefile_exports_the_tunable(given, exported):
+@pytest.mark.parametrize("on_command_line", [False, True])
+def test_makefile_exports_the_tunable(given, exported, on_command_line):
     env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "MAKEFLAGS")}
-    if given is not None:
+    args = ["show"]
+    if given is not None and on_command_line:
+        args.append(f"GLIBC_TUNABLES={given}")
+    elif given is not None:
         env["GLIBC_TUNABLES"] = given
     out = subprocess.run(
-        ["make", "-s", "--no-print-directory", "--eval", 'show: ; @echo "$$GLIBC_TUNABLES"']
-        + ["show"],
+        ["make", "-s", "--no-print-directory", "--eval", 'show: ; @echo "$$GLIBC_TUNABLES"'] + args,
         cwd=REPO,
         env=env,
         capture_output=True,
@@ -92,38 +117,43 @@ def test_makefile_exports_the_tunable(given, exported):
 
 _PROBE = textwrap.dedent(
     """
-    import ctypes, resource
+    import ctypes
     libc = ctypes.CDLL(None)
     libc.malloc.restype = ctypes.c_void_p
-    size = 256 << 20  # past glibc's mmap threshold, like XLA's step buffers
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    block = libc.malloc(size)
-    ctypes.memset(block, 1, size)
-    print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    block = libc.malloc(256 << 20)  # past glibc's mmap threshold, like XLA's step buffers
+    inside = False
+    for line in open("/proc/self/smaps"):
+        if "-" in line.split()[0] and ":" not in line.split()[0]:
+            lo, hi = (int(x, 16) for x in line.split()[0].split("-"))
+            inside = lo <= block < hi
+        elif inside and line.startswith("VmFlags:"):
+            print(line.split()[1:])
     """
 )
 
 
-def _faults(tunables: str | None) -> int:
+def _vm_flags(tunables: str | None) -> list[str]:
+    """The kernel's flags of the mapping that holds a fresh 256 MiB malloc block."""
     env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
     if tunables is not None:
         env["GLIBC_TUNABLES"] = tunables
     out = subprocess.run(
         [sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, check=True
     )
-    return int(out.stdout)
+    return ast.literal_eval(out.stdout.strip())
 
 
 @pytest.mark.skipif(
     huge_pages.thp_mode() != "madvise" or not huge_pages.glibc_has_tunable(),
     reason=f"needs glibc >= 2.35 and THP in madvise mode (this kernel: {huge_pages.thp_mode()})",
 )
-def test_the_tunable_backs_a_large_block_with_huge_pages():
-    """256 MiB touched: 65,536 faults on 4 KiB pages; on 2 MiB pages 128 (where the kernel finds
-    them: a fragmented machine falls back to small pages for some, hence the margin)."""
-    small, huge = _faults(None), _faults(f"{huge_pages.TUNABLE}={huge_pages.VALUE}")
-    assert small > 60_000, small
-    assert huge < small / 4, (small, huge)
+def test_the_tunable_marks_a_large_block_for_huge_pages():
+    """With the tunable glibc advises the block's mapping MADV_HUGEPAGE (VmFlags ``hg``), which
+    in madvise mode is what lets the kernel back it with 2 MiB pages; without it, not. (Whether
+    the kernel then finds free 2 MiB pages depends on the machine's memory, so the page faults
+    themselves are the benchmarks' business.)"""
+    assert "hg" not in _vm_flags(None)
+    assert "hg" in _vm_flags(f"{huge_pages.TUNABLE}={huge_pages.VALUE}")
 
 
 def test_restart_argv_adds_the_tunable_once(tmp_path, monkeypatch):
@@ -140,6 +170,9 @@ def test_restart_argv_adds_the_tunable_once(tmp_path, monkeypatch):
     assert (
         huge_pages.restart_argv(argv, {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}, madvise) is None
     )
+    # A program read from stdin (consumed) or a bare interpreter is not run again.
+    assert not huge_pages._restartable(["/venv/bin/python", "-"])
+    assert not huge_pages._restartable(["/venv/bin/python"])
     # The user's own setting is theirs: no restart, no advice.
     assert (
         huge_pages.restart_argv(argv, {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}, madvise) is None

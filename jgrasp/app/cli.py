@@ -576,7 +576,6 @@ def command_help(name: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from_command_line = argv is None
     argv = list(sys.argv if argv is None else argv)
     first = argv[1] if len(argv) > 1 else None
     if first is None or first == "help" or first in _HELP_FLAGS:
@@ -608,14 +607,22 @@ def main(argv: list[str] | None = None) -> None:
         for i, a in enumerate(argv)
     ]
     _check_config_args(command, argv[1:])
-    if from_command_line:
-        # glibc reads its tunables at process start: start again with them (once).
-        huge_pages.restart_with_huge_pages(sys.orig_argv)
     if command in ("train", "sweep") and (hint := huge_pages.advice()):
         print(hint, file=sys.stderr)
     termination.exit_on_sigterm()
     app.run(lambda _: _run_reporting_input_errors(command), argv=argv)
 
 
-if __name__ == "__main__":
+def entry() -> None:
+    """The program: the ``jgrasp`` console script and ``python -m jgrasp.app.cli``.
+
+    glibc reads its tunables when a process starts, so this first starts the process again with
+    huge pages for large allocations where they are missing (once; ``jgrasp.runtime.huge_pages``),
+    then runs :func:`main`.
+    """
+    huge_pages.restart_with_huge_pages(sys.orig_argv)
     main()
+
+
+if __name__ == "__main__":
+    entry()

@@ -8,9 +8,9 @@ step. With glibc's tunable ``glibc.malloc.hugetlb=1`` malloc marks those mapping
 them with 2 MiB pages, 512 times fewer faults. README § Train step has the measurements.
 
 glibc reads its tunables once, when a process starts: the variable must be in the environment
-before Python runs. The Makefile exports it for every target, and the CLI starts itself again
-with it where it is missing and would matter (:func:`restart_argv`, once: a marker variable
-stops a second restart). Nothing here changes a computed value.
+before Python runs. The Makefile exports it for every target, and the CLI's entry point starts
+itself again with it where it is missing and would matter (:func:`restart_argv`, once: a marker
+variable stops a second restart). Nothing here changes a computed value.
 """
 
 from __future__ import annotations
@@ -23,28 +23,63 @@ TUNABLE = "glibc.malloc.hugetlb"
 # 1: transparent huge pages through madvise. (2 would take pages from a hugetlbfs pool,
 # which a machine must reserve beforehand: not what this project relies on.)
 VALUE = "1"
-_THP_ENABLED = "/sys/kernel/mm/transparent_hugepage/enabled"
+_THP_ROOT = "/sys/kernel/mm/transparent_hugepage"
 # Set in the environment of a restarted process, so that it never restarts again (a glibc
 # that ignores the tunable would otherwise loop).
 _RESTARTED = "JGRASP_HUGE_PAGES_RESTARTED"
 
 
-def thp_mode(path: str = _THP_ENABLED) -> str:
-    """The kernel's transparent-huge-page mode: ``"always"``, ``"madvise"``, ``"never"``, or
-    ``"unavailable"`` where ``path`` cannot be read (not Linux, or no THP support)."""
+def _bracketed(path: str) -> str | None:
+    """The bracketed word of a sysfs mode file ("always [madvise] never"), None if unreadable."""
     try:
         with open(path, encoding="ascii") as f:
             text = f.read()
     except OSError:
-        return "unavailable"
-    # The file lists every mode and brackets the current one: "always [madvise] never".
+        return None
     start, end = text.find("["), text.find("]")
-    return text[start + 1 : end] if 0 <= start < end else "unavailable"
+    return text[start + 1 : end] if 0 <= start < end else None
+
+
+def thp_mode(root: str = _THP_ROOT) -> str:
+    """The kernel's transparent-huge-page mode for the PMD-sized pages malloc's large blocks
+    can get: ``"always"``, ``"madvise"``, ``"never"``, or ``"unavailable"`` (not Linux, or no
+    THP support).
+
+    Kernels with per-size THP controls (``hugepages-<size>kB/enabled``) decide there; their
+    ``inherit`` takes the top-level ``enabled``.
+    """
+    top = _bracketed(os.path.join(root, "enabled"))
+    if top is None:
+        return "unavailable"
+    try:
+        with open(os.path.join(root, "hpage_pmd_size"), encoding="ascii") as f:
+            pmd_kb = int(f.read()) // 1024
+    except (OSError, ValueError):
+        return top
+    per_size = _bracketed(os.path.join(root, f"hugepages-{pmd_kb}kB", "enabled"))
+    return top if per_size in (None, "inherit") else per_size
+
+
+def start_environ() -> dict[str, str]:
+    """The environment this process started with (``/proc/self/environ``), which is what glibc
+    read its tunables from; ``os.environ`` where that file cannot be read."""
+    try:
+        with open("/proc/self/environ", "rb") as f:
+            raw = f.read()
+    except OSError:
+        return dict(os.environ)
+    env = {}
+    for item in raw.split(b"\0"):
+        name, sep, value = item.partition(b"=")
+        if sep:
+            env[name.decode(errors="replace")] = value.decode(errors="replace")
+    return env
 
 
 def tunable_value(environ: os._Environ | dict | None = None) -> str | None:
-    """The value of ``glibc.malloc.hugetlb`` in ``GLIBC_TUNABLES`` (``"a=1:b=2"``), or None."""
-    environ = os.environ if environ is None else environ
+    """The value of ``glibc.malloc.hugetlb`` in ``GLIBC_TUNABLES`` (``"a=1:b=2"``), or None;
+    by default that of the environment the process started with."""
+    environ = start_environ() if environ is None else environ
     value = None
     for item in environ.get("GLIBC_TUNABLES", "").split(":"):
         name, _, setting = item.partition("=")
@@ -63,13 +98,14 @@ def glibc_has_tunable() -> bool:
         return False
 
 
-def status(environ: os._Environ | dict | None = None, thp_path: str = _THP_ENABLED) -> dict:
+def status(environ: os._Environ | dict | None = None, thp_root: str = _THP_ROOT) -> dict:
     """``{"thp", "glibc_tunable", "active"}`` for benchmark and run records.
 
     ``active``: large allocations get huge pages: THP ``always``, or ``madvise`` with the
-    tunable at 1 under a glibc that knows it.
+    tunable at 1 (in the environment the process started with, by default) under a glibc that
+    knows it. (A setuid process, whose tunables glibc ignores, is not told apart.)
     """
-    mode = thp_mode(thp_path)
+    mode = thp_mode(thp_root)
     value = tunable_value(environ)
     active = mode == "always" or (mode == "madvise" and glibc_has_tunable() and value == VALUE)
     return {"thp": mode, "glibc_tunable": value, "active": active}
@@ -87,7 +123,7 @@ def describe(record: dict) -> str:
 
 
 def restart_argv(
-    orig_argv: list[str], environ: os._Environ | dict | None = None, thp_path: str = _THP_ENABLED
+    orig_argv: list[str], environ: os._Environ | dict | None = None, thp_root: str = _THP_ROOT
 ) -> tuple[list[str], dict] | None:
     """The command line and environment to start this process again with huge pages on, or
     None where that would change nothing (already on, THP not in madvise mode, not glibc), the
@@ -95,40 +131,55 @@ def restart_argv(
 
     ``orig_argv`` is :data:`sys.orig_argv` (the interpreter, its options, then the script or
     ``-m module`` and the arguments), so the new process runs exactly what this one was asked to.
+    ``environ``: the environment to judge and to pass on (default: judged on the one the
+    process started with, passed on as it is now).
     """
-    environ = os.environ if environ is None else environ
-    if environ.get(_RESTARTED) or advice(environ, thp_path) is None:
+    judged = start_environ() if environ is None else environ
+    if judged.get(_RESTARTED) or advice(judged, thp_root) is None:
         return None
-    current = environ.get("GLIBC_TUNABLES")
+    env = dict(os.environ if environ is None else environ)
+    current = env.get("GLIBC_TUNABLES")
     setting = f"{TUNABLE}={VALUE}"
-    env = {**environ, "GLIBC_TUNABLES": f"{current}:{setting}" if current else setting}
+    env["GLIBC_TUNABLES"] = f"{current}:{setting}" if current else setting
     env[_RESTARTED] = "1"
     return list(orig_argv), env
 
 
+def _restartable(orig_argv: list[str]) -> bool:
+    """Whether running ``orig_argv`` again repeats this command and nothing else: not a program
+    read from stdin (already consumed), an interactive session or one under a debugger."""
+    interactive = sys.flags.interactive or hasattr(sys, "ps1")
+    return len(orig_argv) > 1 and orig_argv[1] != "-" and not interactive and sys.gettrace() is None
+
+
 def restart_with_huge_pages(orig_argv: list[str]) -> None:
     """Replaces this process by itself with huge pages on (``os.execve``), where
-    :func:`restart_argv` says it pays; returns where it does not. Call it first thing, before
-    any work a restart would repeat."""
-    plan = restart_argv(orig_argv)
+    :func:`restart_argv` says it pays; returns where it does not, or where the restart fails
+    (the command then runs on 4 KiB pages). Call it first thing, before any work a restart
+    would repeat: only from a program's entry point."""
+    plan = restart_argv(orig_argv) if _restartable(orig_argv) else None
     if plan is None:
         return
     argv, env = plan
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os.execve(sys.executable, argv, env)
+    for stream in (sys.stdout, sys.stderr):
+        if stream is not None:
+            stream.flush()
+    try:
+        os.execve(sys.executable, argv, env)
+    except OSError:
+        return
 
 
-def advice(environ: os._Environ | dict | None = None, thp_path: str = _THP_ENABLED) -> str | None:
+def advice(environ: os._Environ | dict | None = None, thp_root: str = _THP_ROOT) -> str | None:
     """What to set, where huge pages are off only because the tunable is missing; else None
     (also where the user set it to something else: their choice). Printed by the CLI where a
     restart did not turn them on."""
-    record = status(environ, thp_path)
+    record = status(environ, thp_root)
     if record["glibc_tunable"] is not None or record["thp"] != "madvise":
         return None
     if record["active"] or not glibc_has_tunable():
         return None
-    current = (environ if environ is not None else os.environ).get("GLIBC_TUNABLES")
+    current = (environ if environ is not None else start_environ()).get("GLIBC_TUNABLES")
     wanted = f"{current}:{TUNABLE}={VALUE}" if current else f"{TUNABLE}={VALUE}"
     return (
         f"jgrasp: XLA's step buffers are on 4 KiB pages here; start the process with "
