@@ -138,11 +138,15 @@ def restart_argv(
     if judged.get(_RESTARTED) or advice(judged, thp_root) is None:
         return None
     env = dict(os.environ if environ is None else environ)
-    current = env.get("GLIBC_TUNABLES")
-    setting = f"{TUNABLE}={VALUE}"
-    env["GLIBC_TUNABLES"] = f"{current}:{setting}" if current else setting
+    env["GLIBC_TUNABLES"] = _with_tunable(env.get("GLIBC_TUNABLES"))
     env[_RESTARTED] = "1"
     return list(orig_argv), env
+
+
+def _with_tunable(current: str | None) -> str:
+    """``GLIBC_TUNABLES`` with the huge-page setting appended to what it held."""
+    setting = f"{TUNABLE}={VALUE}"
+    return f"{current}:{setting}" if current else setting
 
 
 def _restartable(orig_argv: list[str]) -> bool:
@@ -174,13 +178,12 @@ def advice(environ: os._Environ | dict | None = None, thp_root: str = _THP_ROOT)
     """What to set, where huge pages are off only because the tunable is missing; else None
     (also where the user set it to something else: their choice). Printed by the CLI where a
     restart did not turn them on."""
-    record = status(environ, thp_root)
-    if record["glibc_tunable"] is not None or record["thp"] != "madvise":
+    environ = start_environ() if environ is None else environ
+    if tunable_value(environ) is not None or thp_mode(thp_root) != "madvise":
         return None
-    if record["active"] or not glibc_has_tunable():
+    if not glibc_has_tunable():
         return None
-    current = (environ if environ is not None else start_environ()).get("GLIBC_TUNABLES")
-    wanted = f"{current}:{TUNABLE}={VALUE}" if current else f"{TUNABLE}={VALUE}"
+    wanted = _with_tunable(environ.get("GLIBC_TUNABLES"))
     return (
         f"jgrasp: XLA's step buffers are on 4 KiB pages here; start the process with "
         f"GLIBC_TUNABLES={wanted} (the Makefile does) for huge pages: far fewer page faults "
