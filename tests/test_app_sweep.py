@@ -444,6 +444,31 @@ def test_tables_are_written_after_every_group_and_from_finished_runs_alone(tmp_p
     assert "| model.channel_attention=False | 0, 1 | 0.250 ± 0.000 |" in text
 
 
+def test_a_sweep_folder_in_use_refuses_a_second_sitting_but_not_a_table(tmp_path, monkeypatch):
+    from jgrasp.runtime import folder_lock
+
+    sweep_file = tmp_path / "two.py"
+    sweep_file.write_text("def get_sweep():\n    return 'tiny', [{'seed': 0}, {'seed': 1}]\n")
+    trained = []
+    monkeypatch.setattr(sweep, "_train_group", lambda g: trained.append(g) or [{}, {}])
+    monkeypatch.setattr(sweep, "_evaluate", lambda run, fns: {"test/map50": 0.5})
+    monkeypatch.setattr(sweep.experiment, "ensure_dataset", lambda config: None)
+    root = tmp_path / "runs"
+    with folder_lock.hold(str(root / "two"), "running sweep two", "wait"):
+        with pytest.raises(
+            folder_lock.FolderInUse,
+            match=r"two: another jgrasp process is running sweep two in this folder \(pid "
+            rf"{os.getpid()} .*\): wait for it to end or stop it \(a later start goes on from "
+            r"its finished runs\)",
+        ):
+            sweep.run_sweep(str(sweep_file), root=str(root))
+        assert not trained and not (root / "two" / "results.csv").exists()
+        sweep.run_sweep(str(sweep_file), root=str(root), table_only=True)  # reads, moves nothing
+        assert not trained and (root / "two" / "results.md").exists()
+    sweep.run_sweep(str(sweep_file), root=str(root))
+    assert len(trained) == 1  # the folder free again: one program of two seeds
+
+
 @pytest.mark.slow
 def test_run_sweep_trains_seeds_in_one_vmapped_program_and_evaluates_them():
     """``run_sweep`` end to end on a 2-step tiny sweep: per-run folders, eval columns, results.csv

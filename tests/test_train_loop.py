@@ -10,6 +10,7 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -551,6 +552,27 @@ def test_another_experiments_workdir_and_an_unwritable_one(
         CheckpointError, match=r"the run folder is not writable: set --config.workdir"
     ):
         checkpoint.check_workdir(str(tmp_path), config)
+
+
+def test_a_busy_workdir_stops_a_second_training_before_it_builds_anything(
+    reference_run, data_root, scratch, monkeypatch
+):
+    from jgrasp.runtime import folder_lock
+
+    workdir = _copy_of_reference(reference_run, scratch, "busy")
+    before = sorted(os.listdir(os.path.join(workdir, "ckpt")))
+    built = []
+    monkeypatch.setattr(loop.TrainProgram, "create", lambda *a, **k: built.append(a))
+    with folder_lock.hold(workdir, "training", "wait"):
+        with pytest.raises(
+            folder_lock.FolderInUse,
+            match=rf"{re.escape(workdir)}: another jgrasp process is training in this folder \(pid "
+            rf"{os.getpid()} .*\): wait for it to end or stop it \(the run resumes from its "
+            r"last checkpoint\), or set --config.workdir to another folder",
+        ):
+            loop.train(tiny_config(data_root, workdir))
+    assert not built
+    assert sorted(os.listdir(os.path.join(workdir, "ckpt"))) == before
 
 
 def test_labels_that_never_land_in_the_image_stop_the_run(cache_dir, scratch):

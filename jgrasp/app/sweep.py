@@ -40,6 +40,7 @@ has its table at any time; ``--table_only`` writes them without training.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import hashlib
@@ -59,7 +60,7 @@ from jgrasp.app import experiment
 from jgrasp.core import files
 from jgrasp.eval import headline
 from jgrasp.eval import run as eval_run
-from jgrasp.runtime import checkpoint, compile_cache, distributed
+from jgrasp.runtime import checkpoint, compile_cache, distributed, folder_lock
 from jgrasp.train import loop
 
 REPLICA_FIELDS_FIXED = ("seed", "optim.lr", "optim.weight_decay")
@@ -518,58 +519,69 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps", table_only: bool = F
     name, base, overrides = load_sweep(name_or_path)
     compile_cache.enable(base.train.compilation_cache_dir)
     groups = plan(name, base, overrides, root)
-    print(
-        f"sweep {name}: {len(overrides)} runs in {len(groups)} programs "
-        f"({', '.join(str(len(g['runs'])) for g in groups)} replicas)"
-    )
-    path = os.path.join(root, name, "results.csv")
-    table = os.path.join(root, name, "results.md")
-    if table_only:
-        logs = numbered_folders(root, name, groups)  # read where they are: nothing moves
-    else:
-        if jax.process_index() == 0:
-            adopt_numbered_folders(root, name, groups)
-        if jax.process_count() > 1:
-            multihost_utils.sync_global_devices(f"sweep {name}: folders adopted")
-        logs = {}
-
-    def write_tables():
-        if jax.process_index() != 0:
-            return
-        rows, pending = [], []
-        for k, group in enumerate(groups):
-            rows.extend(_finished_rows(group, logs.get(k, group["workdir"])))
-            pending.extend(r["overrides"] for r in group["runs"] if not _finished(r))
-        write_csv(path, summarize(rows))
-        files.write_text(table, ablation_table(name, base, rows, pending))
-
-    write_tables()
-    for k, group in enumerate(groups):
-        runs = group["runs"]
-        if table_only or all(_finished(r) for r in runs):
-            continue
-        for run in runs:
-            experiment.ensure_dataset(run["config"])
-        print(f"[{k + 1}/{len(groups)}] {group['workdir']}: {len(runs)} run(s)")
-        results = _train_group(group)
-        predict_fns: dict = {}  # one jitted predict per network: one compile per group
-        # Host 0 evaluates and writes (as make train does); the others wait for its files.
-        if jax.process_index() == 0:
-            for run, metrics in zip(runs, results, strict=True):
-                if _finished(run):
-                    continue  # evaluated in an earlier sitting that ended inside this group
-                files.write_json(
-                    _result_path(run),
-                    {**metrics, **_evaluate(run, predict_fns)},
-                    indent=2,
-                    sort_keys=True,
+    # One sitting per sweep folder (host 0 holds it for all). ``table_only`` moves nothing and
+    # writes both tables atomically, so it may run beside a sitting.
+    with contextlib.ExitStack() as owner:
+        if jax.process_index() == 0 and not table_only:
+            owner.enter_context(
+                folder_lock.hold(
+                    os.path.join(root, name),
+                    f"running sweep {name}",
+                    "wait for it to end or stop it (a later start goes on from its finished runs)",
                 )
-        if jax.process_count() > 1:
-            multihost_utils.sync_global_devices(f"sweep {name}: group-{k} evaluated")
+            )
+        print(
+            f"sweep {name}: {len(overrides)} runs in {len(groups)} programs "
+            f"({', '.join(str(len(g['runs'])) for g in groups)} replicas)"
+        )
+        path = os.path.join(root, name, "results.csv")
+        table = os.path.join(root, name, "results.md")
+        if table_only:
+            logs = numbered_folders(root, name, groups)  # read where they are: nothing moves
+        else:
+            if jax.process_index() == 0:
+                adopt_numbered_folders(root, name, groups)
+            if jax.process_count() > 1:
+                multihost_utils.sync_global_devices(f"sweep {name}: folders adopted")
+            logs = {}
+
+        def write_tables():
+            if jax.process_index() != 0:
+                return
+            rows, pending = [], []
+            for k, group in enumerate(groups):
+                rows.extend(_finished_rows(group, logs.get(k, group["workdir"])))
+                pending.extend(r["overrides"] for r in group["runs"] if not _finished(r))
+            write_csv(path, summarize(rows))
+            files.write_text(table, ablation_table(name, base, rows, pending))
+
         write_tables()
-    if jax.process_index() == 0:
-        print(f"results: {path}\nablation table: {table}")
-    return path
+        for k, group in enumerate(groups):
+            runs = group["runs"]
+            if table_only or all(_finished(r) for r in runs):
+                continue
+            for run in runs:
+                experiment.ensure_dataset(run["config"])
+            print(f"[{k + 1}/{len(groups)}] {group['workdir']}: {len(runs)} run(s)")
+            results = _train_group(group)
+            predict_fns: dict = {}  # one jitted predict per network: one compile per group
+            # Host 0 evaluates and writes (as make train does); the others wait for its files.
+            if jax.process_index() == 0:
+                for run, metrics in zip(runs, results, strict=True):
+                    if _finished(run):
+                        continue  # evaluated in an earlier sitting that ended inside this group
+                    files.write_json(
+                        _result_path(run),
+                        {**metrics, **_evaluate(run, predict_fns)},
+                        indent=2,
+                        sort_keys=True,
+                    )
+            if jax.process_count() > 1:
+                multihost_utils.sync_global_devices(f"sweep {name}: group-{k} evaluated")
+            write_tables()
+        if jax.process_index() == 0:
+            print(f"results: {path}\nablation table: {table}")
+        return path
 
 
 def _finished(run) -> bool:
