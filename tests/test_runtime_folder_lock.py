@@ -98,4 +98,38 @@ def test_a_child_started_while_holding_does_not_keep_the_lock(tmp_path):
 def test_an_unreadable_description_still_gives_a_message(tmp_path, content):
     path = tmp_path / folder_lock.LOCK_FILE
     path.write_text(content)
-    assert folder_lock.describe_holder(str(path)) == "a process that has not described itself yet"
+    assert folder_lock.describe_holder(str(path)) == "a process that has not described itself"
+
+
+def test_each_host_of_a_job_locks_its_own_file(tmp_path):
+    """The hosts of one job share the folder; a second job's hosts each meet their own holder."""
+    folder = str(tmp_path / "run")
+    with folder_lock.hold(folder, "training", "wait", process_index=0):
+        with folder_lock.hold(folder, "training", "wait", process_index=1) as path:
+            assert path == os.path.join(folder, folder_lock.LOCK_FILE + ".1")
+            for host in (0, 1):
+                with pytest.raises(folder_lock.FolderInUse):
+                    with folder_lock.hold(folder, "training", "wait", process_index=host):
+                        pass
+
+
+def test_another_users_lock_file_is_locked_read_only(tmp_path, monkeypatch):
+    """A lock file this user may not write (left by another user in a shared folder) is still
+    locked, opened read-only; its description stays the last writer's."""
+    folder = tmp_path / "run"
+    folder.mkdir()
+    path = folder / folder_lock.LOCK_FILE
+    path.write_text('{"pid": 1, "host": "other", "started": 0, "command": "jgrasp train"}')
+    real_open = os.open
+
+    def no_write_access(file, flags, *args):
+        if flags & os.O_RDWR:
+            raise PermissionError(13, "Permission denied")  # root ignores chmod: pretend
+        return real_open(file, flags, *args)
+
+    monkeypatch.setattr(folder_lock.os, "open", no_write_access)
+    with folder_lock.hold(str(folder), "training", "wait"):
+        monkeypatch.setattr(folder_lock.os, "open", real_open)
+        with pytest.raises(folder_lock.FolderInUse, match=r"pid 1 on other, since 1970-01-01"):
+            with folder_lock.hold(str(folder), "training", "wait"):
+                pass

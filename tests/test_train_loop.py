@@ -554,15 +554,15 @@ def test_another_experiments_workdir_and_an_unwritable_one(
         checkpoint.check_workdir(str(tmp_path), config)
 
 
-def test_a_busy_workdir_stops_a_second_training_before_it_builds_anything(
-    reference_run, data_root, scratch, monkeypatch
+def test_a_busy_workdir_stops_a_second_make_train_before_its_dataset(
+    data_root, tmp_path, monkeypatch
 ):
     from jgrasp.runtime import folder_lock
 
-    workdir = _copy_of_reference(reference_run, scratch, "busy")
-    before = sorted(os.listdir(os.path.join(workdir, "ckpt")))
-    built = []
-    monkeypatch.setattr(loop.TrainProgram, "create", lambda *a, **k: built.append(a))
+    workdir = str(tmp_path / "busy")
+    started = []
+    monkeypatch.setattr(experiment, "ensure_dataset", lambda config: started.append("data"))
+    monkeypatch.setattr(experiment.loop, "train", lambda config: started.append("train"))
     with folder_lock.hold(workdir, "training", "wait"):
         with pytest.raises(
             folder_lock.FolderInUse,
@@ -570,9 +570,15 @@ def test_a_busy_workdir_stops_a_second_training_before_it_builds_anything(
             rf"{os.getpid()} .*\): wait for it to end or stop it \(the run resumes from its "
             r"last checkpoint\), or set --config.workdir to another folder",
         ):
-            loop.train(tiny_config(data_root, workdir))
-    assert not built
-    assert sorted(os.listdir(os.path.join(workdir, "ckpt"))) == before
+            experiment.train_and_evaluate(tiny_config(data_root, workdir))
+    assert not started
+    config = tiny_config(data_root, workdir)
+    config.train.evaluate_at_end = False
+    monkeypatch.setattr(
+        experiment.loop, "train", lambda config: started.append("train") or {"val": {}}
+    )
+    experiment.train_and_evaluate(config)  # the folder free again
+    assert started == ["data", "train"]
 
 
 def test_labels_that_never_land_in_the_image_stop_the_run(cache_dir, scratch):

@@ -21,7 +21,14 @@ from data_pipeline.synth import fingerprint
 from jgrasp.core import errors
 from jgrasp.eval import headline
 from jgrasp.eval import run as eval_run
-from jgrasp.runtime import checkpoint, compile_cache, config_check, distributed, run_log
+from jgrasp.runtime import (
+    checkpoint,
+    compile_cache,
+    config_check,
+    distributed,
+    folder_lock,
+    run_log,
+)
 from jgrasp.train import loop
 
 log = logging.getLogger(__name__)
@@ -103,6 +110,19 @@ def train_and_evaluate(config) -> dict[str, Any]:
     """
     config_check.check_config(config)  # before the dataset is generated or anything is built
     distributed.maybe_initialize_distributed()
+    checkpoint.check_workdir(config.workdir, config)
+    # One `make train` per run folder, from the dataset to the evaluation's files.
+    with folder_lock.hold(
+        config.workdir,
+        "training",
+        "wait for it to end or stop it (the run resumes from its last checkpoint), "
+        "or set --config.workdir to another folder",
+        process_index=jax.process_index(),
+    ):
+        return _train_and_evaluate(config)
+
+
+def _train_and_evaluate(config) -> dict[str, Any]:
     compile_cache.enable(config.train.compilation_cache_dir)
     ensure_dataset(config)
     result = loop.train(config)

@@ -519,15 +519,16 @@ def run_sweep(name_or_path: str, root: str = "runs/sweeps", table_only: bool = F
     name, base, overrides = load_sweep(name_or_path)
     compile_cache.enable(base.train.compilation_cache_dir)
     groups = plan(name, base, overrides, root)
-    # One sitting per sweep folder (host 0 holds it for all). ``table_only`` moves nothing and
-    # writes both tables atomically, so it may run beside a sitting.
+    # One sitting per sweep folder; it owns the groups' run folders too. ``table_only`` moves
+    # nothing and writes both tables atomically, so it may run beside a sitting.
     with contextlib.ExitStack() as owner:
-        if jax.process_index() == 0 and not table_only:
+        if not table_only:
             owner.enter_context(
                 folder_lock.hold(
                     os.path.join(root, name),
                     f"running sweep {name}",
                     "wait for it to end or stop it (a later start goes on from its finished runs)",
+                    process_index=jax.process_index(),
                 )
             )
         print(

@@ -11,13 +11,12 @@ The same loop trains R replicas of a sweep together (:func:`train`,
 each replica on the data stream of its own seed or all on one shared stream
 (:func:`replica_data_seeds`, ``config.train.replica_data``).
 
-One training per folder: a second one started in a busy ``config.workdir`` stops at once
-(:mod:`jgrasp.runtime.folder_lock`).
+The caller owns ``config.workdir``: ``make train`` and sweeps lock their folders
+(:mod:`jgrasp.runtime.folder_lock`) so that no two trainings write one folder.
 """
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import dataclasses
 import json
@@ -43,7 +42,7 @@ from data_pipeline.formats import sources
 from jgrasp.core import files
 from jgrasp.core.errors import ConfigError, UserError
 from jgrasp.model import detector
-from jgrasp.runtime import checkpoint, config_check, folder_lock
+from jgrasp.runtime import checkpoint, config_check
 from jgrasp.train import compiler_options, losses
 from jgrasp.train import state as state_lib
 from jgrasp.train import step as step_lib
@@ -301,22 +300,6 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
     config_check.check_config(config)
     sources.check_num_classes(config.data)
     checkpoint.check_workdir(config.workdir, config)
-    # One trainer per folder; on several hosts host 0 holds it for all (they share the folder).
-    owner = (
-        folder_lock.hold(
-            config.workdir,
-            "training",
-            "wait for it to end or stop it (the run resumes from its last checkpoint), "
-            "or set --config.workdir to another folder",
-        )
-        if jax.process_index() == 0
-        else contextlib.nullcontext()
-    )
-    with owner:
-        return _train(config, hparams)
-
-
-def _train(config, hparams: list[dict[str, float]] | None) -> dict[str, Any]:
     replicas = len(hparams) if hparams is not None else 0
     data_seeds = replica_data_seeds(config, hparams)
     program = TrainProgram.create(config, replicas, replica_batch=data_seeds is not None)
