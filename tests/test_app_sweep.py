@@ -218,16 +218,14 @@ def test_shipped_sweeps_expand_as_documented():
         2,
     ]
 
-    # L_att at λ5 = 0.05: the same shape, one program.
-    name, base, runs = sweep.load_sweep("attention_weight")
-    (group,) = sweep.plan(name, base, runs)
-    assert group["config"].model.spatial_attention and group["config"].loss.attention_loss
-    assert [r["hparams"]["att_weight"] for r in group["runs"]] == [0.05] * 3
-    assert loop.replica_data_seeds(group["config"], [r["hparams"] for r in group["runs"]]) == [
-        0,
-        1,
-        2,
-    ]
+    # L_att at λ5 = 0.05: the same shape, one program; seeds 0-2, then 3-5 in a file of its own.
+    for name, seeds in (("attention_weight", [0, 1, 2]), ("attention_weight_seeds", [3, 4, 5])):
+        name, base, runs = sweep.load_sweep(name)
+        (group,) = sweep.plan(name, base, runs)
+        assert group["config"].model.spatial_attention and group["config"].loss.attention_loss
+        assert [r["hparams"]["att_weight"] for r in group["runs"]] == [0.05] * 3
+        hparams = [r["hparams"] for r in group["runs"]]
+        assert loop.replica_data_seeds(group["config"], hparams) == seeds
 
     name, base, runs = sweep.load_sweep("quickstart_lr_seeds")
     assert [len(g["runs"]) for g in sweep.plan(name, base, runs)] == [12]
