@@ -18,8 +18,9 @@ The loss adds the ProbIoU box term to Eq. 13's and trains objectness towards eac
 ProbIoU (``loss.box_iou``, ``loss.obj_target``; ``make sweep SWEEP=iou_terms``); the paper's Eq. 13
 alone is ``--config.loss.box_iou=none --config.loss.obj_target=binary``. The head also learns where
 the centre of the object each grasp belongs to lies (``loss.object_centre_weight``), and evaluation
-keeps one grasp per object (``eval.group_radius``; off: ``--config.eval.group_radius=0``). The
-model is undertrained at this budget.
+keeps one grasp per object (``eval.group_radius``; off: ``--config.eval.group_radius=0``), and the
+head classifies the grasp angle into 36 bins, decoded from their mode (``model.angle_bins``; the
+regressed angle alone: ``--config.model.angle_bins=0``). The model is undertrained at this budget.
 """
 
 from __future__ import annotations
@@ -49,6 +50,9 @@ def get_config():
     # 0.25-1.0 opening widths (README § Results, "One grasp per object").
     c.loss.object_centre_weight = 0.25
     c.eval.group_radius = 0.5
+    # The angle from 36 bins of 2θ, not the regressed (sin 2θ, cos 2θ), which learns a mean of the
+    # directions a part can be closed in (README § Results "Angle bins", ``angle_bins``).
+    c.model.angle_bins = 36
     # Above the paper's 1e-3: the budget is short; chosen by side-by-side runs (README § Results).
     c.optim.lr = 2e-3
     c.optim.warmup_steps = 20

@@ -232,3 +232,41 @@ def test_each_data_folder_holds_one_dataset_across_experiments_and_sweeps():
             datasets[c.data.root].add((fingerprint.fingerprint(c), int(c.scenes.num_scenes)))
     assert len(datasets) > 5
     assert {root: v for root, v in datasets.items() if len(v) > 1} == {}
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "ablations",
+        "attention_loss",
+        "attention_weight",
+        "attention_weight_seeds",
+        "spatial_attention_seeds",
+        "eq4_seams",
+        "grasp_positions",
+        "input_size",
+        "loss_weights",
+        "iou_terms",
+        "quickstart_budget",
+        "quickstart_options",
+        "object_centres",
+        "square_parts",
+    ],
+)
+def test_sweeps_recorded_before_the_angle_bins_regress_the_angle(name):
+    """The quickstart takes its angle from bins since ``make sweep SWEEP=angle_bins``; the sweeps
+    whose README tables were measured before keep the regressed angle."""
+    assert quickstart.get_config().model.angle_bins == 36
+    _, base, runs = sweep.load_sweep(name)
+    for group in sweep.plan(name, base, runs):
+        for run in group["runs"]:
+            assert run["config"].model.angle_bins == 0, run["id"]
+
+
+def test_the_angle_bins_sweep_trains_bins_against_its_base_on_the_same_seeds():
+    _, base, runs = sweep.load_sweep("angle_bins")
+    rows = {}
+    for group in sweep.plan("angle_bins", base, runs):
+        for run in group["runs"]:
+            rows.setdefault(run["config"].model.angle_bins, []).append(run["config"].seed)
+    assert rows == {36: [0, 1, 2], 0: [0, 1, 2]}

@@ -31,6 +31,12 @@ from jgrasp.runtime.config_check import check_config
             "config.data.channels = 'rgbdx': must be one of 'rgb', 'rgbd', 'full'",
         ),
         ("train.keep_last", 0, "config.train.keep_last = 0: must be an integer >= 1"),
+        (
+            "model.angle_bins",
+            4,
+            r"config.model.angle_bins = 4: must be 0 \(off\) or an integer >= 6",
+        ),
+        ("loss.angle_bin_sigma", 0.0, "config.loss.angle_bin_sigma = 0.0: must be > 0"),
         ("data.decode_cache", 1, "config.data.decode_cache = 1: must be True or False"),
         ("data.decode_cache_dir", None, "config.data.decode_cache_dir = None: must be a folder"),
         ("optim.b2", 1.0, r"config.optim.b2 = 1.0: must be in \[0, 1\)"),

@@ -9,9 +9,18 @@ QUICKSTART_EQ13_LOSS = {"loss.box_iou": "none", "loss.obj_target": "binary"}
 # "One grasp per object"): every sweep recorded before keeps neither, so its table still holds.
 BEFORE_OBJECT_CENTRES = {"loss.object_centre_weight": 0.0, "eval.group_radius": 0.0}
 
+# The quickstart's head before ``make sweep SWEEP=angle_bins`` made it take the angle from 36 bins
+# (README § Results "Angle bins"): every sweep recorded before regresses it, as its table measured.
+BEFORE_ANGLE_BINS = {"model.angle_bins": 0}
+
 # The quickstart's recipe when README § Results recorded the sweeps made before
 # ``make sweep SWEEP=quickstart_budget`` (1750 steps since): its schedule and its loss.
-QUICKSTART_1000_STEPS = {"train.steps": 1000, **QUICKSTART_EQ13_LOSS, **BEFORE_OBJECT_CENTRES}
+QUICKSTART_1000_STEPS = {
+    "train.steps": 1000,
+    **QUICKSTART_EQ13_LOSS,
+    **BEFORE_OBJECT_CENTRES,
+    **BEFORE_ANGLE_BINS,
+}
 
 # The quickstart's dataset size before README § Results "Scenes at the quickstart's budget"
 # made it 1200 scenes: every sweep recorded before trains and scores on 300, in a folder of its own

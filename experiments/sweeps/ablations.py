@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import itertools
 
+from experiments.sweeps import BEFORE_ANGLE_BINS
 from jgrasp.model import config as model_config
 
 BASE = "quickstart"
@@ -34,6 +35,8 @@ def switches(off: tuple[str, ...]) -> dict:
     out = {f"model.{m}": m not in off for m in MODULES}
     # L_att needs the spatial-attention map: off with the module.
     out["loss.attention_loss"] = "spatial_attention" not in off
+    # The head of the table's time (README § Results "Paper modules"), before the angle bins.
+    out.update(BEFORE_ANGLE_BINS)
     return out
 
 

@@ -21,7 +21,12 @@ object-centre term and one-grasp-per-object decoding of later (``BEFORE_OBJECT_C
 
 from __future__ import annotations
 
-from experiments.sweeps import BEFORE_OBJECT_CENTRES, QUICKSTART_EQ13_LOSS, SYNTH3_DATA
+from experiments.sweeps import (
+    BEFORE_ANGLE_BINS,
+    BEFORE_OBJECT_CENTRES,
+    QUICKSTART_EQ13_LOSS,
+    SYNTH3_DATA,
+)
 
 SEEDS = (0, 1, 2)
 ROWS = (
@@ -32,5 +37,7 @@ ROWS = (
 
 def get_sweep():
     return "quickstart", [
-        {**BEFORE_OBJECT_CENTRES, **SYNTH3_DATA, **row, "seed": s} for row in ROWS for s in SEEDS
+        {**BEFORE_OBJECT_CENTRES, **BEFORE_ANGLE_BINS, **SYNTH3_DATA, **row, "seed": s}
+        for row in ROWS
+        for s in SEEDS
     ]

@@ -15,11 +15,11 @@ as two vmapped groups of three replicas, each seed on its own data order.
 
 from __future__ import annotations
 
-from experiments.sweeps import BEFORE_OBJECT_CENTRES
+from experiments.sweeps import BEFORE_ANGLE_BINS, BEFORE_OBJECT_CENTRES
 
 SEEDS = (0, 1, 2)
 ROWS = (BEFORE_OBJECT_CENTRES, {})
 
 
 def get_sweep():
-    return "quickstart", [{**row, "seed": s} for row in ROWS for s in SEEDS]
+    return "quickstart", [{**BEFORE_ANGLE_BINS, **row, "seed": s} for row in ROWS for s in SEEDS]

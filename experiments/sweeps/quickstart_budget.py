@@ -22,7 +22,12 @@ object-centre term and one-grasp-per-object decoding of later (``BEFORE_OBJECT_C
 
 from __future__ import annotations
 
-from experiments.sweeps import BEFORE_OBJECT_CENTRES, QUICKSTART_EQ13_LOSS, SYNTH3_DATA
+from experiments.sweeps import (
+    BEFORE_ANGLE_BINS,
+    BEFORE_OBJECT_CENTRES,
+    QUICKSTART_EQ13_LOSS,
+    SYNTH3_DATA,
+)
 
 SEEDS = (0, 1, 2)
 ROWS = (
@@ -34,7 +39,14 @@ ROWS = (
 
 def get_sweep():
     return "quickstart", [
-        {**QUICKSTART_EQ13_LOSS, **BEFORE_OBJECT_CENTRES, **SYNTH3_DATA, **row, "seed": s}
+        {
+            **QUICKSTART_EQ13_LOSS,
+            **BEFORE_OBJECT_CENTRES,
+            **BEFORE_ANGLE_BINS,
+            **SYNTH3_DATA,
+            **row,
+            "seed": s,
+        }
         for row in ROWS
         for s in SEEDS
     ]

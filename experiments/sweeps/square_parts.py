@@ -19,7 +19,7 @@ data order.
 
 from __future__ import annotations
 
-from experiments.sweeps import QUICKSTART_300_SCENES
+from experiments.sweeps import BEFORE_ANGLE_BINS, QUICKSTART_300_SCENES
 
 SEEDS = (0, 1, 2)
 # The 300 scenes the README's single runs trained on, before the quickstart's 1200.
@@ -37,4 +37,4 @@ ROWS = (
 
 
 def get_sweep():
-    return "quickstart", [{**row, "seed": s} for row in ROWS for s in SEEDS]
+    return "quickstart", [{**BEFORE_ANGLE_BINS, **row, "seed": s} for row in ROWS for s in SEEDS]

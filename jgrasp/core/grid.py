@@ -24,6 +24,16 @@ the evaluator and the robot keep one grasp per object (:func:`jgrasp.eval.nms.gr
 two grasps on one long part barely overlap, so NMS alone keeps both. The loss, the decoder and
 the target encoder read and write these channels only through :func:`split_head` and the
 ``decode_*`` / ``encode_*`` pairs below.
+
+Optional angle bins (``config.model.angle_bins = K > 0``): the head also gives ``K`` logits over
+the doubled angle ``2θ``, bin ``k`` centred on ``φ_k = 2πk/K`` (a bin is ``180°/K`` of ``θ``), in
+the model's ``aux["angle_logits"]``, not in the raw layout. The loss trains them towards a
+circular Gaussian around the target (:func:`encode_angle_bins`); at inference
+:func:`fold_angle_bins` writes their mode (:func:`decode_angle_bins`) into the raw angle channels,
+so whatever decodes the raw layout (evaluation, the exported model, the robot's predictor) reads
+one angle of one mode. Where a part has two valid closing directions the regressed vector learns
+their mean: an angle between them, or, for directions 90° apart (opposite on the ``2θ`` circle), a
+vector near zero whose direction small changes flip.
 """
 
 from __future__ import annotations
@@ -206,6 +216,69 @@ def encode_angles(theta):
     """Inverse of :func:`decode_angles`: ``θ [...]`` radians -> ``(sin 2θ, cos 2θ) [..., 2]``."""
     xp = _xp(theta)
     return xp.stack([xp.sin(2 * theta), xp.cos(2 * theta)], axis=-1)
+
+
+# Bins on either side of the most likely one that the decoded angle averages over (±2 of 36 bins:
+# ±10° of θ), so that the angle is finer than a bin but comes from one mode.
+ANGLE_BIN_WINDOW = 2
+
+
+def _angle_bin_centres(num_bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(sin φ_k, cos φ_k)`` ``[K]`` each, float32: the bin centres ``φ_k = 2πk/K`` of ``2θ``."""
+    phi = 2.0 * np.pi * np.arange(num_bins) / num_bins
+    return np.sin(phi).astype(np.float32), np.cos(phi).astype(np.float32)
+
+
+def encode_angle_bins(vec, num_bins: int, sigma_bins: float):
+    """Target angle vectors ``(sin 2θ, cos 2θ) [..., 2]`` -> soft bin labels ``[..., K]``, sum 1.
+
+    A circular smooth label: ``q_k ∝ exp(−d_k² / 2σ²)`` with ``d_k`` the wrapped distance from
+    ``2θ`` to the bin centre ``φ_k`` and ``σ = sigma_bins`` bin widths; π-periodic in ``θ`` as the
+    grasp is. The vector may have any positive scale.
+    """
+    xp = _xp(vec)
+    sin_k, cos_k = _angle_bin_centres(num_bins)
+    phi = xp.arctan2(vec[..., 0], vec[..., 1])[..., None]
+    d = xp.arctan2(
+        xp.sin(phi) * cos_k - xp.cos(phi) * sin_k, xp.cos(phi) * cos_k + xp.sin(phi) * sin_k
+    )
+    sigma = sigma_bins * 2.0 * np.pi / num_bins
+    logq = -0.5 * xp.square(d / sigma)
+    q = xp.exp(logq - logq.max(axis=-1, keepdims=True))
+    return q / q.sum(axis=-1, keepdims=True)
+
+
+def decode_angle_bins(logits, window: int = ANGLE_BIN_WINDOW):
+    """Angle-bin logits ``[..., K]`` -> ``(sin 2θ, cos 2θ) [..., 2]`` of their most likely mode.
+
+    The probability-weighted mean of the bin centres within ``window`` bins of the most likely
+    bin: finer than a bin, and never between two modes further apart than the window. Positive
+    scale (the window's probability mass), as :func:`decode_angles` takes it. Made of argmax,
+    products and sums only, so it exports to ONNX as it is.
+    """
+    jax = _jax_of(logits)
+    xp = np if jax is None else jax.numpy
+    num_bins = logits.shape[-1]
+    sin_k, cos_k = _angle_bin_centres(num_bins)
+    z = logits - logits.max(axis=-1, keepdims=True)
+    p = xp.exp(z)
+    p = p / p.sum(axis=-1, keepdims=True)
+    best = (xp.arange(num_bins) == logits.argmax(axis=-1)[..., None]).astype(p.dtype)
+    sin_b, cos_b = (best * sin_k).sum(axis=-1), (best * cos_k).sum(axis=-1)
+    # cos(φ_k − φ_best) above the cosine of (window + ½) bins: within the window, either side.
+    near = cos_k * cos_b[..., None] + sin_k * sin_b[..., None]
+    inside = (near > np.cos((window + 0.5) * 2.0 * np.pi / num_bins)).astype(p.dtype)
+    w = p * inside
+    return xp.stack([(w * sin_k).sum(axis=-1), (w * cos_k).sum(axis=-1)], axis=-1)
+
+
+def fold_angle_bins(raw, angle_logits, window: int = ANGLE_BIN_WINDOW):
+    """``raw [..., C + 9]`` with its angle channels replaced by :func:`decode_angle_bins` of
+    ``angle_logits [..., K]``: the raw layout every decoder reads, the angle from the bins."""
+    xp = _xp(raw)
+    a = head_slices(raw.shape[-1] - _HEAD_CHANNELS)["angle"]
+    vec = decode_angle_bins(angle_logits, window).astype(raw.dtype)
+    return xp.concatenate([raw[..., : a.start], vec, raw[..., a.stop :]], axis=-1)
 
 
 def decode_object_centres(centre, offset, stride):

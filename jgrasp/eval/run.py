@@ -87,7 +87,7 @@ def make_predict_fn(model, eval_cfg, image_size: int, num_classes: int):
     """``(params, images [B, S, S, C]) -> decoded top-k candidates`` (input pixels), jitted."""
 
     def predict(params, images):
-        raw, _ = model.apply({"params": params}, images)
+        raw = detector.inference_raw(model, params, images)
         return decode_lib.decode(
             raw,
             image_size=image_size,

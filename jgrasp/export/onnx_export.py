@@ -32,6 +32,7 @@ from jgrasp.eval import run as eval_run
 from jgrasp.export import contract as contract_lib
 from jgrasp.export import parity, trained
 from jgrasp.export.predictor import Predictor
+from jgrasp.model import detector
 from jgrasp.ops.kernels import Kernels
 from jgrasp.runtime import checkpoint
 
@@ -54,7 +55,7 @@ def to_onnx(run: trained.TrainedRun):
     model, params, c = on_xla_kernels(run).model, run.params, run.contract
 
     def forward(images):
-        return model.apply({"params": params}, images)[0]
+        return detector.inference_raw(model, params, images)
 
     # onnx_ir warns once per untyped shape constant (hundreds of lines, harmless): errors only.
     quiet = pylogging.getLogger("onnx_ir")

@@ -33,6 +33,7 @@ from jgrasp.eval import decode as decode_lib
 from jgrasp.eval import run as eval_run
 from jgrasp.export import contract as contract_lib
 from jgrasp.export import trained as trained_lib
+from jgrasp.model import detector
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,7 +98,7 @@ class OnnxBackend:
 @functools.partial(jax.jit, static_argnums=0)
 def _forward(model, params, images):
     # The model is static (a hashable linen module), so predictors of one model share the compile.
-    return model.apply({"params": params}, images)[0]
+    return detector.inference_raw(model, params, images)
 
 
 class JaxBackend:

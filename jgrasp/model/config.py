@@ -91,6 +91,10 @@ def model_default() -> ml_collections.ConfigDict:
     # --- head -----------------------------------------------------------------
     c.head_obj_prior = 0.01  # initial objectness probability
     c.head_log_size_init = math.log(4.0)  # initial log(w/s), log(h/s): mid-range of a level
+    # K > 0: the head also classifies 2θ into K bins (aux["angle_logits"], loss.angle_bin_*), and
+    # inference takes the angle from their mode instead of the regressed (sin 2θ, cos 2θ)
+    # (jgrasp.core.grid.fold_angle_bins). 0 = off (the paper's regression alone).
+    c.angle_bins = 0
     return c
 
 
@@ -113,6 +117,10 @@ def loss_default() -> ml_collections.ConfigDict:
     c.center_weight = 1.0  # η1: ‖ĉ − c‖² on decoded offsets, cells
     c.size_weight = 1.0  # η2: ‖ŝ − s‖₁ on log sizes
     c.angle_term_weight = 1.0  # η3: |1 − cos(2θ̂ − 2θ)|
+    # With model.angle_bins > 0: λ_bin · cross-entropy of the angle bins against a circular
+    # Gaussian of σ bins around the target's 2θ (jgrasp.core.grid.encode_angle_bins), on positives.
+    c.angle_bin_weight = 1.0
+    c.angle_bin_sigma = 1.0
     # IoU-aware rotated box term (jgrasp.train.box_gaussian), added to L_box as η4 · ℓ:
     c.box_iou = (
         "none"  # "none" (Eq. 13 only, the paper) | "probiou" (1 − ProbIoU) | "kld" (MMRotate KLD)

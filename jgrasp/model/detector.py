@@ -33,13 +33,14 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from jgrasp.core import grid
 from jgrasp.model import config as model_config
 from jgrasp.model.attention import ChannelAttention, SpatialAttention
 from jgrasp.model.backbone import C3, CSPBackbone
 from jgrasp.model.context import ContextCompensation
 from jgrasp.model.enhance import GradientEnhance
 from jgrasp.model.fusion import WeightedFusion
-from jgrasp.model.head import GraspHead
+from jgrasp.model.head import AngleBinHead, GraspHead
 from jgrasp.model.layers import make_divisible, scaled_depth
 from jgrasp.model.rotation import RotationAggregation
 from jgrasp.model.scale_coding import ScaleCoding
@@ -57,7 +58,9 @@ class GraspDetector(nn.Module):
     ``aux["attention"]``: ``[B, P]`` float32 spatial-attention maps ``S_l`` of
     the three levels (sigmoid, in [0, 1]) flattened like the targets, and
     ``aux["attention_logits"]`` the same before the sigmoid; both ``None``
-    when spatial attention is off.
+    when spatial attention is off. With ``cfg.angle_bins = K > 0`` also
+    ``aux["angle_logits"]``: ``[B, P, K]`` float32 logits over the bins of ``2θ``
+    (:func:`inference_raw` folds them into the angle channels).
 
     Attributes are the resolved architecture (see :func:`build_model`).
     """
@@ -110,7 +113,7 @@ class GraspDetector(nn.Module):
         if cfg.weighted_fusion:
             feats = WeightedFusion(cfg.fusion_downsample, groups, dtype, name="fusion", **kw)(feats)
 
-        raws = []
+        raws, angle_logits = [], []
         for level, f in enumerate(feats):
             f = C3(
                 self.neck_widths[level],
@@ -154,6 +157,10 @@ class GraspDetector(nn.Module):
                     **kw,
                 )(f)
             )
+            if cfg.get("angle_bins", 0):
+                angle_logits.append(
+                    AngleBinHead(cfg.angle_bins, dtype, name=f"angle_bins{level}", **kw)(f)
+                )
 
         raw = jnp.concatenate(raws, axis=1)
         if att_logits:
@@ -161,7 +168,19 @@ class GraspDetector(nn.Module):
             aux = {"attention": nn.sigmoid(logits), "attention_logits": logits}
         else:
             aux = {"attention": None, "attention_logits": None}
+        if angle_logits:
+            aux["angle_logits"] = jnp.concatenate(angle_logits, axis=1)
         return raw, aux
+
+
+def inference_raw(model, params, images):
+    """``images -> raw [B, P, C + 9]`` float32 as every decoder reads it (evaluation, export, the
+    predictor): the head's output, with the angle channels taken from the angle bins' mode when the
+    model has them (:func:`jgrasp.core.grid.fold_angle_bins`)."""
+    raw, aux = model.apply({"params": params}, images)
+    if aux.get("angle_logits") is not None:
+        raw = grid.fold_angle_bins(raw, aux["angle_logits"])
+    return raw
 
 
 def build_model(model_cfg, num_classes: int, kernels: Kernels | None = None) -> GraspDetector:

@@ -75,3 +75,28 @@ class GraspHead(nn.Module):
         )(x)
         b, h, w, c = out.shape
         return out.reshape(b, h * w, c).astype(jnp.float32)
+
+
+class AngleBinHead(nn.Module):
+    """``[B, H, W, Cin] -> [B, H·W, K]`` float32 logits over ``K`` bins of the doubled angle
+    ``2θ`` (``config.model.angle_bins``; bins as :func:`jgrasp.core.grid.encode_angle_bins`).
+
+    A 1x1 conv beside :class:`GraspHead`'s, zero bias: uniform over the bins at the start.
+    """
+
+    num_bins: int
+    dtype: Dtype = jnp.float32
+    kernels: Kernels = Kernels()
+
+    @nn.compact
+    def __call__(self, x):
+        out = nn.Conv(
+            self.num_bins,
+            (1, 1),
+            dtype=self.dtype,
+            conv_general_dilated=conv_general_dilated(self.kernels.conv),
+            kernel_init=nn.initializers.normal(0.01),
+            name="pred",
+        )(x)
+        b, h, w, k = out.shape
+        return out.reshape(b, h * w, k).astype(jnp.float32)

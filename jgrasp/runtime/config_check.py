@@ -80,6 +80,13 @@ def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
         "model.compute_dtype": choice("float32", "bfloat16"),
         "model.conv_impl": choice("xla", "onednn", "auto"),
         "model.norm_impl": choice("xla", "native", "auto"),
+        "model.angle_bins": (
+            (lambda v: _int(v) and (v == 0 or v >= 6)),
+            "must be 0 (off) or an integer >= 6 (the decoder averages the bins within 2 of the "
+            "best one: fewer bins would span opposite directions)",
+        ),
+        "loss.angle_bin_sigma": positive(),
+        "loss.angle_bin_weight": non_negative(),
         "optim.lr": positive(),
         "optim.end_lr_ratio": non_negative(),
         "optim.weight_decay": non_negative(),

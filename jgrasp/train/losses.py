@@ -207,8 +207,9 @@ def total_loss(raw, aux, targets, loss_cfg):
 
     Returns:
       ``(loss, terms)``: scalar float32 and a dict of scalars ``cls, obj, box,
-      center, size, angle, att, object`` (unweighted by λ; center and size already
-      carry η1, η2 and angle η3; ``object`` is 0 when λ6 is a plain 0), ``iou`` (η4 · the
+      center, size, angle, att, object, angle_bins`` (unweighted by λ; center and size already
+      carry η1, η2 and angle η3; ``object`` is 0 when λ6 is a plain 0, ``angle_bins`` when the
+      model has no angle bins, ``aux["angle_logits"]``), ``iou`` (η4 · the
       ``box_iou`` term, 0 when off; part of ``box``), ``num_pos`` and ``loss``.
     """
     raw = raw.astype(jnp.float32)
@@ -249,6 +250,18 @@ def total_loss(raw, aux, targets, loss_cfg):
     center_l = jnp.sum(pos_w * center) / norm
     size_l = jnp.sum(pos_w * size) / norm
     angle_l = jnp.sum(pos_w * angle) / norm
+
+    # Angle bins (config.model.angle_bins): cross-entropy against a circular smooth label.
+    bins_l = jnp.zeros((), jnp.float32)
+    angle_logits = aux.get("angle_logits") if aux else None
+    if angle_logits is not None:
+        q = grid.encode_angle_bins(
+            targets["angle"].astype(jnp.float32),
+            angle_logits.shape[-1],
+            loss_cfg.get("angle_bin_sigma", 1.0),
+        )
+        bins_el = -jnp.sum(q * jax.nn.log_softmax(angle_logits.astype(jnp.float32)), axis=-1)
+        bins_l = jnp.sum(pos_w * bins_el) / norm
 
     # IoU-aware rotated terms on the decoded rectangles, in cells of the location's level.
     box_iou = loss_cfg.get("box_iou", "none")
@@ -330,6 +343,7 @@ def total_loss(raw, aux, targets, loss_cfg):
         + loss_cfg.angle_weight * angle_l
         + loss_cfg.att_weight * att_l
         + objc_weight * objc_l
+        + loss_cfg.get("angle_bin_weight", 1.0) * bins_l
     )
     terms = {
         "loss": loss,
@@ -342,6 +356,7 @@ def total_loss(raw, aux, targets, loss_cfg):
         "angle": angle_l,
         "att": att_l,
         "object": objc_l,
+        "angle_bins": bins_l,
         "num_pos": num_pos,
     }
     return loss, terms

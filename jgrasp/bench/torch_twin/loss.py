@@ -4,7 +4,7 @@ Same inputs as ours: ``raw [B, P, C + 9]`` (grid.py channel layout), the model's
 aux dict and the batch's targets ``{obj [B,P], cls [B,P] int, box [B,P,4],
 angle [B,P,2], objc [B,P,2], weight [B,P], att [B,P]}`` as torch tensors; returns
 ``(loss, terms)`` with the same scalar terms (``cls, obj, box, center, size,
-iou, angle, att, object, num_pos, loss``). Mirrored: the default ``config.loss`` (rule
+iou, angle, att, object, angle_bins, num_pos, loss``). Mirrored: the default ``config.loss`` (rule
 assigner, BCE objectness and classes, Eq. 13 box terms without an IoU term,
 binary objectness targets), any ``*_weight``, ``obj_level_balance``,
 ``label_smoothing``, ``att_loss`` ``"bce" | "l2"`` and the object-centre term
@@ -133,6 +133,8 @@ class TotalLossTwin(nn.Module):
             "angle": angle_l,
             "att": att_l,
             "object": objc_l,
+            # The twin's model has no angle bins (model.angle_bins is not mirrored): always 0.
+            "angle_bins": torch.zeros_like(loss),
             "num_pos": num_pos,
         }
         return loss, terms
