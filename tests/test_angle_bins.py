@@ -112,6 +112,25 @@ def test_the_head_gives_bin_logits_and_inference_reads_their_mode(binned):
     assert not np.allclose(folded[..., a], np.asarray(raw)[..., a])
 
 
+def test_evaluation_decodes_the_angles_of_the_bins(binned):
+    from jgrasp.eval import config as eval_config
+    from jgrasp.eval import decode as decode_lib
+    from jgrasp.eval import run as eval_run
+
+    model, params, _ = binned
+    eval_cfg = eval_config.default()
+    predict = eval_run.make_predict_fn(model, eval_cfg, SIZE, NUM_CLASSES)
+    got = predict(params, images(2))
+    want = decode_lib.decode(
+        detector.inference_raw(model, params, images(2)),
+        image_size=SIZE,
+        num_classes=NUM_CLASSES,
+        top_k=int(eval_cfg.top_k),
+        per_class=bool(eval_cfg.per_class_scores),
+    )
+    np.testing.assert_allclose(np.asarray(got["grasps"]), np.asarray(want["grasps"]), atol=1e-4)
+
+
 def test_without_bins_inference_is_the_head_output():
     model = detector.build_model(tiny_config(), NUM_CLASSES)
     params = random_params(model)

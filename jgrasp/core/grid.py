@@ -256,8 +256,7 @@ def decode_angle_bins(logits, window: int = ANGLE_BIN_WINDOW):
     scale (the window's probability mass), as :func:`decode_angles` takes it. Made of argmax,
     products and sums only, so it exports to ONNX as it is.
     """
-    jax = _jax_of(logits)
-    xp = np if jax is None else jax.numpy
+    xp = _xp(logits)
     num_bins = logits.shape[-1]
     sin_k, cos_k = _angle_bin_centres(num_bins)
     z = logits - logits.max(axis=-1, keepdims=True)
