@@ -14,8 +14,9 @@ the steps (12,000 against 1750: about 57 epochs): what this network reaches on t
 the budget stops being the limit. The first command is today's default recipe (with the
 quickstart's ProbIoU box term and objectness target), the second the paper's Eq. 13 loss alone,
 in its own run folder (the same folder would resume the first run); README § Results holds the
-measured figures, all of them from before the quickstart took its angle from bins
-(``model.angle_bins``, inherited here; ``--config.model.angle_bins=0`` trains the recorded head).
+measured figures. The angle comes from 36 bins (``model.angle_bins``, inherited from the
+quickstart, the table's last run); ``--config.model.angle_bins=0`` trains the regressed angle of
+the runs before it.
 """
 
 from __future__ import annotations

@@ -270,3 +270,24 @@ def test_the_angle_bins_sweep_trains_bins_against_its_base_on_the_same_seeds():
         for run in group["runs"]:
             rows.setdefault(run["config"].model.angle_bins, []).append(run["config"].seed)
     assert rows == {36: [0, 1, 2], 0: [0, 1, 2]}
+
+
+def test_the_eq12_spatial_sweep_differs_from_the_angle_bins_base_by_rotation_weights_alone():
+    """Its README comparison takes the base from ``angle_bins``: the runs must be that row's but for
+    ``model.rotation_weights``."""
+    _, base, runs = sweep.load_sweep("angle_bins")
+    binned = {
+        run["config"].seed: run["config"]
+        for group in sweep.plan("angle_bins", base, runs)
+        for run in group["runs"]
+        if run["config"].model.angle_bins == 36
+    }
+    _, base, runs = sweep.load_sweep("eq12_spatial")
+    groups = sweep.plan("eq12_spatial", base, runs)
+    assert len(groups) == 1 and groups[0]["config"].train.replicas == 3
+    for run in groups[0]["runs"]:
+        config = run["config"]
+        assert config.model.rotation_weights == "spatial"
+        other = binned[config.seed]
+        assert other.model.rotation_weights == "global"
+        assert sweep.switch_of(other, run["overrides"]) == {"model.rotation_weights": "spatial"}

@@ -187,3 +187,32 @@ def test_failed_gate_writes_no_model(exported, tmp_path, monkeypatch):
             trained.load_trained(config.workdir), str(out), None, random_images=2
         )
     assert not (out / "model.onnx").exists() and (out / "model.rejected.onnx").exists()
+
+
+def test_eq12_with_per_location_weights_converts_to_onnx(tmp_path):
+    """``model.rotation_weights = "spatial"`` (the K rotated kernels as one wide convolution and
+    a per-location weighted sum) converts, and ONNX Runtime computes the JAX network's raw output
+    on two batch sizes. Raw values, not the gate: random parameters give near-tied scores that
+    NMS may order either way (seed 0's detections came out with two neighbours swapped)."""
+    import onnxruntime as ort
+
+    from jgrasp.model import detector
+
+    data = train_data.write_dataset(os.path.join(tmp_path, "data"), size=64)
+    config = export_standin.tiny_config(data, os.path.join(tmp_path, "runs", "spatial"))
+    config.model.rotation_weights = "spatial"
+    export_standin.write_checkpoint(config, step=2)
+    run = trained.load_trained(config.workdir)
+    assert "omega" in run.params["rotation0"]
+    session = ort.InferenceSession(onnx_export.to_onnx(run).SerializeToString())
+    xla = onnx_export.on_xla_kernels(run)
+    rng = np.random.default_rng(0)
+    for batch in (1, 3):
+        c = run.contract
+        x = rng.uniform(0, 1, (batch, c.image_size, c.image_size, c.num_channels))
+        x = x.astype(np.float32)
+        got = session.run(None, {contract_lib.INPUT_NAME: x})[0]
+        want = np.asarray(detector.inference_raw(xla.model, xla.params, x))
+        # Relative as well: random parameters' raw outputs reach ~2, where float32's other
+        # summation order alone moves the last digits (1.1e-4 at 1.92 for this model).
+        np.testing.assert_allclose(got, want, atol=parity.RAW_TOLERANCE, rtol=1e-4)

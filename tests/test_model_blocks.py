@@ -339,6 +339,29 @@ def test_folded_rotation_equals_k_convolutions():
     np.testing.assert_allclose(np.asarray(explicit), ref, rtol=1e-4, atol=1e-4)
 
 
+def test_explicit_rotation_with_per_location_weights_matches_numpy():
+    """Eq. 12 with ``ω_k(p)``: each location mixes the ``K`` rotated convolutions by its own
+    weights (the stacked single-convolution form against a loop over numpy convolutions)."""
+    x = _rand(2, 5, 6, 3)
+    kernel = _rand(3, 3, 3, 4)
+    omega = jax.nn.softmax(_rand(2, 5, 6, 8), axis=-1)
+    out = np.asarray(rotation.rotation_conv_explicit(x, kernel, omega))
+    rotated = np.asarray(rotation.rotate_kernels(kernel, 8))
+    xp = np.pad(np.asarray(x), ((0, 0), (1, 1), (1, 1), (0, 0)))
+    ref = np.zeros((2, 5, 6, 4))
+    for k in range(8):
+        conv = sum(
+            xp[:, di : di + 5, dj : dj + 6] @ rotated[k, di, dj]
+            for di in range(3)
+            for dj in range(3)
+        )
+        ref += np.asarray(omega)[..., k : k + 1] * conv
+    np.testing.assert_allclose(out, ref, rtol=1e-4, atol=1e-4)
+    # Not a location-blind mix: the per-location weights differ from their spatial mean.
+    mean = np.asarray(rotation.rotation_conv_explicit(x, kernel, omega.mean(axis=(0, 1, 2))))
+    assert np.abs(out - mean).max() > 1e-2
+
+
 @pytest.mark.parametrize("weights,fold", [("global", True), ("global", False), ("spatial", False)])
 def test_rotation_module_shapes_and_forms_agree(weights, fold):
     x = _rand(2, 4, 4, 8)

@@ -98,13 +98,22 @@ def rotation_conv_folded(x, kernel, omega, conv_impl: str = "xla"):
 
 
 def rotation_conv_explicit(x, kernel, omega, conv_impl: str = "xla"):
-    """``Σ_k ω_k conv(x, R_k W)``; ``omega`` is ``[K]`` or per location ``[B, H, W, K]``."""
-    rotated = rotate_kernels(kernel, omega.shape[-1])
-    out = 0.0
-    for k in range(rotated.shape[0]):
-        w = omega[k] if omega.ndim == 1 else omega[..., k : k + 1]
-        out = out + w.astype(x.dtype) * _conv(x, rotated[k], conv_impl)
-    return out
+    """``Σ_k ω_k conv(x, R_k W)``: ``x [B, H, W, Cin]``, ``omega [K]`` or per location
+    ``[B, H, W, K]`` -> ``[B, H, W, Cout]``.
+
+    The ``K`` rotated kernels are stacked along the output channels and run as one convolution
+    ``[B, H, W, K·Cout]`` before the weighted sum: one wide convolution keeps the kernels nearer
+    their peak than ``K`` narrow ones (``n``'s layers are 16-64 channels wide) and reads ``x``
+    once.
+    """
+    orientations = omega.shape[-1]
+    rotated = rotate_kernels(kernel, orientations)  # [K, k, k, Cin, Cout]
+    k, _, cin, cout = kernel.shape
+    stacked = jnp.moveaxis(rotated, 0, 3).reshape(k, k, cin, orientations * cout)
+    y = _conv(x, stacked, conv_impl)
+    y = y.reshape(*y.shape[:-1], orientations, cout)
+    w = omega.astype(x.dtype)[..., None]  # [K, 1] or [B, H, W, K, 1]
+    return jnp.sum(w * y, axis=-2)
 
 
 class RotationAggregation(nn.Module):

@@ -309,11 +309,12 @@ class RotationAggregation(nn.Module):
                 omega = torch.softmax(self.omega_logits, dim=0)[None, :, None, None]
             else:
                 omega = torch.softmax(self.omega(x).float(), dim=1)  # [B, K, H, W]
-            rotated = torch.einsum("kpq,oiq->koip", self.bank, flat).reshape(-1, o, i, k, k)
-            r = 0.0
-            for j in range(rotated.shape[0]):
-                conv = F.conv2d(x, rotated[j].to(x.dtype), padding=pad)
-                r = r + omega[:, j : j + 1].to(x.dtype) * conv
+            # The K rotated kernels as one convolution with K·o outputs, as ours does.
+            rotated = torch.einsum("kpq,oiq->koip", self.bank, flat).reshape(-1, i, k, k)
+            conv = F.conv2d(x, rotated.to(x.dtype), padding=pad)
+            b, _, h, w = conv.shape
+            conv = conv.reshape(b, -1, o, h, w)  # [B, K, o, H, W]
+            r = (omega.to(x.dtype).unsqueeze(2) * conv).sum(dim=1)
         return x + F.silu(self.norm(r))
 
 
