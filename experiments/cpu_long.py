@@ -15,8 +15,8 @@ the budget stops being the limit. The first command is today's default recipe (w
 quickstart's ProbIoU box term and objectness target), the second the paper's Eq. 13 loss alone,
 in its own run folder (the same folder would resume the first run); README § Results holds the
 measured figures. The angle comes from 36 bins (``model.angle_bins``, inherited from the
-quickstart, the table's last run); ``--config.model.angle_bins=0`` trains the regressed angle of
-the runs before it.
+quickstart; README § Long CPU experiment, seventh row); ``--config.model.angle_bins=0`` trains
+the regressed angle of the rows before it.
 """
 
 from __future__ import annotations

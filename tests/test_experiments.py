@@ -286,8 +286,13 @@ def test_the_eq12_spatial_sweep_differs_from_the_angle_bins_base_by_rotation_wei
     groups = sweep.plan("eq12_spatial", base, runs)
     assert len(groups) == 1 and groups[0]["config"].train.replicas == 3
     for run in groups[0]["runs"]:
-        config = run["config"]
-        assert config.model.rotation_weights == "spatial"
-        other = binned[config.seed]
-        assert other.model.rotation_weights == "global"
-        assert sweep.switch_of(other, run["overrides"]) == {"model.rotation_weights": "spatial"}
+        config = run["config"].to_dict()
+        other = binned[run["config"].seed].to_dict()
+        assert (config["model"]["rotation_weights"], other["model"]["rotation_weights"]) == (
+            "spatial",
+            "global",
+        )
+        other["model"]["rotation_weights"] = "spatial"
+        for c in (config, other):  # where each sweep keeps its runs
+            del c["name"], c["workdir"]
+        assert config == other

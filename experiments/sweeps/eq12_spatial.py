@@ -10,7 +10,7 @@ location's features) as the default if it measures at least as well as ``"global
 block, folded into a single 3×3 kernel). One row: today's quickstart (every paper module on, the
 angle from 36 bins) with ``"spatial"``, seeds 0, 1 and 2 trained as one vmapped program, each on
 its own data order, at the quickstart's 1750 steps: equal steps, not equal wall time (the step
-costs ~1.6x; README § Results, "Eq. 12 with per-location weights"). The base is ``angle_bins``'
+costs ~1.5x; README § Results, "Eq. 12 with per-location weights"). The base is ``angle_bins``'
 binned row, the same overrides but this one, so it is not trained twice here.
 """
 
