@@ -9,6 +9,7 @@ import logging
 import math
 import os
 import pathlib
+import re
 import shutil
 import tempfile
 
@@ -80,6 +81,43 @@ def test_program_folders_are_named_by_what_they_train_not_by_their_place(tmp_pat
     assert workdir((0, 1)) == groups[2]["workdir"]
     assert len({workdir((0, 1)), workdir((1, 0)), workdir((0, 1, 2))}) == 3
     assert groups[0]["config"].name == f"abl/{os.path.basename(groups[0]['workdir'])}"
+
+
+def test_run_ids_past_the_file_name_limit_are_cut_to_a_folder_that_can_be_made(tmp_path):
+    """A sweep spelling out every switch names folders past 255 bytes (the eq12_spatial sweep
+    trained its runs, then failed to write them: ENAMETOOLONG). Cut ids keep their seed, stay
+    distinct, fit, and the group's folder (its checkpoints) does not depend on the cut."""
+    switches = {f"model.a_rather_long_switch_name_{k:02d}": True for k in range(12)}
+    full = ",".join(f"{k}=True" for k in sorted(switches))
+    assert len(full) > sweep.MAX_FOLDER_BYTES
+    ids = {
+        (last, seed): sweep.run_id(
+            {**switches, "model.a_rather_long_switch_name_11": last, "seed": seed}
+        )
+        for last in (True, False)  # the override that is cut off
+        for seed in (0, 1)
+    }
+    assert len(set(ids.values())) == 4
+    for (_, seed), rid in ids.items():
+        assert len(rid.encode()) <= sweep.MAX_FOLDER_BYTES
+        assert rid.startswith("model.a_rather_long_switch_name_00=True,")
+        assert rid.endswith(f",seed={seed}")
+        assert "model.a_rather_long_switch_name_11" not in rid
+        assert re.search(r",\+[0-9a-f]{12},seed=", rid)
+        os.makedirs(tmp_path / rid)  # the file system takes it
+    # Names that fit are not touched (earlier sweeps' folders keep resuming).
+    assert sweep.run_id({"optim.lr": 3e-4, "seed": 2}) == "optim.lr=0.0003,seed=2"
+    assert sweep.run_id({}) == "base"
+
+    name, base, overrides = sweep.load_sweep("eq12_spatial")
+    group = sweep.plan(name, base, overrides, root=str(tmp_path))[0]
+    whole = [sweep._overrides_name(r["overrides"]) for r in group["runs"]]
+    assert all(len(w.encode()) > sweep.MAX_FOLDER_BYTES for w in whole)  # the regression case
+    shape = {k: v for k, v in group["runs"][0]["overrides"].items() if k != "seed"}
+    assert os.path.basename(group["workdir"]) == sweep.program_folder(shape, whole)
+    for run in group["runs"]:
+        checkpoint.write_run_files(run["config"].workdir, run["config"])
+        assert os.path.exists(os.path.join(run["config"].workdir, checkpoint.CONFIG_FILE))
 
 
 def test_numbered_folders_of_an_older_sweep_are_adopted_by_their_config(tmp_path):

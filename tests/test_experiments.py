@@ -16,6 +16,7 @@ from data_pipeline.formats import sources
 from data_pipeline.synth import config as scenes_config
 from data_pipeline.synth import generate
 from experiments import cpu_long, paper, quickstart
+from experiments.sweeps import eq12_spatial
 from jgrasp.app import sweep
 from jgrasp.model import info
 from jgrasp.runtime import config_check
@@ -274,7 +275,7 @@ def test_the_angle_bins_sweep_trains_bins_against_its_base_on_the_same_seeds():
 
 def test_the_eq12_spatial_sweep_differs_from_the_angle_bins_base_by_rotation_weights_alone():
     """Its README comparison takes the base from ``angle_bins``: the runs must be that row's but for
-    ``model.rotation_weights``."""
+    ``model.rotation_weights`` (and, in the equal-wall-time row, ``train.steps``)."""
     _, base, runs = sweep.load_sweep("angle_bins")
     binned = {
         run["config"].seed: run["config"]
@@ -284,15 +285,22 @@ def test_the_eq12_spatial_sweep_differs_from_the_angle_bins_base_by_rotation_wei
     }
     _, base, runs = sweep.load_sweep("eq12_spatial")
     groups = sweep.plan("eq12_spatial", base, runs)
-    assert len(groups) == 1 and groups[0]["config"].train.replicas == 3
-    for run in groups[0]["runs"]:
-        config = run["config"].to_dict()
-        other = binned[run["config"].seed].to_dict()
-        assert (config["model"]["rotation_weights"], other["model"]["rotation_weights"]) == (
-            "spatial",
-            "global",
-        )
-        other["model"]["rotation_weights"] = "spatial"
-        for c in (config, other):  # where each sweep keeps its runs
-            del c["name"], c["workdir"]
-        assert config == other
+    assert [g["config"].train.replicas for g in groups] == [3, 3]
+    assert [g["config"].train.steps for g in groups] == [
+        binned[0].train.steps,
+        eq12_spatial.EQUAL_TIME_STEPS,
+    ]
+    assert eq12_spatial.EQUAL_TIME_STEPS < binned[0].train.steps
+    for group in groups:
+        for run in group["runs"]:
+            config = run["config"].to_dict()
+            other = binned[run["config"].seed].to_dict()
+            assert (config["model"]["rotation_weights"], other["model"]["rotation_weights"]) == (
+                "spatial",
+                "global",
+            )
+            other["model"]["rotation_weights"] = "spatial"
+            other["train"]["steps"] = group["config"].train.steps
+            for c in (config, other):  # where each sweep keeps its runs
+                del c["name"], c["workdir"]
+            assert config == other

@@ -125,15 +125,56 @@ def load_sweep(name_or_path: str):
     return name, base, overrides
 
 
-def run_id(overrides: dict[str, Any]) -> str:
-    """A folder name for a run: ``optim.lr=0.0003,seed=2`` (sorted keys)."""
-    if not overrides:
-        return "base"
+# The longest file name most file systems take (ext4, APFS, NTFS: 255 bytes).
+MAX_FOLDER_BYTES = 255
+_DIGEST_HEX = 12
+
+
+def _override_parts(overrides: dict[str, Any]) -> list[tuple[str, str]]:
+    """``[(key, "key=value"), ...]`` sorted by key, as folder names spell them."""
     parts = []
     for k in sorted(overrides):
         v = overrides[k]
-        parts.append(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}")
-    return ",".join(parts).replace("/", "_").replace(" ", "")
+        text = f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+        parts.append((k, text.replace("/", "_").replace(" ", "")))
+    return parts
+
+
+def _overrides_name(overrides: dict[str, Any]) -> str:
+    """``optim.lr=0.0003,seed=2``: every override, sorted by key; ``base`` for none."""
+    return ",".join(text for _, text in _override_parts(overrides)) or "base"
+
+
+def run_id(overrides: dict[str, Any]) -> str:
+    """A folder name for a run: ``optim.lr=0.0003,seed=2`` (sorted keys).
+
+    A name past :data:`MAX_FOLDER_BYTES` (a sweep that spells out many switches) keeps its
+    replica fields (seed, lr, ...), the other overrides that fit whole in key order, and
+    ``+<12 hex>``, a digest of the whole name, before the replica fields:
+    ``loss.a=True,model.b=True,+3f2a...,seed=0``. Ids stay distinct and the folder can be
+    made; names that fit are unchanged, so the folders of earlier sweeps keep resuming.
+    """
+    name = _overrides_name(overrides)
+    if len(name.encode()) <= MAX_FOLDER_BYTES:
+        return name
+    parts = _override_parts(overrides)
+    replica = [text for k, text in parts if is_replica_field(k)]
+    digest = "+" + hashlib.sha256(name.encode()).hexdigest()[:_DIGEST_HEX]
+    budget = MAX_FOLDER_BYTES - len(",".join([digest, *replica]).encode())
+    kept: list[str] = []
+    for k, text in parts:
+        if is_replica_field(k):
+            continue
+        if len(",".join([*kept, text]).encode()) + 1 > budget:
+            break
+        kept.append(text)
+    shortened = ",".join([*kept, digest, *replica])
+    if len(shortened.encode()) > MAX_FOLDER_BYTES:
+        raise ValueError(
+            f"sweep run {name!r}: its replica fields alone make a folder name past "
+            f"{MAX_FOLDER_BYTES} bytes"
+        )
+    return shortened
 
 
 def apply_overrides(
@@ -194,7 +235,10 @@ def plan(
         config = apply_overrides(config, {k: v for k, v in first.items() if is_replica_field(k)})
         # Named by what it trains, not by its place in the sweep file: rows added, removed or
         # reordered there never resume another program's checkpoint.
-        folder = program_folder(group["shape_overrides"], ids)
+        # The whole names, not the ids: a program's folder does not depend on how they are cut.
+        folder = program_folder(
+            group["shape_overrides"], [_overrides_name(r["overrides"]) for r in group["runs"]]
+        )
         config.name = f"{name}/{folder}"
         config.workdir = os.path.join(root, name, folder)
         config.train.replicas = len(group["runs"])
@@ -203,8 +247,8 @@ def plan(
 
 
 def program_folder(shape_overrides: dict[str, Any], run_ids: Sequence[str]) -> str:
-    """``group-<8 hex>``: a digest of a program's own overrides and of its runs in replica order
-    (replica r of its checkpoints is run r)."""
+    """``group-<8 hex>``: a digest of a program's own overrides and of its runs (their whole
+    override names) in replica order (replica r of its checkpoints is run r)."""
     key = json.dumps(
         {"overrides": shape_overrides, "runs": list(run_ids)}, sort_keys=True, default=str
     )

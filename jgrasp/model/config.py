@@ -86,7 +86,10 @@ def model_default() -> ml_collections.ConfigDict:
     c.rotation_aggregation = True
     c.rotation_orientations = 8  # K: kernels rotated by 2πk/K
     c.rotation_kernel = 3
-    c.rotation_weights = "global"  # "global": learned ω_k | "spatial": ω_k(p) from a 1x1 conv
+    # "global": learned ω_k | "spatial": ω_k(p) from a 1x1 conv (the paper's ω_k^(θ)). "global" by
+    # default: "spatial" measures the same at equal steps and less at equal wall time (its step
+    # costs ~1.5x; README § Results, "Eq. 12 with per-location weights")
+    c.rotation_weights = "global"
     c.rotation_fold = True  # global ω: one conv with Σ ω_k R_k W instead of K convs (same result)
     # --- head -----------------------------------------------------------------
     c.head_obj_prior = 0.01  # initial objectness probability
