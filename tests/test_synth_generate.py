@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import os
 
 import numpy as np
@@ -57,7 +58,13 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
     old_scenes = {k: v for k, v in config.scenes.to_dict().items() if k != "seed"}
     old_scenes = {k: v for k, v in old_scenes.items() if k not in fingerprint._NON_CONTENT_FIELDS}
     old_scenes["seed_offset"] = 0
-    for field in ("grasp_positions", "mesh_opening", "mesh_closing", "square_closing"):
+    for field in (
+        "grasp_positions",
+        "grasp_spacing_m",
+        "mesh_opening",
+        "mesh_closing",
+        "square_closing",
+    ):
         del old_scenes[field]  # none of them existed then
     blob = json.dumps(
         {"version": "jgrasp-synth-2", "seed": 0, "scenes": old_scenes},
@@ -67,7 +74,13 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
     assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
     assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-2"
     # A scenes config of that time, without the fields at all, hashes the same.
-    for field in ("grasp_positions", "mesh_opening", "mesh_closing", "square_closing"):
+    for field in (
+        "grasp_positions",
+        "grasp_spacing_m",
+        "mesh_opening",
+        "mesh_closing",
+        "square_closing",
+    ):
         del config.scenes[field]
     assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -84,6 +97,27 @@ def test_even_grasp_positions_are_another_dataset(tmp_path):
     assert fingerprint.fingerprint(config) != even
 
 
+def test_spaced_positions_are_another_dataset_and_their_spacing_counts_only_for_them(tmp_path):
+    """``grasp_spacing_m`` is read by ``"spaced"`` positions alone: with any other it leaves the
+    fingerprint as before the field existed (today's datasets are not remade); with them, each
+    spacing is a dataset of its own."""
+    config = _config(tmp_path)
+    even = fingerprint.fingerprint(config)
+    without = copy.deepcopy(config)
+    del without.scenes["grasp_spacing_m"]
+    assert fingerprint.fingerprint(without) == even  # the field's arrival changed nothing
+    config.scenes.grasp_spacing_m = 0.01
+    assert fingerprint.fingerprint(config) == even  # unused with "even"
+    config.scenes.grasp_positions = "spaced"
+    spaced = fingerprint.fingerprint(config)
+    config.scenes.grasp_spacing_m = 0.004
+    assert len({even, spaced, fingerprint.fingerprint(config)}) == 3
+    synth_config.validate(config.scenes)
+    config.scenes.grasp_spacing_m = 0.0
+    with pytest.raises(ValueError, match="grasp_spacing_m"):
+        synth_config.validate(config.scenes)
+
+
 def _hash_as_of(config, version: str, unhashed: tuple[str, ...]) -> str:
     """The fingerprint a dataset of ``version`` was given, which hashed no ``unhashed`` field."""
     import hashlib
@@ -92,7 +126,10 @@ def _hash_as_of(config, version: str, unhashed: tuple[str, ...]) -> str:
     old = {
         k: v
         for k, v in config.scenes.to_dict().items()
-        if k not in fingerprint._NON_CONTENT_FIELDS and k != "seed" and k not in unhashed
+        if k not in fingerprint._NON_CONTENT_FIELDS
+        and k != "seed"
+        and k not in unhashed
+        and k != "grasp_spacing_m"  # a later field, hashed with "spaced" positions alone
     }
     old["seed_offset"] = 0
     blob = json.dumps({"version": version, "seed": 0, "scenes": old}, sort_keys=True)

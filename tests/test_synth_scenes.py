@@ -482,26 +482,45 @@ def test_even_positions_by_hand():
         labels.along_positions(3, "uniform", rng)
 
 
+def test_spaced_positions_by_hand():
+    """Every 4 mm within ±0.7 of a 5 cm reach (±35 mm): k = −8..8, whatever the count asked."""
+    rng = np.random.default_rng(0)
+    t = labels.along_positions(3, "spaced", rng, reach_m=0.05, spacing_m=0.004)
+    np.testing.assert_allclose(t * 0.05, np.arange(-8, 9) * 0.004, atol=1e-12)
+    # A bound hit exactly (0.7 · 0.04 = 7 · 0.004) keeps its position despite the float product.
+    t = labels.along_positions(1, "spaced", rng, reach_m=0.04, spacing_m=0.004)
+    assert len(t) == 15 and t.max() == pytest.approx(0.7)
+    # Shorter than one spacing each side: the middle alone; no reach: the middle.
+    np.testing.assert_allclose(labels.along_positions(5, "spaced", rng, 0.005, 0.004), [0.0])
+    np.testing.assert_allclose(labels.along_positions(5, "spaced", rng, 0.0, 0.004), [0.0])
+    with pytest.raises(ValueError, match="grasp_spacing_m"):
+        labels.along_positions(3, "spaced", rng, reach_m=0.05, spacing_m=0.0)
+
+
 @pytest.mark.parametrize("positions", synth_config.GRASP_POSITIONS)
 def test_candidates_along_a_bar(positions):
     """A 10 x 2 x 2 cm bar along x at (0.1, 0.2): the jaws close along y, the candidates lie on
-    its axis at t · reach (reach = 5 cm − half a jaw); "even" ones are the same for any label
-    stream, "random" ones are not."""
+    its axis at t · reach (reach = 5 cm − half a jaw); "even" and "spaced" ones are the same for
+    any label stream, "random" ones are not."""
     from data_pipeline.synth import gripper
 
     part = _box_part((0.05, 0.01, 0.01))
     pose = ([0.1, 0.2, 0.01], [0, 0, 0, 1])
-    a = labels.candidate_poses(part, *pose, np.random.default_rng(0), 3, positions)
-    b = labels.candidate_poses(part, *pose, np.random.default_rng(1), 3, positions)
+    spacing = {"spacing_m": 0.004}
+    a = labels.candidate_poses(part, *pose, np.random.default_rng(0), 3, positions, **spacing)
+    b = labels.candidate_poses(part, *pose, np.random.default_rng(1), 3, positions, **spacing)
     cross = [c for c in a if abs(c["closing"][1]) > 0.99]
-    assert len(cross) == 3
+    assert len(cross) == (15 if positions == "spaced" else 3)  # ±28 mm every 4 mm
     centres = np.array([c["centre"] for c in cross])
-    np.testing.assert_allclose(centres[:, 1:], [[0.2, 0.02]] * 3, atol=1e-9)
+    np.testing.assert_allclose(centres[:, 1:], [[0.2, 0.02]] * len(cross), atol=1e-9)
     np.testing.assert_allclose([c["opening"] for c in cross], 0.02 + 2 * labels.CLEARANCE_M)
     reach = 0.05 - gripper.JAW_M / 2
     t = (centres[:, 0] - 0.1) / reach
     if positions == "even":
         np.testing.assert_allclose(t, [-0.7, 0.0, 0.7], atol=1e-9)
+        assert [c["centre"] for c in a] == [c["centre"] for c in b]
+    elif positions == "spaced":
+        np.testing.assert_allclose(t * reach, np.arange(-7, 8) * 0.004, atol=1e-9)
         assert [c["centre"] for c in a] == [c["centre"] for c in b]
     else:
         assert np.abs(t).max() <= 0.7 + 1e-9

@@ -17,7 +17,7 @@ from data_pipeline.vocabulary import PART_CLASSES, SCENARIOS
 PRESETS = ("tiny", "quickstart", "paper")
 # config.scenes.grasp_positions: where along a part the grasp candidates lie
 # (data_pipeline.synth.labels.along_positions)
-GRASP_POSITIONS = ("even", "random")
+GRASP_POSITIONS = ("even", "random", "spaced")
 # config.scenes.mesh_opening: how wide a mesh part's grasp opens and where its centre lies across
 # the part (data_pipeline.synth.labels.across_part)
 MESH_OPENINGS = ("hull", "box")
@@ -87,6 +87,10 @@ def default() -> ml_collections.ConfigDict:
     # Where along a part the candidates lie (GRASP_POSITIONS, data_pipeline.synth.labels); the
     # datasets jgrasp-synth-1 and -2 were made with "random"
     c.grasp_positions = "even"
+    # With grasp_positions = "spaced": the distance between neighbouring candidates along the
+    # part, metres (a fifth of the 20 mm jaw: ~2 px at 320 px); unused, and not hashed into the
+    # dataset's fingerprint, otherwise
+    c.grasp_spacing_m = 0.004
     # Opening and centre of a mesh part's (irregular) candidates (MESH_OPENINGS,
     # data_pipeline.synth.labels): "hull" spans the part's convex hull where the jaws close;
     # "box", the datasets up to jgrasp-synth-3, spans its principal box, which the blob fills
@@ -172,6 +176,8 @@ def validate(c: ml_collections.ConfigDict) -> None:
         fail("sim_trials_per_object", "trials must be >= 0 and candidates_per_object >= 1")
     if str(c.grasp_positions) not in GRASP_POSITIONS:
         fail("grasp_positions", f"must be one of {GRASP_POSITIONS}")
+    if str(c.grasp_positions) == "spaced" and not float(c.get("grasp_spacing_m", 0.0)) > 0:
+        fail("grasp_spacing_m", 'must be > 0 with grasp_positions = "spaced"')
     if str(c.mesh_opening) not in MESH_OPENINGS:
         fail("mesh_opening", f"must be one of {MESH_OPENINGS}")
     if str(c.mesh_closing) not in MESH_CLOSINGS:

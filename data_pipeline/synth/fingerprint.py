@@ -75,6 +75,9 @@ def fingerprint(config) -> str:
     # Datasets made when the root seed was config.seed + scenes.seed_offset (offset 0) keep their
     # fingerprint: the same streams, hashed the same way.
     scenes["seed_offset"] = 0
+    # Read only by "spaced" positions: the datasets made before it existed keep their fingerprint.
+    if str(scenes.get("grasp_positions")) != "spaced":
+        scenes.pop("grasp_spacing_m", None)
     version = generator_version(config.scenes)
     for field in _VERSIONED_FIELDS.get(version, ()):
         scenes.pop(field, None)

@@ -94,19 +94,40 @@ MAX_Z_ERROR_M = 0.015
 #   label stream. A rectangle on the part between two draws then matches no label: the jaw
 #   side is ~11 px at 320 px, so a 4 px shift along the part already takes the IoU under 0.5,
 #   whatever the network sees (README § Results, "Where the labels lie").
+# * ``"spaced"``: ``t`` at every multiple of ``config.scenes.grasp_spacing_m`` within
+#   [−0.7, 0.7] of the reach, the middle included: a fixed distance between neighbouring labels
+#   whatever the part's length, so that a rectangle between two of them is never more than half
+#   that distance from one. With ``"even"`` the count is fixed and the spacing grows with the
+#   part (3 px median, up to 10 px on long shafts at 320 px).
 _REACH_FRACTION = 0.7
 # A part whose top-down sides are within this ratio of each other is near-square
 # (config.scenes.square_closing); a longer one also gets one grasp across its length.
 SQUARE_RATIO = 1.2
 
 
-def along_positions(n: int, positions: str, rng: np.random.Generator) -> np.ndarray:
+def along_positions(
+    n: int,
+    positions: str,
+    rng: np.random.Generator,
+    reach_m: float = 0.0,
+    spacing_m: float = 0.0,
+) -> np.ndarray:
     """``[m]`` fractions ``t`` of the reach at which one grasp box's candidates lie.
 
-    ``"even"``: ``m = n`` rounded up to odd; ``"random"``: ``n`` uniform draws from ``rng``.
+    ``"even"``: ``m = n`` rounded up to odd; ``"random"``: ``n`` uniform draws from ``rng``;
+    ``"spaced"``: ``t = k · spacing_m / reach_m`` for every integer ``k`` with ``|t| ≤ 0.7``
+    (``reach_m``, ``spacing_m`` in metres; ``[0]`` for a part with no reach).
     """
     if positions == "random":
         return rng.uniform(-_REACH_FRACTION, _REACH_FRACTION, n)
+    if positions == "spaced":
+        if not spacing_m > 0:
+            raise ValueError(f"config.scenes.grasp_spacing_m must be > 0, got {spacing_m}")
+        if reach_m <= 0:
+            return np.zeros(1)
+        # The small tolerance keeps a position that lands on the bound by arithmetic.
+        k = int(np.floor(_REACH_FRACTION * reach_m / spacing_m + 1e-9))
+        return np.arange(-k, k + 1) * spacing_m / reach_m
     if positions != "even":
         raise ValueError(
             f"config.scenes.grasp_positions must be one of {synth_config.GRASP_POSITIONS}, "
@@ -125,8 +146,10 @@ def candidate_poses(
     positions: str = "even",
     mesh_closing: str = "footprint",
     square_closing: str = "both",
+    spacing_m: float = 0.0,
 ) -> list[dict]:
-    """About ``n`` 3-D top-down grasps on a part at pose (pos, quat), at :func:`along_positions`.
+    """About ``n`` 3-D top-down grasps on a part at pose (pos, quat), at :func:`along_positions`
+    (``spacing_m``: their distance with ``positions = "spaced"``, metres).
 
     Each is ``{"centre": [3] top-surface point, "closing": [3] horizontal unit,
     "opening": m, "prior": score in (0, 1]}`` in base coordinates. A mesh part's grasps are built
@@ -177,7 +200,7 @@ def candidate_poses(
             if 2 * e_shut + 2 * CLEARANCE_M > gripper_lib.MAX_OPENING_M:
                 continue
             reach = max(e_along - gripper_lib.JAW_M / 2, 0.0)
-            for t in along_positions(per_box, positions, rng) * reach:
+            for t in along_positions(per_box, positions, rng, reach, spacing_m) * reach:
                 c = centre + d_along * t
                 out.append(
                     {
@@ -349,8 +372,10 @@ def geometric_grasps(
     mesh_opening: str = "hull",
     mesh_closing: str = "footprint",
     square_closing: str = "both",
+    spacing_m: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Scored pixel grasps of the objects with ``keep[i]`` (``positions``: :func:`along_positions`;
+    """Scored pixel grasps of the objects with ``keep[i]`` (``positions``, ``spacing_m``:
+    :func:`along_positions`;
     ``mesh_opening``, ``mesh_closing`` and ``square_closing``: the module docstring, one of
     :data:`config.MESH_OPENINGS`, :data:`config.MESH_CLOSINGS` and :data:`config.SQUARE_CLOSINGS`).
 
@@ -382,6 +407,7 @@ def geometric_grasps(
             positions,
             mesh_closing,
             square_closing,
+            spacing_m,
         ):
             g = cam_lib.grasp_pose_to_pixels(
                 cand["centre"], cand["closing"], cand["opening"], gripper_lib.JAW_M, K, T
