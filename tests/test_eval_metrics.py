@@ -230,6 +230,37 @@ def test_localization_errors_by_hand():
     )
 
 
+def test_exact_component_ious_by_hand():
+    """A 30 x 10 rectangle at θ = 0 (w along x, h along y) found 1 px off along the jaws and 2 px
+    wider: IoU = 9·30 / (300 + 320 − 9·30) = 270/350; with the centre along the jaws exact
+    300/320, with the width exact 270/330; along the closing direction, the height and the angle
+    are already exact, so those leave it as it is. A second pair turned by 90° checks that the
+    centre is split along the target's own sides."""
+    gt = [[50.0, 50.0, 30.0, 10.0, 0.0], [20.0, 80.0, 30.0, 10.0, np.pi / 2]]
+    # The turned one: its jaws (h) run along x, so 1 px off in x is 1 px off along the jaws.
+    pred = [[50.0, 51.0, 32.0, 10.0, 0.0], [21.0, 80.0, 30.0, 10.0, np.pi / 2]]
+    pairs = metrics.localization_pairs([result(pred, gt, scores=[0.9, 0.8])], score_threshold=0.5)
+    order = np.argsort(pairs["gt_grasp"][:, 0])[::-1]  # the x = 50 pair first
+    np.testing.assert_allclose(pairs["gt_grasp"][order], np.array(gt))
+    np.testing.assert_allclose(pairs["iou"][order], [270 / 350, 9 / 11])
+    exact = metrics.exact_component_ious(pairs)
+    assert set(exact) == {"matched", *metrics.EXACT_COMPONENTS}
+    assert exact["matched"] == pytest.approx((270 / 350 + 9 / 11) / 2)
+    assert exact["centre_h"] == pytest.approx((300 / 320 + 1.0) / 2)
+    assert exact["width"] == pytest.approx((270 / 330 + 9 / 11) / 2)
+    for k in ("centre_w", "height", "angle"):
+        assert exact[k] == pytest.approx(exact["matched"]), k
+    # The reference: the same IoUs from the pairwise matrix.
+    np.testing.assert_allclose(
+        geometry.rotated_iou_pairs(pred, gt), np.diag(geometry.rotated_iou_matrix(pred, gt))
+    )
+    empty = metrics.localization_pairs([result(np.zeros((0, 5)), gt)], score_threshold=0.5)
+    assert empty["pred_grasp"].shape == (0, 5)
+    assert all(np.isnan(v) for v in metrics.exact_component_ious(empty).values())
+    with pytest.raises(ValueError, match="as many grasps"):
+        geometry.rotated_iou_pairs(pred, gt[:1])
+
+
 def test_evaluate_results_groups_by_scenario():
     cfg = eval_config.default()
     a = result([SQUARE], [SQUARE], scenario=0)

@@ -247,6 +247,10 @@ def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
     assert fixed["base"] == pytest.approx(ev["map50"])
     assert all(fixed[k] >= fixed["base"] - 1e-12 for k in metrics.FIXES)
     assert "| a | " + report._fixed_row(run_)[1] + " | " in text
+    # The IoU oracle: its matched IoU is Table 3's, and its row is in the report.
+    exact = ev["exact_iou"]
+    assert exact["matched"] == pytest.approx(ev["overall_errors"]["iou"])
+    assert "| a | " + " | ".join(report._exact_row(run_)[1:]) + " |" in text
     assert ev["per_slice"]["strong_reflection"]["num_images"] == 2
     assert ev["per_slice"]["pose_deflection"]["num_images"] == 2
     assert (

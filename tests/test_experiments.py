@@ -14,9 +14,9 @@ import pytest
 from data_pipeline import config as data_config
 from data_pipeline.formats import sources
 from data_pipeline.synth import config as scenes_config
-from data_pipeline.synth import generate
+from data_pipeline.synth import fingerprint, generate
 from experiments import cpu_long, paper, quickstart
-from experiments.sweeps import eq12_spatial
+from experiments.sweeps import eq12_spatial, label_spacing
 from jgrasp.app import sweep
 from jgrasp.model import info
 from jgrasp.runtime import config_check
@@ -271,6 +271,33 @@ def test_the_angle_bins_sweep_trains_bins_against_its_base_on_the_same_seeds():
         for run in group["runs"]:
             rows.setdefault(run["config"].model.angle_bins, []).append(run["config"].seed)
     assert rows == {36: [0, 1, 2], 0: [0, 1, 2]}
+
+
+def test_the_label_spacing_sweep_differs_from_the_angle_bins_base_by_its_labels_alone():
+    """Its README comparison takes the base from ``angle_bins``: the same runs on the same scenes,
+    only the labels' positions (and so the data folder and fingerprint) differ."""
+    _, base, runs = sweep.load_sweep("angle_bins")
+    binned = {
+        run["config"].seed: run["config"]
+        for group in sweep.plan("angle_bins", base, runs)
+        for run in group["runs"]
+        if run["config"].model.angle_bins == 36
+    }
+    _, base, runs = sweep.load_sweep("label_spacing")
+    (group,) = sweep.plan("label_spacing", base, runs)
+    assert group["config"].train.replicas == 3
+    for run in group["runs"]:
+        config, other = run["config"], binned[run["config"].seed]
+        assert (config.scenes.grasp_positions, other.scenes.grasp_positions) == ("spaced", "even")
+        assert config.scenes.grasp_spacing_m == label_spacing.SPACING_M
+        assert config.data.root != other.data.root
+        assert fingerprint.fingerprint(config) != fingerprint.fingerprint(other)
+        config, other = config.to_dict(), other.to_dict()
+        other["scenes"].update(grasp_positions="spaced", grasp_spacing_m=label_spacing.SPACING_M)
+        other["data"]["root"] = config["data"]["root"]
+        for c in (config, other):  # where each sweep keeps its runs
+            del c["name"], c["workdir"]
+        assert config == other
 
 
 def test_the_eq12_spatial_sweep_differs_from_the_angle_bins_base_by_rotation_weights_alone():

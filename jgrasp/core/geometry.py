@@ -155,6 +155,21 @@ def rotated_iou_matrix(a, b) -> np.ndarray:
     return inter / np.maximum(union, 1e-12)
 
 
+def rotated_iou_pairs(a, b) -> np.ndarray:
+    """Rotated IoU of each grasp ``a[i]`` with ``b[i]``: ``[N, 5]`` twice -> ``[N]`` float64."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 5)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 5)
+    if a.shape != b.shape:
+        raise ValueError(
+            f"rotated_iou_pairs needs as many grasps on each side, got {len(a)}, {len(b)}"
+        )
+    if len(a) == 0:
+        return np.zeros(0)
+    inter = shapely.area(shapely.intersection(grasp_polygons(a), grasp_polygons(b)))
+    union = a[:, 2] * a[:, 3] + b[:, 2] * b[:, 3] - inter
+    return inter / np.maximum(union, 1e-12)
+
+
 def transform_grasps(grasps, affine: np.ndarray) -> np.ndarray:
     """Maps ``[N, 5]`` grasps through a 2x3 pixel affine (rotation, uniform scale, flips, shift).
 

@@ -96,6 +96,10 @@ Definitions (all counts pooled over images):
 * **What each kind costs** (:func:`fixed_error_maps`, TIDE's oracle ΔAP): mAP at
   ``map_iou`` over all detections (no τ) with one kind of error fixed and nothing
   else, the kinds as above.
+* **What each error costs the IoU** (:func:`exact_component_ious`): the localisation pairs'
+  mean IoU with one part of each detection made its target rectangle's and nothing else: the
+  centre along the closing direction (``w``) or along the jaws (``h``), the width, the jaw
+  height, the angle. Which error the matched IoU is short of, in IoU.
 """
 
 from __future__ import annotations
@@ -521,8 +525,8 @@ def localization_pairs(
     and along its ``h`` side, the jaws: on a grasp across a bar, the latter is the error along
     the bar), ``angle_error_deg``, ``width_error_px``, ``height_error_px``, ``score``,
     ``scenario``, ``size_bin``, ``visibility``, ``gt_class`` (the target's class, whatever the
-    detection's), ``image`` (index into ``results``); the ground-truth side of a pair is the
-    target's best-IoU rectangle.
+    detection's), ``image`` (index into ``results``), ``pred_grasp`` and ``gt_grasp`` (``[K, 5]``
+    the two rectangles); the ground-truth side of a pair is the target's best-IoU rectangle.
     """
     targets = image_targets(results, match) if targets is None else targets
     cols: dict[str, list] = {
@@ -541,6 +545,8 @@ def localization_pairs(
             "visibility",
             "gt_class",
             "image",
+            "pred_grasp",
+            "gt_grasp",
         )
     }
     for image, (r, t) in enumerate(zip(results, targets, strict=True)):
@@ -573,7 +579,36 @@ def localization_pairs(
         cols["visibility"].append(np.asarray(r["gt_visibility"], np.float64).reshape(-1)[gi])
         cols["gt_class"].append(np.asarray(t.cls, np.int64)[ti])
         cols["image"].append(np.full(len(pi), image, np.int64))
-    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+        cols["pred_grasp"].append(p)
+        cols["gt_grasp"].append(g)
+    empty = {"pred_grasp": np.zeros((0, 5)), "gt_grasp": np.zeros((0, 5))}
+    return {k: np.concatenate(v) if v else empty.get(k, np.zeros(0)) for k, v in cols.items()}
+
+
+EXACT_COMPONENTS = ("centre_w", "centre_h", "width", "height", "angle")
+
+
+def exact_component_ious(pairs: dict[str, np.ndarray]) -> dict[str, float]:
+    """``{"matched": mean IoU, <component>: mean IoU with it exact}`` over the localisation pairs
+    (:func:`localization_pairs`), for each of :data:`EXACT_COMPONENTS`; NaNs without pairs.
+
+    ``centre_w`` / ``centre_h``: the detection's centre moved by its offset from the target's
+    centre along the target's closing direction / jaws; ``width``, ``height``, ``angle``: the
+    target's value taken. Each alone: the gains do not add up (IoU is not additive).
+    """
+    p, g = pairs["pred_grasp"], pairs["gt_grasp"]
+    if len(p) == 0:
+        return {k: float("nan") for k in ("matched", *EXACT_COMPONENTS)}
+    u, v = geometry.grasp_axes(g[:, 4])
+    offset = p[:, :2] - g[:, :2]
+    variants = {k: p.copy() for k in EXACT_COMPONENTS}
+    variants["centre_w"][:, :2] -= (offset * u).sum(axis=1, keepdims=True) * u
+    variants["centre_h"][:, :2] -= (offset * v).sum(axis=1, keepdims=True) * v
+    for k, col in (("width", 2), ("height", 3), ("angle", 4)):
+        variants[k][:, col] = g[:, col]
+    out = {"matched": float(geometry.rotated_iou_pairs(p, g).mean())}
+    out.update({k: float(geometry.rotated_iou_pairs(x, g).mean()) for k, x in variants.items()})
+    return out
 
 
 def confusion_matrix(
@@ -804,8 +839,8 @@ def evaluate_results(
     mis-turned),
     ``size_basis`` (``"object"`` or ``"rectangle"``), ``overall_errors``, ``confusion``
     (:func:`confusion_matrix` as nested lists), ``errors`` (:func:`error_breakdown`),
-    ``fixed_map50`` (:func:`fixed_error_maps` at ``map_iou``),
-    ``rectangle`` and ``pr_curves``.
+    ``fixed_map50`` (:func:`fixed_error_maps` at ``map_iou``), ``exact_iou``
+    (:func:`exact_component_ious`), ``rectangle`` and ``pr_curves``.
     """
     match = eval_cfg.match
     targets = image_targets(results, match)
@@ -846,6 +881,7 @@ def evaluate_results(
             results, eval_cfg.rect_angle_deg, eval_cfg.rect_iou, eval_cfg.rect_top_k, targets
         ),
         "overall_errors": summarize_pairs(pairs),
+        "exact_iou": exact_component_ious(pairs),
         "per_scenario": {},
         "per_size": {
             name: summarize_pairs(pairs, pairs["size_bin"] == i)

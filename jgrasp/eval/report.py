@@ -35,7 +35,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from data_pipeline import drawing
-from jgrasp.eval.metrics import ERROR_KINDS, FIXES, MISS_KINDS, SIZE_NAMES  # noqa: E402
+from jgrasp.eval.metrics import (  # noqa: E402
+    ERROR_KINDS,
+    EXACT_COMPONENTS,
+    FIXES,
+    MISS_KINDS,
+    SIZE_NAMES,
+)
 
 GT_COLOUR = (40, 200, 40)  # RGB
 PRED_COLOUR = (230, 60, 30)
@@ -169,6 +175,17 @@ def _table2_cell(key: str, digits: int = 3, percent: bool = False):
         return _fmt(table2.get(key), digits, percent)
 
     return cell
+
+
+def _exact_row(run: dict) -> list[str]:
+    exact = _eval(run)["exact_iou"]
+    base = exact["matched"]
+
+    def cell(v):
+        missing = v is None or base is None or math.isnan(v) or math.isnan(base)
+        return "–" if missing else f"{_fmt(v, 3)} ({v - base:+.3f})"
+
+    return [run["name"], _fmt(base, 3), *[cell(exact[k]) for k in EXACT_COMPONENTS]]
 
 
 def _fixed_row(run: dict) -> list[str]:
@@ -433,6 +450,26 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
             _markdown_table(
                 ["Checkpoint", "mAP@0.5 / %", *[f"`{k}` fixed / %" for k in FIXES]],
                 [_fixed_row(r) for r in runs],
+            ),
+        ]
+
+    if "exact_iou" in ev[0]:
+        names = {
+            "centre_w": "centre (w)",
+            "centre_h": "centre (h)",
+            "width": "width",
+            "height": "height",
+            "angle": "angle",
+        }
+        parts += [
+            "What each error costs the IoU: the mean IoU of the localisation pairs (Table 3's) "
+            "with one part of each detection made its target rectangle's and nothing else, the "
+            "gain in brackets: the centre along the closing direction (w) or along the jaws (h), "
+            "the width, the jaw height, the angle. The gains do not add up. "
+            "Definitions: `jgrasp/eval/metrics.py` (`exact_component_ious`).",
+            _markdown_table(
+                ["Checkpoint", "IoU", *[f"{names[k]} exact" for k in EXACT_COMPONENTS]],
+                [_exact_row(r) for r in runs],
             ),
         ]
 
