@@ -92,7 +92,12 @@ def test_run_ids_past_the_file_name_limit_are_cut_to_a_folder_that_can_be_made(t
     assert len(full) > sweep.MAX_FOLDER_BYTES
     ids = {
         (last, seed): sweep.run_id(
-            {**switches, "model.a_rather_long_switch_name_11": last, "seed": seed}
+            {
+                **switches,
+                "model.a_rather_long_switch_name_11": last,
+                "train.steps": 5,  # short, after the cut: kept
+                "seed": seed,
+            }
         )
         for last in (True, False)  # the override that is cut off
         for seed in (0, 1)
@@ -101,10 +106,16 @@ def test_run_ids_past_the_file_name_limit_are_cut_to_a_folder_that_can_be_made(t
     for (_, seed), rid in ids.items():
         assert len(rid.encode()) <= sweep.MAX_FOLDER_BYTES
         assert rid.startswith("model.a_rather_long_switch_name_00=True,")
-        assert rid.endswith(f",seed={seed}")
+        assert rid.endswith(f",train.steps=5,+{rid[-19:-7]},seed={seed}")
         assert "model.a_rather_long_switch_name_11" not in rid
         assert re.search(r",\+[0-9a-f]{12},seed=", rid)
         os.makedirs(tmp_path / rid)  # the file system takes it
+    # Lengths are bytes: a non-ASCII value counts twice per character.
+    wide = sweep.run_id({"model.variant": "é" * 200, "seed": 0})
+    assert len(wide.encode()) <= sweep.MAX_FOLDER_BYTES and wide.endswith(",seed=0")
+    os.makedirs(tmp_path / wide)
+    with pytest.raises(ValueError, match="replica fields alone"):
+        sweep.run_id({"seed": "0" * 300})
     # Names that fit are not touched (earlier sweeps' folders keep resuming).
     assert sweep.run_id({"optim.lr": 3e-4, "seed": 2}) == "optim.lr=0.0003,seed=2"
     assert sweep.run_id({}) == "base"

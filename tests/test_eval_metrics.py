@@ -261,6 +261,24 @@ def test_exact_component_ious_by_hand():
         geometry.rotated_iou_pairs(pred, gt[:1])
 
 
+def test_exact_component_ious_fix_the_closing_direction_height_and_angle_by_hand():
+    """The other three parts, one pair each. (50, 50): 2 px off along the closing direction and
+    2 px taller: IoU 28·10 / (300 + 360 − 280) = 280/380, 300/360 with the centre exact, 280/320
+    with the height exact. (80, 20): only turned, so the angle made exact gives IoU 1."""
+    gt = [[50.0, 50.0, 30.0, 10.0, 0.0], [80.0, 20.0, 30.0, 10.0, 0.0]]
+    pred = [[52.0, 50.0, 30.0, 12.0, 0.0], [80.0, 20.0, 30.0, 10.0, np.deg2rad(8)]]
+    pairs = metrics.localization_pairs([result(pred, gt, scores=[0.9, 0.8])], score_threshold=0.5)
+    turned = float(geometry.rotated_iou_matrix(pred[1:], gt[1:])[0, 0])
+    assert 0.5 < turned < 1.0
+    exact = metrics.exact_component_ious(pairs)
+    assert exact["matched"] == pytest.approx((280 / 380 + turned) / 2)
+    assert exact["centre_w"] == pytest.approx((300 / 360 + turned) / 2)
+    assert exact["height"] == pytest.approx((280 / 320 + turned) / 2)
+    assert exact["angle"] == pytest.approx((280 / 380 + 1.0) / 2)
+    for k in ("centre_h", "width"):
+        assert exact[k] == pytest.approx(exact["matched"]), k
+
+
 def test_evaluate_results_groups_by_scenario():
     cfg = eval_config.default()
     a = result([SQUARE], [SQUARE], scenario=0)

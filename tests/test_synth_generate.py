@@ -113,9 +113,10 @@ def test_spaced_positions_are_another_dataset_and_their_spacing_counts_only_for_
     config.scenes.grasp_spacing_m = 0.004
     assert len({even, spaced, fingerprint.fingerprint(config)}) == 3
     synth_config.validate(config.scenes)
-    config.scenes.grasp_spacing_m = 0.0
-    with pytest.raises(ValueError, match="grasp_spacing_m"):
-        synth_config.validate(config.scenes)
+    for too_small in (0.0, 0.0005):
+        config.scenes.grasp_spacing_m = too_small
+        with pytest.raises(ValueError, match="grasp_spacing_m"):
+            synth_config.validate(config.scenes)
 
 
 def _hash_as_of(config, version: str, unhashed: tuple[str, ...]) -> str:

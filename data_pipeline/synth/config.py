@@ -81,7 +81,8 @@ def default() -> ml_collections.ConfigDict:
 
     # --- Grasp labels -------------------------------------------------------------------------
     # Geometric candidates per object (before filtering): ceil(n / boxes) along each grasp box,
-    # rounded up to odd with grasp_positions = "even", plus one across its long side where it fits
+    # rounded up to odd with grasp_positions = "even" (not read by "spaced", whose spacing sets
+    # the count), plus one across its long side where it fits
     c.candidates_per_object = 6
     c.min_quality = 0.3  # geometric candidates scoring below this are not labelled
     # Where along a part the candidates lie (GRASP_POSITIONS, data_pipeline.synth.labels); the
@@ -176,8 +177,9 @@ def validate(c: ml_collections.ConfigDict) -> None:
         fail("sim_trials_per_object", "trials must be >= 0 and candidates_per_object >= 1")
     if str(c.grasp_positions) not in GRASP_POSITIONS:
         fail("grasp_positions", f"must be one of {GRASP_POSITIONS}")
-    if str(c.grasp_positions) == "spaced" and not float(c.get("grasp_spacing_m", 0.0)) > 0:
-        fail("grasp_spacing_m", 'must be > 0 with grasp_positions = "spaced"')
+    # Below a millimetre the candidates (each scored on the rendered masks) would only multiply.
+    if str(c.grasp_positions) == "spaced" and not float(c.get("grasp_spacing_m", 0.0)) >= 0.001:
+        fail("grasp_spacing_m", 'must be >= 0.001 (1 mm) with grasp_positions = "spaced"')
     if str(c.mesh_opening) not in MESH_OPENINGS:
         fail("mesh_opening", f"must be one of {MESH_OPENINGS}")
     if str(c.mesh_closing) not in MESH_CLOSINGS:

@@ -15,7 +15,8 @@ on its own data order:
 * equal wall time: :data:`EQUAL_TIME_STEPS`, the 1750 steps scaled by the two programs' logged
   step times (``metrics.jsonl`` medians, 3 replicas, this machine kind: ``"global"`` 0.87 s per
   crop step and 1.98 s per whole-frame step, ``"spatial"`` 1.38 s and 3.39 s, so 1.64x the
-  quickstart's 1909 s), with the same 80 % on crops and its own cosine schedule.
+  quickstart's 1909 s, from the unrounded medians), with the same 80 % on crops and its own
+  cosine schedule (README § Results discusses how fair that budget is).
 
 The base is ``angle_bins``' binned row, the same overrides but these, so it is not trained twice.
 """

@@ -9,8 +9,9 @@ Run it::
 On today's quickstart the matched detections' largest error is their centre along the jaws,
 which on a grasp across a bar is along the bar (README § Results, "Labels every 4 mm"): made
 exact it alone would lift the mean IoU from 0.71 to 0.78, and it grows with the distance between
-a part's neighbouring labels (7 per grasp box, so 3 px apart at the median and up to 10 px on long
-parts), a quarter of it at the median, as a rectangle placed anywhere between two labels would be.
+a part's neighbouring labels (7 per grasp box of a one-box part, so 3 px apart at the median and
+up to 10 px on long parts), a quarter of it at the median, as a rectangle placed anywhere between
+two labels would be.
 One row: today's quickstart on the same 1200 scenes, whose labels lie every
 :data:`SPACING_M` along each part (a dataset of its own, :data:`DATA`), seeds 0, 1 and 2 as one
 vmapped program, each on its own data order, trained and scored on those labels. The base is

@@ -149,7 +149,7 @@ def run_id(overrides: dict[str, Any]) -> str:
     """A folder name for a run: ``optim.lr=0.0003,seed=2`` (sorted keys).
 
     A name past :data:`MAX_FOLDER_BYTES` (a sweep that spells out many switches) keeps its
-    replica fields (seed, lr, ...), the other overrides that fit whole in key order, and
+    replica fields (seed, lr, ...), each other override that still fits whole, in key order, and
     ``+<12 hex>``, a digest of the whole name, before the replica fields:
     ``loss.a=True,model.b=True,+3f2a...,seed=0``. Ids stay distinct and the folder can be
     made; names that fit are unchanged, so the folders of earlier sweeps keep resuming.
@@ -163,11 +163,9 @@ def run_id(overrides: dict[str, Any]) -> str:
     budget = MAX_FOLDER_BYTES - len(",".join([digest, *replica]).encode())
     kept: list[str] = []
     for k, text in parts:
-        if is_replica_field(k):
-            continue
-        if len(",".join([*kept, text]).encode()) + 1 > budget:
-            break
-        kept.append(text)
+        # A long override that does not fit leaves room for shorter ones after it.
+        if not is_replica_field(k) and len(",".join([*kept, text]).encode()) + 1 <= budget:
+            kept.append(text)
     shortened = ",".join([*kept, digest, *replica])
     if len(shortened.encode()) > MAX_FOLDER_BYTES:
         raise ValueError(
@@ -246,11 +244,12 @@ def plan(
     return out
 
 
-def program_folder(shape_overrides: dict[str, Any], run_ids: Sequence[str]) -> str:
-    """``group-<8 hex>``: a digest of a program's own overrides and of its runs (their whole
-    override names) in replica order (replica r of its checkpoints is run r)."""
+def program_folder(shape_overrides: dict[str, Any], run_names: Sequence[str]) -> str:
+    """``group-<8 hex>``: a digest of a program's own overrides and of its runs' whole override
+    names (``optim.lr=0.0003,seed=2``, never cut) in replica order (replica r of its checkpoints
+    is run r)."""
     key = json.dumps(
-        {"overrides": shape_overrides, "runs": list(run_ids)}, sort_keys=True, default=str
+        {"overrides": shape_overrides, "runs": list(run_names)}, sort_keys=True, default=str
     )
     return f"group-{hashlib.sha256(key.encode()).hexdigest()[:8]}"
 

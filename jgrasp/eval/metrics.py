@@ -518,7 +518,8 @@ def localization_pairs(
     targets: list[ImageTargets] | None = None,
     match: str = "object",
 ) -> dict[str, np.ndarray]:
-    """Assigned (detection, target) pairs of every image as columns ``[K]`` (module docstring).
+    """Assigned (detection, target) pairs of every image as columns ``[K]`` (``[K, 5]`` for the
+    two rectangles) (module docstring).
 
     Keys: ``iou``, ``centre_error_px``, ``centre_error_w_px`` and ``centre_error_h_px`` (the
     centre error's size along the ground-truth rectangle's ``w`` side, the closing direction,
