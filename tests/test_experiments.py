@@ -273,16 +273,21 @@ def test_the_angle_bins_sweep_trains_bins_against_its_base_on_the_same_seeds():
     assert rows == {36: [0, 1, 2], 0: [0, 1, 2]}
 
 
-def test_the_label_spacing_sweep_differs_from_the_angle_bins_base_by_its_labels_alone():
-    """Its README comparison takes the base from ``angle_bins``: the same runs on the same scenes,
-    only the labels' positions (and so the data folder and fingerprint) differ."""
+def _angle_bins_binned_runs() -> dict:
+    """``{seed: config}`` of ``angle_bins``' binned row, the base of the sweeps compared with it."""
     _, base, runs = sweep.load_sweep("angle_bins")
-    binned = {
+    return {
         run["config"].seed: run["config"]
         for group in sweep.plan("angle_bins", base, runs)
         for run in group["runs"]
         if run["config"].model.angle_bins == 36
     }
+
+
+def test_the_label_spacing_sweep_differs_from_the_angle_bins_base_by_its_labels_alone():
+    """Its README comparison takes the base from ``angle_bins``: the same runs on the same scenes,
+    only the labels' positions (and so the data folder and fingerprint) differ."""
+    binned = _angle_bins_binned_runs()
     _, base, runs = sweep.load_sweep("label_spacing")
     (group,) = sweep.plan("label_spacing", base, runs)
     assert group["config"].train.replicas == 3
@@ -303,13 +308,7 @@ def test_the_label_spacing_sweep_differs_from_the_angle_bins_base_by_its_labels_
 def test_the_eq12_spatial_sweep_differs_from_the_angle_bins_base_by_rotation_weights_alone():
     """Its README comparison takes the base from ``angle_bins``: the runs must be that row's but for
     ``model.rotation_weights`` (and, in the equal-wall-time row, ``train.steps``)."""
-    _, base, runs = sweep.load_sweep("angle_bins")
-    binned = {
-        run["config"].seed: run["config"]
-        for group in sweep.plan("angle_bins", base, runs)
-        for run in group["runs"]
-        if run["config"].model.angle_bins == 36
-    }
+    binned = _angle_bins_binned_runs()
     _, base, runs = sweep.load_sweep("eq12_spatial")
     groups = sweep.plan("eq12_spatial", base, runs)
     assert [g["config"].train.replicas for g in groups] == [3, 3]

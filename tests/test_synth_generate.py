@@ -43,6 +43,16 @@ def test_the_dataset_depends_on_scenes_seed_not_on_the_training_seed(tmp_path):
     assert fingerprint.root_seed(config) == 7 and fingerprint.fingerprint(config) != base[0]
 
 
+# The scene fields added after jgrasp-synth-2's datasets were made.
+LATER_FIELDS = (
+    "grasp_positions",
+    "grasp_spacing_m",
+    "mesh_opening",
+    "mesh_closing",
+    "square_closing",
+)
+
+
 def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
     """Before ``scenes.seed`` the root seed was ``config.seed + scenes.seed_offset`` and the
     hashed scene settings held ``seed_offset``; a dataset made then with both 0 must not turn
@@ -58,13 +68,7 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
     old_scenes = {k: v for k, v in config.scenes.to_dict().items() if k != "seed"}
     old_scenes = {k: v for k, v in old_scenes.items() if k not in fingerprint._NON_CONTENT_FIELDS}
     old_scenes["seed_offset"] = 0
-    for field in (
-        "grasp_positions",
-        "grasp_spacing_m",
-        "mesh_opening",
-        "mesh_closing",
-        "square_closing",
-    ):
+    for field in LATER_FIELDS:
         del old_scenes[field]  # none of them existed then
     blob = json.dumps(
         {"version": "jgrasp-synth-2", "seed": 0, "scenes": old_scenes},
@@ -74,13 +78,7 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
     assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
     assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-2"
     # A scenes config of that time, without the fields at all, hashes the same.
-    for field in (
-        "grasp_positions",
-        "grasp_spacing_m",
-        "mesh_opening",
-        "mesh_closing",
-        "square_closing",
-    ):
+    for field in LATER_FIELDS:
         del config.scenes[field]
     assert fingerprint.fingerprint(config) == hashlib.sha256(blob.encode()).hexdigest()[:16]
 
