@@ -607,7 +607,7 @@ def exact_component_ious(pairs: dict[str, np.ndarray]) -> dict[str, float]:
     variants["centre_h"][:, :2] -= (offset * v).sum(axis=1, keepdims=True) * v
     for k, col in (("width", 2), ("height", 3), ("angle", 4)):
         variants[k][:, col] = g[:, col]
-    out = {"matched": float(geometry.rotated_iou_pairs(p, g).mean())}
+    out = {"matched": float(pairs["iou"].mean())}
     out.update({k: float(geometry.rotated_iou_pairs(x, g).mean()) for k, x in variants.items()})
     return out
 
