@@ -600,3 +600,52 @@ def test_slices_and_object_area_size_bins():
         score_threshold=0.5,
     )
     assert plain["per_slice"] == {}
+
+
+def test_visibility_bins_are_named_by_their_edges():
+    assert metrics.visibility_names((0.5, 0.8)) == ("v < 0.5", "0.5 ≤ v < 0.8", "v ≥ 0.8")
+    assert metrics.visibility_names((0.25,)) == ("v < 0.25", "v ≥ 0.25")
+    assert metrics.visibility_names(()) == ("all",)
+
+
+def test_found_by_visibility_by_hand():
+    # breakdown_images at τ = 0.5: image a's objects 0 (found), 1 (a class-0 detection on a
+    # class-1 object: not found), 2 (poorly placed: not found), 3 (its detection is below τ);
+    # image b's object (no detection). Visibilities: object 0 at 0.9, its second rectangle's
+    # 0.9 too; 1 at 0.3, 2 at 0.6, 3 at 0.95; b's object at 0.4; image b in scenario 1.
+    a, b = breakdown_images()
+    a["gt_visibility"] = np.array([0.9, 0.9, 0.3, 0.6, 0.95])
+    b["gt_visibility"], b["scenario"] = np.array([0.4]), 1
+    out = metrics.found_by_visibility([a, b], 0.5, scenarios=("s0", "s1"))
+    assert list(out) == ["v < 0.5", "0.5 ≤ v < 0.8", "v ≥ 0.8"]
+    low, mid, high = out.values()
+    assert (low["objects"], low["found"]) == (2, 0)  # object 1 and b's
+    assert (mid["objects"], mid["found"]) == (1, 0)  # object 2
+    assert (high["objects"], high["found"], high["recall"]) == (2, 1, 0.5)  # objects 0 and 3
+    assert low["per_scenario"]["s0"] == {"objects": 1, "found": 0, "recall": 0.0}
+    assert low["per_scenario"]["s1"] == {"objects": 1, "found": 0, "recall": 0.0}
+    assert (
+        np.isnan(high["per_scenario"]["s1"]["recall"])
+        and high["per_scenario"]["s1"]["objects"] == 0
+    )
+    # At τ = 0.2 object 3's detection counts: the high bin's recall is 1.
+    assert metrics.found_by_visibility([a, b], 0.2)["v ≥ 0.8"]["found"] == 2
+
+
+def test_found_by_visibility_sums_to_table2s_recall():
+    cfg = eval_config.default()
+    a, b = breakdown_images()
+    a["gt_visibility"] = np.array([0.9, 0.9, 0.3, 0.6, 0.95])
+    b["gt_visibility"] = np.array([0.4])
+    out = metrics.evaluate_results(
+        [a, b], num_classes=2, scenarios=("s0",), eval_cfg=cfg, score_threshold=0.5
+    )
+    bins = out["per_visibility"]
+    found = sum(v["found"] for v in bins.values())
+    objects = sum(v["objects"] for v in bins.values())
+    assert objects == out["num_targets"] == 5
+    assert found / objects == pytest.approx(out["table2"]["recall"])
+    # The matched IoU per bin is the localisation pairs' whose target lies in it: object 0's
+    # exact detection (IoU 1) in the high bin, the shifted one on object 2 (60/140) in the middle.
+    assert bins["v ≥ 0.8"]["iou"] == pytest.approx(1.0)
+    assert bins["0.5 ≤ v < 0.8"]["iou"] == pytest.approx(60 / 140)

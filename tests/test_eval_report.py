@@ -257,6 +257,14 @@ def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
         "amodal mask" in text
         and ev["per_size"]["large"]["count"] == ev["overall_errors"]["count"] > 0
     )
+    # The visibility table: each bin's row starts with its objects and found share, and the
+    # bins hold every object (fake_results' visibilities 1.0, 0.5 and 0.2 fill all three).
+    assert "## Objects found per visibility (Eq. 2)" in text
+    bins = ev["per_visibility"]
+    assert all(v["objects"] > 0 for v in bins.values())
+    assert sum(v["objects"] for v in bins.values()) == ev["num_targets"]
+    for name, entry in bins.items():
+        assert f"| {name} | {entry['objects']} | {100 * entry['recall']:.2f} | " in text
     blob = json.load(open(paths["metrics"]))
     assert blob["runs"][0]["splits"]["test"]["confusion"] == m.tolist()
     assert set(blob["runs"][0]["splits"]["test"]["per_slice"]) == {

@@ -16,7 +16,7 @@ from data_pipeline.formats import sources
 from data_pipeline.synth import config as scenes_config
 from data_pipeline.synth import fingerprint, generate
 from experiments import cpu_long, paper, quickstart
-from experiments.sweeps import eq12_spatial, label_spacing
+from experiments.sweeps import eq12_spatial, label_spacing, render_size
 from jgrasp.app import sweep
 from jgrasp.model import info
 from jgrasp.runtime import config_check
@@ -330,3 +330,33 @@ def test_the_eq12_spatial_sweep_differs_from_the_angle_bins_base_by_rotation_wei
             for c in (config, other):  # where each sweep keeps its runs
                 del c["name"], c["workdir"]
             assert config == other
+
+
+def test_the_render_size_sweep_differs_from_the_angle_bins_base_by_its_pixels_alone():
+    """Its README comparison takes the base from ``angle_bins``: seed 0 of that row on the same
+    scenes rendered at 448 px (its own folder and fingerprint), fed at 448 px with crops of the same
+    share of the frame, at the base's steps and at the equal-wall-time count."""
+    binned = _angle_bins_binned_runs()
+    _, base, runs = sweep.load_sweep("render_size")
+    groups = sweep.plan("render_size", base, runs)
+    assert [g["config"].train.steps for g in groups] == [
+        binned[0].train.steps,
+        render_size.EQUAL_TIME_STEPS,
+    ]
+    assert render_size.EQUAL_TIME_STEPS < binned[0].train.steps
+    for group in groups:
+        (run,) = group["runs"]
+        config, other = run["config"], binned[run["config"].seed]
+        assert config.seed == 0
+        assert (config.scenes.image_size, other.scenes.image_size) == (448, 320)
+        assert (config.data.image_size, config.data.train_crop) == (448, 256)
+        assert config.data.train_crop / 448 == pytest.approx(other.data.train_crop / 320, abs=0.05)
+        assert config.data.root != other.data.root
+        assert fingerprint.fingerprint(config) != fingerprint.fingerprint(other)
+        config, other = config.to_dict(), other.to_dict()
+        other["scenes"]["image_size"] = 448
+        other["data"].update(image_size=448, train_crop=256, root=config["data"]["root"])
+        other["train"]["steps"] = group["config"].train.steps
+        for c in (config, other):  # where each sweep keeps its runs
+            del c["name"], c["workdir"]
+        assert config == other

@@ -63,6 +63,9 @@ def default() -> ml_collections.ConfigDict:
     # "background" (jgrasp.eval.metrics.error_breakdown)
     c.near_iou = 0.1
     c.size_bins = (0.0025, 0.0225)  # area-fraction edges small | medium | large (see docstring)
+    # Edges of the visibility bins (v_i of Eq. 2) the report counts found objects in: heavily
+    # occluded | partly | (nearly) whole.
+    c.visibility_bins = (0.5, 0.8)
     # Table 3 slices of synthetic scenes (jgrasp.eval.slices), from each sample's scene_spec:
     c.reflection_metal_fraction = (
         0.5  # strong_reflection: metal share of the objects' visible pixels ≥ this

@@ -93,6 +93,12 @@ Definitions (all counts pooled over images):
   (best IoU < ``near_iou``); each unmatched target is ``missed_near`` (some
   detection has IoU ≥ ``near_iou`` with it: found, but not well enough) or
   ``missed`` (none has).
+* **Objects found per visibility** (:func:`found_by_visibility`): the targets binned by their
+  object's visibility ``v_i`` (Eq. 2: visible / amodal pixels; ``config.eval.visibility_bins``),
+  and of each bin the share a detection with score ≥ τ takes in the mAP matching at ``map_iou``:
+  Table 2's recall, split by how occluded the objects are (its bins sum to it). The matched
+  IoU per bin is the localisation pairs' whose target lies in it. Samples without masks
+  (public formats) have ``v_i = 1``: all their objects fall in the last bin.
 * **What each kind costs** (:func:`fixed_error_maps`, TIDE's oracle ΔAP): mAP at
   ``map_iou`` over all detections (no τ) with one kind of error fixed and nothing
   else, the kinds as above.
@@ -498,6 +504,74 @@ def size_bin(area_fraction, edges=(0.0025, 0.0225)) -> np.ndarray:
     return np.digitize(np.asarray(area_fraction, np.float64), np.asarray(edges, np.float64))
 
 
+def visibility_names(edges=(0.5, 0.8)) -> tuple[str, ...]:
+    """Names of the visibility bins that ``edges`` bound: ``("v < 0.5", "0.5 ≤ v < 0.8",
+    "v ≥ 0.8")`` for the default."""
+    edges = [f"{float(e):g}" for e in edges]
+    if not edges:
+        return ("all",)
+    inner = [f"{lo} ≤ v < {hi}" for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+    return (f"v < {edges[0]}", *inner, f"v ≥ {edges[-1]}")
+
+
+def target_visibility(result: dict, target: np.ndarray, num_targets: int) -> np.ndarray:
+    """``[T]`` visibility ``v_i`` of each target: the largest of its rectangles' (one object's
+    rectangles share it; a target without rectangles gets 0)."""
+    vis = np.asarray(result["gt_visibility"], np.float64).reshape(-1)
+    out = np.zeros(num_targets)
+    np.maximum.at(out, np.asarray(target, np.int64), vis)
+    return out
+
+
+def found_by_visibility(
+    results: list[dict],
+    score_threshold: float,
+    iou_threshold: float = 0.5,
+    edges=(0.5, 0.8),
+    scenarios: tuple[str, ...] = (),
+    targets: list[ImageTargets] | None = None,
+    match: str = "object",
+) -> dict[str, dict]:
+    """Targets per visibility bin and how many a detection with score ≥ τ finds (module docstring).
+
+    Returns ``{bin name: {"objects", "found", "recall", "per_scenario": {scenario: {"objects",
+    "found", "recall"}}}}``, bins named by :func:`visibility_names`; ``recall`` is NaN for an
+    empty bin. Images of an unknown scenario count in the bins, not in ``per_scenario``.
+    """
+    targets = image_targets(results, match) if targets is None else targets
+    bins = visibility_names(edges)
+    objects = np.zeros((len(bins), len(scenarios) + 1), np.int64)  # last column: all scenarios
+    found = np.zeros_like(objects)
+    for r, t in zip(results, targets, strict=True):
+        keep = np.flatnonzero(np.asarray(r["pred_score"]).reshape(-1) >= score_threshold)
+        matched = match_image(
+            t.iou[keep],
+            np.asarray(r["pred_score"]).reshape(-1)[keep],
+            np.asarray(r["pred_class"], np.int64).reshape(-1)[keep],
+            t.cls,
+            iou_threshold,
+        )
+        hit = np.zeros(len(t.cls), bool)
+        hit[matched[matched >= 0]] = True
+        b = np.digitize(target_visibility(r, t.target, len(t.cls)), np.asarray(edges, np.float64))
+        sid = int(r["scenario"])
+        columns = [-1] + ([sid] if 0 <= sid < len(scenarios) else [])
+        for col in columns:
+            np.add.at(objects[:, col], b, 1)
+            np.add.at(found[:, col], b, hit.astype(np.int64))
+
+    def entry(n, k):
+        return {"objects": int(n), "found": int(k), "recall": k / n if n else float("nan")}
+
+    return {
+        name: {
+            **entry(objects[i, -1], found[i, -1]),
+            "per_scenario": {s: entry(objects[i, j], found[i, j]) for j, s in enumerate(scenarios)},
+        }
+        for i, name in enumerate(bins)
+    }
+
+
 def assign_pairs(iou: np.ndarray, min_iou: float) -> tuple[np.ndarray, np.ndarray]:
     """One-to-one assignment maximising total IoU.
 
@@ -840,6 +914,7 @@ def evaluate_results(
     mis-turned),
     ``size_basis`` (``"object"`` or ``"rectangle"``), ``overall_errors``, ``confusion``
     (:func:`confusion_matrix` as nested lists), ``errors`` (:func:`error_breakdown`),
+    ``per_visibility`` (:func:`found_by_visibility` with each bin's pair errors),
     ``fixed_map50`` (:func:`fixed_error_maps` at ``map_iou``), ``exact_iou``
     (:func:`exact_component_ious`), ``rectangle`` and ``pr_curves``.
     """
@@ -914,8 +989,16 @@ def evaluate_results(
             matches[eval_cfg.map_iou],
         ),
         "per_slice": {},
+        "per_visibility": {},
         "pr_curves": pr_curves(results, num_classes, eval_cfg.pr_iou, targets),
     }
+    visibility_edges = tuple(eval_cfg.visibility_bins)
+    found = found_by_visibility(
+        results, score_threshold, eval_cfg.map_iou, visibility_edges, scenarios, targets
+    )
+    pair_bin = np.digitize(pairs["visibility"], np.asarray(visibility_edges, np.float64))
+    for i, (name, counts) in enumerate(found.items()):
+        out["per_visibility"][name] = {**counts, **summarize_pairs(pairs, pair_bin == i)}
     for sid in sorted({int(r["scenario"]) for r in results}):
         name = scenarios[sid] if 0 <= sid < len(scenarios) else "unknown"
         idx = [i for i, r in enumerate(results) if int(r["scenario"]) == sid]

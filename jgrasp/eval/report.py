@@ -35,6 +35,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from data_pipeline import drawing
+from jgrasp.core import names
 from jgrasp.eval.metrics import (  # noqa: E402
     ERROR_KINDS,
     EXACT_COMPONENTS,
@@ -69,13 +70,10 @@ def _figure_label(name: str, limit: int = FIGURE_LABEL_CHARS) -> str:
     """``name`` cut in the middle to ``limit`` characters for a figure's ticks, titles, legends.
 
     A sweep's run names are their override lists (hundreds of characters); whole, they do
-    not fit any figure. The start and the end (where the seed is) are kept; the report's
-    tables carry the whole name.
+    not fit any figure (:func:`jgrasp.core.names.cut_middle`); the report's tables carry the
+    whole name.
     """
-    if len(name) <= limit:
-        return name
-    head = (limit - 1) // 2
-    return name[:head] + "…" + name[len(name) - (limit - 1 - head) :]
+    return names.cut_middle(name, limit)
 
 
 def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
@@ -240,6 +238,29 @@ def _size_cell(size: str, key: str, digits: int = 3):
     return cell
 
 
+def _visibility_cell(key: str, digits: int = 3, percent: bool = False):
+    """Visibility table: ``key`` of one bin of ``per_visibility``."""
+
+    def cell(run: dict, name: str) -> str:
+        value = (_eval(run).get("per_visibility") or {}).get(name, {}).get(key)
+        return str(value) if isinstance(value, int) else _fmt(value, digits, percent)
+
+    return cell
+
+
+def _visibility_scenario_cell(scenario: str):
+    """Visibility table: "found % (objects)" of one scenario in one bin."""
+
+    def cell(run: dict, name: str) -> str:
+        entry = (_eval(run).get("per_visibility") or {}).get(name, {})
+        counts = entry.get("per_scenario", {}).get(scenario)
+        if not counts:
+            return "–"
+        return f"{_fmt(counts['recall'], percent=True)} ({counts['objects']})"
+
+    return cell
+
+
 def _mean_angle_error(run: dict) -> str:
     return _fmt(_eval(run)["overall_errors"]["angle_error_deg"], 2)
 
@@ -379,6 +400,24 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
             [[r["name"]] + [fn(r) for _, fn in t4] for r in runs],
         ),
     ]
+
+    visibility = ev[0].get("per_visibility") or {}
+    if visibility:
+        scenario_names = list(next(iter(visibility.values()))["per_scenario"])
+        visibility_cells = [
+            ("objects", _visibility_cell("objects")),
+            ("found at τ / %", _visibility_cell("recall", percent=True)),
+            ("IoU of matched", _visibility_cell("iou")),
+            ("matched", _visibility_cell("count")),
+        ] + [(f"{s}: found / % (objects)", _visibility_scenario_cell(s)) for s in scenario_names]
+        parts += [
+            "## Objects found per visibility (Eq. 2)",
+            "Objects binned by their visibility v (visible / amodal pixels; bins in "
+            "`config.eval.visibility_bins`); found: taken by a detection with score ≥ τ in the "
+            "mAP@0.5 matching (Table 2's recall, split by occlusion); IoU as in Table 3. Samples "
+            "without masks (public formats) have v = 1.",
+            _grouped_table(runs, list(visibility), visibility_cells, "Visibility"),
+        ]
 
     map_cells = [("mAP@0.5 / %", _map_cell("map50")), ("mAP@0.5:0.95 / %", _map_cell("map50_95"))]
     parts += [

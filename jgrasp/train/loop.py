@@ -39,7 +39,7 @@ from tensorboardX import SummaryWriter
 from data_pipeline import config as data_config
 from data_pipeline import pipeline
 from data_pipeline.formats import sources
-from jgrasp.core import files
+from jgrasp.core import files, names
 from jgrasp.core.errors import ConfigError, UserError
 from jgrasp.model import detector
 from jgrasp.runtime import checkpoint, config_check
@@ -52,6 +52,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after the headless backend is chosen)
 
 log = logging.getLogger(__name__)
+
+# Longest run name the progress bar shows whole: a sweep's run names spell out every override, and
+# tqdm cuts a line wider than the console from the right, so the rate and the ETA would go first.
+BAR_LABEL_CHARS = 48
 
 
 def num_train_steps(config) -> int:
@@ -365,7 +369,7 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
     bar = tqdm.tqdm(
         total=total,
         initial=start,
-        desc=config.name,
+        desc=names.cut_middle(config.name, BAR_LABEL_CHARS),
         unit="step",
         dynamic_ncols=True,
         disable=not (train_cfg.progress_bar and host0),
