@@ -6,6 +6,8 @@ interrupted run resumes from its last checkpoint when started again)::
     make train EXP=cpu_long
     make train EXP=cpu_long ARGS="--config.loss.box_iou=none --config.loss.obj_target=binary \
         --config.workdir=runs/cpu_long_eq13"
+    make train EXP=cpu_long ARGS="--config.scenes.grasp_positions=spaced \
+        --config.data.root=data/cpu_long_spaced --config.workdir=runs/cpu_long_spaced"
 
 The quickstart's recipe (320 px Eq. 1 input, variant ``n``, every paper module on, batch 8,
 AdamW with warm-up and cosine decay, 80 % of the steps on 192 px crops, the rest on whole
@@ -13,10 +15,11 @@ frames, one grasp per object at evaluation) on 2x its scenes (2400: 1680 train i
 the steps (12,000 against 1750: about 57 epochs): what this network reaches on this data when
 the budget stops being the limit. The first command is today's default recipe (with the
 quickstart's ProbIoU box term and objectness target), the second the paper's Eq. 13 loss alone,
-in its own run folder (the same folder would resume the first run); README § Results holds the
-measured figures. The angle comes from 36 bins (``model.angle_bins``, inherited from the
-quickstart; README § Long CPU experiment, seventh row); ``--config.model.angle_bins=0`` trains
-the regressed angle of the rows before it.
+in its own run folder (the same folder would resume the first run), the third the same scenes
+labelled every 4 mm along each part (``scenes.grasp_positions``, its own data and run folders);
+README § Results holds the measured figures. The angle comes from 36 bins
+(``model.angle_bins``, inherited from the quickstart; README § Long CPU experiment, seventh
+row); ``--config.model.angle_bins=0`` trains the regressed angle of the rows before it.
 """
 
 from __future__ import annotations

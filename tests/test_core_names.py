@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from jgrasp.core import names
 
 
@@ -17,3 +19,8 @@ def test_long_names_keep_their_start_and_end_around_an_ellipsis():
     cut = names.cut_middle(name, 48)
     assert len(cut) == 48
     assert cut.startswith("render_size/") and cut.endswith(",seed=0") and cut.count("…") == 1
+
+
+def test_a_limit_without_room_beside_the_ellipsis_is_refused():
+    with pytest.raises(ValueError, match="limit must be >= 2"):
+        names.cut_middle("abc", 1)

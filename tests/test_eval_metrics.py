@@ -606,6 +606,9 @@ def test_visibility_bins_are_named_by_their_edges():
     assert metrics.visibility_names((0.5, 0.8)) == ("v < 0.5", "0.5 ≤ v < 0.8", "v ≥ 0.8")
     assert metrics.visibility_names((0.25,)) == ("v < 0.25", "v ≥ 0.25")
     assert metrics.visibility_names(()) == ("all",)
+    for edges in [(0.8, 0.5), (0.5, 0.5), (0.5, 1.5), (0.1234567, 0.1234568)]:
+        with pytest.raises(ValueError, match="visibility bin edges"):
+            metrics.visibility_names(edges)
 
 
 def test_found_by_visibility_by_hand():
@@ -649,3 +652,29 @@ def test_found_by_visibility_sums_to_table2s_recall():
     # exact detection (IoU 1) in the high bin, the shifted one on object 2 (60/140) in the middle.
     assert bins["v ≥ 0.8"]["iou"] == pytest.approx(1.0)
     assert bins["0.5 ≤ v < 0.8"]["iou"] == pytest.approx(60 / 140)
+
+
+def test_found_by_visibility_edges_thresholds_and_scenario_columns():
+    # One image per case, each a single exact detection (score 0.9) of a single object.
+    def one(vis, scenario):
+        r = result([SQUARE], [SQUARE], scores=[0.9], scenario=scenario)
+        r["gt_visibility"] = np.array([vis])
+        return r
+
+    # v exactly at an edge lies in the bin above it (np.digitize), as the names say.
+    images = [one(0.5, 0), one(0.8, 2), one(0.2, -1)]
+    out = metrics.found_by_visibility(images, 0.9, scenarios=("s0", "s1", "s2"))
+    assert [v["objects"] for v in out.values()] == [1, 1, 1]
+    # A detection scored exactly τ counts (score ≥ τ, as Table 2); just above τ none does.
+    assert [v["found"] for v in out.values()] == [1, 1, 1]
+    above = metrics.found_by_visibility(images, np.nextafter(0.9, 1.0))
+    assert [v["found"] for v in above.values()] == [0, 0, 0]
+    # Columns: the scenarios of the images in id order, an unknown one (public formats) last.
+    assert list(out["v < 0.5"]["per_scenario"]) == ["s0", "s2", "unknown"]
+    assert out["v < 0.5"]["per_scenario"]["unknown"] == {"objects": 1, "found": 1, "recall": 1.0}
+    assert out["0.5 ≤ v < 0.8"]["per_scenario"]["s0"]["objects"] == 1
+    # An image without objects adds nothing.
+    empty = result([SQUARE], np.zeros((0, 5)), scores=[0.9])
+    assert metrics.found_by_visibility([*images, empty], 0.9) == metrics.found_by_visibility(
+        images, 0.9
+    )

@@ -350,7 +350,9 @@ def test_the_render_size_sweep_differs_from_the_angle_bins_base_by_its_pixels_al
         assert config.seed == 0
         assert (config.scenes.image_size, other.scenes.image_size) == (448, 320)
         assert (config.data.image_size, config.data.train_crop) == (448, 256)
-        assert config.data.train_crop / 448 == pytest.approx(other.data.train_crop / 320, abs=0.05)
+        # The multiple of 32 nearest the base's share of the frame (192 / 320 = 0.6).
+        share = other.data.train_crop / 320 * 448
+        assert config.data.train_crop == min(range(32, 449, 32), key=lambda c: abs(c - share))
         assert config.data.root != other.data.root
         assert fingerprint.fingerprint(config) != fingerprint.fingerprint(other)
         config, other = config.to_dict(), other.to_dict()

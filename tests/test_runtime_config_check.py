@@ -50,6 +50,16 @@ from jgrasp.runtime.config_check import check_config
             1.5,
             r"config.data.train_crop_fraction = 1.5: must be in \[0, 1\]",
         ),
+        (
+            "eval.visibility_bins",
+            (0.8, 0.5),
+            r"config.eval.visibility_bins = \(0.8, 0.5\): must be edges increasing strictly",
+        ),
+        (
+            "eval.visibility_bins",
+            (0.5, 1.5),
+            r"config.eval.visibility_bins = \(0.5, 1.5\): must be edges increasing strictly",
+        ),
     ],
 )
 def test_out_of_range_fields_name_the_field_and_the_rule(field, value, message):

@@ -15,8 +15,9 @@ information and measured the same as 320.
 
 Rows, seed 0 each (the IoU's spread over seeds is ±0.001-0.004 on the quickstart, so one seed
 tells an IoU gain of 0.01; mAP@0.5 spreads ±1 point): today's quickstart on the 448 px scenes
-(:data:`DATA`, crops of :data:`CROP` px, the same share of the frame as 192 of 320) at its 1750
-steps, then at :data:`EQUAL_TIME_STEPS`, the 320 px run's wall time at the 448 px step's cost.
+(:data:`DATA`, crops of :data:`CROP` px: the multiple of 32 nearest the share of the frame that
+192 is of 320, 57 % against 60 %) at its 1750 steps, then at :data:`EQUAL_TIME_STEPS`, the
+320 px run's wall time at the 448 px step's cost.
 """
 
 from __future__ import annotations

@@ -96,8 +96,9 @@ Definitions (all counts pooled over images):
 * **Objects found per visibility** (:func:`found_by_visibility`): the targets binned by their
   object's visibility ``v_i`` (Eq. 2: visible / amodal pixels; ``config.eval.visibility_bins``),
   and of each bin the share a detection with score ≥ τ takes in the mAP matching at ``map_iou``:
-  Table 2's recall, split by how occluded the objects are (its bins sum to it). The matched
-  IoU per bin is the localisation pairs' whose target lies in it. Samples without masks
+  Table 2's recall, split by how occluded the objects are (its bins sum to it). Each bin also
+  carries the localisation errors of the Table 3 pairs whose object lies in it (class-agnostic,
+  IoU ≥ ``error_match_iou``: they can outnumber the found objects). Samples without masks
   (public formats) have ``v_i = 1``: all their objects fall in the last bin.
 * **What each kind costs** (:func:`fixed_error_maps`, TIDE's oracle ΔAP): mAP at
   ``map_iou`` over all detections (no τ) with one kind of error fixed and nothing
@@ -506,12 +507,23 @@ def size_bin(area_fraction, edges=(0.0025, 0.0225)) -> np.ndarray:
 
 def visibility_names(edges=(0.5, 0.8)) -> tuple[str, ...]:
     """Names of the visibility bins that ``edges`` bound: ``("v < 0.5", "0.5 ≤ v < 0.8",
-    "v ≥ 0.8")`` for the default."""
-    edges = [f"{float(e):g}" for e in edges]
+    "v ≥ 0.8")`` for the default; bin ``i`` holds ``edges[i - 1] ≤ v < edges[i]`` (``np.digitize``).
+
+    Raises:
+      ValueError: edges not strictly increasing within [0, 1], or two that print the same.
+    """
+    edges = [float(e) for e in edges]
+    text = [f"{e:g}" for e in edges]
+    if any(not 0.0 <= e <= 1.0 for e in edges) or any(
+        a >= b for a, b in zip(edges[:-1], edges[1:], strict=True)
+    ):
+        raise ValueError(f"visibility bin edges must increase strictly within [0, 1], got {edges}")
+    if len(set(text)) != len(text):
+        raise ValueError(f"visibility bin edges {edges} print the same ({text})")
     if not edges:
         return ("all",)
-    inner = [f"{lo} ≤ v < {hi}" for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
-    return (f"v < {edges[0]}", *inner, f"v ≥ {edges[-1]}")
+    inner = [f"{lo} ≤ v < {hi}" for lo, hi in zip(text[:-1], text[1:], strict=True)]
+    return (f"v < {text[0]}", *inner, f"v ≥ {text[-1]}")
 
 
 def target_visibility(result: dict, target: np.ndarray, num_targets: int) -> np.ndarray:
@@ -523,6 +535,11 @@ def target_visibility(result: dict, target: np.ndarray, num_targets: int) -> np.
     return out
 
 
+def scenario_name(scenario: int, scenarios: tuple[str, ...]) -> str:
+    """``scenarios[scenario]``, or ``"unknown"`` for an id outside them (public formats: −1)."""
+    return scenarios[scenario] if 0 <= scenario < len(scenarios) else "unknown"
+
+
 def found_by_visibility(
     results: list[dict],
     score_threshold: float,
@@ -530,43 +547,43 @@ def found_by_visibility(
     edges=(0.5, 0.8),
     scenarios: tuple[str, ...] = (),
     targets: list[ImageTargets] | None = None,
+    matches: list[np.ndarray] | None = None,
     match: str = "object",
 ) -> dict[str, dict]:
     """Targets per visibility bin and how many a detection with score ≥ τ finds (module docstring).
 
-    Returns ``{bin name: {"objects", "found", "recall", "per_scenario": {scenario: {"objects",
-    "found", "recall"}}}}``, bins named by :func:`visibility_names`; ``recall`` is NaN for an
-    empty bin. Images of an unknown scenario count in the bins, not in ``per_scenario``.
+    A target is found when a detection with score ≥ ``score_threshold`` takes it in the mAP
+    matching at ``iou_threshold`` (``matches``, :func:`match_results`; computed when not given):
+    Table 2's true positives, so the bins' ``found`` sum to its ``tp`` and their ``objects`` to the
+    targets. Returns ``{bin name: {"objects", "found", "recall", "per_scenario": {scenario:
+    {"objects", "found", "recall"}}}}``, bins named by :func:`visibility_names`, scenarios those
+    of the images (:func:`scenario_name`), in id order; ``recall`` is NaN for an empty bin.
     """
-    targets = image_targets(results, match) if targets is None else targets
     bins = visibility_names(edges)
-    objects = np.zeros((len(bins), len(scenarios) + 1), np.int64)  # last column: all scenarios
+    targets = image_targets(results, match) if targets is None else targets
+    matches = match_results(results, iou_threshold, targets) if matches is None else matches
+    ids = sorted({int(r["scenario"]) for r in results}, key=lambda k: (k < 0, k))
+    columns = {
+        name: c for c, name in enumerate(dict.fromkeys(scenario_name(k, scenarios) for k in ids))
+    }
+    objects = np.zeros((len(bins), len(columns) + 1), np.int64)  # last column: every image
     found = np.zeros_like(objects)
-    for r, t in zip(results, targets, strict=True):
-        keep = np.flatnonzero(np.asarray(r["pred_score"]).reshape(-1) >= score_threshold)
-        matched = match_image(
-            t.iou[keep],
-            np.asarray(r["pred_score"]).reshape(-1)[keep],
-            np.asarray(r["pred_class"], np.int64).reshape(-1)[keep],
-            t.cls,
-            iou_threshold,
-        )
-        hit = np.zeros(len(t.cls), bool)
-        hit[matched[matched >= 0]] = True
+    for r, t, matched in zip(results, targets, matches, strict=True):
+        kept = np.asarray(r["pred_score"], np.float64).reshape(-1) >= score_threshold
+        hit = np.zeros(len(t.cls), np.int64)
+        hit[matched[kept & (matched >= 0)]] = 1
         b = np.digitize(target_visibility(r, t.target, len(t.cls)), np.asarray(edges, np.float64))
-        sid = int(r["scenario"])
-        columns = [-1] + ([sid] if 0 <= sid < len(scenarios) else [])
-        for col in columns:
+        for col in (-1, columns[scenario_name(int(r["scenario"]), scenarios)]):
             np.add.at(objects[:, col], b, 1)
-            np.add.at(found[:, col], b, hit.astype(np.int64))
+            np.add.at(found[:, col], b, hit)
 
     def entry(n, k):
-        return {"objects": int(n), "found": int(k), "recall": k / n if n else float("nan")}
+        return {"objects": int(n), "found": int(k), "recall": float(k / n) if n else float("nan")}
 
     return {
         name: {
             **entry(objects[i, -1], found[i, -1]),
-            "per_scenario": {s: entry(objects[i, j], found[i, j]) for j, s in enumerate(scenarios)},
+            "per_scenario": {s: entry(objects[i, c], found[i, c]) for s, c in columns.items()},
         }
         for i, name in enumerate(bins)
     }
@@ -994,13 +1011,20 @@ def evaluate_results(
     }
     visibility_edges = tuple(eval_cfg.visibility_bins)
     found = found_by_visibility(
-        results, score_threshold, eval_cfg.map_iou, visibility_edges, scenarios, targets
+        results,
+        score_threshold,
+        eval_cfg.map_iou,
+        visibility_edges,
+        scenarios,
+        targets,
+        matches[eval_cfg.map_iou],
     )
+    # A pair's visibility is its rectangle's, which is its object's (one v per object).
     pair_bin = np.digitize(pairs["visibility"], np.asarray(visibility_edges, np.float64))
     for i, (name, counts) in enumerate(found.items()):
         out["per_visibility"][name] = {**counts, **summarize_pairs(pairs, pair_bin == i)}
     for sid in sorted({int(r["scenario"]) for r in results}):
-        name = scenarios[sid] if 0 <= sid < len(scenarios) else "unknown"
+        name = scenario_name(sid, scenarios)
         idx = [i for i, r in enumerate(results) if int(r["scenario"]) == sid]
         at50, coco = maps(idx)
         out["per_scenario"][name] = {

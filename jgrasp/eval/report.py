@@ -35,7 +35,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from data_pipeline import drawing
-from jgrasp.core import names
+from jgrasp.core.names import cut_middle
 from jgrasp.eval.metrics import (  # noqa: E402
     ERROR_KINDS,
     EXACT_COMPONENTS,
@@ -73,7 +73,7 @@ def _figure_label(name: str, limit: int = FIGURE_LABEL_CHARS) -> str:
     not fit any figure (:func:`jgrasp.core.names.cut_middle`); the report's tables carry the
     whole name.
     """
-    return names.cut_middle(name, limit)
+    return cut_middle(name, limit)
 
 
 def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
@@ -407,15 +407,17 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
         visibility_cells = [
             ("objects", _visibility_cell("objects")),
             ("found at τ / %", _visibility_cell("recall", percent=True)),
-            ("IoU of matched", _visibility_cell("iou")),
-            ("matched", _visibility_cell("count")),
+            ("Table 3 pairs", _visibility_cell("count")),
+            ("IoU of the pairs", _visibility_cell("iou")),
         ] + [(f"{s}: found / % (objects)", _visibility_scenario_cell(s)) for s in scenario_names]
         parts += [
             "## Objects found per visibility (Eq. 2)",
             "Objects binned by their visibility v (visible / amodal pixels; bins in "
             "`config.eval.visibility_bins`); found: taken by a detection with score ≥ τ in the "
-            "mAP@0.5 matching (Table 2's recall, split by occlusion); IoU as in Table 3. Samples "
-            "without masks (public formats) have v = 1.",
+            "mAP matching at `map_iou` (Table 2's recall, split by occlusion). The pairs are "
+            "Table 3's (class-agnostic, IoU ≥ `error_match_iou`) whose object lies in the bin, "
+            "so they can outnumber the found objects. Samples without masks (public formats) "
+            "have v = 1.",
             _grouped_table(runs, list(visibility), visibility_cells, "Visibility"),
         ]
 

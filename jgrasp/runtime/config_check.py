@@ -110,6 +110,16 @@ def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
         "train.best_mode": choice("min", "max"),
         "train.devices": choice("pmap", "shard_map"),
         "train.replica_data": choice("auto", "shared", "per_replica"),
+        "eval.visibility_bins": (
+            (
+                lambda v: (
+                    isinstance(v, (tuple, list))
+                    and all(_num(e) and 0 <= e <= 1 for e in v)
+                    and all(a < b for a, b in zip(v[:-1], v[1:], strict=True))
+                )
+            ),
+            "must be edges increasing strictly within [0, 1], e.g. (0.5, 0.8)",
+        ),
     }
     return [(path, *rule) for path, rule in rules.items()]
 
