@@ -265,6 +265,18 @@ def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
     assert sum(v["objects"] for v in bins.values()) == ev["num_targets"]
     for name, entry in bins.items():
         assert f"| {name} | {entry['objects']} | {100 * entry['recall']:.2f} | " in text
+    # Per scenario: the error counts add up to the split's, and the mAP table carries each
+    # class's AP of each scenario.
+    for kind in kinds:
+        assert sum(e["errors"][kind] for e in ev["per_scenario"].values()) == errors[kind], kind
+    for name, entry in ev["per_scenario"].items():
+        cells = [report._fmt(a, percent=True) for a in entry["ap50"]]
+        row = [
+            report._fmt(entry["map50"], percent=True),
+            report._fmt(entry["map50_95"], percent=True),
+        ]
+        assert f"| {name} | " + " | ".join(row + cells) + " |" in text
+        assert f"| {name} | " + " | ".join(str(entry["errors"][k]) for k in kinds) + " |" in text
     blob = json.load(open(paths["metrics"]))
     assert blob["runs"][0]["splits"]["test"]["confusion"] == m.tolist()
     assert set(blob["runs"][0]["splits"]["test"]["per_slice"]) == {

@@ -924,7 +924,8 @@ def evaluate_results(
     Targets follow ``eval_cfg.match`` (module docstring). JSON-ready except the PR arrays; returns
     keys ``num_images``, ``match``, ``num_gt`` (labelled rectangles), ``num_targets`` (the recall
     denominator), ``table2`` (:func:`detection_scores`), ``map50``/``map50_95``/``ap50`` (all
-    images), ``per_scenario`` (name -> ``{map50, map50_95, num_images, **errors}``), ``per_slice``
+    images), ``per_scenario`` (name -> ``{map50, ap50, map50_95, num_images, errors}`` with
+    ``errors`` its :func:`error_breakdown`, and its pairs' localisation errors), ``per_slice``
     (the same for each slice the results carry; ``{}`` without), ``per_size`` (name -> errors),
     ``per_class`` (a list indexed by class id of ``{ap50, num_targets, **errors}``: the errors
     of the pairs whose target has that class, so a class's low AP reads as missed, misplaced or
@@ -1032,6 +1033,13 @@ def evaluate_results(
             "map50": at50["map"],
             "ap50": at50["ap"],
             "map50_95": coco,
+            "errors": error_breakdown(
+                [results[i] for i in idx],
+                score_threshold,
+                eval_cfg.map_iou,
+                eval_cfg.near_iou,
+                [targets[i] for i in idx],
+            ),
             **summarize_pairs(pairs, pairs["scenario"] == sid),
         }
     pair_image = pairs["image"].astype(np.int64)

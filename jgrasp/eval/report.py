@@ -280,6 +280,26 @@ def _class_cell(class_names: tuple[str, ...], key: str, digits: int = 3, percent
     return cell
 
 
+def _class_ap_cell(k: int):
+    """mAP table: AP@0.5 of class ``k`` in one scenario, or in the whole split ("all")."""
+
+    def cell(run: dict, group: str) -> str:
+        e = _eval(run)
+        ap = (e if group == "all" else e["per_scenario"][group])["ap50"]
+        return _fmt(ap[k] if k < len(ap) else None, percent=True)
+
+    return cell
+
+
+def _scenario_errors_cell(kind: str):
+    """Error breakdown per scenario: the count of ``kind`` in one scenario."""
+
+    def cell(run: dict, group: str) -> str:
+        return str(_eval(run)["per_scenario"][group].get("errors", {}).get(kind, "–"))
+
+    return cell
+
+
 def _map_cell(key: str):
     """mAP table: ``key`` of one scenario, or of the whole split for the group "all"."""
 
@@ -422,8 +442,11 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
         ]
 
     map_cells = [("mAP@0.5 / %", _map_cell("map50")), ("mAP@0.5:0.95 / %", _map_cell("map50_95"))]
+    map_cells += [(f"{c} AP@0.5 / %", _class_ap_cell(k)) for k, c in enumerate(class_names)]
     parts += [
         "## mAP per scenario (Fig. 6)",
+        "Beside each scenario's mAP, its AP@0.5 per class (– where it has no object of the class): "
+        "which parts a scenario loses.",
         _grouped_table(runs, scen + ["all"], map_cells, "Scenario"),
     ]
     class_cells = [
@@ -480,6 +503,13 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
                 [[r["name"], *[str(_eval(r)["errors"][k]) for k in kinds]] for r in runs],
             ),
         ]
+        if all("errors" in e["per_scenario"][g] for e in ev for g in scen):
+            parts += [
+                "Per scenario, at the same τ:",
+                _grouped_table(
+                    runs, scen, [(f"`{k}`", _scenario_errors_cell(k)) for k in kinds], "Scenario"
+                ),
+            ]
     if "fixed_map50" in ev[0]:
         parts += [
             "What each kind costs (TIDE's oracle, over all detections, no τ): mAP@0.5 with that "
