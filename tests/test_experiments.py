@@ -16,7 +16,7 @@ from data_pipeline.formats import sources
 from data_pipeline.synth import config as scenes_config
 from data_pipeline.synth import fingerprint, generate
 from experiments import cpu_long, paper, quickstart
-from experiments.sweeps import eq12_spatial, label_spacing, render_size
+from experiments.sweeps import eq12_spatial, grasp_height, label_spacing, render_size
 from jgrasp.app import sweep
 from jgrasp.model import info
 from jgrasp.runtime import config_check
@@ -359,6 +359,26 @@ def test_the_render_size_sweep_differs_from_the_angle_bins_base_by_its_pixels_al
         other["scenes"]["image_size"] = 448
         other["data"].update(image_size=448, train_crop=256, root=config["data"]["root"])
         other["train"]["steps"] = group["config"].train.steps
+        for c in (config, other):  # where each sweep keeps its runs
+            del c["name"], c["workdir"]
+        assert config == other
+
+
+def test_the_grasp_height_sweep_differs_from_the_angle_bins_base_by_its_labels_alone():
+    """Its README comparison takes the base from ``angle_bins``: the same runs on the same scenes,
+    only the candidates' planned height (and so the data folder and fingerprint) differ."""
+    binned = _angle_bins_binned_runs()
+    _, base, runs = sweep.load_sweep("grasp_height")
+    (group,) = sweep.plan("grasp_height", base, runs)
+    assert group["config"].train.replicas == 3
+    for run in group["runs"]:
+        config, other = run["config"], binned[run["config"].seed]
+        assert (config.scenes.grasp_height, other.scenes.grasp_height) == ("surface", "box_top")
+        assert config.data.root == grasp_height.DATA["data.root"] != other.data.root
+        assert fingerprint.fingerprint(config) != fingerprint.fingerprint(other)
+        config, other = config.to_dict(), other.to_dict()
+        other["scenes"]["grasp_height"] = "surface"
+        other["data"]["root"] = config["data"]["root"]
         for c in (config, other):  # where each sweep keeps its runs
             del c["name"], c["workdir"]
         assert config == other

@@ -47,6 +47,7 @@ def test_the_dataset_depends_on_scenes_seed_not_on_the_training_seed(tmp_path):
 LATER_FIELDS = (
     "grasp_positions",
     "grasp_spacing_m",
+    "grasp_height",
     "mesh_opening",
     "mesh_closing",
     "square_closing",
@@ -117,6 +118,23 @@ def test_spaced_positions_are_another_dataset_and_their_spacing_counts_only_for_
             synth_config.validate(config.scenes)
 
 
+def test_surface_heights_are_another_dataset_and_box_tops_keep_the_fingerprint(tmp_path):
+    """``grasp_height = "box_top"`` is what every dataset before the field was made with: it
+    leaves their fingerprints as they were; ``"surface"`` is a dataset of its own."""
+    config = _config(tmp_path)
+    assert config.scenes.grasp_height == "box_top"  # the default
+    box_top = fingerprint.fingerprint(config)
+    without = copy.deepcopy(config)
+    del without.scenes["grasp_height"]
+    assert fingerprint.fingerprint(without) == box_top
+    config.scenes.grasp_height = "surface"
+    assert fingerprint.fingerprint(config) != box_top
+    synth_config.validate(config.scenes)
+    config.scenes.grasp_height = "floor"
+    with pytest.raises(ValueError, match="grasp_height"):
+        synth_config.validate(config.scenes)
+
+
 def _hash_as_of(config, version: str, unhashed: tuple[str, ...]) -> str:
     """The fingerprint a dataset of ``version`` was given, which hashed no ``unhashed`` field."""
     import hashlib
@@ -129,6 +147,7 @@ def _hash_as_of(config, version: str, unhashed: tuple[str, ...]) -> str:
         and k != "seed"
         and k not in unhashed
         and k != "grasp_spacing_m"  # a later field, hashed with "spaced" positions alone
+        and k != "grasp_height"  # a later field, hashed when "surface" alone
     }
     old["seed_offset"] = 0
     blob = json.dumps({"version": version, "seed": 0, "scenes": old}, sort_keys=True)

@@ -525,3 +525,49 @@ def test_candidates_along_a_bar(positions):
     else:
         assert np.abs(t).max() <= 0.7 + 1e-9
         assert [c["centre"] for c in a] != [c["centre"] for c in b]
+
+
+def test_box_top_at_by_hand():
+    """A level 10 x 2 x 2 cm box at z = 0.1 (top face at 0.11), and the same box turned 30°
+    about y: its top face is the plane sin 30° (x − 0.1) + cos 30° (z − 0.1) = 0.01."""
+    centre, half = np.array([0.1, 0.2, 0.1]), np.array([0.05, 0.01, 0.01])
+    assert labels.box_top_at([0.12, 0.205], centre, np.eye(3), half) == pytest.approx(0.11)
+    assert labels.box_top_at([0.2, 0.2], centre, np.eye(3), half) is None  # beyond its end
+    th = np.deg2rad(30.0)
+    rot = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+    for u in (-0.02, 0.0, 0.02):
+        expected = 0.1 + (0.01 - np.sin(th) * u) / np.cos(th)
+        assert labels.box_top_at([0.1 + u, 0.2], centre, rot, half) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 30.0])
+def test_surface_heights_follow_a_tilted_bar_and_box_tops_do_not(tilt_deg):
+    """The 10 x 2 x 2 cm bar of test_candidates_along_a_bar, centre z = 0.1, turned ``tilt_deg``
+    about y (its +x end down). ``"surface"`` plans each cross-family candidate on its top face
+    above the candidate; ``"box_top"`` all at the box's highest point (0.1 + 0.05 sin θ + 0.01 cos
+    θ); level, the two are the same (0.11)."""
+    from scipy.spatial.transform import Rotation
+
+    part = _box_part((0.05, 0.01, 0.01))
+    th = np.deg2rad(tilt_deg)
+    quat = Rotation.from_euler("y", tilt_deg, degrees=True).as_quat().tolist()  # x, y, z, w
+    pose = ([0.1, 0.2, 0.1], quat)
+
+    def cross(height):
+        c = labels.candidate_poses(
+            part, *pose, np.random.default_rng(0), 3, "even", grasp_height=height
+        )
+        return np.array([g["centre"] for g in c if abs(g["closing"][1]) > 0.99])
+
+    surface, box_top = cross("surface"), cross("box_top")
+    assert len(surface) == 3
+    np.testing.assert_allclose(surface[:, :2], box_top[:, :2])
+    u = surface[:, 0] - 0.1
+    np.testing.assert_allclose(surface[:, 2], 0.1 + (0.01 - np.sin(th) * u) / np.cos(th))
+    np.testing.assert_allclose(box_top[:, 2], 0.1 + 0.05 * np.sin(th) + 0.01 * np.cos(th))
+    if tilt_deg == 0.0:
+        np.testing.assert_allclose(surface, box_top)
+    else:  # the lower end's candidate lies more than the pose check's 15 mm under the box top
+        assert (box_top[:, 2] - surface[:, 2]).max() > labels.MAX_Z_ERROR_M
+    with pytest.raises(ValueError, match="grasp_height"):
+        labels.candidate_poses(part, *pose, np.random.default_rng(0), 3, grasp_height="floor")

@@ -27,6 +27,9 @@ MESH_CLOSINGS = ("footprint", "box")
 # config.scenes.square_closing: which sides the jaws close across on a part whose top-down sides
 # are within labels.SQUARE_RATIO of each other (data_pipeline.synth.labels.candidate_poses)
 SQUARE_CLOSINGS = ("both", "shorter")
+# config.scenes.grasp_height: the height a grasp candidate's centre is planned at
+# (data_pipeline.synth.labels.candidate_poses)
+GRASP_HEIGHTS = ("box_top", "surface")
 
 
 def default() -> ml_collections.ConfigDict:
@@ -109,6 +112,13 @@ def default() -> ml_collections.ConfigDict:
     # either grasp holds; "shorter", the datasets up to jgrasp-synth-5, only across the shorter
     # side
     c.square_closing = "both"
+    # Height of a candidate's planned centre (GRASP_HEIGHTS, data_pipeline.synth.labels):
+    # "box_top", every dataset so far, the highest point of the part's grasp box, the same for all
+    # its candidates; "surface" the box's top surface where each candidate lies. They differ on a
+    # tilted part (a plate leaning on another in a pile), whose lower candidates "box_top" plans
+    # centimetres above the part, so the pose check drops them. Hashed into the dataset's
+    # fingerprint only when "surface".
+    c.grasp_height = "box_top"
     # Simulated gripper trials per object (the best-scoring candidates are tried).
     # 0 = geometric labels only (label mode "geometric": grasp_quality is the geometric score).
     # > 0 = label mode "simulated": only candidates that lifted their part are kept, with
@@ -186,5 +196,7 @@ def validate(c: ml_collections.ConfigDict) -> None:
         fail("mesh_closing", f"must be one of {MESH_CLOSINGS}")
     if str(c.square_closing) not in SQUARE_CLOSINGS:
         fail("square_closing", f"must be one of {SQUARE_CLOSINGS}")
+    if str(c.get("grasp_height", "box_top")) not in GRASP_HEIGHTS:
+        fail("grasp_height", f"must be one of {GRASP_HEIGHTS}")
     if not 0.0 <= float(c.min_quality) <= 1.0:
         fail("min_quality", "must be in [0, 1]")

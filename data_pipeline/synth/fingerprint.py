@@ -78,6 +78,9 @@ def fingerprint(config) -> str:
     # Read only by "spaced" positions: the datasets made before it existed keep their fingerprint.
     if str(scenes.get("grasp_positions")) != "spaced":
         scenes.pop("grasp_spacing_m", None)
+    # Every dataset before it existed planned its candidates at the box top: they keep theirs.
+    if str(scenes.get("grasp_height", "box_top")) == "box_top":
+        scenes.pop("grasp_height", None)
     version = generator_version(config.scenes)
     for field in _VERSIONED_FIELDS.get(version, ()):
         scenes.pop(field, None)

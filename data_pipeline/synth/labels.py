@@ -147,9 +147,14 @@ def candidate_poses(
     mesh_closing: str = "footprint",
     square_closing: str = "both",
     spacing_m: float = 0.0,
+    grasp_height: str = "box_top",
 ) -> list[dict]:
     """About ``n`` 3-D top-down grasps on a part at pose (pos, quat), at :func:`along_positions`
     (``spacing_m``: their distance with ``positions = "spaced"``, metres).
+
+    ``grasp_height`` (one of :data:`config.GRASP_HEIGHTS`): ``"box_top"`` plans every candidate
+    of a grasp box at the box's highest point, ``"surface"`` each at the box's top surface above
+    its own point (:func:`box_top_at`); the two differ on a tilted box.
 
     Each is ``{"centre": [3] top-surface point, "closing": [3] horizontal unit,
     "opening": m, "prior": score in (0, 1]}`` in base coordinates. A mesh part's grasps are built
@@ -166,6 +171,11 @@ def candidate_poses(
         raise ValueError(
             f"config.scenes.mesh_closing must be one of {synth_config.MESH_CLOSINGS}, "
             f"got {mesh_closing!r}"
+        )
+    if grasp_height not in synth_config.GRASP_HEIGHTS:
+        raise ValueError(
+            f"config.scenes.grasp_height must be one of {synth_config.GRASP_HEIGHTS}, "
+            f"got {grasp_height!r}"
         )
     if _is_mesh(part) and mesh_closing == "footprint":
         boxes = [parts_lib.mesh_footprint_box(part, pos, quat)]
@@ -204,7 +214,11 @@ def candidate_poses(
                 c = centre + d_along * t
                 out.append(
                     {
-                        "centre": [c[0], c[1], top],
+                        "centre": [
+                            c[0],
+                            c[1],
+                            _centre_height(c, centre, rot, half, top, grasp_height),
+                        ],
                         "closing": d_shut.tolist(),
                         "opening": 2 * e_shut + 2 * CLEARANCE_M,
                         "prior": seat * (1.0 - 0.4 * abs(t) / max(e_along, 1e-9)),
@@ -213,13 +227,47 @@ def candidate_poses(
         if 2 * e_long + 2 * CLEARANCE_M <= gripper_lib.MAX_OPENING_M and not square:
             out.append(
                 {
-                    "centre": [centre[0], centre[1], top],
+                    "centre": [
+                        centre[0],
+                        centre[1],
+                        _centre_height(centre, centre, rot, half, top, grasp_height),
+                    ],
                     "closing": d_long.tolist(),
                     "opening": 2 * e_long + 2 * CLEARANCE_M,
                     "prior": 0.7 * seat,
                 }
             )
     return out
+
+
+def box_top_at(xy, centre, rot, half) -> float | None:
+    """Height (base z, metres) of the box's top surface above the horizontal point ``xy``.
+
+    The box: ``centre [3]``, ``rot [3, 3]`` (its axes as columns), ``half [3]`` half extents.
+    The highest point of the box on the vertical line through ``xy``; ``None`` where the line
+    misses the box.
+    """
+    centre, rot, half = (np.asarray(a, np.float64) for a in (centre, rot, half))
+    a = rot.T @ (np.array([xy[0], xy[1], 0.0]) - centre)  # the line's z = 0 point, box frame
+    b = rot.T @ np.array([0.0, 0.0, 1.0])  # its direction, box frame
+    lo, hi = -np.inf, np.inf
+    for k in range(3):
+        if abs(b[k]) < 1e-12:
+            if abs(a[k]) > half[k]:
+                return None
+            continue
+        s0, s1 = sorted(((-half[k] - a[k]) / b[k], (half[k] - a[k]) / b[k]))
+        lo, hi = max(lo, s0), min(hi, s1)
+    return float(hi) if hi >= lo else None
+
+
+def _centre_height(point, centre, rot, half, top: float, grasp_height: str) -> float:
+    """Planned height of a candidate above ``point[:2]`` on the box (``centre``, ``rot``,
+    ``half``) whose highest point is at ``top`` (:func:`candidate_poses`' ``grasp_height``)."""
+    if grasp_height == "box_top":
+        return top
+    surface = box_top_at(point[:2], centre, rot, half)
+    return top if surface is None else surface
 
 
 def _rect_mask(grasp: np.ndarray, shape) -> np.ndarray:
@@ -373,11 +421,13 @@ def geometric_grasps(
     mesh_closing: str = "footprint",
     square_closing: str = "both",
     spacing_m: float = 0.0,
+    grasp_height: str = "box_top",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scored pixel grasps of the objects with ``keep[i]`` (``positions``, ``spacing_m``:
     :func:`along_positions`;
     ``mesh_opening``, ``mesh_closing`` and ``square_closing``: the module docstring, one of
-    :data:`config.MESH_OPENINGS`, :data:`config.MESH_CLOSINGS` and :data:`config.SQUARE_CLOSINGS`).
+    :data:`config.MESH_OPENINGS`, :data:`config.MESH_CLOSINGS` and :data:`config.SQUARE_CLOSINGS`;
+    ``grasp_height``: :func:`candidate_poses`).
 
     Returns ``(grasps [N, 5], object index [N], quality [N])``.
 
@@ -408,6 +458,7 @@ def geometric_grasps(
             mesh_closing,
             square_closing,
             spacing_m,
+            grasp_height,
         ):
             g = cam_lib.grasp_pose_to_pixels(
                 cand["centre"], cand["closing"], cand["opening"], gripper_lib.JAW_M, K, T

@@ -336,6 +336,7 @@ class SyntheticCell:
                 str(self.scenes_cfg.mesh_closing),
                 str(self.scenes_cfg.square_closing),
                 float(self.scenes_cfg.get("grasp_spacing_m", 0.0)),
+                str(self.scenes_cfg.get("grasp_height", "box_top")),
             )
             extras["truth"] = {
                 "grasps": grasps,
