@@ -284,25 +284,34 @@ def _angle_bins_binned_runs() -> dict:
     }
 
 
-def test_the_label_spacing_sweep_differs_from_the_angle_bins_base_by_its_labels_alone():
-    """Its README comparison takes the base from ``angle_bins``: the same runs on the same scenes,
-    only the labels' positions (and so the data folder and fingerprint) differ."""
+def _assert_binned_runs_on_other_labels(name: str, scenes: dict) -> None:
+    """``name``'s one group trains ``angle_bins``' binned runs, seed for seed, on the same scenes
+    with the ``scenes`` settings: only those, and so the data folder and fingerprint, differ."""
     binned = _angle_bins_binned_runs()
-    _, base, runs = sweep.load_sweep("label_spacing")
-    (group,) = sweep.plan("label_spacing", base, runs)
+    _, base, runs = sweep.load_sweep(name)
+    (group,) = sweep.plan(name, base, runs)
     assert group["config"].train.replicas == 3
     for run in group["runs"]:
         config, other = run["config"], binned[run["config"].seed]
-        assert (config.scenes.grasp_positions, other.scenes.grasp_positions) == ("spaced", "even")
-        assert config.scenes.grasp_spacing_m == label_spacing.SPACING_M
+        assert all(config.scenes[k] == v != other.scenes[k] for k, v in scenes.items())
         assert config.data.root != other.data.root
         assert fingerprint.fingerprint(config) != fingerprint.fingerprint(other)
         config, other = config.to_dict(), other.to_dict()
-        other["scenes"].update(grasp_positions="spaced", grasp_spacing_m=label_spacing.SPACING_M)
+        other["scenes"].update(scenes)
         other["data"]["root"] = config["data"]["root"]
         for c in (config, other):  # where each sweep keeps its runs
             del c["name"], c["workdir"]
         assert config == other
+
+
+def test_the_label_spacing_sweep_differs_from_the_angle_bins_base_by_its_labels_alone():
+    """Its README comparison takes the base from ``angle_bins``: the same runs on the same scenes,
+    only the labels' positions (and so the data folder and fingerprint) differ."""
+    assert _angle_bins_binned_runs()[0].scenes.grasp_positions == "even"
+    _assert_binned_runs_on_other_labels("label_spacing", {"grasp_positions": "spaced"})
+    _, base, runs = sweep.load_sweep("label_spacing")
+    (group,) = sweep.plan("label_spacing", base, runs)
+    assert {r["config"].scenes.grasp_spacing_m for r in group["runs"]} == {label_spacing.SPACING_M}
 
 
 def test_the_eq12_spatial_sweep_differs_from_the_angle_bins_base_by_rotation_weights_alone():
@@ -367,18 +376,8 @@ def test_the_render_size_sweep_differs_from_the_angle_bins_base_by_its_pixels_al
 def test_the_grasp_height_sweep_differs_from_the_angle_bins_base_by_its_labels_alone():
     """Its README comparison takes the base from ``angle_bins``: the same runs on the same scenes,
     only the candidates' planned height (and so the data folder and fingerprint) differ."""
-    binned = _angle_bins_binned_runs()
+    assert _angle_bins_binned_runs()[0].scenes.grasp_height == "box_top"
+    _assert_binned_runs_on_other_labels("grasp_height", {"grasp_height": "surface"})
     _, base, runs = sweep.load_sweep("grasp_height")
     (group,) = sweep.plan("grasp_height", base, runs)
-    assert group["config"].train.replicas == 3
-    for run in group["runs"]:
-        config, other = run["config"], binned[run["config"].seed]
-        assert (config.scenes.grasp_height, other.scenes.grasp_height) == ("surface", "box_top")
-        assert config.data.root == grasp_height.DATA["data.root"] != other.data.root
-        assert fingerprint.fingerprint(config) != fingerprint.fingerprint(other)
-        config, other = config.to_dict(), other.to_dict()
-        other["scenes"]["grasp_height"] = "surface"
-        other["data"]["root"] = config["data"]["root"]
-        for c in (config, other):  # where each sweep keeps its runs
-            del c["name"], c["workdir"]
-        assert config == other
+    assert {r["config"].data.root for r in group["runs"]} == {grasp_height.DATA["data.root"]}

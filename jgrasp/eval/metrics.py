@@ -757,23 +757,19 @@ def detection_kinds(
     )
 
 
-def error_breakdown(
+def image_error_counts(
     results: list[dict],
     score_threshold: float,
     iou_threshold: float = 0.5,
     near_iou: float = 0.1,
     targets: list[ImageTargets] | None = None,
     match: str = "object",
-) -> dict[str, int]:
-    """Counts of every detection and unmatched target by kind (module docstring).
-
-    Returns ``{kind: count}`` for :data:`ERROR_KINDS` (detections with score ≥ τ, which sum
-    to their number) and :data:`MISS_KINDS` (unmatched targets, which sum to the targets
-    minus ``tp``).
-    """
+) -> np.ndarray:
+    """``[I, len(ERROR_KINDS) + len(MISS_KINDS)]`` int: each image's :func:`error_breakdown`
+    counts, in that order (summed over any subset of images, that subset's breakdown)."""
     targets = image_targets(results, match) if targets is None else targets
-    out = dict.fromkeys(ERROR_KINDS + MISS_KINDS, 0)
-    for r, t in zip(results, targets, strict=True):
+    out = np.zeros((len(results), len(ERROR_KINDS) + len(MISS_KINDS)), np.int64)
+    for i, (r, t) in enumerate(zip(results, targets, strict=True)):
         keep = np.flatnonzero(np.asarray(r["pred_score"]).reshape(-1) >= score_threshold)
         iou = t.iou[keep]
         pred_cls = np.asarray(r["pred_class"], np.int64).reshape(-1)[keep]
@@ -781,13 +777,33 @@ def error_breakdown(
             iou, np.asarray(r["pred_score"]).reshape(-1)[keep], pred_cls, t.cls, iou_threshold
         )
         kind = detection_kinds(iou, pred_cls, t.cls, matched, iou_threshold, near_iou)
-        for k, name in enumerate(ERROR_KINDS):
-            out[name] += int((kind == k).sum())
+        out[i, : len(ERROR_KINDS)] = np.bincount(kind, minlength=len(ERROR_KINDS))
         unmatched = np.setdiff1d(np.arange(len(t.cls)), matched[matched >= 0])
         near = (iou[:, unmatched] >= near_iou).any(axis=0) if len(keep) else np.zeros(0, bool)
-        out["missed_near"] += int(near.sum())
-        out["missed"] += int(len(unmatched) - near.sum())
+        out[i, len(ERROR_KINDS) :] = (int(near.sum()), int(len(unmatched) - near.sum()))
     return out
+
+
+def error_breakdown(
+    results: list[dict],
+    score_threshold: float,
+    iou_threshold: float = 0.5,
+    near_iou: float = 0.1,
+    targets: list[ImageTargets] | None = None,
+    match: str = "object",
+    counts: np.ndarray | None = None,
+) -> dict[str, int]:
+    """Counts of every detection and unmatched target by kind (module docstring).
+
+    Returns ``{kind: count}`` for :data:`ERROR_KINDS` (detections with score ≥ τ, which sum
+    to their number) and :data:`MISS_KINDS` (unmatched targets, which sum to the targets
+    minus ``tp``). ``counts``: :func:`image_error_counts` of ``results``, computed when not given.
+    """
+    if counts is None:
+        counts = image_error_counts(
+            results, score_threshold, iou_threshold, near_iou, targets, match
+        )
+    return {k: int(v) for k, v in zip(ERROR_KINDS + MISS_KINDS, counts.sum(axis=0), strict=True)}
 
 
 FIXES = ("duplicate", "wrong_class", "poor_localisation", "background", "missed")
@@ -962,6 +978,10 @@ def evaluate_results(
     pairs = localization_pairs(
         results, score_threshold, eval_cfg.error_match_iou, tuple(eval_cfg.size_bins), targets
     )
+    # Per image once: the split's breakdown and each scenario's are sums of these rows.
+    error_counts = image_error_counts(
+        results, score_threshold, eval_cfg.map_iou, eval_cfg.near_iou, targets
+    )
     out = {
         "num_images": len(results),
         "match": match,
@@ -995,9 +1015,7 @@ def evaluate_results(
         "confusion": confusion_matrix(
             results, num_classes, score_threshold, eval_cfg.map_iou, targets
         ).tolist(),
-        "errors": error_breakdown(
-            results, score_threshold, eval_cfg.map_iou, eval_cfg.near_iou, targets
-        ),
+        "errors": error_breakdown(results, score_threshold, counts=error_counts),
         "fixed_map50": fixed_error_maps(
             results,
             num_classes,
@@ -1034,11 +1052,7 @@ def evaluate_results(
             "ap50": at50["ap"],
             "map50_95": coco,
             "errors": error_breakdown(
-                [results[i] for i in idx],
-                score_threshold,
-                eval_cfg.map_iou,
-                eval_cfg.near_iou,
-                [targets[i] for i in idx],
+                [results[i] for i in idx], score_threshold, counts=error_counts[idx]
             ),
             **summarize_pairs(pairs, pairs["scenario"] == sid),
         }

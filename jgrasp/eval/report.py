@@ -295,7 +295,7 @@ def _scenario_errors_cell(kind: str):
     """Error breakdown per scenario: the count of ``kind`` in one scenario."""
 
     def cell(run: dict, group: str) -> str:
-        return str(_eval(run)["per_scenario"][group].get("errors", {}).get(kind, "–"))
+        return str(_eval(run)["per_scenario"][group]["errors"][kind])
 
     return cell
 
