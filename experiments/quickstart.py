@@ -20,7 +20,12 @@ alone is ``--config.loss.box_iou=none --config.loss.obj_target=binary``. The hea
 the centre of the object each grasp belongs to lies (``loss.object_centre_weight``), and evaluation
 keeps one grasp per object (``eval.group_radius``; off: ``--config.eval.group_radius=0``), and the
 head classifies the grasp angle into 36 bins, decoded from their mode (``model.angle_bins``; the
-regressed angle alone: ``--config.model.angle_bins=0``). The model is undertrained at this budget.
+regressed angle alone: ``--config.model.angle_bins=0``). Each image's candidates are joined by its
+mirror image's (``eval.flip_tta``; off: ``--config.eval.flip_tta=False``) and each kept grasp is
+the score-weighted mean of the candidates that overlap it (``eval.vote_iou``; off:
+``--config.eval.vote_iou=0``); the exported predictor does the same. The
+scenes are labelled every 4 mm along each part, on its top face (``scenes.grasp_positions``,
+``scenes.grasp_height``). The model is undertrained at this budget.
 """
 
 from __future__ import annotations
@@ -50,6 +55,12 @@ def get_config():
     # 0.25-1.0 opening widths (README § Results, "One grasp per object").
     c.loss.object_centre_weight = 0.25
     c.eval.group_radius = 0.5
+    # Test-time averaging (README § Results "Labels on the surface, every 4 mm", three seeds each):
+    # box voting makes each kept rectangle the score-weighted mean of the candidates overlapping it
+    # by rotated IoU >= 0.5 (0.3 and 0.7 measured too), and the mirror image's candidates join the
+    # image's, at twice the network's time per image.
+    c.eval.vote_iou = 0.5
+    c.eval.flip_tta = True
     # The angle from 36 bins of 2θ, not the regressed (sin 2θ, cos 2θ), which learns a mean of the
     # directions a part can be closed in (README § Results "Angle bins", ``angle_bins``).
     c.model.angle_bins = 36

@@ -234,3 +234,41 @@ def test_postprocess_groups_objects_only_when_asked():
     np.testing.assert_array_equal(grouped["grasps"], g[1:])
     with pytest.raises(ValueError, match="object centres"):
         run.postprocess(g, cls, score, cfg)
+
+
+def test_unmirror_by_hand_and_onto_each_rectangles_mirror_image():
+    """``x → S − x``, ``θ → −θ`` (pixel centres at +0.5); each rectangle's corners are the mirror
+    images of the mirrored rectangle's (a reference: the polygons themselves)."""
+    s = 100
+    hand = {
+        "grasps": np.array([[[10.0, 20.0, 30.0, 8.0, 0.3]]], np.float32),
+        "object_centre": np.array([[[12.0, 25.0]]], np.float32),
+        "score": np.array([[0.9]], np.float32),
+        "cls": np.array([[2]], np.int32),
+    }
+    got = {k: np.asarray(v) for k, v in decode.unmirror(hand, s).items()}
+    np.testing.assert_allclose(got["grasps"], [[[90.0, 20.0, 30.0, 8.0, -0.3]]], rtol=1e-6)
+    np.testing.assert_allclose(got["object_centre"], [[[88.0, 25.0]]])
+    assert got["score"][0, 0] == np.float32(0.9) and got["cls"][0, 0] == 2
+    g = random_grasps(np.random.default_rng(3), 40)
+    g[:, 4] = np.random.default_rng(4).uniform(-np.pi / 2, np.pi / 2, 40)
+    cands = {"grasps": g[None], "object_centre": g[None, :, :2], "score": np.ones((1, 40))}
+    back = np.asarray(decode.unmirror(cands, s)["grasps"])[0]
+    mirrored = geometry.grasps_to_corners(g)
+    mirrored[..., 0] = s - mirrored[..., 0]
+
+    def corner_sets(c):  # each rectangle's four corners, in one order
+        return np.sort(np.round(c, 4).view(np.complex128)[..., 0], axis=1)
+
+    np.testing.assert_allclose(
+        corner_sets(geometry.grasps_to_corners(back)), corner_sets(mirrored), atol=1e-3
+    )
+
+
+def test_merge_is_the_union_sorted_by_score():
+    a = {"score": np.array([[0.9, 0.2]]), "cls": np.array([[1, 2]]), "grasps": np.eye(2)[None]}
+    b = {"score": np.array([[0.5, 0.4]]), "cls": np.array([[3, 4]]), "grasps": -np.eye(2)[None]}
+    got = {k: np.asarray(v) for k, v in decode.merge(a, b).items()}
+    np.testing.assert_allclose(got["score"], [[0.9, 0.5, 0.4, 0.2]], rtol=1e-6)
+    np.testing.assert_array_equal(got["cls"], [[1, 3, 4, 2]])
+    np.testing.assert_array_equal(got["grasps"], [[[1, 0], [-1, 0], [0, -1], [0, 1]]])

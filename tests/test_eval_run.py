@@ -287,3 +287,35 @@ def test_skipped_samples_are_counted_in_the_report(tmp_path, splits):
         "(`config.data.bad_sample='skip'`) and are not scored: #2: /data/img2.png: cannot decode"
     ) in text
     assert report.summary_json([out])["runs"][0]["skipped"]["test"][0]["index"] == 2
+
+
+def test_mirroring_at_test_time_sees_an_image_and_its_mirror_image_alike():
+    """With ``eval.flip_tta`` the candidates of a mirrored image are those of the image, mirrored:
+    the same network sees the same two inputs, in the other order. Without it they are not."""
+    model = StandInDetector()
+    params = model.init(jax.random.key(0), np.zeros((1, SIZE, SIZE, 3), np.float32))["params"]
+    params = jax.tree.map(lambda p: p + 0.3 * jax.random.normal(jax.random.key(1), p.shape), params)
+    image = np.random.default_rng(0).uniform(0, 1, (1, SIZE, SIZE, 3)).astype(np.float32)
+    mirror = np.ascontiguousarray(image[:, :, ::-1])
+    cfg = eval_config.default()
+    cfg.top_k = 20
+
+    def as_set(out):
+        g = np.asarray(out["grasps"])[0]
+        s = np.asarray(out["score"])[0]
+        order = np.lexsort((g[:, 1], g[:, 0], s))
+        return s[order], g[order]
+
+    plain = run.make_predict_fn(model, cfg, SIZE, C)
+    s1, g1 = as_set(decode.unmirror(plain(params, mirror), SIZE))
+    s0, g0 = as_set(plain(params, image))
+    assert not np.allclose(g0, g1, atol=1e-3)  # the stand-in is not mirror-symmetric
+    cfg.flip_tta = True
+    flipped = run.make_predict_fn(model, cfg, SIZE, C)
+    out = flipped(params, image)
+    assert np.asarray(out["score"]).shape == (1, 40)
+    assert np.all(np.diff(np.asarray(out["score"])[0]) <= 0)
+    s0, g0 = as_set(out)
+    s1, g1 = as_set(decode.unmirror(flipped(params, mirror), SIZE))
+    np.testing.assert_allclose(s0, s1, atol=1e-6)
+    np.testing.assert_allclose(g0, g1, atol=1e-3)

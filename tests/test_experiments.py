@@ -381,3 +381,72 @@ def test_the_grasp_height_sweep_differs_from_the_angle_bins_base_by_its_labels_a
     _, base, runs = sweep.load_sweep("grasp_height")
     (group,) = sweep.plan("grasp_height", base, runs)
     assert {r["config"].data.root for r in group["runs"]} == {grasp_height.DATA["data.root"]}
+
+
+# Every sweep whose README table was measured before ``make sweep SWEEP=surface_labels`` made the
+# quickstart's labels "spaced" and "surface"; the live ones (no pins) are left out.
+_SWEEPS_ON_SYNTH6 = (
+    "ablations",
+    "angle_bins",
+    "attention_loss",
+    "attention_weight",
+    "attention_weight_seeds",
+    "spatial_attention_seeds",
+    "eq12_spatial",
+    "eq4_seams",
+    "grasp_positions",
+    "input_size",
+    "loss_weights",
+    "iou_terms",
+    "quickstart_budget",
+    "quickstart_options",
+    "square_parts",
+    "label_spacing",
+    "grasp_height",
+    "render_size",
+)
+
+
+@pytest.mark.parametrize("name", _SWEEPS_ON_SYNTH6)
+def test_sweeps_recorded_before_the_surface_labels_keep_the_labels_and_folders_of_their_tables(
+    name,
+):
+    """Each keeps the positions of its time ("even", or "random" on ``jgrasp-synth-2``) at the
+    box top, but for the one field it is about, a data folder other than the quickstart's, which
+    a clean clone now fills with today's labels, and its evaluation without box voting or
+    test-time mirroring."""
+    shipped = quickstart.get_config()
+    assert (shipped.scenes.grasp_positions, shipped.scenes.grasp_height) == ("spaced", "surface")
+    assert (shipped.eval.vote_iou, shipped.eval.flip_tta) == (0.5, True)
+    about = {"label_spacing": "grasp_positions", "grasp_height": "grasp_height"}.get(name)
+    _, base, runs = sweep.load_sweep(name)
+    for group in sweep.plan(name, base, runs):
+        for run in group["runs"]:
+            config = run["config"]
+            assert config.data.root != shipped.data.root, run["id"]
+            assert (config.eval.vote_iou, config.eval.flip_tta) == (0.0, False), run["id"]
+            if about != "grasp_positions":
+                assert config.scenes.grasp_positions in ("even", "random"), run["id"]
+            if about != "grasp_height":
+                assert config.scenes.grasp_height == "box_top", run["id"]
+
+
+def test_the_surface_labels_sweep_trains_the_shipped_quickstart_on_its_default_data():
+    """No pins: its three seeds are ``make train EXP=quickstart`` but for the seed (and where each
+    sweep keeps its runs), on the default data folder and labels."""
+    _, base, runs = sweep.load_sweep("surface_labels")
+    (group,) = sweep.plan("surface_labels", base, runs)
+    assert group["config"].train.replicas == 3
+    shipped = quickstart.get_config().to_dict()
+    for c in (shipped,):
+        del c["name"], c["workdir"]
+    for run in group["runs"]:
+        config = run["config"].to_dict()
+        del config["name"], config["workdir"]
+        assert config.pop("seed") in (0, 1, 2)
+        assert config == {k: v for k, v in shipped.items() if k != "seed"}
+
+
+def test_cpu_long_trains_on_the_default_labels():
+    scenes = cpu_long.get_config().scenes
+    assert (scenes.grasp_positions, scenes.grasp_height) == ("spaced", "surface")

@@ -281,3 +281,48 @@ def test_cli_export_and_predict_report_a_missing_checkpoint_in_one_line(tmp_path
             out.stderr
         )
         assert "Traceback" not in out.stderr
+
+
+def test_mirroring_at_test_time_gives_what_evaluation_gives_on_both_backends(run, images):
+    """With ``flip_tta`` in the decode settings, the ONNX and the JAX predictor give the
+    detections of evaluation's own path (``eval.run.make_predict_fn`` with ``eval.flip_tta``,
+    ``eval.run.postprocess``), and others than without it."""
+    import dataclasses
+
+    import jax
+
+    from data_pipeline import augment
+    from jgrasp.eval import run as eval_run
+
+    config, path = run
+    loaded = trained.load_trained(config.workdir)
+    obs = inputs.read_observation(os.path.join(images, "b.jpg"))
+
+    def flipping(p):
+        decode = {**p.contract.decode, "flip_tta": True}
+        return Predictor(dataclasses.replace(p.contract, decode=decode), p.backend, p.prior, p.name)
+
+    onnx_flip = flipping(Predictor.from_onnx(path))
+    jax_flip = flipping(Predictor.from_trained(loaded))
+    image, letterbox = onnx_flip.preprocess(obs.rgb, obs.depth)
+    assert (
+        onnx_flip.infer(image[None]).shape[-1]
+        == 2 * Predictor.from_onnx(path).infer(image[None]).shape[-1]
+    )
+    eval_cfg = onnx_flip.contract.eval_config()
+    predict = eval_run.make_predict_fn(
+        loaded.model, eval_cfg, onnx_flip.contract.image_size, onnx_flip.contract.num_classes
+    )
+    out = jax.device_get(predict(loaded.params, image[None]))
+    want = eval_run.postprocess(
+        out["grasps"][0], out["cls"][0], out["score"][0], eval_cfg, out["object_centre"][0]
+    )
+    want_grasps = augment.unletterbox_grasps(want["grasps"], letterbox)
+    plain = Predictor.from_onnx(path).predict(obs.rgb, obs.depth)
+    for predictor in (onnx_flip, jax_flip):
+        got = predictor.predict(obs.rgb, obs.depth)
+        assert len(got) == len(want["score"]) > 0
+        np.testing.assert_array_equal(got.cls, want["cls"])
+        np.testing.assert_allclose(got.grasps, want_grasps, rtol=1e-3, atol=1e-2)
+        np.testing.assert_allclose(got.score, want["score"], rtol=1e-3, atol=1e-4)
+        assert parity.same_detections(got, plain) is not None  # the mirror image counted

@@ -63,6 +63,7 @@ def test_datasets_made_with_the_old_root_seed_keep_their_fingerprint(tmp_path):
 
     config = _config(tmp_path)
     config.scenes.grasp_positions = "random"  # what every dataset of that time used
+    config.scenes.grasp_height = "box_top"
     config.scenes.mesh_opening = "box"
     config.scenes.mesh_closing = "box"
     config.scenes.square_closing = "shorter"
@@ -89,7 +90,8 @@ def test_even_grasp_positions_are_another_dataset(tmp_path):
     config.scenes.mesh_opening = "box"
     config.scenes.mesh_closing = "box"
     config.scenes.square_closing = "shorter"
-    assert config.scenes.grasp_positions == "even"  # the default
+    config.scenes.grasp_positions = "even"  # the labels from jgrasp-synth-3 to 2026-12-24's
+    config.scenes.grasp_height = "box_top"
     even = fingerprint.fingerprint(config)
     assert fingerprint.generator_version(config.scenes) == "jgrasp-synth-3"
     config.scenes.grasp_positions = "random"
@@ -101,6 +103,8 @@ def test_spaced_positions_are_another_dataset_and_their_spacing_counts_only_for_
     fingerprint as before the field existed (today's datasets are not remade); with them, each
     spacing is a dataset of its own."""
     config = _config(tmp_path)
+    assert config.scenes.grasp_positions == "spaced"  # the default
+    config.scenes.grasp_positions = "even"
     even = fingerprint.fingerprint(config)
     without = copy.deepcopy(config)
     del without.scenes["grasp_spacing_m"]
@@ -122,7 +126,8 @@ def test_surface_heights_are_another_dataset_and_box_tops_keep_the_fingerprint(t
     """``grasp_height = "box_top"`` is what every dataset before the field was made with: it
     leaves their fingerprints as they were; ``"surface"`` is a dataset of its own."""
     config = _config(tmp_path)
-    assert config.scenes.grasp_height == "box_top"  # the default
+    assert config.scenes.grasp_height == "surface"  # the default
+    config.scenes.grasp_height = "box_top"
     box_top = fingerprint.fingerprint(config)
     without = copy.deepcopy(config)
     del without.scenes["grasp_height"]
@@ -146,8 +151,9 @@ def _hash_as_of(config, version: str, unhashed: tuple[str, ...]) -> str:
         if k not in fingerprint._NON_CONTENT_FIELDS
         and k != "seed"
         and k not in unhashed
-        and k != "grasp_spacing_m"  # a later field, hashed with "spaced" positions alone
-        and k != "grasp_height"  # a later field, hashed when "surface" alone
+        # Later fields, hashed with "spaced" positions and "surface" heights alone.
+        and not (k == "grasp_spacing_m" and config.scenes.grasp_positions != "spaced")
+        and not (k == "grasp_height" and config.scenes.grasp_height == "box_top")
     }
     old["seed_offset"] = 0
     blob = json.dumps({"version": version, "seed": 0, "scenes": old}, sort_keys=True)
@@ -171,6 +177,8 @@ def test_each_label_change_is_another_dataset_and_older_ones_keep_their_fingerpr
     assert fingerprint.GENERATOR_VERSION == "jgrasp-synth-6"
     assert fingerprint.fingerprint(config) == _hash_as_of(config, "jgrasp-synth-6", ())
     today = fingerprint.fingerprint(config)
+    scenes.grasp_height = "box_top"  # every dataset before today's labels
+    assert fingerprint.fingerprint(config) != today
     scenes.grasp_positions = "random"
     assert fingerprint.fingerprint(config) != today
     scenes.grasp_positions = "even"

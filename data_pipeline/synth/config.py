@@ -88,9 +88,12 @@ def default() -> ml_collections.ConfigDict:
     # the count), plus one across its long side where it fits
     c.candidates_per_object = 6
     c.min_quality = 0.3  # geometric candidates scoring below this are not labelled
-    # Where along a part the candidates lie (GRASP_POSITIONS, data_pipeline.synth.labels); the
-    # datasets jgrasp-synth-1 and -2 were made with "random"
-    c.grasp_positions = "even"
+    # Where along a part the candidates lie (GRASP_POSITIONS, data_pipeline.synth.labels):
+    # "spaced" every grasp_spacing_m, so that the matched IoU measures the detector rather than
+    # the gaps between a long part's labels (README § Results "Labels every 4 mm"); "even", a
+    # fixed count per grasp box, every dataset from jgrasp-synth-3 to the quickstart's of
+    # 2026-12-24; the datasets jgrasp-synth-1 and -2 were made with "random"
+    c.grasp_positions = "spaced"
     # With grasp_positions = "spaced": the distance between neighbouring candidates along the
     # part, metres (a fifth of the 20 mm jaw: ~2 px at 320 px); unused, and not hashed into the
     # dataset's fingerprint, otherwise
@@ -113,12 +116,13 @@ def default() -> ml_collections.ConfigDict:
     # side
     c.square_closing = "both"
     # Height of a candidate's planned centre (GRASP_HEIGHTS, data_pipeline.synth.labels):
-    # "box_top", every dataset so far, the highest point of the part's grasp box, the same for all
-    # its candidates; "surface" the box's top surface where each candidate lies. They differ on a
-    # tilted part (a plate leaning on another in a pile), whose lower candidates "box_top" plans
-    # centimetres above the part, so the pose check drops them. Hashed into the dataset's
-    # fingerprint only when "surface".
-    c.grasp_height = "box_top"
+    # "surface", the box's top surface where each candidate lies; "box_top", every dataset to the
+    # quickstart's of 2026-12-24, the highest point of the part's grasp box, the same for all its
+    # candidates. They differ on a tilted part (a plate leaning on another in a pile), whose lower
+    # candidates "box_top" plans centimetres above the part, so the pose check drops them (README
+    # § Results "Grasps planned on the surface"). Hashed into the dataset's fingerprint only when
+    # "surface".
+    c.grasp_height = "surface"
     # Simulated gripper trials per object (the best-scoring candidates are tried).
     # 0 = geometric labels only (label mode "geometric": grasp_quality is the geometric score).
     # > 0 = label mode "simulated": only candidates that lifted their part are kept, with

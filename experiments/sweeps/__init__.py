@@ -22,10 +22,21 @@ QUICKSTART_1000_STEPS = {
     **BEFORE_ANGLE_BINS,
 }
 
+# The quickstart's labels before README § Results "Labels on the surface, every 4 mm" made them
+# ``scenes.grasp_positions = "spaced"`` and ``scenes.grasp_height = "surface"``: a fixed count of
+# candidates per grasp box, planned at the box's highest point. Every sweep recorded before keeps
+# them, in the data folders of its time (the 1200 scenes in ``SYNTH6_1200``'s), so each still
+# trains and scores on the dataset of its README table.
+# The same sweeps score without box voting and test-time mirroring, which the quickstart's
+# evaluation took on in the same change (``eval.vote_iou``, ``eval.flip_tta``).
+SYNTH6_LABELS = {"scenes.grasp_positions": "even", "scenes.grasp_height": "box_top"}
+BEFORE_TEST_TIME_AVERAGING = {"eval.vote_iou": 0.0, "eval.flip_tta": False}
+SYNTH6_1200 = {**SYNTH6_LABELS, **BEFORE_TEST_TIME_AVERAGING, "data.root": "data/quickstart_synth6"}
+
 # The quickstart's dataset size before README § Results "Scenes at the quickstart's budget"
 # made it 1200 scenes: every sweep recorded before trains and scores on 300, in a folder of its own
-# (a data folder holds one scene count: experiment.ensure_dataset).
-QUICKSTART_300_SCENES = {"scenes.num_scenes": 300}
+# (a data folder holds one scene count: experiment.ensure_dataset), labelled and scored as then.
+QUICKSTART_300_SCENES = {"scenes.num_scenes": 300, **SYNTH6_LABELS, **BEFORE_TEST_TIME_AVERAGING}
 
 # The labels the recorded sweeps were measured on, before ``config.scenes.mesh_opening = "hull"``
 # (``jgrasp-synth-4``), ``config.scenes.mesh_closing = "footprint"`` (``jgrasp-synth-5``, README

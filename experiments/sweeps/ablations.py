@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import itertools
 
-from experiments.sweeps import BEFORE_ANGLE_BINS
+from experiments.sweeps import BEFORE_ANGLE_BINS, SYNTH6_1200
 from jgrasp.model import config as model_config
 
 BASE = "quickstart"
@@ -30,13 +30,16 @@ SEEDS = (0, 1, 2)
 MODULES = model_config.PAPER_MODULES
 
 
-def switches(off: tuple[str, ...]) -> dict:
-    """Overrides turning the modules in ``off`` off (and the rest on)."""
+def switches(off: tuple[str, ...], *, quickstart_data: bool = True) -> dict:
+    """Overrides turning the modules in ``off`` off (and the rest on), with the head of the
+    table's time (README § Results "Paper modules": before the angle bins) and, where
+    ``quickstart_data``, the quickstart's labels and data folder of then (``SYNTH6_1200``)."""
     out = {f"model.{m}": m not in off for m in MODULES}
     # L_att needs the spatial-attention map: off with the module.
     out["loss.attention_loss"] = "spatial_attention" not in off
-    # The head of the table's time (README § Results "Paper modules"), before the angle bins.
     out.update(BEFORE_ANGLE_BINS)
+    if quickstart_data:
+        out.update(SYNTH6_1200)
     return out
 
 
@@ -45,5 +48,8 @@ def rows() -> list[tuple[str, tuple[str, ...]]]:
 
 
 def get_sweep(base: str = BASE, seeds=SEEDS):
-    runs = [{**switches(off), "seed": seed} for (_, off), seed in itertools.product(rows(), seeds)]
+    runs = [
+        {**switches(off, quickstart_data=base == BASE), "seed": seed}
+        for (_, off), seed in itertools.product(rows(), seeds)
+    ]
     return base, runs

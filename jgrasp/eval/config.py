@@ -45,6 +45,9 @@ def default() -> ml_collections.ConfigDict:
     # Off: +0.6 points of test mAP@0.5 on average over five checkpoints but -0.9 on one
     # (README § Results).
     c.vote_iou = 0.0
+    # Test-time mirroring (jgrasp.eval.run.make_predict_fn): the candidates of each image and of
+    # its left-right mirror image, mapped back, go to NMS together; twice the network's time.
+    c.flip_tta = False
     # One grasp per object (jgrasp.eval.nms.group_objects): after NMS a detection is dropped when
     # the object centre it predicts lies within group_radius × the opening width of a higher-scored
     # kept detection's predicted object centre, same class; 0 = off. Needs a model trained with

@@ -96,3 +96,32 @@ def decode(
         "score": score,
         "object_centre": object_centre,
     }
+
+
+def unmirror(candidates: dict[str, jax.Array], image_size: int) -> dict[str, jax.Array]:
+    """:func:`decode`'s candidates of a left-right mirrored input, in the input's own pixels.
+
+    Pixel centres lie at ``+0.5`` (:mod:`jgrasp.core.geometry`), so mirroring ``images[:, :, ::-1]``
+    maps ``x`` to ``S − x``; a grasp's angle, measured from ``+x`` towards ``+y``, becomes ``−θ``
+    (still in [-π/2, π/2]).
+    """
+    g = candidates["grasps"]
+    grasps = jnp.stack([image_size - g[..., 0], g[..., 1], g[..., 2], g[..., 3], -g[..., 4]], -1)
+    oc = candidates["object_centre"]
+    return {
+        **candidates,
+        "grasps": grasps,
+        "object_centre": jnp.stack([image_size - oc[..., 0], oc[..., 1]], -1),
+    }
+
+
+def merge(a: dict[str, jax.Array], b: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    """Two candidate sets of the same images as one ``[B, K_a + K_b]`` set, sorted by score."""
+    order = jnp.argsort(-jnp.concatenate([a["score"], b["score"]], axis=1), axis=1)
+
+    def joined(key):
+        both = jnp.concatenate([a[key], b[key]], axis=1)
+        index = order.reshape(order.shape + (1,) * (both.ndim - 2))
+        return jnp.take_along_axis(both, index, axis=1)
+
+    return {key: joined(key) for key in a}

@@ -84,9 +84,14 @@ def eval_data_config(
 
 
 def make_predict_fn(model, eval_cfg, image_size: int, num_classes: int):
-    """``(params, images [B, S, S, C]) -> decoded top-k candidates`` (input pixels), jitted."""
+    """``(params, images [B, S, S, C]) -> decoded top-k candidates`` (input pixels), jitted.
 
-    def predict(params, images):
+    With ``eval_cfg.flip_tta`` the network also sees each image mirrored left-right, and its
+    top-k candidates there, mapped back (:func:`jgrasp.eval.decode.unmirror`), join the first
+    top-k: ``2 · top_k`` candidates per image for NMS, grouping and box voting.
+    """
+
+    def candidates(params, images):
         raw = detector.inference_raw(model, params, images)
         return decode_lib.decode(
             raw,
@@ -95,6 +100,13 @@ def make_predict_fn(model, eval_cfg, image_size: int, num_classes: int):
             top_k=int(eval_cfg.top_k),
             per_class=bool(eval_cfg.per_class_scores),
         )
+
+    def predict(params, images):
+        out = candidates(params, images)
+        if eval_cfg.get("flip_tta", False):
+            mirrored = candidates(params, images[:, :, ::-1])
+            out = decode_lib.merge(out, decode_lib.unmirror(mirrored, image_size))
+        return out
 
     return jax.jit(predict)
 
@@ -396,6 +408,7 @@ def _cached_predict_fn(cache: dict, model, run_config: ml_collections.ConfigDict
         num_classes,
         int(run_config.eval.top_k),
         bool(run_config.eval.per_class_scores),
+        bool(run_config.eval.get("flip_tta", False)),
     )
     if key not in cache:
         cache[key] = make_predict_fn(model, run_config.eval, size, num_classes)

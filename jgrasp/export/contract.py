@@ -61,8 +61,9 @@ class Contract:
       class_names: one name per class ``C``.
       strides: head levels' strides in px.
       decode: ``top_k``, ``per_class_scores``, ``score_threshold``, ``nms_iou``,
-        ``nms_class_agnostic``, ``max_detections``, ``vote_iou``, ``group_radius``
-        (``config.eval``'s fields; the last two are 0 for models exported before they existed).
+        ``nms_class_agnostic``, ``max_detections``, ``vote_iou``, ``group_radius``, ``flip_tta``
+        (``config.eval``'s fields; the last three are 0 / False for models exported before they
+        existed).
       source: provenance: ``experiment``, ``checkpoint``, ``checkpoint_step``, ``jgrasp_version``,
         ``git_commit``, ``train_git_commit`` (strings; empty when unknown).
       prior_file, prior_sha256: the grasp-prior side file (a name beside the model) and its
@@ -121,7 +122,7 @@ _DECODE_FIELDS = (
     "max_detections",
 )
 # Decode fields added later, with the value that reproduces a model exported without them.
-_OPTIONAL_DECODE_FIELDS = {"vote_iou": 0.0, "group_radius": 0.0}
+_OPTIONAL_DECODE_FIELDS = {"vote_iou": 0.0, "group_radius": 0.0, "flip_tta": False}
 
 
 def class_names_for(num_classes: int) -> tuple[str, ...]:

@@ -218,21 +218,43 @@ class Predictor:
         return pipeline.preprocess(rgb, depth, self._data_cfg, self.prior)
 
     def infer(self, images: np.ndarray) -> np.ndarray:
-        """``images [B, S, S, C] float32 -> raw head [B, P, C + 9] float32`` on the backend."""
-        return self.backend(images)
+        """``images [B, S, S, C] float32 -> raw head [B, P, C + 9] float32`` on the backend.
+
+        With the contract's ``flip_tta`` the images and their left-right mirror images go through
+        the backend as one batch, and each image's two raw heads come side by side: ``[B, P,
+        2 (C + 9)]``, the mirror image's second (:meth:`postprocess` reads them so).
+        """
+        if not self._eval_cfg.flip_tta:
+            return self.backend(images)
+        both = self.backend(np.concatenate([images, images[:, :, ::-1]]))
+        return np.concatenate([both[: len(images)], both[len(images) :]], axis=-1)
 
     def postprocess(self, raw: np.ndarray, letterboxes: np.ndarray) -> list[Detections]:
-        """``raw [B, P, C + 9]``, ``letterboxes [B, 3]`` -> one :class:`Detections` per image."""
+        """``raw`` (:meth:`infer`'s), ``letterboxes [B, 3]`` -> one :class:`Detections` per image.
+
+        With ``flip_tta`` the mirror image's candidates, mapped back
+        (:func:`jgrasp.eval.decode.unmirror`), join the image's before NMS, as in evaluation
+        (:func:`jgrasp.eval.run.make_predict_fn`).
+        """
         c, e = self.contract, self._eval_cfg
-        out = jax.device_get(
-            decode_lib.decode(
-                raw,
+
+        def candidates(head):
+            return decode_lib.decode(
+                head,
                 image_size=c.image_size,
                 num_classes=c.num_classes,
                 top_k=int(e.top_k),
                 per_class=bool(e.per_class_scores),
             )
-        )
+
+        if e.flip_tta:
+            plain, mirrored = np.split(np.asarray(raw), 2, axis=-1)
+            out = decode_lib.merge(
+                candidates(plain), decode_lib.unmirror(candidates(mirrored), c.image_size)
+            )
+        else:
+            out = candidates(raw)
+        out = jax.device_get(out)
         dets = []
         for b in range(len(raw)):
             d = eval_run.postprocess(
