@@ -7,8 +7,8 @@ interrupted run resumes from its last checkpoint when started again)::
     make train EXP=cpu_long ARGS="--config.loss.box_iou=none --config.loss.obj_target=binary \
         --config.workdir=runs/cpu_long_eq13"
     make train EXP=cpu_long ARGS="--config.scenes.grasp_positions=even \
-        --config.scenes.grasp_height=box_top --config.data.root=data/cpu_long_synth6 \
-        --config.workdir=runs/cpu_long_synth6"
+        --config.scenes.grasp_height=box_top --config.eval.vote_iou=0 --config.eval.flip_tta=False \
+        --config.data.root=data/cpu_long_synth6 --config.workdir=runs/cpu_long_synth6"
 
 The quickstart's recipe (320 px Eq. 1 input, variant ``n``, every paper module on, batch 8,
 AdamW with warm-up and cosine decay, 80 % of the steps on 192 px crops, the rest on whole
@@ -17,9 +17,10 @@ the steps (12,000 against 1750: about 57 epochs): what this network reaches on t
 the budget stops being the limit. The first command is today's default recipe (with the
 quickstart's ProbIoU box term and objectness target), the second the paper's Eq. 13 loss alone,
 in its own run folder (the same folder would resume the first run), the third the same scenes
-with the labels of before 2026-12-24's ``make sweep SWEEP=surface_labels`` (a fixed count of
-candidates per grasp box, planned at its highest point; its own data and run folders), which the
-README's recorded rows of this experiment were trained and scored on; README § Results holds the
+with the labels and the decoding of before 2026-12-24's ``make sweep SWEEP=surface_labels`` (a
+fixed count of candidates per grasp box, planned at its highest point; no box voting or mirror
+image; its own data and run folders), which the README's recorded rows of this experiment were
+trained and scored on; README § Results holds the
 measured figures. The angle comes from 36 bins
 (``model.angle_bins``, inherited from the quickstart; README § Long CPU experiment, seventh
 row); ``--config.model.angle_bins=0`` trains the regressed angle of the rows before it.

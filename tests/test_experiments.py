@@ -384,7 +384,8 @@ def test_the_grasp_height_sweep_differs_from_the_angle_bins_base_by_its_labels_a
 
 
 # Every sweep whose README table was measured before ``make sweep SWEEP=surface_labels`` made the
-# quickstart's labels "spaced" and "surface"; the live ones (no pins) are left out.
+# quickstart's labels "spaced" and "surface" (and ``object_centres``, planned then); the live ones
+# (no pins) are left out.
 _SWEEPS_ON_SYNTH6 = (
     "ablations",
     "angle_bins",
@@ -401,6 +402,7 @@ _SWEEPS_ON_SYNTH6 = (
     "quickstart_budget",
     "quickstart_options",
     "square_parts",
+    "object_centres",
     "label_spacing",
     "grasp_height",
     "render_size",

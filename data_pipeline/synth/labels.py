@@ -87,14 +87,15 @@ MAX_Z_ERROR_M = 0.015
 # (``config.scenes.grasp_positions``, one of :data:`config.GRASP_POSITIONS`), as fractions
 # ``t`` of the reach:
 #
-# * ``"even"`` (default): ``t`` evenly spaced over [−0.7, 0.7], an odd count so the middle is one
-#   of them; a fixed function of the part's extent, which the camera sees, so a detector can learn
-#   where the labelled rectangles are (occluded positions are dropped by the scoring).
+# * ``"even"`` (the default until 2026-12-24): ``t`` evenly spaced over [−0.7, 0.7], an odd count
+#   so the middle is one of them; a fixed function of the part's extent, which the camera sees, so
+#   a detector can learn where the labelled rectangles are (occluded positions are dropped by the
+#   scoring).
 # * ``"random"`` (datasets ``jgrasp-synth-1``/``-2``): ``t`` uniform in [−0.7, 0.7], drawn from the
 #   label stream. A rectangle on the part between two draws then matches no label: the jaw
 #   side is ~11 px at 320 px, so a 4 px shift along the part already takes the IoU under 0.5,
 #   whatever the network sees (README § Results, "Where the labels lie").
-# * ``"spaced"``: ``t`` at every multiple of ``config.scenes.grasp_spacing_m`` within
+# * ``"spaced"`` (the default): ``t`` at every multiple of ``config.scenes.grasp_spacing_m`` within
 #   [−0.7, 0.7] of the reach, the middle included: a fixed distance between neighbouring labels
 #   whatever the part's length, so that a rectangle between two of them is never more than half
 #   that distance from one. With ``"even"`` the count is fixed and the spacing grows with the

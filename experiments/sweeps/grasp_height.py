@@ -14,7 +14,8 @@ keep one label at the median, the other scenarios' seven (README § Long CPU exp
 mixed_stacking lags"). One row: today's quickstart on the same 1200 scenes labelled with
 candidates on the surface (a dataset of its own, :data:`DATA`), seeds 0, 1 and 2 as one vmapped
 program, each on its own data order, trained and scored on those labels. The base is
-``angle_bins``' binned row, trained and scored on today's labels, so it is not trained twice here.
+``angle_bins``' binned row, trained and scored on the labels of then
+(``experiments.sweeps.SYNTH6_1200``), so it is not trained twice here.
 """
 
 from __future__ import annotations

@@ -15,11 +15,15 @@ as two vmapped groups of three replicas, each seed on its own data order.
 
 from __future__ import annotations
 
-from experiments.sweeps import BEFORE_ANGLE_BINS, BEFORE_OBJECT_CENTRES
+from experiments.sweeps import BEFORE_ANGLE_BINS, BEFORE_OBJECT_CENTRES, SYNTH6_1200
 
 SEEDS = (0, 1, 2)
 ROWS = (BEFORE_OBJECT_CENTRES, {})
 
 
 def get_sweep():
-    return "quickstart", [{**BEFORE_ANGLE_BINS, **row, "seed": s} for row in ROWS for s in SEEDS]
+    # The quickstart of its README section's time: the regressed angle, the labels and decoding
+    # before today's (experiments.sweeps.SYNTH6_1200).
+    return "quickstart", [
+        {**BEFORE_ANGLE_BINS, **SYNTH6_1200, **row, "seed": s} for row in ROWS for s in SEEDS
+    ]

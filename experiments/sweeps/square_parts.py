@@ -4,12 +4,12 @@ Run it::
 
     make sweep SWEEP=square_parts
 
-Rows: today's labels (``jgrasp-synth-6``: a near-square part's jaws close across either side) with
-the single target the claim priority keeps, today's labels with ``loss.alternative_targets`` (each
-positive regressed towards whichever of its cell's two directions the prediction is closer to), and
-the labels before (``jgrasp-synth-5``: across the shorter side only, in
+Rows: the labels of then (``jgrasp-synth-6``: a near-square part's jaws close across either side)
+with the single target the claim priority keeps, those labels with ``loss.alternative_targets``
+(each positive regressed towards whichever of its cell's two directions the prediction is closer
+to), and the labels before (``jgrasp-synth-5``: across the shorter side only, in
 ``data/quickstart_synth5``), all on the 300 scenes of their time (``data/quickstart_300`` holds
-today's labels of them). README § Results "Near-square parts" measured the first two rows as single
+those labels of them). README § Results "Near-square parts" measured the first two rows as single
 runs, three seeds each, and scored one checkpoint per label set on both; this sweep is the same
 comparison as vmapped replicas, with the older labels beside them. The last row scores on its own
 labels, so it differs from the first by benchmark and detector together. The rows differ in data or

@@ -125,9 +125,14 @@ def bench_one(
     threads: int,
     workdir: str,
     spin: bool = False,
+    flip_tta: bool = False,
 ) -> dict:
-    """Both backends on one (variant, size): ``{"jax": stats, "onnxruntime": stats, ...}``."""
+    """Both backends on one (variant, size): ``{"jax": stats, "onnxruntime": stats, ...}``.
+
+    ``flip_tta``: the predictors also run each frame's mirror image (``eval.flip_tta``).
+    """
     config = bench_config(variant, size)
+    config.eval.flip_tta = flip_tta
     run = random_run(config)
     out = os.path.join(workdir, f"{variant}{size}")
     os.makedirs(out, exist_ok=True)
@@ -231,6 +236,11 @@ def main() -> None:
     parser.add_argument(
         "--ort-spin", action="store_true", help="ONNX Runtime pool threads busy-wait"
     )
+    parser.add_argument(
+        "--flip-tta",
+        action="store_true",
+        help="each frame's mirror image through the network too (eval.flip_tta)",
+    )
     parser.add_argument("--out", default="runs/bench/infer.json")
     args = parser.parse_args()
 
@@ -253,6 +263,7 @@ def main() -> None:
         frames=args.frames,
         warmup=args.warmup,
         batch=1,
+        flip_tta=args.flip_tta,
         versions={"jax": jax.__version__, "onnxruntime": onnxruntime.__version__},
         date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     )
@@ -271,6 +282,7 @@ def main() -> None:
                     threads=args.threads,
                     workdir=workdir,
                     spin=args.ort_spin,
+                    flip_tta=args.flip_tta,
                 )
                 rows.append(row)
                 jax_ms = row["jax"]["total"]["median_ms"]
@@ -286,6 +298,7 @@ def main() -> None:
         f"({cpu['cores']} cores; {' '.join(cpu['flags'])}); "
         f"ONNX Runtime {onnxruntime.__version__} with {args.threads} intra-op threads "
         f"(spinning {spinning}), JAX {jax.__version__}; "
+        f"test-time mirroring {'on' if args.flip_tta else 'off'}; "
         f"median (p95) over {args.frames} frames after {args.warmup}; {res['date']}."
     )
     table = markdown(rows, header)
