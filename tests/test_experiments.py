@@ -235,25 +235,26 @@ def test_each_data_folder_holds_one_dataset_across_experiments_and_sweeps():
     assert {root: v for root, v in datasets.items() if len(v) > 1} == {}
 
 
-@pytest.mark.parametrize(
-    "name",
-    [
-        "ablations",
-        "attention_loss",
-        "attention_weight",
-        "attention_weight_seeds",
-        "spatial_attention_seeds",
-        "eq4_seams",
-        "grasp_positions",
-        "input_size",
-        "loss_weights",
-        "iou_terms",
-        "quickstart_budget",
-        "quickstart_options",
-        "object_centres",
-        "square_parts",
-    ],
+# Every sweep whose README table was measured before ``make sweep SWEEP=angle_bins``.
+_SWEEPS_BEFORE_ANGLE_BINS = (
+    "ablations",
+    "attention_loss",
+    "attention_weight",
+    "attention_weight_seeds",
+    "spatial_attention_seeds",
+    "eq4_seams",
+    "grasp_positions",
+    "input_size",
+    "loss_weights",
+    "iou_terms",
+    "quickstart_budget",
+    "quickstart_options",
+    "object_centres",
+    "square_parts",
 )
+
+
+@pytest.mark.parametrize("name", _SWEEPS_BEFORE_ANGLE_BINS)
 def test_sweeps_recorded_before_the_angle_bins_regress_the_angle(name):
     """The quickstart takes its angle from bins since ``make sweep SWEEP=angle_bins``; the sweeps
     whose README tables were measured before keep the regressed angle."""
@@ -387,22 +388,9 @@ def test_the_grasp_height_sweep_differs_from_the_angle_bins_base_by_its_labels_a
 # quickstart's labels "spaced" and "surface" (and ``object_centres``, planned then); the live ones
 # (no pins) are left out.
 _SWEEPS_ON_SYNTH6 = (
-    "ablations",
+    *_SWEEPS_BEFORE_ANGLE_BINS,
     "angle_bins",
-    "attention_loss",
-    "attention_weight",
-    "attention_weight_seeds",
-    "spatial_attention_seeds",
     "eq12_spatial",
-    "eq4_seams",
-    "grasp_positions",
-    "input_size",
-    "loss_weights",
-    "iou_terms",
-    "quickstart_budget",
-    "quickstart_options",
-    "square_parts",
-    "object_centres",
     "label_spacing",
     "grasp_height",
     "render_size",
