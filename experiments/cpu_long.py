@@ -20,8 +20,7 @@ in its own run folder (the same folder would resume the first run), the third th
 with the labels and the decoding of before 2026-12-24's ``make sweep SWEEP=surface_labels`` (a
 fixed count of candidates per grasp box, planned at its highest point; no box voting or mirror
 image; its own data and run folders), which the README's recorded rows of this experiment were
-trained and scored on; README § Results holds the
-measured figures. The angle comes from 36 bins
+trained and scored on; README § Results holds the measured figures. The angle comes from 36 bins
 (``model.angle_bins``, inherited from the quickstart; README § Long CPU experiment, seventh
 row); ``--config.model.angle_bins=0`` trains the regressed angle of the rows before it.
 """

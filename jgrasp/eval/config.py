@@ -42,8 +42,8 @@ def default() -> ml_collections.ConfigDict:
     c.max_detections = 100  # per image, after NMS
     # Box voting after NMS (jgrasp.eval.nms.vote_boxes): each kept rectangle becomes the
     # score-weighted mean of the candidates it overlaps by rotated IoU >= this; 0 = off.
-    # Off: +0.6 points of test mAP@0.5 on average over five checkpoints but -0.9 on one
-    # (README § Results).
+    # Off here (the paper's decoding); 0.5 in the quickstart and cpu_long (README § Results
+    # "Labels on the surface, every 4 mm, and test-time averaging").
     c.vote_iou = 0.0
     # Test-time mirroring (jgrasp.eval.run.make_predict_fn): the candidates of each image and of
     # its left-right mirror image, mapped back, go to NMS together; twice the network's time.

@@ -125,3 +125,22 @@ def merge(a: dict[str, jax.Array], b: dict[str, jax.Array]) -> dict[str, jax.Arr
         return jnp.take_along_axis(both, index, axis=1)
 
     return {key: joined(key) for key in a}
+
+
+def decode_views(
+    raw: jax.Array,
+    mirrored: jax.Array | None = None,
+    *,
+    image_size: int,
+    num_classes: int,
+    top_k: int,
+    per_class: bool = False,
+) -> dict[str, jax.Array]:
+    """:func:`decode` of ``raw``, joined (``mirrored`` given: the raw head ``[B, P, C + 9]`` of the
+    same images mirrored left-right, ``eval.flip_tta``) by the mirror images' top-k, mapped back
+    (:func:`unmirror`, :func:`merge`): ``2 · top_k`` candidates per image then."""
+    kw = dict(image_size=image_size, num_classes=num_classes, top_k=top_k, per_class=per_class)
+    out = decode(raw, **kw)
+    if mirrored is None:
+        return out
+    return merge(out, unmirror(decode(mirrored, **kw), image_size))

@@ -91,22 +91,19 @@ def make_predict_fn(model, eval_cfg, image_size: int, num_classes: int):
     top-k: ``2 · top_k`` candidates per image for NMS, grouping and box voting.
     """
 
-    def candidates(params, images):
+    flip = bool(eval_cfg.get("flip_tta", False))
+
+    def predict(params, images):
         raw = detector.inference_raw(model, params, images)
-        return decode_lib.decode(
+        mirrored = detector.inference_raw(model, params, images[:, :, ::-1]) if flip else None
+        return decode_lib.decode_views(
             raw,
+            mirrored,
             image_size=image_size,
             num_classes=num_classes,
             top_k=int(eval_cfg.top_k),
             per_class=bool(eval_cfg.per_class_scores),
         )
-
-    def predict(params, images):
-        out = candidates(params, images)
-        if eval_cfg.get("flip_tta", False):
-            mirrored = candidates(params, images[:, :, ::-1])
-            out = decode_lib.merge(out, decode_lib.unmirror(mirrored, image_size))
-        return out
 
     return jax.jit(predict)
 

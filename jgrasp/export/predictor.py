@@ -237,24 +237,16 @@ class Predictor:
         (:func:`jgrasp.eval.run.make_predict_fn`).
         """
         c, e = self.contract, self._eval_cfg
-
-        def candidates(head):
-            return decode_lib.decode(
-                head,
+        views = np.split(np.asarray(raw), 2, axis=-1) if e.flip_tta else (raw, None)
+        out = jax.device_get(
+            decode_lib.decode_views(
+                *views,
                 image_size=c.image_size,
                 num_classes=c.num_classes,
                 top_k=int(e.top_k),
                 per_class=bool(e.per_class_scores),
             )
-
-        if e.flip_tta:
-            plain, mirrored = np.split(np.asarray(raw), 2, axis=-1)
-            out = decode_lib.merge(
-                candidates(plain), decode_lib.unmirror(candidates(mirrored), c.image_size)
-            )
-        else:
-            out = candidates(raw)
-        out = jax.device_get(out)
+        )
         dets = []
         for b in range(len(raw)):
             d = eval_run.postprocess(
