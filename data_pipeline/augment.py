@@ -218,6 +218,10 @@ def crop_window(points: np.ndarray, size: int, crop: int, shift: np.ndarray) -> 
 # ---------------------------------------------------------------------------------------------
 
 
+# config.data.augment.whole_frame_geometry: what of the geometry a whole-frame training batch keeps
+WHOLE_FRAME_GEOMETRIES = ("full", "flips")
+
+
 @dataclasses.dataclass(frozen=True)
 class Augmentation:
     """One draw of augmentation parameters (identity by default)."""
@@ -232,6 +236,10 @@ class Augmentation:
     saturation: float = 1.0
     depth_noise_std: float = 0.0  # m
     depth_dropout: float = 0.0  # fraction of valid pixels
+
+    def flips_only(self) -> Augmentation:
+        """The same draw without its rotation, zoom and shift (flips, colour and depth kept)."""
+        return dataclasses.replace(self, angle=0.0, scale=1.0, shift=(0.0, 0.0))
 
     def affine(self, height: int, width: int) -> Affine:
         return augmentation_affine(

@@ -104,6 +104,11 @@ def default() -> ml_collections.ConfigDict:
     a.scale_prob = 1.0  # probability of a random zoom + shift (the crop)
     a.scale_range = (0.75, 1.25)  # zoom factor ~ U(lo, hi) about the image centre
     a.translate_frac = 0.1  # shift ~ U(−f, f) · image side, per axis, after the zoom
+    # Geometry of the whole-frame training batches: "full" (the rotation, zoom and shift above, as
+    # on crops) or "flips" (only the mirror flips: the frames keep the camera's own perspective and
+    # scale, which evaluation sees, as detectors switch their strongest augmentation off for the
+    # last epochs). Every batch is whole-frame where config.data.train_crop = 0.
+    a.whole_frame_geometry = "full"
     a.photometric_prob = 0.8  # probability of colour jitter (applied to RGB before M_e is computed)
     a.brightness = 0.15  # additive brightness delta ~ U(−b, b), RGB in [0, 1]
     a.contrast = 0.25  # contrast factor ~ U(1 − c, 1 + c) about the image mean

@@ -193,7 +193,9 @@ class ExampleBuilder:
         """The whole per-sample transform (see module docstring); ``rng=None`` = no augmentation.
 
         ``crop > 0``: the output is a ``crop × crop`` window of the ``image_size`` frame
-        (``config.data.train_crop``), with labels and letterbox moved with it.
+        (``config.data.train_crop``), with labels and letterbox moved with it; ``crop = 0`` (a
+        whole frame) with ``config.data.augment.whole_frame_geometry = "flips"`` keeps only the
+        draw's flips of its geometry.
         """
         cfg, size = self._cfg, self._size
         src = sample.get("source", "<unknown source>")
@@ -206,6 +208,8 @@ class ExampleBuilder:
                 if rng is not None and cfg.augment.enabled
                 else augment.Augmentation()
             )
+            if not crop and cfg.augment.get("whole_frame_geometry", "full") == "flips":
+                aug = aug.flips_only()  # drawn in full first: the random stream stays the same
             lb_affine, letterbox = augment.letterbox_affine(h, w, size)
             affine = augment.compose(lb_affine, aug.affine(h, w))
             if crop:

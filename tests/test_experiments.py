@@ -421,20 +421,38 @@ def test_sweeps_recorded_before_the_surface_labels_keep_the_labels_and_folders_o
                 assert config.scenes.grasp_height == "box_top", run["id"]
 
 
-def test_the_surface_labels_sweep_trains_the_shipped_quickstart_on_its_default_data():
-    """No pins: its three seeds are ``make train EXP=quickstart`` but for the seed (and where each
-    sweep keeps its runs), on the default data folder and labels."""
-    _, base, runs = sweep.load_sweep("surface_labels")
-    (group,) = sweep.plan("surface_labels", base, runs)
-    assert group["config"].train.replicas == 3
-    shipped = quickstart.get_config().to_dict()
-    for c in (shipped,):
-        del c["name"], c["workdir"]
-    for run in group["runs"]:
-        config = run["config"].to_dict()
-        del config["name"], config["workdir"]
-        assert config.pop("seed") in (0, 1, 2)
-        assert config == {k: v for k, v in shipped.items() if k != "seed"}
+@pytest.mark.parametrize(
+    "name, rows",
+    [
+        ("surface_labels", [{}]),
+        (
+            "whole_frame_geometry",
+            [
+                {"whole_frame_geometry": "flips"},
+                {"rotation_prob": 0.0, "scale_prob": 0.0},
+            ],
+        ),
+    ],
+)
+def test_sweeps_on_the_shipped_quickstart_change_only_what_they_are_about(name, rows):
+    """No pins: each row's three seeds are ``make train EXP=quickstart`` but for the seed, where
+    the sweep keeps its runs and (``rows``, in ``data.augment``) what it measures, on the default
+    data folder and labels, as one vmapped group per row."""
+    _, base, runs = sweep.load_sweep(name)
+    groups = sweep.plan(name, base, runs)
+    assert len(groups) == len(rows)
+    for group, change in zip(groups, rows, strict=True):
+        assert group["config"].train.replicas == 3
+        shipped = quickstart.get_config().to_dict()
+        del shipped["name"], shipped["workdir"], shipped["seed"]
+        shipped["data"]["augment"].update(change)
+        seeds = []
+        for run in group["runs"]:
+            config = run["config"].to_dict()
+            del config["name"], config["workdir"]
+            seeds.append(config.pop("seed"))
+            assert config == shipped
+        assert seeds == [0, 1, 2]
 
 
 def test_cpu_long_trains_on_the_default_labels():

@@ -472,6 +472,60 @@ def test_crop_batches_switches_to_whole_frames_at_a_batch_boundary(samples):
         np.testing.assert_array_equal(a["index"], b["index"])
 
 
+def test_whole_frame_geometry_flips_keeps_only_the_flips_of_the_same_draws(samples):
+    """``augment.whole_frame_geometry = "flips"``: whole-frame batches are those of a config
+    without rotation, zoom and shift (the same random stream: every op draws whether it fires);
+    the crop batches before them keep the full geometry."""
+
+    def batches(geometry, **augment):
+        cfg = _config(train_crop=32)
+        cfg.data.augment.whole_frame_geometry = geometry
+        cfg.data.augment.update(augment)
+        it = pipeline.make_iterator(cfg, "train", train=True, source=samples, crop_batches=2)
+        return _take(it, 4)
+
+    flips = batches("flips")
+    full = batches("full")
+    no_geometry = batches("full", rotation_prob=0.0, scale_prob=0.0)
+    _assert_same_batches(flips[:2], full[:2])  # crops: untouched
+    _assert_same_batches(flips[2:], no_geometry[2:])
+    assert not np.array_equal(flips[2]["image"], full[2]["image"])  # full rotated and zoomed
+    # The flips are still drawn: not the unaugmented frames.
+    plain = _config(train_crop=32)
+    plain.data.augment.update(rotation_prob=0.0, scale_prob=0.0, hflip_prob=0.0)
+    unflipped = _take(
+        pipeline.make_iterator(plain, "train", train=True, source=samples, crop_batches=2), 4
+    )
+    assert any(
+        not np.array_equal(a["gt_grasps"], b["gt_grasps"])
+        for a, b in zip(flips[2:], unflipped[2:], strict=True)
+    )
+
+
+def test_flips_only_drops_rotation_zoom_and_shift_and_keeps_the_rest():
+    a = augment.Augmentation(
+        angle=0.3,
+        scale=1.2,
+        hflip=True,
+        vflip=True,
+        shift=(4.0, -2.0),
+        brightness=0.1,
+        contrast=1.1,
+        saturation=0.9,
+        depth_noise_std=0.002,
+        depth_dropout=0.01,
+    )
+    assert a.flips_only() == augment.Augmentation(
+        hflip=True,
+        vflip=True,
+        brightness=0.1,
+        contrast=1.1,
+        saturation=0.9,
+        depth_noise_std=0.002,
+        depth_dropout=0.01,
+    )
+
+
 def test_max_gt_carries_the_padded_ground_truth_in_the_targets(samples):
     cfg = _config()
     cfg.data.targets.max_gt = 6

@@ -41,6 +41,11 @@ from jgrasp.runtime.config_check import check_config
         ("data.decode_cache_dir", None, "config.data.decode_cache_dir = None: must be a folder"),
         ("optim.b2", 1.0, r"config.optim.b2 = 1.0: must be in \[0, 1\)"),
         (
+            "data.augment.whole_frame_geometry",
+            "none",
+            "config.data.augment.whole_frame_geometry = 'none': must be one of 'full', 'flips'",
+        ),
+        (
             "optim.ema_decay",
             1.5,
             r"config.optim.ema_decay = 1.5: must be None \(no EMA\) or in \[0, 1\)",
@@ -64,9 +69,12 @@ from jgrasp.runtime.config_check import check_config
 )
 def test_out_of_range_fields_name_the_field_and_the_rule(field, value, message):
     config = tiny.get_config()
-    section, name = field.split(".")
-    with config[section].ignore_type():
-        config[section][name] = value
+    *sections, name = field.split(".")
+    parent = config
+    for section in sections:
+        parent = parent[section]
+    with parent.ignore_type():
+        parent[name] = value
     with pytest.raises(ConfigError, match=message):
         check_config(config)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from data_pipeline.augment import WHOLE_FRAME_GEOMETRIES
 from data_pipeline.config import CHANNEL_SETS
 from data_pipeline.formats.sources import FORMATS
 from jgrasp.core.errors import ConfigError
@@ -73,6 +74,7 @@ def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
         "data.nan_depth": choice("zero", "error"),
         "data.degenerate_grasps": choice("error", "skip"),
         "data.bad_sample": choice("error", "skip"),
+        "data.augment.whole_frame_geometry": choice(*WHOLE_FRAME_GEOMETRIES),
         "data.missing_labels": choice("error", "empty"),
         "data.decode_cache": ((lambda v: isinstance(v, bool)), "must be True or False"),
         "data.decode_cache_dir": ((lambda v: isinstance(v, str)), 'must be a folder path or ""'),
