@@ -218,10 +218,6 @@ def crop_window(points: np.ndarray, size: int, crop: int, shift: np.ndarray) -> 
 # ---------------------------------------------------------------------------------------------
 
 
-# config.data.augment.whole_frame_geometry: what of the geometry a whole-frame training batch keeps
-WHOLE_FRAME_GEOMETRIES = ("full", "flips")
-
-
 @dataclasses.dataclass(frozen=True)
 class Augmentation:
     """One draw of augmentation parameters (identity by default)."""

@@ -16,6 +16,10 @@ CHANNEL_SETS: dict[str, tuple[str, ...]] = {
 }
 """Input channels per ``config.data.channels``, in tensor order (Eq. 1: RGB, D, M_e, M_g)."""
 
+WHOLE_FRAME_GEOMETRIES = ("full", "flips")
+"""``config.data.augment.whole_frame_geometry``: what of its geometry a whole-frame training batch
+keeps (:meth:`data_pipeline.augment.Augmentation.flips_only`)."""
+
 
 def num_input_channels(channels: str) -> int:
     """3, 4 or 6 for ``"rgb"``, ``"rgbd"``, ``"full"``."""

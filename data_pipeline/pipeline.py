@@ -140,6 +140,13 @@ class ExampleBuilder:
                 f"config.data.nan_depth must be 'error' or 'zero', got {data_cfg.nan_depth!r}"
             )
         data_config.num_input_channels(data_cfg.channels)
+        geometry = data_cfg.augment.get("whole_frame_geometry", "full")  # absent in older runs
+        if geometry not in data_config.WHOLE_FRAME_GEOMETRIES:
+            raise ValueError(
+                "config.data.augment.whole_frame_geometry must be one of "
+                f"{data_config.WHOLE_FRAME_GEOMETRIES}, got {geometry!r}"
+            )
+        self._flips_only = geometry == "flips"
         grid.level_shapes(self._size)  # raises if not a multiple of 32
         self._crop = int(data_cfg.train_crop) if train else 0
         if self._crop and (not 0 < self._crop <= self._size or self._crop % grid.STRIDES[-1]):
@@ -208,7 +215,7 @@ class ExampleBuilder:
                 if rng is not None and cfg.augment.enabled
                 else augment.Augmentation()
             )
-            if not crop and cfg.augment.get("whole_frame_geometry", "full") == "flips":
+            if not crop and self._flips_only:
                 aug = aug.flips_only()  # drawn in full first: the random stream stays the same
             lb_affine, letterbox = augment.letterbox_affine(h, w, size)
             affine = augment.compose(lb_affine, aug.affine(h, w))

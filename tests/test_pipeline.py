@@ -502,6 +502,13 @@ def test_whole_frame_geometry_flips_keeps_only_the_flips_of_the_same_draws(sampl
     )
 
 
+def test_unknown_whole_frame_geometry_is_rejected_up_front(samples):
+    cfg = _config()
+    cfg.data.augment.whole_frame_geometry = "flip"
+    with pytest.raises(ValueError, match="whole_frame_geometry must be one of"):
+        pipeline.make_dataset(cfg, "train", train=True, source=samples)
+
+
 def test_flips_only_drops_rotation_zoom_and_shift_and_keeps_the_rest():
     a = augment.Augmentation(
         angle=0.3,

@@ -12,8 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from data_pipeline.augment import WHOLE_FRAME_GEOMETRIES
-from data_pipeline.config import CHANNEL_SETS
+from data_pipeline.config import CHANNEL_SETS, WHOLE_FRAME_GEOMETRIES
 from data_pipeline.formats.sources import FORMATS
 from jgrasp.core.errors import ConfigError
 from jgrasp.model.config import VARIANTS
