@@ -1,4 +1,4 @@
-"""CPU long: the largest dataset and schedule a 2-core CPU trains in one to two hours.
+"""CPU long: the largest dataset and schedule a 2-core CPU trains in about two hours.
 
 Run it (makes the 2400-scene dataset first if ``data/cpu_long`` is missing; an
 interrupted run resumes from its last checkpoint when started again)::
@@ -8,19 +8,22 @@ interrupted run resumes from its last checkpoint when started again)::
         --config.workdir=runs/cpu_long_eq13"
     make train EXP=cpu_long ARGS="--config.scenes.grasp_positions=even \
         --config.scenes.grasp_height=box_top --config.eval.vote_iou=0 --config.eval.flip_tta=False \
-        --config.data.root=data/cpu_long_synth6 --config.workdir=runs/cpu_long_synth6"
+        --config.train.steps=12000 --config.data.root=data/cpu_long_synth6 \
+        --config.workdir=runs/cpu_long_synth6"
 
 The quickstart's recipe (320 px Eq. 1 input, variant ``n``, every paper module on, batch 8,
 AdamW with warm-up and cosine decay, 80 % of the steps on 192 px crops, the rest on whole
-frames, one grasp per object at evaluation) on 2x its scenes (2400: 1680 train images) for 6.9x
-the steps (12,000 against 1750: about 57 epochs): what this network reaches on this data when
-the budget stops being the limit. The first command is today's default recipe (with the
+frames, one grasp per object at evaluation) on 2x its scenes (2400: 1680 train images) for 11.4x
+the steps (20,000 against 1750: about 95 epochs): what this network reaches on this data when
+the budget stops being the limit (12,000 steps until 2026-12-24: a run folder of then would resume
+into the longer schedule, with a warning). The first command is today's default recipe (with the
 quickstart's ProbIoU box term and objectness target), the second the paper's Eq. 13 loss alone,
 in its own run folder (the same folder would resume the first run), the third the same scenes
-with the labels and the decoding of before 2026-12-24's ``make sweep SWEEP=surface_labels`` (a
-fixed count of candidates per grasp box, planned at its highest point; no box voting or mirror
-image; its own data and run folders), which the README's recorded rows of this experiment were
-trained and scored on; README § Results holds the measured figures. The angle comes from 36 bins
+with the labels, the decoding and the 12,000 steps of before 2026-12-24's ``make sweep
+SWEEP=surface_labels`` (a fixed count of candidates per grasp box, planned at its highest point;
+no box voting or mirror image; its own data and run folders), which the README's recorded rows
+of this experiment before 2026-12-24 (afternoon) were trained and scored on; README § Results
+holds the measured figures. The angle comes from 36 bins
 (``model.angle_bins``, inherited from the quickstart; README § Long CPU experiment, seventh
 row); ``--config.model.angle_bins=0`` trains the regressed angle of the rows before it.
 """
@@ -37,7 +40,7 @@ def get_config():
     c.scenes.num_scenes = 2400
     c.data.root = "data/cpu_long"
     c.optim.warmup_steps = 200
-    c.train.steps = 12_000
+    c.train.steps = 20_000
     c.train.eval_every = 2000
     c.train.checkpoint_every = 250
     return c
