@@ -244,6 +244,9 @@ def test_options_the_twin_does_not_mirror_raise():
     config = tiny_config(compute_dtype="bfloat16")
     with pytest.raises(NotImplementedError, match="model.compute_dtype"):
         GraspDetectorTwin(config.model, config.data.num_classes, 6)
+    config = tiny_config(conv_precision="bfloat16")
+    with pytest.raises(NotImplementedError, match="model.conv_precision"):
+        GraspDetectorTwin(config.model, config.data.num_classes, 6)
     config.loss.box_iou = "probiou"
     with pytest.raises(NotImplementedError, match="loss.box_iou"):
         TotalLossTwin(config.loss, SIZE)

@@ -11,6 +11,7 @@ tests fail, not skip, when it is missing, so a broken build cannot pass CI.
 
 from __future__ import annotations
 
+import functools
 import platform
 import sys
 import zlib
@@ -217,3 +218,94 @@ def test_unsupported_options_are_refused_by_name():
         fn(x.astype(jnp.float16), w.astype(jnp.float16), (1, 1), "SAME", dimension_numbers=dn)
     with pytest.raises(ValueError, match="resolve 'auto' first"):
         conv.conv_general_dilated("auto")
+
+
+def _round(a):
+    return a.astype(jnp.bfloat16).astype(jnp.float32)
+
+
+def _vjp_at(fn, x, w, ct):
+    y, vjp = jax.vjp(fn, x, w)
+    return (y, *vjp(ct))
+
+
+def _bf16_operands_case(case):
+    """Operands, a cotangent, and the float32 reference on their bfloat16 values: with 8-bit
+    mantissas every product is exact in float32, so the bfloat16-operand convolution differs
+    from it by accumulation order only."""
+    x, w, geo = _operands(case)
+    ref = functools.partial(reference, geo=geo)
+    shape = jax.eval_shape(ref, x, w).shape
+    ct = jax.random.normal(jax.random.key(7), shape)
+    want = _vjp_at(ref, _round(x), _round(w), _round(ct))
+    exact = _vjp_at(ref, x, w, ct)
+    return x, w, geo, ct, want, exact
+
+
+def _entry(impl, geo):
+    fn = conv.conv_general_dilated(impl, "bfloat16")
+    return lambda a, b: fn(
+        a,
+        b,
+        geo.strides,
+        geo.padding,
+        rhs_dilation=geo.dilation,
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        feature_group_count=geo.groups,
+    )
+
+
+@pytest.mark.parametrize("impl", ["onednn", "xla"])
+@pytest.mark.parametrize("case", ["stem-6x6-s2", "3x3-s2", "1x1", "grouped-asym"])
+def test_bfloat16_operands_are_the_float32_convolution_of_the_rounded_values(case, impl):
+    """``conv_precision="bfloat16"``: float32 in and out, operands and (backward) the output
+    gradient rounded to bfloat16, on oneDNN's bfloat16 kernels and on XLA's emulation alike."""
+    x, w, geo, ct, want, exact = _bf16_operands_case(case)
+    got = jax.jit(lambda a, b, c: _vjp_at(_entry(impl, geo), a, b, c))(x, w, ct)
+    for g, r, e, what in zip(
+        got, want, exact, ("output", "input grad", "kernel grad"), strict=True
+    ):
+        assert g.dtype == jnp.float32, what
+        assert rel(g, r) < 1e-5, what
+        # the rounding happened: the unrounded float32 convolution is measurably elsewhere
+        assert 1e-4 < rel(g, e) < 2e-2, what
+
+
+def test_bfloat16_operands_where_onednn_has_none_round_the_same_in_float32(monkeypatch):
+    monkeypatch.setattr(cpu, "onednn_has_bfloat16", lambda: False)
+    x, w, geo, ct, want, _ = _bf16_operands_case("3x3-s2")
+    fn = jax.jit(lambda a, b, c: _vjp_at(_entry("onednn", geo), a, b, c))
+    calls = [ln for ln in fn.lower(x, w, ct).as_text().splitlines() if "@jgrasp_onednn_conv" in ln]
+    assert len(calls) == 3 and not any("bf16" in ln for ln in calls), calls
+    for g, r in zip(fn(x, w, ct), want, strict=True):
+        assert g.dtype == jnp.float32 and rel(g, r) < 1e-5
+
+
+@pytest.mark.skipif(not cpu.onednn_has_bfloat16(), reason="oneDNN has no bfloat16 kernels here")
+def test_bfloat16_operands_run_bfloat16_kernels_with_float32_results():
+    x, w, geo, ct, _, _ = _bf16_operands_case("3x3-s1")
+    text = jax.jit(lambda a, b, c: _vjp_at(_entry("onednn", geo), a, b, c)).lower(x, w, ct)
+    calls = [ln for ln in text.as_text().splitlines() if "@jgrasp_onednn_conv" in ln]
+    assert len(calls) == 3, calls
+    for ln in calls:  # bfloat16 operands in, float32 result out: no rounding of the result
+        operands, result = ln.split("->")
+        assert "bf16" in operands and "bf16" not in result and "f32" in result, ln
+
+
+def test_vmapped_bfloat16_operands_fold_into_one_call_per_op():
+    xs, ws, geo = _operands("3x3-s2", replicas=3)
+
+    def grads(impl):
+        return jax.vmap(jax.grad(_loss(lambda a, b, g: _entry(impl, g)(a, b), geo), (0, 1)))
+
+    got, want = jax.jit(grads("onednn"))(xs, ws), jax.jit(grads("xla"))(xs, ws)
+    for g, r in zip(got, want, strict=True):
+        assert rel(g, r) < 1e-5
+    text = jax.jit(grads("onednn")).lower(xs, ws).as_text()
+    calls = [ln for ln in text.splitlines() if "custom_call @jgrasp_onednn_conv" in ln]
+    assert len(calls) == 3 and "stablehlo.while" not in text
+
+
+def test_unknown_conv_precision_is_refused():
+    with pytest.raises(ValueError, match="conv precision"):
+        conv.conv_general_dilated("onednn", "float16")

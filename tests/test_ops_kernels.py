@@ -68,6 +68,10 @@ def test_unknown_or_unresolved_settings_are_named():
         kernels.resolve("xla", "onednn")
     with pytest.raises(ValueError, match="resolve 'auto' first"):
         kernels.Kernels("auto", "xla")
+    with pytest.raises(ValueError, match="model.conv_precision"):
+        kernels.resolve("xla", "xla", "float16")
+    got = kernels.resolve("xla", "xla", "bfloat16")
+    assert got == kernels.Kernels(conv_precision="bfloat16") != kernels.Kernels()
 
 
 @needs_native

@@ -19,6 +19,7 @@ import tempfile
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -58,13 +59,17 @@ def data_root(scratch):
     return train_data.write_dataset(os.path.join(scratch, "data"), size=64)
 
 
-# kernels= of tiny_config -> (config.model.conv_impl, config.model.norm_impl)
-KERNELS = {"xla": ("xla", "xla"), "native": ("onednn", "native")}
+# kernels= of tiny_config -> (config.model.conv_impl, norm_impl, conv_precision)
+KERNELS = {
+    "xla": ("xla", "xla", "float32"),
+    "native": ("onednn", "native", "float32"),
+    "native_bf16conv": ("onednn", "native", "bfloat16"),
+}
 
 
 def tiny_config(data_root: str, workdir: str, num_workers: int = 0, kernels: str = "xla"):
     c = tiny.get_config()
-    c.model.conv_impl, c.model.norm_impl = KERNELS[kernels]
+    c.model.conv_impl, c.model.norm_impl, c.model.conv_precision = KERNELS[kernels]
     c.data.num_workers = num_workers
     c.data.root = data_root
     c.workdir = workdir
@@ -178,6 +183,26 @@ def test_native_kernels_train_reproducibly_through_a_kill_and_resume(
     _kill_at_step_4_and_resume(
         reference_dir, reference, data_root, cache_dir, workdir, 0, kernels="native"
     )
+
+
+def test_bfloat16_convolution_operands_train_reproducibly(data_root, scratch):
+    """``conv_precision="bfloat16"``: two runs give the same bits, and not the float32 run's
+    (the rounding ran). Resuming restores float32 state whatever the precision (the kill test
+    above)."""
+    runs = [
+        loop.train(tiny_config(data_root, os.path.join(scratch, f"bf16conv-{i}"), kernels=kernels))[
+            "state"
+        ].params
+        for i, kernels in enumerate(("native_bf16conv", "native_bf16conv", "native"))
+    ]
+    assert params_hash(runs[0]) == params_hash(runs[1])
+    assert params_hash(runs[0]) != params_hash(runs[2])
+    # The same function, rounded: Adam moves a parameter by about lr a step (a few lr at most),
+    # so the two trajectories stay within a few lr x STEPS of each other.
+    bound = 4 * STEPS * tiny.get_config().optim.lr
+    for a, b in zip(jax.tree.leaves(runs[0]), jax.tree.leaves(runs[2]), strict=True):
+        assert a.dtype == b.dtype == jnp.float32
+        assert float(jnp.max(jnp.abs(a - b))) < bound
 
 
 def _start_run(script: str, cache_dir: str, stderr) -> subprocess.Popen:

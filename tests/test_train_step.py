@@ -52,7 +52,7 @@ def _train(fn, parallel, state, batches, key):
     return parallel.get_state(state), metrics
 
 
-@pytest.mark.parametrize("kernels", ["xla", "native"])
+@pytest.mark.parametrize("kernels", ["xla", "native", "native_bf16conv"])
 def test_two_device_pmap_and_shard_map_give_the_same_update_as_one_device(kernels):
     env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
     out = subprocess.run(
@@ -75,7 +75,7 @@ def test_two_device_pmap_and_shard_map_give_the_same_update_as_one_device(kernel
     assert r["steps"] == [2, 2]
 
 
-@pytest.mark.parametrize("kernels", ["xla", "native"])
+@pytest.mark.parametrize("kernels", ["xla", "native", "native_bf16conv"])
 def test_vmapped_replicas_equal_the_same_configs_trained_alone(kernels):
     hparams = [
         {"lr": 1e-2, "box_weight": 0.5},
@@ -114,7 +114,7 @@ def test_vmapped_replicas_equal_the_same_configs_trained_alone(kernels):
     assert np.max(np.abs(k0[0] - k0[1])) > 1e-4
 
 
-@pytest.mark.parametrize("kernels", ["xla", "native"])
+@pytest.mark.parametrize("kernels", ["xla", "native", "native_bf16conv"])
 @pytest.mark.parametrize("mode", ["pmap", "shard_map"])
 def test_replica_batches_train_each_replica_on_its_own_data(mode, kernels):
     """``replica_batch``: batches ``[R, B, ...]``, replica r steps on its own slice, as if alone."""

@@ -82,6 +82,7 @@ import jax.numpy as jnp
 from jgrasp.bench import results as bench_results
 from jgrasp.bench import train as bench_train
 from jgrasp.core.errors import UserError
+from jgrasp.ops import conv as conv_lib
 from jgrasp.ops import kernels as kernels_lib
 from jgrasp.ops.native import library as native_library
 from jgrasp.train.loop import TrainProgram
@@ -520,21 +521,33 @@ def _flops(compiled) -> float:
     return float(cost.get("flops", 0.0)) if cost else 0.0
 
 
-def profile_config(variant: str, size: int, batch: int, conv_impl: str, norm_impl: str):
+def profile_config(
+    variant: str,
+    size: int,
+    batch: int,
+    conv_impl: str,
+    norm_impl: str,
+    conv_precision: str = "float32",
+):
     """:func:`jgrasp.bench.train.bench_config`'s config (what ``make bench-train`` times), with
-    ``model.conv_impl`` and ``model.norm_impl`` set where the model has the fields."""
+    ``model.conv_impl``, ``norm_impl`` and ``conv_precision`` set where the model has the
+    fields."""
     config = bench_train.bench_config(variant, size, batch, 1000)
-    set_kernels(config, conv_impl=conv_impl, norm_impl=norm_impl)
+    set_kernels(config, conv_impl=conv_impl, norm_impl=norm_impl, conv_precision=conv_precision)
     return config
+
+
+# What an older checkout's config without the field runs.
+_WITHOUT_FIELD = {"conv_impl": "xla", "norm_impl": "xla", "conv_precision": "float32"}
 
 
 def set_kernels(config, **impls: str) -> None:
     """Sets ``config.model.<field>`` for each ``field=impl``; an older checkout's config without
-    the field only accepts ``"xla"`` (all it runs)."""
+    the field only accepts what it runs (:data:`_WITHOUT_FIELD`)."""
     for field, impl in impls.items():
         if field in config.model:
             config.model[field] = impl
-        elif impl != "xla":
+        elif impl != _WITHOUT_FIELD[field]:
             raise UserError(f"{field}={impl}: this model config has no {field} field")
 
 
@@ -670,6 +683,12 @@ def main(argv=None) -> dict:
         default="auto",
         help="config.model.norm_impl of the profiled step (default: the model's default)",
     )
+    parser.add_argument(
+        "--conv-precision",
+        choices=conv_lib.CONV_PRECISIONS,
+        default="float32",
+        help="config.model.conv_precision of the profiled step",
+    )
     parser.add_argument("--matmul-size", type=int, default=2048, help="side of the peak matmul")
     parser.add_argument("--out", default="runs/bench/profile.json")
     args = parser.parse_args(argv)
@@ -685,15 +704,21 @@ def main(argv=None) -> dict:
         f"bfloat16 {peak['bfloat16']:.1f} GFLOP/s"
     )
     for variant in args.variants:
-        config = profile_config(variant, args.size, args.batch, args.conv_impl, args.norm_impl)
+        config = profile_config(
+            variant, args.size, args.batch, args.conv_impl, args.norm_impl, args.conv_precision
+        )
         r = profile_step(config, args.steps)
         dtype = str(config.model.compute_dtype)
         r["compute_dtype"] = dtype
         r["conv_impl"], r["norm_impl"] = args.conv_impl, args.norm_impl
+        r["conv_precision"] = args.conv_precision
         r["fraction_of_matmul_peak"] = r["gflops_per_s"] / peak.get(dtype, peak["float32"])
         name = f"{variant}@{args.size}"
         results[name] = r
-        kernels = f"conv_impl={args.conv_impl}, norm_impl={args.norm_impl}"
+        kernels = (
+            f"conv_impl={args.conv_impl}, norm_impl={args.norm_impl}, "
+            f"conv_precision={args.conv_precision}"
+        )
         print_table(f"{name}, batch {args.batch}, {dtype}, {kernels}", r)
         print(f"  {100 * r['fraction_of_matmul_peak']:.1f} % of the {dtype} matmul rate")
     return bench_results.finish(results, args.out)

@@ -11,8 +11,10 @@ of the same config (:func:`jgrasp.bench.train.bench_config`), variants ``n`` and
 * the twin at its best settings here: ``channels_last``, ``torch.compile`` of
   forward + loss + backward (eager, with the reason printed, where it fails),
   fused AdamW, ``torch.set_num_threads(os.cpu_count())``; with ``--dtype bfloat16``
-  ours computes in bfloat16 (``config.model.compute_dtype``) and the twin runs
-  under ``torch.autocast``.
+  ours computes in bfloat16 (``config.model.compute_dtype``), with
+  ``--conv-precision bfloat16`` ours rounds the convolution operands to bfloat16
+  (``config.model.conv_precision``), and either way the twin runs under
+  ``torch.autocast`` (bfloat16 convolutions, float32 normalisations).
 
 Each step is timed on its own after ``--warmup`` steps (compilation excluded);
 images/s is ``batch / median step time``. Prints a table with the CPU
@@ -32,6 +34,7 @@ import numpy as np
 
 from jgrasp.bench import results as bench_results
 from jgrasp.bench import train as bench_train
+from jgrasp.ops import conv as conv_lib
 from jgrasp.ops import kernels as kernels_lib
 from jgrasp.train.loop import TrainProgram, num_train_steps
 
@@ -71,6 +74,8 @@ def time_ours(config, batch: dict, warmup: int, steps: int) -> dict:
     median, times = _median_step_s(run_step, warmup, steps)
     kernels = getattr(program.model, "kernels", None)
     impl = f"conv {kernels.conv}, norm {kernels.norm}" if kernels else "xla"
+    if kernels and kernels.conv_precision != "float32":
+        impl += f", {kernels.conv_precision} conv operands"
     return {
         "impl": f"jax/{impl}",
         "compile_s": compile_s,
@@ -125,7 +130,18 @@ def main(argv=None) -> dict:
         default=None,
         help="our config.model.norm_impl (default: the config's own)",
     )
-    parser.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
+    parser.add_argument(
+        "--dtype",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="our config.model.compute_dtype (bfloat16: the twin under torch.autocast)",
+    )
+    parser.add_argument(
+        "--conv-precision",
+        choices=conv_lib.CONV_PRECISIONS,
+        default="float32",
+        help="our config.model.conv_precision (bfloat16: the twin under torch.autocast)",
+    )
     parser.add_argument(
         "--compile",
         action=argparse.BooleanOptionalAction,
@@ -152,6 +168,7 @@ def main(argv=None) -> dict:
     for variant in args.variants:
         config = bench_train.bench_config(variant, args.size, args.batch, 1000)
         config.model.compute_dtype = args.dtype
+        config.model.conv_precision = args.conv_precision
         for field in ("conv_impl", "norm_impl"):
             if getattr(args, field) is not None:
                 if field not in config.model:
@@ -175,6 +192,7 @@ def main(argv=None) -> dict:
 
     print(
         f"\ntrain step, {args.size} px, batch {args.batch}, {args.dtype}, "
+        f"conv_precision {args.conv_precision}, "
         f"median of {args.steps} steps after {args.warmup} warm-up"
     )
     print(

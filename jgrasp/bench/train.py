@@ -12,7 +12,8 @@ Measures, on synthetic batches of the right shapes (no dataset needed):
    and of ``n`` on ``--crop`` px crops (``config.data.train_crop``, the
    quickstart's crop phase), each with and without ``fast_compile``, on each
    ``--kernels`` set side by side (:data:`KERNEL_SETS`: XLA's kernels, oneDNN
-   convolutions alone, all native kernels), with the ratios from the same run;
+   convolutions alone, all native kernels, and those with bfloat16 convolution
+   operands, ``native_bf16conv``), with the ratios from the same run;
 3. wall time of 8 seeds trained together by the vmapped step vs the same 8
    runs one after another (same config, same steps, init + compile included),
    on a seconds-scale network (:func:`seeds_config`).
@@ -45,6 +46,7 @@ from data_pipeline import config as data_config
 from jgrasp.bench import results as bench_results
 from jgrasp.core import grid
 from jgrasp.model import config as model_config
+from jgrasp.ops import cpu
 from jgrasp.runtime import compile_cache
 from jgrasp.train import config as train_config
 from jgrasp.train.loop import TrainProgram
@@ -239,12 +241,21 @@ def seeds_vmapped_vs_sequential(
     }
 
 
-# --kernels: name -> (config.model.conv_impl, config.model.norm_impl).
+# --kernels: name -> (config.model.conv_impl, norm_impl, conv_precision).
 KERNEL_SETS = {
-    "xla": ("xla", "xla"),
-    "onednn": ("onednn", "xla"),  # oneDNN convolutions, XLA's GroupNorm
-    "native": ("onednn", "native"),  # and the native GroupNorm
+    "xla": ("xla", "xla", "float32"),
+    "onednn": ("onednn", "xla", "float32"),  # oneDNN convolutions, XLA's GroupNorm
+    "native": ("onednn", "native", "float32"),  # and the native GroupNorm
+    # Both native kernels, convolution operands rounded to bfloat16 (oneDNN's bfloat16 kernels
+    # where the CPU has them, else the same rounding at float32's speed).
+    "native_bf16conv": ("onednn", "native", "bfloat16"),
 }
+
+
+def set_kernel_set(config, name: str) -> None:
+    """Sets ``config.model``'s kernel fields to :data:`KERNEL_SETS` ``[name]``."""
+    m = config.model
+    m.conv_impl, m.norm_impl, m.conv_precision = KERNEL_SETS[name]
 
 
 def _impl_suffix(kernels: str) -> str:
@@ -299,12 +310,16 @@ def main(argv=None) -> dict:
         "--kernels",
         nargs="+",
         choices=tuple(KERNEL_SETS),
-        default=["xla", "onednn", "native"],
-        help="kernel sets of the throughput runs (KERNEL_SETS: config.model.conv_impl and "
-        "norm_impl), side by side",
+        default=None,
+        help="kernel sets of the throughput runs (KERNEL_SETS: config.model.conv_impl, "
+        "norm_impl and conv_precision), side by side (default: xla onednn native, and "
+        "native_bf16conv where the CPU has bfloat16 units)",
     )
     parser.add_argument("--out", default="runs/bench/train.json")
     args = parser.parse_args(argv)
+    if args.kernels is None:
+        bf16 = ["native_bf16conv"] if cpu.has_bfloat16_units() else []
+        args.kernels = ["xla", "onednn", "native", *bf16]
     only = set(args.only or ("compile", "throughput", "cache", "seeds"))
     results = bench_results.start(devices=[str(d) for d in jax.devices()])
     if "compile" in only:
@@ -337,7 +352,7 @@ def main(argv=None) -> dict:
             for impl in args.kernels:
                 for fast in fast_modes:
                     c = bench_config(variant, size, args.batch, 1000, fast_compile=fast)
-                    c.model.conv_impl, c.model.norm_impl = KERNEL_SETS[impl]
+                    set_kernel_set(c, impl)
                     vmapped = suffix.startswith("_x")
                     r = throughput(c, args.steps, args.replicas if vmapped else 0)
                     name = f"{variant}@{size}{suffix}{_impl_suffix(impl)}{'_fast' if fast else ''}"

@@ -62,7 +62,9 @@ class SpatialAttention(nn.Module):
             (self.kernel, self.kernel),
             padding=((pad, pad), (pad, pad)),
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(self.kernels.conv),
+            conv_general_dilated=conv_general_dilated(
+                self.kernels.conv, self.kernels.conv_precision
+            ),
             name="conv",
         )(pooled)[..., 0]
         logits = logits.astype(jnp.float32)

@@ -144,7 +144,9 @@ class CSPBackbone(nn.Module):
             padding=((2, 2), (2, 2)),
             use_bias=False,
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(self.kernels.conv),
+            conv_general_dilated=conv_general_dilated(
+                self.kernels.conv, self.kernels.conv_precision
+            ),
             name="stem_conv",
         )(x)
         x = GroupNorm(

@@ -96,7 +96,9 @@ class ContextCompensation(nn.Module):
             (1, 1),
             use_bias=False,
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(self.kernels.conv),
+            conv_general_dilated=conv_general_dilated(
+                self.kernels.conv, self.kernels.conv_precision
+            ),
             name="query_key",
         )(x)
         query, key = qk[..., :d], qk[..., d:]

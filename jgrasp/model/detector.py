@@ -192,8 +192,8 @@ def build_model(model_cfg, num_classes: int, kernels: Kernels | None = None) -> 
         params = model.init(key, images)["params"]
         raw, aux = model.apply({"params": params}, images)
 
-    ``kernels`` overrides ``config.model.conv_impl`` and ``norm_impl`` (export traces
-    XLA's, ``Kernels()``); else ``"auto"`` is resolved here
+    ``kernels`` overrides ``config.model.conv_impl``, ``norm_impl`` and ``conv_precision``
+    (export traces XLA's float32 convolutions, ``Kernels()``); else ``"auto"`` is resolved here
     (:func:`jgrasp.ops.kernels.resolve`), so the module holds resolved kernels.
     """
     if num_classes < 1:
@@ -216,7 +216,9 @@ def build_model(model_cfg, num_classes: int, kernels: Kernels | None = None) -> 
         # part of the trained model.
         kernels=kernels
         or kernels_lib.resolve(
-            model_cfg.get("conv_impl", "auto"), model_cfg.get("norm_impl", "auto")
+            model_cfg.get("conv_impl", "auto"),
+            model_cfg.get("norm_impl", "auto"),
+            model_cfg.get("conv_precision", "float32"),
         ),
     )
 

@@ -68,7 +68,9 @@ class GraspHead(nn.Module):
             grid.num_channels(self.num_classes),
             (1, 1),
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(self.kernels.conv),
+            conv_general_dilated=conv_general_dilated(
+                self.kernels.conv, self.kernels.conv_precision
+            ),
             kernel_init=nn.initializers.normal(0.01),
             bias_init=lambda *_: bias,
             name="pred",
@@ -94,7 +96,9 @@ class AngleBinHead(nn.Module):
             self.num_bins,
             (1, 1),
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(self.kernels.conv),
+            conv_general_dilated=conv_general_dilated(
+                self.kernels.conv, self.kernels.conv_precision
+            ),
             kernel_init=nn.initializers.normal(0.01),
             name="pred",
         )(x)

@@ -55,7 +55,9 @@ class ConvNormAct(nn.Module):
             padding=((pad, pad), (pad, pad)),
             use_bias=False,
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(self.kernels.conv),
+            conv_general_dilated=conv_general_dilated(
+                self.kernels.conv, self.kernels.conv_precision
+            ),
             name="conv",
         )(x)
         return GroupNorm(

@@ -79,12 +79,12 @@ def rotate_kernels(kernel, orientations: int):
     return jnp.einsum("kpq,qio->kpio", bank, flat).reshape(orientations, *kernel.shape)
 
 
-def _conv(x, kernel, conv_impl: str):
+def _conv(x, kernel, conv_impl: str, precision: str):
     pad = kernel.shape[0] // 2
-    return conv2d(x, kernel.astype(x.dtype), (1, 1), ((pad, pad), (pad, pad)), conv_impl)
+    return conv2d(x, kernel.astype(x.dtype), (1, 1), ((pad, pad), (pad, pad)), conv_impl, precision)
 
 
-def rotation_conv_folded(x, kernel, omega, conv_impl: str = "xla"):
+def rotation_conv_folded(x, kernel, omega, conv_impl: str = "xla", conv_precision: str = "float32"):
     """``conv(x, Σ_k ω_k R_k W)``: ``x [B, H, W, Cin]``, ``omega [K]`` -> ``[B, H, W, Cout]``.
 
     The resampling matrices are mixed first (``Σ_k ω_k M_k``, ``[k², k²]``), so
@@ -94,10 +94,13 @@ def rotation_conv_folded(x, kernel, omega, conv_impl: str = "xla"):
     bank = jnp.asarray(rotation_bank(k, omega.shape[0]), kernel.dtype)
     mixed = jnp.einsum("k,kpq->pq", omega.astype(kernel.dtype), bank)
     flat = kernel.reshape(k * k, *kernel.shape[2:])
-    return _conv(x, jnp.einsum("pq,qio->pio", mixed, flat).reshape(kernel.shape), conv_impl)
+    mixed_kernel = jnp.einsum("pq,qio->pio", mixed, flat).reshape(kernel.shape)
+    return _conv(x, mixed_kernel, conv_impl, conv_precision)
 
 
-def rotation_conv_explicit(x, kernel, omega, conv_impl: str = "xla"):
+def rotation_conv_explicit(
+    x, kernel, omega, conv_impl: str = "xla", conv_precision: str = "float32"
+):
     """``Σ_k ω_k conv(x, R_k W)``: ``x [B, H, W, Cin]``, ``omega [K]`` or per location
     ``[B, H, W, K]`` -> ``[B, H, W, Cout]``.
 
@@ -110,7 +113,7 @@ def rotation_conv_explicit(x, kernel, omega, conv_impl: str = "xla"):
     rotated = rotate_kernels(kernel, orientations)  # [K, k, k, Cin, Cout]
     k, _, cin, cout = kernel.shape
     stacked = jnp.moveaxis(rotated, 0, 3).reshape(k, k, cin, orientations * cout)
-    y = _conv(x, stacked, conv_impl)
+    y = _conv(x, stacked, conv_impl, conv_precision)
     y = y.reshape(*y.shape[:-1], orientations, cout)
     w = omega.astype(x.dtype)[..., None]  # [K, 1] or [B, H, W, K, 1]
     return jnp.sum(w * y, axis=-2)
@@ -147,17 +150,21 @@ class RotationAggregation(nn.Module):
             )
             omega = jax.nn.softmax(logits)
             conv = rotation_conv_folded if self.fold else rotation_conv_explicit
-            r = conv(x, kernel, omega, self.kernels.conv)
+            r = conv(x, kernel, omega, self.kernels.conv, self.kernels.conv_precision)
         elif self.weights == "spatial":
             logits = nn.Conv(
                 self.orientations,
                 (1, 1),
                 dtype=self.dtype,
-                conv_general_dilated=conv_general_dilated(self.kernels.conv),
+                conv_general_dilated=conv_general_dilated(
+                    self.kernels.conv, self.kernels.conv_precision
+                ),
                 name="omega",
             )(x)
             omega = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
-            r = rotation_conv_explicit(x, kernel, omega, self.kernels.conv)
+            r = rotation_conv_explicit(
+                x, kernel, omega, self.kernels.conv, self.kernels.conv_precision
+            )
         else:
             raise ValueError(
                 f"model.rotation_weights must be 'global' or 'spatial', got {self.weights!r}"

@@ -54,7 +54,9 @@ class ScaleCoding(nn.Module):
                     (1, 1),
                     use_bias=False,
                     dtype=self.dtype,
-                    conv_general_dilated=conv_general_dilated(self.kernels.conv),
+                    conv_general_dilated=conv_general_dilated(
+                        self.kernels.conv, self.kernels.conv_precision
+                    ),
                     name=f"lateral{level}",
                 )(coarser)
                 f = f + upsample_nearest(up, x.shape[1] // coarser.shape[1])

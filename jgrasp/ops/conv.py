@@ -7,18 +7,30 @@ or :func:`conv2d`. ``impl`` is the model's ``conv_impl`` after
 what ONNX export traces) or ``"onednn"`` (:mod:`jgrasp.ops.native.conv`:
 NHWC/HWIO, float32 or bfloat16, any stride, explicit padding, dilation and
 groups, no input dilation).
+
+``precision`` is the model's ``conv_precision``: ``"float32"``, or ``"bfloat16"``
+for float32 operands rounded to bfloat16 (in the backward the output gradient
+too), products accumulated in float32 and float32 results: what a CPU with
+bfloat16 units (AVX512-BF16, AMX) runs faster. oneDNN runs it on those units
+where it has them; elsewhere, and with ``"xla"``, the rounded values are
+convolved in float32 (the same rounding, float32's speed). Operands that are
+bfloat16 already (``compute_dtype="bfloat16"``) are convolved as they are.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 
+import jax
+import jax.numpy as jnp
 from jax import lax
 
 from jgrasp.ops.native import call
 from jgrasp.ops.native import conv as native_conv
 
 _NHWC = ("NHWC", "HWIO", "NHWC")
+CONV_PRECISIONS = ("float32", "bfloat16")
 
 
 def _is_nhwc(dimension_numbers, lhs_ndim: int) -> bool:
@@ -41,6 +53,8 @@ def _onednn_conv_general_dilated(
     batch_group_count: int = 1,
     precision=None,
     preferred_element_type=None,
+    *,
+    operands: str = "float32",
 ):
     del precision  # oneDNN accumulates in float32 whatever the input dtype
     problems = []
@@ -68,18 +82,67 @@ def _onednn_conv_general_dilated(
         dilation=tuple(int(d) for d in dilation),
         groups=int(feature_group_count),
     )
-    return native_conv.conv(*call.same_varying(lhs, rhs), geo)
+    lhs, rhs = call.same_varying(lhs, rhs)
+    if operands == "bfloat16" and lhs.dtype == jnp.float32:
+        return native_conv.conv_bf16_operands(lhs, rhs, geo)
+    return native_conv.conv(lhs, rhs, geo)
 
 
-def conv_general_dilated(impl: str) -> Callable:
-    """The convolution of ``impl`` ("xla" or "onednn"), as ``lax.conv_general_dilated``."""
+def _xla_conv_general_dilated(lhs, rhs, *args, operands: str = "float32", **kwargs):
+    if operands == "bfloat16" and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32:
+
+        def conv(lhs, rhs):
+            return lax.conv_general_dilated(lhs, rhs, *args, **kwargs)
+
+        return _xla_bf16_operands(conv, lhs, rhs)
+    return lax.conv_general_dilated(lhs, rhs, *args, **kwargs)
+
+
+def _round_bf16(a):
+    return a.astype(jnp.bfloat16).astype(a.dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _xla_bf16_operands(conv, lhs, rhs):
+    # The native op's rounding (operands and, below, the output gradient) on XLA's kernel.
+    return conv(_round_bf16(lhs), _round_bf16(rhs))
+
+
+def _xla_bf16_fwd(conv, lhs, rhs):
+    lhs, rhs = _round_bf16(lhs), _round_bf16(rhs)
+    return conv(lhs, rhs), (lhs, rhs)
+
+
+def _xla_bf16_bwd(conv, residuals, dy):
+    _, vjp = jax.vjp(conv, *residuals)
+    return vjp(_round_bf16(dy))
+
+
+_xla_bf16_operands.defvjp(_xla_bf16_fwd, _xla_bf16_bwd)
+
+
+def conv_general_dilated(impl: str, precision: str = "float32") -> Callable:
+    """The convolution of ``impl`` ("xla" or "onednn") at ``precision`` ("float32" or
+    "bfloat16", see the module docstring), as ``lax.conv_general_dilated``."""
+    if precision not in CONV_PRECISIONS:
+        raise ValueError(f"conv precision must be one of {CONV_PRECISIONS}, got {precision!r}")
     if impl == "xla":
-        return lax.conv_general_dilated
+        if precision == "float32":
+            return lax.conv_general_dilated
+        return functools.partial(_xla_conv_general_dilated, operands=precision)
     if impl == "onednn":
-        return _onednn_conv_general_dilated
+        return functools.partial(_onednn_conv_general_dilated, operands=precision)
     raise ValueError(f"conv impl must be 'xla' or 'onednn' (resolve 'auto' first), got {impl!r}")
 
 
-def conv2d(x, w, strides: Sequence[int], padding: Sequence[tuple[int, int]], impl: str):
+def conv2d(
+    x,
+    w,
+    strides: Sequence[int],
+    padding: Sequence[tuple[int, int]],
+    impl: str,
+    precision: str = "float32",
+):
     """``[B, H, W, Cin] * [KH, KW, Cin, Cout] -> [B, OH, OW, Cout]`` (explicit padding)."""
-    return conv_general_dilated(impl)(x, w, tuple(strides), tuple(padding), dimension_numbers=_NHWC)
+    conv = conv_general_dilated(impl, precision)
+    return conv(x, w, tuple(strides), tuple(padding), dimension_numbers=_NHWC)

@@ -77,3 +77,9 @@ def onednn_has_bfloat16() -> bool:
     bf16) or AVX-NE-CONVERT. On AVX2 alone (an AMD EPYC of this project's machines) it has
     none: creating the primitive fails."""
     return all(has(f) for f in ("avx512f", "avx512bw", "avx512vl")) or has("avx_ne_convert")
+
+
+def has_bfloat16_units() -> bool:
+    """Whether the CPU multiplies bfloat16 in hardware (AVX512-BF16 or AMX-BF16), where
+    ``config.model.conv_precision="bfloat16"`` can pay; oneDNN emulates it on other AVX-512."""
+    return has("avx512_bf16") or has("amx_bf16")

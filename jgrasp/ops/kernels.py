@@ -19,6 +19,7 @@ import logging
 import jax
 
 from jgrasp.ops import cpu
+from jgrasp.ops.conv import CONV_PRECISIONS
 from jgrasp.ops.native import library
 
 CONV_IMPLS = ("xla", "onednn", "auto")
@@ -34,21 +35,33 @@ class Kernels:
     Attributes:
       conv: ``"xla"`` or ``"onednn"`` (:func:`jgrasp.ops.conv.conv_general_dilated`).
       norm: ``"xla"`` or ``"native"`` (:func:`jgrasp.ops.group_norm.group_norm`).
+      conv_precision: ``"float32"`` or ``"bfloat16"``: the convolutions' operand rounding
+        (``config.model.conv_precision``, :mod:`jgrasp.ops.conv`).
     """
 
     conv: str = "xla"
     norm: str = "xla"
+    conv_precision: str = "float32"
 
     def __post_init__(self):
         if self.conv not in ("xla", "onednn") or self.norm not in ("xla", "native"):
             raise ValueError(f"unresolved kernels {self} (resolve 'auto' first)")
+        if self.conv_precision not in CONV_PRECISIONS:
+            raise ValueError(
+                f"model.conv_precision must be one of {CONV_PRECISIONS}, got "
+                f"{self.conv_precision!r}"
+            )
 
 
-def resolve(conv_impl: str = "xla", norm_impl: str = "xla") -> Kernels:
-    """``config.model.conv_impl``, ``norm_impl`` -> :class:`Kernels`, ``"auto"`` decided here."""
+def resolve(
+    conv_impl: str = "xla", norm_impl: str = "xla", conv_precision: str = "float32"
+) -> Kernels:
+    """``config.model.conv_impl``, ``norm_impl``, ``conv_precision`` -> :class:`Kernels`,
+    ``"auto"`` decided here."""
     return Kernels(
         conv=_resolve("model.conv_impl", conv_impl, CONV_IMPLS),
         norm=_resolve("model.norm_impl", norm_impl, NORM_IMPLS),
+        conv_precision=conv_precision,
     )
 
 

@@ -22,14 +22,15 @@ P = (SIZE // 8) ** 2  # one level only: enough for the step
 
 
 class TinyDetector(nn.Module):
-    # "xla" | "native" (oneDNN convolutions, native GroupNorm): the device and replica tests run
-    # both.
+    # "xla" | "native" (oneDNN convolutions, native GroupNorm) | "native_bf16conv" (and their
+    # operands rounded to bfloat16): the device and replica tests run each.
     kernels: str = "xla"
 
     @nn.compact
     def __call__(self, images):
-        native = self.kernels == "native"
-        conv = conv_general_dilated("onednn" if native else "xla")
+        native = self.kernels.startswith("native")
+        precision = "bfloat16" if self.kernels == "native_bf16conv" else "float32"
+        conv = conv_general_dilated("onednn" if native else "xla", precision)
         x = nn.Conv(4, (3, 3), strides=(2, 2), conv_general_dilated=conv)(images)
         x = GroupNorm(2, act=True, impl="native" if native else "xla")(x)
         channels = grid.num_channels(NUM_CLASSES)

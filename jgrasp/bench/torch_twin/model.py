@@ -57,18 +57,19 @@ IGNORED = frozenset({"conv_impl", "norm_impl"})
 def check_supported(model_cfg) -> None:
     """Raises ``NotImplementedError`` naming a ``config.model`` field the twin does not mirror.
 
-    ``compute_dtype`` must be ``"float32"`` (the benchmark runs the twin under
-    ``torch.autocast`` for bfloat16 instead); any field not in :data:`MIRRORED` or
+    ``compute_dtype`` and ``conv_precision`` must be ``"float32"`` (the benchmark runs the
+    twin under ``torch.autocast`` for bfloat16 instead); any field not in :data:`MIRRORED` or
     :data:`IGNORED` must keep its default value.
     """
-    if model_cfg.compute_dtype != "float32":
-        raise NotImplementedError(
-            f"model.compute_dtype={model_cfg.compute_dtype!r}: the torch twin is built float32; "
-            "run it under torch.autocast (jgrasp.bench.torch_step --dtype bfloat16) instead"
-        )
+    for name, flag in (("compute_dtype", "--dtype"), ("conv_precision", "--conv-precision")):
+        if model_cfg.get(name, "float32") != "float32":
+            raise NotImplementedError(
+                f"model.{name}={model_cfg[name]!r}: the torch twin is built float32; run it "
+                f"under torch.autocast (jgrasp.bench.torch_step {flag} bfloat16) instead"
+            )
     defaults = model_config.model_default()
     for name, value in model_cfg.items():
-        if name in MIRRORED or name in IGNORED or name == "compute_dtype":
+        if name in MIRRORED or name in IGNORED or name in ("compute_dtype", "conv_precision"):
             continue
         if name not in defaults or value != defaults[name]:
             raise NotImplementedError(

@@ -125,12 +125,15 @@ def make_trainer(config, params, total_steps: int, compile: bool = True) -> Twin
 
     At its best settings here: ``channels_last`` weights (the NHWC input is then
     ``channels_last`` with no copy), ``torch.compile`` if ``compile``, and
-    ``torch.autocast`` bfloat16 where ``config.model.compute_dtype`` is bfloat16
-    (the twin's modules themselves stay float32).
+    ``torch.autocast`` bfloat16 where ``config.model.compute_dtype`` or ``conv_precision``
+    is bfloat16 (autocast's convolutions take bfloat16 operands; the twin's modules
+    themselves stay float32).
     """
     model_cfg = config.model.copy_and_resolve_references()
-    bf16 = model_cfg.compute_dtype == "bfloat16"
+    bf16 = "bfloat16" in (model_cfg.compute_dtype, model_cfg.get("conv_precision"))
     model_cfg.compute_dtype = "float32"
+    if "conv_precision" in model_cfg:
+        model_cfg.conv_precision = "float32"
     size, _, channels = data_config.image_shape(config.data)
     twin = GraspDetectorTwin(model_cfg, config.data.num_classes, channels)
     convert.load_params(twin, params)

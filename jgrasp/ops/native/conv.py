@@ -13,6 +13,10 @@ in the inputs' dtype. Where oneDNN has no bfloat16 convolution (AVX2 alone, e.g.
 this project's AMD EPYC machines: :func:`jgrasp.ops.cpu.onednn_has_bfloat16`),
 bfloat16 operands are convolved in float32 and the result rounded to bfloat16:
 the same contract, without bfloat16's speed.
+
+:func:`conv_bf16_operands` is the mixed-precision variant for float32 arrays
+(``config.model.conv_precision="bfloat16"``): operands rounded to bfloat16,
+results in float32, written by oneDNN itself (no rounding of the output).
 """
 
 from __future__ import annotations
@@ -64,8 +68,9 @@ class Geometry:
         return dataclasses.replace(self, groups=self.groups * factor)
 
 
-def _call(kind: str, shape: tuple[int, ...], a, b, geo: Geometry):
-    return call.ffi_call(kind, [(shape, a.dtype)], a, b, **geo.attrs())[0]
+def _call(kind: str, shape: tuple[int, ...], a, b, geo: Geometry, out_dtype=None):
+    dtype = a.dtype if out_dtype is None else out_dtype
+    return call.ffi_call(kind, [(shape, dtype)], a, b, **geo.attrs())[0]
 
 
 # The replica axis R of a vmapped operand, folded into channels (replica-major), and back.
@@ -100,60 +105,63 @@ def _fold_batch(a):
     return a.reshape(-1, *a.shape[2:])
 
 
-def forward(x, w, geo: Geometry):
-    """``y [N, OH, OW, O] = conv(x [N, H, W, C], w [KH, KW, C/G, O])``."""
+def forward(x, w, geo: Geometry, out_dtype=None):
+    """``y [N, OH, OW, O] = conv(x [N, H, W, C], w [KH, KW, C/G, O])``, in ``out_dtype``
+    (default: the operands')."""
 
     @jax.custom_batching.custom_vmap
     def op(x, w):
         oh, ow = geo.out_hw(x.shape[1:3], w.shape[:2])
-        return _call("fwd", (x.shape[0], oh, ow, w.shape[3]), x, w, geo)
+        return _call("fwd", (x.shape[0], oh, ow, w.shape[3]), x, w, geo, out_dtype)
 
     @op.def_vmap
     def rule(size, in_batched, x, w):
         xb, wb = in_batched
         if xb and not wb:
-            y = forward(_fold_batch(x), w, geo)
+            y = forward(_fold_batch(x), w, geo, out_dtype)
             return y.reshape(size, -1, *y.shape[1:]), True
         x, w = _broadcast(x, xb, size), _broadcast(w, wb, size)
-        y = forward(_fold_channels(x), _fold_out(w), geo.regrouped(size))
+        y = forward(_fold_channels(x), _fold_out(w), geo.regrouped(size), out_dtype)
         return _unfold_channels(y, size), True
 
     return op(x, w)
 
 
-def backward_data(dy, w, geo: Geometry, in_hw: tuple[int, int]):
+def backward_data(dy, w, geo: Geometry, in_hw: tuple[int, int], out_dtype=None):
     """``dx [N, H, W, C]`` of :func:`forward` from ``dy [N, OH, OW, O]``; ``in_hw = (H, W)``."""
 
     @jax.custom_batching.custom_vmap
     def op(dy, w):
         c = w.shape[2] * geo.groups
-        return _call("bwd_data", (dy.shape[0], *in_hw, c), dy, w, geo)
+        return _call("bwd_data", (dy.shape[0], *in_hw, c), dy, w, geo, out_dtype)
 
     @op.def_vmap
     def rule(size, in_batched, dy, w):
         db, wb = in_batched
         if db and not wb:
-            dx = backward_data(_fold_batch(dy), w, geo, in_hw)
+            dx = backward_data(_fold_batch(dy), w, geo, in_hw, out_dtype)
             return dx.reshape(size, -1, *dx.shape[1:]), True
         dy, w = _broadcast(dy, db, size), _broadcast(w, wb, size)
-        dx = backward_data(_fold_channels(dy), _fold_out(w), geo.regrouped(size), in_hw)
+        dx = backward_data(_fold_channels(dy), _fold_out(w), geo.regrouped(size), in_hw, out_dtype)
         return _unfold_channels(dx, size), True
 
     return op(dy, w)
 
 
-def backward_weights(x, dy, geo: Geometry, kernel_hw: tuple[int, int]):
+def backward_weights(x, dy, geo: Geometry, kernel_hw: tuple[int, int], out_dtype=None):
     """``dw [KH, KW, C/G, O]`` of :func:`forward` from ``x`` and ``dy``; ``kernel_hw = (KH, KW)``"""
 
     @jax.custom_batching.custom_vmap
     def op(x, dy):
         shape = (*kernel_hw, x.shape[3] // geo.groups, dy.shape[3])
-        return _call("bwd_weights", shape, x, dy, geo)
+        return _call("bwd_weights", shape, x, dy, geo, out_dtype)
 
     @op.def_vmap
     def rule(size, in_batched, x, dy):
         x, dy = _broadcast(x, in_batched[0], size), _broadcast(dy, in_batched[1], size)
-        dw = backward_weights(_fold_channels(x), _fold_channels(dy), geo.regrouped(size), kernel_hw)
+        dw = backward_weights(
+            _fold_channels(x), _fold_channels(dy), geo.regrouped(size), kernel_hw, out_dtype
+        )
         return _unfold_out(dw, size), True
 
     return op(x, dy)
@@ -184,3 +192,46 @@ def _conv_bwd(geo, residuals, dy):
 
 
 _conv.defvjp(_conv_fwd, _conv_bwd)
+
+
+def conv_bf16_operands(x, w, geo: Geometry):
+    """Float32 ``x``, ``w`` convolved with their values, and in the backward the output
+    gradient's, rounded to bfloat16; products accumulated in float32, results float32.
+
+    oneDNN's bfloat16 kernels run where it has them; elsewhere the rounded values are
+    convolved in float32: the same rounding, at float32's speed. Residuals are kept in
+    bfloat16 (half the memory of float32 ones).
+    """
+    if x.dtype != jnp.float32 or w.dtype != jnp.float32:
+        raise ValueError(f"conv_bf16_operands takes float32 operands, got {x.dtype}/{w.dtype}")
+    return _conv_bf16(x, w, geo)
+
+
+def _bf16_kernels(*arrays):
+    """The operands as the kernels take them: bfloat16 where oneDNN has its bfloat16
+    convolution, else their bfloat16 values in float32."""
+    if cpu.onednn_has_bfloat16():
+        return arrays
+    return tuple(a.astype(jnp.float32) for a in arrays)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _conv_bf16(x, w, geo: Geometry):
+    return forward(*_bf16_kernels(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)), geo, jnp.float32)
+
+
+def _conv_bf16_fwd(x, w, geo):
+    xb, wb = x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)
+    return forward(*_bf16_kernels(xb, wb), geo, jnp.float32), (xb, wb)
+
+
+def _conv_bf16_bwd(geo, residuals, dy):
+    xb, wb = residuals
+    dyb, wk = _bf16_kernels(dy.astype(jnp.bfloat16), wb)
+    (xk,) = _bf16_kernels(xb)
+    dx = backward_data(dyb, wk, geo, xb.shape[1:3], jnp.float32)
+    dw = backward_weights(xk, dyb, geo, wb.shape[:2], jnp.float32)
+    return dx, dw
+
+
+_conv_bf16.defvjp(_conv_bf16_fwd, _conv_bf16_bwd)
