@@ -250,3 +250,16 @@ def test_options_the_twin_does_not_mirror_raise():
     config.loss.box_iou = "probiou"
     with pytest.raises(NotImplementedError, match="loss.box_iou"):
         TotalLossTwin(config.loss, SIZE)
+
+
+@pytest.mark.parametrize("field", ["compute_dtype", "conv_precision"])
+def test_bfloat16_settings_run_the_twin_under_autocast(field):
+    """Ours in bfloat16 (either setting): the twin is built float32 and trains under autocast."""
+    config = tiny_config(**{field: "bfloat16"})
+    program = TrainProgram.create(tiny_config())
+    params = program.layout.unravel(program.init_state(program.keys(0)[0], None).params)
+    trainer = step.make_trainer(config, params, num_train_steps(config), compile=False)
+    assert trainer.autocast == torch.bfloat16
+    assert config.model[field] == "bfloat16"  # the caller's config is left as it was
+    float32 = step.make_trainer(tiny_config(), params, num_train_steps(config), compile=False)
+    assert float32.autocast is None
