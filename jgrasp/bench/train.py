@@ -247,7 +247,7 @@ KERNEL_SETS = {
     "onednn": ("onednn", "xla", "float32"),  # oneDNN convolutions, XLA's GroupNorm
     "native": ("onednn", "native", "float32"),  # and the native GroupNorm
     # Both native kernels, convolution operands rounded to bfloat16 (oneDNN's bfloat16 kernels
-    # where the CPU has them, else the same rounding at float32's speed).
+    # where the CPU has them, else the same rounding with no speed gain).
     "native_bf16conv": ("onednn", "native", "bfloat16"),
 }
 

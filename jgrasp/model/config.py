@@ -63,7 +63,7 @@ def model_default() -> ml_collections.ConfigDict:
     c.norm_impl = "auto"
     # "bfloat16": float32 convolutions whose operands (and output gradient) are rounded to
     # bfloat16, accumulated in float32 (jgrasp.ops.conv); faster only where oneDNN has bfloat16
-    # kernels (avx512_bf16, AMX), elsewhere the same rounding at float32's speed.
+    # kernels (avx512_bf16, AMX), elsewhere the same rounding, no faster (untimed there).
     c.conv_precision = "float32"
 
     # --- Eq. 5 scale coding: F_l = φ(W3*X_l + b) + Up(W1*X_{l+1}) ------------

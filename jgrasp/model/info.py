@@ -73,14 +73,11 @@ def print_model_info(config, image_shape: tuple[int, int, int]) -> None:
         )
     s = model_summary(config.model, int(config.data.num_classes), size, c_in)
     m = config.model
+    conv_precision = m.get("conv_precision", "float32")
+    conv_operands = "" if conv_precision == "float32" else f", {conv_precision} conv operands"
     print(
         f"model: variant {m.variant}, input {size}x{size}x{c_in} ({config.data.channels}), "
-        f"{config.data.num_classes} classes, compute {m.compute_dtype}"
-        + (
-            f", {m.conv_precision} conv operands"
-            if m.get("conv_precision", "float32") != "float32"
-            else ""
-        )
+        f"{config.data.num_classes} classes, compute {m.compute_dtype}{conv_operands}"
     )
     modules = ", ".join(f"{k}={'on' if m[k] else 'off'}" for k in model_config.PAPER_MODULES)
     print(f"modules: {modules}")

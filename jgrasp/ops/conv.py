@@ -13,7 +13,7 @@ for float32 operands rounded to bfloat16 (in the backward the output gradient
 too), products accumulated in float32 and float32 results: what a CPU with
 bfloat16 units (AVX512-BF16, AMX) runs faster. oneDNN runs it on those units
 where it has them; elsewhere, and with ``"xla"``, the rounded values are
-convolved in float32 (the same rounding, float32's speed). Operands that are
+convolved in float32 (the same rounding, no speed gain). Operands that are
 bfloat16 already (``compute_dtype="bfloat16"``) are convolved as they are.
 """
 

@@ -199,7 +199,7 @@ def conv_bf16_operands(x, w, geo: Geometry):
     gradient's, rounded to bfloat16; products accumulated in float32, results float32.
 
     oneDNN's bfloat16 kernels run where it has them; elsewhere the rounded values are
-    convolved in float32: the same rounding, at float32's speed. Residuals are kept in
+    convolved in float32: the same rounding, no speed gain. Residuals are kept in
     bfloat16 (half the memory of float32 ones).
     """
     if x.dtype != jnp.float32 or w.dtype != jnp.float32:
