@@ -25,7 +25,9 @@ mirror image's (``eval.flip_tta``; off: ``--config.eval.flip_tta=False``) and ea
 the score-weighted mean of the candidates that overlap it (``eval.vote_iou``; off:
 ``--config.eval.vote_iou=0``); the exported predictor does the same. The
 scenes are labelled every 4 mm along each part, on its top face (``scenes.grasp_positions``,
-``scenes.grasp_height``). The model is undertrained at this budget.
+``scenes.grasp_height``). Where the CPU multiplies bfloat16 in hardware (AVX512-BF16, AMX) the
+convolutions round their operands to bfloat16 (``model.conv_precision="auto"``; float32
+everywhere: ``--config.model.conv_precision=float32``). The model is undertrained at this budget.
 """
 
 from __future__ import annotations
@@ -46,6 +48,10 @@ def get_config():
     c.data.train_crop = 192
     c.data.train_crop_fraction = 0.8
     c.model.variant = "n"
+    # bfloat16 convolution operands where the CPU multiplies bfloat16 and oneDNN runs the
+    # convolutions, float32 elsewhere: 1.28x faster training at the same scores over 3 seeds on
+    # an AVX512-BF16 CPU (README § Train step, ``make sweep SWEEP=conv_precision``).
+    c.model.conv_precision = "auto"
     # IoU-aware terms beside Eq. 13's (``experiments.base`` keeps the paper's Eq. 13 alone): at
     # this budget they fit the thin grasp rectangles better (README § Results, ``iou_terms``).
     c.loss.box_iou = "probiou"

@@ -151,6 +151,12 @@ def test_quickstart_trains_the_probiou_terms_and_the_paper_keeps_eq13():
     assert (p.loss.box_iou, p.loss.obj_target) == ("none", "binary")
 
 
+def test_quickstart_rounds_conv_operands_where_it_pays_and_the_paper_does_not():
+    q, p, long = quickstart.get_config(), paper.get_config(), cpu_long.get_config()
+    assert q.model.conv_precision == long.model.conv_precision == "auto"
+    assert p.model.conv_precision == "float32"
+
+
 def test_quickstart_keeps_one_grasp_per_object_and_the_paper_does_not():
     q, p, long = quickstart.get_config(), paper.get_config(), cpu_long.get_config()
     for c in (q, long):

@@ -6,7 +6,10 @@ import logging
 import platform
 import sys
 
+import jax.numpy as jnp
+import numpy as np
 import pytest
+from jax import lax
 
 from jgrasp.ops import cpu, kernels
 from jgrasp.ops.native import build, library
@@ -61,6 +64,52 @@ def test_auto_takes_the_native_kernels_on_the_cpus_they_were_measured_on(
         kernels._log_fallback.cache_clear()
 
 
+_AVX512 = {"avx2", "fma", "avx512f", "avx512bw", "avx512vl"}
+
+
+@needs_native
+@pytest.mark.parametrize(
+    "flags, conv_impl, want",
+    [
+        (_AVX512 | {"avx512_bf16"}, "onednn", "bfloat16"),  # the AVX512-BF16 AMD EPYC
+        (_AVX512 | {"amx_tile", "amx_bf16"}, "auto", "bfloat16"),  # the Intel Xeon with AMX
+        (_AVX512, "onednn", "float32"),  # AVX-512 without bfloat16 multipliers: emulated
+        ({"avx2", "fma"}, "onednn", "float32"),  # oneDNN has no bfloat16 convolution
+        (_AVX512 | {"avx512_bf16"}, "xla", "float32"),  # XLA's emulated rounding only adds passes
+    ],
+    ids=["avx512-bf16", "amx", "avx512", "avx2", "xla-convs"],
+)
+def test_auto_conv_precision_rounds_only_where_bfloat16_multiplies_in_onednn(
+    monkeypatch, flags, conv_impl, want
+):
+    monkeypatch.setattr(cpu, "_cpuinfo", lambda: ("Some CPU", frozenset(flags)))
+    got = kernels.resolve(conv_impl, "xla", "auto")
+    assert got.conv_precision == want
+    assert got.conv == ("xla" if conv_impl == "xla" else "onednn")
+    # Named settings are kept whatever the CPU.
+    assert kernels.resolve(conv_impl, "xla", "float32").conv_precision == "float32"
+    assert kernels.resolve(conv_impl, "xla", "bfloat16").conv_precision == "bfloat16"
+
+
+def test_kernels_give_the_model_its_convolution():
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 9, 9, 3)), jnp.float32)
+    w = jnp.asarray(np.random.default_rng(1).normal(size=(3, 3, 3, 4)), jnp.float32)
+    args = ((1, 1), ((1, 1), (1, 1)))
+    nums = dict(dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    assert kernels.Kernels().conv_general_dilated() is lax.conv_general_dilated
+    rounded = kernels.Kernels(conv_precision="bfloat16").conv_general_dilated()(x, w, *args, **nums)
+    want = lax.conv_general_dilated(
+        x.astype(jnp.bfloat16).astype(jnp.float32),
+        w.astype(jnp.bfloat16).astype(jnp.float32),
+        *args,
+        **nums,
+    )
+    assert rounded.dtype == jnp.float32
+    np.testing.assert_allclose(rounded, want, rtol=1e-5, atol=1e-5)
+    exact = lax.conv_general_dilated(x, w, *args, **nums)
+    assert np.abs(np.asarray(rounded) - np.asarray(exact)).max() > 1e-3  # the rounding ran
+
+
 def test_unknown_or_unresolved_settings_are_named():
     with pytest.raises(ValueError, match="model.conv_impl"):
         kernels.resolve("mkl", "xla")
@@ -70,6 +119,8 @@ def test_unknown_or_unresolved_settings_are_named():
         kernels.Kernels("auto", "xla")
     with pytest.raises(ValueError, match="model.conv_precision"):
         kernels.resolve("xla", "xla", "float16")
+    with pytest.raises(ValueError, match="model.conv_precision"):
+        kernels.Kernels(conv_precision="auto")  # resolved by kernels.resolve, not here
     got = kernels.resolve("xla", "xla", "bfloat16")
     assert got == kernels.Kernels(conv_precision="bfloat16") != kernels.Kernels()
 

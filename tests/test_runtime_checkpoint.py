@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from jgrasp.core import grid
-from jgrasp.ops import cpu
+from jgrasp.ops import cpu, kernels
 from jgrasp.runtime import checkpoint
 from jgrasp.train import config as train_config
 from jgrasp.train import state as st
@@ -132,6 +132,10 @@ def test_run_files_record_config_versions_and_manifest(tmp_path):
     assert info["packages"]["optax"] and "git_commit" in info
     assert info["cpu"] == cpu.describe() and info["cpu"]["model"]  # which machine a time is from
     assert json.load(open(os.path.join(workdir, "dataset_manifest.json")))["num_scenes"] == 3
+    assert "kernels" not in info
+    checkpoint.write_run_files(workdir, config, kernels.Kernels("onednn", "native", "bfloat16"))
+    info = json.load(open(os.path.join(workdir, "run_info.json")))
+    assert info["kernels"] == {"conv": "onednn", "norm": "native", "conv_precision": "bfloat16"}
 
 
 class _RenamedDetector(nn.Module):

@@ -25,6 +25,7 @@ import pytest
 
 from experiments import tiny
 from jgrasp.app import experiment
+from jgrasp.ops import kernels as kernels_lib
 from jgrasp.runtime import checkpoint, termination
 from jgrasp.train import loop
 from tests.helpers import train_data
@@ -107,6 +108,9 @@ def test_tiny_end_to_end_writes_everything_and_loads_back(reference_run):
         assert os.path.exists(os.path.join(workdir, name)), name
     info = json.load(open(os.path.join(workdir, "run_info.json")))
     assert info["packages"]["jax"] == jax.__version__
+    # What the config's kernels resolved to on this CPU (tiny_config names them all).
+    assert info["kernels"] == {"conv": "xla", "norm": "xla", "conv_precision": "float32"}
+    assert result["kernels"] == kernels_lib.Kernels()
     records = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
     train_steps = [r["step"] for r in records if "train/loss" in r]
     assert train_steps == [2, 4, 6, 8]

@@ -8,8 +8,9 @@ Run it::
 gradient) to bfloat16 and accumulates in float32: what oneDNN's bfloat16 kernels run on a CPU
 with bfloat16 units (AVX512-BF16, AMX-BF16), where the step is faster (README § Train step).
 Whether the rounding costs detection quality at the quickstart's budget: the first row rounds,
-the second is the float32 quickstart retrained beside it on the same CPU (the rounding of
-another CPU makes other trajectories). Seeds 0, 1 and 2 of a row as one vmapped program, each on
+the second is the float32 quickstart (what its ``"auto"`` picks on a CPU without bfloat16
+multipliers) retrained beside it on the same CPU (the rounding of another CPU makes other
+trajectories). Seeds 0, 1 and 2 of a row as one vmapped program, each on
 its own data order.
 """
 

@@ -328,7 +328,7 @@ def _train_group(group) -> list[dict[str, Any]]:
     for i, run in enumerate(runs):
         state_i = jax.tree.map(lambda x, i=i: np.asarray(x)[i], result["state"])
         cfg = run["config"]
-        checkpoint.write_run_files(cfg.workdir, cfg)
+        checkpoint.write_run_files(cfg.workdir, cfg, result["kernels"])
         with checkpoint.make_manager(cfg.workdir, cfg.train) as manager:
             # Already there when a sitting ended while the group's runs were being evaluated.
             if result["steps"] not in manager.all_steps():

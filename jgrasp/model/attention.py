@@ -7,7 +7,6 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
-from jgrasp.ops.conv import conv_general_dilated
 from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
@@ -62,9 +61,7 @@ class SpatialAttention(nn.Module):
             (self.kernel, self.kernel),
             padding=((pad, pad), (pad, pad)),
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(
-                self.kernels.conv, self.kernels.conv_precision
-            ),
+            conv_general_dilated=self.kernels.conv_general_dilated(),
             name="conv",
         )(pooled)[..., 0]
         logits = logits.astype(jnp.float32)

@@ -20,7 +20,6 @@ import jax.numpy as jnp
 
 from jgrasp.model.layers import ConvNormAct, norm_groups
 from jgrasp.model.norm import GroupNorm
-from jgrasp.ops.conv import conv_general_dilated
 from jgrasp.ops.kernels import Kernels
 from jgrasp.ops.pool import max_pool_same
 
@@ -144,9 +143,7 @@ class CSPBackbone(nn.Module):
             padding=((2, 2), (2, 2)),
             use_bias=False,
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(
-                self.kernels.conv, self.kernels.conv_precision
-            ),
+            conv_general_dilated=self.kernels.conv_general_dilated(),
             name="stem_conv",
         )(x)
         x = GroupNorm(

@@ -64,6 +64,8 @@ def model_default() -> ml_collections.ConfigDict:
     # "bfloat16": float32 convolutions whose operands (and output gradient) are rounded to
     # bfloat16, accumulated in float32 (jgrasp.ops.conv); faster only where oneDNN has bfloat16
     # kernels (avx512_bf16, AMX), elsewhere the same rounding, no faster (untimed there).
+    # "auto": bfloat16 with oneDNN convolutions on a CPU with bfloat16 multipliers, else
+    # float32 (jgrasp.ops.kernels.bfloat16_operands_pay; the quickstart's setting).
     c.conv_precision = "float32"
 
     # --- Eq. 5 scale coding: F_l = φ(W3*X_l + b) + Up(W1*X_{l+1}) ------------

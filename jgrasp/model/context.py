@@ -16,7 +16,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jgrasp.ops.conv import conv_general_dilated
 from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
@@ -96,9 +95,7 @@ class ContextCompensation(nn.Module):
             (1, 1),
             use_bias=False,
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(
-                self.kernels.conv, self.kernels.conv_precision
-            ),
+            conv_general_dilated=self.kernels.conv_general_dilated(),
             name="query_key",
         )(x)
         query, key = qk[..., :d], qk[..., d:]

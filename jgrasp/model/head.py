@@ -29,7 +29,6 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from jgrasp.core import grid
-from jgrasp.ops.conv import conv_general_dilated
 from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
@@ -68,9 +67,7 @@ class GraspHead(nn.Module):
             grid.num_channels(self.num_classes),
             (1, 1),
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(
-                self.kernels.conv, self.kernels.conv_precision
-            ),
+            conv_general_dilated=self.kernels.conv_general_dilated(),
             kernel_init=nn.initializers.normal(0.01),
             bias_init=lambda *_: bias,
             name="pred",
@@ -96,9 +93,7 @@ class AngleBinHead(nn.Module):
             self.num_bins,
             (1, 1),
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(
-                self.kernels.conv, self.kernels.conv_precision
-            ),
+            conv_general_dilated=self.kernels.conv_general_dilated(),
             kernel_init=nn.initializers.normal(0.01),
             name="pred",
         )(x)

@@ -73,8 +73,10 @@ def print_model_info(config, image_shape: tuple[int, int, int]) -> None:
         )
     s = model_summary(config.model, int(config.data.num_classes), size, c_in)
     m = config.model
-    conv_precision = m.get("conv_precision", "float32")
-    conv_operands = "" if conv_precision == "float32" else f", {conv_precision} conv operands"
+    k = kernels_lib.resolve(
+        m.get("conv_impl", "auto"), m.get("norm_impl", "auto"), m.get("conv_precision", "float32")
+    )
+    conv_operands = "" if k.conv_precision == "float32" else f", {k.conv_precision} conv operands"
     print(
         f"model: variant {m.variant}, input {size}x{size}x{c_in} ({config.data.channels}), "
         f"{config.data.num_classes} classes, compute {m.compute_dtype}{conv_operands}"

@@ -9,7 +9,6 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from jgrasp.model.norm import GroupNorm
-from jgrasp.ops.conv import conv_general_dilated
 from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
@@ -55,9 +54,7 @@ class ConvNormAct(nn.Module):
             padding=((pad, pad), (pad, pad)),
             use_bias=False,
             dtype=self.dtype,
-            conv_general_dilated=conv_general_dilated(
-                self.kernels.conv, self.kernels.conv_precision
-            ),
+            conv_general_dilated=self.kernels.conv_general_dilated(),
             name="conv",
         )(x)
         return GroupNorm(

@@ -27,7 +27,7 @@ import numpy as np
 
 from jgrasp.model.layers import norm_groups
 from jgrasp.model.norm import GroupNorm
-from jgrasp.ops.conv import conv2d, conv_general_dilated
+from jgrasp.ops.conv import conv2d
 from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
@@ -79,12 +79,21 @@ def rotate_kernels(kernel, orientations: int):
     return jnp.einsum("kpq,qio->kpio", bank, flat).reshape(orientations, *kernel.shape)
 
 
-def _conv(x, kernel, conv_impl: str, precision: str):
+def _conv(x, kernel, kernels: Kernels | None):
+    """``x`` convolved with ``kernel``, "same" padding, on ``kernels`` (``None``: XLA, float32)."""
+    kernels = kernels or Kernels()
     pad = kernel.shape[0] // 2
-    return conv2d(x, kernel.astype(x.dtype), (1, 1), ((pad, pad), (pad, pad)), conv_impl, precision)
+    return conv2d(
+        x,
+        kernel.astype(x.dtype),
+        (1, 1),
+        ((pad, pad), (pad, pad)),
+        kernels.conv,
+        kernels.conv_precision,
+    )
 
 
-def rotation_conv_folded(x, kernel, omega, conv_impl: str = "xla", conv_precision: str = "float32"):
+def rotation_conv_folded(x, kernel, omega, kernels: Kernels | None = None):
     """``conv(x, Σ_k ω_k R_k W)``: ``x [B, H, W, Cin]``, ``omega [K]`` -> ``[B, H, W, Cout]``.
 
     The resampling matrices are mixed first (``Σ_k ω_k M_k``, ``[k², k²]``), so
@@ -95,12 +104,10 @@ def rotation_conv_folded(x, kernel, omega, conv_impl: str = "xla", conv_precisio
     mixed = jnp.einsum("k,kpq->pq", omega.astype(kernel.dtype), bank)
     flat = kernel.reshape(k * k, *kernel.shape[2:])
     mixed_kernel = jnp.einsum("pq,qio->pio", mixed, flat).reshape(kernel.shape)
-    return _conv(x, mixed_kernel, conv_impl, conv_precision)
+    return _conv(x, mixed_kernel, kernels)
 
 
-def rotation_conv_explicit(
-    x, kernel, omega, conv_impl: str = "xla", conv_precision: str = "float32"
-):
+def rotation_conv_explicit(x, kernel, omega, kernels: Kernels | None = None):
     """``Σ_k ω_k conv(x, R_k W)``: ``x [B, H, W, Cin]``, ``omega [K]`` or per location
     ``[B, H, W, K]`` -> ``[B, H, W, Cout]``.
 
@@ -113,7 +120,7 @@ def rotation_conv_explicit(
     rotated = rotate_kernels(kernel, orientations)  # [K, k, k, Cin, Cout]
     k, _, cin, cout = kernel.shape
     stacked = jnp.moveaxis(rotated, 0, 3).reshape(k, k, cin, orientations * cout)
-    y = _conv(x, stacked, conv_impl, conv_precision)
+    y = _conv(x, stacked, kernels)
     y = y.reshape(*y.shape[:-1], orientations, cout)
     w = omega.astype(x.dtype)[..., None]  # [K, 1] or [B, H, W, K, 1]
     return jnp.sum(w * y, axis=-2)
@@ -150,21 +157,17 @@ class RotationAggregation(nn.Module):
             )
             omega = jax.nn.softmax(logits)
             conv = rotation_conv_folded if self.fold else rotation_conv_explicit
-            r = conv(x, kernel, omega, self.kernels.conv, self.kernels.conv_precision)
+            r = conv(x, kernel, omega, self.kernels)
         elif self.weights == "spatial":
             logits = nn.Conv(
                 self.orientations,
                 (1, 1),
                 dtype=self.dtype,
-                conv_general_dilated=conv_general_dilated(
-                    self.kernels.conv, self.kernels.conv_precision
-                ),
+                conv_general_dilated=self.kernels.conv_general_dilated(),
                 name="omega",
             )(x)
             omega = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
-            r = rotation_conv_explicit(
-                x, kernel, omega, self.kernels.conv, self.kernels.conv_precision
-            )
+            r = rotation_conv_explicit(x, kernel, omega, self.kernels)
         else:
             raise ValueError(
                 f"model.rotation_weights must be 'global' or 'spatial', got {self.weights!r}"

@@ -20,7 +20,6 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from jgrasp.model.layers import ConvNormAct, upsample_nearest
-from jgrasp.ops.conv import conv_general_dilated
 from jgrasp.ops.kernels import Kernels
 
 Dtype = Any
@@ -54,9 +53,7 @@ class ScaleCoding(nn.Module):
                     (1, 1),
                     use_bias=False,
                     dtype=self.dtype,
-                    conv_general_dilated=conv_general_dilated(
-                        self.kernels.conv, self.kernels.conv_precision
-                    ),
+                    conv_general_dilated=self.kernels.conv_general_dilated(),
                     name=f"lateral{level}",
                 )(coarser)
                 f = f + upsample_nearest(up, x.shape[1] // coarser.shape[1])

@@ -1,4 +1,4 @@
-"""Which kernels the model runs on: ``config.model.conv_impl`` and ``config.model.norm_impl``.
+"""Which kernels the model runs on: ``config.model.conv_impl``, ``norm_impl``, ``conv_precision``.
 
 ``"xla"``: XLA's own (every backend, and what ONNX export traces). The native
 kernels (:mod:`jgrasp.ops.native`, CPU only): ``conv_impl="onednn"``
@@ -7,7 +7,9 @@ SiLU). ``"auto"`` picks the native kernel where it was measured to pay (an
 AVX-512 or AVX2 + FMA CPU with the library built,
 :func:`jgrasp.ops.cpu.native_kernels_pay`) and falls back to XLA with one
 logged line elsewhere; naming the native kernel where the library cannot load raises
-:class:`~jgrasp.ops.native.library.Unavailable`.
+:class:`~jgrasp.ops.native.library.Unavailable`. ``conv_precision="auto"`` rounds the
+convolutions' operands to bfloat16 only where that was measured to pay: oneDNN convolutions on a
+CPU that multiplies bfloat16 in hardware (:func:`bfloat16_operands_pay`); float32 elsewhere.
 """
 
 from __future__ import annotations
@@ -15,15 +17,18 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+from collections.abc import Callable
 
 import jax
 
+from jgrasp.ops import conv as conv_lib
 from jgrasp.ops import cpu
 from jgrasp.ops.conv import CONV_PRECISIONS
 from jgrasp.ops.native import library
 
 CONV_IMPLS = ("xla", "onednn", "auto")
 NORM_IMPLS = ("xla", "native", "auto")
+CONV_PRECISION_SETTINGS = (*CONV_PRECISIONS, "auto")
 
 _LOG = logging.getLogger(__name__)
 
@@ -43,6 +48,11 @@ class Kernels:
     norm: str = "xla"
     conv_precision: str = "float32"
 
+    def conv_general_dilated(self) -> Callable:
+        """This model's convolution (kernel and operand rounding), as
+        ``lax.conv_general_dilated`` (flax's ``nn.Conv(conv_general_dilated=...)``)."""
+        return conv_lib.conv_general_dilated(self.conv, self.conv_precision)
+
     def __post_init__(self):
         if self.conv not in ("xla", "onednn") or self.norm not in ("xla", "native"):
             raise ValueError(f"unresolved kernels {self} (resolve 'auto' first)")
@@ -58,11 +68,22 @@ def resolve(
 ) -> Kernels:
     """``config.model.conv_impl``, ``norm_impl``, ``conv_precision`` -> :class:`Kernels`,
     ``"auto"`` decided here."""
+    conv = _resolve("model.conv_impl", conv_impl, CONV_IMPLS)
+    if conv_precision == "auto":
+        conv_precision = "bfloat16" if conv == "onednn" and bfloat16_operands_pay() else "float32"
     return Kernels(
-        conv=_resolve("model.conv_impl", conv_impl, CONV_IMPLS),
+        conv=conv,
         norm=_resolve("model.norm_impl", norm_impl, NORM_IMPLS),
         conv_precision=conv_precision,
     )
+
+
+def bfloat16_operands_pay() -> bool:
+    """Whether ``conv_precision="bfloat16"`` was measured to pay on this CPU with oneDNN's
+    convolutions: bfloat16 multipliers (AVX512-BF16 or AMX-BF16) that oneDNN's bfloat16
+    kernels use; 1.2-1.35x on the quickstart's steps of an AVX512-BF16 EPYC at no measured
+    cost in quality (README § Train step). Where the rounding is emulated it only adds passes."""
+    return cpu.has_bfloat16_units() and cpu.onednn_has_bfloat16()
 
 
 def _resolve(setting: str, impl: str, choices: tuple[str, ...]) -> str:

@@ -27,6 +27,7 @@ naming the checkpoint and the array.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 import os
@@ -581,17 +582,22 @@ def run_info() -> dict[str, Any]:
     }
 
 
-def write_run_files(workdir: str, config: ml_collections.ConfigDict) -> None:
+def write_run_files(workdir: str, config: ml_collections.ConfigDict, kernels=None) -> None:
     """Writes the run's files into ``workdir`` (host 0 only, atomically).
 
-    config.json, run_info.json, dataset_manifest.json and, for channels "full", the grasp
-    prior ``grasp_prior.npy`` the pipeline reads, ``[G, G] float32``.
+    config.json, run_info.json (with ``kernels``, the model's resolved
+    :class:`jgrasp.ops.kernels.Kernels`, where given: what ``"auto"`` picked on this CPU),
+    dataset_manifest.json and, for channels "full", the grasp prior ``grasp_prior.npy`` the
+    pipeline reads, ``[G, G] float32``.
     """
     if jax.process_index() != 0:
         return
     os.makedirs(workdir, exist_ok=True)
     _write_json(os.path.join(workdir, CONFIG_FILE), json.loads(config.to_json_best_effort()))
-    _write_json(os.path.join(workdir, "run_info.json"), run_info())
+    info = run_info()
+    if kernels is not None:
+        info["kernels"] = dataclasses.asdict(kernels)
+    _write_json(os.path.join(workdir, "run_info.json"), info)
     manifest = os.path.join(config.data.root, "manifest.json")
     if os.path.exists(manifest):
         with open(manifest) as f:

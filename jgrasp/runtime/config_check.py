@@ -81,7 +81,7 @@ def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
         "model.compute_dtype": choice("float32", "bfloat16"),
         "model.conv_impl": choice("xla", "onednn", "auto"),
         "model.norm_impl": choice("xla", "native", "auto"),
-        "model.conv_precision": choice("float32", "bfloat16"),
+        "model.conv_precision": choice("float32", "bfloat16", "auto"),
         "model.angle_bins": (
             (lambda v: _int(v) and (v == 0 or v >= 6)),
             "must be 0 (off) or an integer >= 6 (the decoder averages the bins within 2 of the "

@@ -298,7 +298,8 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
 
     Returns ``{"state": host TrainState (stacked over replicas, flat parameters),
     "metrics": last train metrics, "val": last validation metrics, "steps": total
-    steps, "layout": the ParamLayout (``layout.unravel(state.params)`` is the tree)}``.
+    steps, "layout": the ParamLayout (``layout.unravel(state.params)`` is the tree),
+    "kernels": the model's resolved Kernels}``.
     """
     # Everything that can be checked without building anything, before the work starts.
     config_check.check_config(config)
@@ -356,7 +357,7 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
             print(f"resuming {workdir} from step {start}")
     else:
         start = 0
-        checkpoint.write_run_files(workdir, config)
+        checkpoint.write_run_files(workdir, config, program.model.kernels)
 
     train_step = program.train_step()
     eval_step = program.eval_step()
@@ -455,6 +456,7 @@ def train(config, *, hparams: list[dict[str, float]] | None = None) -> dict[str,
         "val": val_metrics,
         "steps": total,
         "layout": program.layout,
+        "kernels": program.model.kernels,
     }
 
 
