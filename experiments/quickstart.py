@@ -49,8 +49,8 @@ def get_config():
     c.data.train_crop_fraction = 0.8
     c.model.variant = "n"
     # bfloat16 convolution operands where the CPU multiplies bfloat16 and oneDNN runs the
-    # convolutions, float32 elsewhere: 1.28x faster training at the same scores over 3 seeds on
-    # an AVX512-BF16 CPU (README § Train step, ``make sweep SWEEP=conv_precision``).
+    # convolutions, float32 elsewhere: faster steps, the same scores over 3 seeds (README § Train
+    # step, ``make sweep SWEEP=conv_precision``).
     c.model.conv_precision = "auto"
     # IoU-aware terms beside Eq. 13's (``experiments.base`` keeps the paper's Eq. 13 alone): at
     # this budget they fit the thin grasp rectangles better (README § Results, ``iou_terms``).

@@ -28,7 +28,6 @@ from jgrasp.ops.native import library
 
 CONV_IMPLS = ("xla", "onednn", "auto")
 NORM_IMPLS = ("xla", "native", "auto")
-CONV_PRECISION_SETTINGS = (*CONV_PRECISIONS, "auto")
 
 _LOG = logging.getLogger(__name__)
 
@@ -81,8 +80,8 @@ def resolve(
 def bfloat16_operands_pay() -> bool:
     """Whether ``conv_precision="bfloat16"`` was measured to pay on this CPU with oneDNN's
     convolutions: bfloat16 multipliers (AVX512-BF16 or AMX-BF16) that oneDNN's bfloat16
-    kernels use; 1.2-1.35x on the quickstart's steps of an AVX512-BF16 EPYC at no measured
-    cost in quality (README § Train step). Where the rounding is emulated it only adds passes."""
+    kernels use (measured: README § Train step, "bfloat16 convolution operands"). Where the
+    rounding is emulated it only adds passes."""
     return cpu.has_bfloat16_units() and cpu.onednn_has_bfloat16()
 
 
