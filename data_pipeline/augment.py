@@ -29,8 +29,10 @@ Affine = np.ndarray  # [2, 3] float64: q = A[:, :2] @ p + A[:, 2], continuous pi
 def compose(*affines: Affine) -> Affine:
     """``compose(A, B)`` applies ``B`` first, then ``A`` (like matrix products)."""
     out = np.eye(3)
+    m = np.eye(3)  # each affine's 2 rows above (0, 0, 1)
     for a in affines:
-        out = out @ np.vstack([np.asarray(a, np.float64).reshape(2, 3), [0.0, 0.0, 1.0]])
+        m[:2] = np.asarray(a, np.float64).reshape(2, 3)
+        out = out @ m
     return out[:2]
 
 

@@ -83,6 +83,11 @@ _SHUFFLE_STREAM, _AUGMENT_STREAM = 0, 1
 _MAX_SKIP_TRIES = 32
 
 
+# Sample fields no example is built from (the evaluation's slices read them from the source):
+# a native record's amodal masks cost a zlib inflate and an unpack per read.
+UNREAD_FIELDS = ("amodal_masks",)
+
+
 def derived_seed(seed: int, stream: int) -> int:
     """An independent 32-bit seed per use of the one root ``config.seed``."""
     return int(np.random.SeedSequence([int(seed), stream]).generate_state(1)[0])
@@ -452,7 +457,8 @@ def make_dataset(
         ``jax.process_count()``): host k reads indices k, k + count, ...; all hosts yield the same
         number of batches.
       source: a random-access source of sample dicts (``__len__``, ``__getitem__``); default
-        ``data_pipeline.formats.sources.make_source(config.data, split)``.
+        ``data_pipeline.formats.sources.make_source(config.data, split)`` without
+        :data:`UNREAD_FIELDS`.
       crop_batches: train with ``config.data.train_crop > 0``: the first this many batches are
         crops, the later ones whole frames (None: every batch is cropped). The trainer passes
         ``train_crop_fraction`` of its steps (``jgrasp.train.loop.crop_batches``).
@@ -462,7 +468,7 @@ def make_dataset(
     """
     data_cfg = config.data
     if source is None:
-        source = sources.make_source(data_cfg, split)
+        source = sources.make_source(data_cfg, split, skip_fields=UNREAD_FIELDS)
     if len(source) == 0:
         raise SampleError(f"{data_cfg.root}: split {split!r} is empty")
     prior = (

@@ -118,8 +118,7 @@ def encode_targets(
 
     Returns the dict documented in the module docstring.
     """
-    table = grid.location_table(size, strides)
-    p = len(table["gx"])
+    p = grid.num_locations(size, strides)
     obj = np.zeros(p, np.float32)
     cls = np.zeros(p, np.int32)
     box = np.zeros((p, 4), np.float32)
@@ -128,80 +127,65 @@ def encode_targets(
     weight = np.zeros(p, np.float32)
     objc = np.zeros((p, 2), np.float32)
     shapes = grid.level_shapes(size, strides)
-    offsets = np.cumsum([0] + [h * w for h, w in shapes])
 
     g = np.asarray(grasps, np.float64).reshape(-1, 5)
     inside = (g[:, 0] >= 0) & (g[:, 0] < size) & (g[:, 1] >= 0) & (g[:, 1] < size)
     # Claim priority: best quality first, then small area; later writers lose.
     key = np.lexsort((np.arange(len(g)), g[:, 2] * g[:, 3], -np.asarray(grasp_quality, np.float64)))
     key = key[inside[key]]
-    objectness = np.ones(len(g), np.float32)
     object_centre = _object_centres(g[:, :2], grasp_object)
     # Each grasp its own object when none are given (object centre = grasp centre).
     owner = np.arange(len(g)) if grasp_object is None else np.asarray(grasp_object).reshape(-1)
+    objectness = np.ones(len(g), np.float32)
     if grasps_per_object > 0:
         if grasp_object is None:
             raise ValueError("grasps_per_object > 0 needs grasp_object (the object of each grasp)")
-        # Rank of each grasp within its object, in claim-priority order.
-        seen: dict[int, int] = {}
-        for i in key.tolist():
-            rank = seen.get(int(owner[i]), 0)
-            objectness[i] = float(rank < grasps_per_object)
-            seen[int(owner[i])] = rank + 1
+        objectness[key] = (_rank_within(owner[key]) < grasps_per_object).astype(np.float32)
 
-    def cell_targets(i, x, y, s):
-        """(box [4], angle [2], objc [2]) of grasp ``i`` at cell (x, y) of stride ``s``."""
-        cx, cy, w, h, th = g[i]
-        box_k = (
-            grid.encode_centres(cx, x, s),
-            grid.encode_centres(cy, y, s),
-            grid.encode_sizes(w, s),
-            grid.encode_sizes(h, s),
+    # Every claim (grasp, cell) in priority order: rules 1-2 for all grasps at once.
+    claims = _claims(g[key], size, strides, size_ratio)
+    grasp_of, cell_of = key[claims["grasp"]], claims["cell"]
+    # Rule 4: the first claimant of a cell keeps it.
+    kept_cell, first = np.unique(cell_of, return_index=True)
+    kept = grasp_of[first]
+    stride_of = np.asarray(strides, np.float64)[claims["level"]]
+
+    def targets_of(rows):
+        """(box [n, 4], angle [n, 2], objc [n, 2]) of the claims ``rows``, float64."""
+        i, s = grasp_of[rows], stride_of[rows]
+        box_k = np.stack(
+            [
+                grid.encode_centres(g[i, 0], claims["x"][rows], s),
+                grid.encode_centres(g[i, 1], claims["y"][rows], s),
+                grid.encode_sizes(g[i, 2], s),
+                grid.encode_sizes(g[i, 3], s),
+            ],
+            axis=-1,
         )
-        objc_k = grid.encode_object_centres(object_centre[i], g[i, :2], s)
-        return box_k, grid.encode_angles(th), objc_k
+        objc_k = grid.encode_object_centres(object_centre[i], g[i, :2], s[:, None])
+        return box_k, grid.encode_angles(g[i, 4]), objc_k
 
-    winner = np.full(p, -1, np.int64)  # the grasp kept at each cell, -1 where none
+    obj[kept_cell] = objectness[kept]
+    cls[kept_cell] = np.asarray(grasp_class, np.int64)[kept]
+    box[kept_cell], angle[kept_cell], objc[kept_cell] = targets_of(first)
+    weight[kept_cell] = np.maximum(np.asarray(grasp_weight, np.float64)[kept], min_weight)
     if alternatives:
-        has_alt = np.zeros(p, bool)
-        box_alt, angle_alt, objc_alt = np.zeros_like(box), angle.copy(), np.zeros_like(objc)
-        min_turn = np.deg2rad(ALTERNATIVE_MIN_ANGLE_DEG)
-    for i in key:
-        cx, cy, w, h, th = g[i]
-        level = next(
-            (li for li, s in enumerate(strides) if size_ratio * s >= max(w, h)), len(strides) - 1
+        box_alt, angle_alt, objc_alt = box.copy(), angle.copy(), objc.copy()
+        # A later claimant of the same object, turned by more than the minimum: the first such
+        # claimant of each cell is its alternative.
+        winner = np.full(p, -1, np.int64)
+        winner[kept_cell] = kept
+        rival = winner[cell_of]
+        later = np.ones(len(cell_of), bool)
+        later[first] = False
+        later &= owner[grasp_of] == owner[rival]
+        later &= geometry.angle_difference(g[grasp_of, 4], g[rival, 4]) > np.deg2rad(
+            ALTERNATIVE_MIN_ANGLE_DEG
         )
-        s = strides[level]
-        gh, gw = shapes[level]
-        fx, fy = cx / s, cy / s
-        ix, iy = int(fx), int(fy)
-        cells = [
-            (ix, iy),
-            (ix - 1 if fx - ix < 0.5 else ix + 1, iy),
-            (ix, iy - 1 if fy - iy < 0.5 else iy + 1),
-        ]
-        for x, y in cells:
-            if not (0 <= x < gw and 0 <= y < gh):
-                continue
-            k = offsets[level] + y * gw + x
-            j = winner[k]
-            if j >= 0:
-                if (
-                    alternatives
-                    and not has_alt[k]
-                    and owner[i] == owner[j]
-                    and geometry.angle_difference(th, g[j, 4]) > min_turn
-                ):
-                    has_alt[k] = True
-                    box_alt[k], angle_alt[k], objc_alt[k] = cell_targets(i, x, y, s)
-                continue
-            winner[k] = i
-            obj[k] = objectness[i]
-            cls[k] = int(grasp_class[i])
-            box[k], angle[k], objc[k] = cell_targets(i, x, y, s)
-            weight[k] = max(float(grasp_weight[i]), min_weight)
-            if alternatives:
-                box_alt[k], angle_alt[k], objc_alt[k] = box[k], angle[k], objc[k]
+        rows = np.flatnonzero(later)
+        alt_cell, alt_first = np.unique(cell_of[rows], return_index=True)
+        rows = rows[alt_first]
+        box_alt[alt_cell], angle_alt[alt_cell], objc_alt[alt_cell] = targets_of(rows)
 
     att = np.concatenate(
         [
@@ -235,6 +219,46 @@ def encode_targets(
             np.asarray(grasp_weight, np.float32)[keep], min_weight
         )
     return out
+
+
+def _rank_within(groups: np.ndarray) -> np.ndarray:
+    """``[N]`` int: how many earlier entries of ``groups [N]`` have the same value."""
+    order = np.argsort(groups, kind="stable")
+    sorted_groups = groups[order]
+    starts = np.flatnonzero(np.r_[True, sorted_groups[1:] != sorted_groups[:-1]])
+    run = np.repeat(starts, np.diff(np.r_[starts, len(groups)]))
+    rank = np.empty(len(groups), np.int64)
+    rank[order] = np.arange(len(groups)) - run
+    return rank
+
+
+def _claims(g: np.ndarray, size: int, strides, size_ratio: float) -> dict[str, np.ndarray]:
+    """Rules 1-2 for grasps ``g [N, 5]`` (pixels, centres inside the image), in their order.
+
+    Returns ``[K]`` arrays, the claims on the grid in order (grasp by grasp, then its centre
+    cell, the nearer neighbour in x, the nearer in y), the ones off the grid dropped: ``grasp``
+    (row of ``g``), ``level``, ``x``, ``y`` (cell) and ``cell`` (flattened location).
+    """
+    shapes = grid.level_shapes(size, strides)
+    offsets = np.cumsum([0] + [h * w for h, w in shapes])
+    # Python's max(w, h): w unless h is larger (the scalar rule this replaces).
+    m = np.where(g[:, 3] > g[:, 2], g[:, 3], g[:, 2])
+    fits = size_ratio * np.asarray(strides, np.float64)[None, :] >= m[:, None]
+    level = np.where(fits.any(axis=1), fits.argmax(axis=1), len(strides) - 1)
+    s = np.asarray(strides, np.float64)[level]
+    fx, fy = g[:, 0] / s, g[:, 1] / s
+    ix, iy = fx.astype(np.int64), fy.astype(np.int64)  # centres >= 0: truncation is floor
+    nx = np.where(fx - ix < 0.5, ix - 1, ix + 1)
+    ny = np.where(fy - iy < 0.5, iy - 1, iy + 1)
+    x = np.stack([ix, nx, ix], axis=1).ravel()
+    y = np.stack([iy, iy, ny], axis=1).ravel()
+    grasp = np.repeat(np.arange(len(g)), 3)
+    level = level[grasp]
+    side = np.asarray([w for _, w in shapes])[level]
+    rows = np.asarray([h for h, _ in shapes])[level]
+    on = (x >= 0) & (x < side) & (y >= 0) & (y < rows)
+    cell = offsets[level] + y * side + x
+    return {"grasp": grasp[on], "level": level[on], "x": x[on], "y": y[on], "cell": cell[on]}
 
 
 def _object_centres(centres: np.ndarray, grasp_object: np.ndarray | None) -> np.ndarray:

@@ -141,6 +141,27 @@ def test_source_reads_across_shards_and_pickles(tmp_path):
         src[5]
 
 
+@pytest.mark.parametrize("cached", [False, True])
+def test_source_leaves_out_skipped_fields_and_keeps_the_rest(tmp_path, cached):
+    """``skip_fields`` (the input pipeline's unread amodal masks): the field is absent, every
+    other field is the full read's, with and without the decode cache; a required field
+    cannot be skipped."""
+    _write_dataset(tmp_path, counts=(2,))
+    cache = tmp_path / "cache" if cached else None
+    full = native.NativeSource(str(tmp_path), "train", cache_dir=cache)
+    lean = native.NativeSource(
+        str(tmp_path), "train", cache_dir=cache, skip_fields=["amodal_masks"]
+    )
+    for i in range(2):
+        want, got = full[i], lean[i]
+        assert "amodal_masks" in want and set(got) == set(want) - {"amodal_masks"}
+        for key, value in got.items():
+            np.testing.assert_array_equal(np.asarray(value), np.asarray(want[key]), err_msg=key)
+    assert pickle.loads(pickle.dumps(lean)).skip_fields == {"amodal_masks"}
+    with pytest.raises(ValueError, match="depth"):
+        native.NativeSource(str(tmp_path), "train", skip_fields=["depth"])
+
+
 def test_source_works_in_grain_map_dataset(tmp_path):
     import grain
 

@@ -252,3 +252,103 @@ def test_attention_target_takes_the_strongest_neighbour_and_checks_the_adjacency
     np.testing.assert_allclose(seams[19, 12], 1.0 - 0.7)  # near 3 only
     with pytest.raises(ValueError, match=r"adjacency has shape \(2, 2\), expected \(3, 3\)"):
         targets.attention_target(mask, np.ones(3, np.float32), np.eye(2), seam_px=3)
+
+
+def _reference_encode(g, cls, quality, weight, size, grasp_object, grasps_per_object):
+    """The module docstring's rules 1-5 one claim at a time, as plain loops (the grid targets
+    and ``*_alt`` keys only; ``objc`` from each object's mean grasp centre)."""
+    shapes = grid.level_shapes(size)
+    offsets = np.cumsum([0] + [h * w for h, w in shapes])
+    p = grid.num_locations(size)
+    out = {
+        "obj": np.zeros(p, np.float32),
+        "cls": np.zeros(p, np.int32),
+        "box": np.zeros((p, 4), np.float32),
+        "angle": np.tile(np.float32([0.0, 1.0]), (p, 1)),
+        "objc": np.zeros((p, 2), np.float32),
+        "weight": np.zeros(p, np.float32),
+    }
+    alt = {k: out[k].copy() for k in ("box", "angle", "objc")}
+    centre = {o: g[grasp_object == o, :2].mean(0) for o in set(grasp_object.tolist())}
+    order = sorted(
+        (i for i in range(len(g)) if 0 <= g[i, 0] < size and 0 <= g[i, 1] < size),
+        key=lambda i: (-quality[i], g[i, 2] * g[i, 3], i),
+    )
+    rank, winner, has_alt = {}, {}, set()
+    for i in order:
+        o = int(grasp_object[i])
+        positive = grasps_per_object == 0 or rank.get(o, 0) < grasps_per_object
+        rank[o] = rank.get(o, 0) + 1
+        cx, cy, w, h, th = g[i]
+        level = next((li for li, s in enumerate(grid.STRIDES) if 8 * s >= max(w, h)), 2)
+        s = grid.STRIDES[level]
+        gh, gw = shapes[level]
+        ix, iy = int(cx / s), int(cy / s)
+        nx = ix - 1 if cx / s - ix < 0.5 else ix + 1
+        ny = iy - 1 if cy / s - iy < 0.5 else iy + 1
+        for x, y in ((ix, iy), (nx, iy), (ix, ny)):
+            if not (0 <= x < gw and 0 <= y < gh):
+                continue
+            k = offsets[level] + y * gw + x
+            cell = (
+                [cx / s - x, cy / s - y, np.log(w / s), np.log(h / s)],
+                [np.sin(2 * th), np.cos(2 * th)],
+                (centre[o] - g[i, :2]) / s,
+            )
+            if k in winner:
+                j = winner[k]
+                turn = abs((th - g[j, 4] + np.pi / 2) % np.pi - np.pi / 2)
+                if k not in has_alt and grasp_object[j] == o and turn > np.deg2rad(30.0):
+                    has_alt.add(k)
+                    alt["box"][k], alt["angle"][k], alt["objc"][k] = cell
+                continue
+            winner[k] = i
+            out["obj"][k] = float(positive)
+            out["cls"][k] = cls[i]
+            out["box"][k], out["angle"][k], out["objc"][k] = cell
+            out["weight"][k] = max(float(weight[i]), 0.25)
+            if k not in has_alt:
+                alt["box"][k], alt["angle"][k], alt["objc"][k] = cell
+    out.update({f"{k}_alt": v for k, v in alt.items()})
+    return out
+
+
+@pytest.mark.parametrize("case", range(40))
+def test_encoding_equals_the_rules_applied_one_claim_at_a_time(case):
+    """Random crowded images (shared cells, exact half-cell centres, equal qualities, grasps
+    off the image, every level) against :func:`_reference_encode`."""
+    rng = np.random.default_rng(case)
+    size, n = 96, int(rng.integers(0, 80))
+    g = np.stack(
+        [
+            rng.uniform(-8, size + 8, n),
+            rng.uniform(-8, size + 8, n),
+            rng.uniform(2, 300, n),
+            np.where(rng.random(n) < 0.3, 16.0, rng.uniform(2, 100, n)),
+            rng.uniform(-np.pi / 2, np.pi / 2, n),
+        ],
+        axis=1,
+    )
+    if case % 2:
+        g[:, :2] = np.round(g[:, :2] / 4) * 4  # on cell corners and half cells, many per cell
+    cls = rng.integers(0, 5, n)
+    quality = np.round(rng.random(n), 1)  # ties broken by area, then index
+    weight = rng.random(n).astype(np.float32)
+    grasp_object = rng.integers(0, max(n // 4, 1), n)
+    per_object = case % 3
+    t = targets.encode_targets(
+        g,
+        cls,
+        quality,
+        weight,
+        np.zeros((size, size), np.float32),
+        size,
+        grasp_object=grasp_object,
+        grasps_per_object=per_object,
+        alternatives=True,
+    )
+    want = _reference_encode(g, cls, quality, weight, size, grasp_object, per_object)
+    assert t["obj"].sum() > 0 or n == 0
+    for key, value in want.items():
+        assert t[key].dtype == value.dtype, key
+        np.testing.assert_allclose(t[key], value, rtol=0, atol=2e-6, err_msg=key)

@@ -62,6 +62,7 @@ import json
 import os
 import re
 import zlib
+from collections.abc import Collection
 from typing import Any
 
 import cv2
@@ -71,7 +72,7 @@ import numpy as np
 from array_record.python import array_record_module
 
 from data_pipeline.formats import decode_cache
-from data_pipeline.sample import Sample, SampleError, validate_sample
+from data_pipeline.sample import REQUIRED_KEYS, Sample, SampleError, validate_sample
 from jgrasp.core import files
 
 FORMAT_NAME = "jgrasp-native"
@@ -133,13 +134,21 @@ def _unpack_record(data: bytes, source: str) -> dict:
     return record
 
 
-def _decode_record(record: dict, source: str, decoded: dict[str, Any] | None = None) -> Sample:
-    """A record's map -> the validated sample; fields in ``decoded`` are taken from there."""
+def _decode_record(
+    record: dict,
+    source: str,
+    decoded: dict[str, Any] | None = None,
+    skip: Collection[str] = (),
+) -> Sample:
+    """A record's map -> the validated sample; fields in ``decoded`` are taken from there, the
+    fields named in ``skip`` are left out."""
     decoded = decoded or {}
     sample: Sample = {}
     key = "fields"
     try:
         for key, field in record["fields"].items():
+            if key in skip:
+                continue
             sample[key] = decoded[key] if key in decoded else _decode_field(field)
     except SampleError:
         raise
@@ -365,11 +374,23 @@ class NativeSource:
     decoded PNG fields are kept after its first read and read back afterwards, instead of
     decoding them again; the samples are the same, bit for bit. None: decode every read.
     Each shard's cache key is taken here, from the shard as it is when the source is made.
+
+    ``skip_fields``: optional record fields left out of every sample, not decoded (the input
+    pipeline skips ``amodal_masks``, which only the evaluation's slices read).
     """
 
-    def __init__(self, root: str, split: str, cache_dir: str | os.PathLike | None = None):
+    def __init__(
+        self,
+        root: str,
+        split: str,
+        cache_dir: str | os.PathLike | None = None,
+        skip_fields: Collection[str] = (),
+    ):
         self.root = os.fspath(root)
         self.split = split
+        self.skip_fields = frozenset(skip_fields)
+        if required := sorted(self.skip_fields & set(REQUIRED_KEYS)):
+            raise ValueError(f"skip_fields {required}: every sample needs these fields")
         read_manifest(self.root)  # a missing dataset fails here with the `make data` hint
         self.shards = tuple(list_shards(self.root, split))
         if not self.shards:
@@ -410,13 +431,13 @@ class NativeSource:
             data = self._records[index]
         except Exception as e:
             raise SampleError(f"{source}: cannot read record ({type(e).__name__}: {e})") from e
-        if self._cache is None:
-            return decode_sample(data, source)
         record = _unpack_record(data, source)
-        names = _cached_fields(record)
+        if self._cache is None:
+            return _decode_record(record, source, skip=self.skip_fields)
+        names = _cached_fields(record) - self.skip_fields
         path = self._cache.entry_path(shard, self._cache_keys[shard], position)
         decoded = self._cache.load(path, names) if names else None
-        sample = _decode_record(record, source, decoded)
+        sample = _decode_record(record, source, decoded, skip=self.skip_fields)
         if names and decoded is None:
             self._cache.save(path, {k: sample[k] for k in names})
         return sample

@@ -22,6 +22,7 @@ as paths and options (grain's ``RandomAccessDataSource`` protocol).
 from __future__ import annotations
 
 import os
+from collections.abc import Collection
 
 from data_pipeline import vocabulary
 from data_pipeline.formats import cornell, jacquard, native, yolo_obb
@@ -30,13 +31,19 @@ from jgrasp.core.errors import ConfigError
 FORMATS = ("native", "cornell", "jacquard", "yolo_obb")
 
 
-def make_source(data_cfg, split: str):
-    """The Source of ``split`` ("train" | "val" | "test"; public formats also "all")."""
+def make_source(data_cfg, split: str, skip_fields: Collection[str] = ()):
+    """The Source of ``split`` ("train" | "val" | "test"; public formats also "all").
+
+    ``skip_fields``: optional sample fields the caller does not read, left undecoded where the
+    format stores them (native ``amodal_masks``; the public formats have none of them).
+    """
     fmt, root = data_cfg.format, data_cfg.root
     nan_depth = data_cfg.get("nan_depth", "zero")
     degenerate = data_cfg.get("degenerate_grasps", "error")
     if fmt == "native":
-        return native.NativeSource(root, split, cache_dir=decode_cache_dir(data_cfg))
+        return native.NativeSource(
+            root, split, cache_dir=decode_cache_dir(data_cfg), skip_fields=skip_fields
+        )
     elif fmt == "cornell":
         return cornell.CornellSource(
             root,

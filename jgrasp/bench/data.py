@@ -232,7 +232,7 @@ def stage_costs(
         builders = {}
         for arm, on in ((_OFF, False), (_ON, True)):
             cfg.data.decode_cache = on
-            source = sources.make_source(cfg.data, "train")
+            source = sources.make_source(cfg.data, "train", skip_fields=pipeline.UNREAD_FIELDS)
             builders[arm] = pipeline.ExampleBuilder(source, cfg.data, prior, train=True)
         order = np.random.default_rng(seed).permutation(len(source))[:samples]
 
