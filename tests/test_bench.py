@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+import time
 
 import jax
 import ml_collections
@@ -12,7 +15,9 @@ import pytest
 from data_pipeline import config as data_config
 from data_pipeline import pipeline
 from data_pipeline.synth.rectangles import synthetic_samples
+from experiments import tiny
 from jgrasp.bench import data as bench_data
+from jgrasp.bench import feed as bench_feed
 from jgrasp.bench import train as bench_train
 from jgrasp.runtime import config_check
 from tests.helpers import train_data
@@ -87,3 +92,35 @@ def test_stage_costs_cover_the_sample_path_for_both_cache_arms(tmp_path):
         parts = sum(ms for stage, ms in arm.items() if stage != bench_data._TOTAL)
         assert arm[bench_data._TOTAL] == pytest.approx(parts)
     assert not os.path.exists(os.path.join(root, "decode_cache"))  # a temporary one was used
+
+
+def test_children_cpu_counts_a_busy_child_and_not_an_idle_one():
+    busy = (
+        "import time\nt = time.process_time()\n"
+        "while time.process_time() - t < 0.4: pass\ntime.sleep(30)"
+    )
+    before = bench_feed.children_cpu_s()
+    with subprocess.Popen([sys.executable, "-c", busy]) as child:
+        try:
+            deadline = time.monotonic() + 60
+            while bench_feed.children_cpu_s() - before < 0.35 and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert bench_feed.children_cpu_s() - before >= 0.35
+            assert bench_feed.children_cpu_s(parent=child.pid) == 0.0  # it has no children
+        finally:
+            child.kill()
+
+
+def test_feed_costs_time_every_feed_on_the_experiments_step(tmp_path):
+    config = tiny.get_config()
+    config.data.root = train_data.write_dataset(str(tmp_path / "data"), size=64)
+    config.data.train_crop = 32
+    costs = bench_feed.feed_costs(config, rounds=2, steps=2, warmup=1)
+    for feed in bench_feed.FEEDS:
+        c = costs[feed]
+        assert len(c["rounds_ms"]) == 2 and all(ms > 0 for ms in c["rounds_ms"])
+        assert c["ms_per_step"] == pytest.approx(np.median(c["rounds_ms"]))
+        assert c["process_cpu_ms_per_step"] > 0
+    assert costs["pipeline_over_reused"] == pytest.approx(
+        costs["pipeline"]["ms_per_step"] / costs["reused"]["ms_per_step"]
+    )
