@@ -124,3 +124,15 @@ def test_feed_costs_time_every_feed_on_the_experiments_step(tmp_path):
     assert costs["pipeline_over_reused"] == pytest.approx(
         costs["pipeline"]["ms_per_step"] / costs["reused"]["ms_per_step"]
     )
+
+
+def test_feed_flags_take_an_experiment_file_beside_the_clis_global_flags():
+    from jgrasp.app import cli  # noqa: F401  (defines --config in absl's global registry)
+
+    fv = bench_feed.parse_flags(
+        ["feed", "--config=experiments/tiny.py", "--config.data.train_crop=32", "--rounds=2"]
+    )
+    assert fv.config.name == tiny.get_config().name and fv.config.data.train_crop == 32
+    assert fv.rounds == 2 and fv.steps == 30
+    with pytest.raises(SystemExit, match="--config"):
+        bench_feed.parse_flags(["feed"])

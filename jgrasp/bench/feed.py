@@ -30,7 +30,7 @@ from collections.abc import Callable
 
 import jax
 import numpy as np
-from absl import app, flags
+from absl import flags
 from ml_collections import config_flags
 
 from data_pipeline import pipeline
@@ -40,14 +40,6 @@ from jgrasp.runtime import config_check
 from jgrasp.train import loop
 
 FEEDS = ("pipeline", "reused", "fresh")
-
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", None, "experiment config file", lock_config=True
-)
-_ROUNDS = flags.DEFINE_integer("rounds", 4, "timed rounds per feed")
-_STEPS = flags.DEFINE_integer("steps", 30, "steps per round")
-_WARMUP = flags.DEFINE_integer("warmup", 5, "untimed steps after compiling")
-_OUT = flags.DEFINE_string("out", "runs/bench/feed.json", "JSON results")
 
 
 def children_cpu_s(parent: int | None = None) -> float:
@@ -131,11 +123,26 @@ def feed_costs(config, *, rounds: int, steps: int, warmup: int = 5) -> dict:
     return results
 
 
-def main(argv) -> None:
-    del argv
-    config = _CONFIG.value
-    if config is None:
-        raise app.UsageError("--config=experiments/<name>.py is required")
+def parse_flags(argv: list[str]) -> flags.FlagValues:
+    """``argv`` (program name first) -> its flags, in a registry of their own (the CLI's
+    ``--config`` lives in absl's global one)."""
+    fv = flags.FlagValues()
+    config_flags.DEFINE_config_file(
+        "config", None, "experiment config file", flag_values=fv, lock_config=True, sys_argv=argv
+    )
+    flags.DEFINE_integer("rounds", 4, "timed rounds per feed", flag_values=fv)
+    flags.DEFINE_integer("steps", 30, "steps per round", flag_values=fv)
+    flags.DEFINE_integer("warmup", 5, "untimed steps after compiling", flag_values=fv)
+    flags.DEFINE_string("out", "runs/bench/feed.json", "JSON results", flag_values=fv)
+    fv(argv)
+    if fv.config is None:
+        raise SystemExit("--config=experiments/<name>.py is required")
+    return fv
+
+
+def main(argv: list[str] | None = None) -> dict:
+    fv = parse_flags(sys.argv if argv is None else argv)
+    config = fv.config
     config_check.check_config(config)
     try:
         sources.make_source(config.data, "train")
@@ -146,11 +153,11 @@ def main(argv) -> None:
     results = bench_results.start(config=config.name, shape=shape)  # prints the CPU line
     print(
         f"{config.name}: train step on {shape}, batch {int(config.data.batch_size)}, "
-        f"{int(config.data.num_workers)} grain worker(s); {_ROUNDS.value} rounds x "
-        f"{_STEPS.value} steps per feed, alternating order",
+        f"{int(config.data.num_workers)} grain worker(s); {fv.rounds} rounds x "
+        f"{fv.steps} steps per feed, alternating order",
         flush=True,
     )
-    costs = feed_costs(config, rounds=_ROUNDS.value, steps=_STEPS.value, warmup=_WARMUP.value)
+    costs = feed_costs(config, rounds=fv.rounds, steps=fv.steps, warmup=fv.warmup)
     print(f"{'feed':<10} {'ms/step':>8} {'worker CPU ms/step':>19} {'process CPU ms/step':>20}")
     for feed in FEEDS:
         c = costs[feed]
@@ -160,8 +167,8 @@ def main(argv) -> None:
         )
     print(f"pipeline / reused: {costs['pipeline_over_reused']:.2f}x the step time")
     results.update(costs)
-    bench_results.finish(results, _OUT.value)
+    return bench_results.finish(results, fv.out)
 
 
 if __name__ == "__main__":
-    app.run(main, argv=sys.argv)
+    main()
