@@ -86,7 +86,8 @@ def feed_costs(config, *, rounds: int, steps: int, warmup: int = 5) -> dict:
         crop_batches=loop.crop_batches(config, program.total_steps),
     )
     try:
-        first = next(iterator)
+        # A copy in ordinary memory: a batch kept across rounds must not pin grain's shared memory.
+        first = jax.tree.map(np.array, next(iterator))
         batches: dict[str, Callable[[], dict]] = {
             "pipeline": lambda: next(iterator),
             "reused": lambda: first,
