@@ -33,10 +33,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
-# The native kernels (oneDNN convolutions, fused GroupNorm: config.model.conv_impl, norm_impl):
-# compiled into the environment, rebuilt when a source changes. A failed build is reported and
-# leaves "auto" on XLA.
-$(NATIVE): $(STAMP) jgrasp/ops/native/conv.cc jgrasp/ops/native/group_norm.cc jgrasp/ops/native/build.py
+# The native kernels (oneDNN convolutions; fused GroupNorm and Eq. 11: config.model.conv_impl,
+# norm_impl): compiled into the environment, rebuilt when a source changes. A failed build is
+# reported and leaves "auto" on XLA.
+$(NATIVE): $(STAMP) $(wildcard jgrasp/ops/native/*.cc jgrasp/ops/native/*.h) jgrasp/ops/native/build.py
 	$(PY) -m jgrasp.ops.native.build || echo "jgrasp: continuing on XLA's kernels (no native build)"
 
 test: $(ENV)

@@ -18,6 +18,7 @@ from jgrasp.model import (
     rotation,
     scale_coding,
 )
+from jgrasp.ops import local_attention
 
 RNG = np.random.default_rng(0)
 # unsafe_rbg keys: XLA:CPU compiles threefry (flax's default) slowly; no test here needs a
@@ -246,7 +247,7 @@ def test_local_softmax_hand_made_case():
     # Zero queries: uniform weights over the window clipped to the image, i.e. a box mean.
     v = np.arange(9.0, dtype=np.float32).reshape(1, 3, 3, 1)
     zeros = jnp.zeros((1, 3, 3, 1))
-    out = np.asarray(context.local_softmax_aggregate(zeros, zeros, jnp.asarray(v), 3, 1.0))[
+    out = np.asarray(local_attention.local_softmax_aggregate(zeros, zeros, jnp.asarray(v), 3, 1.0))[
         0, ..., 0
     ]
     assert out[1, 1] == pytest.approx(4.0)  # all nine
@@ -257,7 +258,7 @@ def test_local_softmax_hand_made_case():
     key[0, 1, 1, 0] = 1.0
     ones = jnp.ones((1, 3, 3, 1))
     out = np.asarray(
-        context.local_softmax_aggregate(ones, jnp.asarray(key), jnp.asarray(v), 3, 100.0)
+        local_attention.local_softmax_aggregate(ones, jnp.asarray(key), jnp.asarray(v), 3, 100.0)
     )
     np.testing.assert_allclose(out[0, ..., 0], 4.0, atol=1e-3)
 
@@ -269,7 +270,7 @@ def test_local_softmax_matches_reference():
         np.asarray(_rand(2, 4, 5, 2)),
     )
     for window, beta in ((3, 0.7), (5, 2.0)):
-        out = context.local_softmax_aggregate(
+        out = local_attention.local_softmax_aggregate(
             jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), window, beta
         )
         np.testing.assert_allclose(

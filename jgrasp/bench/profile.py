@@ -32,7 +32,8 @@ Categories (a thunk is the first of these that fits):
   metadata of those it hands to XNNPACK (most weight gradients): one of those
   is backward-weights if its output has the dims of a kernel of the model;
 * ``attention``: the other ops of the channel / spatial attention and
-  context compensation blocks (forward and backward);
+  context compensation blocks, forward and backward (the native library's Eq. 11
+  custom calls among them);
 * ``groupnorm``: GroupNorm (modules ``norm`` / ``*_norm``, or the native
   library's GroupNorm custom calls), forward and backward, with the activation
   fused into its normalisation;
@@ -115,11 +116,18 @@ LABELS = {
     "host": "host (wall minus device ops)",
 }
 
-# The native library's custom calls: oneDNN's convolutions and the fused GroupNorm.
-_NATIVE = {
-    target: ("groupnorm" if kind.startswith("group_norm") else f"conv_{kind}")
-    for kind, (target, _) in native_library.TARGETS.items()
+# The native library's custom calls: oneDNN's convolutions, the fused GroupNorm and Eq. 11's
+# window aggregation.
+_NATIVE_CATEGORY = {
+    "fwd": "conv_fwd",
+    "bwd_data": "conv_bwd_data",
+    "bwd_weights": "conv_bwd_weights",
+    "group_norm_fwd": "groupnorm",
+    "group_norm_bwd": "groupnorm",
+    "local_attention_fwd": "attention",
+    "local_attention_bwd": "attention",
 }
+_NATIVE = {target: _NATIVE_CATEGORY[kind] for kind, (target, _) in native_library.TARGETS.items()}
 # Thunks that run other thunks: their own time is what their body thunks leave.
 _CONTAINERS = frozenset({"while", "conditional", "call"})
 # Instructions that compute nothing: left out of a fusion's vote.

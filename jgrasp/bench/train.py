@@ -245,7 +245,7 @@ def seeds_vmapped_vs_sequential(
 KERNEL_SETS = {
     "xla": ("xla", "xla", "float32"),
     "onednn": ("onednn", "xla", "float32"),  # oneDNN convolutions, XLA's GroupNorm
-    "native": ("onednn", "native", "float32"),  # and the native GroupNorm
+    "native": ("onednn", "native", "float32"),  # and the native GroupNorm and Eq. 11
     # Both native kernels, convolution operands rounded to bfloat16 (oneDNN's bfloat16 kernels
     # where the CPU has them, else the same rounding with no speed gain).
     "native_bf16conv": ("onednn", "native", "bfloat16"),

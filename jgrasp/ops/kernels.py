@@ -2,9 +2,9 @@
 
 ``"xla"``: XLA's own (every backend, and what ONNX export traces). The native
 kernels (:mod:`jgrasp.ops.native`, CPU only): ``conv_impl="onednn"``
-(oneDNN convolutions) and ``norm_impl="native"`` (jgrasp's fused GroupNorm +
-SiLU). ``"auto"`` picks the native kernel where it was measured to pay (an
-AVX-512 or AVX2 + FMA CPU with the library built,
+(oneDNN convolutions) and ``norm_impl="native"`` (jgrasp's own fused kernels:
+GroupNorm + SiLU, and Eq. 11's window aggregation). ``"auto"`` picks the native
+kernel where it was measured to pay (an AVX-512 or AVX2 + FMA CPU with the library built,
 :func:`jgrasp.ops.cpu.native_kernels_pay`) and falls back to XLA with one
 logged line elsewhere; naming the native kernel where the library cannot load raises
 :class:`~jgrasp.ops.native.library.Unavailable`. ``conv_precision="auto"`` rounds the
@@ -38,7 +38,8 @@ class Kernels:
 
     Attributes:
       conv: ``"xla"`` or ``"onednn"`` (:func:`jgrasp.ops.conv.conv_general_dilated`).
-      norm: ``"xla"`` or ``"native"`` (:func:`jgrasp.ops.group_norm.group_norm`).
+      norm: ``"xla"`` or ``"native"``: GroupNorm (:func:`jgrasp.ops.group_norm.group_norm`)
+        and Eq. 11's aggregation (:func:`jgrasp.ops.local_attention.local_softmax_aggregate`).
       conv_precision: ``"float32"`` or ``"bfloat16"``: the convolutions' operand rounding
         (``config.model.conv_precision``, :mod:`jgrasp.ops.conv`).
     """

@@ -1,5 +1,5 @@
-"""Compiles ``conv.cc`` and ``group_norm.cc`` into :func:`library.library_path` for this
-environment.
+"""Compiles ``conv.cc``, ``group_norm.cc`` and ``local_attention.cc`` into
+:func:`library.library_path` for this environment.
 
 ``python -m jgrasp.ops.native.build`` (the Makefile's set-up runs it). Needs a
 C++17 compiler (``$CXX``, default ``g++``), jaxlib's FFI headers
@@ -7,11 +7,11 @@ C++17 compiler (``$CXX``, default ``g++``), jaxlib's FFI headers
 from the ``onednn-cpu-gomp`` / ``onednn-devel-cpu-gomp`` wheels in this
 environment (``<prefix>/include``, ``<prefix>/lib``), else ``$DNNL_ROOT``.
 Exits non-zero with the compiler's message when the build fails; the model
-then runs its convolutions and GroupNorms on XLA (``conv_impl="auto"``,
+then runs its convolutions, GroupNorms and Eq. 11 on XLA (``conv_impl="auto"``,
 ``norm_impl="auto"``) or refuses (``conv_impl="onednn"``, ``norm_impl="native"``).
-``group_norm.cc``'s loops are compiled for AVX-512, AVX2 and baseline x86-64
-(``target_clones``), picked when the library loads, so the library also runs on
-a CPU other than the one that built it.
+``group_norm.cc``'s and ``local_attention.cc``'s loops are compiled for AVX-512,
+AVX2 and baseline x86-64 (``target_clones``), picked when the library loads, so
+the library also runs on a CPU other than the one that built it.
 """
 
 from __future__ import annotations

@@ -30,9 +30,9 @@ using dt = dnnl::memory::data_type;
 
 namespace {
 
-// Bumped whenever a handler's signature changes, here or in group_norm.cc; library.py refuses a
-// stale build.
-constexpr int64_t kAbiVersion = 4;
+// Bumped whenever a handler is added or its signature changes, here, in group_norm.cc or in
+// local_attention.cc; library.py refuses a stale build.
+constexpr int64_t kAbiVersion = 5;
 
 dnnl::engine& Engine() {
   static dnnl::engine e(dnnl::engine::kind::cpu, 0);

@@ -1,5 +1,5 @@
-"""Where the native library (``conv.cc`` + ``group_norm.cc``) lives, whether it loads, and its
-FFI registration."""
+"""Where the native library (``conv.cc``, ``group_norm.cc``, ``local_attention.cc``) lives,
+whether it loads, and its FFI registration."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import sys
 import jax
 
 # Must equal kAbiVersion in conv.cc: a library built from older sources is refused.
-ABI_VERSION = 4
+ABI_VERSION = 5
 
 TARGETS = {
     "fwd": ("jgrasp_onednn_conv_fwd", "JgraspOnednnConvFwd"),
@@ -19,9 +19,15 @@ TARGETS = {
     "bwd_weights": ("jgrasp_onednn_conv_bwd_weights", "JgraspOnednnConvBwdWeights"),
     "group_norm_fwd": ("jgrasp_group_norm_fwd", "JgraspGroupNormFwd"),
     "group_norm_bwd": ("jgrasp_group_norm_bwd", "JgraspGroupNormBwd"),
+    "local_attention_fwd": ("jgrasp_local_attention_fwd", "JgraspLocalAttentionFwd"),
+    "local_attention_bwd": ("jgrasp_local_attention_bwd", "JgraspLocalAttentionBwd"),
 }
 
-SOURCES = tuple(pathlib.Path(__file__).with_name(n) for n in ("conv.cc", "group_norm.cc"))
+SOURCES = tuple(
+    pathlib.Path(__file__).with_name(n) for n in ("conv.cc", "group_norm.cc", "local_attention.cc")
+)
+# Included by the sources: a change to one makes the build stale too.
+HEADERS = (pathlib.Path(__file__).with_name("vector_math.h"),)
 
 
 def library_path() -> pathlib.Path:
@@ -46,7 +52,7 @@ def _load() -> ctypes.CDLL | str:
     version = lib.jgrasp_onednn_abi_version()
     if version != ABI_VERSION:
         return f"{path} has ABI {version}, this jgrasp needs {ABI_VERSION}: rebuild it (make venv)"
-    for source in SOURCES:
+    for source in SOURCES + HEADERS:
         if source.exists() and path.stat().st_mtime < source.stat().st_mtime:
             return f"{path} is older than {source}: rebuild it (make venv)"
     return lib
