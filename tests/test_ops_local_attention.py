@@ -182,12 +182,29 @@ def test_shard_map_over_two_devices_gives_one_devices_gradients():
 
 
 @needs_native
-def test_bfloat16_maps_come_back_bfloat16():
+def test_bfloat16_maps_come_back_bfloat16_with_bfloat16_gradients():
     q, k, v, beta = operands(SHAPES["3x3"])
     bf = jnp.bfloat16
-    y = la.local_softmax_aggregate(q.astype(bf), k.astype(bf), v.astype(bf), 3, beta, "native")
+    maps = (q.astype(bf), k.astype(bf), v.astype(bf))
+    y = la.local_softmax_aggregate(*maps, 3, beta, "native")
     assert y.dtype == bf
     assert rel(y, la.local_softmax_aggregate(q, k, v, 3, beta, "xla")) < 2e-2
+    got = jax.grad(loss_of("native", 3), (0, 1, 2, 3))(*maps, beta)
+    want = jax.grad(loss_of("xla", 3), (0, 1, 2, 3))(q, k, v, beta)
+    assert [g.dtype for g in got] == [bf, bf, bf, jnp.float32]
+    for g, w, what in zip(got, want, NAMES, strict=True):
+        assert rel(g, w) < 5e-2, what
+
+
+@needs_native
+def test_a_nan_query_makes_its_positions_nan_as_on_xla():
+    """The kernel's clamped exp must not turn a NaN logit into a finite box mean."""
+    q, k, v, beta = operands(SHAPES["3x3"])
+    q = q.at[0, 2, 3, 0].set(jnp.nan)
+    for impl in ("xla", "native"):
+        y = np.asarray(la.local_softmax_aggregate(q, k, v, 3, beta, impl))
+        assert np.isnan(y[0, 2, 3]).all(), impl
+        assert np.isfinite(y[1]).all() and np.isfinite(y[0, 0, 0]).all(), impl
 
 
 @needs_native

@@ -42,7 +42,7 @@ MODEL_FILE = "model.onnx"
 def on_xla_kernels(run: trained.TrainedRun) -> trained.TrainedRun:
     """``run`` with its network on XLA's kernels: the function the ONNX graph is traced from."""
     # ONNX has no native custom calls. The trained network's native kernels (oneDNN, the fused
-    # GroupNorm) compute the same function with other rounding (tests/test_ops_*).
+    # GroupNorm, Eq. 11) compute the same function with other rounding (tests/test_ops_*).
     return dataclasses.replace(run, model=run.model.clone(kernels=Kernels()))
 
 

@@ -57,8 +57,8 @@ def model_default() -> ml_collections.ConfigDict:
     c.compute_dtype = "float32"  # "float32" | "bfloat16"; parameters stay float32
     # Kernels (jgrasp.ops.kernels): convolutions "xla" | "onednn" (oneDNN through XLA FFI, CPU),
     # GroupNorm + SiLU and Eq. 11's window aggregation "xla" | "native" (jgrasp's fused CPU
-    # kernels); "auto": the native kernel
-    # on an AVX-512 or AVX2 + FMA CPU where the library is built, else XLA, with one log line.
+    # kernels); "auto": the native kernel on an AVX-512 or AVX2 + FMA CPU where the library is
+    # built, else XLA, with one log line.
     # Same function, different rounding: runs are bitwise reproducible for one setting and CPU.
     c.conv_impl = "auto"
     c.norm_impl = "auto"

@@ -31,7 +31,7 @@ class ContextCompensation(nn.Module):
     beta_init: float = 1.0
     residual: bool = True
     dtype: Dtype = jnp.float32
-    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv, GroupNorm)
+    kernels: Kernels = Kernels()  # resolved jgrasp.ops.kernels (conv; GroupNorm and Eq. 11)
 
     @nn.compact
     def __call__(self, x):

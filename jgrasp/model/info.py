@@ -19,8 +19,9 @@ def forward_flops(model, params, image_shape) -> float:
     """Forward FLOPs of one batch of shape ``image_shape``, from XLA's cost analysis.
 
     The program is compiled for this host, so the count is this backend's. The native kernels
-    (oneDNN convolutions, GroupNorm) are custom calls the analysis does not see: count a model
-    built with XLA's kernels (``build_model(..., kernels=Kernels())``), which computes the same.
+    (oneDNN convolutions, GroupNorm, Eq. 11) are custom calls the analysis does not see: count a
+    model built with XLA's kernels (``build_model(..., kernels=Kernels())``), which computes the
+    same.
     """
     images = jax.ShapeDtypeStruct(image_shape, jnp.float32)
     compiled = jax.jit(lambda p, x: model.apply({"params": p}, x)).lower(params, images).compile()

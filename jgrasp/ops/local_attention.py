@@ -50,7 +50,8 @@ def local_softmax_aggregate(query, key, value, window: int, beta, impl: str = "x
     f32 = jnp.float32
     # The temperature per sample: the kernel's s [B], which a vmapped sweep's per-replica β
     # joins when its replicas are folded into the batch.
-    s = jnp.broadcast_to(jnp.asarray(beta, f32) / np.sqrt(query.shape[-1]), value.shape[:1])
+    scale = np.float32(1.0 / np.sqrt(query.shape[-1]))
+    s = jnp.broadcast_to(jnp.asarray(beta, f32) * scale, value.shape[:1])
     # Inside shard_map the replicated β is cast to the maps' varying axes out here, so that its
     # gradient is psum'd (see jgrasp.ops.native.call.same_varying).
     q, k, v, s = call.same_varying(query.astype(f32), key.astype(f32), value.astype(f32), s)

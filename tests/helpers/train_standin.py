@@ -15,6 +15,7 @@ import numpy as np
 from jgrasp.core import grid
 from jgrasp.model.norm import GroupNorm
 from jgrasp.ops.conv import conv_general_dilated
+from jgrasp.ops.local_attention import local_softmax_aggregate
 
 NUM_CLASSES = 2
 SIZE = 32
@@ -22,8 +23,8 @@ P = (SIZE // 8) ** 2  # one level only: enough for the step
 
 
 class TinyDetector(nn.Module):
-    # "xla" | "native" (oneDNN convolutions, native GroupNorm) | "native_bf16conv" (and their
-    # operands rounded to bfloat16): the device and replica tests run each.
+    # "xla" | "native" (oneDNN convolutions, native GroupNorm and Eq. 11) | "native_bf16conv"
+    # (and the convolutions' operands rounded to bfloat16): the device and replica tests run each.
     kernels: str = "xla"
 
     @nn.compact
@@ -33,6 +34,10 @@ class TinyDetector(nn.Module):
         conv = conv_general_dilated("onednn" if native else "xla", precision)
         x = nn.Conv(4, (3, 3), strides=(2, 2), conv_general_dilated=conv)(images)
         x = GroupNorm(2, act=True, impl="native" if native else "xla")(x)
+        # Eq. 11 with a learned temperature: its replicated gradient under pmap / shard_map.
+        beta = self.param("beta", nn.initializers.constant(1.0), (), jnp.float32)
+        impl = "native" if native else "xla"
+        x = x + local_softmax_aggregate(x[..., :2], x[..., 2:], x, 3, beta, impl=impl)
         channels = grid.num_channels(NUM_CLASSES)
         x = nn.Conv(channels, (3, 3), strides=(4, 4), conv_general_dilated=conv)(x)
         raw = x.reshape(x.shape[0], -1, channels)

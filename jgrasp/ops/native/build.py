@@ -47,7 +47,8 @@ def compile_command(output: pathlib.Path) -> list[str]:
         # (AVX-512's masks vectorize them anyway). Values are unchanged (no fast-math).
         "-fno-trapping-math",
         "-shared",
-        # GNU OpenMP, oneDNN's runtime: its team size per convolution, GroupNorm's parallel loops
+        # GNU OpenMP, oneDNN's runtime: its team size per convolution, GroupNorm's and Eq. 11's
+        # parallel loops
         "-fopenmp",
         "-Wall",
         "-o",

@@ -11,6 +11,7 @@
 // One map row of one sample is one work item and every output element is written by one
 // thread from a fixed order of terms, so results do not depend on the thread count (bitwise
 // reproducible); the temperature's gradient adds the rows' partial sums in row order.
+// A change to a handler's signature must bump kAbiVersion (conv.cc: one version for the library).
 #include <omp.h>
 
 #include <algorithm>
@@ -18,6 +19,7 @@
 #include <cstdint>
 #include <initializer_list>
 #include <limits>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -110,18 +112,25 @@ void FwdRow(const Dims& d, int64_t n, int64_t y, float sn, const float* qp, cons
     const int64_t p = base + y * d.W + x;
     const int m = Taps(d, y, x, tap, pos);
     float top = -std::numeric_limits<float>::infinity();
+    bool nan = false;
     for (int i = 0; i < m; ++i) {
       logit[i] = sn * Dot(qp + p * d.D, kp + (base + pos[i]) * d.D, d.D);
+      nan |= std::isnan(logit[i]);
       top = std::max(top, logit[i]);
+    }
+    float* wrow = wp + p * K2;
+    float* orow = op + p * d.C;
+    if (nan) {  // as XLA's softmax: a NaN logit makes the position's weights and output NaN
+      std::fill(wrow, wrow + K2, std::numeric_limits<float>::quiet_NaN());
+      std::fill(orow, orow + d.C, std::numeric_limits<float>::quiet_NaN());
+      continue;
     }
     float total = 0.0f;
     for (int i = 0; i < m; ++i) {
       logit[i] = jgrasp::Exp(logit[i] - top);
       total += logit[i];
     }
-    float* wrow = wp + p * K2;
     std::fill(wrow, wrow + K2, 0.0f);
-    float* orow = op + p * d.C;
     std::fill(orow, orow + d.C, 0.0f);
     for (int i = 0; i < m; ++i) {
       const float wi = logit[i] / total;
@@ -243,8 +252,9 @@ ffi::Error Bwd(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi
   float* dqp = dq->typed_data();
   float* dkp = dk->typed_data();
   float* dvp = dv->typed_data();
-  // The logits' gradient (pass 1's output, pass 2's input) and each row's share of ds.
-  std::vector<float> dlogit(d.N * HW * K2, 0.0f);
+  // The logits' gradient (pass 1's output, pass 2's input: it reads only the taps pass 1
+  // wrote, so no zero fill) and each row's share of ds.
+  std::unique_ptr<float[]> dlogit(new float[d.N * HW * K2]);
   std::vector<double> ds_row(d.N * d.H, 0.0);
 #pragma omp parallel num_threads(ThreadsFor(d))
   {
@@ -254,13 +264,13 @@ ffi::Error Bwd(ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi
 #pragma omp for schedule(dynamic, 1)
     for (int64_t row = 0; row < d.N * d.H; ++row) {
       const int64_t n = row / d.H, y = row % d.H;
-      ds_row[row] = BwdRowLogits(d, n, y, sp[n], qp, kp, vp, wp, gp, dlogit.data(), dqp,
+      ds_row[row] = BwdRowLogits(d, n, y, sp[n], qp, kp, vp, wp, gp, dlogit.get(), dqp,
                                  tap.data(), pos.data(), dot_gv.data());
     }
 #pragma omp for schedule(dynamic, 1)
     for (int64_t row = 0; row < d.N * d.H; ++row) {
       const int64_t n = row / d.H, y = row % d.H;
-      BwdRowInputs(d, n, y, sp[n], qp, wp, gp, dlogit.data(), dkp, dvp, tap.data(), pos.data());
+      BwdRowInputs(d, n, y, sp[n], qp, wp, gp, dlogit.get(), dkp, dvp, tap.data(), pos.data());
     }
   }
   for (int64_t n = 0; n < d.N; ++n) {
