@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import jax
+import jax.numpy as jnp
 from jax.sharding import NamedSharding, PartitionSpec
 
 from jgrasp.ops.native import library
@@ -44,3 +45,9 @@ def ffi_call(
             for shape, dtype in results
         ]
     return jax.ffi.ffi_call(library.TARGETS[kind][0], outs)(*operands, **attrs)
+
+
+def broadcast_unbatched(a, batched: bool, size: int):
+    """A ``custom_vmap`` rule's operand with the mapped axis in front: ``a`` if it is batched,
+    else ``a`` broadcast to ``(size, *a.shape)``."""
+    return a if batched else jnp.broadcast_to(a, (size, *a.shape))

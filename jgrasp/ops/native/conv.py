@@ -74,8 +74,6 @@ def _call(kind: str, shape: tuple[int, ...], a, b, geo: Geometry, out_dtype=None
 
 
 # The replica axis R of a vmapped operand, folded into channels (replica-major), and back.
-def _broadcast(a, batched: bool, size: int):
-    return a if batched else jnp.broadcast_to(a, (size, *a.shape))
 
 
 def _fold_channels(a):
@@ -120,7 +118,7 @@ def forward(x, w, geo: Geometry, out_dtype=None):
         if xb and not wb:
             y = forward(_fold_batch(x), w, geo, out_dtype)
             return y.reshape(size, -1, *y.shape[1:]), True
-        x, w = _broadcast(x, xb, size), _broadcast(w, wb, size)
+        x, w = call.broadcast_unbatched(x, xb, size), call.broadcast_unbatched(w, wb, size)
         y = forward(_fold_channels(x), _fold_out(w), geo.regrouped(size), out_dtype)
         return _unfold_channels(y, size), True
 
@@ -141,7 +139,7 @@ def backward_data(dy, w, geo: Geometry, in_hw: tuple[int, int], out_dtype=None):
         if db and not wb:
             dx = backward_data(_fold_batch(dy), w, geo, in_hw, out_dtype)
             return dx.reshape(size, -1, *dx.shape[1:]), True
-        dy, w = _broadcast(dy, db, size), _broadcast(w, wb, size)
+        dy, w = call.broadcast_unbatched(dy, db, size), call.broadcast_unbatched(w, wb, size)
         dx = backward_data(_fold_channels(dy), _fold_out(w), geo.regrouped(size), in_hw, out_dtype)
         return _unfold_channels(dx, size), True
 
@@ -158,7 +156,10 @@ def backward_weights(x, dy, geo: Geometry, kernel_hw: tuple[int, int], out_dtype
 
     @op.def_vmap
     def rule(size, in_batched, x, dy):
-        x, dy = _broadcast(x, in_batched[0], size), _broadcast(dy, in_batched[1], size)
+        x, dy = (
+            call.broadcast_unbatched(x, in_batched[0], size),
+            call.broadcast_unbatched(dy, in_batched[1], size),
+        )
         dw = backward_weights(
             _fold_channels(x), _fold_channels(dy), geo.regrouped(size), kernel_hw, out_dtype
         )

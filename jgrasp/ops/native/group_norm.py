@@ -26,10 +26,6 @@ from jgrasp.ops.native import call
 _F32 = jnp.float32
 
 
-def _broadcast(a, batched: bool, size: int):
-    return a if batched else jnp.broadcast_to(a, (size, *a.shape))
-
-
 def forward(x, scale, bias, groups: int, eps: float, act: bool):
     """``x [N, P, C]``, ``scale``/``bias`` ``[R, C]`` -> ``y [N, P, C]``, ``mean``, ``rstd``
     ``[N, G]`` (``rstd = 1 / sqrt(σ² + eps)``), all float32."""
@@ -44,7 +40,8 @@ def forward(x, scale, bias, groups: int, eps: float, act: bool):
     @op.def_vmap
     def rule(size, in_batched, x, scale, bias):
         x, scale, bias = (
-            _broadcast(a, b, size) for a, b in zip((x, scale, bias), in_batched, strict=True)
+            call.broadcast_unbatched(a, b, size)
+            for a, b in zip((x, scale, bias), in_batched, strict=True)
         )
         c = x.shape[-1]
         y, mean, rstd = forward(
@@ -74,7 +71,7 @@ def backward(x, dy, scale, bias, mean, rstd, groups: int, act: bool):
     @op.def_vmap
     def rule(size, in_batched, *operands):
         x, dy, scale, bias, mean, rstd = (
-            _broadcast(a, b, size) for a, b in zip(operands, in_batched, strict=True)
+            call.broadcast_unbatched(a, b, size) for a, b in zip(operands, in_batched, strict=True)
         )
         fold = lambda a: a.reshape(-1, *a.shape[2:])  # noqa: E731
         dx, dscale, dbias = backward(

@@ -26,10 +26,6 @@ from jgrasp.ops.native import call
 _F32 = jnp.float32
 
 
-def _broadcast(a, batched: bool, size: int):
-    return a if batched else jnp.broadcast_to(a, (size, *a.shape))
-
-
 def _fold(a):
     return a.reshape(-1, *a.shape[2:])
 
@@ -47,7 +43,9 @@ def forward(q, k, v, s, window: int):
 
     @op.def_vmap
     def rule(size, in_batched, *operands):
-        q, k, v, s = (_broadcast(a, b, size) for a, b in zip(operands, in_batched, strict=True))
+        q, k, v, s = (
+            call.broadcast_unbatched(a, b, size) for a, b in zip(operands, in_batched, strict=True)
+        )
         out, weights = forward(_fold(q), _fold(k), _fold(v), _fold(s), window)
         unfold = lambda a: a.reshape(size, -1, *a.shape[1:])  # noqa: E731
         return (unfold(out), unfold(weights)), (True, True)
@@ -67,7 +65,10 @@ def backward(q, k, v, s, weights, g, window: int):
 
     @op.def_vmap
     def rule(size, in_batched, *operands):
-        folded = [_fold(_broadcast(a, b, size)) for a, b in zip(operands, in_batched, strict=True)]
+        folded = [
+            _fold(call.broadcast_unbatched(a, b, size))
+            for a, b in zip(operands, in_batched, strict=True)
+        ]
         grads = backward(*folded, window)
         unfold = lambda a: a.reshape(size, -1, *a.shape[1:])  # noqa: E731
         return tuple(unfold(a) for a in grads), (True,) * 4
