@@ -67,6 +67,50 @@ def test_throughput_of_vmapped_seeds_counts_every_replica_and_reports_the_cores(
     assert r["cores_busy"] > 0 and r["page_faults_per_step"] >= 0 and r["kernel_s_per_step"] >= 0
 
 
+def test_interleaved_throughput_times_each_config_once_per_round_in_alternating_order(
+    monkeypatch,
+):
+    """``--rounds``: every config is timed once per round, the order reversed every other
+    round, and images/s comes from the median round."""
+    configs = {"a": bench_train.seeds_config(10), "b": bench_train.seeds_config(10)}
+    configs["b"].data.batch_size = 4
+    order, real = [], bench_train._time_steps
+
+    def spy(out, steps):
+        r = real(out, steps)
+        if steps == 3:  # the timed rounds, not the warm-up step
+            order.append(next(n for n, c in configs.items() if c is out["config"]))
+        return r
+
+    real_compile = bench_train.compile_time
+
+    def compile_time(config, replicas=0):
+        return {**real_compile(config, replicas), "config": config}
+
+    monkeypatch.setattr(bench_train, "_time_steps", spy)
+    monkeypatch.setattr(bench_train, "compile_time", compile_time)
+    results = bench_train.interleaved_throughput(configs, steps=3, rounds=3)
+    assert order == ["a", "b", "b", "a", "a", "b"]
+    for name, r in results.items():
+        assert len(r["rounds_step_s"]) == 3
+        assert r["step_s"] == pytest.approx(float(np.median(r["rounds_step_s"])))
+        batch = configs[name].data.batch_size
+        assert r["images_per_s"] == pytest.approx(batch / r["step_s"])
+
+
+def test_round_ratio_takes_the_per_round_ratios_where_rounds_were_shared():
+    fast = {"images_per_s": 8 / 0.2, "rounds_step_s": [0.2, 0.1, 0.3, 0.2]}
+    slow = {"images_per_s": 8 / 0.5, "rounds_step_s": [0.5, 0.4, 0.6, 0.3]}
+    r = bench_train.round_ratio(fast, slow)
+    assert r["ratio"] == pytest.approx(2.5)
+    per_round = np.array([2.5, 4.0, 2.0, 1.5])  # 0.5/0.2, 0.4/0.1, 0.6/0.3, 0.3/0.2
+    assert r["per_round_median"] == pytest.approx(np.median(per_round))
+    assert r["per_round_q25"] == pytest.approx(np.quantile(per_round, 0.25))
+    assert r["per_round_q75"] == pytest.approx(np.quantile(per_round, 0.75))
+    single = bench_train.round_ratio({"images_per_s": 10.0}, {"images_per_s": 4.0})
+    assert single == {"ratio": 2.5}
+
+
 def test_draw_batch_writes_a_png(tmp_path):
     c = ml_collections.ConfigDict({"seed": 0})
     c.data = data_config.default()

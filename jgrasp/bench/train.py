@@ -13,7 +13,11 @@ Measures, on synthetic batches of the right shapes (no dataset needed):
    quickstart's crop phase), each with and without ``fast_compile``, on each
    ``--kernels`` set side by side (:data:`KERNEL_SETS`: XLA's kernels, oneDNN
    convolutions alone, all native kernels, and those with bfloat16 convolution
-   operands, ``native_bf16conv``), with the ratios from the same run;
+   operands, ``native_bf16conv``), with the ratios from the same run: each
+   shape's kernel sets are compiled together and timed in ``--rounds``
+   interleaved rounds (the order reversed every other round): images/s
+   from each set's median round, and the per-round ratios' median and
+   quartiles, the figure that holds on a machine whose speed drifts;
 3. wall time of 8 seeds trained together by the vmapped step vs the same 8
    runs one after another (same config, same steps, init + compile included),
    on a seconds-scale network (:func:`seeds_config`).
@@ -177,32 +181,94 @@ def repeated_compile_time(configs: dict[str, Any], repeats: int) -> dict[str, di
     }
 
 
+def _time_steps(out: dict, steps: int) -> dict:
+    """Runs ``steps`` steps of :func:`compile_time`'s ``out`` (its state updated in place) and
+    returns their wall seconds with the process's page faults, kernel and all-thread CPU
+    seconds over them."""
+    fn, batch, key = out["compiled"], out["batch"], out["key"]
+    before = resource.getrusage(resource.RUSAGE_SELF)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        out["state"], metrics = fn(out["state"], batch, key)
+    jax.block_until_ready(metrics)
+    dt = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    return {
+        "wall_s": dt,
+        "faults": after.ru_minflt - before.ru_minflt,
+        "kernel_s": after.ru_stime - before.ru_stime,
+        "cpu_s": (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime),
+    }
+
+
+def _throughput_result(out: dict, config, replicas: int, timings: list[dict], steps: int) -> dict:
+    """:func:`throughput`'s result from ``timings`` (one :func:`_time_steps` per round): the
+    median round's step time; page faults, kernel time and busy cores over all rounds."""
+    step_s = [t["wall_s"] / steps for t in timings]
+    wall = sum(t["wall_s"] for t in timings)
+    n = steps * len(timings)
+    images = int(config.data.batch_size) * max(replicas, 1)
+    r = {
+        "lower_s": out["lower_s"],
+        "compile_s": out["compile_s"],
+        "images_per_s": images / float(np.median(step_s)),
+        "step_s": float(np.median(step_s)),
+        "page_faults_per_step": sum(t["faults"] for t in timings) / n,
+        "kernel_s_per_step": sum(t["kernel_s"] for t in timings) / n,
+        "cores_busy": sum(t["cpu_s"] for t in timings) / wall,
+    }
+    if len(timings) > 1:
+        r["rounds_step_s"] = step_s
+    return r
+
+
 def throughput(config, steps: int, replicas: int = 0, compiled: dict | None = None) -> dict:
     """Images/s of the compiled step over ``steps`` steps (after one warm-up step), with the
     process's page faults, kernel CPU time and CPU time (all threads) per step; with
     ``replicas`` > 0, of the vmapped step of that many seeds (images/s of all replicas).
     ``compiled``: :func:`compile_time`'s result for the same arguments, if already made."""
     out = compiled or compile_time(config, replicas)
-    fn, state, batch, key = out["compiled"], out["state"], out["batch"], out["key"]
-    state, metrics = fn(state, batch, key)
-    jax.block_until_ready(metrics)
-    before = resource.getrusage(resource.RUSAGE_SELF)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        state, metrics = fn(state, batch, key)
-    jax.block_until_ready(metrics)
-    dt = time.perf_counter() - t0
-    after = resource.getrusage(resource.RUSAGE_SELF)
-    cpu_s = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+    _time_steps(out, 1)
+    return _throughput_result(out, config, replicas, [_time_steps(out, steps)], steps)
+
+
+def interleaved_throughput(
+    configs: dict[str, Any], steps: int, rounds: int, replicas: int = 0
+) -> dict[str, dict]:
+    """:func:`throughput` of each config, timed in ``rounds`` interleaved rounds of ``steps``
+    steps (every config once per round, the order reversed every other round), so that a
+    machine whose speed drifts from minute to minute slows them alike.
+
+    Each result's ``images_per_s`` and ``step_s`` come from its median round;
+    ``rounds_step_s`` lists the rounds', for per-round ratios (:func:`round_ratio`).
+    """
+    compiled = {name: compile_time(c, replicas) for name, c in configs.items()}
+    for out in compiled.values():
+        _time_steps(out, 1)
+    timings: dict[str, list[dict]] = {name: [] for name in configs}
+    names = list(configs)
+    for i in range(rounds):
+        for name in names if i % 2 == 0 else names[::-1]:
+            timings[name].append(_time_steps(compiled[name], steps))
     return {
-        "lower_s": out["lower_s"],
-        "compile_s": out["compile_s"],
-        "images_per_s": steps * int(config.data.batch_size) * max(replicas, 1) / dt,
-        "step_s": dt / steps,
-        "page_faults_per_step": (after.ru_minflt - before.ru_minflt) / steps,
-        "kernel_s_per_step": (after.ru_stime - before.ru_stime) / steps,
-        "cores_busy": cpu_s / dt,
+        name: _throughput_result(compiled[name], configs[name], replicas, timings[name], steps)
+        for name in names
     }
+
+
+def round_ratio(fast: dict, slow: dict) -> dict[str, float]:
+    """``slow``'s step time over ``fast``'s (``fast``'s speed-up): from the medians, and, where
+    both were timed in the same interleaved rounds, the median and quartiles of the per-round
+    ratios."""
+    out = {"ratio": fast["images_per_s"] / slow["images_per_s"]}
+    if "rounds_step_s" in fast and "rounds_step_s" in slow:
+        per_round = np.asarray(slow["rounds_step_s"]) / np.asarray(fast["rounds_step_s"])
+        out.update(
+            per_round_median=float(np.median(per_round)),
+            per_round_q25=float(np.quantile(per_round, 0.25)),
+            per_round_q75=float(np.quantile(per_round, 0.75)),
+        )
+    return out
 
 
 def seeds_vmapped_vs_sequential(
@@ -268,7 +334,15 @@ def main(argv=None) -> dict:
     )
     parser.add_argument("--size", type=int, default=320)
     parser.add_argument("--batch", type=int, default=8)
-    parser.add_argument("--steps", type=int, default=5, help="timed steps for images/s")
+    parser.add_argument(
+        "--steps", type=int, default=2, help="timed steps for images/s (per round)"
+    )  # fmt: skip
+    parser.add_argument(
+        "--rounds", type=int, default=5,
+        help="throughput: interleaved rounds of --steps steps per kernel set (each shape's "
+        "kernel sets compiled together and timed in alternating order; per-round ratios); "
+        "1: the sets one after another, each compiled just before it is timed",
+    )  # fmt: skip
     parser.add_argument(
         "--crop", type=int, default=192, help="train_crop side of the n crop throughput (0: skip)"
     )
@@ -349,43 +423,60 @@ def main(argv=None) -> dict:
             shapes.append(("n", args.crop or args.size, f"_x{args.replicas}"))
         fast_modes = (False, True) if args.fast_compile == "both" else (False,)
         for variant, size, suffix in shapes:
-            for impl in args.kernels:
-                for fast in fast_modes:
+            vmapped = suffix.startswith("_x")
+            replicas = args.replicas if vmapped else 0
+            what = f"{variant} on {size}px crops" if suffix else f"{variant} @ {size}px"
+            if vmapped:
+                what = f"{variant} @ {size}px, {args.replicas} vmapped seeds"
+            base = f"{variant}@{size}{suffix}"
+            for fast in fast_modes:
+                fast_suffix = "_fast" if fast else ""
+                configs = {}
+                for impl in args.kernels:
                     c = bench_config(variant, size, args.batch, 1000, fast_compile=fast)
                     set_kernel_set(c, impl)
-                    vmapped = suffix.startswith("_x")
-                    r = throughput(c, args.steps, args.replicas if vmapped else 0)
-                    name = f"{variant}@{size}{suffix}{_impl_suffix(impl)}{'_fast' if fast else ''}"
+                    configs[f"{base}{_impl_suffix(impl)}{fast_suffix}"] = c
+                if args.rounds > 1:
+                    timed = interleaved_throughput(configs, args.steps, args.rounds, replicas)
+                else:  # one after another, each compiled just before it is timed
+                    timed = {n: throughput(c, args.steps, replicas) for n, c in configs.items()}
+                for impl, (name, r) in zip(args.kernels, timed.items(), strict=True):
                     results[name] = r
-                    what = f"{variant} on {size}px crops" if suffix else f"{variant} @ {size}px"
-                    if vmapped:
-                        what = f"{variant} @ {size}px, {args.replicas} vmapped seeds"
                     compile_mode = ", fast_compile" if fast else ""
+                    rounds = f", median of {args.rounds} rounds" if args.rounds > 1 else ""
                     print(
                         f"{what}, batch {args.batch}, kernels {impl}{compile_mode}: lower "
                         f"{r['lower_s']:.1f} s, compile {r['compile_s']:.1f} s, "
-                        f"{r['images_per_s']:.2f} images/s, {r['cores_busy']:.2f} cores busy, "
-                        f"{r['page_faults_per_step']:.0f} page faults and "
+                        f"{r['images_per_s']:.2f} images/s{rounds}, {r['cores_busy']:.2f} cores "
+                        f"busy, {r['page_faults_per_step']:.0f} page faults and "
                         f"{r['kernel_s_per_step'] * 1e3:.0f} ms of kernel time per step"
                     )
-                if len(fast_modes) == 2:
+            if len(fast_modes) == 2:
+                for impl in args.kernels:
+                    name = f"{base}{_impl_suffix(impl)}"
                     fast_ratio = (
-                        results[name]["images_per_s"]
-                        / results[name[: -len("_fast")]]["images_per_s"]
+                        results[f"{name}_fast"]["images_per_s"] / results[name]["images_per_s"]
                     )
-                    results[name]["throughput_ratio_to_default"] = fast_ratio
-                    print(f"  fast_compile / default images/s: {fast_ratio:.2f}")
+                    results[f"{name}_fast"]["throughput_ratio_to_default"] = fast_ratio
+                    print(f"  kernels {impl}: fast_compile / default images/s: {fast_ratio:.2f}")
             if len(args.kernels) > 1 and "xla" in args.kernels:
-                base = f"{variant}@{size}{suffix}"
                 for impl in args.kernels:
                     if impl == "xla":
                         continue
                     for fast in ("", "_fast")[: len(fast_modes)]:
                         other = results[f"{base}{_impl_suffix(impl)}{fast}"]
-                        ratio = other["images_per_s"] / results[f"{base}{fast}"]["images_per_s"]
-                        other["throughput_ratio_to_xla"] = ratio
+                        ratio = round_ratio(other, results[f"{base}{fast}"])
+                        other["throughput_ratio_to_xla"] = ratio["ratio"]
                         mode = " (fast_compile)" if fast else ""
-                        print(f"  kernels {impl} / xla images/s{mode}: {ratio:.2f}")
+                        line = f"  kernels {impl} / xla images/s{mode}: {ratio['ratio']:.2f}"
+                        if "per_round_median" in ratio:
+                            other["ratio_to_xla_per_round"] = ratio
+                            line += (
+                                f" (per round: median {ratio['per_round_median']:.2f}, "
+                                f"quartiles {ratio['per_round_q25']:.2f}-"
+                                f"{ratio['per_round_q75']:.2f})"
+                            )
+                        print(line)
         if args.crop and "n" in args.variants:
             suffix = _impl_suffix(args.kernels[0])
             r = results[f"n@{args.crop}_crop{suffix}"]
