@@ -51,6 +51,7 @@ LATER_FIELDS = (
     "mesh_opening",
     "mesh_closing",
     "square_closing",
+    "closing_step_deg",
 )
 
 
@@ -154,6 +155,7 @@ def _hash_as_of(config, version: str, unhashed: tuple[str, ...]) -> str:
         # Later fields, hashed with "spaced" positions and "surface" heights alone.
         and not (k == "grasp_spacing_m" and config.scenes.grasp_positions != "spaced")
         and not (k == "grasp_height" and config.scenes.grasp_height == "box_top")
+        and not (k == "closing_step_deg" and not config.scenes.closing_step_deg > 0)
     }
     old["seed_offset"] = 0
     blob = json.dumps({"version": version, "seed": 0, "scenes": old}, sort_keys=True)
@@ -177,6 +179,10 @@ def test_each_label_change_is_another_dataset_and_older_ones_keep_their_fingerpr
     assert fingerprint.GENERATOR_VERSION == "jgrasp-synth-6"
     assert fingerprint.fingerprint(config) == _hash_as_of(config, "jgrasp-synth-6", ())
     today = fingerprint.fingerprint(config)
+    assert scenes.closing_step_deg == 0.0  # off: the datasets made before it keep their hash
+    scenes.closing_step_deg = 15.0
+    assert fingerprint.fingerprint(config) != today
+    scenes.closing_step_deg = 0.0
     scenes.grasp_height = "box_top"  # every dataset before today's labels
     assert fingerprint.fingerprint(config) != today
     scenes.grasp_positions = "random"
@@ -322,6 +328,11 @@ def test_bad_scene_config_names_the_field(tmp_path):
     config.scenes.square_closing = "diagonal"
     with pytest.raises(ValueError, match=r"config.scenes.square_closing = 'diagonal'"):
         generate.generate_for_config(config)
+    for step in (-15.0, 90.0):
+        config = _config(tmp_path)
+        config.scenes.closing_step_deg = step
+        with pytest.raises(ValueError, match=r"config.scenes.closing_step_deg"):
+            generate.generate_for_config(config)
     assert not os.listdir(tmp_path)  # nothing written before the config was checked
 
 

@@ -430,6 +430,81 @@ def test_mesh_candidates_close_across_the_footprint():
         labels.candidate_poses(part, *pose, np.random.default_rng(0), 6, "even", "outline")
 
 
+def test_near_minimum_closings_are_the_directions_little_wider_than_the_minimum():
+    """Every ``step`` from the outline's minimum-width direction but 0° and 90°: each direction
+    :func:`parts.mesh_near_minimum_closings` returns is at most ``ratio`` times the minimum width
+    wide (measured here by projecting the hull's vertices, the reference), at the middle of the
+    outline's extent both ways, and every direction of the step it leaves out is wider; a ratio
+    of 10 keeps all ten directions, a ratio of 1 none."""
+    from data_pipeline.synth import parts
+
+    part = parts.sample_part("irregular", np.random.default_rng(28), metal_prob=0.0)
+    pos, quat = [0.1, -0.05, 0.02], pybullet.getQuaternionFromEuler([0.2, -0.1, 0.9])
+    points, _ = parts.mesh_hull_world(part, pos, quat)
+    _, rot, half = parts.mesh_footprint_box(part, pos, quat)
+    minimum = 2 * half[1]
+
+    def width(closing):
+        c = points[:, :2] @ closing[:2]
+        return c.max() - c.min()
+
+    found = parts.mesh_near_minimum_closings(part, pos, quat, 15.0, 1.2)
+    assert found
+    angles = []  # in steps from the minimum-width direction
+    for centre, closing, w in found:
+        assert closing[2] == 0 and np.linalg.norm(closing) == pytest.approx(1.0)
+        assert w == pytest.approx(width(closing), rel=1e-9) and minimum <= w <= 1.2 * minimum
+        along = np.array([-closing[1], closing[0]])
+        for d in (closing[:2], along):
+            proj = points[:, :2] @ d
+            assert centre[:2] @ d == pytest.approx((proj.max() + proj.min()) / 2, abs=1e-9)
+        phi = np.rad2deg(np.arctan2(-closing[:2] @ rot[:2, 0], closing[:2] @ rot[:2, 1]))
+        angles.append(float(phi) % 180.0 / 15.0)
+    steps = np.round(angles)
+    np.testing.assert_allclose(angles, steps, atol=1e-9)
+    assert len(set(steps)) == len(steps) and not {0.0, 6.0} & set(steps)
+    for k in range(1, 12):
+        phi = np.deg2rad(15.0 * k)
+        closing = np.cos(phi) * rot[:, 1] - np.sin(phi) * rot[:, 0]
+        if k != 6 and not any(np.allclose(closing, c) for _, c, _ in found):
+            assert width(closing) > 1.2 * minimum
+    assert len(parts.mesh_near_minimum_closings(part, pos, quat, 15.0, 10.0)) == 10
+    assert parts.mesh_near_minimum_closings(part, pos, quat, 15.0, 1.0) == []
+
+
+def test_closing_step_adds_one_grasp_across_each_near_minimum_direction():
+    """``closing_step_deg`` > 0 keeps an irregular part's candidates and adds one at the middle of
+    the outline across each near-minimum direction: its opening that width plus the clearance
+    both sides, its prior the minimum width over its own. Primitive parts, which have no
+    outline of their own, are unchanged; a negative step is refused by name."""
+    from data_pipeline.synth import parts
+
+    part = parts.sample_part("irregular", np.random.default_rng(28), metal_prob=0.0)
+    pose = ([0.1, -0.05, 0.02], pybullet.getQuaternionFromEuler([0.2, -0.1, 0.9]))
+
+    def poses(p, pose, step):
+        return labels.candidate_poses(
+            p, *pose, np.random.default_rng(0), 6, "spaced", spacing_m=0.004,
+            grasp_height="surface", closing_step_deg=step,
+        )  # fmt: skip
+
+    base, more = poses(part, pose, 0.0), poses(part, pose, 15.0)
+    directions = parts.mesh_near_minimum_closings(part, *pose, 15.0, labels.SQUARE_RATIO)
+    assert more[: len(base)] == base and len(more) == len(base) + len(directions) > len(base)
+    _, _, half = parts.mesh_footprint_box(part, *pose)
+    for cand, (centre, closing, w) in zip(more[len(base) :], directions, strict=True):
+        np.testing.assert_allclose(cand["centre"][:2], centre[:2])
+        np.testing.assert_allclose(cand["closing"], closing)
+        assert cand["opening"] == pytest.approx(w + 2 * labels.CLEARANCE_M)
+        assert cand["prior"] == pytest.approx(2 * half[1] / w)
+        assert 1 / labels.SQUARE_RATIO <= cand["prior"] <= 1.0
+    square = _box_part((0.02, 0.019, 0.01))
+    box_pose = ([0.1, 0.2, 0.01], [0, 0, 0, 1])
+    assert poses(square, box_pose, 15.0) == poses(square, box_pose, 0.0)
+    with pytest.raises(ValueError, match="closing_step_deg"):
+        poses(part, pose, -15.0)
+
+
 def test_near_square_parts_close_across_either_side():
     """A 4 x 3.8 cm block top (sides within ``SQUARE_RATIO``) along x at (0.1, 0.2): with
     ``square_closing = "both"`` its jaws close across y at three positions along x and across x

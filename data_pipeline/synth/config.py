@@ -115,6 +115,13 @@ def default() -> ml_collections.ConfigDict:
     # either grasp holds; "shorter", the datasets up to jgrasp-synth-5, only across the shorter
     # side
     c.square_closing = "both"
+    # > 0: a mesh part (irregular) with mesh_closing = "footprint" is also labelled across every
+    # direction, at this step in degrees from its outline's minimum width, across which the
+    # outline is at most labels.SQUARE_RATIO times that width (one grasp at the outline's middle
+    # each): a round blob holds across any direction, which the minimum-width labels alone do
+    # not say (README § Results "Near-round blobs"). 0: off, every dataset before 2026-12-25;
+    # hashed into the dataset's fingerprint only when > 0
+    c.closing_step_deg = 0.0
     # Height of a candidate's planned centre (GRASP_HEIGHTS, data_pipeline.synth.labels):
     # "surface", the box's top surface where each candidate lies; "box_top", every dataset to the
     # quickstart's of 2026-12-24, the highest point of the part's grasp box, the same for all its
@@ -198,6 +205,8 @@ def validate(c: ml_collections.ConfigDict) -> None:
         fail("mesh_opening", f"must be one of {MESH_OPENINGS}")
     if str(c.mesh_closing) not in MESH_CLOSINGS:
         fail("mesh_closing", f"must be one of {MESH_CLOSINGS}")
+    if not 0.0 <= float(c.get("closing_step_deg", 0.0)) < 90.0:
+        fail("closing_step_deg", "must be in [0, 90) degrees (0: off)")
     if str(c.square_closing) not in SQUARE_CLOSINGS:
         fail("square_closing", f"must be one of {SQUARE_CLOSINGS}")
     if str(c.get("grasp_height", "box_top")) not in GRASP_HEIGHTS:

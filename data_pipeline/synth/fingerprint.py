@@ -78,6 +78,9 @@ def fingerprint(config) -> str:
     # Read only by "spaced" positions: the datasets made before it existed keep their fingerprint.
     if str(scenes.get("grasp_positions")) != "spaced":
         scenes.pop("grasp_spacing_m", None)
+    # Off in every dataset before it existed: they keep their fingerprint.
+    if not float(scenes.get("closing_step_deg", 0.0)) > 0:
+        scenes.pop("closing_step_deg", None)
     # Every dataset before it existed planned its candidates at the box top: they keep theirs.
     if str(scenes.get("grasp_height", "box_top")) == "box_top":
         scenes.pop("grasp_height", None)

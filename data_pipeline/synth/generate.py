@@ -125,6 +125,7 @@ def scene_sample(scenes_cfg, seed: int, index: int) -> dict:
         str(scenes_cfg.square_closing),
         float(scenes_cfg.get("grasp_spacing_m", 0.0)),
         str(scenes_cfg.get("grasp_height", "box_top")),
+        closing_step_deg=float(scenes_cfg.get("closing_step_deg", 0.0)),
     )
     trials = []
     if int(scenes_cfg.sim_trials_per_object) > 0:

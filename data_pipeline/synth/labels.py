@@ -57,6 +57,11 @@ holding its convex hull seen from above, cut to the hull's extent along it
 spaced positions along the strip, and across the strip's length where that fits the gripper, as
 for the other classes. That box is level, so the ``seat``
 factor is 1 for these candidates (a blob's top is not a face of its principal box either way).
+A round blob holds across any direction, not only across its minimum width and the
+perpendicular: with ``config.scenes.closing_step_deg`` > 0 it also gets one candidate at the
+middle of its outline across every direction at that step where the outline is at most
+:data:`SQUARE_RATIO` times its minimum width (:func:`parts.mesh_near_minimum_closings`), ranked
+by how much wider (README § Results "Near-round blobs").
 
 On a near-square part, one whose top-down sides are within :data:`SQUARE_RATIO` of each other
 (a block's top, a round blob's footprint), which side is the shorter is a few percent of its
@@ -149,9 +154,16 @@ def candidate_poses(
     square_closing: str = "both",
     spacing_m: float = 0.0,
     grasp_height: str = "box_top",
+    closing_step_deg: float = 0.0,
 ) -> list[dict]:
     """About ``n`` 3-D top-down grasps on a part at pose (pos, quat), at :func:`along_positions`
     (``spacing_m``: their distance with ``positions = "spaced"``, metres).
+
+    ``closing_step_deg`` > 0 (``config.scenes.closing_step_deg``; mesh parts with
+    ``mesh_closing = "footprint"``): also one grasp at the middle of the outline across every
+    direction :func:`parts.mesh_near_minimum_closings` finds at that step, where the outline is
+    at most :data:`SQUARE_RATIO` times its minimum width (the module docstring), its prior the
+    minimum width over its own.
 
     ``grasp_height`` (one of :data:`config.GRASP_HEIGHTS`): ``"box_top"`` plans every candidate
     of a grasp box at the box's highest point, ``"surface"`` each at the box's top surface above
@@ -178,10 +190,15 @@ def candidate_poses(
             f"config.scenes.grasp_height must be one of {synth_config.GRASP_HEIGHTS}, "
             f"got {grasp_height!r}"
         )
+    if closing_step_deg < 0:
+        raise ValueError(
+            f"config.scenes.closing_step_deg must be >= 0 (0: off), got {closing_step_deg!r}"
+        )
     if _is_mesh(part) and mesh_closing == "footprint":
         boxes = [parts_lib.mesh_footprint_box(part, pos, quat)]
     else:
         boxes = parts_lib.grasp_boxes_world(part, pos, quat)
+        closing_step_deg = 0.0
     per_box = max(1, int(np.ceil(n / len(boxes))))
     out = []
     z = np.array([0.0, 0.0, 1.0])
@@ -236,6 +253,22 @@ def candidate_poses(
                     "closing": d_long.tolist(),
                     "opening": 2 * e_long + 2 * CLEARANCE_M,
                     "prior": 0.7 * seat,
+                }
+            )
+    if closing_step_deg > 0:
+        ((centre, rot, half),) = boxes
+        top = centre[2] + half[2]  # the footprint box stands level on the table
+        for c, closing, width in parts_lib.mesh_near_minimum_closings(
+            part, pos, quat, closing_step_deg, SQUARE_RATIO
+        ):
+            if width + 2 * CLEARANCE_M > gripper_lib.MAX_OPENING_M:
+                continue
+            out.append(
+                {
+                    "centre": [c[0], c[1], _centre_height(c, centre, rot, half, top, grasp_height)],
+                    "closing": closing.tolist(),
+                    "opening": width + 2 * CLEARANCE_M,
+                    "prior": 2 * float(half[1]) / width,
                 }
             )
     return out
@@ -423,12 +456,13 @@ def geometric_grasps(
     square_closing: str = "both",
     spacing_m: float = 0.0,
     grasp_height: str = "box_top",
+    closing_step_deg: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scored pixel grasps of the objects with ``keep[i]`` (``positions``, ``spacing_m``:
     :func:`along_positions`;
     ``mesh_opening``, ``mesh_closing`` and ``square_closing``: the module docstring, one of
     :data:`config.MESH_OPENINGS`, :data:`config.MESH_CLOSINGS` and :data:`config.SQUARE_CLOSINGS`;
-    ``grasp_height``: :func:`candidate_poses`).
+    ``grasp_height``, ``closing_step_deg``: :func:`candidate_poses`).
 
     Returns ``(grasps [N, 5], object index [N], quality [N])``.
 
@@ -460,6 +494,7 @@ def geometric_grasps(
             square_closing,
             spacing_m,
             grasp_height,
+            closing_step_deg,
         ):
             g = cam_lib.grasp_pose_to_pixels(
                 cand["centre"], cand["closing"], cand["opening"], gripper_lib.JAW_M, K, T

@@ -225,6 +225,38 @@ def mesh_footprint_box(part: dict, pos, quat) -> tuple[np.ndarray, np.ndarray, n
     return centre, rot, half  # half[0] >= half[1]: no direction is narrower than the minimum
 
 
+def mesh_near_minimum_closings(
+    part: dict, pos, quat, step_deg: float, ratio: float
+) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """The closing directions of a mesh part, other than its footprint box's two axes, across
+    which its top-down outline is at most ``ratio`` times its minimum width: every ``step_deg``
+    from the minimum-width direction of :func:`mesh_footprint_box` (0° and 90° left out), each
+    as ``(centre [3], closing [3], width)`` (base frame, metres): the middle of the outline's
+    extent along and across that direction, at the footprint box's height, the unit closing
+    direction (horizontal) and the outline's width across it. A round outline gets many, an
+    elongated one none: a parallel-jaw grasp across a direction little wider than the minimum
+    holds as the minimum-width one does.
+    """
+    centre, rot, half = mesh_footprint_box(part, pos, quat)
+    verts, _ = mesh_hull_world(part, pos, quat)
+    ring = verts[ConvexHull(verts[:, :2]).vertices, :2]
+    u, n = rot[:2, 0], rot[:2, 1]
+    out = []
+    for k in range(1, int(np.ceil(180.0 / step_deg))):
+        phi = np.deg2rad(k * step_deg)
+        if np.isclose(k * step_deg, 90.0):
+            continue
+        closing = np.cos(phi) * n - np.sin(phi) * u
+        along = np.array([-closing[1], closing[0]])
+        c, a = ring @ closing, ring @ along
+        width = float(c.max() - c.min())
+        if width > ratio * 2 * half[1]:
+            continue
+        middle = closing * (c.max() + c.min()) / 2 + along * (a.max() + a.min()) / 2
+        out.append((np.r_[middle, centre[2]], np.r_[closing, 0.0], width))
+    return out
+
+
 @functools.cache
 def _mesh_principal_box(mesh_id: int) -> tuple[tuple, tuple, tuple]:
     """Principal-axes bounding box of a random_urdfs mesh, URDF scale: (centre, quat, half extents).

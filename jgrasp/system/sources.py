@@ -337,6 +337,7 @@ class SyntheticCell:
                 str(self.scenes_cfg.square_closing),
                 float(self.scenes_cfg.get("grasp_spacing_m", 0.0)),
                 str(self.scenes_cfg.get("grasp_height", "box_top")),
+                closing_step_deg=float(self.scenes_cfg.get("closing_step_deg", 0.0)),
             )
             extras["truth"] = {
                 "grasps": grasps,
