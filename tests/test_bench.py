@@ -74,12 +74,14 @@ def test_interleaved_throughput_times_each_config_once_per_round_in_alternating_
     round, and images/s comes from the median round."""
     configs = {"a": bench_train.seeds_config(10), "b": bench_train.seeds_config(10)}
     configs["b"].data.batch_size = 4
-    order, real = [], bench_train._time_steps
+    order, walls, real = [], {"a": [], "b": []}, bench_train._time_steps
 
     def spy(out, steps):
         r = real(out, steps)
         if steps == 3:  # the timed rounds, not the warm-up step
-            order.append(next(n for n, c in configs.items() if c is out["config"]))
+            name = next(n for n, c in configs.items() if c is out["config"])
+            order.append(name)
+            walls[name].append(r["wall_s"] / steps)
         return r
 
     real_compile = bench_train.compile_time
@@ -92,8 +94,8 @@ def test_interleaved_throughput_times_each_config_once_per_round_in_alternating_
     results = bench_train.interleaved_throughput(configs, steps=3, rounds=3)
     assert order == ["a", "b", "b", "a", "a", "b"]
     for name, r in results.items():
-        assert len(r["rounds_step_s"]) == 3
-        assert r["step_s"] == pytest.approx(float(np.median(r["rounds_step_s"])))
+        assert r["rounds_step_s"] == pytest.approx(walls[name])  # each round's own timing
+        assert r["step_s"] == pytest.approx(float(np.median(walls[name])))
         batch = configs[name].data.batch_size
         assert r["images_per_s"] == pytest.approx(batch / r["step_s"])
 

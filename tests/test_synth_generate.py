@@ -155,7 +155,12 @@ def _hash_as_of(config, version: str, unhashed: tuple[str, ...]) -> str:
         # Later fields, hashed with "spaced" positions and "surface" heights alone.
         and not (k == "grasp_spacing_m" and config.scenes.grasp_positions != "spaced")
         and not (k == "grasp_height" and config.scenes.grasp_height == "box_top")
-        and not (k == "closing_step_deg" and not config.scenes.closing_step_deg > 0)
+        and not (
+            k == "closing_step_deg"
+            and not (
+                config.scenes.closing_step_deg > 0 and config.scenes.mesh_closing == "footprint"
+            )
+        )
     }
     old["seed_offset"] = 0
     blob = json.dumps({"version": version, "seed": 0, "scenes": old}, sort_keys=True)
@@ -182,7 +187,11 @@ def test_each_label_change_is_another_dataset_and_older_ones_keep_their_fingerpr
     assert scenes.closing_step_deg == 0.0  # off: the datasets made before it keep their hash
     scenes.closing_step_deg = 15.0
     assert fingerprint.fingerprint(config) != today
+    scenes.mesh_closing = "box"  # where the option changes no label: the box-closing dataset
+    boxed = fingerprint.fingerprint(config)
     scenes.closing_step_deg = 0.0
+    assert fingerprint.fingerprint(config) == boxed
+    scenes.mesh_closing = "footprint"
     scenes.grasp_height = "box_top"  # every dataset before today's labels
     assert fingerprint.fingerprint(config) != today
     scenes.grasp_positions = "random"

@@ -494,6 +494,8 @@ def test_closing_step_adds_one_grasp_across_each_near_minimum_direction():
     _, _, half = parts.mesh_footprint_box(part, *pose)
     for cand, (centre, closing, w) in zip(more[len(base) :], directions, strict=True):
         np.testing.assert_allclose(cand["centre"][:2], centre[:2])
+        # The footprint box stands level: its top face, whichever grasp_height
+        assert cand["centre"][2] == pytest.approx(centre[2] + half[2])
         np.testing.assert_allclose(cand["closing"], closing)
         assert cand["opening"] == pytest.approx(w + 2 * labels.CLEARANCE_M)
         assert cand["prior"] == pytest.approx(2 * half[1] / w)
@@ -501,8 +503,58 @@ def test_closing_step_adds_one_grasp_across_each_near_minimum_direction():
     square = _box_part((0.02, 0.019, 0.01))
     box_pose = ([0.1, 0.2, 0.01], [0, 0, 0, 1])
     assert poses(square, box_pose, 15.0) == poses(square, box_pose, 0.0)
+    boxed = [
+        labels.candidate_poses(
+            part,
+            *pose,
+            np.random.default_rng(0),
+            6,
+            "spaced",
+            "box",
+            spacing_m=0.004,
+            closing_step_deg=step,
+        )  # fmt: skip
+        for step in (0.0, 15.0)
+    ]
+    assert boxed[0] == boxed[1]  # the principal box's closings: the option reads the footprint
     with pytest.raises(ValueError, match="closing_step_deg"):
         poses(part, pose, -15.0)
+
+
+def test_near_minimum_closings_take_the_perpendicular_unless_it_is_labelled_already():
+    """``square_closing = "both"`` labels a near-square outline across its perpendicular, so the
+    near-minimum closings leave 90° out; with ``"shorter"`` they take it where it is within the
+    ratio. Steps that divide 180° never repeat the minimum-width direction."""
+    from data_pipeline.synth import parts
+
+    part = parts.sample_part("irregular", np.random.default_rng(28), metal_prob=0.0)
+    pose = ([0.1, -0.05, 0.02], pybullet.getQuaternionFromEuler([0.2, -0.1, 0.9]))
+    _, rot, _ = parts.mesh_footprint_box(part, *pose)
+    wide = parts.mesh_near_minimum_closings(part, *pose, 45.0, 10.0, skip_perpendicular=False)
+    assert len(wide) == 3  # 45°, 90°, 135°
+    np.testing.assert_allclose(np.abs(wide[1][1] @ rot[:, 0]), 1.0)  # across the strip's length
+    assert len(parts.mesh_near_minimum_closings(part, *pose, 45.0, 10.0)) == 2
+    for step in (1.0, 0.5, 180.0 / 161):
+        found = parts.mesh_near_minimum_closings(part, *pose, step, 10.0)
+        m = round(180.0 / step)  # directions k·step, k < m: not 0° (= 180°), nor 90° (even m)
+        assert len(found) == m - 1 - (m % 2 == 0), step
+        assert all(abs(c @ rot[:, 1]) < 1 - 1e-12 for _, c, _ in found), step
+
+
+def test_scene_sample_labels_with_the_configured_closing_step(monkeypatch):
+    """``config.scenes.closing_step_deg`` reaches the label generator of every scene."""
+    from data_pipeline.synth import labels as labels_lib
+
+    seen, real = [], labels_lib.geometric_grasps
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("closing_step_deg"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(labels_lib, "geometric_grasps", spy)
+    generate.scene_sample(_cfg(closing_step_deg=15.0), 0, 0)
+    generate.scene_sample(_cfg(), 0, 0)
+    assert seen == [15.0, 0.0]
 
 
 def test_near_square_parts_close_across_either_side():

@@ -80,6 +80,27 @@ def test_folder_source_errors_name_the_problem(tmp_path):
         sources.FolderSource(str(tmp_path / "missing"))
 
 
+def test_synthetic_cell_truth_labels_with_the_configured_closing_step(monkeypatch):
+    """The cell's oracle labels its frames as the generator labels scenes, the near-minimum
+    closings of ``config.scenes.closing_step_deg`` included."""
+    from data_pipeline.synth import labels as labels_lib
+
+    seen, real = [], labels_lib.geometric_grasps
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("closing_step_deg"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(labels_lib, "geometric_grasps", spy)
+    scenes = synth_config.preset("tiny")
+    scenes.closing_step_deg = 15.0
+    cfg = system_config.get_config()
+    cfg.cell.truth = True
+    cfg.cell.max_scenes = 1
+    frame = sources.SyntheticCell(scenes, seed=0, cell_cfg=cfg.cell).read(0.0)
+    assert frame is not None and seen == [15.0]
+
+
 def test_synthetic_cell_closed_loop_lifts_parts_and_feeds_back(tmp_path):
     """One tiny part_sorting scene, perfect perception: packets are executed in the simulated cell,
     lifted parts disappear from the next frames, the results come back as feedback."""

@@ -78,8 +78,12 @@ def fingerprint(config) -> str:
     # Read only by "spaced" positions: the datasets made before it existed keep their fingerprint.
     if str(scenes.get("grasp_positions")) != "spaced":
         scenes.pop("grasp_spacing_m", None)
-    # Off in every dataset before it existed: they keep their fingerprint.
-    if not float(scenes.get("closing_step_deg", 0.0)) > 0:
+    # Off in every dataset before it existed (and read only with the footprint closing): they
+    # keep their fingerprint.
+    if not (
+        float(scenes.get("closing_step_deg", 0.0)) > 0
+        and str(scenes.get("mesh_closing")) == "footprint"
+    ):
         scenes.pop("closing_step_deg", None)
     # Every dataset before it existed planned its candidates at the box top: they keep theirs.
     if str(scenes.get("grasp_height", "box_top")) == "box_top":

@@ -258,8 +258,10 @@ def candidate_poses(
     if closing_step_deg > 0:
         ((centre, rot, half),) = boxes
         top = centre[2] + half[2]  # the footprint box stands level on the table
+        # With "both" a near-square outline is labelled across its perpendicular already; an
+        # oblong one is wider than SQUARE_RATIO across it either way.
         for c, closing, width in parts_lib.mesh_near_minimum_closings(
-            part, pos, quat, closing_step_deg, SQUARE_RATIO
+            part, pos, quat, closing_step_deg, SQUARE_RATIO, square_closing == "both"
         ):
             if width + 2 * CLEARANCE_M > gripper_lib.MAX_OPENING_M:
                 continue

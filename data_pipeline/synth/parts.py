@@ -226,11 +226,12 @@ def mesh_footprint_box(part: dict, pos, quat) -> tuple[np.ndarray, np.ndarray, n
 
 
 def mesh_near_minimum_closings(
-    part: dict, pos, quat, step_deg: float, ratio: float
+    part: dict, pos, quat, step_deg: float, ratio: float, skip_perpendicular: bool = True
 ) -> list[tuple[np.ndarray, np.ndarray, float]]:
-    """The closing directions of a mesh part, other than its footprint box's two axes, across
-    which its top-down outline is at most ``ratio`` times its minimum width: every ``step_deg``
-    from the minimum-width direction of :func:`mesh_footprint_box` (0° and 90° left out), each
+    """The closing directions of a mesh part, other than its minimum width, across which its
+    top-down outline is at most ``ratio`` times that width: every ``step_deg`` from the
+    minimum-width direction of :func:`mesh_footprint_box` (0° left out, and 90° with
+    ``skip_perpendicular``, where the perpendicular is labelled already), each
     as ``(centre [3], closing [3], width)`` (base frame, metres): the middle of the outline's
     extent along and across that direction, at the footprint box's height, the unit closing
     direction (horizontal) and the outline's width across it. A round outline gets many, an
@@ -242,9 +243,10 @@ def mesh_near_minimum_closings(
     ring = verts[ConvexHull(verts[:, :2]).vertices, :2]
     u, n = rot[:2, 0], rot[:2, 1]
     out = []
-    for k in range(1, int(np.ceil(180.0 / step_deg))):
+    # Directions k·step in (0°, 180°): the k that reaches 180° is the minimum again.
+    for k in range(1, int(np.floor((180.0 - 1e-6) / step_deg)) + 1):
         phi = np.deg2rad(k * step_deg)
-        if np.isclose(k * step_deg, 90.0):
+        if skip_perpendicular and np.isclose(k * step_deg, 90.0):
             continue
         closing = np.cos(phi) * n - np.sin(phi) * u
         along = np.array([-closing[1], closing[0]])

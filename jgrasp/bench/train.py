@@ -328,6 +328,17 @@ def _impl_suffix(kernels: str) -> str:
     return "" if kernels == "xla" else f"_{kernels}"
 
 
+def _ratio_text(ratio: dict) -> str:
+    """:func:`round_ratio`'s result as the benchmark prints it."""
+    text = f"{ratio['ratio']:.2f}"
+    if "per_round_median" in ratio:
+        text += (
+            f" (per round: median {ratio['per_round_median']:.2f}, "
+            f"quartiles {ratio['per_round_q25']:.2f}-{ratio['per_round_q75']:.2f})"
+        )
+    return text
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -394,6 +405,7 @@ def main(argv=None) -> dict:
     if args.kernels is None:
         bf16 = ["native_bf16conv"] if cpu.has_bfloat16_units() else []
         args.kernels = ["xla", "onednn", "native", *bf16]
+    args.kernels = list(dict.fromkeys(args.kernels))  # each set once, in the order given
     only = set(args.only or ("compile", "throughput", "cache", "seeds"))
     results = bench_results.start(devices=[str(d) for d in jax.devices()])
     if "compile" in only:
@@ -429,36 +441,38 @@ def main(argv=None) -> dict:
             if vmapped:
                 what = f"{variant} @ {size}px, {args.replicas} vmapped seeds"
             base = f"{variant}@{size}{suffix}"
-            for fast in fast_modes:
-                fast_suffix = "_fast" if fast else ""
-                configs = {}
-                for impl in args.kernels:
+            # Every (kernel set, fast_compile) pair of the shape in one group: timed in the same
+            # rounds, so that both ratios below have per-round figures.
+            configs, labels = {}, {}
+            for impl in args.kernels:
+                for fast in fast_modes:
                     c = bench_config(variant, size, args.batch, 1000, fast_compile=fast)
                     set_kernel_set(c, impl)
-                    configs[f"{base}{_impl_suffix(impl)}{fast_suffix}"] = c
-                if args.rounds > 1:
-                    timed = interleaved_throughput(configs, args.steps, args.rounds, replicas)
-                else:  # one after another, each compiled just before it is timed
-                    timed = {n: throughput(c, args.steps, replicas) for n, c in configs.items()}
-                for impl, (name, r) in zip(args.kernels, timed.items(), strict=True):
-                    results[name] = r
-                    compile_mode = ", fast_compile" if fast else ""
-                    rounds = f", median of {args.rounds} rounds" if args.rounds > 1 else ""
-                    print(
-                        f"{what}, batch {args.batch}, kernels {impl}{compile_mode}: lower "
-                        f"{r['lower_s']:.1f} s, compile {r['compile_s']:.1f} s, "
-                        f"{r['images_per_s']:.2f} images/s{rounds}, {r['cores_busy']:.2f} cores "
-                        f"busy, {r['page_faults_per_step']:.0f} page faults and "
-                        f"{r['kernel_s_per_step'] * 1e3:.0f} ms of kernel time per step"
-                    )
+                    name = f"{base}{_impl_suffix(impl)}{'_fast' if fast else ''}"
+                    configs[name] = c
+                    labels[name] = f"kernels {impl}{', fast_compile' if fast else ''}"
+            if args.rounds > 1:
+                timed = interleaved_throughput(configs, args.steps, args.rounds, replicas)
+            else:  # one after another, each compiled just before it is timed
+                timed = {n: throughput(c, args.steps, replicas) for n, c in configs.items()}
+            rounds = f", median of {args.rounds} rounds" if args.rounds > 1 else ""
+            for name, r in timed.items():
+                results[name] = r
+                print(
+                    f"{what}, batch {args.batch}, {labels[name]}: lower "
+                    f"{r['lower_s']:.1f} s, compile {r['compile_s']:.1f} s, "
+                    f"{r['images_per_s']:.2f} images/s{rounds}, {r['cores_busy']:.2f} cores "
+                    f"busy, {r['page_faults_per_step']:.0f} page faults and "
+                    f"{r['kernel_s_per_step'] * 1e3:.0f} ms of kernel time per step"
+                )
             if len(fast_modes) == 2:
                 for impl in args.kernels:
                     name = f"{base}{_impl_suffix(impl)}"
-                    fast_ratio = (
-                        results[f"{name}_fast"]["images_per_s"] / results[name]["images_per_s"]
+                    ratio = round_ratio(results[f"{name}_fast"], results[name])
+                    results[f"{name}_fast"]["throughput_ratio_to_default"] = ratio["ratio"]
+                    print(
+                        f"  kernels {impl}: fast_compile / default images/s: {_ratio_text(ratio)}"
                     )
-                    results[f"{name}_fast"]["throughput_ratio_to_default"] = fast_ratio
-                    print(f"  kernels {impl}: fast_compile / default images/s: {fast_ratio:.2f}")
             if len(args.kernels) > 1 and "xla" in args.kernels:
                 for impl in args.kernels:
                     if impl == "xla":
@@ -467,16 +481,10 @@ def main(argv=None) -> dict:
                         other = results[f"{base}{_impl_suffix(impl)}{fast}"]
                         ratio = round_ratio(other, results[f"{base}{fast}"])
                         other["throughput_ratio_to_xla"] = ratio["ratio"]
-                        mode = " (fast_compile)" if fast else ""
-                        line = f"  kernels {impl} / xla images/s{mode}: {ratio['ratio']:.2f}"
                         if "per_round_median" in ratio:
                             other["ratio_to_xla_per_round"] = ratio
-                            line += (
-                                f" (per round: median {ratio['per_round_median']:.2f}, "
-                                f"quartiles {ratio['per_round_q25']:.2f}-"
-                                f"{ratio['per_round_q75']:.2f})"
-                            )
-                        print(line)
+                        mode = " (fast_compile)" if fast else ""
+                        print(f"  kernels {impl} / xla images/s{mode}: {_ratio_text(ratio)}")
         if args.crop and "n" in args.variants:
             suffix = _impl_suffix(args.kernels[0])
             r = results[f"n@{args.crop}_crop{suffix}"]
