@@ -256,8 +256,7 @@ def candidate_poses(
                 }
             )
     if closing_step_deg > 0:
-        ((centre, rot, half),) = boxes
-        top = centre[2] + half[2]  # the footprint box stands level on the table
+        ((_, _, half),) = boxes
         # With "both" a near-square outline is labelled across its perpendicular already; an
         # oblong one is wider than SQUARE_RATIO across it either way.
         for c, closing, width in parts_lib.mesh_near_minimum_closings(
@@ -267,7 +266,9 @@ def candidate_poses(
                 continue
             out.append(
                 {
-                    "centre": [c[0], c[1], _centre_height(c, centre, rot, half, top, grasp_height)],
+                    # The footprint box stands level: its top face is its highest point, so
+                    # both grasp_height settings plan the candidate at the box's height.
+                    "centre": [c[0], c[1], c[2] + float(half[2])],
                     "closing": closing.tolist(),
                     "opening": width + 2 * CLEARANCE_M,
                     "prior": 2 * float(half[1]) / width,

@@ -74,8 +74,6 @@ def _call(kind: str, shape: tuple[int, ...], a, b, geo: Geometry, out_dtype=None
 
 
 # The replica axis R of a vmapped operand, folded into channels (replica-major), and back.
-
-
 def _fold_channels(a):
     """``[R, N, H, W, C] -> [N, H, W, R·C]``."""
     r, n, h, w, c = a.shape
