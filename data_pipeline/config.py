@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import ml_collections
 
+from data_pipeline.vocabulary import SCENARIOS
+
 CHANNEL_SETS: dict[str, tuple[str, ...]] = {
     "rgb": ("r", "g", "b"),
     "rgbd": ("r", "g", "b", "depth"),
@@ -56,6 +58,10 @@ def default() -> ml_collections.ConfigDict:
     # Unreadable/invalid sample: "error" raises (naming the file), "skip" logs and counts it;
     # train then uses the next good sample, eval marks it valid=False.
     c.bad_sample = "error"
+    # Train epochs list each sample of a scenario this many times (an integer >= 1; val and test
+    # are never repeated): more steps on the scenes a detector finds hardest, the others fewer
+    # (data_pipeline.repeats). All 1: the plain data order.
+    c.scenario_repeats = ml_collections.ConfigDict({name: 1 for name in SCENARIOS})
     # Native format: keep each record's decoded RGB, depth and instance mask on disk after its
     # first read (formats.decode_cache: atomic, checksummed, rebuilt when a shard changes) and
     # read them back instead of decoding the PNGs again; the batches are bit-identical. Costs

@@ -72,7 +72,7 @@ import ml_collections
 import numpy as np
 from absl import logging
 
-from data_pipeline import augment, features
+from data_pipeline import augment, features, repeats
 from data_pipeline import config as data_config
 from data_pipeline import targets as targets_lib
 from data_pipeline.formats import native, sources
@@ -481,8 +481,15 @@ def make_dataset(
     n = len(source)
     # Hosts step in lockstep, so every host must yield the same number of batches: train drops
     # the < process_count samples that do not divide evenly, eval pads all hosts to one length.
-    usable = n if not train else n // process_count * process_count
-    shard = np.arange(usable)[process_index::process_count]
+    # Repeats (train only) are listed before the host split, so hosts still share one length.
+    order = np.arange(n)
+    if train and (factors := repeats.repeat_factors(data_cfg)):
+        order = repeats.repeated_indices(source, factors)
+        logging.info(
+            "scenario_repeats %s: a train epoch lists %d samples of %d", factors, len(order), n
+        )
+    usable = n if not train else len(order) // process_count * process_count
+    shard = order[:usable][process_index::process_count]
 
     if train:
         if num_epochs is not None and len(shard) * num_epochs < batch_size:

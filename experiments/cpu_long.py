@@ -7,7 +7,8 @@ interrupted run resumes from its last checkpoint when started again)::
     make train EXP=cpu_long ARGS="--config.loss.box_iou=none --config.loss.obj_target=binary \
         --config.workdir=runs/cpu_long_eq13"
     make train EXP=cpu_long ARGS="--config.scenes.grasp_positions=even \
-        --config.scenes.grasp_height=box_top --config.eval.vote_iou=0 --config.eval.flip_tta=False \
+        --config.scenes.grasp_height=box_top --config.scenes.closing_step_deg=0 \
+        --config.eval.vote_iou=0 --config.eval.flip_tta=False \
         --config.train.steps=12000 --config.data.root=data/cpu_long_synth6 \
         --config.workdir=runs/cpu_long_synth6"
 
@@ -25,7 +26,10 @@ no box voting or mirror image; its own data and run folders), which the README's
 of this experiment before 2026-12-24 (afternoon) were trained and scored on; README § Results
 holds the measured figures. The angle comes from 36 bins
 (``model.angle_bins``, inherited from the quickstart; README § Long CPU experiment, seventh
-row); ``--config.model.angle_bins=0`` trains the regressed angle of the rows before it.
+row); ``--config.model.angle_bins=0`` trains the regressed angle of the rows before it. Since
+its fourteenth row the irregular parts are also labelled across the directions near their minimum
+width (``scenes.closing_step_deg`` 15, inherited from the scene defaults); the rows before it were
+made with ``--config.scenes.closing_step_deg=0`` (and a data folder of their own).
 """
 
 from __future__ import annotations

@@ -23,11 +23,14 @@ head classifies the grasp angle into 36 bins, decoded from their mode (``model.a
 regressed angle alone: ``--config.model.angle_bins=0``). Each image's candidates are joined by its
 mirror image's (``eval.flip_tta``; off: ``--config.eval.flip_tta=False``) and each kept grasp is
 the score-weighted mean of the candidates that overlap it (``eval.vote_iou``; off:
-``--config.eval.vote_iou=0``); the exported predictor does the same. The
-scenes are labelled every 4 mm along each part, on its top face (``scenes.grasp_positions``,
-``scenes.grasp_height``). Where the CPU multiplies bfloat16 in hardware (AVX512-BF16, AMX) the
-convolutions round their operands to bfloat16 (``model.conv_precision="auto"``; float32
-everywhere: ``--config.model.conv_precision=float32``). The model is undertrained at this budget.
+``--config.eval.vote_iou=0``); the exported predictor does the same. The scenes are labelled
+every 4 mm along each part, on its top face (``scenes.grasp_positions``,
+``scenes.grasp_height``), and a near-round irregular part also across every 15° near its
+outline's minimum width (``scenes.closing_step_deg``; off:
+``--config.scenes.closing_step_deg=0``). Where the CPU multiplies bfloat16 in hardware
+(AVX512-BF16, AMX) the convolutions round their operands to bfloat16
+(``model.conv_precision="auto"``; float32 everywhere:
+``--config.model.conv_precision=float32``). The model is undertrained at this budget.
 """
 
 from __future__ import annotations

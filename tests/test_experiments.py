@@ -129,6 +129,38 @@ def test_recorded_sweeps_train_on_the_labels_of_their_tables(name, version):
             assert c.scenes.num_scenes == 300, run["id"]  # the quickstart's size of then
             # ... and before the object-centre term and one-grasp-per-object decoding.
             assert c.loss.object_centre_weight == 0.0 and c.eval.group_radius == 0.0, run["id"]
+            assert c.scenes.closing_step_deg == 0.0, run["id"]
+
+
+@pytest.mark.parametrize(
+    "name, rows",
+    [
+        ("surface_labels", None),
+        ("conv_precision", None),
+        ("whole_frame_geometry", None),
+        ("round_closings", slice(1, 2)),  # its second row; the first is the closings' own
+        ("angle_bins", None),  # the ablation's labels of then (SYNTH6_1200)
+        ("label_spacing", None),
+    ],
+)
+def test_sweeps_recorded_before_the_round_closings_keep_their_labels_and_data(name, rows):
+    """``scenes.closing_step_deg`` became 15 after these tables were measured: their runs keep
+    the labels without it, in a data folder other than today's ``data/quickstart``."""
+    _, base, runs = sweep.load_sweep(name)
+    groups = sweep.plan(name, base, runs)
+    for group in groups if rows is None else groups[rows]:
+        for run in group["runs"]:
+            c = run["config"]
+            assert c.scenes.closing_step_deg == 0.0, run["id"]
+            assert c.data.root != quickstart.get_config().data.root, run["id"]
+
+
+def test_quickstart_and_cpu_long_label_round_blobs_across_other_directions():
+    q, long = quickstart.get_config(), cpu_long.get_config()
+    assert q.scenes.closing_step_deg == long.scenes.closing_step_deg == 15.0
+    name, base, runs = sweep.load_sweep("round_closings")
+    first = sweep.plan(name, base, runs)[0]
+    assert {r["config"].scenes.closing_step_deg for r in first["runs"]} == {15.0}
 
 
 def test_grasp_positions_compares_synth3_with_synth2():
@@ -441,9 +473,10 @@ def test_sweeps_recorded_before_the_surface_labels_keep_the_labels_and_folders_o
     ],
 )
 def test_sweeps_on_the_shipped_quickstart_change_only_what_they_are_about(name, rows):
-    """No pins: each row's three seeds are ``make train EXP=quickstart`` but for the seed, where
-    the sweep keeps its runs and (``rows``, in ``data.augment``) what it measures, on the default
-    data folder and labels, as one vmapped group per row."""
+    """Only the labels of their time pinned: each row's three seeds are ``make train
+    EXP=quickstart`` but for the seed, where the sweep keeps its runs, (``rows``, in
+    ``data.augment``) what it measures, and the labels without the round closings in their own
+    data folder (``SPACED_SURFACE_1200``), as one vmapped group per row."""
     _, base, runs = sweep.load_sweep(name)
     groups = sweep.plan(name, base, runs)
     assert len(groups) == len(rows)
@@ -452,6 +485,8 @@ def test_sweeps_on_the_shipped_quickstart_change_only_what_they_are_about(name, 
         shipped = quickstart.get_config().to_dict()
         del shipped["name"], shipped["workdir"], shipped["seed"]
         shipped["data"]["augment"].update(change)
+        shipped["scenes"]["closing_step_deg"] = 0.0
+        shipped["data"]["root"] = "data/quickstart_spaced_surface"
         seeds = []
         for run in group["runs"]:
             config = run["config"].to_dict()

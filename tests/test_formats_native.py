@@ -162,6 +162,20 @@ def test_source_leaves_out_skipped_fields_and_keeps_the_rest(tmp_path, cached):
         native.NativeSource(str(tmp_path), "train", skip_fields=["depth"])
 
 
+def test_read_field_decodes_one_field_as_the_full_read_does(tmp_path):
+    samples = _write_dataset(tmp_path, counts=(2, 3))
+    src = native.NativeSource(str(tmp_path), "train")
+    for i, want in enumerate(samples):
+        assert src.read_field(i, "scenario") == want["scenario"] == 2
+        assert src.read_field(i, "image_id") == want["image_id"]
+        np.testing.assert_array_equal(src.read_field(i, "grasps"), want["grasps"])
+    assert src.read_field(-1, "image_id") == "s1_2"
+    with pytest.raises(SampleError, match=r"train-00001\.array_record#0: record has no field 'x'"):
+        src.read_field(2, "x")
+    with pytest.raises(IndexError):
+        src.read_field(5, "scenario")
+
+
 def test_source_works_in_grain_map_dataset(tmp_path):
     import grain
 

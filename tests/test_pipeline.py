@@ -16,6 +16,7 @@ from data_pipeline.formats import native
 from data_pipeline.sample import SampleError
 from data_pipeline.synth.rectangles import synthetic_samples
 from jgrasp.core import geometry, grid
+from jgrasp.core.errors import ConfigError
 
 SIZE, BATCH, NUM = 64, 4, 10
 
@@ -591,3 +592,108 @@ def test_att_seam_px_lowers_the_attention_target_between_adjacent_objects(sample
         assert (b["targets"]["att"] <= a["targets"]["att"] + 1e-6).all()
         valid = a["valid"]
         assert (b["targets"]["att"][valid].sum(1) < a["targets"]["att"][valid].sum(1)).all()
+
+
+# --- scenario repeats (data_pipeline.repeats) --------------------------------------------------
+
+
+def _repeats_config(**factors):
+    c = _config(batch_size=1)
+    for name, r in factors.items():
+        c.data.scenario_repeats[name] = r
+    return c
+
+
+def test_scenario_repeats_list_a_scenario_r_times_per_epoch_each_copy_augmented_anew(samples):
+    # synthetic_samples: sample k is scenario k % 4, so mixed_stacking (id 3) is samples 3 and 7.
+    piles = [k for k in range(NUM) if samples[k]["scenario"] == 3]
+    assert piles == [3, 7]
+    epoch = list(
+        pipeline.make_iterator(
+            _repeats_config(mixed_stacking=2, in_box=3),
+            "train",
+            train=True,
+            num_epochs=1,
+            source=samples,
+        )
+    )
+    order = np.concatenate([b["index"] for b in epoch])
+    # 10 samples, piles (3, 7) twice, in_box (1, 5, 9) three times: 10 + 2 + 6 = 18 per epoch.
+    counts = np.bincount(order, minlength=NUM)
+    want = np.ones(NUM, int)
+    want[piles] = 2
+    want[[1, 5, 9]] = 3
+    np.testing.assert_array_equal(counts, want)
+    first, second = (np.flatnonzero(order == 3)[j] for j in range(2))
+    assert not np.array_equal(epoch[first]["image"], epoch[second]["image"])
+
+
+def test_scenario_repeats_of_1_are_the_plain_data_order(samples):
+    plain = _config(batch_size=1)
+    del plain.data["scenario_repeats"]  # a config from before the option
+    ones = _repeats_config()
+    assert all(r == 1 for r in ones.data.scenario_repeats.values())
+    _assert_same_batches(
+        _take(pipeline.make_iterator(plain, "train", train=True, source=samples), 12),
+        _take(pipeline.make_iterator(ones, "train", train=True, source=samples), 12),
+    )
+    # Eval never repeats.
+    test = list(
+        pipeline.make_iterator(
+            _repeats_config(mixed_stacking=4), "test", train=False, source=samples
+        )
+    )
+    np.testing.assert_array_equal(np.concatenate([b["index"] for b in test]), np.arange(NUM))
+
+
+def test_scenario_repeats_keep_hosts_in_lockstep(samples):
+    # 10 + 2 (piles twice) = 12 listed samples: 4 per host on 3 hosts, together all 12.
+    per_host = [
+        np.concatenate(
+            [
+                b["index"]
+                for b in pipeline.make_iterator(
+                    _repeats_config(mixed_stacking=2),
+                    "train",
+                    train=True,
+                    num_epochs=1,
+                    source=samples,
+                    process_index=host,
+                    process_count=3,
+                )
+            ]
+        )
+        for host in range(3)
+    ]
+    assert [len(t) for t in per_host] == [4, 4, 4]
+    want = np.ones(NUM, int)
+    want[[3, 7]] = 2
+    np.testing.assert_array_equal(np.bincount(np.concatenate(per_host), minlength=NUM), want)
+
+
+@pytest.mark.parametrize(
+    "factors,message",
+    [
+        ({"mixed_stacking": 0}, r"scenario_repeats\.mixed_stacking = 0: must be an integer >= 1"),
+        ({"mixed_stacking": 1.5}, r"scenario_repeats\.mixed_stacking = 1\.5"),
+        ({"piles": 2}, r"scenario_repeats\.piles: not a scenario"),
+    ],
+)
+def test_bad_scenario_repeats_are_rejected_naming_the_field(samples, factors, message):
+    c = _config()
+    c.data.scenario_repeats = ml_collections.ConfigDict(factors)
+    with pytest.raises(ConfigError, match=message):
+        pipeline.make_dataset(c, "train", train=True, source=samples)
+
+
+def test_scenario_repeats_on_data_without_scenarios_is_an_error_naming_the_source(samples):
+    unknown = [dict(s, scenario=np.int32(-1)) for s in samples]
+
+    class _Public(list):
+        def __repr__(self):
+            return "CornellSource(root='/data/cornell')"
+
+    with pytest.raises(ConfigError, match=r"CornellSource\(root='/data/cornell'\) has no sample"):
+        pipeline.make_dataset(
+            _repeats_config(mixed_stacking=2), "train", train=True, source=_Public(unknown)
+        )

@@ -32,6 +32,11 @@ from jgrasp.runtime.config_check import check_config
         ),
         ("train.keep_last", 0, "config.train.keep_last = 0: must be an integer >= 1"),
         (
+            "data.scenario_repeats.mixed_stacking",
+            0,
+            "config.data.scenario_repeats.mixed_stacking = 0: must be an integer >= 1",
+        ),
+        (
             "model.angle_bins",
             4,
             r"config.model.angle_bins = 4: must be 0 \(off\) or an integer >= 6",

@@ -183,14 +183,17 @@ def test_each_label_change_is_another_dataset_and_older_ones_keep_their_fingerpr
     assert fingerprint.generator_version(scenes) == fingerprint.GENERATOR_VERSION
     assert fingerprint.GENERATOR_VERSION == "jgrasp-synth-6"
     assert fingerprint.fingerprint(config) == _hash_as_of(config, "jgrasp-synth-6", ())
+    assert scenes.closing_step_deg == 15.0  # round blobs also closed across other directions
+    closings = fingerprint.fingerprint(config)
+    scenes.closing_step_deg = 0.0  # off, every dataset before it: they keep their hash
     today = fingerprint.fingerprint(config)
-    assert scenes.closing_step_deg == 0.0  # off: the datasets made before it keep their hash
-    scenes.closing_step_deg = 15.0
-    assert fingerprint.fingerprint(config) != today
+    assert today != closings
+    assert today == _hash_as_of(config, "jgrasp-synth-6", ())
     scenes.mesh_closing = "box"  # where the option changes no label: the box-closing dataset
     boxed = fingerprint.fingerprint(config)
-    scenes.closing_step_deg = 0.0
+    scenes.closing_step_deg = 15.0
     assert fingerprint.fingerprint(config) == boxed
+    scenes.closing_step_deg = 0.0  # below: the label changes before it, each against `today`
     scenes.mesh_closing = "footprint"
     scenes.grasp_height = "box_top"  # every dataset before today's labels
     assert fingerprint.fingerprint(config) != today

@@ -552,9 +552,10 @@ def test_scene_sample_labels_with_the_configured_closing_step(monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(labels_lib, "geometric_grasps", spy)
-    generate.scene_sample(_cfg(closing_step_deg=15.0), 0, 0)
-    generate.scene_sample(_cfg(), 0, 0)
-    assert seen == [15.0, 0.0]
+    generate.scene_sample(_cfg(closing_step_deg=30.0), 0, 0)
+    generate.scene_sample(_cfg(closing_step_deg=0.0), 0, 0)
+    generate.scene_sample(_cfg(), 0, 0)  # the default: 15
+    assert seen == [30.0, 0.0, 15.0]
 
 
 def test_near_square_parts_close_across_either_side():

@@ -418,7 +418,9 @@ class NativeSource:
         start = self._ends[shard - 1] if shard else 0
         return self.shards[shard], index - start
 
-    def __getitem__(self, index) -> Sample:
+    def _record(self, index) -> tuple[dict, str, str, int]:
+        """Record ``index``'s checked map (fields still encoded), its source name, shard and
+        position in the shard."""
         index = int(index)
         n = len(self)
         if index < 0:
@@ -431,7 +433,10 @@ class NativeSource:
             data = self._records[index]
         except Exception as e:
             raise SampleError(f"{source}: cannot read record ({type(e).__name__}: {e})") from e
-        record = _unpack_record(data, source)
+        return _unpack_record(data, source), source, shard, position
+
+    def __getitem__(self, index) -> Sample:
+        record, source, shard, position = self._record(index)
         if self._cache is None:
             return _decode_record(record, source, skip=self.skip_fields)
         names = _cached_fields(record) - self.skip_fields
@@ -441,6 +446,20 @@ class NativeSource:
         if names and decoded is None:
             self._cache.save(path, {k: sample[k] for k in names})
         return sample
+
+    def read_field(self, index: int, key: str) -> Any:
+        """Field ``key`` of record ``index``, decoded alone (the others stay encoded): what a
+        pass over a split's scenario ids costs without decoding its images."""
+        record, source, _, _ = self._record(index)
+        fields = record["fields"]
+        if key not in fields:
+            raise SampleError(f"{source}: record has no field {key!r}")
+        try:
+            return _decode_field(fields[key])
+        except Exception as e:
+            raise SampleError(
+                f"{source}: corrupt record field {key!r} ({type(e).__name__}: {e})"
+            ) from e
 
     def __repr__(self) -> str:
         return (

@@ -119,9 +119,9 @@ def default() -> ml_collections.ConfigDict:
     # direction, at this step in degrees from its outline's minimum width, across which the
     # outline is at most labels.SQUARE_RATIO times that width (one grasp at the outline's middle
     # each): a round blob holds across any direction, which the minimum-width labels alone do
-    # not say (README § Results "Near-round blobs"). 0: off, every dataset before 2026-12-25;
-    # hashed into the dataset's fingerprint only when > 0
-    c.closing_step_deg = 0.0
+    # not say (README § Results "Near-round blobs"). 0: off, every dataset before 2026-12-25
+    # (afternoon); hashed into the dataset's fingerprint only when > 0
+    c.closing_step_deg = 15.0
     # Height of a candidate's planned centre (GRASP_HEIGHTS, data_pipeline.synth.labels):
     # "surface", the box's top surface where each candidate lies; "box_top", every dataset to the
     # quickstart's of 2026-12-24, the highest point of the part's grasp box, the same for all its

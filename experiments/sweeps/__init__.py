@@ -29,7 +29,11 @@ QUICKSTART_1000_STEPS = {
 # trains and scores on the dataset of its README table.
 # The same sweeps score without box voting and test-time mirroring, which the quickstart's
 # evaluation took on in the same change (``eval.vote_iou``, ``eval.flip_tta``).
-SYNTH6_LABELS = {"scenes.grasp_positions": "even", "scenes.grasp_height": "box_top"}
+SYNTH6_LABELS = {
+    "scenes.grasp_positions": "even",
+    "scenes.grasp_height": "box_top",
+    "scenes.closing_step_deg": 0.0,  # BEFORE_ROUND_CLOSINGS (below): all labels of then lacked it
+}
 BEFORE_TEST_TIME_AVERAGING = {"eval.vote_iou": 0.0, "eval.flip_tta": False}
 SYNTH6_1200 = {**SYNTH6_LABELS, **BEFORE_TEST_TIME_AVERAGING, "data.root": "data/quickstart_synth6"}
 
@@ -60,3 +64,11 @@ SYNTH2_DATA = {
     "scenes.mesh_opening": "box",
     "data.root": "data/quickstart_synth2",
 }
+
+# The quickstart's labels before README § Results "Near-round blobs" made
+# ``scenes.closing_step_deg = 15`` the default (2026-12-25, afternoon): irregular parts closed
+# across their outline's minimum width (and its perpendicular where near-square) alone. The sweeps
+# recorded on the labels of between (every 4 mm, on the surface) keep them, in a data folder of
+# their own (made on first use), so each still trains and scores on the dataset of its table.
+BEFORE_ROUND_CLOSINGS = {"scenes.closing_step_deg": 0.0}
+SPACED_SURFACE_1200 = {**BEFORE_ROUND_CLOSINGS, "data.root": "data/quickstart_spaced_surface"}

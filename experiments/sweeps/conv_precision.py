@@ -16,7 +16,7 @@ its own data order.
 
 from __future__ import annotations
 
-from experiments.sweeps import angle_bins
+from experiments.sweeps import SPACED_SURFACE_1200, angle_bins
 
 SEEDS = angle_bins.SEEDS
 PRECISIONS = ("bfloat16", "float32")
@@ -24,5 +24,7 @@ PRECISIONS = ("bfloat16", "float32")
 
 def get_sweep():
     return "quickstart", [
-        {"model.conv_precision": precision, "seed": s} for precision in PRECISIONS for s in SEEDS
+        {**SPACED_SURFACE_1200, "model.conv_precision": precision, "seed": s}
+        for precision in PRECISIONS
+        for s in SEEDS
     ]

@@ -3,7 +3,7 @@
 Run it::
 
     make sweep SWEEP=whole_frame_geometry
-    make sweep SWEEP=surface_labels          # its base: today's quickstart, the same seeds
+    make sweep SWEEP=surface_labels          # its base: the quickstart of then, the same seeds
 
 The quickstart trains its last 350 steps on whole frames, augmented as the crops before them: a
 rotation by any angle, a zoom of 0.75-1.25 and a shift, then the flips. Its test frames are
@@ -17,7 +17,7 @@ all at this budget. Seeds 0, 1 and 2 of a row as one vmapped program, each on it
 
 from __future__ import annotations
 
-from experiments.sweeps import angle_bins
+from experiments.sweeps import SPACED_SURFACE_1200, angle_bins
 
 SEEDS = angle_bins.SEEDS
 ROWS = (
@@ -27,4 +27,4 @@ ROWS = (
 
 
 def get_sweep():
-    return "quickstart", [{**row, "seed": s} for row in ROWS for s in SEEDS]
+    return "quickstart", [{**SPACED_SURFACE_1200, **row, "seed": s} for row in ROWS for s in SEEDS]

@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 from data_pipeline.config import CHANNEL_SETS, WHOLE_FRAME_GEOMETRIES
 from data_pipeline.formats.sources import FORMATS
+from data_pipeline.vocabulary import SCENARIOS
 from jgrasp.core.errors import ConfigError
 from jgrasp.model.config import VARIANTS
 
@@ -75,6 +76,7 @@ def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
         "data.bad_sample": choice("error", "skip"),
         "data.augment.whole_frame_geometry": choice(*WHOLE_FRAME_GEOMETRIES),
         "data.missing_labels": choice("error", "empty"),
+        **{f"data.scenario_repeats.{name}": at_least(1) for name in SCENARIOS},
         "data.decode_cache": ((lambda v: isinstance(v, bool)), "must be True or False"),
         "data.decode_cache_dir": ((lambda v: isinstance(v, str)), 'must be a folder path or ""'),
         "model.variant": choice(*VARIANTS),
