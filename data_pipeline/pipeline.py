@@ -34,7 +34,8 @@ leading replica axis (every leaf ``[R, B, ...]``) inside the same grain dataset,
 iterator, one set of worker processes and one checkpointed position serve all replicas.
 
 Train: shuffled, reshuffled every epoch, ``num_epochs`` (None = forever), last
-partial batch dropped. Eval: fixed order, one pass, the last batch padded with
+partial batch dropped; ``config.data.scenario_repeats`` lists a scenario's samples r times per
+epoch (:mod:`data_pipeline.repeats`). Eval: fixed order, one pass, the last batch padded with
 ``valid = False`` rows so every image is seen exactly once.
 
 Batch (leading dim ``B = config.data.batch_size``; ``P`` = grid locations, ``N = max_grasps``):
@@ -484,7 +485,9 @@ def make_dataset(
     # Repeats (train only) are listed before the host split, so hosts still share one length.
     order = np.arange(n)
     if train and (factors := repeats.repeat_factors(data_cfg)):
-        order = repeats.repeated_indices(source, factors)
+        order = repeats.repeated_indices(
+            source, factors, skip_bad=data_cfg.get("bad_sample", "error") == "skip"
+        )
         logging.info(
             "scenario_repeats %s: a train epoch lists %d samples of %d", factors, len(order), n
         )

@@ -29,7 +29,8 @@ holds the measured figures. The angle comes from 36 bins
 row); ``--config.model.angle_bins=0`` trains the regressed angle of the rows before it. Since
 its fourteenth row the irregular parts are also labelled across the directions near their minimum
 width (``scenes.closing_step_deg`` 15, inherited from the scene defaults); the rows before it were
-made with ``--config.scenes.closing_step_deg=0`` (and a data folder of their own).
+made with ``--config.scenes.closing_step_deg=0``, rows 8-12 on a ``data/cpu_long`` made before
+then (README § Results' introduction: move such a folder to ``data/cpu_long_spaced_surface``).
 """
 
 from __future__ import annotations

@@ -132,27 +132,49 @@ def test_recorded_sweeps_train_on_the_labels_of_their_tables(name, version):
             assert c.scenes.closing_step_deg == 0.0, run["id"]
 
 
-@pytest.mark.parametrize(
-    "name, rows",
-    [
-        ("surface_labels", None),
-        ("conv_precision", None),
-        ("whole_frame_geometry", None),
-        ("round_closings", slice(1, 2)),  # its second row; the first is the closings' own
-        ("angle_bins", None),  # the ablation's labels of then (SYNTH6_1200)
-        ("label_spacing", None),
-    ],
-)
-def test_sweeps_recorded_before_the_round_closings_keep_their_labels_and_data(name, rows):
+# Sweeps on today's labels: round_closings' first row (the closings' own) and pile_repeats;
+# sweeps never recorded (README § All commands) follow today's experiment.
+ON_THE_ROUND_CLOSINGS = {"round_closings": slice(0, 1), "pile_repeats": slice(None)}
+NEVER_RECORDED = ("quickstart_lr_seeds", "seeds20", "ablations_paper", "tiny_sweep")
+
+
+@pytest.mark.parametrize("name", [s for s in SWEEPS if s not in NEVER_RECORDED])
+def test_sweeps_recorded_before_the_round_closings_keep_their_labels_and_data(name):
     """``scenes.closing_step_deg`` became 15 after these tables were measured: their runs keep
-    the labels without it, in a data folder other than today's ``data/quickstart``."""
+    the labels without it, in a data folder other than today's ``data/quickstart``; only the
+    rows of :data:`ON_THE_ROUND_CLOSINGS` train on the closings."""
     _, base, runs = sweep.load_sweep(name)
     groups = sweep.plan(name, base, runs)
-    for group in groups if rows is None else groups[rows]:
+    on = ON_THE_ROUND_CLOSINGS.get(name, slice(0, 0))
+    on_ids = {id(g) for g in groups[on]}
+    for group in groups:
         for run in group["runs"]:
             c = run["config"]
-            assert c.scenes.closing_step_deg == 0.0, run["id"]
-            assert c.data.root != quickstart.get_config().data.root, run["id"]
+            if id(group) in on_ids:
+                assert c.scenes.closing_step_deg == 15.0, run["id"]
+            else:
+                assert c.scenes.closing_step_deg == 0.0, run["id"]
+                assert c.data.root != quickstart.get_config().data.root, run["id"]
+
+
+def test_pile_repeats_is_round_closings_first_row_with_piles_twice():
+    _, base, runs = sweep.load_sweep("pile_repeats")
+    piles = sweep.plan("pile_repeats", base, runs)
+    _, base, runs = sweep.load_sweep("round_closings")
+    closings = sweep.plan("round_closings", base, runs)[0]
+    assert len(piles) == 1
+    for a, b in zip(piles[0]["runs"], closings["runs"], strict=True):
+        a, b = a["config"].to_dict(), b["config"].to_dict()
+        assert a["data"].pop("scenario_repeats") == {
+            "part_sorting": 1,
+            "in_box": 1,
+            "assembly": 1,
+            "mixed_stacking": 2,
+        }
+        b["data"].pop("scenario_repeats")
+        for c in (a, b):
+            del c["name"], c["workdir"]
+        assert a == b
 
 
 def test_quickstart_and_cpu_long_label_round_blobs_across_other_directions():
@@ -472,7 +494,7 @@ def test_sweeps_recorded_before_the_surface_labels_keep_the_labels_and_folders_o
         ),
     ],
 )
-def test_sweeps_on_the_shipped_quickstart_change_only_what_they_are_about(name, rows):
+def test_sweeps_on_the_quickstart_of_their_time_change_only_what_they_are_about(name, rows):
     """Only the labels of their time pinned: each row's three seeds are ``make train
     EXP=quickstart`` but for the seed, where the sweep keeps its runs, (``rows``, in
     ``data.augment``) what it measures, and the labels without the round closings in their own

@@ -162,9 +162,15 @@ def test_source_leaves_out_skipped_fields_and_keeps_the_rest(tmp_path, cached):
         native.NativeSource(str(tmp_path), "train", skip_fields=["depth"])
 
 
-def test_read_field_decodes_one_field_as_the_full_read_does(tmp_path):
+def test_read_field_decodes_one_field_as_the_full_read_does(tmp_path, monkeypatch):
     samples = _write_dataset(tmp_path, counts=(2, 3))
     src = native.NativeSource(str(tmp_path), "train")
+    pngs, unpng = [], native._unpng
+    monkeypatch.setattr(native, "_unpng", lambda *a: pngs.append(1) or unpng(*a))
+    assert [src.read_field(i, "scenario") for i in range(5)] == [2] * 5
+    assert pngs == []  # the images stay encoded ...
+    src[0]
+    assert pngs  # ... where a full read decodes them
     for i, want in enumerate(samples):
         assert src.read_field(i, "scenario") == want["scenario"] == 2
         assert src.read_field(i, "image_id") == want["image_id"]

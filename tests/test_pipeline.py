@@ -633,10 +633,15 @@ def test_scenario_repeats_of_1_are_the_plain_data_order(samples):
     del plain.data["scenario_repeats"]  # a config from before the option
     ones = _repeats_config()
     assert all(r == 1 for r in ones.data.scenario_repeats.values())
+    got = _take(pipeline.make_iterator(ones, "train", train=True, source=samples), NUM)
     _assert_same_batches(
-        _take(pipeline.make_iterator(plain, "train", train=True, source=samples), 12),
-        _take(pipeline.make_iterator(ones, "train", train=True, source=samples), 12),
+        _take(pipeline.make_iterator(plain, "train", train=True, source=samples), NUM), got
     )
+    # ... which is grain's shuffle of 0 .. n-1, as before the option existed.
+    shuffled = grain.MapDataset.source(list(range(NUM))).shuffle(
+        seed=pipeline.derived_seed(7, pipeline._SHUFFLE_STREAM)
+    )
+    np.testing.assert_array_equal(np.concatenate([b["index"] for b in got]), list(shuffled))
     # Eval never repeats.
     test = list(
         pipeline.make_iterator(
@@ -669,6 +674,28 @@ def test_scenario_repeats_keep_hosts_in_lockstep(samples):
     want = np.ones(NUM, int)
     want[[3, 7]] = 2
     np.testing.assert_array_equal(np.bincount(np.concatenate(per_host), minlength=NUM), want)
+    # 10 + 2 + 3 (in_box, samples 1, 5, 9, twice too) = 15 on 2 hosts: 7 each, the last listed
+    # (sample 9's second copy) dropped so that the hosts stay in step.
+    per_host = [
+        np.concatenate(
+            [
+                b["index"]
+                for b in pipeline.make_iterator(
+                    _repeats_config(mixed_stacking=2, in_box=2),
+                    "train",
+                    train=True,
+                    num_epochs=1,
+                    source=samples,
+                    process_index=host,
+                    process_count=2,
+                )
+            ]
+        )
+        for host in range(2)
+    ]
+    assert [len(t) for t in per_host] == [7, 7]
+    want[[1, 5]] = 2
+    np.testing.assert_array_equal(np.bincount(np.concatenate(per_host), minlength=NUM), want)
 
 
 @pytest.mark.parametrize(
@@ -690,6 +717,12 @@ def test_scenario_repeats_on_data_without_scenarios_is_an_error_naming_the_sourc
     unknown = [dict(s, scenario=np.int32(-1)) for s in samples]
 
     class _Public(list):
+        reads = 0
+
+        def __getitem__(self, i):
+            _Public.reads += 1
+            return super().__getitem__(i)
+
         def __repr__(self):
             return "CornellSource(root='/data/cornell')"
 
@@ -697,3 +730,26 @@ def test_scenario_repeats_on_data_without_scenarios_is_an_error_naming_the_sourc
         pipeline.make_dataset(
             _repeats_config(mixed_stacking=2), "train", train=True, source=_Public(unknown)
         )
+    assert _Public.reads == 1  # told by the first sample, not after reading the whole split
+
+
+@pytest.mark.parametrize("policy", ["error", "skip"])
+def test_scenario_repeats_and_a_bad_record_follow_the_bad_sample_policy(samples, policy):
+    c = _repeats_config(mixed_stacking=2)
+    c.data.bad_sample = policy
+    source = _CorruptAt(samples, bad=7)  # a pile scene
+    if policy == "error":
+        with pytest.raises(SampleError, match="train-00000.array_record: record 7"):
+            pipeline.make_dataset(c, "train", train=True, source=source)
+        return
+    order = np.concatenate(
+        [
+            b["index"][b["valid"]]
+            for b in pipeline.make_iterator(c, "train", train=True, num_epochs=1, source=source)
+        ]
+    )
+    want = np.ones(NUM, int)
+    want[3] = 2  # the other pile twice; the bad one listed once, and the pipeline's skip policy
+    want[7] = 0  # puts the next good sample (8) in its place
+    want[8] = 2
+    np.testing.assert_array_equal(np.bincount(order, minlength=NUM), want)

@@ -22,6 +22,14 @@ QUICKSTART_1000_STEPS = {
     **BEFORE_ANGLE_BINS,
 }
 
+# The quickstart's labels before README § Results "Near-round blobs" made
+# ``scenes.closing_step_deg = 15`` the default (2026-12-25, afternoon): irregular parts closed
+# across their outline's minimum width (and its perpendicular where near-square) alone. The sweeps
+# recorded on the labels of between (every 4 mm, on the surface) keep them, in a data folder of
+# their own (made on first use), so each still trains and scores on the dataset of its table.
+BEFORE_ROUND_CLOSINGS = {"scenes.closing_step_deg": 0.0}
+SPACED_SURFACE_1200 = {**BEFORE_ROUND_CLOSINGS, "data.root": "data/quickstart_spaced_surface"}
+
 # The quickstart's labels before README § Results "Labels on the surface, every 4 mm" made them
 # ``scenes.grasp_positions = "spaced"`` and ``scenes.grasp_height = "surface"``: a fixed count of
 # candidates per grasp box, planned at the box's highest point. Every sweep recorded before keeps
@@ -32,7 +40,7 @@ QUICKSTART_1000_STEPS = {
 SYNTH6_LABELS = {
     "scenes.grasp_positions": "even",
     "scenes.grasp_height": "box_top",
-    "scenes.closing_step_deg": 0.0,  # BEFORE_ROUND_CLOSINGS (below): all labels of then lacked it
+    **BEFORE_ROUND_CLOSINGS,  # no labels of then had them
 }
 BEFORE_TEST_TIME_AVERAGING = {"eval.vote_iou": 0.0, "eval.flip_tta": False}
 SYNTH6_1200 = {**SYNTH6_LABELS, **BEFORE_TEST_TIME_AVERAGING, "data.root": "data/quickstart_synth6"}
@@ -64,11 +72,3 @@ SYNTH2_DATA = {
     "scenes.mesh_opening": "box",
     "data.root": "data/quickstart_synth2",
 }
-
-# The quickstart's labels before README § Results "Near-round blobs" made
-# ``scenes.closing_step_deg = 15`` the default (2026-12-25, afternoon): irregular parts closed
-# across their outline's minimum width (and its perpendicular where near-square) alone. The sweeps
-# recorded on the labels of between (every 4 mm, on the surface) keep them, in a data folder of
-# their own (made on first use), so each still trains and scores on the dataset of its table.
-BEFORE_ROUND_CLOSINGS = {"scenes.closing_step_deg": 0.0}
-SPACED_SURFACE_1200 = {**BEFORE_ROUND_CLOSINGS, "data.root": "data/quickstart_spaced_surface"}

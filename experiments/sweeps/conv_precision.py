@@ -11,7 +11,8 @@ Whether the rounding costs detection quality at the quickstart's budget: the fir
 the second is the float32 quickstart (what its ``"auto"`` picks on a CPU without bfloat16
 multipliers) retrained beside it on the same CPU (the rounding of another CPU makes other
 trajectories). Seeds 0, 1 and 2 of a row as one vmapped program, each on
-its own data order.
+its own data order, on the labels of its table (before the near-round closings:
+``experiments.sweeps.SPACED_SURFACE_1200``).
 """
 
 from __future__ import annotations
