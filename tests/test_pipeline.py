@@ -175,6 +175,27 @@ def test_orbax_checkpoint_of_the_iterator_resumes_exactly(samples, tmp_path):
     _assert_same_batches(expected, _take(fresh, 2))
 
 
+def _train_epoch_per_host(config, samples, hosts: int) -> list[np.ndarray]:
+    """The sample indices of one train epoch on each of ``hosts`` hosts (batch size 1)."""
+    return [
+        np.concatenate(
+            [
+                b["index"]
+                for b in pipeline.make_iterator(
+                    config,
+                    "train",
+                    train=True,
+                    num_epochs=1,
+                    source=samples,
+                    process_index=host,
+                    process_count=hosts,
+                )
+            ]
+        )
+        for host in range(hosts)
+    ]
+
+
 def test_hosts_read_disjoint_shards_of_equal_length(samples):
     # 10 samples on 3 hosts: eval pads every host to ceil(10/3) = 4 rows = 1 batch and sees
     # every sample once; train uses 9 (3 per host) so that hosts stay in lockstep.
@@ -189,23 +210,7 @@ def test_hosts_read_disjoint_shards_of_equal_length(samples):
         seen.extend(np.concatenate([b["index"][b["valid"]] for b in host_batches]))
     assert batches == [1, 1, 1]
     np.testing.assert_array_equal(np.sort(seen), np.arange(NUM))
-    train = [
-        np.concatenate(
-            [
-                b["index"]
-                for b in pipeline.make_iterator(
-                    _config(batch_size=1),
-                    "train",
-                    train=True,
-                    num_epochs=1,
-                    source=samples,
-                    process_index=host,
-                    process_count=3,
-                )
-            ]
-        )
-        for host in range(3)
-    ]
+    train = _train_epoch_per_host(_config(batch_size=1), samples, 3)
     assert [len(t) for t in train] == [3, 3, 3]
     np.testing.assert_array_equal(np.sort(np.concatenate(train)), np.arange(9))
 
@@ -653,46 +658,14 @@ def test_scenario_repeats_of_1_are_the_plain_data_order(samples):
 
 def test_scenario_repeats_keep_hosts_in_lockstep(samples):
     # 10 + 2 (piles twice) = 12 listed samples: 4 per host on 3 hosts, together all 12.
-    per_host = [
-        np.concatenate(
-            [
-                b["index"]
-                for b in pipeline.make_iterator(
-                    _repeats_config(mixed_stacking=2),
-                    "train",
-                    train=True,
-                    num_epochs=1,
-                    source=samples,
-                    process_index=host,
-                    process_count=3,
-                )
-            ]
-        )
-        for host in range(3)
-    ]
+    per_host = _train_epoch_per_host(_repeats_config(mixed_stacking=2), samples, 3)
     assert [len(t) for t in per_host] == [4, 4, 4]
     want = np.ones(NUM, int)
     want[[3, 7]] = 2
     np.testing.assert_array_equal(np.bincount(np.concatenate(per_host), minlength=NUM), want)
     # 10 + 2 + 3 (in_box, samples 1, 5, 9, twice too) = 15 on 2 hosts: 7 each, the last listed
     # (sample 9's second copy) dropped so that the hosts stay in step.
-    per_host = [
-        np.concatenate(
-            [
-                b["index"]
-                for b in pipeline.make_iterator(
-                    _repeats_config(mixed_stacking=2, in_box=2),
-                    "train",
-                    train=True,
-                    num_epochs=1,
-                    source=samples,
-                    process_index=host,
-                    process_count=2,
-                )
-            ]
-        )
-        for host in range(2)
-    ]
+    per_host = _train_epoch_per_host(_repeats_config(mixed_stacking=2, in_box=2), samples, 2)
     assert [len(t) for t in per_host] == [7, 7]
     want[[1, 5]] = 2
     np.testing.assert_array_equal(np.bincount(np.concatenate(per_host), minlength=NUM), want)
