@@ -22,7 +22,7 @@ SOURCE ?= synthetic
 # given on make's command line (hence override).
 override export GLIBC_TUNABLES := $(if $(findstring glibc.malloc.hugetlb=,$(GLIBC_TUNABLES)),$(GLIBC_TUNABLES),$(if $(GLIBC_TUNABLES),$(GLIBC_TUNABLES):)glibc.malloc.hugetlb=1)
 
-.PHONY: venv test lint data montage export-yolo train eval sweep bench bench-data bench-train bench-profile bench-torch bench-feed model-info clean \
+.PHONY: venv test lint data montage export-yolo train eval sweep bench bench-data bench-train bench-profile bench-convs bench-torch bench-feed model-info clean \
 	export predict bench-infer stream system-report config
 
 venv: $(ENV)
@@ -97,6 +97,10 @@ bench-infer: $(ENV)
 
 bench-profile: $(ENV)
 	$(PY) -m jgrasp.bench.profile $(ARGS)
+
+# Each convolution of the network timed alone, per direction (jgrasp/bench/conv_layers.py).
+bench-convs: $(ENV)
+	$(PY) -m jgrasp.bench.conv_layers $(ARGS)
 
 # What the input pipeline costs the experiment's train step (needs its data: make data EXP=...).
 bench-feed: $(ENV)
