@@ -34,16 +34,15 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
-import time
 from collections.abc import Callable, Iterator
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 from jax.extend import core as jcore
 
 from data_pipeline import config as data_config
+from jgrasp.bench import model as bench_model
 from jgrasp.bench import results as bench_results
 from jgrasp.bench import train as bench_train
 from jgrasp.model import detector
@@ -187,16 +186,6 @@ def jaxpr_convs(closed: jcore.ClosedJaxpr, data_args: tuple[int, ...]) -> collec
     return counts
 
 
-def _median_ms(fn, args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return float(np.median(times) * 1e3)
-
-
 def direction_fns(layer: ConvLayer, conv: Callable) -> dict[str, Callable]:
     """``{"fwd": (x, w, ct) -> y, "bwd_data": -> dx, "bwd_weights": -> dw}``, jitted: each
     direction alone (the others' outputs unused, so XLA drops them)."""
@@ -218,7 +207,8 @@ def time_layer(layer: ConvLayer, conv: Callable, repeats: int) -> dict[str, floa
     w = 0.1 * jax.random.normal(k[1], layer.rhs)
     ct = jax.random.normal(k[2], layer.out_shape())
     return {
-        name: _median_ms(fn, (x, w, ct), repeats) for name, fn in direction_fns(layer, conv).items()
+        name: bench_model.median_ms(fn, (x, w, ct), warmup=1, repeats=repeats)
+        for name, fn in direction_fns(layer, conv).items()
     }
 
 

@@ -40,7 +40,9 @@ def _empty_targets(batch: int, size: int) -> dict:
     }
 
 
-def _median_ms(fn, args, warmup: int, repeats: int) -> float:
+def median_ms(fn, args, warmup: int, repeats: int) -> float:
+    """Median wall ms of ``fn(*args)`` (blocked until ready) over ``repeats`` calls after
+    ``warmup`` untimed ones."""
     for _ in range(warmup):
         jax.block_until_ready(fn(*args))
     times = []
@@ -102,8 +104,8 @@ def bench_one(
         "gflops_per_image": info.model_summary(cfg, num_classes, size, in_channels)[
             "gflops_per_image"
         ],
-        "fwd_ms_per_image": _median_ms(forward_c, (params, images), warmup, repeats) / batch,
-        "fwd_bwd_ms_per_image": _median_ms(grad_c, (params, images, targets), warmup, repeats)
+        "fwd_ms_per_image": median_ms(forward_c, (params, images), warmup, repeats) / batch,
+        "fwd_bwd_ms_per_image": median_ms(grad_c, (params, images, targets), warmup, repeats)
         / batch,
         "compile_fwd_s": compile_fwd,
         "compile_fwd_bwd_s": compile_bwd,
