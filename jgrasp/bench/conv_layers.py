@@ -103,9 +103,7 @@ class ConvLayer:
 
 # Primitives whose body's inputs are the equation's own, in order, and whose body runs once per
 # call: the walk maps data-only inputs into them. A loop or branch would make the counts wrong.
-_CALLS = frozenset(
-    {"pjit", "jit", "closed_call", "core_call", "custom_jvp_call", "custom_vjp_call", "remat2"}
-)
+_CALLS = frozenset({"pjit", "jit", "closed_call", "custom_jvp_call", "custom_vjp_call", "remat2"})
 
 
 def _subjaxprs(params: dict) -> Iterator[jcore.Jaxpr]:
@@ -260,7 +258,7 @@ def print_table(name: str, r: dict) -> None:
     )
     print(
         f"  {'input':>18} {'kernel':>16} {'s':>2} {'g':>3} {'calls':>5} {'MFLOP':>6}"
-        f" {'fwd':>6} {'bwd-d':>6} {'bwd-w':>6} ms  {'GFLOP/s f / d / w':>18} {'share':>6}"
+        f" {'fwd':>6} {'bwd-d':>6} {'bwd-w':>6} ms {'GFLOP/s f / d / w':>17} {'share':>6}"
     )
     for row in r["rows"]:
         ms, gf = row["ms"], row["gflop_per_s"]
