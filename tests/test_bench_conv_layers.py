@@ -52,30 +52,23 @@ def test_only_the_stem_convolves_the_network_input(tiny):
     assert stem.strides == (2, 2)
 
 
-def test_flops_count_the_output_times_the_kernel_window():
-    layer = conv_layers.ConvLayer(
-        lhs=(2, 8, 8, 6),
-        rhs=(3, 3, 3, 4),
+def _layer(lhs=(2, 12, 12, 8), rhs=(3, 3, 8, 16), groups=1):
+    """A 3x3 stride-2 convolution, padding 1."""
+    return conv_layers.ConvLayer(
+        lhs=lhs,
+        rhs=rhs,
         strides=(2, 2),
         padding=((1, 1), (1, 1)),
         dilation=(1, 1),
-        groups=2,
+        groups=groups,
         on_input=False,
     )
+
+
+def test_flops_count_the_output_times_the_kernel_window():
+    layer = _layer(lhs=(2, 8, 8, 6), rhs=(3, 3, 3, 4), groups=2)
     assert layer.out_shape() == (2, 4, 4, 4)
     assert layer.flops() == 2 * (2 * 4 * 4 * 4) * (3 * 3 * 3)
-
-
-def _layer():
-    return conv_layers.ConvLayer(
-        lhs=(2, 12, 12, 8),
-        rhs=(3, 3, 8, 16),
-        strides=(2, 2),
-        padding=((1, 1), (1, 1)),
-        dilation=(1, 1),
-        groups=1,
-        on_input=False,
-    )
 
 
 def test_each_direction_is_the_convolutions_own_gradient():
