@@ -132,6 +132,10 @@ def default() -> ml_collections.ConfigDict:
     # A grasp of size max(w, h) goes to the first level with ratio · stride >= size
     t.size_ratio = 8.0
     t.min_weight = 0.25  # floor of the visibility weight of a positive
+    # Exponent α of the per-object factor (n̄ / n_o)^α on the positives' weights (targets.py
+    # rule 5: n_o the cells object o kept, n̄ their mean in the image): 0 = off, 1 = every object
+    # weighs the same however many grasps it has labelled.
+    t.object_balance = 0.0
     # Objectness positives per object: its k best grasps (0 = every grasp); see targets.py
     t.grasps_per_object = 0
     # Padded gt slots carried in the targets (gt_box/gt_cls/gt_weight) for loss.assigner="tal";

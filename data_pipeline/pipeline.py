@@ -268,6 +268,7 @@ class ExampleBuilder:
                 grasp_object=grasp_object,
                 grasps_per_object=int(cfg.targets.grasps_per_object),
                 max_gt=int(cfg.targets.get("max_gt", 0)),
+                object_balance=float(cfg.targets.get("object_balance", 0.0)),
                 alternatives=bool(cfg.targets.get("alternatives", False)),
             )
             gt = self._padded_ground_truth(grasps, cls, grasp_object, quality, grasp_vis, src)

@@ -34,7 +34,12 @@ Assignment rule (documented once, mirrored by the loss):
    of the two the prediction is closer to (:mod:`jgrasp.train.losses`).
 5. **Weights.** A positive's regression/objectness weight is the visibility
    ``v_i`` (Eq. 2) of its object, floored at ``min_weight`` so heavily occluded
-   parts still learn.
+   parts still learn. With ``object_balance = α > 0`` it is also multiplied by
+   ``(n̄ / n_o)^α``, ``n_o`` the cells the object kept and ``n̄`` their mean over
+   the image's objects: an object's share of the positives no longer grows with
+   its count of labelled grasps (a part labelled once claims 3 cells, one
+   labelled every 4 mm along its length a dozen or more), and with α = 1 every
+   object weighs the same in total. The factors average 1 over the kept cells' objects.
 
 Targets, all flattened over the ``P`` locations:
 
@@ -100,6 +105,7 @@ def encode_targets(
     grasps_per_object: int = 0,
     max_gt: int = 0,
     alternatives: bool = False,
+    object_balance: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """Encodes one image's grasps.
 
@@ -115,6 +121,8 @@ def encode_targets(
       grasps_per_object: objectness positives per object (rule 3); 0 = every grasp.
       max_gt: padded ground-truth slots ``G`` added as ``gt_*`` keys; 0 = none (the default).
       alternatives: add each cell's alternative grasp as the ``*_alt`` keys (rule 4).
+      object_balance: exponent α of rule 5's per-object factor ``(n̄ / n_o)^α``; 0 = off. The
+        ``gt_weight`` slots (``max_gt``) are not balanced.
 
     Returns the dict documented in the module docstring.
     """
@@ -169,6 +177,13 @@ def encode_targets(
     cls[kept_cell] = np.asarray(grasp_class, np.int64)[kept]
     box[kept_cell], angle[kept_cell], objc[kept_cell] = targets_of(first)
     weight[kept_cell] = np.maximum(np.asarray(grasp_weight, np.float64)[kept], min_weight)
+    if object_balance < 0:
+        raise ValueError(f"object_balance must be >= 0, got {object_balance}")
+    if object_balance > 0 and len(kept):
+        _, cell_owner = np.unique(owner[kept], return_inverse=True)
+        cells = np.bincount(cell_owner.reshape(-1)).astype(np.float64)
+        factor = (cells.mean() / cells) ** float(object_balance)
+        weight[kept_cell] *= factor[cell_owner.reshape(-1)]
     if alternatives:
         box_alt, angle_alt, objc_alt = box.copy(), angle.copy(), objc.copy()
         # A later claimant of the same object, turned by more than the minimum: the first such

@@ -635,6 +635,42 @@ def test_found_by_visibility_by_hand():
     assert metrics.found_by_visibility([a, b], 0.2)["v ≥ 0.8"]["found"] == 2
 
 
+def test_label_count_bins_are_named_by_their_edges():
+    assert metrics.label_count_names((2, 4, 8, 16)) == ("1", "2-3", "4-7", "8-15", "≥ 16")
+    assert metrics.label_count_names((3,)) == ("1-2", "≥ 3")
+    assert metrics.label_count_names(()) == ("≥ 1",)
+    for edges in [(1, 4), (4, 2), (2, 2), (2.5,)]:
+        with pytest.raises(ValueError, match="label-count bin edges"):
+            metrics.label_count_names(edges)
+
+
+def test_found_by_label_count_by_hand():
+    # breakdown_images at τ = 0.5: object 0 has two labelled rectangles and is found; objects
+    # 1-3 and image b's have one each and none is found (see test_found_by_visibility_by_hand).
+    a, b = breakdown_images()
+    b["scenario"] = 1
+    out = metrics.found_by_label_count([a, b], 0.5, edges=(2, 3), scenarios=("s0", "s1"))
+    assert list(out) == ["1", "2", "≥ 3"]
+    one, two, more = out.values()
+    assert (one["objects"], one["found"], one["recall"]) == (4, 0, 0.0)
+    assert (two["objects"], two["found"], two["recall"]) == (1, 1, 1.0)
+    assert more["objects"] == 0 and np.isnan(more["recall"])
+    assert one["per_scenario"]["s1"] == {"objects": 1, "found": 0, "recall": 0.0}
+    # At τ = 0.2 object 3's detection counts; in grasp matching every target is one rectangle.
+    assert metrics.found_by_label_count([a, b], 0.2, edges=(2, 3))["1"]["found"] == 1
+    grasp = metrics.found_by_label_count([a, b], 0.5, edges=(2, 3), match="grasp")
+    assert [v["objects"] for v in grasp.values()] == [6, 0, 0]
+    # evaluate_results carries it with the config's bins, summing to Table 2's recall.
+    cfg = eval_config.default()
+    res = metrics.evaluate_results(
+        [a, b], num_classes=2, scenarios=("s0", "s1"), eval_cfg=cfg, score_threshold=0.5
+    )
+    bins = res["per_label_count"]
+    assert list(bins) == ["1", "2-3", "4-7", "8-15", "≥ 16"]
+    assert sum(v["objects"] for v in bins.values()) == res["num_targets"] == 5
+    assert sum(v["found"] for v in bins.values()) / 5 == pytest.approx(res["table2"]["recall"])
+
+
 def test_found_by_visibility_sums_to_table2s_recall():
     cfg = eval_config.default()
     a, b = breakdown_images()

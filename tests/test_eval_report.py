@@ -265,6 +265,13 @@ def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
     assert sum(v["objects"] for v in bins.values()) == ev["num_targets"]
     for name, entry in bins.items():
         assert f"| {name} | {entry['objects']} | {100 * entry['recall']:.2f} | " in text
+    # The label-count table: its rows for the bins that hold objects, the same objects in all.
+    assert "## Objects found per count of labelled grasps" in text
+    counts = ev["per_label_count"]
+    assert sum(v["objects"] for v in counts.values()) == ev["num_targets"]
+    for name, entry in counts.items():
+        if entry["objects"]:
+            assert f"| {name} | {entry['objects']} | {100 * entry['recall']:.2f} | " in text
     # Per scenario: the error counts add up to the split's, and the mAP table carries each
     # class's AP of each scenario.
     for kind in kinds:

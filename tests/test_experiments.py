@@ -132,9 +132,13 @@ def test_recorded_sweeps_train_on_the_labels_of_their_tables(name, version):
             assert c.scenes.closing_step_deg == 0.0, run["id"]
 
 
-# Sweeps on today's labels: round_closings' first row (the closings' own) and pile_repeats;
-# sweeps never recorded (README § All commands) follow today's experiment.
-ON_THE_ROUND_CLOSINGS = {"round_closings": slice(0, 1), "pile_repeats": slice(None)}
+# Sweeps on today's labels: round_closings' first row (the closings' own), pile_repeats and
+# object_balance; sweeps never recorded (README § All commands) follow today's experiment.
+ON_THE_ROUND_CLOSINGS = {
+    "round_closings": slice(0, 1),
+    "pile_repeats": slice(None),
+    "object_balance": slice(None),
+}
 NEVER_RECORDED = ("quickstart_lr_seeds", "seeds20", "ablations_paper", "tiny_sweep")
 
 
@@ -172,6 +176,23 @@ def test_pile_repeats_is_round_closings_first_row_with_piles_twice():
             "mixed_stacking": 2,
         }
         b["data"].pop("scenario_repeats")
+        for c in (a, b):
+            del c["name"], c["workdir"]
+        assert a == b
+
+
+def test_object_balance_is_round_closings_first_row_with_balanced_objects():
+    _, base, runs = sweep.load_sweep("object_balance")
+    balanced = sweep.plan("object_balance", base, runs)
+    _, base, runs = sweep.load_sweep("round_closings")
+    closings = sweep.plan("round_closings", base, runs)[0]
+    assert len(balanced) == 1
+    for a, b in zip(balanced[0]["runs"], closings["runs"], strict=True):
+        a, b = a["config"].to_dict(), b["config"].to_dict()
+        assert (
+            a["data"]["targets"].pop("object_balance"),
+            b["data"]["targets"].pop("object_balance"),
+        ) == (1.0, 0.0)
         for c in (a, b):
             del c["name"], c["workdir"]
         assert a == b

@@ -424,6 +424,21 @@ def test_grasps_per_object_reaches_the_targets(samples):
     )
 
 
+def test_object_balance_reaches_the_targets(samples):
+    """``data.targets.object_balance`` is passed through: the positives' weights move, the
+    positives and the rest of the targets do not."""
+    plain = list(pipeline.make_iterator(_config(), "test", train=False, source=samples))
+    cfg = _config()
+    cfg.data.targets.object_balance = 1.0
+    balanced = list(pipeline.make_iterator(cfg, "test", train=False, source=samples))
+    moved = 0
+    for a, b in zip(plain, balanced, strict=True):
+        np.testing.assert_array_equal(a["targets"]["weight"] > 0, b["targets"]["weight"] > 0)
+        np.testing.assert_array_equal(a["targets"]["obj"], b["targets"]["obj"])
+        moved += int(not np.allclose(a["targets"]["weight"], b["targets"]["weight"]))
+    assert moved > 0
+
+
 def test_train_crop_is_a_window_of_the_frame_with_labels_that_map_back(samples):
     """``data.train_crop``: train batches are crop × crop windows; labels and letterbox stay
     consistent."""

@@ -70,6 +70,16 @@ from jgrasp.runtime.config_check import check_config
             (0.5, 1.5),
             r"config.eval.visibility_bins = \(0.5, 1.5\): must be edges increasing strictly",
         ),
+        (
+            "eval.label_count_bins",
+            (1, 4),
+            r"config.eval.label_count_bins = \(1, 4\): must be integer edges increasing",
+        ),
+        (
+            "eval.label_count_bins",
+            (2.5, 4),
+            r"config.eval.label_count_bins = \(2.5, 4\): must be integer edges increasing",
+        ),
     ],
 )
 def test_out_of_range_fields_name_the_field_and_the_rule(field, value, message):

@@ -166,6 +166,39 @@ def test_grasps_per_object_keeps_objectness_on_each_objects_best_grasps():
         _encode(g, grasps_per_object=1)
 
 
+def test_object_balance_weighs_each_object_the_same_whatever_its_label_count():
+    # The grasps of the test above without grasp 3 (outside): object 0 keeps 9 cells (three
+    # grasps), object 1 keeps 3 (one grasp); n̄ = 12 / 2 = 6. Visibility 0.5 and 1.0.
+    g = [
+        [4.0, 4.0, 8.0, 4.0, 0.0],
+        [28.0, 4.0, 8.0, 4.0, 0.0],
+        [52.0, 4.0, 8.0, 4.0, 0.3],
+        [28.0, 44.0, 8.0, 4.0, 0.0],
+    ]
+    owner, weight = np.array([0, 0, 0, 1]), [0.5, 0.5, 0.5, 1.0]
+    cells0, cells1 = [0, 1, 8, 3, 4, 11, 6, 7, 14], [43, 44, 51]
+    off = _encode(g, weight=weight, grasp_object=owner)
+    np.testing.assert_allclose(off["weight"][cells0], 0.5)
+    np.testing.assert_allclose(off["weight"][cells1], 1.0)
+    full = _encode(g, weight=weight, grasp_object=owner, object_balance=1.0)
+    # Factors 6 / 9 and 6 / 3: each object's cells sum to n̄ times its visibility.
+    np.testing.assert_allclose(full["weight"][cells0], 0.5 * 6 / 9, rtol=1e-6)
+    np.testing.assert_allclose(full["weight"][cells1], 1.0 * 2.0, rtol=1e-6)
+    np.testing.assert_allclose(full["weight"][cells0].sum(), 3.0, rtol=1e-6)
+    np.testing.assert_allclose(full["weight"][cells1].sum(), 6.0, rtol=1e-6)
+    half = _encode(g, weight=weight, grasp_object=owner, object_balance=0.5)
+    np.testing.assert_allclose(half["weight"][cells1], np.sqrt(2.0), rtol=1e-6)
+    # Only the weights move, and only on the positives.
+    np.testing.assert_array_equal(np.flatnonzero(full["weight"]), np.flatnonzero(off["weight"]))
+    for key in ("obj", "cls", "box", "angle", "objc"):
+        np.testing.assert_array_equal(full[key], off[key], err_msg=key)
+    # One object, or every object with as many cells: nothing changes.
+    single = _encode(g[:3], weight=weight[:3], grasp_object=owner[:3], object_balance=1.0)
+    np.testing.assert_allclose(single["weight"][cells0], 0.5, rtol=1e-6)
+    with pytest.raises(ValueError, match="object_balance"):
+        _encode(g, grasp_object=owner, object_balance=-1.0)
+
+
 def test_weight_floor_and_border_cells():
     # Centre (3, 3): fractions 0.375 -> neighbours at x = -1 and y = -1 do not exist: one cell only.
     t = _encode([[3.0, 3.0, 8.0, 8.0, 0.0]], weight=[0.1], min_weight=0.25)

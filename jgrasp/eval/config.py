@@ -69,6 +69,9 @@ def default() -> ml_collections.ConfigDict:
     # Edges of the visibility bins (v_i of Eq. 2) the report counts found objects in: heavily
     # occluded | partly | (nearly) whole.
     c.visibility_bins = (0.5, 0.8)
+    # Edges of the bins of labelled grasps per object the report counts found objects in: 1 |
+    # 2-3 | 4-7 | 8-15 | >= 16 (the piles' parts, blocked by their neighbours, have the fewest).
+    c.label_count_bins = (2, 4, 8, 16)
     # Table 3 slices of synthetic scenes (jgrasp.eval.slices), from each sample's scene_spec:
     c.reflection_metal_fraction = (
         0.5  # strong_reflection: metal share of the objects' visible pixels ≥ this

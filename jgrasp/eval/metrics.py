@@ -100,6 +100,9 @@ Definitions (all counts pooled over images):
   carries the localisation errors of the Table 3 pairs whose object lies in it (class-agnostic,
   IoU ≥ ``error_match_iou``: they can outnumber the found objects). Samples without masks
   (public formats) have ``v_i = 1``: all their objects fall in the last bin.
+* **Objects found per label count** (:func:`found_by_label_count`): the same, the targets binned
+  by their count of labelled rectangles (``config.eval.label_count_bins``): a part labelled at one
+  position is found only by a detection there, one labelled along its length almost anywhere.
 * **What each kind costs** (:func:`fixed_error_maps`, TIDE's oracle ΔAP): mAP at
   ``map_iou`` over all detections (no τ) with one kind of error fixed and nothing
   else, the kinds as above.
@@ -559,7 +562,77 @@ def found_by_visibility(
     {"objects", "found", "recall"}}}}``, bins named by :func:`visibility_names`, scenarios those
     of the images (:func:`scenario_name`), in id order; ``recall`` is NaN for an empty bin.
     """
-    bins = visibility_names(edges)
+    return _found_per_bin(
+        results,
+        score_threshold,
+        iou_threshold,
+        lambda r, t: target_visibility(r, t.target, len(t.cls)),
+        edges,
+        visibility_names(edges),
+        scenarios,
+        targets,
+        matches,
+        match,
+    )
+
+
+def label_count_names(edges=(2, 4, 8, 16)) -> tuple[str, ...]:
+    """Names of the bins of labelled grasps per target that integer ``edges`` bound: ``("1",
+    "2-3", "4-7", "8-15", "≥ 16")`` for the default; bin ``i`` holds ``edges[i - 1] ≤ n <
+    edges[i]`` (``np.digitize``), the first from 1.
+
+    Raises:
+      ValueError: edges not integers increasing strictly from 2.
+    """
+    edges = tuple(edges)
+    lows = (1, *edges)[:-1]
+    if any(int(e) != e for e in edges) or any(a >= b for a, b in zip(lows, edges, strict=True)):
+        raise ValueError(f"label-count bin edges must be integers increasing from 2, got {edges}")
+    bounds = [1, *(int(e) for e in edges)]
+    names = [
+        str(lo) if hi == lo + 1 else f"{lo}-{hi - 1}"
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)
+    ]
+    return (*names, f"≥ {bounds[-1]}")
+
+
+def found_by_label_count(
+    results: list[dict],
+    score_threshold: float,
+    iou_threshold: float = 0.5,
+    edges=(2, 4, 8, 16),
+    scenarios: tuple[str, ...] = (),
+    targets: list[ImageTargets] | None = None,
+    matches: list[np.ndarray] | None = None,
+    match: str = "object",
+) -> dict[str, dict]:
+    """:func:`found_by_visibility` with the targets binned by how many labelled rectangles they
+    have (:func:`label_count_names`) instead of by visibility.
+
+    In object matching a detection finds a part when it fits one of the part's labels, so a part
+    labelled at one position must be hit there, one labelled along its whole length almost
+    anywhere on it; in grasp matching every target is one rectangle (all in the first bin).
+    """
+    return _found_per_bin(
+        results,
+        score_threshold,
+        iou_threshold,
+        lambda r, t: np.bincount(t.target, minlength=len(t.cls)).astype(np.float64),
+        edges,
+        label_count_names(edges),
+        scenarios,
+        targets,
+        matches,
+        match,
+    )
+
+
+def _found_per_bin(
+    results, score_threshold, iou_threshold, value_fn, edges, bins, scenarios, targets, matches,
+    match,
+) -> dict[str, dict]:  # fmt: skip
+    """The counts of :func:`found_by_visibility`, each target binned by ``value_fn(result,
+    image_targets) -> [T]`` against ``edges`` (``np.digitize``) into ``bins``."""
     targets = image_targets(results, match) if targets is None else targets
     matches = match_results(results, iou_threshold, targets) if matches is None else matches
     ids = sorted({int(r["scenario"]) for r in results}, key=lambda k: (k < 0, k))
@@ -572,7 +645,7 @@ def found_by_visibility(
         kept = np.asarray(r["pred_score"], np.float64).reshape(-1) >= score_threshold
         hit = np.zeros(len(t.cls), np.int64)
         hit[matched[kept & (matched >= 0)]] = 1
-        b = np.digitize(target_visibility(r, t.target, len(t.cls)), np.asarray(edges, np.float64))
+        b = np.digitize(value_fn(r, t), np.asarray(edges, np.float64))
         for col in (-1, columns[scenario_name(int(r["scenario"]), scenarios)]):
             np.add.at(objects[:, col], b, 1)
             np.add.at(found[:, col], b, hit)
@@ -1042,6 +1115,15 @@ def evaluate_results(
     pair_bin = np.digitize(pairs["visibility"], np.asarray(visibility_edges, np.float64))
     for i, (name, counts) in enumerate(found.items()):
         out["per_visibility"][name] = {**counts, **summarize_pairs(pairs, pair_bin == i)}
+    out["per_label_count"] = found_by_label_count(
+        results,
+        score_threshold,
+        eval_cfg.map_iou,
+        tuple(eval_cfg.get("label_count_bins", (2, 4, 8, 16))),
+        scenarios,
+        targets,
+        matches[eval_cfg.map_iou],
+    )
     for sid in sorted({int(r["scenario"]) for r in results}):
         name = scenario_name(sid, scenarios)
         idx = [i for i, r in enumerate(results) if int(r["scenario"]) == sid]

@@ -238,21 +238,22 @@ def _size_cell(size: str, key: str, digits: int = 3):
     return cell
 
 
-def _visibility_cell(key: str, digits: int = 3, percent: bool = False):
-    """Visibility table: ``key`` of one bin of ``per_visibility``."""
+def _visibility_cell(key: str, digits: int = 3, percent: bool = False, table="per_visibility"):
+    """Visibility (or label-count, ``table``) table: ``key`` of one bin of ``table``."""
 
     def cell(run: dict, name: str) -> str:
-        value = (_eval(run).get("per_visibility") or {}).get(name, {}).get(key)
+        value = (_eval(run).get(table) or {}).get(name, {}).get(key)
         return str(value) if isinstance(value, int) else _fmt(value, digits, percent)
 
     return cell
 
 
-def _visibility_scenario_cell(scenario: str):
-    """Visibility table: "found % (objects)" of one scenario in one bin."""
+def _visibility_scenario_cell(scenario: str, table="per_visibility"):
+    """Visibility (or label-count, ``table``) table: "found % (objects)" of one scenario in one
+    bin."""
 
     def cell(run: dict, name: str) -> str:
-        entry = (_eval(run).get("per_visibility") or {}).get(name, {})
+        entry = (_eval(run).get(table) or {}).get(name, {})
         counts = entry.get("per_scenario", {}).get(scenario)
         if not counts:
             return "–"
@@ -439,6 +440,26 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
             "so they can outnumber the found objects. Samples without masks (public formats) "
             "have v = 1.",
             _grouped_table(runs, list(visibility), visibility_cells, "Visibility"),
+        ]
+
+    label_counts = ev[0].get("per_label_count") or {}
+    if label_counts:
+        scenario_names = list(next(iter(label_counts.values()))["per_scenario"])
+        count_cells = [
+            ("objects", _visibility_cell("objects", table="per_label_count")),
+            ("found at τ / %", _visibility_cell("recall", percent=True, table="per_label_count")),
+        ] + [
+            (f"{s}: found / % (objects)", _visibility_scenario_cell(s, "per_label_count"))
+            for s in scenario_names
+        ]
+        parts += [
+            "## Objects found per count of labelled grasps",
+            "Objects binned by how many labelled rectangles they have (bins in "
+            "`config.eval.label_count_bins`), found as in the table above: an object labelled at "
+            "one position is found only by a detection that fits there, one labelled along its "
+            "length by one almost anywhere on it. Few labels mark parts the label rule finds "
+            "hard to grasp (fingers blocked by neighbours, occluded centres).",
+            _grouped_table(runs, list(label_counts), count_cells, "Labelled grasps"),
         ]
 
     map_cells = [("mAP@0.5 / %", _map_cell("map50")), ("mAP@0.5:0.95 / %", _map_cell("map50_95"))]

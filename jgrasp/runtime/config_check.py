@@ -124,6 +124,16 @@ def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
             ),
             "must be edges increasing strictly within [0, 1], e.g. (0.5, 0.8)",
         ),
+        "eval.label_count_bins": (
+            (
+                lambda v: (
+                    isinstance(v, (tuple, list))
+                    and all(isinstance(e, int) and not isinstance(e, bool) for e in v)
+                    and all(a < b for a, b in zip((1, *v)[:-1], v, strict=True))
+                )
+            ),
+            "must be integer edges increasing strictly from 2, e.g. (2, 4, 8, 16)",
+        ),
     }
     return [(path, *rule) for path, rule in rules.items()]
 
