@@ -134,7 +134,8 @@ def default() -> ml_collections.ConfigDict:
     t.min_weight = 0.25  # floor of the visibility weight of a positive
     # Exponent α of the per-object factor (n̄ / n_o)^α on the positives' weights (targets.py
     # rule 5: n_o the cells object o kept, n̄ their mean in the image): 0 = off, 1 = every object
-    # weighs the same however many grasps it has labelled.
+    # of an image weighs the same (times its visibility) however many grasps it has labelled.
+    # The rule assigner's positives only (not with loss.assigner = "tal").
     t.object_balance = 0.0
     # Objectness positives per object: its k best grasps (0 = every grasp); see targets.py
     t.grasps_per_object = 0

@@ -34,12 +34,14 @@ Assignment rule (documented once, mirrored by the loss):
    of the two the prediction is closer to (:mod:`jgrasp.train.losses`).
 5. **Weights.** A positive's regression/objectness weight is the visibility
    ``v_i`` (Eq. 2) of its object, floored at ``min_weight`` so heavily occluded
-   parts still learn. With ``object_balance = α > 0`` it is also multiplied by
-   ``(n̄ / n_o)^α``, ``n_o`` the cells the object kept and ``n̄`` their mean over
-   the image's objects: an object's share of the positives no longer grows with
-   its count of labelled grasps (a part labelled once claims 3 cells, one
-   labelled every 4 mm along its length a dozen or more), and with α = 1 every
-   object weighs the same in total. The factors average 1 over the kept cells' objects.
+   parts still learn. With ``object_balance = α > 0`` the floored weight is then
+   multiplied by ``(n̄ / n_o)^α``, ``n_o`` the cells the object kept and ``n̄``
+   their mean over the image's objects that kept one: an object's share of the
+   image's positives no longer grows with its count of labelled grasps (a part
+   labelled once claims 3 cells, one labelled every 4 mm along its length 8-12 at
+   the median), and with α = 1 every object of an image weighs ``n̄`` times its
+   floored visibility in total (the factors then average 1 over the kept cells).
+   Rule-based positives only: ``loss.assigner = "tal"`` picks its own.
 
 Targets, all flattened over the ``P`` locations:
 
@@ -122,7 +124,8 @@ def encode_targets(
       max_gt: padded ground-truth slots ``G`` added as ``gt_*`` keys; 0 = none (the default).
       alternatives: add each cell's alternative grasp as the ``*_alt`` keys (rule 4).
       object_balance: exponent α of rule 5's per-object factor ``(n̄ / n_o)^α``; 0 = off. The
-        ``gt_weight`` slots (``max_gt``) are not balanced.
+        ``gt_weight`` slots (``max_gt``) are not balanced; with ``grasp_object=None`` each grasp
+        is balanced as its own object.
 
     Returns the dict documented in the module docstring.
     """

@@ -265,7 +265,7 @@ def test_report_has_the_confusion_matrix_slices_and_object_size_basis(tmp_path):
     assert sum(v["objects"] for v in bins.values()) == ev["num_targets"]
     for name, entry in bins.items():
         assert f"| {name} | {entry['objects']} | {100 * entry['recall']:.2f} | " in text
-    # The label-count table: its rows for the bins that hold objects, the same objects in all.
+    # The label-count table: every bin a row (checked where it holds objects), all the objects.
     assert "## Objects found per count of labelled grasps" in text
     counts = ev["per_label_count"]
     assert sum(v["objects"] for v in counts.values()) == ev["num_targets"]

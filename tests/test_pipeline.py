@@ -434,7 +434,8 @@ def test_object_balance_reaches_the_targets(samples):
     moved = 0
     for a, b in zip(plain, balanced, strict=True):
         np.testing.assert_array_equal(a["targets"]["weight"] > 0, b["targets"]["weight"] > 0)
-        np.testing.assert_array_equal(a["targets"]["obj"], b["targets"]["obj"])
+        for key in ("obj", "cls", "box", "angle", "objc", "att"):
+            np.testing.assert_array_equal(a["targets"][key], b["targets"][key], err_msg=key)
         moved += int(not np.allclose(a["targets"]["weight"], b["targets"]["weight"]))
     assert moved > 0
 

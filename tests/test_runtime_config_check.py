@@ -80,6 +80,16 @@ from jgrasp.runtime.config_check import check_config
             (2.5, 4),
             r"config.eval.label_count_bins = \(2.5, 4\): must be integer edges increasing",
         ),
+        (
+            "eval.label_count_bins",
+            (True, 4),
+            r"config.eval.label_count_bins = \(True, 4\): must be integer edges increasing",
+        ),
+        (
+            "data.targets.object_balance",
+            -0.5,
+            r"config.data.targets.object_balance = -0.5: must be >= 0",
+        ),
     ],
 )
 def test_out_of_range_fields_name_the_field_and_the_rule(field, value, message):
@@ -118,3 +128,14 @@ def test_alternative_targets_need_them_in_the_targets_and_the_rule_assigner():
     config.loss.assigner = "tal"
     with pytest.raises(ConfigError, match=r"not config.loss.assigner = \"tal\""):
         check_config(config)
+
+
+def test_object_balance_is_the_rule_assigners():
+    config = tiny.get_config()
+    config.data.targets.object_balance = 1.0
+    check_config(config)
+    config.loss.assigner = "tal"
+    with pytest.raises(ConfigError, match=r"object_balance = 1.0 weighs the rule assigner"):
+        check_config(config)
+    config.data.targets.object_balance = 0.0
+    check_config(config)

@@ -195,6 +195,14 @@ def test_object_balance_weighs_each_object_the_same_whatever_its_label_count():
     # One object, or every object with as many cells: nothing changes.
     single = _encode(g[:3], weight=weight[:3], grasp_object=owner[:3], object_balance=1.0)
     np.testing.assert_allclose(single["weight"][cells0], 0.5, rtol=1e-6)
+    pair = _encode(g[2:], weight=weight[2:], grasp_object=owner[2:], object_balance=1.0)
+    np.testing.assert_allclose(pair["weight"], _encode(g[2:], weight=weight[2:])["weight"])
+    # An object without a cell inside the image (its grasp's centre outside) is left out of n̄.
+    outside = [*g, [70.0, 40.0, 8.0, 4.0, 0.0]]
+    left_out = _encode(
+        outside, weight=[*weight, 1.0], grasp_object=[0, 0, 0, 1, 2], object_balance=1.0
+    )
+    np.testing.assert_array_equal(left_out["weight"], full["weight"])
     with pytest.raises(ValueError, match="object_balance"):
         _encode(g, grasp_object=owner, object_balance=-1.0)
 

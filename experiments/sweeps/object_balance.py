@@ -1,4 +1,5 @@
-"""Every object weighing the same in the positives (``data.targets.object_balance = 1``), 3 seeds.
+"""Every object of an image weighing the same in the positives (``data.targets.object_balance =
+1``), 3 seeds.
 
 Run it::
 

@@ -611,7 +611,9 @@ def found_by_label_count(
 
     In object matching a detection finds a part when it fits one of the part's labels, so a part
     labelled at one position must be hit there, one labelled along its whole length almost
-    anywhere on it; in grasp matching every target is one rectangle (all in the first bin).
+    anywhere on it. In grasp matching, and for results without ``gt_object`` (public formats),
+    every target is one rectangle: all fall in the first bin. Counts are of the rectangles the
+    pipeline kept (at most ``data.max_grasps`` per image).
     """
     return _found_per_bin(
         results,

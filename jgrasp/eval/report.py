@@ -457,8 +457,8 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
             "Objects binned by how many labelled rectangles they have (bins in "
             "`config.eval.label_count_bins`), found as in the table above: an object labelled at "
             "one position is found only by a detection that fits there, one labelled along its "
-            "length by one almost anywhere on it. Few labels mark parts the label rule finds "
-            "hard to grasp (fingers blocked by neighbours, occluded centres).",
+            "length by one almost anywhere on it. Without object ids (public formats) every "
+            "rectangle is its own object, all in the first bin.",
             _grouped_table(runs, list(label_counts), count_cells, "Labelled grasps"),
         ]
 

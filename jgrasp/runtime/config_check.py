@@ -77,6 +77,7 @@ def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
         "data.augment.whole_frame_geometry": choice(*WHOLE_FRAME_GEOMETRIES),
         "data.missing_labels": choice("error", "empty"),
         **{f"data.scenario_repeats.{name}": at_least(1) for name in SCENARIOS},
+        "data.targets.object_balance": non_negative(),
         "data.decode_cache": ((lambda v: isinstance(v, bool)), "must be True or False"),
         "data.decode_cache_dir": ((lambda v: isinstance(v, str)), 'must be a folder path or ""'),
         "model.variant": choice(*VARIANTS),
@@ -128,7 +129,7 @@ def _rules(config) -> list[tuple[str, Callable[[object], bool], str]]:
             (
                 lambda v: (
                     isinstance(v, (tuple, list))
-                    and all(isinstance(e, int) and not isinstance(e, bool) for e in v)
+                    and all(_int(e) for e in v)
                     and all(a < b for a, b in zip((1, *v)[:-1], v, strict=True))
                 )
             ),
@@ -167,6 +168,13 @@ def check_config(config) -> None:
                 "config.loss.alternative_targets = True applies to the rule assigner, not "
                 'config.loss.assigner = "tal"'
             )
+    _, balance = _lookup(config, "data.targets.object_balance")
+    _, assigner = _lookup(config, "loss.assigner")
+    if balance and assigner == "tal":
+        raise ConfigError(
+            f"config.data.targets.object_balance = {balance!r} weighs the rule assigner's "
+            'positives; config.loss.assigner = "tal" chooses its own (set it to 0)'
+        )
     present_steps, steps = _lookup(config, "train.steps")
     present_epochs, epochs = _lookup(config, "train.epochs")
     if present_steps and present_epochs and steps == 0 and epochs == 0:

@@ -3,7 +3,8 @@
 ``L = λ1 L_cls + λ2 L_obj + λ3 L_box + λ4 L_ang + λ5 L_att (+ λ6 L_objc)`` with, over the
 shard's locations (batch × P, targets from :mod:`data_pipeline.targets`)::
 
-    w_p     = targets["weight"]: visibility v_i (floored) where a grasp is assigned, 0 elsewhere
+    w_p     = targets["weight"]: visibility v_i (floored; with data.targets.object_balance times
+              the object's balance factor) where a grasp is assigned, 0 elsewhere
     N       = max(#{p : w_p > 0}, 1)                             (positives in the shard)
     L_box   = Σ_p w_p (η1 ‖ĉ_p − c_p‖² + η2 ‖ŝ_p − s_p‖₁) / N
               ĉ = 2σ(t) − 0.5 decoded offsets (cells), ŝ = (log w/s, log h/s)
