@@ -161,14 +161,25 @@ def test_sweeps_recorded_before_the_round_closings_keep_their_labels_and_data(na
                 assert c.data.root != quickstart.get_config().data.root, run["id"]
 
 
-def test_pile_repeats_is_round_closings_first_row_with_piles_twice():
-    _, base, runs = sweep.load_sweep("pile_repeats")
-    piles = sweep.plan("pile_repeats", base, runs)
+def _beside_round_closings(name: str) -> list[tuple[dict, dict]]:
+    """The runs of sweep ``name`` (one group) paired with ``round_closings``' first row's, as
+    config dicts without their names and run folders."""
+    _, base, runs = sweep.load_sweep(name)
+    groups = sweep.plan(name, base, runs)
     _, base, runs = sweep.load_sweep("round_closings")
     closings = sweep.plan("round_closings", base, runs)[0]
-    assert len(piles) == 1
-    for a, b in zip(piles[0]["runs"], closings["runs"], strict=True):
+    assert len(groups) == 1
+    pairs = []
+    for a, b in zip(groups[0]["runs"], closings["runs"], strict=True):
         a, b = a["config"].to_dict(), b["config"].to_dict()
+        for c in (a, b):
+            del c["name"], c["workdir"]
+        pairs.append((a, b))
+    return pairs
+
+
+def test_pile_repeats_is_round_closings_first_row_with_piles_twice():
+    for a, b in _beside_round_closings("pile_repeats"):
         assert a["data"].pop("scenario_repeats") == {
             "part_sorting": 1,
             "in_box": 1,
@@ -176,25 +187,15 @@ def test_pile_repeats_is_round_closings_first_row_with_piles_twice():
             "mixed_stacking": 2,
         }
         b["data"].pop("scenario_repeats")
-        for c in (a, b):
-            del c["name"], c["workdir"]
         assert a == b
 
 
 def test_object_balance_is_round_closings_first_row_with_balanced_objects():
-    _, base, runs = sweep.load_sweep("object_balance")
-    balanced = sweep.plan("object_balance", base, runs)
-    _, base, runs = sweep.load_sweep("round_closings")
-    closings = sweep.plan("round_closings", base, runs)[0]
-    assert len(balanced) == 1
-    for a, b in zip(balanced[0]["runs"], closings["runs"], strict=True):
-        a, b = a["config"].to_dict(), b["config"].to_dict()
+    for a, b in _beside_round_closings("object_balance"):
         assert (
             a["data"]["targets"].pop("object_balance"),
             b["data"]["targets"].pop("object_balance"),
         ) == (1.0, 0.0)
-        for c in (a, b):
-            del c["name"], c["workdir"]
         assert a == b
 
 
