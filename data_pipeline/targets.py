@@ -184,9 +184,8 @@ def encode_targets(
         raise ValueError(f"object_balance must be >= 0, got {object_balance}")
     if object_balance > 0 and len(kept):
         _, cell_owner = np.unique(owner[kept], return_inverse=True)
-        cells = np.bincount(cell_owner.reshape(-1)).astype(np.float64)
-        factor = (cells.mean() / cells) ** float(object_balance)
-        weight[kept_cell] *= factor[cell_owner.reshape(-1)]
+        cells = np.bincount(cell_owner).astype(np.float64)
+        weight[kept_cell] *= ((cells.mean() / cells) ** float(object_balance))[cell_owner]
     if alternatives:
         box_alt, angle_alt, objc_alt = box.copy(), angle.copy(), objc.copy()
         # A later claimant of the same object, turned by more than the minimum: the first such

@@ -238,8 +238,8 @@ def _size_cell(size: str, key: str, digits: int = 3):
     return cell
 
 
-def _visibility_cell(key: str, digits: int = 3, percent: bool = False, table="per_visibility"):
-    """Visibility (or label-count, ``table``) table: ``key`` of one bin of ``table``."""
+def _bin_cell(key: str, digits: int = 3, percent: bool = False, table="per_visibility"):
+    """Binned-objects table (``per_visibility`` or ``per_label_count``): ``key`` of one bin."""
 
     def cell(run: dict, name: str) -> str:
         value = (_eval(run).get(table) or {}).get(name, {}).get(key)
@@ -248,9 +248,9 @@ def _visibility_cell(key: str, digits: int = 3, percent: bool = False, table="pe
     return cell
 
 
-def _visibility_scenario_cell(scenario: str, table="per_visibility"):
-    """Visibility (or label-count, ``table``) table: "found % (objects)" of one scenario in one
-    bin."""
+def _bin_scenario_cell(scenario: str, table="per_visibility"):
+    """Binned-objects table (``per_visibility`` or ``per_label_count``): "found % (objects)" of
+    one scenario in one bin."""
 
     def cell(run: dict, name: str) -> str:
         entry = (_eval(run).get(table) or {}).get(name, {})
@@ -426,11 +426,11 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
     if visibility:
         scenario_names = list(next(iter(visibility.values()))["per_scenario"])
         visibility_cells = [
-            ("objects", _visibility_cell("objects")),
-            ("found at τ / %", _visibility_cell("recall", percent=True)),
-            ("Table 3 pairs", _visibility_cell("count")),
-            ("IoU of the pairs", _visibility_cell("iou")),
-        ] + [(f"{s}: found / % (objects)", _visibility_scenario_cell(s)) for s in scenario_names]
+            ("objects", _bin_cell("objects")),
+            ("found at τ / %", _bin_cell("recall", percent=True)),
+            ("Table 3 pairs", _bin_cell("count")),
+            ("IoU of the pairs", _bin_cell("iou")),
+        ] + [(f"{s}: found / % (objects)", _bin_scenario_cell(s)) for s in scenario_names]
         parts += [
             "## Objects found per visibility (Eq. 2)",
             "Objects binned by their visibility v (visible / amodal pixels; bins in "
@@ -446,10 +446,10 @@ def markdown_report(runs: list[dict], class_names: tuple[str, ...], figures: dic
     if label_counts:
         scenario_names = list(next(iter(label_counts.values()))["per_scenario"])
         count_cells = [
-            ("objects", _visibility_cell("objects", table="per_label_count")),
-            ("found at τ / %", _visibility_cell("recall", percent=True, table="per_label_count")),
+            ("objects", _bin_cell("objects", table="per_label_count")),
+            ("found at τ / %", _bin_cell("recall", percent=True, table="per_label_count")),
         ] + [
-            (f"{s}: found / % (objects)", _visibility_scenario_cell(s, "per_label_count"))
+            (f"{s}: found / % (objects)", _bin_scenario_cell(s, "per_label_count"))
             for s in scenario_names
         ]
         parts += [
